@@ -14,6 +14,15 @@ import sys
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "plant": ("qcar_jax.plant_cli", "print the quarter-car model, its resonances, and a Bode plot"),
+    "calibrate-rig": ("qcar_jax.calibrate", "rig-like plant vs the thesis' rig (Tables 3-5) and robust selection; write report.md, results.json"),
+    "tune": ("qcar_jax.tune_cli", "tune a sweep's step sizes etc. by gradient descent (optax Adam, multi-start); write best.yaml"),
+    "reproduce": ("qcar_jax.reproduce", "rerun the thesis simulation study (ID + FxLMS control); write results.json, report.md, figures"),
+    "sweep": ("qcar_jax.sweep.command", "run a YAML-defined vectorised sweep; write results.csv, summary.json, best.yaml, plots"),
+    "rig": ("qcar_jax.rig.command", "drive the rig at 1 kHz from best.yaml: identify, hold, control, safety, log"),
+    "rig-sim-server": ("qcar_jax.rig.command_sim_server", "play the simulated rig over UDP on 127.0.0.1 (for qcar rig --backend udp)"),
+    "rig-log": ("qcar_jax.rig.command_log", "summarize a rig log: RMS errors, dB reductions, timing, faults; plot"),
+    "compare": ("qcar_jax.compare", "FxLMS vs the industry batch method (TWR/RPC FRF-inverse iteration): error vs rig time"),
+    "fit-plant": ("qcar_jax.fit", "fit m_s, m_u, k_s, k_u, c_s to recorded input/acceleration data"),
 }
 
 
@@ -21,7 +30,9 @@ class UsageError(Exception):
     """Bad input from the user: printed as one message, exit status 2."""
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The ``qcar`` parser. Only ``command``'s module is imported (for its arguments), so
+    one subcommand never pays for — or breaks on — another's imports."""
     from qcar_jax import __version__
 
     parser = argparse.ArgumentParser(prog="qcar", description="Quarter-car rig: LMS identification and FxLMS control in JAX.")
@@ -30,12 +41,15 @@ def build_parser() -> argparse.ArgumentParser:
     for name, (module, help_) in COMMANDS.items():
         p = sub.add_parser(name, help=help_, description=help_)
         p.set_defaults(_module=module)
-        importlib.import_module(module).add_arguments(p)
+        if name == command:
+            importlib.import_module(module).add_arguments(p)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = next((a for a in argv if not a.startswith("-")), None)
+    parser = build_parser(command if command in COMMANDS else None)
     args = parser.parse_args(argv)
     if not getattr(args, "command", None):
         parser.print_help()
