@@ -1,0 +1,1007 @@
+"""``qcar reproduce``: rerun the thesis' simulation study (§5.2 identification, §5.3 control).
+
+Study (thesis settings unless noted):
+
+1. Plant: Table 2 read physically, Tustin at 1 kHz (§5.1.3).
+2. Identification (§5.2): 4th-order 60 Hz Butterworth noise (road velocity, RMS 0.05 m/s —
+   the thesis does not state its amplitude), 150 taps, the same μ on both paths (so the same
+   μ_n: both paths see the same input power). μ_n is chosen from a log grid (all grid points
+   run at once under ``vmap``) by the **rule**: the grid point whose convergence times best
+   match the thesis' (≈30 s sprung, ≈50 s unsprung) in least squares on log time.
+3. Control (§5.3): desired = 4-pole 50 Hz noise through the *continuous* plant (exact ZOH
+   sampling of it, i.e. ``lsim``), scaled to 3 mG RMS unsprung (Fig 5-16); the controller's
+   plant is the Tustin model, its models the identified 150-tap FIRs; 350 taps, Δ = 115,
+   raw μ_sprung = 2·μ_unsprung, 600 s. μ_n,unsprung is chosen from a grid by the **rule**:
+   the smallest final RMS error (sum over both paths) — "the usual tuning parameters were
+   adjusted to improve the convergence and results" (§5.3.3). The modified and prewhitened
+   FxLMS variants are run the same way for comparison.
+4. Floors and evidence: Wiener bounds (same taps, same delay, same data, final window),
+   impulse-response energy beyond the ID filter length, the inverse band of controller ∗
+   plant (Fig 5-23).
+
+Outputs (each written atomically): ``DIR/results.json`` (stable keys, see
+:func:`run_study`), ``DIR/report.md`` and PNG figures ``DIR/fig_5_06_….png`` …
+``DIR/fig_5_23_….png``. The study runs in float64 (as the thesis' MATLAB did).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import os
+import time
+
+THESIS = {
+    "id": {
+        "sprung": {"rms_error_pct": 1.0, "db_reduction": 60.0, "convergence_time_s": 30.0},
+        "unsprung": {"rms_error_pct": 2.3, "db_reduction": 30.0, "convergence_time_s": 50.0},
+    },
+    "control": {
+        "sprung": {"rms_error_pct": 7.5, "db_reduction": 23.0, "convergence_time_s": None},
+        "unsprung": {"rms_error_pct": 8.4, "db_reduction": 22.0, "convergence_time_s": None},
+        "inverse_band_hz": [3.0, 60.0],
+    },
+    "resonances_hz": {"sprung": 5.3, "unsprung": 26.0},
+    "settings": {
+        "id": {"n_taps": 150, "mu": 2e-4, "excitation": "4th-order 60 Hz Butterworth noise"},
+        "control": {
+            "n_taps": 350,
+            "delay": 115,
+            "mu": {"sprung": 2.6e-8, "unsprung": 1.3e-8},
+            "duration_s": 600.0,
+        },
+    },
+    "notes": "Table 3: sprung ID error '<1 %' (stored as 1.0, an upper bound); dB values read "
+    "from Figs 5-8, 5-9, 5-20, 5-21 ('nearly 60', 'nearly 30', '~22', '~23'); ID "
+    "convergence 'about thirty' / 'up to about fifty' seconds (§5.2.3); the control "
+    "convergence time is not stated ('very rapidly').",
+}
+
+PATHS = ("sprung", "unsprung")
+
+
+@dataclasses.dataclass(frozen=True)
+class StudyConfig:
+    """Everything the study depends on (recorded in ``results.json["settings"]``)."""
+
+    fs: float = 1000.0
+    seed: int = 0
+    id_duration_s: float = 300.0
+    id_filters: tuple = ({"order": 4, "cutoff_hz": 60.0},)
+    id_rms: float = 0.05  # m/s road velocity
+    id_taps: int = 150
+    id_mu_grid: tuple = (0.001, 0.002, 0.003, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5)
+    control_duration_s: float = 600.0
+    desired_filters: tuple = ({"order": 4, "cutoff_hz": 50.0},)
+    desired_unsprung_rms_g: float = 0.003
+    control_taps: int = 350
+    delay: int = 115
+    raw_mu_ratio_sprung_to_unsprung: float = 2.0
+    control_mu_grid: tuple = (0.03, 0.06, 0.1, 0.15, 0.2)
+    modified_mu_grid: tuple = (0.1, 0.3, 0.6, 1.0, 1.5)
+    prewhitened_mu_grid: tuple = (0.03, 0.1, 0.2, 0.3)
+    window: int = 10000  # samples of the converged section (§6.3.3)
+    figures: bool = True
+
+    @classmethod
+    def quick(cls) -> "StudyConfig":
+        """A shortened study for CI (< 60 s on 2 cores): 30 s ID, 60 s control, small grids."""
+        return cls(
+            id_duration_s=30.0,
+            id_mu_grid=(0.02, 0.1, 0.5),
+            control_duration_s=60.0,
+            control_mu_grid=(0.06, 0.15),
+            modified_mu_grid=(0.3, 1.0),
+            prewhitened_mu_grid=(0.1,),
+        )
+
+    def validate(self) -> None:
+        for name in (
+            "fs",
+            "id_duration_s",
+            "id_rms",
+            "control_duration_s",
+            "desired_unsprung_rms_g",
+            "raw_mu_ratio_sprung_to_unsprung",
+        ):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and v > 0 and math.isfinite(v)):
+                raise ValueError(f"{name} must be a positive number, got {v!r}")
+        for name in ("id_taps", "control_taps", "window"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+        if not isinstance(self.delay, int) or self.delay < 0:
+            raise ValueError(f"delay must be an integer >= 0, got {self.delay!r}")
+        for name in ("id_mu_grid", "control_mu_grid", "modified_mu_grid", "prewhitened_mu_grid"):
+            g = getattr(self, name)
+            if len(g) < 1 or not all(v > 0 for v in g):
+                raise ValueError(
+                    f"{name} must be a non-empty list of positive normalised steps, got {g!r}"
+                )
+        n_id = int(round(self.id_duration_s * self.fs))
+        n_c = int(round(self.control_duration_s * self.fs))
+        if min(n_id, n_c) < max(self.window, int(3 * self.fs)):
+            raise ValueError(
+                f"id_duration_s and control_duration_s must cover the window ({self.window} samples) and 3 s"
+            )
+
+
+# --------------------------------------------------------------------------- the study
+def _f(x):
+    """JSON-safe float (None for NaN/inf)."""
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _per_path(rms, db, conv):
+    return {
+        p: {
+            "rms_error_pct": _f(rms[i]),
+            "db_reduction": _f(db[i]),
+            "convergence_time_s": None if conv is None else _f(conv[i]),
+        }
+        for i, p in enumerate(PATHS)
+    }
+
+
+def _log_match(times, targets):
+    t = [max(float(v), 0.1) for v in times]
+    return sum(math.log(a / b) ** 2 for a, b in zip(t, targets))
+
+
+def run_study(cfg: StudyConfig, progress=None):
+    """Run the study; returns ``(results, arrays)``.
+
+    ``results`` (JSON-ready) has the stable keys ``id``, ``control``, ``resonances_hz``,
+    ``wiener``, ``thesis``, ``settings`` plus ``variants``, ``evidence``, ``runtime_s``;
+    ``arrays`` holds the time series and filters the figures need.
+    """
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    import scipy.signal
+
+    from qcar_jax import fxlms, lms, metrics, plant, signals
+
+    cfg.validate()
+    say = progress or (lambda msg: None)
+    t_start = time.perf_counter()
+    timings = {}
+    with jax.enable_x64(True):
+        fs = cfg.fs
+        W = cfg.window
+        params = plant.QuarterCarParams.thesis()
+        css = plant.continuous_ss(params)
+        disc = jax.jit(plant.discretize, static_argnums=(1, 2))  # one compile instead of op by op
+        dss = disc(css, fs, "tustin")._replace(dt=1.0 / fs)
+        zss = disc(css, fs, "zoh")._replace(dt=1.0 / fs)
+        res_hz = plant.resonances(css)
+        k_id, k_des = jax.random.split(jax.random.PRNGKey(cfg.seed))
+
+        # ---------------------------------------------------------------- identification
+        t0 = time.perf_counter()
+        n_id = int(round(cfg.id_duration_s * fs))
+        L = cfg.id_taps
+        x = signals.band_limited_noise(
+            k_id, n_id, list(cfg.id_filters), cfg.id_rms, fs, dtype=jnp.float64
+        )
+        y = plant.simulate(dss, x)
+        p_x = float(jnp.mean(x**2))
+
+        @jax.jit
+        def id_batch(x, y, mu_n):
+            def one(m):
+                r = lms.identify_plant(x, y, m / (L * jnp.mean(x**2)), L)
+
+                def fir(h):
+                    return jnp.convolve(x, h, precision=jax.lax.Precision.HIGHEST)[: x.shape[0]]
+
+                frozen = y - jax.vmap(fir, out_axes=1)(r.weights)  # the final model, held fixed
+                return (
+                    r,
+                    metrics.convergence_time_s(r.error, fs, final_window=W),
+                    metrics.rms_error_pct(r.error, y, W),
+                    metrics.db_reduction(r.error, y, fs, W),
+                    metrics.rms_error_pct(frozen, y, W),
+                )
+
+            return jax.vmap(one)(mu_n)
+
+        id_all, id_conv, grid_rms, grid_db, grid_frozen = (
+            jax.tree_util.tree_map(np.asarray, o)
+            for o in id_batch(x, y, jnp.asarray(cfg.id_mu_grid, jnp.float64))
+        )
+        scores = [_log_match(id_conv[g], [30.0, 50.0]) for g in range(len(cfg.id_mu_grid))]
+        g_id = int(np.argmin(scores))
+        mu_n_id = float(cfg.id_mu_grid[g_id])
+        ident = jax.tree_util.tree_map(lambda a: a[g_id], id_all)
+        models = ident.weights
+        y_np = np.asarray(y)
+        e_id = ident.error
+        id_rms, id_db, id_frozen = grid_rms[g_id], grid_db[g_id], grid_frozen[g_id]
+        w_id = metrics.wiener_bound(np.asarray(x), y_np, L, window=W)
+        id_rms_g = np.sqrt(np.mean(y_np**2, axis=0))
+        num, den = scipy.signal.ss2tf(*(np.asarray(m, float) for m in dss[:4]))
+        impulse = np.r_[1.0, np.zeros(19999)]
+        h_true = np.stack([scipy.signal.lfilter(num[i], den, impulse) for i in range(2)], axis=1)
+        tail = np.sum(h_true[L:] ** 2, axis=0) / np.sum(h_true**2, axis=0)
+        timings["identification_s"] = time.perf_counter() - t0
+        say(
+            f"identification: mu_n = {mu_n_id:g}, RMS error {id_rms[0]:.2f} / {id_rms[1]:.2f} % "
+            f"({timings['identification_s']:.1f} s)"
+        )
+
+        # ---------------------------------------------------------------- control
+        t0 = time.perf_counter()
+        n_c = int(round(cfg.control_duration_s * fs))
+        N, delay = cfg.control_taps, cfg.delay
+        u_des = signals.band_limited_noise(
+            k_des, n_c, list(cfg.desired_filters), 1.0, fs, dtype=jnp.float64
+        )
+        des = plant.simulate(zss, u_des)
+        des = des * (cfg.desired_unsprung_rms_g / jnp.sqrt(jnp.mean(des[:, 1] ** 2)))
+        des_np = np.asarray(des)
+        p_f = np.array([np.mean(np.convolve(des_np[:, 1], models[i])[:n_c] ** 2) for i in range(2)])
+        ratio = cfg.raw_mu_ratio_sprung_to_unsprung
+        mu_n_ratio = ratio * p_f[0] / p_f[1]
+
+        def control_grid(variant, grid_vals):
+            mu_u = jnp.asarray(grid_vals, jnp.float64) / (N * p_f[1])
+            mus = jnp.stack([ratio * mu_u, mu_u], axis=1)
+
+            @jax.jit
+            def batch(des, models, mus):
+                def one(m):
+                    r = fxlms.control(des, dss, models, N, delay, m, variant=variant)
+                    d_del = r.error + r.response
+                    return (
+                        r,
+                        metrics.rms_error_pct(r.error, d_del, W),
+                        metrics.db_reduction(r.error, d_del, fs, W),
+                        metrics.convergence_time_s(r.error, fs, final_window=W),
+                        metrics.time_to_reduction_s(r.error, d_del, fs, 10.0),
+                        metrics.time_to_reduction_s(r.error, d_del, fs, 20.0),
+                        metrics.diverged(r.error, d_del, W),
+                    )
+
+                return jax.vmap(one)(mus)
+
+            out, rms, db, conv, t10, t20, div = (
+                jax.tree_util.tree_map(np.asarray, o) for o in batch(des, jnp.asarray(models), mus)
+            )
+            score = np.where(
+                div.any(axis=1) | ~np.isfinite(rms).all(axis=1), np.inf, rms.sum(axis=1)
+            )
+            g = int(np.argmin(score))
+            best = jax.tree_util.tree_map(lambda a: a[g], out)
+            return dict(
+                g=g,
+                best=best,
+                rms=rms[g],
+                db=db[g],
+                conv=conv[g],
+                t10=t10[g],
+                t20=t20[g],
+                rms_grid=rms,
+                conv_grid=conv,
+                div_grid=div,
+                grid=list(grid_vals),
+                mu_n=np.array([ratio * grid_vals[g] * p_f[0] / p_f[1], grid_vals[g]]),
+            )
+
+        runs = {}
+        for variant, gvals in (
+            ("fxlms", cfg.control_mu_grid),
+            ("modified", cfg.modified_mu_grid),
+            ("prewhitened", cfg.prewhitened_mu_grid),
+        ):
+            tv = time.perf_counter()
+            run_v = control_grid(variant, gvals)
+            run_v["iq"] = metrics.inverse_quality(
+                run_v["best"].weights, dss, delay, fs, path="unsprung"
+            )
+            run_v["runtime_s"] = time.perf_counter() - tv
+            runs[variant] = run_v
+            say(
+                f"control ({variant}): mu_n,unsprung = {gvals[run_v['g']]:g}, RMS error {run_v['rms'][0]:.2f} / "
+                f"{run_v['rms'][1]:.2f} % ({run_v['runtime_s']:.1f} s)"
+            )
+        fx = runs["fxlms"]
+        timings["control_s"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        mu_raw = fx["best"].mu
+        wc = metrics.wiener_control(des_np, dss, N, delay, window=cfg.window, path_weights=mu_raw)
+        wq = metrics.inverse_quality(wc.joint.weights, dss, delay, fs, path="unsprung")
+        timings["wiener_s"] = time.perf_counter() - t0
+
+    # ------------------------------------------------------------------------ results
+    def variant_block(v):
+        r = runs[v]
+        blk = _per_path(r["rms"], r["db"], r["conv"])
+        for i, p in enumerate(PATHS):
+            blk[p]["time_to_10db_s"] = _f(r["t10"][i])
+            blk[p]["time_to_20db_s"] = _f(r["t20"][i])
+        return {
+            **blk,
+            "inverse_band_hz": [_f(b) for b in r["iq"].band_hz],
+            "mu": {p: _f(r["best"].mu[i]) for i, p in enumerate(PATHS)},
+            "mu_normalized": {p: _f(r["mu_n"][i]) for i, p in enumerate(PATHS)},
+            "mu_normalized_grid_unsprung": r["grid"],
+            "grid_rms_error_pct": {
+                p: [_f(v) for v in r["rms_grid"][:, i]] for i, p in enumerate(PATHS)
+            },
+            "grid_diverged": [bool(d) for d in r["div_grid"].any(axis=1)],
+            "runtime_s": r["runtime_s"],
+        }
+
+    ctrl = variant_block("fxlms")
+    results = {
+        "id": {
+            **{
+                p: {
+                    "rms_error_pct": _f(id_rms[i]),
+                    "db_reduction": _f(id_db[i]),
+                    "convergence_time_s": _f(id_conv[g_id, i]),
+                    "frozen_model_rms_error_pct": _f(id_frozen[i]),
+                }
+                for i, p in enumerate(PATHS)
+            },
+            "mu": _f(ident.mu[0]),
+            "mu_normalized": mu_n_id,
+        },
+        "control": {
+            k: ctrl[k] for k in ("sprung", "unsprung", "inverse_band_hz", "mu", "mu_normalized")
+        },
+        "resonances_hz": {p: _f(res_hz[p]) for p in PATHS},
+        "wiener": {
+            "id": _per_path(w_id.rms_error_pct, w_id.db_reduction, None),
+            "control": {
+                **_per_path(wc.per_path.rms_error_pct, wc.per_path.db_reduction, None),
+                "inverse_band_hz": [_f(b) for b in wq.band_hz],
+                "joint": {
+                    p: {
+                        "rms_error_pct": _f(wc.joint.rms_error_pct[i]),
+                        "db_reduction": _f(wc.joint.db_reduction[i]),
+                    }
+                    for i, p in enumerate(PATHS)
+                },
+            },
+        },
+        "thesis": THESIS,
+        "settings": {
+            **{
+                k: (list(v) if isinstance(v, tuple) else v)
+                for k, v in dataclasses.asdict(cfg).items()
+            },
+            "plant": {
+                "params": params.as_dict(),
+                "control_plant": "tustin",
+                "desired_from": "zoh (exact sampling of the continuous model)",
+            },
+            "id_rule": "mu_n from id_mu_grid minimising sum_i log^2(t_conv,i / t_thesis,i), t_thesis = 30 s sprung, 50 s unsprung",
+            "control_rule": "mu_n,unsprung from the grid minimising the sum of final RMS errors; raw mu_sprung = ratio * mu_unsprung",
+            "excitation_power": p_x,
+            "filtered_reference_power": {p: _f(p_f[i]) for i, p in enumerate(PATHS)},
+            "desired_rms_g": {
+                p: _f(np.sqrt(np.mean(des_np[:, i] ** 2))) for i, p in enumerate(PATHS)
+            },
+            "id_response_rms_g": {p: _f(id_rms_g[i]) for i, p in enumerate(PATHS)},
+        },
+        "variants": {
+            "fxlms": ctrl,
+            "modified": variant_block("modified"),
+            "prewhitened": variant_block("prewhitened"),
+        },
+        "evidence": {
+            "impulse_tail_energy_fraction_beyond_id_taps": {
+                p: _f(tail[i]) for i, p in enumerate(PATHS)
+            },
+            "id_grid": {
+                "mu_normalized": list(cfg.id_mu_grid),
+                "convergence_time_s": {
+                    p: [_f(v) for v in id_conv[:, i]] for i, p in enumerate(PATHS)
+                },
+                "rms_error_pct": {p: [_f(v) for v in grid_rms[:, i]] for i, p in enumerate(PATHS)},
+                "frozen_model_rms_error_pct": {
+                    p: [_f(v[i]) for v in grid_frozen] for i, p in enumerate(PATHS)
+                },
+            },
+            "control_mu_normalized_ratio_sprung_to_unsprung": _f(mu_n_ratio),
+            "thesis_raw_mu_in_our_units": {
+                "id_mu_normalized": _f(2e-4 * L * p_x),
+                "control_mu_normalized": {
+                    "sprung": _f(2.6e-8 * N * p_f[0]),
+                    "unsprung": _f(1.3e-8 * N * p_f[1]),
+                },
+            },
+            "inverse_max_abs_phase_deg_in_band": _f(fx["iq"].max_abs_phase_deg_in_band),
+        },
+        "runtime_s": {
+            **{k: round(v, 2) for k, v in timings.items()},
+            "total_s": round(time.perf_counter() - t_start, 2),
+        },
+    }
+    arrays = dict(
+        fs=fs,
+        x=np.asarray(x),
+        y=y_np,
+        e_id=e_id,
+        models=models,
+        h_true=h_true,
+        css=css,
+        dss=dss,
+        desired=des_np,
+        runs=runs,
+        wiener_control=wc,
+        wiener_iq=wq,
+        id_conv=id_conv,
+    )
+    return results, arrays
+
+
+# --------------------------------------------------------------------------- figures
+def _savefig(fig, path):
+    from qcar_jax.io import atomic_path
+
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=90)
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+
+
+def make_figures(out_dir, results, arrays) -> list[str]:
+    """Write PNGs like Figs 5-6 … 5-11 and 5-17 … 5-23; returns the file names."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    import scipy.signal
+
+    from qcar_jax import metrics, plant
+
+    fs = arrays["fs"]
+    env_sos = scipy.signal.butter(2, 0.3, fs=fs, output="sos")
+
+    def power_db(a):  # the thesis' power envelope (2-pole 0.3 Hz), numpy
+        return 10 * np.log10(np.maximum(scipy.signal.sosfilt(env_sos, a**2, axis=0), 1e-30))
+
+    names = []
+
+    def save(fig, name):
+        _savefig(fig, os.path.join(out_dir, name))
+        names.append(name)
+
+    def stride(n, max_pts=40000):
+        return max(1, n // max_pts)
+
+    y, e = arrays["y"], arrays["e_id"]
+    t = np.arange(y.shape[0]) / fs
+    s = stride(len(t))
+    for fig_no, i in (("5_06", 0), ("5_07", 1)):
+        fig, ax = plt.subplots(figsize=(8, 3.5))
+        ax.plot(t[::s], y[::s, i], lw=0.4, label=f"{PATHS[i]} acceleration")
+        ax.plot(t[::s], e[::s, i], lw=0.4, label="model error")
+        ax.set(
+            xlabel="time [s]",
+            ylabel="acceleration [G]",
+            title=f"Fig {fig_no.replace('_', '-')}: {PATHS[i]} ID error convergence",
+        )
+        ax.legend(loc="upper right", fontsize=8)
+        fig.tight_layout()
+        save(fig, f"fig_{fig_no}_id_error_{PATHS[i]}.png")
+    py, pe = power_db(y), power_db(e)
+    for fig_no, i in (("5_08", 0), ("5_09", 1)):
+        fig, ax = plt.subplots(figsize=(8, 3.5))
+        ax.plot(t[::s], py[::s, i], label=f"{PATHS[i]} accel. power")
+        ax.plot(t[::s], pe[::s, i], label="error power")
+        lo = np.percentile(pe[len(t) // 4 :, i], 1) - 10
+        ax.set_ylim(lo, py[:, i].max() + 5)
+        ax.set(
+            xlabel="time [s]",
+            ylabel="power [dB re 1 G²]",
+            title=f"Fig {fig_no.replace('_', '-')}: {PATHS[i]} signal and error power (2-pole 0.3 Hz)",
+        )
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        save(fig, f"fig_{fig_no}_id_power_{PATHS[i]}.png")
+    models, h = arrays["models"], arrays["h_true"]
+    L = models.shape[1]
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    for i, c in ((1, "C1"), (0, "C0")):
+        ax.plot(models[i], c + "o", ms=2.5, label=f"{PATHS[i]} FIR weights")
+        ax.plot(
+            h[: int(1.5 * L), i],
+            c + "-",
+            lw=0.8,
+            label=f"{PATHS[i]} discretised SS impulse response",
+        )
+    ax.axvline(L - 0.5, color="k", lw=0.6, ls=":")
+    ax.set(
+        xlabel="sample",
+        ylabel="G per (m/s)",
+        title="Fig 5-10: impulse response vs converged ID weights",
+    )
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    save(fig, "fig_5_10_id_weights.png")
+    f = np.geomspace(0.3, 450, 800)
+    hs = np.asarray(plant.frequency_response(arrays["dss"], f))
+    hm = metrics.fir_frequency_response(models, f, fs)
+    fig, (a1, a2) = plt.subplots(2, 1, sharex=True, figsize=(8, 6))
+    for i, c in ((0, "C0"), (1, "C1")):
+        a1.semilogx(f, 20 * np.log10(np.abs(hs[:, i])), c, label=f"SS {PATHS[i]}")
+        a1.semilogx(f, 20 * np.log10(np.abs(hm[:, i])), c + "--", label=f"{PATHS[i]} ID model")
+        a2.semilogx(f, np.degrees(np.angle(hs[:, i])), c)
+        a2.semilogx(f, np.degrees(np.angle(hm[:, i])), c + "--")
+    a1.set(ylabel="|H| [dB re 1 G/(m/s)]", title="Fig 5-11: model vs ID FIR frequency responses")
+    a1.legend(fontsize=7)
+    a2.set(xlabel="frequency [Hz]", ylabel="phase [deg]")
+    for a in (a1, a2):
+        a.grid(alpha=0.3, which="both")
+    fig.tight_layout()
+    save(fig, "fig_5_11_id_frf.png")
+
+    fx = arrays["runs"]["fxlms"]["best"]
+    d_del = fx.error + fx.response
+    tc = np.arange(d_del.shape[0]) / fs
+    sc = stride(len(tc))
+    for fig_no, i in (("5_17", 1), ("5_18", 0)):
+        fig, ax = plt.subplots(figsize=(8, 3.5))
+        ax.plot(tc[::sc], d_del[::sc, i], lw=0.4, label=f"desired {PATHS[i]} response")
+        ax.plot(tc[::sc], fx.error[::sc, i], lw=0.4, label=f"{PATHS[i]} error")
+        ax.set(
+            xlabel="time [s]",
+            ylabel="acceleration [G]",
+            title=f"Fig {fig_no.replace('_', '-')}: {PATHS[i]} desired response and error (FxLMS)",
+        )
+        ax.legend(fontsize=8, loc="upper right")
+        fig.tight_layout()
+        save(fig, f"fig_{fig_no}_control_error_{PATHS[i]}.png")
+    k0 = max(0, min(int(550 * fs), len(tc) - int(0.5 * fs)))
+    if len(tc) < int(550.5 * fs):
+        k0 = len(tc) - int(0.5 * fs)
+    sl = slice(k0, k0 + int(0.5 * fs))
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    for i, c in ((1, "C1"), (0, "C0")):
+        ax.plot(tc[sl], d_del[sl, i], c + "-", lw=1.2, label=f"desired {PATHS[i]}")
+        ax.plot(tc[sl], fx.response[sl, i], c + "--", lw=1.0, label=f"actual {PATHS[i]}")
+    ax.set(
+        xlabel="time [s]",
+        ylabel="acceleration [G]",
+        title="Fig 5-19: desired vs actual response (0.5 s)",
+    )
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    save(fig, "fig_5_19_control_sample.png")
+    pd_, pe_ = power_db(d_del), power_db(fx.error)
+    for fig_no, i in (("5_20", 1), ("5_21", 0)):
+        fig, ax = plt.subplots(figsize=(8, 3.5))
+        ax.plot(tc[::sc], pd_[::sc, i], label=f"desired {PATHS[i]} response")
+        ax.plot(tc[::sc], pe_[::sc, i], label=f"{PATHS[i]} error")
+        lo = np.percentile(pe_[len(tc) // 4 :, i], 1) - 10
+        ax.set_ylim(lo, pd_[:, i].max() + 5)
+        ax.set(
+            xlabel="time [s]",
+            ylabel="power [dB re 1 G²]",
+            title=f"Fig {fig_no.replace('_', '-')}: {PATHS[i]} signal and error power",
+        )
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        save(fig, f"fig_{fig_no}_control_power_{PATHS[i]}.png")
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    ax.plot(fx.weights, lw=0.9, label="FxLMS controller")
+    ax.plot(
+        arrays["wiener_control"].joint.weights, lw=0.6, ls="--", label="Wiener (joint) controller"
+    )
+    ax.set(xlabel="tap", ylabel="m/s per G", title="Fig 5-22: converged control weights")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    save(fig, "fig_5_22_control_weights.png")
+    iq = arrays["runs"]["fxlms"]["iq"]
+    iqm = arrays["runs"]["modified"]["iq"]
+    iqp = arrays["runs"]["prewhitened"]["iq"]
+    fig, (a1, a2) = plt.subplots(2, 1, sharex=True, figsize=(8, 6))
+    a1.semilogx(iq.freqs_hz, iq.magnitude_db, label="FxLMS")
+    a1.semilogx(iqm.freqs_hz, iqm.magnitude_db, lw=0.8, label="modified FxLMS")
+    a1.semilogx(iqp.freqs_hz, iqp.magnitude_db, lw=0.8, label="prewhitened FxLMS")
+    a1.semilogx(
+        arrays["wiener_iq"].freqs_hz, arrays["wiener_iq"].magnitude_db, "k:", lw=0.8, label="Wiener"
+    )
+    a1.axhspan(-1, 1, color="g", alpha=0.1)
+    lo, hi = iq.band_hz
+    if np.isfinite(lo):
+        for a in (a1, a2):
+            a.axvline(lo, color="g", lw=0.6)
+            a.axvline(hi, color="g", lw=0.6)
+    a1.set_ylim(-30, 10)
+    a1.set(
+        ylabel="|W·P/z^-Δ| [dB]",
+        title=f"Fig 5-23: controller ∗ plant / delay (±1 dB band {lo:.1f}–{hi:.1f} Hz)",
+    )
+    a1.legend(fontsize=8)
+    a2.semilogx(iq.freqs_hz, iq.phase_deg)
+    a2.semilogx(iqm.freqs_hz, iqm.phase_deg, lw=0.8)
+    a2.semilogx(iqp.freqs_hz, iqp.phase_deg, lw=0.8)
+    a2.set(xlabel="frequency [Hz]", ylabel="phase [deg]")
+    for a in (a1, a2):
+        a.grid(alpha=0.3, which="both")
+    fig.tight_layout()
+    save(fig, "fig_5_23_inverse_frf.png")
+
+    fig, axs = plt.subplots(1, 2, figsize=(10, 3.8), sharey=True)
+    for v, c in (("fxlms", "C0"), ("modified", "C1"), ("prewhitened", "C2")):
+        b = arrays["runs"][v]["best"]
+        dd = b.error + b.response
+        nb = dd.shape[0] // int(fs)
+        pe_b = (b.error[: nb * int(fs)] ** 2).reshape(nb, int(fs), 2).mean(axis=1)
+        pd_b = (dd[: nb * int(fs)] ** 2).reshape(nb, int(fs), 2).mean(axis=1)
+        red = 10 * np.log10(pd_b / pe_b)
+        for i, ax in ((1, axs[0]), (0, axs[1])):
+            ax.plot(
+                np.arange(nb) + 0.5,
+                red[:, i],
+                c,
+                lw=0.8,
+                label=f"{v} (μ_n,u = {arrays['runs'][v]['grid'][arrays['runs'][v]['g']]:g})",
+            )
+    for i, ax in ((1, axs[0]), (0, axs[1])):
+        ax.axhline(
+            results["wiener"]["control"][PATHS[i]]["db_reduction"],
+            color="k",
+            ls=":",
+            lw=0.8,
+            label="Wiener floor",
+        )
+        ax.axhline(
+            THESIS["control"][PATHS[i]]["db_reduction"], color="r", ls="--", lw=0.6, label="thesis"
+        )
+        ax.set(xlabel="time [s]", title=f"{PATHS[i]}: error-power reduction (1 s blocks)")
+        ax.grid(alpha=0.3)
+    axs[0].set_ylabel("10·log10(P_desired / P_error) [dB]")
+    axs[0].legend(fontsize=7)
+    fig.tight_layout()
+    save(fig, "fig_control_variants.png")
+
+    ev = results["evidence"]["id_grid"]
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.8))
+    for p, c in (("sprung", "C0"), ("unsprung", "C1")):
+        a1.semilogx(ev["mu_normalized"], ev["convergence_time_s"][p], c + "o-", label=f"{p}")
+        a1.axhline(THESIS["id"][p]["convergence_time_s"], color=c, ls=":", lw=0.8)
+        a2.loglog(ev["mu_normalized"], ev["rms_error_pct"][p], c + "o-", label=f"{p} running error")
+        a2.loglog(
+            ev["mu_normalized"],
+            ev["frozen_model_rms_error_pct"][p],
+            c + "s--",
+            label=f"{p} frozen model",
+        )
+        a2.axhline(results["wiener"]["id"][p]["rms_error_pct"], color=c, ls=":", lw=0.8)
+    a1.axvline(results["id"]["mu_normalized"], color="k", lw=0.6)
+    a1.set(
+        xlabel="μ_n", ylabel="convergence time [s]", title="ID: convergence time (dotted: thesis)"
+    )
+    a2.set(xlabel="μ_n", ylabel="RMS error [%]", title="ID: error vs μ_n (dotted: Wiener floor)")
+    a1.legend(fontsize=8)
+    a2.legend(fontsize=7)
+    fig.tight_layout()
+    save(fig, "fig_mu_selection.png")
+    return names
+
+
+# --------------------------------------------------------------------------- report
+def _divergence_sentence(fx, mod) -> str:
+    def first_div(blk):
+        bad = [m for m, d in zip(blk["mu_normalized_grid_unsprung"], blk["grid_diverged"]) if d]
+        return min(bad) if bad else None
+
+    a, b = first_div(fx), first_div(mod)
+    fa = (
+        f"diverged from μ_n,u = {a:g} on the grid"
+        if a is not None
+        else "did not diverge on the grid"
+    )
+    fb = f"diverged from μ_n,u = {b:g}" if b is not None else "did not diverge on the grid"
+    return (
+        f"- Standard FxLMS {fa}: the secondary path (plant and model) delays the gradient, which caps the "
+        f"step. The modified variant takes that delay out of the update; it {fb}, and its best step is "
+        f"{mod['mu_normalized']['unsprung']:.3g} vs {fx['mu_normalized']['unsprung']:.3g}."
+    )
+
+
+def _unsprung_id_sentence(r, w) -> str:
+    ours, floor = r["id"]["unsprung"]["rms_error_pct"], w["id"]["unsprung"]["rms_error_pct"]
+    rel = "below" if ours < 2.3 else "above"
+    return (
+        f"- **Unsprung**: ours {_n(ours)} % ({rel} the thesis' 2.3 %) against a Wiener floor of {_n(floor)} %: "
+        "the path is short, so a noise-free simulation could reach the floor; what is left is slow LMS "
+        f"convergence at the μ_n = {r['id']['mu_normalized']:g} that matches the thesis' convergence times "
+        "(larger μ_n converge further, see the grid in `evidence.id_grid`)."
+    )
+
+
+def _n(v, fmt="{:.2f}"):
+    return "—" if v is None else fmt.format(v)
+
+
+def render_report(results, figures, quick: bool) -> str:
+    """The markdown report: thesis vs ours, with the evidence for the differences."""
+    r, th, w, ev = results, results["thesis"], results["wiener"], results["evidence"]
+    st = r["settings"]
+    mod = r["variants"]["modified"]
+    lines = [
+        "# Reproduction of the thesis' simulation study (§5.2, §5.3)",
+        "",
+        f"Generated by `qcar reproduce{' --quick' if quick else ''}` in {r['runtime_s']['total_s']:.1f} s"
+        + (" — **quick mode: shortened signals and grids, not the full study**." if quick else "."),
+        f"ID {st['id_duration_s']:g} s, control {st['control_duration_s']:g} s at {st['fs']:g} Hz, seed {st['seed']}; "
+        "float64; plant = Table 2 read physically (sprung 540 lb, unsprung 90 lb), Tustin at 1 kHz; desired "
+        "responses from the continuous model (exact ZOH sampling).",
+        "",
+        "## Step sizes (the thesis' raw μ do not transfer)",
+        "",
+        "| study | thesis raw μ | ours raw μ | ours μ_n = μ·L·P | rule |",
+        "|---|---|---|---|---|",
+        f"| ID (both paths, L = {st['id_taps']}) | 2e-4 | {r['id']['mu']:.3g} | {r['id']['mu_normalized']:g} | "
+        "best match of the thesis' convergence times (30 s / 50 s) on a log grid |",
+        f"| control sprung (L = {st['control_taps']}) | 2.6e-8 | {r['control']['mu']['sprung']:.3g} | "
+        f"{r['control']['mu_normalized']['sprung']:.3g} | raw μ_s = 2 μ_u (thesis) |",
+        f"| control unsprung | 1.3e-8 | {r['control']['mu']['unsprung']:.3g} | {r['control']['mu_normalized']['unsprung']:.3g} | "
+        "smallest final RMS error on the grid |",
+        "",
+        f"The thesis' raw ratio μ_sprung = 2·μ_unsprung is a normalised ratio μ_n,s/μ_n,u = "
+        f"2·P_f,s/P_f,u = **{ev['control_mu_normalized_ratio_sprung_to_unsprung']:.3f}** on this plant "
+        f"(P_f = mean square of the filtered reference: {st['filtered_reference_power']['sprung']:.3g} vs "
+        f"{st['filtered_reference_power']['unsprung']:.3g} G²·(G/(m/s))² here): the sprung error adapts the controller "
+        "about 20× more weakly than the unsprung error.",
+        f"Read in our units (excitation RMS {math.sqrt(st['excitation_power']):.3g} m/s; desired unsprung RMS "
+        f"{st['desired_rms_g']['unsprung'] * 1000:.1f} mG as in Fig 5-16), the thesis' raw steps would be μ_n = "
+        f"{ev['thesis_raw_mu_in_our_units']['id_mu_normalized']:.2g} (ID) and "
+        f"{ev['thesis_raw_mu_in_our_units']['control_mu_normalized']['unsprung']:.2g} (control, unsprung) — far too "
+        "small to adapt in 50 s / 600 s. Its signal amplitudes and units are not recorded (the model is imperial), "
+        "so only the normalised form carries over; we pick μ_n by the rules above.",
+        "",
+        "## Identification (Table 3, simulation; Figs 5-6 … 5-11)",
+        "",
+        "| | thesis | ours (running error) | ours (frozen final model) | Wiener floor (150 taps) |",
+        "|---|---|---|---|---|",
+    ]
+    for p in PATHS:
+        lt = "<1" if p == "sprung" else f"{th['id'][p]['rms_error_pct']:g}"
+        lines.append(
+            f"| RMS error % {p} | {lt} | {_n(r['id'][p]['rms_error_pct'])} | "
+            f"{_n(r['id'][p]['frozen_model_rms_error_pct'])} | {_n(w['id'][p]['rms_error_pct'])} |"
+        )
+    for p in PATHS:
+        lines.append(
+            f"| error-power reduction {p} [dB] | ~{th['id'][p]['db_reduction']:g} | "
+            f"{_n(r['id'][p]['db_reduction'], '{:.1f}')} | | {_n(w['id'][p]['db_reduction'], '{:.1f}')} |"
+        )
+    for p in PATHS:
+        lines.append(
+            f"| convergence time {p} [s] | ~{th['id'][p]['convergence_time_s']:g} | "
+            f"{_n(r['id'][p]['convergence_time_s'], '{:.1f}')} | | |"
+        )
+    tail = ev["impulse_tail_energy_fraction_beyond_id_taps"]
+    lines += [
+        "",
+        "Why ours differ:",
+        "",
+        f"- **The sprung path cannot be modelled by 150 taps.** {100 * tail['sprung']:.2f} % of the energy of the sprung "
+        f"impulse response lies beyond tap {st['id_taps']} (unsprung {100 * tail['unsprung']:.4f} %): the body mode "
+        f"(≈{r['resonances_hz']['sprung']:.1f} Hz, ζ ≈ 0.31) rings for ~0.5 s. The least-squares optimum of that length "
+        f"on the same data leaves {_n(w['id']['sprung']['rms_error_pct'])} % RMS error — no LMS tuning can get a fixed "
+        "150-tap model below that, so the thesis' '<1 %' sprung figure cannot be reproduced with this plant and "
+        "these taps (its model evidently had a faster-decaying or relatively weaker slow sprung response: Figs 5-6/5-7 "
+        "plot the sprung/unsprung ID responses on ±3 G / ±6 G axes, i.e. about 1:2; ours are "
+        f"{st['id_response_rms_g']['sprung'] / st['id_response_rms_g']['unsprung']:.2f}:1 in RMS).",
+        _unsprung_id_sentence(r, w),
+        "- **Running error vs model quality (a non-Wiener effect).** The thesis' metric is the running a-priori "
+        "error. When the filter is too short, a fast LMS partly tracks the truncated tail, so the running error can "
+        "sit *below* the fixed-filter Wiener floor while the frozen final model — the one the controller uses — is "
+        "worse; see `fig_mu_selection.png` and `evidence.id_grid` (running error falls, frozen-model error rises "
+        "with μ_n).",
+        "- **Convergence times**: ours use the first time after which the 5 s error power stays within 3 dB of its "
+        "final value; the thesis read them from Figs 5-6/5-7 by eye. Over the μ_n grid they run from "
+        + ", ".join(
+            f"{m:g}: {_n(a, '{:.0f}')} / {_n(b, '{:.0f}')} s"
+            for m, a, b in zip(
+                ev["id_grid"]["mu_normalized"],
+                ev["id_grid"]["convergence_time_s"]["sprung"],
+                ev["id_grid"]["convergence_time_s"]["unsprung"],
+            )
+        )
+        + " (sprung / unsprung): the sprung path reaches its truncation floor sooner than the unsprung path reaches "
+        "its much lower one, the same order as in the thesis.",
+        "",
+        "## Control (Tables 4, 5, simulation; Figs 5-17 … 5-23)",
+        "",
+        "| | thesis | ours FxLMS (eq 23) | modified FxLMS | prewhitened FxLMS | Wiener floor per path | "
+        "Wiener joint (μ-weighted) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    V = [r["variants"][v] for v in ("fxlms", "modified", "prewhitened")]
+
+    def row(label, thesis_cell, key, fmt="{:.2f}", wiener=True):
+        def cell(val):  # times below the 2 s window's resolution read as "<1"
+            return (
+                "<1" if key.startswith("time_to") and val is not None and val < 1 else _n(val, fmt)
+            )
+
+        cells = [cell(v[p][key]) for v in V]
+        wcells = (
+            [_n(w["control"][p].get(key), fmt), _n(w["control"]["joint"][p].get(key), fmt)]
+            if wiener
+            else ["", ""]
+        )
+        return f"| {label} | {thesis_cell} | " + " | ".join(cells + wcells) + " |"
+
+    for p in PATHS:
+        lines.append(
+            row(f"RMS error % {p}", f"{th['control'][p]['rms_error_pct']:g}", "rms_error_pct")
+        )
+    for p in PATHS:
+        lines.append(
+            row(
+                f"error-power reduction {p} [dB]",
+                f"~{th['control'][p]['db_reduction']:g}",
+                "db_reduction",
+                "{:.1f}",
+            )
+        )
+    for p in PATHS:
+        lines.append(
+            row(
+                f"convergence time (±3 dB of final) {p} [s]",
+                "'very rapidly'",
+                "convergence_time_s",
+                "{:.1f}",
+                False,
+            )
+        )
+    for p in PATHS:
+        lines.append(
+            row(
+                f"time to a lasting 20 dB reduction {p} [s] (2 s windows)",
+                "",
+                "time_to_20db_s",
+                "{:.1f}",
+                False,
+            )
+        )
+    for p in PATHS:
+        lines.append(
+            row(
+                f"time to a lasting 10 dB reduction {p} [s] (2 s windows)",
+                "",
+                "time_to_10db_s",
+                "{:.1f}",
+                False,
+            )
+        )
+
+    def band_cell(b):
+        return f"{_n(b[0], '{:.1f}')}–{_n(b[1], '{:.1f}')}"
+
+    band = r["control"]["inverse_band_hz"]
+    lines += [
+        "| inverse ±1 dB band [Hz] | 3–60 | "
+        + " | ".join(band_cell(v["inverse_band_hz"]) for v in V)
+        + f" | | {band_cell(w['control']['inverse_band_hz'])} |",
+        "| μ_n (sprung, unsprung) | — | "
+        + " | ".join(
+            f"{v['mu_normalized']['sprung']:.3g}, {v['mu_normalized']['unsprung']:.3g}" for v in V
+        )
+        + " | | |",
+        "",
+        "Grid of μ_n,unsprung (RMS error % sprung / unsprung over the last window; ∞ = diverged):",
+        "",
+    ]
+    for name, blk in zip(("FxLMS", "modified", "prewhitened"), V):
+        cells = []
+        for g, m in enumerate(blk["mu_normalized_grid_unsprung"]):
+            a, b = blk["grid_rms_error_pct"]["sprung"][g], blk["grid_rms_error_pct"]["unsprung"][g]
+            cells.append(
+                f"{m:g}: " + ("∞" if blk["grid_diverged"][g] or a is None else f"{a:.2f} / {b:.2f}")
+            )
+        lines.append(f"- {name}: " + "; ".join(cells))
+    lines += [
+        "",
+        "Why ours differ:",
+        "",
+        f"- The residual is set by the controller length and delay on this plant: the per-path Wiener floor "
+        f"(350 taps, Δ = 115, true plant, same data) is {_n(w['control']['sprung']['rms_error_pct'])} % sprung and "
+        f"{_n(w['control']['unsprung']['rms_error_pct'])} % unsprung; FxLMS gets to "
+        f"{_n(r['control']['sprung']['rms_error_pct'])} / {_n(r['control']['unsprung']['rms_error_pct'])} % in "
+        f"{st['control_duration_s']:g} s. One controller serves both paths, so the sprung path pays for the unsprung "
+        "reference: its joint floor (μ-weighted, the FxLMS fixed point with exact models) is "
+        f"{_n(w['control']['joint']['sprung']['rms_error_pct'])} %.",
+        _divergence_sentence(r["variants"]["fxlms"], mod),
+        "- Convergence: the 3 dB criterion is strict — the low-frequency modes of the controller (where the "
+        "desired signal has little power) keep improving slowly for the whole run, so the error is still creeping "
+        "down at the end; the time to a lasting 20 dB reduction is the better measure of 'very rapidly'. The "
+        "prewhitened variant (a fixed 16th-order whitening filter on each filtered reference and error) removes "
+        "most of the eigenvalue spread and gets there fastest; its inverse band is wider because the whitened "
+        "objective weights the error by 1/S_f, i.e. emphasises frequencies where the reference is weak.",
+        f"- The ID models are imperfect (sprung truncation above); FxLMS tolerates it, and the inverse is flat "
+        f"within ±1 dB over {_n(band[0], '{:.1f}')}–{_n(band[1], '{:.1f}')} Hz (max |phase| in band "
+        f"{_n(ev['inverse_max_abs_phase_deg_in_band'], '{:.1f}')}°), against 3–60 Hz in the thesis. Below the band "
+        "the desired signal has little power (the plant's velocity→acceleration gain vanishes at DC); above the "
+        "band the 4-pole 50 Hz desired spectrum has rolled off, so the controller is not asked to invert there. The "
+        "Wiener controller's band is the reach of 350 taps with Δ = 115 on these data.",
+        "",
+        "## Resonances",
+        "",
+        "| | thesis (Fig 5-2) | ours (|H| peak of the continuous model) |",
+        "|---|---|---|",
+        f"| sprung [Hz] | {th['resonances_hz']['sprung']:g} | {r['resonances_hz']['sprung']:.2f} |",
+        f"| unsprung [Hz] | {th['resonances_hz']['unsprung']:g} | {r['resonances_hz']['unsprung']:.2f} |",
+        "",
+        "## Figures",
+        "",
+    ]
+    lines += [f"- [{f}]({f})" for f in figures] or ["(figures disabled)"]
+    lines += ["", f"Runtimes [s]: {r['runtime_s']}", ""]
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------- CLI
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--out",
+        default=os.path.join("runs", "reproduce"),
+        metavar="DIR",
+        help="output folder (default runs/reproduce)",
+    )
+    p.add_argument(
+        "--quick", action="store_true", help="shortened study for CI (< 60 s on 2 cores)"
+    )
+    p.add_argument(
+        "--seed", type=int, default=0, help="random seed of the excitation and desired signals"
+    )
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+
+
+def write_outputs(out_dir, results, arrays, quick: bool, figures: bool = True) -> list[str]:
+    """Write figures, ``report.md`` and ``results.json`` (last) into ``out_dir``."""
+    from qcar_jax.io import write_json_atomic, write_text_atomic
+
+    names = make_figures(out_dir, results, arrays) if figures else []
+    write_text_atomic(os.path.join(out_dir, "report.md"), render_report(results, names, quick))
+    write_json_atomic(os.path.join(out_dir, "results.json"), results)
+    return names
+
+
+def _prepare_out(out) -> str:
+    out = os.fspath(out)
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise ValueError(f"--out must be a folder, but {out!r} is a file")
+    os.makedirs(out, exist_ok=True)
+    return out
+
+
+def run(args) -> int:
+    out = _prepare_out(args.out)
+    cfg = StudyConfig.quick() if args.quick else StudyConfig()
+    cfg = dataclasses.replace(cfg, seed=int(args.seed), figures=not args.no_figures)
+    t0 = time.perf_counter()
+    import jax
+
+    with jax.enable_x64(True):
+        results, arrays = run_study(cfg, progress=lambda m: print(m, flush=True))
+        names = write_outputs(out, results, arrays, args.quick, cfg.figures)
+    results["runtime_s"]["with_outputs_s"] = round(time.perf_counter() - t0, 2)
+    from qcar_jax.io import write_json_atomic
+
+    write_json_atomic(os.path.join(out, "results.json"), results)
+    print(
+        f"wrote {os.path.join(out, 'results.json')}, report.md and {len(names)} figures "
+        f"in {time.perf_counter() - t0:.1f} s"
+    )
+    return 0

@@ -1,0 +1,107 @@
+"""`qcar reproduce` on a tiny configuration: stable keys, files, bad input."""
+
+import json
+import math
+import subprocess
+import sys
+
+import pytest
+
+from qcar_jax import cli, reproduce
+
+STABLE = ("rms_error_pct", "db_reduction", "convergence_time_s")
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    cfg = reproduce.StudyConfig(
+        id_duration_s=6.0,
+        id_taps=40,
+        id_mu_grid=(0.05, 0.2),
+        control_duration_s=8.0,
+        control_taps=60,
+        delay=20,
+        control_mu_grid=(0.1,),
+        modified_mu_grid=(0.3,),
+        prewhitened_mu_grid=(0.1,),
+        window=3000,
+    )
+    return cfg, *reproduce.run_study(cfg)
+
+
+def test_results_have_the_stable_keys(tiny):
+    cfg, res, _ = tiny
+    for key in ("id", "control", "resonances_hz", "wiener", "thesis", "settings"):
+        assert key in res
+    for block in (
+        res["id"],
+        res["control"],
+        res["thesis"]["id"],
+        res["thesis"]["control"],
+        res["wiener"]["id"],
+        res["wiener"]["control"],
+    ):
+        for p in ("sprung", "unsprung"):
+            assert set(STABLE) <= set(block[p])
+    for block in (res["control"], res["thesis"]["control"], res["wiener"]["control"]):
+        assert len(block["inverse_band_hz"]) == 2
+    assert set(res["resonances_hz"]) == {"sprung", "unsprung"}
+    for p in ("sprung", "unsprung"):
+        for v in (
+            res["id"][p]["rms_error_pct"],
+            res["control"][p]["rms_error_pct"],
+            res["wiener"]["id"][p]["rms_error_pct"],
+        ):
+            assert v is not None and math.isfinite(v) and v > 0
+        # the fixed-filter floor is not beaten by the frozen ID model or the controller
+        assert res["id"][p]["frozen_model_rms_error_pct"] >= res["wiener"]["id"][p][
+            "rms_error_pct"
+        ] * (1 - 1e-9)
+        assert res["control"][p]["rms_error_pct"] >= res["wiener"]["control"][p]["rms_error_pct"]
+    assert res["settings"]["control_taps"] == cfg.control_taps
+    assert res["control"]["mu_normalized"]["unsprung"] == pytest.approx(0.1)
+    # raw ratio 2:1 between paths is kept (thesis), the normalised ratio is reported
+    assert res["control"]["mu"]["sprung"] == pytest.approx(2 * res["control"]["mu"]["unsprung"])
+    ratio = res["evidence"]["control_mu_normalized_ratio_sprung_to_unsprung"]
+    assert res["control"]["mu_normalized"]["sprung"] == pytest.approx(ratio * 0.1)
+    json.dumps(res)  # JSON-ready
+
+
+def test_write_outputs(tiny, tmp_path):
+    _, res, arrays = tiny
+    names = reproduce.write_outputs(tmp_path, res, arrays, quick=True)
+    assert {
+        "fig_5_06_id_error_sprung.png",
+        "fig_5_11_id_frf.png",
+        "fig_5_23_inverse_frf.png",
+    } <= set(names)
+    for n in names:
+        assert (tmp_path / n).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (
+        json.loads((tmp_path / "results.json").read_text())["thesis"]["id"]["unsprung"][
+            "rms_error_pct"
+        ]
+        == 2.3
+    )
+    report = (tmp_path / "report.md").read_text()
+    assert "| RMS error % unsprung | 2.3 |" in report and "| RMS error % unsprung | 8.4 |" in report
+    assert "quick mode" in report
+    assert not list(tmp_path.glob(".*.tmp"))  # no temporary files left
+
+
+def test_bad_input(tmp_path):
+    f = tmp_path / "file"
+    f.write_text("x")
+    assert cli.main(["reproduce", "--out", str(f), "--quick"]) == 2
+    with pytest.raises(ValueError, match="control_taps"):
+        reproduce.StudyConfig(control_taps=0).validate()
+    with pytest.raises(ValueError, match="id_mu_grid"):
+        reproduce.StudyConfig(id_mu_grid=(0.1, -1.0)).validate()
+    with pytest.raises(ValueError, match="window"):
+        reproduce.StudyConfig(id_duration_s=5.0).validate()
+
+
+def test_add_arguments_does_not_import_jax():
+    code = "import argparse, sys, qcar_jax.reproduce as r; r.add_arguments(argparse.ArgumentParser()); print('jax' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
