@@ -1,0 +1,419 @@
+"""I/O backends of the rig runner behind one small protocol.
+
+A backend owns the sample clock. Per sample the runner calls::
+
+    sample = backend.read()      # wait for the next sample clock; (seq, sprung_g, unsprung_g) or None
+    backend.write(displacement_m)   # the actuator displacement command for the next sample
+
+``seq`` is the target's sample counter (0, 1, 2, …); a jump means samples were lost (the
+runner counts them). ``None`` means nothing arrived within the backend's timeout (the runner
+counts the silence). ``open()`` / ``close()`` bracket a run; ``stats()`` returns the
+backend's own counters (lost, late, timeouts, …) for the summary.
+
+Timing convention (every backend, and the JAX simulation with ``dac_delay=1``): the command
+written after sample k is applied by the target from sample k+1 on; the accelerations of
+sample k respond to the commands up to k−1.
+
+Backends:
+
+* :class:`SimBackend` — a numpy plant (any object with ``reset()`` / ``step(u)``, see
+  :mod:`qcar_jax.rig.plant_numpy`) paced in real time at ``fs`` or, with ``pacing="fast"``,
+  as fast as the loop runs.
+* :class:`UDPBackend` — one datagram per sample each way with a real-time target
+  (``qcar rig-sim-server`` plays one); sequence numbers, timeouts, loss counting.
+* :class:`DAQmxBackend` — NI-DAQmx hardware-timed single-point I/O (import-guarded; tested
+  against a fake driver).
+"""
+
+from __future__ import annotations
+
+import socket
+import struct
+import time
+from typing import Protocol
+
+__all__ = [
+    "Backend",
+    "SimBackend",
+    "UDPBackend",
+    "DAQmxBackend",
+    "SAMPLE_FMT",
+    "COMMAND_FMT",
+    "pack_sample",
+    "unpack_sample",
+    "pack_command",
+    "unpack_command",
+    "CMD_HELLO",
+    "CMD_BYE",
+]
+
+
+class Backend(Protocol):
+    fs: float
+
+    def open(self) -> None: ...
+
+    def read(self) -> tuple[int, float, float] | None: ...
+
+    def write(self, displacement_m: float) -> None: ...
+
+    def close(self) -> None: ...
+
+    def stats(self) -> dict: ...
+
+
+# --------------------------------------------------------------------------- sim
+
+
+class SimBackend:
+    """A numpy plant behind the backend protocol.
+
+    Args:
+      plant: object with ``reset()``, ``step(u) -> (sprung_g, unsprung_g)`` and optionally
+        ``input`` = ``"velocity"`` (the default, the project's plant convention: u is road
+        velocity [m/s], so the displacement command is differentiated,
+        ``v_k = (x_k − x_{k−1})·fs``) or ``"displacement"`` (u is the command in m).
+        :class:`~qcar_jax.rig.plant_numpy.LinearQuarterCar` and
+        :class:`~qcar_jax.rig.effects_numpy.NumpyRigPlant` both take velocity.
+      fs: sample rate [Hz].
+      pacing: ``"realtime"`` (sleep to each tick of a wall clock; a loop that falls a whole
+        tick behind loses samples, as with a hardware clock) or ``"fast"`` (no waiting).
+    """
+
+    def __init__(self, plant, fs: float = 1000.0, pacing: str = "fast"):
+        if pacing not in ("realtime", "fast"):
+            raise ValueError(f"pacing must be 'realtime' or 'fast', got {pacing!r}")
+        self.plant = plant
+        self.fs = float(fs)
+        self.pacing = pacing
+        self._velocity = getattr(plant, "input", "velocity") == "velocity"
+        self._seq = -1
+        self._cmd = 0.0
+        self._prev_cmd = 0.0
+        self.lost = 0
+        self._t0 = None
+
+    def open(self) -> None:
+        self.plant.reset()
+        self._seq = -1
+        self._cmd = self._prev_cmd = 0.0
+        self.lost = 0
+        self._t0 = None  # the clock starts at the first read
+
+    def _plant_step(self):
+        if self._velocity:
+            u = (self._cmd - self._prev_cmd) * self.fs
+            self._prev_cmd = self._cmd
+        else:
+            u = self._cmd
+        return self.plant.step(u)
+
+    def read(self):
+        if self.pacing == "realtime":
+            if self._t0 is None:
+                self._t0 = time.perf_counter()
+            dt = 1.0 / self.fs
+            target = self._t0 + (self._seq + 1) * dt
+            now = time.perf_counter()
+            if now < target:
+                if target - now > 3e-4:
+                    time.sleep(target - now - 2e-4)
+                while time.perf_counter() < target:
+                    pass
+            else:
+                # ticks the hardware clock produced while the loop was busy: the plant ran on
+                # with the held command and those samples are gone
+                missed = int((now - target) / dt)
+                for _ in range(missed):
+                    self._seq += 1
+                    self._plant_step()
+                self.lost += missed
+        self._seq += 1
+        s, u = self._plant_step()
+        return self._seq, s, u
+
+    def write(self, displacement_m: float) -> None:
+        self._cmd = float(displacement_m)
+
+    def close(self) -> None:
+        pass
+
+    def stats(self) -> dict:
+        return {"backend": "sim", "pacing": self.pacing, "samples": self._seq + 1, "lost": self.lost}
+
+
+# --------------------------------------------------------------------------- udp wire format
+
+SAMPLE_MAGIC = b"QCS1"
+COMMAND_MAGIC = b"QCC1"
+#: target → host: magic, seq, sprung [G], unsprung [G], seq of the command applied (−1: none), status bits
+SAMPLE_FMT = struct.Struct("<4sQddqI")
+#: host → target: magic, seq (of the sample it answers), displacement [m], flags
+COMMAND_FMT = struct.Struct("<4sQdI")
+CMD_HELLO = 1  # flags: a host announces itself (seq ignored)
+CMD_BYE = 2  # flags: the host is done; the target ramps to zero and stops
+STATUS_OVERRUN = 1  # status: the target missed its own tick
+STATUS_HOLDING = 2  # status: the target is holding / ramping down on host silence
+
+
+def pack_sample(seq: int, sprung_g: float, unsprung_g: float, applied: int = -1, status: int = 0) -> bytes:
+    return SAMPLE_FMT.pack(SAMPLE_MAGIC, seq, sprung_g, unsprung_g, applied, status)
+
+
+def unpack_sample(data: bytes):
+    """``(seq, sprung_g, unsprung_g, applied_cmd_seq, status)`` or None for a foreign datagram."""
+    if len(data) != SAMPLE_FMT.size or data[:4] != SAMPLE_MAGIC:
+        return None
+    _, seq, s, u, applied, status = SAMPLE_FMT.unpack(data)
+    return seq, s, u, applied, status
+
+
+def pack_command(seq: int, displacement_m: float, flags: int = 0) -> bytes:
+    return COMMAND_FMT.pack(COMMAND_MAGIC, seq, displacement_m, flags)
+
+
+def unpack_command(data: bytes):
+    """``(seq, displacement_m, flags)`` or None for a foreign datagram."""
+    if len(data) != COMMAND_FMT.size or data[:4] != COMMAND_MAGIC:
+        return None
+    _, seq, x, flags = COMMAND_FMT.unpack(data)
+    return seq, x, flags
+
+
+class UDPBackend:
+    """Host side of the one-datagram-per-sample protocol.
+
+    The target owns the clock: each tick it samples the accelerometers and sends
+    ``(seq, sprung, unsprung, applied, status)``; the host answers with the command for that
+    ``seq``; the target applies the newest command it has from its next tick on. ``read``
+    returns the next sample with a higher ``seq`` (older, duplicated or foreign datagrams are
+    dropped and counted), or None after ``timeout_s`` of silence.
+
+    Args: ``host``, ``port`` of the target; ``fs`` [Hz]; ``timeout_s`` per read;
+    ``connect_timeout_s`` for the first sample after the hello.
+    """
+
+    def __init__(self, host: str = "127.0.0.1", port: int = 15000, fs: float = 1000.0, timeout_s: float = 0.05, connect_timeout_s: float = 5.0):
+        self.host, self.port, self.fs = host, int(port), float(fs)
+        self.timeout_s = float(timeout_s)
+        self.connect_timeout_s = float(connect_timeout_s)
+        self._sock = None
+        self._last_seq = -1
+        self._last_sent = -1
+        self.received = 0
+        self.lost = 0
+        self.stale = 0
+        self.timeouts = 0
+        self.commands_not_applied = 0
+        self.target_overruns = 0
+        self._last_applied = -1
+
+    def open(self) -> None:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        sock.connect((self.host, self.port))
+        self._sock = sock
+        deadline = time.monotonic() + self.connect_timeout_s
+        # announce ourselves until the first sample arrives
+        while True:
+            sock.send(pack_command(0, 0.0, CMD_HELLO))
+            sock.settimeout(0.05)
+            try:
+                data = sock.recv(64)
+            except TimeoutError:
+                data = None
+            except ConnectionRefusedError:
+                data = None
+                time.sleep(0.05)
+            if data is not None and unpack_sample(data) is not None:
+                self._pending = data
+                break
+            if time.monotonic() > deadline:
+                sock.close()
+                self._sock = None
+                raise ConnectionError(f"no rig target answered at udp://{self.host}:{self.port} within {self.connect_timeout_s:g} s")
+        sock.settimeout(self.timeout_s)
+
+    def read(self):
+        sock = self._sock
+        while True:
+            if self._pending is not None:
+                data, self._pending = self._pending, None
+            else:
+                try:
+                    data = sock.recv(64)
+                except TimeoutError:
+                    self.timeouts += 1
+                    return None
+                except ConnectionRefusedError:
+                    # the target's port is closed (ICMP); treat as silence
+                    self.timeouts += 1
+                    time.sleep(self.timeout_s)
+                    return None
+            msg = unpack_sample(data)
+            if msg is None or msg[0] <= self._last_seq:
+                self.stale += 1
+                continue
+            seq, s, u, applied, status = msg
+            if self._last_seq >= 0:
+                self.lost += seq - self._last_seq - 1
+            self._last_seq = seq
+            self.received += 1
+            if status & STATUS_OVERRUN:
+                self.target_overruns += 1
+            if applied < seq - 1 and self._last_sent >= seq - 1:
+                # the command answering seq−1 did not reach the target in time
+                self.commands_not_applied += 1
+            self._last_applied = applied
+            return seq, s, u
+
+    def write(self, displacement_m: float) -> None:
+        self._last_sent = self._last_seq
+        try:
+            self._sock.send(pack_command(self._last_seq, displacement_m))
+        except ConnectionRefusedError:
+            pass
+
+    def close(self) -> None:
+        if self._sock is not None:
+            for _ in range(3):
+                try:
+                    self._sock.send(pack_command(max(self._last_seq, 0), 0.0, CMD_BYE))
+                except OSError:
+                    pass
+            self._sock.close()
+            self._sock = None
+
+    def stats(self) -> dict:
+        return {
+            "backend": "udp",
+            "target": f"{self.host}:{self.port}",
+            "received": self.received,
+            "lost": self.lost,
+            "stale": self.stale,
+            "timeouts": self.timeouts,
+            "commands_not_applied": self.commands_not_applied,
+            "target_overruns": self.target_overruns,
+        }
+
+    _pending = None
+
+
+# --------------------------------------------------------------------------- NI-DAQmx
+
+
+def _import_nidaqmx():
+    try:
+        import nidaqmx
+        import nidaqmx.constants
+    except ImportError as exc:  # pragma: no cover - depends on the lab machine
+        raise ImportError(
+            "the daqmx backend needs NI-DAQmx and its Python API: install the NI-DAQmx driver, "
+            "then `pip install nidaqmx`"
+        ) from exc
+    return nidaqmx
+
+
+class DAQmxBackend:
+    """NI-DAQmx hardware-timed single-point I/O (a PCI/PXI/cDAQ card with a sample clock).
+
+    Two tasks on one device: analog input (the two accelerometers) clocked at ``fs`` in
+    ``HW_TIMED_SINGLE_POINT`` mode, and analog output (the actuator's external displacement
+    command) on the input's sample clock. Each ``read`` waits for the next sample clock
+    (``wait_for_next_sample_clock``; a late return counts a missed deadline), then reads one
+    sample per channel; ``write`` writes one value.
+
+    Args:
+      ai_channels: two physical channels ``(sprung, unsprung)``, e.g. ``("Dev1/ai0", "Dev1/ai1")``.
+      ao_channel: the command output, e.g. ``"Dev1/ao0"``.
+      fs: sample rate [Hz].
+      sensitivity_v_per_g: accelerometer chain sensitivity (PCB 333B40: ≈0.5 V/G, §6.1.1),
+        a number or ``(sprung, unsprung)``.
+      volts_per_m: command scaling of the servo controller (default ±10 V = ±3 in stroke).
+      ai_range_v / ao_range_v: channel ranges [V].
+      driver: the ``nidaqmx`` module (default: imported on ``open``); tests pass a fake.
+    """
+
+    def __init__(
+        self,
+        ai_channels=("Dev1/ai0", "Dev1/ai1"),
+        ao_channel: str = "Dev1/ao0",
+        fs: float = 1000.0,
+        sensitivity_v_per_g=0.5,
+        volts_per_m: float = 10.0 / 0.0762,
+        ai_range_v: float = 10.0,
+        ao_range_v: float = 10.0,
+        timeout_s: float = 0.1,
+        driver=None,
+    ):
+        if len(ai_channels) != 2:
+            raise ValueError(f"ai_channels must name two channels (sprung, unsprung), got {ai_channels!r}")
+        self.ai_channels = tuple(ai_channels)
+        self.ao_channel = ao_channel
+        self.fs = float(fs)
+        sens = sensitivity_v_per_g if isinstance(sensitivity_v_per_g, (tuple, list)) else (sensitivity_v_per_g,) * 2
+        if not all(float(s) > 0 for s in sens):
+            raise ValueError(f"sensitivity_v_per_g must be > 0, got {sensitivity_v_per_g!r}")
+        self.sensitivity = (float(sens[0]), float(sens[1]))
+        self.volts_per_m = float(volts_per_m)
+        self.ai_range_v = float(ai_range_v)
+        self.ao_range_v = float(ao_range_v)
+        self.timeout_s = float(timeout_s)
+        self._driver = driver
+        self._ai = self._ao = None
+        self._seq = -1
+        self.late = 0
+        self.ao_clipped = 0
+
+    def open(self) -> None:
+        nidaqmx = self._driver if self._driver is not None else _import_nidaqmx()
+        const = nidaqmx.constants
+        ai = nidaqmx.Task()
+        ao = nidaqmx.Task()
+        try:
+            for ch in self.ai_channels:
+                ai.ai_channels.add_ai_voltage_chan(ch, min_val=-self.ai_range_v, max_val=self.ai_range_v)
+            ai.timing.cfg_samp_clk_timing(self.fs, sample_mode=const.AcquisitionType.HW_TIMED_SINGLE_POINT)
+            ao.ao_channels.add_ao_voltage_chan(self.ao_channel, min_val=-self.ao_range_v, max_val=self.ao_range_v)
+            dev = self.ai_channels[0].split("/")[0]
+            ao.timing.cfg_samp_clk_timing(
+                self.fs, source=f"/{dev}/ai/SampleClock", sample_mode=const.AcquisitionType.HW_TIMED_SINGLE_POINT
+            )
+            ao.write(0.0)
+            ao.start()
+            ai.start()
+        except BaseException:
+            ai.close()
+            ao.close()
+            raise
+        self._ai, self._ao = ai, ao
+        self._seq = -1
+
+    def read(self):
+        is_late = self._ai.wait_for_next_sample_clock(timeout=self.timeout_s)
+        if is_late:
+            self.late += 1
+        v = self._ai.read()
+        self._seq += 1
+        return self._seq, float(v[0]) / self.sensitivity[0], float(v[1]) / self.sensitivity[1]
+
+    def write(self, displacement_m: float) -> None:
+        v = displacement_m * self.volts_per_m
+        if not -self.ao_range_v <= v <= self.ao_range_v:
+            self.ao_clipped += 1
+            v = max(-self.ao_range_v, min(self.ao_range_v, v))
+        self._ao.write(v)
+
+    def close(self) -> None:
+        for task in (self._ao, self._ai):
+            if task is not None:
+                try:
+                    if task is self._ao:
+                        task.write(0.0)
+                    task.stop()
+                finally:
+                    task.close()
+        self._ai = self._ao = None
+
+    def stats(self) -> dict:
+        return {"backend": "daqmx", "samples": self._seq + 1, "late": self.late, "ao_clipped": self.ao_clipped}

@@ -1,0 +1,231 @@
+"""``qcar rig``: run the rig from exported settings — identify, hold, control — and summarise.
+
+Never imports JAX. Writes into ``--log DIR``: ``rig.log`` (every sample), ``summary.json``,
+``settings.yaml`` (the validated settings used), ``models.npz`` (the identified models),
+``controller.npz`` (the final controller). Exit status: 0 completed, 3 stopped by a fault,
+130 stopped by SIGINT/SIGTERM (after an orderly ramp-down), 2 bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import sys
+import time
+
+DESIRED_COLUMNS = (("sprung", "unsprung"), ("sprung_g", "unsprung_g"))
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--settings", required=True, metavar="FILE", help="rig settings (best.yaml, schema qcar-rig-settings/1)")
+    p.add_argument("--backend", default="sim", choices=("sim", "udp", "daqmx"), help="I/O backend (default sim)")
+    p.add_argument("--duration", type=float, metavar="S", help="control duration [s] (default: the desired signal's length)")
+    p.add_argument("--log", metavar="DIR", help="run directory for rig.log and summary.json (default rig_runs/<UTC time>)")
+    p.add_argument("--desired", metavar="FILE", help="desired response: CSV with a header (columns sprung, unsprung [G]) or .npy (n, 2); "
+                   "'synthetic' = shaped noise through the model (default for --backend sim)")
+    p.add_argument("--desired-rms", type=float, metavar="M_S", help="synthetic desired: rms road velocity [m/s] (default: the excitation rms)")
+    p.add_argument("--models", metavar="FILE.npz", help="use these identified models (array 'models' (2, L_id)) and skip identification")
+    p.add_argument("--id-duration", type=float, metavar="S", help="identification duration [s] (default identification.duration_s)")
+    p.add_argument("--fast", action="store_true", help="sim/udp: run as fast as possible instead of real time")
+    p.add_argument("--seed", type=int, default=0, help="seed of the excitation and synthetic signals (default 0)")
+    g = p.add_argument_group("sim backend")
+    g.add_argument("--plant", default="linear", help="simulated plant: linear (default, the thesis quarter car), ideal, rig_like")
+    g.add_argument("--noise-g", type=float, default=0.0, help="rms sensor noise [G] (default 0)")
+    g = p.add_argument_group("udp backend")
+    g.add_argument("--host", default="127.0.0.1", help="target host (default 127.0.0.1)")
+    g.add_argument("--port", type=int, default=15000, help="target port (default 15000)")
+    g.add_argument("--udp-timeout", type=float, default=0.05, metavar="S", help="read timeout per sample [s] (default 0.05)")
+    g = p.add_argument_group("daqmx backend")
+    g.add_argument("--daq-ai", default="Dev1/ai0,Dev1/ai1", help="accelerometer channels sprung,unsprung (default Dev1/ai0,Dev1/ai1)")
+    g.add_argument("--daq-ao", default="Dev1/ao0", help="displacement command channel (default Dev1/ao0)")
+    g.add_argument("--daq-sensitivity", type=float, default=0.5, metavar="V_PER_G", help="accelerometer sensitivity [V/G] (default 0.5)")
+    g.add_argument("--daq-volts-per-mm", type=float, default=10.0 / 76.2, help="command scaling [V/mm] (default 10 V per 76.2 mm)")
+    g = p.add_argument_group("safety and actuator")
+    g.add_argument("--stroke-mm", type=float, default=76.2, help="stroke limit ± [mm] (default 76.2 = 3 in)")
+    g.add_argument("--velocity-limit", type=float, default=1.0, metavar="M_S", help="actuator velocity limit [m/s] (default 1.0)")
+    g.add_argument("--drift-corner-hz", type=float, default=0.1, help="drift removal: leaky-integrator corner [Hz] (default 0.1; 0 = none)")
+    g.add_argument("--ramp-s", type=float, default=1.0, help="drive ramp in/out [s] (default 1)")
+    g.add_argument("--ramp-down-s", type=float, default=0.25, help="stop / fault ramp to zero [s], <= 0.5 (default 0.25)")
+    g.add_argument("--hold-s", type=float, default=0.5, help="hold between identification and control [s] (default 0.5)")
+    g.add_argument("--accel-range-g", type=float, default=10.0, help="accelerometer range ± [G] (default 10)")
+    g.add_argument("--divergence-db", type=float, default=20.0, help="fault when the error power rises this far above its minimum (default 20)")
+    g.add_argument("--max-lost-burst", type=int, default=20, metavar="N", help="fault when more than N consecutive samples are lost (default 20)")
+    g.add_argument("--max-silence", type=float, metavar="S", help="fault after this long without a sample (default 0.05; 0.5 with --fast)")
+    p.add_argument("--quiet", action="store_true", help="print only the final summary line")
+
+
+def load_desired(path: str):
+    """``(n, 2)`` [sprung, unsprung] G from a ``.npy`` or a CSV with a header row.
+
+    CSV columns: ``sprung``/``unsprung`` (or ``sprung_g``/``unsprung_g``), any others (e.g.
+    time) ignored; a header of exactly two unnamed columns is read in that order.
+    """
+    import numpy as np
+
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"--desired: no such file {path}")
+    if path.endswith(".npy"):
+        try:
+            d = np.load(path, allow_pickle=False)
+        except Exception as exc:
+            raise ValueError(f"--desired {path}: not a readable .npy file: {exc}") from None
+    else:
+        with open(path, newline="", encoding="utf-8") as fh:
+            rows = list(csv.reader(fh))
+        if len(rows) < 2:
+            raise ValueError(f"--desired {path}: needs a header row and at least one data row")
+        header = [h.strip().lower() for h in rows[0]]
+        idx = None
+        for names in DESIRED_COLUMNS:
+            if all(n in header for n in names):
+                idx = [header.index(n) for n in names]
+                break
+        if idx is None:
+            if len(header) == 2 and not any(c.replace(".", "").replace("-", "").replace("e", "").isdigit() for c in header):
+                idx = [0, 1]
+            else:
+                raise ValueError(f"--desired {path}: header {rows[0]} has no columns 'sprung' and 'unsprung' (G)")
+        try:
+            d = np.array([[float(r[i]) for i in idx] for r in rows[1:] if r], dtype=float)
+        except (ValueError, IndexError) as exc:
+            raise ValueError(f"--desired {path}: non-numeric or missing value: {exc}") from None
+    d = np.asarray(d, dtype=float)
+    if d.ndim != 2 or d.shape[1] != 2 or d.shape[0] < 1:
+        raise ValueError(f"--desired {path}: must be (n, 2) [sprung, unsprung] in G, got shape {d.shape}")
+    if not np.all(np.isfinite(d)):
+        raise ValueError(f"--desired {path}: contains non-finite values")
+    return d
+
+
+PLANTS = ("linear", "ideal", "rig_like")
+
+
+def make_plant(name: str, fs: float, noise_g: float, seed: int):
+    """The sim backend's plant: ``linear`` (the thesis quarter car, :mod:`plant_numpy`), or a
+    preset of :class:`qcar_jax.rig.effects_numpy.NumpyRigPlant` (``ideal``, ``rig_like``:
+    actuator loop, sensor chain, friction, nonlinear damper and spring, tire lift-off).
+    ``noise_g`` > 0 sets the sensor noise floor [G rms]."""
+    from qcar_jax.rig.plant_numpy import LinearQuarterCar, thesis_params
+
+    if name == "linear":
+        return LinearQuarterCar(fs=fs, noise_g=noise_g, seed=seed)
+    if name in ("ideal", "rig_like"):
+        from qcar_jax.rig.effects_numpy import NumpyRigPlant
+
+        effects = {"preset": name}
+        if noise_g > 0:
+            effects.update(sensor_noise=True, noise_rms_g=float(noise_g))
+        return NumpyRigPlant(thesis_params(), effects, fs=fs, seed=seed)
+    raise ValueError(f"--plant: unknown plant {name!r}; allowed: {', '.join(PLANTS)}")
+
+
+def _options(args):
+    from qcar_jax.rig.runner import RigOptions
+
+    try:
+        return RigOptions(
+            stroke_m=args.stroke_mm * 1e-3,
+            velocity_limit_m_s=args.velocity_limit,
+            drift_corner_hz=args.drift_corner_hz,
+            ramp_s=args.ramp_s,
+            ramp_down_s=args.ramp_down_s,
+            hold_s=args.hold_s,
+            id_duration_s=args.id_duration,
+            control_duration_s=args.duration,
+            accel_range_g=args.accel_range_g,
+            divergence_db=args.divergence_db,
+            max_lost_burst=args.max_lost_burst,
+            max_silence_s=args.max_silence if args.max_silence is not None else (0.5 if args.fast else 0.05),
+            seed=args.seed,
+        )
+    except ValueError as exc:
+        # RigOptions names its fields; point at the CLI flag instead
+        msg = str(exc)
+        for field, flag in (("stroke_m", "--stroke-mm"), ("velocity_limit_m_s", "--velocity-limit"), ("drift_corner_hz", "--drift-corner-hz"),
+                            ("ramp_down_s", "--ramp-down-s"), ("ramp_s", "--ramp-s"), ("hold_s", "--hold-s"), ("id_duration_s", "--id-duration"),
+                            ("control_duration_s", "--duration"), ("accel_range_g", "--accel-range-g"), ("divergence_db", "--divergence-db"),
+                            ("max_lost_burst", "--max-lost-burst"), ("max_silence_s", "--max-silence")):
+            if msg.startswith(field + " "):
+                msg = flag + msg[len(field):]
+                break
+        raise ValueError(msg) from None
+
+
+def run(args) -> int:
+    import numpy as np
+
+    from qcar_jax import settings as settings_mod
+    from qcar_jax.io import write_json_atomic
+    from qcar_jax.rig import backends
+    from qcar_jax.rig.log import LOG_NAME
+    from qcar_jax.rig.plant_numpy import simulated_desired
+    from qcar_jax.rig.runner import Runner
+
+    s = settings_mod.load(args.settings)
+    fs = s["fs"]
+    options = _options(args)
+    if args.noise_g < 0:
+        raise ValueError(f"--noise-g must be >= 0, got {args.noise_g}")
+    models = None
+    if args.models:
+        models = settings_mod.load_models(args.models, s["identification"]["n_taps"])
+    desired_src = args.desired or ("synthetic" if args.backend == "sim" else None)
+    if desired_src is None:
+        raise ValueError(f"--desired FILE is required with --backend {args.backend} (or --desired synthetic)")
+    if desired_src == "synthetic":
+        dur = args.duration if args.duration is not None else 60.0
+        rms = args.desired_rms if args.desired_rms is not None else s["identification"]["excitation"]["rms"]
+        if not rms > 0:
+            raise ValueError(f"--desired-rms must be > 0, got {rms}")
+        desired = simulated_desired(int(round(dur * fs)), fs, np.random.default_rng(args.seed + 1), rms=rms)
+    else:
+        desired = load_desired(desired_src)
+
+    pacing = "fast" if args.fast else "realtime"
+    if args.backend == "sim":
+        backend = backends.SimBackend(make_plant(args.plant, fs, args.noise_g, args.seed + 2), fs=fs, pacing=pacing)
+    elif args.backend == "udp":
+        if not args.udp_timeout > 0:
+            raise ValueError(f"--udp-timeout must be > 0, got {args.udp_timeout}")
+        backend = backends.UDPBackend(args.host, args.port, fs=fs, timeout_s=args.udp_timeout)
+    else:
+        backend = backends.DAQmxBackend(
+            ai_channels=tuple(c.strip() for c in args.daq_ai.split(",")),
+            ao_channel=args.daq_ao,
+            fs=fs,
+            sensitivity_v_per_g=args.daq_sensitivity,
+            volts_per_m=args.daq_volts_per_mm * 1e3,
+        )
+
+    out = args.log or os.path.join("rig_runs", time.strftime("%Y%m%d-%H%M%S", time.gmtime()))
+    runner = Runner(  # validates the plan (raises ValueError) before anything is written
+        s, backend, desired, options, models=models, log_path=os.path.join(out, LOG_NAME),
+        log_header={"command": "qcar rig", "settings_file": os.path.abspath(args.settings), "desired": desired_src, "backend_name": args.backend},
+    )
+    os.makedirs(out, exist_ok=True)
+    settings_mod.dump(s, os.path.join(out, "settings.yaml"))
+    if not args.quiet:
+        pl = runner.plan
+        print(f"qcar rig: backend {args.backend}{f' ({pacing})' if args.backend == 'sim' else ''}, log {out}")
+        print(f"  identify {pl.n_id / fs:g} s, control {pl.n_control / fs:g} s; excitation power {pl.excitation_power:.3g} (m/s)^2")
+    try:
+        summary = runner.run()
+    except (ImportError, ConnectionError) as exc:  # no driver / no target: nothing ran
+        print(f"qcar rig: error: {exc}", file=sys.stderr)
+        return 1
+    if runner.models is not None:
+        settings_mod.dump_models(os.path.join(out, "models.npz"), runner.models)
+    if runner.controller is not None:
+        from qcar_jax.io import atomic_path
+
+        with atomic_path(os.path.join(out, "controller.npz")) as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, weights=runner.controller)
+    summary["log"] = os.path.join(out, LOG_NAME)
+    write_json_atomic(os.path.join(out, "summary.json"), summary)
+    from qcar_jax.rig.summary import format_summary
+
+    print(format_summary(summary))
+    print(f"summary: {os.path.join(out, 'summary.json')}")
+    return {"completed": 0, "fault": 3, "signal": 130}.get(summary["stop_reason"], 1)

@@ -1,0 +1,751 @@
+"""The rig runner: idle → identify → hold → control → ramp-down → stopped, one sample at a time.
+
+Per sample the runner reads both accelerometers from the backend (which owns the sample
+clock), computes the drive, integrates it to a displacement command and writes it, then
+adapts and watches. Plain numpy / python floats throughout (no JAX).
+
+States (``STATES`` in :mod:`qcar_jax.rig.log`):
+
+* **idle** — command 0 for ``idle_s``.
+* **identify** — shaped noise per ``identification.excitation`` (ramped in and out over
+  ``ramp_s``), LMS/NLMS on both paths. The raw step is ``μ = μ_n / (n_taps · P_x)`` with
+  ``P_x`` the mean square of the excitation actually played (ramps included). The LMS pairs
+  the excitation written at tick k with the sample read at tick k, so the models include the
+  rig's sample delay.
+* **hold** — weights frozen, command held (it decays with the drift removal). Meanwhile the
+  filtered reference of the desired signal through the identified models is computed in
+  slices (``P_f,i``: the powers measured on *this* rig; whitening filters when prewhitened);
+  the control steps are ``μ_i = μ_n,i / (n_taps · P_f,i)``.
+* **control** — FxLMS (``control.variant``) on the desired response (ramped in over
+  ``ramp_s``), step multipliers from ``control.mu_schedule``.
+* **ramp_down** — weights frozen; the displacement command is faded to zero by a raised
+  cosine over ``ramp_down_s`` (≤ 0.5 s) — after the control phase, on a fault, or on
+  SIGINT/SIGTERM.
+* **stopped** — command 0 for ``stopped_s``, then the run ends.
+
+Actuator reality: the model input is road *velocity*; the actuator takes a *displacement*.
+The drive is integrated by a leaky integrator ``x_k = λ x_{k−1} + v_k/fs`` with
+``λ = exp(−2π f_c / fs)`` (``drift_corner_hz`` f_c; 0 = pure integrator) so offsets cannot
+walk the actuator off its stroke. The command is limited to ±``stroke_m`` (±3 in = ±76.2 mm,
+Appendix B) and to ``velocity_limit_m_s`` per sample; the integrator is held at the limited
+value (anti-windup). Every clipped sample is counted.
+
+Watchdog → fault (freeze, ramp down, record why): non-finite values; an accelerometer beyond
+±``accel_range_g`` (±10 G, §6.1.1); the adaptation error power, relative to the signal's
+power (both smoothed over ``watch_tau_s``), rising ``divergence_db`` above its running
+minimum (the minimum floored at ``divergence_floor_db``, −40 dB); sustained clipping (smoothed clip fraction above ``clip_fraction``); a burst of lost
+samples (``max_lost_burst``) or ``max_silence_s`` without a sample.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import gc
+import math
+import os
+import signal
+import threading
+import time
+
+import numpy as np
+
+from qcar_jax.rig import fxlms, lms, schedules
+from qcar_jax.rig.log import STATES, LogWriter
+from qcar_jax.rig.plant_numpy import shaped_noise
+
+__all__ = ["RigOptions", "Runner", "Plan", "FAULTS", "IDLE", "IDENTIFY", "HOLD", "CONTROL", "RAMP_DOWN", "STOPPED"]
+
+IDLE, IDENTIFY, HOLD, CONTROL, RAMP_DOWN, STOPPED = range(6)
+FAULTS = ("divergence", "non_finite", "over_range", "clipping", "lost_samples")
+CLIP_STROKE, CLIP_VELOCITY, CLIP_DRIVE = 1, 2, 4
+
+
+@dataclasses.dataclass(frozen=True)
+class RigOptions:
+    """Everything about a rig run that is not in the settings file (CLI flags in brackets).
+
+    Lengths in s, displacement in m, velocity in m/s, accelerations in G.
+    """
+
+    stroke_m: float = 0.0762  # [--stroke-mm] ±3 in, Appendix B
+    velocity_limit_m_s: float = 1.0  # [--velocity-limit]
+    drift_corner_hz: float = 0.1  # [--drift-corner-hz] leaky-integrator corner; 0 = pure integrator
+    ramp_s: float = 1.0  # [--ramp-s] drive ramp in/out
+    ramp_down_s: float = 0.25  # [--ramp-down-s] stop / fault ramp, ≤ 0.5
+    idle_s: float = 0.2
+    hold_s: float = 0.5  # [--hold-s]
+    stopped_s: float = 0.05
+    id_duration_s: float | None = None  # [--id-duration] overrides identification.duration_s
+    control_duration_s: float | None = None  # [--duration] default: the desired signal's length
+    accel_range_g: float = 10.0  # [--accel-range-g]
+    divergence_db: float = 20.0  # [--divergence-db]
+    watch_tau_s: float = 0.2
+    watch_delay_s: float = 1.0  # after a phase's ramp-in, before the running minimum is tracked
+    clip_fraction: float = 0.2
+    clip_tau_s: float = 0.5
+    max_lost_burst: int = 20
+    max_silence_s: float = 0.05
+    signal_floor_g2: float = 1e-10  # power floor of the watchdog's signal reference
+    divergence_floor_db: float = -40.0  # the running minimum is not tracked below this (error re signal)
+    nlms_eps: float = 1e-6
+    rms_window: int = 10000  # samples of the final window for RMS metrics (§6.3.3)
+    seed: int = 0  # [--seed] excitation noise
+
+    def __post_init__(self):
+        positive = ("stroke_m", "velocity_limit_m_s", "ramp_down_s", "accel_range_g", "divergence_db", "watch_tau_s", "clip_tau_s", "max_silence_s", "signal_floor_g2", "nlms_eps")
+        for name in positive:
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+        for name in ("drift_corner_hz", "ramp_s", "idle_s", "hold_s", "stopped_s", "watch_delay_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+        if self.ramp_down_s > 0.5:
+            raise ValueError(f"ramp_down_s must be <= 0.5 s (a fault must reach zero within 0.5 s), got {self.ramp_down_s!r}")
+        for name in ("id_duration_s", "control_duration_s"):
+            v = getattr(self, name)
+            if v is not None and not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be > 0, got {v!r}")
+        if not 0 < self.clip_fraction <= 1:
+            raise ValueError(f"clip_fraction must be in (0, 1], got {self.clip_fraction!r}")
+        for name in ("max_lost_burst", "rms_window"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+
+
+def _ramp_in(n: int, n_ramp: int) -> np.ndarray:
+    """Raised-cosine fade-in over the first ``n_ramp`` of ``n`` samples."""
+    env = np.ones(n)
+    m = min(n_ramp, n)
+    if m > 0:
+        env[:m] = 0.5 * (1.0 - np.cos(np.pi * (np.arange(m) + 1) / (m + 1)))
+    return env
+
+
+@dataclasses.dataclass
+class Plan:
+    """The signals of a run, fixed before it starts (inspectable by tests).
+
+    ``excitation (n_id,)`` m/s (ramps included); ``excitation_power`` its mean square;
+    ``mu_id (2,)`` raw ID steps; ``desired (n_c, 2)`` G as played (ramp-in included);
+    ``reference (n_c,)``; ``mu_factor (n_c,)`` schedule multipliers; ``scale (n_c, 2)``
+    power-normalisation factors or None; models given up front skip identification.
+    """
+
+    fs: float
+    n_idle: int
+    n_id: int
+    n_hold: int
+    n_control: int
+    n_ramp_down: int
+    n_stopped: int
+    excitation: np.ndarray
+    excitation_power: float
+    mu_id: np.ndarray
+    desired: np.ndarray
+    reference: np.ndarray
+    mu_factor: np.ndarray
+    scale: np.ndarray | None
+    models: np.ndarray | None
+
+
+class Runner:
+    """Drive one rig run.
+
+    Args:
+      settings: validated ``qcar-rig-settings/1`` mapping (:func:`qcar_jax.settings.load`).
+      backend: a :class:`qcar_jax.rig.backends.Backend` (opened and closed by :meth:`run`).
+      desired: ``(n, 2)`` [sprung, unsprung] desired response in G at ``fs``.
+      options: :class:`RigOptions`.
+      models: ``(2, L_id)`` identified models to use instead of identifying (skips identify).
+      log_path: file for the sample log (None: no log).
+      log_header: extra JSON-able metadata for the log header.
+    """
+
+    def __init__(self, settings: dict, backend, desired, options: RigOptions | None = None, models=None, log_path=None, log_header: dict | None = None):
+        self.settings = settings
+        self.backend = backend
+        self.options = options or RigOptions()
+        self.log_path = None if log_path is None else os.fspath(log_path)
+        self.log_header = log_header or {}
+        fs = float(settings["fs"])
+        bfs = float(getattr(backend, "fs", fs))
+        if abs(bfs - fs) > 1e-9 * fs:
+            raise ValueError(f"fs: the settings say {fs:g} Hz but the backend runs at {bfs:g} Hz")
+        variant = settings["control"]["variant"]
+        if variant not in fxlms.VARIANTS:
+            raise ValueError(f"control.variant: {variant!r} is not supported by the rig runner; supported: {', '.join(fxlms.VARIANTS)}")
+        self.plan = self._make_plan(np.asarray(desired, dtype=float), models)
+        self._stop_signal = None
+
+    # ------------------------------------------------------------------ planning
+    def _make_plan(self, desired, models) -> Plan:
+        s, o = self.settings, self.options
+        fs = float(s["fs"])
+        ident, ctrl = s["identification"], s["control"]
+        if desired.ndim != 2 or desired.shape[1] != 2 or desired.shape[0] < 1:
+            raise ValueError(f"desired must have shape (n, 2) [sprung, unsprung] in G, got {desired.shape}")
+        if not np.all(np.isfinite(desired)):
+            raise ValueError("desired contains non-finite values")
+        n_ramp = int(round(o.ramp_s * fs))
+        if models is not None:
+            models = np.array(models, dtype=float)
+            if models.shape != (2, ident["n_taps"]):
+                raise ValueError(f"models must have shape (2, identification.n_taps={ident['n_taps']}), got {models.shape}")
+            n_id = 0
+            exc = np.zeros(0)
+            p_x = float("nan")
+            mu_id = np.zeros(2)
+        else:
+            dur = o.id_duration_s if o.id_duration_s is not None else ident["duration_s"]
+            n_id = int(round(dur * fs))
+            if n_id < 2 * n_ramp + 1:
+                raise ValueError(f"identification.duration_s (--id-duration) = {dur:g} s must exceed twice the ramp (--ramp-s) = 2 × {o.ramp_s:g} s")
+            rng = np.random.default_rng(o.seed)
+            exc = shaped_noise(n_id, ident["excitation"]["filters"], ident["excitation"]["rms"], fs, rng)
+            env = _ramp_in(n_id, n_ramp) * _ramp_in(n_id, n_ramp)[::-1]
+            exc = exc * env
+            p_x = float(np.mean(exc**2))
+            mun = np.array([ident["mu_normalized"]["sprung"], ident["mu_normalized"]["unsprung"]])
+            mu_id = mun if ident["normalized"] else lms.mu_from_normalized(mun, ident["n_taps"], p_x)
+        n_c = int(round((o.control_duration_s if o.control_duration_s is not None else desired.shape[0] / fs) * fs))
+        if n_c < 1:
+            raise ValueError("control duration must be at least one sample")
+        reps = -(-n_c // desired.shape[0])
+        played = np.tile(desired, (reps, 1))[:n_c] * _ramp_in(n_c, n_ramp)[:, None]
+        ref = fxlms.reference_signal(played, ctrl["reference"])
+        mu_factor = schedules.multipliers(ctrl["mu_schedule"], n_c, fs)
+        pn = ctrl["power_normalization"]
+        scale = None
+        if pn is not None:
+            delay = ctrl["delay"]
+            d_del = np.zeros_like(played)
+            if delay < n_c:
+                d_del[delay:] = played[: n_c - delay]
+            env = fxlms.power_envelope(d_del, fs, pn.get("cutoff_hz", 0.3), pn.get("order", 2))
+            scale = 1.0 / np.maximum(env, pn["floor"])
+        return Plan(
+            fs=fs,
+            n_idle=int(round(o.idle_s * fs)),
+            n_id=n_id,
+            n_hold=max(1, int(round(o.hold_s * fs))),
+            n_control=n_c,
+            n_ramp_down=max(1, int(round(o.ramp_down_s * fs))),
+            n_stopped=max(1, int(round(o.stopped_s * fs))),
+            excitation=exc,
+            excitation_power=p_x,
+            mu_id=np.asarray(mu_id, dtype=float),
+            desired=played,
+            reference=ref,
+            mu_factor=mu_factor,
+            scale=scale,
+            models=models,
+        )
+
+    # ------------------------------------------------------------------ signals
+    def request_stop(self, signum=signal.SIGINT) -> None:
+        """Ask for an orderly ramp-down (what SIGINT / SIGTERM do)."""
+        self._stop_signal = signum
+
+    def _on_signal(self, signum, frame):
+        self._stop_signal = signum
+
+    # ------------------------------------------------------------------ the run
+    def run(self) -> dict:
+        """Run to the end (or a fault / signal); returns the summary dict."""
+        o, pl = self.options, self.plan
+        fs = pl.fs
+        dt = 1.0 / fs
+        ident, ctrl = self.settings["identification"], self.settings["control"]
+
+        # --- constants of the hot path (locals are fastest)
+        lam = math.exp(-2.0 * math.pi * o.drift_corner_hz * dt)
+        stroke = o.stroke_m
+        dx_max = o.velocity_limit_m_s * dt
+        arange = o.accel_range_g
+        a_w = dt / o.watch_tau_s
+        a_c = dt / o.clip_tau_s
+        thr = 10.0 ** (o.divergence_db / 10.0)
+        floor = o.signal_floor_g2
+        r_floor = 10.0 ** (o.divergence_floor_db / 10.0)
+        n_watch = int(round((o.ramp_s + o.watch_delay_s) * fs))
+        rd_gain = 0.5 * (1.0 + np.cos(np.pi * (np.arange(pl.n_ramp_down) + 1) / pl.n_ramp_down))
+        rd_gain[-1] = 0.0
+        rd_gain = rd_gain.tolist()
+        exc = pl.excitation.tolist()
+        ref = pl.reference.tolist()
+        des = pl.desired
+        des_s, des_u = des[:, 0].tolist(), des[:, 1].tolist()
+        mu_factor = pl.mu_factor.tolist()
+        scale = pl.scale
+        delay = ctrl["delay"]
+        drive_limit = ctrl["drive_limit"]
+        c_leak = ctrl["leakage"]
+        id_norm = ident["normalized"]
+        id_leak = ident["leakage"]
+        eps = o.nlms_eps
+        mu_id = pl.mu_id
+        max_burst = int(o.max_lost_burst)
+        period_ns = int(round(1e9 * dt))
+
+        # --- run state
+        self.faults: list[dict] = []
+        self.stop_reason = None
+        self.mu_control = np.zeros(2)
+        self.filtered_reference_power = np.full(2, np.nan)
+        self.whitening = None
+        self.weights_at_fault: dict = {}
+        self.notes: list[str] = []
+        counts = {"samples": 0, "lost": 0, "lost_bursts": 0, "silences": 0, "clipped_stroke": 0, "clipped_velocity": 0, "clipped_drive": 0, "deadline_misses": 0}
+        state = IDLE
+        state_start = 0
+        end_of_state = pl.n_idle
+        id_state = lms.init(ident["n_taps"]) if pl.n_id else None
+        models = pl.models
+        fx_state = None
+        hold_work = None
+        adapting = True
+        ramp_from = None  # state whose source the ramp-down keeps playing
+        ramp_j = 0
+        x_int = 0.0
+        cmd = 0.0
+        pe0 = pe1 = 0.0
+        ps0 = ps1 = 0.0
+        rmin0 = rmin1 = math.inf
+        clip_ema = 0.0
+        last_seq = -1
+
+        backend = self.backend
+        backend.open()  # may raise (no target, no driver): then nothing has been written
+        try:
+            if self.log_path is None:
+                import tempfile
+
+                fd, log_path = tempfile.mkstemp(prefix="qcar-rig-", suffix=".log")
+                os.close(fd)
+            else:
+                log_path = self.log_path
+            header = {
+                "fs": fs,
+                "settings": self.settings,
+                "options": dataclasses.asdict(self.options),
+                "backend": type(self.backend).__name__,
+                "plan": {"n_idle": pl.n_idle, "n_id": pl.n_id, "n_hold": pl.n_hold, "n_control": pl.n_control, "n_ramp_down": pl.n_ramp_down},
+                "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                **self.log_header,
+            }
+            writer = LogWriter(log_path, header)
+        except BaseException:
+            backend.close()
+            raise
+        append = writer.append
+        maybe_flush = writer.maybe_flush
+
+        def fault(reason: str, seq: int, detail: str):
+            self.faults.append({"reason": reason, "state": STATES[state], "seq": seq, "t_s": seq * dt, "detail": detail})
+            self.stop_reason = "fault"
+            if state in (IDENTIFY, CONTROL) and not self.weights_at_fault:
+                w = id_state.weights if state == IDENTIFY else fx_state.weights
+                self.weights_at_fault = {STATES[state]: w.copy()}
+            begin_ramp_down(seq)
+
+        def begin_ramp_down(seq: int):
+            nonlocal state, state_start, src_start, adapting, ramp_from, ramp_j
+            if state in (RAMP_DOWN, STOPPED):
+                return
+            ramp_from = state
+            src_start = state_start
+            adapting = False
+            state = RAMP_DOWN
+            state_start = seq
+            ramp_j = 0
+
+        def reset_watch():
+            nonlocal pe0, pe1, ps0, ps1, rmin0, rmin1, clip_ema
+            pe0 = pe1 = ps0 = ps1 = 0.0
+            rmin0 = rmin1 = math.inf
+            clip_ema = 0.0
+
+        src_start = 0
+        seq0 = None
+        # install signal handlers (main thread only)
+        old_handlers = {}
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                old_handlers[sig] = signal.signal(sig, self._on_signal)
+        gc_was_enabled = gc.isenabled()
+        gc.disable()
+        compute = []
+        latency = []
+        states_log = []
+        t0_wall = time.perf_counter()
+        perf = time.perf_counter_ns
+        zero2 = (0.0, 0.0)
+        silence_ticks = max(1, int(round(getattr(backend, "timeout_s", dt) * fs)))
+        try:
+            t_last_sample = perf() / 1e9
+            while True:
+                sample = backend.read()
+                now_ns = perf()
+                if sample is None:
+                    # silence: nothing from the target within the backend's timeout
+                    counts["silences"] += 1
+                    if state == RAMP_DOWN:
+                        # keep the ramp going on our own clock (the target also ramps on silence)
+                        ramp_j += silence_ticks
+                        if ramp_j >= pl.n_ramp_down:
+                            state, state_start = STOPPED, last_seq + 1
+                            x_int = cmd = 0.0
+                        backend.write(cmd)
+                    elif state == STOPPED:
+                        break
+                    else:
+                        silent_for = now_ns / 1e9 - t_last_sample
+                        if silent_for > o.max_silence_s:
+                            fault("lost_samples", last_seq, f"no sample for {silent_for * 1e3:.0f} ms")
+                    continue
+                seq, ys, yu = sample
+                if seq0 is None:
+                    seq0 = seq
+                seq -= seq0
+                t_last_sample = now_ns / 1e9
+                lost_now = seq - last_seq - 1
+                last_seq_before = last_seq
+                last_seq = seq
+                counts["samples"] += 1
+                if lost_now > 0:
+                    counts["lost"] += lost_now
+                    counts["lost_bursts"] += 1
+                    if state == RAMP_DOWN:
+                        ramp_j += lost_now
+                    elif lost_now > max_burst and state != STOPPED:
+                        fault("lost_samples", seq, f"{lost_now} consecutive samples lost before sample {seq}")
+                    elif state == IDENTIFY or state == CONTROL:
+                        # advance the tap lines over the lost samples (no adaptation, no command)
+                        for k in range(last_seq_before + 1, seq):
+                            jk = k - state_start
+                            if state == IDENTIFY and 0 <= jk < pl.n_id:
+                                id_state, _, _ = lms.step(id_state, exc[jk], zero2, mu_id, adapt=False)
+                            elif state == CONTROL and 0 <= jk < pl.n_control:
+                                fx_state, u_k, _ = fxlms.command(fx_state, ref[jk], drive_limit)
+                                fx_state, _ = fxlms.adapt(fx_state, u_k, zero2, zero2, zero2, None, 0.0, False)
+
+                # --- state transitions on the sample clock
+                if self._stop_signal is not None and state not in (RAMP_DOWN, STOPPED):
+                    if self.stop_reason is None:
+                        self.stop_reason = "signal"
+                        self.notes.append(f"stopped by signal {signal.Signals(self._stop_signal).name}")
+                    begin_ramp_down(seq)
+                while state not in (RAMP_DOWN, STOPPED) and seq >= end_of_state:
+                    if state == IDLE:
+                        if pl.n_id:
+                            state, state_start, end_of_state = IDENTIFY, end_of_state, end_of_state + pl.n_id
+                            reset_watch()
+                        else:
+                            state, state_start, end_of_state = HOLD, end_of_state, end_of_state + pl.n_hold
+                            hold_work = _HoldWork(pl, models, ctrl)
+                    elif state == IDENTIFY:
+                        models = id_state.weights.copy()
+                        state, state_start, end_of_state = HOLD, end_of_state, end_of_state + pl.n_hold
+                        hold_work = _HoldWork(pl, models, ctrl)
+                    elif state == HOLD:
+                        if not hold_work.done:
+                            end_of_state = seq + 1  # wait for the slices to finish
+                            break
+                        self.filtered_reference_power = hold_work.power
+                        self.whitening = hold_work.whitening
+                        mun = np.array([ctrl["mu_normalized"]["sprung"], ctrl["mu_normalized"]["unsprung"]])
+                        with np.errstate(divide="ignore", invalid="ignore"):
+                            mu_c = np.where(hold_work.power > 0, mun / (ctrl["n_taps"] * hold_work.power), 0.0)
+                        if np.any(hold_work.power <= 0):
+                            self.notes.append("a filtered reference has zero power (model of zeros?); its step is 0")
+                        self.mu_control = mu_c
+                        fx_state = fxlms.init(ctrl["n_taps"], models, variant=ctrl["variant"], whitening=hold_work.whitening)
+                        state, state_start, end_of_state = CONTROL, end_of_state, end_of_state + pl.n_control
+                        reset_watch()
+                    elif state == CONTROL:
+                        self.stop_reason = self.stop_reason or "completed"
+                        begin_ramp_down(seq)
+
+                # --- safety on the sensors
+                clip = 0
+                if math.isfinite(ys) and math.isfinite(yu):
+                    ys_ok, yu_ok = ys, yu
+                    if (ys >= arange or ys <= -arange or yu >= arange or yu <= -arange) and state < RAMP_DOWN:
+                        fault("over_range", seq, f"accelerometer read {ys:.3g}, {yu:.3g} G, range ±{arange:g} G")
+                else:
+                    ys_ok = yu_ok = 0.0
+                    if state < RAMP_DOWN:
+                        fault("non_finite", seq, f"accelerometer read {ys!r}, {yu!r}")
+
+                # --- drive source for this sample (before the command goes out)
+                j = seq - state_start
+                v = 0.0
+                t0 = t1 = e0 = e1 = 0.0
+                if state == IDENTIFY:
+                    v = exc[j]
+                elif state == CONTROL:
+                    fx_state, v, dclip = fxlms.command(fx_state, ref[j], drive_limit)
+                    if dclip:
+                        clip |= CLIP_DRIVE
+                    if not math.isfinite(v):
+                        fault("non_finite", seq, f"controller output {v!r}")
+                        v = 0.0
+                elif state == RAMP_DOWN:
+                    js = seq - src_start
+                    if ramp_from == IDENTIFY:
+                        v = exc[js] if 0 <= js < pl.n_id else 0.0
+                    elif ramp_from == CONTROL and 0 <= js < pl.n_control:
+                        fx_state, v, _ = fxlms.command(fx_state, ref[js], drive_limit)
+                        if not math.isfinite(v):
+                            v = 0.0
+                st_cmd = state
+
+                # --- integrate, limit, write
+                x_new = lam * x_int + v * dt
+                if st_cmd == RAMP_DOWN:
+                    target = (rd_gain[ramp_j] if ramp_j < pl.n_ramp_down else 0.0) * x_new
+                elif st_cmd == STOPPED:
+                    target = 0.0
+                else:
+                    target = x_new
+                if target > stroke:
+                    target, clip = stroke, clip | CLIP_STROKE
+                elif target < -stroke:
+                    target, clip = -stroke, clip | CLIP_STROKE
+                dx = target - cmd
+                if dx > dx_max:
+                    target, clip = cmd + dx_max, clip | CLIP_VELOCITY
+                elif dx < -dx_max:
+                    target, clip = cmd - dx_max, clip | CLIP_VELOCITY
+                cmd = target
+                x_int = x_new if st_cmd == RAMP_DOWN else (0.0 if st_cmd == STOPPED else cmd)
+                t_write = perf()
+                backend.write(cmd)
+                t_written = perf()
+
+                # --- adapt and watch (after the command is out)
+                if st_cmd == IDENTIFY:
+                    id_state, yhat, err = lms.step(id_state, v, (ys_ok, yu_ok), mu_id, normalized=id_norm, eps=eps, leakage=id_leak, adapt=adapting)
+                    t0, t1 = float(yhat[0]), float(yhat[1])
+                    e0, e1 = float(err[0]), float(err[1])
+                    s0, s1 = ys_ok, yu_ok
+                elif st_cmd == CONTROL:
+                    jd = j - delay
+                    if jd >= 0:
+                        t0, t1 = des_s[jd], des_u[jd]
+                    mu_k = self.mu_control * mu_factor[j]
+                    fx_state, err = fxlms.adapt(fx_state, v, (ys_ok, yu_ok), (t0, t1), mu_k, None if scale is None else scale[j], c_leak, adapting)
+                    e0, e1 = float(err[0]), float(err[1])
+                    s0, s1 = t0, t1
+                elif st_cmd == HOLD:
+                    hold_work.slice()
+                if (st_cmd == IDENTIFY or st_cmd == CONTROL) and state == st_cmd:
+                    if not (math.isfinite(e0) and math.isfinite(e1)):
+                        fault("non_finite", seq, "adaptation error is not finite")
+                    else:
+                        pe0 += a_w * (e0 * e0 - pe0)
+                        pe1 += a_w * (e1 * e1 - pe1)
+                        ps0 += a_w * (s0 * s0 - ps0)
+                        ps1 += a_w * (s1 * s1 - ps1)
+                        if j >= n_watch:
+                            r0 = pe0 / (ps0 if ps0 > floor else floor)
+                            r1 = pe1 / (ps1 if ps1 > floor else floor)
+                            if r0 < rmin0:
+                                rmin0 = r0 if r0 > r_floor else r_floor
+                            if r1 < rmin1:
+                                rmin1 = r1 if r1 > r_floor else r_floor
+                            if r0 > thr * rmin0 or r1 > thr * rmin1:
+                                which = "sprung" if r0 > thr * rmin0 else "unsprung"
+                                fault("divergence", seq, f"{which} error power rose {o.divergence_db:g} dB above its running minimum (relative to the signal's power)")
+                    clip_ema += a_c * ((1.0 if clip & (CLIP_STROKE | CLIP_VELOCITY) else 0.0) - clip_ema)
+                    if clip_ema > o.clip_fraction and state < RAMP_DOWN:
+                        fault("clipping", seq, f"{clip_ema * 100:.0f}% of recent samples hit the stroke or velocity limit")
+                if clip:
+                    if clip & CLIP_STROKE:
+                        counts["clipped_stroke"] += 1
+                    if clip & CLIP_VELOCITY:
+                        counts["clipped_velocity"] += 1
+                    if clip & CLIP_DRIVE:
+                        counts["clipped_drive"] += 1
+                t_done = perf()
+                w_ns = t_written - t_write
+                if t_done - now_ns > period_ns:
+                    counts["deadline_misses"] += 1
+                c_us = (t_done - now_ns - w_ns) * 1e-3
+                l_us = (t_written - now_ns) * 1e-3
+                compute.append(c_us)
+                latency.append(l_us)
+                states_log.append(st_cmd)
+                append((seq, seq * dt, st_cmd, ys, yu, t0, t1, e0, e1, v, cmd, clip, lost_now if lost_now > 0 else 0, c_us, l_us, w_ns * 1e-3, now_ns * 1e-9 - t0_wall))
+                maybe_flush()
+
+                # --- ramp-down / stopped progress
+                if st_cmd == RAMP_DOWN:
+                    ramp_j += 1
+                    if ramp_j >= pl.n_ramp_down:
+                        state, state_start = STOPPED, seq + 1
+                elif st_cmd == STOPPED:
+                    if seq - state_start + 1 >= pl.n_stopped and cmd == 0.0:
+                        break
+        finally:
+            try:
+                backend.close()
+                writer.flush()  # on a crash in the loop the log keeps every sample so far
+            finally:
+                for sig, h in old_handlers.items():
+                    signal.signal(sig, h)
+                if gc_was_enabled:
+                    gc.enable()
+        self.counts = counts
+        self.models = models
+        self.controller = None if fx_state is None else fx_state.weights.copy()
+        self.id_weights = None if id_state is None else id_state.weights.copy()
+        self._compute = np.asarray(compute)
+        self._latency = np.asarray(latency)
+        self._states = np.asarray(states_log, dtype=np.int8)
+        summary = self._summary(time.perf_counter() - t0_wall)
+        writer.close({"stop_reason": summary["stop_reason"], "faults": self.faults, "counts": counts, "rows": writer.rows_written + writer.pending_rows})
+        from qcar_jax.rig.log import read_log
+        from qcar_jax.rig.summary import phase_metrics
+
+        log = read_log(log_path)
+        metrics = {"identify": phase_metrics(log, "identify", o.rms_window), "control": phase_metrics(log, "control", o.rms_window)}
+        summary["metrics"] = metrics
+        flat = {}
+        for phase, prefix in (("control", ""), ("identify", "id_")):
+            for key, val in (metrics[phase] or {}).items():
+                if key.startswith(("rms_error_pct", "db_reduction")):
+                    flat[prefix + key] = val
+        summary["metrics_flat"] = flat
+        if self.log_path is None:
+            os.remove(log_path)
+        else:
+            summary["log"] = log_path
+        return summary
+
+    # ------------------------------------------------------------------ summary
+    def _summary(self, wall_s: float) -> dict:
+        from qcar_jax.rig.summary import percentiles
+
+        pl = self.plan
+        fault_counts = {k: 0 for k in FAULTS}
+        for f in self.faults:
+            fault_counts[f["reason"]] += 1
+        timing = {
+            "period_us": 1e6 / pl.fs,
+            "compute_us": percentiles(self._compute),
+            "latency_us": percentiles(self._latency),
+            "compute_us_by_state": {STATES[s]: percentiles(self._compute[self._states == s]) for s in (IDENTIFY, CONTROL) if np.any(self._states == s)},
+            "deadline_misses": self.counts["deadline_misses"],
+            "wall_s": wall_s,
+        }
+        ctrl = self.settings["control"]
+        tuned = self.settings.get("tuned_at") or {}
+        ratio = {}
+        if tuned.get("excitation_power") and np.isfinite(pl.excitation_power):
+            ratio["excitation_power"] = pl.excitation_power / tuned["excitation_power"]
+        for key, ours in (("filtered_reference_power", self.filtered_reference_power), ("desired_power", np.mean(pl.desired**2, axis=0))):
+            if key in tuned:
+                ratio[key] = {p: (float(ours[i]) / tuned[key][p] if tuned[key][p] > 0 else float("nan")) for i, p in enumerate(("sprung", "unsprung"))}
+        return {
+            "stop_reason": self.stop_reason or "completed",
+            "faults": self.faults,
+            "fault_counts": fault_counts,
+            "notes": self.notes,
+            "mu": {
+                "identification": {"raw": {"sprung": float(pl.mu_id[0]), "unsprung": float(pl.mu_id[1])}, "normalized": self.settings["identification"]["mu_normalized"], "nlms": self.settings["identification"]["normalized"]},
+                "control": {"raw": {"sprung": float(self.mu_control[0]), "unsprung": float(self.mu_control[1])}, "normalized": ctrl["mu_normalized"]},
+            },
+            "powers": {
+                "excitation_power": pl.excitation_power,
+                "filtered_reference_power": {"sprung": float(self.filtered_reference_power[0]), "unsprung": float(self.filtered_reference_power[1])},
+                "desired_power": {"sprung": float(np.mean(pl.desired[:, 0] ** 2)), "unsprung": float(np.mean(pl.desired[:, 1] ** 2))},
+                "tuned_at": self.settings.get("tuned_at"),
+                "ratio_to_tuned_at": ratio,
+            },
+            "timing": timing,
+            "counts": self.counts,
+            "backend": self.backend.stats(),
+        }
+
+
+class _HoldWork:
+    """Slices of work done while holding, a few hundred µs per tick: the filtered reference
+    through the new models (its power P_f,i) and, for the prewhitened variant, the whitening
+    filters (:func:`qcar_jax.rig.fxlms.whitening_filter`, computed from lag sums accumulated
+    slice by slice, then a second pass for the power of the whitened signal)."""
+
+    SLICE = 4096
+    ORDER = 16  # whitening order and diagonal loading: the JAX kernel's defaults
+    LOADING = 1e-3
+
+    def __init__(self, plan: Plan, models, ctrl):
+        self.r = plan.reference
+        self.models = np.asarray(models, dtype=float)
+        self.n = self.r.shape[0]
+        self.pos = 0
+        self.prewhiten = ctrl["variant"] == "prewhitened"
+        self.f = np.empty((self.n, 2)) if self.prewhiten else None
+        self.sumsq = np.zeros(2)
+        self.lags = np.zeros((2, self.ORDER + 1))
+        self.a = None
+        self.zi = None
+        self.vsq = np.zeros(2)
+        self.whitening = None
+        self.power = np.full(2, np.nan)
+        self.done = False
+
+    def slice(self) -> None:
+        if self.done:
+            return
+        import scipy.signal
+
+        n, s = self.n, self.pos
+        e = min(n, s + self.SLICE)
+        if self.a is None:
+            L = self.models.shape[1]
+            lo = max(0, s - (L - 1))
+            seg = self.r[lo:e]
+            for i in range(2):
+                fi = scipy.signal.fftconvolve(seg, self.models[i])[s - lo : e - lo]
+                self.sumsq[i] += float(fi @ fi)
+                if self.prewhiten:
+                    self.f[s:e, i] = fi
+                    f = self.f[:, i]
+                    for m in range(self.ORDER + 1):
+                        t0 = max(s, m)
+                        if t0 < e:
+                            self.lags[i, m] += float(f[t0:e] @ f[t0 - m : e - m])
+            self.pos = e
+            if e >= n:
+                self.power = self.sumsq / n
+                if not self.prewhiten:
+                    self.done = True
+                    return
+                # solve the normal equations (as fxlms.whitening_filter), then measure A ∗ f
+                tiny = np.finfo(float).tiny
+                p = self.ORDER
+                idx = np.abs(np.arange(p)[:, None] - np.arange(p)[None, :])
+                a = np.empty((2, p + 1))
+                for i in range(2):
+                    lags = self.lags[i] / n
+                    col = lags[:p].copy()
+                    col[0] = lags[0] * (1.0 + self.LOADING) + tiny
+                    a[i] = np.concatenate([[1.0], -np.linalg.solve(col[idx], lags[1 : p + 1])])
+                self.a = a
+                self.zi = np.zeros((2, p))
+                self.pos = 0
+            return
+        for i in range(2):
+            v, self.zi[i] = scipy.signal.lfilter(self.a[i], [1.0], self.f[s:e, i], zi=self.zi[i])
+            self.vsq[i] += float(v @ v)
+        self.pos = e
+        if e >= n:
+            tiny = np.finfo(float).tiny
+            gain = np.sqrt(self.sumsq / n / (self.vsq / n + tiny))
+            self.whitening = self.a * gain[:, None]
+            self.f = None
+            self.done = True

@@ -1,0 +1,182 @@
+"""``qcar_jax.settings``: the qcar-rig-settings/1 schema — round trip, defaults, errors that
+name the key, atomic writes, the models file."""
+
+import copy
+import re
+
+import numpy as np
+import pytest
+import yaml
+
+from qcar_jax import settings
+
+BRIEF_EXAMPLE = """
+schema: qcar-rig-settings/1
+fs: 1000.0                       # Hz
+identification:
+  excitation: {filters: [{order: 4, cutoff_hz: 60}], rms: 0.05}   # rms of road velocity, m/s
+  n_taps: 150
+  mu_normalized: {sprung: 0.2, unsprung: 0.2}    # unit-free: mu = mu_n / (n_taps * P_x)
+  normalized: false               # true = NLMS (then mu_normalized is the NLMS step)
+  leakage: 0.0
+  duration_s: 60.0
+control:
+  variant: fxlms                  # fxlms | modified | (others the sweep adds)
+  reference: unsprung             # unsprung | sprung | [w_sprung, w_unsprung]
+  n_taps: 350
+  delay: 115                      # samples
+  mu_normalized: {sprung: 0.01, unsprung: 0.2}   # mu_i = mu_n,i / (n_taps * P_f,i)
+  mu_schedule: constant           # or {exponential_decay: {decay_rate: 0.1, transition_s: 300}} etc.
+  leakage: 0.0
+  power_normalization: null       # or {floor: 0.002}
+  drive_limit: null               # m/s of road velocity, or null
+tuned_at:                         # powers of the signals in the simulation it was tuned on
+  excitation_power: 0.0025        # (m/s)^2
+  filtered_reference_power: {sprung: 1.0e-6, unsprung: 4.0e-5}
+  desired_power: {sprung: 1.0e-4, unsprung: 4.0e-4}   # G^2
+metrics: {rms_error_pct_sprung: 1.2, rms_error_pct_unsprung: 0.9}
+provenance: {sweep: name, sweep_sha256: abc123, package_version: 0.1.0, created: "2024-01-01T00:00:00Z"}
+"""
+
+
+def test_the_brief_example_loads_and_round_trips(tmp_path):
+    s = settings.loads(BRIEF_EXAMPLE)
+    assert s["identification"]["n_taps"] == 150 and s["control"]["delay"] == 115
+    assert s["control"]["mu_normalized"] == {"sprung": 0.01, "unsprung": 0.2}
+    assert s["tuned_at"]["filtered_reference_power"]["unsprung"] == 4.0e-5
+    assert s["provenance"]["package_version"] == "0.1.0"
+    path = tmp_path / "best.yaml"
+    settings.dump(s, path)
+    assert settings.load(path) == s
+    assert settings.loads(settings.dumps(s)) == s
+    # the written file is plain YAML (no python tags) in the schema's key order
+    raw = yaml.safe_load(path.read_text())
+    assert list(raw) == ["schema", "fs", "identification", "control", "tuned_at", "metrics", "provenance"]
+
+
+def test_defaults_and_normalisation():
+    minimal = {
+        "schema": "qcar-rig-settings/1",
+        "fs": 1000,
+        "identification": {"excitation": {"filters": [], "rms": 0.1}, "n_taps": 100, "mu_normalized": 0.3},
+        "control": {"n_taps": np.int64(200), "delay": 50, "mu_normalized": {"sprung": np.float32(0.01), "unsprung": 0.1},
+                    "mu_schedule": {"exponential_decay": {"decay_rate": 0.1, "transition_s": 300}}, "reference": [0.5, 1]},
+    }
+    s = settings.validate(minimal)
+    assert s["identification"]["mu_normalized"] == {"sprung": 0.3, "unsprung": 0.3}
+    assert s["identification"]["normalized"] is False and s["identification"]["duration_s"] == 60.0
+    assert s["control"]["variant"] == "fxlms" and s["control"]["power_normalization"] is None
+    assert type(s["control"]["n_taps"]) is int and type(s["control"]["mu_normalized"]["sprung"]) is float
+    assert s["control"]["reference"] == [0.5, 1.0]
+    assert s["control"]["mu_schedule"] == {"exponential_decay": {"decay_rate": 0.1, "transition_s": 300}}
+    assert "tuned_at" not in s
+    assert settings.validate(s) == s  # idempotent
+    assert settings.example()["control"]["n_taps"] == 350
+
+
+def _with(path, value):
+    s = copy.deepcopy(yaml.safe_load(BRIEF_EXAMPLE))
+    node = s
+    keys = path.split(".")
+    for k in keys[:-1]:
+        node = node[k]
+    if value is KeyError:
+        del node[keys[-1]]
+    else:
+        node[keys[-1]] = value
+    return s
+
+
+@pytest.mark.parametrize(
+    "path,value,message",
+    [
+        ("schema", "qcar-rig-settings/2", "schema: must be 'qcar-rig-settings/1'"),
+        ("fs", -5, "fs: must be > 0"),
+        ("fs", KeyError, "fs: missing required key"),
+        ("identification.n_taps", 0, "identification.n_taps: must be an integer >= 1"),
+        ("identification.n_taps", 1.5, "identification.n_taps: must be an integer"),
+        ("identification.ntaps", 3, "identification.ntaps: unknown key (did you mean 'n_taps'?)"),
+        ("identification.mu_normalized", {"sprung": 0.1}, "identification.mu_normalized.unsprung: missing required key"),
+        ("identification.mu_normalized", {"sprung": -0.1, "unsprung": 0.1}, "identification.mu_normalized.sprung: must be >= 0"),
+        ("identification.excitation", {"filters": [{"order": 4, "cutoff_hz": 600}], "rms": 0.05}, r"identification.excitation.filters\[0\].cutoff_hz: must be in \(0, fs/2\)"),
+        ("identification.excitation", {"filters": [{"order": 4, "cutof_hz": 60}], "rms": 0.05}, r"filters\[0\].cutof_hz: unknown key \(did you mean 'cutoff_hz'\?\)"),
+        ("identification.excitation", {"filters": [], "rms": 0}, "identification.excitation.rms: must be > 0"),
+        ("identification.normalized", "yes", "identification.normalized: must be true or false"),
+        ("control.delay", -1, "control.delay: must be an integer >= 0"),
+        ("control.reference", "both", "control.reference: must be 'unsprung', 'sprung' or"),
+        ("control.reference", [0, 0], "control.reference: mixing weights must not both be zero"),
+        ("control.variant", "", "control.variant: must be a non-empty string"),
+        ("control.power_normalization", {"flor": 0.1}, "control.power_normalization.flor: unknown key"),
+        ("control.power_normalization", {"floor": 0}, "control.power_normalization.floor: must be > 0"),
+        ("control.drive_limit", "fast", "control.drive_limit: must be a number"),
+        ("control.mu_schedule", {"exponential_decay": {"decay_rate": 0.1}}, "control.mu_schedule.exponential_decay.transition_steps: missing"),
+        ("control.mu_schedule", "decaying", "control.mu_schedule: must be 'constant'"),
+        ("tuned_at.excitation_pwr", 1.0, "tuned_at.excitation_pwr: unknown key"),
+        ("provenance.sweep", ["a"], "provenance.sweep: must be a string"),
+        ("metrics.rms", [1, 2], "metrics.rms: must be a number"),
+        ("extra", 1, "extra: unknown key"),
+    ],
+)
+def test_bad_settings_name_the_key(path, value, message):
+    pattern = message if "\\" in message else re.escape(message)  # entries with a backslash are regexes
+    with pytest.raises(ValueError, match=pattern):
+        settings.validate(_with(path, value))
+
+
+def test_load_errors_name_the_file(tmp_path):
+    p = tmp_path / "bad.yaml"
+    p.write_text("schema: [unclosed\n")
+    with pytest.raises(ValueError, match="bad.yaml: not valid YAML"):
+        settings.load(p)
+    p.write_text("")
+    with pytest.raises(ValueError, match="bad.yaml: empty settings file"):
+        settings.load(p)
+    p.write_text(BRIEF_EXAMPLE.replace("n_taps: 350", "n_taps: -3"))
+    with pytest.raises(ValueError, match="bad.yaml: control.n_taps"):
+        settings.load(p)
+    with pytest.raises(FileNotFoundError):
+        settings.load(tmp_path / "missing.yaml")
+
+
+def test_dump_is_atomic_and_writes_nothing_on_bad_input(tmp_path):
+    p = tmp_path / "best.yaml"
+    good = settings.loads(BRIEF_EXAMPLE)
+    settings.dump(good, p)
+    before = p.read_text()
+    with pytest.raises(ValueError, match="control.delay"):
+        settings.dump(_with("control.delay", -1), p)
+    assert p.read_text() == before
+    with pytest.raises(ValueError):
+        settings.dump(_with("control.delay", -1), tmp_path / "new.yaml")
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["best.yaml"]  # no temp files left
+
+
+def test_models_file(tmp_path):
+    m = np.random.default_rng(0).standard_normal((2, 150))
+    p = tmp_path / settings.MODELS_FILE
+    settings.dump_models(p, m)
+    np.testing.assert_array_equal(settings.load_models(p, 150), m)
+    assert settings.models_path(tmp_path / "best.yaml") == str(p)
+    with pytest.raises(ValueError, match="150 taps but identification.n_taps is 100"):
+        settings.load_models(p, 100)
+    np.savez(tmp_path / "x.npz", weights=m)
+    with pytest.raises(ValueError, match="no array 'models'"):
+        settings.load_models(tmp_path / "x.npz")
+    np.savez(tmp_path / "y.npz", models=m[0])
+    with pytest.raises(ValueError, match=r"shape \(2, L_id\)"):
+        settings.load_models(tmp_path / "y.npz")
+    (tmp_path / "z.npz").write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="not a readable .npz"):
+        settings.load_models(tmp_path / "z.npz")
+    with pytest.raises(ValueError, match=r"shape \(2, L_id\)"):
+        settings.dump_models(tmp_path / "w.npz", m[0])
+
+
+def test_cli_rig_reports_bad_settings_with_exit_2(tmp_path, capsys):
+    from qcar_jax.cli import main
+
+    p = tmp_path / "best.yaml"
+    p.write_text(BRIEF_EXAMPLE.replace("delay: 115", "dealy: 115"))
+    assert main(["rig", "--settings", str(p), "--fast"]) == 2
+    err = capsys.readouterr().err
+    assert "control.dealy: unknown key (did you mean 'delay'?)" in err
