@@ -1,0 +1,664 @@
+"""``qcar compare FILE.yaml [--out DIR] [--quick]``: FxLMS against the industry batch method.
+
+Both methods work on the same simulated rig, the same desired response (generated, or
+read from a file) and the same identification record (one shaped-noise excitation: LMS
+identifies the FIR models FxLMS needs, Welch/H1 the FRF TWR inverts). What is compared is
+replication error against **rig time used**:
+
+* TWR / RPC (:mod:`qcar_jax.twr`): identification + n × (playback length + overhead), one
+  point per playback (the error of that playback, whole record);
+* FxLMS (:mod:`qcar_jax.fxlms`): identification + adaptation time, the desired record
+  looped ``passes`` times; the error over consecutive ``window_s`` windows (running
+  curve) and over each full pass (the like-for-like number against a TWR playback).
+
+RMS error % = RMS(e)/RMS(desired)·100 (:func:`qcar_jax.metrics.rms_error_pct`), dB
+reduction = 10·log10(P_desired/P_error); FxLMS' error is against its delayed desired
+d(k − Δ), TWR's against d(k) (off-line, non-causal).
+
+Writes ``compare.json`` (everything), ``compare.md`` (tables) and ``compare.png`` (one
+figure: a row per case, sprung | unsprung) into ``--out`` (default
+``runs/compare-<name>``), each atomically. The YAML schema is documented in
+``sweeps/compare_thesis.yaml``. JAX is imported only inside :func:`run`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import math
+import os
+from collections.abc import Mapping
+
+SCHEMA = "qcar-compare/1"
+PATHS = ("sprung", "unsprung")
+
+TOP_KEYS = ("schema", "name", "description", "fs", "plant", "identification", "window_s", "thresholds_pct", "fxlms", "twr", "cases", "quick")
+PLANT_KEYS = ("preset", "method")
+ID_KEYS = ("excitation", "duration_s", "seed", "noise_rms")
+FXLMS_KEYS = ("id", "passes", "variants")
+FXLMS_ID_KEYS = ("n_taps", "mu_normalized", "normalized", "leakage")
+FXLMS_VARIANT_KEYS = ("label", "variant", "n_taps", "delay", "mu_normalized", "reference", "leakage", "power_normalization", "drive_limit", "dac_delay")
+TWR_KEYS = ("common", "variants")
+CASE_KEYS = ("name", "title", "desired", "identification", "fxlms", "twr")
+DESIRED_KEYS = ("generate", "file")
+GENERATE_KEYS = ("filters", "rms", "duration_s", "source", "lowpass", "zero_phase", "seed", "fade_s")
+QUICK_KEYS = ("desired_duration_s", "id_duration_s", "passes", "n_iter", "nperseg", "window_s")
+QUICK_DEFAULTS = {"desired_duration_s": 4.0, "id_duration_s": 8.0, "passes": 3, "n_iter": 3, "nperseg": 512, "window_s": 1.0}
+SOURCES = ("continuous_zoh", "rig")
+# twr.* keys the compare sets itself (shared with FxLMS: the same identification record)
+TWR_OWNED = ("id_duration_s", "excitation", "seed", "noise_rms")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("file", metavar="FILE.yaml", help="comparison definition (see sweeps/compare_thesis.yaml)")
+    p.add_argument("--out", metavar="DIR", help="output folder (default runs/compare-<name>)")
+    p.add_argument("--quick", action="store_true", help="short signals and few iterations (smoke test; numbers not meaningful)")
+
+
+# --------------------------------------------------------------------------- validation
+
+
+def _err(where: str, msg: str) -> ValueError:
+    return ValueError(f"{where}: {msg}")
+
+
+def _check_keys(obj, allowed, where: str, required=()) -> dict:
+    if not isinstance(obj, Mapping):
+        raise _err(where, f"must be a mapping, got {type(obj).__name__}")
+    unknown = sorted(set(obj) - set(allowed))
+    if unknown:
+        raise _err(where, f"unknown key(s) {unknown}; allowed: {list(allowed)}")
+    for k in required:
+        if k not in obj:
+            raise _err(where, f"missing required key {k!r}")
+    return dict(obj)
+
+
+def _pos(v, where: str, *, integer=False, allow_zero=False):
+    ok_type = isinstance(v, (int, float)) and not isinstance(v, bool)
+    if integer:
+        ok_type = isinstance(v, int) and not isinstance(v, bool)
+    if not ok_type or not math.isfinite(v) or (v < 0 if allow_zero else v <= 0):
+        kind = "an integer" if integer else "a number"
+        raise _err(where, f"must be {kind} {'>= 0' if allow_zero else '> 0'}, got {v!r}")
+    return v
+
+
+def _merge(base, over):
+    """Recursive dict merge (lists and scalars in ``over`` replace)."""
+    if isinstance(base, Mapping) and isinstance(over, Mapping):
+        out = dict(base)
+        for k, v in over.items():
+            out[k] = _merge(base[k], v) if k in base else copy.deepcopy(v)
+        return out
+    return copy.deepcopy(over)
+
+
+def _check_filters(filters, fs, where):
+    from qcar_jax import signals
+
+    if not isinstance(filters, list):
+        raise _err(where, f"must be a list of {{order, cutoff_hz[, btype]}}, got {filters!r}")
+    try:
+        signals.cascade_sos(filters, fs)
+    except ValueError as exc:
+        raise _err(where, str(exc)) from None
+
+
+def _check_mu_pair(v, where):
+    if isinstance(v, Mapping):
+        _check_keys(v, PATHS, where, required=PATHS)
+        return [float(_pos(v["sprung"], f"{where}.sprung", allow_zero=True)), float(_pos(v["unsprung"], f"{where}.unsprung", allow_zero=True))]
+    x = float(_pos(v, where))
+    return [x, x]
+
+
+def validate(raw, *, base_dir: str = ".") -> dict:
+    """Check a comparison definition and fill in defaults; ``ValueError`` names the key.
+
+    Returns a normalised dict: top-level sections as in the YAML, ``cases`` each with its
+    own fully merged ``identification`` / ``fxlms`` / ``twr`` sections.
+    """
+    from qcar_jax import twr as twr_mod
+
+    cfg = _check_keys(raw, TOP_KEYS, "compare file", required=("cases",))
+    if "schema" in cfg and cfg["schema"] != SCHEMA:
+        raise _err("schema", f"must be {SCHEMA!r}, got {cfg['schema']!r}")
+    name = cfg.get("name", "compare")
+    if not isinstance(name, str) or not name or any(c in name for c in "/\\") or name.startswith("."):
+        raise _err("name", f"must be a non-empty file-name-safe string, got {name!r}")
+    fs = float(_pos(cfg.get("fs", 1000.0), "fs"))
+    plant_cfg = _check_keys(cfg.get("plant", {}), PLANT_KEYS, "plant")
+    plant_cfg = {"preset": "thesis", "method": "tustin", **plant_cfg}
+    if plant_cfg["preset"] != "thesis":
+        raise _err("plant.preset", f"must be 'thesis', got {plant_cfg['preset']!r}")
+    if plant_cfg["method"] not in ("tustin", "zoh"):
+        raise _err("plant.method", f"must be 'tustin' or 'zoh', got {plant_cfg['method']!r}")
+    window_s = float(_pos(cfg.get("window_s", 10.0), "window_s"))
+    thr = cfg.get("thresholds_pct", [20.0, 10.0, 5.0, 2.0, 1.0])
+    if not isinstance(thr, list) or not thr:
+        raise _err("thresholds_pct", f"must be a non-empty list of percentages, got {thr!r}")
+    thr = [float(_pos(t, f"thresholds_pct[{i}]")) for i, t in enumerate(thr)]
+    quick = _check_keys(cfg.get("quick", {}), QUICK_KEYS, "quick")
+    quick = {**QUICK_DEFAULTS, **quick}
+    for k, v in quick.items():
+        _pos(v, f"quick.{k}", integer=k in ("passes", "n_iter", "nperseg"))
+    id_top = cfg.get("identification", {})
+    fx_top = cfg.get("fxlms", {})
+    tw_top = cfg.get("twr", {})
+    cases_raw = cfg["cases"]
+    if not isinstance(cases_raw, list) or not cases_raw:
+        raise _err("cases", f"must be a non-empty list, got {cases_raw!r}")
+    cases, names = [], set()
+    for ci, c in enumerate(cases_raw):
+        where = f"cases[{ci}]"
+        c = _check_keys(c, CASE_KEYS, where, required=("name", "desired"))
+        cname = c["name"]
+        if not isinstance(cname, str) or not cname or cname in names:
+            raise _err(f"{where}.name", f"must be a unique non-empty string, got {cname!r}")
+        names.add(cname)
+        idc = _check_keys(_merge(_check_keys(id_top, ID_KEYS, "identification"), c.get("identification", {})), ID_KEYS, f"{where}.identification")
+        idc = {"excitation": {"filters": [{"order": 4, "cutoff_hz": 60.0}], "rms": 0.05}, "duration_s": 60.0, "seed": 0, "noise_rms": 0.0, **idc}
+        exc = _check_keys(idc["excitation"], ("filters", "rms"), f"{where}.identification.excitation", required=("filters", "rms"))
+        _check_filters(exc["filters"], fs, f"{where}.identification.excitation.filters")
+        _pos(exc["rms"], f"{where}.identification.excitation.rms")
+        _pos(idc["duration_s"], f"{where}.identification.duration_s")
+        _pos(idc["seed"], f"{where}.identification.seed", integer=True, allow_zero=True)
+        nz = idc["noise_rms"]
+        nz_list = nz if isinstance(nz, list) else [nz]
+        if len(nz_list) not in (1, 2):
+            raise _err(f"{where}.identification.noise_rms", f"must be a number or [sprung, unsprung] in G, got {nz!r}")
+        for v in nz_list:
+            _pos(v, f"{where}.identification.noise_rms", allow_zero=True)
+
+        fx = _check_keys(_merge(_check_keys(fx_top, FXLMS_KEYS, "fxlms"), c.get("fxlms", {})), FXLMS_KEYS, f"{where}.fxlms")
+        fid = _check_keys(fx.get("id", {}), FXLMS_ID_KEYS, f"{where}.fxlms.id")
+        fid = {"n_taps": 150, "mu_normalized": 0.2, "normalized": False, "leakage": 0.0, **fid}
+        _pos(fid["n_taps"], f"{where}.fxlms.id.n_taps", integer=True)
+        fid["mu_normalized"] = _check_mu_pair(fid["mu_normalized"], f"{where}.fxlms.id.mu_normalized")
+        if not all(m > 0 for m in fid["mu_normalized"]):
+            raise _err(f"{where}.fxlms.id.mu_normalized", "both paths need a step > 0 for identification")
+        if not isinstance(fid["normalized"], bool):
+            raise _err(f"{where}.fxlms.id.normalized", f"must be true or false, got {fid['normalized']!r}")
+        _pos(fid["leakage"], f"{where}.fxlms.id.leakage", allow_zero=True)
+        passes = _pos(fx.get("passes", 10), f"{where}.fxlms.passes", integer=True)
+        fvars = fx.get("variants", [{}])
+        if not isinstance(fvars, list) or not fvars:
+            raise _err(f"{where}.fxlms.variants", f"must be a non-empty list, got {fvars!r}")
+        fv_out = []
+        for vi, v in enumerate(fvars):
+            vw = f"{where}.fxlms.variants[{vi}]"
+            v = _check_keys(v, FXLMS_VARIANT_KEYS, vw)
+            v = {"variant": "fxlms", "n_taps": 350, "delay": 115, "mu_normalized": 0.02, "reference": "unsprung", "leakage": 0.0,
+                 "power_normalization": None, "drive_limit": None, "dac_delay": 0, **v}
+            if v["variant"] not in ("fxlms", "modified", "prewhitened"):
+                raise _err(f"{vw}.variant", f"must be fxlms | modified | prewhitened, got {v['variant']!r}")
+            _pos(v["n_taps"], f"{vw}.n_taps", integer=True)
+            _pos(v["delay"], f"{vw}.delay", integer=True, allow_zero=True)
+            _pos(v["dac_delay"], f"{vw}.dac_delay", integer=True, allow_zero=True)
+            v["mu_normalized"] = _check_mu_pair(v["mu_normalized"], f"{vw}.mu_normalized")
+            if not any(m > 0 for m in v["mu_normalized"]):
+                raise _err(f"{vw}.mu_normalized", "at least one path must have a step > 0")
+            ref = v["reference"]
+            if not (ref in ("unsprung", "sprung") or (isinstance(ref, list) and len(ref) == 2 and all(isinstance(r, (int, float)) for r in ref))):
+                raise _err(f"{vw}.reference", f"must be 'unsprung', 'sprung' or [w_sprung, w_unsprung], got {ref!r}")
+            _pos(v["leakage"], f"{vw}.leakage", allow_zero=True)
+            if v["drive_limit"] is not None:
+                _pos(v["drive_limit"], f"{vw}.drive_limit")
+            pn = v["power_normalization"]
+            if pn is not None:
+                pn = _check_keys(pn, ("floor", "cutoff_hz", "order"), f"{vw}.power_normalization", required=("floor",))
+                _pos(pn["floor"], f"{vw}.power_normalization.floor")
+            v.setdefault("label", f"FxLMS {v['variant']} N={v['n_taps']} Δ={v['delay']} μn={v['mu_normalized']}")
+            fv_out.append(v)
+
+        tw = _check_keys(_merge(_check_keys(tw_top, TWR_KEYS, "twr"), c.get("twr", {})), TWR_KEYS, f"{where}.twr")
+        common = tw.get("common", {})
+        if not isinstance(common, Mapping):
+            raise _err(f"{where}.twr.common", f"must be a mapping, got {common!r}")
+        tvars = tw.get("variants", [{}])
+        if not isinstance(tvars, list) or not tvars:
+            raise _err(f"{where}.twr.variants", f"must be a non-empty list, got {tvars!r}")
+        tv_out = []
+        for vi, v in enumerate(tvars):
+            vw = f"{where}.twr.variants[{vi}]"
+            if not isinstance(v, Mapping):
+                raise _err(vw, f"must be a mapping, got {v!r}")
+            v = {**common, **v}
+            label = v.pop("label", None)
+            owned = sorted(set(v) & set(TWR_OWNED))
+            if owned:
+                raise _err(vw, f"key(s) {owned} are set by the shared 'identification' section, not per TWR variant")
+            tc = {**v, "id_duration_s": float(idc["duration_s"]), "excitation": exc, "seed": idc["seed"], "noise_rms": nz}
+            try:
+                tc = twr_mod.twr_config(tc, fs)
+            except ValueError as exc_:
+                raise _err(vw, str(exc_)) from None
+            tv_out.append({"label": label or f"TWR α={tc['alpha']:g} λ={tc['regularization']:g} ref={tc['reference']}", "config": tc})
+
+        des = _check_keys(c["desired"], DESIRED_KEYS, f"{where}.desired")
+        if len(des) != 1:
+            raise _err(f"{where}.desired", "give exactly one of 'generate' or 'file'")
+        if "generate" in des:
+            g = _check_keys(des["generate"], GENERATE_KEYS, f"{where}.desired.generate")
+            g = {"filters": [{"order": 4, "cutoff_hz": 50.0}], "rms": 0.05, "duration_s": 60.0, "source": "continuous_zoh",
+                 "lowpass": None, "zero_phase": False, "seed": 1, "fade_s": 1.0, **g}
+            _check_filters(g["filters"], fs, f"{where}.desired.generate.filters")
+            _pos(g["rms"], f"{where}.desired.generate.rms")
+            _pos(g["duration_s"], f"{where}.desired.generate.duration_s")
+            _pos(g["seed"], f"{where}.desired.generate.seed", integer=True, allow_zero=True)
+            _pos(g["fade_s"], f"{where}.desired.generate.fade_s", allow_zero=True)
+            if 2 * g["fade_s"] >= g["duration_s"]:
+                raise _err(f"{where}.desired.generate.fade_s", f"must be < duration_s / 2 = {g['duration_s'] / 2:g} s, got {g['fade_s']!r}")
+            if g["source"] not in SOURCES:
+                raise _err(f"{where}.desired.generate.source", f"must be one of {SOURCES}, got {g['source']!r}")
+            if g["lowpass"] is not None:
+                _check_filters(g["lowpass"], fs, f"{where}.desired.generate.lowpass")
+            if not isinstance(g["zero_phase"], bool):
+                raise _err(f"{where}.desired.generate.zero_phase", f"must be true or false, got {g['zero_phase']!r}")
+            des = {"generate": g}
+        else:
+            path = des["file"]
+            if not isinstance(path, str) or not path:
+                raise _err(f"{where}.desired.file", f"must be a path (.npy (n, 2), .npz with 'desired', or .csv), got {path!r}")
+            if not os.path.isabs(path):
+                path = os.path.join(base_dir, path)
+            if not os.path.isfile(path):
+                raise _err(f"{where}.desired.file", f"no such file: {path}")
+            des = {"file": path}
+        cases.append({"name": cname, "title": str(c.get("title", cname)), "desired": des, "identification": idc,
+                      "fxlms": {"id": fid, "passes": passes, "variants": fv_out}, "twr": tv_out})
+    return {"schema": SCHEMA, "name": name, "description": str(cfg.get("description", "")), "fs": fs, "plant": plant_cfg,
+            "window_s": window_s, "thresholds_pct": thr, "quick": quick, "cases": cases}
+
+
+def load(path: str) -> dict:
+    """Read and :func:`validate` a comparison YAML file."""
+    import yaml
+
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"no such file: {path}")
+    with open(path, encoding="utf-8") as fh:
+        try:
+            raw = yaml.safe_load(fh)
+        except yaml.YAMLError as exc:
+            raise ValueError(f"{path}: not valid YAML: {exc}") from None
+    return validate(raw, base_dir=os.path.dirname(os.path.abspath(path)))
+
+
+def apply_quick(cfg: dict) -> dict:
+    """Shrink every case for a smoke run (``--quick``): short records, few passes."""
+    q = cfg["quick"]
+    cfg = copy.deepcopy(cfg)
+    cfg["window_s"] = min(cfg["window_s"], q["window_s"])
+    for c in cfg["cases"]:
+        idc = c["identification"]
+        idc["duration_s"] = min(idc["duration_s"], q["id_duration_s"])
+        if "generate" in c["desired"]:
+            g = c["desired"]["generate"]
+            g["duration_s"] = min(g["duration_s"], q["desired_duration_s"])
+            g["fade_s"] = min(g["fade_s"], 0.1 * g["duration_s"])
+        c["fxlms"]["passes"] = min(c["fxlms"]["passes"], q["passes"])
+        for v in c["twr"]:
+            tc = v["config"]
+            tc["id_duration_s"] = idc["duration_s"]
+            tc["n_iter"] = min(tc["n_iter"], q["n_iter"])
+            if tc["nperseg"] > q["nperseg"]:
+                tc["nperseg"], tc["noverlap"] = q["nperseg"], None
+            tc["noverlap"] = tc["nperseg"] // 2 if tc["noverlap"] is None or tc["noverlap"] >= tc["nperseg"] else tc["noverlap"]
+    return cfg
+
+
+# --------------------------------------------------------------------------- signals
+
+
+def desired_response(case: dict, rig, continuous, fs: float, quick_limit_s: float | None = None):
+    """The desired ``(n, 2)`` [sprung, unsprung] in G for a case (numpy float64).
+
+    ``generate``: Gaussian noise shaped by ``filters`` (RMS ``rms`` m/s, raised-cosine
+    fades of ``fade_s`` at both ends so the record starts and ends at rest), through the
+    continuous plant (``source: continuous_zoh``: exact for a sample-and-hold input, like
+    MATLAB ``lsim``, §5.3.2) or the rig model itself (``source: rig``: data recorded on
+    the rig, §6.4.2), then optionally low-passed (``lowpass``; ``zero_phase`` = forward-
+    backward). ``file``: .npy ``(n, 2)``, .npz holding ``desired``, or .csv (2 columns).
+    """
+    import jax
+    import numpy as np
+    import scipy.signal
+
+    from qcar_jax import plant, signals
+
+    des = case["desired"]
+    if "file" in des:
+        path = des["file"]
+        try:
+            if path.endswith(".npz"):
+                with np.load(path) as z:
+                    if "desired" not in z:
+                        raise ValueError(f"{path}: .npz must hold an array named 'desired'")
+                    d = np.asarray(z["desired"], float)
+            elif path.endswith(".npy"):
+                d = np.asarray(np.load(path), float)
+            elif path.endswith(".csv"):
+                d = np.loadtxt(path, delimiter=",", ndmin=2)
+            else:
+                raise ValueError(f"{path}: desired file must be .npy, .npz or .csv")
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"cases[{case['name']}].desired.file: {exc}") from None
+        if d.ndim != 2 or d.shape[1] != 2 or d.shape[0] < 16 or not np.all(np.isfinite(d)):
+            raise ValueError(f"cases[{case['name']}].desired.file: need a finite (n >= 16, 2) array [sprung, unsprung] in G, got shape {d.shape}")
+        if quick_limit_s is not None:
+            d = d[: max(16, int(quick_limit_s * fs))]
+        return d
+    g = des["generate"]
+    n = int(round(g["duration_s"] * fs))
+    s = np.array(signals.band_limited_noise(jax.random.PRNGKey(g["seed"]), n, g["filters"], g["rms"], fs), float)
+    nf = int(round(g["fade_s"] * fs))
+    if nf > 0:
+        ramp = 0.5 - 0.5 * np.cos(np.pi * np.arange(nf) / nf)
+        s[:nf] *= ramp
+        s[n - nf :] *= ramp[::-1]
+    src = plant.discretize(continuous, fs, "zoh") if g["source"] == "continuous_zoh" else rig
+    d = np.asarray(plant.simulate(src, jax.numpy.asarray(s)), float)
+    if g["lowpass"]:
+        sos = signals.cascade_sos(g["lowpass"], fs)
+        d = scipy.signal.sosfiltfilt(sos, d, axis=0) if g["zero_phase"] else scipy.signal.sosfilt(sos, d, axis=0)
+    return d
+
+
+# --------------------------------------------------------------------------- the two methods
+
+
+def _block_metrics(error, desired, block: int, fs: float):
+    """RMS error % and dB reduction ``(n_blocks, 2)`` of consecutive ``block``-sample blocks
+    (:func:`qcar_jax.metrics.rms_error_pct` / ``db_reduction`` of each whole block)."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from qcar_jax import metrics
+
+    n_blocks = error.shape[0] // block
+    if n_blocks == 0:
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    e = jnp.asarray(error[: n_blocks * block]).reshape(n_blocks, block, 2)
+    d = jnp.asarray(desired[: n_blocks * block]).reshape(n_blocks, block, 2)
+    pct = jax.vmap(lambda a, b: metrics.rms_error_pct(a, b, window=None))(e, d)
+    db = jax.vmap(lambda a, b: metrics.db_reduction(a, b, fs, window=None))(e, d)
+    return np.asarray(pct, float), np.asarray(db, float)
+
+
+def run_fxlms(case: dict, rig, desired, x_id, y_id, fs: float, window_s: float) -> dict:
+    """LMS identification on the shared record, then each FxLMS variant over ``passes`` loops."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    from qcar_jax import fxlms, lms, metrics
+
+    fx = case["fxlms"]
+    fid = fx["id"]
+    x = jnp.asarray(x_id)
+    y = jnp.asarray(y_id)
+    p_x = float(np.mean(np.asarray(x_id) ** 2))
+    mu_n = np.asarray(fid["mu_normalized"], float)
+    mu_id = mu_n if fid["normalized"] else np.asarray(lms.mu_from_normalized(mu_n, fid["n_taps"], p_x))
+    ident = lms.identify_plant(x, y, jnp.asarray(mu_id), fid["n_taps"], normalized=fid["normalized"], leakage=fid["leakage"])
+    models = np.asarray(ident.weights)
+    id_pct = np.asarray(metrics.rms_error_pct(ident.error, y, window=int(10 * fs)), float)
+    n = desired.shape[0]
+    passes = fx["passes"]
+    d_loop = np.tile(desired, (passes, 1))
+    t_id = x_id.shape[0] / fs
+    win = max(1, int(round(window_s * fs)))
+    out = {"models_rms_error_pct_last_10s": id_pct, "variants": []}
+    for v in fx["variants"]:
+        ref = v["reference"] if isinstance(v["reference"], str) else jnp.asarray(v["reference"], float)
+        r = fxlms.reference_signal(jnp.asarray(d_loop), ref)
+        p_f = np.asarray(jnp.mean(fxlms.filtered_reference(r, jnp.asarray(models)) ** 2, axis=0), float)
+        mu_nv = np.asarray(v["mu_normalized"], float)
+        mu = np.where(mu_nv > 0, mu_nv / (v["n_taps"] * np.maximum(p_f, 1e-300)), 0.0)
+        res = fxlms.control(
+            jnp.asarray(d_loop), rig, jnp.asarray(models), v["n_taps"], v["delay"], jnp.asarray(mu),
+            reference=ref, leakage=v["leakage"], power_normalization=v["power_normalization"],
+            drive_limit=v["drive_limit"], dac_delay=v["dac_delay"], variant=v["variant"],
+        )
+        e = np.asarray(res.error, float)
+        dd = e + np.asarray(res.response, float)  # the delayed desired d(k − Δ)
+        w_pct, w_db = _block_metrics(e, dd, win, fs)
+        w_t = t_id + np.arange(1, w_pct.shape[0] + 1) * win / fs
+        p_pct, p_db = _block_metrics(e, dd, n, fs)
+        p_t = t_id + np.arange(1, passes + 1) * n / fs
+        div = np.asarray(res.diverged)
+        out["variants"].append({
+            "label": v["label"], "settings": v, "mu": mu, "filtered_reference_power": p_f,
+            "window_rig_time_s": np.asarray(w_t), "window_rms_error_pct": np.asarray(w_pct), "window_db_reduction": np.asarray(w_db),
+            "pass_rig_time_s": np.asarray(p_t), "pass_rms_error_pct": np.asarray(p_pct), "pass_db_reduction": np.asarray(p_db),
+            "diverged": bool(np.any(div)) or not np.all(np.isfinite(e)),
+        })
+    return out
+
+
+def run_twr(case: dict, rig, desired) -> list[dict]:
+    """Every TWR variant of the case, through :func:`qcar_jax.twr.twr_sweep` (one vmap per shape group)."""
+    from qcar_jax import twr
+
+    res = twr.twr_sweep([v["config"] for v in case["twr"]], dss=rig, desired=desired)
+    return [{"label": v["label"], **r} for v, r in zip(case["twr"], res, strict=True)]
+
+
+# --------------------------------------------------------------------------- summary
+
+
+def _time_to(times, pct, thr):
+    """First rig time at which the error is at or below ``thr`` (None if never)."""
+    import numpy as np
+
+    ok = np.nonzero(np.asarray(pct) <= thr)[0]
+    return float(times[ok[0]]) if ok.size else None
+
+
+def summarise(case_out: dict, thresholds) -> dict:
+    """Best variant per method (lowest final max-path error), time to thresholds, winners."""
+    import numpy as np
+
+    def worst_final(pct):
+        p = np.asarray(pct)[-1]
+        return float(np.max(p)) if np.all(np.isfinite(p)) else math.inf
+
+    tw = case_out["twr"]
+    fx = case_out["fxlms"]["variants"]
+    bt = min(range(len(tw)), key=lambda i: worst_final(tw[i]["rms_error_pct"]))
+    bf = min(range(len(fx)), key=lambda i: worst_final(fx[i]["pass_rms_error_pct"]))
+    t, f = tw[bt], fx[bf]
+    rows = []
+    for thr in thresholds:
+        row = {"threshold_pct": thr}
+        for j, p in enumerate(PATHS):
+            tt = _time_to(t["rig_time_s"], t["rms_error_pct"][:, j], thr)
+            tf = _time_to(f["window_rig_time_s"], f["window_rms_error_pct"][:, j], thr) if len(f["window_rig_time_s"]) else None
+            row[f"twr_s_{p}"] = tt
+            row[f"fxlms_s_{p}"] = tf
+            row[f"winner_{p}"] = ("tie" if tt == tf else "TWR" if (tf is None or (tt is not None and tt < tf)) else "FxLMS") if (tt, tf) != (None, None) else "neither"
+        rows.append(row)
+    # like for like: playback n of TWR vs pass n of FxLMS (same rig-time span)
+    m = min(len(t["rig_time_s"]), len(f["pass_rig_time_s"]))
+    per_pass = []
+    for k in range(m):
+        per_pass.append({"n": k + 1, "twr_rig_time_s": float(t["rig_time_s"][k]), "fxlms_rig_time_s": float(f["pass_rig_time_s"][k]),
+                         **{f"twr_pct_{p}": float(t["rms_error_pct"][k, j]) for j, p in enumerate(PATHS)},
+                         **{f"fxlms_pct_{p}": float(f["pass_rms_error_pct"][k, j]) for j, p in enumerate(PATHS)}})
+    # the same rig-time budget for both: the shorter of the two runs
+    budget = min(float(t["rig_time_s"][-1]), float(f["window_rig_time_s"][-1]) if len(f["window_rig_time_s"]) else math.inf)
+    it = np.nonzero(np.asarray(t["rig_time_s"]) <= budget + 1e-9)[0]
+    iw = np.nonzero(np.asarray(f["window_rig_time_s"]) <= budget + 1e-9)[0]
+    at_budget = {"rig_time_s": budget}
+    for j, p in enumerate(PATHS):
+        te = float(t["rms_error_pct"][it[-1], j]) if it.size else None
+        fe = float(f["window_rms_error_pct"][iw[-1], j]) if iw.size else None
+        at_budget[f"twr_pct_{p}"] = te
+        at_budget[f"fxlms_pct_{p}"] = fe
+        at_budget[f"winner_{p}"] = "neither" if te is None and fe is None else "TWR" if fe is None or (te is not None and te < fe) else "FxLMS"
+    return {"best_twr": t["label"], "best_fxlms": f["label"], "thresholds": rows, "per_pass": per_pass, "at_budget": at_budget,
+            "twr_final_pct": t["rms_error_pct"][-1], "twr_final_rig_time_s": float(t["rig_time_s"][-1]),
+            "fxlms_final_pct": f["pass_rms_error_pct"][-1], "fxlms_final_rig_time_s": float(f["pass_rig_time_s"][-1]),
+            "twr_final_db": t["db_reduction"][-1], "fxlms_final_db": f["pass_db_reduction"][-1]}
+
+
+def _fmt(v, spec=".2f"):
+    if v is None:
+        return "—"
+    if isinstance(v, float) and not math.isfinite(v):
+        return "diverged"
+    return format(v, spec)
+
+
+def markdown(result: dict) -> str:
+    lines = [f"# qcar compare: {result['name']}", ""]
+    if result["description"]:
+        lines += [result["description"], ""]
+    lines += [f"Rig: {result['plant']['preset']} quarter car, {result['plant']['method']} at {result['fs']:g} Hz. "
+              "RMS error % = RMS(e)/RMS(desired)·100 per path [sprung / unsprung]; rig time = identification + "
+              "TWR: n × playback (+ overhead) | FxLMS: adaptation time. FxLMS windows: "
+              f"{result['window_s']:g} s." + (" **--quick: smoke-test sizes, numbers not meaningful.**" if result["quick"] else ""), ""]
+    for c in result["cases"]:
+        s = c["summary"]
+        lines += [f"## {c['title']} (`{c['name']}`)", "",
+                  f"Desired record {c['record_s']:g} s, RMS [{c['desired_rms'][0]:.4g}, {c['desired_rms'][1]:.4g}] G; "
+                  f"identification {c['id_s']:g} s (shared). LMS models' a-priori error over the last 10 s of ID: "
+                  f"{_fmt(float(c['fxlms']['models_rms_error_pct_last_10s'][0]))} / {_fmt(float(c['fxlms']['models_rms_error_pct_last_10s'][1]))} %; "
+                  f"H1 mean coherence in band: {_fmt(float(c['twr'][0]['coherence_band_mean'][0]), '.3f')} / {_fmt(float(c['twr'][0]['coherence_band_mean'][1]), '.3f')}.", "",
+                  "| method | rig time [s] | RMS error % sprung | unsprung | dB reduction sprung | unsprung | diverged |",
+                  "|---|---:|---:|---:|---:|---:|---|"]
+        for v in c["twr"]:
+            p, d = v["rms_error_pct"][-1], v["db_reduction"][-1]
+            lines.append(f"| {v['label']} | {v['rig_time_s'][-1]:g} | {_fmt(float(p[0]))} | {_fmt(float(p[1]))} | {_fmt(float(d[0]), '.1f')} | {_fmt(float(d[1]), '.1f')} | {'yes' if v['diverged'] else 'no'} |")
+        for v in c["fxlms"]["variants"]:
+            p, d = v["pass_rms_error_pct"][-1], v["pass_db_reduction"][-1]
+            lines.append(f"| {v['label']} | {v['pass_rig_time_s'][-1]:g} | {_fmt(float(p[0]))} | {_fmt(float(p[1]))} | {_fmt(float(d[0]), '.1f')} | {_fmt(float(d[1]), '.1f')} | {'yes' if v['diverged'] else 'no'} |")
+        lines += ["", f"Best TWR: {s['best_twr']}; best FxLMS: {s['best_fxlms']}. Per playback / pass (same rig-time span):", "",
+                  "| n | rig time [s] | TWR sprung % | TWR unsprung % | FxLMS sprung % | FxLMS unsprung % |", "|---:|---:|---:|---:|---:|---:|"]
+        for r in s["per_pass"]:
+            lines.append(f"| {r['n']} | {r['twr_rig_time_s']:g} | {_fmt(r['twr_pct_sprung'])} | {_fmt(r['twr_pct_unsprung'])} | {_fmt(r['fxlms_pct_sprung'])} | {_fmt(r['fxlms_pct_unsprung'])} |")
+        b = s["at_budget"]
+        lines += ["", f"Same rig-time budget ({b['rig_time_s']:g} s): sprung TWR {_fmt(b['twr_pct_sprung'])} % vs FxLMS "
+                  f"{_fmt(b['fxlms_pct_sprung'])} % → **{b['winner_sprung']}**; unsprung TWR {_fmt(b['twr_pct_unsprung'])} % vs FxLMS "
+                  f"{_fmt(b['fxlms_pct_unsprung'])} % → **{b['winner_unsprung']}** (FxLMS: its last {result['window_s']:g} s window).", ""]
+        lines += ["Rig time to reach an RMS error (TWR: end of the first playback at or below it; FxLMS: end of the first window):", "",
+                  "| error ≤ | TWR sprung [s] | FxLMS sprung [s] | winner | TWR unsprung [s] | FxLMS unsprung [s] | winner |", "|---:|---:|---:|---|---:|---:|---|"]
+        for r in s["thresholds"]:
+            lines.append(f"| {r['threshold_pct']:g} % | {_fmt(r['twr_s_sprung'], 'g')} | {_fmt(r['fxlms_s_sprung'], 'g')} | {r['winner_sprung']} | "
+                         f"{_fmt(r['twr_s_unsprung'], 'g')} | {_fmt(r['fxlms_s_unsprung'], 'g')} | {r['winner_unsprung']} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def figure(result: dict):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    n = len(result["cases"])
+    fig, axes = plt.subplots(n, 2, figsize=(12, 3.6 * n), squeeze=False)
+    for i, c in enumerate(result["cases"]):
+        for j, p in enumerate(PATHS):
+            ax = axes[i, j]
+            for k, v in enumerate(c["fxlms"]["variants"]):
+                y = np.asarray(v["window_rms_error_pct"])[:, j] if len(v["window_rig_time_s"]) else []
+                ax.plot(v["window_rig_time_s"], y, "-", color=f"C{k}", lw=1.2, label=v["label"])
+            for k, v in enumerate(c["twr"]):
+                ax.plot(v["rig_time_s"], np.asarray(v["rms_error_pct"])[:, j], "o--", color=f"C{k + len(c['fxlms']['variants'])}", ms=5, label=v["label"])
+            ax.axvline(c["id_s"], color="0.5", lw=0.8, ls=":")
+            ax.set_yscale("log")
+            ax.grid(True, which="both", alpha=0.3)
+            ax.set_title(f"{c['title']} — {p}", fontsize=10)
+            ax.set_ylabel("RMS error [%]")
+            if i == n - 1:
+                ax.set_xlabel("rig time used [s] (identification + playbacks / adaptation)")
+            if j == 1:
+                ax.legend(fontsize=7, loc="upper right")
+    fig.suptitle(f"qcar compare {result['name']}: replication error vs rig time (TWR points = playbacks; FxLMS lines = {result['window_s']:g} s windows)", fontsize=11)
+    fig.tight_layout()
+    return fig
+
+
+# --------------------------------------------------------------------------- command
+
+
+def run_comparison(cfg: dict, *, quick: bool = False, log=print) -> dict:
+    """Run every case of a validated config; returns the result dict (numpy arrays inside)."""
+    import time
+
+    import jax
+    import numpy as np
+
+    from qcar_jax import plant, signals, twr
+
+    if quick:
+        cfg = apply_quick(cfg)
+    fs = cfg["fs"]
+    params = plant.QuarterCarParams.thesis()
+    cont = plant.continuous_ss(params)
+    rig = plant.discretize(cont, fs, cfg["plant"]["method"])
+    out_cases = []
+    for c in cfg["cases"]:
+        t0 = time.time()
+        d = desired_response(c, rig, cont, fs, cfg["quick"]["desired_duration_s"] if quick else None)
+        idc = c["identification"]
+        n_id = int(round(idc["duration_s"] * fs))
+        sos = signals.cascade_sos(idc["excitation"]["filters"], fs)
+        nz = np.broadcast_to(np.asarray(idc["noise_rms"], float), (2,))
+        nperseg0 = c["twr"][0]["config"]["nperseg"]
+        if n_id < max(v["config"]["nperseg"] for v in c["twr"]):
+            raise ValueError(f"cases[{c['name']}]: identification.duration_s gives {n_id} samples, fewer than a TWR nperseg")
+        # the shared identification record: exactly the one twr_sweep draws from the same seed
+        _, x_id, y_id = twr.identify_frf(jax.random.PRNGKey(idc["seed"]), rig, n_id, sos, idc["excitation"]["rms"], nperseg0, noise_rms=nz)
+        x_id, y_id = np.asarray(x_id, float), np.asarray(y_id, float)
+        log(f"[{c['name']}] desired {d.shape[0] / fs:g} s, identification {n_id / fs:g} s")
+        tw = run_twr(c, rig, d)
+        log(f"[{c['name']}] TWR done ({time.time() - t0:.1f} s)")
+        fx = run_fxlms(c, rig, d, x_id, y_id, fs, cfg["window_s"])
+        log(f"[{c['name']}] FxLMS done ({time.time() - t0:.1f} s)")
+        co = {"name": c["name"], "title": c["title"], "record_s": d.shape[0] / fs, "id_s": n_id / fs,
+              "desired_rms": np.sqrt(np.mean(d**2, axis=0)), "twr": tw, "fxlms": fx, "compute_s": time.time() - t0}
+        co["summary"] = summarise(co, cfg["thresholds_pct"])
+        out_cases.append(co)
+    return {"schema": SCHEMA, "name": cfg["name"], "description": cfg["description"], "fs": fs, "plant": cfg["plant"],
+            "window_s": cfg["window_s"], "quick": quick, "cases": out_cases}
+
+
+def _jsonable(obj):
+    import numpy as np
+
+    if isinstance(obj, dict):
+        return {k: _jsonable(v) for k, v in obj.items() if k != "final_drive"}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    if isinstance(obj, np.generic):
+        return _jsonable(obj.item())
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def run(args) -> int:
+    from qcar_jax.io import atomic_path, write_json_atomic, write_text_atomic
+
+    cfg = load(args.file)
+    out = args.out or os.path.join("runs", "compare-" + cfg["name"] + ("-quick" if args.quick else ""))
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise ValueError(f"--out {out!r} exists and is not a folder")
+    result = run_comparison(cfg, quick=args.quick)
+    md = markdown(result)
+    fig = figure(result)
+    os.makedirs(out, exist_ok=True)
+    write_json_atomic(os.path.join(out, "compare.json"), _jsonable(result))
+    write_text_atomic(os.path.join(out, "compare.md"), md)
+    with atomic_path(os.path.join(out, "compare.png")) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    print(md)
+    print(f"written: {out}/compare.json, compare.md, compare.png")
+    return 0
