@@ -1,0 +1,19 @@
+"""Matmul-speed exact LMS / FxLMS sweep kernels.
+
+Many configurations (step sizes, leakages, delays, filter lengths) sharing one input signal
+run at once, block by block: the block's drives and errors come from matmuls against the
+shared tap matrices plus an exact lower-triangular correction (the "fast exact LMS" idea),
+so the results equal the sample-by-sample definitions of :mod:`qcar_jax.lms` and
+:mod:`qcar_jax.fxlms` — not the block-LMS approximation. Pure JAX: runs unchanged on any
+device, jit/vmap/grad-able.
+
+  lms_sweep     identification, (C,) step sizes          -> (weights (C, L), acc)
+  fxlms_sweep   adaptive inverse control, (C, 2) steps   -> (weights (C, N), acc)
+  KernelInfo    divergence flags returned with ``return_info=True``
+"""
+
+from qcar_jax.kernels._block import KernelInfo
+from qcar_jax.kernels.fxlms_block import fxlms_sweep
+from qcar_jax.kernels.lms_block import lms_sweep
+
+__all__ = ["KernelInfo", "fxlms_sweep", "lms_sweep"]

@@ -1,0 +1,110 @@
+"""``qcar sweep FILE``: run a YAML-defined sweep and write its run directory.
+
+``add_arguments`` is cheap (no JAX import); everything heavy is imported in ``run``.
+Bad input (the sweep file, the options) raises ``ValueError`` → exit status 2, before
+anything is written to the run directory.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("file", metavar="FILE", help="sweep file (YAML, see docs/sweeps.md)")
+    p.add_argument("--out", metavar="DIR", help="run directory (default: output.dir of the file, else runs/<name>)")
+    p.add_argument("--max-memory", default="2GB", metavar="SIZE",
+                   help="memory budget that sizes the chunks of configurations, e.g. 500MB (default 2GB)")
+    p.add_argument("--max-configs", type=int, default=100_000, metavar="N",
+                   help="refuse grids with more configurations (default 100000)")
+    p.add_argument("--precision", choices=("float32", "float64"), help="override the file's precision (default float32)")
+    p.add_argument("--tap-strategy", choices=("auto", "masked", "grouped"),
+                   help="override engine.tap_strategy (how different n_taps share a scan)")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--quiet", action="store_true", help="no progress bar or summary table")
+    from qcar_jax.sweep.execution import add_arguments as add_scaling_arguments
+
+    add_scaling_arguments(p)  # --devices, --resume, --distributed ... (docs/scaling.md)
+
+
+def _check_out_dir(path: str) -> None:
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise ValueError(f"--out {path}: exists and is not a directory")
+    parent = os.path.dirname(os.path.abspath(path))
+    while not os.path.exists(parent):
+        parent = os.path.dirname(parent)
+    if not os.access(parent if not os.path.isdir(path) else path, os.W_OK):
+        raise ValueError(f"--out {path}: not writable")
+
+
+def run(args) -> int:
+    from qcar_jax.sweep.config import SweepError, load_sweep, parse_memory
+
+    budget = parse_memory(args.max_memory)
+    if args.max_configs < 1:
+        raise ValueError(f"--max-configs must be >= 1, got {args.max_configs}")
+    try:
+        sweep = load_sweep(args.file, max_configs=args.max_configs, precision=args.precision)
+    except SweepError as exc:
+        raise ValueError(f"{args.file}: {exc}") from None
+    out_dir = args.out or sweep.config["output"]["dir"]
+    _check_out_dir(out_dir)
+
+    if sweep.config["precision"] == "float64":
+        import jax
+
+        jax.config.update("jax_enable_x64", True)
+    from qcar_jax.sweep.engine import run_sweep
+    from qcar_jax.sweep.execution import make_executor
+    from qcar_jax.sweep.outputs import write_outputs
+
+    executor = make_executor(args, sweep, out_dir, budget)  # joins --distributed, checks --resume
+    if not args.quiet and executor.is_writer:
+        print(f"sweep {sweep.name!r}: stage {sweep.stage}, {len(sweep)} configurations "
+              f"({' x '.join(str(len(a.values)) for a in sweep.axes) or '1'}"
+              f"{' + ' + str(sum(sweep.is_baseline)) + ' baseline' if any(sweep.is_baseline) else ''}), "
+              f"{sweep.config['precision']}")
+    result = run_sweep(sweep, max_memory=budget, quiet=args.quiet or not executor.is_writer,
+                       tap_strategy=args.tap_strategy, executor=executor)
+    if not executor.is_writer:
+        return executor.finish()  # process 0 writes the outputs
+    summary = write_outputs(result, out_dir, plots=not (args.no_plots or not sweep.config["output"]["plots"]))
+    executor.finish()  # the run is complete: its resume records go
+    if not args.quiet:
+        _print_summary(summary, out_dir)
+    if summary["selected"] is None:
+        print(f"qcar sweep: every configuration diverged or produced no finite {summary['metric']['name']}; "
+              "no best.yaml written", flush=True)
+        return 1
+    return 0
+
+
+def _print_summary(summary: dict, out_dir: str) -> None:
+    t = summary["timings"]
+    parts = [f"{k[:-2]} {v:.1f}" for k, v in t.items() if k not in ("total_s", "traces_s", "wiener_s", "outputs_s")]
+    parts += [f"floors {t.get('wiener_s', 0):.1f}", f"outputs {t.get('outputs_s', 0):.1f}"]
+    print(f"done in {t['total_s'] + t.get('outputs_s', 0):.1f} s ({', '.join(parts)})")
+    sel = summary["selected"]
+    m = summary["metric"]
+    if sel is not None:
+        print(f"selected ({m['name']}, {m['goal']}, {m['aggregate']}): {sel['settings'] or 'base settings'}")
+        mm = sel["metrics"]
+        for p in ("sprung", "unsprung"):
+            r, w = mm.get(f"rms_error_pct_{p}"), mm.get(f"wiener_rms_error_pct_{p}")
+            ratio = mm.get(f"wiener_ratio_{p}")
+            print(f"  {p:8s} rms error {_f(r)} %  (Wiener floor {_f(w)} %, ratio {_f(ratio)})  "
+                  f"reduction {_f(mm.get(f'db_reduction_{p}'))} dB  converged {_f(mm.get(f'convergence_time_s_{p}'))} s")
+    b = summary.get("baseline")
+    if b is not None:
+        mm = b["over_seeds"]
+        print(f"baseline {b['label']!r}: " + ", ".join(
+            f"{p} {_f(mm.get(f'rms_error_pct_{p}', {}).get('max'))} %" for p in ("sprung", "unsprung"))
+            + (" (diverged)" if b["diverged"] else ""))
+    for note in summary.get("notes", []):
+        print(f"note: {note}")
+    print(f"results in {out_dir}/: " + ", ".join(summary["files"]))
+
+
+def _f(x) -> str:
+    return "n/a" if x is None else f"{x:.3g}"

@@ -1,0 +1,985 @@
+"""Sweep files: YAML loading, validation ("did you mean"), and Cartesian grid expansion.
+
+Pure python + numpy + yaml (no JAX). The format is documented in ``docs/sweeps.md``.
+Every error is a :class:`SweepError` (a ``ValueError``) whose message starts with the YAML
+path of the offending key, e.g. ``parameters.control.n_taps.values.2: must be an integer >= 1``.
+
+A validated sweep is a :class:`Sweep`: the normalised base configuration (defaults filled),
+the axes, and one row of overrides per configuration. ``Sweep.column(path)`` gives the
+effective value of any setting for every configuration; ``Sweep.settings(i)`` the whole
+nested configuration of row ``i``.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import difflib
+import hashlib
+import itertools
+import math
+import os
+import re
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import numpy as np
+import yaml
+
+from qcar_jax.sweep import recorded
+from qcar_jax.sweep.registry import STAGES
+
+__all__ = [
+    "DEFAULT_MAX_CONFIGS",
+    "SCHEDULES",
+    "Axis",
+    "Sweep",
+    "SweepError",
+    "load_sweep",
+    "parse_memory",
+    "parse_sweep",
+    "split_path",
+]
+
+DEFAULT_MAX_CONFIGS = 100_000
+DEFAULT_MU_RATIO_SPRUNG = 0.05  # normalised μ_n,sprung / μ_n,unsprung when not given (≈ thesis' raw 2)
+
+
+class SweepError(ValueError):
+    """Bad sweep input; ``path`` is the dotted YAML path of the offending key."""
+
+    def __init__(self, path: str, message: str):
+        self.path = path
+        super().__init__(f"{path}: {message}" if path else message)
+
+
+def _did_you_mean(word: str, options) -> str:
+    close = difflib.get_close_matches(str(word), [str(o) for o in options], n=1, cutoff=0.6)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def _join(path: str, key) -> str:
+    return f"{path}.{key}" if path else str(key)
+
+
+# --------------------------------------------------------------------------- validators
+REQUIRED = object()
+
+
+@dataclasses.dataclass
+class Ctx:
+    """What validators need beyond the value: the sweep file's folder and the sample rate."""
+
+    base_dir: str = "."
+    fs: float = 1000.0
+
+
+class V:
+    """A validator: ``v(value, path, ctx) -> normalised value``; ``default`` or REQUIRED."""
+
+    default: Any = REQUIRED
+    sweepable: bool = True
+
+    def __call__(self, value, path: str, ctx: Ctx):  # pragma: no cover - interface
+        raise NotImplementedError
+
+
+def _type_name(value) -> str:
+    return "null" if value is None else type(value).__name__
+
+
+class Number(V):
+    def __init__(self, default=REQUIRED, *, integer=False, gt=None, ge=None, le=None, nullable=False,
+                 sweepable=True, unit=""):
+        self.default, self.integer, self.gt, self.ge, self.le = default, integer, gt, ge, le
+        self.nullable, self.sweepable, self.unit = nullable, sweepable, unit
+
+    def describe(self) -> str:
+        s = "an integer" if self.integer else "a number"
+        if self.gt is not None:
+            s += f" > {self.gt:g}"
+        if self.ge is not None:
+            s += f" >= {self.ge:g}"
+        if self.le is not None:
+            s += f" <= {self.le:g}"
+        if self.nullable:
+            s += " or null"
+        return s
+
+    def __call__(self, value, path, ctx):
+        if value is None and self.nullable:
+            return None
+        if isinstance(value, str):  # YAML 1.1 reads 1e-3 as a string
+            try:
+                value = float(value)
+            except ValueError:
+                raise SweepError(path, f"must be {self.describe()}, got the string {value!r}") from None
+        if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+            raise SweepError(path, f"must be {self.describe()}, got {_type_name(value)} {value!r}")
+        if not math.isfinite(float(value)):
+            raise SweepError(path, f"must be {self.describe()}, got {value!r}")
+        if self.integer:
+            if float(value) != int(value):
+                raise SweepError(path, f"must be {self.describe()}, got {value!r}")
+            value = int(value)
+        else:
+            value = float(value)
+        if (self.gt is not None and not value > self.gt) or (self.ge is not None and not value >= self.ge) or (
+            self.le is not None and not value <= self.le
+        ):
+            raise SweepError(path, f"must be {self.describe()}, got {value!r}")
+        return value
+
+
+class Bool(V):
+    def __init__(self, default=REQUIRED, sweepable=True):
+        self.default, self.sweepable = default, sweepable
+
+    def __call__(self, value, path, ctx):
+        if not isinstance(value, bool):
+            raise SweepError(path, f"must be true or false, got {_type_name(value)} {value!r}")
+        return value
+
+
+class Str(V):
+    def __init__(self, default=REQUIRED, *, choices=None, pattern=None, sweepable=True, nullable=False):
+        self.default, self.choices, self.pattern = default, choices, pattern
+        self.sweepable, self.nullable = sweepable, nullable
+
+    def __call__(self, value, path, ctx):
+        if value is None and self.nullable:
+            return None
+        if not isinstance(value, str):
+            allowed = f"one of {list(self.choices)}" if self.choices else "a string"
+            raise SweepError(path, f"must be {allowed}, got {_type_name(value)} {value!r}")
+        if self.choices is not None and value not in self.choices:
+            raise SweepError(path, f"must be one of {list(self.choices)}, got {value!r}{_did_you_mean(value, self.choices)}")
+        if self.pattern is not None and not re.fullmatch(self.pattern, value):
+            raise SweepError(path, f"must match {self.pattern} (letters, digits, - _ .), got {value!r}")
+        return value
+
+
+class Section(V):
+    """A mapping with known keys: unknown keys are errors with a "did you mean"."""
+
+    def __init__(self, fields: dict[str, V], *, nullable=False, sweepable=True, check=None):
+        self.fields, self.nullable, self.sweepable, self.check = fields, nullable, sweepable, check
+        self.default = None if nullable else {}
+
+    def __call__(self, value, path, ctx):
+        if value is None:
+            if self.nullable:
+                return None
+            value = {}
+        if not isinstance(value, Mapping):
+            raise SweepError(path, f"must be a mapping with keys {list(self.fields)}, got {_type_name(value)} {value!r}")
+        out = {}
+        for key in value:
+            if key not in self.fields:
+                raise SweepError(_join(path, key), f"unknown key{_did_you_mean(key, self.fields)}; allowed: {list(self.fields)}")
+        for key, v in self.fields.items():
+            p = _join(path, key)
+            if key in value:
+                out[key] = v(value[key], p, ctx)
+            elif v.default is REQUIRED:
+                raise SweepError(p, "missing (required)")
+            elif isinstance(v, Section) and v.default is not None:
+                out[key] = v({}, p, ctx)
+            else:
+                out[key] = copy.deepcopy(v.default)
+        if self.check is not None:
+            self.check(out, value, path, ctx)
+        return out
+
+
+class Custom(V):
+    def __init__(self, fn: Callable, default=REQUIRED, sweepable=True):
+        self.fn, self.default, self.sweepable = fn, default, sweepable
+
+    def __call__(self, value, path, ctx):
+        return self.fn(value, path, ctx)
+
+
+# --------------------------------------------------------------------------- composite settings
+def _filters(value, path, ctx: Ctx):
+    if not isinstance(value, list) or not value:
+        raise SweepError(path, f"must be a non-empty list of filter specs {{order, cutoff_hz, btype}}, got {value!r}")
+    spec = Section({
+        "order": Number(integer=True, ge=1),
+        "cutoff_hz": Number(gt=0, le=None),
+        "btype": Str("low", choices=("low", "high")),
+    })
+    out = []
+    for i, f in enumerate(value):
+        s = spec(f, _join(path, i), ctx)
+        if not s["cutoff_hz"] < ctx.fs / 2:
+            raise SweepError(_join(_join(path, i), "cutoff_hz"), f"must be below fs/2 = {ctx.fs / 2:g} Hz, got {s['cutoff_hz']:g}")
+        out.append(s)
+    return out
+
+
+def _file_path(value, path, ctx: Ctx) -> str:
+    if not isinstance(value, str) or not value:
+        raise SweepError(path, f"must be a file path, got {value!r}")
+    return value if os.path.isabs(value) else os.path.normpath(os.path.join(ctx.base_dir, value))
+
+
+def _signal(kind: str):
+    """``id.excitation`` / ``control.desired``: shaped noise, or a recorded file."""
+    noise_fields = {
+        "filters": Custom(_filters),
+        "rms": Number(gt=0, unit="m/s"),
+    }
+    if kind == "desired":
+        noise_fields["plant_method"] = Str("zoh", choices=("zoh", "tustin"))
+    file_fields = {"file": Custom(_file_path), "scale": Number(1.0, gt=0)}
+    if kind == "excitation":
+        file_fields["column"] = Str(None, nullable=True)
+    else:
+        file_fields["columns"] = Custom(_two_strings, None)
+
+    def fn(value, path, ctx):
+        if not isinstance(value, Mapping):
+            raise SweepError(path, f"must be a mapping: either {{filters, rms}} (shaped noise) or {{file: PATH}}, got {value!r}")
+        if "file" in value:
+            value = {k: v for k, v in value.items() if k != "n_samples"}  # re-validating a normalised spec
+            out = Section(file_fields)(value, path, ctx)
+            where = _join(path, "file")
+            if kind == "excitation":
+                data = _reraise(lambda: recorded.load_excitation(out["file"], out["column"], where))
+            else:
+                data = _reraise(lambda: recorded.load_desired(out["file"], out["columns"], where))
+            out["n_samples"] = int(data.shape[0])
+            return out
+        return Section(noise_fields)(value, path, ctx)
+
+    return fn
+
+
+def _reraise(fn):
+    try:
+        return fn()
+    except SweepError:
+        raise
+    except ValueError as exc:
+        msg = str(exc)
+        path, _, rest = msg.partition(": ")
+        raise SweepError(path, rest) from None
+
+
+def _two_strings(value, path, ctx):
+    if value is None:
+        return None
+    if not (isinstance(value, list) and len(value) == 2 and all(isinstance(v, str) for v in value)):
+        raise SweepError(path, f"must be a list of two column names [sprung, unsprung], got {value!r}")
+    return list(value)
+
+
+def _mu_normalized(value, path, ctx):
+    """A positive number, or {sprung: x, unsprung: y}."""
+    if isinstance(value, Mapping):
+        return Section({"sprung": Number(gt=0), "unsprung": Number(gt=0)})(value, path, ctx)
+    return Number(gt=0)(value, path, ctx)
+
+
+def _reference(value, path, ctx):
+    if isinstance(value, str):
+        return Str(choices=("unsprung", "sprung"))(value, path, ctx)
+    if isinstance(value, list) and len(value) == 2:
+        w = [Number()(v, _join(path, i), ctx) for i, v in enumerate(value)]
+        if w[0] == 0 and w[1] == 0:
+            raise SweepError(path, "mixing weights [w_sprung, w_unsprung] must not both be 0")
+        return w
+    raise SweepError(path, f"must be 'unsprung', 'sprung' or a mixing weight [w_sprung, w_unsprung], got {value!r}")
+
+
+def _models(value, path, ctx):
+    if value is None:
+        return None
+    if isinstance(value, Mapping):
+        value = {k: v for k, v in value.items() if k != "n_taps"}  # re-validating a normalised spec
+    out = Section({"file": Custom(_file_path)})(value, path, ctx)
+    m = _reraise(lambda: recorded.load_models(out["file"], _join(path, "file")))
+    out["n_taps"] = int(m.shape[1])
+    return out
+
+
+def _power_normalization(value, path, ctx):
+    if value is None:
+        return None
+    return Section({"floor": Number(gt=0)})(value, path, ctx)
+
+
+# optax schedules a sweep may name: YAML name -> optax attribute. Arguments named
+# *_steps / transition_begin may be given in seconds as *_s / transition_begin_s.
+SCHEDULES = {
+    "constant": "constant_schedule",
+    "exponential_decay": "exponential_decay",
+    "linear": "linear_schedule",
+    "polynomial": "polynomial_schedule",
+    "cosine_decay": "cosine_decay_schedule",
+    "piecewise_constant": "piecewise_constant_schedule",
+    "warmup_exponential_decay": "warmup_exponential_decay_schedule",
+    "warmup_cosine_decay": "warmup_cosine_decay_schedule",
+    "linear_onecycle": "linear_onecycle_schedule",
+    "cosine_onecycle": "cosine_onecycle_schedule",
+}
+_SECONDS_ARGS = {"transition_steps": "transition_s", "decay_steps": "decay_s", "warmup_steps": "warmup_s",
+                 "transition_begin": "transition_begin_s"}
+
+
+def schedule_arguments(name: str) -> dict[str, bool]:
+    """Argument names (seconds forms included) of the optax schedule ``name`` -> required?"""
+    import inspect
+
+    import optax
+
+    sig = inspect.signature(getattr(optax, SCHEDULES[name]))
+    out = {}
+    for arg, p in sig.parameters.items():
+        required = p.default is inspect.Parameter.empty and arg != "init_value"
+        if arg == "boundaries_and_scales":
+            out["boundaries_s"] = True
+            out["scales"] = True
+            continue
+        out[arg] = required and arg not in _SECONDS_ARGS
+        if arg in _SECONDS_ARGS:
+            out[_SECONDS_ARGS[arg]] = False
+            out[arg] = False
+            out[f"__either__{arg}"] = required
+    return out
+
+
+def _mu_schedule(value, path, ctx):
+    """``constant`` (or null), or ``{name: {arg: value}}`` naming an optax schedule (a multiplier on μ)."""
+    if value is None or value == "constant":
+        return "constant"
+    if isinstance(value, str):
+        raise SweepError(path, f"must be 'constant' or a mapping {{schedule_name: {{args}}}}, got {value!r}{_did_you_mean(value, SCHEDULES)}; schedules: {list(SCHEDULES)}")
+    if not isinstance(value, Mapping) or len(value) != 1:
+        raise SweepError(path, f"must be 'constant' or a one-key mapping {{schedule_name: {{args}}}}, got {value!r}")
+    (name, args), = value.items()
+    if name not in SCHEDULES:
+        raise SweepError(_join(path, name), f"unknown schedule{_did_you_mean(name, SCHEDULES)}; allowed: {list(SCHEDULES)}")
+    p = _join(path, name)
+    args = {} if args is None else args
+    if not isinstance(args, Mapping):
+        raise SweepError(p, f"must be a mapping of schedule arguments, got {args!r}")
+    known = schedule_arguments(name)
+    visible = [k for k in known if not k.startswith("__")]
+    out = {}
+    for k, v in args.items():
+        if k not in visible:
+            raise SweepError(_join(p, k), f"unknown argument of optax.{SCHEDULES[name]}{_did_you_mean(k, visible)}; allowed: {visible}")
+        if k == "boundaries_s" or k == "scales":
+            if not isinstance(v, list) or not v:
+                raise SweepError(_join(p, k), f"must be a non-empty list of numbers, got {v!r}")
+            out[k] = [Number(ge=0)(x, _join(_join(p, k), i), ctx) for i, x in enumerate(v)]
+        elif k == "staircase":
+            out[k] = Bool()(v, _join(p, k), ctx)
+        elif k.endswith("_s") or k in _SECONDS_ARGS:
+            out[k] = Number(ge=0)(v, _join(p, k), ctx)
+        else:
+            out[k] = Number()(v, _join(p, k), ctx)
+    for k, req in known.items():
+        if k.startswith("__either__"):
+            arg = k[len("__either__"):]
+            if req and arg not in out and _SECONDS_ARGS[arg] not in out:
+                raise SweepError(_join(p, _SECONDS_ARGS[arg]), "missing (required; or give it in samples as " + arg + ")")
+        elif req and k not in out:
+            raise SweepError(_join(p, k), "missing (required)")
+    if ("boundaries_s" in out) != ("scales" in out) or ("boundaries_s" in out and len(out["boundaries_s"]) != len(out["scales"])):
+        raise SweepError(p, "boundaries_s and scales must be lists of the same length")
+    return {name: out}
+
+
+def _plant_check(out, raw, path, ctx):
+    if out["preset"] is None:
+        missing = [k for k in ("m_s", "m_u", "k_s", "k_u") if out[k] is None]
+        if out["c_s"] is None and out["zeta"] is None:
+            missing.append("c_s (or zeta)")
+        if missing:
+            raise SweepError(_join(path, missing[0].split()[0]), f"missing: with preset: null give all of m_s, m_u, k_s, k_u and c_s or zeta (missing {missing})")
+    if out["c_s"] is not None and out["zeta"] is not None:
+        raise SweepError(_join(path, "zeta"), "give c_s or zeta, not both")
+
+
+def _id_check(out, raw, path, ctx):
+    pass
+
+
+def _control_check(out, raw, path, ctx):
+    for key in ("mu_ratio_sprung", "mu_ratio_sprung_raw"):
+        if isinstance(out["mu_normalized"], dict) and out[key] is not None:
+            raise SweepError(_join(path, key),
+                             f"give either mu_normalized as a number with {key}, or mu_normalized as {{sprung, unsprung}}")
+    if out["mu_ratio_sprung"] is not None and out["mu_ratio_sprung_raw"] is not None:
+        raise SweepError(_join(path, "mu_ratio_sprung_raw"), "give mu_ratio_sprung (normalised) or mu_ratio_sprung_raw, not both")
+
+
+PLANT = Section({
+    "preset": Str("thesis", choices=("thesis",), nullable=True, sweepable=False),
+    "m_s": Number(None, gt=0, nullable=True, unit="kg"),
+    "m_u": Number(None, gt=0, nullable=True, unit="kg"),
+    "k_s": Number(None, gt=0, nullable=True, unit="N/m"),
+    "k_u": Number(None, gt=0, nullable=True, unit="N/m"),
+    "c_s": Number(None, ge=0, nullable=True, unit="N s/m"),
+    "zeta": Number(None, ge=0, nullable=True),
+    "method": Str("tustin", choices=("tustin", "zoh")),
+}, check=_plant_check)
+
+ID = Section({
+    "excitation": Custom(_signal("excitation"), {"filters": [{"order": 4, "cutoff_hz": 60.0, "btype": "low"}], "rms": 0.05}),
+    "n_taps": Number(150, integer=True, ge=1),
+    "mu_normalized": Custom(_mu_normalized, 0.2),
+    "normalized": Bool(False),
+    "eps": Number(1e-6, gt=0),
+    "leakage": Number(0.0, ge=0),
+    "duration_s": Number(None, gt=0, nullable=True, unit="s"),
+    "mu_schedule": Custom(_mu_schedule, "constant"),
+}, check=_id_check)
+
+CONTROL = Section({
+    "desired": Custom(_signal("desired"), {"filters": [{"order": 4, "cutoff_hz": 50.0, "btype": "low"}], "rms": 0.05, "plant_method": "zoh"}),
+    "models": Custom(_models, None),
+    "reference": Custom(_reference, "unsprung"),
+    "variant": Str("fxlms", choices=("fxlms", "modified", "prewhitened")),
+    "n_taps": Number(350, integer=True, ge=1),
+    "delay": Number(115, integer=True, ge=0, unit="samples"),
+    "mu_normalized": Custom(_mu_normalized, 0.1),
+    "mu_ratio_sprung": Number(None, gt=0, nullable=True),
+    "mu_ratio_sprung_raw": Number(None, gt=0, nullable=True),
+    "mu_schedule": Custom(_mu_schedule, "constant"),
+    "leakage": Number(0.0, ge=0),
+    "power_normalization": Custom(_power_normalization, None),
+    "drive_limit": Number(None, gt=0, nullable=True, unit="m/s"),
+    "dac_delay": Number(0, integer=True, ge=0, unit="samples"),
+}, check=_control_check)
+
+AGGREGATES = ("max_over_seeds", "mean_over_seeds", "median_over_seeds", "min_over_seeds")
+
+ENGINE = Section({
+    "tap_strategy": Str("auto", choices=("auto", "masked", "grouped"), sweepable=False),
+    "kernel": Str("auto", choices=("auto", "scan", "fast"), sweepable=False),
+    "block": Number(64, integer=True, ge=1, sweepable=False),
+    "window_s": Number(0.1, gt=0, sweepable=False, unit="s"),  # metrics.convergence_time_s block_s
+    "convergence_window_s": Number(None, gt=0, nullable=True, sweepable=False, unit="s"),  # its window_s
+    "final_window": Number(10000, integer=True, ge=1, sweepable=False, unit="samples"),
+    "segment_s": Number(60.0, gt=0, sweepable=False, unit="s"),
+    "max_chunk": Number(4096, integer=True, ge=1, sweepable=False),
+}, sweepable=False)
+
+OUTPUT = Section({
+    "dir": Str(None, nullable=True, sweepable=False),
+    "plots": Bool(True, sweepable=False),
+    "keep_best": Number(3, integer=True, ge=1, sweepable=False),
+    "detail_s": Number(2.0, gt=0, sweepable=False, unit="s"),
+}, sweepable=False)
+
+GRID = Section({"skip_invalid": Bool(False, sweepable=False)}, sweepable=False)
+
+# top-level keys that configure the run rather than a configuration (never axes)
+RUN_KEYS = ("name", "description", "stage", "fs", "precision", "parameters", "baseline", "metric", "output", "engine", "grid")
+
+
+def _top_fields(stage: str | None) -> dict[str, V]:
+    metric_names = STAGES[stage].metric_names() if stage in STAGES else ()
+    return {
+        "name": Str(pattern=r"[A-Za-z0-9][A-Za-z0-9_.\-]*", sweepable=False),
+        "description": Str("", sweepable=False),
+        "stage": Str(choices=tuple(STAGES), sweepable=False),
+        "fs": Number(1000.0, gt=0, sweepable=False, unit="Hz"),
+        "duration_s": Number(None, gt=0, nullable=True, unit="s"),
+        "precision": Str("float32", choices=("float32", "float64"), sweepable=False),
+        "seed": Number(0, integer=True, ge=0),
+        "plant": PLANT,
+        "id": ID,
+        "control": CONTROL,
+        "parameters": Custom(lambda v, p, c: v, {}, sweepable=False),  # validated separately
+        "baseline": Custom(lambda v, p, c: v, None, sweepable=False),  # validated separately
+        "metric": Section({
+            "name": Str("rms_error_pct_max", choices=metric_names, sweepable=False),
+            "goal": Str("minimize", choices=("minimize", "maximize"), sweepable=False),
+            "aggregate": Str("max_over_seeds", choices=AGGREGATES, sweepable=False),
+            "tolerance": Number(0.0, ge=0, sweepable=False),
+        }, sweepable=False),
+        "output": OUTPUT,
+        "engine": ENGINE,
+        "grid": GRID,
+    }
+
+
+def _validate_config(raw, ctx: Ctx) -> dict:
+    """Validate a whole (raw or normalised) configuration -> normalised nested dict."""
+    if not isinstance(raw, Mapping):
+        raise SweepError("", f"a sweep file must be a YAML mapping, got {_type_name(raw)}")
+    stage = raw.get("stage")
+    fields = _top_fields(stage if isinstance(stage, str) else None)
+    if "stage" not in raw:
+        raise SweepError("stage", f"missing (required): one of {list(STAGES)}")
+    Str(choices=tuple(STAGES))(stage, "stage", ctx)
+    ctx.fs = Number(1000.0, gt=0)(raw.get("fs", 1000.0), "fs", ctx)
+    cfg = Section(fields)(raw, "", ctx)
+    _check_lengths(cfg, raw)
+    return cfg
+
+
+def _check_lengths(cfg: dict, raw) -> None:
+    """Run lengths: with a recorded file the length is the file's unless a duration is given."""
+    fs = cfg["fs"]
+    exc = cfg["id"]["excitation"]
+    if "file" in exc and cfg["id"]["duration_s"] is not None:
+        if round(cfg["id"]["duration_s"] * fs) > exc["n_samples"]:
+            raise SweepError("id.duration_s", f"{cfg['id']['duration_s']:g} s is longer than id.excitation.file ({exc['n_samples']} samples at fs = {fs:g} Hz)")
+    des = cfg["control"]["desired"]
+    if cfg["stage"] == "id" and isinstance(raw, Mapping) and raw.get("duration_s") is not None:
+        raise SweepError("duration_s", "is the control run length; a stage id sweep uses id.duration_s")
+    if "file" in des and cfg["duration_s"] is not None:
+        if round(cfg["duration_s"] * fs) > des["n_samples"]:
+            raise SweepError("duration_s", f"{cfg['duration_s']:g} s is longer than control.desired.file ({des['n_samples']} samples at fs = {fs:g} Hz)")
+
+
+# --------------------------------------------------------------------------- paths
+def split_path(path: str) -> list:
+    """``"id.excitation.filters.0.cutoff_hz"`` -> ``["id", "excitation", "filters", 0, "cutoff_hz"]``."""
+    return [int(p) if p.isdigit() else p for p in str(path).split(".")]
+
+
+_MISSING = object()
+
+
+def get_path(tree, parts, default=_MISSING):
+    node = tree
+    for p in parts:
+        if isinstance(p, int) and isinstance(node, list) and 0 <= p < len(node) or isinstance(node, Mapping) and p in node:
+            node = node[p]
+        else:
+            if default is _MISSING:
+                raise KeyError(p)
+            return default
+    return node
+
+
+def set_path(tree, parts, value):
+    """Return a copy of ``tree`` with ``value`` at ``parts`` (containers on the way copied)."""
+    if not parts:
+        return value
+    head, rest = parts[0], parts[1:]
+    if isinstance(tree, list):
+        out = list(tree)
+        out[head] = set_path(out[head], rest, value)
+        return out
+    out = dict(tree) if isinstance(tree, Mapping) else {}
+    out[head] = set_path(out.get(head), rest, value)
+    return out
+
+
+def sweepable_paths(cfg: dict) -> list[str]:
+    """Every dotted path an axis may sweep: the settings of a configuration, leaves and nodes."""
+    out = []
+
+    def walk(node, prefix):
+        if isinstance(node, Mapping):
+            for k, v in node.items():
+                if k == "n_samples":
+                    continue
+                p = _join(prefix, k)
+                out.append(p)
+                walk(v, p)
+        elif isinstance(node, list) and node and all(isinstance(x, Mapping) for x in node):
+            for i, v in enumerate(node):
+                p = _join(prefix, i)
+                out.append(p)
+                walk(v, p)
+
+    for key, val in cfg.items():
+        if key in RUN_KEYS:
+            continue
+        out.append(key)
+        walk(val, key)
+    return out
+
+
+# --------------------------------------------------------------------------- axes
+@dataclasses.dataclass(frozen=True)
+class Axis:
+    """One swept setting: its dotted ``path`` and its normalised ``values`` (in order)."""
+
+    path: str
+    values: tuple
+    spec: dict
+
+
+def _axis_values(path: str, spec, where: str, field_check: Callable) -> list:
+    """Expand a W&B-style axis spec (``values`` | ``value`` | ``min``/``max``/``num``[/``scale``])."""
+    if not isinstance(spec, Mapping):
+        raise SweepError(where, f"must be a mapping: {{values: [...]}} or {{min, max, num, scale: log|linear}}, got {spec!r}")
+    allowed = ("values", "value", "min", "max", "num", "scale")
+    for k in spec:
+        if k not in allowed:
+            raise SweepError(_join(where, k), f"unknown key{_did_you_mean(k, allowed)}; allowed: {list(allowed)}")
+    if "values" in spec or "value" in spec:
+        if any(k in spec for k in ("min", "max", "num", "scale")) or ("values" in spec and "value" in spec):
+            raise SweepError(where, "give either values (or value) or min/max/num[/scale], not both")
+        if "value" in spec:
+            vals = [spec["value"]]
+            return [field_check(vals[0], _join(where, "value"))]
+        vals = spec["values"]
+        if not isinstance(vals, list):
+            raise SweepError(_join(where, "values"), f"must be a list, got {vals!r}")
+        if not vals:
+            raise SweepError(_join(where, "values"), "is empty: an axis needs at least one value")
+        out = [field_check(v, _join(where, "values", ) + f".{i}") for i, v in enumerate(vals)]
+        return out
+    missing = [k for k in ("min", "max", "num") if k not in spec]
+    if missing:
+        raise SweepError(_join(where, missing[0]), "missing: an axis is {values: [...]} or {min, max, num[, scale]}")
+    lo = field_check(spec["min"], _join(where, "min"))
+    hi = field_check(spec["max"], _join(where, "max"))
+    if isinstance(lo, bool) or not isinstance(lo, (int, float)):
+        raise SweepError(where, "min/max/num applies to numeric settings only; use values: [...]")
+    num = Number(integer=True, ge=1)(spec["num"], _join(where, "num"), Ctx())
+    scale = Str("linear", choices=("linear", "log"))(spec.get("scale", "linear"), _join(where, "scale"), Ctx())
+    if hi < lo:
+        raise SweepError(_join(where, "max"), f"must be >= min ({lo!r}), got {hi!r}")
+    if num > 1 and lo == hi:
+        raise SweepError(_join(where, "num"), f"is {num} but min == max; use num: 1 or values: [...]")
+    if scale == "log":
+        if lo <= 0:
+            raise SweepError(_join(where, "min"), f"must be > 0 for scale: log, got {lo!r}")
+        vals = np.geomspace(lo, hi, num) if num > 1 else np.array([lo])
+    else:
+        vals = np.linspace(lo, hi, num) if num > 1 else np.array([lo])
+    if isinstance(lo, int):
+        ints = []
+        for v in np.round(vals).astype(int).tolist():
+            if v not in ints:
+                ints.append(v)
+        return [field_check(v, where) for v in ints]
+    return [field_check(float(v), where) for v in vals.tolist()]
+
+
+# --------------------------------------------------------------------------- the sweep
+@dataclasses.dataclass
+class Sweep:
+    """A validated sweep: base configuration, axes, and one override row per configuration.
+
+    Attributes:
+      config: normalised base configuration (defaults filled, file paths absolute).
+      axes: the swept settings, in file order (the grid is their Cartesian product).
+      rows: per configuration, ``{path: value}`` overrides of ``config``; grid rows first,
+        then the baseline rows (one per seed value) when the file defines a baseline.
+      is_baseline: per configuration.
+      dropped: combinations removed by ``grid.skip_invalid`` (with the reason), if any.
+      source: the sweep file (or None); sha256: hash of its bytes (or of the YAML text).
+    """
+
+    config: dict
+    axes: list[Axis]
+    rows: list[dict]
+    is_baseline: list[bool]
+    baseline_label: str | None
+    dropped: list[str]
+    source: str | None
+    sha256: str
+    raw: dict
+
+    @property
+    def name(self) -> str:
+        return self.config["name"]
+
+    @property
+    def stage(self) -> str:
+        return self.config["stage"]
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    @property
+    def axis_paths(self) -> list[str]:
+        return [a.path for a in self.axes]
+
+    def value(self, i: int, path: str):
+        """Effective value of setting ``path`` in configuration ``i``."""
+        return _resolve(self.config, self.rows[i], split_path(path))
+
+    def column(self, path: str) -> list:
+        """Effective value of ``path`` for every configuration (a list of length ``len(self)``)."""
+        parts = split_path(path)
+        related = set()
+        for row in self.rows:
+            related.update(q for q in row if _related(split_path(q), parts))
+        if not related:
+            v = get_path(self.config, parts)
+            return [v] * len(self.rows)
+        return [_resolve(self.config, row, parts) for row in self.rows]
+
+    def settings(self, i: int) -> dict:
+        """The full nested configuration of row ``i``."""
+        cfg = copy.deepcopy(self.config)
+        for q, v in self.rows[i].items():
+            cfg = set_path(cfg, split_path(q), copy.deepcopy(v))
+        return cfg
+
+    def group_key(self, i: int) -> tuple:
+        """Identifies configuration ``i`` up to its seed (rows differing only in seed share it)."""
+        return (self.is_baseline[i],) + tuple(
+            (q, _freeze(v)) for q, v in sorted(self.rows[i].items()) if q != "seed"
+        )
+
+
+def _freeze(v):
+    if isinstance(v, Mapping):
+        return tuple((k, _freeze(x)) for k, x in sorted(v.items()))
+    if isinstance(v, list):
+        return tuple(_freeze(x) for x in v)
+    return v
+
+
+def _related(q: list, p: list) -> bool:
+    n = min(len(q), len(p))
+    return q[:n] == p[:n]
+
+
+def _resolve(base, row: dict, parts: list):
+    node = get_path(base, parts, None)
+    for q, v in row.items():
+        qp = split_path(q)
+        if qp == parts:
+            node = v
+        elif qp[: len(parts)] == parts:
+            node = set_path(node, qp[len(parts):], v)
+        elif parts[: len(qp)] == qp:
+            node = get_path(v, parts[len(qp):], None)
+    return node
+
+
+def parse_memory(text) -> int:
+    """``"2GB"``, ``"500MB"``, ``"1.5GiB"``, ``"4096"`` (bytes) -> bytes."""
+    m = re.fullmatch(r"\s*([0-9]*\.?[0-9]+)\s*([kKmMgGtT]?)(i?)[bB]?\s*", str(text))
+    if not m:
+        raise ValueError(f"--max-memory must look like 500MB or 2GB, got {text!r}")
+    num, unit, binary = float(m.group(1)), m.group(2).upper(), m.group(3)
+    base = 1024 if binary else 1000
+    mult = {"": 1, "K": base, "M": base**2, "G": base**3, "T": base**4}[unit]
+    out = int(num * mult)
+    if out <= 0:
+        raise ValueError(f"--max-memory must be > 0, got {text!r}")
+    return out
+
+
+def load_sweep(path: str, *, max_configs: int = DEFAULT_MAX_CONFIGS, precision: str | None = None) -> Sweep:
+    """Read and validate a sweep file. Raises :class:`SweepError` naming the offending key."""
+    try:
+        with open(path, "rb") as fh:
+            data = fh.read()
+    except OSError as exc:
+        raise SweepError("", f"cannot read sweep file {path}: {exc}") from None
+    try:
+        text = data.decode("utf-8")
+        raw = yaml.safe_load(text)
+    except (UnicodeDecodeError, yaml.YAMLError) as exc:
+        raise SweepError("", f"{path} is not valid YAML: {exc}") from None
+    return parse_sweep(raw, base_dir=os.path.dirname(os.path.abspath(path)), source=path,
+                       sha256=hashlib.sha256(data).hexdigest(), max_configs=max_configs, precision=precision)
+
+
+def parse_sweep(raw, *, base_dir: str = ".", source: str | None = None, sha256: str | None = None,
+                max_configs: int = DEFAULT_MAX_CONFIGS, precision: str | None = None) -> Sweep:
+    """Validate an already-parsed sweep mapping (relative file paths resolve from ``base_dir``)."""
+    if sha256 is None:
+        sha256 = hashlib.sha256(yaml.safe_dump(raw, sort_keys=True).encode()).hexdigest()
+    ctx = Ctx(base_dir=base_dir)
+    if isinstance(raw, Mapping) and precision is not None:
+        raw = dict(raw, precision=precision)
+    cfg = _validate_config(raw, ctx)
+    if cfg["output"]["dir"] is None:
+        cfg["output"]["dir"] = os.path.join("runs", cfg["name"])
+    paths = sweepable_paths(cfg)
+
+    def checker(path):
+        parts = split_path(path)
+
+        def check(value, where):
+            try:
+                full = _validate_config(set_path(cfg, parts, value), Ctx(base_dir=base_dir))
+            except SweepError as exc:
+                sub = exc.path
+                msg = str(exc)[len(sub) + 2:] if sub else str(exc)
+                if sub == path:
+                    raise SweepError(where, msg) from None
+                raise SweepError(where, f"{sub}: {msg}") from None
+            return get_path(full, parts)
+
+        return check
+
+    # axes
+    params = cfg["parameters"]
+    if params is None:
+        params = {}
+    if not isinstance(params, Mapping):
+        raise SweepError("parameters", f"must be a mapping of dotted setting paths to axes, got {params!r}")
+    axes: list[Axis] = []
+    for path, spec in params.items():
+        where = _join("parameters", path)
+        if not isinstance(path, str) or path not in paths:
+            if isinstance(path, str) and path.split(".")[0] in RUN_KEYS:
+                raise SweepError(where, f"{path.split('.')[0]!r} configures the run and cannot be swept")
+            raise SweepError(where, f"unknown setting{_did_you_mean(path, paths)}; an axis names a setting by its dotted path, e.g. control.mu_normalized")
+        validator = _validator_at(path)
+        if validator is not None and not validator.sweepable:
+            raise SweepError(where, "cannot be swept")
+        for other in axes:
+            if _related(split_path(other.path), split_path(path)):
+                raise SweepError(where, f"overlaps axis {other.path!r}: an axis may not sweep a setting inside another axis")
+        values = _axis_values(path, spec, where, checker(path))
+        if len({repr(_freeze(v)) for v in values}) != len(values):
+            raise SweepError(where, f"has repeated values {values!r}")
+        axes.append(Axis(path, tuple(values), dict(spec)))
+
+    n_grid = 1
+    for a in axes:
+        n_grid *= len(a.values)
+    # baseline
+    bl = cfg["baseline"]
+    base_rows: list[dict] = []
+    label = None
+    if bl is not None:
+        if not isinstance(bl, Mapping):
+            raise SweepError("baseline", f"must be a mapping {{label: text, settings: {{dotted.path: value}}}}, got {bl!r}")
+        for k in bl:
+            if k not in ("label", "settings"):
+                raise SweepError(_join("baseline", k), f"unknown key{_did_you_mean(k, ('label', 'settings'))}; allowed: ['label', 'settings']")
+        label = Str("baseline")(bl.get("label", "baseline"), "baseline.label", ctx)
+        sets = bl.get("settings") or {}
+        if not isinstance(sets, Mapping):
+            raise SweepError("baseline.settings", f"must be a mapping of dotted setting paths to values, got {sets!r}")
+        joint = cfg
+        for path, value in sets.items():
+            where = _join("baseline.settings", path)
+            if not isinstance(path, str) or path not in paths:
+                raise SweepError(where, f"unknown setting{_did_you_mean(path, paths)}")
+            checker(path)  # (same path rules as an axis)
+            joint = set_path(joint, split_path(path), value)
+        try:  # the baseline's settings are validated together (they may depend on each other)
+            full = _validate_config(joint, Ctx(base_dir=base_dir))
+        except SweepError as exc:
+            raise SweepError("baseline.settings", str(exc)) from None
+        fixed = {path: get_path(full, split_path(path)) for path in sets}
+        seed_axis = next((a for a in axes if a.path == "seed"), None)
+        seeds = seed_axis.values if seed_axis else [fixed.get("seed", cfg["seed"])]
+        for s in seeds:
+            row = dict(fixed)
+            if seed_axis is not None:
+                row["seed"] = s
+            base_rows.append(row)
+    total = n_grid + len(base_rows)
+    if total > max_configs:
+        raise SweepError("parameters", f"the grid has {total} configurations, more than --max-configs {max_configs}")
+    rows = [dict(zip((a.path for a in axes), combo)) for combo in itertools.product(*(a.values for a in axes))]
+    is_baseline = [False] * len(rows) + [True] * len(base_rows)
+    rows += base_rows
+    sweep = Sweep(cfg, axes, rows, is_baseline, label, [], source, sha256, raw if isinstance(raw, dict) else {})
+    _check_combinations(sweep)
+    return sweep
+
+
+def _validator_at(path: str) -> V | None:
+    node: Any = Section(_top_fields(None))
+    for p in split_path(path):
+        if isinstance(node, Section) and p in node.fields:
+            node = node.fields[p]
+        else:
+            return node if isinstance(node, V) else None
+    return node
+
+
+def _check_combinations(sweep: Sweep) -> None:
+    """Constraints between settings, over every configuration (vectorised)."""
+    cfg = sweep.config
+    fs = cfg["fs"]
+    n = len(sweep)
+    problems: list[tuple[str, np.ndarray, str]] = []
+
+    def col(path):
+        return sweep.column(path)
+
+    def where_of(*paths):
+        return paths  # named at report time, from the offending configuration (see _where)
+
+    # identification length
+    id_len = np.array([_samples(d, e, fs, 60.0) for d, e in zip(col("id.duration_s"), col("id.excitation"))])
+    id_taps = np.array(col("id.n_taps"))
+    bad = id_taps > id_len
+    needs_id = sweep.stage == "id" or any(m is None for m in col("control.models"))
+    if needs_id and bad.any():
+        problems.append((where_of("id.n_taps"), bad, f"n_taps longer than the identification data ({int(id_len[bad][0])} samples)"))
+    if sweep.stage == "control":
+        c_len = np.array([_samples(d, e, fs, 600.0) for d, e in zip(col("duration_s"), col("control.desired"))])
+        taps = np.array(col("control.n_taps"))
+        delay = np.array(col("control.delay"))
+        bad = taps > c_len
+        if bad.any():
+            problems.append((where_of("control.n_taps"), bad, f"n_taps longer than the control data ({int(c_len[bad][0])} samples)"))
+        bad = delay >= taps
+        if bad.any():
+            problems.append((where_of("control.delay", "control.n_taps"), bad,
+                             ("a delay no FIR of that length can use: the delay must be < control.n_taps "
+                             "(a causal FIR of n taps places the delayed inverse at lags 0..n-1)")))
+        ratio = col("control.mu_ratio_sprung")
+        raw_ratio = col("control.mu_ratio_sprung_raw")
+        mun = col("control.mu_normalized")
+        bad = np.array([isinstance(m, dict) and (r is not None or q is not None) for m, r, q in zip(mun, ratio, raw_ratio)])
+        if bad.any():
+            problems.append((where_of("control.mu_ratio_sprung", "control.mu_normalized"), bad,
+                             "give mu_ratio_sprung / mu_ratio_sprung_raw only with a numeric mu_normalized"))
+        bad = np.array([r is not None and q is not None for r, q in zip(ratio, raw_ratio)])
+        if bad.any():
+            problems.append((where_of("control.mu_ratio_sprung", "control.mu_ratio_sprung_raw"), bad,
+                             "give mu_ratio_sprung (normalised) or mu_ratio_sprung_raw, not both"))
+    if not problems:
+        return
+    def _where(paths, i):
+        out = []
+        for p in paths:
+            if sweep.is_baseline[i] and p in sweep.rows[i]:
+                out.append("baseline.settings." + p)
+            elif p in sweep.axis_paths:
+                out.append("parameters." + p)
+            else:
+                out.append(p)
+        return " / ".join(out)
+
+    if cfg["grid"]["skip_invalid"]:
+        drop = np.zeros(n, bool)
+        for paths, bad, why in problems:
+            drop |= bad
+            sweep.dropped.append(f"{_where(paths, int(np.flatnonzero(bad)[0]))}: {why} ({int(bad.sum())} configurations)")
+        keep = ~drop
+        if not keep.any():
+            paths, bad, why = problems[0]
+            raise SweepError(_where(paths, int(np.flatnonzero(bad)[0])), f"{why}; grid.skip_invalid left no configuration")
+        sweep.rows = [r for r, k in zip(sweep.rows, keep) if k]
+        sweep.is_baseline = [b for b, k in zip(sweep.is_baseline, keep) if k]
+        return
+    paths, bad, why = problems[0]
+    i = int(np.flatnonzero(bad)[0])
+    example = dict(sweep.rows[i]) or "(the base settings)"
+    raise SweepError(_where(paths, i), f"{why}; {int(bad.sum())} of {n} configurations, e.g. {example}. "
+                     "Fix the values, or set grid: {skip_invalid: true} to drop such combinations")
+
+
+def _samples(duration, signal, fs, default_s) -> int:
+    if duration is not None:
+        return round(duration * fs)
+    if isinstance(signal, Mapping) and "file" in signal:
+        return int(signal["n_samples"])
+    return round(default_s * fs)
+
+
+def run_samples(sweep: Sweep, i: int, which: str) -> int:
+    """Number of samples of configuration ``i``'s ``"id"`` or ``"control"`` run."""
+    fs = sweep.config["fs"]
+    if which == "id":
+        return _samples(sweep.value(i, "id.duration_s"), sweep.value(i, "id.excitation"), fs, 60.0)
+    return _samples(sweep.value(i, "duration_s"), sweep.value(i, "control.desired"), fs, 600.0)

@@ -1,0 +1,59 @@
+"""Stages a sweep can run, by name (light: no JAX import).
+
+A stage is the experiment each configuration runs: ``id`` (LMS identification of both
+paths) or ``control`` (FxLMS inverse control, after an ID stage unless models are given).
+A later stage (e.g. ``twr``) registers itself here with :func:`register_stage`: its YAML
+section schema, the metric paths it reports, and the ``module:function`` that runs it
+(imported only when a sweep of that stage runs). The engine never branches on stage names.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+PATHS = ("sprung", "unsprung")
+
+# metric families every stage reports per path; names are f"{family}_{path}"
+PER_PATH_METRICS = ("rms_error_pct", "db_reduction", "convergence_time_s", "wiener_rms_error_pct", "wiener_ratio")
+
+
+@dataclasses.dataclass(frozen=True)
+class StageInfo:
+    """What the engine and the validator need to know about a stage.
+
+    Attributes:
+      name: the ``stage:`` value in the YAML.
+      runner: ``"module:attribute"`` of an object with the :class:`qcar_jax.sweep.stages.Stage`
+        interface (imported lazily).
+      sections: the YAML sections (``id``, ``control``, ...) the stage reads.
+      extra_metrics: metric names beyond the per-path families (selectable by ``metric.name``).
+    """
+
+    name: str
+    runner: str
+    sections: tuple[str, ...]
+    extra_metrics: tuple[str, ...] = ()
+
+    def metric_names(self) -> tuple[str, ...]:
+        per_path = tuple(f"{m}_{p}" for m in PER_PATH_METRICS for p in PATHS)
+        worst = tuple(f"{m}_max" for m in ("rms_error_pct", "wiener_ratio", "convergence_time_s"))
+        return per_path + worst + ("db_reduction_min",) + self.extra_metrics
+
+
+STAGES: dict[str, StageInfo] = {}
+
+
+def register_stage(info: StageInfo) -> None:
+    """Add (or replace) a stage."""
+    STAGES[info.name] = info
+
+
+register_stage(StageInfo("id", "qcar_jax.sweep.stages:IdStage", ("id",)))
+register_stage(
+    StageInfo(
+        "control",
+        "qcar_jax.sweep.stages:ControlStage",
+        ("id", "control"),
+        extra_metrics=tuple(f"{m}_{p}" for m in ("id_rms_error_pct", "wiener_joint_rms_error_pct") for p in PATHS),
+    )
+)

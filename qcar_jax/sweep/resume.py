@@ -1,0 +1,224 @@
+"""Resumable sweeps: every finished chunk recorded in the run directory.
+
+Layout (one folder per process, so processes never write the same file)::
+
+    RUN_DIR/resume/process-<i>/manifest.json      what the records belong to
+    RUN_DIR/resume/process-<i>/<phase>-<chunk>.npz one finished chunk: its job indices
+                                                   (``__jobs__``) and per-job results
+
+Every file is written atomically (temp file + rename), so a killed run leaves only whole
+records. A chunk is identified by its phase number and its index in the phase's
+deterministic chunk plan; the record also holds the chunk's job indices, checked on load.
+
+The manifest is a fingerprint of everything that decides the chunk plan and the numbers:
+the sweep file's SHA-256 (and of the data files it names), precision, tap strategy, memory
+budget, devices per process, process count, package and JAX versions. ``--resume`` with a
+different fingerprint is refused (:class:`ResumeMismatch`, a ``ValueError``: exit status 2).
+A fresh run (no ``--resume``) discards the old records when it records its first chunk;
+a run that wrote its outputs removes its records.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import io
+import json
+import os
+import re
+import shutil
+
+import numpy as np
+
+from qcar_jax.io import atomic_path, write_json_atomic
+
+__all__ = ["SCHEMA", "ChunkStore", "ResumeMismatch", "fingerprint"]
+
+SCHEMA = "qcar-sweep-resume/1"
+_RECORD = re.compile(r"^(\d+)-(\d+)\.npz$")
+_JOBS = "__jobs__"
+_PHASE = "__phase__"
+
+
+class ResumeMismatch(ValueError):
+    """``--resume`` of a run directory whose records belong to another sweep or options."""
+
+
+def _file_hashes(sweep) -> dict:
+    """SHA-256 of every existing data file the sweep names (``...file:`` keys, axes included)."""
+    paths = set()
+
+    def walk(o):
+        if isinstance(o, dict):
+            for k, v in o.items():
+                if k == "file" and isinstance(v, str):
+                    paths.add(v)
+                else:
+                    walk(v)
+        elif isinstance(o, (list, tuple)):
+            for v in o:
+                walk(v)
+
+    walk(sweep.config)
+    for a in sweep.axes:
+        walk(list(a.values))
+    out = {}
+    for p in sorted(paths):
+        if os.path.isfile(p):
+            h = hashlib.sha256()
+            with open(p, "rb") as fh:
+                for block in iter(lambda: fh.read(1 << 20), b""):
+                    h.update(block)
+            out[p] = h.hexdigest()
+    return out
+
+
+def fingerprint(sweep, *, max_memory: int, tap_strategy, devices: int, processes: int) -> dict:
+    """The manifest fields that must match for records to be reused (see the module docstring)."""
+    import jax
+
+    from qcar_jax import __version__
+
+    return {
+        "sweep_sha256": sweep.sha256,
+        "data_files_sha256": _file_hashes(sweep),
+        "precision": sweep.config["precision"],
+        "tap_strategy": tap_strategy or sweep.config["engine"]["tap_strategy"],
+        "max_memory": int(max_memory),
+        "devices": int(devices),
+        "processes": int(processes),
+        "qcar_jax": __version__,
+        "jax": jax.__version__,
+    }
+
+
+_OPTION_NAMES = {
+    "data_files_sha256": "the data files the sweep reads",
+    "precision": "--precision",
+    "tap_strategy": "--tap-strategy",
+    "max_memory": "--max-memory (bytes)",
+    "devices": "--devices (devices per process)",
+    "processes": "the number of processes (--distributed)",
+    "qcar_jax": "the qcar-jax version",
+    "jax": "the JAX version",
+}
+
+
+class ChunkStore:
+    """The records of one process of one run directory.
+
+    ``resume=True`` reuses existing records (after :meth:`check`); otherwise the first
+    :meth:`save` discards whatever an earlier run left. Nothing is written before the first
+    :meth:`save` (bad input leaves the run directory untouched).
+    """
+
+    def __init__(self, run_dir: str, fp: dict, *, process: int = 0, resume: bool = False, sweep_file: str | None = None):
+        self.run_dir = run_dir
+        self.root = os.path.join(run_dir, "resume")
+        self.dir = os.path.join(self.root, f"process-{process}")
+        self.fp = dict(fp)
+        self.sweep_file = sweep_file
+        self.resume = resume
+        self._started = False
+        self.loaded = 0
+        self.saved = 0
+
+    # ---- checking
+    def manifest(self) -> dict | None:
+        path = os.path.join(self.dir, "manifest.json")
+        try:
+            with open(path, encoding="utf-8") as fh:
+                return json.load(fh)
+        except (OSError, ValueError):
+            return None
+
+    def records(self) -> dict[tuple[int, int], str]:
+        try:
+            names = os.listdir(self.dir)
+        except OSError:
+            return {}
+        out = {}
+        for nm in names:
+            m = _RECORD.match(nm)
+            if m:
+                out[(int(m.group(1)), int(m.group(2)))] = os.path.join(self.dir, nm)
+        return out
+
+    def check(self) -> str | None:
+        """With ``resume``: raise :class:`ResumeMismatch` when the recorded run differs;
+        return a note when there is nothing to resume (the run then starts over)."""
+        if not self.resume:
+            return None
+        man = self.manifest()
+        if man is None or man.get("schema") != SCHEMA:
+            self.resume = False
+            return f"--resume: nothing recorded in {self.dir}; starting from the beginning"
+        old = man.get("fingerprint", {})
+        n = len(self.records())
+        if old.get("sweep_sha256") != self.fp["sweep_sha256"]:
+            raise ResumeMismatch(
+                f"--resume: the sweep file {self.sweep_file or ''} changed since the interrupted run in {self.run_dir} "
+                f"(sha256 {str(old.get('sweep_sha256'))[:12]}... recorded, {self.fp['sweep_sha256'][:12]}... now), so its "
+                f"{n} recorded chunk(s) do not apply; run without --resume to start over")
+        for k, what in _OPTION_NAMES.items():
+            if old.get(k) != self.fp.get(k):
+                raise ResumeMismatch(
+                    f"--resume: {what} was {old.get(k)!r} in the interrupted run in {self.run_dir}, {self.fp.get(k)!r} now; "
+                    "resume with the same options, or run without --resume to start over")
+        self._started = True  # keep the records
+        return None
+
+    # ---- records
+    def load(self, phase: int, chunk: int, jobs: np.ndarray, phase_name: str) -> dict | None:
+        """The recorded results of a chunk (``{name: (len(jobs), ...)}``), or None."""
+        if not self.resume:
+            return None
+        path = os.path.join(self.dir, f"{phase}-{chunk}.npz")
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                data = {k: z[k] for k in z.files}
+        except (OSError, ValueError, EOFError):
+            return None
+        got = data.pop(_JOBS, None)
+        name = data.pop(_PHASE, None)
+        if got is None or not np.array_equal(got, np.asarray(jobs)) or (name is not None and str(name) != phase_name):
+            return None
+        self.loaded += 1
+        return data
+
+    def _start(self) -> None:
+        if self._started:
+            return
+        os.makedirs(self.dir, exist_ok=True)
+        for nm in os.listdir(self.dir):  # a fresh run: drop an earlier run's records
+            if _RECORD.match(nm) or nm == "manifest.json" or nm.endswith(".tmp"):
+                with contextlib.suppress(FileNotFoundError):
+                    os.remove(os.path.join(self.dir, nm))
+        write_json_atomic(os.path.join(self.dir, "manifest.json"),
+                          {"schema": SCHEMA, "sweep_file": self.sweep_file, "fingerprint": self.fp})
+        self._started = True
+
+    def save(self, phase: int, chunk: int, jobs: np.ndarray, phase_name: str, results: dict) -> None:
+        """Record a finished chunk atomically (``results``: ``{name: (len(jobs), ...)}`` arrays)."""
+        self._start()
+        arrays = {k: np.asarray(v) for k, v in results.items()}
+        bad = [k for k in arrays if k in (_JOBS, _PHASE)]
+        if bad:
+            raise ValueError(f"result name {bad[0]!r} is reserved by the resume records")
+        buf = io.BytesIO()
+        np.savez(buf, **{_JOBS: np.asarray(jobs), _PHASE: np.asarray(phase_name)}, **arrays)
+        with atomic_path(os.path.join(self.dir, f"{phase}-{chunk}.npz")) as tmp, open(tmp, "wb") as fh:
+            fh.write(buf.getvalue())
+        self.saved += 1
+
+    @property
+    def wrote(self) -> bool:
+        """Whether this run has written (or kept) records in the run directory."""
+        return self._started
+
+    def discard(self) -> None:
+        """Remove this process's records (the run finished, or failed before any useful work)."""
+        shutil.rmtree(self.dir, ignore_errors=True)
+        with contextlib.suppress(OSError):
+            os.rmdir(self.root)  # only when empty (other processes' folders stay)
+        self._started = False

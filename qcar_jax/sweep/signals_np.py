@@ -1,0 +1,90 @@
+"""Sweep signals in numpy/scipy float64: plant matrices, shaped noise, plant responses.
+
+Signals are made once per group in float64, independent of the sweep's precision, so a
+float32 sweep and a float64 sweep see the same noise realisation (then cast).
+Noise streams: ``numpy.random.default_rng([seed, stream])`` with stream 0 = the ID
+excitation and stream 1 = the road velocity behind the desired response.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+import scipy.signal
+
+from qcar_jax import plant, signals
+
+__all__ = ["continuous_matrices", "discrete_matrices", "plant_params", "reference", "shaped_noise", "simulate"]
+
+STREAM_EXCITATION = 0
+STREAM_DESIRED = 1
+
+
+def plant_params(spec: Mapping) -> plant.QuarterCarParams:
+    """QuarterCarParams (python floats, SI) from a validated ``plant`` section."""
+    base = plant.QuarterCarParams.thesis().as_dict() if spec.get("preset") == "thesis" else {}
+    vals = dict(base)
+    for k in ("m_s", "m_u", "k_s", "k_u", "c_s"):
+        if spec.get(k) is not None:
+            vals[k] = float(spec[k])
+    if spec.get("zeta") is not None:
+        vals["c_s"] = 2.0 * float(spec["zeta"]) * (vals["k_s"] * vals["m_s"]) ** 0.5
+    return plant.QuarterCarParams(**vals)
+
+
+def continuous_matrices(p: plant.QuarterCarParams):
+    """``(A, B, C, D)`` float64 of :func:`qcar_jax.plant.continuous_ss` (same states and units)."""
+    m_s, m_u, k_s, k_u, c_s = (float(getattr(p, f)) for f in ("m_s", "m_u", "k_s", "k_u", "c_s"))
+    row_zdd = [-k_s / m_s, -c_s / m_s, 0.0, c_s / m_s]
+    row_ydd = [k_s / m_u, c_s / m_u, -k_u / m_u, -c_s / m_u]
+    A = np.array([[0.0, 1.0, 0.0, -1.0], row_zdd, [0.0, 0.0, 0.0, 1.0], row_ydd])
+    B = np.array([[0.0], [0.0], [-1.0], [0.0]])
+    C = np.array([row_zdd, row_ydd]) / plant.G
+    D = np.zeros((2, 1))
+    return A, B, C, D
+
+
+def discrete_matrices(p: plant.QuarterCarParams, fs: float, method: str):
+    """Discretised ``(A, B, C, D)`` float64 (``scipy.signal.cont2discrete``; tustin = bilinear)."""
+    A, B, C, D = continuous_matrices(p)
+    m = {"tustin": "bilinear", "zoh": "zoh"}[method]
+    Ad, Bd, Cd, Dd, _ = scipy.signal.cont2discrete((A, B, C, D), 1.0 / fs, method=m)
+    return Ad, Bd, Cd, Dd
+
+
+def state_space(mats, fs: float) -> plant.StateSpace:
+    A, B, C, D = mats
+    return plant.StateSpace(A, B, C, D, 1.0 / fs)
+
+
+def simulate(mats, u: np.ndarray) -> np.ndarray:
+    """Discrete plant response ``(n, 2)`` to ``u (n,)``, zero initial state (float64).
+
+    The state-space recursion is run as two transfer functions (``lfilter``), exact up to
+    rounding for this 4-state model.
+    """
+    A, B, C, D = mats
+    u = np.asarray(u, float)
+    out = np.empty((u.shape[0], C.shape[0]))
+    for i in range(C.shape[0]):
+        b, a = scipy.signal.ss2tf(A, B, C[i : i + 1], D[i : i + 1])
+        out[:, i] = scipy.signal.lfilter(b[0], a, u)
+    return out
+
+
+def shaped_noise(seed: int, stream: int, n: int, filters, rms: float, fs: float) -> np.ndarray:
+    """Gaussian white noise through a Butterworth cascade, scaled to sample RMS ``rms``."""
+    rng = np.random.default_rng([int(seed), int(stream)])
+    w = rng.standard_normal(int(n))
+    y = scipy.signal.sosfilt(signals.cascade_sos(filters, fs), w)
+    return y * (rms / np.sqrt(np.mean(y**2)))
+
+
+def reference(desired: np.ndarray, ref) -> np.ndarray:
+    """Controller input r ``(n,)`` from ``desired (n, 2)`` (as :func:`qcar_jax.fxlms.reference_signal`)."""
+    if ref == "unsprung":
+        return desired[:, 1]
+    if ref == "sprung":
+        return desired[:, 0]
+    return desired @ np.asarray(ref, float)

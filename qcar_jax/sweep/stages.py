@@ -1,0 +1,956 @@
+"""The experiments a sweep runs: identification (``id``) and inverse control (``control``).
+
+A stage turns a validated :class:`~qcar_jax.sweep.config.Sweep` into *phases* of *batches*.
+A batch is a set of jobs that share one compiled scan (same run length, padded tap count,
+static options); the engine chunks each batch to fit the memory budget and calls
+``batch.run(job_indices, on_segment)``, which returns per-job arrays. Jobs of a batch are
+sorted by signal *group* (seed × plant × signal settings): a chunk carries its groups'
+signals once and every job names its group.
+
+* :class:`IdStage` — one phase: LMS identification of both paths per configuration.
+* :class:`ControlStage` — phase 1 identifies every distinct (seed, plant, ID settings)
+  once (skipped when ``control.models`` gives a file), phase 2 runs FxLMS per configuration
+  with those models.
+
+Both expose ``rows()`` (the per-configuration columns of ``results.csv``), ``trace(i)``
+(a full re-run of configuration ``i`` with the algorithms module's one-call functions, for
+plots and ``best_models.npz``) and ``rig_settings(i, trace)`` (the ``qcar-rig-settings/1``
+mapping). A new stage (e.g. ``twr``) implements the same methods and registers in
+:mod:`qcar_jax.sweep.registry`.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import math
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from qcar_jax import fxlms, lms, signals
+from qcar_jax.sweep import recorded, scan, signals_np, wiener
+from qcar_jax.sweep.accumulate import Accumulator, desired_window_sums, finish
+from qcar_jax.sweep.config import DEFAULT_MU_RATIO_SPRUNG, SCHEDULES, Sweep, _freeze, run_samples
+
+PATHS = ("sprung", "unsprung")
+__all__ = ["TAP_STRATEGY_DEFAULT", "Batch", "ControlStage", "IdStage", "Phase", "schedule_fn"]
+
+# Measured (docs/sweeps.md, "n_taps: masked or grouped"): padding every length to the longest
+# and masking (one compiled scan) beat one scan per length (3 compilations, and the short
+# lengths' scans are per-step-overhead bound) in wall time: 10.4 s vs 17.8 s (60 s runs) and
+# 24.6 s vs 32.1 s (240 s runs) for n_taps 350/700/1500 x 4 on 2 cores.
+TAP_STRATEGY_DEFAULT = "masked"
+
+# the plain scan runs fastest with chunks of about this many filter elements (C · n_taps) on
+# CPU (measured: per-configuration cost rises ~2.5x from 8 to 64 configurations of 1500 taps)
+SCAN_CHUNK_ELEMENTS = 16384
+# engine.kernel: auto uses the fast block kernels (qcar_jax.kernels) for an eligible batch of
+# at least this many tap-samples (configs × samples × taps): their compilation (~15 s on
+# 2 cores) is then repaid by a ~10x faster run at 64 configurations
+KERNEL_MIN_TAP_SAMPLES = 5e9
+
+
+def _kernels():
+    try:
+        from qcar_jax import kernels
+    except ImportError:  # pragma: no cover - the kernels are part of the package
+        return None
+    return kernels
+
+
+def _use_kernel(mode: str, eligible: bool, tap_samples: float) -> bool:
+    if mode == "scan" or not eligible or _kernels() is None:
+        return False
+    return mode == "fast" or tap_samples >= KERNEL_MIN_TAP_SAMPLES
+
+
+def _scan_cap(L: int) -> int:
+    return max(1, SCAN_CHUNK_ELEMENTS // max(1, L))
+
+
+@dataclasses.dataclass
+class Batch:
+    """Jobs sharing one compiled scan.
+
+    ``run(jobs, g_max, on_segment) -> {name: (len(jobs), ...)}`` runs one chunk (``g_max``:
+    the group count every chunk of the batch is padded to). ``max_chunk`` caps the chunk
+    size (the plain scan is cache-bound: about 16k filter elements per chunk are fastest on
+    CPU); ``group_pure`` asks for chunks of a single group (the fast kernels share one signal).
+    """
+
+    label: str
+    jobs: np.ndarray
+    groups: np.ndarray
+    n_samples: int
+    config_bytes: int
+    group_bytes: int
+    run: Callable
+    max_chunk: int = 1 << 30
+    group_pure: bool = False
+    kernel: str = "scan"
+
+
+@dataclasses.dataclass
+class Phase:
+    """A list of batches (built lazily by ``make_batches``) over ``n_jobs`` jobs; ``done`` gets
+    the collected per-job results."""
+
+    name: str
+    n_jobs: int
+    work: float
+    make_batches: Callable[[], list]
+    done: Callable[[dict], None]
+
+
+# --------------------------------------------------------------------------- schedules
+def schedule_fn(spec, fs: float):
+    """The optax schedule (a multiplier of μ, ``k -> factor``) of a validated ``mu_schedule``; None for constant."""
+    import optax
+
+    if spec == "constant" or spec is None:
+        return None
+    (name, args), = spec.items()
+    kw = {"init_value": 1.0}
+    for k, v in args.items():
+        if k == "boundaries_s":
+            continue
+        if k == "scales":
+            kw["boundaries_and_scales"] = {round(b * fs): float(s) for b, s in zip(args["boundaries_s"], v)}
+        elif k.endswith("_s"):
+            stem = {"transition_s": "transition_steps", "decay_s": "decay_steps", "warmup_s": "warmup_steps",
+                    "transition_begin_s": "transition_begin"}[k]
+            kw[stem] = round(v * fs)
+        elif k in ("transition_steps", "decay_steps", "warmup_steps", "transition_begin"):
+            kw[k] = round(v)
+        else:
+            kw[k] = v
+    return getattr(optax, SCHEDULES[name])(**kw)
+
+
+def schedule_table(specs: list, n: int, fs: float, dtype) -> jax.Array:
+    """``(len(specs), n)`` multipliers of μ at samples 0…n−1, one row per schedule."""
+    k = jnp.arange(n, dtype=jnp.int32)
+    rows = []
+    for spec in specs:
+        fn = schedule_fn(spec, fs)
+        rows.append(jnp.ones((n,), dtype) if fn is None else jnp.broadcast_to(jnp.asarray(fn(k), dtype), (n,)))
+    return jnp.stack(rows)
+
+
+class _Keyed:
+    """Unique-value index: ``add(value) -> int`` (values compared frozen)."""
+
+    def __init__(self):
+        self.values, self._index = [], {}
+
+    def add(self, value) -> int:
+        key = _freeze(value)
+        if key not in self._index:
+            self._index[key] = len(self.values)
+            self.values.append(value)
+        return self._index[key]
+
+
+def _pad_groups(arrs: list[np.ndarray], g_max: int) -> np.ndarray:
+    out = np.stack(arrs)
+    if out.shape[0] < g_max:
+        out = np.concatenate([out, np.zeros((g_max - out.shape[0],) + out.shape[1:], out.dtype)])
+    return out
+
+
+class _LRU:
+    def __init__(self, size: int, make: Callable):
+        self.size, self.make, self.data = max(1, size), make, collections.OrderedDict()
+
+    def __call__(self, key):
+        if key in self.data:
+            self.data.move_to_end(key)
+            return self.data[key]
+        v = self.make(key)
+        self.data[key] = v
+        while len(self.data) > self.size:
+            self.data.popitem(last=False)
+        return v
+
+
+def _tap_batches(lengths: np.ndarray, strategy: str) -> list[tuple[int, np.ndarray]]:
+    """``[(padded length, job mask), ...]``: one per distinct length (grouped) or one (masked)."""
+    if strategy == "masked":
+        return [(int(lengths.max()), np.ones(lengths.shape, bool))]
+    return [(int(L), lengths == L) for L in np.unique(lengths)]
+
+
+# --------------------------------------------------------------------------- identification jobs
+@dataclasses.dataclass(frozen=True)
+class IdJob:
+    """One identification: signal group key, filter length, normalised steps (2,), options."""
+
+    group: tuple
+    n: int
+    n_taps: int
+    mu_normalized: tuple
+    normalized: bool
+    eps: float
+    leakage: float
+    schedule: object
+
+
+class _IdRunner:
+    """Runs a list of :class:`IdJob` as batches; results per job."""
+
+    def __init__(self, jobs: list[IdJob], group_specs: dict, fs: float, dtype, engine: dict, tap_strategy: str, want_weights: bool):
+        self.jobs, self.group_specs, self.fs, self.dtype = jobs, group_specs, fs, dtype
+        self.engine, self.strategy, self.want_weights = engine, tap_strategy, want_weights
+        self.signals = _LRU(64, self._make_signals)
+        self.scheds = _Keyed()
+        self.sched_idx = np.array([self.scheds.add(j.schedule) for j in jobs], int)
+        self.group_ids = _Keyed()
+        self.gid = np.array([self.group_ids.add(j.group) for j in jobs], int)
+
+    def _make_signals(self, gkey):
+        spec = self.group_specs[gkey]
+        x, d = id_signals(spec, self.fs)
+        return x, d, float(np.mean(x**2))
+
+    def power(self, job: IdJob) -> float:
+        return self.signals(job.group)[2]
+
+    def batches(self) -> list[Batch]:
+        out = []
+        n_arr = np.array([j.n for j in self.jobs])
+        L_arr = np.array([j.n_taps for j in self.jobs])
+        item = jnp.dtype(self.dtype).itemsize
+        norm = np.array([j.normalized for j in self.jobs])
+        const = np.array([j.schedule == "constant" for j in self.jobs])
+        for n in np.unique(n_arr):
+            for nz in np.unique(norm):
+                sel_n = (n_arr == n) & (norm == nz)
+                if not sel_n.any():
+                    continue
+                for L, sel_L in _tap_batches(L_arr[sel_n], self.strategy):
+                    idx = np.flatnonzero(sel_n)[sel_L]
+                    idx = idx[np.argsort(self.gid[idx], kind="stable")]
+                    acc = self._accumulator(int(n))
+                    work = float(np.sum(L_arr[idx])) * n * 2
+                    kern = _use_kernel(self.engine["kernel"], bool(const[idx].all()), work)
+                    cb = item * (20 * 2 * L + 3 * acc.n_blocks * 2 + 64 * 8) + 256
+                    gb = item * 3 * int(n) + 8 * 3 * int(n)
+                    lab = f"identification n_taps={L}" if self.strategy != "masked" else f"identification n_taps<={L}"
+                    out.append(Batch(lab + (" [kernel]" if kern else ""), idx, self.gid[idx], int(n), cb, gb,
+                                     self._make_run(int(n), int(L), acc, kern), max_chunk=1 << 30 if kern else _scan_cap(2 * L),
+                                     group_pure=kern, kernel="fast" if kern else "scan"))
+        return out
+
+    def _accumulator(self, n: int) -> Accumulator:
+        return _make_accumulator(n, self.engine, self.fs)
+
+    def _make_run(self, n: int, L: int, acc: Accumulator, use_kernel: bool = False):
+        def run(jobs: np.ndarray, g_max: int, on_segment) -> dict:
+            dtype = self.dtype
+            gids = list(dict.fromkeys(self.gid[jobs].tolist()))
+            local = {g: i for i, g in enumerate(gids)}
+            sig = [self.signals(self.group_ids.values[g]) for g in gids]
+            x = _pad_groups([s[0] for s in sig], g_max)
+            d = _pad_groups([s[1] for s in sig], g_max)
+            groups = scan.IdGroups(jnp.asarray(x, dtype), jnp.asarray(d, dtype))
+            sched_rows = sorted(set(self.sched_idx[jobs].tolist()))
+            table = schedule_table([self.scheds.values[s] for s in sched_rows], n, self.fs, dtype)
+            srow = {s: i for i, s in enumerate(sched_rows)}
+            C = len(jobs)
+            mu = np.empty((C, 2))
+            for c, j in enumerate(jobs):
+                job = self.jobs[j]
+                power = sig[local[self.gid[j]]][2]
+                mun = np.asarray(job.mu_normalized, float)
+                mu[c] = mun if job.normalized else mun / (job.n_taps * power)
+            jl = [self.jobs[j] for j in jobs]
+            params = lms.LMSParams(
+                mu=jnp.asarray(mu, dtype),
+                leakage=jnp.asarray(np.repeat([[j.leakage] for j in jl], 2, axis=1), dtype),
+                eps=jnp.asarray(np.repeat([[j.eps] for j in jl], 2, axis=1), dtype),
+                normalized=jnp.asarray(np.repeat([[j.normalized] for j in jl], 2, axis=1), bool),
+                mask=jnp.asarray((np.arange(L)[None, None, :] < np.array([j.n_taps for j in jl])[:, None, None]) * np.ones((1, 2, 1)), dtype),
+            )
+            cfg = scan.IdConfigs(
+                group=jnp.asarray([local[g] for g in self.gid[jobs]], jnp.int32),
+                sched=jnp.asarray([srow[s] for s in self.sched_idx[jobs]], jnp.int32),
+                params=params,
+            )
+            if use_kernel:
+                state, accv = self._run_kernel(sig[0], jl, mu, L, acc, dtype)
+            else:
+                T, S = scan.plan_blocks(n, acc.window, self.engine["block"], int(self.engine["segment_s"] * self.fs))
+                state = scan.id_init(C, L, dtype)
+                state, accv = scan.run_segments(scan.id_segment, state, acc.init(C, dtype), n, S, on_segment,
+                                                groups=groups, cfg=cfg, table=table, T=T, accumulate=acc)
+            sums = {g: desired_window_sums(sig[local[g]][1], n, acc.final, self.fs) for g in set(self.gid[jobs].tolist())}
+            fin_d2 = np.stack([sums[g][0] for g in self.gid[jobs]])
+            fin_env = np.stack([sums[g][1] for g in self.gid[jobs]])
+            m = finish(accv, acc, fin_d2, fin_env, smooth_s=_smooth_s(self.engine))
+            res = {k: m[k] for k in ("rms_error_pct", "db_reduction", "convergence_time_s", "diverged")}
+            res["mu"] = mu
+            res["mu_normalized"] = np.array([self.jobs[j].mu_normalized for j in jobs], float)  # NLMS: the NLMS step
+            res["excitation_power"] = np.array([sig[local[g]][2] for g in self.gid[jobs]])
+            if self.want_weights:  # padded to the longest model of the runner (one results array)
+                w = np.asarray(state.weights, float)
+                Lmax = max(j.n_taps for j in self.jobs)
+                res["weights"] = np.pad(w, ((0, 0), (0, 0), (0, Lmax - w.shape[2])))
+            return res
+
+        return run
+
+    def _run_kernel(self, sig, jl: list, mu: np.ndarray, L: int, acc: Accumulator, dtype):
+        """Both paths of a single-group chunk through :func:`qcar_jax.kernels.lms_sweep`."""
+        k = _kernels()
+        x = jnp.asarray(sig[0], dtype)
+        C = len(jl)
+        blk = min(self.engine["block"], acc.window)
+        Ws, accs = [], []
+        for i in range(2):
+            W, a = k.lms_sweep(
+                x, jnp.asarray(sig[1][:, i], dtype), jnp.asarray(mu[:, i], dtype), L,
+                leakage=jnp.asarray([j.leakage for j in jl], dtype), n_active=np.array([j.n_taps for j in jl]),
+                normalized=bool(jl[0].normalized), eps=float(jl[0].eps), block=blk,
+                accumulate=_OnePath(acc), acc0=_OnePath(acc).init(C, dtype),
+            )
+            Ws.append(W)
+            accs.append(a)
+        acc_both = _merge_paths(accs)
+        weights = jnp.stack(Ws, axis=1)  # (C, 2, L)
+        return lms.LMSState(weights=weights, taps=weights), acc_both
+
+    def wiener(self) -> np.ndarray:
+        """``(n_jobs, 2)`` identification floors (cached per group and length)."""
+        out = np.full((len(self.jobs), 2), np.nan)
+        cache = {}
+        cur, floors = None, None
+        for j in np.argsort(self.gid, kind="stable"):
+            job = self.jobs[j]
+            if self.gid[j] != cur:
+                cur = self.gid[j]
+                x, d, _ = self.signals(job.group)
+                floors = wiener.Floors(np.stack([x, x], 1), d, self.engine["final_window"])
+            key = (cur, job.n_taps)
+            if key not in cache:
+                cache[key] = floors.per_path(job.n_taps)
+            out[j] = cache[key]
+        return out
+
+
+def id_signals(spec: dict, fs: float):
+    """``(x (n,), d (n, 2))`` float64 for an ID group spec ``{seed, plant, excitation, n}``."""
+    mats = signals_np.discrete_matrices(signals_np.plant_params(spec["plant"]), fs, spec["plant"]["method"])
+    exc = spec["excitation"]
+    n = spec["n"]
+    if "file" in exc:
+        x = recorded.load_excitation(exc["file"], exc.get("column"), "id.excitation.file")[:n] * exc["scale"]
+    else:
+        x = signals_np.shaped_noise(spec["seed"], signals_np.STREAM_EXCITATION, n, exc["filters"], exc["rms"], fs)
+    return x, signals_np.simulate(mats, x)
+
+
+def _id_jobs(sweep: Sweep, rows: list[int] | None = None):
+    """IdJob per configuration (or per given row) and the group specs."""
+    cols = {p: sweep.column(p) for p in ("seed", "plant", "id")}
+    fs = sweep.config["fs"]
+    jobs, specs = [], {}
+    rows = range(len(sweep)) if rows is None else rows
+    for i in rows:
+        idc = cols["id"][i]
+        n = run_samples(sweep, i, "id")
+        gspec = {"seed": cols["seed"][i], "plant": cols["plant"][i], "excitation": idc["excitation"], "n": n}
+        gkey = _freeze(gspec)
+        specs[gkey] = gspec
+        mun = idc["mu_normalized"]
+        mu2 = (mun["sprung"], mun["unsprung"]) if isinstance(mun, dict) else (mun, mun)
+        jobs.append(IdJob(gkey, n, idc["n_taps"], tuple(float(m) for m in mu2), bool(idc["normalized"]),
+                          float(idc["eps"]), float(idc["leakage"]), idc["mu_schedule"]))
+    return jobs, specs, fs
+
+
+# --------------------------------------------------------------------------- stage base
+class _StageBase:
+    def __init__(self, sweep: Sweep, dtype, tap_strategy: str | None = None):
+        self.sweep = sweep
+        self.dtype = dtype
+        self.fs = sweep.config["fs"]
+        self.engine = sweep.config["engine"]
+        strat = tap_strategy or self.engine["tap_strategy"]
+        self.tap_strategy = TAP_STRATEGY_DEFAULT if strat == "auto" else strat
+        self.notes: list[str] = []
+
+
+def _smooth_s(engine: dict) -> float:
+    from qcar_jax.sweep.accumulate import SMOOTH_S
+
+    return SMOOTH_S if engine.get("convergence_window_s") is None else float(engine["convergence_window_s"])
+
+
+def _make_accumulator(n: int, engine: dict, fs: float) -> Accumulator:
+    w = max(1, round(engine["window_s"] * fs))
+    return Accumulator(n=n, window=min(w, n), final=engine["final_window"], fs=float(fs))
+
+
+def _per_path(res: dict, prefix: str, name: str, arr) -> None:
+    arr = np.asarray(arr, float)
+    for k, p in enumerate(PATHS):
+        res[f"{prefix}{name}_{p}"] = arr[:, k]
+
+
+def _derived(rows: dict) -> None:
+    """Worst-path and ratio columns."""
+    for p in PATHS:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            rows[f"wiener_ratio_{p}"] = rows[f"rms_error_pct_{p}"] / rows[f"wiener_rms_error_pct_{p}"]
+    for m in ("rms_error_pct", "wiener_ratio", "convergence_time_s"):
+        rows[f"{m}_max"] = np.fmax(rows[f"{m}_sprung"], rows[f"{m}_unsprung"]) if m == "convergence_time_s" else np.maximum(rows[f"{m}_sprung"], rows[f"{m}_unsprung"])
+    rows["db_reduction_min"] = np.minimum(rows["db_reduction_sprung"], rows["db_reduction_unsprung"])
+
+
+# --------------------------------------------------------------------------- ID stage
+class IdStage(_StageBase):
+    """``stage: id`` — LMS identification of both paths per configuration."""
+
+    name = "id"
+
+    def __init__(self, sweep: Sweep, dtype, tap_strategy: str | None = None):
+        super().__init__(sweep, dtype, tap_strategy)
+        jobs, specs, fs = _id_jobs(sweep)
+        self.runner = _IdRunner(jobs, specs, fs, dtype, self.engine, self.tap_strategy, want_weights=False)
+        self._results = None
+
+    def phases(self) -> list[Phase]:
+        jobs = self.runner.jobs
+        work = float(sum(j.n for j in jobs))
+        return [Phase("identification", len(jobs), work, self.runner.batches, self._done)]
+
+    def _done(self, results: dict) -> None:
+        self._results = results
+
+    def rows(self) -> dict[str, np.ndarray]:
+        r = self._results
+        rows: dict[str, np.ndarray] = {}
+        _per_path(rows, "", "mu", r["mu"])
+        _per_path(rows, "", "mu_normalized", r["mu_normalized"])
+        rows["excitation_power"] = r["excitation_power"]
+        for m in ("rms_error_pct", "db_reduction", "convergence_time_s"):
+            _per_path(rows, "", m, r[m])
+        _per_path(rows, "", "wiener_rms_error_pct", self.runner.wiener())
+        rows["diverged"] = r["diverged"].astype(bool)
+        _derived(rows)
+        return rows
+
+    def trace(self, i: int) -> dict:
+        """Full re-run of configuration ``i`` with :func:`qcar_jax.lms.identify_plant`."""
+        job = self.runner.jobs[i]
+        x, d, px = self.runner.signals(job.group)
+        mun = np.asarray(job.mu_normalized)
+        mu = mun if job.normalized else mun / (job.n_taps * px)
+        res = _identify_full(x, d, mu, job, self.fs, self.dtype)
+        fs = self.fs
+        return {"kind": "id", "fs": fs, "input": x, "desired": d, "error": np.asarray(res.error, float),
+                "output": np.asarray(res.output, float), "models": np.asarray(res.weights, float),
+                "excitation_power": px, "mu": mu, "mu_normalized": mun}
+
+    def rig_settings(self, i: int, trace: dict) -> dict:
+        s = self.sweep.settings(i)
+        out = _settings_common(self.sweep, s, self.notes)
+        out["tuned_at"] = {"excitation_power": float(trace["excitation_power"])}
+        return out
+
+
+@dataclasses.dataclass(frozen=True)
+class _OnePath:
+    """An :class:`Accumulator` for single-path error blocks ``(C, T)`` (the LMS kernel)."""
+
+    acc: Accumulator
+
+    def init(self, C: int, dtype):
+        return dataclasses.replace(self.acc, paths=1).init(C, dtype)
+
+    def __call__(self, a, k0, error_block, aux=None):
+        a = dataclasses.replace(self.acc, paths=1)(a, k0, error_block[..., None] if error_block.ndim == 2 else error_block, aux)
+        return a
+
+
+def _merge_paths(accs: list):
+    from qcar_jax.sweep.accumulate import Acc
+
+    return Acc(
+        block_e2=jnp.concatenate([a.block_e2 for a in accs], axis=-1),
+        final_e2=jnp.concatenate([a.final_e2 for a in accs], axis=-1),
+        final_env=jnp.concatenate([a.final_env for a in accs], axis=-1),
+        finite=accs[0].finite & accs[1].finite,
+    )
+
+
+def _identify_full(x, d, mu, job: IdJob, fs, dtype):
+    fn = schedule_fn(job.schedule, fs)
+    xj = jnp.asarray(x, dtype)
+    dj = jnp.asarray(d, dtype)
+    if fn is None:
+        return lms.identify_plant(xj, dj, jnp.asarray(mu, dtype), job.n_taps, normalized=job.normalized,
+                                  eps=job.eps, leakage=job.leakage)
+    # scheduled step: the same per-sample step, μ_k = μ·schedule(k)
+    L = job.n_taps
+    params = jax.vmap(lambda m: lms.make_params(m, L, normalized=job.normalized, eps=job.eps, leakage=job.leakage, dtype=dtype))(jnp.asarray(mu, dtype))
+    mult = jnp.asarray(fn(jnp.arange(x.shape[0], dtype=jnp.int32)), dtype)
+    state = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (2,) + a.shape), lms.init(L, dtype))
+
+    def body(s, inp):
+        xk, dk, mk = inp
+        s, out = jax.vmap(lms.step, in_axes=(0, (None, 0), 0))(s, (xk, dk), params._replace(mu=params.mu * mk))
+        return s, out
+
+    final, out = jax.lax.scan(body, state, (xj, dj, mult))
+    return lms.LMSResult(final.weights, out.error, out.output, params.mu, params.mu, jnp.mean(xj**2))
+
+
+# --------------------------------------------------------------------------- control stage
+@dataclasses.dataclass(frozen=True)
+class FxJob:
+    """One control configuration. ``mu_normalized`` (2,) [sprung, unsprung]; with
+    ``raw_ratio`` set, the sprung entry is ignored and μ_sprung = raw_ratio · μ_unsprung (raw)."""
+
+    group: tuple
+    n: int
+    n_taps: int
+    delay: int
+    mu_normalized: tuple
+    leakage: float
+    floor: float
+    drive_limit: float
+    schedule: object
+    variant: str
+    dac_delay: int
+    raw_ratio: float | None = None
+
+    def steps(self, f_power) -> tuple[np.ndarray, np.ndarray]:
+        """``(raw μ (2,), normalised μ_n (2,))`` for filtered-reference powers ``f_power (2,)``."""
+        fp = np.asarray(f_power, float)
+        mun = np.asarray(self.mu_normalized, float)
+        mu = mun / (self.n_taps * fp)
+        if self.raw_ratio is not None:
+            mu[0] = self.raw_ratio * mu[1]
+            mun = mu * self.n_taps * fp
+        return mu, mun
+
+
+class ControlStage(_StageBase):
+    """``stage: control`` — identification (unless ``control.models``), then FxLMS per configuration."""
+
+    name = "control"
+
+    def __init__(self, sweep: Sweep, dtype, tap_strategy: str | None = None):
+        super().__init__(sweep, dtype, tap_strategy)
+        cols = {p: sweep.column(p) for p in ("seed", "plant", "control")}
+        self.models_from_file = [c["models"] is not None for c in cols["control"]]
+        need_id = [i for i, f in enumerate(self.models_from_file) if not f]
+        id_jobs, id_specs, _ = _id_jobs(sweep, need_id)
+        # unique ID jobs -> one identification each
+        self.id_unique = _Keyed()
+        self.id_of_row = np.full(len(sweep), -1)
+        uniq_jobs = []
+        for i, job in zip(need_id, id_jobs):
+            before = len(self.id_unique.values)
+            k = self.id_unique.add(job)
+            if k == before:
+                uniq_jobs.append(job)
+            self.id_of_row[i] = k
+        self.id_runner = _IdRunner(uniq_jobs, id_specs, self.fs, dtype, self.engine, self.tap_strategy, want_weights=True)
+        self.models: dict[int, np.ndarray] = {}
+        self.id_results = None
+        # control jobs
+        self.jobs: list[FxJob] = []
+        self.group_specs: dict = {}
+        for i in range(len(sweep)):
+            c = cols["control"][i]
+            n = run_samples(sweep, i, "control")
+            model_key = ("file", c["models"]["file"]) if c["models"] is not None else ("id", int(self.id_of_row[i]))
+            gspec = {"seed": cols["seed"][i], "plant": cols["plant"][i], "desired": c["desired"], "n": n,
+                     "reference": c["reference"], "models": model_key, "variant": c["variant"]}
+            gkey = _freeze(gspec)
+            self.group_specs[gkey] = gspec
+            mun = c["mu_normalized"]
+            raw_ratio = None
+            if isinstance(mun, dict):
+                mu2 = (mun["sprung"], mun["unsprung"])
+            elif c["mu_ratio_sprung_raw"] is not None:
+                raw_ratio = float(c["mu_ratio_sprung_raw"])
+                mu2 = (math.nan, mun)
+            else:
+                ratio = c["mu_ratio_sprung"] if c["mu_ratio_sprung"] is not None else DEFAULT_MU_RATIO_SPRUNG
+                mu2 = (ratio * mun, mun)
+            pn = c["power_normalization"]
+            self.jobs.append(FxJob(gkey, n, c["n_taps"], c["delay"], tuple(float(m) for m in mu2), float(c["leakage"]),
+                                   float(pn["floor"]) if pn else 0.0,
+                                   float(c["drive_limit"]) if c["drive_limit"] is not None else math.inf,
+                                   c["mu_schedule"], c["variant"], int(c["dac_delay"]), raw_ratio))
+        self.group_ids = _Keyed()
+        self.gid = np.array([self.group_ids.add(j.group) for j in self.jobs], int)
+        self.scheds = _Keyed()
+        self.sched_idx = np.array([self.scheds.add(j.schedule) for j in self.jobs], int)
+        self.signals = _LRU(4, self._make_signals)  # host float64 copies: ~100 MB per group at 600 s
+        self._results = None
+
+    # ---- signals of a control group
+    def _models(self, key) -> np.ndarray:
+        kind, v = key
+        if kind == "file":
+            return recorded.load_models(v, "control.models.file")
+        return self.models[v]
+
+    def _make_signals(self, gkey) -> dict:
+        spec = self.group_specs[gkey]
+        fs, n, dtype = self.fs, spec["n"], self.dtype
+        pp = signals_np.plant_params(spec["plant"])
+        des = spec["desired"]
+        if "file" in des:
+            d = recorded.load_desired(des["file"], des.get("columns"), "control.desired.file")[:n] * des["scale"]
+        else:
+            road = signals_np.shaped_noise(spec["seed"], signals_np.STREAM_DESIRED, n, des["filters"], des["rms"], fs)
+            d = signals_np.simulate(signals_np.discrete_matrices(pp, fs, des["plant_method"]), road)
+        mats = signals_np.discrete_matrices(pp, fs, spec["plant"]["method"])
+        models = self._models(spec["models"])
+        ref = spec["reference"]
+        inputs, f, wh = fxlms.prepare(jnp.asarray(d, dtype), jnp.asarray(models, dtype), 0, reference=ref,
+                                      variant=spec["variant"], fs=fs, dtype=dtype)
+        env = signals.power_envelope(jnp.asarray(d, dtype), fs, 0.3, 2)
+        r64 = signals_np.reference(d, ref)
+        return {
+            "desired": d, "mats": mats, "models": models,
+            "reference": inputs.reference, "regressor": inputs.regressor, "target": inputs.target,
+            "env": env, "whitening": wh, "f": np.asarray(f, float),
+            "f_power": np.asarray(jnp.mean(f.astype(jnp.float64 if dtype == jnp.float64 else f.dtype) ** 2, axis=0), float),
+            "r64": r64, "desired_power": np.mean(d**2, axis=0),
+        }
+
+    def phases(self) -> list[Phase]:
+        out = []
+        if self.id_runner.jobs:
+            work = float(sum(j.n for j in self.id_runner.jobs))
+            out.append(Phase("identification", len(self.id_runner.jobs), work, self.id_runner.batches, self._id_done))
+        work = float(sum(j.n for j in self.jobs))
+        out.append(Phase("control", len(self.jobs), work, self._batches, self._done))
+        return out
+
+    def _id_done(self, results: dict) -> None:
+        self.id_results = results
+        for k, job in enumerate(self.id_runner.jobs):
+            self.models[k] = np.asarray(results["weights"][k][:, : job.n_taps], float)
+
+    def _batches(self) -> list[Batch]:
+        out = []
+        item = jnp.dtype(self.dtype).itemsize
+        L_arr = np.array([j.n_taps for j in self.jobs])
+        eligible = np.array([j.variant == "fxlms" and j.schedule == "constant" and j.floor == 0.0
+                             and math.isinf(j.drive_limit) and j.dac_delay == 0 for j in self.jobs])
+        keys = [(j.n, j.variant, j.dac_delay, bool(e)) for j, e in zip(self.jobs, eligible)]
+        for key in dict.fromkeys(keys):
+            sel = np.array([k == key for k in keys])
+            j0 = self.jobs[int(np.flatnonzero(sel)[0])]
+            work = float(np.sum(L_arr[sel])) * j0.n
+            kern = _use_kernel(self.engine["kernel"], key[3], work)
+            # the kernel groups exact lengths itself: one batch over every length
+            tap_sets = [(int(L_arr[sel].max()), np.ones(int(sel.sum()), bool))] if kern else _tap_batches(L_arr[sel], self.tap_strategy)
+            for L, selL in tap_sets:
+                idx = np.flatnonzero(sel)[selL]
+                idx = idx[np.argsort(self.gid[idx], kind="stable")]
+                acc = self._accumulator(j0.n)
+                pad = int(max(self.jobs[i].delay for i in idx))
+                l_id = int(max(self._l_id(self.jobs[i]) for i in idx))
+                cb = item * (16 * L + 6 * l_id + 3 * acc.n_blocks * 2 + 128 * 12) + 512
+                gb = item * (12 * (j0.n + pad)) + 8 * 14 * j0.n
+                lab = f"control {j0.variant} n_taps={L}" if (self.tap_strategy != "masked" and not kern) else f"control {j0.variant} n_taps<={L}"
+                out.append(Batch(lab + (" [kernel]" if kern else ""), idx, self.gid[idx], j0.n, cb, gb,
+                                 self._make_run(j0, L, pad, l_id, acc, kern),
+                                 max_chunk=1 << 30 if kern else _scan_cap(L), group_pure=kern,
+                                 kernel="fast" if kern else "scan"))
+        return out
+
+    def _l_id(self, job: FxJob) -> int:
+        mk = self.group_specs[job.group]["models"]
+        if mk[0] == "file":
+            return recorded.load_models(mk[1], "control.models.file").shape[1]
+        return self.id_runner.jobs[mk[1]].n_taps
+
+    def _accumulator(self, n: int) -> Accumulator:
+        return _make_accumulator(n, self.engine, self.fs)
+
+    def _make_run(self, j0: FxJob, L: int, pad: int, l_id: int, acc: Accumulator, use_kernel: bool = False):
+        n, variant, dac = j0.n, j0.variant, j0.dac_delay
+
+        def run(jobs: np.ndarray, g_max: int, on_segment) -> dict:
+            dtype = self.dtype
+            gids = list(dict.fromkeys(self.gid[jobs].tolist()))
+            local = {g: i for i, g in enumerate(gids)}
+            sig = [self.signals(self.group_ids.values[g]) for g in gids]
+
+            def padded(name):
+                return _pad_groups([np.concatenate([np.zeros((pad,) + np.shape(s[name])[1:]), np.asarray(s[name], float)]) for s in sig], g_max)
+
+            wh_len = max(int(s["whitening"].shape[1]) for s in sig)
+            groups = scan.FxGroups(
+                reference=jnp.asarray(_pad_groups([np.asarray(s["reference"]) for s in sig], g_max), dtype),
+                regressor=jnp.asarray(_pad_groups([np.asarray(s["regressor"]) for s in sig], g_max), dtype),
+                dpad=jnp.asarray(padded("desired"), dtype),
+                tpad=jnp.asarray(padded("target"), dtype),
+                envpad=jnp.asarray(padded("env"), dtype),
+            )
+            C = len(jobs)
+            jl = [self.jobs[j] for j in jobs]
+            mu = np.empty((C, 2))
+            mun = np.empty((C, 2))
+            for c, j in enumerate(jobs):
+                mu[c], mun[c] = jl[c].steps(sig[local[self.gid[j]]]["f_power"])
+
+            def gather(name, shape_len=None):
+                arrs = []
+                for g in self.gid[jobs]:
+                    a = np.asarray(sig[local[g]][name], float)
+                    arrs.append(a)
+                return np.stack(arrs)
+
+            models = np.zeros((C, 2, l_id))
+            wh = np.zeros((C, 2, wh_len))
+            A = np.zeros((C, 4, 4))
+            B = np.zeros((C, 4))
+            Cm = np.zeros((C, 2, 4))
+            D = np.zeros((C, 2))
+            for c, g in enumerate(self.gid[jobs]):
+                s = sig[local[g]]
+                models[c, :, : s["models"].shape[1]] = s["models"]
+                wh[c, :, : s["whitening"].shape[1]] = np.asarray(s["whitening"], float)
+                a_, b_, c_, d_ = s["mats"]
+                A[c], B[c], Cm[c], D[c] = a_, b_[:, 0], c_, d_[:, 0]
+            params = fxlms.FxLMSParams(
+                mu=jnp.asarray(mu, dtype),
+                leakage=jnp.asarray([j.leakage for j in jl], dtype),
+                drive_limit=jnp.asarray([j.drive_limit for j in jl], dtype),
+                mask=jnp.asarray(np.arange(L)[None, :] < np.array([j.n_taps for j in jl])[:, None], dtype),
+                models=jnp.asarray(models, dtype),
+                A=jnp.asarray(A, dtype), B=jnp.asarray(B, dtype), C=jnp.asarray(Cm, dtype), D=jnp.asarray(D, dtype),
+                whitening=jnp.asarray(wh, dtype),
+            )
+            sched_rows = sorted(set(self.sched_idx[jobs].tolist()))
+            table = schedule_table([self.scheds.values[s] for s in sched_rows], n, self.fs, dtype)
+            srow = {s: i for i, s in enumerate(sched_rows)}
+            cfg = scan.FxConfigs(
+                group=jnp.asarray([local[g] for g in self.gid[jobs]], jnp.int32),
+                sched=jnp.asarray([srow[s] for s in self.sched_idx[jobs]], jnp.int32),
+                delay=jnp.asarray([j.delay for j in jl], jnp.int32),
+                floor=jnp.asarray([j.floor for j in jl], dtype),
+                params=params,
+            )
+            if use_kernel:
+                s0 = sig[0]
+                k = _kernels()
+                plant_ss = signals_np.state_space(tuple(jnp.asarray(m, dtype) for m in s0["mats"]), self.fs)
+                _, accv = k.fxlms_sweep(
+                    jnp.asarray(s0["reference"], dtype), jnp.asarray(s0["desired"], dtype), plant_ss,
+                    jnp.asarray(s0["models"], dtype), L, jnp.asarray([j.delay for j in jl], jnp.int32),
+                    jnp.asarray(mu, dtype), leakage=jnp.asarray([j.leakage for j in jl], dtype),
+                    n_active=np.array([j.n_taps for j in jl]), block=min(self.engine["block"], acc.window),
+                    accumulate=acc, acc0=acc.init(C, dtype),
+                )
+            else:
+                T, S = scan.plan_blocks(n, acc.window, self.engine["block"], int(self.engine["segment_s"] * self.fs))
+                state = scan.fx_init(C, L, 4, l_id, dac, wh_len, dtype)
+                state, accv = scan.run_segments(scan.fx_segment, state, acc.init(C, dtype), n, S, on_segment,
+                                                groups=groups, cfg=cfg, table=table, T=T, pad=pad, variant=variant, accumulate=acc)
+            fin_d2 = np.empty((C, 2))
+            fin_env = np.empty((C, 2))
+            sums = {}
+            for c, (g, j) in enumerate(zip(self.gid[jobs], jl)):
+                if (g, j.delay) not in sums:
+                    sums[(g, j.delay)] = desired_window_sums(sig[local[g]]["desired"], n, acc.final, self.fs, j.delay)
+                fin_d2[c], fin_env[c] = sums[(g, j.delay)]
+            m = finish(accv, acc, fin_d2, fin_env, smooth_s=_smooth_s(self.engine))
+            res = {k: m[k] for k in ("rms_error_pct", "db_reduction", "convergence_time_s", "diverged")}
+            res["mu"] = mu
+            res["mu_normalized"] = mun
+            res["f_power"] = gather("f_power")
+            res["desired_power"] = gather("desired_power")
+            return res
+
+        return run
+
+    def _done(self, results: dict) -> None:
+        self._results = results
+
+    def _wiener(self, r: dict) -> tuple[np.ndarray, np.ndarray]:
+        """``(per_path, joint)`` floors ``(n_jobs, 2)`` each (cached per group/length/delay/weights)."""
+        per = np.full((len(self.jobs), 2), np.nan)
+        joint = np.full((len(self.jobs), 2), np.nan)
+        cache_p, cache_j = {}, {}
+        cur, floors = None, None
+        for j in np.argsort(self.gid, kind="stable"):
+            job = self.jobs[j]
+            if self.gid[j] != cur:
+                cur = self.gid[j]
+                s = self.signals(job.group)
+                r_in = s["r64"]
+                if job.dac_delay:
+                    r_in = np.concatenate([np.zeros(job.dac_delay), r_in[: r_in.shape[0] - job.dac_delay]])
+                g_true = signals_np.simulate(s["mats"], r_in)  # the TRUE plant's response to r
+                floors = wiener.Floors(g_true, s["desired"], self.engine["final_window"])
+            kp = (cur, job.n_taps, job.delay, job.dac_delay)
+            if kp not in cache_p:
+                cache_p[kp] = floors.per_path(job.n_taps, job.delay)
+            per[j] = cache_p[kp]
+            lam = np.asarray(r["mu"][j], float)
+            if not np.all(np.isfinite(lam)) or lam.max() <= 0:
+                lam = np.ones(2)
+            kj = kp + (tuple(np.round(lam / lam.max(), 9)),)
+            if kj not in cache_j:
+                cache_j[kj] = floors.joint(job.n_taps, job.delay, lam)
+            joint[j] = cache_j[kj]
+        return per, joint
+
+    def rows(self) -> dict[str, np.ndarray]:
+        r = self._results
+        rows: dict[str, np.ndarray] = {}
+        _per_path(rows, "", "mu", r["mu"])
+        _per_path(rows, "", "mu_normalized", r["mu_normalized"])
+        _per_path(rows, "", "filtered_reference_power", r["f_power"])
+        for m in ("rms_error_pct", "db_reduction", "convergence_time_s"):
+            _per_path(rows, "", m, r[m])
+        per, joint = self._wiener(r)
+        _per_path(rows, "", "wiener_rms_error_pct", per)
+        _per_path(rows, "", "wiener_joint_rms_error_pct", joint)
+        idr = np.full((len(self.jobs), 2), np.nan)
+        if self.id_results is not None:
+            for i in range(len(self.jobs)):
+                k = self.id_of_row[i]
+                if k >= 0:
+                    idr[i] = self.id_results["rms_error_pct"][k]
+        _per_path(rows, "", "id_rms_error_pct", idr)
+        rows["diverged"] = r["diverged"].astype(bool)
+        _derived(rows)
+        return rows
+
+    def trace(self, i: int) -> dict:
+        """Full re-run of configuration ``i`` with :func:`qcar_jax.fxlms.control`."""
+        job = self.jobs[i]
+        spec = self.group_specs[job.group]
+        s = self.signals(job.group)
+        mu, mun = job.steps(s["f_power"])
+        plant_ss = signals_np.state_space(tuple(np.asarray(m) for m in s["mats"]), self.fs)
+        dt = self.dtype
+        plant_ss = plant_ss._replace(A=jnp.asarray(plant_ss.A, dt), B=jnp.asarray(plant_ss.B, dt),
+                                     C=jnp.asarray(plant_ss.C, dt), D=jnp.asarray(plant_ss.D, dt))
+        res = fxlms.control(
+            jnp.asarray(s["desired"], dt), plant_ss, jnp.asarray(s["models"], dt), job.n_taps, job.delay,
+            jnp.asarray(mu, dt), reference=spec["reference"], leakage=job.leakage,
+            power_normalization={"floor": job.floor} if job.floor > 0 else None,
+            drive_limit=None if math.isinf(job.drive_limit) else job.drive_limit, dac_delay=job.dac_delay,
+            variant=job.variant, mu_schedule=schedule_fn(job.schedule, self.fs),
+        )
+        id_px = None
+        k = self.id_of_row[i]
+        if k >= 0:
+            id_px = self.id_runner.power(self.id_runner.jobs[k])
+        return {"kind": "control", "fs": self.fs, "desired": s["desired"], "delay": job.delay,
+                "error": np.asarray(res.error, float), "response": np.asarray(res.response, float),
+                "drive": np.asarray(res.drive, float), "weights": np.asarray(res.weights, float),
+                "models": s["models"], "filtered_reference_power": np.asarray(res.filtered_reference_power, float),
+                "mu": np.asarray(res.mu, float), "mu_normalized": mun,
+                "desired_power": s["desired_power"], "excitation_power": id_px}
+
+    def rig_settings(self, i: int, trace: dict) -> dict:
+        s = self.sweep.settings(i)
+        out = _settings_common(self.sweep, s, self.notes, mu_control=trace["mu_normalized"])
+        tuned = {}
+        if trace.get("excitation_power") is not None:
+            tuned["excitation_power"] = float(trace["excitation_power"])
+        tuned["filtered_reference_power"] = {p: float(v) for p, v in zip(PATHS, trace["filtered_reference_power"])}
+        tuned["desired_power"] = {p: float(v) for p, v in zip(PATHS, trace["desired_power"])}
+        out["tuned_at"] = tuned
+        return out
+
+
+# --------------------------------------------------------------------------- rig settings
+def _schedule_for_rig(spec, notes: list, where: str):
+    """A sweep ``mu_schedule`` in the rig-settings vocabulary (constant | exponential_decay)."""
+    if spec == "constant" or spec is None:
+        return "constant"
+    (name, args), = spec.items()
+    if name == "exponential_decay" and args.get("init_value", 1.0) == 1.0 and "transition_steps" not in args and "transition_begin" not in args:
+        out = {"decay_rate": args["decay_rate"], "transition_s": args["transition_s"]}
+        if "transition_begin_s" in args:
+            out["transition_begin_s"] = args["transition_begin_s"]
+        if "staircase" in args:
+            out["staircase"] = args["staircase"]
+        if args.get("end_value") is not None:
+            out["end_value_ratio"] = args["end_value"]
+        return {"exponential_decay": out}
+    notes.append(f"{where}: the schedule {spec!r} has no rig-settings form (the rig runner knows constant "
+                 "and exponential_decay with times in seconds); best.yaml keeps it as written")
+    return spec
+
+
+def _settings_common(sweep: Sweep, s: dict, notes: list, mu_control=None) -> dict:
+    import datetime
+
+    from qcar_jax import __version__
+
+    idc, c = s["id"], s["control"]
+    exc = idc["excitation"]
+    if "file" in exc:
+        notes.append("id.excitation is a recorded file; best.yaml's identification.excitation uses the default "
+                     "shaped noise (4th-order 60 Hz, rms 0.05 m/s), since the rig runner excites with shaped noise")
+        exc_out = {"filters": [{"order": 4, "cutoff_hz": 60.0}], "rms": 0.05}
+    else:
+        exc_out = {"filters": [dict(f) for f in exc["filters"]], "rms": exc["rms"]}
+    if idc["mu_schedule"] != "constant":
+        notes.append("id.mu_schedule has no rig-settings field; best.yaml's identification runs at constant mu_normalized")
+    mun = idc["mu_normalized"]
+    id_mu = dict(mun) if isinstance(mun, dict) else {"sprung": mun, "unsprung": mun}
+    if mu_control is None:
+        cm = c["mu_normalized"]
+        if isinstance(cm, dict):
+            mu_control = (cm["sprung"], cm["unsprung"])
+        else:  # (a raw ratio needs the signal powers: the control stage passes mu_control)
+            ratio = c["mu_ratio_sprung"] if c["mu_ratio_sprung"] is not None else DEFAULT_MU_RATIO_SPRUNG
+            mu_control = (ratio * cm, cm)
+    return {
+        "schema": "qcar-rig-settings/1",
+        "fs": float(sweep.config["fs"]),
+        "identification": {
+            "excitation": exc_out,
+            "n_taps": int(idc["n_taps"]),
+            "mu_normalized": {k: float(v) for k, v in id_mu.items()},
+            "normalized": bool(idc["normalized"]),
+            "leakage": float(idc["leakage"]),
+            "duration_s": float(run_samples_from_settings(s, "id") / sweep.config["fs"]),
+        },
+        "control": {
+            "variant": c["variant"],
+            "reference": c["reference"],
+            "n_taps": int(c["n_taps"]),
+            "delay": int(c["delay"]),
+            "mu_normalized": {p: float(v) for p, v in zip(PATHS, mu_control)},
+            "mu_schedule": _schedule_for_rig(c["mu_schedule"], notes, "control.mu_schedule"),
+            "leakage": float(c["leakage"]),
+            "power_normalization": None if c["power_normalization"] is None else {"floor": float(c["power_normalization"]["floor"])},
+            "drive_limit": None if c["drive_limit"] is None else float(c["drive_limit"]),
+        },
+        "provenance": {
+            "sweep": sweep.name,
+            "sweep_sha256": sweep.sha256,
+            "package_version": __version__,
+            "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        },
+    }
+
+
+def run_samples_from_settings(s: dict, which: str) -> int:
+    from qcar_jax.sweep.config import _samples
+
+    fs = s["fs"]
+    if which == "id":
+        return _samples(s["id"]["duration_s"], s["id"]["excitation"], fs, 60.0)
+    return _samples(s["duration_s"], s["control"]["desired"], fs, 600.0)

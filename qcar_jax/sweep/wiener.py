@@ -1,0 +1,161 @@
+"""Wiener floors for sweep rows (numpy float64), as :func:`qcar_jax.metrics.wiener_bound` /
+:func:`qcar_jax.metrics.wiener_control` define them, made cheap for many rows.
+
+The floor of a row is the least-squares optimal *fixed* FIR of the same length (and delay,
+for control) on the same data, fitted on the final window — no time-invariant filter of that
+length does better there, so a result is stated as a ratio to it:
+
+* identification, path i: ``min_w Σ_{k∈window} (d_i,k − wᵀX_k)²``;
+* control, path i (``per_path``, the lower bound of that path's error):
+  ``min_w Σ_{k∈window} (d_i,k−Δ − wᵀG_i,k)²`` with ``g_i = P_i ∗ r`` through the *true*
+  plant; the *joint* floor minimises ``Σ_i c_i Σ_k e_i,k²`` with the row's raw steps as path
+  weights c (the fixed point of eq 23 with exact models).
+
+The window Gram matrix ``Σ_k X_k X_kᵀ`` depends on the regressor and the length only, so it
+is cached per (group, length) and reused for every delay and weighting; it is built exactly
+(L dot products of the window and a rank-2 recursion) and solved by Cholesky.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.linalg
+import scipy.signal
+
+__all__ = ["Floors"]
+
+
+def _window_gram(x: np.ndarray, L: int, start: int, stop: int) -> np.ndarray:
+    """Exact ``Σ_{k=start}^{stop−1} X_k X_kᵀ``, X_k = [x_k … x_{k−L+1}], x = 0 before 0."""
+    xp = np.concatenate([np.zeros(L), x])  # x_m = xp[m + L]
+    seg = x[start:stop]
+    row = np.array([seg @ xp[start - j + L : stop - j + L] for j in range(L)])
+    a = xp[start - 1 - np.arange(L) + L]
+    b = xp[stop - 1 - np.arange(L) + L]
+    G = np.empty((L, L))
+    G[0] = row
+    for i in range(1, L):
+        G[i, i:] = G[i - 1, i - 1 : -1] + a[i - 1] * a[i - 1 : -1] - b[i - 1] * b[i - 1 : -1]
+    iu = np.triu_indices(L, 1)
+    G[(iu[1], iu[0])] = G[iu]
+    return G
+
+
+def _window_cross(x: np.ndarray, t: np.ndarray, L: int, start: int, stop: int) -> np.ndarray:
+    """``Σ_{k=start}^{stop−1} t_k X_k`` ``(L,)``."""
+    xp = np.concatenate([np.zeros(L), x])
+    seg = t[start:stop]
+    return np.array([seg @ xp[start - j + L : stop - j + L] for j in range(L)])
+
+
+def _factor(G: np.ndarray):
+    """Cholesky factor of ``G`` with the smallest diagonal loading (1e-12 … of the mean
+    eigenvalue) that succeeds: the window Gram of a band-limited regressor is numerically
+    singular."""
+    scale = np.trace(G) / G.shape[0] + 1e-300
+    for eps in (1e-12, 1e-11, 1e-10, 1e-9, 1e-8, 1e-6):
+        try:
+            return scipy.linalg.cho_factor(G + np.eye(G.shape[0]) * (eps * scale), check_finite=False)
+        except (np.linalg.LinAlgError, ValueError):
+            continue
+    raise np.linalg.LinAlgError("window Gram matrix is not positive definite")
+
+
+REFINEMENT_STEPS = 10
+
+
+def _fir_window(x: np.ndarray, w: np.ndarray, start: int, stop: int) -> np.ndarray:
+    """``(w ∗ x)_k`` for k in [start, stop) (causal, zeros before 0)."""
+    L = w.shape[0]
+    lo = max(0, start - L + 1)
+    y = scipy.signal.fftconvolve(x[lo:stop], w)[: stop - lo]
+    return y[start - lo :]
+
+
+def _adjoint_window(x: np.ndarray, r: np.ndarray, L: int, start: int, stop: int) -> np.ndarray:
+    """``Σ_{k=start}^{stop−1} r_{k−start} X_k`` ``(L,)`` (the regression matrix transposed times r)."""
+    lo = max(0, start - L + 1)
+    seg = x[lo:stop]
+    # c[j] = Σ_k r_k x_{start+k−j}
+    full = scipy.signal.fftconvolve(seg[::-1], r)  # index: (len(seg)-1) - (start+k-j-lo) + k
+    base = (seg.shape[0] - 1) - (start - lo)
+    j = np.arange(L)
+    out = np.zeros(L)
+    idx = base + j
+    ok = idx < full.shape[0]
+    out[ok] = full[idx[ok]]
+    return out
+
+
+class Floors:
+    """Floors of one signal group: regressors ``x (n, P)``, targets ``d (n, P)`` (undelayed).
+
+    ``final``: window length at the end. Methods return RMS error % per path over the window.
+    """
+
+    def __init__(self, x: np.ndarray, d: np.ndarray, final: int):
+        self.x = np.asarray(x, float)
+        self.d = np.asarray(d, float)
+        n = self.x.shape[0]
+        self.stop = n
+        self.start = max(0, n - int(final))
+        self._gram: dict = {}
+
+    def _target(self, i: int, delay: int) -> np.ndarray:
+        d = self.d[:, i]
+        if delay == 0:
+            return d
+        out = np.zeros_like(d)
+        out[delay:] = d[: d.shape[0] - delay]
+        return out
+
+    def gram(self, i: int, L: int) -> np.ndarray:
+        key = (i, L)
+        if key not in self._gram:
+            self._gram[key] = _window_gram(self.x[:, i], L, self.start, self.stop)
+        return self._gram[key]
+
+    def _pct(self, i: int, w: np.ndarray, delay: int) -> float:
+        t = self._target(i, delay)[self.start : self.stop]
+        y = _fir_window(self.x[:, i], w, self.start, self.stop)
+        den = np.sqrt(np.mean(t**2))
+        return float(100.0 * np.sqrt(np.mean((t - y) ** 2)) / den) if den > 0 else float("nan")
+
+    def _solve(self, factor, p: np.ndarray, parts: list[tuple[int, float]], delay: int) -> np.ndarray:
+        """Least-squares weights from the loaded Cholesky ``factor`` of ``Σ c_i G_i`` and the
+        right side ``p``, refined with exact window residuals (loaded normal equations lose the
+        weakest directions; the refinement recovers most of them)."""
+        w = scipy.linalg.cho_solve(factor, p, check_finite=False)
+        L = w.shape[0]
+        for _ in range(REFINEMENT_STEPS):
+            g = np.zeros(L)
+            for i, c in parts:
+                t = self._target(i, delay)[self.start : self.stop]
+                r = t - _fir_window(self.x[:, i], w, self.start, self.stop)
+                g += c * _adjoint_window(self.x[:, i], r, L, self.start, self.stop)
+            w = w + scipy.linalg.cho_solve(factor, g, check_finite=False)
+        return w
+
+    def _factor(self, i: int, L: int):
+        key = ("f", i, L)
+        if key not in self._gram:
+            self._gram[key] = _factor(self.gram(i, L))
+        return self._gram[key]
+
+    def per_path(self, L: int, delay: int = 0) -> np.ndarray:
+        """Each path's own optimum ``(P,)`` (identification: delay 0)."""
+        out = np.empty(self.x.shape[1])
+        for i in range(self.x.shape[1]):
+            p = _window_cross(self.x[:, i], self._target(i, delay), L, self.start, self.stop)
+            out[i] = self._pct(i, self._solve(self._factor(i, L), p, [(i, 1.0)], delay), delay)
+        return out
+
+    def joint(self, L: int, delay: int, weights) -> np.ndarray:
+        """One FIR for all paths minimising the ``weights``-weighted sum of squared errors ``(P,)``."""
+        c = np.asarray(weights, float)
+        c = c / np.max(c)
+        parts = [(i, float(c[i])) for i in range(len(c)) if c[i] > 0]
+        G = sum(ci * self.gram(i, L) for i, ci in parts)
+        p = sum(ci * _window_cross(self.x[:, i], self._target(i, delay), L, self.start, self.stop) for i, ci in parts)
+        w = self._solve(_factor(G), p, parts, delay)
+        return np.array([self._pct(i, w, delay) for i in range(self.x.shape[1])])
