@@ -1,0 +1,796 @@
+"""``qcar tune FILE.yaml [--out DIR]``: gradient-based tuning of a sweep's continuous settings.
+
+FILE.yaml is a sweep file (``docs/sweeps.md``, loaded by :mod:`qcar_jax.sweep.config`)
+with an optional top-level ``tune:`` section, or ``{sweep: SWEEP.yaml, tune: {...}}``
+(``docs/tuning.md``). The sweep's base values
+— or, with ``tune.start``, a sweep's ``best.yaml`` — are the start; the data are the
+sweep's own (same noise streams, plant, identification, run length) for every seed of its
+``seed`` axis. Adam on log-parameters (:func:`qcar_jax.tune.multistart_adam`) minimises the
+seed-averaged error-power metric from several starts at once, rejecting diverging steps.
+
+Writes (atomically) into DIR: ``best.yaml`` (``qcar-rig-settings/1``) + ``best_models.npz``,
+``tune_metric.png`` (metric vs iteration), ``comparison.md`` (tuned vs the grid's best or
+the start, evaluated on the same data) and ``tune.json`` (the full history).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import datetime
+import difflib
+import functools
+import json
+import math
+import os
+
+import numpy as np
+
+PATHS = ("sprung", "unsprung")
+TUNABLE = {
+    "control": ("control.mu_normalized", "control.leakage", "control.power_normalization.floor", "control.reference"),
+    "id": ("id.mu_normalized", "id.leakage"),
+}
+TUNE_DEFAULTS = {
+    "start": None,  # a sweep's best.yaml, or "sweep" = output.dir/best.yaml of this very file
+    "params": None,  # default: [<stage>.mu_normalized]
+    "metric": "final_window",  # final_window | time_weighted
+    "path_weights": [0.5, 0.5],  # [sprung, unsprung]
+    "seeds": None,  # default: the sweep's seed axis, else its seed
+    "duration_s": None,  # override the run length (s) of the tuned stage
+    "starts": 4,
+    "spread": 2.0,  # the extra starts: log-parameters moved by up to ±log(spread) (angle ±0.5 rad)
+    "iterations": 30,
+    "learning_rate": 0.1,  # Adam, in log-parameter units (0.1 ≈ 10 % per step)
+    "explode_db": 3.0,  # a step that raises the metric by more than this is rejected
+    "lr_decay": 0.5,  # learning-rate factor after a rejected step
+    "min_learning_rate": 1e-3,
+    "checkpoint_chunk": 1000,  # samples per jax.checkpoint block; 0 = no checkpointing
+}
+
+
+def _fail(where: str, msg: str):
+    raise ValueError(f"{where}: {msg}")
+
+
+# --------------------------------------------------------------------------- the tune section
+def validate_tune(raw, stage: str) -> dict:
+    """Check the ``tune:`` mapping; return it with defaults filled (errors name ``tune.<key>``)."""
+    if raw is None:
+        raw = {}
+    if not isinstance(raw, dict):
+        _fail("tune", f"must be a mapping with keys {list(TUNE_DEFAULTS)}, got {raw!r}")
+    for k in raw:
+        if k not in TUNE_DEFAULTS:
+            near = difflib.get_close_matches(str(k), TUNE_DEFAULTS, n=1)
+            _fail(f"tune.{k}", f"unknown key{f' (did you mean {near[0]!r}?)' if near else ''}; allowed: {list(TUNE_DEFAULTS)}")
+    t = {**copy.deepcopy(TUNE_DEFAULTS), **raw}
+    allowed = TUNABLE[stage]
+    params = t["params"] if t["params"] is not None else [f"{stage}.mu_normalized"]
+    if isinstance(params, str):
+        params = [params]
+    if not isinstance(params, list) or not params:
+        _fail("tune.params", f"must be a non-empty list of settings out of {list(allowed)}, got {t['params']!r}")
+    for i, p in enumerate(params):
+        if p not in allowed:
+            near = difflib.get_close_matches(str(p), allowed, n=1)
+            _fail(f"tune.params.{i}", f"{p!r} cannot be tuned in a stage {stage} sweep"
+                  f"{f' (did you mean {near[0]!r}?)' if near else ''}; allowed: {list(allowed)}")
+    if len(set(params)) != len(params):
+        _fail("tune.params", f"has repeated entries {params!r}")
+    t["params"] = params
+
+    def number(key, *, gt=None, ge=None, integer=False, nullable=False):
+        v = t[key]
+        if v is None and nullable:
+            return
+        if isinstance(v, str):
+            try:
+                v = float(v)
+            except ValueError:
+                pass
+        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+        if ok and integer:
+            ok = float(v).is_integer()
+        if ok and gt is not None:
+            ok = v > gt
+        if ok and ge is not None:
+            ok = v >= ge
+        if not ok:
+            bound = f" > {gt}" if gt is not None else (f" >= {ge}" if ge is not None else "")
+            _fail(f"tune.{key}", f"must be {'an integer' if integer else 'a number'}{bound}{' or null' if nullable else ''}, got {t[key]!r}")
+        t[key] = int(v) if integer else float(v)
+
+    if t["metric"] not in ("final_window", "time_weighted"):
+        _fail("tune.metric", f"must be 'final_window' or 'time_weighted', got {t['metric']!r}")
+    pw = t["path_weights"]
+    if not (isinstance(pw, list) and len(pw) == 2 and all(isinstance(x, (int, float)) and not isinstance(x, bool) and x >= 0 for x in pw) and sum(pw) > 0):
+        _fail("tune.path_weights", f"must be [w_sprung, w_unsprung], both >= 0 and not both 0, got {pw!r}")
+    t["path_weights"] = [float(x) for x in pw]
+    if t["seeds"] is not None:
+        s = t["seeds"]
+        if not (isinstance(s, list) and s and all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in s)):
+            _fail("tune.seeds", f"must be a non-empty list of integers >= 0, got {s!r}")
+    if t["start"] is not None and not isinstance(t["start"], str):
+        _fail("tune.start", f"must be the path of a best.yaml, got {t['start']!r}")
+    number("duration_s", gt=0, nullable=True)
+    number("starts", ge=1, integer=True)
+    number("spread", ge=1)
+    number("iterations", ge=0, integer=True)
+    number("learning_rate", gt=0)
+    number("explode_db", gt=0)
+    number("lr_decay", gt=0)
+    if not t["lr_decay"] < 1:
+        _fail("tune.lr_decay", f"must be < 1, got {t['lr_decay']!r}")
+    number("min_learning_rate", gt=0)
+    number("checkpoint_chunk", ge=0, integer=True)
+    return t
+
+
+def load_tune_file(path: str, start: str | None = None):
+    """``(Sweep, tune options)`` from FILE.yaml; ``start`` (CLI ``--start``) overrides ``tune.start``."""
+    import hashlib
+
+    import yaml
+
+    from qcar_jax.sweep.config import SweepError, parse_sweep
+
+    with open(path, "rb") as fh:
+        data = fh.read()
+    try:
+        raw = yaml.safe_load(data.decode("utf-8"))
+    except (UnicodeDecodeError, yaml.YAMLError) as exc:
+        raise ValueError(f"{path}: not valid YAML: {exc}") from None
+    if not isinstance(raw, dict):
+        raise ValueError(f"{path}: a tune file must be a YAML mapping (a sweep file with an optional tune: section)")
+    raw = dict(raw)
+    tune_raw = raw.pop("tune", None)
+    base_dir = os.path.dirname(os.path.abspath(path))
+    source = path
+    if "sweep" in raw:  # form (b): {sweep: PATH, tune: {...}}
+        extra = [k for k in raw if k != "sweep"]
+        if extra:
+            raise ValueError(f"{path}: {extra[0]}: a tune file with 'sweep: FILE' has only the keys sweep and tune")
+        if not isinstance(raw["sweep"], str):
+            raise ValueError(f"{path}: sweep: must be the path of a sweep file, got {raw['sweep']!r}")
+        source = raw["sweep"] if os.path.isabs(raw["sweep"]) else os.path.join(base_dir, raw["sweep"])
+        try:
+            with open(source, "rb") as fh:
+                data = fh.read()
+            raw = yaml.safe_load(data.decode("utf-8"))
+        except OSError as exc:
+            raise ValueError(f"{path}: sweep: cannot read {source}: {exc}") from None
+        except (UnicodeDecodeError, yaml.YAMLError) as exc:
+            raise ValueError(f"{path}: sweep: {source} is not valid YAML: {exc}") from None
+        base_dir = os.path.dirname(os.path.abspath(source))
+    try:
+        sweep = parse_sweep(raw, base_dir=base_dir, source=source, sha256=hashlib.sha256(data).hexdigest())
+    except SweepError as exc:
+        raise ValueError(f"{source}: {exc}") from None
+    if sweep.stage not in TUNABLE:
+        raise ValueError(f"{path}: stage: {sweep.stage} cannot be tuned; qcar tune handles stage id and stage control")
+    try:
+        opts = validate_tune(tune_raw, sweep.stage)
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
+    if start is not None:
+        opts["start"] = start
+    if opts["start"] == "sweep":  # this sweep's own result: output.dir/best.yaml
+        opts["start"] = os.path.join(sweep.config["output"]["dir"], "best.yaml")
+    if opts["start"] is not None:
+        opts["start"] = os.path.abspath(opts["start"])  # relative to the current folder, like output.dir
+    return sweep, opts
+
+
+# --------------------------------------------------------------------------- start values
+def _mu_pair(section: dict) -> list[float]:
+    from qcar_jax.sweep.config import DEFAULT_MU_RATIO_SPRUNG
+
+    m = section["mu_normalized"]
+    if isinstance(m, dict):
+        return [float(m["sprung"]), float(m["unsprung"])]
+    if "mu_ratio_sprung" in section:
+        ratio = section["mu_ratio_sprung"] if section["mu_ratio_sprung"] is not None else DEFAULT_MU_RATIO_SPRUNG
+        return [float(ratio * m), float(m)]
+    return [float(m), float(m)]
+
+
+def start_config(sweep, start: str | None) -> tuple[dict, dict]:
+    """The effective configuration to start from and a description of where it came from.
+
+    Without ``start``: the sweep's base configuration. With a ``best.yaml``: its settings
+    replace the structural and tuned settings (the full row from ``summary.json`` beside it
+    when present, else the rig-settings fields mapped back).
+    """
+    from qcar_jax import settings as rig_settings
+
+    cfg = copy.deepcopy(sweep.config)
+    info = {"kind": "base", "path": None, "reported_metrics": None, "selection": None}
+    if start is None:
+        return cfg, info
+    if not os.path.exists(start):
+        raise FileNotFoundError(f"tune.start: {start} does not exist")
+    best = rig_settings.load(start)
+    info.update(kind="best.yaml", path=os.path.abspath(start), reported_metrics=best.get("metrics"))
+    summary_path = os.path.join(os.path.dirname(os.path.abspath(start)), "summary.json")
+    full = None
+    if os.path.exists(summary_path):
+        with open(summary_path, encoding="utf-8") as fh:
+            summary = json.load(fh)
+        sel = summary.get("selected") or {}
+        info["selection"] = summary.get("selection")
+        info["summary"] = summary_path
+        if summary.get("stage") != sweep.stage:
+            raise ValueError(f"tune.start: {summary_path} is from a stage {summary.get('stage')} sweep, "
+                             f"this file is stage {sweep.stage}")
+        full = sel.get("settings_full")
+    if full is not None:
+        for key in ("plant", "id", "control"):
+            if key in full:
+                cfg[key] = _merge_section(cfg[key], full[key], key)
+        info["from"] = "summary.json settings_full"
+    else:
+        ident, ctrl = best["identification"], best["control"]
+        cfg["id"].update(n_taps=ident["n_taps"], mu_normalized=dict(ident["mu_normalized"]),
+                         normalized=ident["normalized"], leakage=ident["leakage"])
+        if sweep.stage == "control":
+            c = cfg["control"]
+            c.update(variant=ctrl["variant"], reference=ctrl["reference"], n_taps=ctrl["n_taps"], delay=ctrl["delay"],
+                     mu_normalized=dict(ctrl["mu_normalized"]), mu_ratio_sprung=None, leakage=ctrl["leakage"],
+                     power_normalization=ctrl["power_normalization"], drive_limit=ctrl["drive_limit"])
+            sched = ctrl["mu_schedule"]
+            if sched != "constant":
+                (name, args), = sched.items()
+                a = {k: v for k, v in args.items() if v is not None and k != "end_value_ratio"}
+                if args.get("end_value_ratio") is not None:
+                    a["end_value"] = args["end_value_ratio"]
+                c["mu_schedule"] = {name: a}
+            else:
+                c["mu_schedule"] = "constant"
+        info["from"] = "best.yaml"
+    return cfg, info
+
+
+def _merge_section(base: dict, new: dict, where: str) -> dict:
+    out = copy.deepcopy(base)
+    for k, v in new.items():
+        if k in out:
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+# --------------------------------------------------------------------------- the problem
+class Problem:
+    """Signals of every seed and the map θ ↔ settings for one stage (see module docstring)."""
+
+    def __init__(self, sweep, cfg: dict, opts: dict, dtype):
+        import jax.numpy as jnp
+
+        from qcar_jax.sweep import recorded, signals_np
+        from qcar_jax.sweep import stages as sweep_stages
+
+        self.sweep, self.cfg, self.opts, self.dtype = sweep, cfg, opts, dtype
+        self.stage = sweep.stage
+        self.fs = fs = float(cfg["fs"])
+        self.seeds = list(opts["seeds"]) if opts["seeds"] is not None else self._sweep_seeds()
+        pp = signals_np.plant_params(cfg["plant"])
+        self.plant_params = pp
+        mats = signals_np.discrete_matrices(pp, fs, cfg["plant"]["method"])
+        from qcar_jax.plant import StateSpace
+
+        self.dss = StateSpace(*(jnp.asarray(m, dtype) for m in mats), 1.0 / fs)
+        idc = cfg["id"]
+        self.id_n = _samples(idc["duration_s"], idc["excitation"], fs, 60.0)
+        if self.stage == "id" and opts["duration_s"] is not None:
+            self.id_n = int(round(opts["duration_s"] * fs))
+        self.id_mu = _mu_pair(idc)
+        self.id_schedule = sweep_stages.schedule_fn(idc["mu_schedule"], fs)
+        xs, ys = [], []
+        need_id = self.stage == "id" or cfg["control"]["models"] is None
+        if need_id:
+            for s in self.seeds:
+                x, d = sweep_stages.id_signals({"seed": s, "plant": cfg["plant"], "excitation": idc["excitation"],
+                                                "n": self.id_n}, fs)
+                xs.append(x)
+                ys.append(d)
+            self.x_id = np.stack(xs)
+            self.y_id = np.stack(ys)
+            self.excitation_power = float(np.mean(self.x_id**2))
+        else:
+            self.x_id = self.y_id = None
+            self.excitation_power = None
+        if self.stage == "id":
+            return
+        c = cfg["control"]
+        self.n = _samples(cfg["duration_s"], c["desired"], fs, 600.0)
+        if opts["duration_s"] is not None:
+            self.n = int(round(opts["duration_s"] * fs))
+        if not self.n > c["n_taps"]:
+            raise ValueError(f"control.n_taps ({c['n_taps']}) must be shorter than the control run ({self.n} samples)")
+        des = c["desired"]
+        desired = []
+        for s in self.seeds:
+            if "file" in des:
+                d = recorded.load_desired(des["file"], des.get("columns"), "control.desired.file")[: self.n] * des["scale"]
+                if d.shape[0] < self.n:
+                    raise ValueError(f"tune.duration_s: longer than control.desired.file ({d.shape[0]} samples)")
+            else:
+                road = signals_np.shaped_noise(s, signals_np.STREAM_DESIRED, self.n, des["filters"], des["rms"], fs)
+                d = signals_np.simulate(signals_np.discrete_matrices(pp, fs, des["plant_method"]), road)
+            desired.append(d)
+        self.desired = np.stack(desired)
+        if c["models"] is not None:
+            m = recorded.load_models(c["models"]["file"], "control.models.file")
+            self.models = np.stack([m] * len(self.seeds))
+        else:  # identify per seed with the ID settings (as the sweep does); not differentiated
+            import jax
+
+            from qcar_jax import tune
+
+            h_id = {"log_mu_n": jnp.log(jnp.asarray(self.id_mu, dtype)), "leakage": jnp.asarray(idc["leakage"], dtype)}
+            ident = jax.jit(lambda x_, y_: tune.id_run(h_id, x_, y_, idc["n_taps"], normalized=idc["normalized"],
+                                                       eps=idc["eps"], mu_schedule=self.id_schedule)[0])
+            self.models = np.stack([np.asarray(ident(jnp.asarray(x, dtype), jnp.asarray(y, dtype)), float)
+                                    for x, y in zip(self.x_id, self.y_id)])
+        self.schedule = sweep_stages.schedule_fn(c["mu_schedule"], fs)
+
+    def _sweep_seeds(self):
+        for a in self.sweep.axes:
+            if a.path == "seed":
+                return [int(v) for v in a.values]
+        return [int(self.cfg["seed"])]
+
+    # ---- θ <-> settings
+    def theta_layout(self) -> list[tuple[str, int]]:
+        return [(p, 2 if p.endswith("mu_normalized") else 1) for p in self.opts["params"]]
+
+    def theta_names(self) -> list[str]:
+        names = []
+        for p, size in self.theta_layout():
+            if size == 2:
+                names += [f"log {p}.{q}" for q in PATHS]
+            elif p.endswith("reference"):
+                names.append(f"{p} angle [rad]")
+            else:
+                names.append(f"log {p}")
+        return names
+
+    def theta_from_cfg(self, cfg: dict) -> np.ndarray:
+        out = []
+        for p, _ in self.theta_layout():
+            sec = cfg[p.split(".")[0]]
+            if p.endswith("mu_normalized"):
+                out += list(np.log(_mu_pair(sec)))
+            elif p.endswith("leakage"):
+                if not sec["leakage"] > 0:
+                    _fail(p, "must be > 0 to be tuned (it is tuned on a log scale); start from a small positive value")
+                out.append(math.log(sec["leakage"]))
+            elif p.endswith("floor"):
+                pn = sec["power_normalization"]
+                if pn is None:
+                    _fail("control.power_normalization", "is off (null): set {floor: ...} to tune its floor")
+                out.append(math.log(pn["floor"]))
+            else:  # reference -> angle: [w_s, w_u] = [sin φ, cos φ]
+                w = _reference_weights(sec["reference"])
+                out.append(math.atan2(w[0], w[1]))
+        return np.asarray(out, float)
+
+    def cfg_from_theta(self, theta) -> dict:
+        cfg = copy.deepcopy(self.cfg)
+        i = 0
+        for p, size in self.theta_layout():
+            sec = cfg[p.split(".")[0]]
+            v = np.asarray(theta[i : i + size], float)
+            i += size
+            if p.endswith("mu_normalized"):
+                sec["mu_normalized"] = {q: float(x) for q, x in zip(PATHS, np.exp(v))}
+                if "mu_ratio_sprung" in sec:
+                    sec["mu_ratio_sprung"] = None
+            elif p.endswith("leakage"):
+                sec["leakage"] = float(np.exp(v[0]))
+            elif p.endswith("floor"):
+                sec["power_normalization"] = {**sec["power_normalization"], "floor": float(np.exp(v[0]))}
+            else:
+                sec["reference"] = [float(np.sin(v[0])), float(np.cos(v[0]))]
+        return cfg
+
+    def hyper(self, theta, cfg=None):
+        """The hyperparameter dict of :mod:`qcar_jax.tune` (traceable in ``theta``)."""
+        import jax.numpy as jnp
+
+        cfg = self.cfg if cfg is None else cfg
+        sec = cfg["control"] if self.stage == "control" else cfg["id"]
+        dt = self.dtype
+        h = {"log_mu_n": jnp.log(jnp.asarray(_mu_pair(sec), dt)), "leakage": jnp.asarray(sec["leakage"], dt)}
+        if self.stage == "control":
+            h["reference"] = jnp.asarray(_reference_weights(sec["reference"]), dt)
+            if sec["power_normalization"] is not None:
+                h["log_power_floor"] = jnp.log(jnp.asarray(sec["power_normalization"]["floor"], dt))
+        if theta is None:
+            return h
+        i = 0
+        for p, size in self.theta_layout():
+            v = theta[i : i + size]
+            i += size
+            if p.endswith("mu_normalized"):
+                h["log_mu_n"] = v
+            elif p.endswith("leakage"):
+                h["leakage"] = jnp.exp(v[0])
+            elif p.endswith("floor"):
+                h["log_power_floor"] = v[0]
+            else:
+                h["reference"] = jnp.stack([jnp.sin(v[0]), jnp.cos(v[0])])
+        return h
+
+    # ---- metrics
+    def _chunk(self):
+        c = self.opts["checkpoint_chunk"]
+        return None if c == 0 else c
+
+    def loss_fn(self):
+        """``(loss(theta, *args) -> seed-mean metric [dB], args)`` for
+        :func:`qcar_jax.tune.multistart_adam` (the signals travel as ``args``)."""
+        import jax.numpy as jnp
+
+        from qcar_jax import tune
+
+        o = self.opts
+        window = self.cfg["engine"]["final_window"]
+        if self.stage == "id":
+            idc = self.cfg["id"]
+            x, y = jnp.asarray(self.x_id, self.dtype), jnp.asarray(self.y_id, self.dtype)
+
+            def loss(theta, x_, y_):
+                return tune.id_metric(self.hyper(theta), x_, y_, idc["n_taps"], metric=o["metric"], window=window,
+                                      path_weights=o["path_weights"], normalized=idc["normalized"], eps=idc["eps"],
+                                      chunk=self._chunk(), mu_schedule=self.id_schedule)
+
+            return loss, (x, y)
+        c = self.cfg["control"]
+        d, m = jnp.asarray(self.desired, self.dtype), jnp.asarray(self.models, self.dtype)
+
+        def loss(theta, d_, m_, dss_):
+            return tune.control_metric(self.hyper(theta), d_, dss_, m_, n_taps=c["n_taps"], delay=c["delay"],
+                                       fs=self.fs, metric=o["metric"], window=window, path_weights=o["path_weights"],
+                                       **self._control_static(c))
+
+        return loss, (d, m, self.dss)
+
+    def _control_static(self, c):
+        return {"variant": c["variant"], "drive_limit": c["drive_limit"], "dac_delay": int(c["dac_delay"]),
+                "mu_schedule": self.schedule, "chunk": self._chunk()}
+
+    def _runner(self, cfg: dict):
+        """Jitted forward run of ``cfg`` (cached by its static settings): ``(hyper, a, b) ->
+        (error, reference signal, extra)`` for one seed."""
+        import jax
+
+        from qcar_jax import tune
+
+        if not hasattr(self, "_runners"):
+            self._runners = {}
+        if self.stage == "id":
+            idc = cfg["id"]
+            key = ("id", idc["n_taps"], idc["normalized"], idc["eps"])
+            if key not in self._runners:
+                def run(h, x, y):
+                    w, e = tune.id_run(h, x, y, idc["n_taps"], normalized=idc["normalized"], eps=idc["eps"],
+                                       mu_schedule=self.id_schedule)
+                    return e, y, w
+                self._runners[key] = jax.jit(run)
+        else:
+            c = cfg["control"]
+            key = ("control", c["n_taps"], c["delay"], c["variant"], c["drive_limit"], int(c["dac_delay"]))
+            if key not in self._runners:
+                def run(h, d, m):
+                    e, d_del, _, p_f = tune.control_run(h, d, self.dss, m, n_taps=c["n_taps"], delay=c["delay"],
+                                                        fs=self.fs, **self._control_static(c))
+                    return e, d_del, p_f
+                self._runners[key] = jax.jit(run)
+        return self._runners[key]
+
+    def evaluate(self, cfg: dict) -> dict:
+        """Sweep-style metrics of ``cfg`` on every seed (forward runs), means over seeds."""
+        import jax.numpy as jnp
+
+        window = self.cfg["engine"]["final_window"]
+        run = self._runner(cfg)
+        h = self.hyper(None, cfg)
+        pairs = zip(self.x_id, self.y_id) if self.stage == "id" else zip(self.desired, self.models)
+        rows, third = [], []
+        for a, b in pairs:
+            e, ref, x3 = run(h, jnp.asarray(a, self.dtype), jnp.asarray(b, self.dtype))
+            rows.append(_row(e, ref, window, self.fs))
+            third.append(np.asarray(x3, float))
+        extra = {"excitation_power": self.excitation_power}
+        if self.stage == "id":
+            extra["models"] = third[0]
+        else:
+            extra["filtered_reference_power"] = np.mean(third, axis=0)
+            extra["desired_power"] = np.mean(self.desired**2, axis=(0, 1))
+            extra["models"] = self.models[0]
+        out = {k: float(np.mean([r[k] for r in rows])) for k in rows[0] if k != "diverged"}
+        out["db_reduction_min"] = min(out["db_reduction_sprung"], out["db_reduction_unsprung"])
+        out["rms_error_pct_max_over_seeds"] = float(np.max([r["rms_error_pct_max"] for r in rows]))
+        out["diverged"] = any(r["diverged"] for r in rows)
+        out["per_seed"] = rows
+        out["_extra"] = extra
+        return out
+
+
+def _samples(duration_s, signal, fs: float, default_s: float) -> int:
+    """Run length in samples: ``duration_s``, else a recorded file's length, else the default."""
+    if duration_s is not None:
+        return int(round(duration_s * fs))
+    if isinstance(signal, dict) and "file" in signal:
+        return int(signal["n_samples"])
+    return int(round(default_s * fs))
+
+
+def _schedule_for_rig(spec):
+    """A sweep ``mu_schedule`` in the rig-settings vocabulary (constant | exponential_decay in s)."""
+    if spec == "constant" or spec is None:
+        return "constant"
+    (name, args), = spec.items()
+    if name == "exponential_decay" and "transition_s" in args and args.get("init_value", 1.0) == 1.0:
+        out = {"decay_rate": args["decay_rate"], "transition_s": args["transition_s"]}
+        for k in ("transition_begin_s", "staircase"):
+            if k in args:
+                out[k] = args[k]
+        if args.get("end_value") is not None:
+            out["end_value_ratio"] = args["end_value"]
+        return {"exponential_decay": out}
+    raise ValueError(f"control.mu_schedule: {spec!r} has no rig-settings form (constant or exponential_decay "
+                     "with transition_s); tune with one of those to write best.yaml")
+
+
+@functools.lru_cache(maxsize=4)
+def _metrics_fn(window: int, fs: float):
+    """Jitted per-path metrics of one run, as the sweep reports them (:mod:`qcar_jax.metrics`)."""
+    import jax
+
+    from qcar_jax import metrics as qm
+
+    def fn(e, d):
+        return (qm.rms_error_pct(e, d, window), qm.db_reduction(e, d, fs, window), qm.diverged(e, d, window))
+
+    return jax.jit(fn)
+
+
+def _row(e, d, window: int, fs: float) -> dict:
+    """Per-path metrics of one run: ``e``/``d`` ``(n, 2)`` error and desired (delayed desired for
+    control) [G] → rms_error_pct, db_reduction, convergence_time_s per path, diverged."""
+    from qcar_jax import metrics as qm
+
+    rms, dbr, div = (np.asarray(v) for v in _metrics_fn(int(window), float(fs))(e, d))
+    try:
+        conv = np.asarray(qm.convergence_time_s(np.asarray(e, float), fs, final_window=window), float)
+    except ValueError:  # run shorter than the convergence window
+        conv = np.full(2, np.nan)
+    r = {}
+    for k, p in enumerate(PATHS):
+        r[f"rms_error_pct_{p}"] = float(rms[k])
+        r[f"db_reduction_{p}"] = float(dbr[k])
+        r[f"convergence_time_s_{p}"] = float(conv[k])
+    r["rms_error_pct_max"] = float(np.max(rms))
+    r["diverged"] = bool(np.any(div))
+    return r
+
+
+def _reference_weights(ref) -> list[float]:
+    if ref == "unsprung":
+        return [0.0, 1.0]
+    if ref == "sprung":
+        return [1.0, 0.0]
+    return [float(ref[0]), float(ref[1])]
+
+
+def initial_points(theta0: np.ndarray, names: list[str], n_starts: int, spread: float) -> np.ndarray:
+    """``(n_starts, P)``: the start, then deterministic perturbations (numpy seed 0) of up to
+    ±log(spread) in each log-parameter and ±0.5 rad in an angle."""
+    rng = np.random.default_rng(0)
+    scale = np.array([0.5 if "angle" in n else math.log(spread) for n in names])
+    extra = rng.uniform(-1.0, 1.0, (n_starts - 1, theta0.size)) * scale
+    return np.concatenate([theta0[None], theta0[None] + extra])
+
+
+# --------------------------------------------------------------------------- outputs
+def rig_settings(sweep, cfg: dict, evaluation: dict, start_eval: dict, loss_db: float, start_db: float) -> dict:
+    """``qcar-rig-settings/1`` mapping of a tuned configuration."""
+    from qcar_jax import __version__
+
+    idc, c = cfg["id"], cfg["control"]
+    exc = idc["excitation"]
+    exc_out = ({"filters": [{"order": 4, "cutoff_hz": 60.0}], "rms": 0.05} if "file" in exc
+               else {"filters": [dict(f) for f in exc["filters"]], "rms": exc["rms"]})
+    idmu = _mu_pair(idc)
+    out = {
+        "schema": "qcar-rig-settings/1",
+        "fs": float(cfg["fs"]),
+        "identification": {
+            "excitation": exc_out,
+            "n_taps": int(idc["n_taps"]),
+            "mu_normalized": {q: float(v) for q, v in zip(PATHS, idmu)},
+            "normalized": bool(idc["normalized"]),
+            "leakage": float(idc["leakage"]),
+            "duration_s": float(_samples(idc["duration_s"], exc, cfg["fs"], 60.0) / cfg["fs"]),
+        },
+        "control": {
+            "variant": c["variant"],
+            "reference": c["reference"],
+            "n_taps": int(c["n_taps"]),
+            "delay": int(c["delay"]),
+            "mu_normalized": {q: float(v) for q, v in zip(PATHS, _mu_pair(c))},
+            "mu_schedule": _schedule_for_rig(c["mu_schedule"]),
+            "leakage": float(c["leakage"]),
+            "power_normalization": None if c["power_normalization"] is None else {"floor": float(c["power_normalization"]["floor"])},
+            "drive_limit": None if c["drive_limit"] is None else float(c["drive_limit"]),
+        },
+        "provenance": {
+            "sweep": f"{sweep.name} (qcar tune)",
+            "sweep_sha256": sweep.sha256,
+            "package_version": __version__,
+            "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        },
+    }
+    ex = evaluation["_extra"]
+    tuned = {}
+    if ex.get("excitation_power") is not None:
+        tuned["excitation_power"] = float(ex["excitation_power"])
+    if "filtered_reference_power" in ex:
+        tuned["filtered_reference_power"] = {q: float(v) for q, v in zip(PATHS, ex["filtered_reference_power"])}
+        tuned["desired_power"] = {q: float(v) for q, v in zip(PATHS, ex["desired_power"])}
+    out["tuned_at"] = tuned
+    m = {k: v for k, v in evaluation.items() if isinstance(v, float) and math.isfinite(v)}
+    m["diverged"] = bool(evaluation["diverged"])
+    m["tune_metric_db"] = float(loss_db)
+    m["tune_start_metric_db"] = float(start_db)
+    out["metrics"] = m
+    return out
+
+
+def metric_figure(res, names: list[str]):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    it = np.arange(res.history.shape[0])
+    for k in range(res.history.shape[1]):
+        line, = ax.plot(it, res.history[:, k], marker=".", lw=1.2, label=f"start {k}")
+        rej = np.flatnonzero(~res.accepted[:, k]) + 1 if res.accepted.size else np.array([], int)
+        if rej.size:
+            ax.plot(rej, res.history[rej, k], "x", color=line.get_color(), ms=7)
+    ax.plot([], [], "kx", label="rejected step (lr halved)")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("metric [dB] (seed mean)")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title("qcar tune: Adam on " + ", ".join(names), fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
+def comparison_markdown(rows: list[tuple[str, dict]], loss_label: str, info: dict, seeds, n_samples: int, fs: float) -> str:
+    keys = ["tune_metric_db", "rms_error_pct_sprung", "rms_error_pct_unsprung", "rms_error_pct_max",
+            "rms_error_pct_max_over_seeds", "db_reduction_sprung", "db_reduction_unsprung",
+            "convergence_time_s_sprung", "convergence_time_s_unsprung"]
+    lines = [
+        "# qcar tune: tuned vs start",
+        "",
+        (f"Same data for every row: seeds {list(seeds)}, {n_samples} samples at {fs:g} Hz; metrics are means "
+         f"over the seeds (the `max_over_seeds` column is the worst seed). `tune_metric_db` = {loss_label}."),
+        "",
+        "| settings | " + " | ".join(keys) + " | diverged |",
+        "|---" * (len(keys) + 2) + "|",
+    ]
+    for label, ev in rows:
+        vals = []
+        for k in keys:
+            v = ev.get(k)
+            vals.append("" if v is None else f"{v:.4g}")
+        lines.append(f"| {label} | " + " | ".join(vals) + f" | {'yes' if ev.get('diverged') else 'no'} |")
+    rep = info.get("reported_metrics")
+    if rep:
+        lines += ["", f"As reported by the sweep for its best row ({info['path']}; one seed):", ""]
+        show = {k: v for k, v in rep.items() if k.startswith(("rms_error_pct", "db_reduction"))}
+        lines.append("| " + " | ".join(show) + " |")
+        lines.append("|---" * len(show) + "|")
+        lines.append("| " + " | ".join(f"{v:.4g}" if isinstance(v, (int, float)) else str(v) for v in show.values()) + " |")
+    if info.get("selection"):
+        s = info["selection"]
+        lines += ["", f"Sweep selection: {s.get('metric')} ({s.get('aggregate')}) = {s.get('value')}"]
+    return "\n".join(lines) + "\n"
+
+
+# --------------------------------------------------------------------------- CLI
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("file", metavar="FILE.yaml",
+                   help="a sweep file with an optional tune: section, or {sweep: SWEEP.yaml, tune: {...}} (docs/tuning.md)")
+    p.add_argument("--out", metavar="DIR", help="output folder (default: <output.dir of the sweep>-tune, else runs/<name>-tune)")
+    p.add_argument("--start", metavar="BEST.yaml", help="start from a sweep's best.yaml (overrides tune.start)")
+    p.add_argument("--iterations", type=int, help="override tune.iterations")
+    p.add_argument("--starts", type=int, help="override tune.starts")
+    p.add_argument("--quiet", action="store_true", help="no per-iteration progress")
+
+
+def run(args) -> int:
+    sweep, opts = load_tune_file(args.file, args.start)
+    if args.iterations is not None:
+        if args.iterations < 0:
+            raise ValueError(f"--iterations must be >= 0, got {args.iterations}")
+        opts["iterations"] = args.iterations
+    if args.starts is not None:
+        if args.starts < 1:
+            raise ValueError(f"--starts must be >= 1, got {args.starts}")
+        opts["starts"] = args.starts
+    out_dir = args.out or (sweep.config["output"]["dir"].rstrip("/") + "-tune")
+    if os.path.exists(out_dir) and not os.path.isdir(out_dir):
+        raise ValueError(f"--out {out_dir}: exists and is not a directory")
+    cfg0, info = start_config(sweep, opts["start"])
+
+    import jax
+
+    if sweep.config["precision"] == "float64":
+        jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+
+    from qcar_jax import settings as rig_settings_mod
+    from qcar_jax import tune
+    from qcar_jax.io import atomic_path, write_json_atomic, write_text_atomic
+
+    dtype = jnp.float64 if sweep.config["precision"] == "float64" else jnp.float32
+    prob = Problem(sweep, cfg0, opts, dtype)
+    names = prob.theta_names()
+    theta0 = prob.theta_from_cfg(cfg0)
+    starts = initial_points(theta0, names, opts["starts"], opts["spread"])
+    n_samples = prob.id_n if prob.stage == "id" else prob.n
+    loss_label = (f"10·log10 of the {'final-window' if opts['metric'] == 'final_window' else 'time-weighted'} "
+                  f"error power / desired power, weights {opts['path_weights']} [sprung, unsprung]")
+    if not args.quiet:
+        print(f"qcar tune {sweep.name!r} (stage {prob.stage}): {len(names)} parameters ({', '.join(names)}), "
+              f"{opts['starts']} starts, seeds {prob.seeds}, {n_samples} samples, {opts['iterations']} iterations")
+
+    def progress(it, loss, ok):
+        if not args.quiet:
+            print(f"  iteration {it:3d}: metric " + " ".join(f"{v:8.3f}" for v in loss)
+                  + "  accepted " + "".join("+" if a else "x" for a in ok) + " dB", flush=True)
+
+    loss, loss_args = prob.loss_fn()
+    res = tune.multistart_adam(loss, jnp.asarray(starts, dtype), args=loss_args, iterations=opts["iterations"],
+                               learning_rate=opts["learning_rate"], explode=opts["explode_db"],
+                               lr_decay=opts["lr_decay"], min_learning_rate=opts["min_learning_rate"],
+                               callback=progress)
+    finite = np.isfinite(res.loss)
+    if not finite.any():
+        raise ValueError("every start diverged (non-finite metric); lower the starting step sizes")
+    k_best = int(np.nanargmin(np.where(finite, res.loss, np.inf)))
+    cfg_best = prob.cfg_from_theta(res.theta[k_best])
+    ev_start = prob.evaluate(cfg0)
+    ev_best = prob.evaluate(cfg_best)
+    ev_start["tune_metric_db"] = float(res.start_loss[0])
+    ev_best["tune_metric_db"] = float(res.loss[k_best])
+    settings = rig_settings(sweep, cfg_best, ev_best, ev_start, res.loss[k_best], res.start_loss[0])
+
+    os.makedirs(out_dir, exist_ok=True)
+    rig_settings_mod.dump(settings, os.path.join(out_dir, "best.yaml"))
+    rig_settings_mod.dump_models(os.path.join(out_dir, "best_models.npz"), ev_best["_extra"]["models"])
+    fig = metric_figure(res, names)
+    with atomic_path(os.path.join(out_dir, "tune_metric.png")) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    start_label = "grid best (tune.start, re-evaluated here)" if info["kind"] == "best.yaml" else "start (the file's values)"
+    md = comparison_markdown([(start_label, ev_start), ("tuned", ev_best)], loss_label, info, prob.seeds, n_samples, prob.fs)
+    write_text_atomic(os.path.join(out_dir, "comparison.md"), md)
+    strip = lambda ev: {k: v for k, v in ev.items() if k != "_extra"}
+    write_json_atomic(os.path.join(out_dir, "tune.json"), {
+        "sweep": sweep.name, "sweep_file": sweep.source, "stage": prob.stage, "start": info, "options": opts,
+        "parameters": names, "seeds": prob.seeds, "n_samples": n_samples,
+        "starts": starts, "theta": res.theta, "loss_db": res.loss, "start_loss_db": res.start_loss,
+        "history_db": res.history, "accepted": res.accepted.astype(int), "learning_rate": res.learning_rate,
+        "best_start": k_best, "start_evaluation": strip(ev_start), "tuned_evaluation": strip(ev_best),
+    })
+    if not args.quiet:
+        print(md)
+        print(f"Wrote best.yaml, best_models.npz, tune_metric.png, comparison.md, tune.json to {out_dir}")
+    return 0
