@@ -37,6 +37,7 @@ __all__ = [
     "simulate",
     "frequency_response",
     "impulse_response",
+    "with_input_delay",
     "resonances",
     "modes",
 ]
@@ -265,6 +266,31 @@ def simulate(dss: StateSpace, u: jax.Array, x0: jax.Array | None = None, *, retu
 
     xf, y = jax.lax.scan(step, x0, u.astype(dtype))
     return (y, xf) if return_state else y
+
+
+def with_input_delay(dss: StateSpace, n: int) -> StateSpace:
+    """The discrete model behind ``n`` samples of pure input delay: y_k = P(u_{k−n}).
+
+    States ``[x, q_1 … q_n]`` with q_1 the oldest held input: x' = A x + B q_1,
+    q_i' = q_{i+1}, q_n' = u, y = C x + D q_1. The delay line is appended to the state (``n_states + n`` states), so it simulates,
+    vmaps and differentiates like any other model. A rig loop that reads the sensors, then
+    computes and writes the command, acts one sample late: ``qcar rig`` is ``n = 1``.
+    """
+    _check_discrete(dss)
+    n = int(n)
+    if n < 0:
+        raise ValueError(f"n (input delay) must be an integer >= 0 samples, got {n!r}")
+    if n == 0:
+        return dss
+    A, B, C, D = (jnp.asarray(m) for m in dss[:4])
+    ns = A.shape[0]
+    dt = A.dtype
+    top = jnp.concatenate([A, B, jnp.zeros((ns, n - 1), dt)], axis=1)
+    shift = jnp.concatenate([jnp.zeros((n, ns), dt), jnp.eye(n, n, 1, dtype=dt)], axis=1)
+    A2 = jnp.concatenate([top, shift], axis=0)
+    B2 = jnp.zeros((ns + n, 1), dt).at[ns + n - 1, 0].set(1.0)  # newest input enters the end
+    C2 = jnp.concatenate([C, D, jnp.zeros((C.shape[0], n - 1), dt)], axis=1)
+    return StateSpace(A2, B2, C2, jnp.zeros_like(D), dss.dt)
 
 
 def frequency_response(ss: StateSpace, freqs_hz) -> jax.Array:

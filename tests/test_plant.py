@@ -218,3 +218,20 @@ def test_bad_inputs_rejected(thesis):
         plant.simulate(c, np.zeros(10))
     with pytest.raises(ValueError, match="zeta"):
         QuarterCarParams.from_damping_ratio(1.0, 1.0, 1.0, 1.0, -0.1)
+
+
+@pytest.mark.parametrize("n", [1, 2, 5])
+def test_with_input_delay_shifts_the_response(thesis, n):
+    """Against scipy: the delayed model's output is the plain model's, n samples later."""
+    d = plant.discretize(plant.continuous_ss(thesis), 1000.0, "tustin")
+    u = np.random.default_rng(7).standard_normal(400)
+    _, y_ref, _ = scipy.signal.dlsim((*_np(d), 1e-3), u)
+    y = np.asarray(plant.simulate(plant.with_input_delay(d, n), u))
+    np.testing.assert_allclose(y[n:], y_ref[:-n], rtol=1e-9, atol=1e-12)
+    np.testing.assert_array_equal(y[:n], 0.0)
+    h = np.asarray(plant.frequency_response(plant.with_input_delay(d, n), [10.0]))
+    h0 = np.asarray(plant.frequency_response(d, [10.0]))
+    np.testing.assert_allclose(h, h0 * np.exp(-2j * np.pi * 10.0 * n / 1000.0), rtol=1e-9)
+    assert plant.with_input_delay(d, 0) is d
+    with pytest.raises(ValueError, match="input delay"):
+        plant.with_input_delay(d, -1)
