@@ -78,7 +78,7 @@ def test_vmapped_rows_equal_individual_runs(ctl):
     s, r = ctl
     # index = variant, mu, n_taps, delay, power normalisation, seed (2 values each, last fastest):
     # these rows cover both values of every axis
-    picks = [0, 29, 42, 53]
+    picks = [0, 29, 42, 52]  # none of them diverges on the default plant (rig loop delay 1)
     n_div = 0
     for i in picks:
         ref = _individual(r.stage, i)
@@ -88,7 +88,10 @@ def test_vmapped_rows_equal_individual_runs(ctl):
             continue
         for m in ("rms_error_pct", "db_reduction"):
             got = np.array([r.rows[f"{m}_sprung"][i], r.rows[f"{m}_unsprung"][i]])
-            np.testing.assert_allclose(got, ref[m], rtol=1e-9, err_msg=f"row {i} {m}")
+            # a dB figure near 0 (row 29 sprung: 0.577 dB) has no relative precision of its own:
+            # allow 1e-8 dB absolute (a 2e-9 relative change of the error power) on top of rtol 1e-9
+            np.testing.assert_allclose(got, ref[m], rtol=1e-9, atol=1e-8 if m == "db_reduction" else 0,
+                                       err_msg=f"row {i} {m}")
         got = np.array([r.rows["convergence_time_s_sprung"][i], r.rows["convergence_time_s_unsprung"][i]])
         np.testing.assert_allclose(got, ref["convergence_time_s"], atol=1e-9)
     assert len({s.value(i, "control.variant") for i in picks}) == 2

@@ -32,8 +32,12 @@ value (anti-windup). Every clipped sample is counted.
 
 Watchdog → fault (freeze, ramp down, record why): non-finite values; an accelerometer beyond
 ±``accel_range_g`` (±10 G, §6.1.1); the adaptation error power, relative to the signal's
-power (both smoothed over ``watch_tau_s``), rising ``divergence_db`` above its running
-minimum (the minimum floored at ``divergence_floor_db``, −40 dB); sustained clipping (smoothed clip fraction above ``clip_fraction``); a burst of lost
+power (both smoothed over ``watch_tau_s``), rising ``divergence_db`` above the running
+minimum of the same ratio smoothed over the longer ``watch_min_tau_s`` (the minimum floored at
+``divergence_floor_db``, −40 dB). The baseline is the slow ratio because the minimum of a
+noisy short-window estimate is biased low and keeps falling with run length: a converged
+prewhitened FxLMS on a 0.2 s window swings ±10 dB, so its lucky dips once set a baseline
+20 dB under a later ordinary excursion (a false fault); sustained clipping (smoothed clip fraction above ``clip_fraction``); a burst of lost
 samples (``max_lost_burst``) or ``max_silence_s`` without a sample.
 """
 
@@ -80,6 +84,7 @@ class RigOptions:
     accel_range_g: float = 10.0  # [--accel-range-g]
     divergence_db: float = 20.0  # [--divergence-db]
     watch_tau_s: float = 0.2
+    watch_min_tau_s: float = 2.0  # smoothing of the ratio whose running minimum is the divergence baseline
     watch_delay_s: float = 1.0  # after a phase's ramp-in, before the running minimum is tracked
     clip_fraction: float = 0.2
     clip_tau_s: float = 0.5
@@ -92,7 +97,7 @@ class RigOptions:
     seed: int = 0  # [--seed] excitation noise
 
     def __post_init__(self):
-        positive = ("stroke_m", "velocity_limit_m_s", "ramp_down_s", "accel_range_g", "divergence_db", "watch_tau_s", "clip_tau_s", "max_silence_s", "signal_floor_g2", "nlms_eps")
+        positive = ("stroke_m", "velocity_limit_m_s", "ramp_down_s", "accel_range_g", "divergence_db", "watch_tau_s", "watch_min_tau_s", "clip_tau_s", "max_silence_s", "signal_floor_g2", "nlms_eps")
         for name in positive:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -266,6 +271,7 @@ class Runner:
         dx_max = o.velocity_limit_m_s * dt
         arange = o.accel_range_g
         a_w = dt / o.watch_tau_s
+        a_m = dt / o.watch_min_tau_s
         a_c = dt / o.clip_tau_s
         thr = 10.0 ** (o.divergence_db / 10.0)
         floor = o.signal_floor_g2
@@ -313,6 +319,7 @@ class Runner:
         cmd = 0.0
         pe0 = pe1 = 0.0
         ps0 = ps1 = 0.0
+        qe0 = qe1 = qs0 = qs1 = 0.0  # slow (watch_min_tau_s) powers of the baseline
         rmin0 = rmin1 = math.inf
         clip_ema = 0.0
         last_seq = -1
@@ -363,8 +370,9 @@ class Runner:
             ramp_j = 0
 
         def reset_watch():
-            nonlocal pe0, pe1, ps0, ps1, rmin0, rmin1, clip_ema
+            nonlocal pe0, pe1, ps0, ps1, qe0, qe1, qs0, qs1, rmin0, rmin1, clip_ema
             pe0 = pe1 = ps0 = ps1 = 0.0
+            qe0 = qe1 = qs0 = qs1 = 0.0
             rmin0 = rmin1 = math.inf
             clip_ema = 0.0
 
@@ -550,16 +558,22 @@ class Runner:
                         pe1 += a_w * (e1 * e1 - pe1)
                         ps0 += a_w * (s0 * s0 - ps0)
                         ps1 += a_w * (s1 * s1 - ps1)
+                        qe0 += a_m * (e0 * e0 - qe0)
+                        qe1 += a_m * (e1 * e1 - qe1)
+                        qs0 += a_m * (s0 * s0 - qs0)
+                        qs1 += a_m * (s1 * s1 - qs1)
                         if j >= n_watch:
                             r0 = pe0 / (ps0 if ps0 > floor else floor)
                             r1 = pe1 / (ps1 if ps1 > floor else floor)
-                            if r0 < rmin0:
-                                rmin0 = r0 if r0 > r_floor else r_floor
-                            if r1 < rmin1:
-                                rmin1 = r1 if r1 > r_floor else r_floor
+                            b0 = qe0 / (qs0 if qs0 > floor else floor)
+                            b1 = qe1 / (qs1 if qs1 > floor else floor)
+                            if b0 < rmin0:
+                                rmin0 = b0 if b0 > r_floor else r_floor
+                            if b1 < rmin1:
+                                rmin1 = b1 if b1 > r_floor else r_floor
                             if r0 > thr * rmin0 or r1 > thr * rmin1:
                                 which = "sprung" if r0 > thr * rmin0 else "unsprung"
-                                fault("divergence", seq, f"{which} error power rose {o.divergence_db:g} dB above its running minimum (relative to the signal's power)")
+                                fault("divergence", seq, f"{which} error power rose {o.divergence_db:g} dB above its running minimum (relative to the signal's power; minimum of the {o.watch_min_tau_s:g} s average)")
                     clip_ema += a_c * ((1.0 if clip & (CLIP_STROKE | CLIP_VELOCITY) else 0.0) - clip_ema)
                     if clip_ema > o.clip_fraction and state < RAMP_DOWN:
                         fault("clipping", seq, f"{clip_ema * 100:.0f}% of recent samples hit the stroke or velocity limit")

@@ -402,6 +402,47 @@ def _plant_check(out, raw, path, ctx):
             raise SweepError(_join(path, missing[0].split()[0]), f"missing: with preset: null give all of m_s, m_u, k_s, k_u and c_s or zeta (missing {missing})")
     if out["c_s"] is not None and out["zeta"] is not None:
         raise SweepError(_join(path, "zeta"), "give c_s or zeta, not both")
+    if out.get("effects", 0) is None:
+        del out["effects"]  # no effects section: the plant mapping is exactly the linear one's
+
+
+EFFECT_PRESETS = {"ideal": "ideal", "rig-like": "rig_like", "rig_like": "rig_like"}
+
+
+def _effects(value, path, ctx):
+    """``plant.effects``: ``{preset: ideal | rig-like, <RigEffects field>: value, ...}`` (or a
+    preset name) -> every field resolved (``qcar_jax.rig.effects_numpy.resolve_effects``)."""
+    if value is None:
+        return None
+    from qcar_jax.rig import effects_numpy
+
+    if isinstance(value, str):
+        value = {"preset": value}
+    if not isinstance(value, Mapping):
+        raise SweepError(path, f"must be a preset name {list(EFFECT_PRESETS)} or a mapping {{preset, <field>: value}}, got {value!r}")
+    spec = dict(value)
+    preset = spec.get("preset", "ideal")
+    if preset not in EFFECT_PRESETS:
+        raise SweepError(_join(path, "preset"), f"must be one of {list(EFFECT_PRESETS)}, got {preset!r}{_did_you_mean(preset, EFFECT_PRESETS)}")
+    spec["preset"] = EFFECT_PRESETS[preset]
+    fields = effects_numpy.FIELDS
+    for k in spec:
+        if k != "preset" and k not in fields:
+            raise SweepError(_join(path, k), f"unknown key{_did_you_mean(k, fields)}; allowed: preset, {', '.join(fields)}")
+    for k, v in spec.items():  # YAML 1.1 reads 1e-3 as a string
+        if isinstance(v, str) and k in effects_numpy.VALUE_DEFAULTS:
+            try:
+                spec[k] = float(v)
+            except ValueError:
+                raise SweepError(_join(path, k), f"must be a number, got the string {v!r}") from None
+    try:
+        out = effects_numpy.resolve_effects(spec)
+    except (ValueError, TypeError) as exc:
+        msg = str(exc)
+        m = re.match(r"effects\.([A-Za-z_]+)", msg)
+        where = _join(path, m.group(1)) if m and m.group(1) in fields else path
+        raise SweepError(where, msg) from None
+    return {"preset": spec["preset"], **out}
 
 
 def _id_check(out, raw, path, ctx):
@@ -426,6 +467,9 @@ PLANT = Section({
     "c_s": Number(None, ge=0, nullable=True, unit="N s/m"),
     "zeta": Number(None, ge=0, nullable=True),
     "method": Str("tustin", choices=("tustin", "zoh")),
+    # qcar rig reads the sensors, then writes the command: on the rig the plant acts one sample late
+    "input_delay_samples": Number(1, integer=True, ge=0, unit="samples"),
+    "effects": Custom(_effects, None),  # rig effects (docs/rig_effects.md); absent = the linear plant
 }, check=_plant_check)
 
 ID = Section({
@@ -456,7 +500,78 @@ CONTROL = Section({
     "dac_delay": Number(0, integer=True, ge=0, unit="samples"),
 }, check=_control_check)
 
-AGGREGATES = ("max_over_seeds", "mean_over_seeds", "median_over_seeds", "min_over_seeds")
+def _twr_reference(value, path, ctx):
+    if isinstance(value, str):
+        return Str(choices=("unsprung", "sprung", "both"))(value, path, ctx)
+    if isinstance(value, list) and len(value) == 2:
+        w = [Number(ge=0)(v, _join(path, i), ctx) for i, v in enumerate(value)]
+        if w[0] == 0 and w[1] == 0:
+            raise SweepError(path, "weights [w_sprung, w_unsprung] must not both be 0")
+        return w
+    raise SweepError(path, f"must be 'unsprung', 'sprung', 'both' or weights [w_sprung, w_unsprung], got {value!r}")
+
+
+def _band(value, path, ctx):
+    if not (isinstance(value, list) and len(value) == 2):
+        raise SweepError(path, f"must be [f_lo, f_hi] in Hz, got {value!r}")
+    lo, hi = (Number(ge=0)(v, _join(path, i), ctx) for i, v in enumerate(value))
+    if not lo < hi <= ctx.fs / 2:
+        raise SweepError(path, f"must satisfy 0 <= f_lo < f_hi <= fs/2 = {ctx.fs / 2:g} Hz, got {value!r}")
+    return [lo, hi]
+
+
+def _noise_rms(value, path, ctx):
+    if isinstance(value, list):
+        if len(value) != 2:
+            raise SweepError(path, f"must be a number >= 0 or [sprung, unsprung] in G, got {value!r}")
+        return [Number(ge=0)(v, _join(path, i), ctx) for i, v in enumerate(value)]
+    return Number(ge=0)(value, path, ctx)
+
+
+def _twr_check(out, raw, path, ctx):
+    n_id = round(out["id_duration_s"] * ctx.fs)
+    if out["nperseg"] > n_id:
+        raise SweepError(_join(path, "nperseg"), f"must be <= the identification record ({n_id} samples = twr.id_duration_s * fs), got {out['nperseg']}")
+    if out["noverlap"] is not None and out["noverlap"] >= out["nperseg"]:
+        raise SweepError(_join(path, "noverlap"), f"must be < nperseg ({out['nperseg']}), got {out['noverlap']}")
+
+
+# stage: twr — the keys of qcar_jax.twr.DEFAULTS (same defaults; twr.twr_config re-validates)
+TWR = Section({
+    "alpha": Number(1.0, gt=0),
+    "regularization": Number(1e-3, ge=0),
+    "rcond": Number(0.0, ge=0),
+    "initial_gain": Number(1.0, gt=0),
+    "drive_limit": Number(None, gt=0, nullable=True, unit="m/s"),
+    "reference": Custom(_twr_reference, "unsprung"),
+    "band_hz": Custom(_band, [0.5, 100.0]),
+    "taper_hz": Number(5.0, ge=0, unit="Hz"),
+    "min_coherence": Number(0.0, ge=0, le=1),
+    "nperseg": Number(4096, integer=True, ge=8, unit="samples"),
+    "noverlap": Number(None, integer=True, ge=0, nullable=True, unit="samples"),
+    "window": Str("hann"),
+    "id_duration_s": Number(60.0, gt=0, unit="s"),
+    "excitation": Section({"filters": Custom(_filters, [{"order": 4, "cutoff_hz": 60.0, "btype": "low"}]),
+                           "rms": Number(0.05, gt=0, unit="m/s")}),
+    "noise_rms": Custom(_noise_rms, 0.0),
+    "n_iter": Number(8, integer=True, ge=1),
+    "seed": Number(None, integer=True, ge=0, nullable=True),  # null: the configuration's seed
+    "overhead_s_per_iteration": Number(0.0, ge=0, unit="s"),
+}, check=_twr_check)
+
+
+AGGREGATES = ("max_over_seeds", "mean_over_seeds", "median_over_seeds", "min_over_seeds", "robust")
+
+
+def _over(value, path, ctx):
+    """``metric.over``: the axes a ``robust`` aggregate takes the worst case over."""
+    if value is None:
+        return None
+    if not isinstance(value, list) or not value or not all(isinstance(v, str) for v in value):
+        raise SweepError(path, f"must be a non-empty list of axis paths (e.g. [seed, plant.effects.friction_n]), got {value!r}")
+    if len(set(value)) != len(value):
+        raise SweepError(path, f"has repeated paths {value!r}")
+    return list(value)
 
 ENGINE = Section({
     "tap_strategy": Str("auto", choices=("auto", "masked", "grouped"), sweepable=False),
@@ -502,10 +617,12 @@ def _top_fields(stage: str | None) -> dict[str, V]:
             "goal": Str("minimize", choices=("minimize", "maximize"), sweepable=False),
             "aggregate": Str("max_over_seeds", choices=AGGREGATES, sweepable=False),
             "tolerance": Number(0.0, ge=0, sweepable=False),
+            "over": Custom(_over, None, sweepable=False),  # aggregate: robust only
         }, sweepable=False),
         "output": OUTPUT,
         "engine": ENGINE,
         "grid": GRID,
+        **({"twr": TWR} if stage == "twr" else {}),
     }
 
 
@@ -837,6 +954,7 @@ def parse_sweep(raw, *, base_dir: str = ".", source: str | None = None, sha256: 
             raise SweepError(where, f"has repeated values {values!r}")
         axes.append(Axis(path, tuple(values), dict(spec)))
 
+    _check_metric_over(cfg, axes)
     n_grid = 1
     for a in axes:
         n_grid *= len(a.values)
@@ -884,6 +1002,24 @@ def parse_sweep(raw, *, base_dir: str = ".", source: str | None = None, sha256: 
     return sweep
 
 
+def _check_metric_over(cfg: dict, axes: list) -> None:
+    """``metric.over`` names axes (or ``seed``) and goes with ``aggregate: robust`` only;
+    plant effects only for the id / control stages."""
+    m = cfg["metric"]
+    paths = [a.path for a in axes]
+    if m["aggregate"] == "robust":
+        if m["over"] is None:
+            raise SweepError("metric.over", "missing: aggregate: robust needs over: [seed, plant.effects.<field>, ...] (axes to take the worst case over)")
+        for i, p in enumerate(m["over"]):
+            if p != "seed" and p not in paths:
+                raise SweepError(f"metric.over.{i}", f"{p!r} is not an axis of this sweep{_did_you_mean(p, paths)}; axes: {paths}")
+    elif m["over"] is not None:
+        raise SweepError("metric.over", f"applies to aggregate: robust only (aggregate is {m['aggregate']!r})")
+    eff = [cfg["plant"].get("effects")] + [a for a in axes if a.path.startswith("plant.effects")]
+    if cfg["stage"] == "twr" and any(e is not None for e in eff):
+        raise SweepError("plant.effects", "stage twr runs on the linear plant only (twr.twr_sweep takes a StateSpace); remove plant.effects")
+
+
 def _validator_at(path: str) -> V | None:
     node: Any = Section(_top_fields(None))
     for p in split_path(path):
@@ -911,7 +1047,7 @@ def _check_combinations(sweep: Sweep) -> None:
     id_len = np.array([_samples(d, e, fs, 60.0) for d, e in zip(col("id.duration_s"), col("id.excitation"))])
     id_taps = np.array(col("id.n_taps"))
     bad = id_taps > id_len
-    needs_id = sweep.stage == "id" or any(m is None for m in col("control.models"))
+    needs_id = sweep.stage == "id" or (sweep.stage == "control" and any(m is None for m in col("control.models")))
     if needs_id and bad.any():
         problems.append((where_of("id.n_taps"), bad, f"n_taps longer than the identification data ({int(id_len[bad][0])} samples)"))
     if sweep.stage == "control":

@@ -3,7 +3,9 @@
 :func:`initialize` calls :func:`jax.distributed.initialize` with the coordinator address,
 process count and process id from the flags (``--coordinator``, ``--num-processes``,
 ``--process-id``), else the environment (``JAX_COORDINATOR_ADDRESS``, ``JAX_NUM_PROCESSES``,
-``JAX_PROCESS_ID``), else JAX's cluster auto-detection (SLURM, Open MPI, ...).
+``JAX_PROCESS_ID``), else JAX's cluster auto-detection (SLURM, Open MPI, ...). With all three
+given, auto-detection is off and the process keeps every local device (auto-detection under
+SLURM or Open MPI gives each process the one GPU of its local rank).
 
 Every process plans the same chunks; chunk ``k`` of a phase belongs to process
 ``k mod P``. At the end of each phase the processes exchange their chunks' results with
@@ -61,6 +63,10 @@ def initialize(coordinator=None, num_processes=None, process_id=None, timeout_s:
     import jax
 
     kw = resolve_args(coordinator, num_processes, process_id)
+    if None not in kw.values():
+        # all three given: no cluster auto-detection, so every local device stays visible (under
+        # SLURM/Open MPI auto-detection JAX gives each process one GPU, by its local rank)
+        kw["cluster_detection_method"] = "deactivate"
     try:
         jax.distributed.initialize(**kw, initialization_timeout=int(timeout_s),
                                    heartbeat_timeout_seconds=int(max(10, min(100, timeout_s))))
@@ -69,6 +75,9 @@ def initialize(coordinator=None, num_processes=None, process_id=None, timeout_s:
                                   ("--process-id", "process_id")) if kw[k] is None]
         hint = f" (give {', '.join(missing)} or their JAX_* variables)" if missing else ""
         raise ValueError(f"--distributed: {exc}{hint}") from None
+    except RuntimeError as exc:  # e.g. the coordinator did not answer within timeout_s
+        raise ValueError(f"--distributed: could not join the run at {kw['coordinator_address'] or '(auto-detected)'} "
+                         f"within {timeout_s} s (--distributed-timeout): {str(exc).splitlines()[0]}") from None
     return jax.process_index(), jax.process_count()
 
 

@@ -57,8 +57,7 @@ class Executor:
         self.is_writer = self.rank == 0
         self._phase = 0
         self._chunk = 0
-        self._phase_name = None
-        self._mine: list = []  # (chunk, jobs, results, seconds) run or loaded here in this phase
+        self._mine: list = []  # (chunk, jobs, results, seconds, log info) run or loaded here in this phase
         self._remote_logs: dict = {}
         self._info: dict = {}
         self.quiet = True
@@ -86,8 +85,8 @@ class Executor:
 
     # ---- running
     def run_chunk(self, batch, jobs: np.ndarray, padded: np.ndarray, g_max: int, on_segment) -> dict:
-        """Per-job results ``{name: (len(jobs) or len(padded), ...)}`` of one chunk, or ``{}``
-        when another process runs it."""
+        """Per-job results ``{name: (len(jobs), ...)}`` of one chunk (computed, or loaded from
+        its resume record), or ``{}`` when another process runs it."""
         k = self._chunk
         self._chunk += 1
         owner = k % self.size
@@ -108,7 +107,7 @@ class Executor:
             if self.store is not None:
                 self.store.save(self._phase, k, jobs, self._phase_label(label), res)
         if self.size > 1:
-            self._mine.append((k, np.asarray(jobs), res, round(time.perf_counter() - t0, 3)))
+            self._mine.append((k, np.asarray(jobs), res, round(time.perf_counter() - t0, 3), dict(self._info)))
         return res
 
     def _phase_label(self, batch_label: str) -> str:
@@ -147,14 +146,14 @@ class Executor:
             break
         if n_jobs is None:
             n_jobs = 1 + max((int(np.max(c[1])) for c in chunks), default=-1)
-        for k, jobs, res, seconds in chunks:  # in chunk order, as the one-process engine fills
+        for k, jobs, res, seconds, info in chunks:  # in chunk order, as the one-process engine fills
             for name, v in res.items():
                 v = np.asarray(v)[: len(jobs)]
                 if name not in full:
                     full[name] = np.full((n_jobs,) + v.shape[1:], np.nan if v.dtype.kind == "f" else 0, v.dtype)
                 full[name][jobs] = v
             if k in self._remote_logs:
-                self._remote_logs.pop(k)["seconds"] = seconds
+                self._remote_logs.pop(k).update(info, seconds=seconds)
         self._remote_logs = {}
         return full
 

@@ -21,6 +21,7 @@ import numpy as np
 import yaml
 
 from qcar_jax.io import atomic_path, write_json_atomic, write_text_atomic
+from qcar_jax.sweep import robust
 from qcar_jax.sweep.config import Sweep
 
 _METRIC_PREFIXES = ("rms_error_pct", "db_reduction", "convergence_time_s", "wiener", "id_rms_error_pct", "diverged")
@@ -32,13 +33,16 @@ _AGG = {
     "mean_over_seeds": np.mean,
     "median_over_seeds": np.median,
     "min_over_seeds": np.min,
+    "robust": np.max,  # the worst case of a minimised metric (plots); select() uses robust.aggregate_fn (goal-aware)
 }
 
 
 def _groups(sweep: Sweep) -> tuple[np.ndarray, list[list[int]]]:
+    """Rows grouped by their settings up to the seed (``robust``: up to the ``metric.over`` axes)."""
+    over = robust.over_paths(sweep)
     keys, members, gid = {}, [], np.empty(len(sweep), int)
     for i in range(len(sweep)):
-        k = sweep.group_key(i)
+        k = sweep.group_key(i) if over == ("seed",) else robust.group_key(sweep, i, over)
         if k not in keys:
             keys[k] = len(members)
             members.append([])
@@ -51,7 +55,7 @@ def select(sweep: Sweep, rows: dict) -> dict:
     """Pick the best configuration; returns a dict with ``index`` (row for best.yaml, or None),
     ``group`` rows, the aggregated ``value``, and a ranked ``top`` list of groups."""
     m = sweep.config["metric"]
-    name, goal, agg, tol = m["name"], m["goal"], _AGG[m["aggregate"]], m["tolerance"]
+    name, goal, agg, tol = m["name"], m["goal"], robust.aggregate_fn(m["aggregate"], m["goal"]), m["tolerance"]
     _gid, members = _groups(sweep)
     vals = np.asarray(rows[name], float)
     div = np.asarray(rows["diverged"], bool)
@@ -152,7 +156,8 @@ def _group_summary(sweep: Sweep, rows: dict, g: dict, name: str) -> dict:
     for k in keys:
         v = np.asarray(rows[k], float)[idx]
         agg[k] = {"mean": _num(np.mean(v)), "max": _num(np.max(v)), "min": _num(np.min(v))}
-    overrides = {q: v for q, v in sweep.rows[idx[0]].items() if q != "seed"}
+    over = robust.over_paths(sweep)
+    overrides = {q: v for q, v in sweep.rows[idx[0]].items() if q not in over}
     return {"settings": overrides, "seeds": [sweep.value(i, "seed") for i in idx], "rows": idx,
             "diverged": bool(g["diverged"]), name: g["value"], "over_seeds": agg}
 
@@ -222,12 +227,15 @@ def write_outputs(result, out_dir: str, *, plots: bool = True, log=print) -> dic
     for i in top_rows + base_rows[:1]:
         traces[i] = stage.trace(i)
     trace_s = time.perf_counter() - t_tr
-    if best_i is not None:
+    if best_i is not None and getattr(stage, "writes_rig_settings", True):
         settings = stage.rig_settings(best_i, traces[best_i])
         settings["metrics"] = {k: v for k, v in _metrics_of(rows, best_i).items()
                                if v is not None and k.startswith(_METRIC_PREFIXES)}
         _dump_settings(settings, os.path.join(out_dir, "best.yaml"), traces[best_i].get("models"), notes)
         files += ["best.yaml", "best_models.npz"]
+    if hasattr(stage, "write_extra"):  # stage-specific files (stage twr: best_twr.yaml, best_drive.npy, ...)
+        best_metrics = {k: v for k, v in _metrics_of(rows, best_i).items()} if best_i is not None else {}
+        files += stage.write_extra(out_dir, best_i, traces.get(best_i), best_metrics)
     if plots:
         from qcar_jax.sweep import plots as plotmod
 
@@ -257,6 +265,7 @@ def write_outputs(result, out_dir: str, *, plots: bool = True, log=print) -> dic
         "selected": None,
         "baseline": None,
         "top": [_group_summary(sweep, rows, t, sel["aggregate"]) for t in sel["top"]],
+        "robust": robust.summary(sweep, rows, sel, _groups(sweep)[1]),
         "notes": notes,
         "files": files + ["summary.json"],
     }
@@ -267,7 +276,7 @@ def write_outputs(result, out_dir: str, *, plots: bool = True, log=print) -> dic
     if base_rows:
         bvals = np.asarray(rows[sel["metric"]], float)[base_rows]
         bdiv = bool(np.asarray(rows["diverged"])[base_rows].any())
-        g = {"rows": base_rows, "value": float(_AGG[sel["aggregate"]](bvals)) if not bdiv else math.nan, "diverged": bdiv}
+        g = {"rows": base_rows, "value": float(robust.aggregate_fn(sel["aggregate"], sel["goal"])(bvals)) if not bdiv else math.nan, "diverged": bdiv}
         summary["baseline"] = {"label": sweep.baseline_label, **_group_summary(sweep, rows, g, sel["aggregate"]),
                                "metrics": [_metrics_of(rows, i) for i in base_rows]}
     summary["timings"]["outputs_s"] = round(time.perf_counter() - t0, 3)

@@ -48,12 +48,22 @@ def register_stage(info: StageInfo) -> None:
     STAGES[info.name] = info
 
 
-register_stage(StageInfo("id", "qcar_jax.sweep.stages:IdStage", ("id",)))
+# id / control: the vectorised stages of qcar_jax.sweep.stages, or, when plant.effects turns any
+# rig effect on, the same experiments closed around the rig-like plant (sweep/effects_stage.py)
+register_stage(StageInfo("id", "qcar_jax.sweep.effects_stage:id_stage", ("id",)))
 register_stage(
     StageInfo(
         "control",
-        "qcar_jax.sweep.stages:ControlStage",
+        "qcar_jax.sweep.effects_stage:control_stage",
         ("id", "control"),
         extra_metrics=tuple(f"{m}_{p}" for m in ("id_rms_error_pct", "wiener_joint_rms_error_pct") for p in PATHS),
+    )
+)
+register_stage(
+    StageInfo(
+        "twr",
+        "qcar_jax.sweep.twr_stage:TwrStage",
+        ("twr", "control"),
+        extra_metrics=("rig_time_s", "n_iter", "drive_rms", "coherence_band_mean_sprung", "coherence_band_mean_unsprung"),
     )
 )

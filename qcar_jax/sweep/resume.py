@@ -12,7 +12,7 @@ deterministic chunk plan; the record also holds the chunk's job indices, checked
 
 The manifest is a fingerprint of everything that decides the chunk plan and the numbers:
 the sweep file's SHA-256 (and of the data files it names), precision, tap strategy, memory
-budget, devices per process, process count, package and JAX versions. ``--resume`` with a
+budget, devices per process, process count, package version and source code, JAX version. ``--resume`` with a
 different fingerprint is refused (:class:`ResumeMismatch`, a ``ValueError``: exit status 2).
 A fresh run (no ``--resume``) discards the old records when it records its first chunk;
 a run that wrote its outputs removes its records.
@@ -73,6 +73,23 @@ def _file_hashes(sweep) -> dict:
     return out
 
 
+def _source_hash() -> str:
+    """SHA-256 over the qcar_jax package's Python sources (a code change can change the numbers)."""
+    import qcar_jax
+
+    root = os.path.dirname(os.path.abspath(qcar_jax.__file__))
+    h = hashlib.sha256()
+    for folder, dirs, files in sorted(os.walk(root)):
+        dirs.sort()
+        for nm in sorted(files):
+            if nm.endswith(".py"):
+                path = os.path.join(folder, nm)
+                h.update(os.path.relpath(path, root).encode() + b"\0")
+                with open(path, "rb") as fh:
+                    h.update(hashlib.sha256(fh.read()).digest())
+    return h.hexdigest()
+
+
 def fingerprint(sweep, *, max_memory: int, tap_strategy, devices: int, processes: int) -> dict:
     """The manifest fields that must match for records to be reused (see the module docstring)."""
     import jax
@@ -88,6 +105,7 @@ def fingerprint(sweep, *, max_memory: int, tap_strategy, devices: int, processes
         "devices": int(devices),
         "processes": int(processes),
         "qcar_jax": __version__,
+        "qcar_jax_source_sha256": _source_hash(),
         "jax": jax.__version__,
     }
 
@@ -100,6 +118,7 @@ _OPTION_NAMES = {
     "devices": "--devices (devices per process)",
     "processes": "the number of processes (--distributed)",
     "qcar_jax": "the qcar-jax version",
+    "qcar_jax_source_sha256": "the qcar-jax source code (sha256 of its .py files)",
     "jax": "the JAX version",
 }
 
@@ -120,6 +139,7 @@ class ChunkStore:
         self.sweep_file = sweep_file
         self.resume = resume
         self._started = False
+        self._made_run_dir = False
         self.loaded = 0
         self.saved = 0
 
@@ -189,6 +209,7 @@ class ChunkStore:
     def _start(self) -> None:
         if self._started:
             return
+        self._made_run_dir = not os.path.exists(self.run_dir)
         os.makedirs(self.dir, exist_ok=True)
         for nm in os.listdir(self.dir):  # a fresh run: drop an earlier run's records
             if _RECORD.match(nm) or nm == "manifest.json" or nm.endswith(".tmp"):
@@ -221,4 +242,7 @@ class ChunkStore:
         shutil.rmtree(self.dir, ignore_errors=True)
         with contextlib.suppress(OSError):
             os.rmdir(self.root)  # only when empty (other processes' folders stay)
+        if self._made_run_dir:
+            with contextlib.suppress(OSError):
+                os.rmdir(self.run_dir)  # a run that failed before writing anything leaves no folder
         self._started = False

@@ -45,11 +45,15 @@ def continuous_matrices(p: plant.QuarterCarParams):
     return A, B, C, D
 
 
-def discrete_matrices(p: plant.QuarterCarParams, fs: float, method: str):
-    """Discretised ``(A, B, C, D)`` float64 (``scipy.signal.cont2discrete``; tustin = bilinear)."""
+def discrete_matrices(p: plant.QuarterCarParams, fs: float, method: str, input_delay: int = 0):
+    """Discretised ``(A, B, C, D)`` float64 (``scipy.signal.cont2discrete``; tustin = bilinear),
+    optionally behind ``input_delay`` samples of pure delay (see :func:`qcar_jax.plant.with_input_delay`)."""
     A, B, C, D = continuous_matrices(p)
     m = {"tustin": "bilinear", "zoh": "zoh"}[method]
     Ad, Bd, Cd, Dd, _ = scipy.signal.cont2discrete((A, B, C, D), 1.0 / fs, method=m)
+    if input_delay:
+        d = plant.with_input_delay(plant.StateSpace(Ad, Bd, Cd, Dd, 1.0 / fs), int(input_delay))
+        return tuple(np.asarray(x, float) for x in d[:4])
     return Ad, Bd, Cd, Dd
 
 

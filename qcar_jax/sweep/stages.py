@@ -342,7 +342,8 @@ class _IdRunner:
 
 def id_signals(spec: dict, fs: float):
     """``(x (n,), d (n, 2))`` float64 for an ID group spec ``{seed, plant, excitation, n}``."""
-    mats = signals_np.discrete_matrices(signals_np.plant_params(spec["plant"]), fs, spec["plant"]["method"])
+    mats = signals_np.discrete_matrices(signals_np.plant_params(spec["plant"]), fs, spec["plant"]["method"],
+                                        spec["plant"].get("input_delay_samples", 0))
     exc = spec["excitation"]
     n = spec["n"]
     if "file" in exc:
@@ -613,7 +614,7 @@ class ControlStage(_StageBase):
         else:
             road = signals_np.shaped_noise(spec["seed"], signals_np.STREAM_DESIRED, n, des["filters"], des["rms"], fs)
             d = signals_np.simulate(signals_np.discrete_matrices(pp, fs, des["plant_method"]), road)
-        mats = signals_np.discrete_matrices(pp, fs, spec["plant"]["method"])
+        mats = signals_np.discrete_matrices(pp, fs, spec["plant"]["method"], spec["plant"].get("input_delay_samples", 0))
         models = self._models(spec["models"])
         ref = spec["reference"]
         inputs, f, wh = fxlms.prepare(jnp.asarray(d, dtype), jnp.asarray(models, dtype), 0, reference=ref,
@@ -716,16 +717,20 @@ class ControlStage(_StageBase):
 
             models = np.zeros((C, 2, l_id))
             wh = np.zeros((C, 2, wh_len))
-            A = np.zeros((C, 4, 4))
-            B = np.zeros((C, 4))
-            Cm = np.zeros((C, 2, 4))
+            # plants of different state counts (plant.input_delay_samples) share one scan,
+            # zero-padded: the padding states start at zero and stay there
+            ns = max(sig[local[g]]["mats"][0].shape[0] for g in self.gid[jobs])
+            A = np.zeros((C, ns, ns))
+            B = np.zeros((C, ns))
+            Cm = np.zeros((C, 2, ns))
             D = np.zeros((C, 2))
             for c, g in enumerate(self.gid[jobs]):
                 s = sig[local[g]]
                 models[c, :, : s["models"].shape[1]] = s["models"]
                 wh[c, :, : s["whitening"].shape[1]] = np.asarray(s["whitening"], float)
                 a_, b_, c_, d_ = s["mats"]
-                A[c], B[c], Cm[c], D[c] = a_, b_[:, 0], c_, d_[:, 0]
+                k = a_.shape[0]
+                A[c, :k, :k], B[c, :k], Cm[c, :, :k], D[c] = a_, b_[:, 0], c_, d_[:, 0]
             params = fxlms.FxLMSParams(
                 mu=jnp.asarray(mu, dtype),
                 leakage=jnp.asarray([j.leakage for j in jl], dtype),
@@ -758,7 +763,7 @@ class ControlStage(_StageBase):
                 )
             else:
                 T, S = scan.plan_blocks(n, acc.window, self.engine["block"], int(self.engine["segment_s"] * self.fs))
-                state = scan.fx_init(C, L, 4, l_id, dac, wh_len, dtype)
+                state = scan.fx_init(C, L, ns, l_id, dac, wh_len, dtype)
                 state, accv = scan.run_segments(scan.fx_segment, state, acc.init(C, dtype), n, S, on_segment,
                                                 groups=groups, cfg=cfg, table=table, T=T, pad=pad, variant=variant, accumulate=acc)
             fin_d2 = np.empty((C, 2))

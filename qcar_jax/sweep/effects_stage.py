@@ -1,0 +1,246 @@
+"""``stage: id`` / ``stage: control`` on the rig-like plant (``plant.effects``, issue 11).
+
+:func:`id_stage` and :func:`control_stage` are the registry's runners of those stages. With no
+``plant.effects`` section, or with every effect off in every configuration, they return the
+vectorised :class:`~qcar_jax.sweep.stages.IdStage` / :class:`~qcar_jax.sweep.stages.ControlStage`
+unchanged (so an effects-off sweep is the ideal sweep, bit for bit). When any configuration
+turns an effect on, every configuration runs closed around :func:`qcar_jax.effects.make_rig`:
+
+* identification: the excitation is played through :func:`qcar_jax.effects.simulate_rig`
+  (sensor-noise key from the configuration's seed) and both paths are identified by LMS
+  (the same call as the ideal stage's trace, :func:`qcar_jax.lms.identify_plant`);
+* control: :func:`qcar_jax.effects_loop.control_on_rig` (variants ``fxlms`` / ``modified``)
+  with the models identified *on that rig variant*.
+
+Configurations run one after another (the rig's RK4 plant is a per-configuration scan; its
+effect parameters are pytree leaves, so a new value does not recompile). Metrics are
+:mod:`qcar_jax.metrics` on the full traces, over the same windows as the vectorised stages
+(``engine.final_window``; convergence: ``engine.convergence_window_s`` / ``window_s``).
+The Wiener floors assume a linear plant and are NaN here. ``plant.input_delay_samples`` adds
+to ``plant.effects.delay_samples`` (one transport delay).
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from qcar_jax.sweep import signals_np
+from qcar_jax.sweep.config import Sweep, SweepError
+from qcar_jax.sweep.stages import (
+    Batch,
+    ControlStage,
+    IdStage,
+    Phase,
+    _identify_full,
+    _smooth_s,
+    id_signals,
+    schedule_fn,
+)
+
+__all__ = ["RigControlStage", "RigIdStage", "control_stage", "effects_on", "id_stage"]
+
+STREAM_ID_NOISE, STREAM_CONTROL_NOISE = 2, 3  # sensor-noise key = fold_in(PRNGKey(seed), stream)
+
+
+def effects_on(sweep: Sweep) -> bool:
+    """True when any configuration turns a rig effect on."""
+    from qcar_jax.rig import effects_numpy
+
+    return any(p.get("effects") is not None and not effects_numpy.is_linear(p["effects"]) for p in sweep.column("plant"))
+
+
+def id_stage(sweep: Sweep, dtype, tap_strategy: str | None = None):
+    """The ``id`` stage: :class:`RigIdStage` when effects are on, else ``stages.IdStage``."""
+    return (RigIdStage if effects_on(sweep) else IdStage)(sweep, dtype, tap_strategy)
+
+
+def control_stage(sweep: Sweep, dtype, tap_strategy: str | None = None):
+    """The ``control`` stage: :class:`RigControlStage` when effects are on, else ``stages.ControlStage``."""
+    if not effects_on(sweep):
+        return ControlStage(sweep, dtype, tap_strategy)
+    from qcar_jax.effects_loop import LOOP_VARIANTS
+
+    bad = sorted({v for v in sweep.column("control.variant") if v not in LOOP_VARIANTS})
+    if bad:
+        raise SweepError("control.variant", f"{bad[0]!r} has no rig-like-plant loop; with plant.effects use one of {list(LOOP_VARIANTS)}")
+    return RigControlStage(sweep, dtype, tap_strategy)
+
+
+def _rig_of(plant_spec: dict):
+    """``(QuarterCarParams, RigEffects)`` of a validated ``plant`` section with effects."""
+    from qcar_jax.effects import RigEffects
+
+    eff = {k: v for k, v in plant_spec["effects"].items() if k != "preset"}
+    eff["delay_samples"] = int(eff["delay_samples"]) + int(plant_spec.get("input_delay_samples", 0) or 0)
+    return signals_np.plant_params(plant_spec), RigEffects.from_dict(eff)
+
+
+def _key(seed: int, stream: int):
+    return jax.random.fold_in(jax.random.PRNGKey(int(seed)), stream)
+
+
+def _metrics(error: np.ndarray, signal: np.ndarray, fs: float, engine: dict) -> dict:
+    """RMS error %, dB reduction, convergence time (each (2,)) and divergence (bool)."""
+    from qcar_jax import metrics
+
+    n = error.shape[0]
+    w = min(int(engine["final_window"]), n)
+    e, s = jnp.asarray(error), jnp.asarray(signal)  # float64 only when jax x64 is on
+    smooth = min(_smooth_s(engine), 0.4 * n / fs)  # (a short record: the window must fit)
+    block = min(float(engine["window_s"]), smooth)
+    div = bool(np.any(np.asarray(metrics.diverged(e, s, w))))
+    with np.errstate(all="ignore"):
+        conv = np.asarray(metrics.convergence_time_s(e, fs, window_s=smooth, final_window=w, block_s=block), float)
+    return {"rms_error_pct": np.asarray(metrics.rms_error_pct(e, s, w), float),
+            "db_reduction": np.asarray(metrics.db_reduction(e, s, fs, w), float),
+            "convergence_time_s": np.where(div, np.nan, conv), "diverged": div}
+
+
+def _one_batch(label: str, n_jobs: int, n_samples: int, run) -> Batch:
+    return Batch(label, np.arange(n_jobs), np.zeros(n_jobs, int), int(n_samples), 64 * int(n_samples), 0, run,
+                 max_chunk=1 << 30, kernel="rig")
+
+
+def _collect(outs: list[dict]) -> dict:
+    return {k: np.stack([np.asarray(o[k]) for o in outs]) for k in outs[0]}
+
+
+class _RigIdentifier:
+    """Rig identification of :class:`~qcar_jax.sweep.stages.IdJob` s (shared by both stages)."""
+
+    def __init__(self, runner, fs: float, dtype, engine: dict):
+        self.runner, self.fs, self.dtype, self.engine = runner, fs, dtype, engine
+
+    def identify(self, job) -> dict:
+        spec = self.runner.group_specs[job.group]
+        x, _ = id_signals(spec, self.fs)
+        pp, eff = _rig_of(spec["plant"])
+        from qcar_jax.effects import simulate_rig
+
+        y = np.asarray(simulate_rig(pp, eff, jnp.asarray(x, self.dtype), self.fs, _key(spec["seed"], STREAM_ID_NOISE)), float)
+        px = float(np.mean(x**2))
+        mun = np.asarray(job.mu_normalized, float)
+        mu = mun if job.normalized else mun / (job.n_taps * px)
+        res = _identify_full(x, y, mu, job, self.fs, self.dtype)
+        return {"x": x, "y": y, "px": px, "mu": mu, "mu_normalized": mun, "res": res}
+
+    def run(self, jobs: np.ndarray, want_weights: bool) -> dict:
+        outs = []
+        l_max = max(j.n_taps for j in self.runner.jobs)
+        for j in jobs:
+            r = self.identify(self.runner.jobs[int(j)])
+            err = np.asarray(r["res"].error, float)
+            o = _metrics(err, r["y"], self.fs, self.engine)
+            o.update(mu=r["mu"], mu_normalized=r["mu_normalized"], excitation_power=r["px"])
+            if want_weights:
+                w = np.asarray(r["res"].weights, float)
+                o["weights"] = np.pad(w, ((0, 0), (0, l_max - w.shape[1])))
+            outs.append(o)
+        return _collect(outs)
+
+
+_NOTE = ("plant effects on: every configuration ran on the rig-like plant (qcar_jax.effects / effects_loop), "
+         "one after another; the Wiener floors assume a linear plant and are NaN")
+
+
+class RigIdStage(IdStage):
+    """``stage: id`` with ``plant.effects``: LMS identification of the rig-like plant."""
+
+    def __init__(self, sweep: Sweep, dtype, tap_strategy: str | None = None):
+        super().__init__(sweep, dtype, tap_strategy)
+        self.rig = _RigIdentifier(self.runner, self.fs, dtype, self.engine)
+        self.runner.wiener = lambda: np.full((len(self.runner.jobs), 2), np.nan)
+        self.notes.append(_NOTE)
+
+    def phases(self) -> list[Phase]:
+        jobs = self.runner.jobs
+        n_max = max(j.n for j in jobs)
+
+        def batches():
+            return [_one_batch("identification on the rig-like plant", len(jobs), n_max, lambda jb, g, cb: self.rig.run(jb, False))]
+
+        return [Phase("identification", len(jobs), float(sum(j.n for j in jobs)), batches, self._done)]
+
+    def trace(self, i: int) -> dict:
+        r = self.rig.identify(self.runner.jobs[i])
+        res = r["res"]
+        return {"kind": "id", "fs": self.fs, "input": r["x"], "desired": r["y"], "error": np.asarray(res.error, float),
+                "output": np.asarray(res.output, float), "models": np.asarray(res.weights, float),
+                "excitation_power": r["px"], "mu": r["mu"], "mu_normalized": r["mu_normalized"]}
+
+
+class RigControlStage(ControlStage):
+    """``stage: control`` with ``plant.effects``: identification and FxLMS on the rig-like plant."""
+
+    def __init__(self, sweep: Sweep, dtype, tap_strategy: str | None = None):
+        super().__init__(sweep, dtype, tap_strategy)
+        self.rig = _RigIdentifier(self.id_runner, self.fs, dtype, self.engine)
+        self.notes.append(_NOTE)
+
+    def phases(self) -> list[Phase]:
+        out = []
+        if self.id_runner.jobs:
+            ids = self.id_runner.jobs
+            n_id = max(j.n for j in ids)
+
+            def id_batches():
+                return [_one_batch("identification on the rig-like plant", len(ids), n_id, lambda jb, g, cb: self.rig.run(jb, True))]
+
+            out.append(Phase("identification", len(ids), float(sum(j.n for j in ids)), id_batches, self._id_done))
+        n_max = max(j.n for j in self.jobs)
+
+        def batches():
+            return [_one_batch("control on the rig-like plant", len(self.jobs), n_max, lambda jb, g, cb: self._run_jobs(jb))]
+
+        out.append(Phase("control", len(self.jobs), float(sum(j.n for j in self.jobs)), batches, self._done))
+        return out
+
+    def _control(self, i: int):
+        from qcar_jax.effects_loop import control_on_rig
+
+        job = self.jobs[i]
+        spec = self.group_specs[job.group]
+        s = self.signals(job.group)
+        mu, mun = job.steps(s["f_power"])
+        pp, eff = _rig_of(spec["plant"])
+        dt = self.dtype
+        res = control_on_rig(
+            jnp.asarray(s["desired"], dt), pp, eff, jnp.asarray(s["models"], dt), job.n_taps, job.delay,
+            jnp.asarray(mu, dt), fs=self.fs, reference=spec["reference"], leakage=job.leakage,
+            power_normalization={"floor": job.floor} if job.floor > 0 else None,
+            drive_limit=None if math.isinf(job.drive_limit) else job.drive_limit, dac_delay=job.dac_delay,
+            variant=job.variant, mu_schedule=schedule_fn(job.schedule, self.fs), key=_key(spec["seed"], STREAM_CONTROL_NOISE),
+        )
+        return res, s, mu, mun
+
+    def _run_jobs(self, jobs: np.ndarray) -> dict:
+        outs = []
+        for j in jobs:
+            res, s, mu, mun = self._control(int(j))
+            d = np.asarray(s["desired"], float)
+            delay = self.jobs[int(j)].delay
+            dd = np.concatenate([np.zeros((delay, 2)), d[: d.shape[0] - delay]])
+            o = _metrics(np.asarray(res.error, float), dd, self.fs, self.engine)
+            o.update(mu=mu, mu_normalized=mun, f_power=np.asarray(s["f_power"], float), desired_power=np.asarray(s["desired_power"], float))
+            outs.append(o)
+        return _collect(outs)
+
+    def _wiener(self, r: dict):
+        nan = np.full((len(self.jobs), 2), np.nan)
+        return nan, nan.copy()
+
+    def trace(self, i: int) -> dict:
+        res, s, _mu, mun = self._control(i)
+        job = self.jobs[i]
+        k = self.id_of_row[i]
+        id_px = self.id_runner.power(self.id_runner.jobs[k]) if k >= 0 else None
+        return {"kind": "control", "fs": self.fs, "desired": s["desired"], "delay": job.delay,
+                "error": np.asarray(res.error, float), "response": np.asarray(res.response, float),
+                "drive": np.asarray(res.drive, float), "weights": np.asarray(res.weights, float),
+                "models": s["models"], "filtered_reference_power": np.asarray(res.filtered_reference_power, float),
+                "mu": np.asarray(res.mu, float), "mu_normalized": mun,
+                "desired_power": s["desired_power"], "excitation_power": id_px}

@@ -1,0 +1,226 @@
+"""``stage: twr`` — FRF-inverse iterative drive correction (:mod:`qcar_jax.twr`) as a sweep.
+
+The ``twr:`` section holds the keys of :data:`qcar_jax.twr.DEFAULTS` (every one may be an
+axis, ``twr.alpha``, ``twr.nperseg``, …); ``twr.seed: null`` (the default) uses the
+configuration's ``seed`` for the identification noise. The desired response is the control
+stage's: ``control.desired`` (shaped road noise through the plant, or a recorded file), of
+``duration_s`` (default 600 s; give it). The rig is the linear ``plant`` (discretised with
+``plant.method`` and ``plant.input_delay_samples``).
+
+Configurations are batched by desired-response group (seed × plant × desired × length) and
+:func:`qcar_jax.twr.static_signature` (one compilation each); each batch is one
+:func:`qcar_jax.twr.twr_sweep` call (a ``vmap`` over the rest).
+
+Columns (``results.csv``): ``rms_error_pct_<path>`` / ``db_reduction_<path>`` of the last
+playback (over the last ``engine.final_window`` samples), ``convergence_time_s_<path>`` = the
+*rig time* (identification + n × (playback + overhead)) at the playback from which the error
+stays within ±3 dB of its final value (:func:`qcar_jax.twr.convergence_iteration`),
+``wiener_*`` NaN (no FIR floor applies), ``diverged``, ``rig_time_s`` (all playbacks),
+``n_iter``, ``drive_rms`` (last drive, m/s), ``coherence_band_mean_<path>``. Per-playback
+metrics go to ``twr_iterations.csv``. TWR has no online rig settings: instead of
+``best.yaml`` the selected configuration is written to ``best_twr.yaml`` (its validated TWR
+settings and metrics) and its final drive to ``best_drive.npy`` ((n,) road velocity, m/s).
+"""
+
+from __future__ import annotations
+
+import csv
+import datetime
+import io
+import os
+
+import jax.numpy as jnp
+import numpy as np
+
+from qcar_jax.sweep import recorded, signals_np
+from qcar_jax.sweep.config import Sweep, SweepError, run_samples
+from qcar_jax.sweep.stages import PATHS, Batch, Phase, _derived, _Keyed, _per_path
+
+__all__ = ["TwrStage", "twr_settings"]
+
+
+def twr_settings(sweep: Sweep, i: int) -> dict:
+    """The :func:`qcar_jax.twr.twr_config` input of configuration ``i`` (plain mapping)."""
+    c = dict(sweep.value(i, "twr"))
+    if c.get("seed") is None:
+        c["seed"] = int(sweep.value(i, "seed"))
+    c["excitation"] = {"filters": [dict(f) for f in c["excitation"]["filters"]], "rms": c["excitation"]["rms"]}
+    return c
+
+
+class TwrStage:
+    """``stage: twr`` (see the module docstring); the :class:`~qcar_jax.sweep.stages.Stage` interface."""
+
+    name = "twr"
+    writes_rig_settings = False  # outputs: no best.yaml; write_extra writes best_twr.yaml / best_drive.npy
+
+    def __init__(self, sweep: Sweep, dtype, tap_strategy: str | None = None):
+        from qcar_jax import twr
+
+        self.sweep, self.dtype = sweep, dtype
+        self.fs = sweep.config["fs"]
+        self.engine = sweep.config["engine"]
+        self.tap_strategy = None
+        self.notes: list[str] = []
+        self.cfgs = []
+        for i in range(len(sweep)):
+            try:
+                self.cfgs.append(twr.twr_config(twr_settings(sweep, i), self.fs))
+            except ValueError as exc:
+                raise SweepError("twr", str(exc).removeprefix("twr config ")) from None
+        cols = {p: sweep.column(p) for p in ("seed", "plant", "control")}
+        self.groups = _Keyed()
+        self.specs = []
+        gid = []
+        for i in range(len(sweep)):
+            spec = {"seed": cols["seed"][i], "plant": cols["plant"][i], "desired": cols["control"][i]["desired"],
+                    "n": run_samples(sweep, i, "control")}
+            gid.append(self.groups.add(spec))
+        self.gid = np.array(gid, int)
+        self.sig = [twr.static_signature(c) for c in self.cfgs]
+        self.n_iter_max = max(c["n_iter"] for c in self.cfgs)
+        self._cache: dict = {}
+        self._results = None
+
+    # ---- signals
+    def signals(self, g: int):
+        """``(dss, desired (n, 2) G)`` of desired-response group ``g`` (float64 host copies cached)."""
+        if g not in self._cache:
+            spec = self.groups.values[g]
+            fs, n = self.fs, spec["n"]
+            pp = signals_np.plant_params(spec["plant"])
+            des = spec["desired"]
+            if "file" in des:
+                d = recorded.load_desired(des["file"], des.get("columns"), "control.desired.file")[:n] * des["scale"]
+            else:
+                road = signals_np.shaped_noise(spec["seed"], signals_np.STREAM_DESIRED, n, des["filters"], des["rms"], fs)
+                d = signals_np.simulate(signals_np.discrete_matrices(pp, fs, des["plant_method"]), road)
+            mats = signals_np.discrete_matrices(pp, fs, spec["plant"]["method"], spec["plant"].get("input_delay_samples", 0))
+            self._cache = {g: (mats, d)}  # one group at a time (batches are sorted by group)
+        mats, d = self._cache[g]
+        dss = signals_np.state_space(tuple(jnp.asarray(m, self.dtype) for m in mats), self.fs)
+        return dss, jnp.asarray(d, self.dtype)
+
+    def _window(self, g: int) -> int:
+        return min(int(self.engine["final_window"]), int(self.groups.values[g]["n"]))
+
+    def _run(self, jobs: np.ndarray, g: int) -> dict:
+        from qcar_jax import twr
+
+        dss, d = self.signals(g)
+        res = twr.twr_sweep([self.cfgs[int(j)] for j in jobs], dss=dss, desired=d, metrics_window=self._window(g))
+        N = self.n_iter_max
+
+        def pad(a):
+            a = np.asarray(a, float)
+            return np.concatenate([a, np.full((N - a.shape[0],) + a.shape[1:], np.nan)])
+
+        return {
+            "iter_rms_error_pct": np.stack([pad(r["rms_error_pct"]) for r in res]),
+            "iter_db_reduction": np.stack([pad(r["db_reduction"]) for r in res]),
+            "iter_drive_rms": np.stack([pad(r["drive_rms"]) for r in res]),
+            "iter_rig_time_s": np.stack([pad(r["rig_time_s"]) for r in res]),
+            "convergence_rig_time_s": np.stack([r["convergence_rig_time_s"] for r in res]).astype(float),
+            "coherence_band_mean": np.stack([r["coherence_band_mean"] for r in res]).astype(float),
+            "n_iter": np.array([r["config"]["n_iter"] for r in res], int),
+            "diverged": np.array([r["diverged"] for r in res], bool),
+        }
+
+    def phases(self) -> list[Phase]:
+        def batches():
+            out = []
+            keys = [(int(g), s) for g, s in zip(self.gid, self.sig)]
+            item = np.dtype(np.float64 if self.dtype == jnp.float64 else np.float32).itemsize
+            for key in dict.fromkeys(keys):
+                idx = np.array([i for i, k in enumerate(keys) if k == key], int)
+                g = key[0]
+                n = int(self.groups.values[g]["n"])
+                c0 = self.cfgs[int(idx[0])]
+                n_id = round(c0["id_duration_s"] * self.fs)
+                cb = item * (12 * n + 4 * n_id + 8 * c0["nperseg"]) + 1024
+                out.append(Batch(f"twr nperseg={c0['nperseg']} n_iter={c0['n_iter']}", idx, np.full(len(idx), g), n, cb,
+                                 item * 4 * n, lambda jobs, g_max, cb_, g=g: self._run(jobs, g), kernel="twr"))
+            return out
+
+        work = float(sum(c["n_iter"] * self.groups.values[g]["n"] for c, g in zip(self.cfgs, self.gid)))
+        return [Phase("twr", len(self.cfgs), work, batches, self._done)]
+
+    def _done(self, results: dict) -> None:
+        self._results = results
+
+    def rows(self) -> dict[str, np.ndarray]:
+        r = self._results
+        n = len(self.cfgs)
+        last = r["n_iter"] - 1
+        rows: dict[str, np.ndarray] = {}
+        _per_path(rows, "", "rms_error_pct", r["iter_rms_error_pct"][np.arange(n), last])
+        _per_path(rows, "", "db_reduction", r["iter_db_reduction"][np.arange(n), last])
+        _per_path(rows, "", "convergence_time_s", r["convergence_rig_time_s"])
+        _per_path(rows, "", "wiener_rms_error_pct", np.full((n, 2), np.nan))
+        _per_path(rows, "", "coherence_band_mean", r["coherence_band_mean"])
+        rows["rig_time_s"] = r["iter_rig_time_s"][np.arange(n), last]
+        rows["n_iter"] = r["n_iter"].astype(int)
+        rows["drive_rms"] = r["iter_drive_rms"][np.arange(n), last]
+        rows["diverged"] = r["diverged"].astype(bool)
+        _derived(rows)
+        return rows
+
+    def trace(self, i: int) -> dict:
+        """Configuration ``i`` re-run by :func:`qcar_jax.twr.twr_sweep`: its last playback."""
+        from qcar_jax import plant, twr
+
+        g = int(self.gid[i])
+        dss, d = self.signals(g)
+        res = twr.twr_sweep([self.cfgs[i]], dss=dss, desired=d, metrics_window=self._window(g))[0]
+        y = np.asarray(plant.simulate(dss, jnp.asarray(res["final_drive"], d.dtype)), float)
+        d = np.asarray(d, float)
+        return {"kind": "control", "fs": self.fs, "delay": 0, "desired": d, "error": d - y, "response": y,
+                "drive": np.asarray(res["final_drive"], float), "models": None, "twr": res}
+
+    def rig_settings(self, i: int, trace: dict) -> dict:  # pragma: no cover - never called (writes_rig_settings)
+        raise NotImplementedError("stage twr has no online rig settings; see best_twr.yaml")
+
+    # ---- outputs
+    def write_extra(self, out_dir: str, best_i, trace, metrics: dict) -> list[str]:
+        """``twr_iterations.csv`` (every configuration, every playback) and, for the selected
+        configuration, ``best_twr.yaml`` + ``best_drive.npy``. Returns the file names."""
+        import yaml
+
+        from qcar_jax import __version__
+        from qcar_jax.io import atomic_path, write_text_atomic
+
+        r = self._results
+        buf = io.StringIO()
+        w = csv.writer(buf, lineterminator="\n")
+        w.writerow(["config", "iteration", "rig_time_s", *(f"rms_error_pct_{p}" for p in PATHS),
+                    *(f"db_reduction_{p}" for p in PATHS), "drive_rms"])
+        for i in range(len(self.cfgs)):
+            for k in range(int(r["n_iter"][i])):
+                w.writerow([i, k + 1, f"{r['iter_rig_time_s'][i, k]:.9g}",
+                            *(f"{v:.9g}" for v in r["iter_rms_error_pct"][i, k]),
+                            *(f"{v:.9g}" for v in r["iter_db_reduction"][i, k]), f"{r['iter_drive_rms'][i, k]:.9g}"])
+        write_text_atomic(os.path.join(out_dir, "twr_iterations.csv"), buf.getvalue())
+        files = ["twr_iterations.csv"]
+        if best_i is None:
+            return files
+        c = self.cfgs[best_i]
+        tw = trace["twr"]
+        doc = {
+            "schema": "qcar-twr-settings/1",
+            "fs": float(self.fs),
+            "twr": {k: (list(v) if isinstance(v, tuple) else v) for k, v in c.items()},
+            "playback_s": float(trace["desired"].shape[0] / self.fs),
+            "per_iteration": {
+                "rig_time_s": [float(v) for v in tw["rig_time_s"]],
+                **{f"rms_error_pct_{p}": [float(v) for v in tw["rms_error_pct"][:, k]] for k, p in enumerate(PATHS)},
+            },
+            "metrics": metrics,
+            "provenance": {"sweep": self.sweep.name, "sweep_sha256": self.sweep.sha256, "package_version": __version__,
+                           "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")},
+        }
+        text = "# TWR settings of the selected configuration (no online rig settings; drive in best_drive.npy)\n"
+        write_text_atomic(os.path.join(out_dir, "best_twr.yaml"), text + yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, width=100))
+        with atomic_path(os.path.join(out_dir, "best_drive.npy")) as tmp, open(tmp, "wb") as fh:
+            np.save(fh, np.asarray(trace["drive"], float))
+        return files + ["best_twr.yaml", "best_drive.npy"]
+
