@@ -1,0 +1,202 @@
+"""The notebooks run top to bottom in fast mode, and match their reviewable sources.
+
+Each notebook is executed with nbclient in a fresh kernel of *this* interpreter (a kernel spec
+written to a temporary directory pointing at ``sys.executable``, so no installed Jupyter
+kernel is needed or used), with ``QCAR_FAST=1``, ``MPLBACKEND=Agg`` and a temporary
+``TMPDIR``. After the notebook's own cells the test appends one cell of checks against
+independent references (the state-space model's FRF, the least-squares Wiener floors, the
+rig-settings validator, the rig runner's own summary) and one that draws every figure, so a
+plot that fails to render fails the test. The three notebooks share a wall-time budget of
+3 minutes (issue 8); the timings (wall and CPU, kernel plus its subprocesses) are printed.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import pathlib
+import sys
+import time
+
+import pytest
+
+nbformat = pytest.importorskip("nbformat")
+nbclient = pytest.importorskip("nbclient")
+pytest.importorskip("ipykernel")
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+NB_DIR = ROOT / "notebooks"
+_spec = importlib.util.spec_from_file_location("qcar_notebooks_build", NB_DIR / "_build.py")
+_build = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(_build)
+
+BUDGET_S = 180.0  # all three notebooks, wall time
+NOTEBOOKS = [s.stem for s in _build.sources()]
+
+# Checks appended to each notebook (they run in the notebook's namespace, after its cells).
+CHECKS = {
+    "01_plant_and_identification": """
+import numpy as _np
+# the kept model reproduces the state-space FRF over the excited band (independent: plant.frequency_response)
+assert not sweep["diverged"][best].any()
+assert _np.median(err_db[:, 1]) < -25.0, _np.median(err_db[:, 1])   # unsprung: measured about -42 dB
+assert _np.median(err_db[:, 0]) < -15.0, _np.median(err_db[:, 0])   # sprung (150-tap truncation): about -28 dB
+# no frozen model beats the least-squares floor (numpy QR), and the kept one is within 2x of it
+_ok = ~sweep["diverged"].any(axis=1)
+assert _np.all(sweep["frozen_pct"][_ok] >= floor.rms_error_pct * (1 - 1e-6)), (sweep["frozen_pct"], floor.rms_error_pct)
+assert _np.all(ratio_to_floor[best] < 2.0), ratio_to_floor[best]
+assert sweep["diverged"][-1].all()  # mu_n = 1.5 is beyond the stability limit
+# a vmapped grid point equals a single identify_plant call of the same step
+_one = lms.identify_plant(x, y, MU_N_GRID[0] / (N_TAPS * jnp.mean(x**2)), N_TAPS)
+assert _np.allclose(_np.asarray(_one.weights), sweep["weights"][0], rtol=1e-9, atol=1e-12)
+""",
+    "02_fxlms_convergence": """
+import numpy as _np
+_k0 = index[tuple(sorted(base.items()))]
+assert not out["diverged"][_k0].any()
+assert out["db"][_k0, 1] > 15.0, out["db"][_k0]          # unsprung error power reduced (measured ~23 dB)
+# no run's final error is far below its Wiener floor (least squares on the true plant, numpy)
+_ok = ~out["diverged"].any(axis=1)
+assert _np.all(out["rms_pct"][_ok] > 0.8 * wf[_ok]), (out["rms_pct"][_ok], wf[_ok])
+# more taps never raise the floor (nested least-squares problems)
+_f150 = configs[index[tuple(sorted(dict(base, n_taps=min(TAPS_GRID)).items()))]]["wiener_pct"]
+_f350 = configs[_k0]["wiener_pct"]
+assert _np.all(_f350 <= _f150 * (1 + 1e-9)), (_f150, _f350)
+# the controller inverts the unsprung path over part of the desired band
+assert iq.band_hz[0] < 10.0 and iq.band_hz[1] > 30.0, iq.band_hz
+""",
+    "03_sweep_results": """
+import math as _m
+from qcar_jax import settings as _s
+_back = _s.load(export_dir / "best.yaml")
+for _p in PATHS:   # the exported unit-free steps are the picked row's
+    assert _m.isclose(_back["control"]["mu_normalized"][_p], float(res[f"mu_normalized_{_p}"][pick]), rel_tol=1e-6)
+assert pick == summary["selected"]["row"]
+assert _back["control"]["delay"] == int(res["control.delay"][pick])
+# the selected group is the best eligible one in the heatmap data (independent of summary.json's ranking)
+_vals = [v for v in gval.values() if _m.isfinite(v)]
+assert _m.isclose(summary["selected"][summary["selection"]["aggregate"]], min(_vals), rel_tol=1e-9)
+assert rig["stop_reason"] == "completed", rig["stop_reason"]
+assert rig["metrics_flat"]["rms_error_pct_unsprung"] < 60.0, rig["metrics_flat"]
+""",
+}
+MIN_FIGURES = {"01_plant_and_identification": 4, "02_fxlms_convergence": 4, "03_sweep_results": 2}
+
+DRAW_AND_TIME = """
+import json as _json, resource as _r
+import matplotlib.pyplot as _plt
+_n = _plt.get_fignums()
+for _f in _n:
+    _plt.figure(_f).canvas.draw()
+_self, _kids = _r.getrusage(_r.RUSAGE_SELF), _r.getrusage(_r.RUSAGE_CHILDREN)
+print(_json.dumps({"figures": len(_n), "cpu_s": _self.ru_utime + _self.ru_stime + _kids.ru_utime + _kids.ru_stime}))
+"""
+
+
+@pytest.fixture(scope="module")
+def kernel_specs(tmp_path_factory):
+    """A kernel spec manager that knows exactly one kernel, ``python3`` = this interpreter."""
+    from ipykernel.kernelspec import write_kernel_spec
+    from jupyter_client.kernelspec import KernelSpecManager
+
+    kernels = tmp_path_factory.mktemp("kernels")
+    # argv: [sys.executable, -m, ipykernel_launcher, -f, {connection_file}]
+    write_kernel_spec(str(kernels / "python3"))
+    spec = json.loads((kernels / "python3" / "kernel.json").read_text())
+    assert spec["argv"][0] == sys.executable
+    return KernelSpecManager(kernel_dirs=[str(kernels)], ensure_native_kernel=False)
+
+
+@pytest.fixture(scope="module")
+def timings():
+    out: dict[str, dict] = {}
+    yield out
+    if out:
+        wall = sum(t["wall_s"] for t in out.values())
+        cpu = sum(t["cpu_s"] for t in out.values())
+        print(
+            f"\nnotebooks (fast mode): {wall:.1f} s wall, {cpu:.1f} s CPU in total; "
+            + ", ".join(f"{k[:2]} {t['wall_s']:.1f} s / {t['cpu_s']:.1f} s" for k, t in out.items())
+        )
+
+
+def test_notebooks_match_their_sources_and_carry_no_outputs():
+    assert NOTEBOOKS == ["01_plant_and_identification", "02_fxlms_convergence", "03_sweep_results"]
+    for src in _build.sources():
+        path = _build.target(src)
+        assert path.exists(), f"{path.name} missing: run python notebooks/_build.py"
+        assert path.read_text(encoding="utf-8") == _build.build(src), (
+            f"{path.name} is stale: run python notebooks/_build.py"
+        )
+        nb = nbformat.read(path, as_version=4)
+        nbformat.validate(nb)
+        code = [c for c in nb.cells if c.cell_type == "code"]
+        assert all(not c.outputs and c.execution_count is None for c in code)
+        assert "parameters" in code[0].metadata.get("tags", []), (
+            "the first code cell is the parameters cell"
+        )
+        assert "QCAR_FAST" in code[0].source
+
+
+def test_parse_percent_format():
+    cells = _build.parse(
+        'header\n# %% [markdown]\n# # Title\n#\n# text\n\n# %% tags=["parameters"]\nA = 1\n\n# %%\nprint(A)\n'
+    )
+    assert cells == [
+        {"cell_type": "markdown", "source": "# Title\n\ntext", "tags": []},
+        {"cell_type": "code", "source": "A = 1", "tags": ["parameters"]},
+        {"cell_type": "code", "source": "print(A)", "tags": []},
+    ]
+    with pytest.raises(ValueError, match="not a comment"):
+        _build.parse("# %% [markdown]\nx = 1\n")
+
+
+@pytest.mark.parametrize("name", NOTEBOOKS)
+def test_notebook_runs_in_fast_mode(name, kernel_specs, timings, tmp_path, monkeypatch):
+    from jupyter_client import KernelManager
+
+    monkeypatch.setenv("QCAR_FAST", "1")
+    monkeypatch.setenv("MPLBACKEND", "Agg")
+    monkeypatch.setenv("TMPDIR", str(tmp_path))  # notebook 03's tiny sweep goes here
+    # shared 2-core machines: a threaded BLAS thrashes (numpy QR of the Wiener floors 10x slower)
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "1")
+    monkeypatch.delenv("JAX_ENABLE_X64", raising=False)
+
+    nb = nbformat.read(NB_DIR / f"{name}.ipynb", as_version=4)
+    nb.cells.append(nbformat.v4.new_code_cell(CHECKS[name]))
+    nb.cells.append(nbformat.v4.new_code_cell(DRAW_AND_TIME))
+    posix = os.name == "posix"  # local (ipc) sockets there, not TCP
+    km = KernelManager(
+        kernel_name="python3",
+        kernel_spec_manager=kernel_specs,
+        transport="ipc" if posix else "tcp",
+        ip=str(tmp_path / "kernel") if posix else "127.0.0.1",
+    )
+    client = nbclient.NotebookClient(
+        nb, km=km, timeout=150, startup_timeout=120, resources={"metadata": {"path": str(NB_DIR)}}
+    )
+    spent = sum(t["wall_s"] for t in timings.values())
+    t0 = time.perf_counter()
+    try:
+        client.execute()
+    finally:
+        if km.has_kernel:
+            km.shutdown_kernel(now=True)
+    wall = time.perf_counter() - t0
+    last = [o for o in nb.cells[-1].outputs if o.get("output_type") == "stream"]
+    info = json.loads(last[-1]["text"].strip().splitlines()[-1])
+    timings[name] = {"wall_s": wall, "cpu_s": info["cpu_s"]}
+    print(f"{name}: {wall:.1f} s wall, {info['cpu_s']:.1f} s CPU, {info['figures']} figures")
+    assert info["figures"] >= MIN_FIGURES[name]
+    errors = [
+        o
+        for c in nb.cells
+        if c.cell_type == "code"
+        for o in c.outputs
+        if o.get("output_type") == "error"
+    ]
+    assert not errors
+    assert spent + wall <= BUDGET_S, (
+        f"the notebooks took {spent + wall:.0f} s together, over the {BUDGET_S:.0f} s budget"
+    )
