@@ -68,16 +68,26 @@ def main() -> int:
         r = fxlms.reference_signal(d, h["reference"])
         f = fxlms.filtered_reference(r, models)
         mu = jnp.exp(h["log_mu_n"]) / (taps * jnp.mean(f**2, axis=0))
-        _, err = kernels.fxlms_sweep(r, d, dss, models, taps, delay, mu[None], leakage=h["leakage"], block=32)
+        _, err = kernels.fxlms_sweep(
+            r, d, dss, models, taps, delay, mu[None], leakage=h["leakage"], block=32
+        )
         return tune.combine(tune.error_power_ratio(err[0], d_del, "final_window", window)[None])
 
-    hf = {"log_mu_n": jnp.log(jnp.array([0.005, 0.1])), "leakage": jnp.array(0.3), "reference": jnp.array([0.3, 1.0])}
+    hf = {
+        "log_mu_n": jnp.log(jnp.array([0.005, 0.1])),
+        "leakage": jnp.array(0.3),
+        "reference": jnp.array([0.3, 1.0]),
+    }
     g_scan, _ = grad_flat(fx_scan, hf)
     g_kern, t = grad_flat(fx_kernel, hf)
     fd = central_fd(fx_kernel, hf)
-    print(f"FxLMS (leakage, log mu_n s/u, reference w_s/w_u): kernel grad {g_kern} (compile+run {t:.1f} s)")
-    print(f"  scan grad {g_scan}; max |kernel - scan|/|scan| = {np.max(np.abs(g_kern - g_scan) / np.abs(g_scan)):.2e}; "
-          f"max |kernel - FD|/|FD| = {np.max(np.abs(g_kern - fd) / np.abs(fd)):.2e}")
+    print(
+        f"FxLMS (leakage, log mu_n s/u, reference w_s/w_u): kernel grad {g_kern} (compile+run {t:.1f} s)"
+    )
+    print(
+        f"  scan grad {g_scan}; max |kernel - scan|/|scan| = {np.max(np.abs(g_kern - g_scan) / np.abs(g_scan)):.2e}; "
+        f"max |kernel - FD|/|FD| = {np.max(np.abs(g_kern - fd) / np.abs(fd)):.2e}"
+    )
 
     x = jnp.asarray(noise(1, n, 60.0))
     y = plant.simulate(dss, x)
@@ -88,16 +98,23 @@ def main() -> int:
 
     def id_kernel(h):
         mu = jnp.exp(h["log_mu_n"]) / (taps * jnp.mean(x**2))
-        errs = [kernels.lms_sweep(x, y[:, i], mu[i : i + 1], taps, leakage=h["leakage"], block=32)[1][0] for i in range(2)]
-        return tune.combine(tune.error_power_ratio(jnp.stack(errs, axis=1), y, "final_window", window)[None])
+        errs = [
+            kernels.lms_sweep(x, y[:, i], mu[i : i + 1], taps, leakage=h["leakage"], block=32)[1][0]
+            for i in range(2)
+        ]
+        return tune.combine(
+            tune.error_power_ratio(jnp.stack(errs, axis=1), y, "final_window", window)[None]
+        )
 
     hi = {"log_mu_n": jnp.log(jnp.array([0.05, 0.2])), "leakage": jnp.array(2e-4)}
     g_scan, _ = grad_flat(id_scan, hi)
     g_kern, t = grad_flat(id_kernel, hi)
     fd = central_fd(id_kernel, hi)
     print(f"LMS (leakage, log mu_n s/u): kernel grad {g_kern} (compile+run {t:.1f} s)")
-    print(f"  scan grad {g_scan}; max |kernel - scan|/|scan| = {np.max(np.abs(g_kern - g_scan) / np.abs(g_scan)):.2e}; "
-          f"max |kernel - FD|/|FD| = {np.max(np.abs(g_kern - fd) / np.abs(fd)):.2e}")
+    print(
+        f"  scan grad {g_scan}; max |kernel - scan|/|scan| = {np.max(np.abs(g_kern - g_scan) / np.abs(g_scan)):.2e}; "
+        f"max |kernel - FD|/|FD| = {np.max(np.abs(g_kern - fd) / np.abs(fd)):.2e}"
+    )
     return 0
 
 

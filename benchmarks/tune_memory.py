@@ -36,14 +36,20 @@ def case(seconds: float, chunk: int | None, dtype: str, run: bool) -> dict:
     dt = jnp.float64 if dtype == "float64" else jnp.float32
     p = plant.QuarterCarParams.thesis()
     dss = plant.discretize(plant.continuous_ss(p), fs)
-    dss = dss._replace(A=dss.A.astype(dt), B=dss.B.astype(dt), C=dss.C.astype(dt), D=dss.D.astype(dt))
+    dss = dss._replace(
+        A=dss.A.astype(dt), B=dss.B.astype(dt), C=dss.C.astype(dt), D=dss.D.astype(dt)
+    )
     models = jnp.asarray(plant.impulse_response(dss, 150)).T.astype(dt)
-    u = signals.band_limited_noise(jax.random.PRNGKey(0), n, [{"order": 4, "cutoff_hz": 50.0}], 0.05, fs, dtype=dt)
+    u = signals.band_limited_noise(
+        jax.random.PRNGKey(0), n, [{"order": 4, "cutoff_hz": 50.0}], 0.05, fs, dtype=dt
+    )
     desired = plant.simulate(plant.discretize(plant.continuous_ss(p), fs, "zoh"), u).astype(dt)
     hyper = {"log_mu_n": jnp.log(jnp.array([0.005, 0.1], dt))}  # stable: about -19 dB after 60 s
 
     def f(h, d):
-        return tune.control_metric(h, d, dss, models, n_taps=350, delay=115, fs=fs, window=10000, chunk=chunk)
+        return tune.control_metric(
+            h, d, dss, models, n_taps=350, delay=115, fs=fs, window=10000, chunk=chunk
+        )
 
     t0 = time.perf_counter()
     compiled = jax.jit(jax.value_and_grad(f)).lower(hyper, desired).compile()
@@ -74,18 +80,32 @@ def main(argv=None) -> int:
     ap.add_argument("--seconds", type=float, default=600.0)
     ap.add_argument("--chunk", type=int, default=1000)
     ap.add_argument("--dtype", default="float32", choices=("float32", "float64"))
-    ap.add_argument("--no-run-plain", action="store_true", help="only compile the unchunked case (no run)")
+    ap.add_argument(
+        "--no-run-plain", action="store_true", help="only compile the unchunked case (no run)"
+    )
     ap.add_argument("--case", choices=("plain", "chunked"), help=argparse.SUPPRESS)
     ap.add_argument("--no-run", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.case:
-        res = case(args.seconds, None if args.case == "plain" else args.chunk, args.dtype, not args.no_run)
+        res = case(
+            args.seconds, None if args.case == "plain" else args.chunk, args.dtype, not args.no_run
+        )
         print(json.dumps(res))
         return 0
     env = dict(os.environ, XLA_FLAGS=os.environ.get("XLA_FLAGS", ""))
     for name in ("chunked", "plain"):
-        cmd = [sys.executable, __file__, "--case", name, "--seconds", str(args.seconds), "--chunk", str(args.chunk),
-               "--dtype", args.dtype]
+        cmd = [
+            sys.executable,
+            __file__,
+            "--case",
+            name,
+            "--seconds",
+            str(args.seconds),
+            "--chunk",
+            str(args.chunk),
+            "--dtype",
+            args.dtype,
+        ]
         if name == "plain" and args.no_run_plain:
             cmd.append("--no-run")
         r = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)
@@ -94,9 +114,11 @@ def main(argv=None) -> int:
             continue
         res = json.loads(r.stdout.strip().splitlines()[-1])
         gib = 1024**3
-        print(f"{name:8s} chunk={res['chunk']}: XLA temp {res['xla_temp_bytes'] / gib:.3f} GiB, "
-              f"peak RSS {res['peak_rss_bytes'] / gib:.3f} GiB, compile {res['compile_s']} s, "
-              f"run {res.get('run_s', 'not run')} s  {json.dumps(res)}")
+        print(
+            f"{name:8s} chunk={res['chunk']}: XLA temp {res['xla_temp_bytes'] / gib:.3f} GiB, "
+            f"peak RSS {res['peak_rss_bytes'] / gib:.3f} GiB, compile {res['compile_s']} s, "
+            f"run {res.get('run_s', 'not run')} s  {json.dumps(res)}"
+        )
     return 0
 
 

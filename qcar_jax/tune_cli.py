@@ -275,7 +275,7 @@ class Problem:
         self.seeds = list(opts["seeds"]) if opts["seeds"] is not None else self._sweep_seeds()
         pp = signals_np.plant_params(cfg["plant"])
         self.plant_params = pp
-        mats = signals_np.discrete_matrices(pp, fs, cfg["plant"]["method"])
+        mats = signals_np.discrete_matrices(pp, fs, cfg["plant"]["method"], cfg["plant"].get("input_delay_samples", 0))
         from qcar_jax.plant import StateSpace
 
         self.dss = StateSpace(*(jnp.asarray(m, dtype) for m in mats), 1.0 / fs)

@@ -10,6 +10,15 @@ device, jit/vmap/grad-able.
   lms_sweep     identification, (C,) step sizes          -> (weights (C, L), acc)
   fxlms_sweep   adaptive inverse control, (C, 2) steps   -> (weights (C, N), acc)
   KernelInfo    divergence flags returned with ``return_info=True``
+
+Speed notes (measured in ``benchmarks/``): the fast path is no leakage, full-length filters and
+one delay for all configurations (per-configuration delays cost nothing extra). Leakage uses a
+per-configuration correction (~1.5× slower); concrete ``n_active`` values run as one group per
+distinct length inside the same scan (~1.5–2× slower with a few lengths; for many lengths call
+the kernel once per length); traced ``n_active`` uses per-configuration masked Gram matrices
+(~3×). Throughput grows with the number of configurations (the per-block small operations are
+shared), so pass a few hundred or more. In an ``accumulate`` use ``jnp.square(e)``, not
+``e * e``: XLA on CPU rewrites Σ e·e into a slow batched dot.
 """
 
 from qcar_jax.kernels._block import KernelInfo

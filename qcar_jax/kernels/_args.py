@@ -22,7 +22,11 @@ def concrete(value):
 
 
 def check_int(name: str, value, lo: int) -> int:
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or int(value) < lo:
+    if (
+        isinstance(value, (bool, np.bool_))
+        or not isinstance(value, (int, np.integer))
+        or int(value) < lo
+    ):
         raise ValueError(f"{name} must be an integer >= {lo} (static), got {value!r}")
     return int(value)
 
@@ -45,7 +49,9 @@ def check_nonneg(name: str, value, *, positive: bool = False, any_positive_axis=
     arr = arr.astype(float)
     ok = np.all(np.isfinite(arr)) & (np.all(arr > 0) if positive else np.all(arr >= 0))
     if not ok:
-        raise ValueError(f"{name} must be finite and {'> 0' if positive else '>= 0'}, got {value!r}")
+        raise ValueError(
+            f"{name} must be finite and {'> 0' if positive else '>= 0'}, got {value!r}"
+        )
     if any_positive_axis is not None and not np.all(np.any(arr > 0, axis=any_positive_axis)):
         raise ValueError(f"{name}: every configuration needs at least one step > 0, got {value!r}")
 
@@ -56,7 +62,9 @@ def per_config(name: str, value, n_configs: int, dtype):
     if v.ndim == 0:
         return jnp.broadcast_to(v.astype(dtype), (n_configs,))
     if v.shape != (n_configs,):
-        raise ValueError(f"{name} must be a scalar or shape ({n_configs},) (one per configuration), got {v.shape}")
+        raise ValueError(
+            f"{name} must be a scalar or shape ({n_configs},) (one per configuration), got {v.shape}"
+        )
     return v.astype(dtype)
 
 
@@ -96,11 +104,15 @@ def plan(n_active, n_configs: int, n_taps: int) -> Plan:
         if na.shape not in ((), (n_configs,)):
             raise ValueError(f"n_active must be a scalar or shape ({n_configs},), got {na.shape}")
         if not jnp.issubdtype(na.dtype, jnp.integer):
-            raise ValueError(f"n_active must be integers in [1, n_taps={n_taps}], got dtype {na.dtype}")
+            raise ValueError(
+                f"n_active must be integers in [1, n_taps={n_taps}], got dtype {na.dtype}"
+            )
         na = jnp.clip(jnp.broadcast_to(na, (n_configs,)).astype(jnp.int32), 1, n_taps)
         return Plan(full.groups, None, None, na)
     if arr.dtype.kind not in "iuf" or arr.shape not in ((), (n_configs,)):
-        raise ValueError(f"n_active must be a scalar or shape ({n_configs},) of integers, got {n_active!r}")
+        raise ValueError(
+            f"n_active must be a scalar or shape ({n_configs},) of integers, got {n_active!r}"
+        )
     arr = np.broadcast_to(arr, (n_configs,))
     if not (np.all(arr == np.round(arr)) and np.all(arr >= 1) and np.all(arr <= n_taps)):
         raise ValueError(f"n_active must be integers in [1, n_taps={n_taps}], got {n_active!r}")

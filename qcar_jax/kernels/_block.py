@@ -13,10 +13,13 @@ the weights are W_{k0} plus the block's own rank-1 updates, so
     K_i[t, s] = F_{i,s}ᵀ R_t   (a T×T Gram matrix of the block's tap vectors).
 
 That is a unit lower-triangular system in (u, e). It is solved exactly, block by block:
-sub-blocks of ``sub`` samples are solved by forward substitution (one small fused update per
-sample, vectorised over configurations) and their effect on the rest of the block is added
-with matmuls against the shared K and the plant's Toeplitz impulse response; one more matmul
-updates W. Nothing here approximates: it is the same arithmetic, reassociated.
+with no leakage and a shared K, e is eliminated, (I + Σ_i μ_i K̃_i H_i) u = rhs (H the plant's
+Toeplitz impulse response), and a scan over sub-blocks of ``sub`` samples solves it — one GEMM
+for the effect of all earlier samples, then a ``sub``-sample forward substitution vectorised
+over configurations. K itself comes from a sliding-window recursion (no T×T×L matmul). One
+more matmul updates W. With leakage or per-configuration masks the (u, e) system is solved
+directly with per-configuration decay factors. Nothing here approximates: it is the same
+arithmetic, reassociated.
 
 Internal layout: configurations last (``W`` is ``(L, C)``, drives ``(T, C)``, errors
 ``(P, T, C)``) so that every matmul is a plain GEMM against a shared matrix.
@@ -24,7 +27,8 @@ Internal layout: configurations last (``W`` is ``(L, C)``, drives ``(T, C)``, er
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -68,7 +72,9 @@ def _tap_matrices(win: jax.Array, T: int, L: int) -> jax.Array:
     N = T + L - 1
     lead = win.shape[:-1]
     v = jnp.concatenate([win[..., ::-1], jnp.zeros(lead + (1,), win.dtype)], axis=-1)  # (..., N+1)
-    y = jnp.tile(v, (1,) * len(lead) + (T,))[..., : T * N].reshape(lead + (T, N))  # y[i, j] = v[(j−i) mod (N+1)]
+    y = jnp.tile(v, (1,) * len(lead) + (T,))[..., : T * N].reshape(
+        lead + (T, N)
+    )  # y[i, j] = v[(j−i) mod (N+1)]
     return y[..., ::-1, T - 1 : T - 1 + L][..., ::-1, :]
 
 
@@ -90,7 +96,7 @@ def _sliding_gram(wr: jax.Array, wf: jax.Array, base: jax.Array, T: int, L: int)
     f_old = np.where(m[0] >= 1, m[0] - 1, 0)
     delta = wr[i_new][None] * wf[:, f_new][:, None, :] - wr[i_old][None] * wf[:, f_old][:, None, :]
     delta = jnp.where(ok[None], delta, 0.0)  # (P, l, m)
-    upper = np.triu(np.ones((T, T)), 0).astype(np.float32)  # [m, s] = 1 for m ≤ s
+    upper = np.triu(np.ones((T, T)), 0)  # [m, s] = 1 for m ≤ s
     P = wf.shape[0]
     cum = (delta.reshape(P * T, T) @ upper.astype(delta.dtype)).reshape(P, T, T)  # Σ_{m ≤ s}
     kls = base[:, :, None] + cum  # (P, l, s): K[i, s + l, s]
@@ -180,7 +186,9 @@ def _forward_substitution(N: jax.Array, rhs: jax.Array) -> jax.Array:
         return rhs
 
     def step(s, x):
-        return x - lax.dynamic_index_in_dim(N, s, 0, keepdims=False) * lax.dynamic_index_in_dim(x, s, 0)
+        return x - lax.dynamic_index_in_dim(N, s, 0, keepdims=False) * lax.dynamic_index_in_dim(
+            x, s, 0
+        )
 
     return lax.fori_loop(0, n - 1, step, rhs)
 
@@ -210,7 +218,7 @@ def _solve_block(rho_u, b, K, mu, nu, decay, h, sub):
     Returns:
       u ``(T, C)``, e ``(P, T, C)``.
     """
-    P, T, C = b.shape
+    _P, T, _C = b.shape
     per_cfg = K.ndim == 4 or (nu is not None and nu.ndim == 2) or decay is not None
     # Column-scaled Gram: Kn[i, t, s] = K[i, t, s] ν_s.
     if nu is None:
@@ -227,7 +235,7 @@ def _solve_block(rho_u, b, K, mu, nu, decay, h, sub):
         ru = rho_u[p:q]  # (n, C)
         re = rho_e[:, p:q]  # (P, n, C)
         Kd = Kn[:, p:q, p:q]  # (P, n, n[, C])
-        lower = np.tril(np.ones((n, n)), -1)
+        lower = np.tril(np.ones((n, n)), -1).astype(b.dtype)
         Hloc = None if h is None else _toeplitz_lower(h, np.arange(n), np.arange(n))  # (n, n, P)
         if not per_cfg:
             # Shared matrices: Ǩ_i = μ_i Kd_i (strictly lower); N = Σ_i μ_i Kd_i H_i.
@@ -259,12 +267,52 @@ def _solve_block(rho_u, b, K, mu, nu, decay, h, sub):
             else:
                 du = jnp.einsum("itsc,isc->tc", Koff, eh)
             if decay is not None:
-                du = du * _excl_cumprod(decay[q:T - 1])
+                du = du * _excl_cumprod(decay[q : T - 1])
             rho_u = rho_u.at[q:].add(du)
             if h is not None:
                 Hoff = _toeplitz_lower(h, np.arange(q, T), np.arange(p, q))  # (T−q, n, P)
                 rho_e = rho_e.at[:, q:].add(-jnp.einsum("tsi,sc->itc", Hoff, u_J))
     return jnp.concatenate(us, axis=0), jnp.concatenate(es, axis=1)
+
+
+def _staged_substitution(G: jax.Array, mu: jax.Array, rhs: jax.Array, sub: int) -> jax.Array:
+    """Solve (I + Σ_i μ_i G_i) u = rhs per configuration, G ``(P, T, T)`` shared strictly lower.
+
+    A ``lax.scan`` over sub-blocks of ``sub`` samples: sub-block J first subtracts the effect
+    of every solved sample (one GEMM against the zero-padded, μ-scaled solution so far), then
+    solves its own ``sub``×``sub`` system by forward substitution. The scan's operands are
+    real buffers, which keeps XLA from re-fusing (recomputing) rhs into every sub-block. T is
+    padded with zero rows/columns to a multiple of ``sub`` (exact: the padded unknowns are 0).
+    """
+    P, T, _ = G.shape
+    C = rhs.shape[1]
+    nJ = -(-T // sub)
+    Tp = nJ * sub
+    if Tp != T:
+        G = jnp.pad(G, ((0, 0), (0, Tp - T), (0, Tp - T)))
+        rhs = jnp.pad(rhs, ((0, Tp - T), (0, 0)))
+    # rows of sub-block J against all columns (s, i), sample-major: (nJ, sub, Tp·P)
+    G_rows = jnp.transpose(G, (1, 2, 0)).reshape(nJ, sub, Tp * P)
+    # diagonal blocks arranged for the μ-mixing: (nJ, s·t, P)
+    diag = jnp.stack([G[:, J * sub : (J + 1) * sub, J * sub : (J + 1) * sub] for J in range(nJ)])
+    diag = jnp.transpose(diag, (0, 3, 2, 1)).reshape(nJ, sub * sub, P)
+
+    def stage(mu_u, xs):
+        J, g_rows, d, r_J = xs
+        r_J = r_J - g_rows @ mu_u
+        Nt = _thin_matmul(d, mu).reshape(sub, sub, C)  # Nt[s, t, c] = Σ_i μ_i G_i[t, s]
+        u_J = _forward_substitution(Nt, r_J)
+        mu_u = lax.dynamic_update_slice_in_dim(
+            mu_u, (u_J[:, None, :] * mu[None]).reshape(sub * P, C), J * sub * P, 0
+        )
+        return mu_u, u_J
+
+    _, u = lax.scan(
+        stage,
+        jnp.zeros((Tp * P, C), rhs.dtype),
+        (jnp.arange(nJ), G_rows, diag, rhs.reshape(nJ, sub, C)),
+    )
+    return u.reshape(Tp, C)[:T]
 
 
 def _solve_block_shared(u0, dblk, free, K, mu, nu, h, sub):
@@ -287,9 +335,8 @@ def _solve_block_shared(u0, dblk, free, K, mu, nu, h, sub):
     """
     T, C = u0.shape
     P = dblk.shape[0]
-    bounds = [(p, min(p + sub, T)) for p in range(0, T, sub)]
     Kt = K if nu is None else K * nu[None, None, :]
-    Kt = Kt * np.tril(np.ones((T, T)), -1)[None]  # (P, T, T) strictly lower
+    Kt = Kt * np.tril(np.ones((T, T)), -1).astype(u0.dtype)[None]  # (P, T, T) strictly lower
     if h is None:
         G = Kt
         Hstack = None
@@ -310,23 +357,7 @@ def _solve_block_shared(u0, dblk, free, K, mu, nu, h, sub):
         KG = jnp.einsum("its,sin->tin", Kt, Gam).reshape(T, P * ns)  # K̃_i Γ_i
         rhs = rhs - _thin_matmul(KG, (mu[:, None, :] * x0[None]).reshape(P * ns, C))
         yfree = _thin_matmul(jnp.transpose(Gam, (1, 0, 2)).reshape(P * T, ns), x0).reshape(P, T, C)
-    # rows t, columns (s, i) — sample-major so that "all samples before p" is a prefix
-    G2 = jnp.transpose(G, (1, 2, 0)).reshape(T, T * P)
-    # materialise once: otherwise XLA re-fuses (recomputes) rhs into every sub-block's slice
-    rhs, G2 = lax.optimization_barrier((rhs, G2))
-    us, mus = [], []
-    for p, q in bounds:
-        r_J = rhs[p:q]
-        if p > 0:
-            r_J = r_J - G2[p:q, : p * P] @ jnp.concatenate(mus, axis=0)
-        n = q - p
-        # this sub-block's matrix per configuration: Nt[s, t, c] = Σ_i μ_i G_i[p+t, p+s]
-        Nt = _thin_matmul(jnp.transpose(G[:, p:q, p:q], (2, 1, 0)).reshape(n * n, P), mu).reshape(n, n, C)
-        u_J = _forward_substitution(Nt, r_J)
-        us.append(u_J)
-        if q < T:
-            mus.append((u_J[:, None, :] * mu[None]).reshape((q - p) * P, C))
-    u = jnp.concatenate(us, axis=0)
+    u = _staged_substitution(G, mu, rhs, sub)
     Hu = u[None] if h is None else (Hstack.reshape(P * T, T) @ u).reshape(P, T, C)
     e = dblk - Hu if free is None else dblk - yfree - Hu
     return u, e
@@ -343,13 +374,15 @@ def _masked_gram(wr, wf, n_active, L, T):
     Returns K ``(P, T, T, C)`` (valid for s < t) and ``norm0`` ``(T, C)`` = Σ_{j<n_c} R_s[j]²
     (used by NLMS, where F = R).
     """
-    P, nw = wf.shape
+    _P, nw = wf.shape
     lags = np.arange(T)
     idx = np.arange(nw)[None, :] + lags[:, None]  # (T, nw) index of wr[w + l]
     ok = idx < nw
     wr_l = jnp.where(ok, wr[np.where(ok, idx, 0)], 0.0)  # (T, nw)
     prod = wf[:, None, :] * wr_l[None]  # (P, T_l, nw)
-    Q = jnp.concatenate([jnp.zeros(prod.shape[:2] + (1,), prod.dtype), jnp.cumsum(prod, axis=2)], axis=2)
+    Q = jnp.concatenate(
+        [jnp.zeros(prod.shape[:2] + (1,), prod.dtype), jnp.cumsum(prod, axis=2)], axis=2
+    )
     top = Q[:, :, L : L + T]  # Q_l[s+L], (P, T_l, T_s)
 
     def lower_end(n):
@@ -447,7 +480,9 @@ def run_blocks(
                 dblk = lax.dynamic_slice_in_dim(dsrc, k0, T, axis=0).T[:, :, None]  # (P, T, 1)
             else:
                 ii = k0 + jnp.arange(T)[:, None] - delay[None, :]  # (T, C)
-                dblk = jnp.where((ii >= 0)[None], jnp.moveaxis(dsrc[jnp.clip(ii, 0, n - 1)], -1, 0), 0.0)
+                dblk = jnp.where(
+                    (ii >= 0)[None], jnp.moveaxis(dsrc[jnp.clip(ii, 0, n - 1)], -1, 0), 0.0
+                )
             if plant is not None:
                 h, Gam, AT, Phi = tables
                 GamPT = jnp.transpose(Gam, (1, 0, 2)).reshape(P * T, -1)  # rows (i, t): C_i A^t
@@ -487,8 +522,14 @@ def run_blocks(
                     rho_u = u0
                 if decay is None and K.ndim == 3 and (nu is None or nu.ndim == 1):
                     u_g, e_g = _solve_block_shared(
-                        rho_u, dblk if dblk.shape[2] == 1 else dblk[:, :, sl],
-                        None if plant is None else (Gam, xp[:, sl]), K, mu_g, nu, h, sub,
+                        rho_u,
+                        dblk if dblk.shape[2] == 1 else dblk[:, :, sl],
+                        None if plant is None else (Gam, xp[:, sl]),
+                        K,
+                        mu_g,
+                        nu,
+                        h,
+                        sub,
                     )
                 else:
                     u_g, e_g = _solve_block(rho_u, b[:, :, sl], K, mu_g, nu, decay, h, sub)
@@ -508,17 +549,13 @@ def run_blocks(
                 xp_new = _thin_matmul(AT, xp) + Phi.T @ u
             else:
                 xp_new = xp
-            # divergence: contained per configuration. A configuration whose errors, weight
-            # update or plant state turn non-finite is frozen at this block's start state
-            # (finite: checked every block) and adapts no more (μ = 0 from now on). A
-            # non-finite entry anywhere makes its column sum non-finite (one reduction); the
-            # freeze is a select fused into the weight update itself.
+            # divergence: contained per configuration. A non-finite weight or plant state at
+            # the block start makes every drive / error of that configuration non-finite
+            # (inf·0 = NaN), so checking the errors catches all three. The configuration is
+            # frozen at this block's start state (a select fused into the weight update) and
+            # adapts no more (μ = 0 from now on); configurations never mix, so nothing spreads.
             bad_e = ~jnp.all(jnp.isfinite(e), axis=0)  # (T, C)
-            fin = ~jnp.any(bad_e, axis=0)
-            fin = fin & jnp.isfinite(jnp.concatenate([jnp.sum(upd, axis=0) for upd, _ in Wn]))
-            if plant is not None:
-                fin = fin & jnp.isfinite(jnp.sum(xp_new, axis=0))
-            newly = (~dead) & (~fin)
+            newly = (~dead) & jnp.any(bad_e, axis=0)
             first = jnp.min(jnp.where(bad_e, np.arange(T, dtype=np.int32)[:, None], T - 1), axis=0)
             dead_at = jnp.where(newly, k0 + first.astype(jnp.int32), dead_at)
             dead = dead | newly
@@ -528,9 +565,9 @@ def run_blocks(
                 w_new = Ws[gi] + upd if scale is None else Ws[gi] * scale + upd
                 if n_active is not None:
                     w_new = w_new * tapmask
-                Ws_out.append(jnp.where(newly[None, g.start : g.stop], Ws[gi], w_new))
+                Ws_out.append(jnp.where(dead[None, g.start : g.stop], Ws[gi], w_new))
             Ws_out = tuple(Ws_out)
-            xp_out = jnp.where(newly[None], xp, xp_new)
+            xp_out = jnp.where(dead[None], xp, xp_new)
             kk = k0 + jnp.arange(T, dtype=jnp.int32)
             nanmask = dead[None, :] & (kk[:, None] >= dead_at[None, :])  # (T, C)
             nan = jnp.asarray(jnp.nan, dt)
@@ -559,6 +596,10 @@ def run_blocks(
             traces.append(y_tail)
     Ws, _, dead, dead_at, acc = carry
     W = jnp.concatenate([jnp.pad(w.T, ((0, 0), (0, L - w.shape[0]))) for w in Ws], axis=0)
+    # the last update can overflow without a non-finite error: flag it (once, at the end)
+    late = (~dead) & ~jnp.all(jnp.isfinite(W), axis=1)
+    dead_at = jnp.where(late, n - 1, dead_at)
+    dead = dead | late
     if accumulate is None:
         acc = jnp.concatenate(traces, axis=1) if len(traces) > 1 else traces[0]
     return W, acc, KernelInfo(dead, dead_at)

@@ -12,7 +12,7 @@ block with matmuls (see :mod:`qcar_jax.kernels._block`).
 from __future__ import annotations
 
 import functools
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -22,20 +22,51 @@ from qcar_jax.kernels import _args
 from qcar_jax.kernels._block import KernelInfo, PlantMatrices, run_blocks
 from qcar_jax.plant import StateSpace
 
-__all__ = ["fxlms_sweep", "filtered_references"]
+__all__ = ["filtered_references", "fxlms_sweep"]
 
 
 def filtered_references(reference, models):
     """``f_i = P̂_i ∗ r`` as ``(P, n)`` (causal FIR, zero initial state, full precision)."""
     n = reference.shape[0]
-    return jax.vmap(lambda h: jnp.convolve(reference, h, precision=jax.lax.Precision.HIGHEST)[:n])(models)
+    return jax.vmap(lambda h: jnp.convolve(reference, h, precision=jax.lax.Precision.HIGHEST)[:n])(
+        models
+    )
 
 
 @functools.partial(
     jax.jit,
-    static_argnames=("n_taps", "shared_delay", "groups", "perm", "inv", "block", "sub", "accumulate"),
+    static_argnames=(
+        "n_taps",
+        "shared_delay",
+        "groups",
+        "perm",
+        "inv",
+        "block",
+        "sub",
+        "accumulate",
+    ),
 )
-def _fxlms_core(reference, desired, pm, models, delay, mu, shared_delay, leak_rate, w0, n_active, acc0, *, n_taps, groups, perm, inv, block, sub, accumulate):
+def _fxlms_core(
+    reference,
+    desired,
+    pm,
+    models,
+    delay,
+    mu,
+    shared_delay,
+    leak_rate,
+    w0,
+    n_active,
+    acc0,
+    *,
+    n_taps,
+    groups,
+    perm,
+    inv,
+    block,
+    sub,
+    accumulate,
+):
     if perm is not None:
         p = jnp.asarray(perm.arr)
         mu, delay, w0 = mu[p], delay[p], (None if w0 is None else w0[p])
@@ -46,7 +77,9 @@ def _fxlms_core(reference, desired, pm, models, delay, mu, shared_delay, leak_ra
         # one delay for all: shift the desired signal once (zeros first); the kernel then
         # treats the desired block as shared, which saves a GEMM per block
         n = desired.shape[0]
-        desired = jnp.concatenate([jnp.zeros((min(shared_delay, n), 2), desired.dtype), desired])[:n]
+        desired = jnp.concatenate([jnp.zeros((min(shared_delay, n), 2), desired.dtype), desired])[
+            :n
+        ]
         delay = None
 
     def aux_fn(e, u, y, dblk, dead):
@@ -55,13 +88,35 @@ def _fxlms_core(reference, desired, pm, models, delay, mu, shared_delay, leak_ra
         des = jnp.transpose(jnp.broadcast_to(dblk, e.shape), (2, 1, 0))
         drive = u.T
         if inv_idx is not None:
-            err, out, des, drive, dead = err[inv_idx], out[inv_idx], des[inv_idx], drive[inv_idx], dead[inv_idx]
+            err, out, des, drive, dead = (
+                err[inv_idx],
+                out[inv_idx],
+                des[inv_idx],
+                drive[inv_idx],
+                dead[inv_idx],
+            )
         return err, {"drive": drive, "output": out, "desired": des, "diverged": dead}
 
     W, acc, info = run_blocks(
-        reference, f, desired, delay, mu, leak_rate, pm, w0, n_active, acc0,
-        n_taps=n_taps, groups=groups, block=block, sub=sub, nlms=False, eps=0.0,
-        leak_nu=False, accumulate=accumulate, aux_fn=aux_fn,
+        reference,
+        f,
+        desired,
+        delay,
+        mu,
+        leak_rate,
+        pm,
+        w0,
+        n_active,
+        acc0,
+        n_taps=n_taps,
+        groups=groups,
+        block=block,
+        sub=sub,
+        nlms=False,
+        eps=0.0,
+        leak_nu=False,
+        accumulate=accumulate,
+        aux_fn=aux_fn,
     )
     if inv_idx is not None:
         W = W[inv_idx]
@@ -80,7 +135,7 @@ def fxlms_sweep(
     *,
     leakage=0.0,
     n_active=None,
-    block: int = 64,
+    block: int = 32,
     accumulate: Callable | None = None,
     acc0=None,
     w0=None,
@@ -99,7 +154,8 @@ def fxlms_sweep(
       mu: ``(C, 2)`` raw steps [sprung, unsprung], ≥ 0 (one > 0 per configuration).
       leakage: scalar or ``(C,)`` ≥ 0: W ← (1 − leakage·Σ_i μ_i) W + … (as :mod:`qcar_jax.fxlms`).
       n_active: None or ``(C,)`` active controller lengths (see :func:`~qcar_jax.kernels.lms_sweep`).
-      block: samples per block T (static); a last, shorter block is processed exactly.
+      block: samples per block T (static; 32 measured fastest on 2 CPU cores); a last,
+        shorter block is processed exactly.
       accumulate: ``acc = accumulate(acc, k0, error_block (C, T, 2), aux)`` once per block,
         ``aux = {"drive": (C, T) m/s, "output": (C, T, 2) plant response G,
         "desired": (C, T, 2) delayed desired G, "diverged": (C,) bool}``; a stable (hashable)
@@ -120,17 +176,25 @@ def fxlms_sweep(
     reference = _args.check_signal("reference", reference, "(n,)", 1)
     desired = _args.check_signal("desired", desired, "(n, 2) [sprung, unsprung]", 2, 2)
     if reference.shape[0] != desired.shape[0]:
-        raise ValueError(f"reference and desired must have the same length, got {reference.shape[0]} and {desired.shape[0]}")
+        raise ValueError(
+            f"reference and desired must have the same length, got {reference.shape[0]} and {desired.shape[0]}"
+        )
     if not isinstance(plant, StateSpace) or plant.dt is None:
-        raise ValueError("plant must be a discrete StateSpace (dt set); use qcar_jax.plant.discretize() first")
+        raise ValueError(
+            "plant must be a discrete StateSpace (dt set); use qcar_jax.plant.discretize() first"
+        )
     if jnp.shape(plant.C)[0] != 2 or jnp.shape(plant.D) != (2, 1) or jnp.shape(plant.B)[1:] != (1,):
-        raise ValueError(f"plant must have 1 input and 2 outputs [sprung, unsprung], got C {jnp.shape(plant.C)}, D {jnp.shape(plant.D)}")
+        raise ValueError(
+            f"plant must have 1 input and 2 outputs [sprung, unsprung], got C {jnp.shape(plant.C)}, D {jnp.shape(plant.D)}"
+        )
     models = jnp.asarray(models)
     if models.ndim != 2 or models.shape[0] != 2 or models.shape[1] < 1:
         raise ValueError(f"models must have shape (2, L_id) [sprung, unsprung], got {models.shape}")
     mu = jnp.asarray(mu)
     if mu.ndim != 2 or mu.shape[1] != 2 or mu.shape[0] < 1:
-        raise ValueError(f"mu must have shape (C, 2) [sprung, unsprung] per configuration, got {mu.shape}")
+        raise ValueError(
+            f"mu must have shape (C, 2) [sprung, unsprung] per configuration, got {mu.shape}"
+        )
     _args.check_nonneg("mu", mu, any_positive_axis=1)
     _args.check_nonneg("leakage", leakage)
     C = mu.shape[0]
@@ -138,12 +202,18 @@ def fxlms_sweep(
     if dl.ndim == 0:
         dl = jnp.broadcast_to(dl, (C,))
     if dl.shape != (C,):
-        raise ValueError(f"delay must be a scalar or shape ({C},) (one per configuration), got {dl.shape}")
+        raise ValueError(
+            f"delay must be a scalar or shape ({C},) (one per configuration), got {dl.shape}"
+        )
     dlc = _args.concrete(delay)
-    if dlc is not None and (dlc.dtype.kind not in "iuf" or not (dlc >= 0).all() or not (dlc == dlc.round()).all()):
+    if dlc is not None and (
+        dlc.dtype.kind not in "iuf" or not (dlc >= 0).all() or not (dlc == dlc.round()).all()
+    ):
         raise ValueError(f"delay must be integers >= 0 (samples), got {delay!r}")
     if accumulate is not None and not callable(accumulate):
-        raise ValueError(f"accumulate must be None or a callable (acc, k0, error_block, aux) -> acc, got {accumulate!r}")
+        raise ValueError(
+            f"accumulate must be None or a callable (acc, k0, error_block, aux) -> acc, got {accumulate!r}"
+        )
     if accumulate is not None and acc0 is None:
         raise ValueError("acc0 (the initial accumulator) is required when accumulate is given")
     dtype = jnp.promote_types(jnp.result_type(reference, desired, models, mu), jnp.float32)
@@ -152,15 +222,30 @@ def fxlms_sweep(
     pl = _args.plan(n_active, C, n_taps)
     shared_delay = dlc is not None and bool(np.all(np.asarray(dlc) == np.asarray(dlc).flat[0]))
     mu = mu.astype(dtype)
-    leak_rate = None if _args.leak_is_zero(leakage) else _args.per_config("leakage", leakage, C, dtype) * jnp.sum(mu, axis=1)
+    leak_rate = (
+        None
+        if _args.leak_is_zero(leakage)
+        else _args.per_config("leakage", leakage, C, dtype) * jnp.sum(mu, axis=1)
+    )
     pm = PlantMatrices(*(jnp.asarray(m, dtype) for m in plant[:4]))
     W, acc, info = _fxlms_core(
-        reference.astype(dtype), desired.astype(dtype), pm, models.astype(dtype), dl.astype(jnp.int32), mu,
+        reference.astype(dtype),
+        desired.astype(dtype),
+        pm,
+        models.astype(dtype),
+        dl.astype(jnp.int32),
+        mu,
         int(np.asarray(dlc).flat[0]) if shared_delay else None,
-        leak_rate, None if w0 is None else jnp.asarray(w0, dtype), pl.n_active, acc0,
-        n_taps=n_taps, groups=pl.groups,
+        leak_rate,
+        None if w0 is None else jnp.asarray(w0, dtype),
+        pl.n_active,
+        acc0,
+        n_taps=n_taps,
+        groups=pl.groups,
         perm=None if pl.perm is None else _args.Static(pl.perm),
         inv=None if pl.inv is None else _args.Static(pl.inv),
-        block=block, sub=sub, accumulate=accumulate,
+        block=block,
+        sub=sub,
+        accumulate=accumulate,
     )
     return (W, acc, info) if return_info else (W, acc)

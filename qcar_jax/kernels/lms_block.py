@@ -9,7 +9,7 @@ but computed block by block with matmuls (see :mod:`qcar_jax.kernels._block`).
 from __future__ import annotations
 
 import functools
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -24,7 +24,25 @@ __all__ = ["lms_sweep"]
     jax.jit,
     static_argnames=("n_taps", "groups", "perm", "inv", "block", "sub", "normalized", "accumulate"),
 )
-def _lms_core(x, d, mu, leak_rate, eps, w0, n_active, acc0, *, n_taps, groups, perm, inv, block, sub, normalized, accumulate):
+def _lms_core(
+    x,
+    d,
+    mu,
+    leak_rate,
+    eps,
+    w0,
+    n_active,
+    acc0,
+    *,
+    n_taps,
+    groups,
+    perm,
+    inv,
+    block,
+    sub,
+    normalized,
+    accumulate,
+):
     if perm is not None:
         p = jnp.asarray(perm.arr)
         mu, w0 = mu[p], (None if w0 is None else w0[p])
@@ -38,9 +56,25 @@ def _lms_core(x, d, mu, leak_rate, eps, w0, n_active, acc0, *, n_taps, groups, p
         return err, {"output": out, "desired": dblk[0, :, 0], "diverged": dead}
 
     W, acc, info = run_blocks(
-        x, None, d[:, None], None, mu[:, None], leak_rate, None, w0, n_active, acc0,
-        n_taps=n_taps, groups=groups, block=block, sub=sub, nlms=normalized, eps=eps,
-        leak_nu=True, accumulate=accumulate, aux_fn=aux_fn,
+        x,
+        None,
+        d[:, None],
+        None,
+        mu[:, None],
+        leak_rate,
+        None,
+        w0,
+        n_active,
+        acc0,
+        n_taps=n_taps,
+        groups=groups,
+        block=block,
+        sub=sub,
+        nlms=normalized,
+        eps=eps,
+        leak_nu=True,
+        accumulate=accumulate,
+        aux_fn=aux_fn,
     )
     if inv_idx is not None:
         W = W[inv_idx]
@@ -79,7 +113,7 @@ def lms_sweep(
         groups of exact-length filters; traced ones through per-configuration masks.
       normalized: NLMS (μ divided by eps + X_kᵀX_k over the active taps).
       eps: NLMS regulariser (> 0).
-      block: samples per block T (static; 32–128 is fast on CPU). Any n works: a last,
+      block: samples per block T (static; 64 measured fastest on 2 CPU cores). Any n works: a last,
         shorter block is processed exactly.
       accumulate: ``acc = accumulate(acc, k0, error_block (C, T), aux)``, called once per block
         with ``aux = {"output": (C, T) filter outputs, "desired": (T,), "diverged": (C,) bool}``.
@@ -111,7 +145,9 @@ def lms_sweep(
     _args.check_nonneg("leakage", leakage)
     _args.check_nonneg("eps", eps, positive=True)
     if accumulate is not None and not callable(accumulate):
-        raise ValueError(f"accumulate must be None or a callable (acc, k0, error_block, aux) -> acc, got {accumulate!r}")
+        raise ValueError(
+            f"accumulate must be None or a callable (acc, k0, error_block, aux) -> acc, got {accumulate!r}"
+        )
     if accumulate is not None and acc0 is None:
         raise ValueError("acc0 (the initial accumulator) is required when accumulate is given")
     C = mu.shape[0]
@@ -120,13 +156,25 @@ def lms_sweep(
         raise ValueError(f"w0 must have shape ({C}, {n_taps}), got {jnp.shape(w0)}")
     pl = _args.plan(n_active, C, n_taps)
     mu = mu.astype(dtype)
-    leak_rate = None if _args.leak_is_zero(leakage) else _args.per_config("leakage", leakage, C, dtype) * mu
+    leak_rate = (
+        None if _args.leak_is_zero(leakage) else _args.per_config("leakage", leakage, C, dtype) * mu
+    )
     W, acc, info = _lms_core(
-        x.astype(dtype), d.astype(dtype), mu, leak_rate, jnp.asarray(eps, dtype),
-        None if w0 is None else jnp.asarray(w0, dtype), pl.n_active, acc0,
-        n_taps=n_taps, groups=pl.groups,
+        x.astype(dtype),
+        d.astype(dtype),
+        mu,
+        leak_rate,
+        jnp.asarray(eps, dtype),
+        None if w0 is None else jnp.asarray(w0, dtype),
+        pl.n_active,
+        acc0,
+        n_taps=n_taps,
+        groups=pl.groups,
         perm=None if pl.perm is None else _args.Static(pl.perm),
         inv=None if pl.inv is None else _args.Static(pl.inv),
-        block=block, sub=sub, normalized=bool(normalized), accumulate=accumulate,
+        block=block,
+        sub=sub,
+        normalized=bool(normalized),
+        accumulate=accumulate,
     )
     return (W, acc, info) if return_info else (W, acc)

@@ -1,0 +1,710 @@
+"""Speed of the exact block kernels against per-sample baselines, measured side by side.
+
+    python -m benchmarks.run            # full run (a few minutes on 2 cores)
+    python -m benchmarks.run --quick    # short signals, fewer repeats (< 1 min)
+    JAX_PLATFORMS=cuda python -m benchmarks.run   # the same on a GPU (jax[cuda12] installed)
+
+Reports config-samples/s (configurations × samples per second of wall time) for
+
+* the new kernels (:func:`qcar_jax.kernels.fxlms_sweep`, :func:`qcar_jax.kernels.lms_sweep`)
+  at 1, 64, 256 and 1024 configurations, compile time separate from run time;
+* the straightforward vmapped ``lax.scan`` (:mod:`qcar_jax.fxlms` / :mod:`qcar_jax.lms`),
+  a plain numpy per-sample loop, a serial numba ``fastmath`` loop and (LMS) padasip;
+* nominal FLOP/s (FxLMS 6·N, LMS 4·L flop per config-sample: the drive dot product and the
+  weight update(s)) and the fraction of a 4096² float32 matmul measured in the same run;
+* float32 accuracy: the kernel's final-window RMS error (%) against a float64 per-sample
+  loop of the same configurations.
+
+Writes ``benchmarks/results.json`` (atomically). Timings on a shared machine are noisy: the
+ratios measured in the same run are the meaningful numbers; the load average is recorded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import platform
+import sys
+import time
+
+import numpy as np
+
+FS = 1000.0
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def _timed(fn, reps: int):
+    """(first-call seconds, best steady-state seconds, last result) of ``fn()``."""
+    import jax
+
+    t = time.perf_counter()
+    out = jax.block_until_ready(fn())
+    first = time.perf_counter() - t
+    best = float("inf")
+    for _ in range(reps):
+        t = time.perf_counter()
+        out = jax.block_until_ready(fn())
+        best = min(best, time.perf_counter() - t)
+    return first, best, out
+
+
+def _timed_np(fn, reps: int):
+    best = float("inf")
+    out = None
+    for _ in range(reps):
+        t = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t)
+    return best, out
+
+
+def machine_info() -> dict:
+    import jax
+
+    cpu = platform.processor() or ""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return {
+        "platform": platform.platform(),
+        "python": sys.version.split()[0],
+        "cpu": cpu,
+        "cpu_count": os.cpu_count(),
+        "jax": jax.__version__,
+        "devices": [str(d) for d in jax.devices()],
+        "backend": jax.default_backend(),
+    }
+
+
+def matmul_peak(n: int, reps: int) -> dict:
+    """Best float32 n×n matmul rate in GFLOP/s."""
+    import jax
+    import jax.numpy as jnp
+
+    a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32)
+    f = jax.jit(lambda a: a @ a)
+    _first, best, _ = _timed(lambda: f(a), reps)
+    return {"n": n, "seconds": best, "gflops": 2.0 * n**3 / best / 1e9}
+
+
+@dataclasses.dataclass(frozen=True)
+class FinalWindowSq:
+    """Accumulator: per-config sums of e² and of the desired² over samples ≥ ``start``."""
+
+    start: int
+
+    def __call__(self, acc, k0, err, aux):
+        import jax.numpy as jnp
+
+        e = err if err.ndim == 3 else err[..., None]
+        d = aux["desired"]
+        d = d[None, :, None] if d.ndim == 1 else d
+        k = k0 + jnp.arange(e.shape[1])
+        w = (k >= self.start)[None, :, None]
+        # jnp.square, not e * e: XLA rewrites Σ e·e into a (slow, batched) dot on CPU
+        return acc + jnp.stack(
+            [
+                jnp.sum(jnp.where(w, jnp.square(e), 0.0), axis=1),
+                jnp.sum(jnp.where(w, jnp.square(jnp.broadcast_to(d, e.shape)), 0.0), axis=1),
+            ],
+            axis=-1,
+        )
+
+
+def _rms_pct_from_acc(acc):
+    acc = np.asarray(acc, float)
+    return 100.0 * np.sqrt(acc[..., 0] / acc[..., 1])
+
+
+def _rms_pct(err, desired, start):
+    e = np.asarray(err, float)[start:]
+    d = np.asarray(desired, float)[start:]
+    return 100.0 * np.sqrt(np.sum(e * e, axis=0) / np.sum(d * d, axis=0))
+
+
+# ----------------------------------------------------------------------------- problems
+
+
+def thesis_plant():
+    from qcar_jax import plant
+
+    return plant.discretize(plant.continuous_ss(plant.QuarterCarParams.thesis()), FS, "tustin")
+
+
+def fxlms_problem(n: int, n_taps: int = 350, l_id: int = 150, delay: int = 115):
+    """Thesis-size control problem (§5.3): desired = 4-pole 50 Hz noise through the plant."""
+    import jax
+
+    from qcar_jax import plant, signals
+
+    dss = thesis_plant()
+    road = np.asarray(
+        signals.band_limited_noise(
+            jax.random.PRNGKey(1), n, [{"order": 4, "cutoff_hz": 50}], 0.05, FS
+        ),
+        float,
+    )
+    desired = np.asarray(plant.simulate(dss, road), float)  # (n, 2) G
+    models = np.asarray(plant.impulse_response(dss, l_id), float).T  # (2, L_id)
+    r = desired[:, 1]
+    f = np.stack([np.convolve(r, models[i])[:n] for i in range(2)])
+    dd = np.concatenate([np.zeros((delay, 2)), desired[: n - delay]])
+    power = np.mean(f**2, axis=1)
+    return {
+        "dss": dss,
+        "desired": desired,
+        "models": models,
+        "r": r,
+        "f": f,
+        "dd": dd,
+        "power": power,
+        "n_taps": n_taps,
+        "delay": delay,
+    }
+
+
+def fxlms_mus(prob, n_configs: int):
+    """Unit-free steps μ_n,unsprung ∈ [0.005, 0.2] (log), sprung ratio 0.05 → raw (C, 2)."""
+    mu_n = np.geomspace(0.005, 0.2, n_configs) if n_configs > 1 else np.array([0.05])
+    mu_n2 = np.stack([0.05 * mu_n, mu_n], axis=1)
+    return mu_n2 / (prob["n_taps"] * prob["power"][None, :])
+
+
+def lms_problem(n: int, n_taps: int = 150):
+    """Thesis ID problem (§5.2): 4th-order 60 Hz noise into the plant, unsprung output."""
+    import jax
+
+    from qcar_jax import plant, signals
+
+    dss = thesis_plant()
+    x = np.asarray(
+        signals.band_limited_noise(
+            jax.random.PRNGKey(2), n, [{"order": 4, "cutoff_hz": 60}], 0.05, FS
+        ),
+        float,
+    )
+    d = np.asarray(plant.simulate(dss, x), float)[:, 1]
+    return {"x": x, "d": d, "n_taps": n_taps, "power": float(np.mean(x**2))}
+
+
+def lms_mus(prob, n_configs: int):
+    mu_n = np.geomspace(0.01, 0.5, n_configs) if n_configs > 1 else np.array([0.1])
+    return mu_n / (prob["n_taps"] * prob["power"])
+
+
+# ----------------------------------------------------------------------------- suites
+
+
+def _kernel_kw(fn, block, sub):
+    """The block / sub-block arguments: the given ones, else the kernel's own defaults."""
+    import inspect
+
+    sig = inspect.signature(fn).parameters
+    return {"block": block or sig["block"].default, "sub": sub or sig["sub"].default}
+
+
+def bench_fxlms(
+    n: int,
+    configs,
+    reps: int,
+    *,
+    block: int | None,
+    sub: int | None,
+    scan_configs,
+    numba_configs: int,
+    numpy_samples: int,
+) -> dict:
+    import jax.numpy as jnp
+
+    from benchmarks import baselines
+    from qcar_jax.kernels import fxlms_sweep
+    from qcar_jax.plant import StateSpace
+
+    prob = fxlms_problem(n)
+    kernel_kw = _kernel_kw(fxlms_sweep, block, sub)
+    block, sub = kernel_kw["block"], kernel_kw["sub"]
+    L = prob["n_taps"]
+    f32 = np.float32
+    dss = prob["dss"]
+    dss32 = StateSpace(*(np.asarray(m, f32) for m in dss[:4]), dss.dt)
+    A, B, C, D = (np.asarray(m, float) for m in dss[:4])
+    start = n - min(n // 4, 10000)
+    acc_fn = FinalWindowSq(start)
+    nominal = 6 * L
+    out = {
+        "problem": {
+            "samples": n,
+            "n_taps": L,
+            "l_id": prob["models"].shape[1],
+            "delay": prob["delay"],
+            "block": block,
+            "sub": sub,
+            "flop_per_config_sample": nominal,
+            "final_window": n - start,
+        }
+    }
+    rows = []
+    accs = {}
+    for Cn in configs:
+        mus = fxlms_mus(prob, Cn).astype(f32)
+
+        def run(Cn=Cn, mus=mus):
+            return fxlms_sweep(
+                prob["r"].astype(f32),
+                prob["desired"].astype(f32),
+                dss32,
+                prob["models"].astype(f32),
+                L,
+                np.full(Cn, prob["delay"]),
+                mus,
+                **kernel_kw,
+                accumulate=acc_fn,
+                acc0=jnp.zeros((Cn, 2, 2), jnp.float32),
+                return_info=True,
+            )
+
+        first, best, res = _timed(run, reps)
+        accs[Cn] = (mus, res)
+        rate = Cn * n / best
+        rows.append(
+            {
+                "configs": Cn,
+                "run_s": best,
+                "compile_s": max(first - best, 0.0),
+                "config_samples_per_s": rate,
+                "gflops_nominal": rate * nominal / 1e9,
+                "diverged": int(np.sum(np.asarray(res[2].diverged))),
+            }
+        )
+        print(
+            f"  fxlms kernel  C={Cn:5d}: {rate / 1e6:8.2f} M config-samples/s  (run {best:.3f} s, compile {first - best:.1f} s)",
+            flush=True,
+        )
+    out["kernel"] = rows
+    # straightforward vmapped scan
+    scan_rows = []
+    for Cn in scan_configs:
+        mus = fxlms_mus(prob, Cn).astype(f32)
+        run = baselines.fxlms_scan(
+            prob["r"].astype(f32),
+            prob["f"].astype(f32),
+            prob["dd"].astype(f32),
+            dss32,
+            prob["models"].astype(f32),
+            L,
+            mus,
+        )
+        first, best, _ = _timed(lambda run=run, mus=mus: run(jnp.asarray(mus)), reps)
+        scan_rows.append(
+            {
+                "configs": Cn,
+                "run_s": best,
+                "compile_s": max(first - best, 0.0),
+                "config_samples_per_s": Cn * n / best,
+            }
+        )
+        print(
+            f"  fxlms vmapped scan C={Cn:5d}: {Cn * n / best / 1e6:8.2f} M config-samples/s",
+            flush=True,
+        )
+    out["scan"] = scan_rows
+    # numba serial loop
+    if baselines.numba is not None:
+        mus = fxlms_mus(prob, numba_configs).astype(f32)
+        args = [a.astype(f32) for a in (prob["r"], prob["f"], prob["dd"], A, B, C, D)]
+        warm = [
+            np.ascontiguousarray(a[..., :64] if i < 2 else (a[:64] if i == 2 else a))
+            for i, a in enumerate(args)
+        ]
+        baselines.fxlms_numba(*warm, L, mus[:1])  # compile outside the timing
+        best, _ = _timed_np(lambda: baselines.fxlms_numba(*args, L, mus), max(1, reps // 2))
+        out["numba"] = {
+            "configs": numba_configs,
+            "run_s": best,
+            "config_samples_per_s": numba_configs * n / best,
+            "fastmath": True,
+            "serial": True,
+        }
+        print(
+            f"  fxlms numba (serial, fastmath): {out['numba']['config_samples_per_s'] / 1e6:8.2f} M config-samples/s",
+            flush=True,
+        )
+    else:
+        out["numba"] = None
+    # numpy per-sample loop
+    m = numpy_samples
+    mu1 = fxlms_mus(prob, 1)[0]
+    best, _ = _timed_np(
+        lambda: baselines.fxlms_numpy(
+            prob["r"][:m], prob["f"][:, :m], prob["dd"][:m], A, B, C, D, L, mu1
+        ),
+        1,
+    )
+    out["numpy"] = {"configs": 1, "samples": m, "run_s": best, "config_samples_per_s": m / best}
+    print(f"  fxlms numpy loop: {m / best / 1e6:8.3f} M samples/s", flush=True)
+    # float32 accuracy of the final-window RMS error against a float64 per-sample loop
+    Cn = 256 if 256 in accs else max(accs)
+    mus, res = accs[Cn]
+    pick = np.unique(np.linspace(0, Cn - 1, 4).astype(int))
+    got = _rms_pct_from_acc(res[1])[pick]
+    if baselines.numba is not None:
+        _, E64 = baselines.fxlms_numba(
+            prob["r"], prob["f"], prob["dd"], A, B, C, D, L, mus[pick].astype(float)
+        )
+    else:  # pragma: no cover
+        E64 = np.stack(
+            [
+                baselines.fxlms_numpy(
+                    prob["r"], prob["f"], prob["dd"], A, B, C, D, L, mus[c].astype(float)
+                )[1]
+                for c in pick
+            ]
+        )
+    want = np.stack([_rms_pct(E64[j], prob["dd"], start) for j in range(len(pick))])
+    rel = np.abs(got - want) / np.abs(want)
+    out["accuracy_float32"] = {
+        "configs": pick.tolist(),
+        "rms_error_pct_kernel_f32": got.tolist(),
+        "rms_error_pct_loop_f64": want.tolist(),
+        "max_rel_diff": float(np.max(rel)),
+    }
+    print(
+        f"  fxlms float32 final-window RMS error vs float64 loop: max rel diff {np.max(rel):.2e}",
+        flush=True,
+    )
+    return out
+
+
+def bench_lms(
+    n: int,
+    configs,
+    reps: int,
+    *,
+    block: int | None,
+    sub: int | None,
+    scan_configs,
+    numba_configs: int,
+    numpy_samples: int,
+) -> dict:
+    import jax.numpy as jnp
+
+    from benchmarks import baselines
+    from qcar_jax.kernels import lms_sweep
+
+    prob = lms_problem(n)
+    kernel_kw = _kernel_kw(lms_sweep, block, sub)
+    block, sub = kernel_kw["block"], kernel_kw["sub"]
+    L = prob["n_taps"]
+    f32 = np.float32
+    x32, d32 = prob["x"].astype(f32), prob["d"].astype(f32)
+    start = n - min(n // 4, 10000)
+    acc_fn = FinalWindowSq(start)
+    nominal = 4 * L
+    out = {
+        "problem": {
+            "samples": n,
+            "n_taps": L,
+            "block": block,
+            "sub": sub,
+            "flop_per_config_sample": nominal,
+            "final_window": n - start,
+        }
+    }
+    rows, accs = [], {}
+    for Cn in configs:
+        mus = lms_mus(prob, Cn).astype(f32)
+
+        def run(Cn=Cn, mus=mus):
+            return lms_sweep(
+                x32,
+                d32,
+                mus,
+                L,
+                **kernel_kw,
+                accumulate=acc_fn,
+                acc0=jnp.zeros((Cn, 1, 2), jnp.float32),
+                return_info=True,
+            )
+
+        first, best, res = _timed(run, reps)
+        accs[Cn] = (mus, res)
+        rate = Cn * n / best
+        rows.append(
+            {
+                "configs": Cn,
+                "run_s": best,
+                "compile_s": max(first - best, 0.0),
+                "config_samples_per_s": rate,
+                "gflops_nominal": rate * nominal / 1e9,
+                "diverged": int(np.sum(np.asarray(res[2].diverged))),
+            }
+        )
+        print(
+            f"  lms kernel  C={Cn:5d}: {rate / 1e6:8.2f} M config-samples/s  (run {best:.3f} s, compile {first - best:.1f} s)",
+            flush=True,
+        )
+    out["kernel"] = rows
+    scan_rows = []
+    for Cn in scan_configs:
+        mus = lms_mus(prob, Cn).astype(f32)
+        run = baselines.lms_scan(x32, d32, mus, L)
+        first, best, _ = _timed(
+            lambda run=run, mus=mus: run(jnp.asarray(x32), jnp.asarray(d32), jnp.asarray(mus)), reps
+        )
+        scan_rows.append(
+            {
+                "configs": Cn,
+                "run_s": best,
+                "compile_s": max(first - best, 0.0),
+                "config_samples_per_s": Cn * n / best,
+            }
+        )
+        print(
+            f"  lms vmapped scan C={Cn:5d}: {Cn * n / best / 1e6:8.2f} M config-samples/s",
+            flush=True,
+        )
+    out["scan"] = scan_rows
+    if baselines.numba is not None:
+        mus = lms_mus(prob, numba_configs).astype(f32)
+        baselines.lms_numba(
+            np.ascontiguousarray(x32[:64]), np.ascontiguousarray(d32[:64]), mus[:1], L
+        )  # compile
+        best, _ = _timed_np(lambda: baselines.lms_numba(x32, d32, mus, L), max(1, reps // 2))
+        out["numba"] = {
+            "configs": numba_configs,
+            "run_s": best,
+            "config_samples_per_s": numba_configs * n / best,
+            "fastmath": True,
+            "serial": True,
+        }
+        print(
+            f"  lms numba (serial, fastmath): {out['numba']['config_samples_per_s'] / 1e6:8.2f} M config-samples/s",
+            flush=True,
+        )
+    else:
+        out["numba"] = None
+    m = numpy_samples
+    mu1 = float(lms_mus(prob, 1)[0])
+    best, _ = _timed_np(lambda: baselines.lms_numpy(prob["x"][:m], prob["d"][:m], mu1, L), 1)
+    out["numpy"] = {"configs": 1, "samples": m, "run_s": best, "config_samples_per_s": m / best}
+    print(f"  lms numpy loop: {m / best / 1e6:8.3f} M samples/s", flush=True)
+    if baselines.padasip is not None:
+        best, _ = _timed_np(lambda: baselines.lms_padasip(prob["x"][:m], prob["d"][:m], mu1, L), 1)
+        out["padasip"] = {
+            "configs": 1,
+            "samples": m,
+            "run_s": best,
+            "config_samples_per_s": m / best,
+        }
+        print(f"  lms padasip: {m / best / 1e6:8.3f} M samples/s", flush=True)
+    else:
+        out["padasip"] = None
+    Cn = 256 if 256 in accs else max(accs)
+    mus, res = accs[Cn]
+    pick = np.unique(np.linspace(0, Cn - 1, 4).astype(int))
+    got = _rms_pct_from_acc(res[1])[pick, 0]
+    want = []
+    for c in pick:
+        if baselines.numba is not None:
+            _, e = baselines.lms_numba(prob["x"], prob["d"], np.array([float(mus[c])]), L)
+            e = e[0]
+        else:  # pragma: no cover
+            _, e = baselines.lms_numpy(prob["x"], prob["d"], float(mus[c]), L)
+        want.append(_rms_pct(e, prob["d"], start))
+    want = np.array(want)
+    rel = np.abs(got - want) / np.abs(want)
+    out["accuracy_float32"] = {
+        "configs": pick.tolist(),
+        "rms_error_pct_kernel_f32": got.tolist(),
+        "rms_error_pct_loop_f64": want.tolist(),
+        "max_rel_diff": float(np.max(rel)),
+    }
+    print(
+        f"  lms float32 final-window RMS error vs float64 loop: max rel diff {np.max(rel):.2e}",
+        flush=True,
+    )
+    return out
+
+
+def _at(rows, configs):
+    for r in rows:
+        if r["configs"] == configs:
+            return r
+    return rows[-1]
+
+
+def summarize(res: dict) -> dict:
+    peak = res["matmul_peak"]["gflops"]
+    s = {}
+    for name in ("fxlms", "lms"):
+        r = res[name]
+        k256 = _at(r["kernel"], 256)
+        rate = k256["config_samples_per_s"]
+        entry = {
+            "kernel_configs": k256["configs"],
+            "kernel_config_samples_per_s": rate,
+            "fraction_of_matmul_peak": k256["gflops_nominal"] / peak,
+        }
+        if r.get("numba"):
+            entry["speedup_vs_numba"] = rate / r["numba"]["config_samples_per_s"]
+        if r.get("scan"):
+            entry["speedup_vs_scan"] = rate / _at(r["scan"], 256)["config_samples_per_s"]
+        entry["speedup_vs_numpy"] = rate / r["numpy"]["config_samples_per_s"]
+        if r.get("padasip"):
+            entry["speedup_vs_padasip"] = rate / r["padasip"]["config_samples_per_s"]
+        entry["float32_metric_max_rel_diff"] = r["accuracy_float32"]["max_rel_diff"]
+        for k in r["kernel"]:
+            k["fraction_of_matmul_peak"] = k["gflops_nominal"] / peak
+        s[name] = entry
+    f = s["fxlms"]
+    s["criteria"] = {
+        "fxlms_256_ge_30M_config_samples_per_s": f["kernel_config_samples_per_s"] >= 30e6,
+        "fxlms_256_ge_3x_numba": f.get("speedup_vs_numba", 0.0) >= 3.0,
+        "fxlms_256_ge_40pct_matmul_peak": f["fraction_of_matmul_peak"] >= 0.40,
+        "lms_256_ge_3x_numba": s["lms"].get("speedup_vs_numba", 0.0) >= 3.0,
+        "float32_metrics_within_1e-3": max(
+            f["float32_metric_max_rel_diff"], s["lms"]["float32_metric_max_rel_diff"]
+        )
+        <= 1e-3,
+    }
+    return s
+
+
+def print_table(res: dict) -> None:
+    peak = res["matmul_peak"]["gflops"]
+    print()
+    print(
+        f"machine: {res['machine']['cpu']} ({res['machine']['cpu_count']} cpus), {res['machine']['backend']}; "
+        f"load avg {res['load_avg']['start']} -> {res['load_avg']['end']}"
+    )
+    print(f"matmul {res['matmul_peak']['n']}² float32: {peak:.1f} GFLOP/s")
+    for name in ("fxlms", "lms"):
+        r = res[name]
+        print(f"\n{name}: {r['problem']}")
+        print(
+            f"  {'method':28s} {'configs':>8s} {'M cfg-samples/s':>16s} {'GFLOP/s':>9s} {'% peak':>7s} {'compile s':>10s}"
+        )
+        for k in r["kernel"]:
+            print(
+                f"  {'block kernel':28s} {k['configs']:8d} {k['config_samples_per_s'] / 1e6:16.2f} {k['gflops_nominal']:9.1f} "
+                f"{100 * k['gflops_nominal'] / peak:7.1f} {k['compile_s']:10.1f}"
+            )
+        for k in r["scan"]:
+            print(
+                f"  {'vmapped lax.scan':28s} {k['configs']:8d} {k['config_samples_per_s'] / 1e6:16.2f}"
+            )
+        if r.get("numba"):
+            print(
+                f"  {'numba fastmath (serial)':28s} {r['numba']['configs']:8d} {r['numba']['config_samples_per_s'] / 1e6:16.2f}"
+            )
+        print(
+            f"  {'numpy per-sample loop':28s} {1:8d} {r['numpy']['config_samples_per_s'] / 1e6:16.3f}"
+        )
+        if r.get("padasip"):
+            print(
+                f"  {'padasip FilterLMS':28s} {1:8d} {r['padasip']['config_samples_per_s'] / 1e6:16.3f}"
+            )
+    print("\nsummary:")
+    for k, v in res["summary"].items():
+        print(f"  {k}: {v}")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(
+        prog="python -m benchmarks.run", description=__doc__.split("\n\n")[0]
+    )
+    ap.add_argument("--quick", action="store_true", help="short signals and few repeats (< 1 min)")
+    ap.add_argument(
+        "--out",
+        default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results.json"),
+        help="results file",
+    )
+    ap.add_argument(
+        "--block",
+        type=int,
+        default=None,
+        help="kernel block size T (default: the kernels' default)",
+    )
+    ap.add_argument(
+        "--sub",
+        type=int,
+        default=None,
+        help="kernel sub-block size (default: the kernels' default)",
+    )
+    args = ap.parse_args(argv)
+
+    import jax
+
+    from benchmarks import baselines
+    from qcar_jax.io import write_json_atomic
+
+    block, sub = args.block, args.sub
+    if args.quick:
+        n_fx, n_lms, reps, configs, scan_c, nb_c, np_m = (
+            4096,
+            4096,
+            2,
+            (1, 64, 256, 1024),
+            (64,),
+            4,
+            1000,
+        )
+    else:
+        n_fx, n_lms, reps, configs, scan_c, nb_c, np_m = (
+            30000,
+            30000,
+            3,
+            (1, 64, 256, 1024),
+            (64, 256),
+            16,
+            3000,
+        )
+    res = {
+        "schema": "qcar-bench/1",
+        "quick": bool(args.quick),
+        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "machine": machine_info(),
+        "load_avg": {"start": [round(v, 2) for v in os.getloadavg()]},
+    }
+    print(
+        f"benchmarks ({'quick' if args.quick else 'full'}) on {res['machine']['cpu']}, jax {jax.__version__} {jax.default_backend()}",
+        flush=True,
+    )
+    res["baseline_check"] = baselines.check_baselines(np.random.default_rng(0))
+    res["matmul_peak"] = matmul_peak(4096, 2 if args.quick else 4)
+    print(f"  matmul 4096² float32: {res['matmul_peak']['gflops']:.1f} GFLOP/s", flush=True)
+    kw = {
+        "block": block,
+        "sub": sub,
+        "scan_configs": scan_c,
+        "numba_configs": nb_c,
+        "numpy_samples": np_m,
+    }
+    res["fxlms"] = bench_fxlms(n_fx, configs, reps, **kw)
+    res["lms"] = bench_lms(n_lms, configs, reps, **kw)
+    # the peak again at the end: report the better of the two (the machine may be shared)
+    again = matmul_peak(4096, 2)
+    if again["gflops"] > res["matmul_peak"]["gflops"]:
+        res["matmul_peak"] = again
+    res["load_avg"]["end"] = [round(v, 2) for v in os.getloadavg()]
+    res["summary"] = summarize(res)
+    # keep what other benchmark scripts recorded in the same file (benchmarks.scaling: "scaling")
+    from benchmarks.scaling import merge_results
+
+    for key, value in res.items():
+        merge_results(args.out, key, value)
+    print_table(res)
+    print(f"\nwrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
