@@ -9,6 +9,8 @@ from numpy.lib.stride_tricks import sliding_window_view
 
 from qcar_jax import fxlms, lms, metrics, plant
 
+from _scipy_refs import impulse, thesis_plants
+
 
 def test_rms_error_pct_known_ratio():
     t = np.arange(20000) / 1000.0
@@ -104,23 +106,6 @@ def test_inverse_quality_band_of_a_butterworth():
     # the delay was divided out; the Butterworth's own phase remains
     _, hb = scipy.signal.freqz(*scipy.signal.butter(order, fc, fs=fs), worN=f, fs=fs)
     np.testing.assert_allclose(q.response, hb, rtol=1e-9, atol=1e-12)
-
-
-def thesis_plants(fs=1000.0):
-    """Tustin and ZOH models of the thesis plant, discretised by scipy (no JAX compiles)."""
-    c = plant.continuous_ss(plant.QuarterCarParams.thesis())
-    mats = tuple(np.asarray(m, float) for m in c[:4])
-    tus = scipy.signal.cont2discrete(mats, 1 / fs, method="bilinear")[:4]
-    zoh = scipy.signal.cont2discrete(mats, 1 / fs, method="zoh")[:4]
-    return plant.StateSpace(*tus, 1 / fs), plant.StateSpace(*zoh, 1 / fs)
-
-
-def impulse(ss, n):
-    """``(n, 2)`` impulse response of a discrete StateSpace via scipy."""
-    num, den = scipy.signal.ss2tf(*(np.asarray(m, float) for m in ss[:4]))
-    return np.stack(
-        [scipy.signal.lfilter(num[i], den, np.r_[1.0, np.zeros(n - 1)]) for i in range(2)], axis=1
-    )
 
 
 def _lstsq_floor(x, d, L, start):
