@@ -203,6 +203,18 @@ def lms_mus(prob, n_configs: int):
 # ----------------------------------------------------------------------------- suites
 
 
+def _rate_row(Cn, best, first, rate, nominal, res, n_dev) -> dict:
+    return {
+        "configs": Cn,
+        "devices": n_dev,
+        "run_s": best,
+        "compile_s": max(first - best, 0.0),
+        "config_samples_per_s": rate,
+        "gflops_nominal": rate * nominal / 1e9,
+        "diverged": int(np.sum(np.asarray(res[2].diverged))),
+    }
+
+
 def _kernel_kw(fn, block, sub):
     """The block / sub-block arguments: the given ones, else the kernel's own defaults."""
     import inspect
@@ -225,7 +237,7 @@ def bench_fxlms(
     import jax.numpy as jnp
 
     from benchmarks import baselines
-    from qcar_jax.kernels import fxlms_sweep
+    from qcar_jax.kernels import _devices, fxlms_sweep
     from qcar_jax.plant import StateSpace
 
     prob = fxlms_problem(n)
@@ -253,10 +265,10 @@ def bench_fxlms(
     }
     rows = []
     accs = {}
-    for Cn in configs:
+    for Cn, devs in [(c, None) for c in configs] + [(256, 1)]:
         mus = fxlms_mus(prob, Cn).astype(f32)
 
-        def run(Cn=Cn, mus=mus):
+        def run(Cn=Cn, mus=mus, devs=devs):
             return fxlms_sweep(
                 prob["r"].astype(f32),
                 prob["desired"].astype(f32),
@@ -269,14 +281,21 @@ def bench_fxlms(
                 accumulate=acc_fn,
                 acc0=jnp.zeros((Cn, 2, 2), jnp.float32),
                 return_info=True,
+                devices=devs,
             )
 
         first, best, res = _timed(run, reps)
-        accs[Cn] = (mus, res)
         rate = Cn * n / best
+        n_dev = len(_devices.resolve(devs, Cn))
+        if devs is not None:
+            out["kernel_one_device"] = _rate_row(Cn, best, first, rate, nominal, res, n_dev)
+            print(f"  fxlms kernel  C={Cn:5d} on 1 device: {rate / 1e6:8.2f} M config-samples/s", flush=True)
+            continue
+        accs[Cn] = (mus, res)
         rows.append(
             {
                 "configs": Cn,
+                "devices": n_dev,
                 "run_s": best,
                 "compile_s": max(first - best, 0.0),
                 "config_samples_per_s": rate,
@@ -285,7 +304,7 @@ def bench_fxlms(
             }
         )
         print(
-            f"  fxlms kernel  C={Cn:5d}: {rate / 1e6:8.2f} M config-samples/s  (run {best:.3f} s, compile {first - best:.1f} s)",
+            f"  fxlms kernel  C={Cn:5d} on {n_dev} device(s): {rate / 1e6:8.2f} M config-samples/s  (run {best:.3f} s, compile {first - best:.1f} s)",
             flush=True,
         )
     out["kernel"] = rows
@@ -397,7 +416,7 @@ def bench_lms(
     import jax.numpy as jnp
 
     from benchmarks import baselines
-    from qcar_jax.kernels import lms_sweep
+    from qcar_jax.kernels import _devices, lms_sweep
 
     prob = lms_problem(n)
     kernel_kw = _kernel_kw(lms_sweep, block, sub)
@@ -419,10 +438,10 @@ def bench_lms(
         }
     }
     rows, accs = [], {}
-    for Cn in configs:
+    for Cn, devs in [(c, None) for c in configs] + [(256, 1)]:
         mus = lms_mus(prob, Cn).astype(f32)
 
-        def run(Cn=Cn, mus=mus):
+        def run(Cn=Cn, mus=mus, devs=devs):
             return lms_sweep(
                 x32,
                 d32,
@@ -432,14 +451,21 @@ def bench_lms(
                 accumulate=acc_fn,
                 acc0=jnp.zeros((Cn, 1, 2), jnp.float32),
                 return_info=True,
+                devices=devs,
             )
 
         first, best, res = _timed(run, reps)
-        accs[Cn] = (mus, res)
         rate = Cn * n / best
+        n_dev = len(_devices.resolve(devs, Cn))
+        if devs is not None:
+            out["kernel_one_device"] = _rate_row(Cn, best, first, rate, nominal, res, n_dev)
+            print(f"  lms kernel  C={Cn:5d} on 1 device: {rate / 1e6:8.2f} M config-samples/s", flush=True)
+            continue
+        accs[Cn] = (mus, res)
         rows.append(
             {
                 "configs": Cn,
+                "devices": n_dev,
                 "run_s": best,
                 "compile_s": max(first - best, 0.0),
                 "config_samples_per_s": rate,
@@ -557,6 +583,15 @@ def summarize(res: dict) -> dict:
             entry["speedup_vs_numba"] = rate / r["numba"]["config_samples_per_s"]
         if r.get("scan"):
             entry["speedup_vs_scan"] = rate / _at(r["scan"], 256)["config_samples_per_s"]
+        entry["kernel_devices"] = k256.get("devices", 1)
+        if r.get("kernel_one_device"):
+            one = r["kernel_one_device"]
+            entry["one_device_config_samples_per_s"] = one["config_samples_per_s"]
+            entry["one_device_fraction_of_matmul_peak"] = one["gflops_nominal"] / peak
+            if r.get("numba"):
+                entry["one_device_speedup_vs_numba"] = (
+                    one["config_samples_per_s"] / r["numba"]["config_samples_per_s"]
+                )
         entry["speedup_vs_numpy"] = rate / r["numpy"]["config_samples_per_s"]
         if r.get("padasip"):
             entry["speedup_vs_padasip"] = rate / r["padasip"]["config_samples_per_s"]
@@ -592,9 +627,11 @@ def print_table(res: dict) -> None:
         print(
             f"  {'method':28s} {'configs':>8s} {'M cfg-samples/s':>16s} {'GFLOP/s':>9s} {'% peak':>7s} {'compile s':>10s}"
         )
-        for k in r["kernel"]:
+        rows = list(r["kernel"]) + ([r["kernel_one_device"]] if r.get("kernel_one_device") else [])
+        for k in rows:
+            label = f"block kernel, {k.get('devices', 1)} device(s)"
             print(
-                f"  {'block kernel':28s} {k['configs']:8d} {k['config_samples_per_s'] / 1e6:16.2f} {k['gflops_nominal']:9.1f} "
+                f"  {label:28s} {k['configs']:8d} {k['config_samples_per_s'] / 1e6:16.2f} {k['gflops_nominal']:9.1f} "
                 f"{100 * k['gflops_nominal'] / peak:7.1f} {k['compile_s']:10.1f}"
             )
         for k in r["scan"]:
@@ -639,8 +676,18 @@ def main(argv=None) -> int:
         default=None,
         help="kernel sub-block size (default: the kernels' default)",
     )
+    ap.add_argument(
+        "--devices",
+        type=int,
+        default=None,
+        help="CPU devices for the kernels (default: one per core, qcar_jax.use_cpu_cores); "
+        "ignored on a GPU",
+    )
     args = ap.parse_args(argv)
 
+    import qcar_jax
+
+    qcar_jax.use_cpu_cores(args.devices)  # before JAX starts: one host device per core
     import jax
 
     from benchmarks import baselines

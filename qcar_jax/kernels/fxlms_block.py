@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qcar_jax.kernels import _args
+from qcar_jax.kernels import _args, _devices
 from qcar_jax.kernels._block import KernelInfo, PlantMatrices, run_blocks
 from qcar_jax.plant import StateSpace
 
@@ -141,6 +141,7 @@ def fxlms_sweep(
     w0=None,
     sub: int = 8,
     return_info: bool = False,
+    devices=None,
 ):
     """FxLMS adaptive inverse control for C configurations at once, exactly.
 
@@ -164,6 +165,12 @@ def fxlms_sweep(
       w0: ``(C, n_taps)`` initial controllers (zeros by default).
       sub: sub-block size of the in-block triangular solve (static).
       return_info: also return a :class:`~qcar_jax.kernels.KernelInfo`.
+      devices: where the configurations run. None: split over all local devices of the
+        default backend (at least 16 configurations each; on a CPU, one device per core after
+        :func:`qcar_jax.use_cpu_cores`); an int: the first that many; or a sequence of
+        :class:`jax.Device`. The parts run concurrently and give exactly the one-device
+        result. Inside jit / grad, or with an ``acc0`` leaf that has no leading
+        configuration axis, one device is used.
 
     Returns:
       ``(weights (C, n_taps), acc)`` — ``acc`` is the accumulator or the error traces
@@ -219,6 +226,34 @@ def fxlms_sweep(
     dtype = jnp.promote_types(jnp.result_type(reference, desired, models, mu), jnp.float32)
     if w0 is not None and jnp.shape(w0) != (C, n_taps):
         raise ValueError(f"w0 must have shape ({C}, {n_taps}), got {jnp.shape(w0)}")
+    devs = _devices.resolve(
+        devices, C, reference, desired, models, mu, delay, leakage, n_active, w0, plant[:4],
+        acc0=acc0 if accumulate is not None else None,
+    )
+    if len(devs) > 1:
+
+        def part(sl, dev):
+            return fxlms_sweep(
+                _devices.put(reference, dev),
+                _devices.put(desired, dev),
+                StateSpace(*_devices.put(tuple(plant[:4]), dev), plant.dt),
+                _devices.put(models, dev),
+                n_taps,
+                _devices.take(jnp.asarray(delay), sl, dev),
+                _devices.take(mu, sl, dev),
+                leakage=_devices.take(jnp.asarray(leakage), sl, dev),
+                n_active=None if n_active is None else _devices.take(jnp.asarray(n_active), sl, dev),
+                block=block,
+                accumulate=accumulate,
+                acc0=_devices.take(acc0, sl, dev),
+                w0=_devices.take(w0, sl, dev),
+                sub=sub,
+                return_info=True,
+                devices=[dev],
+            )
+
+        W, acc, info = _devices.run_split(part, devs, C)
+        return (W, acc, info) if return_info else (W, acc)
     pl = _args.plan(n_active, C, n_taps)
     shared_delay = dlc is not None and bool(np.all(np.asarray(dlc) == np.asarray(dlc).flat[0]))
     mu = mu.astype(dtype)

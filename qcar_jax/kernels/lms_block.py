@@ -14,7 +14,7 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 
-from qcar_jax.kernels import _args
+from qcar_jax.kernels import _args, _devices
 from qcar_jax.kernels._block import KernelInfo, run_blocks
 
 __all__ = ["lms_sweep"]
@@ -98,6 +98,7 @@ def lms_sweep(
     w0=None,
     sub: int = 8,
     return_info: bool = False,
+    devices=None,
 ):
     """LMS / NLMS identification of ``x → d`` for C configurations at once, exactly.
 
@@ -123,6 +124,8 @@ def lms_sweep(
       w0: ``(C, n_taps)`` initial weights (zeros by default).
       sub: sub-block size of the in-block triangular solve (static).
       return_info: also return a :class:`~qcar_jax.kernels.KernelInfo`.
+      devices: None (all local devices, at least 16 configurations each), an int or a
+        sequence of :class:`jax.Device`; see :func:`~qcar_jax.kernels.fxlms_sweep`.
 
     Returns:
       ``(weights (C, n_taps), acc)`` — ``acc`` is the accumulator, or the error traces
@@ -154,6 +157,32 @@ def lms_sweep(
     dtype = jnp.promote_types(jnp.result_type(x, d, mu), jnp.float32)
     if w0 is not None and jnp.shape(w0) != (C, n_taps):
         raise ValueError(f"w0 must have shape ({C}, {n_taps}), got {jnp.shape(w0)}")
+    devs = _devices.resolve(
+        devices, C, x, d, mu, leakage, n_active, w0, acc0=acc0 if accumulate is not None else None
+    )
+    if len(devs) > 1:
+
+        def part(sl, dev):
+            return lms_sweep(
+                _devices.put(x, dev),
+                _devices.put(d, dev),
+                _devices.take(mu, sl, dev),
+                n_taps,
+                leakage=_devices.take(jnp.asarray(leakage), sl, dev),
+                n_active=None if n_active is None else _devices.take(jnp.asarray(n_active), sl, dev),
+                normalized=normalized,
+                eps=eps,
+                block=block,
+                accumulate=accumulate,
+                acc0=_devices.take(acc0, sl, dev),
+                w0=_devices.take(w0, sl, dev),
+                sub=sub,
+                return_info=True,
+                devices=[dev],
+            )
+
+        W, acc, info = _devices.run_split(part, devs, C)
+        return (W, acc, info) if return_info else (W, acc)
     pl = _args.plan(n_active, C, n_taps)
     mu = mu.astype(dtype)
     leak_rate = (
