@@ -15,6 +15,12 @@ Reports config-samples/s (configurations × samples per second of wall time) for
 * float32 accuracy: the kernel's final-window RMS error (%) against a float64 per-sample
   loop of the same configurations.
 
+The kernels run with their default ``devices=None``: the configurations split over all local
+devices, and on a CPU the benchmark first makes one device per core
+(:func:`qcar_jax.use_cpu_cores`; ``--devices N`` to choose), so the kernel uses the same cores
+as the matmul peak it is compared with; a 256-configuration row on one device is reported
+beside it. Every method is timed best-of-the-same-number of runs.
+
 Writes ``benchmarks/results.json`` (atomically). Timings on a shared machine are noisy: the
 ratios measured in the same run are the meaningful numbers; the load average is recorded.
 """
@@ -344,7 +350,7 @@ def bench_fxlms(
             for i, a in enumerate(args)
         ]
         baselines.fxlms_numba(*warm, L, mus[:1])  # compile outside the timing
-        best, _ = _timed_np(lambda: baselines.fxlms_numba(*args, L, mus), max(1, reps // 2))
+        best, _ = _timed_np(lambda: baselines.fxlms_numba(*args, L, mus), reps)
         out["numba"] = {
             "configs": numba_configs,
             "run_s": best,
@@ -503,7 +509,7 @@ def bench_lms(
         baselines.lms_numba(
             np.ascontiguousarray(x32[:64]), np.ascontiguousarray(d32[:64]), mus[:1], L
         )  # compile
-        best, _ = _timed_np(lambda: baselines.lms_numba(x32, d32, mus, L), max(1, reps // 2))
+        best, _ = _timed_np(lambda: baselines.lms_numba(x32, d32, mus, L), reps)
         out["numba"] = {
             "configs": numba_configs,
             "run_s": best,
@@ -708,7 +714,7 @@ def main(argv=None) -> int:
         n_fx, n_lms, reps, configs, scan_c, nb_c, np_m = (
             30000,
             30000,
-            3,
+            5,
             (1, 64, 256, 1024),
             (64, 256),
             16,

@@ -22,7 +22,7 @@ __version__ = "0.1.0"
 __all__ = ["__version__", "use_cpu_cores"]
 
 
-def use_cpu_cores(n: int | None = None) -> int:
+def use_cpu_cores(n: int | None = None, *, strict: bool = True) -> int:
     """Make JAX's CPU backend ``n`` devices (default: one per core) so that sweeps use them all.
 
     XLA runs one CPU device's program mostly on one thread; the sweep kernels split their
@@ -32,7 +32,8 @@ def use_cpu_cores(n: int | None = None) -> int:
     its CPU backend (before the first array is made). An explicit device count already in
     ``XLA_FLAGS`` is kept. Returns the device count in effect (the one in XLA_FLAGS).
 
-    Raises RuntimeError when JAX's backends are already initialised with another count.
+    Raises RuntimeError when JAX's backends are already initialised with another count
+    (``strict=False``: returns the count JAX has instead).
     """
     import os
     import re
@@ -54,6 +55,8 @@ def use_cpu_cores(n: int | None = None) -> int:
             import jax
 
             have = len(jax.devices("cpu"))
+            if have != n and not strict:
+                return have
             if have != n:
                 raise RuntimeError(
                     f"use_cpu_cores({n}) must run before JAX starts; it already has {have} CPU device(s)"

@@ -47,10 +47,12 @@ _MAIN = "import sys; from qcar_jax.cli import main; sys.exit(main(sys.argv[1:]))
 
 
 def _env(devices: int | None = None) -> dict:
+    """The subprocess environment: ``devices`` host CPU devices (None: 1, like this pytest
+    process — ``qcar sweep`` would otherwise make one per core, and a resumed run must see the
+    device count it was recorded with)."""
     env = dict(os.environ, JAX_PLATFORMS="cpu", MPLBACKEND="Agg")
     flags = [f for f in env.get("XLA_FLAGS", "").split() if "force_host_platform_device_count" not in f]
-    if devices:
-        flags.append(f"--xla_force_host_platform_device_count={devices}")
+    flags.append(f"--xla_force_host_platform_device_count={devices or 1}")
     env["XLA_FLAGS"] = " ".join(flags)
     return env
 

@@ -11,6 +11,11 @@ device, jit/vmap/grad-able.
   fxlms_sweep   adaptive inverse control, (C, 2) steps   -> (weights (C, N), acc)
   KernelInfo    divergence flags returned with ``return_info=True``
 
+Configurations are split over all local devices by default (``devices=``; one contiguous part
+per device, dispatched together, results exactly the one-device answer): several GPUs, or on a
+CPU one device per core after :func:`qcar_jax.use_cpu_cores` (XLA runs one CPU device's
+program mostly on one thread, so this is what uses a second core).
+
 Speed notes (measured in ``benchmarks/``): the fast path is no leakage, full-length filters and
 one delay for all configurations (per-configuration delays cost nothing extra). Leakage uses a
 per-configuration correction (~1.5× slower); concrete ``n_active`` values run as one group per

@@ -92,7 +92,7 @@ def lms_sweep(
     n_active=None,
     normalized: bool = False,
     eps: float = 1e-6,
-    block: int = 64,
+    block: int = 24,
     accumulate: Callable | None = None,
     acc0=None,
     w0=None,
@@ -114,7 +114,7 @@ def lms_sweep(
         groups of exact-length filters; traced ones through per-configuration masks.
       normalized: NLMS (μ divided by eps + X_kᵀX_k over the active taps).
       eps: NLMS regulariser (> 0).
-      block: samples per block T (static; 64 measured fastest on 2 CPU cores). Any n works: a last,
+      block: samples per block T (static; 24 measured fastest on 2 CPU cores, 2 devices). Any n works: a last,
         shorter block is processed exactly.
       accumulate: ``acc = accumulate(acc, k0, error_block (C, T), aux)``, called once per block
         with ``aux = {"output": (C, T) filter outputs, "desired": (T,), "diverged": (C,) bool}``.

@@ -39,6 +39,10 @@ def _check_out_dir(path: str) -> None:
 
 
 def run(args) -> int:
+    import qcar_jax
+
+    # one CPU device per core (before JAX starts): chunks and fast kernels split over them
+    qcar_jax.use_cpu_cores(strict=False)
     from qcar_jax.sweep.config import SweepError, load_sweep, parse_memory
 
     budget = parse_memory(args.max_memory)

@@ -116,7 +116,10 @@ class Executor:
     def _compute(self, batch, padded, g_max, on_segment) -> dict:
         from qcar_jax.sweep import sharding
 
-        if self.mesh is None or not sharding.shardable(batch):
+        if not sharding.shardable(batch):  # fast kernels: they split over the devices themselves
+            with sharding.kernels_on(self.mesh):
+                return batch.run(padded, g_max, on_segment)
+        if self.mesh is None:
             return batch.run(padded, g_max, on_segment)
         with sharding.on_mesh(self.mesh) as info:
             res = batch.run(padded, g_max, on_segment)

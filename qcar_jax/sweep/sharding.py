@@ -10,8 +10,9 @@ results are gathered to the host when the stage reads them.
 
 The hook is :func:`on_mesh`: inside it, the plain scan's driver
 (:func:`qcar_jax.sweep.scan.run_segments`) is :func:`run_segments_on_mesh` bound to the mesh;
-the fast block kernels (``engine.kernel``) do not go through it and run on one device.
-:func:`plan` sizes multi-device chunks: ``--max-memory`` and the scan's per-chunk cap apply
+the fast block kernels (``engine.kernel``) do not go through it: they split a chunk's
+configurations over the mesh's devices themselves (:func:`kernels_on`,
+:mod:`qcar_jax.kernels`). :func:`plan` sizes multi-device chunks: ``--max-memory`` and the scan's per-chunk cap apply
 per device, so a chunk holds ``D`` times the single-device chunk (minus what the replicated
 signals of its extra groups need).
 """
@@ -24,7 +25,7 @@ import math
 
 import numpy as np
 
-__all__ = ["AXIS", "local_mesh", "on_mesh", "padded_size", "plan", "run_segments_on_mesh", "shardable"]
+__all__ = ["AXIS", "kernel_devices", "kernels_on", "local_mesh", "on_mesh", "padded_size", "plan", "run_segments_on_mesh", "shardable"]
 
 AXIS = "configs"
 # scan.run_segments keyword arguments that carry per-configuration arrays (leading axis C)
@@ -158,6 +159,26 @@ def run_segments_on_mesh(mesh, segment_fn, state, acc, n: int, S: int, on_segmen
             jax.block_until_ready(acc)
             on_segment(k, n)
     return state, acc
+
+
+_KERNEL_DEVICES: list = [1]
+
+
+def kernel_devices():
+    """The ``devices`` argument for the fast kernels started now (see :func:`kernels_on`)."""
+    return _KERNEL_DEVICES[0]
+
+
+@contextlib.contextmanager
+def kernels_on(mesh):
+    """Fast kernels started inside this block split their configurations over ``mesh``'s
+    devices (None: one device)."""
+    before = _KERNEL_DEVICES[0]
+    _KERNEL_DEVICES[0] = 1 if mesh is None else list(mesh.devices.flat)
+    try:
+        yield
+    finally:
+        _KERNEL_DEVICES[0] = before
 
 
 @contextlib.contextmanager

@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from qcar_jax import fxlms, lms, signals
-from qcar_jax.sweep import recorded, scan, signals_np, wiener
+from qcar_jax.sweep import recorded, scan, sharding, signals_np, wiener
 from qcar_jax.sweep.accumulate import Accumulator, desired_window_sums, finish
 from qcar_jax.sweep.config import DEFAULT_MU_RATIO_SPRUNG, SCHEDULES, Sweep, _freeze, run_samples
 
@@ -315,6 +315,7 @@ class _IdRunner:
                 leakage=jnp.asarray([j.leakage for j in jl], dtype), n_active=np.array([j.n_taps for j in jl]),
                 normalized=bool(jl[0].normalized), eps=float(jl[0].eps), block=blk,
                 accumulate=_OnePath(acc), acc0=_OnePath(acc).init(C, dtype),
+                devices=sharding.kernel_devices(),
             )
             Ws.append(W)
             accs.append(a)
@@ -759,7 +760,7 @@ class ControlStage(_StageBase):
                     jnp.asarray(s0["models"], dtype), L, jnp.asarray([j.delay for j in jl], jnp.int32),
                     jnp.asarray(mu, dtype), leakage=jnp.asarray([j.leakage for j in jl], dtype),
                     n_active=np.array([j.n_taps for j in jl]), block=min(self.engine["block"], acc.window),
-                    accumulate=acc, acc0=acc.init(C, dtype),
+                    accumulate=acc, acc0=acc.init(C, dtype), devices=sharding.kernel_devices(),
                 )
             else:
                 T, S = scan.plan_blocks(n, acc.window, self.engine["block"], int(self.engine["segment_s"] * self.fs))
