@@ -135,7 +135,7 @@ def fxlms_sweep(
     *,
     leakage=0.0,
     n_active=None,
-    block: int = 32,
+    block: int = 24,
     accumulate: Callable | None = None,
     acc0=None,
     w0=None,
@@ -155,7 +155,7 @@ def fxlms_sweep(
       mu: ``(C, 2)`` raw steps [sprung, unsprung], ≥ 0 (one > 0 per configuration).
       leakage: scalar or ``(C,)`` ≥ 0: W ← (1 − leakage·Σ_i μ_i) W + … (as :mod:`qcar_jax.fxlms`).
       n_active: None or ``(C,)`` active controller lengths (see :func:`~qcar_jax.kernels.lms_sweep`).
-      block: samples per block T (static; 32 measured fastest on 2 CPU cores); a last,
+      block: samples per block T (static; 24 measured fastest on 2 CPU cores, 2 devices); a last,
         shorter block is processed exactly.
       accumulate: ``acc = accumulate(acc, k0, error_block (C, T, 2), aux)`` once per block,
         ``aux = {"drive": (C, T) m/s, "output": (C, T, 2) plant response G,
