@@ -298,17 +298,7 @@ def bench_fxlms(
             print(f"  fxlms kernel  C={Cn:5d} on 1 device: {rate / 1e6:8.2f} M config-samples/s", flush=True)
             continue
         accs[Cn] = (mus, res)
-        rows.append(
-            {
-                "configs": Cn,
-                "devices": n_dev,
-                "run_s": best,
-                "compile_s": max(first - best, 0.0),
-                "config_samples_per_s": rate,
-                "gflops_nominal": rate * nominal / 1e9,
-                "diverged": int(np.sum(np.asarray(res[2].diverged))),
-            }
-        )
+        rows.append(_rate_row(Cn, best, first, rate, nominal, res, n_dev))
         print(
             f"  fxlms kernel  C={Cn:5d} on {n_dev} device(s): {rate / 1e6:8.2f} M config-samples/s  (run {best:.3f} s, compile {first - best:.1f} s)",
             flush=True,
@@ -468,17 +458,7 @@ def bench_lms(
             print(f"  lms kernel  C={Cn:5d} on 1 device: {rate / 1e6:8.2f} M config-samples/s", flush=True)
             continue
         accs[Cn] = (mus, res)
-        rows.append(
-            {
-                "configs": Cn,
-                "devices": n_dev,
-                "run_s": best,
-                "compile_s": max(first - best, 0.0),
-                "config_samples_per_s": rate,
-                "gflops_nominal": rate * nominal / 1e9,
-                "diverged": int(np.sum(np.asarray(res[2].diverged))),
-            }
-        )
+        rows.append(_rate_row(Cn, best, first, rate, nominal, res, n_dev))
         print(
             f"  lms kernel  C={Cn:5d}: {rate / 1e6:8.2f} M config-samples/s  (run {best:.3f} s, compile {first - best:.1f} s)",
             flush=True,

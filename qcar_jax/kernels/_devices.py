@@ -89,6 +89,19 @@ def put(value, device):
     return jax.tree_util.tree_map(lambda leaf: jax.device_put(leaf, device), value)
 
 
+def part_kwargs(sl: slice, device, *, leakage, n_active, acc0, w0) -> dict:
+    """The per-configuration keyword arguments both kernels take, for one part, plus the
+    part's ``return_info=True, devices=[device]``."""
+    return {
+        "leakage": take(jnp.asarray(leakage), sl, device),
+        "n_active": None if n_active is None else take(jnp.asarray(n_active), sl, device),
+        "acc0": take(acc0, sl, device),
+        "w0": take(w0, sl, device),
+        "return_info": True,
+        "devices": [device],
+    }
+
+
 def run_split(run_part: Callable, devices: list, n_configs: int):
     """``run_part(sl, device)`` for every part (dispatched before any result is awaited);
     the results — pytrees whose leaves have a leading configuration axis — concatenated on

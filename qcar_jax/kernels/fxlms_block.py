@@ -241,15 +241,10 @@ def fxlms_sweep(
                 n_taps,
                 _devices.take(jnp.asarray(delay), sl, dev),
                 _devices.take(mu, sl, dev),
-                leakage=_devices.take(jnp.asarray(leakage), sl, dev),
-                n_active=None if n_active is None else _devices.take(jnp.asarray(n_active), sl, dev),
                 block=block,
                 accumulate=accumulate,
-                acc0=_devices.take(acc0, sl, dev),
-                w0=_devices.take(w0, sl, dev),
                 sub=sub,
-                return_info=True,
-                devices=[dev],
+                **_devices.part_kwargs(sl, dev, leakage=leakage, n_active=n_active, acc0=acc0, w0=w0),
             )
 
         W, acc, info = _devices.run_split(part, devs, C)

@@ -168,17 +168,12 @@ def lms_sweep(
                 _devices.put(d, dev),
                 _devices.take(mu, sl, dev),
                 n_taps,
-                leakage=_devices.take(jnp.asarray(leakage), sl, dev),
-                n_active=None if n_active is None else _devices.take(jnp.asarray(n_active), sl, dev),
                 normalized=normalized,
                 eps=eps,
                 block=block,
                 accumulate=accumulate,
-                acc0=_devices.take(acc0, sl, dev),
-                w0=_devices.take(w0, sl, dev),
                 sub=sub,
-                return_info=True,
-                devices=[dev],
+                **_devices.part_kwargs(sl, dev, leakage=leakage, n_active=n_active, acc0=acc0, w0=w0),
             )
 
         W, acc, info = _devices.run_split(part, devs, C)
