@@ -63,19 +63,12 @@ class PlantMatrices(NamedTuple):
 # ----------------------------------------------------------------------------- tables
 
 
-def _tap_matrices(win: jax.Array, T: int, L: int) -> jax.Array:
-    """Tap matrices ``M[..., t, j] = win[..., t − j + L − 1]`` of windows ``(..., T + L − 1)``.
-
-    Built by tiling and reshaping (a streaming copy) instead of a gather: tiling a length-N
-    vector (plus one pad) T times and reading it as T rows of N shifts each row by one.
-    """
-    N = T + L - 1
-    lead = win.shape[:-1]
-    v = jnp.concatenate([win[..., ::-1], jnp.zeros(lead + (1,), win.dtype)], axis=-1)  # (..., N+1)
-    y = jnp.tile(v, (1,) * len(lead) + (T,))[..., : T * N].reshape(
-        lead + (T, N)
-    )  # y[i, j] = v[(j−i) mod (N+1)]
-    return y[..., ::-1, T - 1 : T - 1 + L][..., ::-1, :]
+def _rows(sig: jax.Array, starts: jax.Array, width: int, out_axis: int = -2) -> jax.Array:
+    """Stacked contiguous slices ``sig[..., s : s + width]`` for each start (one fused gather);
+    the slice index is axis ``out_axis`` of the result."""
+    return jax.vmap(
+        lambda s: lax.dynamic_slice_in_dim(sig, s, width, axis=-1), out_axes=out_axis
+    )(starts)
 
 
 def _sliding_gram(wr: jax.Array, wf: jax.Array, base: jax.Array, T: int, L: int) -> jax.Array:
@@ -443,6 +436,7 @@ def run_blocks(
     dt = r.dtype
     mu_t = mu.T  # (P, C)
     r_pad = jnp.concatenate([jnp.zeros((L - 1,), dt), r])
+    r_rev = r_pad[::-1]
     shared_taps = f is None  # LMS: the update taps are the filter's own taps (F = R = X)
     P = 1 if shared_taps else f.shape[0]
     f_pad = None if shared_taps else jnp.concatenate([jnp.zeros((P, L - 1), dt), f], axis=1)
@@ -467,12 +461,13 @@ def run_blocks(
             k0 = jnp.asarray(k0, jnp.int32)
             wr = lax.dynamic_slice_in_dim(r_pad, k0, T + L - 1)
             wf = None if shared_taps else lax.dynamic_slice_in_dim(f_pad, k0, T + L - 1, axis=1)
-            if shared_taps:
-                Rm = _tap_matrices(wr, T, L)  # (T, L)
-                Fm = Rm[None]  # (P=1, T, L)
-            else:
-                taps = _tap_matrices(jnp.concatenate([wr[None], wf]), T, L)  # (1+P, T, L)
-                Rm, Fm = taps[0], taps[1:]
+            # Tap matrices as rows of contiguous slices (one fused gather each, no per-element
+            # index arithmetic): Rm[t, j] = r_pad[k0 + t − j + L − 1] = r_rev[n − 1 − k0 − t + j]
+            # and the update's FT[j, (i, s)] = f_pad[i, k0 + L − 1 − j + s], built directly in
+            # the GEMM's layout (no transpose).
+            Rm = _rows(r_rev, n - 1 - k0 - jnp.arange(T), L)  # (T, L)
+            FT = _rows(r_pad[None] if shared_taps else f_pad, k0 + L - 1 - jnp.arange(L), T, 0)
+            FT = FT.reshape(L, P * T)  # (L, P·T), columns (i, s)
             live = (~dead).astype(dt)
             mu_eff = mu_t * live[None]
             # desired block (P, T, C) and free plant response
@@ -494,7 +489,7 @@ def run_blocks(
             for gi, g in enumerate(groups):
                 sl = slice(g.start, g.stop)
                 Lg = g.length
-                Rg, Fg = Rm[:, :Lg], Fm[:, :, :Lg]
+                Rg, FTg = Rm[:, :Lg], FT[:Lg]
                 Wg = Ws[gi]
                 if n_active is not None:
                     K, norm0 = _masked_gram(wr, wr[None] if shared_taps else wf, n_active, L, T)
@@ -502,7 +497,8 @@ def run_blocks(
                 else:
                     wr_g = wr[L - Lg :]
                     wf_g = wr_g[None] if shared_taps else wf[:, L - Lg :]
-                    base = jnp.sum(Rg[None] * Fg[:, :1, :], axis=-1)  # (P, T): R_l·F_{i,0}
+                    F0 = FTg.reshape(Lg, P, T)[:, :, 0].T  # (P, Lg): F_{i,0}
+                    base = jnp.sum(Rg[None] * F0[:, None, :], axis=-1)  # (P, T): R_l·F_{i,0}
                     K = _sliding_gram(wr_g, wf_g, base, T, Lg)  # (P, T, T), t ≥ s
                     nu = (1.0 / (eps + jnp.sum(Rg * Rg, axis=1))) if nlms else None  # (T,)
                 mu_g = mu_eff[:, sl]
@@ -539,7 +535,7 @@ def run_blocks(
                     gsc = gsc * (nu[None, :, None] if nu.ndim == 1 else nu[None])
                 if decay is not None:
                     gsc = gsc * _rev_excl_cumprod(decay)[None]
-                upd = jnp.einsum("isj,isc->jc", Fg, gsc)
+                upd = FTg @ gsc.reshape(P * T, -1)  # (Lg, Cg)
                 us.append(u_g)
                 es.append(e_g)
                 Wn.append((upd, None if decay is None else cp[T][None]))
