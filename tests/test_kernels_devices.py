@@ -129,3 +129,20 @@ def test_split_falls_back_to_one_device(result):
 
 def test_bad_device_count_names_the_argument(result):
     assert result["bad"] is not None and "devices" in result["bad"] and "2" in result["bad"]
+
+
+def test_use_cpu_cores_after_jax_started():
+    import jax
+
+    import qcar_jax
+
+    if "force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
+        pytest.skip("XLA_FLAGS already fixes the device count")
+    have = len(jax.devices("cpu"))  # starts the backend in this process
+    assert qcar_jax.use_cpu_cores(have) == have
+    with pytest.raises(RuntimeError, match="before JAX starts"):
+        qcar_jax.use_cpu_cores(have + 2)
+    assert qcar_jax.use_cpu_cores(have + 2, strict=False) == have
+    assert "force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", "")
+    with pytest.raises(ValueError, match="n must be >= 1"):
+        qcar_jax.use_cpu_cores(0)
