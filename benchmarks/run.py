@@ -221,6 +221,30 @@ def _rate_row(Cn, best, first, rate, nominal, res, n_dev) -> dict:
     }
 
 
+def _bench_kernel(name, run_kernel, mus_for, configs, reps, n, nominal):
+    """Time ``run_kernel(C, mus, devices)`` at each configuration count (default devices) and
+    once at 256 configurations on one device: ``(rows, one-device row, {C: (mus, result)})``."""
+    from qcar_jax.kernels import _devices
+
+    rows, accs, one = [], {}, None
+    for Cn, devs in [(c, None) for c in configs] + [(256, 1)]:
+        mus = mus_for(Cn)
+        first, best, res = _timed(lambda Cn=Cn, mus=mus, devs=devs: run_kernel(Cn, mus, devs), reps)
+        rate = Cn * n / best
+        row = _rate_row(Cn, best, first, rate, nominal, res, len(_devices.resolve(devs, Cn)))
+        print(
+            f"  {name} kernel  C={Cn:5d} on {row['devices']} device(s): {rate / 1e6:8.2f} M "
+            f"config-samples/s  (run {best:.3f} s, compile {first - best:.1f} s)",
+            flush=True,
+        )
+        if devs is not None:
+            one = row
+            continue
+        accs[Cn] = (mus, res)
+        rows.append(row)
+    return rows, one, accs
+
+
 def _kernel_kw(fn, block, sub):
     """The block / sub-block arguments: the given ones, else the kernel's own defaults."""
     import inspect
@@ -243,7 +267,7 @@ def bench_fxlms(
     import jax.numpy as jnp
 
     from benchmarks import baselines
-    from qcar_jax.kernels import _devices, fxlms_sweep
+    from qcar_jax.kernels import fxlms_sweep
     from qcar_jax.plant import StateSpace
 
     prob = fxlms_problem(n)
@@ -269,40 +293,25 @@ def bench_fxlms(
             "final_window": n - start,
         }
     }
-    rows = []
-    accs = {}
-    for Cn, devs in [(c, None) for c in configs] + [(256, 1)]:
-        mus = fxlms_mus(prob, Cn).astype(f32)
-
-        def run(Cn=Cn, mus=mus, devs=devs):
-            return fxlms_sweep(
-                prob["r"].astype(f32),
-                prob["desired"].astype(f32),
-                dss32,
-                prob["models"].astype(f32),
-                L,
-                np.full(Cn, prob["delay"]),
-                mus,
-                **kernel_kw,
-                accumulate=acc_fn,
-                acc0=jnp.zeros((Cn, 2, 2), jnp.float32),
-                return_info=True,
-                devices=devs,
-            )
-
-        first, best, res = _timed(run, reps)
-        rate = Cn * n / best
-        n_dev = len(_devices.resolve(devs, Cn))
-        if devs is not None:
-            out["kernel_one_device"] = _rate_row(Cn, best, first, rate, nominal, res, n_dev)
-            print(f"  fxlms kernel  C={Cn:5d} on 1 device: {rate / 1e6:8.2f} M config-samples/s", flush=True)
-            continue
-        accs[Cn] = (mus, res)
-        rows.append(_rate_row(Cn, best, first, rate, nominal, res, n_dev))
-        print(
-            f"  fxlms kernel  C={Cn:5d} on {n_dev} device(s): {rate / 1e6:8.2f} M config-samples/s  (run {best:.3f} s, compile {first - best:.1f} s)",
-            flush=True,
+    def run_kernel(Cn, mus, devs):
+        return fxlms_sweep(
+            prob["r"].astype(f32),
+            prob["desired"].astype(f32),
+            dss32,
+            prob["models"].astype(f32),
+            L,
+            np.full(Cn, prob["delay"]),
+            mus,
+            **kernel_kw,
+            accumulate=acc_fn,
+            acc0=jnp.zeros((Cn, 2, 2), jnp.float32),
+            return_info=True,
+            devices=devs,
         )
+
+    rows, one, accs = _bench_kernel("fxlms", run_kernel, lambda Cn: fxlms_mus(prob, Cn).astype(f32),
+                                    configs, reps, n, nominal)
+    out["kernel_one_device"] = one
     out["kernel"] = rows
     # straightforward vmapped scan
     scan_rows = []
@@ -412,7 +421,7 @@ def bench_lms(
     import jax.numpy as jnp
 
     from benchmarks import baselines
-    from qcar_jax.kernels import _devices, lms_sweep
+    from qcar_jax.kernels import lms_sweep
 
     prob = lms_problem(n)
     kernel_kw = _kernel_kw(lms_sweep, block, sub)
@@ -433,36 +442,22 @@ def bench_lms(
             "final_window": n - start,
         }
     }
-    rows, accs = [], {}
-    for Cn, devs in [(c, None) for c in configs] + [(256, 1)]:
-        mus = lms_mus(prob, Cn).astype(f32)
-
-        def run(Cn=Cn, mus=mus, devs=devs):
-            return lms_sweep(
-                x32,
-                d32,
-                mus,
-                L,
-                **kernel_kw,
-                accumulate=acc_fn,
-                acc0=jnp.zeros((Cn, 1, 2), jnp.float32),
-                return_info=True,
-                devices=devs,
-            )
-
-        first, best, res = _timed(run, reps)
-        rate = Cn * n / best
-        n_dev = len(_devices.resolve(devs, Cn))
-        if devs is not None:
-            out["kernel_one_device"] = _rate_row(Cn, best, first, rate, nominal, res, n_dev)
-            print(f"  lms kernel  C={Cn:5d} on 1 device: {rate / 1e6:8.2f} M config-samples/s", flush=True)
-            continue
-        accs[Cn] = (mus, res)
-        rows.append(_rate_row(Cn, best, first, rate, nominal, res, n_dev))
-        print(
-            f"  lms kernel  C={Cn:5d}: {rate / 1e6:8.2f} M config-samples/s  (run {best:.3f} s, compile {first - best:.1f} s)",
-            flush=True,
+    def run_kernel(Cn, mus, devs):
+        return lms_sweep(
+            x32,
+            d32,
+            mus,
+            L,
+            **kernel_kw,
+            accumulate=acc_fn,
+            acc0=jnp.zeros((Cn, 1, 2), jnp.float32),
+            return_info=True,
+            devices=devs,
         )
+
+    rows, one, accs = _bench_kernel("lms", run_kernel, lambda Cn: lms_mus(prob, Cn).astype(f32),
+                                    configs, reps, n, nominal)
+    out["kernel_one_device"] = one
     out["kernel"] = rows
     scan_rows = []
     for Cn in scan_configs:
