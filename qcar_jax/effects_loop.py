@@ -4,8 +4,8 @@
 algorithm closes the loop around :func:`qcar_jax.effects.make_rig` (nonlinear, with sensor
 noise): the per-sample inputs, parameters and state come from fxlms' public pieces
 (:func:`qcar_jax.fxlms.prepare`, :func:`~qcar_jax.fxlms.make_params`,
-:func:`~qcar_jax.fxlms.init`), and :func:`_step` is ``fxlms.step`` line for line with the
-plant update replaced by ``rig.step`` (variants ``fxlms`` and ``modified``). With
+:func:`~qcar_jax.fxlms.init`), and the step is ``fxlms.step`` itself with its plant update
+replaced by ``rig.step`` (``plant_step=``; variants ``fxlms`` and ``modified``). With
 ``RigEffects.ideal()`` it equals ``fxlms.control`` on the linear plant (tested).
 """
 
@@ -46,60 +46,19 @@ def identify_on_rig(
     return lms.identify_plant(x, y, mu, n_taps, **lms_kw), y
 
 
-def _shift_in(line, value):
-    return jnp.concatenate([jnp.expand_dims(value, -1), line[..., :-1]], axis=-1)
-
-
-def _step(carry, inp, params: fxlms.FxLMSParams, rig_step, variant, mu_schedule):
-    """``fxlms.step`` with the plant replaced by ``rig_step``."""
-    state, rig_state = carry
-    (r_k, reg_k, d_k, target_k, scale_k), n_k = inp
-    mask = params.mask
-    R = _shift_in(state.ref_taps, r_k)
-    F = _shift_in(state.reg_taps, reg_k)
-    Fm = F * mask
-    u = jnp.dot(state.weights, R * mask)
-    u = jnp.clip(u, -params.drive_limit, params.drive_limit)
-    if state.dac_line.shape[0] > 0:
-        u_in = state.dac_line[-1]
-        dac_line = _shift_in(state.dac_line, u)
-    else:
-        u_in = u
-        dac_line = state.dac_line
-    rig_state, y = rig_step(rig_state, u_in, n_k)
-    e = d_k - y
-    drive_taps = state.drive_taps
-    if variant == "fxlms":
-        e_adapt = e
-    else:  # modified
-        drive_taps = _shift_in(state.drive_taps, u_in)
-        resid = y - params.models @ drive_taps
-        e_adapt = target_k - resid - Fm @ state.weights
-    mu = (
-        params.mu
-        if mu_schedule is None
-        else params.mu * jnp.asarray(mu_schedule(state.k), params.mu.dtype)
-    )
-    grad = (mu * scale_k * e_adapt) @ Fm
-    w = (1.0 - params.leakage * jnp.sum(mu)) * state.weights + grad
-    new = state._replace(
-        weights=w * mask,
-        ref_taps=R,
-        reg_taps=F,
-        dac_line=dac_line,
-        drive_taps=drive_taps,
-        k=state.k + 1,
-    )
-    return (new, rig_state), fxlms.FxLMSStepOutput(error=e, drive=u, response=y)
-
-
 def _run(params_qc, effects, inputs, noise, fx_params, state, fs, variant, mu_schedule):
+    """``fxlms.step`` scanned with its plant replaced by the rig's (state carried in
+    ``plant_state``; the sensor noise of sample k fed alongside its inputs)."""
     rig = make_rig(params_qc, effects, fs, dtype=inputs.reference.dtype)
-    (final, _), out = jax.lax.scan(
-        lambda c, i: _step(c, i, fx_params, rig.step, variant, mu_schedule),
-        (state, rig.state0),
-        (inputs, noise),
-    )
+
+    def body(st, xs):
+        inp, n_k = xs
+        return fxlms.step(
+            st, inp, fx_params, variant=variant, mu_schedule=mu_schedule,
+            plant_step=lambda ps, u: rig.step(ps, u, n_k),
+        )
+
+    final, out = jax.lax.scan(body, state._replace(plant_state=rig.state0), (inputs, noise))
     return final, out
 
 

@@ -199,7 +199,8 @@ class FxLMSParams(NamedTuple):
 
 class FxLMSState(NamedTuple):
     """``weights (N,)`` W_k; ``ref_taps (N,)`` R_{k−1}; ``reg_taps (2, N)`` F_{i,k−1};
-    ``plant_state (n_x,)``; ``dac_line (dac_delay,)`` drives not yet applied, newest first;
+    ``plant_state (n_x,)`` (or another plant's state, see ``step(plant_step=)``); ``dac_line
+    (dac_delay,)`` drives not yet applied, newest first;
     ``drive_taps (L_id,)`` applied drives, newest first (modified / prewhitened);
     ``resid_taps (2, p+1)`` y_i − P̂_i∗u history (prewhitened); ``k`` sample index (int32)."""
 
@@ -234,6 +235,7 @@ def step(
     *,
     variant: str = "fxlms",
     mu_schedule: Callable | None = None,
+    plant_step: Callable | None = None,
 ):
     """One sample of FxLMS (see the module docstring for the exact equations).
 
@@ -243,6 +245,10 @@ def step(
       params: :class:`FxLMSParams`.
       variant: ``"fxlms" | "modified" | "prewhitened"`` (static).
       mu_schedule: optional ``k -> multiplier`` (e.g. an optax schedule), static.
+      plant_step: None (the linear plant of ``params``, state ``state.plant_state``), or
+        ``(plant_state, u) -> (plant_state, y (2,) G)`` for another plant whose state is
+        then carried in ``state.plant_state`` (e.g. the rig-like plant,
+        :mod:`qcar_jax.effects_loop`).
 
     Returns ``(new FxLMSState, FxLMSStepOutput)``.
     """
@@ -259,8 +265,11 @@ def step(
     else:
         u_in = u
         dac_line = state.dac_line
-    y = params.C @ state.plant_state + params.D * u_in
-    x_next = params.A @ state.plant_state + params.B * u_in
+    if plant_step is None:
+        y = params.C @ state.plant_state + params.D * u_in
+        x_next = params.A @ state.plant_state + params.B * u_in
+    else:
+        x_next, y = plant_step(state.plant_state, u_in)
     e = d_k - y
     drive_taps, resid_taps = state.drive_taps, state.resid_taps
     if variant == "fxlms":
