@@ -53,6 +53,14 @@ SCAN_CHUNK_ELEMENTS = 16384
 KERNEL_MIN_TAP_SAMPLES = 5e9
 
 
+def _kernel_block(fn, window: int) -> int:
+    """A fast kernel's own block size (measured per kernel; ``engine.block`` sizes the plain
+    scan's blocks), at most the accumulator's window."""
+    import inspect
+
+    return min(int(inspect.signature(fn).parameters["block"].default), int(window))
+
+
 def _kernels():
     try:
         from qcar_jax import kernels
@@ -307,7 +315,7 @@ class _IdRunner:
         k = _kernels()
         x = jnp.asarray(sig[0], dtype)
         C = len(jl)
-        blk = min(self.engine["block"], acc.window)
+        blk = _kernel_block(k.lms_sweep, acc.window)
         Ws, accs = [], []
         for i in range(2):
             W, a = k.lms_sweep(
@@ -759,7 +767,7 @@ class ControlStage(_StageBase):
                     jnp.asarray(s0["reference"], dtype), jnp.asarray(s0["desired"], dtype), plant_ss,
                     jnp.asarray(s0["models"], dtype), L, jnp.asarray([j.delay for j in jl], jnp.int32),
                     jnp.asarray(mu, dtype), leakage=jnp.asarray([j.leakage for j in jl], dtype),
-                    n_active=np.array([j.n_taps for j in jl]), block=min(self.engine["block"], acc.window),
+                    n_active=np.array([j.n_taps for j in jl]), block=_kernel_block(k.fxlms_sweep, acc.window),
                     accumulate=acc, acc0=acc.init(C, dtype), devices=sharding.kernel_devices(),
                 )
             else:
