@@ -60,6 +60,7 @@ __all__ = [
     "make_rig",
     "robust",
     "select_robust",
+    "sensor_noise",
     "simulate_rig",
 ]
 
@@ -381,6 +382,24 @@ def _simulate(params, effects, u, noise, state, fs):
 _simulate_jit = jax.jit(_simulate, static_argnames=("fs",))
 
 
+def sensor_noise(effects: RigEffects, n: int, dtype, key=None, noise=None) -> jax.Array:
+    """The ``(n, 2)`` standard-normal sensor-noise sequence a rig run uses: ``noise`` as given
+    (checked), else drawn from ``key`` when ``effects.sensor_noise`` is on (a key is then
+    required), else zeros."""
+    if noise is not None:
+        noise = jnp.asarray(noise, dtype)
+        if noise.shape != (n, 2):
+            raise ValueError(f"noise must have shape ({n}, 2), got {noise.shape}")
+        return noise
+    if effects.sensor_noise and not effects.is_linear:
+        if key is None:
+            raise ValueError(
+                "effects.sensor_noise is on: pass key= (a jax.random key) or noise= (n, 2)"
+            )
+        return jax.random.normal(key, (n, 2), dtype)
+    return jnp.zeros((n, 2), dtype)
+
+
 def simulate_rig(
     params: QuarterCarParams,
     effects: RigEffects,
@@ -418,18 +437,7 @@ def simulate_rig(
     dtype = _dtype(params, effects, u)
     u = u.astype(dtype)
     n = u.shape[0]
-    if noise is not None:
-        noise = jnp.asarray(noise, dtype)
-        if noise.shape != (n, 2):
-            raise ValueError(f"noise must have shape ({n}, 2), got {noise.shape}")
-    elif effects.sensor_noise and not effects.is_linear:
-        if key is None:
-            raise ValueError(
-                "effects.sensor_noise is on: pass key= (a jax.random key) or noise= (n, 2)"
-            )
-        noise = jax.random.normal(key, (n, 2), dtype)
-    else:
-        noise = jnp.zeros((n, 2), dtype)
+    noise = sensor_noise(effects, n, dtype, key, noise)
     _check_fs(effects, fs)
     try:
         fs = float(fs)

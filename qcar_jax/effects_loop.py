@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 
 from qcar_jax import fxlms, lms, plant
-from qcar_jax.effects import RigEffects, make_rig, simulate_rig
+from qcar_jax.effects import RigEffects, make_rig, sensor_noise, simulate_rig
 from qcar_jax.plant import QuarterCarParams
 
 __all__ = ["LOOP_VARIANTS", "control_on_rig", "identify_on_rig"]
@@ -117,18 +117,7 @@ def control_on_rig(
     lms.check_nonnegative("mu", mu)
     lms.check_nonnegative("leakage", leakage)
     n = desired.shape[0]
-    if noise is not None:
-        noise = jnp.asarray(noise, dtype)
-        if noise.shape != (n, 2):
-            raise ValueError(f"noise must have shape ({n}, 2), got {noise.shape}")
-    elif effects.sensor_noise and not effects.is_linear:
-        if key is None:
-            raise ValueError(
-                "effects.sensor_noise is on: pass key= (a jax.random key) or noise= (n, 2)"
-            )
-        noise = jax.random.normal(key, (n, 2), dtype)
-    else:
-        noise = jnp.zeros((n, 2), dtype)
+    noise = sensor_noise(effects, n, dtype, key, noise)
     inputs, f, wh = fxlms.prepare(
         desired,
         models,
