@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qcar_jax.kernels._block import _Group
+from qcar_jax.kernels._block import KernelInfo, _Group
 
 
 def concrete(value):
@@ -144,3 +144,20 @@ class Static:
 
     def __eq__(self, other):
         return isinstance(other, Static) and self._key == other._key
+
+
+def to_internal(perm, *per_config):
+    """Per-configuration arrays (or None) in the kernel's group-sorted order (``perm`` a
+    :class:`Static` or None: the identity)."""
+    if perm is None:
+        return per_config
+    p = jnp.asarray(perm.arr)
+    return tuple(None if a is None else a[p] for a in per_config)
+
+
+def to_original(inv, W, info: KernelInfo):
+    """The kernel's weights and :class:`KernelInfo` back in the caller's configuration order."""
+    if inv is None:
+        return W, info
+    i = jnp.asarray(inv.arr)
+    return W[i], KernelInfo(info.diverged[i], info.diverged_at[i])

@@ -11,6 +11,7 @@ exactly the single-device answer (each configuration's arithmetic is unchanged).
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Callable, Sequence
 
 import jax
@@ -67,7 +68,7 @@ def resolve(devices, n_configs: int, *inputs, acc0=None) -> list:
 def parts(n_configs: int, n_devices: int) -> list[slice]:
     """Contiguous, near-equal slices of the configuration axis, one per device."""
     bounds = np.linspace(0, n_configs, n_devices + 1).round().astype(int)
-    return [slice(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]
+    return [slice(int(a), int(b)) for a, b in itertools.pairwise(bounds)]
 
 
 def take(value, sl: slice, device):

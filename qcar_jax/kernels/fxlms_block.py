@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from qcar_jax.kernels import _args, _devices
-from qcar_jax.kernels._block import KernelInfo, PlantMatrices, run_blocks
+from qcar_jax.kernels._block import PlantMatrices, run_blocks
 from qcar_jax.plant import StateSpace
 
 __all__ = ["filtered_references", "fxlms_sweep"]
@@ -67,10 +67,7 @@ def _fxlms_core(
     sub,
     accumulate,
 ):
-    if perm is not None:
-        p = jnp.asarray(perm.arr)
-        mu, delay, w0 = mu[p], delay[p], (None if w0 is None else w0[p])
-        leak_rate = None if leak_rate is None else leak_rate[p]
+    mu, delay, w0, leak_rate = _args.to_internal(perm, mu, delay, w0, leak_rate)
     inv_idx = None if inv is None else jnp.asarray(inv.arr)
     f = filtered_references(reference, models)
     if shared_delay is not None:
@@ -118,9 +115,7 @@ def _fxlms_core(
         accumulate=accumulate,
         aux_fn=aux_fn,
     )
-    if inv_idx is not None:
-        W = W[inv_idx]
-        info = KernelInfo(info.diverged[inv_idx], info.diverged_at[inv_idx])
+    W, info = _args.to_original(inv, W, info)
     return W, acc, info
 
 

@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 
 from qcar_jax.kernels import _args, _devices
-from qcar_jax.kernels._block import KernelInfo, run_blocks
+from qcar_jax.kernels._block import run_blocks
 
 __all__ = ["lms_sweep"]
 
@@ -43,10 +43,7 @@ def _lms_core(
     normalized,
     accumulate,
 ):
-    if perm is not None:
-        p = jnp.asarray(perm.arr)
-        mu, w0 = mu[p], (None if w0 is None else w0[p])
-        leak_rate = None if leak_rate is None else leak_rate[p]
+    mu, w0, leak_rate = _args.to_internal(perm, mu, w0, leak_rate)
     inv_idx = None if inv is None else jnp.asarray(inv.arr)
 
     def aux_fn(e, u, y, dblk, dead):
@@ -76,9 +73,7 @@ def _lms_core(
         accumulate=accumulate,
         aux_fn=aux_fn,
     )
-    if inv_idx is not None:
-        W = W[inv_idx]
-        info = KernelInfo(info.diverged[inv_idx], info.diverged_at[inv_idx])
+    W, info = _args.to_original(inv, W, info)
     return W, acc, info
 
 
