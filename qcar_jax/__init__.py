@@ -55,12 +55,10 @@ def use_cpu_cores(n: int | None = None, *, strict: bool = True) -> int:
             import jax
 
             have = len(jax.devices("cpu"))
-            if have != n and not strict:
-                return have
-            if have != n:
+            if have != n and strict:
                 raise RuntimeError(
                     f"use_cpu_cores({n}) must run before JAX starts; it already has {have} CPU device(s)"
                 )
-            return n
+            return have
     os.environ["XLA_FLAGS"] = (flags + f" --xla_force_host_platform_device_count={n}").strip()
     return n

@@ -76,11 +76,7 @@ def take(value, sl: slice, device):
     leading (configuration) axis, scalars copied; None stays None."""
     if value is None:
         return None
-
-    def one(leaf):
-        return jax.device_put(leaf[sl] if jnp.ndim(leaf) >= 1 else leaf, device)
-
-    return jax.tree_util.tree_map(one, value)
+    return put(jax.tree_util.tree_map(lambda leaf: leaf[sl] if jnp.ndim(leaf) >= 1 else leaf, value), device)
 
 
 def put(value, device):
