@@ -20,5 +20,5 @@ parameters:
 baseline:
   label: "thesis §5.2: 150 taps, thesis-equivalent mu_n 0.01"
   settings: {id.mu_normalized: 0.01}
-metric: {name: rms_error_pct_max, goal: minimize, aggregate: max_over_seeds}
+metric: {name: validation_rms_error_pct_max, goal: minimize, aggregate: max_over_seeds}  # the frozen models on fresh data
 output: {dir: runs/thesis-id}

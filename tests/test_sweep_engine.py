@@ -109,7 +109,7 @@ def test_identification_phase_equals_identify_plant(ctl):
         np.testing.assert_allclose(st.id_results["rms_error_pct"][k], np.asarray(metrics.rms_error_pct(res.error, d, FINAL)), rtol=1e-9)
     # rows report the ID error of the models they used
     rows = [i for i in range(len(s)) if s.value(i, "seed") == 1]
-    assert np.all(r.rows["id_rms_error_pct_unsprung"][rows] == r.rows["id_rms_error_pct_unsprung"][rows[0]])
+    assert np.all(r.rows["id_validation_rms_error_pct_unsprung"][rows] == r.rows["id_validation_rms_error_pct_unsprung"][rows[0]])
 
 
 def test_masked_tap_counts_equal_grouped_exact_lengths(ctl):
@@ -230,6 +230,6 @@ def test_fast_kernels_equal_the_plain_scan():
     raw["engine"]["kernel"] = "scan"
     plain = run_sweep(parse_sweep(raw))
     for m in ("rms_error_pct_sprung", "rms_error_pct_unsprung", "db_reduction_sprung", "convergence_time_s_unsprung",
-              "id_rms_error_pct_sprung", "id_rms_error_pct_unsprung"):
+              "id_validation_rms_error_pct_sprung", "id_validation_rms_error_pct_unsprung", "id_misalignment_db_sprung"):
         np.testing.assert_allclose(fast.rows[m], plain.rows[m], rtol=1e-9, equal_nan=True, err_msg=m)
     assert list(fast.rows["diverged"]) == list(plain.rows["diverged"])

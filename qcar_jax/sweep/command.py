@@ -95,15 +95,22 @@ def _print_summary(summary: dict, out_dir: str) -> None:
         print(f"selected ({m['name']}, {m['goal']}, {m['aggregate']}): {sel['settings'] or 'base settings'}")
         mm = sel["metrics"]
         for p in ("sprung", "unsprung"):
-            r, w = mm.get(f"rms_error_pct_{p}"), mm.get(f"wiener_rms_error_pct_{p}")
-            ratio = mm.get(f"wiener_ratio_{p}")
-            print(f"  {p:8s} rms error {_f(r)} %  (Wiener floor {_f(w)} %, ratio {_f(ratio)})  "
+            w, ratio = mm.get(f"wiener_rms_error_pct_{p}"), mm.get(f"wiener_ratio_{p}")
+            if f"validation_rms_error_pct_{p}" in mm:  # identification: the frozen models on fresh data
+                print(f"  {p:8s} validation error {_f(mm[f'validation_rms_error_pct_{p}'])} %  "
+                      f"(misalignment {_f(mm.get(f'misalignment_db_{p}'))} dB; Wiener floor {_f(w)} %, ratio {_f(ratio)}; "
+                      f"running error {_f(mm.get(f'running_rms_error_pct_{p}'))} %)")
+                continue
+            print(f"  {p:8s} rms error {_f(mm.get(f'rms_error_pct_{p}'))} %  (Wiener floor {_f(w)} %, ratio {_f(ratio)})  "
                   f"reduction {_f(mm.get(f'db_reduction_{p}'))} dB  converged {_f(mm.get(f'convergence_time_s_{p}'))} s")
+            if f"id_validation_rms_error_pct_{p}" in mm:
+                print(f"  {'':8s} models used: validation error {_f(mm[f'id_validation_rms_error_pct_{p}'])} %")
     b = summary.get("baseline")
     if b is not None:
         mm = b["over_seeds"]
-        print(f"baseline {b['label']!r}: " + ", ".join(
-            f"{p} {_f(mm.get(f'rms_error_pct_{p}', {}).get('max'))} %" for p in ("sprung", "unsprung"))
+        col = "validation_rms_error_pct" if "validation_rms_error_pct_sprung" in mm else "rms_error_pct"
+        print(f"baseline {b['label']!r}: {col.replace('_', ' ').replace(' pct', ' %')} " + ", ".join(
+            f"{p} {_f(mm.get(f'{col}_{p}', {}).get('max'))} %" for p in ("sprung", "unsprung"))
             + (" (diverged)" if b["diverged"] else ""))
     for note in summary.get("notes", []):
         print(f"note: {note}")

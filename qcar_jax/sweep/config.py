@@ -224,8 +224,8 @@ def _file_path(value, path, ctx: Ctx) -> str:
     return value if os.path.isabs(value) else os.path.normpath(os.path.join(ctx.base_dir, value))
 
 
-def _signal(kind: str):
-    """``id.excitation`` / ``control.desired``: shaped noise, or a recorded file."""
+def _signal(kind: str, nullable: bool = False):
+    """``id.excitation`` / ``control.desired``: shaped noise, or a recorded file (``nullable``: or null)."""
     noise_fields = {
         "filters": Custom(_filters),
         "rms": Number(gt=0, unit="m/s"),
@@ -239,6 +239,8 @@ def _signal(kind: str):
         file_fields["columns"] = Custom(_two_strings, None)
 
     def fn(value, path, ctx):
+        if value is None and nullable:
+            return None
         if not isinstance(value, Mapping):
             raise SweepError(path, f"must be a mapping: either {{filters, rms}} (shaped noise) or {{file: PATH}}, got {value!r}")
         if "file" in value:
@@ -481,6 +483,10 @@ ID = Section({
     "leakage": Number(0.0, ge=0),
     "duration_s": Number(None, gt=0, nullable=True, unit="s"),
     "mu_schedule": Custom(_mu_schedule, "constant"),
+    # the final models held fixed on fresh excitation (qcar_jax.validation); charged as rig time
+    "validation_s": Number(10.0, gt=0, unit="s"),
+    # its shaping: null = id.excitation's (a new realisation; a recorded file: phase-randomised)
+    "validation_excitation": Custom(_signal("excitation", nullable=True), None),
 }, check=_id_check)
 
 CONTROL = Section({
@@ -613,7 +619,8 @@ def _top_fields(stage: str | None) -> dict[str, V]:
         "parameters": Custom(lambda v, p, c: v, {}, sweepable=False),  # validated separately
         "baseline": Custom(lambda v, p, c: v, None, sweepable=False),  # validated separately
         "metric": Section({
-            "name": Str("rms_error_pct_max", choices=metric_names, sweepable=False),
+            "name": Str(STAGES[stage].default_metric if stage in STAGES else "rms_error_pct_max",
+                        choices=metric_names, sweepable=False),
             "goal": Str("minimize", choices=("minimize", "maximize"), sweepable=False),
             "aggregate": Str("max_over_seeds", choices=AGGREGATES, sweepable=False),
             "tolerance": Number(0.0, ge=0, sweepable=False),

@@ -8,7 +8,8 @@ turns an effect on, every configuration runs closed around :func:`qcar_jax.effec
 
 * identification: the excitation is played through :func:`qcar_jax.effects.simulate_rig`
   (sensor-noise key from the configuration's seed) and both paths are identified by LMS
-  (the same call as the ideal stage's trace, :func:`qcar_jax.lms.identify_plant`);
+  (the same call as the ideal stage's trace, :func:`qcar_jax.lms.identify_plant`); the final
+  models are then held fixed on a validation segment played through the same rig;
 * control: :func:`qcar_jax.effects_loop.control_on_rig` (variants ``fxlms`` / ``modified``)
   with the models identified *on that rig variant*.
 
@@ -38,12 +39,14 @@ from qcar_jax.sweep.stages import (
     _identify_full,
     _smooth_s,
     id_signals,
+    id_validation_excitation,
     schedule_fn,
 )
 
 __all__ = ["RigControlStage", "RigIdStage", "control_stage", "effects_on", "id_stage"]
 
 STREAM_ID_NOISE, STREAM_CONTROL_NOISE = 2, 3  # sensor-noise key = fold_in(PRNGKey(seed), stream)
+STREAM_VALIDATION_NOISE = 5  # the ID validation segment's sensor noise
 
 
 def effects_on(sweep: Sweep) -> bool:
@@ -128,6 +131,19 @@ class _RigIdentifier:
         res = _identify_full(x, y, mu, job, self.fs, self.dtype)
         return {"x": x, "y": y, "px": px, "mu": mu, "mu_normalized": mun, "res": res}
 
+    def validate(self, job, weights: np.ndarray, x_id: np.ndarray) -> dict:
+        """The final models held fixed on a validation segment played through the same rig
+        (its own sensor-noise stream); misalignment is NaN (the rig-like plant has no impulse response)."""
+        from qcar_jax import validation
+        from qcar_jax.effects import simulate_rig
+
+        spec = self.runner.group_specs[job.group]
+        xv = id_validation_excitation(spec, self.fs, x_id)
+        pp, eff = _rig_of(spec["plant"])
+        yv = np.asarray(simulate_rig(pp, eff, jnp.asarray(xv, self.dtype), self.fs, _key(spec["seed"], STREAM_VALIDATION_NOISE)), float)
+        return {"validation_rms_error_pct": validation.validation_rms_error_pct(weights, xv, yv),
+                "misalignment_db": np.full(2, np.nan)}
+
     def run(self, jobs: np.ndarray, want_weights: bool) -> dict:
         outs = []
         l_max = max(j.n_taps for j in self.runner.jobs)
@@ -136,6 +152,7 @@ class _RigIdentifier:
             err = np.asarray(r["res"].error, float)
             o = _metrics(err, r["y"], self.fs, self.engine)
             o.update(mu=r["mu"], mu_normalized=r["mu_normalized"], excitation_power=r["px"])
+            o.update(self.validate(self.runner.jobs[int(j)], np.asarray(r["res"].weights, float), r["x"]))
             if want_weights:
                 w = np.asarray(r["res"].weights, float)
                 o["weights"] = np.pad(w, ((0, 0), (0, l_max - w.shape[1])))

@@ -24,7 +24,8 @@ from qcar_jax.io import atomic_path, write_json_atomic, write_text_atomic
 from qcar_jax.sweep import robust
 from qcar_jax.sweep.config import Sweep
 
-_METRIC_PREFIXES = ("rms_error_pct", "db_reduction", "convergence_time_s", "wiener", "id_rms_error_pct", "diverged")
+_METRIC_PREFIXES = ("validation_rms_error_pct", "misalignment_db", "running_rms_error_pct", "rms_error_pct",
+                    "db_reduction", "convergence_time_s", "wiener", "id_", "diverged")
 
 __all__ = ["result_columns", "select", "write_outputs", "write_results_csv"]
 
@@ -151,7 +152,7 @@ def _metrics_of(rows: dict, i: int) -> dict:
 
 def _group_summary(sweep: Sweep, rows: dict, g: dict, name: str) -> dict:
     idx = g["rows"]
-    keys = [k for k in rows if k.startswith(("rms_error_pct", "wiener", "db_reduction", "convergence_time", "id_rms"))]
+    keys = [k for k in rows if k.startswith(_METRIC_PREFIXES) and k != "diverged"]
     agg = {}
     for k in keys:
         v = np.asarray(rows[k], float)[idx]

@@ -27,12 +27,14 @@ class StageInfo:
         interface (imported lazily).
       sections: the YAML sections (``id``, ``control``, ...) the stage reads.
       extra_metrics: metric names beyond the per-path families (selectable by ``metric.name``).
+      default_metric: ``metric.name`` when the sweep file gives none.
     """
 
     name: str
     runner: str
     sections: tuple[str, ...]
     extra_metrics: tuple[str, ...] = ()
+    default_metric: str = "rms_error_pct_max"
 
     def metric_names(self) -> tuple[str, ...]:
         per_path = tuple(f"{m}_{p}" for m in PER_PATH_METRICS for p in PATHS)
@@ -50,13 +52,25 @@ def register_stage(info: StageInfo) -> None:
 
 # id / control: the vectorised stages of qcar_jax.sweep.stages, or, when plant.effects turns any
 # rig effect on, the same experiments closed around the rig-like plant (sweep/effects_stage.py)
-register_stage(StageInfo("id", "qcar_jax.sweep.effects_stage:id_stage", ("id",)))
+# identification quality: the final models held fixed on fresh excitation (qcar_jax.validation);
+# the running a-priori error keeps its own name (rms_error_pct_<path> is its alias, docs/sweeps.md)
+ID_QUALITY_METRICS = ("validation_rms_error_pct", "misalignment_db", "running_rms_error_pct")
+
+
+def _with_max(families) -> tuple[str, ...]:
+    return tuple(f"{m}_{p}" for m in families for p in PATHS) + tuple(f"{m}_max" for m in families)
+
+
+register_stage(StageInfo("id", "qcar_jax.sweep.effects_stage:id_stage", ("id",),
+                         extra_metrics=_with_max(ID_QUALITY_METRICS),
+                         default_metric="validation_rms_error_pct_max"))
 register_stage(
     StageInfo(
         "control",
         "qcar_jax.sweep.effects_stage:control_stage",
         ("id", "control"),
-        extra_metrics=tuple(f"{m}_{p}" for m in ("id_rms_error_pct", "wiener_joint_rms_error_pct") for p in PATHS),
+        extra_metrics=_with_max(tuple(f"id_{m}" for m in ID_QUALITY_METRICS))
+        + tuple(f"wiener_joint_rms_error_pct_{p}" for p in PATHS),
     )
 )
 register_stage(

@@ -3,7 +3,8 @@
 Signals are made once per group in float64, independent of the sweep's precision, so a
 float32 sweep and a float64 sweep see the same noise realisation (then cast).
 Noise streams: ``numpy.random.default_rng([seed, stream])`` with stream 0 = the ID
-excitation and stream 1 = the road velocity behind the desired response.
+excitation, stream 1 = the road velocity behind the desired response, stream 4 = the ID validation
+segment (streams 2 and 3: the rig-like plant's sensor noise, sweep/effects_stage.py).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ __all__ = ["continuous_matrices", "discrete_matrices", "plant_params", "referenc
 
 STREAM_EXCITATION = 0
 STREAM_DESIRED = 1
+STREAM_VALIDATION = 4  # the ID validation segment (2, 3: the rig-like plant's sensor noise)
 
 
 def plant_params(spec: Mapping) -> plant.QuarterCarParams:

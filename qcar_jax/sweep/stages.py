@@ -30,10 +30,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qcar_jax import fxlms, lms, signals
+from qcar_jax import fxlms, lms, signals, validation
 from qcar_jax.sweep import recorded, scan, sharding, signals_np, wiener
 from qcar_jax.sweep.accumulate import Accumulator, desired_window_sums, finish
 from qcar_jax.sweep.config import DEFAULT_MU_RATIO_SPRUNG, SCHEDULES, Sweep, _freeze, run_samples
+from qcar_jax.sweep.registry import ID_QUALITY_METRICS
 
 PATHS = ("sprung", "unsprung")
 __all__ = ["TAP_STRATEGY_DEFAULT", "Batch", "ControlStage", "IdStage", "Phase", "schedule_fn"]
@@ -217,11 +218,37 @@ class _IdRunner:
         self.sched_idx = np.array([self.scheds.add(j.schedule) for j in jobs], int)
         self.group_ids = _Keyed()
         self.gid = np.array([self.group_ids.add(j.group) for j in jobs], int)
+        self.validation_data = _LRU(64, self._make_validation)
 
     def _make_signals(self, gkey):
         spec = self.group_specs[gkey]
         x, d = id_signals(spec, self.fs)
         return x, d, float(np.mean(x**2))
+
+    def _make_validation(self, gkey):
+        """``(x_v (n_v,), measured (n_v, 2), h (2, L_max))`` of a group: fresh excitation, the
+        plant's response to it, and the plant's true impulse response."""
+        spec = self.group_specs[gkey]
+        xv, yv = id_validation_signals(spec, self.fs, self.signals(gkey)[0])
+        l_max = max(j.n_taps for j in self.jobs)
+        return xv, yv, validation.impulse_response(_id_plant_matrices(spec, self.fs), l_max)
+
+    def validate(self, weights: np.ndarray, jobs: np.ndarray) -> dict:
+        """Final ``weights (C, 2, L)`` of ``jobs`` held fixed on their groups' validation
+        segments: ``validation_rms_error_pct`` and ``misalignment_db`` ``(C, 2)``."""
+        w = np.asarray(weights, float)
+        L = w.shape[-1]
+        val = np.full(w.shape[:2], np.nan)
+        mis = np.full(w.shape[:2], np.nan)
+        gids = self.gid[jobs]
+        lengths = np.array([self.jobs[j].n_taps for j in jobs])
+        for g in np.unique(gids):
+            sel = gids == g
+            xv, yv, h = self.validation_data(self.group_ids.values[g])
+            val[sel] = validation.validation_rms_error_pct(w[sel], xv, yv)
+            mask = np.arange(L)[None, None, :] < lengths[sel][:, None, None]
+            mis[sel] = validation.misalignment_db(w[sel], h[None, :, :L] * mask)
+        return {"validation_rms_error_pct": val, "misalignment_db": mis}
 
     def power(self, job: IdJob) -> float:
         return self.signals(job.group)[2]
@@ -299,6 +326,7 @@ class _IdRunner:
             fin_env = np.stack([sums[g][1] for g in self.gid[jobs]])
             m = finish(accv, acc, fin_d2, fin_env, smooth_s=_smooth_s(self.engine))
             res = {k: m[k] for k in ("rms_error_pct", "db_reduction", "convergence_time_s", "diverged")}
+            res.update(self.validate(state.weights, jobs))
             res["mu"] = mu
             res["mu_normalized"] = np.array([self.jobs[j].mu_normalized for j in jobs], float)  # NLMS: the NLMS step
             res["excitation_power"] = np.array([sig[local[g]][2] for g in self.gid[jobs]])
@@ -349,17 +377,38 @@ class _IdRunner:
         return out
 
 
-def id_signals(spec: dict, fs: float):
-    """``(x (n,), d (n, 2))`` float64 for an ID group spec ``{seed, plant, excitation, n}``."""
-    mats = signals_np.discrete_matrices(signals_np.plant_params(spec["plant"]), fs, spec["plant"]["method"],
+def _id_plant_matrices(spec: dict, fs: float):
+    return signals_np.discrete_matrices(signals_np.plant_params(spec["plant"]), fs, spec["plant"]["method"],
                                         spec["plant"].get("input_delay_samples", 0))
-    exc = spec["excitation"]
-    n = spec["n"]
+
+
+def _excitation(exc: dict, seed: int, stream: int, n: int, fs: float, where: str) -> np.ndarray:
     if "file" in exc:
-        x = recorded.load_excitation(exc["file"], exc.get("column"), "id.excitation.file")[:n] * exc["scale"]
-    else:
-        x = signals_np.shaped_noise(spec["seed"], signals_np.STREAM_EXCITATION, n, exc["filters"], exc["rms"], fs)
-    return x, signals_np.simulate(mats, x)
+        return recorded.load_excitation(exc["file"], exc.get("column"), where)[:n] * exc["scale"]
+    return signals_np.shaped_noise(seed, stream, n, exc["filters"], exc["rms"], fs)
+
+
+def id_signals(spec: dict, fs: float):
+    """``(x (n,), d (n, 2))`` float64 for an ID group spec ``{seed, plant, excitation, n, validation}``."""
+    x = _excitation(spec["excitation"], spec["seed"], signals_np.STREAM_EXCITATION, spec["n"], fs, "id.excitation.file")
+    return x, signals_np.simulate(_id_plant_matrices(spec, fs), x)
+
+
+def id_validation_excitation(spec: dict, fs: float, x_id: np.ndarray) -> np.ndarray:
+    """The validation excitation ``(n_v,)`` of an ID group: ``id.validation_excitation`` when
+    given, else a new realisation of ``id.excitation``'s shaping (noise stream
+    ``STREAM_VALIDATION``; a recorded excitation ``x_id``: phase-randomised)."""
+    v = spec["validation"]
+    exc = v["excitation"] if v["excitation"] is not None else spec["excitation"]
+    if v["excitation"] is None and "file" in exc:
+        return validation.phase_randomized(x_id, spec["seed"])[: v["n"]]
+    return _excitation(exc, spec["seed"], signals_np.STREAM_VALIDATION, v["n"], fs, "id.validation_excitation.file")
+
+
+def id_validation_signals(spec: dict, fs: float, x_id: np.ndarray):
+    """``(x_v (n_v,), measured (n_v, 2))``: the validation segment on the linear plant, from rest."""
+    xv = id_validation_excitation(spec, fs, x_id)
+    return xv, signals_np.simulate(_id_plant_matrices(spec, fs), xv)
 
 
 def _id_jobs(sweep: Sweep, rows: list[int] | None = None):
@@ -371,7 +420,9 @@ def _id_jobs(sweep: Sweep, rows: list[int] | None = None):
     for i in rows:
         idc = cols["id"][i]
         n = run_samples(sweep, i, "id")
-        gspec = {"seed": cols["seed"][i], "plant": cols["plant"][i], "excitation": idc["excitation"], "n": n}
+        val = {"n": max(1, round(idc["validation_s"] * fs)), "excitation": idc["validation_excitation"]}
+        gspec = {"seed": cols["seed"][i], "plant": cols["plant"][i], "excitation": idc["excitation"], "n": n,
+                 "validation": val}
         gkey = _freeze(gspec)
         specs[gkey] = gspec
         mun = idc["mu_normalized"]
@@ -410,11 +461,15 @@ def _per_path(res: dict, prefix: str, name: str, arr) -> None:
         res[f"{prefix}{name}_{p}"] = arr[:, k]
 
 
-def _derived(rows: dict) -> None:
-    """Worst-path and ratio columns."""
+def _derived(rows: dict, quality: str = "rms_error_pct") -> None:
+    """Worst-path and ratio columns (``wiener_ratio`` = the ``quality`` column over the floor)."""
     for p in PATHS:
         with np.errstate(divide="ignore", invalid="ignore"):
-            rows[f"wiener_ratio_{p}"] = rows[f"rms_error_pct_{p}"] / rows[f"wiener_rms_error_pct_{p}"]
+            rows[f"wiener_ratio_{p}"] = rows[f"{quality}_{p}"] / rows[f"wiener_rms_error_pct_{p}"]
+    for m in ID_QUALITY_METRICS + tuple(f"id_{q}" for q in ID_QUALITY_METRICS):
+        if f"{m}_sprung" in rows:
+            rows[f"{m}_max"] = np.fmax(rows[f"{m}_sprung"], rows[f"{m}_unsprung"]) if m.endswith("misalignment_db") \
+                else np.maximum(rows[f"{m}_sprung"], rows[f"{m}_unsprung"])
     for m in ("rms_error_pct", "wiener_ratio", "convergence_time_s"):
         rows[f"{m}_max"] = np.fmax(rows[f"{m}_sprung"], rows[f"{m}_unsprung"]) if m == "convergence_time_s" else np.maximum(rows[f"{m}_sprung"], rows[f"{m}_unsprung"])
     rows["db_reduction_min"] = np.minimum(rows["db_reduction_sprung"], rows["db_reduction_unsprung"])
@@ -446,11 +501,14 @@ class IdStage(_StageBase):
         _per_path(rows, "", "mu", r["mu"])
         _per_path(rows, "", "mu_normalized", r["mu_normalized"])
         rows["excitation_power"] = r["excitation_power"]
-        for m in ("rms_error_pct", "db_reduction", "convergence_time_s"):
+        _per_path(rows, "", "validation_rms_error_pct", r["validation_rms_error_pct"])
+        _per_path(rows, "", "misalignment_db", r["misalignment_db"])
+        _per_path(rows, "", "running_rms_error_pct", r["rms_error_pct"])
+        for m in ("rms_error_pct", "db_reduction", "convergence_time_s"):  # rms_error_pct: the running error's alias
             _per_path(rows, "", m, r[m])
         _per_path(rows, "", "wiener_rms_error_pct", self.runner.wiener())
         rows["diverged"] = r["diverged"].astype(bool)
-        _derived(rows)
+        _derived(rows, quality="validation_rms_error_pct")
         return rows
 
     def trace(self, i: int) -> dict:
@@ -784,6 +842,7 @@ class ControlStage(_StageBase):
                 fin_d2[c], fin_env[c] = sums[(g, j.delay)]
             m = finish(accv, acc, fin_d2, fin_env, smooth_s=_smooth_s(self.engine))
             res = {k: m[k] for k in ("rms_error_pct", "db_reduction", "convergence_time_s", "diverged")}
+            res.update(self.validate(state.weights, jobs))
             res["mu"] = mu
             res["mu_normalized"] = mun
             res["f_power"] = gather("f_power")
@@ -835,13 +894,15 @@ class ControlStage(_StageBase):
         per, joint = self._wiener(r)
         _per_path(rows, "", "wiener_rms_error_pct", per)
         _per_path(rows, "", "wiener_joint_rms_error_pct", joint)
-        idr = np.full((len(self.jobs), 2), np.nan)
-        if self.id_results is not None:
-            for i in range(len(self.jobs)):
-                k = self.id_of_row[i]
-                if k >= 0:
-                    idr[i] = self.id_results["rms_error_pct"][k]
-        _per_path(rows, "", "id_rms_error_pct", idr)
+        for name, key in (("validation_rms_error_pct", "validation_rms_error_pct"), ("misalignment_db", "misalignment_db"),
+                          ("running_rms_error_pct", "rms_error_pct")):
+            idr = np.full((len(self.jobs), 2), np.nan)
+            if self.id_results is not None:
+                for i in range(len(self.jobs)):
+                    k = self.id_of_row[i]
+                    if k >= 0:
+                        idr[i] = self.id_results[key][k]
+            _per_path(rows, "", f"id_{name}", idr)
         rows["diverged"] = r["diverged"].astype(bool)
         _derived(rows)
         return rows
