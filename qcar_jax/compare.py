@@ -29,12 +29,14 @@ import math
 import os
 from collections.abc import Mapping
 
+from qcar_jax.validation import DEFAULT_VALIDATION_S
+
 SCHEMA = "qcar-compare/1"
 PATHS = ("sprung", "unsprung")
 
 TOP_KEYS = ("schema", "name", "description", "fs", "plant", "identification", "window_s", "thresholds_pct", "fxlms", "twr", "cases", "quick")
 PLANT_KEYS = ("preset", "method")
-ID_KEYS = ("excitation", "duration_s", "seed", "noise_rms")
+ID_KEYS = ("excitation", "duration_s", "validation_s", "seed", "noise_rms")
 FXLMS_KEYS = ("id", "passes", "variants")
 FXLMS_ID_KEYS = ("n_taps", "mu_normalized", "normalized", "leakage")
 FXLMS_VARIANT_KEYS = ("label", "variant", "n_taps", "delay", "mu_normalized", "reference", "leakage", "power_normalization", "drive_limit", "dac_delay")
@@ -158,11 +160,13 @@ def validate(raw, *, base_dir: str = ".") -> dict:
             raise _err(f"{where}.name", f"must be a unique non-empty string, got {cname!r}")
         names.add(cname)
         idc = _check_keys(_merge(_check_keys(id_top, ID_KEYS, "identification"), c.get("identification", {})), ID_KEYS, f"{where}.identification")
-        idc = {"excitation": {"filters": [{"order": 4, "cutoff_hz": 60.0}], "rms": 0.05}, "duration_s": 60.0, "seed": 0, "noise_rms": 0.0, **idc}
+        idc = {"excitation": {"filters": [{"order": 4, "cutoff_hz": 60.0}], "rms": 0.05}, "duration_s": 60.0,
+               "validation_s": DEFAULT_VALIDATION_S, "seed": 0, "noise_rms": 0.0, **idc}
         exc = _check_keys(idc["excitation"], ("filters", "rms"), f"{where}.identification.excitation", required=("filters", "rms"))
         _check_filters(exc["filters"], fs, f"{where}.identification.excitation.filters")
         _pos(exc["rms"], f"{where}.identification.excitation.rms")
         _pos(idc["duration_s"], f"{where}.identification.duration_s")
+        _pos(idc["validation_s"], f"{where}.identification.validation_s")
         _pos(idc["seed"], f"{where}.identification.seed", integer=True, allow_zero=True)
         nz = idc["noise_rms"]
         nz_list = nz if isinstance(nz, list) else [nz]
@@ -207,8 +211,11 @@ def validate(raw, *, base_dir: str = ".") -> dict:
                 _pos(v["drive_limit"], f"{vw}.drive_limit")
             pn = v["power_normalization"]
             if pn is not None:
-                pn = _check_keys(pn, ("floor", "cutoff_hz", "order"), f"{vw}.power_normalization", required=("floor",))
-                _pos(pn["floor"], f"{vw}.power_normalization.floor")
+                pn = _check_keys(pn, ("floor", "floor_ratio", "cutoff_hz", "order"), f"{vw}.power_normalization")
+                given = [k for k in ("floor", "floor_ratio") if pn.get(k) is not None]
+                if len(given) != 1:
+                    raise _err(f"{vw}.power_normalization", f"give exactly one of floor (G^2) or floor_ratio, got {pn!r}")
+                _pos(pn[given[0]], f"{vw}.power_normalization.{given[0]}")
             v.setdefault("label", f"FxLMS {v['variant']} N={v['n_taps']} Δ={v['delay']} μn={v['mu_normalized']}")
             fv_out.append(v)
 
@@ -388,12 +395,12 @@ def _block_metrics(error, desired, block: int, fs: float):
     return np.asarray(pct, float), np.asarray(db, float)
 
 
-def run_fxlms(case: dict, rig, desired, x_id, y_id, fs: float, window_s: float) -> dict:
+def run_fxlms(case: dict, rig, desired, x_id, y_id, fs: float, window_s: float, validation_record=None) -> dict:
     """LMS identification on the shared record, then each FxLMS variant over ``passes`` loops."""
     import jax.numpy as jnp
     import numpy as np
 
-    from qcar_jax import fxlms, lms, metrics
+    from qcar_jax import fxlms, lms, metrics, stepsize, validation
 
     fx = case["fxlms"]
     fid = fx["id"]
@@ -408,15 +415,20 @@ def run_fxlms(case: dict, rig, desired, x_id, y_id, fs: float, window_s: float) 
     n = desired.shape[0]
     passes = fx["passes"]
     d_loop = np.tile(desired, (passes, 1))
-    t_id = x_id.shape[0] / fs
+    t_id = x_id.shape[0] / fs  # identification, then the validation segment (both rig time)
+    out = {"models_running_rms_error_pct_last_10s": id_pct, "variants": []}
+    if validation_record is not None:
+        x_v, y_v = validation_record
+        out["models_validation_rms_error_pct"] = validation.validation_rms_error_pct(models, x_v, y_v)
+        t_id += x_v.shape[0] / fs
     win = max(1, int(round(window_s * fs)))
-    out = {"models_rms_error_pct_last_10s": id_pct, "variants": []}
     for v in fx["variants"]:
         ref = v["reference"] if isinstance(v["reference"], str) else jnp.asarray(v["reference"], float)
         r = fxlms.reference_signal(jnp.asarray(d_loop), ref)
         p_f = np.asarray(jnp.mean(fxlms.filtered_reference(r, jnp.asarray(models)) ** 2, axis=0), float)
         mu_nv = np.asarray(v["mu_normalized"], float)
-        mu = np.where(mu_nv > 0, mu_nv / (v["n_taps"] * np.maximum(p_f, 1e-300)), 0.0)
+        pbar = None if v["power_normalization"] is None else np.mean(d_loop**2, axis=0)
+        mu = np.asarray(stepsize.raw_step(mu_nv, v["n_taps"], p_f, pbar), float)
         res = fxlms.control(
             jnp.asarray(d_loop), rig, jnp.asarray(models), v["n_taps"], v["delay"], jnp.asarray(mu),
             reference=ref, leakage=v["leakage"], power_normalization=v["power_normalization"],
@@ -518,14 +530,17 @@ def markdown(result: dict) -> str:
         lines += [result["description"], ""]
     lines += [f"Rig: {result['plant']['preset']} quarter car, {result['plant']['method']} at {result['fs']:g} Hz. "
               "RMS error % = RMS(e)/RMS(desired)·100 per path [sprung / unsprung]; rig time = identification + "
-              "TWR: n × playback (+ overhead) | FxLMS: adaptation time. FxLMS windows: "
+              "TWR: n × playback (+ overhead) | FxLMS: validation segment + adaptation time. FxLMS windows: "
               f"{result['window_s']:g} s." + (" **--quick: smoke-test sizes, numbers not meaningful.**" if result["quick"] else ""), ""]
     for c in result["cases"]:
         s = c["summary"]
         lines += [f"## {c['title']} (`{c['name']}`)", "",
                   f"Desired record {c['record_s']:g} s, RMS [{c['desired_rms'][0]:.4g}, {c['desired_rms'][1]:.4g}] G; "
-                  f"identification {c['id_s']:g} s (shared). LMS models' a-priori error over the last 10 s of ID: "
-                  f"{_fmt(float(c['fxlms']['models_rms_error_pct_last_10s'][0]))} / {_fmt(float(c['fxlms']['models_rms_error_pct_last_10s'][1]))} %; "
+                  f"identification {c['id_s']:g} s (shared; FxLMS also spends {c['validation_s']:g} s validating its models). "
+                  f"LMS models held fixed on the validation segment: "
+                  f"{_fmt(float(c['fxlms']['models_validation_rms_error_pct'][0]))} / {_fmt(float(c['fxlms']['models_validation_rms_error_pct'][1]))} % "
+                  f"(running a-priori error over the last 10 s of ID: "
+                  f"{_fmt(float(c['fxlms']['models_running_rms_error_pct_last_10s'][0]))} / {_fmt(float(c['fxlms']['models_running_rms_error_pct_last_10s'][1]))} %); "
                   f"H1 mean coherence in band: {_fmt(float(c['twr'][0]['coherence_band_mean'][0]), '.3f')} / {_fmt(float(c['twr'][0]['coherence_band_mean'][1]), '.3f')}.", "",
                   "| method | rig time [s] | RMS error % sprung | unsprung | dB reduction sprung | unsprung | diverged |",
                   "|---|---:|---:|---:|---:|---:|---|"]
@@ -615,12 +630,16 @@ def run_comparison(cfg: dict, *, quick: bool = False, log=print) -> dict:
         # the shared identification record: exactly the one twr_sweep draws from the same seed
         _, x_id, y_id = twr.identify_frf(jax.random.PRNGKey(idc["seed"]), rig, n_id, sos, idc["excitation"]["rms"], nperseg0, noise_rms=nz)
         x_id, y_id = np.asarray(x_id, float), np.asarray(y_id, float)
+        # the validation segment: fresh excitation of the same shaping, another key
+        n_v = max(1, int(round(idc["validation_s"] * fs)))
+        _, x_v, y_v = twr.identify_frf(jax.random.fold_in(jax.random.PRNGKey(idc["seed"]), 1), rig, n_v, sos,
+                                       idc["excitation"]["rms"], min(nperseg0, n_v), noise_rms=nz)
         log(f"[{c['name']}] desired {d.shape[0] / fs:g} s, identification {n_id / fs:g} s")
         tw = run_twr(c, rig, d)
         log(f"[{c['name']}] TWR done ({time.time() - t0:.1f} s)")
-        fx = run_fxlms(c, rig, d, x_id, y_id, fs, cfg["window_s"])
+        fx = run_fxlms(c, rig, d, x_id, y_id, fs, cfg["window_s"], (np.asarray(x_v, float), np.asarray(y_v, float)))
         log(f"[{c['name']}] FxLMS done ({time.time() - t0:.1f} s)")
-        co = {"name": c["name"], "title": c["title"], "record_s": d.shape[0] / fs, "id_s": n_id / fs,
+        co = {"name": c["name"], "title": c["title"], "record_s": d.shape[0] / fs, "id_s": n_id / fs, "validation_s": n_v / fs,
               "desired_rms": np.sqrt(np.mean(d**2, axis=0)), "twr": tw, "fxlms": fx, "compute_s": time.time() - t0}
         co["summary"] = summarise(co, cfg["thresholds_pct"])
         out_cases.append(co)

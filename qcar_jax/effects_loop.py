@@ -146,6 +146,8 @@ def control_on_rig(
         reference=inputs.reference,
         filtered_reference=f,
         mu=fx_params.mu,
-        mu_normalized=fx_params.mu * n_taps * power,
+        mu_normalized=stepsize.normalized_step(
+            fx_params.mu, n_taps, power, None if power_normalization is None else fxlms.desired_power(desired)
+        ),
         filtered_reference_power=power,
     )

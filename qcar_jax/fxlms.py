@@ -38,10 +38,13 @@ Power normalisation (Fig 5-15): with ``power_normalization={"floor": p_min, "cut
 "order": 2}`` the adaptation error of path i is divided by ``max(P_{i,k}, p_min)``, where
 P_{i,k} is the running power envelope of the *delayed* desired signal d_{i,k−Δ} — its square
 low-passed by a causal ``order``-pole Butterworth at ``cutoff_hz`` (zero initial state, see
-:func:`qcar_jax.signals.power_envelope`). Units of p_min: G².
+:func:`qcar_jax.signals.power_envelope`). Units of p_min: G²; or ``floor_ratio`` instead of
+``floor``: p_min = floor_ratio · P̄_i (P̄_i the mean square of d_i over the record), which makes
+the whole update independent of the signal amplitude.
 
-Unit-free steps: ``μ_i = μ_n,i / (N · P_f,i)`` with P_f,i the mean square of f_i
-(``filtered_reference_power``); :func:`qcar_jax.lms.mu_from_normalized`.
+Unit-free steps (:mod:`qcar_jax.stepsize`): ``μ_i = μ_n,i / (N · P_f,i)`` with P_f,i the mean
+square of f_i (``filtered_reference_power``); with power normalisation
+``μ_i = μ_n,i · P̄_i / (N · P_f,i)``, so that μ_i/max(P, p_min) is unit-free too.
 
 Pieces for sweeps (vmap over μ, leakage, delay, n_active, seeds): :func:`prepare` (the
 per-sample inputs), :func:`make_params`, :func:`init`, :func:`step` and :func:`run` (state in
@@ -59,7 +62,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qcar_jax import signals
+from qcar_jax import signals, stepsize
 from qcar_jax.lms import (
     _concrete,
     check_n_active,
@@ -91,7 +94,7 @@ __all__ = [
 ]
 
 VARIANTS = ("fxlms", "modified", "prewhitened")
-_PN_KEYS = ("floor", "cutoff_hz", "order")
+_PN_KEYS = ("floor", "floor_ratio", "cutoff_hz", "order")
 
 
 # --------------------------------------------------------------------------- signals
@@ -408,7 +411,8 @@ def prepare(
     else:
         pn = _check_power_normalization(power_normalization)
         env = signals.power_envelope(d_del, fs, pn["cutoff_hz"], pn["order"])
-        scale = 1.0 / jnp.maximum(env, jnp.asarray(pn["floor"], dtype))
+        floor = stepsize.power_floor(pn, desired_power(desired))
+        scale = 1.0 / jnp.maximum(env, jnp.asarray(floor, dtype))
     if variant == "prewhitened":
         wh = jax.vmap(lambda c: whitening_filter(c, prewhiten_order, prewhiten_loading))(f.T)
         regressor = jax.vmap(_causal_fir, in_axes=(0, 1), out_axes=1)(wh, f)
@@ -431,7 +435,7 @@ class FxLMSResult(NamedTuple):
       reference: r ``(n,)`` G.
       filtered_reference: f_i = P̂_i ∗ r ``(n, 2)``.
       mu: raw steps ``(2,)``.
-      mu_normalized: ``μ_i · n_taps · P_f,i`` ``(2,)``.
+      mu_normalized: ``μ_i · n_taps · P_f,i`` ``(2,)`` (divided by P̄_i with power normalisation).
       filtered_reference_power: P_f,i = mean(f_i²) ``(2,)``.
     """
 
@@ -469,15 +473,26 @@ def _check_power_normalization(pn):
         raise ValueError(
             f"power_normalization: unknown key(s) {sorted(unknown)}; allowed: {_PN_KEYS}"
         )
-    if "floor" not in pn:
-        raise ValueError("power_normalization: missing key 'floor' (G^2, > 0)")
+    given = [k for k in ("floor", "floor_ratio") if pn.get(k) is not None]
+    if len(given) != 1:
+        raise ValueError(
+            "power_normalization: give exactly one of 'floor' (G^2, > 0) or 'floor_ratio' "
+            f"(> 0, a fraction of the desired response's mean square), got {sorted(given) or 'neither'}"
+        )
+    key = given[0]
     out = {
-        "floor": pn["floor"],
+        key: pn[key],
         "cutoff_hz": float(pn.get("cutoff_hz", 0.3)),
         "order": int(pn.get("order", 2)),
     }
-    check_positive("power_normalization.floor", out["floor"])
+    check_positive(f"power_normalization.{key}", out[key])
     return out
+
+
+def desired_power(desired):
+    """``P̄ (2,)``: the mean square of each desired response over its record [G²] — the
+    power the power-normalised step and ``floor_ratio`` refer to (:mod:`qcar_jax.stepsize`)."""
+    return jnp.mean(jnp.asarray(desired) ** 2, axis=0)
 
 
 def _validate(
@@ -585,7 +600,8 @@ def control(
       mu: ``(2,)`` raw steps [sprung, unsprung] (≥ 0, one > 0; may be traced).
       reference: see :func:`reference_signal`.
       leakage: ≥ 0, see the module docstring.
-      power_normalization: None or ``{"floor": G², "cutoff_hz": 0.3, "order": 2}``.
+      power_normalization: None or ``{"floor": G² | "floor_ratio": x, "cutoff_hz": 0.3, "order": 2}``;
+        then μ_n = μ·N·P_f/P̄ (see the module docstring).
       drive_limit: None or the drive saturation [m/s] (> 0).
       dac_delay: extra samples between controller output and plant input (static).
       variant: ``"fxlms"`` | ``"modified"`` | ``"prewhitened"``.
@@ -615,8 +631,9 @@ def control(
     )
     dtype = float_dtype(desired, models)
     pn = None if power_normalization is None else _check_power_normalization(power_normalization)
-    pn_static = None if pn is None else (pn["cutoff_hz"], pn["order"])
-    pn_floor = None if pn is None else pn["floor"]
+    pn_key = None if pn is None else ("floor_ratio" if "floor_ratio" in pn else "floor")
+    pn_static = None if pn is None else (pn["cutoff_hz"], pn["order"], pn_key)
+    pn_floor = None if pn is None else pn[pn_key]
     dt = _concrete(plant.dt)
     if dt is None or dt.shape != () or not dt > 0:
         raise ValueError(
@@ -692,7 +709,7 @@ def _control_impl(
     """The jitted body of :func:`control` (one compile per static configuration and shape)."""
     plant = StateSpace(*plant_mats, dt)
     power_normalization = (
-        None if pn is None else {"floor": pn_floor, "cutoff_hz": pn[0], "order": pn[1]}
+        None if pn is None else {pn[2]: pn_floor, "cutoff_hz": pn[0], "order": pn[1]}
     )
     inputs, f, wh = prepare(
         desired,
@@ -732,6 +749,8 @@ def _control_impl(
         reference=inputs.reference,
         filtered_reference=f,
         mu=params.mu,
-        mu_normalized=params.mu * n_taps * power,
+        mu_normalized=stepsize.normalized_step(
+            params.mu, n_taps, power, None if pn is None else desired_power(desired)
+        ),
         filtered_reference_power=power,
     )

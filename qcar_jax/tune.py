@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qcar_jax import fxlms, lms, plant
+from qcar_jax import fxlms, lms, plant, stepsize
 
 METRICS = ("final_window", "time_weighted")
 
@@ -216,7 +216,8 @@ def control_run(hyper, desired, dss: plant.StateSpace, models, *, n_taps: int, d
     inputs, f, wh = fxlms.prepare(desired, models, delay, reference=ref, power_normalization=pn, variant=variant,
                                   fs=fs, dtype=dtype)
     p_f = jnp.mean(f**2, axis=0)
-    mu = jnp.exp(jnp.asarray(hyper["log_mu_n"], dtype)) / (n_taps * p_f)
+    mu = stepsize.raw_step(jnp.exp(jnp.asarray(hyper["log_mu_n"], dtype)), n_taps, p_f,
+                           None if pn is None else fxlms.desired_power(desired))
     params = fxlms.make_params(dss, models, mu, n_taps, leakage=jnp.asarray(hyper.get("leakage", 0.0), dtype),
                                drive_limit=drive_limit, whitening=wh, dtype=dtype)
     state = fxlms.init(n_taps, dss, models, dac_delay=dac_delay, whitening_len=wh.shape[1], dtype=dtype)

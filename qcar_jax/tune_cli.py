@@ -623,7 +623,8 @@ def rig_settings(sweep, cfg: dict, evaluation: dict, start_eval: dict, loss_db: 
             "mu_normalized": {q: float(v) for q, v in zip(PATHS, _mu_pair(c))},
             "mu_schedule": _schedule_for_rig(c["mu_schedule"]),
             "leakage": float(c["leakage"]),
-            "power_normalization": None if c["power_normalization"] is None else {"floor": float(c["power_normalization"]["floor"])},
+            "power_normalization": None if c["power_normalization"] is None
+            else {k: float(v) for k, v in c["power_normalization"].items() if v is not None},
             "drive_limit": None if c["drive_limit"] is None else float(c["drive_limit"]),
         },
         "provenance": {

@@ -21,6 +21,7 @@ identification:                 # ONE excitation record, used by both methods
     filters: [{order: 4, cutoff_hz: 60.0}]
     rms: 0.05                   # m/s of road velocity
   duration_s: 60.0              # rig time of the identification (same for both)
+  validation_s: 10.0            # FxLMS then holds its models on 10 s of fresh excitation (rig time, charged)
   seed: 0
   noise_rms: 0.0                # G, sensor noise on the identification record ([s, u] allowed)
 

@@ -147,7 +147,8 @@ def test_matches_numpy_eq23(rig, name):
     np.testing.assert_allclose(res.weights, W, rtol=0, atol=1e-9 * np.max(np.abs(W)))
     np.testing.assert_allclose(res.filtered_reference, f, rtol=0, atol=1e-12)
     np.testing.assert_allclose(res.filtered_reference_power, rig["pf"], rtol=1e-12)
-    np.testing.assert_allclose(res.mu_normalized, mu * rig["N"] * rig["pf"], rtol=1e-12)
+    pbar = 1.0 if floor is None else np.mean(rig["desired"] ** 2, axis=0)  # power-normalised: mu_n = mu N P_f / P̄
+    np.testing.assert_allclose(res.mu_normalized, mu * rig["N"] * rig["pf"] / pbar, rtol=1e-12)
     assert np.max(np.abs(W)) > 0 and not np.any(np.asarray(res.diverged))
     if name == "limit-schedule":
         assert np.max(np.abs(drive)) == pytest.approx(2e-3)  # the limit was active
@@ -295,3 +296,47 @@ def test_bad_input_names_argument(rig, kw, match):
     args.update(kw)
     with pytest.raises(ValueError, match=match):
         fxlms.control(**args)
+
+
+# --------------------------------------------------------------------------- unit-free PN steps
+def test_power_normalised_step_is_unit_free_in_amplitude():
+    """Power-normalised FxLMS: the same mu_n and floor_ratio give the same relative error at
+    x0.1, x1 and x10 desired-signal amplitude (float64), with the one step conversion
+    (qcar_jax.stepsize) that the sweep and the rig runner use."""
+    from qcar_jax import stepsize
+
+    p = plant.QuarterCarParams.thesis()
+    dss = plant.discretize(plant.continuous_ss(p), 1000.0, "tustin")
+    rng = np.random.default_rng(0)
+    road = scipy.signal.lfilter(*scipy.signal.butter(4, 50.0, fs=1000.0), rng.standard_normal(6000)) * 0.05
+    d1 = np.asarray(plant.simulate(dss, jnp.asarray(road, jnp.float64)))
+    models = np.asarray(plant.impulse_response(dss, 120)).T  # (2, 120)
+    errs = {}
+    for amp in (0.1, 1.0, 10.0):
+        d = jnp.asarray(amp * d1, jnp.float64)
+        _, f, _ = fxlms.prepare(d, jnp.asarray(models), 20)
+        pf = np.asarray(jnp.mean(f**2, axis=0))
+        pbar = np.asarray(fxlms.desired_power(d))
+        mu = stepsize.raw_step(np.array([0.001, 0.01]), 60, pf, pbar)
+        res = fxlms.control(d, dss, jnp.asarray(models), 60, 20, jnp.asarray(mu),
+                            power_normalization={"floor_ratio": 0.05})
+        np.testing.assert_allclose(np.asarray(res.mu_normalized), [0.001, 0.01], rtol=1e-12)
+        e = np.asarray(res.error)
+        errs[amp] = 100 * np.sqrt(np.mean(e[-2000:] ** 2, 0)) / np.sqrt(np.mean(np.asarray(d)[-2000:] ** 2, 0))
+    assert np.all(np.isfinite(errs[1.0])) and np.all(errs[1.0] < 100)
+    np.testing.assert_allclose(errs[0.1], errs[1.0], rtol=1e-6)
+    np.testing.assert_allclose(errs[10.0], errs[1.0], rtol=1e-6)
+
+
+def test_stepsize_conversion_round_trip_and_zero_power():
+    from qcar_jax import stepsize
+
+    mu = stepsize.raw_step(np.array([0.2, 0.5]), 100, np.array([2.0, 0.0]), np.array([4.0, 1.0]))
+    np.testing.assert_allclose(mu, [0.2 * 4.0 / (100 * 2.0), 0.0])  # zero power: step 0
+    back = stepsize.normalized_step(mu, 100, np.array([2.0, 0.0]), np.array([4.0, 1.0]))
+    np.testing.assert_allclose(back, [0.2, 0.0])
+    np.testing.assert_allclose(stepsize.raw_step(0.3, 10, 0.5), 0.3 / 5.0)
+    assert stepsize.power_floor({"floor_ratio": 0.1}, np.array([2.0, 4.0])).tolist() == [0.2, 0.4]
+    assert stepsize.power_floor({"floor": 0.003}, np.array([2.0, 4.0])) == 0.003
+    j = stepsize.raw_step(jnp.asarray([0.2]), 10, jnp.asarray([2.0]))
+    assert isinstance(j, jax.Array)

@@ -307,9 +307,15 @@ def _models(value, path, ctx):
 
 
 def _power_normalization(value, path, ctx):
+    """``{floor: G²}`` or ``{floor_ratio: x}`` (a fraction of the desired response's mean square;
+    amplitude-independent). The step is μ_n · P̄ / (N · P_f) either way (qcar_jax.stepsize)."""
     if value is None:
         return None
-    return Section({"floor": Number(gt=0)})(value, path, ctx)
+    out = Section({"floor": Number(None, gt=0, nullable=True, unit="G^2"),
+                   "floor_ratio": Number(None, gt=0, nullable=True)})(value, path, ctx)
+    if (out["floor"] is None) == (out["floor_ratio"] is None):
+        raise SweepError(path, f"give exactly one of floor (G^2) or floor_ratio (a fraction of the desired response's mean square), got {value!r}")
+    return out
 
 
 # optax schedules a sweep may name: YAML name -> optax attribute. Arguments named

@@ -222,13 +222,13 @@ class RigControlStage(ControlStage):
         job = self.jobs[i]
         spec = self.group_specs[job.group]
         s = self.signals(job.group)
-        mu, mun = job.steps(s["f_power"])
+        mu, mun = job.steps(s["f_power"], s["desired_power"])
         pp, eff = _rig_of(spec["plant"])
         dt = self.dtype
         res = control_on_rig(
             jnp.asarray(s["desired"], dt), pp, eff, jnp.asarray(s["models"], dt), job.n_taps, job.delay,
             jnp.asarray(mu, dt), fs=self.fs, reference=spec["reference"], leakage=job.leakage,
-            power_normalization={"floor": job.floor} if job.floor > 0 else None,
+            power_normalization=job.pn,
             drive_limit=None if math.isinf(job.drive_limit) else job.drive_limit, dac_delay=job.dac_delay,
             variant=job.variant, mu_schedule=schedule_fn(job.schedule, self.fs), key=_key(spec["seed"], STREAM_CONTROL_NOISE),
         )

@@ -138,7 +138,7 @@ class FxGroups(NamedTuple):
 
 class FxConfigs(NamedTuple):
     """Per configuration (leading axis C): ``group``, ``sched`` (int), ``delay`` Δ (int),
-    ``floor (C,)`` power-normalisation floor (0 = off), and :class:`qcar_jax.fxlms.FxLMSParams`."""
+    ``floor (C, 2)`` power-normalisation floors per path [G²] (0 = off), and :class:`qcar_jax.fxlms.FxLMSParams`."""
 
     group: jax.Array
     sched: jax.Array
@@ -180,7 +180,7 @@ def fx_segment(state, acc, k_start, groups: FxGroups, cfg: FxConfigs, table, *, 
         dd = delayed_block(groups.dpad, k0)
         tg = delayed_block(groups.tpad, k0)
         env = delayed_block(groups.envpad, k0)
-        fl = cfg.floor[:, None, None]
+        fl = cfg.floor[:, None, :]
         scale = jnp.where(fl > 0, 1.0 / jnp.maximum(env, jnp.where(fl > 0, fl, 1.0)), jnp.ones_like(env)).astype(dtype)
         mult = _take_block(table, k0, T)[cfg.sched]  # (C, T)
 

@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qcar_jax import fxlms, lms, signals, validation
+from qcar_jax import fxlms, lms, signals, stepsize, validation
 from qcar_jax.sweep import recorded, scan, sharding, signals_np, wiener
 from qcar_jax.sweep.accumulate import Accumulator, desired_window_sums, finish
 from qcar_jax.sweep.config import DEFAULT_MU_RATIO_SPRUNG, SCHEDULES, Sweep, _freeze, run_samples
@@ -589,21 +589,34 @@ class FxJob:
     delay: int
     mu_normalized: tuple
     leakage: float
-    floor: float
+    power_normalization: tuple | None  # None, ("floor", G²) or ("floor_ratio", x)
     drive_limit: float
     schedule: object
     variant: str
     dac_delay: int
     raw_ratio: float | None = None
 
-    def steps(self, f_power) -> tuple[np.ndarray, np.ndarray]:
-        """``(raw μ (2,), normalised μ_n (2,))`` for filtered-reference powers ``f_power (2,)``."""
+    @property
+    def pn(self) -> dict | None:
+        """``power_normalization`` as the mapping :func:`qcar_jax.fxlms.control` takes."""
+        return None if self.power_normalization is None else dict([self.power_normalization])
+
+    def floors(self, desired_power) -> np.ndarray:
+        """``(2,)`` absolute envelope floors [G²] (0 = power normalisation off)."""
+        if self.pn is None:
+            return np.zeros(2)
+        return np.broadcast_to(np.asarray(stepsize.power_floor(self.pn, np.asarray(desired_power, float)), float), (2,))
+
+    def steps(self, f_power, desired_power) -> tuple[np.ndarray, np.ndarray]:
+        """``(raw μ (2,), normalised μ_n (2,))`` for filtered-reference powers ``f_power (2,)``
+        (and the desired responses' mean squares, which a power-normalised step refers to)."""
         fp = np.asarray(f_power, float)
+        pbar = None if self.pn is None else np.asarray(desired_power, float)
         mun = np.asarray(self.mu_normalized, float)
-        mu = mun / (self.n_taps * fp)
+        mu = np.asarray(stepsize.raw_step(mun, self.n_taps, fp, pbar), float)
         if self.raw_ratio is not None:
             mu[0] = self.raw_ratio * mu[1]
-            mun = mu * self.n_taps * fp
+            mun = np.asarray(stepsize.normalized_step(mu, self.n_taps, fp, pbar), float)
         return mu, mun
 
 
@@ -654,7 +667,7 @@ class ControlStage(_StageBase):
                 mu2 = (ratio * mun, mun)
             pn = c["power_normalization"]
             self.jobs.append(FxJob(gkey, n, c["n_taps"], c["delay"], tuple(float(m) for m in mu2), float(c["leakage"]),
-                                   float(pn["floor"]) if pn else 0.0,
+                                   None if pn is None else next((k, float(v)) for k, v in pn.items() if v is not None),
                                    float(c["drive_limit"]) if c["drive_limit"] is not None else math.inf,
                                    c["mu_schedule"], c["variant"], int(c["dac_delay"]), raw_ratio))
         self.group_ids = _Keyed()
@@ -714,7 +727,7 @@ class ControlStage(_StageBase):
         out = []
         item = jnp.dtype(self.dtype).itemsize
         L_arr = np.array([j.n_taps for j in self.jobs])
-        eligible = np.array([j.variant == "fxlms" and j.schedule == "constant" and j.floor == 0.0
+        eligible = np.array([j.variant == "fxlms" and j.schedule == "constant" and j.pn is None
                              and math.isinf(j.drive_limit) and j.dac_delay == 0 for j in self.jobs])
         keys = [(j.n, j.variant, j.dac_delay, bool(e)) for j, e in zip(self.jobs, eligible)]
         for key in dict.fromkeys(keys):
@@ -773,7 +786,7 @@ class ControlStage(_StageBase):
             mu = np.empty((C, 2))
             mun = np.empty((C, 2))
             for c, j in enumerate(jobs):
-                mu[c], mun[c] = jl[c].steps(sig[local[self.gid[j]]]["f_power"])
+                mu[c], mun[c] = jl[c].steps(sig[local[self.gid[j]]]["f_power"], sig[local[self.gid[j]]]["desired_power"])
 
             def gather(name, shape_len=None):
                 arrs = []
@@ -814,7 +827,7 @@ class ControlStage(_StageBase):
                 group=jnp.asarray([local[g] for g in self.gid[jobs]], jnp.int32),
                 sched=jnp.asarray([srow[s] for s in self.sched_idx[jobs]], jnp.int32),
                 delay=jnp.asarray([j.delay for j in jl], jnp.int32),
-                floor=jnp.asarray([j.floor for j in jl], dtype),
+                floor=jnp.asarray([j.floors(sig[local[g]]["desired_power"]) for j, g in zip(jl, self.gid[jobs])], dtype),
                 params=params,
             )
             if use_kernel:
@@ -912,7 +925,7 @@ class ControlStage(_StageBase):
         job = self.jobs[i]
         spec = self.group_specs[job.group]
         s = self.signals(job.group)
-        mu, mun = job.steps(s["f_power"])
+        mu, mun = job.steps(s["f_power"], s["desired_power"])
         plant_ss = signals_np.state_space(tuple(np.asarray(m) for m in s["mats"]), self.fs)
         dt = self.dtype
         plant_ss = plant_ss._replace(A=jnp.asarray(plant_ss.A, dt), B=jnp.asarray(plant_ss.B, dt),
@@ -920,7 +933,7 @@ class ControlStage(_StageBase):
         res = fxlms.control(
             jnp.asarray(s["desired"], dt), plant_ss, jnp.asarray(s["models"], dt), job.n_taps, job.delay,
             jnp.asarray(mu, dt), reference=spec["reference"], leakage=job.leakage,
-            power_normalization={"floor": job.floor} if job.floor > 0 else None,
+            power_normalization=job.pn,
             drive_limit=None if math.isinf(job.drive_limit) else job.drive_limit, dac_delay=job.dac_delay,
             variant=job.variant, mu_schedule=schedule_fn(job.schedule, self.fs),
         )
@@ -1010,7 +1023,8 @@ def _settings_common(sweep: Sweep, s: dict, notes: list, mu_control=None) -> dic
             "mu_normalized": {p: float(v) for p, v in zip(PATHS, mu_control)},
             "mu_schedule": _schedule_for_rig(c["mu_schedule"], notes, "control.mu_schedule"),
             "leakage": float(c["leakage"]),
-            "power_normalization": None if c["power_normalization"] is None else {"floor": float(c["power_normalization"]["floor"])},
+            "power_normalization": None if c["power_normalization"] is None
+            else {k: float(v) for k, v in c["power_normalization"].items() if v is not None},
             "drive_limit": None if c["drive_limit"] is None else float(c["drive_limit"]),
         },
         "provenance": {
