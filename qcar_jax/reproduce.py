@@ -71,6 +71,7 @@ class StudyConfig:
     id_filters: tuple = ({"order": 4, "cutoff_hz": 60.0},)
     id_rms: float = 0.05  # m/s road velocity
     id_taps: int = 150
+    id_validation_s: float = 10.0  # the final models held fixed on fresh excitation (qcar_jax.validation)
     id_mu_grid: tuple = (0.001, 0.002, 0.003, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5)
     control_duration_s: float = 600.0
     desired_filters: tuple = ({"order": 4, "cutoff_hz": 50.0},)
@@ -163,7 +164,7 @@ def run_study(cfg: StudyConfig, progress=None):
     import numpy as np
     import scipy.signal
 
-    from qcar_jax import fxlms, lms, metrics, plant, signals
+    from qcar_jax import fxlms, lms, metrics, plant, signals, validation
 
     cfg.validate()
     say = progress or (lambda msg: None)
@@ -227,9 +228,16 @@ def run_study(cfg: StudyConfig, progress=None):
         impulse = np.r_[1.0, np.zeros(19999)]
         h_true = np.stack([scipy.signal.lfilter(num[i], den, impulse) for i in range(2)], axis=1)
         tail = np.sum(h_true[L:] ** 2, axis=0) / np.sum(h_true**2, axis=0)
+        # the final models held fixed on a fresh realisation of the same shaping
+        x_v = signals.band_limited_noise(jax.random.fold_in(k_id, 1), int(round(cfg.id_validation_s * fs)),
+                                         list(cfg.id_filters), cfg.id_rms, fs, dtype=jnp.float64)
+        y_v = np.asarray(plant.simulate(dss, x_v))
+        id_val = validation.validation_rms_error_pct(np.asarray(models), np.asarray(x_v), y_v)
+        id_mis = validation.misalignment_db(np.asarray(models), h_true.T)
         timings["identification_s"] = time.perf_counter() - t0
         say(
-            f"identification: mu_n = {mu_n_id:g}, RMS error {id_rms[0]:.2f} / {id_rms[1]:.2f} % "
+            f"identification: mu_n = {mu_n_id:g}, validation error {id_val[0]:.2f} / {id_val[1]:.2f} % "
+            f"(running {id_rms[0]:.2f} / {id_rms[1]:.2f} %) "
             f"({timings['identification_s']:.1f} s)"
         )
 
@@ -346,6 +354,8 @@ def run_study(cfg: StudyConfig, progress=None):
                     "db_reduction": _f(id_db[i]),
                     "convergence_time_s": _f(id_conv[g_id, i]),
                     "frozen_model_rms_error_pct": _f(id_frozen[i]),
+                    "validation_rms_error_pct": _f(id_val[i]),
+                    "misalignment_db": _f(id_mis[i]),
                 }
                 for i, p in enumerate(PATHS)
             },
@@ -769,23 +779,29 @@ def render_report(results, figures, quick: bool) -> str:
         "",
         "## Identification (Table 3, simulation; Figs 5-6 … 5-11)",
         "",
-        "| | thesis | ours (running error) | ours (frozen final model) | Wiener floor (150 taps) |",
-        "|---|---|---|---|---|",
+        f"Model quality is the final models held fixed on {st['id_validation_s']:g} s of fresh excitation "
+        "(validation error, what the control stage gets); the running a-priori error is shown, labelled, beside it.",
+        "",
+        "| | thesis | ours: validation error (frozen model, fresh data) | running error (adapting) | "
+        "frozen model on the ID record | Wiener floor (150 taps) |",
+        "|---|---|---|---|---|---|",
     ]
     for p in PATHS:
         lt = "<1" if p == "sprung" else f"{th['id'][p]['rms_error_pct']:g}"
         lines.append(
-            f"| RMS error % {p} | {lt} | {_n(r['id'][p]['rms_error_pct'])} | "
+            f"| RMS error % {p} | {lt} | {_n(r['id'][p]['validation_rms_error_pct'])} | {_n(r['id'][p]['rms_error_pct'])} | "
             f"{_n(r['id'][p]['frozen_model_rms_error_pct'])} | {_n(w['id'][p]['rms_error_pct'])} |"
         )
     for p in PATHS:
+        lines.append(f"| misalignment {p} [dB] | | {_n(r['id'][p]['misalignment_db'], '{:.1f}')} | | | |")
+    for p in PATHS:
         lines.append(
-            f"| error-power reduction {p} [dB] | ~{th['id'][p]['db_reduction']:g} | "
+            f"| error-power reduction {p} [dB] | ~{th['id'][p]['db_reduction']:g} | | "
             f"{_n(r['id'][p]['db_reduction'], '{:.1f}')} | | {_n(w['id'][p]['db_reduction'], '{:.1f}')} |"
         )
     for p in PATHS:
         lines.append(
-            f"| convergence time {p} [s] | ~{th['id'][p]['convergence_time_s']:g} | "
+            f"| convergence time {p} [s] | ~{th['id'][p]['convergence_time_s']:g} | | "
             f"{_n(r['id'][p]['convergence_time_s'], '{:.1f}')} | | |"
         )
     tail = ev["impulse_tail_energy_fraction_beyond_id_taps"]

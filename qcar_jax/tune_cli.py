@@ -334,6 +334,25 @@ class Problem:
                                     for x, y in zip(self.x_id, self.y_id)])
         self.schedule = sweep_stages.schedule_fn(c["mu_schedule"], fs)
 
+    def _raw_ratio_pair(self, sec: dict, raw_ratio: float) -> list[float]:
+        """``[μ_n,sprung, μ_n,unsprung]`` for ``control.mu_ratio_sprung_raw`` (μ_sprung = ratio · μ_unsprung,
+        raw): the sweep's rule, with the filtered-reference (and, power-normalised, desired) powers
+        of this problem's models and desired responses over its seeds."""
+        from qcar_jax import stepsize
+        from qcar_jax.sweep import signals_np
+
+        pf, pbar = [], []
+        for d, m in zip(self.desired, self.models):
+            r = signals_np.reference(d, sec["reference"])
+            pf.append([np.mean(np.convolve(r, m[i])[: r.shape[0]] ** 2) for i in range(2)])
+            pbar.append(np.mean(d**2, axis=0))
+        pf, pbar = np.mean(pf, axis=0), np.mean(pbar, axis=0)
+        pbar = None if sec["power_normalization"] is None else pbar
+        mun_u = float(sec["mu_normalized"])
+        mu_u = float(stepsize.raw_step(mun_u, sec["n_taps"], pf[1], None if pbar is None else pbar[1]))
+        mun_s = float(stepsize.normalized_step(raw_ratio * mu_u, sec["n_taps"], pf[0], None if pbar is None else pbar[0]))
+        return [mun_s, mun_u]
+
     def _sweep_seeds(self):
         for a in self.sweep.axes:
             if a.path == "seed":
@@ -360,7 +379,8 @@ class Problem:
         for p, _ in self.theta_layout():
             sec = cfg[p.split(".")[0]]
             if p.endswith("mu_normalized"):
-                out += list(np.log(_mu_pair(sec)))
+                raw = sec.get("mu_ratio_sprung_raw") if p.startswith("control.") else None
+                out += list(np.log(self._raw_ratio_pair(sec, raw) if raw is not None else _mu_pair(sec)))
             elif p.endswith("leakage"):
                 if not sec["leakage"] > 0:
                     _fail(p, "must be > 0 to be tuned (it is tuned on a log scale); start from a small positive value")

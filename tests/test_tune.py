@@ -237,3 +237,27 @@ def test_cli_tune_starts_from_the_grid_best_and_beats_it_on_the_same_data(tmp_pa
     assert main(["tune", str(tmp_path / "bad.yaml"), "--out", str(tmp_path / "x")]) == 2
     assert "tune.params.0" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_tune_start_point_keeps_the_raw_step_ratio(tmp_path):
+    """``control.mu_ratio_sprung_raw`` (μ_sprung = ratio · μ_unsprung, raw) reaches tune's start
+    point by the sweep's rule: the start evaluation equals the sweep's selection on the same data."""
+    import json
+
+    import yaml
+
+    from qcar_jax.cli import main
+    from qcar_jax.sweep import load_sweep, run_sweep, write_outputs
+
+    grid = tmp_path / "grid"
+    text = SWEEP_YAML.replace("OUT", str(grid)).replace("mu_ratio_sprung: 0.05", "mu_ratio_sprung_raw: 2.0")
+    (tmp_path / "sweep.yaml").write_text(text)
+    write_outputs(run_sweep(load_sweep(str(tmp_path / "sweep.yaml"))), str(grid), plots=False, log=lambda *a: None)
+    selection = json.loads((grid / "summary.json").read_text())["selection"]["value"]
+    (tmp_path / "tune.yaml").write_text(yaml.safe_dump(
+        {"sweep": "sweep.yaml", "tune": {"starts": 1, "iterations": 1, "start": "sweep"}}))
+    assert main(["tune", str(tmp_path / "tune.yaml"), "--out", str(tmp_path / "tuned"), "--quiet"]) == 0
+    rec = json.loads((tmp_path / "tuned" / "tune.json").read_text())
+    # tune shares one μ_n pair over the seeds (from their mean powers) where the sweep converts per
+    # seed: equal to 0.5 % (ignoring the ratio, as before, the sprung step was ~20x too large)
+    assert rec["start_evaluation"]["rms_error_pct_max"] == pytest.approx(selection, rel=5e-3)

@@ -855,7 +855,6 @@ class ControlStage(_StageBase):
                 fin_d2[c], fin_env[c] = sums[(g, j.delay)]
             m = finish(accv, acc, fin_d2, fin_env, smooth_s=_smooth_s(self.engine))
             res = {k: m[k] for k in ("rms_error_pct", "db_reduction", "convergence_time_s", "diverged")}
-            res.update(self.validate(state.weights, jobs))
             res["mu"] = mu
             res["mu_normalized"] = mun
             res["f_power"] = gather("f_power")
