@@ -105,3 +105,56 @@ def test_add_arguments_does_not_import_jax():
     code = "import argparse, sys, qcar_jax.reproduce as r; r.add_arguments(argparse.ArgumentParser()); print('jax' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+# --------------------------------------------------------------------------- the headline numbers
+# `qcar reproduce --quick` recorded on 2026-12-16 (float64, deterministic: seed 0). Tolerances
+# are a few % relative, so a regression in the plant, the LMS/FxLMS updates, the validation or
+# the metrics fails here; the numbers README/report.md quote for the full study come from the
+# same code path with longer runs.
+QUICK_RECORDED = {
+    ("resonances_hz", "sprung"): (5.1304, 0.005),
+    ("resonances_hz", "unsprung"): (29.788, 0.005),
+    ("id", "sprung", "validation_rms_error_pct"): (16.459, 0.03),
+    ("id", "unsprung", "validation_rms_error_pct"): (0.9079, 0.03),
+    ("id", "sprung", "rms_error_pct"): (15.181, 0.03),
+    ("id", "unsprung", "rms_error_pct"): (0.8833, 0.03),
+    ("id", "sprung", "misalignment_db"): (-20.95, 0.03),
+    ("id", "unsprung", "misalignment_db"): (-15.51, 0.03),
+    ("wiener", "id", "sprung", "rms_error_pct"): (14.914, 0.03),
+    ("wiener", "id", "unsprung", "rms_error_pct"): (0.5201, 0.03),
+    ("control", "sprung", "rms_error_pct"): (12.788, 0.03),
+    ("control", "unsprung", "rms_error_pct"): (5.3244, 0.03),
+    ("wiener", "control", "sprung", "rms_error_pct"): (5.5596, 0.03),
+    ("wiener", "control", "unsprung", "rms_error_pct"): (1.3421, 0.03),
+    ("variants", "modified", "sprung", "rms_error_pct"): (11.686, 0.03),
+    ("variants", "prewhitened", "sprung", "rms_error_pct"): (10.141, 0.03),
+    ("variants", "prewhitened", "unsprung", "rms_error_pct"): (2.6730, 0.03),
+    ("evidence", "control_mu_normalized_ratio_sprung_to_unsprung"): (0.05048, 0.02),
+}
+
+
+@pytest.fixture(scope="module")
+def quick_study():
+    cfg = reproduce.StudyConfig.quick()
+    cfg = type(cfg)(**{**cfg.__dict__, "figures": False})
+    return reproduce.run_study(cfg)[0]
+
+
+@pytest.mark.parametrize("path", list(QUICK_RECORDED), ids=lambda p: ".".join(p))
+def test_quick_study_numbers(quick_study, path):
+    v = quick_study
+    for k in path:
+        v = v[k]
+    want, rel = QUICK_RECORDED[path]
+    assert v == pytest.approx(want, rel=rel)
+
+
+def test_quick_study_selections(quick_study):
+    r = quick_study
+    assert r["id"]["mu_normalized"] == 0.02
+    assert r["control"]["mu_normalized"]["unsprung"] == 0.15
+    lo, hi = r["control"]["inverse_band_hz"]
+    assert lo == pytest.approx(4.16, rel=0.05) and hi == pytest.approx(68.2, rel=0.05)
+    for p in ("sprung", "unsprung"):  # a fixed model is not better than the least-squares floor
+        assert r["id"][p]["validation_rms_error_pct"] > r["wiener"]["id"][p]["rms_error_pct"]
