@@ -5,7 +5,7 @@ ID 700 taps × 2 paths (§6.3.3), controller 1700 taps, delay 550 (§6.4.3), sim
 itself: from the sample's arrival to the end of adaptation and watchdog). Prints p50 / p99 /
 p99.9 / max per phase and the share of samples over the 1 ms period.
 
-    /work/venv/bin/python benchmarks/rig_timing.py [--id-s 20] [--control-s 20] [--variant fxlms]
+    python benchmarks/rig_timing.py [--id-s 20] [--control-s 20] [--variant fxlms]   # in the project venv
 
 A shared VM shows rare multi-millisecond stalls (the process is descheduled); they are
 counted, not hidden. For hard 1 kHz see docs/rig.md.
