@@ -163,3 +163,24 @@ def test_id_sweep_validation_error_re_measured_independently(tmp_path):
     big = next(r for r in rows if float(r["id.mu_normalized"]) == 1.0)
     assert float(big["running_rms_error_pct_max"]) < float(big["validation_rms_error_pct_max"])
     assert not os.path.exists(out / "results.csv.tmp")
+
+
+def test_id_grid_pick_meets_the_goal_on_fresh_data(tmp_path):
+    """sweeps/id_grid.yaml's selection (README, docs/sweeps.md), re-run alone: <= 0.3 % validation
+    error on both paths within 60 s of identification, near the recorded 0.0011 / 0.011 %."""
+    src = os.path.join(os.path.dirname(__file__), "..", "sweeps", "id_grid.yaml")
+    cfg = yaml.safe_load(open(src))
+    cfg["parameters"] = {"seed": {"values": [0, 1]}}
+    cfg["id"].update({"n_taps": 1200, "mu_normalized": 1.0})
+    cfg["id"]["excitation"]["filters"][0]["cutoff_hz"] = 400
+    cfg.pop("baseline")
+    cfg["output"] = {"dir": str(tmp_path / "run"), "plots": False}
+    f = tmp_path / "s.yaml"
+    f.write_text(yaml.safe_dump(cfg))
+    assert cli.main(["sweep", str(f), "--quiet"]) == 0
+    with open(tmp_path / "run" / "results.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    worst = {p: max(float(r[f"validation_rms_error_pct_{p}"]) for r in rows) for p in ("sprung", "unsprung")}
+    assert worst["sprung"] <= 0.3 and worst["unsprung"] <= 0.3
+    assert worst["sprung"] == pytest.approx(0.0011, rel=0.25)
+    assert worst["unsprung"] == pytest.approx(0.0108, rel=0.25)
