@@ -26,6 +26,8 @@ import os
 
 import numpy as np
 
+from qcar_jax import validation
+
 PATHS = ("sprung", "unsprung")
 TUNABLE = {
     "control": ("control.mu_normalized", "control.leakage", "control.power_normalization.floor", "control.reference"),
@@ -288,11 +290,14 @@ class Problem:
         xs, ys = [], []
         need_id = self.stage == "id" or cfg["control"]["models"] is None
         if need_id:
+            val = {"n": max(1, round(idc["validation_s"] * fs)), "excitation": idc["validation_excitation"]}
+            self.validation_sets = []  # per seed: the models held fixed on fresh excitation
             for s in self.seeds:
-                x, d = sweep_stages.id_signals({"seed": s, "plant": cfg["plant"], "excitation": idc["excitation"],
-                                                "n": self.id_n}, fs)
+                spec = {"seed": s, "plant": cfg["plant"], "excitation": idc["excitation"], "n": self.id_n, "validation": val}
+                x, d = sweep_stages.id_signals(spec, fs)
                 xs.append(x)
                 ys.append(d)
+                self.validation_sets.append(sweep_stages.id_validation_signals(spec, fs, x))
             self.x_id = np.stack(xs)
             self.y_id = np.stack(ys)
             self.excitation_power = float(np.mean(self.x_id**2))
@@ -518,10 +523,20 @@ class Problem:
         h = self.hyper(None, cfg)
         pairs = zip(self.x_id, self.y_id) if self.stage == "id" else zip(self.desired, self.models)
         rows, third = [], []
-        for a, b in pairs:
+        for i, (a, b) in enumerate(pairs):
             e, ref, x3 = run(h, jnp.asarray(a, self.dtype), jnp.asarray(b, self.dtype))
             rows.append(_row(e, ref, window, self.fs))
             third.append(np.asarray(x3, float))
+            if self.x_id is not None:  # the ID models (tuned, or the control stage's) on fresh data
+                models = third[-1] if self.stage == "id" else self.models[i]
+                xv, yv = self.validation_sets[i]
+                val = validation.validation_rms_error_pct(models, xv, yv)
+                prefix = "" if self.stage == "id" else "id_"
+                if self.stage == "id":  # the ID's rms_error_pct is the running error (the sweep's alias)
+                    rows[-1].update({f"running_rms_error_pct_{p}": rows[-1][f"rms_error_pct_{p}"] for p in PATHS})
+                for k, p in enumerate(PATHS):
+                    rows[-1][f"{prefix}validation_rms_error_pct_{p}"] = float(val[k])
+                rows[-1][f"{prefix}validation_rms_error_pct_max"] = float(np.max(val))
         extra = {"excitation_power": self.excitation_power}
         if self.stage == "id":
             extra["models"] = third[0]
@@ -697,11 +712,17 @@ def comparison_markdown(rows: list[tuple[str, dict]], loss_label: str, info: dic
     keys = ["tune_metric_db", "rms_error_pct_sprung", "rms_error_pct_unsprung", "rms_error_pct_max",
             "rms_error_pct_max_over_seeds", "db_reduction_sprung", "db_reduction_unsprung",
             "convergence_time_s_sprung", "convergence_time_s_unsprung"]
+    quality = [k for k in ("validation_rms_error_pct_sprung", "validation_rms_error_pct_unsprung",
+                           "id_validation_rms_error_pct_sprung", "id_validation_rms_error_pct_unsprung")
+               if all(k in r for _, r in rows)]
+    keys = keys[:1] + quality + keys[1:]
     lines = [
         "# qcar tune: tuned vs start",
         "",
         (f"Same data for every row: seeds {list(seeds)}, {n_samples} samples at {fs:g} Hz; metrics are means "
-         f"over the seeds (the `max_over_seeds` column is the worst seed). `tune_metric_db` = {loss_label}."),
+         f"over the seeds (the `max_over_seeds` column is the worst seed). `tune_metric_db` = {loss_label}. "
+         "Identification: `rms_error_pct_*` is the running a-priori error while adapting; "
+         "`validation_rms_error_pct_*` the final models held fixed on fresh excitation (`id.validation_s`)."),
         "",
         "| settings | " + " | ".join(keys) + " | diverged |",
         "|---" * (len(keys) + 2) + "|",

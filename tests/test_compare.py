@@ -58,9 +58,13 @@ def test_compare_runs_end_to_end(small_run, capsys):
         fx = c["fxlms"]["variants"][0]
         rec = c["record_s"]
         assert rec == 2.0 and c["id_s"] == 6.0
-        # rig time bookkeeping: identification + n × playback, identification + passes × record
+        # rig time bookkeeping: identification + n × playback; identification + the models'
+        # validation segment (10 s by default) + passes × record
+        assert c["validation_s"] == 10.0
         np.testing.assert_allclose(tw["rig_time_s"], [6.0 + rec, 6.0 + 2 * rec, 6.0 + 3 * rec])
-        np.testing.assert_allclose(fx["pass_rig_time_s"], [6.0 + rec, 6.0 + 2 * rec, 6.0 + 3 * rec])
+        np.testing.assert_allclose(fx["pass_rig_time_s"], [16.0 + rec, 16.0 + 2 * rec, 16.0 + 3 * rec])
+        val = np.asarray(c["fxlms"]["models_validation_rms_error_pct"])
+        assert val.shape == (2,) and np.all(np.isfinite(val)) and np.all(val > 0)
         np.testing.assert_allclose(np.diff(fx["window_rig_time_s"]), 0.5)
         tp = np.asarray(tw["rms_error_pct"])
         assert tp.shape == (3, 2) and np.all(np.isfinite(tp))
