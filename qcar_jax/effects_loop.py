@@ -16,7 +16,7 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 
-from qcar_jax import fxlms, lms, plant
+from qcar_jax import fxlms, lms, plant, stepsize
 from qcar_jax.effects import RigEffects, make_rig, sensor_noise, simulate_rig
 from qcar_jax.plant import QuarterCarParams
 
