@@ -76,7 +76,7 @@ assert pick == summary["selected"]["row"]
 assert _back["control"]["delay"] == int(res["control.delay"][pick])
 # the selected group is the best eligible one in the heatmap data (independent of summary.json's ranking)
 _vals = [v for v in gval.values() if _m.isfinite(v)]
-assert _m.isclose(summary["selected"][summary["selection"]["aggregate"]], min(_vals), rel_tol=1e-9)
+assert _m.isclose(summary["selected"][summary["selection"]["aggregate"]], min(_vals), rel_tol=1e-8)  # results.csv holds 9 significant digits (<= 5e-9 relative)
 assert rig["stop_reason"] == "completed", rig["stop_reason"]
 assert rig["metrics_flat"]["rms_error_pct_unsprung"] < 60.0, rig["metrics_flat"]
 """,

@@ -59,9 +59,12 @@ def _individual(stage, i):
     ref = s.value(i, "control.reference")
     f = fxlms.filtered_reference(fxlms.reference_signal(desired, ref), models)
     mun = np.array(job.mu_normalized)
-    mu = lms.mu_from_normalized(mun, job.n_taps, jnp.mean(f**2, axis=0))
-    plant = signals_np.state_space(sig["mats"], FS)
     pn = s.value(i, "control.power_normalization")
+    mu = lms.mu_from_normalized(mun, job.n_taps, jnp.mean(f**2, axis=0))
+    if pn is not None:  # power-normalised: mu = mu_n * P̄ / (N * P_f), P̄ the desired's mean square
+        mu = mu * np.mean(np.asarray(sig["desired"]) ** 2, axis=0)
+        pn = {k: v for k, v in pn.items() if v is not None}
+    plant = signals_np.state_space(sig["mats"], FS)
     res = fxlms.control(desired, plant, models, job.n_taps, job.delay, mu, reference=ref,
                         leakage=s.value(i, "control.leakage"), power_normalization=pn,
                         variant=s.value(i, "control.variant"), mu_schedule=schedule_fn(s.value(i, "control.mu_schedule"), FS))
@@ -132,7 +135,10 @@ def test_mu_columns_and_ratio(ctl):
     assert r.rows["mu_normalized_unsprung"][i] == s.value(i, "control.mu_normalized")
     assert math.isclose(r.rows["mu_normalized_sprung"][i], 0.3 * s.value(i, "control.mu_normalized"))
     n_taps = s.value(i, "control.n_taps")
-    np.testing.assert_allclose(r.rows["mu_unsprung"][i] * n_taps * r.rows["filtered_reference_power_unsprung"][i],
+    pbar = 1.0
+    if s.value(i, "control.power_normalization") is not None:  # mu_n = mu N P_f / P̄ (qcar_jax.stepsize)
+        pbar = float(np.mean(r.stage.signals(r.stage.jobs[i].group)["desired"][:, 1] ** 2))
+    np.testing.assert_allclose(r.rows["mu_unsprung"][i] * n_taps * r.rows["filtered_reference_power_unsprung"][i] / pbar,
                                r.rows["mu_normalized_unsprung"][i], rtol=1e-12)
 
 
