@@ -57,11 +57,20 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(importlib.import_module(args._module).run(args) or 0)
     except (UsageError, ValueError, FileNotFoundError) as exc:
-        print(f"qcar {args.command}: error: {exc}", file=sys.stderr)
+        print(f"qcar {args.command}: error: {_one_line(exc)}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a path the user named cannot be written or read (permissions, a full disk)
+        print(f"qcar {args.command}: error: {_one_line(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"qcar {args.command}: interrupted", file=sys.stderr)
         return 130
+
+
+def _one_line(exc: BaseException, limit: int = 2000) -> str:
+    """An error message on one line, at most ``limit`` characters."""
+    text = " ".join(str(exc).split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 if __name__ == "__main__":
