@@ -51,7 +51,9 @@ def run(args) -> int:
     try:
         sweep = load_sweep(args.file, max_configs=args.max_configs, precision=args.precision)
     except SweepError as exc:
-        raise ValueError(f"{args.file}: {exc}") from None
+        msg = str(exc)
+        raise ValueError(msg if args.file in msg.partition(": ")[0] or not exc.path and args.file in msg
+                         else f"{args.file}: {msg}") from None
     out_dir = args.out or sweep.config["output"]["dir"]
     _check_out_dir(out_dir)
 

@@ -26,11 +26,15 @@ from typing import Any
 import numpy as np
 import yaml
 
+from qcar_jax.io import MAX_CONFIG_FILE_BYTES, decode_utf8, load_yaml_bounded, read_bytes_bounded, short_repr
 from qcar_jax.sweep import recorded
 from qcar_jax.sweep.registry import STAGES
 
 __all__ = [
     "DEFAULT_MAX_CONFIGS",
+    "MAX_FILTER_ORDER",
+    "MAX_RUN_SAMPLES",
+    "MAX_TAPS",
     "SCHEDULES",
     "Axis",
     "Sweep",
@@ -42,6 +46,10 @@ __all__ = [
 ]
 
 DEFAULT_MAX_CONFIGS = 100_000
+# sizes bounded before anything is allocated (docs/sweeps.md "Limits")
+MAX_TAPS = 65_536  # FIR taps, delays (samples)
+MAX_RUN_SAMPLES = 100_000_000  # samples of one run (duration_s * fs): 27.8 h at 1 kHz
+MAX_FILTER_ORDER = 20
 DEFAULT_MU_RATIO_SPRUNG = 0.05  # normalised μ_n,sprung / μ_n,unsprung when not given (≈ thesis' raw 2)
 
 
@@ -49,11 +57,18 @@ class SweepError(ValueError):
     """Bad sweep input; ``path`` is the dotted YAML path of the offending key."""
 
     def __init__(self, path: str, message: str):
+        path = str(path)
+        if len(path) > 200:  # a key can be any string of the file
+            path = path[:197] + "..."
+        if len(message) > 2000:
+            message = message[:1997] + "..."
         self.path = path
         super().__init__(f"{path}: {message}" if path else message)
 
 
 def _did_you_mean(word: str, options) -> str:
+    if not isinstance(word, str) or len(word) > 100:
+        return ""
     close = difflib.get_close_matches(str(word), [str(o) for o in options], n=1, cutoff=0.6)
     return f" (did you mean {close[0]!r}?)" if close else ""
 
@@ -101,7 +116,7 @@ class Number(V):
         if self.ge is not None:
             s += f" >= {self.ge:g}"
         if self.le is not None:
-            s += f" <= {self.le:g}"
+            s += f"{' and' if self.gt is not None or self.ge is not None else ''} <= {self.le:g}"
         if self.nullable:
             s += " or null"
         return s
@@ -113,21 +128,23 @@ class Number(V):
             try:
                 value = float(value)
             except ValueError:
-                raise SweepError(path, f"must be {self.describe()}, got the string {value!r}") from None
+                raise SweepError(path, f"must be {self.describe()}, got the string {short_repr(value)}") from None
         if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-            raise SweepError(path, f"must be {self.describe()}, got {_type_name(value)} {value!r}")
+            raise SweepError(path, f"must be {self.describe()}, got {_type_name(value)} {short_repr(value)}")
+        if isinstance(value, int) and abs(value) > 2**63:
+            raise SweepError(path, f"must be {self.describe()}, got an integer of {value.bit_length()} bits")
         if not math.isfinite(float(value)):
-            raise SweepError(path, f"must be {self.describe()}, got {value!r}")
+            raise SweepError(path, f"must be {self.describe()}, got {short_repr(value)}")
         if self.integer:
             if float(value) != int(value):
-                raise SweepError(path, f"must be {self.describe()}, got {value!r}")
+                raise SweepError(path, f"must be {self.describe()}, got {short_repr(value)}")
             value = int(value)
         else:
             value = float(value)
         if (self.gt is not None and not value > self.gt) or (self.ge is not None and not value >= self.ge) or (
             self.le is not None and not value <= self.le
         ):
-            raise SweepError(path, f"must be {self.describe()}, got {value!r}")
+            raise SweepError(path, f"must be {self.describe()}, got {short_repr(value)}")
         return value
 
 
@@ -137,7 +154,7 @@ class Bool(V):
 
     def __call__(self, value, path, ctx):
         if not isinstance(value, bool):
-            raise SweepError(path, f"must be true or false, got {_type_name(value)} {value!r}")
+            raise SweepError(path, f"must be true or false, got {_type_name(value)} {short_repr(value)}")
         return value
 
 
@@ -151,11 +168,11 @@ class Str(V):
             return None
         if not isinstance(value, str):
             allowed = f"one of {list(self.choices)}" if self.choices else "a string"
-            raise SweepError(path, f"must be {allowed}, got {_type_name(value)} {value!r}")
+            raise SweepError(path, f"must be {allowed}, got {_type_name(value)} {short_repr(value)}")
         if self.choices is not None and value not in self.choices:
-            raise SweepError(path, f"must be one of {list(self.choices)}, got {value!r}{_did_you_mean(value, self.choices)}")
+            raise SweepError(path, f"must be one of {list(self.choices)}, got {short_repr(value)}{_did_you_mean(value, self.choices)}")
         if self.pattern is not None and not re.fullmatch(self.pattern, value):
-            raise SweepError(path, f"must match {self.pattern} (letters, digits, - _ .), got {value!r}")
+            raise SweepError(path, f"must match {self.pattern} (letters, digits, - _ .), got {short_repr(value)}")
         return value
 
 
@@ -172,7 +189,7 @@ class Section(V):
                 return None
             value = {}
         if not isinstance(value, Mapping):
-            raise SweepError(path, f"must be a mapping with keys {list(self.fields)}, got {_type_name(value)} {value!r}")
+            raise SweepError(path, f"must be a mapping with keys {list(self.fields)}, got {_type_name(value)} {short_repr(value)}")
         out = {}
         for key in value:
             if key not in self.fields:
@@ -203,9 +220,9 @@ class Custom(V):
 # --------------------------------------------------------------------------- composite settings
 def _filters(value, path, ctx: Ctx):
     if not isinstance(value, list) or not value:
-        raise SweepError(path, f"must be a non-empty list of filter specs {{order, cutoff_hz, btype}}, got {value!r}")
+        raise SweepError(path, f"must be a non-empty list of filter specs {{order, cutoff_hz, btype}}, got {short_repr(value)}")
     spec = Section({
-        "order": Number(integer=True, ge=1),
+        "order": Number(integer=True, ge=1, le=MAX_FILTER_ORDER),
         "cutoff_hz": Number(gt=0, le=None),
         "btype": Str("low", choices=("low", "high")),
     })
@@ -220,7 +237,7 @@ def _filters(value, path, ctx: Ctx):
 
 def _file_path(value, path, ctx: Ctx) -> str:
     if not isinstance(value, str) or not value:
-        raise SweepError(path, f"must be a file path, got {value!r}")
+        raise SweepError(path, f"must be a file path, got {short_repr(value)}")
     return value if os.path.isabs(value) else os.path.normpath(os.path.join(ctx.base_dir, value))
 
 
@@ -240,7 +257,7 @@ def _signal(kind: str):
 
     def fn(value, path, ctx):
         if not isinstance(value, Mapping):
-            raise SweepError(path, f"must be a mapping: either {{filters, rms}} (shaped noise) or {{file: PATH}}, got {value!r}")
+            raise SweepError(path, f"must be a mapping: either {{filters, rms}} (shaped noise) or {{file: PATH}}, got {short_repr(value)}")
         if "file" in value:
             value = {k: v for k, v in value.items() if k != "n_samples"}  # re-validating a normalised spec
             out = Section(file_fields)(value, path, ctx)
@@ -271,7 +288,7 @@ def _two_strings(value, path, ctx):
     if value is None:
         return None
     if not (isinstance(value, list) and len(value) == 2 and all(isinstance(v, str) for v in value)):
-        raise SweepError(path, f"must be a list of two column names [sprung, unsprung], got {value!r}")
+        raise SweepError(path, f"must be a list of two column names [sprung, unsprung], got {short_repr(value)}")
     return list(value)
 
 
@@ -290,7 +307,7 @@ def _reference(value, path, ctx):
         if w[0] == 0 and w[1] == 0:
             raise SweepError(path, "mixing weights [w_sprung, w_unsprung] must not both be 0")
         return w
-    raise SweepError(path, f"must be 'unsprung', 'sprung' or a mixing weight [w_sprung, w_unsprung], got {value!r}")
+    raise SweepError(path, f"must be 'unsprung', 'sprung' or a mixing weight [w_sprung, w_unsprung], got {short_repr(value)}")
 
 
 def _models(value, path, ctx):
@@ -355,16 +372,16 @@ def _mu_schedule(value, path, ctx):
     if value is None or value == "constant":
         return "constant"
     if isinstance(value, str):
-        raise SweepError(path, f"must be 'constant' or a mapping {{schedule_name: {{args}}}}, got {value!r}{_did_you_mean(value, SCHEDULES)}; schedules: {list(SCHEDULES)}")
+        raise SweepError(path, f"must be 'constant' or a mapping {{schedule_name: {{args}}}}, got {short_repr(value)}{_did_you_mean(value, SCHEDULES)}; schedules: {list(SCHEDULES)}")
     if not isinstance(value, Mapping) or len(value) != 1:
-        raise SweepError(path, f"must be 'constant' or a one-key mapping {{schedule_name: {{args}}}}, got {value!r}")
+        raise SweepError(path, f"must be 'constant' or a one-key mapping {{schedule_name: {{args}}}}, got {short_repr(value)}")
     (name, args), = value.items()
     if name not in SCHEDULES:
         raise SweepError(_join(path, name), f"unknown schedule{_did_you_mean(name, SCHEDULES)}; allowed: {list(SCHEDULES)}")
     p = _join(path, name)
     args = {} if args is None else args
     if not isinstance(args, Mapping):
-        raise SweepError(p, f"must be a mapping of schedule arguments, got {args!r}")
+        raise SweepError(p, f"must be a mapping of schedule arguments, got {short_repr(args)}")
     known = schedule_arguments(name)
     visible = [k for k in known if not k.startswith("__")]
     out = {}
@@ -373,7 +390,7 @@ def _mu_schedule(value, path, ctx):
             raise SweepError(_join(p, k), f"unknown argument of optax.{SCHEDULES[name]}{_did_you_mean(k, visible)}; allowed: {visible}")
         if k == "boundaries_s" or k == "scales":
             if not isinstance(v, list) or not v:
-                raise SweepError(_join(p, k), f"must be a non-empty list of numbers, got {v!r}")
+                raise SweepError(_join(p, k), f"must be a non-empty list of numbers, got {short_repr(v)}")
             out[k] = [Number(ge=0)(x, _join(_join(p, k), i), ctx) for i, x in enumerate(v)]
         elif k == "staircase":
             out[k] = Bool()(v, _join(p, k), ctx)
@@ -419,11 +436,11 @@ def _effects(value, path, ctx):
     if isinstance(value, str):
         value = {"preset": value}
     if not isinstance(value, Mapping):
-        raise SweepError(path, f"must be a preset name {list(EFFECT_PRESETS)} or a mapping {{preset, <field>: value}}, got {value!r}")
+        raise SweepError(path, f"must be a preset name {list(EFFECT_PRESETS)} or a mapping {{preset, <field>: value}}, got {short_repr(value)}")
     spec = dict(value)
     preset = spec.get("preset", "ideal")
     if preset not in EFFECT_PRESETS:
-        raise SweepError(_join(path, "preset"), f"must be one of {list(EFFECT_PRESETS)}, got {preset!r}{_did_you_mean(preset, EFFECT_PRESETS)}")
+        raise SweepError(_join(path, "preset"), f"must be one of {list(EFFECT_PRESETS)}, got {short_repr(preset)}{_did_you_mean(preset, EFFECT_PRESETS)}")
     spec["preset"] = EFFECT_PRESETS[preset]
     fields = effects_numpy.FIELDS
     for k in spec:
@@ -434,7 +451,7 @@ def _effects(value, path, ctx):
             try:
                 spec[k] = float(v)
             except ValueError:
-                raise SweepError(_join(path, k), f"must be a number, got the string {v!r}") from None
+                raise SweepError(_join(path, k), f"must be a number, got the string {short_repr(v)}") from None
     try:
         out = effects_numpy.resolve_effects(spec)
     except (ValueError, TypeError) as exc:
@@ -468,13 +485,13 @@ PLANT = Section({
     "zeta": Number(None, ge=0, nullable=True),
     "method": Str("tustin", choices=("tustin", "zoh")),
     # qcar rig reads the sensors, then writes the command: on the rig the plant acts one sample late
-    "input_delay_samples": Number(1, integer=True, ge=0, unit="samples"),
+    "input_delay_samples": Number(1, integer=True, ge=0, le=MAX_TAPS, unit="samples"),
     "effects": Custom(_effects, None),  # rig effects (docs/rig_effects.md); absent = the linear plant
 }, check=_plant_check)
 
 ID = Section({
     "excitation": Custom(_signal("excitation"), {"filters": [{"order": 4, "cutoff_hz": 60.0, "btype": "low"}], "rms": 0.05}),
-    "n_taps": Number(150, integer=True, ge=1),
+    "n_taps": Number(150, integer=True, ge=1, le=MAX_TAPS),
     "mu_normalized": Custom(_mu_normalized, 0.2),
     "normalized": Bool(False),
     "eps": Number(1e-6, gt=0),
@@ -488,8 +505,8 @@ CONTROL = Section({
     "models": Custom(_models, None),
     "reference": Custom(_reference, "unsprung"),
     "variant": Str("fxlms", choices=("fxlms", "modified", "prewhitened")),
-    "n_taps": Number(350, integer=True, ge=1),
-    "delay": Number(115, integer=True, ge=0, unit="samples"),
+    "n_taps": Number(350, integer=True, ge=1, le=MAX_TAPS),
+    "delay": Number(115, integer=True, ge=0, le=MAX_TAPS, unit="samples"),
     "mu_normalized": Custom(_mu_normalized, 0.1),
     "mu_ratio_sprung": Number(None, gt=0, nullable=True),
     "mu_ratio_sprung_raw": Number(None, gt=0, nullable=True),
@@ -497,7 +514,7 @@ CONTROL = Section({
     "leakage": Number(0.0, ge=0),
     "power_normalization": Custom(_power_normalization, None),
     "drive_limit": Number(None, gt=0, nullable=True, unit="m/s"),
-    "dac_delay": Number(0, integer=True, ge=0, unit="samples"),
+    "dac_delay": Number(0, integer=True, ge=0, le=MAX_TAPS, unit="samples"),
 }, check=_control_check)
 
 def _twr_reference(value, path, ctx):
@@ -508,27 +525,30 @@ def _twr_reference(value, path, ctx):
         if w[0] == 0 and w[1] == 0:
             raise SweepError(path, "weights [w_sprung, w_unsprung] must not both be 0")
         return w
-    raise SweepError(path, f"must be 'unsprung', 'sprung', 'both' or weights [w_sprung, w_unsprung], got {value!r}")
+    raise SweepError(path, f"must be 'unsprung', 'sprung', 'both' or weights [w_sprung, w_unsprung], got {short_repr(value)}")
 
 
 def _band(value, path, ctx):
     if not (isinstance(value, list) and len(value) == 2):
-        raise SweepError(path, f"must be [f_lo, f_hi] in Hz, got {value!r}")
+        raise SweepError(path, f"must be [f_lo, f_hi] in Hz, got {short_repr(value)}")
     lo, hi = (Number(ge=0)(v, _join(path, i), ctx) for i, v in enumerate(value))
     if not lo < hi <= ctx.fs / 2:
-        raise SweepError(path, f"must satisfy 0 <= f_lo < f_hi <= fs/2 = {ctx.fs / 2:g} Hz, got {value!r}")
+        raise SweepError(path, f"must satisfy 0 <= f_lo < f_hi <= fs/2 = {ctx.fs / 2:g} Hz, got {short_repr(value)}")
     return [lo, hi]
 
 
 def _noise_rms(value, path, ctx):
     if isinstance(value, list):
         if len(value) != 2:
-            raise SweepError(path, f"must be a number >= 0 or [sprung, unsprung] in G, got {value!r}")
+            raise SweepError(path, f"must be a number >= 0 or [sprung, unsprung] in G, got {short_repr(value)}")
         return [Number(ge=0)(v, _join(path, i), ctx) for i, v in enumerate(value)]
     return Number(ge=0)(value, path, ctx)
 
 
 def _twr_check(out, raw, path, ctx):
+    if not out["id_duration_s"] * ctx.fs <= MAX_RUN_SAMPLES:
+        raise SweepError(_join(path, "id_duration_s"), f"{out['id_duration_s']:g} s at fs = {ctx.fs:g} Hz is "
+                         f"{out['id_duration_s'] * ctx.fs:.3g} samples, more than the {MAX_RUN_SAMPLES} allowed per run")
     n_id = round(out["id_duration_s"] * ctx.fs)
     if out["nperseg"] > n_id:
         raise SweepError(_join(path, "nperseg"), f"must be <= the identification record ({n_id} samples = twr.id_duration_s * fs), got {out['nperseg']}")
@@ -547,14 +567,14 @@ TWR = Section({
     "band_hz": Custom(_band, [0.5, 100.0]),
     "taper_hz": Number(5.0, ge=0, unit="Hz"),
     "min_coherence": Number(0.0, ge=0, le=1),
-    "nperseg": Number(4096, integer=True, ge=8, unit="samples"),
-    "noverlap": Number(None, integer=True, ge=0, nullable=True, unit="samples"),
+    "nperseg": Number(4096, integer=True, ge=8, le=MAX_RUN_SAMPLES, unit="samples"),
+    "noverlap": Number(None, integer=True, ge=0, le=MAX_RUN_SAMPLES, nullable=True, unit="samples"),
     "window": Str("hann"),
     "id_duration_s": Number(60.0, gt=0, unit="s"),
     "excitation": Section({"filters": Custom(_filters, [{"order": 4, "cutoff_hz": 60.0, "btype": "low"}]),
                            "rms": Number(0.05, gt=0, unit="m/s")}),
     "noise_rms": Custom(_noise_rms, 0.0),
-    "n_iter": Number(8, integer=True, ge=1),
+    "n_iter": Number(8, integer=True, ge=1, le=1000),
     "seed": Number(None, integer=True, ge=0, nullable=True),  # null: the configuration's seed
     "overhead_s_per_iteration": Number(0.0, ge=0, unit="s"),
 }, check=_twr_check)
@@ -568,26 +588,26 @@ def _over(value, path, ctx):
     if value is None:
         return None
     if not isinstance(value, list) or not value or not all(isinstance(v, str) for v in value):
-        raise SweepError(path, f"must be a non-empty list of axis paths (e.g. [seed, plant.effects.friction_n]), got {value!r}")
+        raise SweepError(path, f"must be a non-empty list of axis paths (e.g. [seed, plant.effects.friction_n]), got {short_repr(value)}")
     if len(set(value)) != len(value):
-        raise SweepError(path, f"has repeated paths {value!r}")
+        raise SweepError(path, f"has repeated paths {short_repr(value)}")
     return list(value)
 
 ENGINE = Section({
     "tap_strategy": Str("auto", choices=("auto", "masked", "grouped"), sweepable=False),
     "kernel": Str("auto", choices=("auto", "scan", "fast"), sweepable=False),
-    "block": Number(64, integer=True, ge=1, sweepable=False),
+    "block": Number(64, integer=True, ge=1, le=MAX_TAPS, sweepable=False),
     "window_s": Number(0.1, gt=0, sweepable=False, unit="s"),  # metrics.convergence_time_s block_s
     "convergence_window_s": Number(None, gt=0, nullable=True, sweepable=False, unit="s"),  # its window_s
-    "final_window": Number(10000, integer=True, ge=1, sweepable=False, unit="samples"),
+    "final_window": Number(10000, integer=True, ge=1, le=MAX_RUN_SAMPLES, sweepable=False, unit="samples"),
     "segment_s": Number(60.0, gt=0, sweepable=False, unit="s"),
-    "max_chunk": Number(4096, integer=True, ge=1, sweepable=False),
+    "max_chunk": Number(4096, integer=True, ge=1, le=1_000_000, sweepable=False),
 }, sweepable=False)
 
 OUTPUT = Section({
     "dir": Str(None, nullable=True, sweepable=False),
     "plots": Bool(True, sweepable=False),
-    "keep_best": Number(3, integer=True, ge=1, sweepable=False),
+    "keep_best": Number(3, integer=True, ge=1, le=100, sweepable=False),
     "detail_s": Number(2.0, gt=0, sweepable=False, unit="s"),
 }, sweepable=False)
 
@@ -633,6 +653,10 @@ def _validate_config(raw, ctx: Ctx) -> dict:
     stage = raw.get("stage")
     fields = _top_fields(stage if isinstance(stage, str) else None)
     if "stage" not in raw:
+        known = list(_top_fields(None)) + ["twr"]
+        unknown = [k for k in raw if k not in known]
+        if unknown:  # a misspelt stage (stgae) is reported as what it is
+            raise SweepError(_join("", unknown[0]), f"unknown key{_did_you_mean(unknown[0], known)}; allowed: {known}")
         raise SweepError("stage", f"missing (required): one of {list(STAGES)}")
     Str(choices=tuple(STAGES))(stage, "stage", ctx)
     ctx.fs = Number(1000.0, gt=0)(raw.get("fs", 1000.0), "fs", ctx)
@@ -648,6 +672,16 @@ def _check_lengths(cfg: dict, raw) -> None:
     if "file" in exc and cfg["id"]["duration_s"] is not None:
         if round(cfg["id"]["duration_s"] * fs) > exc["n_samples"]:
             raise SweepError("id.duration_s", f"{cfg['id']['duration_s']:g} s is longer than id.excitation.file ({exc['n_samples']} samples at fs = {fs:g} Hz)")
+    runs = {"id": ("id.duration_s", cfg["id"]["duration_s"], exc, 60.0),
+            "control": ("duration_s", cfg["duration_s"], cfg["control"]["desired"], 600.0)}
+    for which in {"id": ("id",), "control": ("id", "control"), "twr": ("control",)}.get(cfg["stage"], ()):
+        key, duration, signal, default_s = runs[which]
+        recorded_n = signal["n_samples"] if isinstance(signal, Mapping) and "file" in signal else None
+        n = (duration if duration is not None else default_s) * fs if duration is not None or recorded_n is None else recorded_n
+        if not n <= MAX_RUN_SAMPLES:
+            given = f"{duration:g} s" if duration is not None else (
+                "the recorded file" if recorded_n is not None else f"the default {default_s:g} s")
+            raise SweepError(key, f"{given} at fs = {fs:g} Hz is {n:.3g} samples, more than the {MAX_RUN_SAMPLES} allowed per run")
     des = cfg["control"]["desired"]
     if cfg["stage"] == "id" and isinstance(raw, Mapping) and raw.get("duration_s") is not None:
         raise SweepError("duration_s", "is the control run length; a stage id sweep uses id.duration_s")
@@ -727,10 +761,22 @@ class Axis:
     spec: dict
 
 
+def _axis_length(spec, where: str) -> int | None:
+    """The number of values an axis spec asks for (None when the spec is malformed: then
+    :func:`_axis_values` reports it)."""
+    if not isinstance(spec, Mapping):
+        return None
+    if isinstance(spec.get("values"), list):
+        return len(spec["values"])
+    if "num" in spec:
+        return Number(integer=True, ge=1)(spec["num"], _join(where, "num"), Ctx())
+    return None
+
+
 def _axis_values(path: str, spec, where: str, field_check: Callable) -> list:
     """Expand a W&B-style axis spec (``values`` | ``value`` | ``min``/``max``/``num``[/``scale``])."""
     if not isinstance(spec, Mapping):
-        raise SweepError(where, f"must be a mapping: {{values: [...]}} or {{min, max, num, scale: log|linear}}, got {spec!r}")
+        raise SweepError(where, f"must be a mapping: {{values: [...]}} or {{min, max, num, scale: log|linear}}, got {short_repr(spec)}")
     allowed = ("values", "value", "min", "max", "num", "scale")
     for k in spec:
         if k not in allowed:
@@ -743,7 +789,7 @@ def _axis_values(path: str, spec, where: str, field_check: Callable) -> list:
             return [field_check(vals[0], _join(where, "value"))]
         vals = spec["values"]
         if not isinstance(vals, list):
-            raise SweepError(_join(where, "values"), f"must be a list, got {vals!r}")
+            raise SweepError(_join(where, "values"), f"must be a list, got {short_repr(vals)}")
         if not vals:
             raise SweepError(_join(where, "values"), "is empty: an axis needs at least one value")
         out = [field_check(v, _join(where, "values", ) + f".{i}") for i, v in enumerate(vals)]
@@ -758,20 +804,17 @@ def _axis_values(path: str, spec, where: str, field_check: Callable) -> list:
     num = Number(integer=True, ge=1)(spec["num"], _join(where, "num"), Ctx())
     scale = Str("linear", choices=("linear", "log"))(spec.get("scale", "linear"), _join(where, "scale"), Ctx())
     if hi < lo:
-        raise SweepError(_join(where, "max"), f"must be >= min ({lo!r}), got {hi!r}")
+        raise SweepError(_join(where, "max"), f"must be >= min ({short_repr(lo)}), got {short_repr(hi)}")
     if num > 1 and lo == hi:
         raise SweepError(_join(where, "num"), f"is {num} but min == max; use num: 1 or values: [...]")
     if scale == "log":
         if lo <= 0:
-            raise SweepError(_join(where, "min"), f"must be > 0 for scale: log, got {lo!r}")
+            raise SweepError(_join(where, "min"), f"must be > 0 for scale: log, got {short_repr(lo)}")
         vals = np.geomspace(lo, hi, num) if num > 1 else np.array([lo])
     else:
         vals = np.linspace(lo, hi, num) if num > 1 else np.array([lo])
     if isinstance(lo, int):
-        ints = []
-        for v in np.round(vals).astype(int).tolist():
-            if v not in ints:
-                ints.append(v)
+        ints = dict.fromkeys(np.round(vals).astype(int).tolist())  # de-duplicated in order, linear time
         return [field_check(v, where) for v in ints]
     return [field_check(float(v), where) for v in vals.tolist()]
 
@@ -875,28 +918,23 @@ def parse_memory(text) -> int:
     """``"2GB"``, ``"500MB"``, ``"1.5GiB"``, ``"4096"`` (bytes) -> bytes."""
     m = re.fullmatch(r"\s*([0-9]*\.?[0-9]+)\s*([kKmMgGtT]?)(i?)[bB]?\s*", str(text))
     if not m:
-        raise ValueError(f"--max-memory must look like 500MB or 2GB, got {text!r}")
+        raise ValueError(f"--max-memory must look like 500MB or 2GB, got {short_repr(text)}")
     num, unit, binary = float(m.group(1)), m.group(2).upper(), m.group(3)
     base = 1024 if binary else 1000
     mult = {"": 1, "K": base, "M": base**2, "G": base**3, "T": base**4}[unit]
     out = int(num * mult)
     if out <= 0:
-        raise ValueError(f"--max-memory must be > 0, got {text!r}")
+        raise ValueError(f"--max-memory must be > 0, got {short_repr(text)}")
     return out
 
 
 def load_sweep(path: str, *, max_configs: int = DEFAULT_MAX_CONFIGS, precision: str | None = None) -> Sweep:
     """Read and validate a sweep file. Raises :class:`SweepError` naming the offending key."""
     try:
-        with open(path, "rb") as fh:
-            data = fh.read()
-    except OSError as exc:
-        raise SweepError("", f"cannot read sweep file {path}: {exc}") from None
-    try:
-        text = data.decode("utf-8")
-        raw = yaml.safe_load(text)
-    except (UnicodeDecodeError, yaml.YAMLError) as exc:
-        raise SweepError("", f"{path} is not valid YAML: {exc}") from None
+        data = read_bytes_bounded(path, max_bytes=MAX_CONFIG_FILE_BYTES, what="sweep file")
+        raw = load_yaml_bounded(decode_utf8(data, path, "sweep file"), path)
+    except ValueError as exc:
+        raise SweepError("", str(exc)) from None
     return parse_sweep(raw, base_dir=os.path.dirname(os.path.abspath(path)), source=path,
                        sha256=hashlib.sha256(data).hexdigest(), max_configs=max_configs, precision=precision)
 
@@ -935,7 +973,7 @@ def parse_sweep(raw, *, base_dir: str = ".", source: str | None = None, sha256: 
     if params is None:
         params = {}
     if not isinstance(params, Mapping):
-        raise SweepError("parameters", f"must be a mapping of dotted setting paths to axes, got {params!r}")
+        raise SweepError("parameters", f"must be a mapping of dotted setting paths to axes, got {short_repr(params)}")
     axes: list[Axis] = []
     for path, spec in params.items():
         where = _join("parameters", path)
@@ -949,29 +987,32 @@ def parse_sweep(raw, *, base_dir: str = ".", source: str | None = None, sha256: 
         for other in axes:
             if _related(split_path(other.path), split_path(path)):
                 raise SweepError(where, f"overlaps axis {other.path!r}: an axis may not sweep a setting inside another axis")
+        n_grid = math.prod(len(a.values) for a in axes)
+        n_values = _axis_length(spec, where)  # the grid is bounded before any value is made
+        if n_values is not None and n_grid * n_values > max_configs:
+            raise SweepError("parameters", f"the grid has at least {n_grid * n_values} configurations ({where} has "
+                             f"{n_values} values), more than --max-configs {max_configs}")
         values = _axis_values(path, spec, where, checker(path))
         if len({repr(_freeze(v)) for v in values}) != len(values):
-            raise SweepError(where, f"has repeated values {values!r}")
+            raise SweepError(where, f"has repeated values {short_repr(values)}")
         axes.append(Axis(path, tuple(values), dict(spec)))
 
     _check_metric_over(cfg, axes)
-    n_grid = 1
-    for a in axes:
-        n_grid *= len(a.values)
+    n_grid = math.prod(len(a.values) for a in axes)
     # baseline
     bl = cfg["baseline"]
     base_rows: list[dict] = []
     label = None
     if bl is not None:
         if not isinstance(bl, Mapping):
-            raise SweepError("baseline", f"must be a mapping {{label: text, settings: {{dotted.path: value}}}}, got {bl!r}")
+            raise SweepError("baseline", f"must be a mapping {{label: text, settings: {{dotted.path: value}}}}, got {short_repr(bl)}")
         for k in bl:
             if k not in ("label", "settings"):
                 raise SweepError(_join("baseline", k), f"unknown key{_did_you_mean(k, ('label', 'settings'))}; allowed: ['label', 'settings']")
         label = Str("baseline")(bl.get("label", "baseline"), "baseline.label", ctx)
         sets = bl.get("settings") or {}
         if not isinstance(sets, Mapping):
-            raise SweepError("baseline.settings", f"must be a mapping of dotted setting paths to values, got {sets!r}")
+            raise SweepError("baseline.settings", f"must be a mapping of dotted setting paths to values, got {short_repr(sets)}")
         joint = cfg
         for path, value in sets.items():
             where = _join("baseline.settings", path)
@@ -1012,7 +1053,7 @@ def _check_metric_over(cfg: dict, axes: list) -> None:
             raise SweepError("metric.over", "missing: aggregate: robust needs over: [seed, plant.effects.<field>, ...] (axes to take the worst case over)")
         for i, p in enumerate(m["over"]):
             if p != "seed" and p not in paths:
-                raise SweepError(f"metric.over.{i}", f"{p!r} is not an axis of this sweep{_did_you_mean(p, paths)}; axes: {paths}")
+                raise SweepError(f"metric.over.{i}", f"{short_repr(p)} is not an axis of this sweep{_did_you_mean(p, paths)}; axes: {paths}")
     elif m["over"] is not None:
         raise SweepError("metric.over", f"applies to aggregate: robust only (aggregate is {m['aggregate']!r})")
     eff = [cfg["plant"].get("effects")] + [a for a in axes if a.path.startswith("plant.effects")]
