@@ -2,6 +2,9 @@
 
 Pure numpy (no JAX). Every loader raises ``ValueError`` whose message starts with the YAML
 path of the key that named the file, so a bad file is reported like any other bad input.
+A message names the file, the line and the field, never the file's contents (a sweep may
+name any file); only the column names of a file that parsed as a numeric table are listed.
+Files must be regular files of at most ``MAX_DATA_FILE_BYTES`` (CSV: ``MAX_CSV_BYTES``).
 Loaded arrays are cached by (absolute path, columns, modification time).
 """
 
@@ -9,9 +12,16 @@ from __future__ import annotations
 
 import csv
 import functools
+import io
 import os
+import re
 
 import numpy as np
+
+from qcar_jax.io import MAX_DATA_FILE_BYTES, decode_utf8, read_bytes_bounded, short_repr
+
+MAX_CSV_BYTES = 256 * 2**20  # a parsed CSV takes several times its size in memory
+MAX_MODELS_BYTES = 16 * 2**20  # (2, L_id) float64 models, uncompressed
 
 __all__ = ["load_desired", "load_excitation", "load_models", "read_columns"]
 
@@ -28,29 +38,39 @@ def read_columns(path: str, where: str) -> dict[str, np.ndarray]:
 @functools.lru_cache(maxsize=16)
 def _read_csv_cached(path: str, mtime: float, where: str):
     try:
-        with open(path, newline="", encoding="utf-8") as fh:
-            rows = list(csv.reader(fh))
-    except (OSError, UnicodeDecodeError) as exc:
-        _fail(where, f"cannot read {path}: {exc}")
+        text = decode_utf8(read_bytes_bounded(path, max_bytes=MAX_CSV_BYTES, what="CSV file"), path, "CSV file")
+    except ValueError as exc:
+        _fail(where, str(exc))
+    try:
+        rows = list(csv.reader(io.StringIO(text, newline="")))
+    except csv.Error as exc:
+        _fail(where, f"{path}: not a CSV table ({exc})")
     rows = [r for r in rows if any(c.strip() for c in r)]
     if len(rows) < 2:
         _fail(where, f"{path}: a CSV needs a header row naming the columns and at least one data row")
     header = [h.strip() for h in rows[0]]
     if any(_is_number(h) for h in header):
-        _fail(where, f"{path}: the first row must be a header naming the columns, got {rows[0]!r}")
+        _fail(where, f"{path}: the first row must be a header naming the columns (field {next(j for j, h in enumerate(header, 1) if _is_number(h))} of it is a number)")
     if len(set(header)) != len(header):
-        _fail(where, f"{path}: duplicate column names in header {header!r}")
+        first = next(j for j, h in enumerate(header) if h in header[:j])
+        _fail(where, f"{path}: duplicate column names in the header (fields {header.index(header[first]) + 1} and {first + 1})")
     data = np.empty((len(rows) - 1, len(header)))
     for i, row in enumerate(rows[1:], start=2):
         if len(row) != len(header):
-            _fail(where, f"{path}: line {i} has {len(row)} fields, the header has {len(header)}")
-        try:
-            data[i - 2] = [float(c) for c in row]
-        except ValueError:
-            _fail(where, f"{path}: line {i} is not all numbers: {row!r}")
+            _fail(where, f"{path}: data row {i} has {len(row)} fields, the header has {len(header)}")
+        for j, c in enumerate(row):
+            try:
+                data[i - 2, j] = float(c)
+            except ValueError:
+                _fail(where, f"{path}: data row {i}, field {j + 1} is not a number")
     if not np.all(np.isfinite(data)):
         _fail(where, f"{path}: contains non-finite values")
+    if not all(_NAME.fullmatch(h) for h in header):
+        _fail(where, f"{path}: the header must name the columns with letters, digits and _ . - [ ] ( ) / spaces (up to 64 characters each)")
     return tuple((h, data[:, j]) for j, h in enumerate(header))
+
+
+_NAME = re.compile(r"[^\W\d][\w .\-\[\]()/]{0,63}")
 
 
 def _is_number(s: str) -> bool:
@@ -63,12 +83,17 @@ def _is_number(s: str) -> bool:
 
 def _open(path: str, where: str) -> str:
     if not isinstance(path, str) or not path:
-        _fail(where, f"must be a file path (.csv or .npy), got {path!r}")
-    if not os.path.isfile(path):
+        _fail(where, f"must be a file path (.csv or .npy), got {short_repr(path)}")
+    if not os.path.exists(path):
         _fail(where, f"file not found: {path}")
+    if not os.path.isfile(path):
+        _fail(where, f"{path} is not a regular file")
     ext = os.path.splitext(path)[1].lower()
     if ext not in (".csv", ".npy", ".npz"):
-        _fail(where, f"{path}: unsupported file type {ext!r}; allowed: .csv (with a header row), .npy")
+        _fail(where, f"{path}: unsupported file type {ext[:20]!r}; allowed: .csv (with a header row), .npy")
+    size = os.path.getsize(path)
+    if size > MAX_DATA_FILE_BYTES:
+        _fail(where, f"{path} is {size} bytes, more than the {MAX_DATA_FILE_BYTES} bytes allowed")
     return ext
 
 
@@ -76,7 +101,7 @@ def _load_npy(path: str, where: str) -> np.ndarray:
     try:
         arr = np.load(path, allow_pickle=False)
     except Exception as exc:  # noqa: BLE001 - any unreadable file is bad input
-        _fail(where, f"cannot read {path}: {exc}")
+        _fail(where, f"cannot read {path} as a .npy array ({type(exc).__name__}: {str(exc)[:120]})")
     if isinstance(arr, np.lib.npyio.NpzFile):
         _fail(where, f"{path}: expected a .npy array, got an .npz archive")
     if arr.dtype.kind not in "iuf":
@@ -145,12 +170,21 @@ def load_models(path: str, where: str) -> np.ndarray:
         try:
             with np.load(path, allow_pickle=False) as z:
                 if "models" not in z:
-                    _fail(where, f"{path}: an .npz needs an array named 'models', has {list(z.keys())}")
-                m = np.asarray(z["models"], float)
-        except ValueError:
-            raise
+                    _fail(where, f"{path}: an .npz needs an array named 'models', has {len(z.files)} others")
+                names = z.zip.namelist()
+                size = z.zip.getinfo("models.npy" if "models.npy" in names else "models").file_size
+                if size > MAX_MODELS_BYTES:
+                    _fail(where, f"{path}: key 'models' is {size} bytes uncompressed, more than the {MAX_MODELS_BYTES} allowed")
+                raw = z["models"]
+        except ValueError as exc:
+            if str(exc).startswith(where):
+                raise
+            _fail(where, f"{path}: key 'models' cannot be read ({str(exc)[:120]}); it must be a float array (2, L_id)")
         except Exception as exc:  # noqa: BLE001
-            _fail(where, f"cannot read {path}: {exc}")
+            _fail(where, f"cannot read {path} as an .npz archive ({type(exc).__name__}: {str(exc)[:120]})")
+        if raw.dtype.kind not in "iuf":
+            _fail(where, f"{path}: key 'models' must be a numeric array, got dtype {raw.dtype}")
+        m = np.asarray(raw, float)
     elif ext == ".npy":
         m = _load_npy(path, where)
     else:
