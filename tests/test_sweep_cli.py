@@ -132,7 +132,8 @@ def test_memory_budget_too_small_is_bad_input_before_any_output(tmp_path, capsys
 
 
 def test_interrupted_sweep_leaves_no_truncated_file(tiny_run, tmp_path, monkeypatch):
-    """Kill the writer at the rename of the 2nd file: the 1st is complete, nothing else exists."""
+    """Kill the writer at the rename of the 2nd file: the files are staged and swapped in
+    together, so nothing of the interrupted run (and no temp file or staging folder) is left."""
     from qcar_jax.sweep import outputs
     from qcar_jax.sweep.config import load_sweep
     from qcar_jax.sweep.engine import run_sweep
@@ -157,6 +158,5 @@ def test_interrupted_sweep_leaves_no_truncated_file(tiny_run, tmp_path, monkeypa
         outputs.write_outputs(result, str(out), plots=False)
     monkeypatch.setattr(os, "replace", real_replace)
     left = sorted(os.listdir(out))
-    assert left == ["results.csv"], left  # no temp file, no half-written best.yaml
-    rows = _csv(out / "results.csv")
-    assert len(rows) == len(s) and all(r["diverged"] in ("true", "false") for r in rows)
+    assert left == [], left  # no temp file, no staging folder, no half-written set
+    assert len(calls) == 2 and calls[0].endswith("results.csv")

@@ -1,6 +1,13 @@
 """Selection and the run directory: ``results.csv``, ``summary.json``, ``best.yaml`` (+
 ``best_models.npz``) and the plots — every file written atomically (temp file + rename).
 
+A run's files are written together into a hidden staging folder of the run directory and
+then swapped in (:func:`qcar_jax.io.staged_outputs`): every file an earlier run left there
+that the sweep owns (:func:`owns`) is removed first, so a rerun that selects nothing (every
+configuration diverged) leaves no earlier ``best.yaml``, ``best_models.npz``, plot or
+``summary.json`` beside its ``results.csv``. ``summary.json`` is moved in last: its presence
+marks a complete set.
+
 Selection (:func:`select`): configurations are grouped by their settings up to the seed; a
 group is eligible only if no seed diverged and its aggregated metric is finite; the best
 eligible group by ``metric.goal`` wins, and groups within ``metric.tolerance`` (relative) of
@@ -16,17 +23,23 @@ import io
 import json
 import math
 import os
+import re
 
 import numpy as np
 import yaml
 
-from qcar_jax.io import atomic_path, write_json_atomic, write_text_atomic
+from qcar_jax.io import atomic_path, read_bytes_bounded, staged_outputs, write_json_atomic, write_text_atomic
 from qcar_jax.sweep import robust
 from qcar_jax.sweep.config import Sweep
 
 _METRIC_PREFIXES = ("rms_error_pct", "db_reduction", "convergence_time_s", "wiener", "id_rms_error_pct", "diverged")
 
-__all__ = ["result_columns", "select", "write_outputs", "write_results_csv"]
+__all__ = ["OWNED_FILES", "owns", "result_columns", "select", "write_outputs", "write_results_csv"]
+
+# every file a sweep may write into its run directory (besides resume/): a rerun replaces them all
+OWNED_FILES = ("results.csv", "summary.json", "best.yaml", "best_models.npz", "learning_curves.png", "detail.png",
+               "twr_iterations.csv", "best_twr.yaml", "best_drive.npy")
+_OWNED_PLOT = re.compile(r"(metric|heatmap)_[A-Za-z0-9_.\-]*\.png")
 
 _AGG = {
     "max_over_seeds": np.max,
@@ -200,14 +213,38 @@ def _plain(o):
     return o
 
 
+def _listed_files(out_dir: str) -> set[str]:
+    """The file names an earlier run's ``summary.json`` lists (empty when there is none)."""
+    try:
+        listed = json.loads(read_bytes_bounded(os.path.join(out_dir, "summary.json"), max_bytes=64 * 2**20)).get("files", [])
+    except (ValueError, AttributeError):
+        return set()
+    return {f for f in listed if isinstance(f, str) and f and os.path.basename(f) == f and not f.startswith(".")} \
+        if isinstance(listed, list) else set()
+
+
+def owns(name: str, listed: frozenset | set = frozenset()) -> bool:
+    """Whether ``name`` (a file of a run directory) is a sweep output (or one ``listed`` by the
+    earlier run's summary.json): the files a rerun replaces."""
+    return name in OWNED_FILES or bool(_OWNED_PLOT.fullmatch(name)) or name in listed
+
+
 def write_outputs(result, out_dir: str, *, plots: bool = True, log=print) -> dict:
-    """Write the run directory for a :class:`~qcar_jax.sweep.engine.SweepResult`; returns the summary."""
+    """Write the run directory for a :class:`~qcar_jax.sweep.engine.SweepResult`; returns the summary.
+
+    The files are staged and swapped in together: an earlier run's outputs never stay beside
+    this run's (see the module docstring)."""
+    listed = _listed_files(out_dir)
+    with staged_outputs(out_dir, owned=lambda nm: owns(nm, listed), last="summary.json") as stage_dir:
+        return _write_run_files(result, stage_dir, plots=plots)
+
+
+def _write_run_files(result, out_dir: str, *, plots: bool) -> dict:
     import time
 
     from qcar_jax import __version__
 
     sweep, stage, rows = result.sweep, result.stage, result.rows
-    os.makedirs(out_dir, exist_ok=True)
     t0 = time.perf_counter()
     sel = select(sweep, rows)
     notes = list(getattr(stage, "notes", []))
