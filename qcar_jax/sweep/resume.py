@@ -15,7 +15,10 @@ the sweep file's SHA-256 (and of the data files it names), precision, tap strate
 budget, devices per process, process count, package version and source code, JAX version. ``--resume`` with a
 different fingerprint is refused (:class:`ResumeMismatch`, a ``ValueError``: exit status 2).
 A fresh run (no ``--resume``) discards the old records when it records its first chunk;
-a run that wrote its outputs removes its records.
+a run that wrote its outputs removes its records. A record that cannot be read (a damaged
+file: not a zip archive, truncated, wrong contents) is reported on stderr, set aside as
+``<phase>-<chunk>.npz.corrupt`` (removed with the other records when the run completes)
+and its chunk computed again, so ``--resume`` goes on.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ import json
 import os
 import re
 import shutil
+import sys
 
 import numpy as np
 
@@ -131,7 +135,8 @@ class ChunkStore:
     :meth:`save` (bad input leaves the run directory untouched).
     """
 
-    def __init__(self, run_dir: str, fp: dict, *, process: int = 0, resume: bool = False, sweep_file: str | None = None):
+    def __init__(self, run_dir: str, fp: dict, *, process: int = 0, resume: bool = False, sweep_file: str | None = None,
+                 note=None):
         self.run_dir = run_dir
         self.root = os.path.join(run_dir, "resume")
         self.dir = os.path.join(self.root, f"process-{process}")
@@ -142,15 +147,18 @@ class ChunkStore:
         self._made_run_dir = False
         self.loaded = 0
         self.saved = 0
+        self.set_aside: list[str] = []  # unreadable records moved out of the way
+        self._note = note or (lambda msg: print(f"qcar sweep: {msg}", file=sys.stderr, flush=True))
 
     # ---- checking
     def manifest(self) -> dict | None:
         path = os.path.join(self.dir, "manifest.json")
         try:
             with open(path, encoding="utf-8") as fh:
-                return json.load(fh)
+                man = json.load(fh)
         except (OSError, ValueError):
             return None
+        return man if isinstance(man, dict) and isinstance(man.get("fingerprint", {}), dict) else None
 
     def records(self) -> dict[tuple[int, int], str]:
         try:
@@ -194,17 +202,35 @@ class ChunkStore:
         if not self.resume:
             return None
         path = os.path.join(self.dir, f"{phase}-{chunk}.npz")
+        if not os.path.exists(path):
+            return None
         try:
             with np.load(path, allow_pickle=False) as z:
                 data = {k: z[k] for k in z.files}
-        except (OSError, ValueError, EOFError):
+        except Exception as exc:  # noqa: BLE001 - BadZipFile, a truncated member, an object array, ...
+            self._set_aside(path, f"{type(exc).__name__}: {str(exc)[:100]}")
             return None
         got = data.pop(_JOBS, None)
         name = data.pop(_PHASE, None)
         if got is None or not np.array_equal(got, np.asarray(jobs)) or (name is not None and str(name) != phase_name):
             return None
+        if not all(v.ndim >= 1 and v.shape[0] == len(jobs) for v in data.values()):
+            self._set_aside(path, f"its arrays do not hold {len(jobs)} jobs")
+            return None
         self.loaded += 1
         return data
+
+    def _set_aside(self, path: str, why: str) -> None:
+        """Move an unreadable record out of the way (its chunk is computed again) and say so."""
+        aside = path + ".corrupt"
+        try:
+            os.replace(path, aside)
+        except OSError as exc:
+            raise ValueError(f"--resume: the record {path} is unreadable ({why}) and cannot be set aside "
+                             f"({exc.strerror}); delete it, or run without --resume to start over") from None
+        self.set_aside.append(aside)
+        self._note(f"--resume: the record {path} is unreadable ({why}); set aside as {os.path.basename(aside)}, "
+                   "its chunk is computed again")
 
     def _start(self) -> None:
         if self._started:
@@ -212,7 +238,7 @@ class ChunkStore:
         self._made_run_dir = not os.path.exists(self.run_dir)
         os.makedirs(self.dir, exist_ok=True)
         for nm in os.listdir(self.dir):  # a fresh run: drop an earlier run's records
-            if _RECORD.match(nm) or nm == "manifest.json" or nm.endswith(".tmp"):
+            if _RECORD.match(nm) or nm == "manifest.json" or nm.endswith((".tmp", ".npz.corrupt")):
                 with contextlib.suppress(FileNotFoundError):
                     os.remove(os.path.join(self.dir, nm))
         write_json_atomic(os.path.join(self.dir, "manifest.json"),
