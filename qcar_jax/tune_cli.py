@@ -10,7 +10,13 @@ seed-averaged error-power metric from several starts at once, rejecting divergin
 
 Writes (atomically) into DIR: ``best.yaml`` (``qcar-rig-settings/1``) + ``best_models.npz``,
 ``tune_metric.png`` (metric vs iteration), ``comparison.md`` (tuned vs the grid's best or
-the start, evaluated on the same data) and ``tune.json`` (the full history).
+the start, evaluated on the same data) and ``tune.json`` (the full history) — staged and
+swapped in together (an earlier run's files never stay beside a new run's).
+
+Sizes are bounded before anything is allocated: ``tune.starts`` ≤ ``MAX_STARTS``,
+``tune.iterations`` ≤ ``MAX_ITERATIONS``, ``tune.seeds`` ≤ ``MAX_SEEDS`` entries, the run ≤
+the sweep's ``MAX_RUN_SAMPLES``, and the gradient's estimated memory
+(:func:`gradient_memory_bytes`) ≤ ``--max-memory``.
 """
 
 from __future__ import annotations
@@ -25,6 +31,8 @@ import math
 import os
 
 import numpy as np
+
+from qcar_jax.io import decode_utf8, load_yaml_bounded, read_bytes_bounded, short_repr, staged_outputs
 
 PATHS = ("sprung", "unsprung")
 TUNABLE = {
@@ -49,6 +57,12 @@ TUNE_DEFAULTS = {
 }
 
 
+MAX_STARTS = 1024
+MAX_ITERATIONS = 100_000
+MAX_SEEDS = 1000
+OUTPUT_FILES = ("best.yaml", "best_models.npz", "tune_metric.png", "comparison.md", "tune.json")
+
+
 def _fail(where: str, msg: str):
     raise ValueError(f"{where}: {msg}")
 
@@ -59,28 +73,28 @@ def validate_tune(raw, stage: str) -> dict:
     if raw is None:
         raw = {}
     if not isinstance(raw, dict):
-        _fail("tune", f"must be a mapping with keys {list(TUNE_DEFAULTS)}, got {raw!r}")
+        _fail("tune", f"must be a mapping with keys {list(TUNE_DEFAULTS)}, got {short_repr(raw)}")
     for k in raw:
         if k not in TUNE_DEFAULTS:
-            near = difflib.get_close_matches(str(k), TUNE_DEFAULTS, n=1)
-            _fail(f"tune.{k}", f"unknown key{f' (did you mean {near[0]!r}?)' if near else ''}; allowed: {list(TUNE_DEFAULTS)}")
+            near = difflib.get_close_matches(str(k), TUNE_DEFAULTS, n=1) if len(str(k)) <= 100 else []
+            _fail(f"tune.{str(k)[:100]}", f"unknown key{f' (did you mean {near[0]!r}?)' if near else ''}; allowed: {list(TUNE_DEFAULTS)}")
     t = {**copy.deepcopy(TUNE_DEFAULTS), **raw}
     allowed = TUNABLE[stage]
     params = t["params"] if t["params"] is not None else [f"{stage}.mu_normalized"]
     if isinstance(params, str):
         params = [params]
     if not isinstance(params, list) or not params:
-        _fail("tune.params", f"must be a non-empty list of settings out of {list(allowed)}, got {t['params']!r}")
+        _fail("tune.params", f"must be a non-empty list of settings out of {list(allowed)}, got {short_repr(t['params'])}")
     for i, p in enumerate(params):
         if p not in allowed:
             near = difflib.get_close_matches(str(p), allowed, n=1)
-            _fail(f"tune.params.{i}", f"{p!r} cannot be tuned in a stage {stage} sweep"
+            _fail(f"tune.params.{i}", f"{short_repr(p)} cannot be tuned in a stage {stage} sweep"
                   f"{f' (did you mean {near[0]!r}?)' if near else ''}; allowed: {list(allowed)}")
     if len(set(params)) != len(params):
-        _fail("tune.params", f"has repeated entries {params!r}")
+        _fail("tune.params", f"has repeated entries {short_repr(params)}")
     t["params"] = params
 
-    def number(key, *, gt=None, ge=None, integer=False, nullable=False):
+    def number(key, *, gt=None, ge=None, le=None, integer=False, nullable=False):
         v = t[key]
         if v is None and nullable:
             return
@@ -89,41 +103,49 @@ def validate_tune(raw, stage: str) -> dict:
                 v = float(v)
             except ValueError:
                 pass
-        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and abs(v) < 2**63 and math.isfinite(v)
         if ok and integer:
             ok = float(v).is_integer()
         if ok and gt is not None:
             ok = v > gt
         if ok and ge is not None:
             ok = v >= ge
+        if ok and le is not None:
+            ok = v <= le
         if not ok:
             bound = f" > {gt}" if gt is not None else (f" >= {ge}" if ge is not None else "")
-            _fail(f"tune.{key}", f"must be {'an integer' if integer else 'a number'}{bound}{' or null' if nullable else ''}, got {t[key]!r}")
+            bound += f"{' and' if bound else ''} <= {le}" if le is not None else ""
+            _fail(f"tune.{key}", f"must be {'an integer' if integer else 'a number'}{bound}{' or null' if nullable else ''}, "
+                  f"got {short_repr(t[key])}")
         t[key] = int(v) if integer else float(v)
 
     if t["metric"] not in ("final_window", "time_weighted"):
-        _fail("tune.metric", f"must be 'final_window' or 'time_weighted', got {t['metric']!r}")
+        _fail("tune.metric", f"must be 'final_window' or 'time_weighted', got {short_repr(t['metric'])}")
     pw = t["path_weights"]
-    if not (isinstance(pw, list) and len(pw) == 2 and all(isinstance(x, (int, float)) and not isinstance(x, bool) and x >= 0 for x in pw) and sum(pw) > 0):
-        _fail("tune.path_weights", f"must be [w_sprung, w_unsprung], both >= 0 and not both 0, got {pw!r}")
+    if not (isinstance(pw, list) and len(pw) == 2 and all(isinstance(x, (int, float)) and not isinstance(x, bool) and 0 <= x < 1e300 for x in pw) and sum(pw) > 0):
+        _fail("tune.path_weights", f"must be [w_sprung, w_unsprung], both >= 0 and not both 0, got {short_repr(pw)}")
     t["path_weights"] = [float(x) for x in pw]
     if t["seeds"] is not None:
         s = t["seeds"]
-        if not (isinstance(s, list) and s and all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in s)):
-            _fail("tune.seeds", f"must be a non-empty list of integers >= 0, got {s!r}")
+        if not (isinstance(s, list) and s and all(isinstance(x, int) and not isinstance(x, bool) and 0 <= x < 2**63 for x in s)):
+            _fail("tune.seeds", f"must be a non-empty list of integers >= 0, got {short_repr(s)}")
+        if len(s) > MAX_SEEDS:
+            _fail("tune.seeds", f"has {len(s)} seeds, more than the {MAX_SEEDS} allowed")
     if t["start"] is not None and not isinstance(t["start"], str):
-        _fail("tune.start", f"must be the path of a best.yaml, got {t['start']!r}")
+        _fail("tune.start", f"must be the path of a best.yaml, got {short_repr(t['start'])}")
     number("duration_s", gt=0, nullable=True)
-    number("starts", ge=1, integer=True)
+    number("starts", ge=1, le=MAX_STARTS, integer=True)
     number("spread", ge=1)
-    number("iterations", ge=0, integer=True)
+    number("iterations", ge=0, le=MAX_ITERATIONS, integer=True)
     number("learning_rate", gt=0)
     number("explode_db", gt=0)
     number("lr_decay", gt=0)
     if not t["lr_decay"] < 1:
         _fail("tune.lr_decay", f"must be < 1, got {t['lr_decay']!r}")
     number("min_learning_rate", gt=0)
-    number("checkpoint_chunk", ge=0, integer=True)
+    from qcar_jax.sweep.config import MAX_RUN_SAMPLES
+
+    number("checkpoint_chunk", ge=0, le=MAX_RUN_SAMPLES, integer=True)
     return t
 
 
@@ -131,16 +153,10 @@ def load_tune_file(path: str, start: str | None = None):
     """``(Sweep, tune options)`` from FILE.yaml; ``start`` (CLI ``--start``) overrides ``tune.start``."""
     import hashlib
 
-    import yaml
+    from qcar_jax.sweep.config import MAX_RUN_SAMPLES, SweepError, parse_sweep
 
-    from qcar_jax.sweep.config import SweepError, parse_sweep
-
-    with open(path, "rb") as fh:
-        data = fh.read()
-    try:
-        raw = yaml.safe_load(data.decode("utf-8"))
-    except (UnicodeDecodeError, yaml.YAMLError) as exc:
-        raise ValueError(f"{path}: not valid YAML: {exc}") from None
+    data = read_bytes_bounded(path, what="tune file")
+    raw = load_yaml_bounded(decode_utf8(data, path, "tune file"), path)
     if not isinstance(raw, dict):
         raise ValueError(f"{path}: a tune file must be a YAML mapping (a sweep file with an optional tune: section)")
     raw = dict(raw)
@@ -152,16 +168,13 @@ def load_tune_file(path: str, start: str | None = None):
         if extra:
             raise ValueError(f"{path}: {extra[0]}: a tune file with 'sweep: FILE' has only the keys sweep and tune")
         if not isinstance(raw["sweep"], str):
-            raise ValueError(f"{path}: sweep: must be the path of a sweep file, got {raw['sweep']!r}")
+            raise ValueError(f"{path}: sweep: must be the path of a sweep file, got {short_repr(raw['sweep'])}")
         source = raw["sweep"] if os.path.isabs(raw["sweep"]) else os.path.join(base_dir, raw["sweep"])
         try:
-            with open(source, "rb") as fh:
-                data = fh.read()
-            raw = yaml.safe_load(data.decode("utf-8"))
-        except OSError as exc:
-            raise ValueError(f"{path}: sweep: cannot read {source}: {exc}") from None
-        except (UnicodeDecodeError, yaml.YAMLError) as exc:
-            raise ValueError(f"{path}: sweep: {source} is not valid YAML: {exc}") from None
+            data = read_bytes_bounded(source, what="sweep file")
+            raw = load_yaml_bounded(decode_utf8(data, source, "sweep file"), source)
+        except ValueError as exc:
+            raise ValueError(f"{path}: sweep: {exc}") from None
         base_dir = os.path.dirname(os.path.abspath(source))
     try:
         sweep = parse_sweep(raw, base_dir=base_dir, source=source, sha256=hashlib.sha256(data).hexdigest())
@@ -175,6 +188,9 @@ def load_tune_file(path: str, start: str | None = None):
         raise ValueError(f"{path}: {exc}") from None
     if start is not None:
         opts["start"] = start
+    if opts["duration_s"] is not None and not opts["duration_s"] * sweep.config["fs"] <= MAX_RUN_SAMPLES:
+        raise ValueError(f"{path}: tune.duration_s: {opts['duration_s']:g} s at fs = {sweep.config['fs']:g} Hz is "
+                         f"{opts['duration_s'] * sweep.config['fs']:.3g} samples, more than the {MAX_RUN_SAMPLES} allowed per run")
     if opts["start"] == "sweep":  # this sweep's own result: output.dir/best.yaml
         opts["start"] = os.path.join(sweep.config["output"]["dir"], "best.yaml")
     if opts["start"] is not None:
@@ -215,8 +231,12 @@ def start_config(sweep, start: str | None) -> tuple[dict, dict]:
     summary_path = os.path.join(os.path.dirname(os.path.abspath(start)), "summary.json")
     full = None
     if os.path.exists(summary_path):
-        with open(summary_path, encoding="utf-8") as fh:
-            summary = json.load(fh)
+        try:
+            summary = json.loads(read_bytes_bounded(summary_path, max_bytes=64 * 2**20, what="summary.json"))
+        except ValueError as exc:  # (json.JSONDecodeError is a ValueError)
+            raise ValueError(f"tune.start: {summary_path}: {str(exc)[:200]}") from None
+        if not isinstance(summary, dict):
+            raise ValueError(f"tune.start: {summary_path} is not a sweep summary (a JSON object)")
         sel = summary.get("selected") or {}
         info["selection"] = summary.get("selection")
         info["summary"] = summary_path
@@ -585,6 +605,50 @@ def _reference_weights(ref) -> list[float]:
     return [float(ref[0]), float(ref[1])]
 
 
+def gradient_memory_bytes(*, starts: int, seeds: int, n: int, n_taps: int, model_taps: int, chunk: int,
+                          itemsize: int) -> int:
+    """Estimated bytes of one multi-start value-and-gradient call (the peak of ``qcar tune``).
+
+    Per start and seed, reverse mode keeps the scan's per-step residuals — about
+    ``4·(n_taps + model_taps) + 32`` numbers a step (measured ≈ 3.8·n_taps for the thesis
+    FxLMS, docs/tuning.md) — for every step (``chunk = 0``), or, checkpointed, one state per
+    block of ``chunk`` samples plus one block of residuals; plus ≈ 8 numbers a sample of
+    outputs and their cotangents. The signals of every seed come on top. An upper estimate
+    (≈ 1.5× the measured XLA temp size without checkpointing), used to refuse a run that
+    cannot fit before anything is allocated.
+    """
+    step = 4 * (int(n_taps) + int(model_taps)) + 32
+    n = int(n)
+    kept = n * step if chunk <= 0 or chunk >= n else (n // chunk + 1) * step + chunk * step
+    per_run = kept + 8 * n
+    return int(itemsize) * (int(starts) * int(seeds) * per_run + int(seeds) * n * 4)
+
+
+def _check_memory(sweep, cfg: dict, opts: dict, budget: int, where: str) -> None:
+    """Refuse (ValueError naming the options) a tune whose gradient would not fit ``budget``."""
+    fs = float(cfg["fs"])
+    idc, c = cfg["id"], cfg["control"]
+    if sweep.stage == "id":
+        n = _samples(idc["duration_s"], idc["excitation"], fs, 60.0)
+        taps, model_taps = 2 * int(idc["n_taps"]), 0
+    else:
+        n = _samples(cfg["duration_s"], c["desired"], fs, 600.0)
+        taps = int(c["n_taps"])
+        model_taps = int(c["models"]["n_taps"]) if c["models"] is not None else int(idc["n_taps"])
+    if opts["duration_s"] is not None:
+        n = int(round(opts["duration_s"] * fs))
+    seeds = len(opts["seeds"]) if opts["seeds"] is not None else next(
+        (len(a.values) for a in sweep.axes if a.path == "seed"), 1)
+    itemsize = 8 if sweep.config["precision"] == "float64" else 4
+    need = gradient_memory_bytes(starts=opts["starts"], seeds=seeds, n=n, n_taps=taps, model_taps=model_taps,
+                                 chunk=opts["checkpoint_chunk"], itemsize=itemsize)
+    if need > budget:
+        raise ValueError(
+            f"{where}: tune: the gradient needs about {need / 1e9:.3g} GB ({opts['starts']} starts x {seeds} seeds x {n} samples, "
+            f"checkpoint_chunk {opts['checkpoint_chunk']}), more than --max-memory {budget / 1e9:.3g} GB; lower "
+            "tune.starts, tune.seeds or tune.duration_s, set tune.checkpoint_chunk (e.g. 1000), or raise --max-memory")
+
+
 def initial_points(theta0: np.ndarray, names: list[str], n_starts: int, spread: float) -> np.ndarray:
     """``(n_starts, P)``: the start, then deterministic perturbations (numpy seed 0) of up to
     ±log(spread) in each log-parameter and ±0.5 rad in an angle."""
@@ -712,23 +776,29 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--start", metavar="BEST.yaml", help="start from a sweep's best.yaml (overrides tune.start)")
     p.add_argument("--iterations", type=int, help="override tune.iterations")
     p.add_argument("--starts", type=int, help="override tune.starts")
+    p.add_argument("--max-memory", default="2GB", metavar="SIZE",
+                   help="refuse a tune whose gradient needs more memory (estimate), e.g. 500MB (default 2GB)")
     p.add_argument("--quiet", action="store_true", help="no per-iteration progress")
 
 
 def run(args) -> int:
+    from qcar_jax.sweep.config import parse_memory
+
+    budget = parse_memory(args.max_memory)
     sweep, opts = load_tune_file(args.file, args.start)
     if args.iterations is not None:
-        if args.iterations < 0:
-            raise ValueError(f"--iterations must be >= 0, got {args.iterations}")
+        if not 0 <= args.iterations <= MAX_ITERATIONS:
+            raise ValueError(f"--iterations must be in [0, {MAX_ITERATIONS}], got {args.iterations}")
         opts["iterations"] = args.iterations
     if args.starts is not None:
-        if args.starts < 1:
-            raise ValueError(f"--starts must be >= 1, got {args.starts}")
+        if not 1 <= args.starts <= MAX_STARTS:
+            raise ValueError(f"--starts must be in [1, {MAX_STARTS}], got {args.starts}")
         opts["starts"] = args.starts
     out_dir = args.out or (sweep.config["output"]["dir"].rstrip("/") + "-tune")
     if os.path.exists(out_dir) and not os.path.isdir(out_dir):
         raise ValueError(f"--out {out_dir}: exists and is not a directory")
     cfg0, info = start_config(sweep, opts["start"])
+    _check_memory(sweep, cfg0, opts, budget, args.file)  # before any signal or start point is made
 
     import jax
 
@@ -736,9 +806,7 @@ def run(args) -> int:
         jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
 
-    from qcar_jax import settings as rig_settings_mod
     from qcar_jax import tune
-    from qcar_jax.io import atomic_path, write_json_atomic, write_text_atomic
 
     dtype = jnp.float64 if sweep.config["precision"] == "float64" else jnp.float32
     prob = Problem(sweep, cfg0, opts, dtype)
@@ -773,14 +841,32 @@ def run(args) -> int:
     ev_best["tune_metric_db"] = float(res.loss[k_best])
     settings = rig_settings(sweep, cfg_best, ev_best, ev_start, res.loss[k_best], res.start_loss[0])
 
-    os.makedirs(out_dir, exist_ok=True)
+    with staged_outputs(out_dir, owned=lambda nm: nm in OUTPUT_FILES, last="tune.json") as stage_dir:
+        _write_outputs(stage_dir, sweep, prob, opts, info, names, starts, res, k_best, ev_start, ev_best, settings,
+                       loss_label, n_samples)
+    if not args.quiet:
+        print(comparison_markdown([(_start_label(info), ev_start), ("tuned", ev_best)], loss_label, info, prob.seeds,
+                                  n_samples, prob.fs))
+        print(f"Wrote {', '.join(OUTPUT_FILES)} to {out_dir}")
+    return 0
+
+
+def _start_label(info: dict) -> str:
+    return "grid best (tune.start, re-evaluated here)" if info["kind"] == "best.yaml" else "start (the file's values)"
+
+
+def _write_outputs(out_dir, sweep, prob, opts, info, names, starts, res, k_best, ev_start, ev_best, settings,
+                   loss_label, n_samples) -> None:
+    from qcar_jax import settings as rig_settings_mod
+    from qcar_jax.io import atomic_path, write_json_atomic, write_text_atomic
+
     rig_settings_mod.dump(settings, os.path.join(out_dir, "best.yaml"))
     rig_settings_mod.dump_models(os.path.join(out_dir, "best_models.npz"), ev_best["_extra"]["models"])
     fig = metric_figure(res, names)
     with atomic_path(os.path.join(out_dir, "tune_metric.png")) as tmp:
         fig.savefig(tmp, dpi=110, format="png")
-    start_label = "grid best (tune.start, re-evaluated here)" if info["kind"] == "best.yaml" else "start (the file's values)"
-    md = comparison_markdown([(start_label, ev_start), ("tuned", ev_best)], loss_label, info, prob.seeds, n_samples, prob.fs)
+    md = comparison_markdown([(_start_label(info), ev_start), ("tuned", ev_best)], loss_label, info, prob.seeds,
+                             n_samples, prob.fs)
     write_text_atomic(os.path.join(out_dir, "comparison.md"), md)
     strip = lambda ev: {k: v for k, v in ev.items() if k != "_extra"}
     write_json_atomic(os.path.join(out_dir, "tune.json"), {
@@ -790,7 +876,3 @@ def run(args) -> int:
         "history_db": res.history, "accepted": res.accepted.astype(int), "learning_rate": res.learning_rate,
         "best_start": k_best, "start_evaluation": strip(ev_start), "tuned_evaluation": strip(ev_best),
     })
-    if not args.quiet:
-        print(md)
-        print(f"Wrote best.yaml, best_models.npz, tune_metric.png, comparison.md, tune.json to {out_dir}")
-    return 0
