@@ -29,6 +29,9 @@ import math
 import os
 from collections.abc import Mapping
 
+from qcar_jax.io import MAX_DATA_FILE_BYTES, decode_utf8, load_yaml_bounded, read_bytes_bounded, short_repr
+from qcar_jax.sweep.config import MAX_RUN_SAMPLES, MAX_TAPS  # the sweep's bounds (no JAX import)
+
 SCHEMA = "qcar-compare/1"
 PATHS = ("sprung", "unsprung")
 
@@ -65,22 +68,32 @@ def _err(where: str, msg: str) -> ValueError:
 def _check_keys(obj, allowed, where: str, required=()) -> dict:
     if not isinstance(obj, Mapping):
         raise _err(where, f"must be a mapping, got {type(obj).__name__}")
-    unknown = sorted(set(obj) - set(allowed))
+    unknown = [k for k in obj if k not in allowed]
     if unknown:
-        raise _err(where, f"unknown key(s) {unknown}; allowed: {list(allowed)}")
+        raise _err(where, f"unknown key(s) {short_repr(unknown)}; allowed: {list(allowed)}")
     for k in required:
         if k not in obj:
             raise _err(where, f"missing required key {k!r}")
     return dict(obj)
 
 
-def _pos(v, where: str, *, integer=False, allow_zero=False):
+def _pos(v, where: str, *, integer=False, allow_zero=False, le=None):
     ok_type = isinstance(v, (int, float)) and not isinstance(v, bool)
     if integer:
         ok_type = isinstance(v, int) and not isinstance(v, bool)
-    if not ok_type or not math.isfinite(v) or (v < 0 if allow_zero else v <= 0):
+    if (not ok_type or abs(v) >= 2**63 or not math.isfinite(v) or (v < 0 if allow_zero else v <= 0)
+            or (le is not None and v > le)):
         kind = "an integer" if integer else "a number"
-        raise _err(where, f"must be {kind} {'>= 0' if allow_zero else '> 0'}, got {v!r}")
+        bound = f" and <= {le:g}" if le is not None else ""
+        raise _err(where, f"must be {kind} {'>= 0' if allow_zero else '> 0'}{bound}, got {short_repr(v)}")
+    return v
+
+
+def _duration(v, fs: float, where: str) -> float:
+    """A duration [s] > 0 whose run (× fs) stays within the sweep's per-run bound."""
+    _pos(v, where)
+    if not v * fs <= MAX_RUN_SAMPLES:
+        raise _err(where, f"{v:g} s at fs = {fs:g} Hz is {v * fs:.3g} samples, more than the {MAX_RUN_SAMPLES} allowed per run")
     return v
 
 
@@ -98,7 +111,7 @@ def _check_filters(filters, fs, where):
     from qcar_jax import signals
 
     if not isinstance(filters, list):
-        raise _err(where, f"must be a list of {{order, cutoff_hz[, btype]}}, got {filters!r}")
+        raise _err(where, f"must be a list of {{order, cutoff_hz[, btype]}}, got {short_repr(filters)}")
     try:
         signals.cascade_sos(filters, fs)
     except ValueError as exc:
@@ -123,68 +136,70 @@ def validate(raw, *, base_dir: str = ".") -> dict:
 
     cfg = _check_keys(raw, TOP_KEYS, "compare file", required=("cases",))
     if "schema" in cfg and cfg["schema"] != SCHEMA:
-        raise _err("schema", f"must be {SCHEMA!r}, got {cfg['schema']!r}")
+        raise _err("schema", f"must be {SCHEMA!r}, got {short_repr(cfg['schema'])}")
     name = cfg.get("name", "compare")
     if not isinstance(name, str) or not name or any(c in name for c in "/\\") or name.startswith("."):
-        raise _err("name", f"must be a non-empty file-name-safe string, got {name!r}")
-    fs = float(_pos(cfg.get("fs", 1000.0), "fs"))
+        raise _err("name", f"must be a non-empty file-name-safe string, got {short_repr(name)}")
+    fs = float(_pos(cfg.get("fs", 1000.0), "fs", le=1e6))
     plant_cfg = _check_keys(cfg.get("plant", {}), PLANT_KEYS, "plant")
     plant_cfg = {"preset": "thesis", "method": "tustin", **plant_cfg}
     if plant_cfg["preset"] != "thesis":
-        raise _err("plant.preset", f"must be 'thesis', got {plant_cfg['preset']!r}")
+        raise _err("plant.preset", f"must be 'thesis', got {short_repr(plant_cfg['preset'])}")
     if plant_cfg["method"] not in ("tustin", "zoh"):
-        raise _err("plant.method", f"must be 'tustin' or 'zoh', got {plant_cfg['method']!r}")
+        raise _err("plant.method", f"must be 'tustin' or 'zoh', got {short_repr(plant_cfg['method'])}")
     window_s = float(_pos(cfg.get("window_s", 10.0), "window_s"))
     thr = cfg.get("thresholds_pct", [20.0, 10.0, 5.0, 2.0, 1.0])
     if not isinstance(thr, list) or not thr:
-        raise _err("thresholds_pct", f"must be a non-empty list of percentages, got {thr!r}")
+        raise _err("thresholds_pct", f"must be a non-empty list of percentages, got {short_repr(thr)}")
     thr = [float(_pos(t, f"thresholds_pct[{i}]")) for i, t in enumerate(thr)]
     quick = _check_keys(cfg.get("quick", {}), QUICK_KEYS, "quick")
     quick = {**QUICK_DEFAULTS, **quick}
     for k, v in quick.items():
-        _pos(v, f"quick.{k}", integer=k in ("passes", "n_iter", "nperseg"))
+        _pos(v, f"quick.{k}", integer=k in ("passes", "n_iter", "nperseg"), le=1000 if k in ("passes", "n_iter") else None)
+        if k.endswith("duration_s"):
+            _duration(v, fs, f"quick.{k}")
     id_top = cfg.get("identification", {})
     fx_top = cfg.get("fxlms", {})
     tw_top = cfg.get("twr", {})
     cases_raw = cfg["cases"]
     if not isinstance(cases_raw, list) or not cases_raw:
-        raise _err("cases", f"must be a non-empty list, got {cases_raw!r}")
+        raise _err("cases", f"must be a non-empty list, got {short_repr(cases_raw)}")
     cases, names = [], set()
     for ci, c in enumerate(cases_raw):
         where = f"cases[{ci}]"
         c = _check_keys(c, CASE_KEYS, where, required=("name", "desired"))
         cname = c["name"]
         if not isinstance(cname, str) or not cname or cname in names:
-            raise _err(f"{where}.name", f"must be a unique non-empty string, got {cname!r}")
+            raise _err(f"{where}.name", f"must be a unique non-empty string, got {short_repr(cname)}")
         names.add(cname)
         idc = _check_keys(_merge(_check_keys(id_top, ID_KEYS, "identification"), c.get("identification", {})), ID_KEYS, f"{where}.identification")
         idc = {"excitation": {"filters": [{"order": 4, "cutoff_hz": 60.0}], "rms": 0.05}, "duration_s": 60.0, "seed": 0, "noise_rms": 0.0, **idc}
         exc = _check_keys(idc["excitation"], ("filters", "rms"), f"{where}.identification.excitation", required=("filters", "rms"))
         _check_filters(exc["filters"], fs, f"{where}.identification.excitation.filters")
         _pos(exc["rms"], f"{where}.identification.excitation.rms")
-        _pos(idc["duration_s"], f"{where}.identification.duration_s")
+        _duration(idc["duration_s"], fs, f"{where}.identification.duration_s")
         _pos(idc["seed"], f"{where}.identification.seed", integer=True, allow_zero=True)
         nz = idc["noise_rms"]
         nz_list = nz if isinstance(nz, list) else [nz]
         if len(nz_list) not in (1, 2):
-            raise _err(f"{where}.identification.noise_rms", f"must be a number or [sprung, unsprung] in G, got {nz!r}")
+            raise _err(f"{where}.identification.noise_rms", f"must be a number or [sprung, unsprung] in G, got {short_repr(nz)}")
         for v in nz_list:
             _pos(v, f"{where}.identification.noise_rms", allow_zero=True)
 
         fx = _check_keys(_merge(_check_keys(fx_top, FXLMS_KEYS, "fxlms"), c.get("fxlms", {})), FXLMS_KEYS, f"{where}.fxlms")
         fid = _check_keys(fx.get("id", {}), FXLMS_ID_KEYS, f"{where}.fxlms.id")
         fid = {"n_taps": 150, "mu_normalized": 0.2, "normalized": False, "leakage": 0.0, **fid}
-        _pos(fid["n_taps"], f"{where}.fxlms.id.n_taps", integer=True)
+        _pos(fid["n_taps"], f"{where}.fxlms.id.n_taps", integer=True, le=MAX_TAPS)
         fid["mu_normalized"] = _check_mu_pair(fid["mu_normalized"], f"{where}.fxlms.id.mu_normalized")
         if not all(m > 0 for m in fid["mu_normalized"]):
             raise _err(f"{where}.fxlms.id.mu_normalized", "both paths need a step > 0 for identification")
         if not isinstance(fid["normalized"], bool):
-            raise _err(f"{where}.fxlms.id.normalized", f"must be true or false, got {fid['normalized']!r}")
+            raise _err(f"{where}.fxlms.id.normalized", f"must be true or false, got {short_repr(fid['normalized'])}")
         _pos(fid["leakage"], f"{where}.fxlms.id.leakage", allow_zero=True)
-        passes = _pos(fx.get("passes", 10), f"{where}.fxlms.passes", integer=True)
+        passes = _pos(fx.get("passes", 10), f"{where}.fxlms.passes", integer=True, le=1000)
         fvars = fx.get("variants", [{}])
         if not isinstance(fvars, list) or not fvars:
-            raise _err(f"{where}.fxlms.variants", f"must be a non-empty list, got {fvars!r}")
+            raise _err(f"{where}.fxlms.variants", f"must be a non-empty list, got {short_repr(fvars)}")
         fv_out = []
         for vi, v in enumerate(fvars):
             vw = f"{where}.fxlms.variants[{vi}]"
@@ -192,16 +207,16 @@ def validate(raw, *, base_dir: str = ".") -> dict:
             v = {"variant": "fxlms", "n_taps": 350, "delay": 115, "mu_normalized": 0.02, "reference": "unsprung", "leakage": 0.0,
                  "power_normalization": None, "drive_limit": None, "dac_delay": 0, **v}
             if v["variant"] not in ("fxlms", "modified", "prewhitened"):
-                raise _err(f"{vw}.variant", f"must be fxlms | modified | prewhitened, got {v['variant']!r}")
-            _pos(v["n_taps"], f"{vw}.n_taps", integer=True)
-            _pos(v["delay"], f"{vw}.delay", integer=True, allow_zero=True)
-            _pos(v["dac_delay"], f"{vw}.dac_delay", integer=True, allow_zero=True)
+                raise _err(f"{vw}.variant", f"must be fxlms | modified | prewhitened, got {short_repr(v['variant'])}")
+            _pos(v["n_taps"], f"{vw}.n_taps", integer=True, le=MAX_TAPS)
+            _pos(v["delay"], f"{vw}.delay", integer=True, allow_zero=True, le=MAX_TAPS)
+            _pos(v["dac_delay"], f"{vw}.dac_delay", integer=True, allow_zero=True, le=MAX_TAPS)
             v["mu_normalized"] = _check_mu_pair(v["mu_normalized"], f"{vw}.mu_normalized")
             if not any(m > 0 for m in v["mu_normalized"]):
                 raise _err(f"{vw}.mu_normalized", "at least one path must have a step > 0")
             ref = v["reference"]
             if not (ref in ("unsprung", "sprung") or (isinstance(ref, list) and len(ref) == 2 and all(isinstance(r, (int, float)) for r in ref))):
-                raise _err(f"{vw}.reference", f"must be 'unsprung', 'sprung' or [w_sprung, w_unsprung], got {ref!r}")
+                raise _err(f"{vw}.reference", f"must be 'unsprung', 'sprung' or [w_sprung, w_unsprung], got {short_repr(ref)}")
             _pos(v["leakage"], f"{vw}.leakage", allow_zero=True)
             if v["drive_limit"] is not None:
                 _pos(v["drive_limit"], f"{vw}.drive_limit")
@@ -215,15 +230,15 @@ def validate(raw, *, base_dir: str = ".") -> dict:
         tw = _check_keys(_merge(_check_keys(tw_top, TWR_KEYS, "twr"), c.get("twr", {})), TWR_KEYS, f"{where}.twr")
         common = tw.get("common", {})
         if not isinstance(common, Mapping):
-            raise _err(f"{where}.twr.common", f"must be a mapping, got {common!r}")
+            raise _err(f"{where}.twr.common", f"must be a mapping, got {short_repr(common)}")
         tvars = tw.get("variants", [{}])
         if not isinstance(tvars, list) or not tvars:
-            raise _err(f"{where}.twr.variants", f"must be a non-empty list, got {tvars!r}")
+            raise _err(f"{where}.twr.variants", f"must be a non-empty list, got {short_repr(tvars)}")
         tv_out = []
         for vi, v in enumerate(tvars):
             vw = f"{where}.twr.variants[{vi}]"
             if not isinstance(v, Mapping):
-                raise _err(vw, f"must be a mapping, got {v!r}")
+                raise _err(vw, f"must be a mapping, got {short_repr(v)}")
             v = {**common, **v}
             label = v.pop("label", None)
             owned = sorted(set(v) & set(TWR_OWNED))
@@ -245,26 +260,30 @@ def validate(raw, *, base_dir: str = ".") -> dict:
                  "lowpass": None, "zero_phase": False, "seed": 1, "fade_s": 1.0, **g}
             _check_filters(g["filters"], fs, f"{where}.desired.generate.filters")
             _pos(g["rms"], f"{where}.desired.generate.rms")
-            _pos(g["duration_s"], f"{where}.desired.generate.duration_s")
+            _duration(g["duration_s"], fs, f"{where}.desired.generate.duration_s")
             _pos(g["seed"], f"{where}.desired.generate.seed", integer=True, allow_zero=True)
             _pos(g["fade_s"], f"{where}.desired.generate.fade_s", allow_zero=True)
             if 2 * g["fade_s"] >= g["duration_s"]:
-                raise _err(f"{where}.desired.generate.fade_s", f"must be < duration_s / 2 = {g['duration_s'] / 2:g} s, got {g['fade_s']!r}")
+                raise _err(f"{where}.desired.generate.fade_s", f"must be < duration_s / 2 = {g['duration_s'] / 2:g} s, got {short_repr(g['fade_s'])}")
             if g["source"] not in SOURCES:
-                raise _err(f"{where}.desired.generate.source", f"must be one of {SOURCES}, got {g['source']!r}")
+                raise _err(f"{where}.desired.generate.source", f"must be one of {SOURCES}, got {short_repr(g['source'])}")
             if g["lowpass"] is not None:
                 _check_filters(g["lowpass"], fs, f"{where}.desired.generate.lowpass")
             if not isinstance(g["zero_phase"], bool):
-                raise _err(f"{where}.desired.generate.zero_phase", f"must be true or false, got {g['zero_phase']!r}")
+                raise _err(f"{where}.desired.generate.zero_phase", f"must be true or false, got {short_repr(g['zero_phase'])}")
             des = {"generate": g}
         else:
             path = des["file"]
             if not isinstance(path, str) or not path:
-                raise _err(f"{where}.desired.file", f"must be a path (.npy (n, 2), .npz with 'desired', or .csv), got {path!r}")
+                raise _err(f"{where}.desired.file", f"must be a path (.npy (n, 2), .npz with 'desired', or .csv), got {short_repr(path)}")
             if not os.path.isabs(path):
                 path = os.path.join(base_dir, path)
-            if not os.path.isfile(path):
+            if not os.path.exists(path):
                 raise _err(f"{where}.desired.file", f"no such file: {path}")
+            if not os.path.isfile(path):
+                raise _err(f"{where}.desired.file", f"{path} is not a regular file")
+            if os.path.getsize(path) > MAX_DATA_FILE_BYTES:
+                raise _err(f"{where}.desired.file", f"{path} is more than the {MAX_DATA_FILE_BYTES} bytes allowed")
             des = {"file": path}
         cases.append({"name": cname, "title": str(c.get("title", cname)), "desired": des, "identification": idc,
                       "fxlms": {"id": fid, "passes": passes, "variants": fv_out}, "twr": tv_out})
@@ -273,16 +292,8 @@ def validate(raw, *, base_dir: str = ".") -> dict:
 
 
 def load(path: str) -> dict:
-    """Read and :func:`validate` a comparison YAML file."""
-    import yaml
-
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"no such file: {path}")
-    with open(path, encoding="utf-8") as fh:
-        try:
-            raw = yaml.safe_load(fh)
-        except yaml.YAMLError as exc:
-            raise ValueError(f"{path}: not valid YAML: {exc}") from None
+    """Read and :func:`validate` a comparison YAML file (a regular UTF-8 file of at most 4 MiB)."""
+    raw = load_yaml_bounded(decode_utf8(read_bytes_bounded(path, what="compare file"), path, "compare file"), path)
     return validate(raw, base_dir=os.path.dirname(os.path.abspath(path)))
 
 
@@ -343,8 +354,11 @@ def desired_response(case: dict, rig, continuous, fs: float, quick_limit_s: floa
                 d = np.loadtxt(path, delimiter=",", ndmin=2)
             else:
                 raise ValueError(f"{path}: desired file must be .npy, .npz or .csv")
-        except (OSError, ValueError) as exc:
-            raise ValueError(f"cases[{case['name']}].desired.file: {exc}") from None
+        except UnicodeDecodeError:
+            raise ValueError(f"cases[{case['name']}].desired.file: {path} is not UTF-8 text") from None
+        except (OSError, ValueError) as exc:  # never echo the file's contents (a numpy parse error quotes them)
+            why = str(exc) if str(exc).startswith(path) else f"{path}: cannot be read as a numeric array ({type(exc).__name__})"
+            raise ValueError(f"cases[{case['name']}].desired.file: {why}") from None
         if d.ndim != 2 or d.shape[1] != 2 or d.shape[0] < 16 or not np.all(np.isfinite(d)):
             raise ValueError(f"cases[{case['name']}].desired.file: need a finite (n >= 16, 2) array [sprung, unsprung] in G, got shape {d.shape}")
         if quick_limit_s is not None:
