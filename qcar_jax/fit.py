@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import csv
 import functools
+import io
 import math
 import os
 from typing import NamedTuple
@@ -87,25 +88,36 @@ def load_csv(path) -> Recording:
 
     The sample rate is 1 / (median step of ``time_s``); the steps must be uniform to 0.1 %.
     """
+    from qcar_jax.io import MAX_CSV_BYTES, read_text_bounded
+
     path = os.fspath(path)
-    with open(path, newline="", encoding="utf-8") as fh:
-        reader = csv.reader(fh)
-        try:
-            header = tuple(h.strip() for h in next(reader))
-        except StopIteration:
-            raise ValueError(f"{path}: empty file; expected the header {','.join(CSV_HEADER)}") from None
-        if header != CSV_HEADER:
-            raise ValueError(f"{path}: header must be {','.join(CSV_HEADER)}, got {','.join(header)}")
-        rows = []
+    text = read_text_bounded(path, max_bytes=MAX_CSV_BYTES, what="CSV file")  # UTF-8; a byte-order mark is fine
+    reader = csv.reader(io.StringIO(text, newline=""))
+    try:
+        header = tuple(h.strip() for h in next(reader))
+    except StopIteration:
+        raise ValueError(f"{path}: empty file; expected the header {','.join(CSV_HEADER)}") from None
+    except csv.Error as exc:
+        raise ValueError(f"{path}: not a CSV table ({exc})") from None
+    if header != CSV_HEADER:  # (the file's own text is not echoed)
+        which = (f"field {next(j for j, (a, b) in enumerate(zip(header, CSV_HEADER), 1) if a != b)} differs"
+                 if len(header) == len(CSV_HEADER) else f"it has {len(header)} fields")
+        raise ValueError(f"{path}: header must be {','.join(CSV_HEADER)} ({which})")
+    rows = []
+    try:
         for i, row in enumerate(reader, start=2):
             if not row or all(not c.strip() for c in row):
                 continue
             if len(row) != 4:
                 raise ValueError(f"{path}: row {i} has {len(row)} fields, expected 4 ({','.join(CSV_HEADER)})")
-            try:
-                rows.append([float(c) for c in row])
-            except ValueError:
-                raise ValueError(f"{path}: row {i} is not numeric: {','.join(row)}") from None
+            for j, c in enumerate(row, 1):
+                try:
+                    float(c)
+                except ValueError:
+                    raise ValueError(f"{path}: row {i}, field {j} ({CSV_HEADER[j - 1]}) is not a number") from None
+            rows.append([float(c) for c in row])
+    except csv.Error as exc:
+        raise ValueError(f"{path}: not a CSV table ({exc})") from None
     data = np.asarray(rows, dtype=float).reshape(-1, 4)
     for j, name in enumerate(CSV_HEADER):
         bad = ~np.isfinite(data[:, j])
@@ -135,6 +147,8 @@ def load_recording(path, *, input_delay: int | None = None, states=("identify",)
     path = os.fspath(path)
     if not os.path.exists(path):
         raise FileNotFoundError(f"DATA {path!r} does not exist")
+    if not (os.path.isfile(path) or os.path.isdir(path)):
+        raise ValueError(f"DATA {path!r} is not a regular file (a device, FIFO or socket) or a rig-log folder")
     if os.path.isfile(path) and path.lower().endswith(".csv"):
         rec = load_csv(path)
         return _shift_input(rec, input_delay or 0)

@@ -15,6 +15,7 @@ import tempfile
 # input files a user names: a YAML definition is a few kB; a recorded signal a few 100 MB at most
 MAX_CONFIG_FILE_BYTES = 4 * 2**20
 MAX_DATA_FILE_BYTES = 1 * 2**30
+MAX_CSV_BYTES = 256 * 2**20  # a parsed CSV takes several times its size in memory
 # YAML nodes after alias expansion (a "billion laughs" document is refused before it is built)
 MAX_YAML_NODES = 1_000_000
 SHORT_REPR_CHARS = 80

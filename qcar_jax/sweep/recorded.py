@@ -18,9 +18,8 @@ import re
 
 import numpy as np
 
-from qcar_jax.io import MAX_DATA_FILE_BYTES, decode_utf8, read_bytes_bounded, short_repr
+from qcar_jax.io import MAX_CSV_BYTES, MAX_DATA_FILE_BYTES, decode_utf8, read_bytes_bounded, short_repr
 
-MAX_CSV_BYTES = 256 * 2**20  # a parsed CSV takes several times its size in memory
 MAX_MODELS_BYTES = 16 * 2**20  # (2, L_id) float64 models, uncompressed
 
 __all__ = ["load_desired", "load_excitation", "load_models", "read_columns"]
