@@ -513,8 +513,10 @@ def _json_safe(obj):
 def run(args) -> int:
     from qcar_jax.io import write_json_atomic, write_text_atomic
 
-    if args.seed < 0:
-        raise ValueError(f"--seed must be >= 0, got {args.seed}")
+    if not 0 <= args.seed < 2**32:
+        raise ValueError(f"--seed must be in [0, 2**32), got {str(args.seed)[:40]}")
+    if os.path.exists(args.out) and not os.path.isdir(args.out):
+        raise ValueError(f"--out {args.out}: exists and is not a directory")
     cfg = QUICK if args.quick else FULL
     os.makedirs(args.out, exist_ok=True)
     res = calibrate(cfg, seed=args.seed, robust_study=not args.no_robust)
