@@ -128,7 +128,7 @@ def load_yaml_bounded(text: str, where: str, *, max_nodes: int = MAX_YAML_NODES)
     messages starting with ``where`` (the file)."""
     import yaml
 
-    loader = yaml.SafeLoader(text)
+    loader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)(text)  # libyaml when installed: ~8x faster
     try:
         node = loader.get_single_node()
         if node is None:
