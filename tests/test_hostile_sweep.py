@@ -381,6 +381,7 @@ def test_an_unwritable_output_path_is_named_not_its_temp_file(tmp_path):
     (None, ["--max-memory", "10kB"], ("is too small",)),
     (None, ["--max-configs", "0"], ("--max-configs",)),
     (None, ["--max-memory", "lots"], ("--max-memory",)),
+    (None, ["--max-memory", "9" * 400 + "GB"], ("--max-memory", "below 4 EiB")),
     (_set("parameters", {"id.mu_normalized": {"values": []}}), [], ("parameters.id.mu_normalized.values", "empty")),
     (_set("parameters", {"id.mu_normalised": {"values": [0.1]}}), [], ("did you mean 'id.mu_normalized'",)),
     (_set("parameters", {"fs": {"values": [500, 1000]}}), [], ("parameters.fs", "cannot be swept")),
@@ -390,7 +391,7 @@ def test_an_unwritable_output_path_is_named_not_its_temp_file(tmp_path):
     (_set("id.excitation", {"file": "missing.csv"}), [], ("id.excitation.file", "not found")),
     (lambda r: r.update(stage="control", control={"n_taps": 10, "delay": 20}), [], ("control.delay", "no FIR")),
     (_set("metric", {"name": "rms"}), [], ("metric.name",)),
-], ids=["memory-small", "max-configs-0", "memory-syntax", "empty-axis", "axis-typo", "run-key-axis", "negative-mu",
+], ids=["memory-small", "max-configs-0", "memory-syntax", "memory-400-digits", "empty-axis", "axis-typo", "run-key-axis", "negative-mu",
         "nan-mu", "cutoff", "missing-signal", "delay-ge-taps", "metric-name"])
 def test_bad_input_that_was_already_handled(tmp_path, capsys, mod, argv, words):
     f = _sweep_file(tmp_path, mod)
