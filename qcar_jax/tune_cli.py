@@ -226,6 +226,8 @@ def start_config(sweep, start: str | None) -> tuple[dict, dict]:
         return cfg, info
     if not os.path.exists(start):
         raise FileNotFoundError(f"tune.start: {start} does not exist")
+    if not os.path.isfile(start):
+        raise ValueError(f"tune.start: {start} is not a regular file (give a sweep's best.yaml)")
     best = rig_settings.load(start)
     info.update(kind="best.yaml", path=os.path.abspath(start), reported_metrics=best.get("metrics"))
     summary_path = os.path.join(os.path.dirname(os.path.abspath(start)), "summary.json")

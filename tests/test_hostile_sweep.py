@@ -250,6 +250,8 @@ def test_unreadable_definition_files(tmp_path, capsys, command, kind):
 def test_tune_sweep_reference_and_signal_files(tmp_path, capsys):
     f = _write(tmp_path / "t.yaml", {"sweep": "/dev/zero", "tune": {}})
     _bad(capsys, ["tune", f, "--out", str(tmp_path / "out")], f, "sweep: sweep file /dev/zero", "not a regular file")
+    f = _write(tmp_path / "t.yaml", {**CONTROL_TUNE, "tune": {"start": "/dev/zero"}})
+    _bad(capsys, ["tune", f, "--out", str(tmp_path / "out")], "tune.start: /dev/zero is not a regular file")
     s = _sweep_file(tmp_path, _set("id.excitation", {"file": "/dev/zero"}))
     _bad(capsys, ["sweep", s, "--out", str(tmp_path / "out")], "id.excitation.file", "/dev/zero is not a regular file")
     c = _write(tmp_path / "c.yaml", {"cases": [{"name": "a", "desired": {"file": "/dev/zero"}}]})
