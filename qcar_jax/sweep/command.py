@@ -52,8 +52,7 @@ def run(args) -> int:
         sweep = load_sweep(args.file, max_configs=args.max_configs, precision=args.precision)
     except SweepError as exc:
         msg = str(exc)
-        raise ValueError(msg if args.file in msg.partition(": ")[0] or not exc.path and args.file in msg
-                         else f"{args.file}: {msg}") from None
+        raise ValueError(msg if not exc.path and args.file in msg else f"{args.file}: {msg}") from None  # (read errors name it)
     out_dir = args.out or sweep.config["output"]["dir"]
     _check_out_dir(out_dir)
 
