@@ -49,13 +49,25 @@ from typing import Any
 import numpy as np
 import yaml
 
-from qcar_jax.io import atomic_path
+from qcar_jax.io import atomic_path, read_bytes_bounded, read_text_bounded, short_repr
 from qcar_jax.rig import schedules
 
 SCHEMA = "qcar-rig-settings/1"
 PATHS = ("sprung", "unsprung")
 REFERENCES = ("unsprung", "sprung")
 MODELS_FILE = "best_models.npz"
+
+# Bounds: every size is checked before anything is allocated from it.
+MAX_FS_HZ = 20_000.0  # the rig loop is a python loop: 1 kHz, with room to spare
+MAX_TAPS = 20_000  # per FIR (identification model, controller); the thesis rig used 700 and 1700
+MAX_DURATION_S = 3600.0  # identification
+MAX_RUN_SAMPLES = 4_000_000  # samples of any phase (about 66 min at 1 kHz)
+MAX_FILTER_ORDER = 16
+MAX_FILTERS = 8
+MAX_RMS_M_S = 10.0  # excitation rms road velocity
+MAX_SETTINGS_BYTES = 1 << 20  # a settings file is a few hundred bytes
+MAX_MODELS_BYTES = 64 << 20
+MAX_VALUES = 100_000  # values in one settings mapping (YAML aliases can repeat a node)
 
 __all__ = [
     "SCHEMA",
@@ -68,6 +80,10 @@ __all__ = [
     "load_models",
     "dump_models",
     "models_path",
+    "MAX_TAPS",
+    "MAX_FS_HZ",
+    "MAX_DURATION_S",
+    "MAX_RUN_SAMPLES",
 ]
 
 _TOP_KEYS = ("schema", "fs", "identification", "control", "tuned_at", "metrics", "provenance")
@@ -96,50 +112,57 @@ def _fail(where: str, msg: str):
 
 def _mapping(obj, where: str) -> Mapping:
     if not isinstance(obj, Mapping):
-        _fail(where, f"must be a mapping, got {type(obj).__name__} {obj!r}")
+        _fail(where, f"must be a mapping, got {type(obj).__name__} {short_repr(obj)}")
     return obj
 
 
 def _check_keys(obj: Mapping, allowed: Sequence[str], where: str, required: Sequence[str] = ()) -> None:
     for key in obj:
         if key not in allowed:
-            near = difflib.get_close_matches(str(key), allowed, n=1)
+            name = str(key) if len(str(key)) <= 60 else str(key)[:57] + "..."
+            near = difflib.get_close_matches(name, allowed, n=1)
             hint = f" (did you mean {near[0]!r}?)" if near else ""
-            _fail(f"{where}.{key}" if where else str(key), f"unknown key{hint}; allowed: {', '.join(allowed)}")
+            _fail(f"{where}.{name}" if where else name, f"unknown key{hint}; allowed: {', '.join(allowed)}")
     for key in required:
         if key not in obj:
             _fail(f"{where}.{key}" if where else str(key), "missing required key")
 
 
-def _number(obj, where: str, *, positive=False, nonnegative=False, allow_none=False):
+def _number(obj, where: str, *, positive=False, nonnegative=False, allow_none=False, maximum=None):
     if obj is None and allow_none:
         return None
     if isinstance(obj, bool) or not isinstance(obj, (int, float, np.integer, np.floating)):
-        _fail(where, f"must be a number, got {obj!r}")
-    val = float(obj)
+        _fail(where, f"must be a number, got {short_repr(obj)}")
+    try:
+        val = float(obj)
+    except OverflowError:  # an integer beyond float range
+        val = math.inf
     if not math.isfinite(val):
-        _fail(where, f"must be finite, got {obj!r}")
+        _fail(where, f"must be a finite number, got {short_repr(obj)}")
     if positive and not val > 0:
-        _fail(where, f"must be > 0, got {obj!r}")
+        _fail(where, f"must be > 0, got {short_repr(obj)}")
     if nonnegative and not val >= 0:
-        _fail(where, f"must be >= 0, got {obj!r}")
+        _fail(where, f"must be >= 0, got {short_repr(obj)}")
+    if maximum is not None and val > maximum:
+        _fail(where, f"must be <= {maximum:g}, got {short_repr(obj)}")
     return val
 
 
-def _integer(obj, where: str, *, minimum: int):
+def _integer(obj, where: str, *, minimum: int, maximum: int | None = None):
+    allowed = f"an integer >= {minimum}" if maximum is None else f"an integer in [{minimum}, {maximum}]"
     if isinstance(obj, bool) or not isinstance(obj, (int, np.integer)):
-        if isinstance(obj, (float, np.floating)) and float(obj).is_integer():
+        if isinstance(obj, (float, np.floating)) and math.isfinite(obj) and float(obj).is_integer():
             obj = int(obj)
         else:
-            _fail(where, f"must be an integer >= {minimum}, got {obj!r}")
-    if int(obj) < minimum:
-        _fail(where, f"must be an integer >= {minimum}, got {obj!r}")
+            _fail(where, f"must be {allowed}, got {short_repr(obj)}")
+    if int(obj) < minimum or (maximum is not None and int(obj) > maximum):
+        _fail(where, f"must be {allowed}, got {short_repr(obj)}")
     return int(obj)
 
 
 def _bool(obj, where: str) -> bool:
     if not isinstance(obj, (bool, np.bool_)):
-        _fail(where, f"must be true or false, got {obj!r}")
+        _fail(where, f"must be true or false, got {short_repr(obj)}")
     return bool(obj)
 
 
@@ -154,19 +177,21 @@ def _per_path(obj, where: str, *, positive=False, nonnegative=True) -> dict:
 
 def _filters(obj, where: str, fs: float) -> list:
     if not isinstance(obj, Sequence) or isinstance(obj, (str, bytes)):
-        _fail(where, f"must be a list of filter specs {{order, cutoff_hz[, btype]}}, got {obj!r}")
+        _fail(where, f"must be a list of filter specs {{order, cutoff_hz[, btype]}}, got {short_repr(obj)}")
+    if len(obj) > MAX_FILTERS:
+        _fail(where, f"at most {MAX_FILTERS} filter sections, got {len(obj)}")
     out = []
     for i, spec in enumerate(obj):
         w = f"{where}[{i}]"
         spec = _mapping(spec, w)
         _check_keys(spec, ("order", "cutoff_hz", "btype"), w, required=("order", "cutoff_hz"))
-        order = _integer(spec["order"], f"{w}.order", minimum=1)
+        order = _integer(spec["order"], f"{w}.order", minimum=1, maximum=MAX_FILTER_ORDER)
         cutoff = _number(spec["cutoff_hz"], f"{w}.cutoff_hz", positive=True)
         if not cutoff < fs / 2:
             _fail(f"{w}.cutoff_hz", f"must be in (0, fs/2) = (0, {fs / 2:g}) Hz, got {cutoff!r}")
         btype = spec.get("btype", "low")
-        if btype not in ("low", "high"):
-            _fail(f"{w}.btype", f"must be 'low' or 'high', got {btype!r}")
+        if not isinstance(btype, str) or btype not in ("low", "high"):
+            _fail(f"{w}.btype", f"must be 'low' or 'high', got {short_repr(btype)}")
         item = {"order": order, "cutoff_hz": cutoff}
         if "btype" in spec:
             item["btype"] = btype
@@ -177,24 +202,32 @@ def _filters(obj, where: str, fs: float) -> list:
 def _reference(obj, where: str):
     if isinstance(obj, str):
         if obj not in REFERENCES:
-            _fail(where, f"must be 'unsprung', 'sprung' or a [w_sprung, w_unsprung] list, got {obj!r}")
+            _fail(where, f"must be 'unsprung', 'sprung' or a [w_sprung, w_unsprung] list, got {short_repr(obj)}")
         return obj
     if isinstance(obj, Sequence) and not isinstance(obj, (str, bytes)) and len(obj) == 2:
         w = [_number(v, f"{where}[{i}]") for i, v in enumerate(obj)]
         if w[0] == 0 and w[1] == 0:
             _fail(where, "mixing weights must not both be zero")
         return w
-    _fail(where, f"must be 'unsprung', 'sprung' or a [w_sprung, w_unsprung] list, got {obj!r}")
+    _fail(where, f"must be 'unsprung', 'sprung' or a [w_sprung, w_unsprung] list, got {short_repr(obj)}")
 
 
-def _plain(obj):
-    """numpy scalars / arrays / tuples -> plain python for yaml.safe_dump."""
+def _plain(obj, budget=None):
+    """numpy scalars / arrays / tuples -> plain python for yaml.safe_dump.
+
+    At most ``MAX_VALUES`` values in all: YAML aliases can make a small file a huge tree."""
+    budget = [MAX_VALUES] if budget is None else budget
+    budget[0] -= 1
+    if budget[0] < 0:
+        raise ValueError(f"settings: more than {MAX_VALUES} values (repeated YAML aliases?); a settings file holds a few dozen")
     if isinstance(obj, Mapping):
-        return {str(k): _plain(v) for k, v in obj.items()}
+        return {str(k): _plain(v, budget) for k, v in obj.items()}
     if isinstance(obj, np.ndarray):
-        return _plain(obj.tolist())
+        if obj.size > MAX_VALUES:
+            raise ValueError(f"settings: an array of {obj.size} values; at most {MAX_VALUES}")
+        return _plain(obj.tolist(), budget)
     if isinstance(obj, (list, tuple)):
-        return [_plain(v) for v in obj]
+        return [_plain(v, budget) for v in obj]
     if isinstance(obj, np.bool_):
         return bool(obj)
     if isinstance(obj, np.integer):
@@ -216,8 +249,8 @@ def validate(obj: Mapping) -> dict:
     obj = _mapping(_plain(obj), "settings")
     _check_keys(obj, _TOP_KEYS, "", required=("schema", "fs", "identification", "control"))
     if obj["schema"] != SCHEMA:
-        _fail("schema", f"must be {SCHEMA!r}, got {obj['schema']!r}")
-    fs = _number(obj["fs"], "fs", positive=True)
+        _fail("schema", f"must be {SCHEMA!r}, got {short_repr(obj['schema'])}")
+    fs = _number(obj["fs"], "fs", positive=True, maximum=MAX_FS_HZ)
     out: dict[str, Any] = {"schema": SCHEMA, "fs": fs}
 
     ident = _mapping(obj["identification"], "identification")
@@ -227,20 +260,22 @@ def validate(obj: Mapping) -> dict:
     out["identification"] = {
         "excitation": {
             "filters": _filters(exc["filters"], "identification.excitation.filters", fs),
-            "rms": _number(exc["rms"], "identification.excitation.rms", positive=True),
+            "rms": _number(exc["rms"], "identification.excitation.rms", positive=True, maximum=MAX_RMS_M_S),
         },
-        "n_taps": _integer(ident["n_taps"], "identification.n_taps", minimum=1),
+        "n_taps": _integer(ident["n_taps"], "identification.n_taps", minimum=1, maximum=MAX_TAPS),
         "mu_normalized": _per_path(ident["mu_normalized"], "identification.mu_normalized"),
         "normalized": _bool(ident.get("normalized", False), "identification.normalized"),
         "leakage": _number(ident.get("leakage", 0.0), "identification.leakage", nonnegative=True),
-        "duration_s": _number(ident.get("duration_s", 60.0), "identification.duration_s", positive=True),
+        "duration_s": _number(ident.get("duration_s", 60.0), "identification.duration_s", positive=True, maximum=MAX_DURATION_S),
     }
+    if out["identification"]["duration_s"] * fs > MAX_RUN_SAMPLES:
+        _fail("identification.duration_s", f"duration_s x fs must be at most {MAX_RUN_SAMPLES} samples, got {out['identification']['duration_s']:g} s at {fs:g} Hz")
 
     ctrl = _mapping(obj["control"], "control")
     _check_keys(ctrl, _CTRL_KEYS, "control", required=("n_taps", "delay", "mu_normalized"))
     variant = ctrl.get("variant", "fxlms")
     if not isinstance(variant, str) or not variant.strip():
-        _fail("control.variant", f"must be a non-empty string such as 'fxlms' or 'modified', got {variant!r}")
+        _fail("control.variant", f"must be a non-empty string such as 'fxlms' or 'modified', got {short_repr(variant)}")
     pn = ctrl.get("power_normalization", None)
     if pn is not None:
         w = "control.power_normalization"
@@ -252,19 +287,21 @@ def validate(obj: Mapping) -> dict:
             if not out_pn["cutoff_hz"] < fs / 2:
                 _fail(f"{w}.cutoff_hz", f"must be below fs/2 = {fs / 2:g} Hz, got {pn['cutoff_hz']!r}")
         if "order" in pn:
-            out_pn["order"] = _integer(pn["order"], f"{w}.order", minimum=1)
+            out_pn["order"] = _integer(pn["order"], f"{w}.order", minimum=1, maximum=MAX_FILTER_ORDER)
         pn = out_pn
     out["control"] = {
         "variant": variant,
         "reference": _reference(ctrl.get("reference", "unsprung"), "control.reference"),
-        "n_taps": _integer(ctrl["n_taps"], "control.n_taps", minimum=1),
-        "delay": _integer(ctrl["delay"], "control.delay", minimum=0),
+        "n_taps": _integer(ctrl["n_taps"], "control.n_taps", minimum=1, maximum=MAX_TAPS),
+        "delay": _integer(ctrl["delay"], "control.delay", minimum=0, maximum=MAX_TAPS),
         "mu_normalized": _per_path(ctrl["mu_normalized"], "control.mu_normalized"),
         "mu_schedule": schedules.check(ctrl.get("mu_schedule", "constant"), "control.mu_schedule"),
         "leakage": _number(ctrl.get("leakage", 0.0), "control.leakage", nonnegative=True),
         "power_normalization": pn,
         "drive_limit": _number(ctrl.get("drive_limit", None), "control.drive_limit", positive=True, allow_none=True),
     }
+    if out["control"]["delay"] >= out["control"]["n_taps"]:
+        _fail("control.delay", f"must be < control.n_taps = {out['control']['n_taps']} (a causal FIR of n taps places the delayed inverse at lags 0..n-1), got {out['control']['delay']}")
 
     if obj.get("tuned_at") is not None:
         t = _mapping(obj["tuned_at"], "tuned_at")
@@ -285,7 +322,7 @@ def validate(obj: Mapping) -> dict:
             elif isinstance(val, (int, float)):
                 metrics[str(key)] = val  # NaN / inf allowed: a metric may be undefined
             else:
-                _fail(f"metrics.{key}", f"must be a number, string, bool or null, got {val!r}")
+                _fail(f"metrics.{key}", f"must be a number, string, bool or null, got {short_repr(val)}")
         out["metrics"] = metrics
     if obj.get("provenance") is not None:
         p = _mapping(obj["provenance"], "provenance")
@@ -295,7 +332,7 @@ def validate(obj: Mapping) -> dict:
             if key in p:
                 val = p[key]
                 if not isinstance(val, (str, int, float)) or isinstance(val, bool):
-                    _fail(f"provenance.{key}", f"must be a string, got {val!r}")
+                    _fail(f"provenance.{key}", f"must be a string, got {short_repr(val)}")
                 prov[key] = str(val)
         out["provenance"] = prov
     return out
@@ -306,7 +343,9 @@ def loads(text: str, source: str = "<settings>") -> dict:
     try:
         obj = yaml.safe_load(text)
     except yaml.YAMLError as exc:
-        raise ValueError(f"{source}: not valid YAML: {exc}") from None
+        raise ValueError(f"{source}: not valid YAML: {' '.join(str(exc).split())[:300]}") from None
+    except (ValueError, RecursionError) as exc:  # e.g. an integer of more than 4300 digits, deep nesting
+        raise ValueError(f"{source}: not usable YAML: {short_repr(str(exc), 200)}") from None
     if obj is None:
         raise ValueError(f"{source}: empty settings file")
     try:
@@ -316,9 +355,11 @@ def loads(text: str, source: str = "<settings>") -> dict:
 
 
 def load(path: str | os.PathLike) -> dict:
-    """Read and validate ``best.yaml``. Raises ``FileNotFoundError`` / ``ValueError``."""
-    with open(path, encoding="utf-8") as fh:
-        return loads(fh.read(), source=os.fspath(path))
+    """Read and validate ``best.yaml`` (a regular UTF-8 file of at most ``MAX_SETTINGS_BYTES``).
+
+    Raises ``FileNotFoundError`` / ``ValueError``, naming the file."""
+    path = os.fspath(path)
+    return loads(read_text_bounded(path, MAX_SETTINGS_BYTES), source=path)
 
 
 def dumps(settings: Mapping) -> str:
@@ -375,23 +416,36 @@ def models_path(settings_path: str | os.PathLike) -> str:
 def load_models(path: str | os.PathLike, n_taps: int | None = None) -> np.ndarray:
     """``models`` ``(2, L_id)`` float64 [sprung, unsprung] from an ``.npz``.
 
-    ``n_taps``: when given, the length must match (``identification.n_taps``).
+    ``n_taps``: when given, the length must match (``identification.n_taps``). The file must be
+    a regular file of at most ``MAX_MODELS_BYTES``; arrays are loaded with
+    ``allow_pickle=False`` (an object array is an error naming the key and the file).
     """
     import zipfile
 
     path = os.fspath(path)
     if not os.path.exists(path):
         raise FileNotFoundError(f"no models file {path}")
+    data = read_bytes_bounded(path, MAX_MODELS_BYTES)
     try:
-        z = np.load(path, allow_pickle=False)
+        z = np.load(io.BytesIO(data), allow_pickle=False)
     except (OSError, EOFError, ValueError, zipfile.BadZipFile) as exc:
-        raise ValueError(f"{path}: not a readable .npz file: {exc}") from None
+        raise ValueError(f"{path}: not a readable .npz file: {short_repr(str(exc), 120)}") from None
     if not isinstance(z, np.lib.npyio.NpzFile):
         raise ValueError(f"{path}: not a .npz archive (expected an array named 'models')")
     with z:
         if "models" not in z.files:
-            raise ValueError(f"{path}: no array 'models' (found {z.files})")
-        models = np.asarray(z["models"], dtype=float)
+            raise ValueError(f"{path}: no array 'models' (found {short_repr(z.files)})")
+        info = z.zip.getinfo("models.npy")
+        if info.file_size > 2 * 8 * MAX_TAPS + 4096:
+            raise ValueError(f"{path}: array 'models' is {info.file_size} bytes uncompressed; at most 2 x {MAX_TAPS} float64 values")
+        try:
+            raw = z["models"]
+        except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
+            why = "an object array (pickled Python objects are not loaded)" if "allow_pickle" in str(exc) else short_repr(str(exc), 120)
+            raise ValueError(f"{path}: array 'models' cannot be read: {why}") from None
+        if raw.dtype.kind not in "iuf":
+            raise ValueError(f"{path}: array 'models' must hold real numbers (float64), got dtype {raw.dtype}")
+        models = np.asarray(raw, dtype=float)
     if models.ndim != 2 or models.shape[0] != 2:
         raise ValueError(f"{path}: models must have shape (2, L_id) [sprung, unsprung], got {models.shape}")
     if n_taps is not None and models.shape[1] != n_taps:

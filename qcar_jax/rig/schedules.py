@@ -15,6 +15,8 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from qcar_jax.io import short_repr
+
 __all__ = ["SCHEDULES", "check", "multipliers"]
 
 _SECONDS = {"transition_steps": "transition_s", "decay_steps": "decay_s", "warmup_steps": "warmup_s", "transition_begin": "transition_begin_s"}
@@ -60,7 +62,7 @@ def check(schedule, where: str = "control.mu_schedule"):
     if schedule is None or schedule == "constant":
         return "constant"
     if not isinstance(schedule, Mapping) or len(schedule) != 1:
-        raise ValueError(f"{where}: must be 'constant' or a one-key mapping {{schedule_name: {{args}}}}, got {schedule!r}")
+        raise ValueError(f"{where}: must be 'constant' or a one-key mapping {{schedule_name: {{args}}}}, got {short_repr(schedule)}")
     (name, args), = schedule.items()
     if name not in SCHEDULES:
         near = difflib.get_close_matches(str(name), list(SCHEDULES), n=1)
@@ -69,7 +71,7 @@ def check(schedule, where: str = "control.mu_schedule"):
     w = f"{where}.{name}"
     args = {} if args is None else args
     if not isinstance(args, Mapping):
-        raise ValueError(f"{w}: must be a mapping of schedule arguments, got {args!r}")
+        raise ValueError(f"{w}: must be a mapping of schedule arguments, got {short_repr(args)}")
     allowed = _allowed(name)
     out = {}
     for key, val in args.items():
@@ -79,20 +81,23 @@ def check(schedule, where: str = "control.mu_schedule"):
             raise ValueError(f"{w}.{key}: unknown argument{hint}; allowed: {', '.join(allowed)}")
         if key == "staircase":
             if not isinstance(val, bool):
-                raise ValueError(f"{w}.{key}: must be true or false, got {val!r}")
+                raise ValueError(f"{w}.{key}: must be true or false, got {short_repr(val)}")
             out[key] = val
         elif key in ("boundaries_s", "scales"):
-            if not isinstance(val, (list, tuple)) or not val or not all(_is_num(v) and v >= 0 for v in val):
-                raise ValueError(f"{w}.{key}: must be a non-empty list of numbers >= 0, got {val!r}")
+            if not isinstance(val, (list, tuple)) or not 0 < len(val) <= MAX_LIST or not all(_is_num(v) and v >= 0 for v in val):
+                raise ValueError(f"{w}.{key}: must be a non-empty list of at most {MAX_LIST} numbers >= 0, got {short_repr(val)}")
             out[key] = [float(v) for v in val]
         elif key in ("end_value", "end_value_ratio") and val is None:
             out[key] = None
         else:
             if not _is_num(val):
-                raise ValueError(f"{w}.{key}: must be a number, got {val!r}")
+                raise ValueError(f"{w}.{key}: must be a number, got {short_repr(val)}")
             if (key in _SECONDS or key in _SECONDS.values()) and val < 0:
-                raise ValueError(f"{w}.{key}: must be >= 0, got {val!r}")
+                raise ValueError(f"{w}.{key}: must be >= 0, got {short_repr(val)}")
             out[key] = float(val) if not isinstance(val, int) else val
+            if key in _SECONDS or key in _SECONDS.values():
+                if float(val) > 1e9:
+                    raise ValueError(f"{w}.{key}: must be <= 1e9, got {short_repr(val)}")
     for arg, default in SCHEDULES[name].items():
         if default is _REQ and arg not in out and _SECONDS.get(arg) not in out:
             alt = f" (or {_SECONDS[arg]} in seconds)" if arg in _SECONDS else ""
@@ -106,8 +111,16 @@ def check(schedule, where: str = "control.mu_schedule"):
     return {name: out}
 
 
+MAX_LIST = 1000  # boundaries_s / scales entries
+
+
 def _is_num(v) -> bool:
-    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) and np.isfinite(v)
+    if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+        return False
+    try:
+        return bool(np.isfinite(float(v)))
+    except OverflowError:  # an integer beyond float range
+        return False
 
 
 def _resolve(name, args, fs):
