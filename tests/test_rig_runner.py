@@ -265,7 +265,7 @@ def test_log_truncated_last_chunk_is_detected_not_fatal(tmp_path):
     raw = path.read_bytes()
     # a crash mid-write of the last chunk: drop the end record and half of the last chunk
     cut = raw[: raw.rfind(b"QEND")]
-    last = cut.rfind(b"QCK1")
+    last = cut.rfind(b"QCK2")
     (tmp_path / "crash.log").write_bytes(cut[: last + (len(cut) - last) // 2])
     log = read_log(tmp_path / "crash.log")
     assert not log.complete and log.end is None
@@ -277,7 +277,7 @@ def test_log_truncated_last_chunk_is_detected_not_fatal(tmp_path):
     assert "truncated last chunk" in log2.problems[0] and log2.data.shape == (300, len(COLUMNS))
     # a flipped byte inside a chunk: that chunk is skipped, the rest read
     bad = bytearray(raw)
-    i = raw.find(b"QCK1", raw.find(b"QCK1") + 1) + 40
+    i = raw.find(b"QCK2", raw.find(b"QCK2") + 1) + 40
     bad[i] ^= 0xFF
     (tmp_path / "corrupt.log").write_bytes(bytes(bad))
     log3 = read_log(tmp_path / "corrupt.log")
@@ -344,7 +344,7 @@ def test_cli_rig_sim_writes_summary_and_log(tmp_path, settings_file, capsys):
 @pytest.mark.parametrize(
     "extra,message",
     [
-        (["--ramp-down-s", "0.8"], "--ramp-down-s must be <= 0.5"),
+        (["--ramp-down-s", "0.8"], "--ramp-down-s must be a finite number in (0, 0.5] s"),
         (["--backend", "udp"], "--desired FILE is required"),
         (["--desired", "nope.csv"], "no such file"),
         (["--plant", "wobbly"], "--plant: unknown plant"),

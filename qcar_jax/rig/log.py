@@ -3,17 +3,24 @@
 One file, written append-only::
 
     b"QCARLOG1\\n"
-    header:  b"QHDR" | uint32 length | uint32 crc32 | JSON (columns, fs, settings, ...)
-    chunk:   b"QCK1" | uint32 n_rows | uint32 n_cols | uint32 crc32(payload) | payload
-             (n_rows × n_cols float64 little-endian, row-major) ...
+    header:  b"QHDR" | uint32 length | uint32 crc32 | JSON (columns, fs, settings, ..., log_format: 2)
+    chunk:   b"QCK2" | uint32 n_rows | uint32 n_cols | uint32 crc32(payload) | uint32 crc32(the 16 bytes before)
+             | payload (n_rows × n_cols float64 little-endian, row-major) ...
     end:     b"QEND" | uint32 length | uint32 crc32 | JSON (stop reason, summary)
 
 Rows are buffered in memory and written as one chunk when ``chunk_rows`` rows are pending or
 ``flush_interval_s`` has passed (at least once a second by default), each chunk with one
-``os.write`` so a crash loses at most the rows since the last chunk. :func:`read_log` reads
-every complete chunk; a truncated or corrupt last chunk (a crash mid-write) is reported in
-``LogData.problems`` and skipped, not fatal. A missing end record means the run did not stop
-in order (``LogData.complete`` is False).
+``os.write`` so a crash loses at most the rows since the last chunk. The file is created with
+``O_EXCL | O_NOFOLLOW``: an existing file or a symlink in its place is an error, never
+truncated or followed.
+
+:func:`read_log` reads every complete chunk. A chunk whose payload checksum fails is skipped
+(its header checksum says how long it is); after a corrupt chunk header or unrecognised bytes
+the reader resynchronises on the next record whose checksum verifies, so every complete chunk
+after the damage is still read; each skip is reported in ``LogData.problems``. A truncated last
+chunk (a crash mid-write) is reported, not fatal. A missing end record means the run did not
+stop in order (``LogData.complete`` is False). Logs written before the header checksum
+(``QCK1`` chunks: the same without the last uint32) still read.
 """
 
 from __future__ import annotations
@@ -28,12 +35,18 @@ from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["COLUMNS", "STATES", "LogWriter", "LogData", "read_log", "LOG_NAME"]
+from qcar_jax.io import read_bytes_bounded
+
+__all__ = ["COLUMNS", "STATES", "LogWriter", "LogData", "read_log", "LOG_NAME", "MAX_LOG_BYTES"]
 
 MAGIC = b"QCARLOG1\n"
 LOG_NAME = "rig.log"
+LOG_FORMAT = 2
+MAX_LOG_BYTES = 4 << 30  # a 66 min phase at 1 kHz is about 0.5 GB
 _REC = struct.Struct("<4sII")  # tag, length, crc (header / end)
-_CHUNK = struct.Struct("<4sIII")  # tag, n_rows, n_cols, crc
+_CHUNK1 = struct.Struct("<4sIII")  # tag, n_rows, n_cols, crc(payload) — logs before LOG_FORMAT 2
+_CHUNK = struct.Struct("<4sIIII")  # tag, n_rows, n_cols, crc(payload), crc(the first 16 bytes)
+_TAGS = (b"QCK2", b"QCK1", b"QEND")
 
 #: columns of every row, in order (all float64)
 COLUMNS = (
@@ -75,8 +88,12 @@ class LogWriter:
         self.rows_written = 0
         self.chunks_written = 0
         self._buf = array.array("d")
-        self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
-        body = json.dumps({"columns": list(COLUMNS), "states": list(STATES), **header}, default=_json_default).encode()
+        flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
+        try:
+            self._fd = os.open(self.path, flags, 0o644)
+        except FileExistsError:
+            raise FileExistsError(f"{self.path}: exists already (a rig log is never overwritten)") from None
+        body = json.dumps({"columns": list(COLUMNS), "states": list(STATES), "log_format": LOG_FORMAT, **header}, default=_json_default).encode()
         self._write(MAGIC + _REC.pack(b"QHDR", len(body), zlib.crc32(body)) + body)
         self._last_flush = time.monotonic()
 
@@ -111,13 +128,15 @@ class LogWriter:
     def flush(self) -> None:
         n_vals = len(self._buf)
         self._last_flush = time.monotonic()
+        if n_vals % self.n_cols:  # an append interrupted by an exception: drop its values, keep the rows
+            del self._buf[n_vals - n_vals % self.n_cols :]
+            n_vals = len(self._buf)
         if n_vals == 0:
             return
-        if n_vals % self.n_cols:
-            raise RuntimeError("log buffer holds a partial row")
         payload = self._buf.tobytes() if _LITTLE else np.frombuffer(self._buf, dtype=float).astype("<f8").tobytes()
         n_rows = n_vals // self.n_cols
-        self._write(_CHUNK.pack(b"QCK1", n_rows, self.n_cols, zlib.crc32(payload)) + payload)
+        head = _CHUNK1.pack(b"QCK2", n_rows, self.n_cols, zlib.crc32(payload))
+        self._write(head + struct.pack("<I", zlib.crc32(head)) + payload)
         self._buf = array.array("d")
         self.rows_written += n_rows
         self.chunks_written += 1
@@ -179,14 +198,87 @@ def resolve_log_path(path) -> str:
     return path
 
 
-def read_log(path) -> LogData:
-    """Read a rig log, tolerating a truncated or corrupt tail (reported in ``problems``).
+class _Record(NamedTuple):
+    kind: str  # "chunk" | "end" | "truncated" | "bad"
+    size: int  # bytes of the whole record (for "chunk" / "end")
+    rows: np.ndarray | None = None
+    end: dict | None = None
+    note: str = ""
 
-    Raises ``ValueError`` only when the file is not a rig log at all (bad magic or header).
+
+def _parse_at(raw: bytes, off: int, n_cols_expected: int, old_format: bool) -> _Record:
+    """The record starting at ``off``: verified, truncated (the file ends inside it) or bad."""
+    tag = raw[off : off + 4]
+    left = len(raw) - off
+    if tag == b"QCK2":
+        if left < _CHUNK.size:
+            return _Record("truncated", 0, note=f"incomplete chunk header ({left} bytes)")
+        _, n_rows, n_cols, crc, hcrc = _CHUNK.unpack_from(raw, off)
+        if zlib.crc32(raw[off : off + 16]) != hcrc or n_cols != n_cols_expected:
+            return _Record("bad", 0, note="chunk header checksum or width mismatch")
+        size = n_rows * n_cols * 8
+        payload = raw[off + _CHUNK.size : off + _CHUNK.size + size]
+        if len(payload) < size:
+            return _Record("truncated", 0, note=f"{len(payload)} of {size} bytes ({n_rows} rows declared, {len(payload) // (8 * n_cols)} complete rows dropped)")
+        if zlib.crc32(payload) != crc:
+            return _Record("chunk", _CHUNK.size + size, None, note=f"corrupt chunk at byte {off} ({n_rows} rows): payload checksum mismatch; skipped")
+        return _Record("chunk", _CHUNK.size + size, np.frombuffer(payload, dtype="<f8").reshape(n_rows, n_cols))
+    if tag == b"QCK1" and old_format:
+        if left < _CHUNK1.size:
+            return _Record("truncated", 0, note=f"incomplete chunk header ({left} bytes)")
+        _, n_rows, n_cols, crc = _CHUNK1.unpack_from(raw, off)
+        if n_cols != n_cols_expected:
+            return _Record("bad", 0, note="chunk width mismatch")
+        size = n_rows * n_cols * 8
+        payload = raw[off + _CHUNK1.size : off + _CHUNK1.size + size]
+        if len(payload) < size:
+            return _Record("truncated", 0, note=f"{len(payload)} of {size} bytes ({n_rows} rows declared, {len(payload) // (8 * n_cols)} complete rows dropped)")
+        if zlib.crc32(payload) != crc:  # no header checksum: payload or header, cannot tell
+            return _Record("bad", 0, note="chunk checksum mismatch")
+        return _Record("chunk", _CHUNK1.size + size, np.frombuffer(payload, dtype="<f8").reshape(n_rows, n_cols))
+    if tag == b"QEND":
+        if left < _REC.size:
+            return _Record("truncated", 0, note="truncated end record")
+        _, length, crc = _REC.unpack_from(raw, off)
+        body = raw[off + _REC.size : off + _REC.size + length]
+        if len(body) != length:
+            return _Record("truncated", 0, note="truncated end record")
+        if zlib.crc32(body) != crc:
+            return _Record("bad", 0, note="corrupt end record")
+        try:
+            end = json.loads(body)
+        except ValueError:
+            return _Record("bad", 0, note="end record is not JSON")
+        return _Record("end", _REC.size + length, end=end if isinstance(end, dict) else {"end": end})
+    return _Record("bad", 0, note="unrecognised data")
+
+
+def _next_valid(raw: bytes, start: int, n_cols: int, old_format: bool):
+    """Offset and record of the first verified chunk or end record at or after ``start``."""
+    tags = _TAGS if old_format else (b"QCK2", b"QEND")
+    pos = {t: raw.find(t, start) for t in tags}
+    while True:
+        live = [p for p in pos.values() if p >= 0]
+        if not live:
+            return None, None
+        off = min(live)
+        rec = _parse_at(raw, off, n_cols, old_format)
+        if rec.kind in ("chunk", "end") and (rec.rows is not None or rec.kind == "end"):
+            return off, rec
+        tag = raw[off : off + 4]
+        pos[tag] = raw.find(tag, off + 1)
+
+
+def read_log(path) -> LogData:
+    """Read a rig log, tolerating damage (reported in ``problems``): a truncated tail, corrupt
+    chunks (skipped), corrupt headers or unrecognised bytes (skipped up to the next record whose
+    checksum verifies).
+
+    Raises ``ValueError`` only when the file is not a rig log at all (bad magic or header),
+    is not a regular file, or is larger than ``MAX_LOG_BYTES``.
     """
     path = resolve_log_path(path)
-    with open(path, "rb") as fh:
-        raw = fh.read()
+    raw = read_bytes_bounded(path, MAX_LOG_BYTES)
     if not raw.startswith(MAGIC):
         raise ValueError(f"{path}: not a qcar rig log (bad magic)")
     off = len(MAGIC)
@@ -196,49 +288,43 @@ def read_log(path) -> LogData:
     body = raw[off + _REC.size : off + _REC.size + length]
     if tag != b"QHDR" or len(body) != length or zlib.crc32(body) != crc:
         raise ValueError(f"{path}: corrupt header")
-    header = json.loads(body)
+    try:
+        header = json.loads(body)
+    except ValueError:
+        raise ValueError(f"{path}: corrupt header (not JSON)") from None
+    if not isinstance(header, dict):
+        raise ValueError(f"{path}: corrupt header (not a JSON object)")
     columns = tuple(header.get("columns", COLUMNS))
+    old_format = header.get("log_format", 1) < 2
     off += _REC.size + length
     blocks, problems, end = [], [], None
     n_chunks = 0
     while off < len(raw):
-        tag = raw[off : off + 4]
-        if tag == b"QCK1":
-            if len(raw) - off < _CHUNK.size:
-                problems.append(f"truncated last chunk at byte {off}: incomplete chunk header ({len(raw) - off} bytes)")
-                break
-            _, n_rows, n_cols, crc = _CHUNK.unpack_from(raw, off)
-            size = n_rows * n_cols * 8
-            payload = raw[off + _CHUNK.size : off + _CHUNK.size + size]
-            if len(payload) < size:
-                problems.append(
-                    f"truncated last chunk at byte {off}: {len(payload)} of {size} bytes "
-                    f"({n_rows} rows declared, {len(payload) // (8 * max(n_cols, 1))} complete rows dropped)"
-                )
-                break
-            if zlib.crc32(payload) != crc or n_cols != len(columns):
-                problems.append(f"corrupt chunk at byte {off} ({n_rows} rows): checksum or width mismatch; skipped")
+        rec = _parse_at(raw, off, len(columns), old_format)
+        if rec.kind == "chunk":
+            if rec.rows is None:
+                problems.append(rec.note)
             else:
-                blocks.append(np.frombuffer(payload, dtype="<f8").reshape(n_rows, n_cols))
+                blocks.append(rec.rows)
                 n_chunks += 1
-            off += _CHUNK.size + size
-        elif tag == b"QEND":
-            if len(raw) - off < _REC.size:
-                problems.append(f"truncated end record at byte {off}")
-                break
-            _, length, crc = _REC.unpack_from(raw, off)
-            body = raw[off + _REC.size : off + _REC.size + length]
-            if len(body) != length or zlib.crc32(body) != crc:
-                problems.append(f"truncated or corrupt end record at byte {off}")
-                break
-            end = json.loads(body)
-            off += _REC.size + length
+            off += rec.size
+            continue
+        if rec.kind == "end":
+            end = rec.end
+            off += rec.size
             if off < len(raw):
                 problems.append(f"{len(raw) - off} unexpected bytes after the end record")
             break
-        else:
-            problems.append(f"unrecognised data at byte {off} ({len(raw) - off} bytes); stopped reading")
+        # truncated or bad: is there a verified record further on?
+        nxt, _ = _next_valid(raw, off + 1, len(columns), old_format)
+        if nxt is None:
+            if rec.kind == "truncated":
+                problems.append(f"truncated last chunk at byte {off}: {rec.note}" if "end record" not in rec.note else f"{rec.note} at byte {off}")
+            else:
+                problems.append(f"{rec.note} at byte {off} ({len(raw) - off} bytes, no valid record after it); stopped reading")
             break
+        problems.append(f"{rec.note} at byte {off}: skipped {nxt - off} bytes to the next valid record at byte {nxt}")
+        off = nxt
     data = np.concatenate(blocks) if blocks else np.zeros((0, len(columns)))
     if end is None and not problems:
         problems.append("no end record: the run did not stop in order (crash or kill)")

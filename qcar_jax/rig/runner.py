@@ -20,7 +20,12 @@ States (``STATES`` in :mod:`qcar_jax.rig.log`):
   ``ramp_s``), step multipliers from ``control.mu_schedule``.
 * **ramp_down** — weights frozen; the displacement command is faded to zero by a raised
   cosine over ``ramp_down_s`` (≤ 0.5 s) — after the control phase, on a fault, or on
-  SIGINT/SIGTERM.
+  SIGINT/SIGTERM/SIGHUP.
+
+Whatever else goes wrong inside the loop — any exception, in any state — the runner fades the
+command to zero from where it is over ``ramp_down_s`` on the backend's clock (weights, watchdog
+and adaptation abandoned), logs those samples, writes the end record with stop reason
+``error`` and the exception, and raises :class:`RigError` (one line).
 * **stopped** — command 0 for ``stopped_s``, then the run ends.
 
 Actuator reality: the model input is road *velocity*; the actuator takes a *displacement*.
@@ -53,15 +58,38 @@ import time
 
 import numpy as np
 
+from qcar_jax.io import short_repr
 from qcar_jax.rig import fxlms, lms, schedules
 from qcar_jax.rig.log import STATES, LogWriter
 from qcar_jax.rig.plant_numpy import shaped_noise
 
-__all__ = ["RigOptions", "Runner", "Plan", "FAULTS", "IDLE", "IDENTIFY", "HOLD", "CONTROL", "RAMP_DOWN", "STOPPED"]
+__all__ = ["RigOptions", "Runner", "RigError", "Plan", "FAULTS", "STOP_SIGNALS", "min_desired_samples", "IDLE", "IDENTIFY", "HOLD", "CONTROL", "RAMP_DOWN", "STOPPED"]
 
 IDLE, IDENTIFY, HOLD, CONTROL, RAMP_DOWN, STOPPED = range(6)
 FAULTS = ("divergence", "non_finite", "over_range", "clipping", "lost_samples")
 CLIP_STROKE, CLIP_VELOCITY, CLIP_DRIVE = 1, 2, 4
+#: signals that start the orderly ramp-down (SIGHUP: the terminal or the SSH session closed)
+STOP_SIGNALS = tuple(getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, name))
+MIN_DESIRED_S = 0.5  # a desired signal shorter than this (or than the controller) is rejected
+MAX_RUN_SAMPLES = 4_000_000  # samples of any phase (about 66 min at 1 kHz); as qcar_jax.settings
+
+
+class RigError(RuntimeError):
+    """The loop stopped on an exception, after ramping the command to zero and finishing the log.
+
+    ``summary``: the run's summary dict when it could still be made (else None)."""
+
+    def __init__(self, message: str, summary: dict | None = None):
+        super().__init__(message)
+        self.summary = summary
+
+
+def min_desired_samples(settings: dict) -> int:
+    """The shortest desired signal a run accepts [samples]: ``control.n_taps + control.delay``
+    (the controller's tap line filled and the delayed error defined) and at least
+    ``MIN_DESIRED_S`` of signal."""
+    ctrl = settings["control"]
+    return max(int(ctrl["n_taps"]) + int(ctrl["delay"]), int(math.ceil(MIN_DESIRED_S * float(settings["fs"]))))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -96,28 +124,48 @@ class RigOptions:
     rms_window: int = 10000  # samples of the final window for RMS metrics (§6.3.3)
     seed: int = 0  # [--seed] excitation noise
 
+    #: field -> (low, high, low allowed): the sane range of each number (None: unbounded)
+    RANGES = {
+        "stroke_m": (0.0, 0.25, False),  # ≤ 250 mm
+        "velocity_limit_m_s": (0.0, 5.0, False),
+        "drift_corner_hz": (0.0, 10.0, True),
+        "ramp_s": (0.0, 60.0, True),
+        "ramp_down_s": (0.0, 0.5, False),  # a fault must reach zero within 0.5 s
+        "idle_s": (0.0, 60.0, True),
+        "hold_s": (0.0, 600.0, True),
+        "stopped_s": (0.0, 60.0, True),
+        "id_duration_s": (0.0, 3600.0, False),
+        "control_duration_s": (0.0, 3600.0, False),
+        "accel_range_g": (0.0, 1000.0, False),
+        "divergence_db": (0.0, 200.0, False),
+        "watch_tau_s": (0.0, 600.0, False),
+        "watch_min_tau_s": (0.0, 3600.0, False),
+        "watch_delay_s": (0.0, 3600.0, True),
+        "clip_fraction": (0.0, 1.0, False),
+        "clip_tau_s": (0.0, 600.0, False),
+        "max_silence_s": (0.0, 10.0, False),
+        "signal_floor_g2": (0.0, None, False),
+        "divergence_floor_db": (None, None, False),
+        "nlms_eps": (0.0, None, False),
+    }
+    INT_RANGES = {"max_lost_burst": (1, 100_000), "rms_window": (1, MAX_RUN_SAMPLES), "seed": (0, 2**63 - 1)}
+
     def __post_init__(self):
-        positive = ("stroke_m", "velocity_limit_m_s", "ramp_down_s", "accel_range_g", "divergence_db", "watch_tau_s", "watch_min_tau_s", "clip_tau_s", "max_silence_s", "signal_floor_g2", "nlms_eps")
-        for name in positive:
+        for name, (lo, hi, lo_ok) in self.RANGES.items():
             v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
-        for name in ("drift_corner_hz", "ramp_s", "idle_s", "hold_s", "stopped_s", "watch_delay_s"):
+            if v is None and name in ("id_duration_s", "control_duration_s"):
+                continue
+            ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+            ok = ok and (lo is None or v > lo or (lo_ok and v == lo)) and (hi is None or v <= hi)
+            if not ok:
+                low = "" if lo is None else (f"[{lo:g}" if lo_ok else f"({lo:g}")
+                rng = f"a finite number in {low}, {hi:g}]" if hi is not None else (f"a finite number {'>=' if lo_ok else '>'} {lo:g}" if lo is not None else "a finite number")
+                why = " s (a fault must reach zero within 0.5 s)" if name == "ramp_down_s" else ""
+                raise ValueError(f"{name} must be {rng}{why}, got {short_repr(v)}")
+        for name, (lo, hi) in self.INT_RANGES.items():
             v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
-        if self.ramp_down_s > 0.5:
-            raise ValueError(f"ramp_down_s must be <= 0.5 s (a fault must reach zero within 0.5 s), got {self.ramp_down_s!r}")
-        for name in ("id_duration_s", "control_duration_s"):
-            v = getattr(self, name)
-            if v is not None and not (math.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be > 0, got {v!r}")
-        if not 0 < self.clip_fraction <= 1:
-            raise ValueError(f"clip_fraction must be in (0, 1], got {self.clip_fraction!r}")
-        for name in ("max_lost_burst", "rms_window"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+            if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+                raise ValueError(f"{name} must be an integer in [{lo}, {hi}], got {short_repr(v)}")
 
 
 def _ramp_in(n: int, n_ramp: int) -> np.ndarray:
@@ -194,6 +242,14 @@ class Runner:
             raise ValueError(f"desired must have shape (n, 2) [sprung, unsprung] in G, got {desired.shape}")
         if not np.all(np.isfinite(desired)):
             raise ValueError("desired contains non-finite values")
+        if ctrl["delay"] >= ctrl["n_taps"]:
+            raise ValueError(f"control.delay: must be < control.n_taps = {ctrl['n_taps']}, got {ctrl['delay']}")
+        n_min = min_desired_samples(s)
+        if desired.shape[0] < n_min:
+            raise ValueError(f"desired: {desired.shape[0]} samples is too short; at least {n_min} samples ({n_min / fs:g} s at {fs:g} Hz): "
+                             f"control.n_taps + control.delay = {ctrl['n_taps'] + ctrl['delay']} and at least {MIN_DESIRED_S:g} s")
+        if not np.any(desired):
+            raise ValueError("desired: the signal is all zeros")
         n_ramp = int(round(o.ramp_s * fs))
         if models is not None:
             models = np.array(models, dtype=float)
@@ -206,6 +262,8 @@ class Runner:
         else:
             dur = o.id_duration_s if o.id_duration_s is not None else ident["duration_s"]
             n_id = int(round(dur * fs))
+            if n_id > MAX_RUN_SAMPLES:
+                raise ValueError(f"identification.duration_s (--id-duration) = {dur:g} s is {n_id} samples at {fs:g} Hz; at most {MAX_RUN_SAMPLES}")
             if n_id < 2 * n_ramp + 1:
                 raise ValueError(f"identification.duration_s (--id-duration) = {dur:g} s must exceed twice the ramp (--ramp-s) = 2 × {o.ramp_s:g} s")
             rng = np.random.default_rng(o.seed)
@@ -218,6 +276,8 @@ class Runner:
         n_c = int(round((o.control_duration_s if o.control_duration_s is not None else desired.shape[0] / fs) * fs))
         if n_c < 1:
             raise ValueError("control duration must be at least one sample")
+        if n_c > MAX_RUN_SAMPLES:
+            raise ValueError(f"control duration (--duration, default the desired signal's length) is {n_c} samples at {fs:g} Hz; at most {MAX_RUN_SAMPLES}")
         reps = -(-n_c // desired.shape[0])
         played = np.tile(desired, (reps, 1))[:n_c] * _ramp_in(n_c, n_ramp)[:, None]
         ref = fxlms.reference_signal(played, ctrl["reference"])
@@ -251,7 +311,7 @@ class Runner:
 
     # ------------------------------------------------------------------ signals
     def request_stop(self, signum=signal.SIGINT) -> None:
-        """Ask for an orderly ramp-down (what SIGINT / SIGTERM do)."""
+        """Ask for an orderly ramp-down (what SIGINT / SIGTERM / SIGHUP do)."""
         self._stop_signal = signum
 
     def _on_signal(self, signum, frame):
@@ -332,6 +392,7 @@ class Runner:
 
                 fd, log_path = tempfile.mkstemp(prefix="qcar-rig-", suffix=".log")
                 os.close(fd)
+                os.remove(log_path)  # the writer creates it exclusively
             else:
                 log_path = self.log_path
             header = {
@@ -381,7 +442,7 @@ class Runner:
         # install signal handlers (main thread only)
         old_handlers = {}
         if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
+            for sig in STOP_SIGNALS:
                 old_handlers[sig] = signal.signal(sig, self._on_signal)
         gc_was_enabled = gc.isenabled()
         gc.disable()
@@ -392,6 +453,8 @@ class Runner:
         perf = time.perf_counter_ns
         zero2 = (0.0, 0.0)
         silence_ticks = max(1, int(round(getattr(backend, "timeout_s", dt) * fs)))
+        error = None
+        self.error = None
         try:
             t_last_sample = perf() / 1e9
             while True:
@@ -604,10 +667,15 @@ class Runner:
                 elif st_cmd == STOPPED:
                     if seq - state_start + 1 >= pl.n_stopped and cmd == 0.0:
                         break
+        except BaseException as exc:  # whatever failed, the actuator comes back to zero from where it is
+            error = exc
+            self.error = {"state": STATES[state], "seq": last_seq, "t_s": last_seq * dt, "command_m": cmd,
+                          "exception": type(exc).__name__, "detail": " ".join(str(exc).split())[:200]}
+            self.stop_reason = "error"
+            cmd = self._ramp_after_error(cmd, last_seq, seq0, writer, counts, (compute, latency, states_log), t0_wall)
         finally:
             try:
-                backend.close()
-                writer.flush()  # on a crash in the loop the log keeps every sample so far
+                self._close_after_run(writer, error, counts)
             finally:
                 for sig, h in old_handlers.items():
                     signal.signal(sig, h)
@@ -620,11 +688,27 @@ class Runner:
         self._compute = np.asarray(compute)
         self._latency = np.asarray(latency)
         self._states = np.asarray(states_log, dtype=np.int8)
-        summary = self._summary(time.perf_counter() - t0_wall)
-        writer.close({"stop_reason": summary["stop_reason"], "faults": self.faults, "counts": counts, "rows": writer.rows_written + writer.pending_rows})
+        if error is not None:
+            if not isinstance(error, Exception):  # KeyboardInterrupt, SystemExit: after the ramp, as they were
+                raise error
+            e = self.error
+            where = f"log {self.log_path}" if self.log_path is not None else "no log kept"
+            message = (f"stopped by an error in state {e['state']} at t = {e['t_s']:.3f} s: {e['exception']}: {e['detail']}; "
+                       f"the command was ramped to zero from {e['command_m'] * 1e3:.3g} mm ({where})")
+            try:
+                summary = self._finish(self._summary(time.perf_counter() - t0_wall), log_path)
+                summary["error"] = e
+            except Exception:  # noqa: BLE001 - the run is over and logged; the summary is a bonus
+                summary = None
+            raise RigError(message, summary) from error
+        return self._finish(self._summary(time.perf_counter() - t0_wall), log_path)
+
+    def _finish(self, summary: dict, log_path: str) -> dict:
+        """Add the metrics read back from the log to ``summary``."""
         from qcar_jax.rig.log import read_log
         from qcar_jax.rig.summary import phase_metrics
 
+        o = self.options
         log = read_log(log_path)
         metrics = {"identify": phase_metrics(log, "identify", o.rms_window), "control": phase_metrics(log, "control", o.rms_window)}
         summary["metrics"] = metrics
@@ -639,6 +723,112 @@ class Runner:
         else:
             summary["log"] = log_path
         return summary
+
+    def _close_after_run(self, writer, error, counts: dict) -> None:
+        """Close the backend, then finish the log with the end record. After an error in the
+        loop a failure here is recorded in the error, not raised over it."""
+
+        def end_record():
+            end = {"stop_reason": self.stop_reason or "completed", "faults": self.faults, "counts": counts, "rows": writer.rows_written}
+            if error is not None:
+                end["error"] = self.error
+            writer.close(end)
+
+        steps = (("closing the backend", self.backend.close), ("writing the log", writer.flush), ("writing the end record", end_record))
+        for what, step in steps:
+            try:
+                step()
+            except Exception as exc:  # noqa: BLE001
+                if error is None:
+                    raise
+                self.error.setdefault("also", []).append(f"{what}: {type(exc).__name__}: {short_repr(str(exc), 120)}")
+
+    def _ramp_after_error(self, cmd: float, last_seq: int, seq0, writer, counts: dict, timing_lists, t0_wall: float) -> float:
+        """After an exception in the loop: fade the command from ``cmd`` to zero by the raised
+        cosine of the ramp-down over ``ramp_down_s`` (velocity-limited; then at the velocity
+        limit until it is zero), on the backend's clock, and hold 0 for ``stopped_s`` — logging
+        each sample. Every backend or log call may fail again: it is tried once per sample and
+        the ramp goes on regardless (paced by the wall clock when the backend cannot read).
+        Returns the last command written."""
+        pl, o = self.plan, self.options
+        backend = self.backend
+        dt = 1.0 / pl.fs
+        n_rd = pl.n_ramp_down
+        dx_max = o.velocity_limit_m_s * dt
+        x0 = cmd if math.isfinite(cmd) else 0.0
+        gains = 0.5 * (1.0 + np.cos(np.pi * (np.arange(n_rd) + 1) / n_rd))
+        gains[-1] = 0.0
+        n_max = n_rd + int(math.ceil(abs(x0) / dx_max)) + pl.n_stopped + 1
+        silence_ticks = max(1, int(round(getattr(backend, "timeout_s", dt) * pl.fs)))
+        compute, latency, states_log = timing_lists
+        j = 0
+        zero_run = 0
+        seq = last_seq
+        perf = time.perf_counter_ns
+
+        def log_row(row):
+            try:
+                writer.append(row)
+                writer.maybe_flush()
+            except Exception:  # noqa: BLE001 - the log failing must not stop the ramp
+                pass
+
+        if last_seq >= 0 and writer.rows_written + writer.pending_rows < counts["samples"]:
+            # the sample being processed when it failed: the command is held for it
+            try:
+                backend.write(cmd)
+            except Exception:  # noqa: BLE001
+                pass
+            log_row((last_seq, last_seq * dt, RAMP_DOWN, math.nan, math.nan, 0.0, 0.0, 0.0, 0.0, 0.0, cmd, 0, 0, 0.0, 0.0, 0.0, perf() * 1e-9 - t0_wall))
+            states_log.append(RAMP_DOWN)
+            compute.append(0.0)
+            latency.append(0.0)
+        for _ in range(n_max):
+            t_in = perf()
+            read_failed = False
+            try:
+                sample = backend.read()
+            except Exception:  # noqa: BLE001 - keep ramping on the wall clock
+                sample, read_failed = None, True
+                time.sleep(dt)
+            lost = 0
+            if sample is None:
+                ys = yu = math.nan
+                seq += 1
+                j += 1 if read_failed else silence_ticks
+            else:
+                s_raw, ys, yu = sample
+                if seq0 is None:
+                    seq0 = s_raw
+                new = s_raw - seq0
+                lost = max(0, new - seq - 1)
+                seq = max(new, seq + 1)
+                j += 1 + lost
+                counts["samples"] += 1
+            target = x0 * float(gains[j - 1]) if j - 1 < n_rd else 0.0
+            dx = target - cmd
+            clip = 0
+            if dx > dx_max:
+                target, clip = cmd + dx_max, CLIP_VELOCITY
+            elif dx < -dx_max:
+                target, clip = cmd - dx_max, CLIP_VELOCITY
+            cmd = target
+            t_w = perf()
+            try:
+                backend.write(cmd)
+            except Exception:  # noqa: BLE001 - a target that holds the last command ramps on its own silence timeout
+                pass
+            t_done = perf()
+            state = RAMP_DOWN if j < n_rd or cmd != 0.0 else STOPPED
+            zero_run = zero_run + 1 if state == STOPPED else 0
+            c_us = (t_done - t_in - (t_done - t_w)) * 1e-3
+            compute.append(c_us)
+            latency.append((t_done - t_in) * 1e-3)
+            states_log.append(state)
+            log_row((seq, seq * dt, state, ys, yu, 0.0, 0.0, 0.0, 0.0, 0.0, cmd, clip, lost, c_us, (t_done - t_in) * 1e-3, (t_done - t_w) * 1e-3, t_done * 1e-9 - t0_wall))
+            if zero_run >= pl.n_stopped:
+                break
+        return cmd
 
     # ------------------------------------------------------------------ summary
     def _summary(self, wall_s: float) -> dict:
