@@ -113,11 +113,15 @@ def test_udp_stalled_target_faults_and_everything_stops(tmp_path, settings_file)
 
 
 def test_wire_format_round_trip():
-    data = backends.pack_sample(7, 0.25, -1.5, 6, backends.STATUS_OVERRUN)
-    assert backends.unpack_sample(data) == (7, 0.25, -1.5, 6, backends.STATUS_OVERRUN)
-    assert backends.unpack_sample(b"junk") is None
-    assert backends.unpack_command(backends.pack_command(9, -0.001, backends.CMD_BYE)) == (9, -0.001, backends.CMD_BYE)
-    assert backends.unpack_command(data) is None  # a sample is not a command
+    from qcar_jax.rig import wire
+
+    sess = wire.Session(wire.new_nonce())
+    data = sess.pack_sample(7, 0.25, -1.5, 6, wire.STATUS_OVERRUN)
+    assert sess.unpack_sample(data) == (7, 0.25, -1.5, 6, wire.STATUS_OVERRUN)
+    assert sess.unpack_sample(b"junk") is None
+    assert sess.unpack_command(sess.pack_command(9, -0.001, wire.CMD_BYE)) == (9, -0.001, wire.CMD_BYE)
+    assert sess.unpack_command(data) is None  # a sample is not a command
+    assert wire.Session(wire.new_nonce()).unpack_sample(data) is None  # another session's sample
 
 
 def test_udp_backend_without_target_fails_cleanly():

@@ -20,7 +20,8 @@ Backends:
   :mod:`qcar_jax.rig.plant_numpy`) paced in real time at ``fs`` or, with ``pacing="fast"``,
   as fast as the loop runs.
 * :class:`UDPBackend` — one datagram per sample each way with a real-time target
-  (``qcar rig-sim-server`` plays one); sequence numbers, timeouts, loss counting.
+  (``qcar rig-sim-server`` plays one) after a session handshake, optionally authenticated
+  with a shared key (:mod:`qcar_jax.rig.wire`); sequence numbers, timeouts, loss counting.
 * :class:`DAQmxBackend` — NI-DAQmx hardware-timed single-point I/O (import-guarded; tested
   against a fake driver).
 """
@@ -28,24 +29,12 @@ Backends:
 from __future__ import annotations
 
 import socket
-import struct
 import time
 from typing import Protocol
 
-__all__ = [
-    "Backend",
-    "SimBackend",
-    "UDPBackend",
-    "DAQmxBackend",
-    "SAMPLE_FMT",
-    "COMMAND_FMT",
-    "pack_sample",
-    "unpack_sample",
-    "pack_command",
-    "unpack_command",
-    "CMD_HELLO",
-    "CMD_BYE",
-]
+from qcar_jax.rig import wire
+
+__all__ = ["Backend", "SimBackend", "UDPBackend", "DAQmxBackend"]
 
 
 class Backend(Protocol):
@@ -142,106 +131,103 @@ class SimBackend:
         return {"backend": "sim", "pacing": self.pacing, "samples": self._seq + 1, "lost": self.lost}
 
 
-# --------------------------------------------------------------------------- udp wire format
-
-SAMPLE_MAGIC = b"QCS1"
-COMMAND_MAGIC = b"QCC1"
-#: target → host: magic, seq, sprung [G], unsprung [G], seq of the command applied (−1: none), status bits
-SAMPLE_FMT = struct.Struct("<4sQddqI")
-#: host → target: magic, seq (of the sample it answers), displacement [m], flags
-COMMAND_FMT = struct.Struct("<4sQdI")
-CMD_HELLO = 1  # flags: a host announces itself (seq ignored)
-CMD_BYE = 2  # flags: the host is done; the target ramps to zero and stops
-STATUS_OVERRUN = 1  # status: the target missed its own tick
-STATUS_HOLDING = 2  # status: the target is holding / ramping down on host silence
-
-
-def pack_sample(seq: int, sprung_g: float, unsprung_g: float, applied: int = -1, status: int = 0) -> bytes:
-    return SAMPLE_FMT.pack(SAMPLE_MAGIC, seq, sprung_g, unsprung_g, applied, status)
-
-
-def unpack_sample(data: bytes):
-    """``(seq, sprung_g, unsprung_g, applied_cmd_seq, status)`` or None for a foreign datagram."""
-    if len(data) != SAMPLE_FMT.size or data[:4] != SAMPLE_MAGIC:
-        return None
-    _, seq, s, u, applied, status = SAMPLE_FMT.unpack(data)
-    return seq, s, u, applied, status
-
-
-def pack_command(seq: int, displacement_m: float, flags: int = 0) -> bytes:
-    return COMMAND_FMT.pack(COMMAND_MAGIC, seq, displacement_m, flags)
-
-
-def unpack_command(data: bytes):
-    """``(seq, displacement_m, flags)`` or None for a foreign datagram."""
-    if len(data) != COMMAND_FMT.size or data[:4] != COMMAND_MAGIC:
-        return None
-    _, seq, x, flags = COMMAND_FMT.unpack(data)
-    return seq, x, flags
+# --------------------------------------------------------------------------- udp
 
 
 class UDPBackend:
-    """Host side of the one-datagram-per-sample protocol.
+    """Host side of the one-datagram-per-sample protocol (:mod:`qcar_jax.rig.wire`).
 
-    The target owns the clock: each tick it samples the accelerometers and sends
-    ``(seq, sprung, unsprung, applied, status)``; the host answers with the command for that
-    ``seq``; the target applies the newest command it has from its next tick on. ``read``
-    returns the next sample with a higher ``seq`` (older, duplicated or foreign datagrams are
-    dropped and counted), or None after ``timeout_s`` of silence.
+    ``open`` performs the session handshake (hello with a fresh nonce until the target's
+    welcome echoes it; a refusal — busy with another host, key mismatch — is a
+    ``ConnectionError`` saying so), then waits for the first sample. The target owns the clock:
+    each tick it samples the accelerometers and sends ``(seq, sprung, unsprung, applied,
+    status)``; the host answers with the command for that ``seq``; the target applies the
+    newest command it has from its next tick on. ``read`` returns the next sample of this
+    session with a higher ``seq`` (older, duplicated, foreign or forged datagrams are dropped
+    and counted), or None after ``timeout_s`` of silence.
 
     Args: ``host``, ``port`` of the target; ``fs`` [Hz]; ``timeout_s`` per read;
-    ``connect_timeout_s`` for the first sample after the hello.
+    ``connect_timeout_s`` for the handshake and the first sample; ``key``: the shared key
+    (bytes, :func:`qcar_jax.rig.wire.load_key`) or None.
     """
 
-    def __init__(self, host: str = "127.0.0.1", port: int = 15000, fs: float = 1000.0, timeout_s: float = 0.05, connect_timeout_s: float = 5.0):
+    def __init__(self, host: str = "127.0.0.1", port: int = 15000, fs: float = 1000.0, timeout_s: float = 0.05, connect_timeout_s: float = 5.0, key: bytes | None = None):
         self.host, self.port, self.fs = host, int(port), float(fs)
         self.timeout_s = float(timeout_s)
         self.connect_timeout_s = float(connect_timeout_s)
+        self.key = key
         self._sock = None
+        self._session = None
         self._last_seq = -1
         self._last_sent = -1
         self.received = 0
         self.lost = 0
         self.stale = 0
+        self.rejected = 0
         self.timeouts = 0
         self.commands_not_applied = 0
         self.target_overruns = 0
+        self.target_limited = 0
         self._last_applied = -1
+        self._pending = None
+
+    def _handshake(self, sock, deadline: float) -> wire.Session:
+        host_nonce = wire.new_nonce()
+        hello = wire.pack_hello(host_nonce, self.key)
+        sock.settimeout(0.05)
+        while True:
+            try:
+                sock.send(hello)
+                data = sock.recv(wire.MAX_DATAGRAM)
+            except TimeoutError:
+                data = None
+            except ConnectionRefusedError:  # ICMP: nothing listens there (yet)
+                data = None
+                time.sleep(0.05)
+            if data is not None:
+                session_nonce = wire.unpack_welcome(data, host_nonce, self.key)
+                if session_nonce is not None:
+                    return wire.Session(session_nonce, self.key)
+                reason = wire.unpack_refuse(data, host_nonce)
+                if reason is not None:
+                    raise ConnectionError(f"the rig target at udp://{self.host}:{self.port} refused the session: {wire.REFUSE_REASONS.get(reason, f'reason {reason}')}")
+                self.rejected += 1
+            if time.monotonic() > deadline:
+                raise ConnectionError(f"no rig target answered at udp://{self.host}:{self.port} within {self.connect_timeout_s:g} s")
 
     def open(self) -> None:
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
-        sock.connect((self.host, self.port))
-        self._sock = sock
-        deadline = time.monotonic() + self.connect_timeout_s
-        # announce ourselves until the first sample arrives
-        while True:
-            sock.send(pack_command(0, 0.0, CMD_HELLO))
-            sock.settimeout(0.05)
-            try:
-                data = sock.recv(64)
-            except TimeoutError:
-                data = None
-            except ConnectionRefusedError:
-                data = None
-                time.sleep(0.05)
-            if data is not None and unpack_sample(data) is not None:
-                self._pending = data
-                break
-            if time.monotonic() > deadline:
-                sock.close()
-                self._sock = None
-                raise ConnectionError(f"no rig target answered at udp://{self.host}:{self.port} within {self.connect_timeout_s:g} s")
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+            sock.connect((self.host, self.port))  # the kernel drops datagrams from any other address
+            deadline = time.monotonic() + self.connect_timeout_s
+            session = self._handshake(sock, deadline)
+            # the first sample of the session
+            while True:
+                try:
+                    data = sock.recv(wire.MAX_DATAGRAM)
+                except (TimeoutError, ConnectionRefusedError):
+                    data = None
+                if data is not None and session.unpack_sample(data) is not None:
+                    self._pending = data
+                    break
+                if time.monotonic() > deadline:
+                    raise ConnectionError(f"the rig target at udp://{self.host}:{self.port} accepted the session but sent no sample within {self.connect_timeout_s:g} s")
+        except BaseException:
+            sock.close()
+            raise
         sock.settimeout(self.timeout_s)
+        self._sock, self._session = sock, session
 
     def read(self):
         sock = self._sock
+        session = self._session
         while True:
             if self._pending is not None:
                 data, self._pending = self._pending, None
             else:
                 try:
-                    data = sock.recv(64)
+                    data = sock.recv(wire.MAX_DATAGRAM)
                 except TimeoutError:
                     self.timeouts += 1
                     return None
@@ -250,8 +236,11 @@ class UDPBackend:
                     self.timeouts += 1
                     time.sleep(self.timeout_s)
                     return None
-            msg = unpack_sample(data)
-            if msg is None or msg[0] <= self._last_seq:
+            msg = session.unpack_sample(data)
+            if msg is None:
+                self.rejected += 1
+                continue
+            if msg[0] <= self._last_seq:
                 self.stale += 1
                 continue
             seq, s, u, applied, status = msg
@@ -259,8 +248,10 @@ class UDPBackend:
                 self.lost += seq - self._last_seq - 1
             self._last_seq = seq
             self.received += 1
-            if status & STATUS_OVERRUN:
+            if status & wire.STATUS_OVERRUN:
                 self.target_overruns += 1
+            if status & wire.STATUS_LIMITED:
+                self.target_limited += 1
             if applied < seq - 1 and self._last_sent >= seq - 1:
                 # the command answering seq−1 did not reach the target in time
                 self.commands_not_applied += 1
@@ -270,7 +261,7 @@ class UDPBackend:
     def write(self, displacement_m: float) -> None:
         self._last_sent = self._last_seq
         try:
-            self._sock.send(pack_command(self._last_seq, displacement_m))
+            self._sock.send(self._session.pack_command(self._last_seq, displacement_m))
         except ConnectionRefusedError:
             pass
 
@@ -278,7 +269,7 @@ class UDPBackend:
         if self._sock is not None:
             for _ in range(3):
                 try:
-                    self._sock.send(pack_command(max(self._last_seq, 0), 0.0, CMD_BYE))
+                    self._sock.send(self._session.pack_command(max(self._last_seq, 0), 0.0, wire.CMD_BYE))
                 except OSError:
                     pass
             self._sock.close()
@@ -288,15 +279,16 @@ class UDPBackend:
         return {
             "backend": "udp",
             "target": f"{self.host}:{self.port}",
+            "authenticated": self.key is not None,
             "received": self.received,
             "lost": self.lost,
             "stale": self.stale,
+            "rejected": self.rejected,
             "timeouts": self.timeouts,
             "commands_not_applied": self.commands_not_applied,
             "target_overruns": self.target_overruns,
+            "target_limited": self.target_limited,
         }
-
-    _pending = None
 
 
 # --------------------------------------------------------------------------- NI-DAQmx

@@ -1,27 +1,48 @@
 """``qcar rig``: run the rig from exported settings — identify, hold, control — and summarise.
 
-Never imports JAX. Writes into ``--log DIR``: ``rig.log`` (every sample), ``summary.json``,
-``settings.yaml`` (the validated settings used), ``models.npz`` (the identified models),
-``controller.npz`` (the final controller). Exit status: 0 completed, 3 stopped by a fault,
-130 stopped by SIGINT/SIGTERM (after an orderly ramp-down), 2 bad input.
+Never imports JAX. Writes into ``--log DIR`` (a new or empty directory; an earlier run's
+directory only with ``--overwrite``, which first removes the files listed here):
+``rig.log`` (every sample), ``summary.json``, ``settings.yaml`` (the validated settings used),
+``models.npz`` (the identified models), ``controller.npz`` (the final controller).
+Exit status: 0 completed, 3 stopped by a fault or an error in the loop (after the ramp to
+zero), 130 stopped by SIGINT/SIGTERM/SIGHUP (after an orderly ramp-down), 2 bad input,
+1 no target answered / no driver (nothing ran).
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import io
+import math
 import os
 import sys
 import time
 
 DESIRED_COLUMNS = (("sprung", "unsprung"), ("sprung_g", "unsprung_g"))
+MAX_DESIRED_BYTES = 512 << 20  # a CSV of an hour at 1 kHz is about 150 MB
+#: what ``qcar rig`` writes into its run directory (all of it removed first by --overwrite)
+RUN_OUTPUTS = ("rig.log", "summary.json", "settings.yaml", "models.npz", "controller.npz")
+
+
+def check_range(flag: str, value, low: float, high: float, low_open: bool = False) -> float:
+    """``value`` as a float when finite and in [low, high] (``(low, high]`` with ``low_open``);
+    else ``ValueError`` naming ``flag`` and the range."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError, OverflowError):
+        v = math.nan
+    if not (math.isfinite(v) and (v > low if low_open else v >= low) and v <= high):
+        raise ValueError(f"{flag} must be a finite number in {'(' if low_open else '['}{low:g}, {high:g}], got {value}")
+    return v
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--settings", required=True, metavar="FILE", help="rig settings (best.yaml, schema qcar-rig-settings/1)")
     p.add_argument("--backend", default="sim", choices=("sim", "udp", "daqmx"), help="I/O backend (default sim)")
     p.add_argument("--duration", type=float, metavar="S", help="control duration [s] (default: the desired signal's length)")
-    p.add_argument("--log", metavar="DIR", help="run directory for rig.log and summary.json (default rig_runs/<UTC time>)")
+    p.add_argument("--log", metavar="DIR", help="run directory for rig.log and summary.json: new or empty (default rig_runs/<UTC time>)")
+    p.add_argument("--overwrite", action="store_true", help="reuse an existing --log DIR: its earlier run's files are removed first")
     p.add_argument("--desired", metavar="FILE", help="desired response: CSV with a header (columns sprung, unsprung [G]) or .npy (n, 2); "
                    "'synthetic' = shaped noise through the model (default for --backend sim)")
     p.add_argument("--desired-rms", type=float, metavar="M_S", help="synthetic desired: rms road velocity [m/s] (default: the excitation rms)")
@@ -36,6 +57,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--host", default="127.0.0.1", help="target host (default 127.0.0.1)")
     g.add_argument("--port", type=int, default=15000, help="target port (default 15000)")
     g.add_argument("--udp-timeout", type=float, default=0.05, metavar="S", help="read timeout per sample [s] (default 0.05)")
+    g.add_argument("--key-file", metavar="FILE", help="shared key: authenticate every datagram with HMAC-SHA256 (the target needs the same key)")
     g = p.add_argument_group("daqmx backend")
     g.add_argument("--daq-ai", default="Dev1/ai0,Dev1/ai1", help="accelerometer channels sprung,unsprung (default Dev1/ai0,Dev1/ai1)")
     g.add_argument("--daq-ao", default="Dev1/ao0", help="displacement command channel (default Dev1/ao0)")
@@ -63,16 +85,25 @@ def load_desired(path: str):
     """
     import numpy as np
 
+    from qcar_jax.io import decode_text, read_bytes_bounded, short_repr
+
     if not os.path.exists(path):
         raise FileNotFoundError(f"--desired: no such file {path}")
+    label = f"--desired {path}"
+    raw = read_bytes_bounded(path, MAX_DESIRED_BYTES, label)
     if path.endswith(".npy"):
         try:
-            d = np.load(path, allow_pickle=False)
+            d = np.load(io.BytesIO(raw), allow_pickle=False)
         except Exception as exc:
-            raise ValueError(f"--desired {path}: not a readable .npy file: {exc}") from None
+            why = "an object array (pickled Python objects are not loaded)" if "allow_pickle" in str(exc) else short_repr(str(exc), 120)
+            raise ValueError(f"{label}: not a readable .npy file: {why}") from None
+        if not isinstance(d, np.ndarray) or d.dtype.kind not in "iuf":
+            raise ValueError(f"{label}: must hold real numbers (float64), got dtype {getattr(d, 'dtype', type(d).__name__)}")
     else:
-        with open(path, newline="", encoding="utf-8") as fh:
-            rows = list(csv.reader(fh))
+        try:
+            rows = list(csv.reader(io.StringIO(decode_text(raw, label), newline="")))
+        except csv.Error as exc:
+            raise ValueError(f"{label}: not a readable CSV file: {short_repr(str(exc), 120)}") from None
         if len(rows) < 2:
             raise ValueError(f"--desired {path}: needs a header row and at least one data row")
         header = [h.strip().lower() for h in rows[0]]
@@ -85,17 +116,26 @@ def load_desired(path: str):
             if len(header) == 2 and not any(c.replace(".", "").replace("-", "").replace("e", "").isdigit() for c in header):
                 idx = [0, 1]
             else:
-                raise ValueError(f"--desired {path}: header {rows[0]} has no columns 'sprung' and 'unsprung' (G)")
+                raise ValueError(f"--desired {path}: the header has no columns 'sprung' and 'unsprung' (G) ({len(header)} columns)")
         try:
             d = np.array([[float(r[i]) for i in idx] for r in rows[1:] if r], dtype=float)
-        except (ValueError, IndexError) as exc:
-            raise ValueError(f"--desired {path}: non-numeric or missing value: {exc}") from None
+        except (ValueError, IndexError):
+            bad = next(k for k, r in enumerate(rows[1:], start=2) if r and not _numeric_row(r, idx))
+            raise ValueError(f"--desired {path}: line {bad}: a non-numeric or missing value in the sprung/unsprung columns") from None
     d = np.asarray(d, dtype=float)
     if d.ndim != 2 or d.shape[1] != 2 or d.shape[0] < 1:
         raise ValueError(f"--desired {path}: must be (n, 2) [sprung, unsprung] in G, got shape {d.shape}")
     if not np.all(np.isfinite(d)):
         raise ValueError(f"--desired {path}: contains non-finite values")
     return d
+
+
+def _numeric_row(row, idx) -> bool:
+    try:
+        [float(row[i]) for i in idx]
+    except (ValueError, IndexError):
+        return False
+    return True
 
 
 PLANTS = ("linear", "ideal", "rig_like")
@@ -145,11 +185,55 @@ def _options(args):
         for field, flag in (("stroke_m", "--stroke-mm"), ("velocity_limit_m_s", "--velocity-limit"), ("drift_corner_hz", "--drift-corner-hz"),
                             ("ramp_down_s", "--ramp-down-s"), ("ramp_s", "--ramp-s"), ("hold_s", "--hold-s"), ("id_duration_s", "--id-duration"),
                             ("control_duration_s", "--duration"), ("accel_range_g", "--accel-range-g"), ("divergence_db", "--divergence-db"),
-                            ("max_lost_burst", "--max-lost-burst"), ("max_silence_s", "--max-silence")):
+                            ("max_lost_burst", "--max-lost-burst"), ("max_silence_s", "--max-silence"), ("seed", "--seed")):
             if msg.startswith(field + " "):
                 msg = flag + msg[len(field):]
                 break
         raise ValueError(msg) from None
+
+
+def resolve_host(host: str, port: int) -> None:
+    """``ValueError`` naming ``--host`` / ``--port`` unless ``host:port`` is a usable IPv4 UDP address."""
+    import socket
+
+    if isinstance(port, bool) or not 1 <= port <= 65535:
+        raise ValueError(f"--port must be an integer in [1, 65535], got {port}")
+    try:
+        socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)
+    except (socket.gaierror, UnicodeError, ValueError) as exc:
+        why = exc.strerror if isinstance(exc, socket.gaierror) and exc.strerror else str(exc)
+        raise ValueError(f"--host {host[:100]}: cannot resolve to an IPv4 address: {why}") from None
+
+
+def check_run_dir(out: str, overwrite: bool) -> bool:
+    """Refuse a ``--log`` that is not a directory, or an existing non-empty one without
+    ``--overwrite``. Returns whether the directory exists (nothing is changed here)."""
+    if os.path.lexists(out) and not os.path.isdir(out):
+        raise ValueError(f"--log {out}: exists and is not a directory")
+    if not os.path.isdir(out):
+        return False
+    try:
+        entries = os.listdir(out)
+    except OSError as exc:
+        raise ValueError(f"--log {out}: cannot read the directory: {exc.strerror}") from None
+    if entries and not overwrite:
+        ours = [e for e in RUN_OUTPUTS if e in entries]
+        what = f"an earlier run ({', '.join(ours)})" if ours else f"{len(entries)} other files"
+        raise ValueError(f"--log {out}: the directory holds {what}; give a new directory, or --overwrite to replace the run")
+    for name in RUN_OUTPUTS:
+        p = os.path.join(out, name)
+        if os.path.isdir(p) and not os.path.islink(p):
+            raise ValueError(f"--log {out}: {name} is a directory; remove it first")
+    return True
+
+
+def clear_run_dir(out: str) -> None:
+    """Remove the files an earlier run left in ``out`` (links themselves, never their targets)."""
+    for name in RUN_OUTPUTS:
+        try:
+            os.unlink(os.path.join(out, name))
+        except FileNotFoundError:
+            pass
 
 
 def run(args) -> int:
@@ -160,13 +244,15 @@ def run(args) -> int:
     from qcar_jax.rig import backends
     from qcar_jax.rig.log import LOG_NAME
     from qcar_jax.rig.plant_numpy import simulated_desired
-    from qcar_jax.rig.runner import Runner
+    from qcar_jax.rig.runner import RigError, Runner
+    from qcar_jax.rig.wire import load_key
 
+    out = args.log or os.path.join("rig_runs", time.strftime("%Y%m%d-%H%M%S", time.gmtime()))
+    existed = check_run_dir(out, args.overwrite)
     s = settings_mod.load(args.settings)
     fs = s["fs"]
     options = _options(args)
-    if args.noise_g < 0:
-        raise ValueError(f"--noise-g must be >= 0, got {args.noise_g}")
+    check_range("--noise-g", args.noise_g, 0.0, 10.0)
     models = None
     if args.models:
         models = settings_mod.load_models(args.models, s["identification"]["n_taps"])
@@ -176,20 +262,24 @@ def run(args) -> int:
     if desired_src == "synthetic":
         dur = args.duration if args.duration is not None else 60.0
         rms = args.desired_rms if args.desired_rms is not None else s["identification"]["excitation"]["rms"]
-        if not rms > 0:
-            raise ValueError(f"--desired-rms must be > 0, got {rms}")
+        check_range("--desired-rms", rms, 0.0, 10.0, low_open=True)
         desired = simulated_desired(int(round(dur * fs)), fs, np.random.default_rng(args.seed + 1), rms=rms)
     else:
         desired = load_desired(desired_src)
 
     pacing = "fast" if args.fast else "realtime"
     if args.backend == "sim":
+        if args.key_file:
+            raise ValueError("--key-file is for --backend udp")
         backend = backends.SimBackend(make_plant(args.plant, fs, args.noise_g, args.seed + 2), fs=fs, pacing=pacing)
     elif args.backend == "udp":
-        if not args.udp_timeout > 0:
-            raise ValueError(f"--udp-timeout must be > 0, got {args.udp_timeout}")
-        backend = backends.UDPBackend(args.host, args.port, fs=fs, timeout_s=args.udp_timeout)
+        check_range("--udp-timeout", args.udp_timeout, 0.0, 1.0, low_open=True)
+        resolve_host(args.host, args.port)
+        key = load_key(args.key_file) if args.key_file else None
+        backend = backends.UDPBackend(args.host, args.port, fs=fs, timeout_s=args.udp_timeout, key=key)
     else:
+        check_range("--daq-sensitivity", args.daq_sensitivity, 0.0, 100.0, low_open=True)
+        check_range("--daq-volts-per-mm", args.daq_volts_per_mm, 0.0, 100.0, low_open=True)
         backend = backends.DAQmxBackend(
             ai_channels=tuple(c.strip() for c in args.daq_ai.split(",")),
             ao_channel=args.daq_ao,
@@ -198,32 +288,51 @@ def run(args) -> int:
             volts_per_m=args.daq_volts_per_mm * 1e3,
         )
 
-    out = args.log or os.path.join("rig_runs", time.strftime("%Y%m%d-%H%M%S", time.gmtime()))
-    runner = Runner(  # validates the plan (raises ValueError) before anything is written
-        s, backend, desired, options, models=models, log_path=os.path.join(out, LOG_NAME),
-        log_header={"command": "qcar rig", "settings_file": os.path.abspath(args.settings), "desired": desired_src, "backend_name": args.backend},
-    )
-    os.makedirs(out, exist_ok=True)
+    try:
+        runner = Runner(  # validates the plan (raises ValueError) before anything is written
+            s, backend, desired, options, models=models, log_path=os.path.join(out, LOG_NAME),
+            log_header={"command": "qcar rig", "settings_file": os.path.abspath(args.settings), "desired": desired_src, "backend_name": args.backend},
+        )
+    except ValueError as exc:
+        msg = str(exc)
+        if msg.startswith("desired:"):
+            msg = f"--desired {desired_src}:" + msg[len("desired:"):]
+        raise ValueError(msg) from None
+    # all input checked: now the run directory
+    if existed:
+        clear_run_dir(out)
+    else:
+        os.makedirs(out)
     settings_mod.dump(s, os.path.join(out, "settings.yaml"))
     if not args.quiet:
         pl = runner.plan
         print(f"qcar rig: backend {args.backend}{f' ({pacing})' if args.backend == 'sim' else ''}, log {out}")
         print(f"  identify {pl.n_id / fs:g} s, control {pl.n_control / fs:g} s; excitation power {pl.excitation_power:.3g} (m/s)^2")
+    error = None
     try:
         summary = runner.run()
-    except (ImportError, ConnectionError) as exc:  # no driver / no target: nothing ran
+    except (ImportError, ConnectionError) as exc:  # no driver / no target: nothing ran, nothing kept
+        os.unlink(os.path.join(out, "settings.yaml"))
+        if not existed:
+            os.rmdir(out)
         print(f"qcar rig: error: {exc}", file=sys.stderr)
         return 1
-    if runner.models is not None:
+    except RigError as exc:  # an error in the loop: the command was ramped to zero, the log finished
+        error, summary = exc, exc.summary
+    if getattr(runner, "models", None) is not None:
         settings_mod.dump_models(os.path.join(out, "models.npz"), runner.models)
-    if runner.controller is not None:
+    if getattr(runner, "controller", None) is not None:
         from qcar_jax.io import atomic_path
 
         with atomic_path(os.path.join(out, "controller.npz")) as tmp:
             with open(tmp, "wb") as fh:
                 np.savez(fh, weights=runner.controller)
-    summary["log"] = os.path.join(out, LOG_NAME)
-    write_json_atomic(os.path.join(out, "summary.json"), summary)
+    if summary is not None:
+        summary["log"] = os.path.join(out, LOG_NAME)
+        write_json_atomic(os.path.join(out, "summary.json"), summary)
+    if error is not None:
+        print(f"qcar rig: error: {error}", file=sys.stderr)
+        return 3
     from qcar_jax.rig.summary import format_summary
 
     print(format_summary(summary))

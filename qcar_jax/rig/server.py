@@ -1,17 +1,25 @@
-"""``qcar rig-sim-server``: a simulated rig target behind the UDP protocol, on 127.0.0.1 only.
+"""``qcar rig-sim-server``: a simulated rig target behind the UDP protocol, on 127.0.0.1 only —
+and the reference implementation of what a lab target must check (docs/rig.md, "Threat model").
 
 It plays the real-time box of the lab: it owns the sample clock, and on each tick k it
 
 1. takes the newest command received so far (from the host's answer to sample k−1, ideally),
-2. steps the plant with it and samples the two accelerations,
+2. limits it to its **own** stroke (±``stroke_m``) and velocity (``velocity_limit_m_s``) —
+   whatever the host sends —, steps the plant with it and samples the two accelerations,
 3. sends ``(k, sprung, unsprung, applied_cmd_seq, status)`` to the host.
+
+Sessions (:mod:`qcar_jax.rig.wire`): the first valid ``hello`` starts a session with a fresh
+random session nonce; from then on only datagrams from that host's address that carry the
+session nonce (and, with a shared ``key``, a valid HMAC-SHA256) count. A second hello while
+the session runs is refused (``busy``) and changes nothing; a hello whose key does not match
+is refused with the reason. Non-finite commands are rejected.
 
 ``pacing="realtime"`` ticks on the wall clock at fs; ``pacing="fast"`` runs lock-step (each
 tick waits up to ``cmd_timeout_s`` for the answer to the previous sample), so a whole run takes
 only as long as the computation. Like a real target it protects the hardware on its own: when
 the host is silent for ``host_timeout_s`` it ramps its held command to zero over
-``safety_ramp_s``; after ``idle_timeout_s`` of silence, a ``bye`` from the host, or
-``max_duration_s`` it stops.
+``safety_ramp_s``; a ``bye`` from the host ends the session the same way (ramp to zero, then
+stop); after ``idle_timeout_s`` of silence or ``max_duration_s`` it stops.
 
 Test hooks: ``drop_samples`` / ``drop_commands`` (probabilities of losing a datagram in each
 direction, seeded) and ``stall_at`` / ``stall_s`` (stop answering at a sample for a while).
@@ -20,20 +28,14 @@ direction, seeded) and ``stall_at`` / ``stall_s`` (stop answering at a sample fo
 from __future__ import annotations
 
 import json
+import math
 import random
 import select
 import socket
 import sys
 import time
 
-from qcar_jax.rig.backends import (
-    CMD_BYE,
-    CMD_HELLO,
-    STATUS_HOLDING,
-    STATUS_OVERRUN,
-    pack_sample,
-    unpack_command,
-)
+from qcar_jax.rig import wire
 
 __all__ = ["serve"]
 
@@ -44,6 +46,9 @@ def serve(
     fs: float = 1000.0,
     pacing: str = "realtime",
     *,
+    key: bytes | None = None,
+    stroke_m: float = 0.0762,
+    velocity_limit_m_s: float = 1.0,
     cmd_timeout_s: float = 0.02,
     host_timeout_s: float = 0.1,
     safety_ramp_s: float = 0.25,
@@ -58,52 +63,75 @@ def serve(
 ) -> dict:
     """Serve one host session; returns the target's counters.
 
-    ``announce(port)`` is called once the socket is bound (the CLI prints the port).
+    ``announce(port)`` is called once the socket is bound (the CLI prints the port). A port
+    that cannot be bound raises ``ValueError`` naming it.
     """
     if pacing not in ("realtime", "fast"):
         raise ValueError(f"pacing must be 'realtime' or 'fast', got {pacing!r}")
     for name, p in (("drop_samples", drop_samples), ("drop_commands", drop_commands)):
         if not 0.0 <= p < 1.0:
             raise ValueError(f"{name} must be a probability in [0, 1), got {p!r}")
+    for name, v in (("stroke_m", stroke_m), ("velocity_limit_m_s", velocity_limit_m_s), ("safety_ramp_s", safety_ramp_s)):
+        if not (math.isfinite(v) and v > 0):
+            raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
     rng = random.Random(seed)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    sock.bind(("127.0.0.1", int(port)))
+    try:
+        sock.bind(("127.0.0.1", int(port)))
+    except OSError as exc:
+        sock.close()
+        raise ValueError(f"--port {port}: cannot listen on udp://127.0.0.1:{port}: {exc.strerror or exc}") from None
     bound = sock.getsockname()[1]
     if announce is not None:
         announce(bound)
     stats = {
         "port": bound,
+        "authenticated": key is not None,
         "samples": 0,
         "samples_dropped": 0,
         "commands": 0,
         "commands_dropped": 0,
         "commands_late": 0,
+        "commands_limited": 0,
+        "datagrams_rejected": 0,
+        "hellos_refused": 0,
         "overruns": 0,
         "safety_ramps": 0,
         "stalled_s": 0.0,
         "end": None,
     }
     dt = 1.0 / fs
+    dx_max = velocity_limit_m_s * dt
     velocity = getattr(plant, "input", "velocity") == "velocity"
     t_start = time.monotonic()
     try:
-        # wait for a host
+        # wait for a host: the first valid hello starts the session
         sock.settimeout(0.1)
-        client = None
+        client = host_nonce = None
         while client is None:
             if time.monotonic() - t_start > idle_timeout_s:
                 stats["end"] = "no host"
                 return stats
             try:
-                data, addr = sock.recvfrom(64)
+                data, addr = sock.recvfrom(wire.MAX_DATAGRAM)
             except TimeoutError:
                 continue
-            msg = unpack_command(data)
-            if msg is not None and msg[2] & CMD_HELLO:
-                client = addr
+            hello = wire.unpack_hello(data, key)
+            if hello is None:
+                stats["datagrams_rejected"] += 1
+                continue
+            nonce, refusal = hello
+            if refusal is not None:
+                stats["hellos_refused"] += 1
+                _send(sock, wire.pack_refuse(nonce, refusal), addr)
+                continue
+            client, host_nonce = addr, nonce
+        session = wire.Session(wire.new_nonce(), key)
+        welcome = wire.pack_welcome(host_nonce, session.nonce, key)
+        _send(sock, welcome, client)
         sock.setblocking(False)
         plant.reset()
-        cmd = prev_cmd = 0.0
+        requested = applied_x = prev_x = 0.0
         applied = -1
         newest = -1
         t_host = time.monotonic()
@@ -115,9 +143,19 @@ def serve(
         k = 0
         bye = False
 
+        def on_hello(data, addr):
+            """A hello during the session: the same host again (our welcome was lost) gets it
+            again; anyone else is refused and changes nothing."""
+            nonce, refusal = data
+            if addr == client and refusal is None and nonce == host_nonce:
+                _send(sock, welcome, client)
+                return
+            stats["hellos_refused"] += 1
+            _send(sock, wire.pack_refuse(nonce, refusal or wire.REFUSE_BUSY), addr)
+
         def drain(wait_s: float, want: int):
             """Read commands; wait up to ``wait_s`` for one with seq >= ``want``."""
-            nonlocal cmd, applied, newest, t_host, bye, holding
+            nonlocal requested, applied, newest, t_host, bye, holding
             deadline = time.perf_counter() + wait_s
             while True:
                 got_wanted = newest >= want
@@ -129,19 +167,23 @@ def serve(
                 if not r:
                     return
                 try:
-                    data, addr = sock.recvfrom(64)
-                except BlockingIOError:
+                    data, addr = sock.recvfrom(wire.MAX_DATAGRAM)
+                except (BlockingIOError, ConnectionRefusedError):
                     return
-                if addr != client:
+                hello = wire.unpack_hello(data, key)
+                if hello is not None:
+                    on_hello(hello, addr)
                     continue
-                msg = unpack_command(data)
-                if msg is None:
+                msg = session.unpack_command(data) if addr == client else None
+                if msg is None:  # another sender, another session, forged, damaged
+                    stats["datagrams_rejected"] += 1
                     continue
                 seq, x, flags = msg
-                if flags & CMD_BYE:
+                if flags & wire.CMD_BYE:
                     bye = True
                     return
-                if flags & CMD_HELLO:
+                if not math.isfinite(x):
+                    stats["datagrams_rejected"] += 1
                     continue
                 if drop_commands and rng.random() < drop_commands:
                     stats["commands_dropped"] += 1
@@ -150,10 +192,11 @@ def serve(
                 t_host = time.monotonic()
                 if seq > newest:
                     newest = seq
-                    cmd = x
+                    requested = x
                     holding = False
 
-        while not bye:
+        ending = False  # after bye: ramp to zero, then stop
+        while True:
             now = time.monotonic()
             if now - t_start > max_duration_s:
                 stats["end"] = "max duration"
@@ -172,50 +215,65 @@ def serve(
                     while time.perf_counter() < target:
                         pass
                 elif lag > dt:
-                    status |= STATUS_OVERRUN
+                    status |= wire.STATUS_OVERRUN
                     stats["overruns"] += 1
-                drain(0.0, k - 1)
-            else:
+                if not ending:
+                    drain(0.0, k - 1)
+            elif not ending:
                 drain(cmd_timeout_s if k > 0 else 0.0, k - 1)
-            if bye:
-                break
-            if k > 0 and newest < k - 1:
+            if bye and not ending:
+                ending = True
+                stats["end"] = "bye"
+                holding, hold_from, hold_k = True, applied_x, 0
+            if not ending and k > 0 and newest < k - 1:
                 stats["commands_late"] += 1
-            # safety: silent host -> ramp the held command to zero
+            # safety: a silent host (or bye) -> ramp the held command to zero
             silent = time.monotonic() - t_host
-            if silent > host_timeout_s:
+            if ending or silent > host_timeout_s:
                 if not holding:
                     holding = True
-                    hold_from = cmd
+                    hold_from = applied_x
                     hold_k = 0
                     stats["safety_ramps"] += 1
                 hold_k += 1
-                cmd = hold_from * max(0.0, 1.0 - hold_k / n_safety)
-                status |= STATUS_HOLDING
-                if silent > idle_timeout_s:
+                requested = hold_from * max(0.0, 1.0 - hold_k / n_safety)
+                status |= wire.STATUS_HOLDING
+                if ending and applied_x == 0.0 and requested == 0.0:
+                    break
+                if not ending and silent > idle_timeout_s:
                     stats["end"] = "host silent"
                     break
+            # the target's own limits, whatever the host asked for
+            x = min(stroke_m, max(-stroke_m, requested))
+            x = min(applied_x + dx_max, max(applied_x - dx_max, x))
+            if x != requested:
+                status |= wire.STATUS_LIMITED
+                stats["commands_limited"] += 1
+            applied_x = x
             applied = newest
             if velocity:
-                u = (cmd - prev_cmd) * fs
-                prev_cmd = cmd
+                u = (applied_x - prev_x) * fs
+                prev_x = applied_x
             else:
-                u = cmd
+                u = applied_x
             ys, yu = plant.step(u)
             stats["samples"] += 1
             if drop_samples and rng.random() < drop_samples:
                 stats["samples_dropped"] += 1
-            else:
-                try:
-                    sock.sendto(pack_sample(k, ys, yu, applied, status), client)
-                except OSError:
-                    pass
+            elif not ending:
+                _send(sock, session.pack_sample(k, ys, yu, applied, status), client)
             k += 1
-        if bye and stats["end"] is None:
-            stats["end"] = "bye"
+        stats["final_command_m"] = applied_x
         return stats
     finally:
         sock.close()
+
+
+def _send(sock, data: bytes, addr) -> None:
+    try:
+        sock.sendto(data, addr)
+    except OSError:
+        pass
 
 
 def main_print(stats: dict) -> None:
