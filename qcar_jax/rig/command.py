@@ -163,6 +163,7 @@ def make_plant(name: str, fs: float, noise_g: float, seed: int):
 def _options(args):
     from qcar_jax.rig.runner import RigOptions
 
+    check_range("--stroke-mm", args.stroke_mm, 0.0, 1e3 * RigOptions.RANGES["stroke_m"][1], low_open=True)  # in mm, the flag's unit
     try:
         return RigOptions(
             stroke_m=args.stroke_mm * 1e-3,

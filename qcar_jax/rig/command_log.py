@@ -2,7 +2,9 @@
 
 ``LOG`` is a ``rig.log`` file or the run directory holding it. Prints RMS errors, dB
 reductions, deadline misses, latency percentiles, faults; a truncated last chunk (a crash
-mid-write) is reported, not fatal. Exit status 0 (1 when the log is not complete).
+mid-write) is reported, not fatal, and so is a corrupt chunk anywhere (skipped: every complete
+chunk after it is still read). Exit status 0 (1 when the log is not complete, 2 when LOG is not
+a rig log).
 """
 
 from __future__ import annotations
@@ -21,9 +23,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     import json
 
+    import os
+
     from qcar_jax.rig.log import read_log
     from qcar_jax.rig.summary import format_summary, plot, summarize
 
+    if args.plot:
+        folder = os.path.dirname(os.path.abspath(args.plot))
+        if not os.path.isdir(folder):
+            raise ValueError(f"--plot {args.plot}: no such directory {folder}")
+        if os.path.isdir(args.plot):
+            raise ValueError(f"--plot {args.plot}: is a directory; give a file name such as {os.path.join(args.plot, 'summary.png')}")
     log = read_log(args.log)
     s = summarize(log)
     if args.json:

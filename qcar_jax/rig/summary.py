@@ -89,6 +89,7 @@ def summarize(log: LogData) -> dict:
         "problems": list(log.problems),
         "stop_reason": (log.end or {}).get("stop_reason", "unknown (no end record)"),
         "faults": (log.end or {}).get("faults", []),
+        **({"error": log.end["error"]} if isinstance((log.end or {}).get("error"), dict) else {}),
         "metrics": {"identify": phase_metrics(log, "identify"), "control": phase_metrics(log, "control")},
         "timing": {
             "period_us": period_us,
@@ -125,6 +126,10 @@ def format_summary(s: dict) -> str:
     lines.append(f"stop: {s.get('stop_reason')}")
     for f in s.get("faults", []):
         lines.append(f"  fault: {f['reason']} in {f['state']} at sample {f['seq']} (t = {f['t_s']:.3f} s): {f['detail']}")
+    e = s.get("error")
+    if isinstance(e, dict):
+        lines.append(f"  error: {e.get('exception')} in {e.get('state')} at sample {e.get('seq')}: {e.get('detail')}; "
+                     f"ramped to zero from {1e3 * float(e.get('command_m', float('nan'))):.3g} mm")
     for phase in ("identify", "control"):
         m = (s.get("metrics") or {}).get(phase)
         if not m:
