@@ -332,10 +332,17 @@ def run(args) -> int:
         summary["log"] = os.path.join(out, LOG_NAME)
         write_json_atomic(os.path.join(out, "summary.json"), summary)
     if error is not None:
-        print(f"qcar rig: error: {error}", file=sys.stderr)
+        _say(f"qcar rig: error: {error}", sys.stderr)
         return 3
     from qcar_jax.rig.summary import format_summary
 
-    print(format_summary(summary))
-    print(f"summary: {os.path.join(out, 'summary.json')}")
+    _say(format_summary(summary) + f"\nsummary: {os.path.join(out, 'summary.json')}", sys.stdout)
     return {"completed": 0, "fault": 3, "signal": 130}.get(summary["stop_reason"], 1)
+
+
+def _say(text: str, stream) -> None:
+    """Print, unless the terminal is gone (SIGHUP: everything is already on disk)."""
+    try:
+        print(text, file=stream, flush=True)
+    except OSError:
+        pass
