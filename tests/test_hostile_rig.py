@@ -77,7 +77,6 @@ class RaisingPlant(plant_numpy.LinearQuarterCar):
 
 def _inject(monkeypatch, state, how):
     """Make the run fail in ``state``; returns the plant."""
-    s = small_settings()
     n_idle = 200
     if how == "backend":
         at = {"identify": n_idle + 1500, "control": n_idle + 2500 + 500 + 1500}[state]
@@ -108,7 +107,6 @@ def _inject(monkeypatch, state, how):
             return real(*a, **k)
 
         monkeypatch.setattr(fxlms, "command", bad_cmd)
-    del s
     return plant_numpy.LinearQuarterCar(FS)
 
 
@@ -515,6 +513,19 @@ def test_udp_session(case, tmp_path):
     finally:
         th.join(15)
     assert not th.is_alive()  # everything stops by itself
+
+
+def test_udp_no_target_exit_1_and_nothing_kept(tmp_path, settings_file, capsys):
+    quiet = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    quiet.bind(("127.0.0.1", 0))  # a port where nobody answers
+    try:
+        rc = main(["rig", "--settings", str(settings_file), "--backend", "udp", "--port", str(quiet.getsockname()[1]),
+                   "--desired", _csv(tmp_path / "d.csv", [(0.1, 0.2)] * 600), "--log", str(tmp_path / "run"), "--quiet"])
+    finally:
+        quiet.close()
+    assert rc == 1
+    one_line_error(capsys.readouterr().err, "qcar rig: error:", "no rig target answered at udp://127.0.0.1:")
+    assert not (tmp_path / "run").exists()  # no half-made run directory
 
 
 def test_udp_keyed_run_end_to_end(tmp_path, settings_file):

@@ -8,6 +8,7 @@ Importing this package (or running ``qcar rig``) never imports JAX. Modules:
   schedules    optax step-size schedules restated in numpy (μ multipliers)
   plant_numpy  the linear quarter car in numpy, shaped noise, simulated desired responses
   backends     the I/O protocol: sim (numpy plant), udp (datagram per sample), NI-DAQmx
+  wire         the UDP wire format: session handshake with nonces, optional HMAC-SHA256 key
   server       ``qcar rig-sim-server``: a plant behind the UDP protocol (127.0.0.1 only)
   runner       the state machine idle → identify → hold → control → ramp-down → stopped
   log          the chunked on-disk sample log and its reader
