@@ -29,7 +29,7 @@ import math
 import os
 from collections.abc import Mapping
 
-from qcar_jax.io import MAX_DATA_FILE_BYTES, decode_utf8, load_yaml_bounded, read_bytes_bounded, short_repr
+from qcar_jax.io import MAX_DATA_FILE_BYTES, load_yaml_bounded, read_text_bounded, short_repr
 from qcar_jax.sweep.config import MAX_RUN_SAMPLES, MAX_TAPS  # the sweep's bounds (no JAX import)
 from qcar_jax.validation import DEFAULT_VALIDATION_S
 
@@ -299,7 +299,7 @@ def validate(raw, *, base_dir: str = ".") -> dict:
 
 def load(path: str) -> dict:
     """Read and :func:`validate` a comparison YAML file (a regular UTF-8 file of at most 4 MiB)."""
-    raw = load_yaml_bounded(decode_utf8(read_bytes_bounded(path, what="compare file"), path, "compare file"), path)
+    raw = load_yaml_bounded(read_text_bounded(path, what="compare file"), path)
     return validate(raw, base_dir=os.path.dirname(os.path.abspath(path)))
 
 

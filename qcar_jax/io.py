@@ -57,6 +57,69 @@ def write_json_atomic(path, obj, indent: int = 2) -> None:
     write_text_atomic(path, json.dumps(obj, indent=indent, sort_keys=False, default=_json_default) + "\n")
 
 
+def read_bytes_bounded(path, max_bytes: int = MAX_CONFIG_FILE_BYTES, label: str | None = None, *,
+                       what: str | None = None) -> bytes:
+    """The bytes of a regular file of at most ``max_bytes``.
+
+    ``label`` (default: ``"<what> <path>"``, or the path) starts every message. A missing file raises
+    ``FileNotFoundError``; a directory, device, FIFO or socket, an unreadable file or one larger
+    than ``max_bytes`` raises ``ValueError`` — before anything is read, so ``/dev/zero`` or a
+    huge file costs nothing.
+    """
+    path = os.fspath(path)
+    label = _label(path, label, what)
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))  # a FIFO must not block the open
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{label}: no such file") from None
+    except OSError as exc:
+        raise ValueError(f"{label}: cannot open: {exc.strerror or exc}") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            kind = "a directory" if stat.S_ISDIR(st.st_mode) else "a device, FIFO or socket"
+            raise ValueError(f"{label}: not a regular file ({kind})")
+        if st.st_size > max_bytes:
+            raise ValueError(f"{label}: {st.st_size} bytes is larger than the {max_bytes} bytes allowed")
+        parts, left = [], max_bytes + 1
+        while left > 0:
+            part = os.read(fd, min(left, 1 << 20))
+            if not part:
+                break
+            parts.append(part)
+            left -= len(part)
+        data = b"".join(parts)
+    except OSError as exc:
+        raise ValueError(f"{label}: cannot read: {exc.strerror or exc}") from None
+    finally:
+        os.close(fd)
+    if len(data) > max_bytes:
+        raise ValueError(f"{label}: larger than the {max_bytes} bytes allowed")
+    return data
+
+
+def _label(path, label: str | None, what: str | None) -> str:
+    if label is not None:
+        return label
+    return os.fspath(path) if what is None else f"{what} {os.fspath(path)}"
+
+
+def decode_text(data: bytes, label: str) -> str:
+    """UTF-8 text (a leading byte-order mark is dropped); ``ValueError`` naming ``label`` and the
+    first offending byte otherwise."""
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{label}: not UTF-8 text (byte {exc.start}: 0x{data[exc.start]:02x})") from None
+
+
+def read_text_bounded(path, max_bytes: int = MAX_CONFIG_FILE_BYTES, label: str | None = None, *,
+                      what: str | None = None) -> str:
+    """:func:`read_bytes_bounded` decoded as UTF-8 (:func:`decode_text`)."""
+    label = _label(path, label, what)
+    return decode_text(read_bytes_bounded(path, max_bytes, label), label)
+
+
 def _json_default(o):
     import numpy as np
 
@@ -82,44 +145,6 @@ def short_repr(value, limit: int = SHORT_REPR_CHARS) -> str:
     except Exception:  # noqa: BLE001 - a repr must never be the error
         text = f"<{type(value).__name__}>"
     return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
-# --------------------------------------------------------------------------- bounded input files
-def read_bytes_bounded(path, *, max_bytes: int = MAX_CONFIG_FILE_BYTES, what: str = "file") -> bytes:
-    """The bytes of a regular file of at most ``max_bytes``; otherwise a one-line ``ValueError``
-    naming ``path`` (a folder, a device such as /dev/zero, a FIFO, or a file too large)."""
-    path = os.fspath(path)
-    try:
-        st = os.stat(path)
-    except OSError as exc:
-        raise ValueError(f"cannot read {what} {path}: {exc.strerror}") from None
-    if not stat.S_ISREG(st.st_mode):
-        kind = "a folder" if stat.S_ISDIR(st.st_mode) else "not a regular file (a device, FIFO or socket)"
-        raise ValueError(f"{what} {path} is {kind}; give a regular file")
-    if st.st_size > max_bytes:
-        raise ValueError(f"{what} {path} is {st.st_size} bytes, more than the {max_bytes} bytes allowed")
-    try:
-        with open(path, "rb") as fh:
-            data = fh.read(max_bytes + 1)
-    except OSError as exc:
-        raise ValueError(f"cannot read {what} {path}: {exc.strerror}") from None
-    if len(data) > max_bytes:  # grew while being read
-        raise ValueError(f"{what} {path} is more than the {max_bytes} bytes allowed")
-    return data
-
-
-def decode_utf8(data: bytes, path, what: str = "file") -> str:
-    """UTF-8 text (a leading byte-order mark dropped); a ``ValueError`` naming ``path`` and the
-    offending byte offset otherwise."""
-    try:
-        return data.decode("utf-8-sig")
-    except UnicodeDecodeError as exc:
-        raise ValueError(f"{what} {os.fspath(path)} is not UTF-8 text (byte {exc.start}: 0x{data[exc.start]:02x})") from None
-
-
-def read_text_bounded(path, *, max_bytes: int = MAX_CONFIG_FILE_BYTES, what: str = "file") -> str:
-    """:func:`read_bytes_bounded` then :func:`decode_utf8`."""
-    return decode_utf8(read_bytes_bounded(path, max_bytes=max_bytes, what=what), path, what)
 
 
 def load_yaml_bounded(text: str, where: str, *, max_nodes: int = MAX_YAML_NODES):

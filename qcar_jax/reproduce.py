@@ -470,7 +470,6 @@ def make_figures(out_dir, results, arrays) -> list[str]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
-
     import scipy.signal
 
     from qcar_jax import metrics, plant

@@ -33,7 +33,13 @@ import os
 import numpy as np
 
 from qcar_jax import validation
-from qcar_jax.io import decode_utf8, load_yaml_bounded, read_bytes_bounded, short_repr, staged_outputs
+from qcar_jax.io import (
+    decode_text,
+    load_yaml_bounded,
+    read_bytes_bounded,
+    short_repr,
+    staged_outputs,
+)
 
 PATHS = ("sprung", "unsprung")
 TUNABLE = {
@@ -157,7 +163,7 @@ def load_tune_file(path: str, start: str | None = None):
     from qcar_jax.sweep.config import MAX_RUN_SAMPLES, SweepError, parse_sweep
 
     data = read_bytes_bounded(path, what="tune file")
-    raw = load_yaml_bounded(decode_utf8(data, path, "tune file"), path)
+    raw = load_yaml_bounded(decode_text(data, f"tune file {path}"), path)
     if not isinstance(raw, dict):
         raise ValueError(f"{path}: a tune file must be a YAML mapping (a sweep file with an optional tune: section)")
     raw = dict(raw)
@@ -173,7 +179,7 @@ def load_tune_file(path: str, start: str | None = None):
         source = raw["sweep"] if os.path.isabs(raw["sweep"]) else os.path.join(base_dir, raw["sweep"])
         try:
             data = read_bytes_bounded(source, what="sweep file")
-            raw = load_yaml_bounded(decode_utf8(data, source, "sweep file"), source)
+            raw = load_yaml_bounded(decode_text(data, f"sweep file {source}"), source)
         except ValueError as exc:
             raise ValueError(f"{path}: sweep: {exc}") from None
         base_dir = os.path.dirname(os.path.abspath(source))

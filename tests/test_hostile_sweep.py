@@ -241,8 +241,8 @@ def test_unreadable_definition_files(tmp_path, capsys, command, kind):
     if kind == "huge":
         with open(path, "wb") as fh:
             fh.truncate(5 * 2**20)  # sparse: 5 MiB of zeros, more than the 4 MiB allowed
-    words = {"dev-zero": ("not a regular file",), "folder": ("is a folder",), "huge": ("5242880 bytes", "4194304"),
-             "missing": ("No such file",)}[kind]
+    words = {"dev-zero": ("not a regular file",), "folder": ("not a regular file (a directory)",),
+             "huge": ("5242880 bytes", "4194304"), "missing": ("no such file",)}[kind]
     _bad(capsys, [command, path, "--out", str(tmp_path / "out")], path, *words, seconds=5.0)
     assert not (tmp_path / "out").exists()
 
@@ -251,11 +251,11 @@ def test_tune_sweep_reference_and_signal_files(tmp_path, capsys):
     f = _write(tmp_path / "t.yaml", {"sweep": "/dev/zero", "tune": {}})
     _bad(capsys, ["tune", f, "--out", str(tmp_path / "out")], f, "sweep: sweep file /dev/zero", "not a regular file")
     f = _write(tmp_path / "t.yaml", {**CONTROL_TUNE, "tune": {"start": "/dev/zero"}})
-    _bad(capsys, ["tune", f, "--out", str(tmp_path / "out")], "tune.start: /dev/zero is not a regular file")
+    _bad(capsys, ["tune", f, "--out", str(tmp_path / "out")], "tune.start", "/dev/zero", "not a regular file")
     s = _sweep_file(tmp_path, _set("id.excitation", {"file": "/dev/zero"}))
-    _bad(capsys, ["sweep", s, "--out", str(tmp_path / "out")], "id.excitation.file", "/dev/zero is not a regular file")
+    _bad(capsys, ["sweep", s, "--out", str(tmp_path / "out")], "id.excitation.file", "/dev/zero: not a regular file")
     c = _write(tmp_path / "c.yaml", {"cases": [{"name": "a", "desired": {"file": "/dev/zero"}}]})
-    _bad(capsys, ["compare", c, "--out", str(tmp_path / "out")], "cases[0].desired.file", "/dev/zero is not a regular file")
+    _bad(capsys, ["compare", c, "--out", str(tmp_path / "out")], "cases[0].desired.file", "/dev/zero: not a regular file")
     _bad(capsys, ["fit-plant", "/dev/zero", "--out", str(tmp_path / "out")], "/dev/zero", "not a regular file")
     assert not (tmp_path / "out").exists()
 

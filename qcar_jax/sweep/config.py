@@ -26,7 +26,13 @@ from typing import Any
 import numpy as np
 import yaml
 
-from qcar_jax.io import MAX_CONFIG_FILE_BYTES, decode_utf8, load_yaml_bounded, read_bytes_bounded, short_repr
+from qcar_jax.io import (
+    MAX_CONFIG_FILE_BYTES,
+    decode_text,
+    load_yaml_bounded,
+    read_bytes_bounded,
+    short_repr,
+)
 from qcar_jax.sweep import recorded
 from qcar_jax.sweep.registry import STAGES
 
@@ -947,7 +953,7 @@ def load_sweep(path: str, *, max_configs: int = DEFAULT_MAX_CONFIGS, precision: 
     """Read and validate a sweep file. Raises :class:`SweepError` naming the offending key."""
     try:
         data = read_bytes_bounded(path, max_bytes=MAX_CONFIG_FILE_BYTES, what="sweep file")
-        raw = load_yaml_bounded(decode_utf8(data, path, "sweep file"), path)
+        raw = load_yaml_bounded(decode_text(data, f"sweep file {path}"), path)
     except ValueError as exc:
         raise SweepError("", str(exc)) from None
     return parse_sweep(raw, base_dir=os.path.dirname(os.path.abspath(path)), source=path,

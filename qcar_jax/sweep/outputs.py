@@ -28,7 +28,13 @@ import re
 import numpy as np
 import yaml
 
-from qcar_jax.io import atomic_path, read_bytes_bounded, staged_outputs, write_json_atomic, write_text_atomic
+from qcar_jax.io import (
+    atomic_path,
+    read_bytes_bounded,
+    staged_outputs,
+    write_json_atomic,
+    write_text_atomic,
+)
 from qcar_jax.sweep import robust
 from qcar_jax.sweep.config import Sweep
 

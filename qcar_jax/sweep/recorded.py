@@ -18,7 +18,7 @@ import re
 
 import numpy as np
 
-from qcar_jax.io import MAX_CSV_BYTES, MAX_DATA_FILE_BYTES, decode_utf8, read_bytes_bounded, short_repr
+from qcar_jax.io import MAX_CSV_BYTES, MAX_DATA_FILE_BYTES, read_text_bounded, short_repr
 
 MAX_MODELS_BYTES = 16 * 2**20  # (2, L_id) float64 models, uncompressed
 
@@ -37,7 +37,7 @@ def read_columns(path: str, where: str) -> dict[str, np.ndarray]:
 @functools.lru_cache(maxsize=16)
 def _read_csv_cached(path: str, mtime: float, where: str):
     try:
-        text = decode_utf8(read_bytes_bounded(path, max_bytes=MAX_CSV_BYTES, what="CSV file"), path, "CSV file")
+        text = read_text_bounded(path, MAX_CSV_BYTES, what="CSV file")
     except ValueError as exc:
         _fail(where, str(exc))
     try:
