@@ -180,7 +180,7 @@ def load_tune_file(path: str, start: str | None = None):
         try:
             data = read_bytes_bounded(source, what="sweep file")
             raw = load_yaml_bounded(decode_text(data, f"sweep file {source}"), source)
-        except ValueError as exc:
+        except (ValueError, FileNotFoundError) as exc:
             raise ValueError(f"{path}: sweep: {exc}") from None
         base_dir = os.path.dirname(os.path.abspath(source))
     try:

@@ -286,7 +286,7 @@ def _reraise(fn):
         return fn()
     except SweepError:
         raise
-    except ValueError as exc:
+    except (ValueError, FileNotFoundError) as exc:
         msg = str(exc)
         path, _, rest = msg.partition(": ")
         raise SweepError(path, rest) from None

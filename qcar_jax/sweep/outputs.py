@@ -224,7 +224,7 @@ def _listed_files(out_dir: str) -> set[str]:
     """The file names an earlier run's ``summary.json`` lists (empty when there is none)."""
     try:
         listed = json.loads(read_bytes_bounded(os.path.join(out_dir, "summary.json"), max_bytes=64 * 2**20)).get("files", [])
-    except (ValueError, AttributeError):
+    except (ValueError, AttributeError, FileNotFoundError):
         return set()
     return {f for f in listed if isinstance(f, str) and f and os.path.basename(f) == f and not f.startswith(".")} \
         if isinstance(listed, list) else set()
