@@ -15,6 +15,8 @@ Layout (``validate`` fills the defaults marked *default*)::
       normalized: false                         # default; true = NLMS (mu_n is the NLMS step)
       leakage: 0.0                              # default
       duration_s: 60.0                          # default
+      validation_s: 10.0                        # default; then the models held fixed on fresh noise
+      validation_excitation: null               # default (= excitation's shaping); or {filters, rms}
     control:
       variant: fxlms                            # default; fxlms | modified | ...
       reference: unsprung                       # default; unsprung | sprung | [w_s, w_u]
@@ -24,7 +26,8 @@ Layout (``validate`` fills the defaults marked *default*)::
       mu_schedule: constant                     # default; or an optax schedule {name: {args}}
                                                 # (seconds forms: transition_s, ...; see rig.schedules)
       leakage: 0.0                              # default
-      power_normalization: null                 # default; or {floor: 0.002[, cutoff_hz: 0.3, order: 2]}
+      power_normalization: null                 # default; or {floor: 0.002 | floor_ratio: 0.05[, cutoff_hz: 0.3, order: 2]}
+                                                # (then mu_i = mu_n,i * P̄_i / (n_taps * P_f,i), P̄ the desired's mean square)
       drive_limit: null                         # default; m/s of road velocity
     tuned_at:                                   # optional
       excitation_power: 0.0025                  # (m/s)^2
@@ -51,6 +54,7 @@ import yaml
 
 from qcar_jax.io import atomic_path, read_bytes_bounded, read_text_bounded, short_repr
 from qcar_jax.rig import schedules
+from qcar_jax.validation import DEFAULT_VALIDATION_S
 
 SCHEMA = "qcar-rig-settings/1"
 PATHS = ("sprung", "unsprung")
@@ -87,7 +91,8 @@ __all__ = [
 ]
 
 _TOP_KEYS = ("schema", "fs", "identification", "control", "tuned_at", "metrics", "provenance")
-_ID_KEYS = ("excitation", "n_taps", "mu_normalized", "normalized", "leakage", "duration_s")
+_ID_KEYS = ("excitation", "n_taps", "mu_normalized", "normalized", "leakage", "duration_s", "validation_s",
+            "validation_excitation")
 _CTRL_KEYS = (
     "variant",
     "reference",
@@ -255,13 +260,12 @@ def validate(obj: Mapping) -> dict:
 
     ident = _mapping(obj["identification"], "identification")
     _check_keys(ident, _ID_KEYS, "identification", required=("excitation", "n_taps", "mu_normalized"))
-    exc = _mapping(ident["excitation"], "identification.excitation")
-    _check_keys(exc, ("filters", "rms"), "identification.excitation", required=("filters", "rms"))
+    val_exc = ident.get("validation_excitation")
     out["identification"] = {
-        "excitation": {
-            "filters": _filters(exc["filters"], "identification.excitation.filters", fs),
-            "rms": _number(exc["rms"], "identification.excitation.rms", positive=True, maximum=MAX_RMS_M_S),
-        },
+        "excitation": _excitation(ident["excitation"], "identification.excitation", fs),
+        "validation_s": _number(ident.get("validation_s", DEFAULT_VALIDATION_S), "identification.validation_s",
+                                positive=True, maximum=MAX_DURATION_S),
+        "validation_excitation": None if val_exc is None else _excitation(val_exc, "identification.validation_excitation", fs),
         "n_taps": _integer(ident["n_taps"], "identification.n_taps", minimum=1, maximum=MAX_TAPS),
         "mu_normalized": _per_path(ident["mu_normalized"], "identification.mu_normalized"),
         "normalized": _bool(ident.get("normalized", False), "identification.normalized"),
@@ -280,8 +284,11 @@ def validate(obj: Mapping) -> dict:
     if pn is not None:
         w = "control.power_normalization"
         pn = _mapping(pn, w)
-        _check_keys(pn, ("floor", "cutoff_hz", "order"), w, required=("floor",))
-        out_pn = {"floor": _number(pn["floor"], f"{w}.floor", positive=True)}
+        _check_keys(pn, ("floor", "floor_ratio", "cutoff_hz", "order"), w)
+        given = [k for k in ("floor", "floor_ratio") if pn.get(k) is not None]
+        if len(given) != 1:
+            _fail(w, f"give exactly one of floor (G^2) or floor_ratio (a fraction of the desired response's mean square), got {short_repr(pn)}")
+        out_pn = {given[0]: _number(pn[given[0]], f"{w}.{given[0]}", positive=True)}
         if "cutoff_hz" in pn:
             out_pn["cutoff_hz"] = _number(pn["cutoff_hz"], f"{w}.cutoff_hz", positive=True)
             if not out_pn["cutoff_hz"] < fs / 2:
@@ -377,6 +384,14 @@ def dump(settings: Mapping, path: str | os.PathLike) -> None:
     with atomic_path(path) as tmp:
         with open(tmp, "w", encoding="utf-8") as fh:
             fh.write(text)
+
+
+def _excitation(value, where: str, fs: float) -> dict:
+    """Shaped noise ``{filters, rms}`` (rms road velocity, m/s)."""
+    exc = _mapping(value, where)
+    _check_keys(exc, ("filters", "rms"), where, required=("filters", "rms"))
+    return {"filters": _filters(exc["filters"], f"{where}.filters", fs),
+            "rms": _number(exc["rms"], f"{where}.rms", positive=True, maximum=MAX_RMS_M_S)}
 
 
 def example() -> dict:

@@ -720,6 +720,9 @@ def rig_settings(sweep, cfg: dict, evaluation: dict, start_eval: dict, loss_db: 
             "normalized": bool(idc["normalized"]),
             "leakage": float(idc["leakage"]),
             "duration_s": float(_samples(idc["duration_s"], exc, cfg["fs"], 60.0) / cfg["fs"]),
+            "validation_s": float(idc["validation_s"]),
+            "validation_excitation": None if idc["validation_excitation"] is None or "file" in idc["validation_excitation"]
+            else {"filters": [dict(f) for f in idc["validation_excitation"]["filters"]], "rms": idc["validation_excitation"]["rms"]},
         },
         "control": {
             "variant": c["variant"],

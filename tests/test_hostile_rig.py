@@ -31,7 +31,7 @@ RAMP_DOWN, STOPPED = STATES.index("ramp_down"), STATES.index("stopped")
 
 def small_settings():
     s = settings.example()
-    s["identification"].update(n_taps=64, duration_s=2.5)
+    s["identification"].update(n_taps=64, duration_s=2.5, validation_s=0.5)
     s["control"].update(n_taps=128, delay=20, mu_normalized={"sprung": 0.01, "unsprung": 0.05})
     return settings.validate(s)
 
@@ -79,7 +79,7 @@ def _inject(monkeypatch, state, how):
     """Make the run fail in ``state``; returns the plant."""
     n_idle = 200
     if how == "backend":
-        at = {"identify": n_idle + 1500, "control": n_idle + 2500 + 500 + 1500}[state]
+        at = {"identify": n_idle + 1500, "control": n_idle + 2500 + 500 + 500 + 1500}[state]  # idle, ID, validation, hold
         return RaisingPlant(at)
     calls = {"n": 0}
     if state == "identify":  # the LMS step fails in the middle of identification

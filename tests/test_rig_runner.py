@@ -9,6 +9,7 @@ import time
 
 import jax.numpy as jnp
 import numpy as np
+import scipy.signal
 import pytest
 
 from qcar_jax import fxlms as jfx
@@ -65,9 +66,17 @@ def test_sim_run_equals_jax_simulation_of_the_same_settings(tmp_path):
     pl = r.plan
     aug = delayed_plant()
     y = plant.simulate(aug, jnp.asarray(pl.excitation))
-    ident = jlms.identify_plant(jnp.asarray(pl.excitation), y, jnp.asarray(pl.mu_id), 64)
+    na = pl.n_id_adapt  # then the validation segment (10 s default), the models held fixed
+    assert pl.n_id == na + 10000
+    ident = jlms.identify_plant(jnp.asarray(pl.excitation[:na]), y[:na], jnp.asarray(pl.mu_id), 64)
     np.testing.assert_allclose(r.models, np.asarray(ident.weights), rtol=0, atol=1e-9 * np.max(np.abs(r.models)))
     np.testing.assert_allclose(pl.excitation_power, float(np.asarray(ident.input_power)[0]), rtol=1e-12)
+    # the rig's own validation error: the final models, held fixed, on the fresh segment (scipy reference)
+    yv = np.asarray(y)[na:]
+    model = np.stack([scipy.signal.lfilter(r.models[p], [1.0], pl.excitation)[na:] for p in range(2)], 1)
+    want = 100 * np.sqrt(np.sum((yv - model) ** 2, 0) / np.sum(yv**2, 0))
+    got = [summ["metrics_flat"][f"id_validation_rms_error_pct_{p}"] for p in ("sprung", "unsprung")]
+    np.testing.assert_allclose(got, want, rtol=1e-6)
     ctrl = jfx.control(jnp.asarray(pl.desired), aug, ident.weights, 128, 20, jnp.asarray(r.mu_control), dac_delay=0)
     np.testing.assert_allclose(r.filtered_reference_power, np.asarray(ctrl.filtered_reference_power), rtol=1e-9)
     np.testing.assert_allclose(np.asarray(ctrl.mu_normalized), [0.01, 0.05], rtol=1e-9)

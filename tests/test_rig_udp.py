@@ -202,7 +202,7 @@ def test_daqmx_backend_runs_the_rig_on_a_fake_driver(tmp_path):
     drv = make_fake_nidaqmx(late_at={50, 51})
     be = backends.DAQmxBackend(ai_channels=("Dev3/ai0", "Dev3/ai1"), ao_channel="Dev3/ao1", fs=FS, driver=drv)
     s = settings.example()
-    s["identification"].update(n_taps=32, duration_s=2.5)
+    s["identification"].update(n_taps=32, duration_s=2.5, validation_s=0.5)
     s["control"].update(n_taps=64, delay=10, mu_normalized={"sprung": 0.01, "unsprung": 0.05})
     s = settings.validate(s)
     r = Runner(s, be, plant_numpy.simulated_desired(1500, FS, np.random.default_rng(0)), RigOptions(), log_path=tmp_path / "rig.log")
@@ -222,7 +222,7 @@ def test_daqmx_backend_runs_the_rig_on_a_fake_driver(tmp_path):
     assert drv.volts_out[0] == 0.0 and drv.volts_out[-1] == 0.0
     # the accelerations come back in G (volts / 0.5 V/G): the loop closes and controls
     assert summ["metrics"]["control"]["rms_error_pct_unsprung"] < 60
-    assert np.sum(log.column("state") == STATES.index("identify")) == 2500
+    assert np.sum(log.column("state") == STATES.index("identify")) == 3000  # 2.5 s adapting + 0.5 s validation
 
 
 def test_daqmx_backend_without_driver_says_how_to_install(monkeypatch):

@@ -308,7 +308,8 @@ def run(args) -> int:
     if not args.quiet:
         pl = runner.plan
         print(f"qcar rig: backend {args.backend}{f' ({pacing})' if args.backend == 'sim' else ''}, log {out}")
-        print(f"  identify {pl.n_id / fs:g} s, control {pl.n_control / fs:g} s; excitation power {pl.excitation_power:.3g} (m/s)^2")
+        print(f"  identify {pl.n_id_adapt / fs:g} s + validate {(pl.n_id - pl.n_id_adapt) / fs:g} s (models held fixed), "
+              f"control {pl.n_control / fs:g} s; excitation power {pl.excitation_power:.3g} (m/s)^2")
     error = None
     try:
         summary = runner.run()

@@ -58,6 +58,7 @@ import time
 
 import numpy as np
 
+from qcar_jax import stepsize
 from qcar_jax.io import short_repr
 from qcar_jax.rig import fxlms, lms, schedules
 from qcar_jax.rig.log import STATES, LogWriter
@@ -181,8 +182,9 @@ def _ramp_in(n: int, n_ramp: int) -> np.ndarray:
 class Plan:
     """The signals of a run, fixed before it starts (inspectable by tests).
 
-    ``excitation (n_id,)`` m/s (ramps included); ``excitation_power`` its mean square;
-    ``mu_id (2,)`` raw ID steps; ``desired (n_c, 2)`` G as played (ramp-in included);
+    ``excitation (n_id,)`` m/s (ramps included): ``n_id_adapt`` samples the LMS adapts on, then
+    the validation segment (fresh noise, the models held fixed); ``excitation_power`` the mean
+    square of the adapting part; ``mu_id (2,)`` raw ID steps; ``desired (n_c, 2)`` G as played (ramp-in included);
     ``reference (n_c,)``; ``mu_factor (n_c,)`` schedule multipliers; ``scale (n_c, 2)``
     power-normalisation factors or None; models given up front skip identification.
     """
@@ -202,6 +204,17 @@ class Plan:
     mu_factor: np.ndarray
     scale: np.ndarray | None
     models: np.ndarray | None
+    n_id_adapt: int = 0
+    desired_power: np.ndarray | None = None  # (2,) mean square of the desired record [G²]
+
+
+def _validation_pct(sums) -> dict | None:
+    """``{path: 100·sqrt(Σe²/Σy²)}`` of the validation segment (None when it had no samples)."""
+    e0, e1, y0, y1 = sums
+    if y0 <= 0 and y1 <= 0:
+        return None
+    pct = [100.0 * math.sqrt(e / y) if y > 0 else float("nan") for e, y in ((e0, y0), (e1, y1))]
+    return dict(zip(("sprung", "unsprung"), pct))
 
 
 class Runner:
@@ -255,22 +268,26 @@ class Runner:
             models = np.array(models, dtype=float)
             if models.shape != (2, ident["n_taps"]):
                 raise ValueError(f"models must have shape (2, identification.n_taps={ident['n_taps']}), got {models.shape}")
-            n_id = 0
+            n_id = n_id_adapt = 0
             exc = np.zeros(0)
             p_x = float("nan")
             mu_id = np.zeros(2)
         else:
             dur = o.id_duration_s if o.id_duration_s is not None else ident["duration_s"]
-            n_id = int(round(dur * fs))
+            n_id_adapt = int(round(dur * fs))
+            n_val = max(1, int(round(ident["validation_s"] * fs)))
+            n_id = n_id_adapt + n_val
             if n_id > MAX_RUN_SAMPLES:
                 raise ValueError(f"identification.duration_s (--id-duration) = {dur:g} s is {n_id} samples at {fs:g} Hz; at most {MAX_RUN_SAMPLES}")
-            if n_id < 2 * n_ramp + 1:
+            if n_id_adapt < 2 * n_ramp + 1:
                 raise ValueError(f"identification.duration_s (--id-duration) = {dur:g} s must exceed twice the ramp (--ramp-s) = 2 × {o.ramp_s:g} s")
             rng = np.random.default_rng(o.seed)
-            exc = shaped_noise(n_id, ident["excitation"]["filters"], ident["excitation"]["rms"], fs, rng)
+            exc = shaped_noise(n_id_adapt, ident["excitation"]["filters"], ident["excitation"]["rms"], fs, rng)
+            v_exc = ident["validation_excitation"] or ident["excitation"]  # fresh noise: the next draws
+            exc = np.concatenate([exc, shaped_noise(n_val, v_exc["filters"], v_exc["rms"], fs, rng)])
             env = _ramp_in(n_id, n_ramp) * _ramp_in(n_id, n_ramp)[::-1]
             exc = exc * env
-            p_x = float(np.mean(exc**2))
+            p_x = float(np.mean(exc[:n_id_adapt] ** 2))
             mun = np.array([ident["mu_normalized"]["sprung"], ident["mu_normalized"]["unsprung"]])
             mu_id = mun if ident["normalized"] else lms.mu_from_normalized(mun, ident["n_taps"], p_x)
         n_c = int(round((o.control_duration_s if o.control_duration_s is not None else desired.shape[0] / fs) * fs))
@@ -278,6 +295,7 @@ class Runner:
             raise ValueError("control duration must be at least one sample")
         if n_c > MAX_RUN_SAMPLES:
             raise ValueError(f"control duration (--duration, default the desired signal's length) is {n_c} samples at {fs:g} Hz; at most {MAX_RUN_SAMPLES}")
+        desired_power = np.mean(desired**2, axis=0)  # P̄ of the record (the power-normalised step's unit)
         reps = -(-n_c // desired.shape[0])
         played = np.tile(desired, (reps, 1))[:n_c] * _ramp_in(n_c, n_ramp)[:, None]
         ref = fxlms.reference_signal(played, ctrl["reference"])
@@ -290,7 +308,7 @@ class Runner:
             if delay < n_c:
                 d_del[delay:] = played[: n_c - delay]
             env = fxlms.power_envelope(d_del, fs, pn.get("cutoff_hz", 0.3), pn.get("order", 2))
-            scale = 1.0 / np.maximum(env, pn["floor"])
+            scale = 1.0 / np.maximum(env, stepsize.power_floor(pn, desired_power))
         return Plan(
             fs=fs,
             n_idle=int(round(o.idle_s * fs)),
@@ -307,6 +325,8 @@ class Runner:
             mu_factor=mu_factor,
             scale=scale,
             models=models,
+            n_id_adapt=n_id_adapt,
+            desired_power=desired_power,
         )
 
     # ------------------------------------------------------------------ signals
@@ -369,6 +389,8 @@ class Runner:
         state_start = 0
         end_of_state = pl.n_idle
         id_state = lms.init(ident["n_taps"]) if pl.n_id else None
+        val_sums = [0.0, 0.0, 0.0, 0.0]  # Σe² sprung, unsprung, Σy² sprung, unsprung over the validation segment
+        self.validation_rms_error_pct = None
         models = pl.models
         fx_state = None
         hold_work = None
@@ -400,7 +422,7 @@ class Runner:
                 "settings": self.settings,
                 "options": dataclasses.asdict(self.options),
                 "backend": type(self.backend).__name__,
-                "plan": {"n_idle": pl.n_idle, "n_id": pl.n_id, "n_hold": pl.n_hold, "n_control": pl.n_control, "n_ramp_down": pl.n_ramp_down},
+                "plan": {"n_idle": pl.n_idle, "n_id": pl.n_id, "n_id_adapt": pl.n_id_adapt, "n_hold": pl.n_hold, "n_control": pl.n_control, "n_ramp_down": pl.n_ramp_down},
                 "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                 **self.log_header,
             }
@@ -519,6 +541,7 @@ class Runner:
                             hold_work = _HoldWork(pl, models, ctrl)
                     elif state == IDENTIFY:
                         models = id_state.weights.copy()
+                        self.validation_rms_error_pct = _validation_pct(val_sums)
                         state, state_start, end_of_state = HOLD, end_of_state, end_of_state + pl.n_hold
                         hold_work = _HoldWork(pl, models, ctrl)
                     elif state == HOLD:
@@ -528,8 +551,8 @@ class Runner:
                         self.filtered_reference_power = hold_work.power
                         self.whitening = hold_work.whitening
                         mun = np.array([ctrl["mu_normalized"]["sprung"], ctrl["mu_normalized"]["unsprung"]])
-                        with np.errstate(divide="ignore", invalid="ignore"):
-                            mu_c = np.where(hold_work.power > 0, mun / (ctrl["n_taps"] * hold_work.power), 0.0)
+                        pbar = None if ctrl["power_normalization"] is None else pl.desired_power
+                        mu_c = np.asarray(stepsize.raw_step(mun, ctrl["n_taps"], hold_work.power, pbar), float)
                         if np.any(hold_work.power <= 0):
                             self.notes.append("a filtered reference has zero power (model of zeros?); its step is 0")
                         self.mu_control = mu_c
@@ -599,10 +622,17 @@ class Runner:
 
                 # --- adapt and watch (after the command is out)
                 if st_cmd == IDENTIFY:
-                    id_state, yhat, err = lms.step(id_state, v, (ys_ok, yu_ok), mu_id, normalized=id_norm, eps=eps, leakage=id_leak, adapt=adapting)
+                    frozen = j >= pl.n_id_adapt  # the validation segment: the models held fixed
+                    id_state, yhat, err = lms.step(id_state, v, (ys_ok, yu_ok), mu_id, normalized=id_norm, eps=eps, leakage=id_leak,
+                                                   adapt=adapting and not frozen)
                     t0, t1 = float(yhat[0]), float(yhat[1])
                     e0, e1 = float(err[0]), float(err[1])
                     s0, s1 = ys_ok, yu_ok
+                    if frozen:
+                        val_sums[0] += e0 * e0
+                        val_sums[1] += e1 * e1
+                        val_sums[2] += s0 * s0
+                        val_sums[3] += s1 * s1
                 elif st_cmd == CONTROL:
                     jd = j - delay
                     if jd >= 0:
@@ -717,6 +747,11 @@ class Runner:
             for key, val in (metrics[phase] or {}).items():
                 if key.startswith(("rms_error_pct", "db_reduction")):
                     flat[prefix + key] = val
+        if self.validation_rms_error_pct is not None:  # the rig's own models, held fixed, on the rig
+            metrics["identify"] = dict(metrics["identify"] or {})
+            for path, val in self.validation_rms_error_pct.items():
+                metrics["identify"][f"validation_rms_error_pct_{path}"] = val
+                flat[f"id_validation_rms_error_pct_{path}"] = val
         summary["metrics_flat"] = flat
         if self.log_path is None:
             os.remove(log_path)

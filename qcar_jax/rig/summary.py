@@ -139,6 +139,9 @@ def format_summary(s: dict) -> str:
             f"RMS error sprung {_fmt(m['rms_error_pct_sprung'])} %, unsprung {_fmt(m['rms_error_pct_unsprung'])} %; "
             f"error power {_db(m['db_reduction_sprung'])} / {_db(m['db_reduction_unsprung'])} re the signal"
         )
+        if "validation_rms_error_pct_sprung" in m:  # the models held fixed on the fresh validation segment
+            lines.append(f"{'':9s} models held fixed on the validation segment: RMS error sprung "
+                         f"{_fmt(m['validation_rms_error_pct_sprung'])} %, unsprung {_fmt(m['validation_rms_error_pct_unsprung'])} %")
     mu = s.get("mu")
     if mu:
         pw = s.get("powers", {})

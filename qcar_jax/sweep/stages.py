@@ -1013,6 +1013,9 @@ def _settings_common(sweep: Sweep, s: dict, notes: list, mu_control=None) -> dic
             "normalized": bool(idc["normalized"]),
             "leakage": float(idc["leakage"]),
             "duration_s": float(run_samples_from_settings(s, "id") / sweep.config["fs"]),
+            "validation_s": float(idc["validation_s"]),
+            "validation_excitation": None if idc["validation_excitation"] is None or "file" in idc["validation_excitation"]
+            else {"filters": [dict(f) for f in idc["validation_excitation"]["filters"]], "rms": idc["validation_excitation"]["rms"]},
         },
         "control": {
             "variant": c["variant"],
