@@ -464,3 +464,23 @@ def test_sim_run_prewhitened_with_options_equals_the_numpy_kernel(tmp_path):
     rows = log.column("state") == STATES.index("control")
     np.testing.assert_allclose(log.column("drive_m_s")[rows], drive, rtol=0, atol=1e-9 * np.max(np.abs(drive)))
     np.testing.assert_allclose(pl.mu_factor[[0, 2000, 3999]], [1.0, 0.5, 0.5 ** 1.9995], rtol=1e-12)
+
+
+def test_power_normalised_rig_steps_are_unit_free(tmp_path):
+    """The rig's power-normalised FxLMS (floor_ratio) gives the same control error % at x0.1 and
+    x1 desired amplitude: its raw step is mu_n * P̄ / (N * P_f) (qcar_jax.stepsize)."""
+    from qcar_jax import stepsize
+
+    s = small_settings(power_normalization={"floor_ratio": 0.2}, mu_normalized={"sprung": 0.002, "unsprung": 0.01})
+    base = desired(6000)
+    pct = []
+    for k, amp in enumerate((0.1, 1.0)):
+        d = tmp_path / f"a{k}"
+        d.mkdir()
+        r, summ, _ = run_sim(s, amp * base, d, drift_corner_hz=0.0, hold_s=3.0)
+        assert summ["stop_reason"] == "completed" and not summ["faults"]
+        want = stepsize.raw_step(np.array([0.002, 0.01]), 128, r.filtered_reference_power, np.mean((amp * base) ** 2, 0))
+        np.testing.assert_allclose(r.mu_control, want, rtol=1e-12)
+        pct.append([summ["metrics_flat"][f"rms_error_pct_{p}"] for p in ("sprung", "unsprung")])
+    assert np.all(np.isfinite(pct)) and np.all(np.asarray(pct) < 100)
+    np.testing.assert_allclose(pct[0], pct[1], rtol=1e-6)
