@@ -239,3 +239,20 @@ def test_fast_kernels_equal_the_plain_scan():
               "id_validation_rms_error_pct_sprung", "id_validation_rms_error_pct_unsprung", "id_misalignment_db_sprung"):
         np.testing.assert_allclose(fast.rows[m], plain.rows[m], rtol=1e-9, equal_nan=True, err_msg=m)
     assert list(fast.rows["diverged"]) == list(plain.rows["diverged"])
+
+
+def test_power_normalised_sweep_error_is_amplitude_free():
+    """The sweep's power-normalised FxLMS (floor_ratio): the desired response at x0.1, x1 and x10
+    (control.desired.rms axis) gives the same RMS error % to 1e-6 in float64 — mu_n is unit-free.
+    (This tiny plant/model pair does not converge well; the point is that the adaptation, which
+    moves the error from ~100 % here, is identical at every amplitude: with the raw step of the
+    un-normalised rule it would be 100x weaker at x10 and 100x stronger at x0.1.)"""
+    raw = copy.deepcopy(CTL)
+    raw["duration_s"] = 8.0
+    raw["control"].update(power_normalization={"floor_ratio": 1.0}, mu_schedule="constant", leakage=0.0, mu_normalized=0.01)
+    raw["parameters"] = {"control.desired.rms": {"values": [0.005, 0.05, 0.5]}}
+    r = run_sweep(parse_sweep(raw))
+    for p in ("sprung", "unsprung"):
+        v = np.asarray(r.rows[f"rms_error_pct_{p}"])
+        assert np.all(np.isfinite(v)) and abs(v[1] - 100.0) > 5.0, v  # it adapted (to better or worse)
+        np.testing.assert_allclose(v, v[1], rtol=1e-6, err_msg=p)
