@@ -6,6 +6,8 @@ Modules (import what you need; the package import itself is light and does not i
   lms        LMS/NLMS identification (eq 21)
   fxlms      FxLMS adaptive inverse control, two error paths (eq 23); modified, prewhitened
   metrics    RMS error %, dB reduction, convergence time, divergence, inverse band, Wiener floors
+  validation identified models held fixed on fresh data: validation error, misalignment (no JAX)
+  stepsize   the one unit-free step conversion mu_n <-> mu (no JAX)
   kernels    block-exact matmul kernels for LMS/FxLMS sweeps
   sweep      YAML-defined vectorised sweeps (`qcar sweep`)
   settings   the rig-settings schema (best.yaml), no JAX
