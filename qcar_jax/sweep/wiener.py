@@ -150,12 +150,22 @@ class Floors:
             out[i] = self._pct(i, self._solve(self._factor(i, L), p, [(i, 1.0)], delay), delay)
         return out
 
-    def joint(self, L: int, delay: int, weights) -> np.ndarray:
-        """One FIR for all paths minimising the ``weights``-weighted sum of squared errors ``(P,)``."""
+    def joint_weights(self, L: int, delay: int, weights) -> np.ndarray:
+        """The one FIR ``(L,)`` for all paths minimising ``Σ_i c_i Σ_{k∈window} (d_i,k−Δ − wᵀX_i,k)²``
+        (c = ``weights``, scaled to max 1; a path with c_i = 0 does not count). Solved as the floors
+        are (loaded Cholesky + refinement): the weakest directions of a band-limited regressor —
+        which LMS never reaches either — stay regularised, so the error is within ~2 % (relative)
+        above the exact lstsq floor."""
         c = np.asarray(weights, float)
+        if c.shape != (self.x.shape[1],) or not np.all(np.isfinite(c)) or np.any(c < 0) or not np.any(c > 0):
+            raise ValueError(f"path weights must be {self.x.shape[1]} finite numbers >= 0, one > 0, got {weights!r}")
         c = c / np.max(c)
         parts = [(i, float(c[i])) for i in range(len(c)) if c[i] > 0]
         G = sum(ci * self.gram(i, L) for i, ci in parts)
         p = sum(ci * _window_cross(self.x[:, i], self._target(i, delay), L, self.start, self.stop) for i, ci in parts)
-        w = self._solve(_factor(G), p, parts, delay)
+        return self._solve(_factor(G), p, parts, delay)
+
+    def joint(self, L: int, delay: int, weights) -> np.ndarray:
+        """One FIR for all paths minimising the ``weights``-weighted sum of squared errors ``(P,)``."""
+        w = self.joint_weights(L, delay, weights)
         return np.array([self._pct(i, w, delay) for i in range(self.x.shape[1])])
