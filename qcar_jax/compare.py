@@ -37,18 +37,23 @@ SCHEMA = "qcar-compare/1"
 PATHS = ("sprung", "unsprung")
 
 TOP_KEYS = ("schema", "name", "description", "fs", "plant", "identification", "window_s", "thresholds_pct", "fxlms", "twr", "cases", "quick")
-PLANT_KEYS = ("preset", "method")
+PLANT_KEYS = ("preset", "method", "drift")
 ID_KEYS = ("excitation", "duration_s", "validation_s", "seed", "noise_rms")
 FXLMS_KEYS = ("id", "passes", "variants")
 FXLMS_ID_KEYS = ("n_taps", "mu_normalized", "normalized", "leakage")
-FXLMS_VARIANT_KEYS = ("label", "variant", "n_taps", "delay", "mu_normalized", "reference", "leakage", "power_normalization", "drive_limit", "dac_delay")
+FXLMS_VARIANT_KEYS = ("label", "variant", "n_taps", "delay", "mu_normalized", "reference", "leakage", "power_normalization", "drive_limit", "dac_delay",
+                      "init", "init_file")
 TWR_KEYS = ("common", "variants")
-CASE_KEYS = ("name", "title", "desired", "identification", "fxlms", "twr")
+CASE_KEYS = ("name", "title", "desired", "identification", "fxlms", "twr", "plant", "new_recording")
+NEW_RECORDING_KEYS = ("desired", "prepare_playbacks")
+# TWR variant keys the compare handles itself (the scenario runner), not twr.twr_config
+TWR_SCENARIO_KEYS = ("frf_update", "update_min_coherence")
 DESIRED_KEYS = ("generate", "file")
 GENERATE_KEYS = ("filters", "rms", "duration_s", "source", "lowpass", "zero_phase", "seed", "fade_s")
 QUICK_KEYS = ("desired_duration_s", "id_duration_s", "passes", "n_iter", "nperseg", "window_s")
 QUICK_DEFAULTS = {"desired_duration_s": 4.0, "id_duration_s": 8.0, "passes": 3, "n_iter": 3, "nperseg": 512, "window_s": 1.0}
 SOURCES = ("continuous_zoh", "rig")
+TABLE_THRESHOLDS = (5.0, 2.0, 1.0)  # the per-method table (rig time to reach on both paths)
 # twr.* keys the compare sets itself (shared with FxLMS: the same identification record)
 TWR_OWNED = ("id_duration_s", "excitation", "seed", "noise_rms")
 
@@ -127,6 +132,45 @@ def _check_mu_pair(v, where):
     return [x, x]
 
 
+def _check_desired(spec, fs: float, where: str, base_dir: str) -> dict:
+    """Validate a ``desired`` spec (``generate`` or ``file``); errors name ``where``."""
+    des = _check_keys(spec, DESIRED_KEYS, f"{where}")
+    if len(des) != 1:
+        raise _err(f"{where}", "give exactly one of 'generate' or 'file'")
+    if "generate" in des:
+        g = _check_keys(des["generate"], GENERATE_KEYS, f"{where}.generate")
+        g = {"filters": [{"order": 4, "cutoff_hz": 50.0}], "rms": 0.05, "duration_s": 60.0, "source": "continuous_zoh",
+             "lowpass": None, "zero_phase": False, "seed": 1, "fade_s": 1.0, **g}
+        _check_filters(g["filters"], fs, f"{where}.generate.filters")
+        _pos(g["rms"], f"{where}.generate.rms")
+        _duration(g["duration_s"], fs, f"{where}.generate.duration_s")
+        _pos(g["seed"], f"{where}.generate.seed", integer=True, allow_zero=True)
+        _pos(g["fade_s"], f"{where}.generate.fade_s", allow_zero=True)
+        if 2 * g["fade_s"] >= g["duration_s"]:
+            raise _err(f"{where}.generate.fade_s", f"must be < duration_s / 2 = {g['duration_s'] / 2:g} s, got {short_repr(g['fade_s'])}")
+        if g["source"] not in SOURCES:
+            raise _err(f"{where}.generate.source", f"must be one of {SOURCES}, got {short_repr(g['source'])}")
+        if g["lowpass"] is not None:
+            _check_filters(g["lowpass"], fs, f"{where}.generate.lowpass")
+        if not isinstance(g["zero_phase"], bool):
+            raise _err(f"{where}.generate.zero_phase", f"must be true or false, got {short_repr(g['zero_phase'])}")
+        des = {"generate": g}
+    else:
+        path = des["file"]
+        if not isinstance(path, str) or not path:
+            raise _err(f"{where}.file", f"must be a path (.npy (n, 2), .npz with 'desired', or .csv), got {short_repr(path)}")
+        if not os.path.isabs(path):
+            path = os.path.join(base_dir, path)
+        if not os.path.exists(path):
+            raise _err(f"{where}.file", f"no such file: {path}")
+        if not os.path.isfile(path):
+            raise _err(f"{where}.file", f"{path} is not a regular file")
+        if os.path.getsize(path) > MAX_DATA_FILE_BYTES:
+            raise _err(f"{where}.file", f"{path} is more than the {MAX_DATA_FILE_BYTES} bytes allowed")
+        des = {"file": path}
+    return des
+
+
 def validate(raw, *, base_dir: str = ".") -> dict:
     """Check a comparison definition and fill in defaults; ``ValueError`` names the key.
 
@@ -143,7 +187,10 @@ def validate(raw, *, base_dir: str = ".") -> dict:
         raise _err("name", f"must be a non-empty file-name-safe string, got {short_repr(name)}")
     fs = float(_pos(cfg.get("fs", 1000.0), "fs", le=1e6))
     plant_cfg = _check_keys(cfg.get("plant", {}), PLANT_KEYS, "plant")
-    plant_cfg = {"preset": "thesis", "method": "tustin", **plant_cfg}
+    plant_cfg = {"preset": "thesis", "method": "tustin", "drift": None, **plant_cfg}
+    from qcar_jax.drift import check_drift
+
+    plant_cfg["drift"] = check_drift(plant_cfg["drift"], "plant.drift")
     if plant_cfg["preset"] != "thesis":
         raise _err("plant.preset", f"must be 'thesis', got {short_repr(plant_cfg['preset'])}")
     if plant_cfg["method"] not in ("tustin", "zoh"):
@@ -208,7 +255,15 @@ def validate(raw, *, base_dir: str = ".") -> dict:
             vw = f"{where}.fxlms.variants[{vi}]"
             v = _check_keys(v, FXLMS_VARIANT_KEYS, vw)
             v = {"variant": "fxlms", "n_taps": 350, "delay": 115, "mu_normalized": 0.02, "reference": "unsprung", "leakage": 0.0,
-                 "power_normalization": None, "drive_limit": None, "dac_delay": 0, **v}
+                 "power_normalization": None, "drive_limit": None, "dac_delay": 0, "init": "zeros", "init_file": None, **v}
+            from qcar_jax import warmstart
+
+            warmstart.check_init(v["init"], v["init_file"], vw)
+            if v["init"] == "file":
+                fpath = v["init_file"] if os.path.isabs(v["init_file"]) else os.path.join(base_dir, v["init_file"])
+                if not os.path.isfile(fpath):
+                    raise _err(f"{vw}.init_file", f"no such file: {fpath}")
+                v["init_file"] = fpath
             if v["variant"] not in ("fxlms", "modified", "prewhitened"):
                 raise _err(f"{vw}.variant", f"must be fxlms | modified | prewhitened, got {short_repr(v['variant'])}")
             _pos(v["n_taps"], f"{vw}.n_taps", integer=True, le=MAX_TAPS)
@@ -247,6 +302,12 @@ def validate(raw, *, base_dir: str = ".") -> dict:
                 raise _err(vw, f"must be a mapping, got {short_repr(v)}")
             v = {**common, **v}
             label = v.pop("label", None)
+            scen = {"frf_update": v.pop("frf_update", False), "update_min_coherence": v.pop("update_min_coherence", 0.9)}
+            if not isinstance(scen["frf_update"], bool):
+                raise _err(f"{vw}.frf_update", f"must be true or false, got {short_repr(scen['frf_update'])}")
+            umc = scen["update_min_coherence"]
+            if isinstance(umc, bool) or not isinstance(umc, (int, float)) or not 0 <= umc <= 1:
+                raise _err(f"{vw}.update_min_coherence", f"must be a number in [0, 1], got {short_repr(umc)}")
             owned = sorted(set(v) & set(TWR_OWNED))
             if owned:
                 raise _err(vw, f"key(s) {owned} are set by the shared 'identification' section, not per TWR variant")
@@ -255,44 +316,19 @@ def validate(raw, *, base_dir: str = ".") -> dict:
                 tc = twr_mod.twr_config(tc, fs)
             except ValueError as exc_:
                 raise _err(vw, str(exc_)) from None
-            tv_out.append({"label": label or f"TWR α={tc['alpha']:g} λ={tc['regularization']:g} ref={tc['reference']}", "config": tc})
+            tv_out.append({"label": label or f"TWR α={tc['alpha']:g} λ={tc['regularization']:g} ref={tc['reference']}" + (" FRF update" if scen["frf_update"] else ""),
+                           "config": tc, **scen})
 
-        des = _check_keys(c["desired"], DESIRED_KEYS, f"{where}.desired")
-        if len(des) != 1:
-            raise _err(f"{where}.desired", "give exactly one of 'generate' or 'file'")
-        if "generate" in des:
-            g = _check_keys(des["generate"], GENERATE_KEYS, f"{where}.desired.generate")
-            g = {"filters": [{"order": 4, "cutoff_hz": 50.0}], "rms": 0.05, "duration_s": 60.0, "source": "continuous_zoh",
-                 "lowpass": None, "zero_phase": False, "seed": 1, "fade_s": 1.0, **g}
-            _check_filters(g["filters"], fs, f"{where}.desired.generate.filters")
-            _pos(g["rms"], f"{where}.desired.generate.rms")
-            _duration(g["duration_s"], fs, f"{where}.desired.generate.duration_s")
-            _pos(g["seed"], f"{where}.desired.generate.seed", integer=True, allow_zero=True)
-            _pos(g["fade_s"], f"{where}.desired.generate.fade_s", allow_zero=True)
-            if 2 * g["fade_s"] >= g["duration_s"]:
-                raise _err(f"{where}.desired.generate.fade_s", f"must be < duration_s / 2 = {g['duration_s'] / 2:g} s, got {short_repr(g['fade_s'])}")
-            if g["source"] not in SOURCES:
-                raise _err(f"{where}.desired.generate.source", f"must be one of {SOURCES}, got {short_repr(g['source'])}")
-            if g["lowpass"] is not None:
-                _check_filters(g["lowpass"], fs, f"{where}.desired.generate.lowpass")
-            if not isinstance(g["zero_phase"], bool):
-                raise _err(f"{where}.desired.generate.zero_phase", f"must be true or false, got {short_repr(g['zero_phase'])}")
-            des = {"generate": g}
-        else:
-            path = des["file"]
-            if not isinstance(path, str) or not path:
-                raise _err(f"{where}.desired.file", f"must be a path (.npy (n, 2), .npz with 'desired', or .csv), got {short_repr(path)}")
-            if not os.path.isabs(path):
-                path = os.path.join(base_dir, path)
-            if not os.path.exists(path):
-                raise _err(f"{where}.desired.file", f"no such file: {path}")
-            if not os.path.isfile(path):
-                raise _err(f"{where}.desired.file", f"{path} is not a regular file")
-            if os.path.getsize(path) > MAX_DATA_FILE_BYTES:
-                raise _err(f"{where}.desired.file", f"{path} is more than the {MAX_DATA_FILE_BYTES} bytes allowed")
-            des = {"file": path}
+        des = _check_desired(c["desired"], fs, f"{where}.desired", base_dir)
+        nr = c.get("new_recording")
+        if nr is not None:
+            nr = _check_keys(nr, NEW_RECORDING_KEYS, f"{where}.new_recording", required=("desired",))
+            nr = {"desired": _check_desired(nr["desired"], fs, f"{where}.new_recording.desired", base_dir),
+                  "prepare_playbacks": _pos(nr.get("prepare_playbacks", 2), f"{where}.new_recording.prepare_playbacks", integer=True, le=1000)}
+        cplant = _check_keys(c.get("plant", {}), ("drift",), f"{where}.plant")
+        drift = check_drift(cplant["drift"], f"{where}.plant.drift") if "drift" in cplant else plant_cfg["drift"]
         cases.append({"name": cname, "title": str(c.get("title", cname)), "desired": des, "identification": idc,
-                      "fxlms": {"id": fid, "passes": passes, "variants": fv_out}, "twr": tv_out})
+                      "fxlms": {"id": fid, "passes": passes, "variants": fv_out}, "twr": tv_out, "drift": drift, "new_recording": nr})
     return {"schema": SCHEMA, "name": name, "description": str(cfg.get("description", "")), "fs": fs, "plant": plant_cfg,
             "window_s": window_s, "thresholds_pct": thr, "quick": quick, "cases": cases}
 
@@ -315,6 +351,13 @@ def apply_quick(cfg: dict) -> dict:
             g = c["desired"]["generate"]
             g["duration_s"] = min(g["duration_s"], q["desired_duration_s"])
             g["fade_s"] = min(g["fade_s"], 0.1 * g["duration_s"])
+        nr = c.get("new_recording")
+        if nr is not None and "generate" in nr["desired"]:
+            g = nr["desired"]["generate"]
+            g["duration_s"] = min(g["duration_s"], q["desired_duration_s"])
+            g["fade_s"] = min(g["fade_s"], 0.1 * g["duration_s"])
+        if nr is not None:
+            nr["prepare_playbacks"] = min(nr["prepare_playbacks"], q["n_iter"])
         c["fxlms"]["passes"] = min(c["fxlms"]["passes"], q["passes"])
         for v in c["twr"]:
             tc = v["config"]
@@ -442,10 +485,12 @@ def run_fxlms(case: dict, rig, desired, x_id, y_id, fs: float, window_s: float, 
         mu_nv = np.asarray(v["mu_normalized"], float)
         pbar = None if v["power_normalization"] is None else np.mean(d_loop**2, axis=0)
         mu = np.asarray(stepsize.raw_step(mu_nv, v["n_taps"], p_f, pbar), float)
+        w0 = initial_weights(v, models, desired, mu)
         res = fxlms.control(
             jnp.asarray(d_loop), rig, jnp.asarray(models), v["n_taps"], v["delay"], jnp.asarray(mu),
             reference=ref, leakage=v["leakage"], power_normalization=v["power_normalization"],
             drive_limit=v["drive_limit"], dac_delay=v["dac_delay"], variant=v["variant"],
+            w0=None if w0 is None else jnp.asarray(w0),
         )
         e = np.asarray(res.error, float)
         dd = e + np.asarray(res.response, float)  # the delayed desired d(k − Δ)
@@ -461,6 +506,127 @@ def run_fxlms(case: dict, rig, desired, x_id, y_id, fs: float, window_s: float, 
             "diverged": bool(np.any(div)) or not np.all(np.isfinite(e)),
         })
     return out
+
+
+def initial_weights(v: dict, models, desired, mu):
+    """W₀ of an FxLMS variant (``init``; :mod:`qcar_jax.warmstart`): None (zeros), the Wiener
+    controller on the identified ``models`` and the ``desired`` record (path weights: the raw
+    steps ``mu``, over P̄ with power normalisation — eq 23's fixed point), or a file's."""
+    import numpy as np
+
+    from qcar_jax import warmstart
+
+    c = np.asarray(mu, float)
+    if v["power_normalization"] is not None:
+        c = c / np.mean(np.asarray(desired) ** 2, axis=0)
+    ref = v["reference"] if isinstance(v["reference"], str) else list(v["reference"])
+    return warmstart.initial_controller(v["init"], v["n_taps"], init_file=v["init_file"], models=models, desired=desired,
+                                        delay=v["delay"], reference=ref, path_weights=c)
+
+
+def _needs_scenarios(case: dict) -> bool:
+    return case["drift"] is not None or case["new_recording"] is not None or any(v["frf_update"] for v in case["twr"])
+
+
+def _metrics_pct_db(error, desired):
+    import numpy as np
+
+    pct = 100.0 * np.sqrt(np.mean(error**2, axis=0) / np.mean(desired**2, axis=0))
+    return pct, -20.0 * np.log10(pct / 100.0)
+
+
+def run_scenario_case(case: dict, rig_s, x_id, y_id, validation_record, desired_a, desired_b, fs: float, window_s: float) -> tuple:
+    """One case on a :class:`qcar_jax.scenarios.Rig` (drifting or not; recording A, then B when
+    ``new_recording``): every TWR variant (FRF update or not) and FxLMS variant (any ``init``).
+
+    Rig time runs from the start of identification; with ``new_recording`` the reported times
+    are on B (from its first playback / pass), the preparation on A — identification, the
+    validation segment and ``prepare_playbacks`` × the record for every method — not counted.
+    Returns ``(twr list, fxlms dict)`` in the shapes :func:`run_twr` / :func:`run_fxlms` give.
+    """
+    import jax.numpy as jnp
+    import numpy as np
+
+    from qcar_jax import fxlms, lms, metrics, scenarios, stepsize, twr, validation
+    from qcar_jax.sweep import wiener
+    from qcar_jax.validation import fir_output
+
+    def twr_impulse(rig_s, t):
+        seg, mats = rig_s.schedule(t, 1)
+        return validation.impulse_response(tuple(m[0] for m in mats), 20000)
+
+    nr = case["new_recording"]
+    t_id = x_id.shape[0] / fs
+    n_a = desired_a.shape[0]
+    prep = nr["prepare_playbacks"] if nr else 0
+    target = desired_b if nr else desired_a
+    tw_out = []
+    for v in case["twr"]:
+        tc = v["config"]
+        est = twr.h1_estimate(jnp.asarray(x_id), jnp.asarray(y_id), fs, tc["nperseg"], tc["noverlap"], tc["window"])
+        f = np.asarray(est.freqs_hz)
+        inb = (f >= tc["band_hz"][0]) & (f <= tc["band_hz"][1])
+        coh = np.asarray(est.coherence)[inb].mean(axis=0)
+        t0 = t_id
+        if prep:
+            pa = scenarios.twr_playbacks(rig_s, desired_a, est, tc, t0=t0, n_iter=prep, frf_update=v["frf_update"],
+                                         update_min_coherence=v["update_min_coherence"])
+            est, t0 = pa["frf"], float(pa["rig_time_s"][-1])
+        r = scenarios.twr_playbacks(rig_s, target, est, tc, t0=t0, n_iter=tc["n_iter"], frf_update=v["frf_update"],
+                                    update_min_coherence=v["update_min_coherence"])
+        pct = r["rms_error_pct"]
+        times = r["rig_time_s"] - (t0 if nr else 0.0)
+        tw_out.append({"label": v["label"], "config": tc, "frf_update": v["frf_update"], "rms_error_pct": pct,
+                       "db_reduction": -20.0 * np.log10(pct / 100.0), "drive_rms": r["drive_rms"], "rig_time_s": times,
+                       "diverged": r["diverged"], "coherence_band_mean": coh})
+    # FxLMS: LMS models from the same identification record, validated on the fresh segment
+    fid = case["fxlms"]["id"]
+    p_x = float(np.mean(x_id**2))
+    mu_n = np.asarray(fid["mu_normalized"], float)
+    mu_id = mu_n if fid["normalized"] else np.asarray(lms.mu_from_normalized(mu_n, fid["n_taps"], p_x))
+    ident = lms.identify_plant(jnp.asarray(x_id), jnp.asarray(y_id), jnp.asarray(mu_id), fid["n_taps"], normalized=fid["normalized"], leakage=fid["leakage"])
+    models = np.asarray(ident.weights, float)
+    x_v, y_v = validation_record
+    out = {"models_running_rms_error_pct_last_10s": np.asarray(metrics.rms_error_pct(ident.error, jnp.asarray(y_id), window=int(10 * fs)), float),
+           "models_validation_rms_error_pct": validation.validation_rms_error_pct(models, x_v, y_v), "variants": []}
+    t0 = t_id + x_v.shape[0] / fs
+    passes = case["fxlms"]["passes"]
+    win = max(1, int(round(window_s * fs)))
+    for v in case["fxlms"]["variants"]:
+        ref = v["reference"] if isinstance(v["reference"], str) else jnp.asarray(v["reference"], float)
+
+        def steps(record):
+            r = fxlms.reference_signal(jnp.asarray(record), ref)
+            p_f = np.asarray(jnp.mean(fxlms.filtered_reference(r, jnp.asarray(models)) ** 2, axis=0), float)
+            pbar = None if v["power_normalization"] is None else np.mean(record**2, axis=0)
+            return np.asarray(stepsize.raw_step(np.asarray(v["mu_normalized"], float), v["n_taps"], p_f, pbar), float), p_f
+
+        kw = dict(reference=ref, leakage=v["leakage"], power_normalization=v["power_normalization"], drive_limit=v["drive_limit"], variant=v["variant"])
+        mu_a, _ = steps(desired_a)
+        w0 = initial_weights(v, models, desired_a, mu_a)
+        tc0 = t0
+        if prep:
+            w0, _, _ = scenarios.fxlms_adapt(rig_s, np.tile(desired_a, (prep, 1)), models, v["n_taps"], v["delay"], mu_a, t0=tc0, w0=w0, **kw)
+            tc0 += prep * n_a / fs
+        mu, p_f = steps(target)
+        loop = np.tile(target, (passes, 1))
+        w, e, y = scenarios.fxlms_adapt(rig_s, loop, models, v["n_taps"], v["delay"], mu, t0=tc0, w0=w0, **kw)
+        dd = e + y
+        w_pct, w_db = _block_metrics(e, dd, win, fs)
+        n = target.shape[0]
+        p_pct, p_db = _block_metrics(e, dd, n, fs)
+        base = 0.0 if nr else tc0
+        div = np.asarray(metrics.diverged(jnp.asarray(e), jnp.asarray(dd)))
+        # the limiting term: the floor of this N, Δ on the rig at the start of control (true plant)
+        g_true = fir_output(np.asarray(twr_impulse(rig_s, tc0), float), np.asarray(fxlms.reference_signal(jnp.asarray(target), ref), float)).T
+        floor = wiener.Floors(g_true, target, final=target.shape[0]).joint(v["n_taps"], v["delay"], mu if v["power_normalization"] is None else mu / np.mean(target**2, axis=0))
+        out["variants"].append({
+            "label": v["label"], "settings": v, "mu": mu, "filtered_reference_power": p_f, "final_weights": w, "wiener_floor_pct": floor,
+            "window_rig_time_s": base + np.arange(1, w_pct.shape[0] + 1) * win / fs, "window_rms_error_pct": w_pct, "window_db_reduction": w_db,
+            "pass_rig_time_s": base + np.arange(1, passes + 1) * n / fs, "pass_rms_error_pct": p_pct, "pass_db_reduction": p_db,
+            "diverged": bool(np.any(div)) or not np.all(np.isfinite(e)),
+        })
+    return tw_out, out
 
 
 def run_twr(case: dict, rig, desired) -> list[dict]:
@@ -529,6 +695,70 @@ def summarise(case_out: dict, thresholds) -> dict:
             "twr_final_db": t["db_reduction"][-1], "fxlms_final_db": f["pass_db_reduction"][-1]}
 
 
+def _curves(case_out):
+    """(label, kind, times (k,), pct (k, 2)) per method: TWR playbacks, FxLMS windows."""
+    import numpy as np
+
+    out = [(v["label"], "TWR", np.asarray(v["rig_time_s"], float), np.asarray(v["rms_error_pct"], float)) for v in case_out["twr"]]
+    out += [(v["label"], "FxLMS", np.asarray(v["window_rig_time_s"], float), np.asarray(v["window_rms_error_pct"], float)) for v in case_out["fxlms"]["variants"]]
+    return out
+
+
+def method_table(case_out: dict, thresholds=(5.0, 2.0, 1.0)) -> list[dict]:
+    """Per method: rig time to reach each threshold on BOTH paths (max of the two ≤ it), whether it
+    then holds (every later point ≤ it), the error at the end of TWR's 2nd playback (equal rig
+    time), the final and the best error per path, and for FxLMS the limiting terms (the Wiener
+    floor of its N, Δ on the true plant; the models' validation error)."""
+    import numpy as np
+
+    tw0 = case_out["twr"][0]["rig_time_s"]
+    t2 = float(tw0[min(1, len(tw0) - 1)])
+    rows = []
+    for label, kind, t, p in _curves(case_out):
+        worst = np.where(np.all(np.isfinite(p), axis=1), np.max(p, axis=1), np.inf) if len(t) else np.zeros(0)
+        r = {"method": label, "kind": kind}
+        for thr in thresholds:
+            ok = np.nonzero(worst <= thr)[0]
+            r[f"t_{thr:g}"] = float(t[ok[0]]) if ok.size else None
+            r[f"holds_{thr:g}"] = bool(ok.size and np.all(worst[ok[0]:] <= thr))
+        at = np.nonzero(t <= t2 + 1e-9)[0]
+        r["t_equal_s"] = t2
+        r["at_equal_pct"] = p[at[-1]].tolist() if at.size else None
+        r["final_pct"] = p[-1].tolist() if len(t) else None
+        r["final_t_s"] = float(t[-1]) if len(t) else None
+        r["best_pct"] = np.nanmin(np.where(np.isfinite(p), p, np.nan), axis=0).tolist() if len(t) else None
+        if kind == "FxLMS":
+            v = next(x for x in case_out["fxlms"]["variants"] if x["label"] == label)
+            if "wiener_floor_pct" in v:
+                r["floor_pct"] = np.asarray(v["wiener_floor_pct"], float).tolist()
+            r["model_validation_pct"] = np.asarray(case_out["fxlms"]["models_validation_rms_error_pct"], float).tolist()
+        rows.append(r)
+    return rows
+
+
+def _pair(v):
+    return "—" if v is None else f"{_fmt(float(v[0]))} / {_fmt(float(v[1]))}"
+
+
+def method_table_markdown(cases: list[dict], thresholds=(5.0, 2.0, 1.0)) -> list[str]:
+    """The table users look at: one row per (scenario, method)."""
+    head = "| scenario | method | " + " | ".join(f"≤ {t:g} % both [s]" for t in thresholds) + \
+        " | error at TWR's 2nd playback (t) s / u % | final (t) s / u % | best s / u % | limiting terms |"
+    lines = [head, "|---|---|" + "---:|" * len(thresholds) + "---|---|---|---|"]
+    for c in cases:
+        for r in c["method_table"]:
+            cells = []
+            for t in thresholds:
+                v = r[f"t_{t:g}"]
+                cells.append("not reached" if v is None else f"{v:g}" + ("" if r[f"holds_{t:g}"] else " (not held)"))
+            lim = ""
+            if "floor_pct" in r:
+                lim = f"floor {_pair(r['floor_pct'])}; models {_fmt(r['model_validation_pct'][0], '.3f')} / {_fmt(r['model_validation_pct'][1], '.3f')} %"
+            lines.append(f"| {c.get('scenario', c['name'])} | {r['method']} | " + " | ".join(cells) +
+                         f" | {_pair(r['at_equal_pct'])} ({r['t_equal_s']:g} s) | {_pair(r['final_pct'])} ({_fmt(r['final_t_s'], 'g')} s) | {_pair(r['best_pct'])} | {lim} |")
+    return lines
+
+
 def _fmt(v, spec=".2f"):
     if v is None:
         return "—"
@@ -545,6 +775,12 @@ def markdown(result: dict) -> str:
               "RMS error % = RMS(e)/RMS(desired)·100 per path [sprung / unsprung]; rig time = identification + "
               "TWR: n × playback (+ overhead) | FxLMS: validation segment + adaptation time. FxLMS windows: "
               f"{result['window_s']:g} s." + (" **--quick: smoke-test sizes, numbers not meaningful.**" if result["quick"] else ""), ""]
+    lines += ["## Per method: rig time to reach an error on both paths, error at equal rig time", "",
+              "Rig time from the start of identification (new recording: from the start of recording B; its preparation on A "
+              "— identification + validation + the same A budget for every method — not counted). TWR points = playbacks (whole "
+              "record); FxLMS = its windows. *not held*: a later point is above it again. Limiting terms (FxLMS): the Wiener floor "
+              "of its N, Δ on the true plant at the start of control, and the LMS models' validation error.", ""]
+    lines += method_table_markdown(result["cases"], TABLE_THRESHOLDS) + [""]
     for c in result["cases"]:
         s = c["summary"]
         lines += [f"## {c['title']} (`{c['name']}`)", "",
@@ -648,13 +884,34 @@ def run_comparison(cfg: dict, *, quick: bool = False, log=print) -> dict:
         _, x_v, y_v = twr.identify_frf(jax.random.fold_in(jax.random.PRNGKey(idc["seed"]), 1), rig, n_v, sos,
                                        idc["excitation"]["rms"], min(nperseg0, n_v), noise_rms=nz)
         log(f"[{c['name']}] desired {d.shape[0] / fs:g} s, identification {n_id / fs:g} s")
-        tw = run_twr(c, rig, d)
-        log(f"[{c['name']}] TWR done ({time.time() - t0:.1f} s)")
-        fx = run_fxlms(c, rig, d, x_id, y_id, fs, cfg["window_s"], (np.asarray(x_v, float), np.asarray(y_v, float)))
-        log(f"[{c['name']}] FxLMS done ({time.time() - t0:.1f} s)")
+        if _needs_scenarios(c):
+            from qcar_jax import scenarios
+
+            rig_s = scenarios.Rig(params, fs, cfg["plant"]["method"], drift=c["drift"])
+            x_v, y_v = np.asarray(x_v, float), np.asarray(y_v, float)
+            if not rig_s.constant:  # the same excitation (and sensor noise) on the rig of its time
+                y_id = np.asarray(rig_s.simulate(x_id, 0.0), float) + (y_id - np.asarray(plant.simulate(rig, jax.numpy.asarray(x_id)), float))
+                y_v = np.asarray(rig_s.simulate(x_v, n_id / fs), float) + (y_v - np.asarray(plant.simulate(rig, jax.numpy.asarray(x_v)), float))
+            d_b = None
+            if c["new_recording"] is not None:
+                d_b = desired_response({"name": c["name"], "desired": c["new_recording"]["desired"]}, rig, cont, fs,
+                                       cfg["quick"]["desired_duration_s"] if quick else None)
+            tw, fx = run_scenario_case(c, rig_s, x_id, y_id, (x_v, y_v), d, d_b, fs, cfg["window_s"])
+            if d_b is not None:
+                d = d_b
+            log(f"[{c['name']}] scenario done ({time.time() - t0:.1f} s)")
+        else:
+            tw = run_twr(c, rig, d)
+            log(f"[{c['name']}] TWR done ({time.time() - t0:.1f} s)")
+            fx = run_fxlms(c, rig, d, x_id, y_id, fs, cfg["window_s"], (np.asarray(x_v, float), np.asarray(y_v, float)))
+            log(f"[{c['name']}] FxLMS done ({time.time() - t0:.1f} s)")
         co = {"name": c["name"], "title": c["title"], "record_s": d.shape[0] / fs, "id_s": n_id / fs, "validation_s": n_v / fs,
-              "desired_rms": np.sqrt(np.mean(d**2, axis=0)), "twr": tw, "fxlms": fx, "compute_s": time.time() - t0}
+              "desired_rms": np.sqrt(np.mean(d**2, axis=0)), "twr": tw, "fxlms": fx, "compute_s": time.time() - t0,
+              "scenario": "new recording" if c["new_recording"] is not None else "drifting rig" if c["drift"] is not None else "same recording",
+              "time_origin": "start of recording B" if c["new_recording"] is not None else "start of identification",
+              "drift": c["drift"]}
         co["summary"] = summarise(co, cfg["thresholds_pct"])
+        co["method_table"] = method_table(co, TABLE_THRESHOLDS)
         out_cases.append(co)
     return {"schema": SCHEMA, "name": cfg["name"], "description": cfg["description"], "fs": fs, "plant": cfg["plant"],
             "window_s": cfg["window_s"], "quick": quick, "cases": out_cases}
@@ -664,7 +921,7 @@ def _jsonable(obj):
     import numpy as np
 
     if isinstance(obj, dict):
-        return {k: _jsonable(v) for k, v in obj.items() if k != "final_drive"}
+        return {k: _jsonable(v) for k, v in obj.items() if k not in ("final_drive", "final_weights", "frf")}
     if isinstance(obj, (list, tuple)):
         return [_jsonable(v) for v in obj]
     if isinstance(obj, np.ndarray):

@@ -32,34 +32,7 @@ from qcar_jax import fxlms, plant, twr
 
 __all__ = ["DRIFT_PARAMS", "check_drift", "Rig", "twr_playbacks", "fxlms_adapt"]
 
-DRIFT_PARAMS = ("m_s", "m_u", "k_s", "k_u", "c_s")
-DRIFT_KEYS = DRIFT_PARAMS + ("duration_s", "segment_s")
-
-
-def check_drift(drift, where: str) -> dict | None:
-    """Validate a ``plant.drift`` mapping (None = a constant rig); ValueError names the key."""
-    if drift is None:
-        return None
-    if not isinstance(drift, Mapping):
-        raise ValueError(f"{where}: must be a mapping of {list(DRIFT_KEYS)}, got {drift!r}")
-    unknown = [k for k in drift if k not in DRIFT_KEYS]
-    if unknown:
-        raise ValueError(f"{where}: unknown key(s) {unknown}; allowed: {list(DRIFT_KEYS)}")
-    out = {"duration_s": drift.get("duration_s"), "segment_s": drift.get("segment_s", 1.0), "rel": {}}
-    for k in ("duration_s", "segment_s"):
-        v = out[k]
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
-            raise ValueError(f"{where}.{k}: must be a number > 0 [s], got {v!r}")
-        out[k] = float(v)
-    for k in DRIFT_PARAMS:
-        if k in drift:
-            v = drift[k]
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= -1:
-                raise ValueError(f"{where}.{k}: must be a relative change > -1 (e.g. -0.3 = 30 % less), got {v!r}")
-            out["rel"][k] = float(v)
-    if not out["rel"]:
-        raise ValueError(f"{where}: give at least one of {list(DRIFT_PARAMS)} (relative change over duration_s)")
-    return out
+from qcar_jax.drift import DRIFT_PARAMS, check_drift  # noqa: F401 (re-exported)
 
 
 @functools.partial(jax.jit, static_argnames=("return_state",))

@@ -1,0 +1,65 @@
+# qcar compare sweeps/compare_online.yaml [--out DIR] [--quick]
+#
+# Where the on-line method earns its rig time (issue 18): the same recording, a NEW recording
+# (prepared on A, replicating B) and a DRIFTING rig, each for TWR (plain and with the RPC-style
+# FRF update from every playback) and FxLMS (from zeros and warm-started from the Wiener
+# controller on the identified models: control.init: wiener — computed off-line, no rig time).
+# Schema and keys: sweeps/compare_thesis.yaml (new keys: plant.drift, cases[].plant.drift,
+# cases[].new_recording, twr variants' frf_update / update_min_coherence, fxlms variants'
+# init / init_file).
+schema: qcar-compare/1
+name: online
+description: >-
+  Thesis plant (Tustin, 1 kHz); desired = 4-pole 50 Hz noise through the continuous plant
+  (60 s records, faded); identification that identifies well (4-pole 300 Hz excitation,
+  1200-tap LMS models); controllers 3000 taps / delay 1000 (Wiener floor ≈ 0.26 / 0.14 %).
+fs: 1000.0
+plant: {preset: thesis, method: tustin}
+
+identification:
+  excitation: {filters: [{order: 4, cutoff_hz: 300.0}], rms: 0.05}
+  duration_s: 60.0
+  validation_s: 10.0
+  seed: 0
+  noise_rms: 0.0
+
+window_s: 10.0
+thresholds_pct: [5, 2, 1]
+
+fxlms:
+  id: {n_taps: 1200, mu_normalized: 0.5}
+  passes: 10
+  variants:
+    - {label: "FxLMS (zeros)", variant: modified, n_taps: 3000, delay: 1000, mu_normalized: 0.2}
+    - {label: "FxLMS warm (wiener)", variant: modified, n_taps: 3000, delay: 1000, mu_normalized: 0.2, init: wiener}
+
+twr:
+  common:
+    nperseg: 4096
+    band_hz: [0.5, 200.0]
+    taper_hz: 5.0
+    regularization: 1.0e-3
+    n_iter: 8
+    alpha: 1.0
+    reference: both
+  variants:
+    - {label: "TWR"}
+    - {label: "TWR + FRF update", frf_update: true, update_min_coherence: 0.9}
+
+cases:
+  - name: same_recording
+    title: "Same recording (thesis §5.3 desired, 60 s, looped)"
+    desired: {generate: {filters: [{order: 4, cutoff_hz: 50.0}], rms: 0.05, duration_s: 60.0, source: continuous_zoh, seed: 1, fade_s: 1.0}}
+  - name: new_recording
+    title: "New recording: prepared on A (2 playbacks / passes), replicating B"
+    desired: {generate: {filters: [{order: 4, cutoff_hz: 50.0}], rms: 0.05, duration_s: 60.0, source: continuous_zoh, seed: 1, fade_s: 1.0}}
+    new_recording:
+      desired: {generate: {filters: [{order: 4, cutoff_hz: 50.0}], rms: 0.05, duration_s: 60.0, source: continuous_zoh, seed: 11, fade_s: 1.0}}
+      prepare_playbacks: 2
+  - name: drifting_rig
+    title: "Drifting rig: c_s −30 %, k_u −10 % over 600 s from the start of identification"
+    desired: {generate: {filters: [{order: 4, cutoff_hz: 50.0}], rms: 0.05, duration_s: 60.0, source: continuous_zoh, seed: 1, fade_s: 1.0}}
+    plant: {drift: {c_s: -0.3, k_u: -0.1, duration_s: 600.0}}
+    twr: {variants: [{label: "TWR"}, {label: "TWR + FRF update", frf_update: true, update_min_coherence: 0.9}]}
+
+quick: {desired_duration_s: 4.0, id_duration_s: 8.0, passes: 3, n_iter: 3, nperseg: 512, window_s: 1.0}
