@@ -512,13 +512,9 @@ def initial_weights(v: dict, models, desired, mu):
     """W₀ of an FxLMS variant (``init``; :mod:`qcar_jax.warmstart`): None (zeros), the Wiener
     controller on the identified ``models`` and the ``desired`` record (path weights: the raw
     steps ``mu``, over P̄ with power normalisation — eq 23's fixed point), or a file's."""
-    import numpy as np
-
     from qcar_jax import warmstart
 
-    c = np.asarray(mu, float)
-    if v["power_normalization"] is not None:
-        c = c / np.mean(np.asarray(desired) ** 2, axis=0)
+    c = warmstart.step_path_weights(mu, desired, v["power_normalization"] is not None)
     ref = v["reference"] if isinstance(v["reference"], str) else list(v["reference"])
     return warmstart.initial_controller(v["init"], v["n_taps"], init_file=v["init_file"], models=models, desired=desired,
                                         delay=v["delay"], reference=ref, path_weights=c)

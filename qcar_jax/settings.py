@@ -29,6 +29,9 @@ Layout (``validate`` fills the defaults marked *default*)::
       power_normalization: null                 # default; or {floor: 0.002 | floor_ratio: 0.05[, cutoff_hz: 0.3, order: 2]}
                                                 # (then mu_i = mu_n,i * P̄_i / (n_taps * P_f,i), P̄ the desired's mean square)
       drive_limit: null                         # default; m/s of road velocity
+      init: zeros                               # default; zeros | wiener | file (qcar_jax.warmstart)
+      init_file: null                           # init: file only: an .npz holding weights (n_taps,);
+                                                # relative to this file's folder (init_file_path)
     tuned_at:                                   # optional
       excitation_power: 0.0025                  # (m/s)^2
       filtered_reference_power: {sprung: 1.0e-6, unsprung: 4.0e-5}
@@ -83,6 +86,7 @@ __all__ = [
     "example",
     "load_models",
     "dump_models",
+    "init_file_path",
     "models_path",
     "MAX_TAPS",
     "MAX_FS_HZ",
@@ -103,6 +107,8 @@ _CTRL_KEYS = (
     "leakage",
     "power_normalization",
     "drive_limit",
+    "init",
+    "init_file",
 )
 _TUNED_KEYS = ("excitation_power", "filtered_reference_power", "desired_power")
 _PROV_KEYS = ("sweep", "sweep_sha256", "package_version", "created")
@@ -306,7 +312,12 @@ def validate(obj: Mapping) -> dict:
         "leakage": _number(ctrl.get("leakage", 0.0), "control.leakage", nonnegative=True),
         "power_normalization": pn,
         "drive_limit": _number(ctrl.get("drive_limit", None), "control.drive_limit", positive=True, allow_none=True),
+        "init": ctrl.get("init", "zeros"),
+        "init_file": ctrl.get("init_file", None),
     }
+    from qcar_jax.warmstart import check_init
+
+    check_init(out["control"]["init"], out["control"]["init_file"], "control")
     if out["control"]["delay"] >= out["control"]["n_taps"]:
         _fail("control.delay", f"must be < control.n_taps = {out['control']['n_taps']} (a causal FIR of n taps places the delayed inverse at lags 0..n-1), got {out['control']['delay']}")
 
@@ -421,6 +432,11 @@ def example() -> dict:
             },
         }
     )
+
+
+def init_file_path(settings_path: str | os.PathLike, init_file: str) -> str:
+    """``control.init_file`` as a path: relative ones are relative to the settings file's folder."""
+    return init_file if os.path.isabs(init_file) else os.path.join(os.path.dirname(os.path.abspath(settings_path)), init_file)
 
 
 def models_path(settings_path: str | os.PathLike) -> str:

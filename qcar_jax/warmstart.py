@@ -28,7 +28,7 @@ import numpy as np
 from qcar_jax.sweep.wiener import Floors
 from qcar_jax.validation import fir_output
 
-__all__ = ["INITS", "check_init", "reference_of", "wiener_controller", "initial_controller"]
+__all__ = ["INITS", "check_init", "reference_of", "step_path_weights", "wiener_controller", "initial_controller"]
 
 INITS = ("zeros", "wiener", "file")
 _PATHS = {"sprung": 0, "unsprung": 1}
@@ -55,6 +55,19 @@ def reference_of(desired, reference="unsprung") -> np.ndarray:
     if w.shape != (2,):
         raise ValueError(f"reference weights must have shape (2,), got {w.shape}")
     return d @ w
+
+
+def step_path_weights(mu, desired, power_normalized: bool) -> np.ndarray | None:
+    """Path weights c ``(2,)`` that make W₀ the fixed point of eq 23 under exact models: the raw
+    steps ``mu`` [sprung, unsprung], divided by the desired's mean square P̄ with power
+    normalisation (the step is then μ / P̄ per unit envelope). ``None`` (the default 1 / P̄)
+    when the steps are not finite numbers >= 0 with one > 0."""
+    c = np.asarray(mu, float)
+    if power_normalized:
+        c = c / np.maximum(np.mean(np.asarray(desired, float) ** 2, axis=0), np.finfo(float).tiny)
+    if c.shape != (2,) or not np.all(np.isfinite(c)) or np.any(c < 0) or not np.any(c > 0):
+        return None
+    return c
 
 
 def wiener_controller(models, desired, n_taps: int, delay: int, *, reference="unsprung", path_weights=None) -> np.ndarray:

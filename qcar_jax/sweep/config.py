@@ -329,6 +329,24 @@ def _models(value, path, ctx):
     return out
 
 
+def _init(value, path, ctx):
+    """``control.init``: one of :data:`qcar_jax.warmstart.INITS` (imported here: warmstart
+    imports this package's wiener module)."""
+    from qcar_jax.warmstart import INITS
+
+    return Str(choices=INITS)(value, path, ctx)
+
+
+def _init_file(value, path, ctx):
+    """``control.init_file``: an ``.npz`` holding ``weights`` (``init: file``), or null."""
+    if value is None:
+        return None
+    out = _file_path(value, path, ctx)
+    if not os.path.isfile(out):
+        raise SweepError(path, f"no such file: {out}")
+    return out
+
+
 def _power_normalization(value, path, ctx):
     """``{floor: G²}`` or ``{floor_ratio: x}`` (a fraction of the desired response's mean square;
     amplitude-independent). The step is μ_n · P̄ / (N · P_f) either way (qcar_jax.stepsize)."""
@@ -533,6 +551,9 @@ CONTROL = Section({
     "power_normalization": Custom(_power_normalization, None),
     "drive_limit": Number(None, gt=0, nullable=True, unit="m/s"),
     "dac_delay": Number(0, integer=True, ge=0, le=MAX_TAPS, unit="samples"),
+    # warm start (qcar_jax.warmstart): zeros | wiener (from the identified models) | file (init_file)
+    "init": Custom(_init, "zeros"),
+    "init_file": Custom(_init_file, None),
 }, check=_control_check)
 
 def _twr_reference(value, path, ctx):
@@ -1135,6 +1156,7 @@ def _check_combinations(sweep: Sweep) -> None:
         if bad.any():
             problems.append((where_of("control.mu_ratio_sprung", "control.mu_ratio_sprung_raw"), bad,
                              "give mu_ratio_sprung (normalised) or mu_ratio_sprung_raw, not both"))
+        problems += _init_problems(col("control.init"), col("control.init_file"), taps)
     if not problems:
         return
     def _where(paths, i):
@@ -1165,6 +1187,30 @@ def _check_combinations(sweep: Sweep) -> None:
     example = dict(sweep.rows[i]) or "(the base settings)"
     raise SweepError(_where(paths, i), f"{why}; {int(bad.sum())} of {n} configurations, e.g. {example}. "
                      "Fix the values, or set grid: {skip_invalid: true} to drop such combinations")
+
+
+def _init_problems(inits, files, taps) -> list:
+    """``control.init`` / ``control.init_file`` per configuration: a file exactly with ``init:
+    file``, holding ``weights`` of ``control.n_taps`` taps (each distinct file read once)."""
+    from qcar_jax.settings import load_controller
+
+    out = []
+    bad = np.array([(i == "file") != (f is not None) for i, f in zip(inits, files)])
+    if bad.any():
+        out.append((("control.init_file", "control.init"), bad,
+                    "init: file needs control.init_file (an .npz holding 'weights'), and init_file is only for init: file"))
+    lengths: dict = {}
+    for f in dict.fromkeys(f for i, f in zip(inits, files) if i == "file" and f is not None):
+        try:
+            lengths[f] = load_controller(f).shape[0]
+        except ValueError as exc:
+            raise SweepError("control.init_file", str(exc)) from None
+    bad = np.array([i == "file" and f is not None and lengths[f] != L for i, f, L in zip(inits, files, taps)])
+    if bad.any():
+        k = int(np.flatnonzero(bad)[0])
+        out.append((("control.init_file", "control.n_taps"), bad,
+                    f"the controller in {files[k]} has {lengths[files[k]]} taps, not control.n_taps"))
+    return out
 
 
 def _samples(duration, signal, fs, default_s) -> int:

@@ -225,12 +225,14 @@ class RigControlStage(ControlStage):
         mu, mun = job.steps(s["f_power"], s["desired_power"])
         pp, eff = _rig_of(spec["plant"])
         dt = self.dtype
+        w0 = self.initial_weights(i, mu)  # control.init: from the models identified on the rig-like plant
         res = control_on_rig(
             jnp.asarray(s["desired"], dt), pp, eff, jnp.asarray(s["models"], dt), job.n_taps, job.delay,
             jnp.asarray(mu, dt), fs=self.fs, reference=spec["reference"], leakage=job.leakage,
             power_normalization=job.pn,
             drive_limit=None if math.isinf(job.drive_limit) else job.drive_limit, dac_delay=job.dac_delay,
             variant=job.variant, mu_schedule=schedule_fn(job.schedule, self.fs), key=_key(spec["seed"], STREAM_CONTROL_NOISE),
+            w0=None if w0 is None else jnp.asarray(w0, dt),
         )
         return res, s, mu, mun
 

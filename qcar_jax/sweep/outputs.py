@@ -44,7 +44,7 @@ _METRIC_PREFIXES = ("validation_rms_error_pct", "misalignment_db", "running_rms_
 __all__ = ["OWNED_FILES", "owns", "result_columns", "select", "write_outputs", "write_results_csv"]
 
 # every file a sweep may write into its run directory (besides resume/): a rerun replaces them all
-OWNED_FILES = ("results.csv", "summary.json", "best.yaml", "best_models.npz", "learning_curves.png", "detail.png",
+OWNED_FILES = ("results.csv", "summary.json", "best.yaml", "best_models.npz", "best_controller.npz", "learning_curves.png", "detail.png",
                "twr_iterations.csv", "best_twr.yaml", "best_drive.npy")
 _OWNED_PLOT = re.compile(r"(metric|heatmap)_[A-Za-z0-9_.\-]*\.png")
 
@@ -277,6 +277,11 @@ def _write_run_files(result, out_dir: str, *, plots: bool) -> dict:
                                if v is not None and k.startswith(_METRIC_PREFIXES)}
         _dump_settings(settings, os.path.join(out_dir, "best.yaml"), traces[best_i].get("models"), notes)
         files += ["best.yaml", "best_models.npz"]
+        if traces[best_i].get("kind") == "control":  # its final controller: control.init: file on the rig
+            from qcar_jax.settings import dump_controller
+
+            dump_controller(os.path.join(out_dir, "best_controller.npz"), traces[best_i]["weights"])
+            files.append("best_controller.npz")
     if hasattr(stage, "write_extra"):  # stage-specific files (stage twr: best_twr.yaml, best_drive.npy, ...)
         best_metrics = {k: v for k, v in _metrics_of(rows, best_i).items()} if best_i is not None else {}
         files += stage.write_extra(out_dir, best_i, traces.get(best_i), best_metrics)

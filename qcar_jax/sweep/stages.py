@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qcar_jax import fxlms, lms, signals, stepsize, validation
+from qcar_jax import fxlms, lms, signals, stepsize, validation, warmstart
 from qcar_jax.sweep import recorded, scan, sharding, signals_np, wiener
 from qcar_jax.sweep.accumulate import Accumulator, desired_window_sums, finish
 from qcar_jax.sweep.config import DEFAULT_MU_RATIO_SPRUNG, SCHEDULES, Sweep, _freeze, run_samples
@@ -595,6 +595,8 @@ class FxJob:
     variant: str
     dac_delay: int
     raw_ratio: float | None = None
+    init: str = "zeros"  # control.init (qcar_jax.warmstart)
+    init_file: str | None = None
 
     @property
     def pn(self) -> dict | None:
@@ -669,12 +671,14 @@ class ControlStage(_StageBase):
             self.jobs.append(FxJob(gkey, n, c["n_taps"], c["delay"], tuple(float(m) for m in mu2), float(c["leakage"]),
                                    None if pn is None else next((k, float(v)) for k, v in pn.items() if v is not None),
                                    float(c["drive_limit"]) if c["drive_limit"] is not None else math.inf,
-                                   c["mu_schedule"], c["variant"], int(c["dac_delay"]), raw_ratio))
+                                   c["mu_schedule"], c["variant"], int(c["dac_delay"]), raw_ratio,
+                                   c.get("init", "zeros"), c.get("init_file")))
         self.group_ids = _Keyed()
         self.gid = np.array([self.group_ids.add(j.group) for j in self.jobs], int)
         self.scheds = _Keyed()
         self.sched_idx = np.array([self.scheds.add(j.schedule) for j in self.jobs], int)
         self.signals = _LRU(4, self._make_signals)  # host float64 copies: ~100 MB per group at 600 s
+        self._w0_cache: dict = {}
         self._results = None
 
     # ---- signals of a control group
@@ -728,7 +732,7 @@ class ControlStage(_StageBase):
         item = jnp.dtype(self.dtype).itemsize
         L_arr = np.array([j.n_taps for j in self.jobs])
         eligible = np.array([j.variant == "fxlms" and j.schedule == "constant" and j.pn is None
-                             and math.isinf(j.drive_limit) and j.dac_delay == 0 for j in self.jobs])
+                             and math.isinf(j.drive_limit) and j.dac_delay == 0 and j.init == "zeros" for j in self.jobs])
         keys = [(j.n, j.variant, j.dac_delay, bool(e)) for j, e in zip(self.jobs, eligible)]
         for key in dict.fromkeys(keys):
             sel = np.array([k == key for k in keys])
@@ -751,6 +755,24 @@ class ControlStage(_StageBase):
                                  max_chunk=1 << 30 if kern else _scan_cap(L), group_pure=kern,
                                  kernel="fast" if kern else "scan"))
         return out
+
+    def initial_weights(self, i: int, mu) -> np.ndarray | None:
+        """W₀ ``(n_taps,)`` of configuration ``i`` (``control.init``; None for zeros): the Wiener
+        controller on its identified models and desired record, path weights its raw steps ``mu``
+        (:func:`qcar_jax.warmstart.step_path_weights`), or the ``init_file``'s. Cached."""
+        job = self.jobs[i]
+        if job.init == "zeros":
+            return None
+        mu = np.asarray(mu, float)
+        key = (job.group, job.init, job.init_file, job.n_taps, job.delay, job.pn is not None, tuple(np.round(mu / max(np.max(np.abs(mu)), 1e-300), 12)))
+        if key not in self._w0_cache:
+            s = self.signals(job.group)
+            ref = self.group_specs[job.group]["reference"]
+            c = warmstart.step_path_weights(mu, s["desired"], job.pn is not None)
+            self._w0_cache[key] = np.asarray(warmstart.initial_controller(
+                job.init, job.n_taps, init_file=job.init_file, models=s["models"], desired=s["desired"], delay=job.delay,
+                reference=ref if isinstance(ref, str) else list(ref), path_weights=c), float)
+        return self._w0_cache[key]
 
     def _l_id(self, job: FxJob) -> int:
         mk = self.group_specs[job.group]["models"]
@@ -844,6 +866,13 @@ class ControlStage(_StageBase):
             else:
                 T, S = scan.plan_blocks(n, acc.window, self.engine["block"], int(self.engine["segment_s"] * self.fs))
                 state = scan.fx_init(C, L, ns, l_id, dac, wh_len, dtype)
+                if any(j.init != "zeros" for j in jl):
+                    W0 = np.zeros((C, L))
+                    for c, j in enumerate(jobs):
+                        w0 = self.initial_weights(int(j), mu[c])
+                        if w0 is not None:
+                            W0[c, : w0.shape[0]] = w0
+                    state = state._replace(weights=jnp.asarray(W0, dtype))
                 state, accv = scan.run_segments(scan.fx_segment, state, acc.init(C, dtype), n, S, on_segment,
                                                 groups=groups, cfg=cfg, table=table, T=T, pad=pad, variant=variant, accumulate=acc)
             fin_d2 = np.empty((C, 2))
@@ -929,12 +958,14 @@ class ControlStage(_StageBase):
         dt = self.dtype
         plant_ss = plant_ss._replace(A=jnp.asarray(plant_ss.A, dt), B=jnp.asarray(plant_ss.B, dt),
                                      C=jnp.asarray(plant_ss.C, dt), D=jnp.asarray(plant_ss.D, dt))
+        w0 = self.initial_weights(i, mu)
         res = fxlms.control(
             jnp.asarray(s["desired"], dt), plant_ss, jnp.asarray(s["models"], dt), job.n_taps, job.delay,
             jnp.asarray(mu, dt), reference=spec["reference"], leakage=job.leakage,
             power_normalization=job.pn,
             drive_limit=None if math.isinf(job.drive_limit) else job.drive_limit, dac_delay=job.dac_delay,
             variant=job.variant, mu_schedule=schedule_fn(job.schedule, self.fs),
+            w0=None if w0 is None else jnp.asarray(w0, dt),
         )
         id_px = None
         k = self.id_of_row[i]
@@ -1028,6 +1059,8 @@ def _settings_common(sweep: Sweep, s: dict, notes: list, mu_control=None) -> dic
             "power_normalization": None if c["power_normalization"] is None
             else {k: float(v) for k, v in c["power_normalization"].items() if v is not None},
             "drive_limit": None if c["drive_limit"] is None else float(c["drive_limit"]),
+            "init": c.get("init", "zeros"),
+            "init_file": c.get("init_file"),
         },
         "provenance": {
             "sweep": sweep.name,
