@@ -254,6 +254,10 @@ def run(args) -> int:
     fs = s["fs"]
     options = _options(args)
     check_range("--noise-g", args.noise_g, 0.0, 10.0)
+    init_weights = None
+    if s["control"]["init"] == "file":  # relative to the settings file's folder
+        init_weights = settings_mod.load_controller(settings_mod.init_file_path(args.settings, s["control"]["init_file"]),
+                                                    s["control"]["n_taps"])
     models = None
     if args.models:
         models = settings_mod.load_models(args.models, s["identification"]["n_taps"])
@@ -291,7 +295,7 @@ def run(args) -> int:
 
     try:
         runner = Runner(  # validates the plan (raises ValueError) before anything is written
-            s, backend, desired, options, models=models, log_path=os.path.join(out, LOG_NAME),
+            s, backend, desired, options, models=models, log_path=os.path.join(out, LOG_NAME), init_weights=init_weights,
             log_header={"command": "qcar rig", "settings_file": os.path.abspath(args.settings), "desired": desired_src, "backend_name": args.backend},
         )
     except ValueError as exc:

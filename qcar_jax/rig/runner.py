@@ -206,6 +206,8 @@ class Plan:
     models: np.ndarray | None
     n_id_adapt: int = 0
     desired_power: np.ndarray | None = None  # (2,) mean square of the desired record [G²]
+    record: np.ndarray | None = None  # (n, 2) the desired record [G] (control.init: wiener solves on it)
+    w0: np.ndarray | None = None  # (n_taps,) control.init: file's controller [m/s per G]
 
 
 def _validation_pct(sums) -> dict | None:
@@ -228,9 +230,13 @@ class Runner:
       models: ``(2, L_id)`` identified models to use instead of identifying (skips identify).
       log_path: file for the sample log (None: no log).
       log_header: extra JSON-able metadata for the log header.
+      init_weights: ``(n_taps,)`` the controller to start from with ``control.init: file``
+        (``qcar rig`` loads ``control.init_file``); with ``wiener`` the runner solves for it
+        during hold (:mod:`qcar_jax.warmstart`, a worker thread; hold lasts until it is done).
     """
 
-    def __init__(self, settings: dict, backend, desired, options: RigOptions | None = None, models=None, log_path=None, log_header: dict | None = None):
+    def __init__(self, settings: dict, backend, desired, options: RigOptions | None = None, models=None, log_path=None,
+                 log_header: dict | None = None, init_weights=None):
         self.settings = settings
         self.backend = backend
         self.options = options or RigOptions()
@@ -244,6 +250,7 @@ class Runner:
         if variant not in fxlms.VARIANTS:
             raise ValueError(f"control.variant: {variant!r} is not supported by the rig runner; supported: {', '.join(fxlms.VARIANTS)}")
         self.plan = self._make_plan(np.asarray(desired, dtype=float), models)
+        self.plan.w0 = _initial_weights(settings["control"], init_weights)
         self._stop_signal = None
 
     # ------------------------------------------------------------------ planning
@@ -327,7 +334,15 @@ class Runner:
             models=models,
             n_id_adapt=n_id_adapt,
             desired_power=desired_power,
+            record=desired,
         )
+
+    def _steps(self, power) -> np.ndarray:
+        """Raw control steps μ ``(2,)`` for filtered-reference powers ``power`` (eq 23's units)."""
+        ctrl = self.settings["control"]
+        mun = np.array([ctrl["mu_normalized"]["sprung"], ctrl["mu_normalized"]["unsprung"]])
+        pbar = None if ctrl["power_normalization"] is None else self.plan.desired_power
+        return np.asarray(stepsize.raw_step(mun, ctrl["n_taps"], power, pbar), float)
 
     # ------------------------------------------------------------------ signals
     def request_stop(self, signum=signal.SIGINT) -> None:
@@ -380,6 +395,7 @@ class Runner:
         self.faults: list[dict] = []
         self.stop_reason = None
         self.mu_control = np.zeros(2)
+        self.initial_controller = None  # W₀ control started from (control.init wiener | file), or None (zeros)
         self.filtered_reference_power = np.full(2, np.nan)
         self.whitening = None
         self.weights_at_fault: dict = {}
@@ -538,25 +554,31 @@ class Runner:
                             reset_watch()
                         else:
                             state, state_start, end_of_state = HOLD, end_of_state, end_of_state + pl.n_hold
-                            hold_work = _HoldWork(pl, models, ctrl)
+                            hold_work = _HoldWork(pl, models, ctrl, self._steps)
                     elif state == IDENTIFY:
                         models = id_state.weights.copy()
                         self.validation_rms_error_pct = _validation_pct(val_sums)
                         state, state_start, end_of_state = HOLD, end_of_state, end_of_state + pl.n_hold
-                        hold_work = _HoldWork(pl, models, ctrl)
+                        hold_work = _HoldWork(pl, models, ctrl, self._steps)
                     elif state == HOLD:
                         if not hold_work.done:
                             end_of_state = seq + 1  # wait for the slices to finish
                             break
                         self.filtered_reference_power = hold_work.power
                         self.whitening = hold_work.whitening
-                        mun = np.array([ctrl["mu_normalized"]["sprung"], ctrl["mu_normalized"]["unsprung"]])
-                        pbar = None if ctrl["power_normalization"] is None else pl.desired_power
-                        mu_c = np.asarray(stepsize.raw_step(mun, ctrl["n_taps"], hold_work.power, pbar), float)
+                        if hold_work.error is not None:
+                            fault("warm_start", seq, hold_work.error)
+                            break
+                        mu_c = self._steps(hold_work.power)
                         if np.any(hold_work.power <= 0):
                             self.notes.append("a filtered reference has zero power (model of zeros?); its step is 0")
+                        if hold_work.solve_s is not None:
+                            self.notes.append(f"control.init: wiener solved in {hold_work.solve_s:.3g} s during hold "
+                                              f"({max(0.0, (seq - state_start - pl.n_hold) / fs):.3g} s beyond hold_s)")
                         self.mu_control = mu_c
-                        fx_state = fxlms.init(ctrl["n_taps"], models, variant=ctrl["variant"], whitening=hold_work.whitening)
+                        w0 = hold_work.w0 if hold_work.w0 is not None else pl.w0
+                        self.initial_controller = None if w0 is None else np.array(w0, float)
+                        fx_state = fxlms.init(ctrl["n_taps"], models, variant=ctrl["variant"], whitening=hold_work.whitening, w0=w0)
                         state, state_start, end_of_state = CONTROL, end_of_state, end_of_state + pl.n_control
                         reset_watch()
                     elif state == CONTROL:
@@ -713,6 +735,8 @@ class Runner:
                     gc.enable()
         self.counts = counts
         self.models = models
+        if hold_work is not None and hold_work.worker is not None:
+            hold_work.worker.close()
         self.controller = None if fx_state is None else fx_state.weights.copy()
         self.id_weights = None if id_state is None else id_state.weights.copy()
         self._compute = np.asarray(compute)
@@ -894,6 +918,7 @@ class Runner:
             "faults": self.faults,
             "fault_counts": fault_counts,
             "notes": self.notes,
+            "control_init": ctrl.get("init", "zeros"),  # zeros | wiener | file (settings control.init)
             "mu": {
                 "identification": {"raw": {"sprung": float(pl.mu_id[0]), "unsprung": float(pl.mu_id[1])}, "normalized": self.settings["identification"]["mu_normalized"], "nlms": self.settings["identification"]["normalized"]},
                 "control": {"raw": {"sprung": float(self.mu_control[0]), "unsprung": float(self.mu_control[1])}, "normalized": ctrl["mu_normalized"]},
@@ -911,6 +936,69 @@ class Runner:
         }
 
 
+def _initial_weights(ctrl: dict, init_weights):
+    """``control.init: file``'s controller ``(n_taps,)`` (checked), else None; ValueError naming the key."""
+    init = ctrl.get("init", "zeros")
+    if init != "file":
+        if init_weights is not None:
+            raise ValueError(f"control.init: init_weights are for init: file (init is {init!r})")
+        return None
+    if init_weights is None:
+        raise ValueError("control.init_file: init: file needs the controller's weights (qcar rig loads control.init_file)")
+    w = np.array(init_weights, dtype=float)
+    if w.shape != (ctrl["n_taps"],) or not np.all(np.isfinite(w)):
+        raise ValueError(f"control.init_file: the weights must be {ctrl['n_taps']} finite numbers (control.n_taps), got shape {w.shape}")
+    return w
+
+
+class _WienerWorker:
+    """``control.init: wiener`` solved off the 1 kHz loop: a daemon thread runs
+    :func:`qcar_jax.warmstart.wiener_controller` on the identified models and the desired record
+    (numpy only; path weights the raw steps, eq 23's fixed point). The interpreter's switch
+    interval is cut to 0.2 ms while it runs so the loop thread gets the GIL back promptly."""
+
+    SWITCH_S = 2e-4
+
+    def __init__(self, models, record, ctrl: dict, mu):
+        from qcar_jax import warmstart
+
+        self.w0 = None
+        self.error = None
+        self.solve_s = None
+        c = warmstart.step_path_weights(mu, record, ctrl["power_normalization"] is not None)
+        ref = ctrl["reference"] if isinstance(ctrl["reference"], str) else list(ctrl["reference"])
+
+        def solve():
+            t0 = time.perf_counter()
+            try:
+                self.w0 = warmstart.wiener_controller(models, record, ctrl["n_taps"], ctrl["delay"], reference=ref, path_weights=c)
+            except (ValueError, np.linalg.LinAlgError) as exc:
+                self.error = f"control.init: wiener: the least-squares controller cannot be computed: {exc}"
+            self.solve_s = time.perf_counter() - t0
+
+        import sys
+
+        self._switch = sys.getswitchinterval()
+        sys.setswitchinterval(min(self._switch, self.SWITCH_S))
+        self._thread = threading.Thread(target=solve, name="qcar-wiener", daemon=True)
+        self._thread.start()
+
+    @property
+    def done(self) -> bool:
+        if self._thread.is_alive():
+            return False
+        self.close()
+        return True
+
+    def close(self) -> None:
+        """Restore the switch interval (the thread, a daemon, is left to finish on its own)."""
+        if self._switch is not None:
+            import sys
+
+            sys.setswitchinterval(self._switch)
+            self._switch = None
+
+
 class _HoldWork:
     """Slices of work done while holding, a few hundred µs per tick: the filtered reference
     through the new models (its power P_f,i) and, for the prewhitened variant, the whitening
@@ -921,7 +1009,12 @@ class _HoldWork:
     ORDER = 16  # whitening order and diagonal loading: the JAX kernel's defaults
     LOADING = 1e-3
 
-    def __init__(self, plan: Plan, models, ctrl):
+    def __init__(self, plan: Plan, models, ctrl, steps=None):
+        self.plan, self.ctrl, self.steps = plan, ctrl, steps
+        self.worker = None  # control.init: wiener, started once P_f is known
+        self.w0 = None
+        self.error = None
+        self.solve_s = None
         self.r = plan.reference
         self.models = np.asarray(models, dtype=float)
         self.n = self.r.shape[0]
@@ -936,10 +1029,26 @@ class _HoldWork:
         self.whitening = None
         self.power = np.full(2, np.nan)
         self.done = False
+        self._signals_done = False
 
     def slice(self) -> None:
         if self.done:
             return
+        if not self._signals_done:
+            self._signal_slice()
+            self._signals_done, self.done = self.done, False
+            if not self._signals_done:
+                return
+            if self.ctrl.get("init", "zeros") != "wiener":
+                self.done = True
+                return
+            self.worker = _WienerWorker(self.models, self.plan.record, self.ctrl, self.steps(self.power))
+            return
+        if self.worker.done:
+            self.w0, self.error, self.solve_s = self.worker.w0, self.worker.error, self.worker.solve_s
+            self.done = True
+
+    def _signal_slice(self) -> None:
         import scipy.signal
 
         n, s = self.n, self.pos
