@@ -7,6 +7,25 @@
 #
 # Schema qcar-compare/1. Top-level sections are defaults; each case may override
 # `identification`, `fxlms` and `twr` (mappings merge key by key, lists replace).
+#
+# Scenario and warm-start keys (none used in this file; see sweeps/compare_online.yaml):
+#   fxlms.variants[].init: zeros | wiener | file   (default zeros) the controller FxLMS adapts
+#       from: zeros; wiener = the least-squares FIR of the variant's n_taps / delay on the
+#       IDENTIFIED models and the desired record, path weights the raw steps (computed
+#       off-line: no rig time; qcar_jax.warmstart); file = init_file's weights.
+#   fxlms.variants[].init_file: PATH   (init: file only) an .npz holding `weights` (n_taps,)
+#       — best_controller.npz of `qcar sweep`, controller.npz of `qcar rig`; relative to this file.
+#   twr.variants[].frf_update: false | true   (default false) re-estimate the FRF from each
+#       playback's drive and response (commercial RPC practice) and rebuild the inverse;
+#   twr.variants[].update_min_coherence: 0.9   (default 0.9, in [0, 1]) only bins whose
+#       playback coherence is at least this (both paths) are replaced.
+#   cases[].new_recording: {desired: <as desired>, prepare_playbacks: 2}   each method is
+#       prepared on the case's recording A (identification, then prepare_playbacks playbacks /
+#       passes of A, not counted), then must replicate B; rig time and error are on B.
+#   plant.drift / cases[].plant.drift: {m_s|m_u|k_s|k_u|c_s: relative change (> -1),
+#       duration_s: S, segment_s: 1.0}   linear drift of the named parameters over duration_s
+#       of rig time from the start of identification (then constant; held per segment_s):
+#       every stage — identification, TWR's playbacks, FxLMS — sees the plant of its time.
 schema: qcar-compare/1
 name: thesis
 description: >-
