@@ -64,14 +64,17 @@ def test_wiener_run_equals_a_file_run_and_starts_as_a_fixed_controller(runs, tmp
     _, _, log_f = run_sim(small_settings(init="file", init_file="w.npz"), runs["desired"], tmp_path / "f.log", init_weights=w0)
     rows, rows_f = _control_rows(log), _control_rows(log_f)
     assert rows.size == rows_f.size == 4000
+    # (the wiener run's hold lasts until its solve finishes, a machine-dependent number of samples;
+    # the plant's residue after the hold is ~1e-13 of the signal, hence not array_equal)
     for col in ("drive_m_s", "error_sprung_g", "error_unsprung_g"):
-        np.testing.assert_array_equal(log.column(col)[rows], log_f.column(col)[rows_f], err_msg=col)
+        a, b = log.column(col)[rows], log_f.column(col)[rows_f]
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-9 * np.max(np.abs(b)), err_msg=col)
     # μ = 0: W₀ held fixed; the adapting run departs from it only by O(μ) over the first samples
     _, _, log_0 = run_sim(small_settings(init="file", init_file="w.npz", mu_normalized=0.0), runs["desired"],
                           tmp_path / "0.log", init_weights=w0)
     rows_0 = _control_rows(log_0)
     e, e0 = log.column("error_unsprung_g")[rows[:50]], log_0.column("error_unsprung_g")[rows_0[:50]]
-    np.testing.assert_array_equal(e[:1], e0[:1])  # the first sample: no adaptation yet
+    np.testing.assert_allclose(e[:1], e0[:1], rtol=0, atol=1e-12 * np.max(np.abs(runs["desired"][:, 1])))  # no adaptation yet
     np.testing.assert_allclose(e, e0, rtol=0, atol=1e-3 * np.max(np.abs(runs["desired"][:, 1])))
     assert np.any(log.column("drive_m_s")[rows[:50]] != 0)
 
@@ -79,8 +82,9 @@ def test_wiener_run_equals_a_file_run_and_starts_as_a_fixed_controller(runs, tmp
 def test_warm_start_reaches_a_lower_error_than_zeros(runs):
     cz = runs["zeros"][1]["metrics"]["control"]
     cw = runs["wiener"][1]["metrics"]["control"]
-    for p in ("sprung", "unsprung"):
-        assert cw[f"rms_error_pct_{p}"] < 0.9 * cz[f"rms_error_pct_{p}"], (p, cw, cz)
+    # measured: sprung 58.2 -> 51.8 %, unsprung 29.5 -> 10.8 % (short run, small filters)
+    for p, factor in (("sprung", 0.95), ("unsprung", 0.6)):
+        assert cw[f"rms_error_pct_{p}"] < factor * cz[f"rms_error_pct_{p}"], (p, cw, cz)
 
 
 def test_init_file_errors_name_the_key(tmp_path):
