@@ -132,23 +132,60 @@ if numba is not None:
         return W
 
 
-def lms_numba(x, d, mus, n_taps):
-    """Serial numba (fastmath) LMS over configurations ``mus (C,)``: weights (C, L), errors (C, n)."""
+    @numba.njit(fastmath=True, parallel=True, cache=False)
+    def _lms_numba_prange(x, d, mus, n_taps, W, E, zero):
+        # the serial loop's body, one configuration per prange iteration (all cores)
+        for c in numba.prange(mus.shape[0]):
+            W[c] = _lms_numba_one(x, d, mus[c], n_taps, E[c], zero)
+
+    @numba.njit(fastmath=True, parallel=True, cache=False)
+    def _fxlms_numba_prange(r, f, dd, A, B, C, D, n_taps, mus, W, E, zero):
+        for c in numba.prange(mus.shape[0]):
+            W[c] = _fxlms_numba_one(r, f, dd, A, B, C, D, n_taps, mus[c], E[c], zero)
+
+
+def _need_numba():
     if numba is None:
         raise RuntimeError("numba is not installed (pip install 'qcar-jax[bench]')")
+
+
+def numba_threads() -> int:
+    """Threads numba's ``prange`` loops use (all cores unless NUMBA_NUM_THREADS says less)."""
+    _need_numba()
+    return int(numba.get_num_threads())
+
+
+def lms_numba(x, d, mus, n_taps, *, parallel: bool = False):
+    """numba (fastmath) LMS over configurations ``mus (C,)``: weights (C, L), errors (C, n).
+
+    ``parallel=False``: one configuration after another on one core; ``parallel=True``: the
+    same per-configuration loop under ``numba.prange`` (configurations spread over all
+    cores) — the peer a user would write for a sweep.
+    """
+    _need_numba()
     W = np.zeros((len(mus), n_taps), x.dtype)
     E = np.zeros((len(mus), len(x)), x.dtype)
+    if parallel:
+        with numba.parallel_chunksize(1):  # dynamic scheduling: a busy core delays no batch
+            _lms_numba_prange(x, d, np.asarray(mus, x.dtype), n_taps, W, E, x.dtype.type(0))
+        return W, E
     for c, mu in enumerate(mus):
         W[c] = _lms_numba_one(x, d, x.dtype.type(mu), n_taps, E[c], x.dtype.type(0))
     return W, E
 
 
-def fxlms_numba(r, f, dd, A, B, C, D, n_taps, mus):
-    """Serial numba (fastmath) FxLMS over configurations ``mus (C, 2)`` (shared delay)."""
-    if numba is None:
-        raise RuntimeError("numba is not installed (pip install 'qcar-jax[bench]')")
+def fxlms_numba(r, f, dd, A, B, C, D, n_taps, mus, *, parallel: bool = False):
+    """numba (fastmath) FxLMS over configurations ``mus (C, 2)`` (shared delay); serial, or
+    with ``parallel=True`` the same loop under ``numba.prange`` over configurations."""
+    _need_numba()
     W = np.zeros((len(mus), n_taps), r.dtype)
     E = np.zeros((len(mus), len(r), 2), r.dtype)
+    if parallel:
+        with numba.parallel_chunksize(1):
+            _fxlms_numba_prange(
+                r, f, dd, A, B, C, D, n_taps, np.ascontiguousarray(mus, r.dtype), W, E, r.dtype.type(0)
+            )
+        return W, E
     for c in range(len(mus)):
         W[c] = _fxlms_numba_one(
             r, f, dd, A, B, C, D, n_taps, mus[c].astype(r.dtype), E[c], r.dtype.type(0)
@@ -248,6 +285,12 @@ def check_baselines(rng, tol=1e-9):
     if numba is not None:
         W_nb, e_nb = lms_numba(x, d, np.array([0.01]), L)
         out["lms_numba_vs_numpy"] = max(rel(e_nb[0], e_np), rel(W_nb[0], W_np))
+        # the prange loop over several configurations against the serial loop and numpy
+        mus = np.array([0.002, 0.005, 0.01, 0.02, 0.03])
+        W_s, e_s = lms_numba(x, d, mus, L)
+        W_p, e_p = lms_numba(x, d, mus, L, parallel=True)
+        out["lms_numba_parallel_vs_serial"] = max(rel(e_p, e_s), rel(W_p, W_s))
+        out["lms_numba_parallel_vs_numpy"] = max(rel(e_p[2], e_np), rel(W_p[2], W_np))
     if padasip is not None:
         W_pa, e_pa = lms_padasip(x, d, 0.01, L)
         out["lms_padasip_vs_numpy"] = max(rel(e_pa, e_np), rel(W_pa, W_np))
@@ -262,6 +305,11 @@ def check_baselines(rng, tol=1e-9):
     if numba is not None:
         W_nb, E_nb = fxlms_numba(x, f, dd, A, B, C, D, L, mu[None])
         out["fxlms_numba_vs_numpy"] = max(rel(E_nb[0], E_np), rel(W_nb[0], W_np))
+        mus = np.array([[0.001, 0.002], [0.002, 0.004], [0.0005, 0.006], [0.003, 0.001]])
+        W_s, E_s = fxlms_numba(x, f, dd, A, B, C, D, L, mus)
+        W_p, E_p = fxlms_numba(x, f, dd, A, B, C, D, L, mus, parallel=True)
+        out["fxlms_numba_parallel_vs_serial"] = max(rel(E_p, E_s), rel(W_p, W_s))
+        out["fxlms_numba_parallel_vs_numpy"] = max(rel(E_p[1], E_np), rel(W_p[1], W_np))
     bad = {k: v for k, v in out.items() if not v < tol}
     if bad:
         raise AssertionError(f"baselines disagree with the numpy loops: {bad}")

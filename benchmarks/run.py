@@ -67,6 +67,45 @@ def _timed_np(fn, reps: int):
     return best, out
 
 
+def _bench_numba(name: str, call, n_configs: int, n: int, reps: int) -> dict:
+    """Serial and ``prange``-parallel numba loops (``call(parallel)``), timed alternately
+    (best of ``reps`` each, so both see the same load): ``{"serial", "parallel", "threads"}``."""
+    from benchmarks import baselines
+
+    best = {False: float("inf"), True: float("inf")}
+    for _ in range(reps):
+        for par in (False, True):
+            t = time.perf_counter()
+            call(par)
+            best[par] = min(best[par], time.perf_counter() - t)
+    out = {"threads": baselines.numba_threads(), "fastmath": True}
+    for par, key in ((False, "serial"), (True, "parallel")):
+        out[key] = {
+            "configs": n_configs,
+            "run_s": best[par],
+            "config_samples_per_s": n_configs * n / best[par],
+        }
+        print(
+            f"  {name} numba ({key}{', %d threads' % out['threads'] if par else ''}, fastmath): "
+            f"{out[key]['config_samples_per_s'] / 1e6:8.2f} M config-samples/s",
+            flush=True,
+        )
+    return out
+
+
+def package_versions() -> dict:
+    """Installed versions of the packages the timings depend on (None: not installed)."""
+    from importlib import metadata
+
+    out = {}
+    for pkg in ("jax", "jaxlib", "numpy", "numba", "llvmlite", "padasip"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            out[pkg] = None
+    return out
+
+
 def machine_info() -> dict:
     import jax
 
@@ -84,7 +123,9 @@ def machine_info() -> dict:
         "python": sys.version.split()[0],
         "cpu": cpu,
         "cpu_count": os.cpu_count(),
+        "usable_cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
         "jax": jax.__version__,
+        "versions": package_versions(),
         "devices": [str(d) for d in jax.devices()],
         "backend": jax.default_backend(),
     }
@@ -221,13 +262,14 @@ def _rate_row(Cn, best, first, rate, nominal, res, n_dev) -> dict:
     }
 
 
-def _bench_kernel(name, run_kernel, mus_for, configs, reps, n, nominal):
+def _bench_kernel(name, run_kernel, mus_for, configs, reps, n, nominal, one_device=True):
     """Time ``run_kernel(C, mus, devices)`` at each configuration count (default devices) and
-    once at 256 configurations on one device: ``(rows, one-device row, {C: (mus, result)})``."""
+    (``one_device``) once at 256 configurations on one device:
+    ``(rows, one-device row or None, {C: (mus, result)})``."""
     from qcar_jax.kernels import _devices
 
     rows, accs, one = [], {}, None
-    for Cn, devs in [(c, None) for c in configs] + [(256, 1)]:
+    for Cn, devs in [(c, None) for c in configs] + ([(256, 1)] if one_device else []):
         mus = mus_for(Cn)
         first, best, res = _timed(lambda Cn=Cn, mus=mus, devs=devs: run_kernel(Cn, mus, devs), reps)
         rate = Cn * n / best
@@ -263,6 +305,10 @@ def bench_fxlms(
     scan_configs,
     numba_configs: int,
     numpy_samples: int,
+    n_taps: int = 350,
+    l_id: int = 150,
+    delay: int = 115,
+    one_device: bool = True,
 ) -> dict:
     import jax.numpy as jnp
 
@@ -270,7 +316,7 @@ def bench_fxlms(
     from qcar_jax.kernels import fxlms_sweep
     from qcar_jax.plant import StateSpace
 
-    prob = fxlms_problem(n)
+    prob = fxlms_problem(n, n_taps, l_id, delay)
     kernel_kw = _kernel_kw(fxlms_sweep, block, sub)
     block, sub = kernel_kw["block"], kernel_kw["sub"]
     L = prob["n_taps"]
@@ -310,7 +356,7 @@ def bench_fxlms(
         )
 
     rows, one, accs = _bench_kernel("fxlms", run_kernel, lambda Cn: fxlms_mus(prob, Cn).astype(f32),
-                                    configs, reps, n, nominal)
+                                    configs, reps, n, nominal, one_device)
     out["kernel_one_device"] = one
     out["kernel"] = rows
     # straightforward vmapped scan
@@ -340,7 +386,7 @@ def bench_fxlms(
             flush=True,
         )
     out["scan"] = scan_rows
-    # numba serial loop
+    # numba loops, serial and prange over configurations (all cores)
     if baselines.numba is not None:
         mus = fxlms_mus(prob, numba_configs).astype(f32)
         args = [a.astype(f32) for a in (prob["r"], prob["f"], prob["dd"], A, B, C, D)]
@@ -348,18 +394,10 @@ def bench_fxlms(
             np.ascontiguousarray(a[..., :64] if i < 2 else (a[:64] if i == 2 else a))
             for i, a in enumerate(args)
         ]
-        baselines.fxlms_numba(*warm, L, mus[:1])  # compile outside the timing
-        best, _ = _timed_np(lambda: baselines.fxlms_numba(*args, L, mus), reps)
-        out["numba"] = {
-            "configs": numba_configs,
-            "run_s": best,
-            "config_samples_per_s": numba_configs * n / best,
-            "fastmath": True,
-            "serial": True,
-        }
-        print(
-            f"  fxlms numba (serial, fastmath): {out['numba']['config_samples_per_s'] / 1e6:8.2f} M config-samples/s",
-            flush=True,
+        for par in (False, True):  # compile outside the timing
+            baselines.fxlms_numba(*warm, L, mus[:2], parallel=par)
+        out["numba"] = _bench_numba(
+            "fxlms", lambda par: baselines.fxlms_numba(*args, L, mus, parallel=par), numba_configs, n, reps
         )
     else:
         out["numba"] = None
@@ -417,13 +455,15 @@ def bench_lms(
     scan_configs,
     numba_configs: int,
     numpy_samples: int,
+    n_taps: int = 150,
+    one_device: bool = True,
 ) -> dict:
     import jax.numpy as jnp
 
     from benchmarks import baselines
     from qcar_jax.kernels import lms_sweep
 
-    prob = lms_problem(n)
+    prob = lms_problem(n, n_taps)
     kernel_kw = _kernel_kw(lms_sweep, block, sub)
     block, sub = kernel_kw["block"], kernel_kw["sub"]
     L = prob["n_taps"]
@@ -456,7 +496,7 @@ def bench_lms(
         )
 
     rows, one, accs = _bench_kernel("lms", run_kernel, lambda Cn: lms_mus(prob, Cn).astype(f32),
-                                    configs, reps, n, nominal)
+                                    configs, reps, n, nominal, one_device)
     out["kernel_one_device"] = one
     out["kernel"] = rows
     scan_rows = []
@@ -481,20 +521,12 @@ def bench_lms(
     out["scan"] = scan_rows
     if baselines.numba is not None:
         mus = lms_mus(prob, numba_configs).astype(f32)
-        baselines.lms_numba(
-            np.ascontiguousarray(x32[:64]), np.ascontiguousarray(d32[:64]), mus[:1], L
-        )  # compile
-        best, _ = _timed_np(lambda: baselines.lms_numba(x32, d32, mus, L), reps)
-        out["numba"] = {
-            "configs": numba_configs,
-            "run_s": best,
-            "config_samples_per_s": numba_configs * n / best,
-            "fastmath": True,
-            "serial": True,
-        }
-        print(
-            f"  lms numba (serial, fastmath): {out['numba']['config_samples_per_s'] / 1e6:8.2f} M config-samples/s",
-            flush=True,
+        for par in (False, True):  # compile outside the timing
+            baselines.lms_numba(
+                np.ascontiguousarray(x32[:64]), np.ascontiguousarray(d32[:64]), mus[:2], L, parallel=par
+            )
+        out["numba"] = _bench_numba(
+            "lms", lambda par: baselines.lms_numba(x32, d32, mus, L, parallel=par), numba_configs, n, reps
         )
     else:
         out["numba"] = None
@@ -548,30 +580,53 @@ def _at(rows, configs):
     return rows[-1]
 
 
+# the suites: result key -> (bench function, size keywords, label)
+SUITES = {
+    "fxlms": ("fxlms", {}, "FxLMS, controller 350, models 150, delay 115"),
+    "lms": ("lms", {}, "LMS identification, 150 taps"),
+    "fxlms_thesis_rig": (
+        "fxlms",
+        {"n_taps": 1700, "l_id": 700, "delay": 550},
+        "FxLMS at thesis rig sizes: controller 1700, models 700, delay 550",
+    ),
+    "lms_thesis_rig": ("lms", {"n_taps": 700}, "LMS identification at thesis rig size, 700 taps"),
+}
+
+
 def summarize(res: dict) -> dict:
+    """Per suite: the 256-configuration kernel rate and its ratios against the baselines
+    measured in the same run — first of all the parallel (``prange``, all cores) numba loop."""
     peak = res["matmul_peak"]["gflops"]
     s = {}
-    for name in ("fxlms", "lms"):
-        r = res[name]
+    for name in SUITES:
+        r = res.get(name)
+        if r is None:
+            continue
         k256 = _at(r["kernel"], 256)
         rate = k256["config_samples_per_s"]
         entry = {
+            "label": SUITES[name][2],
             "kernel_configs": k256["configs"],
+            "kernel_devices": k256.get("devices", 1),
             "kernel_config_samples_per_s": rate,
             "fraction_of_matmul_peak": k256["gflops_nominal"] / peak,
         }
-        if r.get("numba"):
-            entry["speedup_vs_numba"] = rate / r["numba"]["config_samples_per_s"]
+        nb = r.get("numba")
+        if nb:
+            entry["numba_threads"] = nb["threads"]
+            entry["numba_parallel_config_samples_per_s"] = nb["parallel"]["config_samples_per_s"]
+            entry["numba_serial_config_samples_per_s"] = nb["serial"]["config_samples_per_s"]
+            entry["speedup_vs_numba_parallel"] = rate / nb["parallel"]["config_samples_per_s"]
+            entry["speedup_vs_numba_serial"] = rate / nb["serial"]["config_samples_per_s"]
         if r.get("scan"):
             entry["speedup_vs_scan"] = rate / _at(r["scan"], 256)["config_samples_per_s"]
-        entry["kernel_devices"] = k256.get("devices", 1)
         if r.get("kernel_one_device"):
             one = r["kernel_one_device"]
             entry["one_device_config_samples_per_s"] = one["config_samples_per_s"]
             entry["one_device_fraction_of_matmul_peak"] = one["gflops_nominal"] / peak
-            if r.get("numba"):
-                entry["one_device_speedup_vs_numba"] = (
-                    one["config_samples_per_s"] / r["numba"]["config_samples_per_s"]
+            if nb:
+                entry["one_device_speedup_vs_numba_parallel"] = (
+                    one["config_samples_per_s"] / nb["parallel"]["config_samples_per_s"]
                 )
         entry["speedup_vs_numpy"] = rate / r["numpy"]["config_samples_per_s"]
         if r.get("padasip"):
@@ -580,59 +635,74 @@ def summarize(res: dict) -> dict:
         for k in r["kernel"]:
             k["fraction_of_matmul_peak"] = k["gflops_nominal"] / peak
         s[name] = entry
-    f = s["fxlms"]
-    s["criteria"] = {
-        "fxlms_256_ge_30M_config_samples_per_s": f["kernel_config_samples_per_s"] >= 30e6,
-        "fxlms_256_ge_3x_numba": f.get("speedup_vs_numba", 0.0) >= 3.0,
-        "fxlms_256_ge_40pct_matmul_peak": f["fraction_of_matmul_peak"] >= 0.40,
-        "lms_256_ge_3x_numba": s["lms"].get("speedup_vs_numba", 0.0) >= 3.0,
-        "float32_metrics_within_1e-3": max(
-            f["float32_metric_max_rel_diff"], s["lms"]["float32_metric_max_rel_diff"]
-        )
-        <= 1e-3,
-    }
+
+    def ratio(name):
+        return s.get(name, {}).get("speedup_vs_numba_parallel")
+
+    crit = {}
+    # issue 21: against the parallel numba loop on all cores, 256 configurations
+    for key, name in (
+        ("fxlms_thesis_rig_256_ge_3x_numba_parallel", "fxlms_thesis_rig"),
+        ("lms_256_ge_3x_numba_parallel", "lms"),
+        ("lms_thesis_rig_256_ge_3x_numba_parallel", "lms_thesis_rig"),
+        ("fxlms_256_ge_3x_numba_parallel", "fxlms"),
+    ):
+        if ratio(name) is not None:
+            crit[key] = ratio(name) >= 3.0
+    crit["float32_metrics_within_1e-5"] = max(e["float32_metric_max_rel_diff"] for e in s.values()) <= 1e-5
+    s["criteria"] = crit
     return s
 
 
 def print_table(res: dict) -> None:
     peak = res["matmul_peak"]["gflops"]
+    m = res["machine"]
     print()
     print(
-        f"machine: {res['machine']['cpu']} ({res['machine']['cpu_count']} cpus), {res['machine']['backend']}; "
+        f"machine: {m['cpu']} ({m['cpu_count']} cpus), {m['backend']}; versions {m.get('versions')}; "
         f"load avg {res['load_avg']['start']} -> {res['load_avg']['end']}"
     )
     print(f"matmul {res['matmul_peak']['n']}² float32: {peak:.1f} GFLOP/s")
-    for name in ("fxlms", "lms"):
-        r = res[name]
+    for name in SUITES:
+        r = res.get(name)
+        if r is None:
+            continue
         print(f"\n{name}: {r['problem']}")
         print(
-            f"  {'method':28s} {'configs':>8s} {'M cfg-samples/s':>16s} {'GFLOP/s':>9s} {'% peak':>7s} {'compile s':>10s}"
+            f"  {'method':30s} {'configs':>8s} {'M cfg-samples/s':>16s} {'GFLOP/s':>9s} {'% peak':>7s} {'compile s':>10s}"
         )
         rows = list(r["kernel"]) + ([r["kernel_one_device"]] if r.get("kernel_one_device") else [])
         for k in rows:
             label = f"block kernel, {k.get('devices', 1)} device(s)"
             print(
-                f"  {label:28s} {k['configs']:8d} {k['config_samples_per_s'] / 1e6:16.2f} {k['gflops_nominal']:9.1f} "
+                f"  {label:30s} {k['configs']:8d} {k['config_samples_per_s'] / 1e6:16.2f} {k['gflops_nominal']:9.1f} "
                 f"{100 * k['gflops_nominal'] / peak:7.1f} {k['compile_s']:10.1f}"
             )
         for k in r["scan"]:
-            print(
-                f"  {'vmapped lax.scan':28s} {k['configs']:8d} {k['config_samples_per_s'] / 1e6:16.2f}"
-            )
+            print(f"  {'vmapped lax.scan':30s} {k['configs']:8d} {k['config_samples_per_s'] / 1e6:16.2f}")
         if r.get("numba"):
-            print(
-                f"  {'numba fastmath (serial)':28s} {r['numba']['configs']:8d} {r['numba']['config_samples_per_s'] / 1e6:16.2f}"
-            )
-        print(
-            f"  {'numpy per-sample loop':28s} {1:8d} {r['numpy']['config_samples_per_s'] / 1e6:16.3f}"
-        )
+            nb = r["numba"]
+            for key, label in (
+                ("parallel", f"numba prange, {nb['threads']} threads"),
+                ("serial", "numba, serial"),
+            ):
+                print(
+                    f"  {label:30s} {nb[key]['configs']:8d} {nb[key]['config_samples_per_s'] / 1e6:16.2f}"
+                )
+        print(f"  {'numpy per-sample loop':30s} {1:8d} {r['numpy']['config_samples_per_s'] / 1e6:16.3f}")
         if r.get("padasip"):
-            print(
-                f"  {'padasip FilterLMS':28s} {1:8d} {r['padasip']['config_samples_per_s'] / 1e6:16.3f}"
-            )
-    print("\nsummary:")
+            print(f"  {'padasip FilterLMS':30s} {1:8d} {r['padasip']['config_samples_per_s'] / 1e6:16.3f}")
+    print("\nsummary (256 configurations; headline: kernel / parallel numba):")
     for k, v in res["summary"].items():
-        print(f"  {k}: {v}")
+        if k == "criteria":
+            continue
+        print(
+            f"  {k:18s} kernel {v['kernel_config_samples_per_s'] / 1e6:7.2f} M  "
+            f"{v.get('speedup_vs_numba_parallel', float('nan')):5.2f}x parallel numba  "
+            f"({v.get('speedup_vs_numba_serial', float('nan')):5.2f}x serial)  "
+            f"{100 * v['fraction_of_matmul_peak']:4.1f} % of matmul peak"
+        )
+    print(f"  criteria: {res['summary']['criteria']}")
 
 
 def main(argv=None) -> int:
@@ -664,7 +734,16 @@ def main(argv=None) -> int:
         help="CPU devices for the kernels (default: one per core, qcar_jax.use_cpu_cores); "
         "ignored on a GPU",
     )
+    ap.add_argument(
+        "--suites",
+        default=",".join(SUITES),
+        help=f"comma-separated suites to run (default all: {','.join(SUITES)})",
+    )
     args = ap.parse_args(argv)
+    suites = [x.strip() for x in args.suites.split(",") if x.strip()]
+    bad = [x for x in suites if x not in SUITES]
+    if bad or not suites:
+        ap.error(f"--suites: unknown suite {bad[0] if bad else '(none)'!r}; allowed: {', '.join(SUITES)}")
 
     import qcar_jax
 
@@ -712,18 +791,33 @@ def main(argv=None) -> int:
     kw = {
         "block": block,
         "sub": sub,
-        "scan_configs": scan_c,
         "numba_configs": nb_c,
-        "numpy_samples": np_m,
     }
-    res["fxlms"] = bench_fxlms(n_fx, configs, reps, **kw)
-    res["lms"] = bench_lms(n_lms, configs, reps, **kw)
+    for name in suites:
+        kind, size, label = SUITES[name]
+        print(f"{name}: {label}", flush=True)
+        load0 = [round(v, 2) for v in os.getloadavg()]
+        thesis = bool(size)
+        bench = bench_fxlms if kind == "fxlms" else bench_lms
+        res[name] = bench(
+            n_fx if kind == "fxlms" else n_lms,
+            (256,) if thesis else configs,
+            reps,
+            scan_configs=() if thesis else scan_c,
+            numpy_samples=np_m // 3 if thesis else np_m,
+            one_device=not thesis,
+            **kw,
+            **size,
+        )
+        res[name]["load_avg"] = {"start": load0, "end": [round(v, 2) for v in os.getloadavg()]}
     # the peak again at the end: report the better of the two (the machine may be shared)
     again = matmul_peak(4096, 2)
     if again["gflops"] > res["matmul_peak"]["gflops"]:
         res["matmul_peak"] = again
     res["load_avg"]["end"] = [round(v, 2) for v in os.getloadavg()]
     res["summary"] = summarize(res)
+    for name in SUITES:  # a suite not run this time leaves no stale numbers behind
+        res.setdefault(name, None)
     # keep what other benchmark scripts recorded in the same file (benchmarks.scaling: "scaling")
     from benchmarks.scaling import merge_results
 

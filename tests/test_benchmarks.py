@@ -1,0 +1,124 @@
+"""The benchmark's peers and its README table (no timing here: the numbers are benchmarks')."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from benchmarks import baselines, readme_table
+
+needs_numba = pytest.mark.skipif(baselines.numba is None, reason="numba not installed (bench extra)")
+
+
+@needs_numba
+def test_parallel_numba_equals_serial_and_numpy_lms():
+    rng = np.random.default_rng(3)
+    n, L = 400, 12
+    x = rng.standard_normal(n)
+    d = np.convolve(x, rng.standard_normal(5))[:n]
+    mus = np.array([0.001, 0.004, 0.01, 0.02, 0.03, 0.05, 0.002])
+    W_s, E_s = baselines.lms_numba(x, d, mus, L)
+    W_p, E_p = baselines.lms_numba(x, d, mus, L, parallel=True)
+    np.testing.assert_allclose(W_p, W_s, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(E_p, E_s, rtol=1e-12, atol=1e-14)
+    for c in (0, 3, 6):
+        W_n, e_n = baselines.lms_numpy(x, d, mus[c], L)
+        np.testing.assert_allclose(W_p[c], W_n, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(E_p[c], e_n, rtol=1e-10, atol=1e-12)
+
+
+@needs_numba
+def test_parallel_numba_equals_numpy_fxlms():
+    rng = np.random.default_rng(4)
+    n, L = 300, 10
+    A = np.array([[0.9, 0.1], [-0.2, 0.8]])
+    B = np.array([[0.5], [0.1]])
+    C = np.array([[1.0, 0.3], [0.2, -0.4]])
+    D = np.array([[0.1], [0.05]])
+    r = rng.standard_normal(n)
+    f = rng.standard_normal((2, n))
+    dd = rng.standard_normal((n, 2))
+    mus = np.array([[0.001, 0.002], [0.002, 0.004], [0.0005, 0.006], [0.003, 0.001], [0.0, 0.003]])
+    W_p, E_p = baselines.fxlms_numba(r, f, dd, A, B, C, D, L, mus, parallel=True)
+    W_s, E_s = baselines.fxlms_numba(r, f, dd, A, B, C, D, L, mus)
+    np.testing.assert_allclose(W_p, W_s, rtol=1e-12, atol=1e-14)
+    for c in range(len(mus)):
+        W_n, E_n = baselines.fxlms_numpy(r, f, dd, A, B, C, D, L, mus[c])
+        np.testing.assert_allclose(W_p[c], W_n, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(E_p[c], E_n, rtol=1e-10, atol=1e-12)
+    # float32 (the benchmark's precision) stays close to the float64 loop
+    W32, _ = baselines.fxlms_numba(
+        *(a.astype(np.float32) for a in (r, f, dd, A, B, C, D)), L, mus.astype(np.float32), parallel=True
+    )
+    np.testing.assert_allclose(W32, W_p, rtol=0, atol=1e-5 * np.max(np.abs(W_p)))
+
+
+def _fake_results(kernel=12e6, par=3e6, ser=2e6):
+    entry = {
+        "label": "FxLMS at thesis rig sizes",
+        "kernel_devices": 2,
+        "kernel_config_samples_per_s": kernel,
+        "numba_threads": 2,
+        "numba_parallel_config_samples_per_s": par,
+        "numba_serial_config_samples_per_s": ser,
+        "speedup_vs_numba_parallel": kernel / par,
+        "speedup_vs_numba_serial": kernel / ser,
+        "fraction_of_matmul_peak": 0.37,
+        "float32_metric_max_rel_diff": 3.2e-7,
+    }
+    return {
+        "quick": False,
+        "created": "2026-01-02T03:04:05Z",
+        "machine": {"cpu": "Test CPU 9000", "cpu_count": 2, "backend": "cpu",
+                    "versions": {"jax": "0.1", "jaxlib": "0.1", "numpy": "2.0", "numba": "0.6"}},
+        "load_avg": {"start": [0.5, 0.5, 0.5], "end": [0.7, 0.6, 0.5]},
+        "matmul_peak": {"n": 4096, "gflops": 123.4},
+        "fxlms_thesis_rig": {"kernel": []},
+        "summary": {"fxlms_thesis_rig": entry, "criteria": {"fxlms_thesis_rig_256_ge_3x_numba_parallel": False}},
+    }
+
+
+def test_readme_table_numbers_come_from_the_results():
+    block = readme_table.render(_fake_results())
+    assert "12 M (2 devices)" in block and "3 M (2 threads)" in block
+    assert "**4.00×**" in block and "6.00×" in block  # the parallel ratio is the headline
+    assert "Test CPU 9000, 2 cores" in block and "numba 0.6" in block
+    assert "[0.5, 0.5, 0.5] before" in block and "123 GFLOP/s" in block
+    assert "37 %" in block and "3.2e-07" in block
+    assert "**not met**" in block
+
+
+def test_readme_table_says_plainly_when_numba_wins():
+    block = readme_table.render(_fake_results(kernel=2e6, par=3e6, ser=1.6e6))
+    assert "**0.67×**" in block and "the parallel numba loop is faster" in block
+    small = readme_table.render(_fake_results(kernel=3.6e6, par=3e6, ser=1.6e6))
+    assert "the kernel's lead is small" in small
+    # a prange that barely beat the serial loop (busy cores) is flagged
+    assert "other work was sharing the cores" in readme_table.render(_fake_results(par=2.1e6, ser=2e6))
+    assert "other work was sharing" not in readme_table.render(_fake_results(par=3.9e6, ser=2e6))
+
+
+def test_readme_table_rewrites_only_the_marked_block(tmp_path, capsys):
+    res = tmp_path / "results.json"
+    res.write_text(json.dumps(_fake_results()))
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# T\n\nbefore\n{readme_table.START}\nold 99× numbers\n{readme_table.END}\nafter\n")
+    args = ["--results", str(res), "--readme", str(readme)]
+    assert readme_table.main(args + ["--check"]) == 1
+    assert readme_table.main(args) == 0
+    text = readme.read_text()
+    assert text.startswith("# T\n\nbefore\n") and text.endswith(f"{readme_table.END}\nafter\n")
+    assert "old 99×" not in text and "**4.00×**" in text
+    assert readme_table.main(args + ["--check"]) == 0
+    capsys.readouterr()
+    readme.write_text("no markers here\n")
+    assert readme_table.main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "bench-table:start" in err and "README.md" in err
+    quick = _fake_results()
+    quick["quick"] = True
+    res.write_text(json.dumps(quick))
+    assert readme_table.main(args) == 2
+    assert "--allow-quick" in capsys.readouterr().err
