@@ -535,10 +535,9 @@ def run_blocks(
                     gsc = gsc * (nu[None, :, None] if nu.ndim == 1 else nu[None])
                 if decay is not None:
                     gsc = gsc * _rev_excl_cumprod(decay)[None]
-                upd = FTg @ gsc.reshape(P * T, -1)  # (Lg, Cg)
                 us.append(u_g)
                 es.append(e_g)
-                Wn.append((upd, None if decay is None else cp[T][None]))
+                Wn.append((FTg, gsc, None if decay is None else cp[T][None]))
             u = jnp.concatenate(us, axis=-1) if len(us) > 1 else us[0]
             e = jnp.concatenate(es, axis=-1) if len(es) > 1 else es[0]
             if plant is not None:
@@ -557,11 +556,19 @@ def run_blocks(
             dead = dead | newly
             Ws_out = []
             for gi, g in enumerate(groups):
-                upd, scale = Wn[gi]
-                w_new = Ws[gi] + upd if scale is None else Ws[gi] * scale + upd
+                FTg, gsc, scale = Wn[gi]
+                # a dead configuration keeps its weights: its update is zeroed on the small
+                # (P·T, C) gradient (W + F·0 = W, W·1 = W exactly) — no select pass over (L, C)
+                dead_g = dead[g.start : g.stop]
+                gsc = jnp.where(dead_g[None, None], 0.0, gsc)
+                upd = FTg @ gsc.reshape(P * T, -1)  # (Lg, Cg)
+                if scale is None:
+                    w_new = Ws[gi] + upd
+                else:
+                    w_new = Ws[gi] * jnp.where(dead_g[None], 1.0, scale) + upd
                 if n_active is not None:
-                    w_new = w_new * tapmask
-                Ws_out.append(jnp.where(dead[None, g.start : g.stop], Ws[gi], w_new))
+                    w_new = w_new * tapmask  # W is masked already: unchanged when dead
+                Ws_out.append(w_new)
             Ws_out = tuple(Ws_out)
             xp_out = jnp.where(dead[None], xp, xp_new)
             kk = k0 + jnp.arange(T, dtype=jnp.int32)
