@@ -9,7 +9,12 @@ Reports config-samples/s (configurations × samples per second of wall time) for
 * the new kernels (:func:`qcar_jax.kernels.fxlms_sweep`, :func:`qcar_jax.kernels.lms_sweep`)
   at 1, 64, 256 and 1024 configurations, compile time separate from run time;
 * the straightforward vmapped ``lax.scan`` (:mod:`qcar_jax.fxlms` / :mod:`qcar_jax.lms`),
-  a plain numpy per-sample loop, a serial numba ``fastmath`` loop and (LMS) padasip;
+  a plain numpy per-sample loop, the numba ``fastmath`` per-sample loop **with ``prange`` over
+  configurations on all cores** (the headline peer) and the same loop serial, and (LMS) padasip
+  — the parallel loop is checked against the serial one and numpy before anything is timed;
+* four suites (``--suites``): the §5.3 sizes (FxLMS controller 350, models 150, delay 115; LMS
+  150 taps) at 1–1024 configurations and the thesis rig sizes (controller 1700, models 700,
+  delay 550; LMS 700 taps) at 256;
 * nominal FLOP/s (FxLMS 6·N, LMS 4·L flop per config-sample: the drive dot product and the
   weight update(s)) and the fraction of a 4096² float32 matmul measured in the same run;
 * float32 accuracy: the kernel's final-window RMS error (%) against a float64 per-sample
@@ -21,7 +26,9 @@ devices, and on a CPU the benchmark first makes one device per core
 as the matmul peak it is compared with; a 256-configuration row on one device is reported
 beside it. Every method is timed best-of-the-same-number of runs.
 
-Writes ``benchmarks/results.json`` (atomically). Timings on a shared machine are noisy: the
+Writes ``benchmarks/results.json`` (atomically): machine (CPU model, cores), package versions,
+load average before/after the run and each suite; ``python -m benchmarks.readme_table``
+regenerates README's performance table from it. Timings on a shared machine are noisy: the
 ratios measured in the same run are the meaningful numbers; the load average is recorded.
 """
 
@@ -761,7 +768,7 @@ def main(argv=None) -> int:
             2,
             (1, 64, 256, 1024),
             (64,),
-            4,
+            8,
             1000,
         )
     else:
