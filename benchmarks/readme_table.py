@@ -89,14 +89,17 @@ def render(res: dict, source: str = "benchmarks/results.json") -> str:
             f"| {_m(e['numba_serial_config_samples_per_s'])} | {_x(e['speedup_vs_numba_serial'])} "
             f"| {100 * e['fraction_of_matmul_peak']:.0f} % | {e['float32_metric_max_rel_diff']:.1e} |"
         )
+    weak = []
     for s in suites:
         e = summ[s]
         gain = e["numba_parallel_config_samples_per_s"] / e["numba_serial_config_samples_per_s"]
         if gain < 0.6 * e["numba_threads"]:
-            lines += ["", f"Note ({e['label']}): numba's `prange` ran only {gain:.2f}× the serial "
-                      f"loop on {e['numba_threads']} threads — other work was sharing the cores, "
-                      "so the ratio against the parallel loop is flattering; the serial ratio "
-                      "beside it is the steadier number."]
+            weak.append(f"{e['label'].split(':')[0]} {gain:.2f}×")
+    if weak:
+        lines += ["", f"Note: numba's `prange` gained little over the serial loop in this run "
+                  f"({'; '.join(weak)} on {summ[suites[0]]['numba_threads']} threads): other work "
+                  "was sharing the cores, the kernel's second device included, so these ratios "
+                  "are a busy machine's, not those of free cores."]
     lines.append("")
     lines.append("Rates are config-samples/s (configurations × samples per second of wall time); "
                  "every method best of the same number of runs in the same process, numba serial "

@@ -96,8 +96,9 @@ def test_readme_table_says_plainly_when_numba_wins():
     small = readme_table.render(_fake_results(kernel=3.6e6, par=3e6, ser=1.6e6))
     assert "the kernel's lead is small" in small
     # a prange that barely beat the serial loop (busy cores) is flagged
-    assert "other work was sharing the cores" in readme_table.render(_fake_results(par=2.1e6, ser=2e6))
-    assert "other work was sharing" not in readme_table.render(_fake_results(par=3.9e6, ser=2e6))
+    busy = readme_table.render(_fake_results(par=2.1e6, ser=2e6))
+    assert "gained little over the serial loop" in busy and "1.05×" in busy
+    assert "gained little" not in readme_table.render(_fake_results(par=3.9e6, ser=2e6))
 
 
 def test_readme_table_rewrites_only_the_marked_block(tmp_path, capsys):
