@@ -51,6 +51,28 @@ def verdict(ratio: float) -> str:
     return "kernel ahead, 3× target met"
 
 
+def _peak_bound(summ: dict, suites: list) -> list:
+    """Lines saying how far a kernel at the matmul peak could lead the parallel numba loop."""
+    parts = []
+    for s in suites:
+        e = summ[s]
+        if "numba_parallel_fraction_of_matmul_peak" not in e:
+            continue
+        name = e["label"].split(":")[0].split(",")[0]
+        parts.append(
+            f"{100 * e['numba_parallel_fraction_of_matmul_peak']:.0f} % of the peak ({name}: at most "
+            f"{e['speedup_vs_numba_parallel_at_matmul_peak']:.1f}×)"
+        )
+    if not parts:
+        return []
+    return [
+        "",
+        "The numba loop does the same nominal flops per config-sample as the kernel (FxLMS 6·N, "
+        "LMS 4·L), so the matmul peak bounds the kernel's lead: in this run the parallel loop "
+        "ran at " + "; ".join(parts) + ".",
+    ]
+
+
 def render(res: dict, source: str = "benchmarks/results.json") -> str:
     """The markdown block (without the markers) for a results dict of ``benchmarks.run``."""
     for key in ("machine", "load_avg", "matmul_peak", "summary", "created"):
@@ -89,6 +111,7 @@ def render(res: dict, source: str = "benchmarks/results.json") -> str:
             f"| {_m(e['numba_serial_config_samples_per_s'])} | {_x(e['speedup_vs_numba_serial'])} "
             f"| {100 * e['fraction_of_matmul_peak']:.0f} % | {e['float32_metric_max_rel_diff']:.1e} |"
         )
+    lines += _peak_bound(summ, suites)
     weak = []
     for s in suites:
         e = summ[s]

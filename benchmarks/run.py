@@ -589,8 +589,8 @@ def _at(rows, configs):
 
 # the suites: result key -> (bench function, size keywords, label)
 SUITES = {
-    "fxlms": ("fxlms", {}, "FxLMS, controller 350, models 150, delay 115"),
-    "lms": ("lms", {}, "LMS identification, 150 taps"),
+    "fxlms": ("fxlms", {}, "FxLMS §5.3 sizes: controller 350, models 150, delay 115"),
+    "lms": ("lms", {}, "LMS §5.2 size: 150 taps"),
     "fxlms_thesis_rig": (
         "fxlms",
         {"n_taps": 1700, "l_id": 700, "delay": 550},
@@ -625,6 +625,12 @@ def summarize(res: dict) -> dict:
             entry["numba_serial_config_samples_per_s"] = nb["serial"]["config_samples_per_s"]
             entry["speedup_vs_numba_parallel"] = rate / nb["parallel"]["config_samples_per_s"]
             entry["speedup_vs_numba_serial"] = rate / nb["serial"]["config_samples_per_s"]
+            # numba does the same nominal flops per config-sample as the kernel, so a kernel at
+            # 100 % of the matmul peak would be (peak / numba's GFLOP/s) times the parallel loop
+            nb_gflops = nb["parallel"]["config_samples_per_s"] * r["problem"]["flop_per_config_sample"] / 1e9
+            entry["numba_parallel_gflops_nominal"] = nb_gflops
+            entry["numba_parallel_fraction_of_matmul_peak"] = nb_gflops / peak
+            entry["speedup_vs_numba_parallel_at_matmul_peak"] = peak / nb_gflops
         if r.get("scan"):
             entry["speedup_vs_scan"] = rate / _at(r["scan"], 256)["config_samples_per_s"]
         if r.get("kernel_one_device"):

@@ -57,7 +57,7 @@ def test_parallel_numba_equals_numpy_fxlms():
 
 def _fake_results(kernel=12e6, par=3e6, ser=2e6):
     entry = {
-        "label": "FxLMS at thesis rig sizes",
+        "label": "FxLMS at thesis rig sizes: controller 1700",
         "kernel_devices": 2,
         "kernel_config_samples_per_s": kernel,
         "numba_threads": 2,
@@ -67,6 +67,8 @@ def _fake_results(kernel=12e6, par=3e6, ser=2e6):
         "speedup_vs_numba_serial": kernel / ser,
         "fraction_of_matmul_peak": 0.37,
         "float32_metric_max_rel_diff": 3.2e-7,
+        "numba_parallel_fraction_of_matmul_peak": 0.25,
+        "speedup_vs_numba_parallel_at_matmul_peak": 4.0,
     }
     return {
         "quick": False,
@@ -88,6 +90,7 @@ def test_readme_table_numbers_come_from_the_results():
     assert "[0.5, 0.5, 0.5] before" in block and "123 GFLOP/s" in block
     assert "37 %" in block and "3.2e-07" in block
     assert "**not met**" in block
+    assert "25 % of the peak (FxLMS at thesis rig sizes: at most 4.0×)" in block
 
 
 def test_readme_table_says_plainly_when_numba_wins():
