@@ -150,7 +150,9 @@ BIG_INT = int("9" * 400)
 def test_sizes_are_bounded_before_anything_is_expanded(tmp_path, capsys, mod, words):
     f = _sweep_file(tmp_path, mod)
     out = tmp_path / "run"
-    msg = _bad(capsys, ["sweep", f, "--out", str(out)], *words, seconds=5.0)
+    # bounded work, not a speed test: parsing the 200 001-value YAML list alone takes ~5 s on a busy
+    # 2-core machine; the unbounded forms took minutes or died allocating 7 GiB
+    msg = _bad(capsys, ["sweep", f, "--out", str(out)], *words, seconds=30.0)
     assert msg.startswith(f"qcar sweep: error: {f}: ")
     assert not out.exists()
 
