@@ -77,6 +77,8 @@ def test_sim_run_equals_jax_simulation_of_the_same_settings(tmp_path):
     want = 100 * np.sqrt(np.sum((yv - model) ** 2, 0) / np.sum(yv**2, 0))
     got = [summ["metrics_flat"][f"id_validation_rms_error_pct_{p}"] for p in ("sprung", "unsprung")]
     np.testing.assert_allclose(got, want, rtol=1e-6)
+    # ... and the log's end record carries it
+    assert log.end["id_validation_rms_error_pct"]["unsprung"] == pytest.approx(got[1])
     ctrl = jfx.control(jnp.asarray(pl.desired), aug, ident.weights, 128, 20, jnp.asarray(r.mu_control), dac_delay=0)
     np.testing.assert_allclose(r.filtered_reference_power, np.asarray(ctrl.filtered_reference_power), rtol=1e-9)
     np.testing.assert_allclose(np.asarray(ctrl.mu_normalized), [0.01, 0.05], rtol=1e-9)

@@ -791,6 +791,8 @@ class Runner:
             end = {"stop_reason": self.stop_reason or "completed", "faults": self.faults, "counts": counts, "rows": writer.rows_written}
             if error is not None:
                 end["error"] = self.error
+            if self.validation_rms_error_pct is not None:  # the rig's models, held fixed, on the rig
+                end["id_validation_rms_error_pct"] = self.validation_rms_error_pct
             writer.close(end)
 
         steps = (("closing the backend", self.backend.close), ("writing the log", writer.flush), ("writing the end record", end_record))
