@@ -317,7 +317,7 @@ class Problem:
         xs, ys = [], []
         need_id = self.stage == "id" or cfg["control"]["models"] is None
         if need_id:
-            val = {"n": max(1, round(idc["validation_s"] * fs)), "excitation": idc["validation_excitation"]}
+            val = sweep_stages.id_validation_spec(idc, fs)
             self.validation_sets = []  # per seed: the models held fixed on fresh excitation
             for s in self.seeds:
                 spec = {"seed": s, "plant": cfg["plant"], "excitation": idc["excitation"], "n": self.id_n, "validation": val}
@@ -704,6 +704,7 @@ def initial_points(theta0: np.ndarray, names: list[str], n_starts: int, spread: 
 def rig_settings(sweep, cfg: dict, evaluation: dict, start_eval: dict, loss_db: float, start_db: float) -> dict:
     """``qcar-rig-settings/1`` mapping of a tuned configuration."""
     from qcar_jax import __version__
+    from qcar_jax.sweep import stages as sweep_stages
 
     idc, c = cfg["id"], cfg["control"]
     exc = idc["excitation"]
@@ -720,9 +721,7 @@ def rig_settings(sweep, cfg: dict, evaluation: dict, start_eval: dict, loss_db: 
             "normalized": bool(idc["normalized"]),
             "leakage": float(idc["leakage"]),
             "duration_s": float(_samples(idc["duration_s"], exc, cfg["fs"], 60.0) / cfg["fs"]),
-            "validation_s": float(idc["validation_s"]),
-            "validation_excitation": None if idc["validation_excitation"] is None or "file" in idc["validation_excitation"]
-            else {"filters": [dict(f) for f in idc["validation_excitation"]["filters"]], "rms": idc["validation_excitation"]["rms"]},
+            **sweep_stages.rig_validation_settings(idc),
         },
         "control": {
             "variant": c["variant"],

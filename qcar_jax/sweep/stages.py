@@ -394,6 +394,21 @@ def id_signals(spec: dict, fs: float):
     return x, signals_np.simulate(_id_plant_matrices(spec, fs), x)
 
 
+def id_validation_spec(idc: dict, fs: float) -> dict:
+    """The ``validation`` part of an ID group spec from a validated ``id`` section:
+    ``{n: samples, excitation: id.validation_excitation}``."""
+    return {"n": max(1, round(idc["validation_s"] * fs)), "excitation": idc["validation_excitation"]}
+
+
+def rig_validation_settings(idc: dict) -> dict:
+    """``identification.validation_s`` / ``validation_excitation`` of best.yaml from a validated
+    ``id`` section (a recorded validation file has no rig form: null = the excitation's shaping)."""
+    v = idc["validation_excitation"]
+    return {"validation_s": float(idc["validation_s"]),
+            "validation_excitation": None if v is None or "file" in v
+            else {"filters": [dict(f) for f in v["filters"]], "rms": v["rms"]}}
+
+
 def id_validation_excitation(spec: dict, fs: float, x_id: np.ndarray) -> np.ndarray:
     """The validation excitation ``(n_v,)`` of an ID group: ``id.validation_excitation`` when
     given, else a new realisation of ``id.excitation``'s shaping (noise stream
@@ -420,7 +435,7 @@ def _id_jobs(sweep: Sweep, rows: list[int] | None = None):
     for i in rows:
         idc = cols["id"][i]
         n = run_samples(sweep, i, "id")
-        val = {"n": max(1, round(idc["validation_s"] * fs)), "excitation": idc["validation_excitation"]}
+        val = id_validation_spec(idc, fs)
         gspec = {"seed": cols["seed"][i], "plant": cols["plant"][i], "excitation": idc["excitation"], "n": n,
                  "validation": val}
         gkey = _freeze(gspec)
@@ -1044,9 +1059,7 @@ def _settings_common(sweep: Sweep, s: dict, notes: list, mu_control=None) -> dic
             "normalized": bool(idc["normalized"]),
             "leakage": float(idc["leakage"]),
             "duration_s": float(run_samples_from_settings(s, "id") / sweep.config["fs"]),
-            "validation_s": float(idc["validation_s"]),
-            "validation_excitation": None if idc["validation_excitation"] is None or "file" in idc["validation_excitation"]
-            else {"filters": [dict(f) for f in idc["validation_excitation"]["filters"]], "rms": idc["validation_excitation"]["rms"]},
+            **rig_validation_settings(idc),
         },
         "control": {
             "variant": c["variant"],
