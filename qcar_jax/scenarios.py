@@ -21,7 +21,6 @@ Units: drive road velocity [m/s]; responses [G]; times [s].
 from __future__ import annotations
 
 import functools
-import math
 from collections.abc import Mapping
 
 import jax
