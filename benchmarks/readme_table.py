@@ -211,7 +211,7 @@ def main(argv=None) -> int:
             return 1
         return 0
     if new != text:
-        from qcar_jax.io import write_text_atomic
+        from qcar_jax.common.io import write_text_atomic
 
         write_text_atomic(args.readme, new)
     print(f"updated {args.readme}" if new != text else f"{args.readme} already up to date")

@@ -22,8 +22,9 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from qcar_jax import settings
-from qcar_jax.rig import backends, plant_numpy
+from qcar_jax.spec import rig_settings as settings
+from qcar_jax.rig import backends
+from qcar_jax.common import plant_numpy
 from qcar_jax.rig.runner import RigOptions, Runner
 
 

@@ -178,7 +178,7 @@ def merge_results(path: str, key: str, value: dict) -> None:
     atomic rename)."""
     import fcntl
 
-    from qcar_jax.io import write_json_atomic
+    from qcar_jax.common.io import write_json_atomic
 
     folder = os.open(
         os.path.dirname(os.path.abspath(path)), os.O_RDONLY

@@ -1,7 +1,7 @@
 """Gradients through the fast kernels (qcar_jax.kernels) vs the scans and central differences.
 
 The kernels are pure JAX, so ``jax.grad`` goes through them as through the plain scans of
-:mod:`qcar_jax.tune`. This script checks, in float64, that the gradient of the final-window
+:mod:`qcar_jax.tune.gradients`. This script checks, in float64, that the gradient of the final-window
 error power (dB) w.r.t. log μ_n per path, leakage and (FxLMS) the reference weights is the
 same through ``kernels.fxlms_sweep`` / ``kernels.lms_sweep`` as through the scans, and equal
 to central finite differences. It is not a test because compiling the kernels' reverse pass
@@ -23,7 +23,8 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.signal
 
-from qcar_jax import fxlms, kernels, plant, tune
+from qcar_jax import fxlms, kernels, plant
+from qcar_jax.tune import gradients as tune
 
 FS = 1000.0
 

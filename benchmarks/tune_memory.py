@@ -29,7 +29,8 @@ def case(seconds: float, chunk: int | None, dtype: str, run: bool) -> dict:
         jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
 
-    from qcar_jax import plant, signals, tune
+    from qcar_jax import plant, signals
+    from qcar_jax.tune import gradients as tune
 
     fs = 1000.0
     n = int(seconds * fs)

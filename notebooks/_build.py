@@ -112,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
             if not dst.exists() or dst.read_text(encoding="utf-8") != text:
                 stale.append(dst.name)
         else:
-            from qcar_jax.io import write_text_atomic
+            from qcar_jax.common.io import write_text_atomic
 
             write_text_atomic(dst, text)
             print(f"wrote {dst.relative_to(HERE.parent)}")

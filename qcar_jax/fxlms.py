@@ -42,7 +42,7 @@ low-passed by a causal ``order``-pole Butterworth at ``cutoff_hz`` (zero initial
 ``floor``: p_min = floor_ratio · P̄_i (P̄_i the mean square of d_i over the record), which makes
 the whole update independent of the signal amplitude.
 
-Unit-free steps (:mod:`qcar_jax.stepsize`): ``μ_i = μ_n,i / (N · P_f,i)`` with P_f,i the mean
+Unit-free steps (:mod:`qcar_jax.spec.stepsize`): ``μ_i = μ_n,i / (N · P_f,i)`` with P_f,i the mean
 square of f_i (``filtered_reference_power``); with power normalisation
 ``μ_i = μ_n,i · P̄_i / (N · P_f,i)``, so that μ_i/max(P, p_min) is unit-free too.
 
@@ -62,7 +62,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qcar_jax import signals, stepsize
+from qcar_jax import signals
+from qcar_jax.spec import stepsize
 from qcar_jax.lms import (
     _concrete,
     check_n_active,
@@ -251,7 +252,7 @@ def step(
       plant_step: None (the linear plant of ``params``, state ``state.plant_state``), or
         ``(plant_state, u) -> (plant_state, y (2,) G)`` for another plant whose state is
         then carried in ``state.plant_state`` (e.g. the rig-like plant,
-        :mod:`qcar_jax.effects_loop`).
+        :mod:`qcar_jax.sim.loop`).
 
     Returns ``(new FxLMSState, FxLMSStepOutput)``.
     """
@@ -491,7 +492,7 @@ def _check_power_normalization(pn):
 
 def desired_power(desired):
     """``P̄ (2,)``: the mean square of each desired response over its record [G²] — the
-    power the power-normalised step and ``floor_ratio`` refer to (:mod:`qcar_jax.stepsize`)."""
+    power the power-normalised step and ``floor_ratio`` refer to (:mod:`qcar_jax.spec.stepsize`)."""
     return jnp.mean(jnp.asarray(desired) ** 2, axis=0)
 
 

@@ -12,7 +12,7 @@
 #   fxlms.variants[].init: zeros | wiener | file   (default zeros) the controller FxLMS adapts
 #       from: zeros; wiener = the least-squares FIR of the variant's n_taps / delay on the
 #       IDENTIFIED models and the desired record, path weights the raw steps (computed
-#       off-line: no rig time; qcar_jax.warmstart); file = init_file's weights.
+#       off-line: no rig time; qcar_jax.common.warmstart); file = init_file's weights.
 #   fxlms.variants[].init_file: PATH   (init: file only) an .npz holding `weights` (n_taps,)
 #       — best_controller.npz of `qcar sweep`, controller.npz of `qcar rig`; relative to this file.
 #   twr.variants[].frf_update: false | true   (default false) re-estimate the FRF from each

@@ -8,7 +8,7 @@ import pytest
 import yaml
 from PIL import Image
 
-from qcar_jax import compare
+from qcar_jax.studies import compare
 from qcar_jax.cli import main
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

@@ -5,7 +5,7 @@ import copy
 import numpy as np
 import pytest
 
-from qcar_jax import compare
+from qcar_jax.studies import compare
 
 BASE = {
     "schema": "qcar-compare/1",

@@ -10,7 +10,7 @@ import scipy.integrate
 import scipy.signal
 
 from qcar_jax import fxlms, plant, signals
-from qcar_jax.effects import (
+from qcar_jax.sim.effects import (
     RigEffects,
     butter_sections,
     make_rig,
@@ -18,10 +18,10 @@ from qcar_jax.effects import (
     select_robust,
     simulate_rig,
 )
-from qcar_jax.effects_loop import control_on_rig
+from qcar_jax.sim.loop import control_on_rig
 from qcar_jax.plant import G, QuarterCarParams
-from qcar_jax.rig import effects_numpy
-from qcar_jax.rig.effects_numpy import NumpyRigPlant
+from qcar_jax.common import effects_numpy
+from qcar_jax.common.effects_numpy import NumpyRigPlant
 
 FS = 1000.0
 
@@ -525,7 +525,7 @@ def test_control_on_rig_like_reports_divergence_instead_of_crashing(qc):
 
 
 def test_calibration_metrics_and_report_formatting():
-    from qcar_jax import calibrate
+    from qcar_jax.studies import calibrate
 
     e = np.column_stack([np.full(100, 0.1), np.full(100, 0.5)])
     d = np.column_stack([np.full(100, 1.0), np.full(100, 1.0)])

@@ -302,8 +302,8 @@ def test_bad_input_names_argument(rig, kw, match):
 def test_power_normalised_step_is_unit_free_in_amplitude():
     """Power-normalised FxLMS: the same mu_n and floor_ratio give the same relative error at
     x0.1, x1 and x10 desired-signal amplitude (float64), with the one step conversion
-    (qcar_jax.stepsize) that the sweep and the rig runner use."""
-    from qcar_jax import stepsize
+    (qcar_jax.spec.stepsize) that the sweep and the rig runner use."""
+    from qcar_jax.spec import stepsize
 
     p = plant.QuarterCarParams.thesis()
     dss = plant.discretize(plant.continuous_ss(p), 1000.0, "tustin")
@@ -329,7 +329,7 @@ def test_power_normalised_step_is_unit_free_in_amplitude():
 
 
 def test_stepsize_conversion_round_trip_and_zero_power():
-    from qcar_jax import stepsize
+    from qcar_jax.spec import stepsize
 
     mu = stepsize.raw_step(np.array([0.2, 0.5]), 100, np.array([2.0, 0.0]), np.array([4.0, 1.0]))
     np.testing.assert_allclose(mu, [0.2 * 4.0 / (100 * 2.0), 0.0])  # zero power: step 0

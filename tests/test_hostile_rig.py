@@ -17,9 +17,10 @@ import zlib
 import numpy as np
 import pytest
 
-from qcar_jax import settings
+from qcar_jax.spec import rig_settings as settings
 from qcar_jax.cli import main
-from qcar_jax.rig import backends, fxlms, lms, plant_numpy, wire
+from qcar_jax.rig import backends, fxlms, lms, wire
+from qcar_jax.common import plant_numpy
 from qcar_jax.rig.log import COLUMNS, STATES, LogWriter, read_log
 from qcar_jax.rig.runner import RigError, RigOptions, Runner
 from qcar_jax.rig.server import serve

@@ -15,8 +15,9 @@ import numpy as np
 import pytest
 import yaml
 
-from qcar_jax import cli, fit
-from qcar_jax.io import atomic_path, load_yaml_bounded, short_repr, staged_outputs
+from qcar_jax import cli
+from qcar_jax.studies import fit
+from qcar_jax.common.io import atomic_path, load_yaml_bounded, short_repr, staged_outputs
 
 ID_SWEEP = {
     "name": "hostile",

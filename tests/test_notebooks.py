@@ -68,7 +68,7 @@ assert iq.band_hz[0] < 10.0 and iq.band_hz[1] > 30.0, iq.band_hz
 """,
     "03_sweep_results": """
 import math as _m
-from qcar_jax import settings as _s
+from qcar_jax.spec import rig_settings as _s
 _back = _s.load(export_dir / "best.yaml")
 for _p in PATHS:   # the exported unit-free steps are the picked row's
     assert _m.isclose(_back["control"]["mu_normalized"][_p], float(res[f"mu_normalized_{_p}"][pick]), rel_tol=1e-6)

@@ -7,7 +7,8 @@ import sys
 
 import pytest
 
-from qcar_jax import cli, reproduce
+from qcar_jax import cli
+from qcar_jax.studies import reproduce
 
 STABLE = ("rms_error_pct", "db_reduction", "convergence_time_s")
 
@@ -102,7 +103,7 @@ def test_bad_input(tmp_path):
 
 
 def test_add_arguments_does_not_import_jax():
-    code = "import argparse, sys, qcar_jax.reproduce as r; r.add_arguments(argparse.ArgumentParser()); print('jax' in sys.modules)"
+    code = "import argparse, sys, qcar_jax.studies.reproduce as r; r.add_arguments(argparse.ArgumentParser()); print('jax' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
 

@@ -14,8 +14,10 @@ import pytest
 
 from qcar_jax import fxlms as jfx
 from qcar_jax import lms as jlms
-from qcar_jax import plant, settings
-from qcar_jax.rig import backends, plant_numpy
+from qcar_jax import plant
+from qcar_jax.spec import rig_settings as settings
+from qcar_jax.rig import backends
+from qcar_jax.common import plant_numpy
 from qcar_jax.rig.log import COLUMNS, STATES, LogWriter, read_log
 from qcar_jax.rig.runner import RigOptions, Runner
 
@@ -374,7 +376,7 @@ def test_cli_rig_bad_input_exits_2(tmp_path, settings_file, extra, message, caps
 
 
 def test_cli_rig_desired_file_csv_and_npy(tmp_path, settings_file):
-    from qcar_jax.rig.command import load_desired
+    from qcar_jax.cli.rig import load_desired
 
     d = desired(500)
     np.save(tmp_path / "d.npy", d)
@@ -431,9 +433,9 @@ def test_rig_cli_runs_without_jax(tmp_path, settings_file):
     """Importing every rig module and running ``qcar rig`` end to end loads no JAX (nor optax)."""
     code = (
         "import sys\n"
-        "import qcar_jax.settings, qcar_jax.rig, qcar_jax.rig.runner, qcar_jax.rig.command, qcar_jax.rig.backends\n"
-        "import qcar_jax.rig.server, qcar_jax.rig.summary, qcar_jax.rig.command_log, qcar_jax.rig.command_sim_server\n"
-        "import qcar_jax.rig.lms, qcar_jax.rig.fxlms, qcar_jax.rig.schedules, qcar_jax.rig.plant_numpy, qcar_jax.rig.log\n"
+        "import qcar_jax.spec.rig_settings, qcar_jax.rig, qcar_jax.rig.runner, qcar_jax.cli.rig, qcar_jax.rig.backends\n"
+        "import qcar_jax.rig.server, qcar_jax.rig.summary, qcar_jax.cli.rig_log, qcar_jax.cli.rig_sim_server\n"
+        "import qcar_jax.rig.lms, qcar_jax.rig.fxlms, qcar_jax.spec.schedules, qcar_jax.common.plant_numpy, qcar_jax.rig.log\n"
         "from qcar_jax.cli import main\n"
         f"rc = main(['rig', '--settings', {str(settings_file)!r}, '--fast', '--duration', '0.5', '--id-duration', '2.5', '--log', {str(tmp_path / 'r')!r}, '--quiet'])\n"
         "bad = sorted(m for m in sys.modules if m == 'jax' or m.startswith(('jax.', 'jaxlib', 'optax')))\n"
@@ -470,8 +472,8 @@ def test_sim_run_prewhitened_with_options_equals_the_numpy_kernel(tmp_path):
 
 def test_power_normalised_rig_steps_are_unit_free(tmp_path):
     """The rig's power-normalised FxLMS (floor_ratio) gives the same control error % at x0.1 and
-    x1 desired amplitude: its raw step is mu_n * P̄ / (N * P_f) (qcar_jax.stepsize)."""
-    from qcar_jax import stepsize
+    x1 desired amplitude: its raw step is mu_n * P̄ / (N * P_f) (qcar_jax.spec.stepsize)."""
+    from qcar_jax.spec import stepsize
 
     s = small_settings(power_normalization={"floor_ratio": 0.2}, mu_normalized={"sprung": 0.002, "unsprung": 0.01})
     base = desired(6000)

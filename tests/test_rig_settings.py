@@ -1,4 +1,4 @@
-"""``qcar_jax.settings``: the qcar-rig-settings/1 schema — round trip, defaults, errors that
+"""``qcar_jax.spec.rig_settings``: the qcar-rig-settings/1 schema — round trip, defaults, errors that
 name the key, atomic writes, the models file."""
 
 import copy
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import yaml
 
-from qcar_jax import settings
+from qcar_jax.spec import rig_settings as settings
 
 BRIEF_EXAMPLE = """
 schema: qcar-rig-settings/1

@@ -15,7 +15,9 @@ import scipy.signal
 from qcar_jax import fxlms as jfx
 from qcar_jax import lms as jlms
 from qcar_jax import plant
-from qcar_jax.rig import fxlms, lms, plant_numpy, schedules
+from qcar_jax.rig import fxlms, lms
+from qcar_jax.common import plant_numpy
+from qcar_jax.spec import schedules
 
 FS = 1000.0
 

@@ -10,8 +10,9 @@ import types
 import numpy as np
 import pytest
 
-from qcar_jax import settings
-from qcar_jax.rig import backends, plant_numpy
+from qcar_jax.spec import rig_settings as settings
+from qcar_jax.rig import backends
+from qcar_jax.common import plant_numpy
 from qcar_jax.rig.log import STATES, read_log
 from qcar_jax.rig.runner import RigOptions, Runner
 
@@ -80,7 +81,7 @@ def test_udp_two_processes_with_packet_loss(tmp_path, settings_file):
     m = summ["metrics"]["control"]
     assert m["rms_error_pct_unsprung"] < 60  # it still controls through the losses
     # compared with the same run on the in-process sim backend (no losses): same ballpark
-    from qcar_jax.rig.command import make_plant
+    from qcar_jax.cli.rig import make_plant
 
     des = plant_numpy.simulated_desired(3000, FS, np.random.default_rng(1), rms=0.05)  # what --desired synthetic made
     runner = Runner(settings.load(settings_file), backends.SimBackend(make_plant("linear", FS, 0.0, 2), FS, "fast"), des,

@@ -9,8 +9,10 @@ import sys
 import numpy as np
 import pytest
 
-from qcar_jax import settings, warmstart
-from qcar_jax.rig import backends, plant_numpy
+from qcar_jax.spec import rig_settings as settings
+from qcar_jax.common import warmstart
+from qcar_jax.rig import backends
+from qcar_jax.common import plant_numpy
 from qcar_jax.rig.log import STATES, read_log
 from qcar_jax.rig.runner import RigOptions, Runner
 

@@ -1,11 +1,12 @@
-"""Drifting rig, TWR playbacks with FRF update, FxLMS on a time-varying rig (qcar_jax.scenarios)."""
+"""Drifting rig, TWR playbacks with FRF update, FxLMS on a time-varying rig (qcar_jax.studies.scenarios)."""
 
 import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.signal
 
-from qcar_jax import fxlms, plant, scenarios, twr
+from qcar_jax import fxlms, plant, twr
+from qcar_jax.studies import scenarios
 
 FS = 1000.0
 P0 = plant.QuarterCarParams.thesis()

@@ -10,7 +10,7 @@ import pytest
 import yaml
 
 from qcar_jax import cli
-from qcar_jax import settings as rig_settings
+from qcar_jax.spec import rig_settings
 
 TINY = {
     "name": "tiny",

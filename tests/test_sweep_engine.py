@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from qcar_jax import fxlms, lms, metrics
-from qcar_jax.sweep import signals_np, wiener
+from qcar_jax.sweep import signals_np
+from qcar_jax.common import wiener
 from qcar_jax.sweep.accumulate import Accumulator, desired_window_sums, finish
 from qcar_jax.sweep.config import parse_sweep
 from qcar_jax.sweep.engine import run_sweep
@@ -136,7 +137,7 @@ def test_mu_columns_and_ratio(ctl):
     assert math.isclose(r.rows["mu_normalized_sprung"][i], 0.3 * s.value(i, "control.mu_normalized"))
     n_taps = s.value(i, "control.n_taps")
     pbar = 1.0
-    if s.value(i, "control.power_normalization") is not None:  # mu_n = mu N P_f / P̄ (qcar_jax.stepsize)
+    if s.value(i, "control.power_normalization") is not None:  # mu_n = mu N P_f / P̄ (qcar_jax.spec.stepsize)
         pbar = float(np.mean(r.stage.signals(r.stage.jobs[i].group)["desired"][:, 1] ** 2))
     np.testing.assert_allclose(r.rows["mu_unsprung"][i] * n_taps * r.rows["filtered_reference_power_unsprung"][i] / pbar,
                                r.rows["mu_normalized_unsprung"][i], rtol=1e-12)

@@ -17,8 +17,9 @@ import pytest
 import yaml
 
 from qcar_jax import cli
-from qcar_jax import settings as rig_settings
-from qcar_jax.rig import backends, plant_numpy
+from qcar_jax.spec import rig_settings
+from qcar_jax.rig import backends
+from qcar_jax.common import plant_numpy
 from qcar_jax.rig.log import read_log
 from qcar_jax.rig.runner import RigOptions, Runner
 

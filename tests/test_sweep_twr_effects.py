@@ -98,7 +98,7 @@ def test_effects_off_sweep_equals_ideal_sweep():
 
 def test_effects_on_id_row_equals_direct_rig_identification():
     from qcar_jax import lms, metrics
-    from qcar_jax.effects import RigEffects, simulate_rig
+    from qcar_jax.sim.effects import RigEffects, simulate_rig
     from qcar_jax.sweep.effects_stage import STREAM_ID_NOISE, _key
 
     spec = {"name": "id-rig", "stage": "id", "precision": "float64", "id": {"duration_s": 2.0, "n_taps": 20},

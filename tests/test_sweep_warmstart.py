@@ -9,7 +9,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from qcar_jax import fxlms, metrics, settings, warmstart
+from qcar_jax import fxlms, metrics
+from qcar_jax.spec import rig_settings as settings
+from qcar_jax.common import warmstart
 from qcar_jax.sweep.config import SweepError, parse_sweep
 from qcar_jax.sweep.engine import run_sweep
 from qcar_jax.sweep.outputs import write_outputs
@@ -149,7 +151,7 @@ def test_init_file_of_the_wrong_length_names_both_keys(tmp_path):
 def test_rig_like_plant_rows_start_from_the_least_squares_controller():
     """plant.effects (RigControlStage): a wiener row equals effects_loop.control_on_rig from
     W₀ = the least-squares controller on the models identified on the rig-like plant."""
-    from qcar_jax.effects_loop import control_on_rig
+    from qcar_jax.sim.loop import control_on_rig
     from qcar_jax.sweep.effects_stage import STREAM_CONTROL_NOISE, _key, _rig_of
 
     raw = {"name": "warm-rig", "stage": "control", "precision": "float64", "duration_s": 2.0,

@@ -1,4 +1,4 @@
-"""Gradients of tuning metrics through the LMS / FxLMS scans (qcar_jax.tune), the
+"""Gradients of tuning metrics through the LMS / FxLMS scans (qcar_jax.tune.gradients), the
 multi-start optimiser, and ``qcar tune``.
 
 References: central finite differences of the same metric in float64 (the metric itself
@@ -16,7 +16,8 @@ import numpy as np
 import pytest
 import scipy.signal
 
-from qcar_jax import plant, tune
+from qcar_jax import plant
+from qcar_jax.tune import gradients as tune
 
 FS = 1000.0
 TRUE = plant.QuarterCarParams.thesis()
@@ -200,7 +201,7 @@ def test_cli_tune_starts_from_the_grid_best_and_beats_it_on_the_same_data(tmp_pa
 
     import yaml
 
-    from qcar_jax import settings
+    from qcar_jax.spec import rig_settings as settings
     from qcar_jax.cli import main
     from qcar_jax.sweep import load_sweep, run_sweep, write_outputs
 

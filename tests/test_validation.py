@@ -1,4 +1,4 @@
-"""Model validation (qcar_jax.validation) against references we did not write, and the ID
+"""Model validation (qcar_jax.common.validation) against references we did not write, and the ID
 sweep's reported validation error re-measured by an independent implementation."""
 
 import csv
@@ -9,7 +9,8 @@ import pytest
 import scipy.signal
 import yaml
 
-from qcar_jax import cli, validation
+from qcar_jax import cli
+from qcar_jax.common import validation
 
 RNG = np.random.default_rng(7)
 

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from qcar_jax import settings, warmstart
+from qcar_jax.spec import rig_settings as settings
+from qcar_jax.common import warmstart
 
 
 def _regression(x, L):
@@ -48,7 +49,8 @@ def test_wiener_on_exact_models_reaches_the_true_plant_floor():
     """With the plant's own impulse response as models, W₀ reaches the joint Wiener floor of metrics."""
     import jax
 
-    from qcar_jax import metrics, plant, validation
+    from qcar_jax import metrics, plant
+    from qcar_jax.common import validation
 
     fs = 1000.0
     rig = plant.discretize(plant.continuous_ss(plant.QuarterCarParams.thesis()), fs, "tustin")

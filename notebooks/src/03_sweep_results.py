@@ -49,7 +49,7 @@ import numpy as np
 from IPython.display import Image, Markdown, display
 from matplotlib.ticker import FormatStrFormatter
 
-from qcar_jax import settings as rig_settings
+from qcar_jax.spec import rig_settings
 
 plt.rcParams.update({"axes.grid": False})
 PATHS = ("sprung", "unsprung")
@@ -147,7 +147,7 @@ print("run directory:", RUN_DIR, "—", ", ".join(sorted(p.name for p in RUN_DIR
 #
 # `results.csv` is plain CSV (numbers, `true`/`false`, list-valued settings as JSON), so no
 # pandas is needed: `load_results` returns one numpy array per column. `best.yaml` is read
-# with `qcar_jax.settings.load`, which validates it against the schema.
+# with `qcar_jax.spec.rig_settings.load`, which validates it against the schema.
 
 
 # %%
@@ -420,7 +420,7 @@ for png in sorted(RUN_DIR.glob("*.png"))[:4]:  # the sweep's own plots, when it 
 # that row instead. The export starts from `best.yaml` (so identification, excitation and
 # provenance stay as the sweep wrote them) and replaces what the picked row changes: the swept
 # controller and identification settings, the **unit-free** steps μ_n per path as that row ran
-# them, the filtered-reference powers it was tuned at, and its metrics. `qcar_jax.settings.dump`
+# them, the filtered-reference powers it was tuned at, and its metrics. `qcar_jax.spec.rig_settings.dump`
 # validates the result against `qcar-rig-settings/1` before writing — a bad value names its
 # key and nothing is written. The rig runner measures its own signal powers and turns μ_n
 # back into raw steps for the rig it is connected to.

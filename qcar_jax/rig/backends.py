@@ -17,7 +17,7 @@ sample k respond to the commands up to k−1.
 Backends:
 
 * :class:`SimBackend` — a numpy plant (any object with ``reset()`` / ``step(u)``, see
-  :mod:`qcar_jax.rig.plant_numpy`) paced in real time at ``fs`` or, with ``pacing="fast"``,
+  :mod:`qcar_jax.common.plant_numpy`) paced in real time at ``fs`` or, with ``pacing="fast"``,
   as fast as the loop runs.
 * :class:`UDPBackend` — one datagram per sample each way with a real-time target
   (``qcar rig-sim-server`` plays one) after a session handshake, optionally authenticated
@@ -62,8 +62,8 @@ class SimBackend:
         ``input`` = ``"velocity"`` (the default, the project's plant convention: u is road
         velocity [m/s], so the displacement command is differentiated,
         ``v_k = (x_k − x_{k−1})·fs``) or ``"displacement"`` (u is the command in m).
-        :class:`~qcar_jax.rig.plant_numpy.LinearQuarterCar` and
-        :class:`~qcar_jax.rig.effects_numpy.NumpyRigPlant` both take velocity.
+        :class:`~qcar_jax.common.plant_numpy.LinearQuarterCar` and
+        :class:`~qcar_jax.common.effects_numpy.NumpyRigPlant` both take velocity.
       fs: sample rate [Hz].
       pacing: ``"realtime"`` (sleep to each tick of a wall clock; a loop that falls a whole
         tick behind loses samples, as with a hardware clock) or ``"fast"`` (no waiting).

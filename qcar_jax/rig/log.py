@@ -35,7 +35,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from qcar_jax.io import read_bytes_bounded
+from qcar_jax.common.io import read_bytes_bounded
 
 __all__ = ["COLUMNS", "STATES", "LogWriter", "LogData", "read_log", "LOG_NAME", "MAX_LOG_BYTES"]
 

@@ -58,11 +58,12 @@ import time
 
 import numpy as np
 
-from qcar_jax import stepsize
-from qcar_jax.io import short_repr
-from qcar_jax.rig import fxlms, lms, schedules
+from qcar_jax.spec import stepsize
+from qcar_jax.common.io import short_repr
+from qcar_jax.rig import fxlms, lms
+from qcar_jax.spec import schedules
 from qcar_jax.rig.log import STATES, LogWriter
-from qcar_jax.rig.plant_numpy import shaped_noise
+from qcar_jax.common.plant_numpy import shaped_noise
 
 __all__ = ["RigOptions", "Runner", "RigError", "Plan", "FAULTS", "STOP_SIGNALS", "min_desired_samples", "IDLE", "IDENTIFY", "HOLD", "CONTROL", "RAMP_DOWN", "STOPPED"]
 
@@ -72,7 +73,7 @@ CLIP_STROKE, CLIP_VELOCITY, CLIP_DRIVE = 1, 2, 4
 #: signals that start the orderly ramp-down (SIGHUP: the terminal or the SSH session closed)
 STOP_SIGNALS = tuple(getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, name))
 MIN_DESIRED_S = 0.5  # a desired signal shorter than this (or than the controller) is rejected
-MAX_RUN_SAMPLES = 4_000_000  # samples of any phase (about 66 min at 1 kHz); as qcar_jax.settings
+MAX_RUN_SAMPLES = 4_000_000  # samples of any phase (about 66 min at 1 kHz); as qcar_jax.spec.rig_settings
 
 
 class RigError(RuntimeError):
@@ -223,7 +224,7 @@ class Runner:
     """Drive one rig run.
 
     Args:
-      settings: validated ``qcar-rig-settings/1`` mapping (:func:`qcar_jax.settings.load`).
+      settings: validated ``qcar-rig-settings/1`` mapping (:func:`qcar_jax.spec.rig_settings.load`).
       backend: a :class:`qcar_jax.rig.backends.Backend` (opened and closed by :meth:`run`).
       desired: ``(n, 2)`` [sprung, unsprung] desired response in G at ``fs``.
       options: :class:`RigOptions`.
@@ -232,7 +233,7 @@ class Runner:
       log_header: extra JSON-able metadata for the log header.
       init_weights: ``(n_taps,)`` the controller to start from with ``control.init: file``
         (``qcar rig`` loads ``control.init_file``); with ``wiener`` the runner solves for it
-        during hold (:mod:`qcar_jax.warmstart`, a worker thread; hold lasts until it is done).
+        during hold (:mod:`qcar_jax.common.warmstart`, a worker thread; hold lasts until it is done).
     """
 
     def __init__(self, settings: dict, backend, desired, options: RigOptions | None = None, models=None, log_path=None,
@@ -955,14 +956,14 @@ def _initial_weights(ctrl: dict, init_weights):
 
 class _WienerWorker:
     """``control.init: wiener`` solved off the 1 kHz loop: a daemon thread runs
-    :func:`qcar_jax.warmstart.wiener_controller` on the identified models and the desired record
+    :func:`qcar_jax.common.warmstart.wiener_controller` on the identified models and the desired record
     (numpy only; path weights the raw steps, eq 23's fixed point). The interpreter's switch
     interval is cut to 0.2 ms while it runs so the loop thread gets the GIL back promptly."""
 
     SWITCH_S = 2e-4
 
     def __init__(self, models, record, ctrl: dict, mu):
-        from qcar_jax import warmstart
+        from qcar_jax.common import warmstart
 
         self.w0 = None
         self.error = None

@@ -185,7 +185,7 @@ def plot(log: LogData, path: str, detail_s: float = 2.0) -> None:
     import matplotlib.pyplot as plt
     import scipy.signal
 
-    from qcar_jax.io import atomic_path
+    from qcar_jax.common.io import atomic_path
 
     fs = float(log.header.get("fs", 1000.0))
     t = log.column("t_s")

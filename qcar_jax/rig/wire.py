@@ -33,7 +33,7 @@ import os
 import stat
 import struct
 
-from qcar_jax.io import read_bytes_bounded
+from qcar_jax.common.io import read_bytes_bounded
 
 __all__ = [
     "Session",

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from qcar_jax.io import (
+from qcar_jax.common.io import (
     MAX_CONFIG_FILE_BYTES,
     decode_text,
     load_yaml_bounded,
@@ -330,9 +330,9 @@ def _models(value, path, ctx):
 
 
 def _init(value, path, ctx):
-    """``control.init``: one of :data:`qcar_jax.warmstart.INITS` (imported here: warmstart
+    """``control.init``: one of :data:`qcar_jax.common.warmstart.INITS` (imported here: warmstart
     imports this package's wiener module)."""
-    from qcar_jax.warmstart import INITS
+    from qcar_jax.common.warmstart import INITS
 
     return Str(choices=INITS)(value, path, ctx)
 
@@ -349,7 +349,7 @@ def _init_file(value, path, ctx):
 
 def _power_normalization(value, path, ctx):
     """``{floor: G²}`` or ``{floor_ratio: x}`` (a fraction of the desired response's mean square;
-    amplitude-independent). The step is μ_n · P̄ / (N · P_f) either way (qcar_jax.stepsize)."""
+    amplitude-independent). The step is μ_n · P̄ / (N · P_f) either way (qcar_jax.spec.stepsize)."""
     if value is None:
         return None
     out = Section({"floor": Number(None, gt=0, nullable=True, unit="G^2"),
@@ -460,10 +460,10 @@ EFFECT_PRESETS = {"ideal": "ideal", "rig-like": "rig_like", "rig_like": "rig_lik
 
 def _effects(value, path, ctx):
     """``plant.effects``: ``{preset: ideal | rig-like, <RigEffects field>: value, ...}`` (or a
-    preset name) -> every field resolved (``qcar_jax.rig.effects_numpy.resolve_effects``)."""
+    preset name) -> every field resolved (``qcar_jax.common.effects_numpy.resolve_effects``)."""
     if value is None:
         return None
-    from qcar_jax.rig import effects_numpy
+    from qcar_jax.common import effects_numpy
 
     if isinstance(value, str):
         value = {"preset": value}
@@ -530,7 +530,7 @@ ID = Section({
     "leakage": Number(0.0, ge=0),
     "duration_s": Number(None, gt=0, nullable=True, unit="s"),
     "mu_schedule": Custom(_mu_schedule, "constant"),
-    # the final models held fixed on fresh excitation (qcar_jax.validation); charged as rig time
+    # the final models held fixed on fresh excitation (qcar_jax.common.validation); charged as rig time
     "validation_s": Number(10.0, gt=0, unit="s"),
     # its shaping: null = id.excitation's (a new realisation; a recorded file: phase-randomised)
     "validation_excitation": Custom(_signal("excitation", nullable=True), None),
@@ -551,7 +551,7 @@ CONTROL = Section({
     "power_normalization": Custom(_power_normalization, None),
     "drive_limit": Number(None, gt=0, nullable=True, unit="m/s"),
     "dac_delay": Number(0, integer=True, ge=0, le=MAX_TAPS, unit="samples"),
-    # warm start (qcar_jax.warmstart): zeros | wiener (from the identified models) | file (init_file)
+    # warm start (qcar_jax.common.warmstart): zeros | wiener (from the identified models) | file (init_file)
     "init": Custom(_init, "zeros"),
     "init_file": Custom(_init_file, None),
 }, check=_control_check)
@@ -1192,7 +1192,7 @@ def _check_combinations(sweep: Sweep) -> None:
 def _init_problems(inits, files, taps) -> list:
     """``control.init`` / ``control.init_file`` per configuration: a file exactly with ``init:
     file``, holding ``weights`` of ``control.n_taps`` taps (each distinct file read once)."""
-    from qcar_jax.settings import load_controller
+    from qcar_jax.spec.rig_settings import load_controller
 
     out = []
     bad = np.array([(i == "file") != (f is not None) for i, f in zip(inits, files)])

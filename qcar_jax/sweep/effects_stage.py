@@ -4,13 +4,13 @@
 ``plant.effects`` section, or with every effect off in every configuration, they return the
 vectorised :class:`~qcar_jax.sweep.stages.IdStage` / :class:`~qcar_jax.sweep.stages.ControlStage`
 unchanged (so an effects-off sweep is the ideal sweep, bit for bit). When any configuration
-turns an effect on, every configuration runs closed around :func:`qcar_jax.effects.make_rig`:
+turns an effect on, every configuration runs closed around :func:`qcar_jax.sim.effects.make_rig`:
 
-* identification: the excitation is played through :func:`qcar_jax.effects.simulate_rig`
+* identification: the excitation is played through :func:`qcar_jax.sim.effects.simulate_rig`
   (sensor-noise key from the configuration's seed) and both paths are identified by LMS
   (the same call as the ideal stage's trace, :func:`qcar_jax.lms.identify_plant`); the final
   models are then held fixed on a validation segment played through the same rig;
-* control: :func:`qcar_jax.effects_loop.control_on_rig` (variants ``fxlms`` / ``modified``)
+* control: :func:`qcar_jax.sim.loop.control_on_rig` (variants ``fxlms`` / ``modified``)
   with the models identified *on that rig variant*.
 
 Configurations run one after another (the rig's RK4 plant is a per-configuration scan; its
@@ -51,7 +51,7 @@ STREAM_VALIDATION_NOISE = 5  # the ID validation segment's sensor noise
 
 def effects_on(sweep: Sweep) -> bool:
     """True when any configuration turns a rig effect on."""
-    from qcar_jax.rig import effects_numpy
+    from qcar_jax.common import effects_numpy
 
     return any(p.get("effects") is not None and not effects_numpy.is_linear(p["effects"]) for p in sweep.column("plant"))
 
@@ -65,7 +65,7 @@ def control_stage(sweep: Sweep, dtype, tap_strategy: str | None = None):
     """The ``control`` stage: :class:`RigControlStage` when effects are on, else ``stages.ControlStage``."""
     if not effects_on(sweep):
         return ControlStage(sweep, dtype, tap_strategy)
-    from qcar_jax.effects_loop import LOOP_VARIANTS
+    from qcar_jax.sim.loop import LOOP_VARIANTS
 
     bad = sorted({v for v in sweep.column("control.variant") if v not in LOOP_VARIANTS})
     if bad:
@@ -75,7 +75,7 @@ def control_stage(sweep: Sweep, dtype, tap_strategy: str | None = None):
 
 def _rig_of(plant_spec: dict):
     """``(QuarterCarParams, RigEffects)`` of a validated ``plant`` section with effects."""
-    from qcar_jax.effects import RigEffects
+    from qcar_jax.sim.effects import RigEffects
 
     eff = {k: v for k, v in plant_spec["effects"].items() if k != "preset"}
     eff["delay_samples"] = int(eff["delay_samples"]) + int(plant_spec.get("input_delay_samples", 0) or 0)
@@ -122,7 +122,7 @@ class _RigIdentifier:
         spec = self.runner.group_specs[job.group]
         x, _ = id_signals(spec, self.fs)
         pp, eff = _rig_of(spec["plant"])
-        from qcar_jax.effects import simulate_rig
+        from qcar_jax.sim.effects import simulate_rig
 
         y = np.asarray(simulate_rig(pp, eff, jnp.asarray(x, self.dtype), self.fs, _key(spec["seed"], STREAM_ID_NOISE)), float)
         px = float(np.mean(x**2))
@@ -134,8 +134,8 @@ class _RigIdentifier:
     def validate(self, job, weights: np.ndarray, x_id: np.ndarray) -> dict:
         """The final models held fixed on a validation segment played through the same rig
         (its own sensor-noise stream); misalignment is NaN (the rig-like plant has no impulse response)."""
-        from qcar_jax import validation
-        from qcar_jax.effects import simulate_rig
+        from qcar_jax.common import validation
+        from qcar_jax.sim.effects import simulate_rig
 
         spec = self.runner.group_specs[job.group]
         xv = id_validation_excitation(spec, self.fs, x_id)
@@ -160,7 +160,7 @@ class _RigIdentifier:
         return _collect(outs)
 
 
-_NOTE = ("plant effects on: every configuration ran on the rig-like plant (qcar_jax.effects / effects_loop), "
+_NOTE = ("plant effects on: every configuration ran on the rig-like plant (qcar_jax.sim.effects / effects_loop), "
          "one after another; the Wiener floors assume a linear plant and are NaN")
 
 
@@ -217,7 +217,7 @@ class RigControlStage(ControlStage):
         return out
 
     def _control(self, i: int):
-        from qcar_jax.effects_loop import control_on_rig
+        from qcar_jax.sim.loop import control_on_rig
 
         job = self.jobs[i]
         spec = self.group_specs[job.group]

@@ -2,7 +2,7 @@
 ``best_models.npz``) and the plots — every file written atomically (temp file + rename).
 
 A run's files are written together into a hidden staging folder of the run directory and
-then swapped in (:func:`qcar_jax.io.staged_outputs`): every file an earlier run left there
+then swapped in (:func:`qcar_jax.common.io.staged_outputs`): every file an earlier run left there
 that the sweep owns (:func:`owns`) is removed first, so a rerun that selects nothing (every
 configuration diverged) leaves no earlier ``best.yaml``, ``best_models.npz``, plot or
 ``summary.json`` beside its ``results.csv``. ``summary.json`` is moved in last: its presence
@@ -28,7 +28,7 @@ import re
 import numpy as np
 import yaml
 
-from qcar_jax.io import (
+from qcar_jax.common.io import (
     atomic_path,
     read_bytes_bounded,
     staged_outputs,
@@ -188,9 +188,9 @@ def _num(x):
 
 
 def _dump_settings(settings: dict, path: str, models, notes: list) -> None:
-    """best.yaml via :mod:`qcar_jax.settings` (validated), else a plain writer of the same schema."""
+    """best.yaml via :mod:`qcar_jax.spec.rig_settings` (validated), else a plain writer of the same schema."""
     try:
-        from qcar_jax import settings as rig_settings
+        from qcar_jax.spec import rig_settings
     except ImportError:  # pragma: no cover - the rig module is part of the package
         rig_settings = None
     if rig_settings is not None:
@@ -278,7 +278,7 @@ def _write_run_files(result, out_dir: str, *, plots: bool) -> dict:
         _dump_settings(settings, os.path.join(out_dir, "best.yaml"), traces[best_i].get("models"), notes)
         files += ["best.yaml", "best_models.npz"]
         if traces[best_i].get("kind") == "control":  # its final controller: control.init: file on the rig
-            from qcar_jax.settings import dump_controller
+            from qcar_jax.spec.rig_settings import dump_controller
 
             dump_controller(os.path.join(out_dir, "best_controller.npz"), traces[best_i]["weights"])
             files.append("best_controller.npz")

@@ -17,7 +17,7 @@ import re
 
 import numpy as np
 
-from qcar_jax.io import atomic_path
+from qcar_jax.common.io import atomic_path
 from qcar_jax.sweep.outputs import _AGG, _groups
 
 PATHS = ("sprung", "unsprung")

@@ -18,7 +18,7 @@ import re
 
 import numpy as np
 
-from qcar_jax.io import MAX_CSV_BYTES, MAX_DATA_FILE_BYTES, read_text_bounded, short_repr
+from qcar_jax.common.io import MAX_CSV_BYTES, MAX_DATA_FILE_BYTES, read_text_bounded, short_repr
 
 MAX_MODELS_BYTES = 16 * 2**20  # (2, L_id) float64 models, uncompressed
 

@@ -52,7 +52,7 @@ def register_stage(info: StageInfo) -> None:
 
 # id / control: the vectorised stages of qcar_jax.sweep.stages, or, when plant.effects turns any
 # rig effect on, the same experiments closed around the rig-like plant (sweep/effects_stage.py)
-# identification quality: the final models held fixed on fresh excitation (qcar_jax.validation);
+# identification quality: the final models held fixed on fresh excitation (qcar_jax.common.validation);
 # the running a-priori error keeps its own name (rms_error_pct_<path> is its alias, docs/sweeps.md)
 ID_QUALITY_METRICS = ("validation_rms_error_pct", "misalignment_db", "running_rms_error_pct")
 

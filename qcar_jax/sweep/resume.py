@@ -34,7 +34,7 @@ import sys
 
 import numpy as np
 
-from qcar_jax.io import atomic_path, write_json_atomic
+from qcar_jax.common.io import atomic_path, write_json_atomic
 
 __all__ = ["SCHEMA", "ChunkStore", "ResumeMismatch", "fingerprint"]
 

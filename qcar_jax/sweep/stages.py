@@ -30,8 +30,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qcar_jax import fxlms, lms, signals, stepsize, validation, warmstart
-from qcar_jax.sweep import recorded, scan, sharding, signals_np, wiener
+from qcar_jax import fxlms, lms, signals
+from qcar_jax.spec import stepsize
+from qcar_jax.common import validation
+from qcar_jax.common import warmstart
+from qcar_jax.sweep import recorded, scan, sharding, signals_np
+from qcar_jax.common import wiener
 from qcar_jax.sweep.accumulate import Accumulator, desired_window_sums, finish
 from qcar_jax.sweep.config import DEFAULT_MU_RATIO_SPRUNG, SCHEDULES, Sweep, _freeze, run_samples
 from qcar_jax.sweep.registry import ID_QUALITY_METRICS
@@ -610,7 +614,7 @@ class FxJob:
     variant: str
     dac_delay: int
     raw_ratio: float | None = None
-    init: str = "zeros"  # control.init (qcar_jax.warmstart)
+    init: str = "zeros"  # control.init (qcar_jax.common.warmstart)
     init_file: str | None = None
 
     @property
@@ -774,7 +778,7 @@ class ControlStage(_StageBase):
     def initial_weights(self, i: int, mu) -> np.ndarray | None:
         """W₀ ``(n_taps,)`` of configuration ``i`` (``control.init``; None for zeros): the Wiener
         controller on its identified models and desired record, path weights its raw steps ``mu``
-        (:func:`qcar_jax.warmstart.step_path_weights`), or the ``init_file``'s. Cached."""
+        (:func:`qcar_jax.common.warmstart.step_path_weights`), or the ``init_file``'s. Cached."""
         job = self.jobs[i]
         if job.init == "zeros":
             return None

@@ -187,7 +187,7 @@ class TwrStage:
         import yaml
 
         from qcar_jax import __version__
-        from qcar_jax.io import atomic_path, write_text_atomic
+        from qcar_jax.common.io import atomic_path, write_text_atomic
 
         r = self._results
         buf = io.StringIO()

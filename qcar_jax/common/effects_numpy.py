@@ -1,13 +1,13 @@
-"""Rig-like quarter car in plain numpy: the per-sample port of :mod:`qcar_jax.effects`.
+"""Rig-like quarter car in plain numpy: the per-sample port of :mod:`qcar_jax.sim.effects`.
 
 No JAX import: the rig runner's ``sim`` backend plugs this in through
 ``reset()`` / ``step(u) -> (sprung_g, unsprung_g)``. It runs the same algorithm, in the same
-order of operations, as the JAX plant (``qcar_jax.effects.simulate_rig``), so the two agree
+order of operations, as the JAX plant (``qcar_jax.sim.effects.simulate_rig``), so the two agree
 to rounding (tests: 1e-9 in float64).
 
 This module is also the single source of the effect fields and of the preset numbers
 (:data:`FLAG_DEFAULTS`, :data:`VALUE_DEFAULTS`, :data:`RIG_LIKE_FLAGS`); ``RigEffects`` in
-:mod:`qcar_jax.effects` is built from them.
+:mod:`qcar_jax.sim.effects` is built from them.
 
 One sample, input ``u`` = drive = road velocity [m/s] (as for ``qcar_jax.plant.simulate``):
 
@@ -309,7 +309,7 @@ class NumpyRigPlant:
       effects: a preset name, a mapping (see :func:`resolve_effects`) or a ``RigEffects``.
       fs: sample rate [Hz].
       noise: optional ``(n, 2)`` standard-normal sequence used for the sensor noise, in order
-        (pass the same array to ``qcar_jax.effects.simulate_rig(noise=...)`` for equality);
+        (pass the same array to ``qcar_jax.sim.effects.simulate_rig(noise=...)`` for equality);
         when exhausted or absent, ``seed`` drives ``numpy.random.default_rng``.
       seed: seed of the fallback noise generator.
 

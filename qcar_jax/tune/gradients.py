@@ -1,6 +1,6 @@
 """Differentiable tuning: scalar metrics of LMS / FxLMS runs, their gradients, and a
 multi-start Adam optimiser that rejects diverging steps. (``qcar tune`` is in
-:mod:`qcar_jax.tune_cli`.)
+:mod:`qcar_jax.tune.command`.)
 
 Everything here is a pure JAX function of a *hyperparameter dict* and fixed signals, so
 ``jax.grad`` goes through the adaptation scans of :mod:`qcar_jax.lms` and
@@ -39,7 +39,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qcar_jax import fxlms, lms, plant, stepsize
+from qcar_jax import fxlms, lms, plant
+from qcar_jax.spec import stepsize
 
 METRICS = ("final_window", "time_weighted")
 
@@ -174,7 +175,7 @@ def id_metric(hyper, x, y, n_taps: int, *, metric: str = "final_window", window:
 def exponential_decay_schedule(fs: float, decay_rate: float, transition_s: float, transition_begin_s: float = 0.0,
                                staircase: bool = False, end_value_ratio: float | None = None):
     """``k -> multiplier`` of the rig schema's ``exponential_decay`` μ schedule (jnp; see
-    :func:`qcar_jax.settings.mu_schedule_factor`, which is the numpy twin)."""
+    :func:`qcar_jax.spec.rig_settings.mu_schedule_factor`, which is the numpy twin)."""
 
     def fn(k):
         t = k / fs

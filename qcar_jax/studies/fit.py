@@ -88,7 +88,7 @@ def load_csv(path) -> Recording:
 
     The sample rate is 1 / (median step of ``time_s``); the steps must be uniform to 0.1 %.
     """
-    from qcar_jax.io import MAX_CSV_BYTES, read_text_bounded
+    from qcar_jax.common.io import MAX_CSV_BYTES, read_text_bounded
 
     path = os.fspath(path)
     text = read_text_bounded(path, max_bytes=MAX_CSV_BYTES, what="CSV file")  # UTF-8; a byte-order mark is fine
@@ -129,7 +129,7 @@ def load_csv(path) -> Recording:
 
 def write_csv(path, rec: Recording) -> None:
     """Write ``rec`` in the :func:`load_csv` format (atomically)."""
-    from qcar_jax.io import atomic_path
+    from qcar_jax.common.io import atomic_path
 
     n = rec.road_velocity_m_s.shape[0]
     t = np.arange(n) / rec.fs
@@ -570,7 +570,7 @@ def run(args) -> int:
 
     jax.config.update("jax_enable_x64", True)  # a parameter fit wants float64; set before any array
 
-    from qcar_jax.io import atomic_path, write_json_atomic
+    from qcar_jax.common.io import atomic_path, write_json_atomic
 
     fix = _parse_fix(args.fix)
     if args.max_iter < 1:

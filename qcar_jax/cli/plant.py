@@ -53,7 +53,7 @@ def run(args) -> int:
     import os
 
     from qcar_jax import plant
-    from qcar_jax.io import atomic_path
+    from qcar_jax.common.io import atomic_path
 
     params = plant.QuarterCarParams.thesis()
     c = plant.continuous_ss(params)

@@ -3,7 +3,7 @@
 ``{c_s: -0.3, k_u: -0.1, ..., duration_s: 1800, segment_s: 1.0}``: each named parameter of
 m_s, m_u, k_s, k_u, c_s changes by the given fraction (> −1) linearly over ``duration_s`` of
 rig time from the start of identification, then stays; the simulation holds it constant over
-``segment_s`` (:class:`qcar_jax.scenarios.Rig`).
+``segment_s`` (:class:`qcar_jax.studies.scenarios.Rig`).
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
-"""LMS identification and FxLMS control *on the rig-like plant* (:mod:`qcar_jax.effects`).
+"""LMS identification and FxLMS control *on the rig-like plant* (:mod:`qcar_jax.sim.effects`).
 
 ``qcar_jax.fxlms.control`` closes its loop around a linear ``StateSpace``. Here the same
-algorithm closes the loop around :func:`qcar_jax.effects.make_rig` (nonlinear, with sensor
+algorithm closes the loop around :func:`qcar_jax.sim.effects.make_rig` (nonlinear, with sensor
 noise): the per-sample inputs, parameters and state come from fxlms' public pieces
 (:func:`qcar_jax.fxlms.prepare`, :func:`~qcar_jax.fxlms.make_params`,
 :func:`~qcar_jax.fxlms.init`), and the step is ``fxlms.step`` itself with its plant update
@@ -16,8 +16,9 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 
-from qcar_jax import fxlms, lms, plant, stepsize
-from qcar_jax.effects import RigEffects, make_rig, sensor_noise, simulate_rig
+from qcar_jax import fxlms, lms, plant
+from qcar_jax.spec import stepsize
+from qcar_jax.sim.effects import RigEffects, make_rig, sensor_noise, simulate_rig
 from qcar_jax.plant import QuarterCarParams
 
 __all__ = ["LOOP_VARIANTS", "control_on_rig", "identify_on_rig"]
@@ -91,7 +92,7 @@ def control_on_rig(
 
     Args (beyond ``fxlms.control``'s): ``params`` quarter car, ``effects`` the rig effects,
     ``fs`` [Hz], ``key`` / ``noise (n, 2)`` for the sensor noise (see
-    :func:`qcar_jax.effects.simulate_rig`). ``variant``: ``"fxlms"`` | ``"modified"``.
+    :func:`qcar_jax.sim.effects.simulate_rig`). ``variant``: ``"fxlms"`` | ``"modified"``.
 
     Returns :class:`qcar_jax.fxlms.FxLMSResult`; divergence is flagged (``.diverged``), not raised.
     """

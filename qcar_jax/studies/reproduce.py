@@ -71,7 +71,7 @@ class StudyConfig:
     id_filters: tuple = ({"order": 4, "cutoff_hz": 60.0},)
     id_rms: float = 0.05  # m/s road velocity
     id_taps: int = 150
-    id_validation_s: float = 10.0  # the final models held fixed on fresh excitation (qcar_jax.validation)
+    id_validation_s: float = 10.0  # the final models held fixed on fresh excitation (qcar_jax.common.validation)
     id_mu_grid: tuple = (0.001, 0.002, 0.003, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5)
     control_duration_s: float = 600.0
     desired_filters: tuple = ({"order": 4, "cutoff_hz": 50.0},)
@@ -164,7 +164,8 @@ def run_study(cfg: StudyConfig, progress=None):
     import numpy as np
     import scipy.signal
 
-    from qcar_jax import fxlms, lms, metrics, plant, signals, validation
+    from qcar_jax import fxlms, lms, metrics, plant, signals
+    from qcar_jax.common import validation
 
     cfg.validate()
     say = progress or (lambda msg: None)
@@ -454,7 +455,7 @@ def run_study(cfg: StudyConfig, progress=None):
 
 # --------------------------------------------------------------------------- figures
 def _savefig(fig, path):
-    from qcar_jax.io import atomic_path
+    from qcar_jax.common.io import atomic_path
 
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=90)
@@ -985,7 +986,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def write_outputs(out_dir, results, arrays, quick: bool, figures: bool = True) -> list[str]:
     """Write figures, ``report.md`` and ``results.json`` (last) into ``out_dir``."""
-    from qcar_jax.io import write_json_atomic, write_text_atomic
+    from qcar_jax.common.io import write_json_atomic, write_text_atomic
 
     names = make_figures(out_dir, results, arrays) if figures else []
     write_text_atomic(os.path.join(out_dir, "report.md"), render_report(results, names, quick))
@@ -1012,7 +1013,7 @@ def run(args) -> int:
         results, arrays = run_study(cfg, progress=lambda m: print(m, flush=True))
         names = write_outputs(out, results, arrays, args.quick, cfg.figures)
     results["runtime_s"]["with_outputs_s"] = round(time.perf_counter() - t0, 2)
-    from qcar_jax.io import write_json_atomic
+    from qcar_jax.common.io import write_json_atomic
 
     write_json_atomic(os.path.join(out, "results.json"), results)
     print(

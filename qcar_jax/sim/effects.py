@@ -13,7 +13,7 @@ Effects, each optional and parameterised (``RigEffects``):
 - tire lift-off: the tire only pushes on the pan (total force clamped at zero).
 
 The equations and the per-sample order of operations are in the docstring of
-:mod:`qcar_jax.rig.effects_numpy` (the numpy port, which also holds the preset numbers).
+:mod:`qcar_jax.common.effects_numpy` (the numpy port, which also holds the preset numbers).
 
 Time stepping: nonlinear physical states integrated by RK4 with ``substeps`` steps per
 sample, the input held over each sample (zero-order hold), so with every effect numerically
@@ -43,7 +43,7 @@ import numpy as np
 
 from qcar_jax import plant
 from qcar_jax.plant import G, QuarterCarParams
-from qcar_jax.rig.effects_numpy import (
+from qcar_jax.common.effects_numpy import (
     FLAG_DEFAULTS,
     OPTION_DEFAULTS,
     RIG_LIKE_FLAGS,

@@ -85,7 +85,7 @@ def load_desired(path: str):
     """
     import numpy as np
 
-    from qcar_jax.io import decode_text, read_bytes_bounded, short_repr
+    from qcar_jax.common.io import decode_text, read_bytes_bounded, short_repr
 
     if not os.path.exists(path):
         raise FileNotFoundError(f"--desired: no such file {path}")
@@ -143,15 +143,15 @@ PLANTS = ("linear", "ideal", "rig_like")
 
 def make_plant(name: str, fs: float, noise_g: float, seed: int):
     """The sim backend's plant: ``linear`` (the thesis quarter car, :mod:`plant_numpy`), or a
-    preset of :class:`qcar_jax.rig.effects_numpy.NumpyRigPlant` (``ideal``, ``rig_like``:
+    preset of :class:`qcar_jax.common.effects_numpy.NumpyRigPlant` (``ideal``, ``rig_like``:
     actuator loop, sensor chain, friction, nonlinear damper and spring, tire lift-off).
     ``noise_g`` > 0 sets the sensor noise floor [G rms]."""
-    from qcar_jax.rig.plant_numpy import LinearQuarterCar, thesis_params
+    from qcar_jax.common.plant_numpy import LinearQuarterCar, thesis_params
 
     if name == "linear":
         return LinearQuarterCar(fs=fs, noise_g=noise_g, seed=seed)
     if name in ("ideal", "rig_like"):
-        from qcar_jax.rig.effects_numpy import NumpyRigPlant
+        from qcar_jax.common.effects_numpy import NumpyRigPlant
 
         effects = {"preset": name}
         if noise_g > 0:
@@ -240,11 +240,11 @@ def clear_run_dir(out: str) -> None:
 def run(args) -> int:
     import numpy as np
 
-    from qcar_jax import settings as settings_mod
-    from qcar_jax.io import write_json_atomic
+    from qcar_jax.spec import rig_settings as settings_mod
+    from qcar_jax.common.io import write_json_atomic
     from qcar_jax.rig import backends
     from qcar_jax.rig.log import LOG_NAME
-    from qcar_jax.rig.plant_numpy import simulated_desired
+    from qcar_jax.common.plant_numpy import simulated_desired
     from qcar_jax.rig.runner import RigError, Runner
     from qcar_jax.rig.wire import load_key
 
@@ -328,7 +328,7 @@ def run(args) -> int:
     if getattr(runner, "models", None) is not None:
         settings_mod.dump_models(os.path.join(out, "models.npz"), runner.models)
     if getattr(runner, "controller", None) is not None:
-        from qcar_jax.io import atomic_path
+        from qcar_jax.common.io import atomic_path
 
         with atomic_path(os.path.join(out, "controller.npz")) as tmp:
             with open(tmp, "wb") as fh:

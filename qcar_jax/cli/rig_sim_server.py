@@ -34,7 +34,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from qcar_jax.rig.command import check_range, make_plant
+    from qcar_jax.cli.rig import check_range, make_plant
     from qcar_jax.rig.server import main_print, serve
     from qcar_jax.rig.wire import load_key
 

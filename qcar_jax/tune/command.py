@@ -5,7 +5,7 @@ with an optional top-level ``tune:`` section, or ``{sweep: SWEEP.yaml, tune: {..
 (``docs/tuning.md``). The sweep's base values
 — or, with ``tune.start``, a sweep's ``best.yaml`` — are the start; the data are the
 sweep's own (same noise streams, plant, identification, run length) for every seed of its
-``seed`` axis. Adam on log-parameters (:func:`qcar_jax.tune.multistart_adam`) minimises the
+``seed`` axis. Adam on log-parameters (:func:`qcar_jax.tune.gradients.multistart_adam`) minimises the
 seed-averaged error-power metric from several starts at once, rejecting diverging steps.
 
 Writes (atomically) into DIR: ``best.yaml`` (``qcar-rig-settings/1``) + ``best_models.npz``,
@@ -32,8 +32,8 @@ import os
 
 import numpy as np
 
-from qcar_jax import validation
-from qcar_jax.io import (
+from qcar_jax.common import validation
+from qcar_jax.common.io import (
     decode_text,
     load_yaml_bounded,
     read_bytes_bounded,
@@ -225,7 +225,7 @@ def start_config(sweep, start: str | None) -> tuple[dict, dict]:
     replace the structural and tuned settings (the full row from ``summary.json`` beside it
     when present, else the rig-settings fields mapped back).
     """
-    from qcar_jax import settings as rig_settings
+    from qcar_jax.spec import rig_settings
 
     cfg = copy.deepcopy(sweep.config)
     info = {"kind": "base", "path": None, "reported_metrics": None, "selection": None}
@@ -357,7 +357,7 @@ class Problem:
         else:  # identify per seed with the ID settings (as the sweep does); not differentiated
             import jax
 
-            from qcar_jax import tune
+            from qcar_jax.tune import gradients as tune
 
             h_id = {"log_mu_n": jnp.log(jnp.asarray(self.id_mu, dtype)), "leakage": jnp.asarray(idc["leakage"], dtype)}
             ident = jax.jit(lambda x_, y_: tune.id_run(h_id, x_, y_, idc["n_taps"], normalized=idc["normalized"],
@@ -370,7 +370,7 @@ class Problem:
         """``[μ_n,sprung, μ_n,unsprung]`` for ``control.mu_ratio_sprung_raw`` (μ_sprung = ratio · μ_unsprung,
         raw): the sweep's rule, with the filtered-reference (and, power-normalised, desired) powers
         of this problem's models and desired responses over its seeds."""
-        from qcar_jax import stepsize
+        from qcar_jax.spec import stepsize
         from qcar_jax.sweep import signals_np
 
         pf, pbar = [], []
@@ -447,7 +447,7 @@ class Problem:
         return cfg
 
     def hyper(self, theta, cfg=None):
-        """The hyperparameter dict of :mod:`qcar_jax.tune` (traceable in ``theta``)."""
+        """The hyperparameter dict of :mod:`qcar_jax.tune.gradients` (traceable in ``theta``)."""
         import jax.numpy as jnp
 
         cfg = self.cfg if cfg is None else cfg
@@ -481,10 +481,10 @@ class Problem:
 
     def loss_fn(self):
         """``(loss(theta, *args) -> seed-mean metric [dB], args)`` for
-        :func:`qcar_jax.tune.multistart_adam` (the signals travel as ``args``)."""
+        :func:`qcar_jax.tune.gradients.multistart_adam` (the signals travel as ``args``)."""
         import jax.numpy as jnp
 
-        from qcar_jax import tune
+        from qcar_jax.tune import gradients as tune
 
         o = self.opts
         window = self.cfg["engine"]["final_window"]
@@ -517,7 +517,7 @@ class Problem:
         (error, reference signal, extra)`` for one seed."""
         import jax
 
-        from qcar_jax import tune
+        from qcar_jax.tune import gradients as tune
 
         if not hasattr(self, "_runners"):
             self._runners = {}
@@ -857,7 +857,7 @@ def run(args) -> int:
         jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
 
-    from qcar_jax import tune
+    from qcar_jax.tune import gradients as tune
 
     dtype = jnp.float64 if sweep.config["precision"] == "float64" else jnp.float32
     prob = Problem(sweep, cfg0, opts, dtype)
@@ -908,8 +908,8 @@ def _start_label(info: dict) -> str:
 
 def _write_outputs(out_dir, sweep, prob, opts, info, names, starts, res, k_best, ev_start, ev_best, settings,
                    loss_label, n_samples) -> None:
-    from qcar_jax import settings as rig_settings_mod
-    from qcar_jax.io import atomic_path, write_json_atomic, write_text_atomic
+    from qcar_jax.spec import rig_settings as rig_settings_mod
+    from qcar_jax.common.io import atomic_path, write_json_atomic, write_text_atomic
 
     rig_settings_mod.dump(settings, os.path.join(out_dir, "best.yaml"))
     rig_settings_mod.dump_models(os.path.join(out_dir, "best_models.npz"), ev_best["_extra"]["models"])

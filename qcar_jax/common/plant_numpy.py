@@ -13,7 +13,7 @@ Plant objects used by the sim backend follow a two-method protocol::
     plant.input   # "velocity" (u = road velocity in m/s; the default if absent) or
                   # "displacement" (u = actuator displacement command in m)
 
-:class:`LinearQuarterCar` and :class:`qcar_jax.rig.effects_numpy.NumpyRigPlant` are
+:class:`LinearQuarterCar` and :class:`qcar_jax.common.effects_numpy.NumpyRigPlant` are
 ``velocity`` plants; the sim backend differentiates the displacement command for them.
 """
 

@@ -29,9 +29,9 @@ import math
 import os
 from collections.abc import Mapping
 
-from qcar_jax.io import MAX_DATA_FILE_BYTES, load_yaml_bounded, read_text_bounded, short_repr
+from qcar_jax.common.io import MAX_DATA_FILE_BYTES, load_yaml_bounded, read_text_bounded, short_repr
 from qcar_jax.sweep.config import MAX_RUN_SAMPLES, MAX_TAPS  # the sweep's bounds (no JAX import)
-from qcar_jax.validation import DEFAULT_VALIDATION_S
+from qcar_jax.common.validation import DEFAULT_VALIDATION_S
 
 SCHEMA = "qcar-compare/1"
 PATHS = ("sprung", "unsprung")
@@ -188,7 +188,7 @@ def validate(raw, *, base_dir: str = ".") -> dict:
     fs = float(_pos(cfg.get("fs", 1000.0), "fs", le=1e6))
     plant_cfg = _check_keys(cfg.get("plant", {}), PLANT_KEYS, "plant")
     plant_cfg = {"preset": "thesis", "method": "tustin", "drift": None, **plant_cfg}
-    from qcar_jax.drift import check_drift
+    from qcar_jax.spec.drift import check_drift
 
     plant_cfg["drift"] = check_drift(plant_cfg["drift"], "plant.drift")
     if plant_cfg["preset"] != "thesis":
@@ -256,7 +256,7 @@ def validate(raw, *, base_dir: str = ".") -> dict:
             v = _check_keys(v, FXLMS_VARIANT_KEYS, vw)
             v = {"variant": "fxlms", "n_taps": 350, "delay": 115, "mu_normalized": 0.02, "reference": "unsprung", "leakage": 0.0,
                  "power_normalization": None, "drive_limit": None, "dac_delay": 0, "init": "zeros", "init_file": None, **v}
-            from qcar_jax import warmstart
+            from qcar_jax.common import warmstart
 
             warmstart.check_init(v["init"], v["init_file"], vw)
             if v["init"] == "file":
@@ -456,7 +456,9 @@ def run_fxlms(case: dict, rig, desired, x_id, y_id, fs: float, window_s: float, 
     import jax.numpy as jnp
     import numpy as np
 
-    from qcar_jax import fxlms, lms, metrics, stepsize, validation
+    from qcar_jax import fxlms, lms, metrics
+    from qcar_jax.spec import stepsize
+    from qcar_jax.common import validation
 
     fx = case["fxlms"]
     fid = fx["id"]
@@ -509,10 +511,10 @@ def run_fxlms(case: dict, rig, desired, x_id, y_id, fs: float, window_s: float, 
 
 
 def initial_weights(v: dict, models, desired, mu):
-    """W₀ of an FxLMS variant (``init``; :mod:`qcar_jax.warmstart`): None (zeros), the Wiener
+    """W₀ of an FxLMS variant (``init``; :mod:`qcar_jax.common.warmstart`): None (zeros), the Wiener
     controller on the identified ``models`` and the ``desired`` record (path weights: the raw
     steps ``mu``, over P̄ with power normalisation — eq 23's fixed point), or a file's."""
-    from qcar_jax import warmstart
+    from qcar_jax.common import warmstart
 
     c = warmstart.step_path_weights(mu, desired, v["power_normalization"] is not None)
     ref = v["reference"] if isinstance(v["reference"], str) else list(v["reference"])
@@ -532,7 +534,7 @@ def _metrics_pct_db(error, desired):
 
 
 def run_scenario_case(case: dict, rig_s, x_id, y_id, validation_record, desired_a, desired_b, fs: float, window_s: float) -> tuple:
-    """One case on a :class:`qcar_jax.scenarios.Rig` (drifting or not; recording A, then B when
+    """One case on a :class:`qcar_jax.studies.scenarios.Rig` (drifting or not; recording A, then B when
     ``new_recording``): every TWR variant (FRF update or not) and FxLMS variant (any ``init``).
 
     Rig time runs from the start of identification; with ``new_recording`` the reported times
@@ -543,9 +545,12 @@ def run_scenario_case(case: dict, rig_s, x_id, y_id, validation_record, desired_
     import jax.numpy as jnp
     import numpy as np
 
-    from qcar_jax import fxlms, lms, metrics, scenarios, stepsize, twr, validation
-    from qcar_jax.sweep import wiener
-    from qcar_jax.validation import fir_output
+    from qcar_jax import fxlms, lms, metrics, twr
+    from qcar_jax.studies import scenarios
+    from qcar_jax.spec import stepsize
+    from qcar_jax.common import validation
+    from qcar_jax.common import wiener
+    from qcar_jax.common.validation import fir_output
 
     def twr_impulse(rig_s, t):
         seg, mats = rig_s.schedule(t, 1)
@@ -881,7 +886,7 @@ def run_comparison(cfg: dict, *, quick: bool = False, log=print) -> dict:
                                        idc["excitation"]["rms"], min(nperseg0, n_v), noise_rms=nz)
         log(f"[{c['name']}] desired {d.shape[0] / fs:g} s, identification {n_id / fs:g} s")
         if _needs_scenarios(c):
-            from qcar_jax import scenarios
+            from qcar_jax.studies import scenarios
 
             rig_s = scenarios.Rig(params, fs, cfg["plant"]["method"], drift=c["drift"])
             x_v, y_v = np.asarray(x_v, float), np.asarray(y_v, float)
@@ -930,7 +935,7 @@ def _jsonable(obj):
 
 
 def run(args) -> int:
-    from qcar_jax.io import atomic_path, write_json_atomic, write_text_atomic
+    from qcar_jax.common.io import atomic_path, write_json_atomic, write_text_atomic
 
     cfg = load(args.file)
     out = args.out or os.path.join("runs", "compare-" + cfg["name"] + ("-quick" if args.quick else ""))

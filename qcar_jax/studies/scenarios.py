@@ -31,7 +31,7 @@ from qcar_jax import fxlms, plant, twr
 
 __all__ = ["DRIFT_PARAMS", "check_drift", "Rig", "twr_playbacks", "fxlms_adapt"]
 
-from qcar_jax.drift import DRIFT_PARAMS, check_drift  # noqa: F401 (re-exported)
+from qcar_jax.spec.drift import DRIFT_PARAMS, check_drift  # noqa: F401 (re-exported)
 
 
 @functools.partial(jax.jit, static_argnames=("return_state",))

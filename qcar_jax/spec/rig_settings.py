@@ -29,7 +29,7 @@ Layout (``validate`` fills the defaults marked *default*)::
       power_normalization: null                 # default; or {floor: 0.002 | floor_ratio: 0.05[, cutoff_hz: 0.3, order: 2]}
                                                 # (then mu_i = mu_n,i * P̄_i / (n_taps * P_f,i), P̄ the desired's mean square)
       drive_limit: null                         # default; m/s of road velocity
-      init: zeros                               # default; zeros | wiener | file (qcar_jax.warmstart)
+      init: zeros                               # default; zeros | wiener | file (qcar_jax.common.warmstart)
       init_file: null                           # init: file only: an .npz holding weights (n_taps,);
                                                 # relative to this file's folder (init_file_path)
     tuned_at:                                   # optional
@@ -55,9 +55,9 @@ from typing import Any
 import numpy as np
 import yaml
 
-from qcar_jax.io import atomic_path, read_bytes_bounded, read_text_bounded, short_repr
-from qcar_jax.rig import schedules
-from qcar_jax.validation import DEFAULT_VALIDATION_S
+from qcar_jax.common.io import atomic_path, read_bytes_bounded, read_text_bounded, short_repr
+from qcar_jax.spec import schedules
+from qcar_jax.common.validation import DEFAULT_VALIDATION_S
 
 SCHEMA = "qcar-rig-settings/1"
 PATHS = ("sprung", "unsprung")
@@ -315,7 +315,7 @@ def validate(obj: Mapping) -> dict:
         "init": ctrl.get("init", "zeros"),
         "init_file": ctrl.get("init_file", None),
     }
-    from qcar_jax.warmstart import check_init
+    from qcar_jax.common.warmstart import check_init
 
     check_init(out["control"]["init"], out["control"]["init_file"], "control")
     if out["control"]["delay"] >= out["control"]["n_taps"]:

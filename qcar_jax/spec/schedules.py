@@ -15,7 +15,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from qcar_jax.io import short_repr
+from qcar_jax.common.io import short_repr
 
 __all__ = ["SCHEDULES", "check", "multipliers"]
 

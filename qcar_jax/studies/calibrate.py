@@ -22,7 +22,7 @@ and writes ``report.md`` + ``results.json`` with our numbers next to Tables 3–
 4. **Robust selection (criterion 3):** candidate control settings (μ_n × variant) on a set
    of plant variants (ideal, rig-like, a milder and a harsher rig); the nominal choice is
    the best on the ideal plant, the robust choice minimises the worst case over variants
-   (:func:`qcar_jax.effects.robust`), never a configuration that diverged anywhere.
+   (:func:`qcar_jax.sim.effects.robust`), never a configuration that diverged anywhere.
 """
 
 from __future__ import annotations
@@ -105,7 +105,7 @@ QUICK = {
 
 def plant_variants() -> dict:
     """Named plant variants for robust selection: ``{name: RigEffects}``."""
-    from qcar_jax.effects import RigEffects
+    from qcar_jax.sim.effects import RigEffects
 
     return {
         "ideal": RigEffects.ideal(),
@@ -196,7 +196,7 @@ def _control(desired, qc, effects, models, cfg, mu_n, variant, key):
     import numpy as np
 
     from qcar_jax import fxlms, metrics
-    from qcar_jax.effects_loop import control_on_rig
+    from qcar_jax.sim.loop import control_on_rig
 
     c = cfg["control"]
     f = fxlms.filtered_reference(desired[:, 1], models)
@@ -242,7 +242,7 @@ def _experiment(qc, effects, cfg, signals_, keys):
     import numpy as np
     import scipy.signal
 
-    from qcar_jax.effects import simulate_rig
+    from qcar_jax.sim.effects import simulate_rig
 
     fs = cfg["fs"]
     x_id, x_des = signals_
@@ -301,7 +301,7 @@ def _robust_study(qc, cfg, signals_, key):
     import numpy as np
     import scipy.signal
 
-    from qcar_jax.effects import robust, select_robust, simulate_rig
+    from qcar_jax.sim.effects import robust, select_robust, simulate_rig
 
     r = cfg["robust"]
     fs = cfg["fs"]
@@ -361,7 +361,7 @@ def calibrate(cfg: dict, seed: int = 0, robust_study: bool = True) -> dict:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    from qcar_jax.effects import RigEffects
+    from qcar_jax.sim.effects import RigEffects
     from qcar_jax.plant import QuarterCarParams
 
     t0 = time.time()
@@ -511,7 +511,7 @@ def _json_safe(obj):
 
 
 def run(args) -> int:
-    from qcar_jax.io import write_json_atomic, write_text_atomic
+    from qcar_jax.common.io import write_json_atomic, write_text_atomic
 
     if not 0 <= args.seed < 2**32:
         raise ValueError(f"--seed must be in [0, 2**32), got {str(args.seed)[:40]}")
