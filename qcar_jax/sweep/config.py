@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import difflib
 import hashlib
 import itertools
 import math
@@ -32,6 +31,19 @@ from qcar_jax.common.io import (
     load_yaml_bounded,
     read_bytes_bounded,
     short_repr,
+)
+from qcar_jax.spec.schema import (
+    Bool,
+    Ctx,
+    Custom,
+    Number,
+    Section,
+    SpecError,
+    Str,
+    V,
+    did_you_mean,
+    join_key,
+    type_name,
 )
 from qcar_jax.sweep import recorded
 from qcar_jax.sweep.registry import STAGES
@@ -59,168 +71,7 @@ MAX_FILTER_ORDER = 20
 DEFAULT_MU_RATIO_SPRUNG = 0.05  # normalised μ_n,sprung / μ_n,unsprung when not given (≈ thesis' raw 2)
 
 
-class SweepError(ValueError):
-    """Bad sweep input; ``path`` is the dotted YAML path of the offending key."""
-
-    def __init__(self, path: str, message: str):
-        path = str(path)
-        if len(path) > 200:  # a key can be any string of the file
-            path = path[:197] + "..."
-        if len(message) > 2000:
-            message = message[:1997] + "..."
-        self.path = path
-        super().__init__(f"{path}: {message}" if path else message)
-
-
-def _did_you_mean(word: str, options) -> str:
-    if not isinstance(word, str) or len(word) > 100:
-        return ""
-    close = difflib.get_close_matches(str(word), [str(o) for o in options], n=1, cutoff=0.6)
-    return f" (did you mean {close[0]!r}?)" if close else ""
-
-
-def _join(path: str, key) -> str:
-    return f"{path}.{key}" if path else str(key)
-
-
-# --------------------------------------------------------------------------- validators
-REQUIRED = object()
-
-
-@dataclasses.dataclass
-class Ctx:
-    """What validators need beyond the value: the sweep file's folder and the sample rate."""
-
-    base_dir: str = "."
-    fs: float = 1000.0
-
-
-class V:
-    """A validator: ``v(value, path, ctx) -> normalised value``; ``default`` or REQUIRED."""
-
-    default: Any = REQUIRED
-    sweepable: bool = True
-
-    def __call__(self, value, path: str, ctx: Ctx):  # pragma: no cover - interface
-        raise NotImplementedError
-
-
-def _type_name(value) -> str:
-    return "null" if value is None else type(value).__name__
-
-
-class Number(V):
-    def __init__(self, default=REQUIRED, *, integer=False, gt=None, ge=None, le=None, nullable=False,
-                 sweepable=True, unit=""):
-        self.default, self.integer, self.gt, self.ge, self.le = default, integer, gt, ge, le
-        self.nullable, self.sweepable, self.unit = nullable, sweepable, unit
-
-    def describe(self) -> str:
-        s = "an integer" if self.integer else "a number"
-        if self.gt is not None:
-            s += f" > {self.gt:g}"
-        if self.ge is not None:
-            s += f" >= {self.ge:g}"
-        if self.le is not None:
-            s += f"{' and' if self.gt is not None or self.ge is not None else ''} <= {self.le:g}"
-        if self.nullable:
-            s += " or null"
-        return s
-
-    def __call__(self, value, path, ctx):
-        if value is None and self.nullable:
-            return None
-        if isinstance(value, str):  # YAML 1.1 reads 1e-3 as a string
-            try:
-                value = float(value)
-            except ValueError:
-                raise SweepError(path, f"must be {self.describe()}, got the string {short_repr(value)}") from None
-        if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-            raise SweepError(path, f"must be {self.describe()}, got {_type_name(value)} {short_repr(value)}")
-        if isinstance(value, int) and abs(value) > 2**63:
-            raise SweepError(path, f"must be {self.describe()}, got an integer of {value.bit_length()} bits")
-        if not math.isfinite(float(value)):
-            raise SweepError(path, f"must be {self.describe()}, got {short_repr(value)}")
-        if self.integer:
-            if float(value) != int(value):
-                raise SweepError(path, f"must be {self.describe()}, got {short_repr(value)}")
-            value = int(value)
-        else:
-            value = float(value)
-        if (self.gt is not None and not value > self.gt) or (self.ge is not None and not value >= self.ge) or (
-            self.le is not None and not value <= self.le
-        ):
-            raise SweepError(path, f"must be {self.describe()}, got {short_repr(value)}")
-        return value
-
-
-class Bool(V):
-    def __init__(self, default=REQUIRED, sweepable=True):
-        self.default, self.sweepable = default, sweepable
-
-    def __call__(self, value, path, ctx):
-        if not isinstance(value, bool):
-            raise SweepError(path, f"must be true or false, got {_type_name(value)} {short_repr(value)}")
-        return value
-
-
-class Str(V):
-    def __init__(self, default=REQUIRED, *, choices=None, pattern=None, sweepable=True, nullable=False):
-        self.default, self.choices, self.pattern = default, choices, pattern
-        self.sweepable, self.nullable = sweepable, nullable
-
-    def __call__(self, value, path, ctx):
-        if value is None and self.nullable:
-            return None
-        if not isinstance(value, str):
-            allowed = f"one of {list(self.choices)}" if self.choices else "a string"
-            raise SweepError(path, f"must be {allowed}, got {_type_name(value)} {short_repr(value)}")
-        if self.choices is not None and value not in self.choices:
-            raise SweepError(path, f"must be one of {list(self.choices)}, got {short_repr(value)}{_did_you_mean(value, self.choices)}")
-        if self.pattern is not None and not re.fullmatch(self.pattern, value):
-            raise SweepError(path, f"must match {self.pattern} (letters, digits, - _ .), got {short_repr(value)}")
-        return value
-
-
-class Section(V):
-    """A mapping with known keys: unknown keys are errors with a "did you mean"."""
-
-    def __init__(self, fields: dict[str, V], *, nullable=False, sweepable=True, check=None):
-        self.fields, self.nullable, self.sweepable, self.check = fields, nullable, sweepable, check
-        self.default = None if nullable else {}
-
-    def __call__(self, value, path, ctx):
-        if value is None:
-            if self.nullable:
-                return None
-            value = {}
-        if not isinstance(value, Mapping):
-            raise SweepError(path, f"must be a mapping with keys {list(self.fields)}, got {_type_name(value)} {short_repr(value)}")
-        out = {}
-        for key in value:
-            if key not in self.fields:
-                raise SweepError(_join(path, key), f"unknown key{_did_you_mean(key, self.fields)}; allowed: {list(self.fields)}")
-        for key, v in self.fields.items():
-            p = _join(path, key)
-            if key in value:
-                out[key] = v(value[key], p, ctx)
-            elif v.default is REQUIRED:
-                raise SweepError(p, "missing (required)")
-            elif isinstance(v, Section) and v.default is not None:
-                out[key] = v({}, p, ctx)
-            else:
-                out[key] = copy.deepcopy(v.default)
-        if self.check is not None:
-            self.check(out, value, path, ctx)
-        return out
-
-
-class Custom(V):
-    def __init__(self, fn: Callable, default=REQUIRED, sweepable=True):
-        self.fn, self.default, self.sweepable = fn, default, sweepable
-
-    def __call__(self, value, path, ctx):
-        return self.fn(value, path, ctx)
+SweepError = SpecError  # the sweep's name for it (one class: every settings error is a SpecError)
 
 
 # --------------------------------------------------------------------------- composite settings
@@ -234,9 +85,9 @@ def _filters(value, path, ctx: Ctx):
     })
     out = []
     for i, f in enumerate(value):
-        s = spec(f, _join(path, i), ctx)
+        s = spec(f, join_key(path, i), ctx)
         if not s["cutoff_hz"] < ctx.fs / 2:
-            raise SweepError(_join(_join(path, i), "cutoff_hz"), f"must be below fs/2 = {ctx.fs / 2:g} Hz, got {s['cutoff_hz']:g}")
+            raise SweepError(join_key(join_key(path, i), "cutoff_hz"), f"must be below fs/2 = {ctx.fs / 2:g} Hz, got {s['cutoff_hz']:g}")
         out.append(s)
     return out
 
@@ -269,7 +120,7 @@ def _signal(kind: str, nullable: bool = False):
         if "file" in value:
             value = {k: v for k, v in value.items() if k != "n_samples"}  # re-validating a normalised spec
             out = Section(file_fields)(value, path, ctx)
-            where = _join(path, "file")
+            where = join_key(path, "file")
             if kind == "excitation":
                 data = _reraise(lambda: recorded.load_excitation(out["file"], out["column"], where))
             else:
@@ -311,7 +162,7 @@ def _reference(value, path, ctx):
     if isinstance(value, str):
         return Str(choices=("unsprung", "sprung"))(value, path, ctx)
     if isinstance(value, list) and len(value) == 2:
-        w = [Number()(v, _join(path, i), ctx) for i, v in enumerate(value)]
+        w = [Number()(v, join_key(path, i), ctx) for i, v in enumerate(value)]
         if w[0] == 0 and w[1] == 0:
             raise SweepError(path, "mixing weights [w_sprung, w_unsprung] must not both be 0")
         return w
@@ -324,7 +175,7 @@ def _models(value, path, ctx):
     if isinstance(value, Mapping):
         value = {k: v for k, v in value.items() if k != "n_taps"}  # re-validating a normalised spec
     out = Section({"file": Custom(_file_path)})(value, path, ctx)
-    m = _reraise(lambda: recorded.load_models(out["file"], _join(path, "file")))
+    m = _reraise(lambda: recorded.load_models(out["file"], join_key(path, "file")))
     out["n_taps"] = int(m.shape[1])
     return out
 
@@ -404,13 +255,13 @@ def _mu_schedule(value, path, ctx):
     if value is None or value == "constant":
         return "constant"
     if isinstance(value, str):
-        raise SweepError(path, f"must be 'constant' or a mapping {{schedule_name: {{args}}}}, got {short_repr(value)}{_did_you_mean(value, SCHEDULES)}; schedules: {list(SCHEDULES)}")
+        raise SweepError(path, f"must be 'constant' or a mapping {{schedule_name: {{args}}}}, got {short_repr(value)}{did_you_mean(value, SCHEDULES)}; schedules: {list(SCHEDULES)}")
     if not isinstance(value, Mapping) or len(value) != 1:
         raise SweepError(path, f"must be 'constant' or a one-key mapping {{schedule_name: {{args}}}}, got {short_repr(value)}")
     (name, args), = value.items()
     if name not in SCHEDULES:
-        raise SweepError(_join(path, name), f"unknown schedule{_did_you_mean(name, SCHEDULES)}; allowed: {list(SCHEDULES)}")
-    p = _join(path, name)
+        raise SweepError(join_key(path, name), f"unknown schedule{did_you_mean(name, SCHEDULES)}; allowed: {list(SCHEDULES)}")
+    p = join_key(path, name)
     args = {} if args is None else args
     if not isinstance(args, Mapping):
         raise SweepError(p, f"must be a mapping of schedule arguments, got {short_repr(args)}")
@@ -419,24 +270,24 @@ def _mu_schedule(value, path, ctx):
     out = {}
     for k, v in args.items():
         if k not in visible:
-            raise SweepError(_join(p, k), f"unknown argument of optax.{SCHEDULES[name]}{_did_you_mean(k, visible)}; allowed: {visible}")
+            raise SweepError(join_key(p, k), f"unknown argument of optax.{SCHEDULES[name]}{did_you_mean(k, visible)}; allowed: {visible}")
         if k == "boundaries_s" or k == "scales":
             if not isinstance(v, list) or not v:
-                raise SweepError(_join(p, k), f"must be a non-empty list of numbers, got {short_repr(v)}")
-            out[k] = [Number(ge=0)(x, _join(_join(p, k), i), ctx) for i, x in enumerate(v)]
+                raise SweepError(join_key(p, k), f"must be a non-empty list of numbers, got {short_repr(v)}")
+            out[k] = [Number(ge=0)(x, join_key(join_key(p, k), i), ctx) for i, x in enumerate(v)]
         elif k == "staircase":
-            out[k] = Bool()(v, _join(p, k), ctx)
+            out[k] = Bool()(v, join_key(p, k), ctx)
         elif k.endswith("_s") or k in _SECONDS_ARGS:
-            out[k] = Number(ge=0)(v, _join(p, k), ctx)
+            out[k] = Number(ge=0)(v, join_key(p, k), ctx)
         else:
-            out[k] = Number()(v, _join(p, k), ctx)
+            out[k] = Number()(v, join_key(p, k), ctx)
     for k, req in known.items():
         if k.startswith("__either__"):
             arg = k[len("__either__"):]
             if req and arg not in out and _SECONDS_ARGS[arg] not in out:
-                raise SweepError(_join(p, _SECONDS_ARGS[arg]), "missing (required; or give it in samples as " + arg + ")")
+                raise SweepError(join_key(p, _SECONDS_ARGS[arg]), "missing (required; or give it in samples as " + arg + ")")
         elif req and k not in out:
-            raise SweepError(_join(p, k), "missing (required)")
+            raise SweepError(join_key(p, k), "missing (required)")
     if ("boundaries_s" in out) != ("scales" in out) or ("boundaries_s" in out and len(out["boundaries_s"]) != len(out["scales"])):
         raise SweepError(p, "boundaries_s and scales must be lists of the same length")
     return {name: out}
@@ -448,9 +299,9 @@ def _plant_check(out, raw, path, ctx):
         if out["c_s"] is None and out["zeta"] is None:
             missing.append("c_s (or zeta)")
         if missing:
-            raise SweepError(_join(path, missing[0].split()[0]), f"missing: with preset: null give all of m_s, m_u, k_s, k_u and c_s or zeta (missing {missing})")
+            raise SweepError(join_key(path, missing[0].split()[0]), f"missing: with preset: null give all of m_s, m_u, k_s, k_u and c_s or zeta (missing {missing})")
     if out["c_s"] is not None and out["zeta"] is not None:
-        raise SweepError(_join(path, "zeta"), "give c_s or zeta, not both")
+        raise SweepError(join_key(path, "zeta"), "give c_s or zeta, not both")
     if out.get("effects", 0) is None:
         del out["effects"]  # no effects section: the plant mapping is exactly the linear one's
 
@@ -472,24 +323,24 @@ def _effects(value, path, ctx):
     spec = dict(value)
     preset = spec.get("preset", "ideal")
     if preset not in EFFECT_PRESETS:
-        raise SweepError(_join(path, "preset"), f"must be one of {list(EFFECT_PRESETS)}, got {short_repr(preset)}{_did_you_mean(preset, EFFECT_PRESETS)}")
+        raise SweepError(join_key(path, "preset"), f"must be one of {list(EFFECT_PRESETS)}, got {short_repr(preset)}{did_you_mean(preset, EFFECT_PRESETS)}")
     spec["preset"] = EFFECT_PRESETS[preset]
     fields = effects_numpy.FIELDS
     for k in spec:
         if k != "preset" and k not in fields:
-            raise SweepError(_join(path, k), f"unknown key{_did_you_mean(k, fields)}; allowed: preset, {', '.join(fields)}")
+            raise SweepError(join_key(path, k), f"unknown key{did_you_mean(k, fields)}; allowed: preset, {', '.join(fields)}")
     for k, v in spec.items():  # YAML 1.1 reads 1e-3 as a string
         if isinstance(v, str) and k in effects_numpy.VALUE_DEFAULTS:
             try:
                 spec[k] = float(v)
             except ValueError:
-                raise SweepError(_join(path, k), f"must be a number, got the string {short_repr(v)}") from None
+                raise SweepError(join_key(path, k), f"must be a number, got the string {short_repr(v)}") from None
     try:
         out = effects_numpy.resolve_effects(spec)
     except (ValueError, TypeError) as exc:
         msg = str(exc)
         m = re.match(r"effects\.([A-Za-z_]+)", msg)
-        where = _join(path, m.group(1)) if m and m.group(1) in fields else path
+        where = join_key(path, m.group(1)) if m and m.group(1) in fields else path
         raise SweepError(where, msg) from None
     return {"preset": spec["preset"], **out}
 
@@ -501,10 +352,10 @@ def _id_check(out, raw, path, ctx):
 def _control_check(out, raw, path, ctx):
     for key in ("mu_ratio_sprung", "mu_ratio_sprung_raw"):
         if isinstance(out["mu_normalized"], dict) and out[key] is not None:
-            raise SweepError(_join(path, key),
+            raise SweepError(join_key(path, key),
                              f"give either mu_normalized as a number with {key}, or mu_normalized as {{sprung, unsprung}}")
     if out["mu_ratio_sprung"] is not None and out["mu_ratio_sprung_raw"] is not None:
-        raise SweepError(_join(path, "mu_ratio_sprung_raw"), "give mu_ratio_sprung (normalised) or mu_ratio_sprung_raw, not both")
+        raise SweepError(join_key(path, "mu_ratio_sprung_raw"), "give mu_ratio_sprung (normalised) or mu_ratio_sprung_raw, not both")
 
 
 PLANT = Section({
@@ -560,7 +411,7 @@ def _twr_reference(value, path, ctx):
     if isinstance(value, str):
         return Str(choices=("unsprung", "sprung", "both"))(value, path, ctx)
     if isinstance(value, list) and len(value) == 2:
-        w = [Number(ge=0)(v, _join(path, i), ctx) for i, v in enumerate(value)]
+        w = [Number(ge=0)(v, join_key(path, i), ctx) for i, v in enumerate(value)]
         if w[0] == 0 and w[1] == 0:
             raise SweepError(path, "weights [w_sprung, w_unsprung] must not both be 0")
         return w
@@ -570,7 +421,7 @@ def _twr_reference(value, path, ctx):
 def _band(value, path, ctx):
     if not (isinstance(value, list) and len(value) == 2):
         raise SweepError(path, f"must be [f_lo, f_hi] in Hz, got {short_repr(value)}")
-    lo, hi = (Number(ge=0)(v, _join(path, i), ctx) for i, v in enumerate(value))
+    lo, hi = (Number(ge=0)(v, join_key(path, i), ctx) for i, v in enumerate(value))
     if not lo < hi <= ctx.fs / 2:
         raise SweepError(path, f"must satisfy 0 <= f_lo < f_hi <= fs/2 = {ctx.fs / 2:g} Hz, got {short_repr(value)}")
     return [lo, hi]
@@ -580,19 +431,19 @@ def _noise_rms(value, path, ctx):
     if isinstance(value, list):
         if len(value) != 2:
             raise SweepError(path, f"must be a number >= 0 or [sprung, unsprung] in G, got {short_repr(value)}")
-        return [Number(ge=0)(v, _join(path, i), ctx) for i, v in enumerate(value)]
+        return [Number(ge=0)(v, join_key(path, i), ctx) for i, v in enumerate(value)]
     return Number(ge=0)(value, path, ctx)
 
 
 def _twr_check(out, raw, path, ctx):
     if not out["id_duration_s"] * ctx.fs <= MAX_RUN_SAMPLES:
-        raise SweepError(_join(path, "id_duration_s"), f"{out['id_duration_s']:g} s at fs = {ctx.fs:g} Hz is "
+        raise SweepError(join_key(path, "id_duration_s"), f"{out['id_duration_s']:g} s at fs = {ctx.fs:g} Hz is "
                          f"{out['id_duration_s'] * ctx.fs:.3g} samples, more than the {MAX_RUN_SAMPLES} allowed per run")
     n_id = round(out["id_duration_s"] * ctx.fs)
     if out["nperseg"] > n_id:
-        raise SweepError(_join(path, "nperseg"), f"must be <= the identification record ({n_id} samples = twr.id_duration_s * fs), got {out['nperseg']}")
+        raise SweepError(join_key(path, "nperseg"), f"must be <= the identification record ({n_id} samples = twr.id_duration_s * fs), got {out['nperseg']}")
     if out["noverlap"] is not None and out["noverlap"] >= out["nperseg"]:
-        raise SweepError(_join(path, "noverlap"), f"must be < nperseg ({out['nperseg']}), got {out['noverlap']}")
+        raise SweepError(join_key(path, "noverlap"), f"must be < nperseg ({out['nperseg']}), got {out['noverlap']}")
 
 
 # stage: twr — the keys of qcar_jax.twr.DEFAULTS (same defaults; twr.twr_config re-validates)
@@ -689,14 +540,14 @@ def _top_fields(stage: str | None) -> dict[str, V]:
 def _validate_config(raw, ctx: Ctx) -> dict:
     """Validate a whole (raw or normalised) configuration -> normalised nested dict."""
     if not isinstance(raw, Mapping):
-        raise SweepError("", f"a sweep file must be a YAML mapping, got {_type_name(raw)}")
+        raise SweepError("", f"a sweep file must be a YAML mapping, got {type_name(raw)}")
     stage = raw.get("stage")
     fields = _top_fields(stage if isinstance(stage, str) else None)
     if "stage" not in raw:
         known = list(_top_fields(None)) + ["twr"]
         unknown = [k for k in raw if k not in known]
         if unknown:  # a misspelt stage (stgae) is reported as what it is
-            raise SweepError(_join("", unknown[0]), f"unknown key{_did_you_mean(unknown[0], known)}; allowed: {known}")
+            raise SweepError(join_key("", unknown[0]), f"unknown key{did_you_mean(unknown[0], known)}; allowed: {known}")
         raise SweepError("stage", f"missing (required): one of {list(STAGES)}")
     Str(choices=tuple(STAGES))(stage, "stage", ctx)
     ctx.fs = Number(1000.0, gt=0)(raw.get("fs", 1000.0), "fs", ctx)
@@ -774,12 +625,12 @@ def sweepable_paths(cfg: dict) -> list[str]:
             for k, v in node.items():
                 if k == "n_samples":
                     continue
-                p = _join(prefix, k)
+                p = join_key(prefix, k)
                 out.append(p)
                 walk(v, p)
         elif isinstance(node, list) and node and all(isinstance(x, Mapping) for x in node):
             for i, v in enumerate(node):
-                p = _join(prefix, i)
+                p = join_key(prefix, i)
                 out.append(p)
                 walk(v, p)
 
@@ -809,7 +660,7 @@ def _axis_length(spec, where: str) -> int | None:
     if isinstance(spec.get("values"), list):
         return len(spec["values"])
     if "num" in spec:
-        return Number(integer=True, ge=1)(spec["num"], _join(where, "num"), Ctx())
+        return Number(integer=True, ge=1)(spec["num"], join_key(where, "num"), Ctx())
     return None
 
 
@@ -820,36 +671,36 @@ def _axis_values(path: str, spec, where: str, field_check: Callable) -> list:
     allowed = ("values", "value", "min", "max", "num", "scale")
     for k in spec:
         if k not in allowed:
-            raise SweepError(_join(where, k), f"unknown key{_did_you_mean(k, allowed)}; allowed: {list(allowed)}")
+            raise SweepError(join_key(where, k), f"unknown key{did_you_mean(k, allowed)}; allowed: {list(allowed)}")
     if "values" in spec or "value" in spec:
         if any(k in spec for k in ("min", "max", "num", "scale")) or ("values" in spec and "value" in spec):
             raise SweepError(where, "give either values (or value) or min/max/num[/scale], not both")
         if "value" in spec:
             vals = [spec["value"]]
-            return [field_check(vals[0], _join(where, "value"))]
+            return [field_check(vals[0], join_key(where, "value"))]
         vals = spec["values"]
         if not isinstance(vals, list):
-            raise SweepError(_join(where, "values"), f"must be a list, got {short_repr(vals)}")
+            raise SweepError(join_key(where, "values"), f"must be a list, got {short_repr(vals)}")
         if not vals:
-            raise SweepError(_join(where, "values"), "is empty: an axis needs at least one value")
-        out = [field_check(v, _join(where, "values", ) + f".{i}") for i, v in enumerate(vals)]
+            raise SweepError(join_key(where, "values"), "is empty: an axis needs at least one value")
+        out = [field_check(v, join_key(where, "values", ) + f".{i}") for i, v in enumerate(vals)]
         return out
     missing = [k for k in ("min", "max", "num") if k not in spec]
     if missing:
-        raise SweepError(_join(where, missing[0]), "missing: an axis is {values: [...]} or {min, max, num[, scale]}")
-    lo = field_check(spec["min"], _join(where, "min"))
-    hi = field_check(spec["max"], _join(where, "max"))
+        raise SweepError(join_key(where, missing[0]), "missing: an axis is {values: [...]} or {min, max, num[, scale]}")
+    lo = field_check(spec["min"], join_key(where, "min"))
+    hi = field_check(spec["max"], join_key(where, "max"))
     if isinstance(lo, bool) or not isinstance(lo, (int, float)):
         raise SweepError(where, "min/max/num applies to numeric settings only; use values: [...]")
-    num = Number(integer=True, ge=1)(spec["num"], _join(where, "num"), Ctx())
-    scale = Str("linear", choices=("linear", "log"))(spec.get("scale", "linear"), _join(where, "scale"), Ctx())
+    num = Number(integer=True, ge=1)(spec["num"], join_key(where, "num"), Ctx())
+    scale = Str("linear", choices=("linear", "log"))(spec.get("scale", "linear"), join_key(where, "scale"), Ctx())
     if hi < lo:
-        raise SweepError(_join(where, "max"), f"must be >= min ({short_repr(lo)}), got {short_repr(hi)}")
+        raise SweepError(join_key(where, "max"), f"must be >= min ({short_repr(lo)}), got {short_repr(hi)}")
     if num > 1 and lo == hi:
-        raise SweepError(_join(where, "num"), f"is {num} but min == max; use num: 1 or values: [...]")
+        raise SweepError(join_key(where, "num"), f"is {num} but min == max; use num: 1 or values: [...]")
     if scale == "log":
         if lo <= 0:
-            raise SweepError(_join(where, "min"), f"must be > 0 for scale: log, got {short_repr(lo)}")
+            raise SweepError(join_key(where, "min"), f"must be > 0 for scale: log, got {short_repr(lo)}")
         vals = np.geomspace(lo, hi, num) if num > 1 else np.array([lo])
     else:
         vals = np.linspace(lo, hi, num) if num > 1 else np.array([lo])
@@ -1018,11 +869,11 @@ def parse_sweep(raw, *, base_dir: str = ".", source: str | None = None, sha256: 
         raise SweepError("parameters", f"must be a mapping of dotted setting paths to axes, got {short_repr(params)}")
     axes: list[Axis] = []
     for path, spec in params.items():
-        where = _join("parameters", path)
+        where = join_key("parameters", path)
         if not isinstance(path, str) or path not in paths:
             if isinstance(path, str) and path.split(".")[0] in RUN_KEYS:
                 raise SweepError(where, f"{path.split('.')[0]!r} configures the run and cannot be swept")
-            raise SweepError(where, f"unknown setting{_did_you_mean(path, paths)}; an axis names a setting by its dotted path, e.g. control.mu_normalized")
+            raise SweepError(where, f"unknown setting{did_you_mean(path, paths)}; an axis names a setting by its dotted path, e.g. control.mu_normalized")
         validator = _validator_at(path)
         if validator is not None and not validator.sweepable:
             raise SweepError(where, "cannot be swept")
@@ -1050,16 +901,16 @@ def parse_sweep(raw, *, base_dir: str = ".", source: str | None = None, sha256: 
             raise SweepError("baseline", f"must be a mapping {{label: text, settings: {{dotted.path: value}}}}, got {short_repr(bl)}")
         for k in bl:
             if k not in ("label", "settings"):
-                raise SweepError(_join("baseline", k), f"unknown key{_did_you_mean(k, ('label', 'settings'))}; allowed: ['label', 'settings']")
+                raise SweepError(join_key("baseline", k), f"unknown key{did_you_mean(k, ('label', 'settings'))}; allowed: ['label', 'settings']")
         label = Str("baseline")(bl.get("label", "baseline"), "baseline.label", ctx)
         sets = bl.get("settings") or {}
         if not isinstance(sets, Mapping):
             raise SweepError("baseline.settings", f"must be a mapping of dotted setting paths to values, got {short_repr(sets)}")
         joint = cfg
         for path, value in sets.items():
-            where = _join("baseline.settings", path)
+            where = join_key("baseline.settings", path)
             if not isinstance(path, str) or path not in paths:
-                raise SweepError(where, f"unknown setting{_did_you_mean(path, paths)}")
+                raise SweepError(where, f"unknown setting{did_you_mean(path, paths)}")
             checker(path)  # (same path rules as an axis)
             joint = set_path(joint, split_path(path), value)
         try:  # the baseline's settings are validated together (they may depend on each other)
@@ -1095,7 +946,7 @@ def _check_metric_over(cfg: dict, axes: list) -> None:
             raise SweepError("metric.over", "missing: aggregate: robust needs over: [seed, plant.effects.<field>, ...] (axes to take the worst case over)")
         for i, p in enumerate(m["over"]):
             if p != "seed" and p not in paths:
-                raise SweepError(f"metric.over.{i}", f"{short_repr(p)} is not an axis of this sweep{_did_you_mean(p, paths)}; axes: {paths}")
+                raise SweepError(f"metric.over.{i}", f"{short_repr(p)} is not an axis of this sweep{did_you_mean(p, paths)}; axes: {paths}")
     elif m["over"] is not None:
         raise SweepError("metric.over", f"applies to aggregate: robust only (aggregate is {m['aggregate']!r})")
     eff = [cfg["plant"].get("effects")] + [a for a in axes if a.path.startswith("plant.effects")]

@@ -1,0 +1,188 @@
+"""The settings schema kit (no JAX): one error type and one set of validators for every file
+a user writes or a command exports (sweep files, ``best.yaml``, compare and tune files).
+
+A validator ``v(value, path, ctx) -> normalised value`` checks one value and names it by its
+full dotted key ``path`` in every error (:class:`SpecError`); :class:`Section` checks a
+mapping's keys ("did you mean" for typos) and fills defaults.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import difflib
+import math
+import re
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import numpy as np
+
+from qcar_jax.common.io import short_repr
+
+__all__ = ["REQUIRED", "Bool", "Ctx", "Custom", "Number", "Section", "SpecError", "Str", "V", "did_you_mean",
+           "join_key", "type_name"]
+
+
+class SpecError(ValueError):
+    """Bad settings input; ``path`` is the full dotted key of the offending value."""
+
+    def __init__(self, path: str, message: str):
+        path = str(path)
+        if len(path) > 200:  # a key can be any string of the file
+            path = path[:197] + "..."
+        if len(message) > 2000:
+            message = message[:1997] + "..."
+        self.path = path
+        super().__init__(f"{path}: {message}" if path else message)
+
+
+def did_you_mean(word: str, options) -> str:
+    if not isinstance(word, str) or len(word) > 100:
+        return ""
+    close = difflib.get_close_matches(str(word), [str(o) for o in options], n=1, cutoff=0.6)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def join_key(path: str, key) -> str:
+    return f"{path}.{key}" if path else str(key)
+
+
+# --------------------------------------------------------------------------- validators
+REQUIRED = object()
+
+
+@dataclasses.dataclass
+class Ctx:
+    """What validators need beyond the value: the sweep file's folder and the sample rate."""
+
+    base_dir: str = "."
+    fs: float = 1000.0
+
+
+class V:
+    """A validator: ``v(value, path, ctx) -> normalised value``; ``default`` or REQUIRED."""
+
+    default: Any = REQUIRED
+    sweepable: bool = True
+
+    def __call__(self, value, path: str, ctx: Ctx):  # pragma: no cover - interface
+        raise NotImplementedError
+
+
+def type_name(value) -> str:
+    return "null" if value is None else type(value).__name__
+
+
+class Number(V):
+    def __init__(self, default=REQUIRED, *, integer=False, gt=None, ge=None, le=None, nullable=False,
+                 sweepable=True, unit=""):
+        self.default, self.integer, self.gt, self.ge, self.le = default, integer, gt, ge, le
+        self.nullable, self.sweepable, self.unit = nullable, sweepable, unit
+
+    def describe(self) -> str:
+        s = "an integer" if self.integer else "a number"
+        if self.gt is not None:
+            s += f" > {self.gt:g}"
+        if self.ge is not None:
+            s += f" >= {self.ge:g}"
+        if self.le is not None:
+            s += f"{' and' if self.gt is not None or self.ge is not None else ''} <= {self.le:g}"
+        if self.nullable:
+            s += " or null"
+        return s
+
+    def __call__(self, value, path, ctx):
+        if value is None and self.nullable:
+            return None
+        if isinstance(value, str):  # YAML 1.1 reads 1e-3 as a string
+            try:
+                value = float(value)
+            except ValueError:
+                raise SpecError(path, f"must be {self.describe()}, got the string {short_repr(value)}") from None
+        if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+            raise SpecError(path, f"must be {self.describe()}, got {type_name(value)} {short_repr(value)}")
+        if isinstance(value, int) and abs(value) > 2**63:
+            raise SpecError(path, f"must be {self.describe()}, got an integer of {value.bit_length()} bits")
+        if not math.isfinite(float(value)):
+            raise SpecError(path, f"must be {self.describe()}, got {short_repr(value)}")
+        if self.integer:
+            if float(value) != int(value):
+                raise SpecError(path, f"must be {self.describe()}, got {short_repr(value)}")
+            value = int(value)
+        else:
+            value = float(value)
+        if (self.gt is not None and not value > self.gt) or (self.ge is not None and not value >= self.ge) or (
+            self.le is not None and not value <= self.le
+        ):
+            raise SpecError(path, f"must be {self.describe()}, got {short_repr(value)}")
+        return value
+
+
+class Bool(V):
+    def __init__(self, default=REQUIRED, sweepable=True):
+        self.default, self.sweepable = default, sweepable
+
+    def __call__(self, value, path, ctx):
+        if not isinstance(value, bool):
+            raise SpecError(path, f"must be true or false, got {type_name(value)} {short_repr(value)}")
+        return value
+
+
+class Str(V):
+    def __init__(self, default=REQUIRED, *, choices=None, pattern=None, sweepable=True, nullable=False):
+        self.default, self.choices, self.pattern = default, choices, pattern
+        self.sweepable, self.nullable = sweepable, nullable
+
+    def __call__(self, value, path, ctx):
+        if value is None and self.nullable:
+            return None
+        if not isinstance(value, str):
+            allowed = f"one of {list(self.choices)}" if self.choices else "a string"
+            raise SpecError(path, f"must be {allowed}, got {type_name(value)} {short_repr(value)}")
+        if self.choices is not None and value not in self.choices:
+            raise SpecError(path, f"must be one of {list(self.choices)}, got {short_repr(value)}{did_you_mean(value, self.choices)}")
+        if self.pattern is not None and not re.fullmatch(self.pattern, value):
+            raise SpecError(path, f"must match {self.pattern} (letters, digits, - _ .), got {short_repr(value)}")
+        return value
+
+
+class Section(V):
+    """A mapping with known keys: unknown keys are errors with a "did you mean"."""
+
+    def __init__(self, fields: dict[str, V], *, nullable=False, sweepable=True, check=None):
+        self.fields, self.nullable, self.sweepable, self.check = fields, nullable, sweepable, check
+        self.default = None if nullable else {}
+
+    def __call__(self, value, path, ctx):
+        if value is None:
+            if self.nullable:
+                return None
+            value = {}
+        if not isinstance(value, Mapping):
+            raise SpecError(path, f"must be a mapping with keys {list(self.fields)}, got {type_name(value)} {short_repr(value)}")
+        out = {}
+        for key in value:
+            if key not in self.fields:
+                raise SpecError(join_key(path, key), f"unknown key{did_you_mean(key, self.fields)}; allowed: {list(self.fields)}")
+        for key, v in self.fields.items():
+            p = join_key(path, key)
+            if key in value:
+                out[key] = v(value[key], p, ctx)
+            elif v.default is REQUIRED:
+                raise SpecError(p, "missing (required)")
+            elif isinstance(v, Section) and v.default is not None:
+                out[key] = v({}, p, ctx)
+            else:
+                out[key] = copy.deepcopy(v.default)
+        if self.check is not None:
+            self.check(out, value, path, ctx)
+        return out
+
+
+class Custom(V):
+    def __init__(self, fn: Callable, default=REQUIRED, sweepable=True):
+        self.fn, self.default, self.sweepable = fn, default, sweepable
+
+    def __call__(self, value, path, ctx):
+        return self.fn(value, path, ctx)
