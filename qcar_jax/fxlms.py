@@ -63,17 +63,17 @@ import jax.numpy as jnp
 import numpy as np
 
 from qcar_jax import signals
-from qcar_jax.spec import stepsize
-from qcar_jax.lms import (
-    _concrete,
+from qcar_jax.checks import (
     check_n_active,
     check_n_taps,
     check_nonnegative,
     check_positive,
+    concrete_or_none,
     float_dtype,
     tap_mask,
 )
 from qcar_jax.plant import StateSpace
+from qcar_jax.spec import stepsize
 
 __all__ = [
     "VARIANTS",
@@ -532,14 +532,14 @@ def _validate(
     m = jnp.asarray(models)
     if m.ndim != 2 or m.shape[0] != 2 or m.shape[1] < 1:
         raise ValueError(f"models must have shape (2, L_id) [sprung, unsprung], got {m.shape}")
-    dl = _concrete(delay)
+    dl = concrete_or_none(delay)
     if dl is not None and (dl.shape != () or dl < 0 or dl != np.round(dl)):
         raise ValueError(f"delay must be an integer number of samples >= 0, got {delay!r}")
     if jnp.ndim(mu) not in (0, 1) or (jnp.ndim(mu) == 1 and jnp.shape(mu) != (2,)):
         raise ValueError(
             f"mu must have shape (2,) [sprung, unsprung] (or be a scalar), got shape {jnp.shape(mu)}"
         )
-    mu_c = _concrete(mu)
+    mu_c = concrete_or_none(mu)
     if mu_c is not None and not (
         np.all(mu_c >= 0) and np.any(mu_c > 0) and np.all(np.isfinite(mu_c))
     ):
@@ -635,7 +635,7 @@ def control(
     pn_key = None if pn is None else ("floor_ratio" if "floor_ratio" in pn else "floor")
     pn_static = None if pn is None else (pn["cutoff_hz"], pn["order"], pn_key)
     pn_floor = None if pn is None else pn[pn_key]
-    dt = _concrete(plant.dt)
+    dt = concrete_or_none(plant.dt)
     if dt is None or dt.shape != () or not dt > 0:
         raise ValueError(
             f"plant.dt must be a concrete sample period > 0 (close over the plant instead of passing it "

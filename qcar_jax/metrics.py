@@ -383,7 +383,7 @@ def wiener_bound(x, d, n_taps: int, *, window: int | None = 10000) -> WienerResu
       d: ``(n,)`` or ``(n, c)`` target(s).
       n_taps: filter length L. window: samples at the end (None = all).
     """
-    from qcar_jax.lms import check_n_taps
+    from qcar_jax.checks import check_n_taps
 
     L = check_n_taps(n_taps)
     _check_window(window)
@@ -447,7 +447,7 @@ def wiener_control(
     """
     import scipy.signal
 
-    from qcar_jax.lms import check_n_taps
+    from qcar_jax.checks import check_n_taps
 
     L = check_n_taps(n_taps)
     des = np.asarray(desired, float)

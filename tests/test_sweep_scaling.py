@@ -245,7 +245,7 @@ def test_multi_device_plan_fits_the_budget_per_device():
     from types import SimpleNamespace
 
     from qcar_jax.sweep import sharding
-    from qcar_jax.sweep.engine import _split, plan_chunks
+    from qcar_jax.sweep.chunks import plan_chunks, split_jobs
 
     groups = np.repeat(np.arange(6), 10)  # 60 jobs in 6 groups
     b = SimpleNamespace(groups=groups, jobs=np.arange(60), config_bytes=100, group_bytes=1000, max_chunk=1 << 30,
@@ -255,7 +255,7 @@ def test_multi_device_plan_fits_the_budget_per_device():
         size, g = sharding.plan(b, budget, 4096, D)
 
         def fits(c, D=D):
-            need = max(len(set(groups[ch].tolist())) for ch in _split(np.arange(60), D * c))
+            need = max(len(set(groups[ch].tolist())) for ch in split_jobs(np.arange(60), D * c))
             return c * 100 + need * 1000 <= budget
 
         best = max(c for c in range(1, 61) if fits(c) and D * c <= 60 + D - 1)

@@ -154,7 +154,7 @@ def test_robust_aggregate_picks_best_worst_case_never_diverged():
     assert mu[sel["index"]] == want
     assert sel["value"] == pytest.approx(worst[want], rel=0, abs=0)
     assert sel["n_groups"] == 4 and sel["n_diverged_groups"] == 1
-    summ = robust.summary(sweep, rows, sel, outputs._groups(sweep)[1])
+    summ = robust.summary(sweep, rows, sel, robust.selection_groups(sweep)[1])
     nom = {m: err[(mu == m) & (fr == 0.0)].max() for m in base}
     assert summ["nominal_pick"]["settings"]["control.mu_normalized"] == 0.3
     assert summ["robust_pick"]["settings"]["control.mu_normalized"] == 0.03
@@ -200,7 +200,7 @@ def test_robust_summary_is_recorded(tmp_path):
             "convergence_time_s_max": np.ones(n)}
 
     sel = outputs.select(sweep, rows)
-    rec = robust.summary(sweep, rows, sel, outputs._groups(sweep)[1])
+    rec = robust.summary(sweep, rows, sel, robust.selection_groups(sweep)[1])
     json.dumps(rec)  # plain JSON
     assert rec["over"] == ["seed", "plant.effects.friction_n"]
     assert rec["robust_pick"]["worst_case"] == sel["value"]

@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qcar_jax.kernels._block import KernelInfo, _Group
+from qcar_jax.kernels._block import KernelInfo, Group
 
 
 def concrete(value):
@@ -95,7 +95,7 @@ def plan(n_active, n_configs: int, n_taps: int) -> Plan:
     exactly what masking means); traced lengths fall back to per-configuration masked Gram
     matrices.
     """
-    full = Plan((_Group(n_taps, 0, n_configs),), None, None, None)
+    full = Plan((Group(n_taps, 0, n_configs),), None, None, None)
     if n_active is None:
         return full
     arr = concrete(n_active)
@@ -125,7 +125,7 @@ def plan(n_active, n_configs: int, n_taps: int) -> Plan:
     start = 0
     for length in np.unique(lengths):
         stop = start + int(np.sum(lengths == length))
-        groups.append(_Group(int(length), start, stop))
+        groups.append(Group(int(length), start, stop))
         start = stop
     if np.all(perm == np.arange(n_configs)):
         return Plan(tuple(groups), None, None, None)

@@ -186,7 +186,7 @@ def _forward_substitution(N: jax.Array, rhs: jax.Array) -> jax.Array:
     return lax.fori_loop(0, n - 1, step, rhs)
 
 
-class _Group(NamedTuple):
+class Group(NamedTuple):
     """Static description of one set of configurations sharing a filter length."""
 
     length: int  # active taps L_g
@@ -405,7 +405,7 @@ def run_blocks(
     acc0,
     *,
     n_taps: int,
-    groups: tuple[_Group, ...],
+    groups: tuple[Group, ...],
     block: int,
     sub: int,
     nlms: bool,

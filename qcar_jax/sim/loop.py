@@ -16,10 +16,10 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 
-from qcar_jax import fxlms, lms, plant
-from qcar_jax.spec import stepsize
-from qcar_jax.sim.effects import RigEffects, make_rig, sensor_noise, simulate_rig
+from qcar_jax import checks, fxlms, lms, plant
 from qcar_jax.plant import QuarterCarParams
+from qcar_jax.sim.effects import RigEffects, make_rig, sensor_noise, simulate_rig
+from qcar_jax.spec import stepsize
 
 __all__ = ["LOOP_VARIANTS", "control_on_rig", "identify_on_rig"]
 
@@ -103,8 +103,8 @@ def control_on_rig(
     if not isinstance(effects, RigEffects):
         raise ValueError(f"effects must be a RigEffects, got {type(effects).__name__}")
     lin = plant.discretize(plant.continuous_ss(params), fs, effects.method)
-    n_taps = lms.check_n_taps(n_taps)
-    dtype = lms.float_dtype(desired, models)
+    n_taps = checks.check_n_taps(n_taps)
+    dtype = checks.float_dtype(desired, models)
     desired = jnp.asarray(desired, dtype)
     if desired.ndim != 2 or desired.shape[1] != 2 or desired.shape[0] < 1:
         raise ValueError(f"desired must have shape (n, 2) [sprung, unsprung], got {desired.shape}")
@@ -114,9 +114,9 @@ def control_on_rig(
         )
     if isinstance(dac_delay, bool) or not isinstance(dac_delay, int) or dac_delay < 0:
         raise ValueError(f"dac_delay must be an integer >= 0, got {dac_delay!r}")
-    lms.check_positive("mu (at least one path)", jnp.max(jnp.asarray(mu)))
-    lms.check_nonnegative("mu", mu)
-    lms.check_nonnegative("leakage", leakage)
+    checks.check_positive("mu (at least one path)", jnp.max(jnp.asarray(mu)))
+    checks.check_nonnegative("mu", mu)
+    checks.check_nonnegative("leakage", leakage)
     n = desired.shape[0]
     noise = sensor_noise(effects, n, dtype, key, noise)
     inputs, f, wh = fxlms.prepare(

@@ -169,9 +169,9 @@ def _identify_two_stage(x, y, n_taps, mu_n_stages):
     import jax
     import jax.numpy as jnp
 
-    from qcar_jax import lms
+    from qcar_jax import checks, lms
 
-    dtype = lms.float_dtype(x, y)
+    dtype = checks.float_dtype(x, y)
     power = jnp.mean(x**2)
     n = x.shape[0]
     bounds = [round(i * n / len(mu_n_stages)) for i in range(len(mu_n_stages) + 1)]
@@ -361,8 +361,8 @@ def calibrate(cfg: dict, seed: int = 0, robust_study: bool = True) -> dict:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    from qcar_jax.sim.effects import RigEffects
     from qcar_jax.plant import QuarterCarParams
+    from qcar_jax.sim.effects import RigEffects
 
     t0 = time.time()
     qc = QuarterCarParams.thesis()

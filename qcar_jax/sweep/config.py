@@ -775,15 +775,15 @@ class Sweep:
     def group_key(self, i: int) -> tuple:
         """Identifies configuration ``i`` up to its seed (rows differing only in seed share it)."""
         return (self.is_baseline[i],) + tuple(
-            (q, _freeze(v)) for q, v in sorted(self.rows[i].items()) if q != "seed"
+            (q, freeze(v)) for q, v in sorted(self.rows[i].items()) if q != "seed"
         )
 
 
-def _freeze(v):
+def freeze(v):
     if isinstance(v, Mapping):
-        return tuple((k, _freeze(x)) for k, x in sorted(v.items()))
+        return tuple((k, freeze(x)) for k, x in sorted(v.items()))
     if isinstance(v, list):
-        return tuple(_freeze(x) for x in v)
+        return tuple(freeze(x) for x in v)
     return v
 
 
@@ -886,7 +886,7 @@ def parse_sweep(raw, *, base_dir: str = ".", source: str | None = None, sha256: 
             raise SweepError("parameters", f"the grid has at least {n_grid * n_values} configurations ({where} has "
                              f"{n_values} values), more than --max-configs {max_configs}")
         values = _axis_values(path, spec, where, checker(path))
-        if len({repr(_freeze(v)) for v in values}) != len(values):
+        if len({repr(freeze(v)) for v in values}) != len(values):
             raise SweepError(where, f"has repeated values {short_repr(values)}")
         axes.append(Axis(path, tuple(values), dict(spec)))
 
@@ -978,14 +978,14 @@ def _check_combinations(sweep: Sweep) -> None:
         return paths  # named at report time, from the offending configuration (see _where)
 
     # identification length
-    id_len = np.array([_samples(d, e, fs, 60.0) for d, e in zip(col("id.duration_s"), col("id.excitation"))])
+    id_len = np.array([samples_of(d, e, fs, 60.0) for d, e in zip(col("id.duration_s"), col("id.excitation"))])
     id_taps = np.array(col("id.n_taps"))
     bad = id_taps > id_len
     needs_id = sweep.stage == "id" or (sweep.stage == "control" and any(m is None for m in col("control.models")))
     if needs_id and bad.any():
         problems.append((where_of("id.n_taps"), bad, f"n_taps longer than the identification data ({int(id_len[bad][0])} samples)"))
     if sweep.stage == "control":
-        c_len = np.array([_samples(d, e, fs, 600.0) for d, e in zip(col("duration_s"), col("control.desired"))])
+        c_len = np.array([samples_of(d, e, fs, 600.0) for d, e in zip(col("duration_s"), col("control.desired"))])
         taps = np.array(col("control.n_taps"))
         delay = np.array(col("control.delay"))
         bad = taps > c_len
@@ -1064,7 +1064,8 @@ def _init_problems(inits, files, taps) -> list:
     return out
 
 
-def _samples(duration, signal, fs, default_s) -> int:
+def samples_of(duration, signal, fs, default_s) -> int:
+    """Samples of a run: ``duration`` [s] × ``fs``, else a recorded ``signal``'s length, else ``default_s`` × ``fs``."""
     if duration is not None:
         return round(duration * fs)
     if isinstance(signal, Mapping) and "file" in signal:
@@ -1076,5 +1077,5 @@ def run_samples(sweep: Sweep, i: int, which: str) -> int:
     """Number of samples of configuration ``i``'s ``"id"`` or ``"control"`` run."""
     fs = sweep.config["fs"]
     if which == "id":
-        return _samples(sweep.value(i, "id.duration_s"), sweep.value(i, "id.excitation"), fs, 60.0)
-    return _samples(sweep.value(i, "duration_s"), sweep.value(i, "control.desired"), fs, 600.0)
+        return samples_of(sweep.value(i, "id.duration_s"), sweep.value(i, "id.excitation"), fs, 60.0)
+    return samples_of(sweep.value(i, "duration_s"), sweep.value(i, "control.desired"), fs, 600.0)

@@ -36,11 +36,11 @@ from qcar_jax.sweep.stages import (
     ControlStage,
     IdStage,
     Phase,
-    _identify_full,
-    _smooth_s,
     id_signals,
     id_validation_excitation,
+    identify_full,
     schedule_fn,
+    smooth_s_of,
 )
 
 __all__ = ["RigControlStage", "RigIdStage", "control_stage", "effects_on", "id_stage"]
@@ -93,7 +93,7 @@ def _metrics(error: np.ndarray, signal: np.ndarray, fs: float, engine: dict) -> 
     n = error.shape[0]
     w = min(int(engine["final_window"]), n)
     e, s = jnp.asarray(error), jnp.asarray(signal)  # float64 only when jax x64 is on
-    smooth = min(_smooth_s(engine), 0.4 * n / fs)  # (a short record: the window must fit)
+    smooth = min(smooth_s_of(engine), 0.4 * n / fs)  # (a short record: the window must fit)
     block = min(float(engine["window_s"]), smooth)
     div = bool(np.any(np.asarray(metrics.diverged(e, s, w))))
     with np.errstate(all="ignore"):
@@ -128,7 +128,7 @@ class _RigIdentifier:
         px = float(np.mean(x**2))
         mun = np.asarray(job.mu_normalized, float)
         mu = mun if job.normalized else mun / (job.n_taps * px)
-        res = _identify_full(x, y, mu, job, self.fs, self.dtype)
+        res = identify_full(x, y, mu, job, self.fs, self.dtype)
         return {"x": x, "y": y, "px": px, "mu": mu, "mu_normalized": mun, "res": res}
 
     def validate(self, job, weights: np.ndarray, x_id: np.ndarray) -> dict:

@@ -15,19 +15,19 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
-import math
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from qcar_jax.sweep.chunks import split_batch
 from qcar_jax.sweep.config import Sweep
 from qcar_jax.sweep.execution import Executor
 from qcar_jax.sweep.progress import Progress
 from qcar_jax.sweep.registry import STAGES
 
-__all__ = ["DEFAULT_MAX_MEMORY", "SweepResult", "make_stage", "plan_chunks", "run_sweep"]
+__all__ = ["DEFAULT_MAX_MEMORY", "SweepResult", "make_stage", "run_sweep"]
 
 DEFAULT_MAX_MEMORY = 2_000_000_000
 
@@ -49,60 +49,6 @@ def make_stage(sweep: Sweep, dtype, tap_strategy: str | None = None):
     info = STAGES[sweep.stage]
     mod, _, attr = info.runner.partition(":")
     return getattr(importlib.import_module(mod), attr)(sweep, dtype, tap_strategy)
-
-
-def _split(jobs: np.ndarray, size: int) -> list[np.ndarray]:
-    n_chunks = max(1, math.ceil(len(jobs) / size))
-    size = math.ceil(len(jobs) / n_chunks)
-    return [jobs[i : i + size] for i in range(0, len(jobs), size)]
-
-
-def split_batch(batch, size: int) -> list[np.ndarray]:
-    """Chunks of ``batch.jobs`` of at most ``size`` (single-group chunks when ``group_pure``)."""
-    if not batch.group_pure:
-        return _split(batch.jobs, size)
-    out = []
-    for g in dict.fromkeys(batch.groups.tolist()):
-        out += _split(batch.jobs[batch.groups == g], size)
-    return out
-
-
-def _size(b: float) -> str:
-    for unit, f in (("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
-        if b >= f:
-            return f"{b / f:.3g}{unit}"
-    return f"{b:.0f}B"
-
-
-def plan_chunks(batch, budget: float, max_chunk: int) -> tuple[int, int]:
-    """Largest chunk size C (and the padded group count) whose estimate fits ``budget`` bytes.
-
-    Raises ValueError when even one configuration does not fit.
-    """
-    order = batch.groups
-    max_chunk = min(max_chunk, batch.max_chunk)
-
-    def groups_needed(c):
-        if batch.group_pure:
-            return 1
-        return max(len(set(order[ch].tolist())) for ch in _split(np.arange(len(order)), c))
-
-    def fits(c):
-        return c * batch.config_bytes + groups_needed(c) * batch.group_bytes <= budget
-
-    hi = max(1, min(max_chunk, len(order)))
-    if not fits(1):
-        need = batch.config_bytes + batch.group_bytes
-        raise ValueError(f"--max-memory {_size(budget)} is too small for {batch.label}: one configuration "
-                         f"needs about {_size(need)} (signals {_size(batch.group_bytes)} + state)")
-    lo = 1
-    while lo < hi:
-        mid = (lo + hi + 1) // 2
-        if fits(mid):
-            lo = mid
-        else:
-            hi = mid - 1
-    return lo, groups_needed(lo)
 
 
 def run_sweep(sweep: Sweep, *, max_memory: float = DEFAULT_MAX_MEMORY, quiet: bool = True,

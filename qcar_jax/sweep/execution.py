@@ -65,7 +65,7 @@ class Executor:
     # ---- planning
     def plan(self, batch, budget: float, max_chunk: int) -> tuple[int, int]:
         from qcar_jax.sweep import sharding
-        from qcar_jax.sweep.engine import plan_chunks
+        from qcar_jax.sweep.chunks import plan_chunks
 
         try:
             if self.mesh is None:

@@ -48,35 +48,12 @@ OWNED_FILES = ("results.csv", "summary.json", "best.yaml", "best_models.npz", "b
                "twr_iterations.csv", "best_twr.yaml", "best_drive.npy")
 _OWNED_PLOT = re.compile(r"(metric|heatmap)_[A-Za-z0-9_.\-]*\.png")
 
-_AGG = {
-    "max_over_seeds": np.max,
-    "mean_over_seeds": np.mean,
-    "median_over_seeds": np.median,
-    "min_over_seeds": np.min,
-    "robust": np.max,  # the worst case of a minimised metric (plots); select() uses robust.aggregate_fn (goal-aware)
-}
-
-
-def _groups(sweep: Sweep) -> tuple[np.ndarray, list[list[int]]]:
-    """Rows grouped by their settings up to the seed (``robust``: up to the ``metric.over`` axes)."""
-    over = robust.over_paths(sweep)
-    keys, members, gid = {}, [], np.empty(len(sweep), int)
-    for i in range(len(sweep)):
-        k = sweep.group_key(i) if over == ("seed",) else robust.group_key(sweep, i, over)
-        if k not in keys:
-            keys[k] = len(members)
-            members.append([])
-        gid[i] = keys[k]
-        members[keys[k]].append(i)
-    return gid, members
-
-
 def select(sweep: Sweep, rows: dict) -> dict:
     """Pick the best configuration; returns a dict with ``index`` (row for best.yaml, or None),
     ``group`` rows, the aggregated ``value``, and a ranked ``top`` list of groups."""
     m = sweep.config["metric"]
     name, goal, agg, tol = m["name"], m["goal"], robust.aggregate_fn(m["aggregate"], m["goal"]), m["tolerance"]
-    _gid, members = _groups(sweep)
+    _gid, members = robust.selection_groups(sweep)
     vals = np.asarray(rows[name], float)
     div = np.asarray(rows["diverged"], bool)
     conv = np.asarray(rows["convergence_time_s_max"], float)
@@ -133,7 +110,7 @@ def _fmt(v) -> str:
 
 
 def results_table(sweep: Sweep, rows: dict) -> tuple[list[str], list[list]]:
-    gid, _ = _groups(sweep)
+    gid, _ = robust.selection_groups(sweep)
     cols = result_columns(sweep, rows)
     axis = [p for p in sweep.axis_paths if p != "seed"]
     axis_cols = {p: sweep.column(p) for p in axis}
@@ -314,7 +291,7 @@ def _write_run_files(result, out_dir: str, *, plots: bool) -> dict:
         "selected": None,
         "baseline": None,
         "top": [_group_summary(sweep, rows, t, sel["aggregate"]) for t in sel["top"]],
-        "robust": robust.summary(sweep, rows, sel, _groups(sweep)[1]),
+        "robust": robust.summary(sweep, rows, sel, robust.selection_groups(sweep)[1]),
         "notes": notes,
         "files": files + ["summary.json"],
     }

@@ -18,7 +18,7 @@ import re
 import numpy as np
 
 from qcar_jax.common.io import atomic_path
-from qcar_jax.sweep.outputs import _AGG, _groups
+from qcar_jax.sweep.robust import PLOT_AGGREGATES, selection_groups
 
 PATHS = ("sprung", "unsprung")
 MAX_HEATMAPS = 15
@@ -76,12 +76,12 @@ def write_plots(out_dir: str, sweep, rows: dict, sel: dict, traces: dict, base_r
 def _heatmaps(out_dir, sweep, rows, sel) -> list[str]:
     plt = _plt()
     name = sel["metric"]
-    agg = _AGG[sel["aggregate"]]
+    agg = PLOT_AGGREGATES[sel["aggregate"]]
     axes = [a for a in sweep.axes if a.path != "seed" and len(a.values) > 1]
     if not axes:
         return []
     grid_rows = [i for i, b in enumerate(sweep.is_baseline) if not b]
-    gid, members = _groups(sweep)
+    gid, members = selection_groups(sweep)
     vals = np.asarray(rows[name], float)
     div = np.asarray(rows["diverged"], bool)
     gval = {}

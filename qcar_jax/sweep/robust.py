@@ -16,9 +16,9 @@ import math
 
 import numpy as np
 
-from qcar_jax.sweep.config import Sweep, _freeze
+from qcar_jax.sweep.config import Sweep, freeze
 
-__all__ = ["aggregate_fn", "group_key", "over_paths", "summary"]
+__all__ = ["PLOT_AGGREGATES", "aggregate_fn", "group_key", "over_paths", "selection_groups", "summary"]
 
 
 def over_paths(sweep: Sweep) -> tuple[str, ...]:
@@ -31,7 +31,30 @@ def over_paths(sweep: Sweep) -> tuple[str, ...]:
 
 def group_key(sweep: Sweep, i: int, over) -> tuple:
     """Configuration ``i``'s settings up to the ``over`` axes (== ``Sweep.group_key`` for ``("seed",)``)."""
-    return (sweep.is_baseline[i],) + tuple((q, _freeze(v)) for q, v in sorted(sweep.rows[i].items()) if q not in over)
+    return (sweep.is_baseline[i],) + tuple((q, freeze(v)) for q, v in sorted(sweep.rows[i].items()) if q not in over)
+
+
+PLOT_AGGREGATES = {
+    "max_over_seeds": np.max,
+    "mean_over_seeds": np.mean,
+    "median_over_seeds": np.median,
+    "min_over_seeds": np.min,
+    "robust": np.max,  # the worst case of a minimised metric (plots); select() uses robust.aggregate_fn (goal-aware)
+}
+
+
+def selection_groups(sweep: Sweep) -> tuple[np.ndarray, list[list[int]]]:
+    """Rows grouped by their settings up to the seed (``robust``: up to the ``metric.over`` axes)."""
+    over = over_paths(sweep)
+    keys, members, gid = {}, [], np.empty(len(sweep), int)
+    for i in range(len(sweep)):
+        k = sweep.group_key(i) if over == ("seed",) else group_key(sweep, i, over)
+        if k not in keys:
+            keys[k] = len(members)
+            members.append([])
+        gid[i] = keys[k]
+        members[keys[k]].append(i)
+    return gid, members
 
 
 def aggregate_fn(name: str, goal: str):
@@ -59,7 +82,7 @@ def summary(sweep: Sweep, rows: dict, sel: dict, members: list[list[int]]) -> di
     sign = 1.0 if m["goal"] == "minimize" else -1.0
 
     def on_nominal(idx):
-        nom = [i for i in idx if all(_freeze(sweep.value(i, p)) == _freeze(v) for p, v in nominal.items())]
+        nom = [i for i in idx if all(freeze(sweep.value(i, p)) == freeze(v) for p, v in nominal.items())]
         if not nom or div[nom].any() or not np.all(np.isfinite(vals[nom])):
             return math.nan, nom
         return float(agg(vals[nom])), nom

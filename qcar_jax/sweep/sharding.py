@@ -58,37 +58,23 @@ def shardable(batch) -> bool:
 def plan(batch, budget: float, max_chunk: int, n_devices: int) -> tuple[int, int]:
     """``(chunk size, padded group count)`` for ``n_devices`` devices.
 
-    One device (or a kernel batch): :func:`qcar_jax.sweep.engine.plan_chunks` unchanged.
+    One device (or a kernel batch): :func:`qcar_jax.sweep.chunks.plan_chunks` unchanged.
     Otherwise the largest ``D · c`` such that each device's ``c`` configurations plus the
     signals of every group of the ``D · c`` chunk (replicated) fit ``budget`` bytes, with
     ``c`` at most the single-device cap (``max_chunk``, the batch's ``max_chunk``).
     """
-    from qcar_jax.sweep.engine import _split, plan_chunks
+    from qcar_jax.sweep.chunks import groups_needed, largest_fitting, plan_chunks
 
     size1, g1 = plan_chunks(batch, budget, max_chunk)  # raises when one configuration does not fit
     D = int(n_devices)
     if D == 1 or not shardable(batch):
         return size1, g1
-    order = batch.groups
-    n = len(order)
-
-    def groups_needed(total):
-        if batch.group_pure:
-            return 1
-        return max(len(set(order[ch].tolist())) for ch in _split(np.arange(n), total))
 
     def fits(c):
-        return c * batch.config_bytes + groups_needed(D * c) * batch.group_bytes <= budget
+        return c * batch.config_bytes + groups_needed(batch, D * c) * batch.group_bytes <= budget
 
-    hi = max(1, min(size1, math.ceil(n / D)))
-    lo = 1
-    while lo < hi:
-        mid = (lo + hi + 1) // 2
-        if fits(mid):
-            lo = mid
-        else:
-            hi = mid - 1
-    return D * lo, groups_needed(D * lo)
+    c = largest_fitting(fits, max(1, min(size1, math.ceil(len(batch.groups) / D))))
+    return D * c, groups_needed(batch, D * c)
 
 
 def padded_size(size: int, n_devices: int) -> int:

@@ -31,13 +31,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from qcar_jax import fxlms, lms, signals
+from qcar_jax.common import validation, warmstart, wiener
 from qcar_jax.spec import stepsize
-from qcar_jax.common import validation
-from qcar_jax.common import warmstart
 from qcar_jax.sweep import recorded, scan, sharding, signals_np
-from qcar_jax.common import wiener
 from qcar_jax.sweep.accumulate import Accumulator, desired_window_sums, finish
-from qcar_jax.sweep.config import DEFAULT_MU_RATIO_SPRUNG, SCHEDULES, Sweep, _freeze, run_samples
+from qcar_jax.sweep.config import DEFAULT_MU_RATIO_SPRUNG, SCHEDULES, Sweep, freeze, run_samples
 from qcar_jax.sweep.registry import ID_QUALITY_METRICS
 
 PATHS = ("sprung", "unsprung")
@@ -153,14 +151,14 @@ def schedule_table(specs: list, n: int, fs: float, dtype) -> jax.Array:
     return jnp.stack(rows)
 
 
-class _Keyed:
+class Keyed:
     """Unique-value index: ``add(value) -> int`` (values compared frozen)."""
 
     def __init__(self):
         self.values, self._index = [], {}
 
     def add(self, value) -> int:
-        key = _freeze(value)
+        key = freeze(value)
         if key not in self._index:
             self._index[key] = len(self.values)
             self.values.append(value)
@@ -218,9 +216,9 @@ class _IdRunner:
         self.jobs, self.group_specs, self.fs, self.dtype = jobs, group_specs, fs, dtype
         self.engine, self.strategy, self.want_weights = engine, tap_strategy, want_weights
         self.signals = _LRU(64, self._make_signals)
-        self.scheds = _Keyed()
+        self.scheds = Keyed()
         self.sched_idx = np.array([self.scheds.add(j.schedule) for j in jobs], int)
-        self.group_ids = _Keyed()
+        self.group_ids = Keyed()
         self.gid = np.array([self.group_ids.add(j.group) for j in jobs], int)
         self.validation_data = _LRU(64, self._make_validation)
 
@@ -328,7 +326,7 @@ class _IdRunner:
             sums = {g: desired_window_sums(sig[local[g]][1], n, acc.final, self.fs) for g in set(self.gid[jobs].tolist())}
             fin_d2 = np.stack([sums[g][0] for g in self.gid[jobs]])
             fin_env = np.stack([sums[g][1] for g in self.gid[jobs]])
-            m = finish(accv, acc, fin_d2, fin_env, smooth_s=_smooth_s(self.engine))
+            m = finish(accv, acc, fin_d2, fin_env, smooth_s=smooth_s_of(self.engine))
             res = {k: m[k] for k in ("rms_error_pct", "db_reduction", "convergence_time_s", "diverged")}
             res.update(self.validate(state.weights, jobs))
             res["mu"] = mu
@@ -442,7 +440,7 @@ def _id_jobs(sweep: Sweep, rows: list[int] | None = None):
         val = id_validation_spec(idc, fs)
         gspec = {"seed": cols["seed"][i], "plant": cols["plant"][i], "excitation": idc["excitation"], "n": n,
                  "validation": val}
-        gkey = _freeze(gspec)
+        gkey = freeze(gspec)
         specs[gkey] = gspec
         mun = idc["mu_normalized"]
         mu2 = (mun["sprung"], mun["unsprung"]) if isinstance(mun, dict) else (mun, mun)
@@ -463,7 +461,7 @@ class _StageBase:
         self.notes: list[str] = []
 
 
-def _smooth_s(engine: dict) -> float:
+def smooth_s_of(engine: dict) -> float:
     from qcar_jax.sweep.accumulate import SMOOTH_S
 
     return SMOOTH_S if engine.get("convergence_window_s") is None else float(engine["convergence_window_s"])
@@ -474,13 +472,13 @@ def _make_accumulator(n: int, engine: dict, fs: float) -> Accumulator:
     return Accumulator(n=n, window=min(w, n), final=engine["final_window"], fs=float(fs))
 
 
-def _per_path(res: dict, prefix: str, name: str, arr) -> None:
+def put_per_path(res: dict, prefix: str, name: str, arr) -> None:
     arr = np.asarray(arr, float)
     for k, p in enumerate(PATHS):
         res[f"{prefix}{name}_{p}"] = arr[:, k]
 
 
-def _derived(rows: dict, quality: str = "rms_error_pct") -> None:
+def derive_columns(rows: dict, quality: str = "rms_error_pct") -> None:
     """Worst-path and ratio columns (``wiener_ratio`` = the ``quality`` column over the floor)."""
     for p in PATHS:
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -517,17 +515,17 @@ class IdStage(_StageBase):
     def rows(self) -> dict[str, np.ndarray]:
         r = self._results
         rows: dict[str, np.ndarray] = {}
-        _per_path(rows, "", "mu", r["mu"])
-        _per_path(rows, "", "mu_normalized", r["mu_normalized"])
+        put_per_path(rows, "", "mu", r["mu"])
+        put_per_path(rows, "", "mu_normalized", r["mu_normalized"])
         rows["excitation_power"] = r["excitation_power"]
-        _per_path(rows, "", "validation_rms_error_pct", r["validation_rms_error_pct"])
-        _per_path(rows, "", "misalignment_db", r["misalignment_db"])
-        _per_path(rows, "", "running_rms_error_pct", r["rms_error_pct"])
+        put_per_path(rows, "", "validation_rms_error_pct", r["validation_rms_error_pct"])
+        put_per_path(rows, "", "misalignment_db", r["misalignment_db"])
+        put_per_path(rows, "", "running_rms_error_pct", r["rms_error_pct"])
         for m in ("rms_error_pct", "db_reduction", "convergence_time_s"):  # rms_error_pct: the running error's alias
-            _per_path(rows, "", m, r[m])
-        _per_path(rows, "", "wiener_rms_error_pct", self.runner.wiener())
+            put_per_path(rows, "", m, r[m])
+        put_per_path(rows, "", "wiener_rms_error_pct", self.runner.wiener())
         rows["diverged"] = r["diverged"].astype(bool)
-        _derived(rows, quality="validation_rms_error_pct")
+        derive_columns(rows, quality="validation_rms_error_pct")
         return rows
 
     def trace(self, i: int) -> dict:
@@ -536,7 +534,7 @@ class IdStage(_StageBase):
         x, d, px = self.runner.signals(job.group)
         mun = np.asarray(job.mu_normalized)
         mu = mun if job.normalized else mun / (job.n_taps * px)
-        res = _identify_full(x, d, mu, job, self.fs, self.dtype)
+        res = identify_full(x, d, mu, job, self.fs, self.dtype)
         fs = self.fs
         return {"kind": "id", "fs": fs, "input": x, "desired": d, "error": np.asarray(res.error, float),
                 "output": np.asarray(res.output, float), "models": np.asarray(res.weights, float),
@@ -574,7 +572,7 @@ def _merge_paths(accs: list):
     )
 
 
-def _identify_full(x, d, mu, job: IdJob, fs, dtype):
+def identify_full(x, d, mu, job: IdJob, fs, dtype):
     fn = schedule_fn(job.schedule, fs)
     xj = jnp.asarray(x, dtype)
     dj = jnp.asarray(d, dtype)
@@ -653,7 +651,7 @@ class ControlStage(_StageBase):
         need_id = [i for i, f in enumerate(self.models_from_file) if not f]
         id_jobs, id_specs, _ = _id_jobs(sweep, need_id)
         # unique ID jobs -> one identification each
-        self.id_unique = _Keyed()
+        self.id_unique = Keyed()
         self.id_of_row = np.full(len(sweep), -1)
         uniq_jobs = []
         for i, job in zip(need_id, id_jobs):
@@ -674,7 +672,7 @@ class ControlStage(_StageBase):
             model_key = ("file", c["models"]["file"]) if c["models"] is not None else ("id", int(self.id_of_row[i]))
             gspec = {"seed": cols["seed"][i], "plant": cols["plant"][i], "desired": c["desired"], "n": n,
                      "reference": c["reference"], "models": model_key, "variant": c["variant"]}
-            gkey = _freeze(gspec)
+            gkey = freeze(gspec)
             self.group_specs[gkey] = gspec
             mun = c["mu_normalized"]
             raw_ratio = None
@@ -692,9 +690,9 @@ class ControlStage(_StageBase):
                                    float(c["drive_limit"]) if c["drive_limit"] is not None else math.inf,
                                    c["mu_schedule"], c["variant"], int(c["dac_delay"]), raw_ratio,
                                    c.get("init", "zeros"), c.get("init_file")))
-        self.group_ids = _Keyed()
+        self.group_ids = Keyed()
         self.gid = np.array([self.group_ids.add(j.group) for j in self.jobs], int)
-        self.scheds = _Keyed()
+        self.scheds = Keyed()
         self.sched_idx = np.array([self.scheds.add(j.schedule) for j in self.jobs], int)
         self.signals = _LRU(4, self._make_signals)  # host float64 copies: ~100 MB per group at 600 s
         self._w0_cache: dict = {}
@@ -901,7 +899,7 @@ class ControlStage(_StageBase):
                 if (g, j.delay) not in sums:
                     sums[(g, j.delay)] = desired_window_sums(sig[local[g]]["desired"], n, acc.final, self.fs, j.delay)
                 fin_d2[c], fin_env[c] = sums[(g, j.delay)]
-            m = finish(accv, acc, fin_d2, fin_env, smooth_s=_smooth_s(self.engine))
+            m = finish(accv, acc, fin_d2, fin_env, smooth_s=smooth_s_of(self.engine))
             res = {k: m[k] for k in ("rms_error_pct", "db_reduction", "convergence_time_s", "diverged")}
             res["mu"] = mu
             res["mu_normalized"] = mun
@@ -946,14 +944,14 @@ class ControlStage(_StageBase):
     def rows(self) -> dict[str, np.ndarray]:
         r = self._results
         rows: dict[str, np.ndarray] = {}
-        _per_path(rows, "", "mu", r["mu"])
-        _per_path(rows, "", "mu_normalized", r["mu_normalized"])
-        _per_path(rows, "", "filtered_reference_power", r["f_power"])
+        put_per_path(rows, "", "mu", r["mu"])
+        put_per_path(rows, "", "mu_normalized", r["mu_normalized"])
+        put_per_path(rows, "", "filtered_reference_power", r["f_power"])
         for m in ("rms_error_pct", "db_reduction", "convergence_time_s"):
-            _per_path(rows, "", m, r[m])
+            put_per_path(rows, "", m, r[m])
         per, joint = self._wiener(r)
-        _per_path(rows, "", "wiener_rms_error_pct", per)
-        _per_path(rows, "", "wiener_joint_rms_error_pct", joint)
+        put_per_path(rows, "", "wiener_rms_error_pct", per)
+        put_per_path(rows, "", "wiener_joint_rms_error_pct", joint)
         for name, key in (("validation_rms_error_pct", "validation_rms_error_pct"), ("misalignment_db", "misalignment_db"),
                           ("running_rms_error_pct", "rms_error_pct")):
             idr = np.full((len(self.jobs), 2), np.nan)
@@ -962,9 +960,9 @@ class ControlStage(_StageBase):
                     k = self.id_of_row[i]
                     if k >= 0:
                         idr[i] = self.id_results[key][k]
-            _per_path(rows, "", f"id_{name}", idr)
+            put_per_path(rows, "", f"id_{name}", idr)
         rows["diverged"] = r["diverged"].astype(bool)
-        _derived(rows)
+        derive_columns(rows)
         return rows
 
     def trace(self, i: int) -> dict:
@@ -1089,9 +1087,9 @@ def _settings_common(sweep: Sweep, s: dict, notes: list, mu_control=None) -> dic
 
 
 def run_samples_from_settings(s: dict, which: str) -> int:
-    from qcar_jax.sweep.config import _samples
+    from qcar_jax.sweep.config import samples_of
 
     fs = s["fs"]
     if which == "id":
-        return _samples(s["id"]["duration_s"], s["id"]["excitation"], fs, 60.0)
-    return _samples(s["duration_s"], s["control"]["desired"], fs, 600.0)
+        return samples_of(s["id"]["duration_s"], s["id"]["excitation"], fs, 60.0)
+    return samples_of(s["duration_s"], s["control"]["desired"], fs, 600.0)

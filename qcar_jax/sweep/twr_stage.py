@@ -34,7 +34,7 @@ import numpy as np
 
 from qcar_jax.sweep import recorded, signals_np
 from qcar_jax.sweep.config import Sweep, SweepError, run_samples
-from qcar_jax.sweep.stages import PATHS, Batch, Phase, _derived, _Keyed, _per_path
+from qcar_jax.sweep.stages import PATHS, Batch, Keyed, Phase, derive_columns, put_per_path
 
 __all__ = ["TwrStage", "twr_settings"]
 
@@ -69,7 +69,7 @@ class TwrStage:
             except ValueError as exc:
                 raise SweepError("twr", str(exc).removeprefix("twr config ")) from None
         cols = {p: sweep.column(p) for p in ("seed", "plant", "control")}
-        self.groups = _Keyed()
+        self.groups = Keyed()
         self.specs = []
         gid = []
         for i in range(len(sweep)):
@@ -153,16 +153,16 @@ class TwrStage:
         n = len(self.cfgs)
         last = r["n_iter"] - 1
         rows: dict[str, np.ndarray] = {}
-        _per_path(rows, "", "rms_error_pct", r["iter_rms_error_pct"][np.arange(n), last])
-        _per_path(rows, "", "db_reduction", r["iter_db_reduction"][np.arange(n), last])
-        _per_path(rows, "", "convergence_time_s", r["convergence_rig_time_s"])
-        _per_path(rows, "", "wiener_rms_error_pct", np.full((n, 2), np.nan))
-        _per_path(rows, "", "coherence_band_mean", r["coherence_band_mean"])
+        put_per_path(rows, "", "rms_error_pct", r["iter_rms_error_pct"][np.arange(n), last])
+        put_per_path(rows, "", "db_reduction", r["iter_db_reduction"][np.arange(n), last])
+        put_per_path(rows, "", "convergence_time_s", r["convergence_rig_time_s"])
+        put_per_path(rows, "", "wiener_rms_error_pct", np.full((n, 2), np.nan))
+        put_per_path(rows, "", "coherence_band_mean", r["coherence_band_mean"])
         rows["rig_time_s"] = r["iter_rig_time_s"][np.arange(n), last]
         rows["n_iter"] = r["n_iter"].astype(int)
         rows["drive_rms"] = r["iter_drive_rms"][np.arange(n), last]
         rows["diverged"] = r["diverged"].astype(bool)
-        _derived(rows)
+        derive_columns(rows)
         return rows
 
     def trace(self, i: int) -> dict:

@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qcar_jax import fxlms, lms, plant
+from qcar_jax import checks, fxlms, lms, plant
 from qcar_jax.spec import stepsize
 
 METRICS = ("final_window", "time_weighted")
@@ -130,8 +130,8 @@ def id_run(hyper, x, y, n_taps: int, *, normalized: bool = False, eps: float = 1
 
     Returns ``(weights (2, n_taps), error (n, 2))``.
     """
-    n_taps = lms.check_n_taps(n_taps)
-    dtype = lms.float_dtype(x, y, hyper["log_mu_n"])
+    n_taps = checks.check_n_taps(n_taps)
+    dtype = checks.float_dtype(x, y, hyper["log_mu_n"])
     x = jnp.asarray(x, dtype)
     y = jnp.asarray(y, dtype)
     mu_n = jnp.exp(jnp.asarray(hyper["log_mu_n"], dtype))
@@ -206,7 +206,7 @@ def control_run(hyper, desired, dss: plant.StateSpace, models, *, n_taps: int, d
 
     Returns ``(error (n, 2), desired_delayed (n, 2), drive (n,), filtered_reference_power (2,))``.
     """
-    dtype = lms.float_dtype(desired, models, hyper["log_mu_n"])
+    dtype = checks.float_dtype(desired, models, hyper["log_mu_n"])
     desired = jnp.asarray(desired, dtype)
     models = jnp.asarray(models, dtype)
     ref = jnp.asarray(hyper.get("reference", jnp.array([0.0, 1.0])), dtype)
