@@ -89,6 +89,11 @@ def _records(run_dir):
 
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
+    import jax
+
+    # this pytest process runs on ONE CPU device whatever ran before: start JAX's backend now,
+    # before `qcar sweep` (in-process) would make one device per core (use_cpu_cores)
+    assert len(jax.devices("cpu")) == 1 or "force_host_platform_device_count" in os.environ.get("XLA_FLAGS", "")
     tmp = tmp_path_factory.mktemp("scaling")
     path = tmp / "sweep.yaml"
     path.write_text(yaml.safe_dump(SWEEP, sort_keys=False))
