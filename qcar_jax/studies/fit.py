@@ -175,10 +175,8 @@ def load_rig_log(path, *, input_delay: int = 1, states=("identify",)) -> Recordi
     phase; all rows when none is in those states); of these, the longest run of consecutive
     sample numbers without lost samples is used.
     """
-    try:
-        from qcar_jax.rig import log as rig_log
-    except ImportError:  # pragma: no cover - the rig package is part of the project
-        raise ValueError(f"DATA {path!r}: no rig-log reader (qcar_jax.rig.log) is installed; give a CSV") from None
+    from qcar_jax.rig import log as rig_log
+
     try:
         ld = rig_log.read_log(path)
     except ValueError as exc:

@@ -65,15 +65,13 @@ def _kernel_block(fn, window: int) -> int:
 
 
 def _kernels():
-    try:
-        from qcar_jax import kernels
-    except ImportError:  # pragma: no cover - the kernels are part of the package
-        return None
+    from qcar_jax import kernels
+
     return kernels
 
 
 def _use_kernel(mode: str, eligible: bool, tap_samples: float) -> bool:
-    if mode == "scan" or not eligible or _kernels() is None:
+    if mode == "scan" or not eligible:
         return False
     return mode == "fast" or tap_samples >= KERNEL_MIN_TAP_SAMPLES
 
