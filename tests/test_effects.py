@@ -566,5 +566,7 @@ def test_calibration_metrics_and_report_formatting():
     text = calibrate.report_markdown(res)
     assert "| control 15 Hz (Table 4) | unsprung | 8.4 | 9.00 | 36.2 | 36.0 | 4.3 | 4.0 |" in text
     assert "| ID (Table 3) | unsprung | 2.3 | 2.00 | 16.9 | 2.0 | 7.3 | 1.0 |" in text
-    assert calibrate._json_safe({"a": [math.inf, 1.0]}) == {"a": [None, 1.0]}
+    from qcar_jax.common.io import strict_json
+
+    assert strict_json({"a": [math.inf, 1.0, np.float32(2.0)], "b": np.array([np.nan])}) == {"a": [None, 1.0, 2.0], "b": [None]}
     assert calibrate.plant_variants()["ideal"].is_linear

@@ -14,7 +14,7 @@ import sys
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "plant": ("qcar_jax.cli.plant", "print the quarter-car model, its resonances, and a Bode plot"),
-    "calibrate-rig": ("qcar_jax.studies.calibrate", "rig-like plant vs the thesis' rig (Tables 3-5) and robust selection; write report.md, results.json"),
+    "calibrate-rig": ("qcar_jax.cli.calibrate_rig", "rig-like plant vs the thesis' rig (Tables 3-5) and robust selection; write report.md, results.json"),
     "tune": ("qcar_jax.tune.command", "tune a sweep's step sizes etc. by gradient descent (optax Adam, multi-start); write best.yaml"),
     "reproduce": ("qcar_jax.studies.reproduce", "rerun the thesis simulation study (ID + FxLMS control); write results.json, report.md, figures"),
     "sweep": ("qcar_jax.cli.sweep", "run a YAML-defined vectorised sweep; write results.csv, summary.json, best.yaml, plots"),
@@ -22,7 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "rig-sim-server": ("qcar_jax.cli.rig_sim_server", "play the simulated rig over UDP on 127.0.0.1 (for qcar rig --backend udp)"),
     "rig-log": ("qcar_jax.cli.rig_log", "summarize a rig log: RMS errors, dB reductions, timing, faults; plot"),
     "compare": ("qcar_jax.studies.compare", "FxLMS vs the industry batch method (TWR/RPC FRF-inverse iteration): error vs rig time"),
-    "fit-plant": ("qcar_jax.studies.fit", "fit m_s, m_u, k_s, k_u, c_s to recorded input/acceleration data"),
+    "fit-plant": ("qcar_jax.cli.fit_plant", "fit m_s, m_u, k_s, k_u, c_s to recorded input/acceleration data"),
 }
 
 

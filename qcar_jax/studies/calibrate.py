@@ -27,8 +27,6 @@ and writes ``report.md`` + ``results.json`` with our numbers next to Tables 3–
 
 from __future__ import annotations
 
-import argparse
-import os
 import time
 
 THESIS = {
@@ -124,24 +122,6 @@ def plant_variants() -> dict:
             noise_rms_g=0.01,
         ),
     }
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--out",
-        default="calibration",
-        metavar="DIR",
-        help="output folder for report.md and results.json (default: calibration)",
-    )
-    p.add_argument(
-        "--quick",
-        action="store_true",
-        help="short signals and a one-point grid (a smoke run, seconds to a minute)",
-    )
-    p.add_argument("--seed", type=int, default=0, help="random seed of all signals (default 0)")
-    p.add_argument(
-        "--no-robust", action="store_true", help="skip the robust-selection study (criterion 3)"
-    )
 
 
 # ---------------------------------------------------------------------------- pieces
@@ -495,36 +475,3 @@ def report_markdown(res: dict) -> str:
         "Rig-like effects: " + ", ".join(f"{k}={v}" for k, v in res["effects"]["rig"].items())
     )
     return "\n".join(lines) + "\n"
-
-
-def _json_safe(obj):
-    """inf/nan → None (strict JSON), recursively."""
-    import math
-
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_safe(v) for v in obj]
-    return obj
-
-
-def run(args) -> int:
-    from qcar_jax.common.io import write_json_atomic, write_text_atomic
-
-    if not 0 <= args.seed < 2**32:
-        raise ValueError(f"--seed must be in [0, 2**32), got {str(args.seed)[:40]}")
-    if os.path.exists(args.out) and not os.path.isdir(args.out):
-        raise ValueError(f"--out {args.out}: exists and is not a directory")
-    cfg = QUICK if args.quick else FULL
-    os.makedirs(args.out, exist_ok=True)
-    res = calibrate(cfg, seed=args.seed, robust_study=not args.no_robust)
-    text = report_markdown(res)
-    write_json_atomic(os.path.join(args.out, "results.json"), _json_safe(res))
-    write_text_atomic(os.path.join(args.out, "report.md"), text)
-    print(text)
-    print(
-        f"wrote {os.path.join(args.out, 'report.md')} and results.json ({res['runtime_s']:.0f} s)"
-    )
-    return 0

@@ -919,19 +919,17 @@ def run_comparison(cfg: dict, *, quick: bool = False, log=print) -> dict:
 
 
 def _jsonable(obj):
-    import numpy as np
+    """compare.json's content: the result without its large arrays, in strict JSON."""
+    from qcar_jax.common.io import strict_json
 
-    if isinstance(obj, dict):
-        return {k: _jsonable(v) for k, v in obj.items() if k not in ("final_drive", "final_weights", "frf")}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    if isinstance(obj, np.generic):
-        return _jsonable(obj.item())
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
+    def drop_arrays(o):
+        if isinstance(o, dict):
+            return {k: drop_arrays(v) for k, v in o.items() if k not in ("final_drive", "final_weights", "frf")}
+        if isinstance(o, (list, tuple)):
+            return [drop_arrays(v) for v in o]
+        return o
+
+    return strict_json(drop_arrays(obj))
 
 
 def run(args) -> int:
