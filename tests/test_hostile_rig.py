@@ -225,15 +225,15 @@ def _settings_text(**edits):
 
 
 SETTINGS_CASES = {
-    "n_taps-1e9": (lambda p: p.write_text(_settings_text(**{"control.n_taps": 1_000_000_000})), "control.n_taps: must be an integer in [1, 20000]"),
-    "n_taps-400-digits": (lambda p: p.write_text(_settings_text(**{"control.n_taps": 10**400})), "control.n_taps: must be an integer in [1, 20000]"),
+    "n_taps-1e9": (lambda p: p.write_text(_settings_text(**{"control.n_taps": 1_000_000_000})), "control.n_taps: must be an integer >= 1 and <= 20000, got 1000000000"),
+    "n_taps-400-digits": (lambda p: p.write_text(_settings_text(**{"control.n_taps": 10**400})), "control.n_taps: must be an integer >= 1 and <= 20000, got an integer of 1329 bits"),
     "id-n_taps-1e9": (lambda p: p.write_text(_settings_text(**{"identification.n_taps": 10**9})), "identification.n_taps"),
     "delay-ge-n_taps": (lambda p: p.write_text(_settings_text(**{"control.delay": 128})), "control.delay: must be < control.n_taps = 128"),
     "delay-1e6": (lambda p: p.write_text(_settings_text(**{"control.delay": 10**6})), "control.delay"),
-    "fs-1e9": (lambda p: p.write_text(_settings_text(fs=1e9)), "fs: must be <= 20000"),
-    "duration-1e9": (lambda p: p.write_text(_settings_text(**{"identification.duration_s": 1e9})), "identification.duration_s: must be <= 3600"),
-    "filter-order": (lambda p: p.write_text(_settings_text(**{"identification.excitation.filters": [{"order": 10**6, "cutoff_hz": 60}]})), "filters[0].order"),
-    "rms-inf": (lambda p: p.write_text(_settings_text().replace("rms: 0.05", "rms: .inf")), "identification.excitation.rms: must be a finite number"),
+    "fs-1e9": (lambda p: p.write_text(_settings_text(fs=1e9)), "fs: must be a number > 0 and <= 20000, got 1000000000"),
+    "duration-1e9": (lambda p: p.write_text(_settings_text(**{"identification.duration_s": 1e9})), "identification.duration_s: must be a number > 0 and <= 3600, got 1000000000"),
+    "filter-order": (lambda p: p.write_text(_settings_text(**{"identification.excitation.filters": [{"order": 10**6, "cutoff_hz": 60}]})), "identification.excitation.filters.0.order: must be an integer >= 1 and <= 16"),
+    "rms-inf": (lambda p: p.write_text(_settings_text().replace("rms: 0.05", "rms: .inf")), "identification.excitation.rms: must be a number > 0 and <= 10, got inf"),
     "typo": (lambda p: p.write_text(_settings_text().replace("delay:", "dealy:")), "control.dealy: unknown key (did you mean 'delay'?)"),
     "alias-bomb": (lambda p: p.write_text(_settings_text() + BOMB), "more than 100000 values"),  # 9**9 leaves, 1 kB of YAML
     "not-utf8": (lambda p: p.write_bytes(b"schema: qcar-rig-settings/1\nfs: 1000\n# \xff\xfe\n"), "not UTF-8 text"),

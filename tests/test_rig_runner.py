@@ -128,7 +128,7 @@ def test_models_given_skip_identification(tmp_path):
     y = np.array([car.step(0.0 if k == 0 else x[k - 1]) for k in range(5000)])
     from qcar_jax.rig import lms
 
-    st, _, _ = lms.run(x, y, lms.mu_from_normalized(np.array([0.2, 0.2]), 64, np.mean(x**2)), 64)
+    st, _, _ = lms.run(x, y, np.array([0.2, 0.2]) / (64 * np.mean(x**2)), 64)
     r, summ, log = run_sim(s, des, tmp_path, models=st.weights)
     assert summ["metrics"]["identify"] is None
     assert np.sum(log.column("state") == STATES.index("identify")) == 0

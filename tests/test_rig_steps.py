@@ -103,7 +103,7 @@ def test_lms_step_equals_plain_loop_and_jax(normalized, leakage):
     x = _excitation(n, 1)
     d = plant_numpy.simulate(plant_numpy.discretize(plant_numpy.continuous_ss(), FS), x)
     p_x = np.mean(x**2)
-    mu = np.array([0.3, 0.1]) if normalized else lms.mu_from_normalized(np.array([0.3, 0.1]), L, p_x)
+    mu = np.array([0.3, 0.1]) if normalized else np.array([0.3, 0.1]) / (L * p_x)
     state, y, e = lms.run(x, d, mu, L, normalized=normalized, leakage=leakage)
     W_ref, e_ref = _lms_loop(x, d, mu, L, normalized, leakage=leakage)
     scale = np.max(np.abs(W_ref))
@@ -173,7 +173,7 @@ def control_case():
     car = plant_numpy.LinearQuarterCar(FS)
     x = _excitation(6000, 4)
     y_id = np.array([car.step(0.0 if k == 0 else x[k - 1]) for k in range(x.shape[0])])  # rig timing
-    st, _, _ = lms.run(x, y_id, lms.mu_from_normalized(np.array([0.2, 0.2]), L, np.mean(x**2)), L)
+    st, _, _ = lms.run(x, y_id, np.array([0.2, 0.2]) / (L * np.mean(x**2)), L)
     models = st.weights
     desired = plant_numpy.simulated_desired(n, FS, np.random.default_rng(7))
     r = desired[:, 1]

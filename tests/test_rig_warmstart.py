@@ -98,7 +98,7 @@ def test_init_file_errors_name_the_key(tmp_path):
         Runner(small_settings(init="file", init_file="w.npz"), be, des, init_weights=np.zeros(5))
     with pytest.raises(ValueError, match=r"^control\.init_file: init: file needs a path"):
         small_settings(init="file")
-    with pytest.raises(ValueError, match=r"^control\.init: must be one of zeros \| wiener \| file"):
+    with pytest.raises(ValueError, match=r"^control\.init: must be one of \['zeros', 'wiener', 'file'\], got 'lsq'"):
         small_settings(init="lsq")
 
 

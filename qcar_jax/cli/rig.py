@@ -240,27 +240,29 @@ def clear_run_dir(out: str) -> None:
 def run(args) -> int:
     import numpy as np
 
-    from qcar_jax.spec import rig_settings as settings_mod
+    from qcar_jax.common import model_files
     from qcar_jax.common.io import write_json_atomic
+    from qcar_jax.common.plant_numpy import simulated_desired
     from qcar_jax.rig import backends
     from qcar_jax.rig.log import LOG_NAME
-    from qcar_jax.common.plant_numpy import simulated_desired
     from qcar_jax.rig.runner import RigError, Runner
     from qcar_jax.rig.wire import load_key
+    from qcar_jax.spec.rig_settings import RigSettings, init_file_path
 
     out = args.log or os.path.join("rig_runs", time.strftime("%Y%m%d-%H%M%S", time.gmtime()))
     existed = check_run_dir(out, args.overwrite)
-    s = settings_mod.load(args.settings)
+    spec = RigSettings.from_rig(args.settings)  # errors name the file and the key
+    s = spec.to_rig()
     fs = s["fs"]
     options = _options(args)
     check_range("--noise-g", args.noise_g, 0.0, 10.0)
     init_weights = None
     if s["control"]["init"] == "file":  # relative to the settings file's folder
-        init_weights = settings_mod.load_controller(settings_mod.init_file_path(args.settings, s["control"]["init_file"]),
-                                                    s["control"]["n_taps"])
+        init_weights = model_files.load_controller(init_file_path(args.settings, s["control"]["init_file"]),
+                                                   s["control"]["n_taps"])
     models = None
     if args.models:
-        models = settings_mod.load_models(args.models, s["identification"]["n_taps"])
+        models = model_files.load_models(args.models, s["identification"]["n_taps"])
     desired_src = args.desired or ("synthetic" if args.backend == "sim" else None)
     if desired_src is None:
         raise ValueError(f"--desired FILE is required with --backend {args.backend} (or --desired synthetic)")
@@ -295,7 +297,7 @@ def run(args) -> int:
 
     try:
         runner = Runner(  # validates the plan (raises ValueError) before anything is written
-            s, backend, desired, options, models=models, log_path=os.path.join(out, LOG_NAME), init_weights=init_weights,
+            spec, backend, desired, options, models=models, log_path=os.path.join(out, LOG_NAME), init_weights=init_weights,
             log_header={"command": "qcar rig", "settings_file": os.path.abspath(args.settings), "desired": desired_src, "backend_name": args.backend},
         )
     except ValueError as exc:
@@ -308,7 +310,7 @@ def run(args) -> int:
         clear_run_dir(out)
     else:
         os.makedirs(out)
-    settings_mod.dump(s, os.path.join(out, "settings.yaml"))
+    spec.dump(os.path.join(out, "settings.yaml"))
     if not args.quiet:
         pl = runner.plan
         print(f"qcar rig: backend {args.backend}{f' ({pacing})' if args.backend == 'sim' else ''}, log {out}")
@@ -326,13 +328,9 @@ def run(args) -> int:
     except RigError as exc:  # an error in the loop: the command was ramped to zero, the log finished
         error, summary = exc, exc.summary
     if getattr(runner, "models", None) is not None:
-        settings_mod.dump_models(os.path.join(out, "models.npz"), runner.models)
+        model_files.dump_models(os.path.join(out, "models.npz"), runner.models)
     if getattr(runner, "controller", None) is not None:
-        from qcar_jax.common.io import atomic_path
-
-        with atomic_path(os.path.join(out, "controller.npz")) as tmp:
-            with open(tmp, "wb") as fh:
-                np.savez(fh, weights=runner.controller)
+        model_files.dump_controller(os.path.join(out, "controller.npz"), runner.controller)
     if summary is not None:
         summary["log"] = os.path.join(out, LOG_NAME)
         write_json_atomic(os.path.join(out, "summary.json"), summary)

@@ -16,7 +16,7 @@ FxLMS (any variant) adapts from an initial controller W₀ ``(n_taps,)`` [m/s pe
   weights ``c`` default to ``1 / P̄_i`` (relative errors, P̄ the desired's mean square); with
   the raw steps μ_i of eq 23 they make W₀ its fixed point under exact models;
 * ``file`` — W₀ from an ``.npz`` holding ``weights (n_taps,)`` (``controller.npz`` of
-  ``qcar rig``, ``best_controller.npz`` of ``qcar sweep``; :func:`qcar_jax.spec.rig_settings.load_controller`).
+  ``qcar rig``, ``best_controller.npz`` of ``qcar sweep``; :func:`qcar_jax.common.model_files.load_controller`).
 
 numpy/scipy only (no JAX): the sweep, ``qcar compare`` and the numpy rig runner share it.
 """
@@ -25,8 +25,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from qcar_jax.common.wiener import Floors
+from qcar_jax.common.model_files import load_controller
 from qcar_jax.common.validation import fir_output
+from qcar_jax.common.wiener import Floors
 
 __all__ = ["INITS", "check_init", "reference_of", "step_path_weights", "wiener_controller", "initial_controller"]
 
@@ -104,7 +105,5 @@ def initial_controller(init: str, n_taps: int, *, init_file=None, models=None, d
     if init == "wiener":
         return wiener_controller(models, desired, n_taps, delay, reference=reference, path_weights=path_weights)
     if init == "file":
-        from qcar_jax.spec.rig_settings import load_controller
-
         return load_controller(init_file, n_taps)
     raise ValueError(f"init must be one of {' | '.join(INITS)}, got {init!r}")

@@ -23,7 +23,7 @@ from typing import NamedTuple
 import numpy as np
 from scipy.linalg import blas as _blas
 
-__all__ = ["LMSState", "init", "step", "run", "copy_state", "mu_from_normalized"]
+__all__ = ["LMSState", "init", "step", "run", "copy_state"]
 
 
 def _rank1_in_place():
@@ -44,14 +44,6 @@ class LMSState(NamedTuple):
     weights: np.ndarray
     taps: np.ndarray
     pos: int
-
-
-def mu_from_normalized(mu_n, n_taps: int, power):
-    """Raw step ``μ = μ_n / (n_taps · power)`` (``power``: mean square of the LMS input)."""
-    power = np.asarray(power, dtype=float)
-    if n_taps < 1 or not np.all(power > 0):
-        raise ValueError(f"mu_from_normalized needs n_taps >= 1 and power > 0, got {n_taps}, {power}")
-    return np.asarray(mu_n, dtype=float) / (n_taps * power)
 
 
 def init(n_taps: int, n_paths: int = 2, w0=None, dtype=np.float64) -> LMSState:

@@ -9,13 +9,16 @@ States (``STATES`` in :mod:`qcar_jax.rig.log`):
 * **idle** — command 0 for ``idle_s``.
 * **identify** — shaped noise per ``identification.excitation`` (ramped in and out over
   ``ramp_s``), LMS/NLMS on both paths. The raw step is ``μ = μ_n / (n_taps · P_x)`` with
-  ``P_x`` the mean square of the excitation actually played (ramps included). The LMS pairs
+  ``P_x`` the mean square of the excitation actually played (ramps included)
+  (:meth:`qcar_jax.spec.rig_settings.IdSettings.raw_steps`, the one conversion of
+  :mod:`qcar_jax.spec.stepsize`). The LMS pairs
   the excitation written at tick k with the sample read at tick k, so the models include the
   rig's sample delay.
 * **hold** — weights frozen, command held (it decays with the drift removal). Meanwhile the
   filtered reference of the desired signal through the identified models is computed in
   slices (``P_f,i``: the powers measured on *this* rig; whitening filters when prewhitened);
-  the control steps are ``μ_i = μ_n,i / (n_taps · P_f,i)``.
+  the control steps are ``μ_i = μ_n,i / (n_taps · P_f,i)``
+  (:meth:`qcar_jax.spec.rig_settings.ControlSettings.raw_steps`).
 * **control** — FxLMS (``control.variant``) on the desired response (ramped in over
   ``ramp_s``), step multipliers from ``control.mu_schedule``.
 * **ramp_down** — weights frozen; the displacement command is faded to zero by a raised
@@ -58,12 +61,12 @@ import time
 
 import numpy as np
 
-from qcar_jax.spec import stepsize
 from qcar_jax.common.io import short_repr
-from qcar_jax.rig import fxlms, lms
-from qcar_jax.spec import schedules
-from qcar_jax.rig.log import STATES, LogWriter
 from qcar_jax.common.plant_numpy import shaped_noise
+from qcar_jax.rig import fxlms, lms
+from qcar_jax.rig.log import STATES, LogWriter
+from qcar_jax.spec import schedules, stepsize
+from qcar_jax.spec.rig_settings import RigSettings
 
 __all__ = ["RigOptions", "Runner", "RigError", "Plan", "FAULTS", "STOP_SIGNALS", "min_desired_samples", "IDLE", "IDENTIFY", "HOLD", "CONTROL", "RAMP_DOWN", "STOPPED"]
 
@@ -224,7 +227,9 @@ class Runner:
     """Drive one rig run.
 
     Args:
-      settings: validated ``qcar-rig-settings/1`` mapping (:func:`qcar_jax.spec.rig_settings.load`).
+      settings: the rig settings: a :class:`~qcar_jax.spec.rig_settings.RigSettings`, or a
+        ``qcar-rig-settings/1`` mapping (read through ``RigSettings.from_rig``; ``self.settings``
+        is its normalised mapping, ``self.spec`` the typed form).
       backend: a :class:`qcar_jax.rig.backends.Backend` (opened and closed by :meth:`run`).
       desired: ``(n, 2)`` [sprung, unsprung] desired response in G at ``fs``.
       options: :class:`RigOptions`.
@@ -238,7 +243,8 @@ class Runner:
 
     def __init__(self, settings: dict, backend, desired, options: RigOptions | None = None, models=None, log_path=None,
                  log_header: dict | None = None, init_weights=None):
-        self.settings = settings
+        self.spec = RigSettings.from_rig(settings)
+        self.settings = settings = self.spec.to_rig()
         self.backend = backend
         self.options = options or RigOptions()
         self.log_path = None if log_path is None else os.fspath(log_path)
@@ -263,8 +269,6 @@ class Runner:
             raise ValueError(f"desired must have shape (n, 2) [sprung, unsprung] in G, got {desired.shape}")
         if not np.all(np.isfinite(desired)):
             raise ValueError("desired contains non-finite values")
-        if ctrl["delay"] >= ctrl["n_taps"]:
-            raise ValueError(f"control.delay: must be < control.n_taps = {ctrl['n_taps']}, got {ctrl['delay']}")
         n_min = min_desired_samples(s)
         if desired.shape[0] < n_min:
             raise ValueError(f"desired: {desired.shape[0]} samples is too short; at least {n_min} samples ({n_min / fs:g} s at {fs:g} Hz): "
@@ -296,8 +300,7 @@ class Runner:
             env = _ramp_in(n_id, n_ramp) * _ramp_in(n_id, n_ramp)[::-1]
             exc = exc * env
             p_x = float(np.mean(exc[:n_id_adapt] ** 2))
-            mun = np.array([ident["mu_normalized"]["sprung"], ident["mu_normalized"]["unsprung"]])
-            mu_id = mun if ident["normalized"] else lms.mu_from_normalized(mun, ident["n_taps"], p_x)
+            mu_id = self.spec.identification.raw_steps(p_x)
         n_c = int(round((o.control_duration_s if o.control_duration_s is not None else desired.shape[0] / fs) * fs))
         if n_c < 1:
             raise ValueError("control duration must be at least one sample")
@@ -340,10 +343,7 @@ class Runner:
 
     def _steps(self, power) -> np.ndarray:
         """Raw control steps μ ``(2,)`` for filtered-reference powers ``power`` (eq 23's units)."""
-        ctrl = self.settings["control"]
-        mun = np.array([ctrl["mu_normalized"]["sprung"], ctrl["mu_normalized"]["unsprung"]])
-        pbar = None if ctrl["power_normalization"] is None else self.plan.desired_power
-        return np.asarray(stepsize.raw_step(mun, ctrl["n_taps"], power, pbar), float)
+        return self.spec.control.raw_steps(power, self.plan.desired_power)
 
     # ------------------------------------------------------------------ signals
     def request_stop(self, signum=signal.SIGINT) -> None:

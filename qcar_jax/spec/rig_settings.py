@@ -1,17 +1,25 @@
-"""The rig-settings schema ``qcar-rig-settings/1``: load, validate and dump ``best.yaml``.
+"""The rig-settings file ``best.yaml`` (schema ``qcar-rig-settings/1``) as typed settings.
 
-A sweep writes the settings it selected (``dump``); the rig runner reads them (``load``).
+:class:`RigSettings` (frozen dataclasses: :class:`IdSettings`, :class:`ControlSettings` with a
+:class:`~qcar_jax.spec.stepsize.StepSize` each, :class:`TunedAt`, :class:`Provenance`) is the
+one form: ``RigSettings.from_rig(mapping_or_path)`` reads a file (or its mapping) and
+``.to_rig()`` gives the mapping a file holds (``.dump(path)`` writes it). A sweep and ``qcar
+tune`` build one from the configuration they selected; ``qcar rig`` reads one. ``load`` /
+``loads`` / ``validate`` / ``dump`` / ``dumps`` are the mapping forms of the same two steps.
 Pure python + yaml + numpy (no JAX), so ``qcar rig`` stays light. Every error is a
-``ValueError`` whose message starts with the dotted YAML path of the offending key.
+:class:`~qcar_jax.spec.schema.SpecError` (a ``ValueError``) whose message starts with the full
+dotted key of the offending value and says what is allowed; the checks a sweep makes on the
+same settings hold here too (:mod:`qcar_jax.spec.fields`; ``control.delay < control.n_taps``,
+``identification.n_taps`` at most the identification data).
 
-Layout (``validate`` fills the defaults marked *default*)::
+Layout (defaults marked *default*)::
 
     schema: qcar-rig-settings/1
     fs: 1000.0                                  # Hz
     identification:
       excitation: {filters: [{order: 4, cutoff_hz: 60}], rms: 0.05}  # rms road velocity, m/s
       n_taps: 150
-      mu_normalized: {sprung: 0.2, unsprung: 0.2}   # mu = mu_n / (n_taps * P_x)
+      mu_normalized: {sprung: 0.2, unsprung: 0.2}   # mu = mu_n / (n_taps * P_x); one number: both paths
       normalized: false                         # default; true = NLMS (mu_n is the NLMS step)
       leakage: 0.0                              # default
       duration_s: 60.0                          # default
@@ -22,7 +30,7 @@ Layout (``validate`` fills the defaults marked *default*)::
       reference: unsprung                       # default; unsprung | sprung | [w_s, w_u]
       n_taps: 350
       delay: 115                                # samples
-      mu_normalized: {sprung: 0.01, unsprung: 0.2}  # mu_i = mu_n,i / (n_taps * P_f,i)
+      mu_normalized: {sprung: 0.01, unsprung: 0.2}  # mu_i = mu_n,i / (n_taps * P_f,i); one number: both paths
       mu_schedule: constant                     # default; or an optax schedule {name: {args}}
                                                 # (seconds forms: transition_s, ...; see rig.schedules)
       leakage: 0.0                              # default
@@ -40,29 +48,48 @@ Layout (``validate`` fills the defaults marked *default*)::
     provenance: {sweep: name, sweep_sha256: hex, package_version: 0.1.0, created: ISO-8601}
 
 ``best_models.npz`` beside ``best.yaml`` holds ``models`` ``(2, L_id)`` [sprung, unsprung]
-(:func:`load_models` / :func:`dump_models`).
+(:func:`qcar_jax.common.model_files.load_models` / ``dump_models``, re-exported here).
 """
-
 from __future__ import annotations
 
-import difflib
+import copy
+import dataclasses
 import io
-import math
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 import yaml
 
-from qcar_jax.common.io import atomic_path, read_bytes_bounded, read_text_bounded, short_repr
-from qcar_jax.spec import schedules
+from qcar_jax.common.io import atomic_path, read_text_bounded, short_repr
+from qcar_jax.common.model_files import (  # the model / controller files beside best.yaml (re-exported)
+    MAX_MODELS_BYTES,
+    MODELS_FILE,
+    dump_controller,
+    dump_models,
+    load_controller,
+    load_models,
+)
 from qcar_jax.common.validation import DEFAULT_VALIDATION_S
+from qcar_jax.common.warmstart import INITS
+from qcar_jax.spec import schedules
+from qcar_jax.spec.fields import Filters, Steps
+from qcar_jax.spec.schema import (
+    REQUIRED,
+    Bool,
+    Ctx,
+    Custom,
+    Number,
+    Section,
+    SpecError,
+    Str,
+    join_key,
+)
+from qcar_jax.spec.stepsize import PATHS, StepSize
 
 SCHEMA = "qcar-rig-settings/1"
-PATHS = ("sprung", "unsprung")
 REFERENCES = ("unsprung", "sprung")
-MODELS_FILE = "best_models.npz"
 
 # Bounds: every size is checked before anything is allocated from it.
 MAX_FS_HZ = 20_000.0  # the rig loop is a python loop: 1 kHz, with room to spare
@@ -73,11 +100,18 @@ MAX_FILTER_ORDER = 16
 MAX_FILTERS = 8
 MAX_RMS_M_S = 10.0  # excitation rms road velocity
 MAX_SETTINGS_BYTES = 1 << 20  # a settings file is a few hundred bytes
-MAX_MODELS_BYTES = 64 << 20
 MAX_VALUES = 100_000  # values in one settings mapping (YAML aliases can repeat a node)
 
 __all__ = [
     "SCHEMA",
+    "ControlSettings",
+    "Excitation",
+    "Filter",
+    "IdSettings",
+    "PowerNormalization",
+    "Provenance",
+    "RigSettings",
+    "TunedAt",
     "validate",
     "load",
     "loads",
@@ -86,143 +120,262 @@ __all__ = [
     "example",
     "load_models",
     "dump_models",
+    "load_controller",
+    "dump_controller",
     "init_file_path",
     "models_path",
     "MAX_TAPS",
     "MAX_FS_HZ",
     "MAX_DURATION_S",
     "MAX_RUN_SAMPLES",
+    "MAX_MODELS_BYTES",
+    "MODELS_FILE",
 ]
 
-_TOP_KEYS = ("schema", "fs", "identification", "control", "tuned_at", "metrics", "provenance")
-_ID_KEYS = ("excitation", "n_taps", "mu_normalized", "normalized", "leakage", "duration_s", "validation_s",
-            "validation_excitation")
-_CTRL_KEYS = (
-    "variant",
-    "reference",
-    "n_taps",
-    "delay",
-    "mu_normalized",
-    "mu_schedule",
-    "leakage",
-    "power_normalization",
-    "drive_limit",
-    "init",
-    "init_file",
-)
-_TUNED_KEYS = ("excitation_power", "filtered_reference_power", "desired_power")
+
+# --------------------------------------------------------------------------- the typed settings
+@dataclasses.dataclass(frozen=True)
+class Filter:
+    """One Butterworth section of the excitation's shaping; ``btype`` None: not written (low)."""
+
+    order: int
+    cutoff_hz: float
+    btype: str | None = None
+
+    def to_rig(self) -> dict:
+        out = {"order": int(self.order), "cutoff_hz": float(self.cutoff_hz)}
+        if self.btype is not None:
+            out["btype"] = self.btype
+        return out
+
+
+@dataclasses.dataclass(frozen=True)
+class Excitation:
+    """Shaped white noise: a cascade of ``filters`` (at least one), scaled to ``rms`` m/s of road velocity."""
+
+    filters: tuple[Filter, ...]
+    rms: float
+
+    @classmethod
+    def from_rig(cls, m: Mapping) -> Excitation:
+        return cls(tuple(Filter(f["order"], f["cutoff_hz"], f.get("btype")) for f in m["filters"]), m["rms"])
+
+    def to_rig(self) -> dict:
+        return {"filters": [f.to_rig() for f in self.filters], "rms": float(self.rms)}
+
+
+@dataclasses.dataclass(frozen=True)
+class IdSettings:
+    """``identification``: LMS (or NLMS) of both paths on shaped noise, then a validation segment."""
+
+    excitation: Excitation
+    n_taps: int
+    step: StepSize  # mu_normalized: mu = mu_n / (n_taps * P_x), or the NLMS step itself
+    normalized: bool = False  # NLMS
+    leakage: float = 0.0
+    duration_s: float = 60.0  # adapting [s]
+    validation_s: float = DEFAULT_VALIDATION_S  # then the models held fixed on fresh noise [s]
+    validation_excitation: Excitation | None = None  # its shaping (None: the excitation's)
+
+    def raw_steps(self, excitation_power) -> np.ndarray:
+        """Raw steps ``(2,)`` [sprung, unsprung] for the excitation's mean square P_x [(m/s)²]."""
+        return np.asarray(self.step.raw(self.n_taps, excitation_power, nlms=self.normalized), float)
+
+    def to_rig(self) -> dict:
+        v = self.validation_excitation
+        return {
+            "excitation": self.excitation.to_rig(),
+            "validation_s": float(self.validation_s),
+            "validation_excitation": None if v is None else v.to_rig(),
+            "n_taps": int(self.n_taps),
+            "mu_normalized": self.step.to_mapping(),
+            "normalized": bool(self.normalized),
+            "leakage": float(self.leakage),
+            "duration_s": float(self.duration_s),
+        }
+
+
+@dataclasses.dataclass(frozen=True)
+class PowerNormalization:
+    """The FxLMS error divided by max(P_env,k, floor): ``floor`` [G²] or ``floor_ratio`` (of P̄);
+    the envelope's low-pass ``cutoff_hz`` / ``order`` (None: not written, the defaults 0.3 Hz / 2)."""
+
+    floor: float | None = None
+    floor_ratio: float | None = None
+    cutoff_hz: float | None = None
+    order: int | None = None
+
+    def to_rig(self) -> dict:
+        out = {k: getattr(self, k) for k in ("floor", "floor_ratio") if getattr(self, k) is not None}
+        if self.cutoff_hz is not None:
+            out["cutoff_hz"] = float(self.cutoff_hz)
+        if self.order is not None:
+            out["order"] = int(self.order)
+        return out
+
+
+@dataclasses.dataclass(frozen=True)
+class ControlSettings:
+    """``control``: FxLMS (``variant``) from ``init`` on the desired response."""
+
+    n_taps: int
+    delay: int  # samples, < n_taps
+    step: StepSize  # mu_normalized: mu_i = mu_n,i [* P̄_i] / (n_taps * P_f,i)
+    variant: str = "fxlms"
+    reference: str | tuple[float, float] = "unsprung"  # a path, or [w_sprung, w_unsprung]
+    mu_schedule: Any = "constant"  # "constant" or {schedule: {args}} (qcar_jax.spec.schedules)
+    leakage: float = 0.0
+    power_normalization: PowerNormalization | None = None
+    drive_limit: float | None = None  # m/s of road velocity
+    init: str = "zeros"  # zeros | wiener | file (qcar_jax.common.warmstart)
+    init_file: str | None = None  # init: file only; relative to the settings file's folder
+
+    def raw_steps(self, filtered_reference_power, desired_power=None) -> np.ndarray:
+        """Raw steps ``(2,)`` for the filtered references' mean squares P_f,i (and, power-normalised,
+        the desired responses' P̄_i [G²], which the step then refers to)."""
+        pbar = None if self.power_normalization is None else desired_power
+        return np.asarray(self.step.raw(self.n_taps, filtered_reference_power, pbar), float)
+
+    def to_rig(self) -> dict:
+        ref = self.reference if isinstance(self.reference, str) else [float(w) for w in self.reference]
+        return {
+            "variant": self.variant,
+            "reference": ref,
+            "n_taps": int(self.n_taps),
+            "delay": int(self.delay),
+            "mu_normalized": self.step.to_mapping(),
+            "mu_schedule": copy.deepcopy(self.mu_schedule),
+            "leakage": float(self.leakage),
+            "power_normalization": None if self.power_normalization is None else self.power_normalization.to_rig(),
+            "drive_limit": None if self.drive_limit is None else float(self.drive_limit),
+            "init": self.init,
+            "init_file": self.init_file,
+        }
+
+
+def _paths(values) -> dict | None:
+    return None if values is None else {p: float(v) for p, v in zip(PATHS, values)}
+
+
+@dataclasses.dataclass(frozen=True)
+class TunedAt:
+    """The signal powers of the simulation the settings were tuned on (None: not recorded)."""
+
+    excitation_power: float | None = None  # (m/s)²
+    filtered_reference_power: tuple[float, float] | None = None  # [sprung, unsprung]
+    desired_power: tuple[float, float] | None = None  # G² [sprung, unsprung]
+
+    def to_rig(self) -> dict:
+        out: dict[str, Any] = {}
+        if self.excitation_power is not None:
+            out["excitation_power"] = float(self.excitation_power)
+        for key in ("filtered_reference_power", "desired_power"):
+            if getattr(self, key) is not None:
+                out[key] = _paths(getattr(self, key))
+        return out
+
+
 _PROV_KEYS = ("sweep", "sweep_sha256", "package_version", "created")
 
 
-# --------------------------------------------------------------------------- helpers
+@dataclasses.dataclass(frozen=True)
+class Provenance:
+    """Where the settings come from (None: not recorded)."""
+
+    sweep: str | None = None
+    sweep_sha256: str | None = None
+    package_version: str | None = None
+    created: str | None = None  # ISO-8601 UTC
+
+    def to_rig(self) -> dict:
+        return {k: getattr(self, k) for k in _PROV_KEYS if getattr(self, k) is not None}
 
 
-def _fail(where: str, msg: str):
-    raise ValueError(f"{where}: {msg}")
+@dataclasses.dataclass(frozen=True)
+class RigSettings:
+    """The rig-settings file ``qcar-rig-settings/1``: checked on construction (a
+    :class:`~qcar_jax.spec.schema.SpecError` naming the dotted key)."""
+
+    fs: float  # Hz
+    identification: IdSettings
+    control: ControlSettings
+    tuned_at: TunedAt | None = None
+    metrics: Mapping | None = None  # name -> number | string | bool | null
+    provenance: Provenance | None = None
+    _rig: dict = dataclasses.field(init=False, repr=False, compare=False)
+
+    def __post_init__(self):
+        object.__setattr__(self, "_rig", _validate(self._mapping()))
+
+    # ---- the file's form
+    @classmethod
+    def from_rig(cls, source) -> RigSettings:
+        """From a ``best.yaml`` path (errors name the file) or its mapping (errors name the key)."""
+        if isinstance(source, RigSettings):
+            return source
+        if isinstance(source, (str, os.PathLike)):
+            path = os.fspath(source)
+            text = read_text_bounded(path, MAX_SETTINGS_BYTES)  # (its errors name the file)
+            return _with_source(path, lambda: cls._of_valid(_validate(_parse(text))))
+        return cls._of_valid(_validate(source))
+
+    def to_rig(self) -> dict:
+        """The mapping ``best.yaml`` holds: canonical key order, defaults filled, plain python values."""
+        return copy.deepcopy(self._rig)
+
+    def dumps(self) -> str:
+        """The YAML text of :meth:`to_rig`."""
+        buf = io.StringIO()
+        buf.write(f"# rig settings ({SCHEMA}); read by `qcar rig --settings FILE`\n")
+        yaml.safe_dump(self.to_rig(), buf, sort_keys=False, default_flow_style=None, width=100)
+        return buf.getvalue()
+
+    def dump(self, path: str | os.PathLike) -> None:
+        """Write :meth:`dumps` to ``path`` atomically."""
+        text = self.dumps()
+        with atomic_path(path) as tmp:
+            with open(tmp, "w", encoding="utf-8") as fh:
+                fh.write(text)
+
+    def replace(self, **changes) -> RigSettings:
+        """A copy with fields replaced (checked again)."""
+        return dataclasses.replace(self, **changes)
+
+    # ---- internals
+    def _mapping(self) -> dict:
+        out: dict[str, Any] = {"schema": SCHEMA, "fs": self.fs, "identification": self.identification.to_rig(),
+                               "control": self.control.to_rig()}
+        if self.tuned_at is not None:
+            out["tuned_at"] = self.tuned_at.to_rig()
+        if self.metrics is not None:
+            out["metrics"] = dict(self.metrics)
+        if self.provenance is not None:
+            out["provenance"] = self.provenance.to_rig()
+        return out
+
+    @classmethod
+    def _of_valid(cls, m: dict) -> RigSettings:
+        """From a validated mapping."""
+        i, c = m["identification"], m["control"]
+        ve = i["validation_excitation"]
+        ident = IdSettings(Excitation.from_rig(i["excitation"]), i["n_taps"], StepSize.of(i["mu_normalized"]),
+                           i["normalized"], i["leakage"], i["duration_s"], i["validation_s"],
+                           None if ve is None else Excitation.from_rig(ve))
+        pn = c["power_normalization"]
+        ref = c["reference"] if isinstance(c["reference"], str) else tuple(c["reference"])
+        ctrl = ControlSettings(c["n_taps"], c["delay"], StepSize.of(c["mu_normalized"]), c["variant"], ref,
+                               c["mu_schedule"], c["leakage"], None if pn is None else PowerNormalization(**pn),
+                               c["drive_limit"], c["init"], c["init_file"])
+        t = m.get("tuned_at")
+        tuned = None if t is None else TunedAt(
+            t.get("excitation_power"),
+            None if "filtered_reference_power" not in t else tuple(t["filtered_reference_power"][p] for p in PATHS),
+            None if "desired_power" not in t else tuple(t["desired_power"][p] for p in PATHS))
+        p = m.get("provenance")
+        return cls(m["fs"], ident, ctrl, tuned, m.get("metrics"), None if p is None else Provenance(**p))
 
 
-def _mapping(obj, where: str) -> Mapping:
-    if not isinstance(obj, Mapping):
-        _fail(where, f"must be a mapping, got {type(obj).__name__} {short_repr(obj)}")
-    return obj
-
-
-def _check_keys(obj: Mapping, allowed: Sequence[str], where: str, required: Sequence[str] = ()) -> None:
-    for key in obj:
-        if key not in allowed:
-            name = str(key) if len(str(key)) <= 60 else str(key)[:57] + "..."
-            near = difflib.get_close_matches(name, allowed, n=1)
-            hint = f" (did you mean {near[0]!r}?)" if near else ""
-            _fail(f"{where}.{name}" if where else name, f"unknown key{hint}; allowed: {', '.join(allowed)}")
-    for key in required:
-        if key not in obj:
-            _fail(f"{where}.{key}" if where else str(key), "missing required key")
-
-
-def _number(obj, where: str, *, positive=False, nonnegative=False, allow_none=False, maximum=None):
-    if obj is None and allow_none:
-        return None
-    if isinstance(obj, bool) or not isinstance(obj, (int, float, np.integer, np.floating)):
-        _fail(where, f"must be a number, got {short_repr(obj)}")
-    try:
-        val = float(obj)
-    except OverflowError:  # an integer beyond float range
-        val = math.inf
-    if not math.isfinite(val):
-        _fail(where, f"must be a finite number, got {short_repr(obj)}")
-    if positive and not val > 0:
-        _fail(where, f"must be > 0, got {short_repr(obj)}")
-    if nonnegative and not val >= 0:
-        _fail(where, f"must be >= 0, got {short_repr(obj)}")
-    if maximum is not None and val > maximum:
-        _fail(where, f"must be <= {maximum:g}, got {short_repr(obj)}")
-    return val
-
-
-def _integer(obj, where: str, *, minimum: int, maximum: int | None = None):
-    allowed = f"an integer >= {minimum}" if maximum is None else f"an integer in [{minimum}, {maximum}]"
-    if isinstance(obj, bool) or not isinstance(obj, (int, np.integer)):
-        if isinstance(obj, (float, np.floating)) and math.isfinite(obj) and float(obj).is_integer():
-            obj = int(obj)
-        else:
-            _fail(where, f"must be {allowed}, got {short_repr(obj)}")
-    if int(obj) < minimum or (maximum is not None and int(obj) > maximum):
-        _fail(where, f"must be {allowed}, got {short_repr(obj)}")
-    return int(obj)
-
-
-def _bool(obj, where: str) -> bool:
-    if not isinstance(obj, (bool, np.bool_)):
-        _fail(where, f"must be true or false, got {short_repr(obj)}")
-    return bool(obj)
-
-
-def _per_path(obj, where: str, *, positive=False, nonnegative=True) -> dict:
-    """{sprung: x, unsprung: y}; a single number is accepted for both paths."""
-    if not isinstance(obj, Mapping):
-        val = _number(obj, where, positive=positive, nonnegative=nonnegative)
-        return {"sprung": val, "unsprung": val}
-    _check_keys(obj, PATHS, where, required=PATHS)
-    return {p: _number(obj[p], f"{where}.{p}", positive=positive, nonnegative=nonnegative) for p in PATHS}
-
-
-def _filters(obj, where: str, fs: float) -> list:
-    if not isinstance(obj, Sequence) or isinstance(obj, (str, bytes)):
-        _fail(where, f"must be a list of filter specs {{order, cutoff_hz[, btype]}}, got {short_repr(obj)}")
-    if len(obj) > MAX_FILTERS:
-        _fail(where, f"at most {MAX_FILTERS} filter sections, got {len(obj)}")
-    out = []
-    for i, spec in enumerate(obj):
-        w = f"{where}[{i}]"
-        spec = _mapping(spec, w)
-        _check_keys(spec, ("order", "cutoff_hz", "btype"), w, required=("order", "cutoff_hz"))
-        order = _integer(spec["order"], f"{w}.order", minimum=1, maximum=MAX_FILTER_ORDER)
-        cutoff = _number(spec["cutoff_hz"], f"{w}.cutoff_hz", positive=True)
-        if not cutoff < fs / 2:
-            _fail(f"{w}.cutoff_hz", f"must be in (0, fs/2) = (0, {fs / 2:g}) Hz, got {cutoff!r}")
-        btype = spec.get("btype", "low")
-        if not isinstance(btype, str) or btype not in ("low", "high"):
-            _fail(f"{w}.btype", f"must be 'low' or 'high', got {short_repr(btype)}")
-        item = {"order": order, "cutoff_hz": cutoff}
-        if "btype" in spec:
-            item["btype"] = btype
-        out.append(item)
-    return out
-
-
-def _reference(obj, where: str):
-    if isinstance(obj, str):
-        if obj not in REFERENCES:
-            _fail(where, f"must be 'unsprung', 'sprung' or a [w_sprung, w_unsprung] list, got {short_repr(obj)}")
-        return obj
-    if isinstance(obj, Sequence) and not isinstance(obj, (str, bytes)) and len(obj) == 2:
-        w = [_number(v, f"{where}[{i}]") for i, v in enumerate(obj)]
-        if w[0] == 0 and w[1] == 0:
-            _fail(where, "mixing weights must not both be zero")
-        return w
-    _fail(where, f"must be 'unsprung', 'sprung' or a [w_sprung, w_unsprung] list, got {short_repr(obj)}")
-
-
+# --------------------------------------------------------------------------- the schema (validator kit)
 def _plain(obj, budget=None):
     """numpy scalars / arrays / tuples -> plain python for yaml.safe_dump.
 
@@ -248,161 +401,231 @@ def _plain(obj, budget=None):
     return obj
 
 
-# --------------------------------------------------------------------------- public API
+def _schema(value, path, ctx):
+    if value != SCHEMA:
+        raise SpecError(path, f"must be {SCHEMA!r}, got {short_repr(value)}")
+    return SCHEMA
 
 
+def _fs(value, path, ctx: Ctx):
+    """``fs`` [Hz]; the filters and cutoffs after it are checked against it (``ctx.fs``)."""
+    ctx.fs = Number(gt=0, le=MAX_FS_HZ)(value, path, ctx)
+    return ctx.fs
+
+
+def _path_values(value, path, ctx) -> dict:
+    """``{sprung: x, unsprung: y}`` (each >= 0); one number is both paths'."""
+    v = Steps(ge=0)(value, path, ctx)
+    return dict(v) if isinstance(v, Mapping) else {p: v for p in PATHS}
+
+
+def _variant(value, path, ctx):
+    if not isinstance(value, str) or not value.strip():
+        raise SpecError(path, f"must be a non-empty string such as 'fxlms' or 'modified', got {short_repr(value)}")
+    return value
+
+
+def _reference(value, path, ctx):
+    allowed = "'unsprung', 'sprung' or a [w_sprung, w_unsprung] list"
+    if isinstance(value, str):
+        if value not in REFERENCES:
+            raise SpecError(path, f"must be {allowed}, got {short_repr(value)}")
+        return value
+    if isinstance(value, list) and len(value) == 2:
+        w = [Number()(v, join_key(path, i), ctx) for i, v in enumerate(value)]
+        if w[0] == 0 and w[1] == 0:
+            raise SpecError(path, "mixing weights must not both be zero")
+        return w
+    raise SpecError(path, f"must be {allowed}, got {short_repr(value)}")
+
+
+def _schedule(value, path, ctx):
+    try:
+        return schedules.check(value, path)
+    except SpecError:
+        raise
+    except ValueError as exc:  # schedules.check names the key: "control.mu_schedule.x.y: ..."
+        where, _, rest = str(exc).partition(": ")
+        raise SpecError(where, rest) from None
+
+
+_PN = Section({"floor": Number(None, gt=0, nullable=True), "floor_ratio": Number(None, gt=0, nullable=True),
+               "cutoff_hz": Number(None, gt=0, nullable=True), "order": Number(None, integer=True, ge=1, le=MAX_FILTER_ORDER, nullable=True)})
+
+
+def _power_normalization(value, path, ctx):
+    if value is None:
+        return None
+    pn = _PN(value, path, ctx)
+    given = [k for k in ("floor", "floor_ratio") if pn[k] is not None]
+    if len(given) != 1:
+        raise SpecError(path, "give exactly one of floor (G^2) or floor_ratio (a fraction of the desired response's mean "
+                              f"square), got {short_repr(value)}")
+    if pn["cutoff_hz"] is not None and not pn["cutoff_hz"] < ctx.fs / 2:
+        raise SpecError(join_key(path, "cutoff_hz"), f"must be below fs/2 = {ctx.fs / 2:g} Hz, got {pn['cutoff_hz']:g}")
+    out = {given[0]: pn[given[0]]}
+    out.update({k: pn[k] for k in ("cutoff_hz", "order") if k in value and pn[k] is not None})
+    return out
+
+
+def _init_file(value, path, ctx):
+    if value is not None and not (isinstance(value, str) and value):
+        raise SpecError(path, f"must be a path to an .npz holding 'weights', or null, got {short_repr(value)}")
+    return value
+
+
+def _metrics(value, path, ctx):
+    if value is None:
+        return None
+    if not isinstance(value, Mapping):
+        raise SpecError(path, f"must be a mapping name -> number, got {short_repr(value)}")
+    out = {}
+    for key, val in value.items():
+        if not (val is None or isinstance(val, (bool, str, int, float))):  # NaN / inf allowed: a metric may be undefined
+            raise SpecError(join_key(path, key), f"must be a number, string, bool or null, got {short_repr(val)}")
+        out[str(key)] = val
+    return out
+
+
+def _provenance(value, path, ctx):
+    if value is None:
+        return None
+    p = Section({k: Custom(lambda v, w, c: v, None) for k in _PROV_KEYS})(value, path, ctx)
+    out = {}
+    for key in _PROV_KEYS:
+        if key in value:
+            val = p[key]
+            if not isinstance(val, (str, int, float)) or isinstance(val, bool):
+                raise SpecError(join_key(path, key), f"must be a string, got {short_repr(val)}")
+            out[key] = str(val)
+    return out
+
+
+def _required(section: Section) -> Section:
+    section.default = REQUIRED
+    return section
+
+
+def _excitation(nullable=False) -> Section:
+    """Shaped noise ``{filters, rms}`` (rms road velocity, m/s): the sweep's filter check, the rig's bounds."""
+    return Section({"filters": Filters(max_order=MAX_FILTER_ORDER, max_sections=MAX_FILTERS, fill_btype=False),
+                    "rms": Number(gt=0, le=MAX_RMS_M_S)}, nullable=nullable)
+
+
+def _id_check(out, raw, path, ctx):
+    n = out["duration_s"] * ctx.fs
+    if n > MAX_RUN_SAMPLES:
+        raise SpecError(join_key(path, "duration_s"), f"duration_s x fs must be at most {MAX_RUN_SAMPLES} samples, "
+                                                      f"got {out['duration_s']:g} s at {ctx.fs:g} Hz")
+    if out["n_taps"] > round(n):
+        raise SpecError(join_key(path, "n_taps"), f"must be at most the identification data, duration_s x fs = {round(n)} "
+                                                  f"samples, got {out['n_taps']}")
+
+
+def _control_check(out, raw, path, ctx):
+    if out["init"] == "file" and out["init_file"] is None:
+        raise SpecError(join_key(path, "init_file"), "init: file needs a path to an .npz holding 'weights'")
+    if out["init"] != "file" and out["init_file"] is not None:
+        raise SpecError(join_key(path, "init_file"), f"only with init: file (init is {out['init']!r})")
+    if out["delay"] >= out["n_taps"]:
+        raise SpecError(join_key(path, "delay"), f"must be < control.n_taps = {out['n_taps']} (a causal FIR of n taps places "
+                                                 f"the delayed inverse at lags 0..n-1), got {out['delay']}")
+
+
+_SETTINGS = Section({
+    "schema": Custom(_schema),
+    "fs": Custom(_fs),
+    # (the key order of the file as written)
+    "identification": _required(Section({
+        "excitation": _required(_excitation()),
+        "validation_s": Number(DEFAULT_VALIDATION_S, gt=0, le=MAX_DURATION_S),
+        "validation_excitation": _excitation(nullable=True),
+        "n_taps": Number(integer=True, ge=1, le=MAX_TAPS),
+        "mu_normalized": Custom(lambda v, p, c: _path_values(v, p, c)),
+        "normalized": Bool(False),
+        "leakage": Number(0.0, ge=0),
+        "duration_s": Number(60.0, gt=0, le=MAX_DURATION_S),
+    }, check=_id_check)),
+    "control": _required(Section({
+        "variant": Custom(_variant, "fxlms"),
+        "reference": Custom(_reference, "unsprung"),
+        "n_taps": Number(integer=True, ge=1, le=MAX_TAPS),
+        "delay": Number(integer=True, ge=0, le=MAX_TAPS),
+        "mu_normalized": Custom(lambda v, p, c: _path_values(v, p, c)),
+        "mu_schedule": Custom(_schedule, "constant"),
+        "leakage": Number(0.0, ge=0),
+        "power_normalization": Custom(_power_normalization, None),
+        "drive_limit": Number(None, gt=0, nullable=True),
+        "init": Str("zeros", choices=INITS),
+        "init_file": Custom(_init_file, None),
+    }, check=_control_check)),
+    "tuned_at": Section({"excitation_power": Number(None, ge=0, nullable=True),
+                         "filtered_reference_power": Custom(_path_values, None),
+                         "desired_power": Custom(_path_values, None)}, nullable=True),
+    "metrics": Custom(_metrics, None),
+    "provenance": Custom(_provenance, None),
+})
+
+
+def _validate(obj) -> dict:
+    """The normalised mapping of a settings mapping (defaults filled; absent optional parts dropped)."""
+    out = _SETTINGS(_plain(obj), "", Ctx())
+    if out["tuned_at"] is not None:
+        out["tuned_at"] = {k: v for k, v in out["tuned_at"].items() if v is not None}
+    return {k: v for k, v in out.items() if v is not None or k not in ("tuned_at", "metrics", "provenance")}
+
+
+def _parse(text: str):
+    try:
+        obj = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ValueError(f"not valid YAML: {' '.join(str(exc).split())[:300]}") from None
+    except (ValueError, RecursionError) as exc:  # e.g. an integer of more than 4300 digits, deep nesting
+        raise ValueError(f"not usable YAML: {short_repr(str(exc), 200)}") from None
+    if obj is None:
+        raise ValueError("empty settings file")
+    return obj
+
+
+def _with_source(source: str, fn):
+    """``fn()``, its ``ValueError`` prefixed with ``source`` (the file)."""
+    try:
+        return fn()
+    except ValueError as exc:
+        raise ValueError(f"{source}: {exc}") from None
+
+
+# --------------------------------------------------------------------------- mapping forms
 def validate(obj: Mapping) -> dict:
-    """Check a settings mapping against ``qcar-rig-settings/1``; return a normalised copy.
+    """Check a settings mapping against ``qcar-rig-settings/1``; return a normalised copy
+    (:meth:`RigSettings.from_rig` then :meth:`RigSettings.to_rig`).
 
     Defaults are filled in, numbers become python floats/ints, ``mu_normalized`` given as one
-    number becomes ``{sprung: x, unsprung: x}``. Raises ``ValueError`` naming the dotted key.
+    number becomes ``{sprung: x, unsprung: x}``. Raises ``SpecError`` naming the dotted key.
     """
-    obj = _mapping(_plain(obj), "settings")
-    _check_keys(obj, _TOP_KEYS, "", required=("schema", "fs", "identification", "control"))
-    if obj["schema"] != SCHEMA:
-        _fail("schema", f"must be {SCHEMA!r}, got {short_repr(obj['schema'])}")
-    fs = _number(obj["fs"], "fs", positive=True, maximum=MAX_FS_HZ)
-    out: dict[str, Any] = {"schema": SCHEMA, "fs": fs}
-
-    ident = _mapping(obj["identification"], "identification")
-    _check_keys(ident, _ID_KEYS, "identification", required=("excitation", "n_taps", "mu_normalized"))
-    val_exc = ident.get("validation_excitation")
-    out["identification"] = {
-        "excitation": _excitation(ident["excitation"], "identification.excitation", fs),
-        "validation_s": _number(ident.get("validation_s", DEFAULT_VALIDATION_S), "identification.validation_s",
-                                positive=True, maximum=MAX_DURATION_S),
-        "validation_excitation": None if val_exc is None else _excitation(val_exc, "identification.validation_excitation", fs),
-        "n_taps": _integer(ident["n_taps"], "identification.n_taps", minimum=1, maximum=MAX_TAPS),
-        "mu_normalized": _per_path(ident["mu_normalized"], "identification.mu_normalized"),
-        "normalized": _bool(ident.get("normalized", False), "identification.normalized"),
-        "leakage": _number(ident.get("leakage", 0.0), "identification.leakage", nonnegative=True),
-        "duration_s": _number(ident.get("duration_s", 60.0), "identification.duration_s", positive=True, maximum=MAX_DURATION_S),
-    }
-    if out["identification"]["duration_s"] * fs > MAX_RUN_SAMPLES:
-        _fail("identification.duration_s", f"duration_s x fs must be at most {MAX_RUN_SAMPLES} samples, got {out['identification']['duration_s']:g} s at {fs:g} Hz")
-
-    ctrl = _mapping(obj["control"], "control")
-    _check_keys(ctrl, _CTRL_KEYS, "control", required=("n_taps", "delay", "mu_normalized"))
-    variant = ctrl.get("variant", "fxlms")
-    if not isinstance(variant, str) or not variant.strip():
-        _fail("control.variant", f"must be a non-empty string such as 'fxlms' or 'modified', got {short_repr(variant)}")
-    pn = ctrl.get("power_normalization", None)
-    if pn is not None:
-        w = "control.power_normalization"
-        pn = _mapping(pn, w)
-        _check_keys(pn, ("floor", "floor_ratio", "cutoff_hz", "order"), w)
-        given = [k for k in ("floor", "floor_ratio") if pn.get(k) is not None]
-        if len(given) != 1:
-            _fail(w, f"give exactly one of floor (G^2) or floor_ratio (a fraction of the desired response's mean square), got {short_repr(pn)}")
-        out_pn = {given[0]: _number(pn[given[0]], f"{w}.{given[0]}", positive=True)}
-        if "cutoff_hz" in pn:
-            out_pn["cutoff_hz"] = _number(pn["cutoff_hz"], f"{w}.cutoff_hz", positive=True)
-            if not out_pn["cutoff_hz"] < fs / 2:
-                _fail(f"{w}.cutoff_hz", f"must be below fs/2 = {fs / 2:g} Hz, got {pn['cutoff_hz']!r}")
-        if "order" in pn:
-            out_pn["order"] = _integer(pn["order"], f"{w}.order", minimum=1, maximum=MAX_FILTER_ORDER)
-        pn = out_pn
-    out["control"] = {
-        "variant": variant,
-        "reference": _reference(ctrl.get("reference", "unsprung"), "control.reference"),
-        "n_taps": _integer(ctrl["n_taps"], "control.n_taps", minimum=1, maximum=MAX_TAPS),
-        "delay": _integer(ctrl["delay"], "control.delay", minimum=0, maximum=MAX_TAPS),
-        "mu_normalized": _per_path(ctrl["mu_normalized"], "control.mu_normalized"),
-        "mu_schedule": schedules.check(ctrl.get("mu_schedule", "constant"), "control.mu_schedule"),
-        "leakage": _number(ctrl.get("leakage", 0.0), "control.leakage", nonnegative=True),
-        "power_normalization": pn,
-        "drive_limit": _number(ctrl.get("drive_limit", None), "control.drive_limit", positive=True, allow_none=True),
-        "init": ctrl.get("init", "zeros"),
-        "init_file": ctrl.get("init_file", None),
-    }
-    from qcar_jax.common.warmstart import check_init
-
-    check_init(out["control"]["init"], out["control"]["init_file"], "control")
-    if out["control"]["delay"] >= out["control"]["n_taps"]:
-        _fail("control.delay", f"must be < control.n_taps = {out['control']['n_taps']} (a causal FIR of n taps places the delayed inverse at lags 0..n-1), got {out['control']['delay']}")
-
-    if obj.get("tuned_at") is not None:
-        t = _mapping(obj["tuned_at"], "tuned_at")
-        _check_keys(t, _TUNED_KEYS, "tuned_at")
-        tuned = {}
-        if "excitation_power" in t:
-            tuned["excitation_power"] = _number(t["excitation_power"], "tuned_at.excitation_power", nonnegative=True)
-        for key in ("filtered_reference_power", "desired_power"):
-            if key in t:
-                tuned[key] = _per_path(t[key], f"tuned_at.{key}")
-        out["tuned_at"] = tuned
-    if obj.get("metrics") is not None:
-        m = _mapping(obj["metrics"], "metrics")
-        metrics = {}
-        for key, val in m.items():
-            if isinstance(val, (bool, str)) or val is None:
-                metrics[str(key)] = val
-            elif isinstance(val, (int, float)):
-                metrics[str(key)] = val  # NaN / inf allowed: a metric may be undefined
-            else:
-                _fail(f"metrics.{key}", f"must be a number, string, bool or null, got {short_repr(val)}")
-        out["metrics"] = metrics
-    if obj.get("provenance") is not None:
-        p = _mapping(obj["provenance"], "provenance")
-        _check_keys(p, _PROV_KEYS, "provenance")
-        prov = {}
-        for key in _PROV_KEYS:
-            if key in p:
-                val = p[key]
-                if not isinstance(val, (str, int, float)) or isinstance(val, bool):
-                    _fail(f"provenance.{key}", f"must be a string, got {short_repr(val)}")
-                prov[key] = str(val)
-        out["provenance"] = prov
-    return out
+    return RigSettings.from_rig(obj).to_rig()
 
 
 def loads(text: str, source: str = "<settings>") -> dict:
     """Parse and validate YAML text. ``source`` names the file in error messages."""
-    try:
-        obj = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise ValueError(f"{source}: not valid YAML: {' '.join(str(exc).split())[:300]}") from None
-    except (ValueError, RecursionError) as exc:  # e.g. an integer of more than 4300 digits, deep nesting
-        raise ValueError(f"{source}: not usable YAML: {short_repr(str(exc), 200)}") from None
-    if obj is None:
-        raise ValueError(f"{source}: empty settings file")
-    try:
-        return validate(obj)
-    except ValueError as exc:
-        raise ValueError(f"{source}: {exc}") from None
+    return _with_source(source, lambda: RigSettings.from_rig(_parse(text)).to_rig())
 
 
 def load(path: str | os.PathLike) -> dict:
     """Read and validate ``best.yaml`` (a regular UTF-8 file of at most ``MAX_SETTINGS_BYTES``).
 
     Raises ``FileNotFoundError`` / ``ValueError``, naming the file."""
-    path = os.fspath(path)
-    return loads(read_text_bounded(path, MAX_SETTINGS_BYTES), source=path)
+    return RigSettings.from_rig(os.fspath(path)).to_rig()
 
 
-def dumps(settings: Mapping) -> str:
-    """Validated settings as YAML text (canonical key order, defaults filled in)."""
-    s = validate(settings)
-    buf = io.StringIO()
-    buf.write(f"# rig settings ({SCHEMA}); read by `qcar rig --settings FILE`\n")
-    yaml.safe_dump(s, buf, sort_keys=False, default_flow_style=None, width=100)
-    return buf.getvalue()
+def dumps(settings) -> str:
+    """Validated settings (a mapping or :class:`RigSettings`) as YAML text (canonical key order, defaults filled in)."""
+    return RigSettings.from_rig(settings).dumps()
 
 
-def dump(settings: Mapping, path: str | os.PathLike) -> None:
+def dump(settings, path: str | os.PathLike) -> None:
     """Validate and write ``settings`` to ``path`` atomically (nothing written on error)."""
-    text = dumps(settings)
-    with atomic_path(path) as tmp:
-        with open(tmp, "w", encoding="utf-8") as fh:
-            fh.write(text)
-
-
-def _excitation(value, where: str, fs: float) -> dict:
-    """Shaped noise ``{filters, rms}`` (rms road velocity, m/s)."""
-    exc = _mapping(value, where)
-    _check_keys(exc, ("filters", "rms"), where, required=("filters", "rms"))
-    return {"filters": _filters(exc["filters"], f"{where}.filters", fs),
-            "rms": _number(exc["rms"], f"{where}.rms", positive=True, maximum=MAX_RMS_M_S)}
+    RigSettings.from_rig(settings).dump(path)
 
 
 def example() -> dict:
@@ -442,86 +665,3 @@ def init_file_path(settings_path: str | os.PathLike, init_file: str) -> str:
 def models_path(settings_path: str | os.PathLike) -> str:
     """``best_models.npz`` beside a settings file."""
     return os.path.join(os.path.dirname(os.path.abspath(settings_path)), MODELS_FILE)
-
-
-def _load_npz_array(path, key: str, max_values: int) -> np.ndarray:
-    """Array ``key`` of an ``.npz`` as float64 (bounded read, no pickles; errors name the file)."""
-    import zipfile
-
-    path = os.fspath(path)
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"no {key} file {path}")
-    data = read_bytes_bounded(path, MAX_MODELS_BYTES)
-    try:
-        z = np.load(io.BytesIO(data), allow_pickle=False)
-    except (OSError, EOFError, ValueError, zipfile.BadZipFile) as exc:
-        raise ValueError(f"{path}: not a readable .npz file: {short_repr(str(exc), 120)}") from None
-    if not isinstance(z, np.lib.npyio.NpzFile):
-        raise ValueError(f"{path}: not a .npz archive (expected an array named {key!r})")
-    with z:
-        if key not in z.files:
-            raise ValueError(f"{path}: no array {key!r} (found {short_repr(z.files)})")
-        info = z.zip.getinfo(f"{key}.npy")
-        if info.file_size > 8 * max_values + 4096:
-            raise ValueError(f"{path}: array {key!r} is {info.file_size} bytes uncompressed; at most {max_values} float64 values")
-        try:
-            raw = z[key]
-        except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
-            why = "an object array (pickled Python objects are not loaded)" if "allow_pickle" in str(exc) else short_repr(str(exc), 120)
-            raise ValueError(f"{path}: array {key!r} cannot be read: {why}") from None
-        if raw.dtype.kind not in "iuf":
-            raise ValueError(f"{path}: array {key!r} must hold real numbers (float64), got dtype {raw.dtype}")
-        return np.asarray(raw, dtype=float)
-
-
-def load_models(path: str | os.PathLike, n_taps: int | None = None) -> np.ndarray:
-    """``models`` ``(2, L_id)`` float64 [sprung, unsprung] from an ``.npz``.
-
-    ``n_taps``: when given, the length must match (``identification.n_taps``). The file must be
-    a regular file of at most ``MAX_MODELS_BYTES``; arrays are loaded with
-    ``allow_pickle=False`` (an object array is an error naming the key and the file).
-    """
-    path = os.fspath(path)
-    models = _load_npz_array(path, "models", 2 * MAX_TAPS)
-    if models.ndim != 2 or models.shape[0] != 2:
-        raise ValueError(f"{path}: models must have shape (2, L_id) [sprung, unsprung], got {models.shape}")
-    if n_taps is not None and models.shape[1] != n_taps:
-        raise ValueError(f"{path}: models have {models.shape[1]} taps but identification.n_taps is {n_taps}")
-    if not np.all(np.isfinite(models)):
-        raise ValueError(f"{path}: models contain non-finite values")
-    return models
-
-
-def load_controller(path: str | os.PathLike, n_taps: int | None = None) -> np.ndarray:
-    """Controller ``weights`` ``(n_taps,)`` float64 [m/s per G] from an ``.npz`` (``controller.npz``
-    of ``qcar rig``, ``best_controller.npz`` of a sweep); ``n_taps`` must match when given
-    (``control.n_taps``). Same file rules as :func:`load_models`."""
-    path = os.fspath(path)
-    w = _load_npz_array(path, "weights", MAX_TAPS)
-    if w.ndim != 1:
-        raise ValueError(f"{path}: weights must have shape (n_taps,), got {w.shape}")
-    if n_taps is not None and w.shape[0] != n_taps:
-        raise ValueError(f"{path}: weights have {w.shape[0]} taps but control.n_taps is {n_taps}")
-    if not np.all(np.isfinite(w)):
-        raise ValueError(f"{path}: weights contain non-finite values")
-    return w
-
-
-def dump_controller(path: str | os.PathLike, weights) -> None:
-    """Write controller ``weights`` ``(n_taps,)`` to an ``.npz`` atomically."""
-    w = np.asarray(weights, dtype=float)
-    if w.ndim != 1:
-        raise ValueError(f"weights must have shape (n_taps,), got {w.shape}")
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as fh:
-            np.savez(fh, weights=w)
-
-
-def dump_models(path: str | os.PathLike, models) -> None:
-    """Write ``models`` ``(2, L_id)`` to an ``.npz`` atomically."""
-    models = np.asarray(models, dtype=float)
-    if models.ndim != 2 or models.shape[0] != 2:
-        raise ValueError(f"models must have shape (2, L_id) [sprung, unsprung], got {models.shape}")
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as fh:
-            np.savez(fh, models=models)

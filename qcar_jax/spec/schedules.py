@@ -17,7 +17,7 @@ import numpy as np
 
 from qcar_jax.common.io import short_repr
 
-__all__ = ["SCHEDULES", "check", "multipliers"]
+__all__ = ["SCHEDULES", "check", "multipliers", "rig_form", "sweep_form"]
 
 _SECONDS = {"transition_steps": "transition_s", "decay_steps": "decay_s", "warmup_steps": "warmup_s", "transition_begin": "transition_begin_s"}
 
@@ -112,6 +112,41 @@ def check(schedule, where: str = "control.mu_schedule"):
 
 
 MAX_LIST = 1000  # boundaries_s / scales entries
+
+
+def rig_form(schedule, where: str = "control.mu_schedule"):
+    """A sweep's validated ``mu_schedule`` in ``best.yaml``'s words, checked (:func:`check`;
+    ValueError naming ``where`` when the rig cannot run it).
+
+    An ``exponential_decay`` from 1 with its times in seconds is written with
+    ``end_value_ratio`` for ``end_value`` (the same value: the multiplier starts at 1); every
+    other schedule as it is (the rig runs every schedule a sweep may name, times in seconds
+    or in steps)."""
+    if schedule is None or schedule == "constant":
+        return "constant"
+    (name, args), = schedule.items()
+    if name == "exponential_decay" and args.get("init_value", 1.0) == 1.0 and "transition_steps" not in args \
+            and "transition_begin" not in args:
+        out = {"decay_rate": args["decay_rate"], "transition_s": args["transition_s"]}
+        for key in ("transition_begin_s", "staircase"):
+            if key in args:
+                out[key] = args[key]
+        if args.get("end_value") is not None:
+            out["end_value_ratio"] = args["end_value"]
+        schedule = {name: out}
+    return check(schedule, where)
+
+
+def sweep_form(schedule):
+    """The inverse of :func:`rig_form`: a ``best.yaml`` schedule as a sweep's ``mu_schedule``
+    (``end_value_ratio`` as ``end_value``, null arguments dropped)."""
+    if schedule is None or schedule == "constant":
+        return "constant"
+    (name, args), = schedule.items()
+    out = {k: v for k, v in args.items() if v is not None and k != "end_value_ratio"}
+    if args.get("end_value_ratio") is not None:
+        out["end_value"] = args["end_value_ratio"]
+    return {name: out}
 
 
 def _is_num(v) -> bool:
