@@ -32,6 +32,7 @@ from qcar_jax.common.io import (
     read_bytes_bounded,
     short_repr,
 )
+from qcar_jax.spec.fields import Filters
 from qcar_jax.spec.schema import (
     Bool,
     Ctx,
@@ -60,6 +61,7 @@ __all__ = [
     "load_sweep",
     "parse_memory",
     "parse_sweep",
+    "run_length",
     "split_path",
 ]
 
@@ -68,28 +70,14 @@ DEFAULT_MAX_CONFIGS = 100_000
 MAX_TAPS = 65_536  # FIR taps, delays (samples)
 MAX_RUN_SAMPLES = 100_000_000  # samples of one run (duration_s * fs): 27.8 h at 1 kHz
 MAX_FILTER_ORDER = 20
-DEFAULT_MU_RATIO_SPRUNG = 0.05  # normalised μ_n,sprung / μ_n,unsprung when not given (≈ thesis' raw 2)
 
 
 SweepError = SpecError  # the sweep's name for it (one class: every settings error is a SpecError)
 
 
 # --------------------------------------------------------------------------- composite settings
-def _filters(value, path, ctx: Ctx):
-    if not isinstance(value, list) or not value:
-        raise SweepError(path, f"must be a non-empty list of filter specs {{order, cutoff_hz, btype}}, got {short_repr(value)}")
-    spec = Section({
-        "order": Number(integer=True, ge=1, le=MAX_FILTER_ORDER),
-        "cutoff_hz": Number(gt=0, le=None),
-        "btype": Str("low", choices=("low", "high")),
-    })
-    out = []
-    for i, f in enumerate(value):
-        s = spec(f, join_key(path, i), ctx)
-        if not s["cutoff_hz"] < ctx.fs / 2:
-            raise SweepError(join_key(join_key(path, i), "cutoff_hz"), f"must be below fs/2 = {ctx.fs / 2:g} Hz, got {s['cutoff_hz']:g}")
-        out.append(s)
-    return out
+# the filter check best.yaml makes too (qcar_jax.spec.fields)
+_filters = Filters(max_order=MAX_FILTER_ORDER)
 
 
 def _file_path(value, path, ctx: Ctx) -> str:
@@ -1043,7 +1031,7 @@ def _check_combinations(sweep: Sweep) -> None:
 def _init_problems(inits, files, taps) -> list:
     """``control.init`` / ``control.init_file`` per configuration: a file exactly with ``init:
     file``, holding ``weights`` of ``control.n_taps`` taps (each distinct file read once)."""
-    from qcar_jax.spec.rig_settings import load_controller
+    from qcar_jax.common.model_files import load_controller
 
     out = []
     bad = np.array([(i == "file") != (f is not None) for i, f in zip(inits, files)])
@@ -1064,12 +1052,16 @@ def _init_problems(inits, files, taps) -> list:
     return out
 
 
-def _samples(duration, signal, fs, default_s) -> int:
-    if duration is not None:
-        return round(duration * fs)
+def run_length(duration_s, signal, fs: float, default_s: float) -> int:
+    """Samples of a run: ``duration_s``, else a recorded signal file's length, else ``default_s``."""
+    if duration_s is not None:
+        return round(duration_s * fs)
     if isinstance(signal, Mapping) and "file" in signal:
         return int(signal["n_samples"])
     return round(default_s * fs)
+
+
+_samples = run_length
 
 
 def run_samples(sweep: Sweep, i: int, which: str) -> int:

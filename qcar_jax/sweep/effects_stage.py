@@ -127,7 +127,7 @@ class _RigIdentifier:
         y = np.asarray(simulate_rig(pp, eff, jnp.asarray(x, self.dtype), self.fs, _key(spec["seed"], STREAM_ID_NOISE)), float)
         px = float(np.mean(x**2))
         mun = np.asarray(job.mu_normalized, float)
-        mu = mun if job.normalized else mun / (job.n_taps * px)
+        mu = job.raw_steps(px)
         res = _identify_full(x, y, mu, job, self.fs, self.dtype)
         return {"x": x, "y": y, "px": px, "mu": mu, "mu_normalized": mun, "res": res}
 

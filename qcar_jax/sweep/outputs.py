@@ -26,10 +26,8 @@ import os
 import re
 
 import numpy as np
-import yaml
 
 from qcar_jax.common.io import (
-    atomic_path,
     read_bytes_bounded,
     staged_outputs,
     write_json_atomic,
@@ -187,25 +185,17 @@ def _num(x):
     return x if math.isfinite(x) else None
 
 
-def _dump_settings(settings: dict, path: str, models, notes: list) -> None:
-    """best.yaml via :mod:`qcar_jax.spec.rig_settings` (validated), else a plain writer of the same schema."""
+def _dump_settings(settings, path: str, models) -> None:
+    """``best.yaml`` (``RigSettings.dump``: checked; a setting the rig cannot run is an error
+    naming best.yaml and the key, never an unchecked file) and ``best_models.npz``."""
+    from qcar_jax.common.model_files import dump_models
+
     try:
-        from qcar_jax.spec import rig_settings
-    except ImportError:  # pragma: no cover - the rig module is part of the package
-        rig_settings = None
-    if rig_settings is not None:
-        try:
-            rig_settings.dump(settings, path)
-            if models is not None:
-                rig_settings.dump_models(os.path.join(os.path.dirname(path), "best_models.npz"), models)
-            return
-        except ValueError as exc:
-            notes.append(f"best.yaml does not validate as qcar-rig-settings/1 ({exc}); written unvalidated")
-    text = "# rig settings (qcar-rig-settings/1)\n" + yaml.safe_dump(_plain(settings), sort_keys=False, default_flow_style=None, width=100)
-    write_text_atomic(path, text)
+        settings.dump(path)
+    except ValueError as exc:
+        raise ValueError(f"best.yaml: the selected configuration has no rig-settings form: {exc}") from None
     if models is not None:
-        with atomic_path(os.path.join(os.path.dirname(path), "best_models.npz")) as tmp, open(tmp, "wb") as fh:
-            np.savez(fh, models=np.asarray(models, float))
+        dump_models(os.path.join(os.path.dirname(path), "best_models.npz"), models)
 
 
 def _plain(o):
@@ -273,12 +263,13 @@ def _write_run_files(result, out_dir: str, *, plots: bool) -> dict:
     trace_s = time.perf_counter() - t_tr
     if best_i is not None and getattr(stage, "writes_rig_settings", True):
         settings = stage.rig_settings(best_i, traces[best_i])
-        settings["metrics"] = {k: v for k, v in _metrics_of(rows, best_i).items()
-                               if v is not None and k.startswith(_METRIC_PREFIXES)}
-        _dump_settings(settings, os.path.join(out_dir, "best.yaml"), traces[best_i].get("models"), notes)
+        notes += [n for n in getattr(stage, "notes", []) if n not in notes]  # what best.yaml cannot carry
+        settings = settings.replace(metrics={k: v for k, v in _metrics_of(rows, best_i).items()
+                                             if v is not None and k.startswith(_METRIC_PREFIXES)})
+        _dump_settings(settings, os.path.join(out_dir, "best.yaml"), traces[best_i].get("models"))
         files += ["best.yaml", "best_models.npz"]
         if traces[best_i].get("kind") == "control":  # its final controller: control.init: file on the rig
-            from qcar_jax.spec.rig_settings import dump_controller
+            from qcar_jax.common.model_files import dump_controller
 
             dump_controller(os.path.join(out_dir, "best_controller.npz"), traces[best_i]["weights"])
             files.append("best_controller.npz")

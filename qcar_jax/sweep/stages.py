@@ -14,8 +14,8 @@ signals once and every job names its group.
 
 Both expose ``rows()`` (the per-configuration columns of ``results.csv``), ``trace(i)``
 (a full re-run of configuration ``i`` with the algorithms module's one-call functions, for
-plots and ``best_models.npz``) and ``rig_settings(i, trace)`` (the ``qcar-rig-settings/1``
-mapping). A new stage (e.g. ``twr``) implements the same methods and registers in
+plots and ``best_models.npz``) and ``rig_settings(i, trace)`` (its ``best.yaml``, a
+:class:`~qcar_jax.spec.rig_settings.RigSettings`; :mod:`qcar_jax.sweep.rig_export`). A new stage (e.g. ``twr``) implements the same methods and registers in
 :mod:`qcar_jax.sweep.registry`.
 """
 
@@ -31,13 +31,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from qcar_jax import fxlms, lms, signals
+from qcar_jax.common import validation, warmstart, wiener
 from qcar_jax.spec import stepsize
-from qcar_jax.common import validation
-from qcar_jax.common import warmstart
-from qcar_jax.sweep import recorded, scan, sharding, signals_np
-from qcar_jax.common import wiener
+from qcar_jax.spec.rig_settings import RigSettings, TunedAt
+from qcar_jax.spec.stepsize import EQUAL, ScalarRule, StepSize
+from qcar_jax.sweep import recorded, rig_export, scan, sharding, signals_np
 from qcar_jax.sweep.accumulate import Accumulator, desired_window_sums, finish
-from qcar_jax.sweep.config import DEFAULT_MU_RATIO_SPRUNG, SCHEDULES, Sweep, _freeze, run_samples
+from qcar_jax.sweep.config import SCHEDULES, Sweep, _freeze, run_samples
 from qcar_jax.sweep.registry import ID_QUALITY_METRICS
 
 PATHS = ("sprung", "unsprung")
@@ -210,6 +210,10 @@ class IdJob:
     leakage: float
     schedule: object
 
+    def raw_steps(self, excitation_power) -> np.ndarray:
+        """Raw steps ``(2,)`` for the excitation's mean square (the NLMS step itself when normalized)."""
+        return np.asarray(StepSize(self.mu_normalized).raw(self.n_taps, excitation_power, nlms=self.normalized), float)
+
 
 class _IdRunner:
     """Runs a list of :class:`IdJob` as batches; results per job."""
@@ -301,10 +305,7 @@ class _IdRunner:
             C = len(jobs)
             mu = np.empty((C, 2))
             for c, j in enumerate(jobs):
-                job = self.jobs[j]
-                power = sig[local[self.gid[j]]][2]
-                mun = np.asarray(job.mu_normalized, float)
-                mu[c] = mun if job.normalized else mun / (job.n_taps * power)
+                mu[c] = self.jobs[j].raw_steps(sig[local[self.gid[j]]][2])
             jl = [self.jobs[j] for j in jobs]
             params = lms.LMSParams(
                 mu=jnp.asarray(mu, dtype),
@@ -404,15 +405,6 @@ def id_validation_spec(idc: dict, fs: float) -> dict:
     return {"n": max(1, round(idc["validation_s"] * fs)), "excitation": idc["validation_excitation"]}
 
 
-def rig_validation_settings(idc: dict) -> dict:
-    """``identification.validation_s`` / ``validation_excitation`` of best.yaml from a validated
-    ``id`` section (a recorded validation file has no rig form: null = the excitation's shaping)."""
-    v = idc["validation_excitation"]
-    return {"validation_s": float(idc["validation_s"]),
-            "validation_excitation": None if v is None or "file" in v
-            else {"filters": [dict(f) for f in v["filters"]], "rms": v["rms"]}}
-
-
 def id_validation_excitation(spec: dict, fs: float, x_id: np.ndarray) -> np.ndarray:
     """The validation excitation ``(n_v,)`` of an ID group: ``id.validation_excitation`` when
     given, else a new realisation of ``id.excitation``'s shaping (noise stream
@@ -444,9 +436,7 @@ def _id_jobs(sweep: Sweep, rows: list[int] | None = None):
                  "validation": val}
         gkey = _freeze(gspec)
         specs[gkey] = gspec
-        mun = idc["mu_normalized"]
-        mu2 = (mun["sprung"], mun["unsprung"]) if isinstance(mun, dict) else (mun, mun)
-        jobs.append(IdJob(gkey, n, idc["n_taps"], tuple(float(m) for m in mu2), bool(idc["normalized"]),
+        jobs.append(IdJob(gkey, n, idc["n_taps"], StepSize.of(idc["mu_normalized"]).values, bool(idc["normalized"]),
                           float(idc["eps"]), float(idc["leakage"]), idc["mu_schedule"]))
     return jobs, specs, fs
 
@@ -535,18 +525,17 @@ class IdStage(_StageBase):
         job = self.runner.jobs[i]
         x, d, px = self.runner.signals(job.group)
         mun = np.asarray(job.mu_normalized)
-        mu = mun if job.normalized else mun / (job.n_taps * px)
+        mu = job.raw_steps(px)
         res = _identify_full(x, d, mu, job, self.fs, self.dtype)
         fs = self.fs
         return {"kind": "id", "fs": fs, "input": x, "desired": d, "error": np.asarray(res.error, float),
                 "output": np.asarray(res.output, float), "models": np.asarray(res.weights, float),
                 "excitation_power": px, "mu": mu, "mu_normalized": mun}
 
-    def rig_settings(self, i: int, trace: dict) -> dict:
-        s = self.sweep.settings(i)
-        out = _settings_common(self.sweep, s, self.notes)
-        out["tuned_at"] = {"excitation_power": float(trace["excitation_power"])}
-        return out
+    def rig_settings(self, i: int, trace: dict) -> RigSettings:
+        """``best.yaml`` of configuration ``i`` (its control section: the file's, untuned)."""
+        return rig_export.rig_settings(self.sweep.settings(i), provenance=rig_export.provenance(self.sweep.name, self.sweep.sha256),
+                                       notes=self.notes, tuned_at=TunedAt(float(trace["excitation_power"])))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -599,8 +588,10 @@ def _identify_full(x, d, mu, job: IdJob, fs, dtype):
 # --------------------------------------------------------------------------- control stage
 @dataclasses.dataclass(frozen=True)
 class FxJob:
-    """One control configuration. ``mu_normalized`` (2,) [sprung, unsprung]; with
-    ``raw_ratio`` set, the sprung entry is ignored and μ_sprung = raw_ratio · μ_unsprung (raw)."""
+    """One control configuration. ``mu_normalized`` (2,) [sprung, unsprung]: ``control.mu_normalized``
+    made per path by the section's ``rule`` (:meth:`StepSize.of`); a raw-ratio rule
+    (``control.mu_ratio_sprung_raw``) needs the run's powers: its sprung entry is NaN until
+    :meth:`step` resolves it."""
 
     group: tuple
     n: int
@@ -613,7 +604,7 @@ class FxJob:
     schedule: object
     variant: str
     dac_delay: int
-    raw_ratio: float | None = None
+    rule: ScalarRule = EQUAL
     init: str = "zeros"  # control.init (qcar_jax.common.warmstart)
     init_file: str | None = None
 
@@ -628,17 +619,20 @@ class FxJob:
             return np.zeros(2)
         return np.broadcast_to(np.asarray(stepsize.power_floor(self.pn, np.asarray(desired_power, float)), float), (2,))
 
+    def step(self, f_power, desired_power) -> StepSize:
+        """μ_n per path on a run with filtered-reference powers ``f_power (2,)`` (and the desired
+        responses' mean squares, which a power-normalised step refers to)."""
+        if not self.rule.needs_powers:
+            return StepSize(self.mu_normalized)
+        return StepSize.of(self.mu_normalized[1], self.rule, n_taps=self.n_taps, power=f_power,
+                           normalization_power=None if self.pn is None else desired_power)
+
     def steps(self, f_power, desired_power) -> tuple[np.ndarray, np.ndarray]:
-        """``(raw μ (2,), normalised μ_n (2,))`` for filtered-reference powers ``f_power (2,)``
-        (and the desired responses' mean squares, which a power-normalised step refers to)."""
+        """``(raw μ (2,), normalised μ_n (2,))`` on that run (:meth:`step`, then its one conversion)."""
         fp = np.asarray(f_power, float)
         pbar = None if self.pn is None else np.asarray(desired_power, float)
-        mun = np.asarray(self.mu_normalized, float)
-        mu = np.asarray(stepsize.raw_step(mun, self.n_taps, fp, pbar), float)
-        if self.raw_ratio is not None:
-            mu[0] = self.raw_ratio * mu[1]
-            mun = np.asarray(stepsize.normalized_step(mu, self.n_taps, fp, pbar), float)
-        return mu, mun
+        step = self.step(fp, pbar)
+        return np.asarray(step.raw(self.n_taps, fp, pbar), float), step.array()
 
 
 class ControlStage(_StageBase):
@@ -676,21 +670,14 @@ class ControlStage(_StageBase):
                      "reference": c["reference"], "models": model_key, "variant": c["variant"]}
             gkey = _freeze(gspec)
             self.group_specs[gkey] = gspec
-            mun = c["mu_normalized"]
-            raw_ratio = None
-            if isinstance(mun, dict):
-                mu2 = (mun["sprung"], mun["unsprung"])
-            elif c["mu_ratio_sprung_raw"] is not None:
-                raw_ratio = float(c["mu_ratio_sprung_raw"])
-                mu2 = (math.nan, mun)
-            else:
-                ratio = c["mu_ratio_sprung"] if c["mu_ratio_sprung"] is not None else DEFAULT_MU_RATIO_SPRUNG
-                mu2 = (ratio * mun, mun)
+            rule = rig_export.control_rule(c)
+            mun = (math.nan, float(c["mu_normalized"])) if rule.needs_powers and not isinstance(c["mu_normalized"], dict) \
+                else StepSize.of(c["mu_normalized"], rule).values
             pn = c["power_normalization"]
-            self.jobs.append(FxJob(gkey, n, c["n_taps"], c["delay"], tuple(float(m) for m in mu2), float(c["leakage"]),
+            self.jobs.append(FxJob(gkey, n, c["n_taps"], c["delay"], mun, float(c["leakage"]),
                                    None if pn is None else next((k, float(v)) for k, v in pn.items() if v is not None),
                                    float(c["drive_limit"]) if c["drive_limit"] is not None else math.inf,
-                                   c["mu_schedule"], c["variant"], int(c["dac_delay"]), raw_ratio,
+                                   c["mu_schedule"], c["variant"], int(c["dac_delay"]), rule,
                                    c.get("init", "zeros"), c.get("init_file")))
         self.group_ids = _Keyed()
         self.gid = np.array([self.group_ids.add(j.group) for j in self.jobs], int)
@@ -997,101 +984,10 @@ class ControlStage(_StageBase):
                 "mu": np.asarray(res.mu, float), "mu_normalized": mun,
                 "desired_power": s["desired_power"], "excitation_power": id_px}
 
-    def rig_settings(self, i: int, trace: dict) -> dict:
-        s = self.sweep.settings(i)
-        out = _settings_common(self.sweep, s, self.notes, mu_control=trace["mu_normalized"])
-        tuned = {}
-        if trace.get("excitation_power") is not None:
-            tuned["excitation_power"] = float(trace["excitation_power"])
-        tuned["filtered_reference_power"] = {p: float(v) for p, v in zip(PATHS, trace["filtered_reference_power"])}
-        tuned["desired_power"] = {p: float(v) for p, v in zip(PATHS, trace["desired_power"])}
-        out["tuned_at"] = tuned
-        return out
-
-
-# --------------------------------------------------------------------------- rig settings
-def _schedule_for_rig(spec, notes: list, where: str):
-    """A sweep ``mu_schedule`` in the rig-settings vocabulary (constant | exponential_decay)."""
-    if spec == "constant" or spec is None:
-        return "constant"
-    (name, args), = spec.items()
-    if name == "exponential_decay" and args.get("init_value", 1.0) == 1.0 and "transition_steps" not in args and "transition_begin" not in args:
-        out = {"decay_rate": args["decay_rate"], "transition_s": args["transition_s"]}
-        if "transition_begin_s" in args:
-            out["transition_begin_s"] = args["transition_begin_s"]
-        if "staircase" in args:
-            out["staircase"] = args["staircase"]
-        if args.get("end_value") is not None:
-            out["end_value_ratio"] = args["end_value"]
-        return {"exponential_decay": out}
-    notes.append(f"{where}: the schedule {spec!r} has no rig-settings form (the rig runner knows constant "
-                 "and exponential_decay with times in seconds); best.yaml keeps it as written")
-    return spec
-
-
-def _settings_common(sweep: Sweep, s: dict, notes: list, mu_control=None) -> dict:
-    import datetime
-
-    from qcar_jax import __version__
-
-    idc, c = s["id"], s["control"]
-    exc = idc["excitation"]
-    if "file" in exc:
-        notes.append("id.excitation is a recorded file; best.yaml's identification.excitation uses the default "
-                     "shaped noise (4th-order 60 Hz, rms 0.05 m/s), since the rig runner excites with shaped noise")
-        exc_out = {"filters": [{"order": 4, "cutoff_hz": 60.0}], "rms": 0.05}
-    else:
-        exc_out = {"filters": [dict(f) for f in exc["filters"]], "rms": exc["rms"]}
-    if idc["mu_schedule"] != "constant":
-        notes.append("id.mu_schedule has no rig-settings field; best.yaml's identification runs at constant mu_normalized")
-    mun = idc["mu_normalized"]
-    id_mu = dict(mun) if isinstance(mun, dict) else {"sprung": mun, "unsprung": mun}
-    if mu_control is None:
-        cm = c["mu_normalized"]
-        if isinstance(cm, dict):
-            mu_control = (cm["sprung"], cm["unsprung"])
-        else:  # (a raw ratio needs the signal powers: the control stage passes mu_control)
-            ratio = c["mu_ratio_sprung"] if c["mu_ratio_sprung"] is not None else DEFAULT_MU_RATIO_SPRUNG
-            mu_control = (ratio * cm, cm)
-    return {
-        "schema": "qcar-rig-settings/1",
-        "fs": float(sweep.config["fs"]),
-        "identification": {
-            "excitation": exc_out,
-            "n_taps": int(idc["n_taps"]),
-            "mu_normalized": {k: float(v) for k, v in id_mu.items()},
-            "normalized": bool(idc["normalized"]),
-            "leakage": float(idc["leakage"]),
-            "duration_s": float(run_samples_from_settings(s, "id") / sweep.config["fs"]),
-            **rig_validation_settings(idc),
-        },
-        "control": {
-            "variant": c["variant"],
-            "reference": c["reference"],
-            "n_taps": int(c["n_taps"]),
-            "delay": int(c["delay"]),
-            "mu_normalized": {p: float(v) for p, v in zip(PATHS, mu_control)},
-            "mu_schedule": _schedule_for_rig(c["mu_schedule"], notes, "control.mu_schedule"),
-            "leakage": float(c["leakage"]),
-            "power_normalization": None if c["power_normalization"] is None
-            else {k: float(v) for k, v in c["power_normalization"].items() if v is not None},
-            "drive_limit": None if c["drive_limit"] is None else float(c["drive_limit"]),
-            "init": c.get("init", "zeros"),
-            "init_file": c.get("init_file"),
-        },
-        "provenance": {
-            "sweep": sweep.name,
-            "sweep_sha256": sweep.sha256,
-            "package_version": __version__,
-            "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-        },
-    }
-
-
-def run_samples_from_settings(s: dict, which: str) -> int:
-    from qcar_jax.sweep.config import _samples
-
-    fs = s["fs"]
-    if which == "id":
-        return _samples(s["id"]["duration_s"], s["id"]["excitation"], fs, 60.0)
-    return _samples(s["duration_s"], s["control"]["desired"], fs, 600.0)
+    def rig_settings(self, i: int, trace: dict) -> RigSettings:
+        """``best.yaml`` of configuration ``i``: its control μ_n per path as run (``trace``)."""
+        px = trace.get("excitation_power")
+        tuned = TunedAt(None if px is None else float(px), tuple(float(v) for v in trace["filtered_reference_power"]),
+                        tuple(float(v) for v in trace["desired_power"]))
+        return rig_export.rig_settings(self.sweep.settings(i), provenance=rig_export.provenance(self.sweep.name, self.sweep.sha256),
+                                       notes=self.notes, control_step=StepSize(tuple(trace["mu_normalized"])), tuned_at=tuned)

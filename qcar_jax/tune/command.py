@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import datetime
 import difflib
 import functools
 import json
@@ -40,6 +39,9 @@ from qcar_jax.common.io import (
     short_repr,
     staged_outputs,
 )
+from qcar_jax.spec.stepsize import StepSize
+from qcar_jax.sweep import rig_export
+from qcar_jax.sweep.config import run_length
 
 PATHS = ("sprung", "unsprung")
 TUNABLE = {
@@ -206,18 +208,6 @@ def load_tune_file(path: str, start: str | None = None):
 
 
 # --------------------------------------------------------------------------- start values
-def _mu_pair(section: dict) -> list[float]:
-    from qcar_jax.sweep.config import DEFAULT_MU_RATIO_SPRUNG
-
-    m = section["mu_normalized"]
-    if isinstance(m, dict):
-        return [float(m["sprung"]), float(m["unsprung"])]
-    if "mu_ratio_sprung" in section:
-        ratio = section["mu_ratio_sprung"] if section["mu_ratio_sprung"] is not None else DEFAULT_MU_RATIO_SPRUNG
-        return [float(ratio * m), float(m)]
-    return [float(m), float(m)]
-
-
 def start_config(sweep, start: str | None) -> tuple[dict, dict]:
     """The effective configuration to start from and a description of where it came from.
 
@@ -225,7 +215,8 @@ def start_config(sweep, start: str | None) -> tuple[dict, dict]:
     replace the structural and tuned settings (the full row from ``summary.json`` beside it
     when present, else the rig-settings fields mapped back).
     """
-    from qcar_jax.spec import rig_settings
+    from qcar_jax.spec import schedules
+    from qcar_jax.spec.rig_settings import RigSettings
 
     cfg = copy.deepcopy(sweep.config)
     info = {"kind": "base", "path": None, "reported_metrics": None, "selection": None}
@@ -235,8 +226,8 @@ def start_config(sweep, start: str | None) -> tuple[dict, dict]:
         raise FileNotFoundError(f"tune.start: {start} does not exist")
     if not os.path.isfile(start):
         raise ValueError(f"tune.start: {start} is not a regular file (give a sweep's best.yaml)")
-    best = rig_settings.load(start)
-    info.update(kind="best.yaml", path=os.path.abspath(start), reported_metrics=best.get("metrics"))
+    best = RigSettings.from_rig(start)
+    info.update(kind="best.yaml", path=os.path.abspath(start), reported_metrics=best.metrics)
     summary_path = os.path.join(os.path.dirname(os.path.abspath(start)), "summary.json")
     full = None
     if os.path.exists(summary_path):
@@ -259,23 +250,16 @@ def start_config(sweep, start: str | None) -> tuple[dict, dict]:
                 cfg[key] = _merge_section(cfg[key], full[key], key)
         info["from"] = "summary.json settings_full"
     else:
-        ident, ctrl = best["identification"], best["control"]
-        cfg["id"].update(n_taps=ident["n_taps"], mu_normalized=dict(ident["mu_normalized"]),
-                         normalized=ident["normalized"], leakage=ident["leakage"])
+        ident, ctrl = best.identification, best.control
+        cfg["id"].update(n_taps=ident.n_taps, mu_normalized=ident.step.to_mapping(), normalized=ident.normalized,
+                         leakage=ident.leakage)
         if sweep.stage == "control":
-            c = cfg["control"]
-            c.update(variant=ctrl["variant"], reference=ctrl["reference"], n_taps=ctrl["n_taps"], delay=ctrl["delay"],
-                     mu_normalized=dict(ctrl["mu_normalized"]), mu_ratio_sprung=None, leakage=ctrl["leakage"],
-                     power_normalization=ctrl["power_normalization"], drive_limit=ctrl["drive_limit"])
-            sched = ctrl["mu_schedule"]
-            if sched != "constant":
-                (name, args), = sched.items()
-                a = {k: v for k, v in args.items() if v is not None and k != "end_value_ratio"}
-                if args.get("end_value_ratio") is not None:
-                    a["end_value"] = args["end_value_ratio"]
-                c["mu_schedule"] = {name: a}
-            else:
-                c["mu_schedule"] = "constant"
+            pn = ctrl.power_normalization
+            cfg["control"].update(
+                variant=ctrl.variant, reference=ctrl.reference if isinstance(ctrl.reference, str) else list(ctrl.reference),
+                n_taps=ctrl.n_taps, delay=ctrl.delay, mu_normalized=ctrl.step.to_mapping(), mu_ratio_sprung=None,
+                mu_ratio_sprung_raw=None, leakage=ctrl.leakage, power_normalization=None if pn is None else pn.to_rig(),
+                drive_limit=ctrl.drive_limit, mu_schedule=schedules.sweep_form(ctrl.mu_schedule))
         info["from"] = "best.yaml"
     return cfg, info
 
@@ -300,6 +284,7 @@ class Problem:
 
         self.sweep, self.cfg, self.opts, self.dtype = sweep, cfg, opts, dtype
         self.stage = sweep.stage
+        self._powers: dict = {}  # reference -> (P_f, P̄) over the seeds (control.mu_ratio_sprung_raw)
         self.fs = fs = float(cfg["fs"])
         self.seeds = list(opts["seeds"]) if opts["seeds"] is not None else self._sweep_seeds()
         pp = signals_np.plant_params(cfg["plant"])
@@ -309,10 +294,10 @@ class Problem:
 
         self.dss = StateSpace(*(jnp.asarray(m, dtype) for m in mats), 1.0 / fs)
         idc = cfg["id"]
-        self.id_n = _samples(idc["duration_s"], idc["excitation"], fs, 60.0)
+        self.id_n = run_length(idc["duration_s"], idc["excitation"], fs, 60.0)
         if self.stage == "id" and opts["duration_s"] is not None:
             self.id_n = int(round(opts["duration_s"] * fs))
-        self.id_mu = _mu_pair(idc)
+        self.id_mu = StepSize.of(idc["mu_normalized"]).values
         self.id_schedule = sweep_stages.schedule_fn(idc["mu_schedule"], fs)
         xs, ys = [], []
         need_id = self.stage == "id" or cfg["control"]["models"] is None
@@ -334,7 +319,7 @@ class Problem:
         if self.stage == "id":
             return
         c = cfg["control"]
-        self.n = _samples(cfg["duration_s"], c["desired"], fs, 600.0)
+        self.n = run_length(cfg["duration_s"], c["desired"], fs, 600.0)
         if opts["duration_s"] is not None:
             self.n = int(round(opts["duration_s"] * fs))
         if not self.n > c["n_taps"]:
@@ -366,24 +351,32 @@ class Problem:
                                     for x, y in zip(self.x_id, self.y_id)])
         self.schedule = sweep_stages.schedule_fn(c["mu_schedule"], fs)
 
-    def _raw_ratio_pair(self, sec: dict, raw_ratio: float) -> list[float]:
-        """``[μ_n,sprung, μ_n,unsprung]`` for ``control.mu_ratio_sprung_raw`` (μ_sprung = ratio · μ_unsprung,
-        raw): the sweep's rule, with the filtered-reference (and, power-normalised, desired) powers
-        of this problem's models and desired responses over its seeds."""
-        from qcar_jax.spec import stepsize
+    def step(self, section: str, sec: dict) -> StepSize:
+        """μ_n per path of the ``section`` (``id`` / ``control``) settings ``sec`` by the sweep's
+        rule (:meth:`StepSize.of`); ``control.mu_ratio_sprung_raw`` with the filtered-reference (and,
+        power-normalised, desired) powers of this problem's models and desired responses over its seeds."""
+        if section == "id":
+            return StepSize.of(sec["mu_normalized"])
+        rule = rig_export.control_rule(sec)
+        if not rule.needs_powers or isinstance(sec["mu_normalized"], dict):
+            return StepSize.of(sec["mu_normalized"], rule)
+        pf, pbar = self._control_powers(sec["reference"])
+        return StepSize.of(sec["mu_normalized"], rule, n_taps=sec["n_taps"], power=pf,
+                           normalization_power=None if sec["power_normalization"] is None else pbar)
+
+    def _control_powers(self, reference) -> tuple[np.ndarray, np.ndarray]:
+        """``(P_f (2,), P̄ (2,))``: mean squares of the filtered reference and of the desired response, over the seeds."""
         from qcar_jax.sweep import signals_np
 
-        pf, pbar = [], []
-        for d, m in zip(self.desired, self.models):
-            r = signals_np.reference(d, sec["reference"])
-            pf.append([np.mean(np.convolve(r, m[i])[: r.shape[0]] ** 2) for i in range(2)])
-            pbar.append(np.mean(d**2, axis=0))
-        pf, pbar = np.mean(pf, axis=0), np.mean(pbar, axis=0)
-        pbar = None if sec["power_normalization"] is None else pbar
-        mun_u = float(sec["mu_normalized"])
-        mu_u = float(stepsize.raw_step(mun_u, sec["n_taps"], pf[1], None if pbar is None else pbar[1]))
-        mun_s = float(stepsize.normalized_step(raw_ratio * mu_u, sec["n_taps"], pf[0], None if pbar is None else pbar[0]))
-        return [mun_s, mun_u]
+        key = repr(reference)
+        if key not in self._powers:
+            pf, pbar = [], []
+            for d, m in zip(self.desired, self.models):
+                r = signals_np.reference(d, reference)
+                pf.append([np.mean(np.convolve(r, m[i])[: r.shape[0]] ** 2) for i in range(2)])
+                pbar.append(np.mean(d**2, axis=0))
+            self._powers[key] = (np.mean(pf, axis=0), np.mean(pbar, axis=0))
+        return self._powers[key]
 
     def _sweep_seeds(self):
         for a in self.sweep.axes:
@@ -411,8 +404,7 @@ class Problem:
         for p, _ in self.theta_layout():
             sec = cfg[p.split(".")[0]]
             if p.endswith("mu_normalized"):
-                raw = sec.get("mu_ratio_sprung_raw") if p.startswith("control.") else None
-                out += list(np.log(self._raw_ratio_pair(sec, raw) if raw is not None else _mu_pair(sec)))
+                out += list(np.log(self.step(p.split(".")[0], sec).values))
             elif p.endswith("leakage"):
                 if not sec["leakage"] > 0:
                     _fail(p, "must be > 0 to be tuned (it is tuned on a log scale); start from a small positive value")
@@ -436,8 +428,9 @@ class Problem:
             i += size
             if p.endswith("mu_normalized"):
                 sec["mu_normalized"] = {q: float(x) for q, x in zip(PATHS, np.exp(v))}
-                if "mu_ratio_sprung" in sec:
-                    sec["mu_ratio_sprung"] = None
+                for key in ("mu_ratio_sprung", "mu_ratio_sprung_raw"):  # (control: per path now)
+                    if key in sec:
+                        sec[key] = None
             elif p.endswith("leakage"):
                 sec["leakage"] = float(np.exp(v[0]))
             elif p.endswith("floor"):
@@ -453,7 +446,7 @@ class Problem:
         cfg = self.cfg if cfg is None else cfg
         sec = cfg["control"] if self.stage == "control" else cfg["id"]
         dt = self.dtype
-        h = {"log_mu_n": jnp.log(jnp.asarray(_mu_pair(sec), dt)), "leakage": jnp.asarray(sec["leakage"], dt)}
+        h = {"log_mu_n": jnp.log(jnp.asarray(self.step(self.stage, sec).values, dt)), "leakage": jnp.asarray(sec["leakage"], dt)}
         if self.stage == "control":
             h["reference"] = jnp.asarray(_reference_weights(sec["reference"]), dt)
             if sec["power_normalization"] is not None:
@@ -580,32 +573,6 @@ class Problem:
         return out
 
 
-def _samples(duration_s, signal, fs: float, default_s: float) -> int:
-    """Run length in samples: ``duration_s``, else a recorded file's length, else the default."""
-    if duration_s is not None:
-        return int(round(duration_s * fs))
-    if isinstance(signal, dict) and "file" in signal:
-        return int(signal["n_samples"])
-    return int(round(default_s * fs))
-
-
-def _schedule_for_rig(spec):
-    """A sweep ``mu_schedule`` in the rig-settings vocabulary (constant | exponential_decay in s)."""
-    if spec == "constant" or spec is None:
-        return "constant"
-    (name, args), = spec.items()
-    if name == "exponential_decay" and "transition_s" in args and args.get("init_value", 1.0) == 1.0:
-        out = {"decay_rate": args["decay_rate"], "transition_s": args["transition_s"]}
-        for k in ("transition_begin_s", "staircase"):
-            if k in args:
-                out[k] = args[k]
-        if args.get("end_value") is not None:
-            out["end_value_ratio"] = args["end_value"]
-        return {"exponential_decay": out}
-    raise ValueError(f"control.mu_schedule: {spec!r} has no rig-settings form (constant or exponential_decay "
-                     "with transition_s); tune with one of those to write best.yaml")
-
-
 @functools.lru_cache(maxsize=4)
 def _metrics_fn(window: int, fs: float):
     """Jitted per-path metrics of one run, as the sweep reports them (:mod:`qcar_jax.metrics`)."""
@@ -671,10 +638,10 @@ def _check_memory(sweep, cfg: dict, opts: dict, budget: int, where: str) -> None
     fs = float(cfg["fs"])
     idc, c = cfg["id"], cfg["control"]
     if sweep.stage == "id":
-        n = _samples(idc["duration_s"], idc["excitation"], fs, 60.0)
+        n = run_length(idc["duration_s"], idc["excitation"], fs, 60.0)
         taps, model_taps = 2 * int(idc["n_taps"]), 0
     else:
-        n = _samples(cfg["duration_s"], c["desired"], fs, 600.0)
+        n = run_length(cfg["duration_s"], c["desired"], fs, 600.0)
         taps = int(c["n_taps"])
         model_taps = int(c["models"]["n_taps"]) if c["models"] is not None else int(idc["n_taps"])
     if opts["duration_s"] is not None:
@@ -701,61 +668,24 @@ def initial_points(theta0: np.ndarray, names: list[str], n_starts: int, spread: 
 
 
 # --------------------------------------------------------------------------- outputs
-def rig_settings(sweep, cfg: dict, evaluation: dict, start_eval: dict, loss_db: float, start_db: float) -> dict:
-    """``qcar-rig-settings/1`` mapping of a tuned configuration."""
-    from qcar_jax import __version__
-    from qcar_jax.sweep import stages as sweep_stages
+def rig_settings(sweep, cfg: dict, evaluation: dict, loss_db: float, start_db: float, control_step=None):
+    """``best.yaml`` of a tuned configuration (a :class:`~qcar_jax.spec.rig_settings.RigSettings`):
+    ``control_step`` its control μ_n per path (:meth:`Problem.step`; None: stage id, the file's
+    control section). The rig starts FxLMS from zeros, as tune evaluated it."""
+    from qcar_jax.spec.rig_settings import TunedAt
 
-    idc, c = cfg["id"], cfg["control"]
-    exc = idc["excitation"]
-    exc_out = ({"filters": [{"order": 4, "cutoff_hz": 60.0}], "rms": 0.05} if "file" in exc
-               else {"filters": [dict(f) for f in exc["filters"]], "rms": exc["rms"]})
-    idmu = _mu_pair(idc)
-    out = {
-        "schema": "qcar-rig-settings/1",
-        "fs": float(cfg["fs"]),
-        "identification": {
-            "excitation": exc_out,
-            "n_taps": int(idc["n_taps"]),
-            "mu_normalized": {q: float(v) for q, v in zip(PATHS, idmu)},
-            "normalized": bool(idc["normalized"]),
-            "leakage": float(idc["leakage"]),
-            "duration_s": float(_samples(idc["duration_s"], exc, cfg["fs"], 60.0) / cfg["fs"]),
-            **sweep_stages.rig_validation_settings(idc),
-        },
-        "control": {
-            "variant": c["variant"],
-            "reference": c["reference"],
-            "n_taps": int(c["n_taps"]),
-            "delay": int(c["delay"]),
-            "mu_normalized": {q: float(v) for q, v in zip(PATHS, _mu_pair(c))},
-            "mu_schedule": _schedule_for_rig(c["mu_schedule"]),
-            "leakage": float(c["leakage"]),
-            "power_normalization": None if c["power_normalization"] is None
-            else {k: float(v) for k, v in c["power_normalization"].items() if v is not None},
-            "drive_limit": None if c["drive_limit"] is None else float(c["drive_limit"]),
-        },
-        "provenance": {
-            "sweep": f"{sweep.name} (qcar tune)",
-            "sweep_sha256": sweep.sha256,
-            "package_version": __version__,
-            "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-        },
-    }
     ex = evaluation["_extra"]
-    tuned = {}
-    if ex.get("excitation_power") is not None:
-        tuned["excitation_power"] = float(ex["excitation_power"])
-    if "filtered_reference_power" in ex:
-        tuned["filtered_reference_power"] = {q: float(v) for q, v in zip(PATHS, ex["filtered_reference_power"])}
-        tuned["desired_power"] = {q: float(v) for q, v in zip(PATHS, ex["desired_power"])}
-    out["tuned_at"] = tuned
+    fr = ex.get("filtered_reference_power")
+    tuned = TunedAt(None if ex.get("excitation_power") is None else float(ex["excitation_power"]),
+                    None if fr is None else tuple(float(v) for v in fr),
+                    None if fr is None else tuple(float(v) for v in ex["desired_power"]))
     m = {k: v for k, v in evaluation.items() if isinstance(v, float) and math.isfinite(v)}
     m["diverged"] = bool(evaluation["diverged"])
     m["tune_metric_db"] = float(loss_db)
     m["tune_start_metric_db"] = float(start_db)
-    out["metrics"] = m
-    return out
+    s = {**cfg, "control": {**cfg["control"], "init": "zeros", "init_file": None}}
+    return rig_export.rig_settings(s, provenance=rig_export.provenance(f"{sweep.name} (qcar tune)", sweep.sha256),
+                                   notes=[], control_step=control_step, tuned_at=tuned, metrics=m)
 
 
 def metric_figure(res, names: list[str]):
@@ -890,7 +820,8 @@ def run(args) -> int:
     ev_best = prob.evaluate(cfg_best)
     ev_start["tune_metric_db"] = float(res.start_loss[0])
     ev_best["tune_metric_db"] = float(res.loss[k_best])
-    settings = rig_settings(sweep, cfg_best, ev_best, ev_start, res.loss[k_best], res.start_loss[0])
+    settings = rig_settings(sweep, cfg_best, ev_best, res.loss[k_best], res.start_loss[0],
+                            prob.step("control", cfg_best["control"]) if prob.stage == "control" else None)
 
     with staged_outputs(out_dir, owned=lambda nm: nm in OUTPUT_FILES, last="tune.json") as stage_dir:
         _write_outputs(stage_dir, sweep, prob, opts, info, names, starts, res, k_best, ev_start, ev_best, settings,
@@ -908,11 +839,11 @@ def _start_label(info: dict) -> str:
 
 def _write_outputs(out_dir, sweep, prob, opts, info, names, starts, res, k_best, ev_start, ev_best, settings,
                    loss_label, n_samples) -> None:
-    from qcar_jax.spec import rig_settings as rig_settings_mod
     from qcar_jax.common.io import atomic_path, write_json_atomic, write_text_atomic
+    from qcar_jax.common.model_files import dump_models
 
-    rig_settings_mod.dump(settings, os.path.join(out_dir, "best.yaml"))
-    rig_settings_mod.dump_models(os.path.join(out_dir, "best_models.npz"), ev_best["_extra"]["models"])
+    settings.dump(os.path.join(out_dir, "best.yaml"))
+    dump_models(os.path.join(out_dir, "best_models.npz"), ev_best["_extra"]["models"])
     fig = metric_figure(res, names)
     with atomic_path(os.path.join(out_dir, "tune_metric.png")) as tmp:
         fig.savefig(tmp, dpi=110, format="png")
