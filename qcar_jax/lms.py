@@ -9,7 +9,8 @@ Conventions (eq 21, the thesis' Fig 5-4):
   the leak and the gradient term).
 
 Unit-free step sizes: ``μ = μ_n / (L · P)`` with ``P`` the mean square of the LMS input
-sequence (:func:`mu_from_normalized`, :func:`normalized_from_mu`). Since L·P = tr R ≥ λ_max,
+sequence (:func:`qcar_jax.spec.stepsize.raw_step` / ``normalized_step``, the one conversion
+of the package). Since L·P = tr R ≥ λ_max,
 LMS converges in the mean for ``μ_n < 2`` and in mean square for ``μ_n < 2/3`` (white-input
 theory); useful values are 0.001 … 0.5. NLMS steps are unit-free already (0 < μ < 2).
 
@@ -31,6 +32,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from qcar_jax.spec import stepsize
+
 __all__ = [
     "LMSResult",
     "LMSState",
@@ -42,8 +45,6 @@ __all__ = [
     "run",
     "identify",
     "identify_plant",
-    "mu_from_normalized",
-    "normalized_from_mu",
 ]
 
 
@@ -98,28 +99,6 @@ def tap_mask(n_taps: int, n_active, dtype) -> jax.Array:
     if n_active is None:
         return jnp.ones((n_taps,), dtype)
     return (jnp.arange(n_taps) < n_active).astype(dtype)
-
-
-# --------------------------------------------------------------------------- step sizes
-def mu_from_normalized(mu_n, n_taps, power):
-    """Raw LMS step ``μ = μ_n / (n_taps · power)``.
-
-    Args:
-      mu_n: unit-free normalised step(s), any shape (broadcasts).
-      n_taps: filter length L (≥ 1).
-      power: mean square of the LMS input sequence (``> 0``): the excitation x for
-        identification, the filtered reference f_i for FxLMS path i.
-    """
-    check_positive("n_taps", n_taps)
-    check_positive("power", power)
-    return jnp.asarray(mu_n) / (n_taps * jnp.asarray(power))
-
-
-def normalized_from_mu(mu, n_taps, power):
-    """Unit-free step ``μ_n = μ · n_taps · power`` (inverse of :func:`mu_from_normalized`)."""
-    check_positive("n_taps", n_taps)
-    check_nonnegative("power", power)
-    return jnp.asarray(mu) * n_taps * jnp.asarray(power)
 
 
 # --------------------------------------------------------------------------- pieces
@@ -261,7 +240,7 @@ def _identify_core(x, d, mu, leakage, w0, eps, normalized, n_active, n_taps, dty
     state = LMSState(weights=w_init, taps=jnp.zeros((n_taps,), dtype))
     final, out = run(state, x, d, params)
     power = jnp.mean(x.astype(dtype) ** 2)
-    mu_n = jnp.where(params.normalized, params.mu, params.mu * n_taps * power)
+    mu_n = stepsize.normalized_step(params.mu, n_taps, power, nlms=params.normalized)
     return LMSResult(final.weights, out.error, out.output, params.mu, mu_n, power)
 
 
@@ -273,7 +252,7 @@ def identify(
     Args:
       x: ``(n,)`` filter input (e.g. road velocity excitation, m/s).
       d: ``(n,)`` desired output (e.g. measured acceleration, G).
-      mu: raw step (> 0), may be traced; see :func:`mu_from_normalized`.
+      mu: raw step (> 0), may be traced; from μ_n: :func:`qcar_jax.spec.stepsize.raw_step`.
       n_taps: filter length L (static int ≥ 1).
       normalized: NLMS (μ divided by eps + X_kᵀX_k).
       eps: NLMS regulariser (> 0).

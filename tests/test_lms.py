@@ -70,7 +70,7 @@ def test_known_fir_plant_recovered():
     h = np.array([0.5, -0.3, 0.2, 0.1, -0.05, 0.02, 0.0, 0.01])
     d = scipy.signal.lfilter(h, [1.0], x)
     n_taps = 12
-    mu = lms.mu_from_normalized(0.2, n_taps, np.mean(x**2))
+    mu = 0.2 / (n_taps * np.mean(x**2))  # mu_n = 0.2
     res = lms.identify(x, d, mu, n_taps)
     np.testing.assert_allclose(res.weights, np.r_[h, np.zeros(n_taps - len(h))], atol=1e-9)
     assert abs(float(res.error[-1])) < 1e-9
@@ -140,10 +140,13 @@ def test_float32_inputs_give_float32():
     assert res.weights.dtype == jnp.float32 and res.error.dtype == jnp.float32
 
 
-def test_mu_conversions_round_trip():
-    mu = lms.mu_from_normalized(0.2, 150, 0.0025)
-    np.testing.assert_allclose(mu, 0.2 / (150 * 0.0025))
-    np.testing.assert_allclose(lms.normalized_from_mu(mu, 150, 0.0025), 0.2)
+def test_result_mu_normalized_is_the_conversion_of_the_raw_step():
+    """``LMSResult.mu_normalized`` = μ · L · P_x (qcar_jax.spec.stepsize); NLMS: the step itself."""
+    x = np.random.default_rng(4).standard_normal(500) * 0.05
+    p_x = float(np.mean(x**2))
+    res = lms.identify(x, 0.5 * x, 0.2 / (16 * p_x), 16)
+    np.testing.assert_allclose(float(res.mu_normalized), 0.2, rtol=1e-5)
+    assert float(lms.identify(x, 0.5 * x, 0.3, 16, normalized=True).mu_normalized) == pytest.approx(0.3)
 
 
 @pytest.mark.parametrize(
@@ -160,7 +163,6 @@ def test_mu_conversions_round_trip():
         (lambda x: lms.identify(x, x, 0.1, 4, n_active=5), "n_active"),
         (lambda x: lms.identify_plant(x, x, 0.1, 4), r"y must have shape \(n, 2\)"),
         (lambda x: lms.identify_plant(x, np.stack([x, x], 1), np.ones(3), 4), "mu"),
-        (lambda x: lms.mu_from_normalized(0.1, 10, 0.0), "power"),
     ],
 )
 def test_bad_input_names_argument(call, match):

@@ -154,7 +154,7 @@ def test_wiener_bound_never_beaten_by_lms(colored):
     x, d = colored
     L, window = 24, 1500
     floor = metrics.wiener_bound(x, d, L, window=window)
-    mus = lms.mu_from_normalized(jnp.array([0.01, 0.05, 0.2, 0.5, 1.0]), L, np.mean(x**2))
+    mus = jnp.array([0.01, 0.05, 0.2, 0.5, 1.0]) / (L * np.mean(x**2))  # mu_n -> mu
     res = jax.vmap(lambda m: lms.identify(x, d, m, L))(mus)
     X = sliding_window_view(np.r_[np.zeros(L - 1), x], L)[:, ::-1]
     for w in np.asarray(res.weights):

@@ -61,7 +61,7 @@ def _individual(stage, i):
     f = fxlms.filtered_reference(fxlms.reference_signal(desired, ref), models)
     mun = np.array(job.mu_normalized)
     pn = s.value(i, "control.power_normalization")
-    mu = lms.mu_from_normalized(mun, job.n_taps, jnp.mean(f**2, axis=0))
+    mu = mun / (job.n_taps * jnp.mean(f**2, axis=0))  # mu = mu_n / (N P_f), by hand
     if pn is not None:  # power-normalised: mu = mu_n * P̄ / (N * P_f), P̄ the desired's mean square
         mu = mu * np.mean(np.asarray(sig["desired"]) ** 2, axis=0)
         pn = {k: v for k, v in pn.items() if v is not None}

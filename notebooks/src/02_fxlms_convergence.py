@@ -60,6 +60,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from qcar_jax import fxlms, lms, metrics, plant, signals
+from qcar_jax.spec import stepsize
 
 jax.config.update("jax_enable_x64", True)
 plt.rcParams.update({"figure.figsize": (10, 4), "axes.grid": True, "grid.alpha": 0.3})
@@ -84,7 +85,7 @@ x = signals.band_limited_noise(
     k_id, n_id, ID_EXCITATION["filters"], ID_EXCITATION["rms"], FS, dtype=jnp.float64
 )
 y = plant.simulate(dss, x)
-ident = lms.identify_plant(x, y, lms.mu_from_normalized(ID_MU_N, ID_TAPS, jnp.mean(x**2)), ID_TAPS)
+ident = lms.identify_plant(x, y, stepsize.raw_step(ID_MU_N, ID_TAPS, jnp.mean(x**2)), ID_TAPS)
 models = np.asarray(ident.weights)  # (2, ID_TAPS) [sprung, unsprung], G per (m/s)
 id_rms = np.asarray(metrics.rms_error_pct(ident.error, y, WINDOW))
 print(

@@ -170,6 +170,7 @@ def _identify_two_stage(x, y, n_taps, mu_n_stages):
     import jax.numpy as jnp
 
     from qcar_jax import lms
+    from qcar_jax.spec.stepsize import raw_step
 
     dtype = lms.float_dtype(x, y)
     power = jnp.mean(x**2)
@@ -180,7 +181,7 @@ def _identify_two_stage(x, y, n_taps, mu_n_stages):
         state = lms.init(n_taps, dtype)
         errs = []
         for i, mu_n in enumerate(mu_n_stages):
-            params = lms.make_params(mu_n / (n_taps * power), n_taps, dtype=dtype)
+            params = lms.make_params(raw_step(mu_n, n_taps, power), n_taps, dtype=dtype)
             state, out = lms.run(
                 state, x[bounds[i] : bounds[i + 1]], d[bounds[i] : bounds[i + 1]], params
             )
@@ -197,11 +198,12 @@ def _control(desired, qc, effects, models, cfg, mu_n, variant, key):
 
     from qcar_jax import fxlms, metrics
     from qcar_jax.sim.loop import control_on_rig
+    from qcar_jax.spec.stepsize import raw_step
 
     c = cfg["control"]
     f = fxlms.filtered_reference(desired[:, 1], models)
     power = jnp.mean(f**2, axis=0)
-    mu = jnp.asarray(mu_n) / (c["n_taps"] * power)
+    mu = raw_step(jnp.asarray(mu_n), c["n_taps"], power)
     res = control_on_rig(
         desired,
         qc,

@@ -32,6 +32,7 @@ from collections.abc import Mapping
 from qcar_jax.common.io import MAX_DATA_FILE_BYTES, load_yaml_bounded, read_text_bounded, short_repr
 from qcar_jax.sweep.config import MAX_RUN_SAMPLES, MAX_TAPS  # the sweep's bounds (no JAX import)
 from qcar_jax.common.validation import DEFAULT_VALIDATION_S
+from qcar_jax.spec.stepsize import StepSize
 
 SCHEMA = "qcar-compare/1"
 PATHS = ("sprung", "unsprung")
@@ -128,8 +129,7 @@ def _check_mu_pair(v, where):
     if isinstance(v, Mapping):
         _check_keys(v, PATHS, where, required=PATHS)
         return [float(_pos(v["sprung"], f"{where}.sprung", allow_zero=True)), float(_pos(v["unsprung"], f"{where}.unsprung", allow_zero=True))]
-    x = float(_pos(v, where))
-    return [x, x]
+    return list(StepSize.of(float(_pos(v, where))).values)  # one number: both paths (the one rule)
 
 
 def _check_desired(spec, fs: float, where: str, base_dir: str) -> dict:
@@ -457,16 +457,15 @@ def run_fxlms(case: dict, rig, desired, x_id, y_id, fs: float, window_s: float, 
     import numpy as np
 
     from qcar_jax import fxlms, lms, metrics
-    from qcar_jax.spec import stepsize
     from qcar_jax.common import validation
+    from qcar_jax.spec import stepsize
 
     fx = case["fxlms"]
     fid = fx["id"]
     x = jnp.asarray(x_id)
     y = jnp.asarray(y_id)
     p_x = float(np.mean(np.asarray(x_id) ** 2))
-    mu_n = np.asarray(fid["mu_normalized"], float)
-    mu_id = mu_n if fid["normalized"] else np.asarray(lms.mu_from_normalized(mu_n, fid["n_taps"], p_x))
+    mu_id = stepsize.raw_step(np.asarray(fid["mu_normalized"], float), fid["n_taps"], p_x, nlms=fid["normalized"])
     ident = lms.identify_plant(x, y, jnp.asarray(mu_id), fid["n_taps"], normalized=fid["normalized"], leakage=fid["leakage"])
     models = np.asarray(ident.weights)
     id_pct = np.asarray(metrics.rms_error_pct(ident.error, y, window=int(10 * fs)), float)
@@ -583,8 +582,7 @@ def run_scenario_case(case: dict, rig_s, x_id, y_id, validation_record, desired_
     # FxLMS: LMS models from the same identification record, validated on the fresh segment
     fid = case["fxlms"]["id"]
     p_x = float(np.mean(x_id**2))
-    mu_n = np.asarray(fid["mu_normalized"], float)
-    mu_id = mu_n if fid["normalized"] else np.asarray(lms.mu_from_normalized(mu_n, fid["n_taps"], p_x))
+    mu_id = stepsize.raw_step(np.asarray(fid["mu_normalized"], float), fid["n_taps"], p_x, nlms=fid["normalized"])
     ident = lms.identify_plant(jnp.asarray(x_id), jnp.asarray(y_id), jnp.asarray(mu_id), fid["n_taps"], normalized=fid["normalized"], leakage=fid["leakage"])
     models = np.asarray(ident.weights, float)
     x_v, y_v = validation_record

@@ -166,6 +166,7 @@ def run_study(cfg: StudyConfig, progress=None):
 
     from qcar_jax import fxlms, lms, metrics, plant, signals
     from qcar_jax.common import validation
+    from qcar_jax.spec.stepsize import ScalarRule, StepSize, normalized_step, raw_step
 
     cfg.validate()
     say = progress or (lambda msg: None)
@@ -195,7 +196,7 @@ def run_study(cfg: StudyConfig, progress=None):
         @jax.jit
         def id_batch(x, y, mu_n):
             def one(m):
-                r = lms.identify_plant(x, y, m / (L * jnp.mean(x**2)), L)
+                r = lms.identify_plant(x, y, raw_step(m, L, jnp.mean(x**2)), L)
 
                 def fir(h):
                     return jnp.convolve(x, h, precision=jax.lax.Precision.HIGHEST)[: x.shape[0]]
@@ -254,11 +255,16 @@ def run_study(cfg: StudyConfig, progress=None):
         des_np = np.asarray(des)
         p_f = np.array([np.mean(np.convolve(des_np[:, 1], models[i])[:n_c] ** 2) for i in range(2)])
         ratio = cfg.raw_mu_ratio_sprung_to_unsprung
-        mu_n_ratio = ratio * p_f[0] / p_f[1]
+        thesis_rule = ScalarRule(sprung_raw_ratio=ratio)  # raw mu_sprung = ratio * mu_unsprung
+
+        def thesis_step(mu_n_unsprung) -> StepSize:
+            return StepSize.of(mu_n_unsprung, thesis_rule, n_taps=N, power=p_f)
+
+        mu_n_ratio = thesis_step(1.0).sprung
 
         def control_grid(variant, grid_vals):
-            mu_u = jnp.asarray(grid_vals, jnp.float64) / (N * p_f[1])
-            mus = jnp.stack([ratio * mu_u, mu_u], axis=1)
+            mu_u = raw_step(jnp.asarray(grid_vals, jnp.float64), N, p_f[1])
+            mus = jnp.stack([ratio * mu_u, mu_u], axis=1)  # the rule in raw units, for the whole grid at once
 
             @jax.jit
             def batch(des, models, mus):
@@ -297,7 +303,7 @@ def run_study(cfg: StudyConfig, progress=None):
                 conv_grid=conv,
                 div_grid=div,
                 grid=list(grid_vals),
-                mu_n=np.array([ratio * grid_vals[g] * p_f[0] / p_f[1], grid_vals[g]]),
+                mu_n=thesis_step(grid_vals[g]).array(),
             )
 
         runs = {}
@@ -422,10 +428,10 @@ def run_study(cfg: StudyConfig, progress=None):
             },
             "control_mu_normalized_ratio_sprung_to_unsprung": _f(mu_n_ratio),
             "thesis_raw_mu_in_our_units": {
-                "id_mu_normalized": _f(2e-4 * L * p_x),
+                "id_mu_normalized": _f(normalized_step(2e-4, L, p_x)),
                 "control_mu_normalized": {
-                    "sprung": _f(2.6e-8 * N * p_f[0]),
-                    "unsprung": _f(1.3e-8 * N * p_f[1]),
+                    "sprung": _f(normalized_step(2.6e-8, N, p_f[0])),
+                    "unsprung": _f(normalized_step(1.3e-8, N, p_f[1])),
                 },
             },
             "inverse_max_abs_phase_deg_in_band": _f(fx["iq"].max_abs_phase_deg_in_band),

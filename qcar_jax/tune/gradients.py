@@ -135,7 +135,7 @@ def id_run(hyper, x, y, n_taps: int, *, normalized: bool = False, eps: float = 1
     x = jnp.asarray(x, dtype)
     y = jnp.asarray(y, dtype)
     mu_n = jnp.exp(jnp.asarray(hyper["log_mu_n"], dtype))
-    mu = mu_n if normalized else mu_n / (n_taps * jnp.mean(x**2))
+    mu = stepsize.raw_step(mu_n, n_taps, jnp.mean(x**2), nlms=normalized)
     leak = jnp.asarray(hyper.get("leakage", 0.0), dtype)
 
     mult = None if mu_schedule is None else jnp.asarray(mu_schedule(jnp.arange(x.shape[0])), dtype) * jnp.ones_like(x)
