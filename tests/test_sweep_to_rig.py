@@ -103,3 +103,28 @@ def test_fast_window_baseline_faults_on_the_same_run(sweep_and_rig, tmp_path):
     early = rel(start + 1000, start + 6000)
     late = rel(fault_seq - 5000, fault_seq)
     assert late < 0.5 * early, (early, late)
+
+
+def test_best_yaml_is_checked_and_says_what_it_cannot_carry(tmp_path):
+    """best.yaml comes only from RigSettings (checked): a selection the rig cannot run is an error
+    naming best.yaml and the key, with no run directory written (it used to be written unchecked);
+    what the schema cannot carry is in summary.json's notes (they used to be dropped)."""
+    from qcar_jax.sweep import parse_sweep, run_sweep, write_outputs
+
+    base = {"name": "best_checked", "stage": "id", "plant": {"preset": "thesis"}, "fs": FS,
+            "id": {"excitation": {"filters": [{"order": 4, "cutoff_hz": 60}], "rms": 0.05}, "n_taps": 32,
+                   "mu_normalized": 0.3, "duration_s": 1.0, "validation_s": 0.5},
+            "control": {"mu_normalized": 0.1, "mu_ratio_sprung_raw": 2.0},
+            "metric": {"name": "validation_rms_error_pct_max", "goal": "minimize"}}
+    out = tmp_path / "ok"
+    write_outputs(run_sweep(parse_sweep(base)), str(out), plots=False, log=lambda *a: None)
+    notes = json.loads((out / "summary.json").read_text())["notes"]
+    assert any(n.startswith("control.mu_ratio_sprung_raw needs the filtered-reference powers") for n in notes), notes
+    best = rig_settings.load(str(out / "best.yaml"))
+    assert best["control"]["mu_normalized"] == {"sprung": pytest.approx(0.005), "unsprung": 0.1}
+
+    bad = dict(base, id={**base["id"], "excitation": {"filters": [{"order": 18, "cutoff_hz": 60}], "rms": 0.05}})
+    result = run_sweep(parse_sweep(bad))  # a sweep allows order 18, the rig at most 16
+    with pytest.raises(ValueError, match=r"^best\.yaml: .*identification\.excitation\.filters\.0\.order: must be an integer >= 1 and <= 16"):
+        write_outputs(result, str(tmp_path / "bad"), plots=False, log=lambda *a: None)
+    assert not (tmp_path / "bad").exists() or not any((tmp_path / "bad").iterdir())

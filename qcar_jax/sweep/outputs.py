@@ -185,17 +185,18 @@ def _num(x):
     return x if math.isfinite(x) else None
 
 
-def _dump_settings(settings, path: str, models) -> None:
-    """``best.yaml`` (``RigSettings.dump``: checked; a setting the rig cannot run is an error
-    naming best.yaml and the key, never an unchecked file) and ``best_models.npz``."""
+def _dump_settings(stage, i: int, trace: dict, metrics: dict, path: str) -> None:
+    """``best.yaml`` of configuration ``i`` (``stage.rig_settings``: a checked ``RigSettings``,
+    written by its ``dump``) and ``best_models.npz``. A selection the rig cannot run is an error
+    naming best.yaml and the key (never an unchecked file)."""
     from qcar_jax.common.model_files import dump_models
 
     try:
-        settings.dump(path)
+        stage.rig_settings(i, trace).replace(metrics=metrics).dump(path)
     except ValueError as exc:
         raise ValueError(f"best.yaml: the selected configuration has no rig-settings form: {exc}") from None
-    if models is not None:
-        dump_models(os.path.join(os.path.dirname(path), "best_models.npz"), models)
+    if trace.get("models") is not None:
+        dump_models(os.path.join(os.path.dirname(path), "best_models.npz"), trace["models"])
 
 
 def _plain(o):
@@ -262,11 +263,9 @@ def _write_run_files(result, out_dir: str, *, plots: bool) -> dict:
         traces[i] = stage.trace(i)
     trace_s = time.perf_counter() - t_tr
     if best_i is not None and getattr(stage, "writes_rig_settings", True):
-        settings = stage.rig_settings(best_i, traces[best_i])
+        metrics = {k: v for k, v in _metrics_of(rows, best_i).items() if v is not None and k.startswith(_METRIC_PREFIXES)}
+        _dump_settings(stage, best_i, traces[best_i], metrics, os.path.join(out_dir, "best.yaml"))
         notes += [n for n in getattr(stage, "notes", []) if n not in notes]  # what best.yaml cannot carry
-        settings = settings.replace(metrics={k: v for k, v in _metrics_of(rows, best_i).items()
-                                             if v is not None and k.startswith(_METRIC_PREFIXES)})
-        _dump_settings(settings, os.path.join(out_dir, "best.yaml"), traces[best_i].get("models"))
         files += ["best.yaml", "best_models.npz"]
         if traces[best_i].get("kind") == "control":  # its final controller: control.init: file on the rig
             from qcar_jax.common.model_files import dump_controller
