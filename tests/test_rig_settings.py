@@ -2,6 +2,7 @@
 name the key, atomic writes, the models file."""
 
 import copy
+import dataclasses
 import re
 
 import numpy as np
@@ -191,3 +192,41 @@ def test_cli_rig_reports_bad_settings_with_exit_2(tmp_path, capsys):
     assert main(["rig", "--settings", str(p), "--fast"]) == 2
     err = capsys.readouterr().err
     assert "control.dealy: unknown key (did you mean 'delay'?)" in err
+
+
+def test_the_sweeps_schedules_in_best_yaml_words():
+    """One conversion (spec.schedules.rig_form) for the sweep and tune: an exponential decay from 1
+    in seconds gets end_value_ratio; any other schedule is written as it is, and the rig reads it."""
+    from qcar_jax.spec import schedules
+
+    exp = {"exponential_decay": {"decay_rate": 0.5, "transition_s": 10.0, "end_value": 0.2, "transition_begin_s": 1.0}}
+    assert schedules.rig_form(exp) == {"exponential_decay": {"decay_rate": 0.5, "transition_s": 10.0,
+                                                             "transition_begin_s": 1.0, "end_value_ratio": 0.2}}
+    assert schedules.sweep_form(schedules.rig_form(exp)) == exp
+    steps = {"exponential_decay": {"decay_rate": 0.5, "transition_steps": 100.0, "transition_begin": 5.0}}
+    lin = {"linear": {"end_value": 0.5, "transition_s": 10.0}}
+    for spec in (steps, lin, "constant"):
+        assert schedules.rig_form(spec) == spec
+        s = settings.validate(_with("control.mu_schedule", schedules.rig_form(spec)))
+        assert s["control"]["mu_schedule"] == spec
+    # 0.5^((k - 1000)/10000) from k = 1000 (1 s), floored at 0.2
+    np.testing.assert_allclose(schedules.multipliers(schedules.rig_form(exp), 40001, 1000.0)[[0, 1000, 11000, 21000, 40000]],
+                               [1.0, 1.0, 0.5, 0.25, 0.2])
+    with pytest.raises(ValueError, match="control.mu_schedule.linear.end_value: missing"):
+        schedules.rig_form({"linear": {"transition_s": 10.0}})
+
+
+def test_typed_settings_round_trip_and_raw_steps():
+    s = settings.RigSettings.from_rig(settings.loads(BRIEF_EXAMPLE))
+    assert s.identification.step.values == (0.2, 0.2) and s.control.step.to_mapping() == {"sprung": 0.01, "unsprung": 0.2}
+    assert s.control.delay == 115 and s.tuned_at.filtered_reference_power == (1.0e-6, 4.0e-5)
+    assert settings.RigSettings.from_rig(s.to_rig()) == s
+    # μ = μ_n / (L · P): 0.2 / (150 · 0.0025) for identification; 0.01 / (350 · 1e-6), 0.2 / (350 · 4e-5) for control
+    np.testing.assert_allclose(s.identification.raw_steps(0.0025), [0.2 / 0.375, 0.2 / 0.375], rtol=1e-15)
+    np.testing.assert_allclose(s.control.raw_steps(np.array([1e-6, 4e-5]), np.array([9.0, 9.0])),
+                               [0.01 / 350e-6, 0.2 / (350 * 4e-5)], rtol=1e-12)
+    pn = s.replace(control=dataclasses.replace(s.control, power_normalization=settings.PowerNormalization(floor_ratio=0.1)))
+    np.testing.assert_allclose(pn.control.raw_steps(np.array([1e-6, 4e-5]), np.array([2.0, 3.0])),
+                               [0.01 * 2 / 350e-6, 0.2 * 3 / (350 * 4e-5)], rtol=1e-12)
+    with pytest.raises(ValueError, match="control.delay: must be < control.n_taps = 350"):
+        s.replace(control=dataclasses.replace(s.control, delay=350))

@@ -262,3 +262,30 @@ def test_tune_start_point_keeps_the_raw_step_ratio(tmp_path):
     # tune shares one μ_n pair over the seeds (from their mean powers) where the sweep converts per
     # seed: equal to 0.5 % (ignoring the ratio, as before, the sprung step was ~20x too large)
     assert rec["start_evaluation"]["rms_error_pct_max"] == pytest.approx(selection, rel=5e-3)
+
+
+def test_raw_step_ratio_reaches_every_use_of_the_start_point(tmp_path):
+    """``control.mu_ratio_sprung_raw: 10`` (μ_sprung = 10 · μ_unsprung, raw) is applied with the
+    problem's powers wherever tune needs μ_n per path: θ, the hyperparameters of an evaluation,
+    and best.yaml (the fourth copy of the rule ignored it: sprung = 0.05 · μ_n instead)."""
+    import copy
+
+    import yaml
+
+    from qcar_jax.sweep import parse_sweep
+    from qcar_jax.tune.command import Problem, rig_settings, validate_tune
+
+    text = SWEEP_YAML.replace("OUT", str(tmp_path)).replace("mu_ratio_sprung: 0.05", "mu_ratio_sprung_raw: 10.0")
+    sweep = parse_sweep(yaml.safe_load(text))
+    prob = Problem(sweep, copy.deepcopy(sweep.config), validate_tune({"params": ["control.reference"]}, "control"), jnp.float64)
+    # by hand: P_f,i = mean over seeds of mean((P̂_i * d_unsprung)^2); μ_u = 0.01 / (32 P_f,u); μ_n,s = 10 μ_u · 32 P_f,s
+    n = prob.desired.shape[1]
+    pf = np.mean([[np.mean(np.convolve(d[:, 1], m[i])[:n] ** 2) for i in range(2)]
+                  for d, m in zip(prob.desired, prob.models)], axis=0)
+    want = [10.0 * 0.01 / (32 * pf[1]) * 32 * pf[0], 0.01]
+    np.testing.assert_allclose(np.exp(np.asarray(prob.hyper(None)["log_mu_n"])), want, rtol=1e-9)
+    assert want[0] / want[1] > 0.1  # far from the 0.05 of the ignored rule
+    ev = prob.evaluate(prob.cfg)
+    best = rig_settings(sweep, prob.cfg, ev, 0.0, 0.0, prob.step("control", prob.cfg["control"]))
+    np.testing.assert_allclose(best.control.step.values, want, rtol=1e-9)
+    assert best.to_rig()["control"]["mu_normalized"] == {"sprung": best.control.step.sprung, "unsprung": 0.01}
