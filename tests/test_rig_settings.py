@@ -116,7 +116,7 @@ def _with(path, value):
         ("identification.normalized", "yes", "identification.normalized: must be true or false"),
         ("control.delay", -1, "control.delay: must be an integer >= 0 and <= 20000, got -1"),
         ("control.reference", "both", "control.reference: must be 'unsprung', 'sprung' or"),
-        ("control.reference", [0, 0], "control.reference: mixing weights must not both be zero"),
+        ("control.reference", [0, 0], "control.reference: mixing weights [w_sprung, w_unsprung] must not both be 0"),
         ("control.variant", "", "control.variant: must be a non-empty string"),
         ("control.power_normalization", {"flor": 0.1}, "control.power_normalization.flor: unknown key"),
         ("control.power_normalization", {"floor": 0}, "control.power_normalization.floor: must be a number > 0"),

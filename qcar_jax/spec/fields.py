@@ -4,7 +4,9 @@
 * :class:`Filters` — a shaped-noise filter cascade ``[{order, cutoff_hz[, btype]}, ...]``;
 * :class:`Steps` — ``mu_normalized`` as ``{sprung, unsprung}`` (each ≥ / > 0) or one number
   (kept as written: what one number means depends on the section, see
-  :meth:`qcar_jax.spec.stepsize.StepSize.of`).
+  :meth:`qcar_jax.spec.stepsize.StepSize.of`);
+* :func:`reference` — the controller input ``control.reference``: a path, or mixing weights
+  ``[w_sprung, w_unsprung]`` (not both 0).
 """
 
 from __future__ import annotations
@@ -12,10 +14,20 @@ from __future__ import annotations
 from collections.abc import Mapping
 
 from qcar_jax.common.io import short_repr
-from qcar_jax.spec.schema import REQUIRED, Ctx, Number, Section, SpecError, Str, V, join_key
+from qcar_jax.spec.schema import (
+    REQUIRED,
+    Ctx,
+    Number,
+    Section,
+    SpecError,
+    Str,
+    V,
+    did_you_mean,
+    join_key,
+)
 from qcar_jax.spec.stepsize import PATHS
 
-__all__ = ["Filters", "Steps"]
+__all__ = ["Filters", "Steps", "reference"]
 
 
 class Filters(V):
@@ -64,3 +76,18 @@ class Steps(V):
         if isinstance(value, Mapping):
             return Section({p: Number(gt=self.gt, ge=self.ge) for p in PATHS})(value, path, ctx)
         return Number(gt=self.gt, ge=self.ge)(value, path, ctx)
+
+
+def reference(value, path: str, ctx: Ctx):
+    """``control.reference``: ``'unsprung'``, ``'sprung'`` or mixing weights ``[w_sprung, w_unsprung]``."""
+    allowed = "'unsprung', 'sprung' or a mixing weight [w_sprung, w_unsprung]"
+    if isinstance(value, str):
+        if value not in PATHS:
+            raise SpecError(path, f"must be {allowed}, got {short_repr(value)}{did_you_mean(value, PATHS)}")
+        return value
+    if isinstance(value, list) and len(value) == 2:
+        w = [Number()(v, join_key(path, i), ctx) for i, v in enumerate(value)]
+        if w[0] == 0 and w[1] == 0:
+            raise SpecError(path, "mixing weights [w_sprung, w_unsprung] must not both be 0")
+        return w
+    raise SpecError(path, f"must be {allowed}, got {short_repr(value)}")

@@ -74,7 +74,7 @@ from qcar_jax.common.model_files import (  # the model / controller files beside
 from qcar_jax.common.validation import DEFAULT_VALIDATION_S
 from qcar_jax.common.warmstart import INITS
 from qcar_jax.spec import schedules
-from qcar_jax.spec.fields import Filters, Steps
+from qcar_jax.spec.fields import Filters, Steps, reference
 from qcar_jax.spec.schema import (
     REQUIRED,
     Bool,
@@ -89,7 +89,6 @@ from qcar_jax.spec.schema import (
 from qcar_jax.spec.stepsize import PATHS, StepSize
 
 SCHEMA = "qcar-rig-settings/1"
-REFERENCES = ("unsprung", "sprung")
 
 # Bounds: every size is checked before anything is allocated from it.
 MAX_FS_HZ = 20_000.0  # the rig loop is a python loop: 1 kHz, with room to spare
@@ -425,20 +424,6 @@ def _variant(value, path, ctx):
     return value
 
 
-def _reference(value, path, ctx):
-    allowed = "'unsprung', 'sprung' or a [w_sprung, w_unsprung] list"
-    if isinstance(value, str):
-        if value not in REFERENCES:
-            raise SpecError(path, f"must be {allowed}, got {short_repr(value)}")
-        return value
-    if isinstance(value, list) and len(value) == 2:
-        w = [Number()(v, join_key(path, i), ctx) for i, v in enumerate(value)]
-        if w[0] == 0 and w[1] == 0:
-            raise SpecError(path, "mixing weights must not both be zero")
-        return w
-    raise SpecError(path, f"must be {allowed}, got {short_repr(value)}")
-
-
 def _schedule(value, path, ctx):
     try:
         return schedules.check(value, path)
@@ -548,7 +533,7 @@ _SETTINGS = Section({
     }, check=_id_check)),
     "control": _required(Section({
         "variant": Custom(_variant, "fxlms"),
-        "reference": Custom(_reference, "unsprung"),
+        "reference": Custom(reference, "unsprung"),
         "n_taps": Number(integer=True, ge=1, le=MAX_TAPS),
         "delay": Number(integer=True, ge=0, le=MAX_TAPS),
         "mu_normalized": Custom(lambda v, p, c: _path_values(v, p, c)),

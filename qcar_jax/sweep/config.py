@@ -32,7 +32,7 @@ from qcar_jax.common.io import (
     read_bytes_bounded,
     short_repr,
 )
-from qcar_jax.spec.fields import Filters
+from qcar_jax.spec.fields import Filters, reference
 from qcar_jax.spec.schema import (
     Bool,
     Ctx,
@@ -144,17 +144,6 @@ def _mu_normalized(value, path, ctx):
     if isinstance(value, Mapping):
         return Section({"sprung": Number(gt=0), "unsprung": Number(gt=0)})(value, path, ctx)
     return Number(gt=0)(value, path, ctx)
-
-
-def _reference(value, path, ctx):
-    if isinstance(value, str):
-        return Str(choices=("unsprung", "sprung"))(value, path, ctx)
-    if isinstance(value, list) and len(value) == 2:
-        w = [Number()(v, join_key(path, i), ctx) for i, v in enumerate(value)]
-        if w[0] == 0 and w[1] == 0:
-            raise SweepError(path, "mixing weights [w_sprung, w_unsprung] must not both be 0")
-        return w
-    raise SweepError(path, f"must be 'unsprung', 'sprung' or a mixing weight [w_sprung, w_unsprung], got {short_repr(value)}")
 
 
 def _models(value, path, ctx):
@@ -378,7 +367,7 @@ ID = Section({
 CONTROL = Section({
     "desired": Custom(_signal("desired"), {"filters": [{"order": 4, "cutoff_hz": 50.0, "btype": "low"}], "rms": 0.05, "plant_method": "zoh"}),
     "models": Custom(_models, None),
-    "reference": Custom(_reference, "unsprung"),
+    "reference": Custom(reference, "unsprung"),
     "variant": Str("fxlms", choices=("fxlms", "modified", "prewhitened")),
     "n_taps": Number(350, integer=True, ge=1, le=MAX_TAPS),
     "delay": Number(115, integer=True, ge=0, le=MAX_TAPS, unit="samples"),
