@@ -9,7 +9,8 @@ Conventions (eq 21, the thesis' Fig 5-4):
   the leak and the gradient term).
 
 Unit-free step sizes: ``μ = μ_n / (L · P)`` with ``P`` the mean square of the LMS input
-sequence (:func:`mu_from_normalized`, :func:`normalized_from_mu`). Since L·P = tr R ≥ λ_max,
+sequence (:func:`qcar_jax.spec.stepsize.raw_step` / ``normalized_step``, the one conversion
+of the package). Since L·P = tr R ≥ λ_max,
 LMS converges in the mean for ``μ_n < 2`` and in mean square for ``μ_n < 2/3`` (white-input
 theory); useful values are 0.001 … 0.5. NLMS steps are unit-free already (0 < μ < 2).
 
@@ -29,8 +30,8 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
+from qcar_jax.spec import stepsize
 from qcar_jax.checks import (
     check_n_active,
     check_n_taps,
@@ -51,31 +52,9 @@ __all__ = [
     "run",
     "identify",
     "identify_plant",
-    "mu_from_normalized",
-    "normalized_from_mu",
 ]
 
 
-# --------------------------------------------------------------------------- step sizes
-def mu_from_normalized(mu_n, n_taps, power):
-    """Raw LMS step ``μ = μ_n / (n_taps · power)``.
-
-    Args:
-      mu_n: unit-free normalised step(s), any shape (broadcasts).
-      n_taps: filter length L (≥ 1).
-      power: mean square of the LMS input sequence (``> 0``): the excitation x for
-        identification, the filtered reference f_i for FxLMS path i.
-    """
-    check_positive("n_taps", n_taps)
-    check_positive("power", power)
-    return jnp.asarray(mu_n) / (n_taps * jnp.asarray(power))
-
-
-def normalized_from_mu(mu, n_taps, power):
-    """Unit-free step ``μ_n = μ · n_taps · power`` (inverse of :func:`mu_from_normalized`)."""
-    check_positive("n_taps", n_taps)
-    check_nonnegative("power", power)
-    return jnp.asarray(mu) * n_taps * jnp.asarray(power)
 
 
 # --------------------------------------------------------------------------- pieces
@@ -217,7 +196,7 @@ def _identify_core(x, d, mu, leakage, w0, eps, normalized, n_active, n_taps, dty
     state = LMSState(weights=w_init, taps=jnp.zeros((n_taps,), dtype))
     final, out = run(state, x, d, params)
     power = jnp.mean(x.astype(dtype) ** 2)
-    mu_n = jnp.where(params.normalized, params.mu, params.mu * n_taps * power)
+    mu_n = stepsize.normalized_step(params.mu, n_taps, power, nlms=params.normalized)
     return LMSResult(final.weights, out.error, out.output, params.mu, mu_n, power)
 
 
@@ -229,7 +208,7 @@ def identify(
     Args:
       x: ``(n,)`` filter input (e.g. road velocity excitation, m/s).
       d: ``(n,)`` desired output (e.g. measured acceleration, G).
-      mu: raw step (> 0), may be traced; see :func:`mu_from_normalized`.
+      mu: raw step (> 0), may be traced; from μ_n: :func:`qcar_jax.spec.stepsize.raw_step`.
       n_taps: filter length L (static int ≥ 1).
       normalized: NLMS (μ divided by eps + X_kᵀX_k).
       eps: NLMS regulariser (> 0).

@@ -32,6 +32,7 @@ from qcar_jax.common.io import (
     read_bytes_bounded,
     short_repr,
 )
+from qcar_jax.spec.fields import Filters, reference
 from qcar_jax.spec.schema import (
     Bool,
     Ctx,
@@ -60,6 +61,7 @@ __all__ = [
     "load_sweep",
     "parse_memory",
     "parse_sweep",
+    "run_length",
     "split_path",
 ]
 
@@ -68,28 +70,14 @@ DEFAULT_MAX_CONFIGS = 100_000
 MAX_TAPS = 65_536  # FIR taps, delays (samples)
 MAX_RUN_SAMPLES = 100_000_000  # samples of one run (duration_s * fs): 27.8 h at 1 kHz
 MAX_FILTER_ORDER = 20
-DEFAULT_MU_RATIO_SPRUNG = 0.05  # normalised μ_n,sprung / μ_n,unsprung when not given (≈ thesis' raw 2)
 
 
 SweepError = SpecError  # the sweep's name for it (one class: every settings error is a SpecError)
 
 
 # --------------------------------------------------------------------------- composite settings
-def _filters(value, path, ctx: Ctx):
-    if not isinstance(value, list) or not value:
-        raise SweepError(path, f"must be a non-empty list of filter specs {{order, cutoff_hz, btype}}, got {short_repr(value)}")
-    spec = Section({
-        "order": Number(integer=True, ge=1, le=MAX_FILTER_ORDER),
-        "cutoff_hz": Number(gt=0, le=None),
-        "btype": Str("low", choices=("low", "high")),
-    })
-    out = []
-    for i, f in enumerate(value):
-        s = spec(f, join_key(path, i), ctx)
-        if not s["cutoff_hz"] < ctx.fs / 2:
-            raise SweepError(join_key(join_key(path, i), "cutoff_hz"), f"must be below fs/2 = {ctx.fs / 2:g} Hz, got {s['cutoff_hz']:g}")
-        out.append(s)
-    return out
+# the filter check best.yaml makes too (qcar_jax.spec.fields)
+_filters = Filters(max_order=MAX_FILTER_ORDER)
 
 
 def _file_path(value, path, ctx: Ctx) -> str:
@@ -156,17 +144,6 @@ def _mu_normalized(value, path, ctx):
     if isinstance(value, Mapping):
         return Section({"sprung": Number(gt=0), "unsprung": Number(gt=0)})(value, path, ctx)
     return Number(gt=0)(value, path, ctx)
-
-
-def _reference(value, path, ctx):
-    if isinstance(value, str):
-        return Str(choices=("unsprung", "sprung"))(value, path, ctx)
-    if isinstance(value, list) and len(value) == 2:
-        w = [Number()(v, join_key(path, i), ctx) for i, v in enumerate(value)]
-        if w[0] == 0 and w[1] == 0:
-            raise SweepError(path, "mixing weights [w_sprung, w_unsprung] must not both be 0")
-        return w
-    raise SweepError(path, f"must be 'unsprung', 'sprung' or a mixing weight [w_sprung, w_unsprung], got {short_repr(value)}")
 
 
 def _models(value, path, ctx):
@@ -390,7 +367,7 @@ ID = Section({
 CONTROL = Section({
     "desired": Custom(_signal("desired"), {"filters": [{"order": 4, "cutoff_hz": 50.0, "btype": "low"}], "rms": 0.05, "plant_method": "zoh"}),
     "models": Custom(_models, None),
-    "reference": Custom(_reference, "unsprung"),
+    "reference": Custom(reference, "unsprung"),
     "variant": Str("fxlms", choices=("fxlms", "modified", "prewhitened")),
     "n_taps": Number(350, integer=True, ge=1, le=MAX_TAPS),
     "delay": Number(115, integer=True, ge=0, le=MAX_TAPS, unit="samples"),
@@ -978,14 +955,14 @@ def _check_combinations(sweep: Sweep) -> None:
         return paths  # named at report time, from the offending configuration (see _where)
 
     # identification length
-    id_len = np.array([samples_of(d, e, fs, 60.0) for d, e in zip(col("id.duration_s"), col("id.excitation"))])
+    id_len = np.array([run_length(d, e, fs, 60.0) for d, e in zip(col("id.duration_s"), col("id.excitation"))])
     id_taps = np.array(col("id.n_taps"))
     bad = id_taps > id_len
     needs_id = sweep.stage == "id" or (sweep.stage == "control" and any(m is None for m in col("control.models")))
     if needs_id and bad.any():
         problems.append((where_of("id.n_taps"), bad, f"n_taps longer than the identification data ({int(id_len[bad][0])} samples)"))
     if sweep.stage == "control":
-        c_len = np.array([samples_of(d, e, fs, 600.0) for d, e in zip(col("duration_s"), col("control.desired"))])
+        c_len = np.array([run_length(d, e, fs, 600.0) for d, e in zip(col("duration_s"), col("control.desired"))])
         taps = np.array(col("control.n_taps"))
         delay = np.array(col("control.delay"))
         bad = taps > c_len
@@ -1043,7 +1020,7 @@ def _check_combinations(sweep: Sweep) -> None:
 def _init_problems(inits, files, taps) -> list:
     """``control.init`` / ``control.init_file`` per configuration: a file exactly with ``init:
     file``, holding ``weights`` of ``control.n_taps`` taps (each distinct file read once)."""
-    from qcar_jax.spec.rig_settings import load_controller
+    from qcar_jax.common.model_files import load_controller
 
     out = []
     bad = np.array([(i == "file") != (f is not None) for i, f in zip(inits, files)])
@@ -1064,18 +1041,21 @@ def _init_problems(inits, files, taps) -> list:
     return out
 
 
-def samples_of(duration, signal, fs, default_s) -> int:
-    """Samples of a run: ``duration`` [s] × ``fs``, else a recorded ``signal``'s length, else ``default_s`` × ``fs``."""
-    if duration is not None:
-        return round(duration * fs)
+def run_length(duration_s, signal, fs: float, default_s: float) -> int:
+    """Samples of a run: ``duration_s``, else a recorded signal file's length, else ``default_s``."""
+    if duration_s is not None:
+        return round(duration_s * fs)
     if isinstance(signal, Mapping) and "file" in signal:
         return int(signal["n_samples"])
     return round(default_s * fs)
+
+
+_samples = run_length
 
 
 def run_samples(sweep: Sweep, i: int, which: str) -> int:
     """Number of samples of configuration ``i``'s ``"id"`` or ``"control"`` run."""
     fs = sweep.config["fs"]
     if which == "id":
-        return samples_of(sweep.value(i, "id.duration_s"), sweep.value(i, "id.excitation"), fs, 60.0)
-    return samples_of(sweep.value(i, "duration_s"), sweep.value(i, "control.desired"), fs, 600.0)
+        return run_length(sweep.value(i, "id.duration_s"), sweep.value(i, "id.excitation"), fs, 60.0)
+    return run_length(sweep.value(i, "duration_s"), sweep.value(i, "control.desired"), fs, 600.0)
