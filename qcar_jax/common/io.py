@@ -1,6 +1,7 @@
 """Small I/O helpers shared by every reader and writer: atomic files (temp file + rename),
-size-bounded reads of input files, alias-bounded YAML, staged output folders, and short
-reprs for error messages. Pure python (no numpy, no JAX): the rig runner uses it too.
+size-bounded reads of input files, alias-bounded YAML without duplicate keys, staged output
+folders, and the pieces of error messages (short reprs, the key-path syntax
+:func:`join_key`). Pure python (no numpy, no JAX): the rig runner uses it too.
 """
 
 from __future__ import annotations
@@ -8,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import reprlib
 import stat
 import tempfile
@@ -147,6 +149,27 @@ def short_repr(value, limit: int = SHORT_REPR_CHARS) -> str:
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
+# --------------------------------------------------------------------------- key paths
+_PLAIN_KEY = re.compile(r"[^.\[\]\"'\s]+")
+
+
+def join_key(path: str, key) -> str:
+    """The path of ``key`` inside ``path``, in the one error-path syntax of every settings
+    error (``qcar_jax.spec.schema``): ``a.b`` for a plain name, ``a[0]`` for a list index,
+    ``a["b.c"]`` for a key holding a dot (or a bracket, a quote, a space, or empty), ``a[null]``
+    for a YAML key that is not a string."""
+    if isinstance(key, str):
+        if _PLAIN_KEY.fullmatch(key):
+            return f"{path}.{key}" if path else key
+        if len(key) > 200:
+            key = key[:197] + "..."
+        return f"{path}[{json.dumps(key, ensure_ascii=False)}]"
+    if isinstance(key, int) and not isinstance(key, bool):
+        return f"{path}[{key}]"
+    text = "null" if key is None else "true" if key is True else "false" if key is False else short_repr(key, 60)
+    return f"{path}[{text}]"
+
+
 def load_yaml_bounded(text: str, where: str, *, max_nodes: int = MAX_YAML_NODES):
     """``yaml.safe_load(text)``, refusing documents whose alias expansion exceeds ``max_nodes``
     nodes (or is recursive) before anything is constructed. Errors are one-line ``ValueError``
@@ -165,6 +188,7 @@ def load_yaml_bounded(text: str, where: str, *, max_nodes: int = MAX_YAML_NODES)
         if n > max_nodes:
             raise ValueError(f"{where}: the YAML expands to more than {max_nodes} nodes through its aliases (*name); "
                              "write the values out or use fewer aliases")
+        _refuse_duplicate_keys(node, loader, where)
         return loader.construct_document(node)
     except yaml.YAMLError as exc:
         raise ValueError(f"{where}: not valid YAML: {' '.join(str(exc).split())[:300]}") from None
@@ -180,6 +204,51 @@ def load_yaml_bounded(text: str, where: str, *, max_nodes: int = MAX_YAML_NODES)
 
 class _RecursiveAlias(Exception):
     pass
+
+
+def _refuse_duplicate_keys(root, loader, where: str) -> None:
+    """``ValueError`` ``"<where>: line N: duplicate key 'x' (first at line M)"`` (with the key's
+    full path when it is nested: ``... duplicate key 'delay' at control.delay ...``) when a
+    mapping of the document gives a key twice: YAML would keep the last one silently. A merge
+    (``<<: *base``) may still be overridden. Each node is visited once (aliases share it)."""
+    import yaml
+
+    seen: set[int] = set()
+    stack = [(root, "")]
+    while stack:
+        node, path = stack.pop()
+        if id(node) in seen or isinstance(node, yaml.ScalarNode):
+            continue
+        seen.add(id(node))
+        if isinstance(node, yaml.SequenceNode):
+            stack.extend((child, join_key(path, i)) for i, child in reversed(list(enumerate(node.value))))
+            continue
+        first: dict = {}
+        children = []
+        for key_node, value_node in node.value:
+            if not isinstance(key_node, yaml.ScalarNode) or key_node.tag == "tag:yaml.org,2002:merge":
+                children.append((value_node, path))
+                continue
+            key = _scalar_key(loader, key_node)
+            child_path = join_key(path, key)
+            line = key_node.start_mark.line + 1
+            if key in first:
+                at = f" at {child_path}" if path else ""
+                raise ValueError(f"{where}: line {line}: duplicate key {short_repr(key)}{at} (first at line {first[key]})")
+            first[key] = line
+            children.append((value_node, child_path))
+        stack.extend(reversed(children))
+
+
+def _scalar_key(loader, key_node):
+    """The value a mapping key constructs to (``1`` and ``0x1`` are the same key), falling back
+    on its text."""
+    try:
+        key = loader.construct_object(key_node)
+        hash(key)
+    except Exception:  # noqa: BLE001 - an unusual key is compared by its text
+        return (key_node.tag, key_node.value)
+    return key
 
 
 def _expanded_nodes(root, limit: int) -> int:

@@ -1,9 +1,24 @@
 """The settings schema kit (no JAX): one error type and one set of validators for every file
-a user writes or a command exports (sweep files, ``best.yaml``, compare and tune files).
+a user writes or a command exports (sweep files, ``best.yaml``, compare and tune files), and
+for the commands' flags.
 
 A validator ``v(value, path, ctx) -> normalised value`` checks one value and names it by its
-full dotted key ``path`` in every error (:class:`SpecError`); :class:`Section` checks a
-mapping's keys ("did you mean" for typos) and fills defaults.
+full key ``path`` in every error (:class:`SpecError`); :class:`Section` checks a mapping's
+keys ("did you mean" for typos) and fills defaults.
+
+**One error-path syntax** (:func:`join_key`): mapping keys joined by dots, list indices in
+brackets, a key that is not a plain name (it holds a dot, a bracket, a quote or a space, or
+is empty) quoted in brackets; a command-line flag is named as written::
+
+    control.mu_normalized
+    id.excitation.filters[0].cutoff_hz
+    parameters["control.delay"].values[1]
+    cases[2].twr.frf_resolution_hz
+    --stroke-mm
+
+A sweep *setting path* (an axis key such as ``id.excitation.filters.0.cutoff_hz``, the sweep
+file's own format) is shown in that syntax by :func:`setting_key`. An error may also name the
+file it comes from (``SpecError.source``): ``sweeps/x.yaml: control.delay: must be ...``.
 """
 
 from __future__ import annotations
@@ -18,23 +33,32 @@ from typing import Any
 
 import numpy as np
 
-from qcar_jax.common.io import short_repr
+from qcar_jax.common.io import join_key, short_repr
 
-__all__ = ["REQUIRED", "Bool", "Ctx", "Custom", "Number", "Section", "SpecError", "Str", "V", "did_you_mean",
-           "join_key", "type_name"]
+__all__ = ["REQUIRED", "Bool", "Ctx", "Custom", "List", "Number", "Section", "SpecError", "Str", "V", "did_you_mean",
+           "join_key", "key_path", "setting_key", "setting_parts", "type_name"]
 
 
 class SpecError(ValueError):
-    """Bad settings input; ``path`` is the full dotted key of the offending value."""
+    """Bad settings input: ``path`` is the full key of the offending value (:func:`join_key`'s
+    syntax; "" for the whole document), ``detail`` what is wrong with it, ``source`` the file
+    (or None). ``str()`` is ``"source: path: detail"`` (the parts that are given)."""
 
-    def __init__(self, path: str, message: str):
+    def __init__(self, path: str, message: str, *, source: str | None = None):
         path = str(path)
         if len(path) > 200:  # a key can be any string of the file
             path = path[:197] + "..."
         if len(message) > 2000:
             message = message[:1997] + "..."
-        self.path = path
-        super().__init__(f"{path}: {message}" if path else message)
+        self.path, self.detail, self.source = path, message, source
+        text = f"{path}: {message}" if path else message
+        super().__init__(f"{source}: {text}" if source else text)
+
+    def in_file(self, source: str) -> SpecError:
+        """This error naming the file ``source`` (itself when it names a file already)."""
+        if self.source is not None:
+            return self
+        return SpecError(self.path, self.detail, source=source)
 
 
 def did_you_mean(word: str, options) -> str:
@@ -44,8 +68,39 @@ def did_you_mean(word: str, options) -> str:
     return f" (did you mean {close[0]!r}?)" if close else ""
 
 
-def join_key(path: str, key) -> str:
-    return f"{path}.{key}" if path else str(key)
+def key_path(*keys) -> str:
+    """:func:`join_key` over ``keys``: ``key_path("id", "excitation", "filters", 0)`` ->
+    ``'id.excitation.filters[0]'``."""
+    out = ""
+    for k in keys:
+        out = join_key(out, k)
+    return out
+
+
+_SETTING_PART = re.compile(r"([^.\[\]]*)((?:\[\d+\])*)")
+
+
+def setting_parts(path: str) -> list:
+    """A sweep setting path -> its keys and list indices: ``"id.excitation.filters.0.cutoff_hz"``
+    (the sweep file's form) or ``"id.excitation.filters[0].cutoff_hz"`` ->
+    ``["id", "excitation", "filters", 0, "cutoff_hz"]``."""
+    out: list = []
+    for part in str(path).split("."):
+        m = _SETTING_PART.fullmatch(part)
+        if m is None or (m.group(2) and not m.group(1)):
+            out.append(int(part) if part.isdigit() else part)
+            continue
+        name, idx = m.group(1), m.group(2)
+        out.append(int(name) if name.isdigit() else name)
+        out += [int(i) for i in re.findall(r"\d+", idx)]
+    return out
+
+
+def setting_key(path: str) -> str:
+    """A sweep setting path in the error-path syntax: ``"id.excitation.filters.0.cutoff_hz"`` ->
+    ``'id.excitation.filters[0].cutoff_hz'`` (an axis *key* of ``parameters:`` is named as
+    written instead: ``parameters["id.excitation.filters.0.cutoff_hz"]``)."""
+    return key_path(*setting_parts(path))
 
 
 # --------------------------------------------------------------------------- validators
@@ -186,3 +241,24 @@ class Custom(V):
 
     def __call__(self, value, path, ctx):
         return self.fn(value, path, ctx)
+
+
+class List(V):
+    """A list whose entries ``item`` checks (each named ``path[i]``), of ``min_len`` to
+    ``max_len`` entries; ``what`` describes an entry in the error ("numbers", "filter specs")."""
+
+    def __init__(self, item: V, default=REQUIRED, *, min_len=1, max_len=None, nullable=False, sweepable=True,
+                 what="values"):
+        self.item, self.default, self.min_len, self.max_len = item, default, min_len, max_len
+        self.nullable, self.sweepable, self.what = nullable, sweepable, what
+
+    def __call__(self, value, path, ctx):
+        if value is None and self.nullable:
+            return None
+        if not isinstance(value, list) or len(value) < self.min_len:
+            size = "a non-empty list" if self.min_len == 1 else f"a list of at least {self.min_len}" if self.min_len else "a list"
+            raise SpecError(path, f"must be {size} of {self.what}{' or null' if self.nullable else ''}, "
+                                  f"got {type_name(value)} {short_repr(value)}")
+        if self.max_len is not None and len(value) > self.max_len:
+            raise SpecError(path, f"has {len(value)} entries, more than the {self.max_len} allowed")
+        return [self.item(v, join_key(path, i), ctx) for i, v in enumerate(value)]
