@@ -105,7 +105,7 @@ def test_float32_agrees_with_float64(tiny_run, tmp_path):
     "mod, argv, words",
     [
         (lambda r: r["control"].update(dealy=3), [], "control.dealy: unknown key (did you mean 'delay'?)"),
-        (lambda r: r["parameters"].update({"control.n_taps": {"values": [20, 5000]}}), [], "parameters.control.n_taps: n_taps longer"),
+        (lambda r: r["parameters"].update({"control.n_taps": {"values": [20, 5000]}}), [], 'parameters["control.n_taps"]: n_taps longer'),
         (lambda r: r["control"].update(desired={"file": "nope.npy"}), [], "control.desired.file: file not found"),
         (lambda r: r["parameters"].update({"control.delay": {"values": [5, 25]}}), [], "no FIR of that length"),
         (None, ["--max-configs", "3"], "more than --max-configs 3"),

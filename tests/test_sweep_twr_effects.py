@@ -173,12 +173,12 @@ def _write(tmp_path, spec) -> str:
 
 @pytest.mark.parametrize("spec, where", [
     ({**TWR_TINY, "twr": {"alpah": 1.0}}, "twr.alpah"),
-    ({**TWR_TINY, "parameters": {"twr.nperseg": {"values": [256, 4096]}}}, "parameters.twr.nperseg.values.1"),
-    ({**TWR_TINY, "parameters": {"twr.alpha": {"values": [0.5, -1.0]}}}, "parameters.twr.alpha.values.1"),
+    ({**TWR_TINY, "parameters": {"twr.nperseg": {"values": [256, 4096]}}}, 'parameters["twr.nperseg"].values[1]'),
+    ({**TWR_TINY, "parameters": {"twr.alpha": {"values": [0.5, -1.0]}}}, 'parameters["twr.alpha"].values[1]'),
     ({**CONTROL_TINY, "twr": {"alpha": 1.0}}, "twr"),
     ({**CONTROL_TINY, "plant": {"effects": {"preset": "rig-like", "frction_n": 2}}}, "plant.effects.frction_n"),
     ({**CONTROL_TINY, "plant": {"effects": {"preset": "rig-ish"}}}, "plant.effects.preset"),
-    ({**CONTROL_TINY, "metric": {"aggregate": "robust", "over": ["seed", "plant.effects.friction_n"]}}, "metric.over.1"),
+    ({**CONTROL_TINY, "metric": {"aggregate": "robust", "over": ["seed", "plant.effects.friction_n"]}}, "metric.over[1]"),
     ({**CONTROL_TINY, "metric": {"aggregate": "robust"}}, "metric.over"),
     ({**TWR_TINY, "plant": {"effects": {"preset": "rig-like"}}}, "plant.effects"),
 ])

@@ -48,11 +48,7 @@ def run(args) -> int:
     budget = parse_memory(args.max_memory)
     if args.max_configs < 1:
         raise ValueError(f"--max-configs must be >= 1, got {args.max_configs}")
-    try:
-        sweep = load_sweep(args.file, max_configs=args.max_configs, precision=args.precision)
-    except SweepError as exc:
-        msg = str(exc)
-        raise ValueError(msg if not exc.path and args.file in msg else f"{args.file}: {msg}") from None  # (read errors name it)
+    sweep = load_sweep(args.file, max_configs=args.max_configs, precision=args.precision)  # (errors name the file)
     out_dir = args.out or sweep.config["output"]["dir"]
     _check_out_dir(out_dir)
 
@@ -70,8 +66,11 @@ def run(args) -> int:
               f"({' x '.join(str(len(a.values)) for a in sweep.axes) or '1'}"
               f"{' + ' + str(sum(sweep.is_baseline)) + ' baseline' if any(sweep.is_baseline) else ''}), "
               f"{sweep.config['precision']}")
-    result = run_sweep(sweep, max_memory=budget, quiet=args.quiet or not executor.is_writer,
-                       tap_strategy=args.tap_strategy, executor=executor)
+    try:
+        result = run_sweep(sweep, max_memory=budget, quiet=args.quiet or not executor.is_writer,
+                           tap_strategy=args.tap_strategy, executor=executor)
+    except SweepError as exc:  # a stage's own check of the settings
+        raise exc.in_file(args.file) from None
     if not executor.is_writer:
         return executor.finish()  # process 0 writes the outputs
     summary = write_outputs(result, out_dir, plots=not (args.no_plots or not sweep.config["output"]["plots"]))

@@ -1,8 +1,11 @@
 """Sweep files: YAML loading, validation ("did you mean"), and Cartesian grid expansion.
 
 Pure python + numpy + yaml (no JAX). The format is documented in ``docs/sweeps.md``.
-Every error is a :class:`SweepError` (a ``ValueError``) whose message starts with the YAML
-path of the offending key, e.g. ``parameters.control.n_taps.values.2: must be an integer >= 1``.
+Every error is a :class:`SweepError` (a ``ValueError``) whose message starts with the full key
+of the offending value in the one error-path syntax of :mod:`qcar_jax.spec.schema`, e.g.
+``parameters["control.n_taps"].values[2]: must be an integer >= 1`` (:func:`load_sweep`: after
+the file's name). An axis key names a setting by its dotted path as the file format has it
+(``id.excitation.filters.0.cutoff_hz``; ``filters[0]`` is read as well).
 
 A validated sweep is a :class:`Sweep`: the normalised base configuration (defaults filled),
 the axes, and one row of overrides per configuration. ``Sweep.column(path)`` gives the
@@ -43,6 +46,8 @@ from qcar_jax.spec.schema import (
     V,
     did_you_mean,
     join_key,
+    setting_key,
+    setting_parts,
     type_name,
 )
 from qcar_jax.sweep import recorded
@@ -60,6 +65,7 @@ __all__ = [
     "load_sweep",
     "parse_memory",
     "parse_sweep",
+    "setting_path",
     "split_path",
 ]
 
@@ -122,9 +128,9 @@ def _signal(kind: str, nullable: bool = False):
             out = Section(file_fields)(value, path, ctx)
             where = join_key(path, "file")
             if kind == "excitation":
-                data = _reraise(lambda: recorded.load_excitation(out["file"], out["column"], where))
+                data = _reraise(lambda: recorded.load_excitation(out["file"], out["column"], where), where)
             else:
-                data = _reraise(lambda: recorded.load_desired(out["file"], out["columns"], where))
+                data = _reraise(lambda: recorded.load_desired(out["file"], out["columns"], where), where)
             out["n_samples"] = int(data.shape[0])
             return out
         return Section(noise_fields)(value, path, ctx)
@@ -132,15 +138,15 @@ def _signal(kind: str, nullable: bool = False):
     return fn
 
 
-def _reraise(fn):
+def _reraise(fn, where: str):
+    """``fn()``; its ValueError (whose message starts with ``where``) as a SweepError at ``where``."""
     try:
         return fn()
     except SweepError:
         raise
     except (ValueError, FileNotFoundError) as exc:
         msg = str(exc)
-        path, _, rest = msg.partition(": ")
-        raise SweepError(path, rest) from None
+        raise SweepError(where, msg[len(where) + 2:] if msg.startswith(where + ": ") else msg) from None
 
 
 def _two_strings(value, path, ctx):
@@ -175,7 +181,8 @@ def _models(value, path, ctx):
     if isinstance(value, Mapping):
         value = {k: v for k, v in value.items() if k != "n_taps"}  # re-validating a normalised spec
     out = Section({"file": Custom(_file_path)})(value, path, ctx)
-    m = _reraise(lambda: recorded.load_models(out["file"], join_key(path, "file")))
+    where = join_key(path, "file")
+    m = _reraise(lambda: recorded.load_models(out["file"], where), where)
     out["n_taps"] = int(m.shape[1])
     return out
 
@@ -479,9 +486,10 @@ def _over(value, path, ctx):
         return None
     if not isinstance(value, list) or not value or not all(isinstance(v, str) for v in value):
         raise SweepError(path, f"must be a non-empty list of axis paths (e.g. [seed, plant.effects.friction_n]), got {short_repr(value)}")
+    value = [setting_path(v) for v in value]
     if len(set(value)) != len(value):
         raise SweepError(path, f"has repeated paths {short_repr(value)}")
-    return list(value)
+    return value
 
 ENGINE = Section({
     "tap_strategy": Str("auto", choices=("auto", "masked", "grouped"), sweepable=False),
@@ -583,8 +591,18 @@ def _check_lengths(cfg: dict, raw) -> None:
 
 # --------------------------------------------------------------------------- paths
 def split_path(path: str) -> list:
-    """``"id.excitation.filters.0.cutoff_hz"`` -> ``["id", "excitation", "filters", 0, "cutoff_hz"]``."""
-    return [int(p) if p.isdigit() else p for p in str(path).split(".")]
+    """``"id.excitation.filters.0.cutoff_hz"`` (or ``filters[0]``) -> ``["id", "excitation", "filters", 0, "cutoff_hz"]``."""
+    return setting_parts(path)
+
+
+def setting_path(path: str) -> str:
+    """A setting path in the sweep file's dotted form: ``"id.excitation.filters[0].cutoff_hz"``
+    -> ``"id.excitation.filters.0.cutoff_hz"`` (unchanged when written so)."""
+    return ".".join(str(p) for p in split_path(path))
+
+
+def _dotted(prefix: str, key) -> str:
+    return f"{prefix}.{key}" if prefix else str(key)
 
 
 _MISSING = object()
@@ -625,12 +643,12 @@ def sweepable_paths(cfg: dict) -> list[str]:
             for k, v in node.items():
                 if k == "n_samples":
                     continue
-                p = join_key(prefix, k)
+                p = _dotted(prefix, k)
                 out.append(p)
                 walk(v, p)
         elif isinstance(node, list) and node and all(isinstance(x, Mapping) for x in node):
             for i, v in enumerate(node):
-                p = join_key(prefix, i)
+                p = _dotted(prefix, i)
                 out.append(p)
                 walk(v, p)
 
@@ -683,7 +701,7 @@ def _axis_values(path: str, spec, where: str, field_check: Callable) -> list:
             raise SweepError(join_key(where, "values"), f"must be a list, got {short_repr(vals)}")
         if not vals:
             raise SweepError(join_key(where, "values"), "is empty: an axis needs at least one value")
-        out = [field_check(v, join_key(where, "values", ) + f".{i}") for i, v in enumerate(vals)]
+        out = [field_check(v, join_key(join_key(where, "values"), i)) for i, v in enumerate(vals)]
         return out
     missing = [k for k in ("min", "max", "num") if k not in spec]
     if missing:
@@ -822,14 +840,17 @@ def parse_memory(text) -> int:
 
 
 def load_sweep(path: str, *, max_configs: int = DEFAULT_MAX_CONFIGS, precision: str | None = None) -> Sweep:
-    """Read and validate a sweep file. Raises :class:`SweepError` naming the offending key."""
+    """Read and validate a sweep file. Raises :class:`SweepError` naming the file and the offending key."""
     try:
         data = read_bytes_bounded(path, max_bytes=MAX_CONFIG_FILE_BYTES, what="sweep file")
         raw = load_yaml_bounded(decode_text(data, f"sweep file {path}"), path)
-    except ValueError as exc:
+    except ValueError as exc:  # (the message names the file)
         raise SweepError("", str(exc)) from None
-    return parse_sweep(raw, base_dir=os.path.dirname(os.path.abspath(path)), source=path,
-                       sha256=hashlib.sha256(data).hexdigest(), max_configs=max_configs, precision=precision)
+    try:
+        return parse_sweep(raw, base_dir=os.path.dirname(os.path.abspath(path)), source=path,
+                           sha256=hashlib.sha256(data).hexdigest(), max_configs=max_configs, precision=precision)
+    except SweepError as exc:
+        raise exc.in_file(path) from None
 
 
 def parse_sweep(raw, *, base_dir: str = ".", source: str | None = None, sha256: str | None = None,
@@ -852,11 +873,7 @@ def parse_sweep(raw, *, base_dir: str = ".", source: str | None = None, sha256: 
             try:
                 full = _validate_config(set_path(cfg, parts, value), Ctx(base_dir=base_dir))
             except SweepError as exc:
-                sub = exc.path
-                msg = str(exc)[len(sub) + 2:] if sub else str(exc)
-                if sub == path:
-                    raise SweepError(where, msg) from None
-                raise SweepError(where, f"{sub}: {msg}") from None
+                raise _relocated(exc, path, where) from None
             return get_path(full, parts)
 
         return check
@@ -868,12 +885,13 @@ def parse_sweep(raw, *, base_dir: str = ".", source: str | None = None, sha256: 
     if not isinstance(params, Mapping):
         raise SweepError("parameters", f"must be a mapping of dotted setting paths to axes, got {short_repr(params)}")
     axes: list[Axis] = []
-    for path, spec in params.items():
-        where = join_key("parameters", path)
+    for key, spec in params.items():
+        where = join_key("parameters", key)
+        path = setting_path(key) if isinstance(key, str) else key
         if not isinstance(path, str) or path not in paths:
             if isinstance(path, str) and path.split(".")[0] in RUN_KEYS:
                 raise SweepError(where, f"{path.split('.')[0]!r} configures the run and cannot be swept")
-            raise SweepError(where, f"unknown setting{did_you_mean(path, paths)}; an axis names a setting by its dotted path, e.g. control.mu_normalized")
+            raise SweepError(where, f"unknown setting{did_you_mean(key, paths)}; an axis names a setting by its dotted path, e.g. control.mu_normalized")
         validator = _validator_at(path)
         if validator is not None and not validator.sweepable:
             raise SweepError(where, "cannot be swept")
@@ -907,17 +925,22 @@ def parse_sweep(raw, *, base_dir: str = ".", source: str | None = None, sha256: 
         if not isinstance(sets, Mapping):
             raise SweepError("baseline.settings", f"must be a mapping of dotted setting paths to values, got {short_repr(sets)}")
         joint = cfg
-        for path, value in sets.items():
-            where = join_key("baseline.settings", path)
+        keys = {}  # setting path -> the key as written
+        for key, value in sets.items():
+            where = join_key("baseline.settings", key)
+            path = setting_path(key) if isinstance(key, str) else key
             if not isinstance(path, str) or path not in paths:
-                raise SweepError(where, f"unknown setting{did_you_mean(path, paths)}")
-            checker(path)  # (same path rules as an axis)
+                raise SweepError(where, f"unknown setting{did_you_mean(key, paths)}")
+            keys[path] = key
             joint = set_path(joint, split_path(path), value)
         try:  # the baseline's settings are validated together (they may depend on each other)
             full = _validate_config(joint, Ctx(base_dir=base_dir))
         except SweepError as exc:
-            raise SweepError("baseline.settings", str(exc)) from None
-        fixed = {path: get_path(full, split_path(path)) for path in sets}
+            inside = [p for p in keys if _within(exc.path, p)]
+            if inside:
+                raise _relocated(exc, inside[0], join_key("baseline.settings", keys[inside[0]])) from None
+            raise _relocated(exc, "", "baseline.settings") from None
+        fixed = {path: get_path(full, split_path(path)) for path in keys}
         seed_axis = next((a for a in axes if a.path == "seed"), None)
         seeds = seed_axis.values if seed_axis else [fixed.get("seed", cfg["seed"])]
         for s in seeds:
@@ -936,6 +959,23 @@ def parse_sweep(raw, *, base_dir: str = ".", source: str | None = None, sha256: 
     return sweep
 
 
+def _within(error_path: str, setting: str) -> bool:
+    """Whether an error's key path is the setting ``setting`` (dotted) or inside it."""
+    own = setting_key(setting)
+    return error_path == own or error_path.startswith(own) and error_path[len(own)] in ".["
+
+
+def _relocated(exc: SweepError, setting: str, where: str) -> SweepError:
+    """An error found validating a configuration in which ``setting`` holds the value the file
+    names ``where`` (an axis value, a baseline setting): at or inside the setting it is named
+    from ``where`` (``parameters["control.mu_normalized"].values[0].unsprung``); elsewhere
+    (a constraint with another setting) ``where: <its path>: ...``."""
+    own = setting_key(setting) if setting else None
+    if own is not None and _within(exc.path, setting):
+        return SweepError(where + exc.path[len(own):], exc.detail)
+    return SweepError(where, f"{exc.path}: {exc.detail}" if exc.path else exc.detail)
+
+
 def _check_metric_over(cfg: dict, axes: list) -> None:
     """``metric.over`` names axes (or ``seed``) and goes with ``aggregate: robust`` only;
     plant effects only for the id / control stages."""
@@ -946,7 +986,7 @@ def _check_metric_over(cfg: dict, axes: list) -> None:
             raise SweepError("metric.over", "missing: aggregate: robust needs over: [seed, plant.effects.<field>, ...] (axes to take the worst case over)")
         for i, p in enumerate(m["over"]):
             if p != "seed" and p not in paths:
-                raise SweepError(f"metric.over.{i}", f"{short_repr(p)} is not an axis of this sweep{did_you_mean(p, paths)}; axes: {paths}")
+                raise SweepError(join_key("metric.over", i), f"{short_repr(p)} is not an axis of this sweep{did_you_mean(p, paths)}; axes: {paths}")
     elif m["over"] is not None:
         raise SweepError("metric.over", f"applies to aggregate: robust only (aggregate is {m['aggregate']!r})")
     eff = [cfg["plant"].get("effects")] + [a for a in axes if a.path.startswith("plant.effects")]
@@ -1014,11 +1054,11 @@ def _check_combinations(sweep: Sweep) -> None:
         out = []
         for p in paths:
             if sweep.is_baseline[i] and p in sweep.rows[i]:
-                out.append("baseline.settings." + p)
+                out.append(join_key("baseline.settings", p))
             elif p in sweep.axis_paths:
-                out.append("parameters." + p)
+                out.append(join_key("parameters", p))
             else:
-                out.append(p)
+                out.append(setting_key(p))
         return " / ".join(out)
 
     if cfg["grid"]["skip_invalid"]:
