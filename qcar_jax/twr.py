@@ -52,6 +52,8 @@ import numpy as np
 
 from qcar_jax import plant as _plant
 from qcar_jax import signals as _signals
+from qcar_jax.common.io import join_key, short_repr
+from qcar_jax.spec.schema import Ctx, Custom, Filters, Number, Section, SpecError, Str
 
 __all__ = [
     "DEFAULTS",
@@ -543,87 +545,100 @@ DEFAULTS: dict = {
     "overhead_s_per_iteration": 0.0,  # off-line compute / file transfer per iteration (rig time)
 }
 
-def _num(cfg: Mapping, key: str, *, lo=None, lo_open=False, allow_none=False) -> float | None:
-    v = cfg[key]
-    if v is None and allow_none:
-        return None
-    try:
-        x = float(v)
-    except (TypeError, ValueError):
-        raise ValueError(f"twr config key {key!r} must be a number, got {v!r}") from None
-    if not math.isfinite(x) or (lo is not None and (x <= lo if lo_open else x < lo)):
-        rel = ">" if lo_open else ">="
-        raise ValueError(f"twr config key {key!r} must be a finite number {rel} {lo}, got {v!r}")
-    return x
+def _twr_reference(value, path, ctx):
+    """``reference``: a path name, or weights [w_sprung, w_unsprung] (two finite numbers >= 0, not both 0)."""
+    if isinstance(value, str):
+        return Str(choices=("unsprung", "sprung", "both"))(value, path, ctx)
+    if isinstance(value, (list, tuple, np.ndarray)) and len(value) == 2:
+        w = [Number(ge=0)(v, join_key(path, i), ctx) for i, v in enumerate(value)]
+        if w[0] == 0 and w[1] == 0:
+            raise SpecError(path, "weights [w_sprung, w_unsprung] must not both be 0")
+        return w
+    raise SpecError(path, f"must be 'unsprung', 'sprung', 'both' or weights [w_sprung, w_unsprung], got {short_repr(value)}")
 
 
-def twr_config(cfg: Mapping | None = None, fs: float = 1000.0) -> dict:
+def _band(value, path, ctx):
+    if not (isinstance(value, (list, tuple, np.ndarray)) and len(value) == 2):
+        raise SpecError(path, f"must be [f_lo, f_hi] in Hz, got {short_repr(value)}")
+    lo, hi = (Number(ge=0)(v, join_key(path, i), ctx) for i, v in enumerate(value))
+    if not lo < hi <= ctx.fs / 2:
+        raise SpecError(path, f"must satisfy 0 <= f_lo < f_hi <= fs/2 = {ctx.fs / 2:g} Hz, got {short_repr(value)}")
+    return [lo, hi]
+
+
+def _noise_rms(value, path, ctx):
+    """A number >= 0 [G], or one per path [sprung, unsprung] (a list of floats)."""
+    if isinstance(value, (list, tuple, np.ndarray)):
+        if len(value) != 2:
+            raise SpecError(path, f"must be a number >= 0 or [sprung, unsprung] in G, got {short_repr(value)}")
+        return [Number(ge=0)(v, join_key(path, i), ctx) for i, v in enumerate(value)]
+    return Number(ge=0)(value, path, ctx)
+
+
+def _window_spec(value, path, ctx):
+    """A scipy window name (checked against ``nperseg`` below) or an array of ``nperseg`` weights."""
+    if isinstance(value, str):
+        return value
+    if isinstance(value, (list, tuple, np.ndarray)):
+        return value
+    raise SpecError(path, f"must be a window name (e.g. hann) or an array of nperseg weights, got {short_repr(value)}")
+
+
+def _excitation_filters(value, path, ctx):
+    """The Butterworth specs as given (validated: ``Filters``; empty = white noise): the config
+    keeps what was written."""
+    _FILTERS(value, path, ctx)
+    return [dict(f) for f in value]
+
+
+_FILTERS = Filters(min_len=0)
+_EXCITATION = Section({"filters": Custom(_excitation_filters, []), "rms": Number(gt=0, unit="m/s")})
+
+# every key of DEFAULTS, with its default
+_SPEC = Section({
+    "alpha": Number(DEFAULTS["alpha"], gt=0),
+    "regularization": Number(DEFAULTS["regularization"], ge=0),
+    "rcond": Number(DEFAULTS["rcond"], ge=0),
+    "initial_gain": Number(DEFAULTS["initial_gain"], gt=0),
+    "drive_limit": Number(DEFAULTS["drive_limit"], gt=0, nullable=True, unit="m/s"),
+    "reference": Custom(_twr_reference, DEFAULTS["reference"]),
+    "band_hz": Custom(_band, DEFAULTS["band_hz"]),
+    "taper_hz": Number(DEFAULTS["taper_hz"], ge=0, unit="Hz"),
+    "min_coherence": Number(DEFAULTS["min_coherence"], ge=0, le=1),
+    "nperseg": Number(DEFAULTS["nperseg"], integer=True, ge=8, unit="samples"),
+    "noverlap": Number(DEFAULTS["noverlap"], integer=True, ge=0, nullable=True, unit="samples"),
+    "window": Custom(_window_spec, DEFAULTS["window"]),
+    "id_duration_s": Number(DEFAULTS["id_duration_s"], gt=0, unit="s"),
+    "excitation": Custom(_EXCITATION, DEFAULTS["excitation"]),
+    "noise_rms": Custom(_noise_rms, DEFAULTS["noise_rms"]),
+    "n_iter": Number(DEFAULTS["n_iter"], integer=True, ge=1),
+    "seed": Number(DEFAULTS["seed"], integer=True, ge=0),
+    "overhead_s_per_iteration": Number(DEFAULTS["overhead_s_per_iteration"], ge=0, unit="s"),
+})
+
+
+def twr_config(cfg: Mapping | None = None, fs: float = 1000.0, where: str = "") -> dict:
     """Validated TWR config: ``DEFAULTS`` overlaid with ``cfg``; unknown keys are errors.
 
-    Raises ``ValueError`` naming the offending key and what is allowed.
+    Raises :class:`~qcar_jax.spec.schema.SpecError` (a ``ValueError``) naming the offending key
+    under ``where`` (``cases[0].twr.variants[1].alpha``), what is allowed, and "did you mean"
+    for a misspelt key.
     """
-    cfg = dict(cfg or {})
-    unknown = set(cfg) - set(DEFAULTS)
-    if unknown:
-        raise ValueError(f"twr config: unknown key(s) {sorted(unknown)}; allowed: {sorted(DEFAULTS)}")
-    out = {**DEFAULTS, **cfg}
-    out["alpha"] = _num(out, "alpha", lo=0.0, lo_open=True)
-    out["regularization"] = _num(out, "regularization", lo=0.0)
-    out["rcond"] = _num(out, "rcond", lo=0.0)
-    out["initial_gain"] = _num(out, "initial_gain", lo=0.0, lo_open=True)
-    out["drive_limit"] = _num(out, "drive_limit", lo=0.0, lo_open=True, allow_none=True)
-    out["taper_hz"] = _num(out, "taper_hz", lo=0.0)
-    out["min_coherence"] = _num(out, "min_coherence", lo=0.0)
-    if out["min_coherence"] > 1.0:
-        raise ValueError(f"twr config key 'min_coherence' must be in [0, 1], got {out['min_coherence']!r}")
-    out["id_duration_s"] = _num(out, "id_duration_s", lo=0.0, lo_open=True)
-    out["overhead_s_per_iteration"] = _num(out, "overhead_s_per_iteration", lo=0.0)
-    nz = out["noise_rms"]
-    nz_arr = np.asarray(nz, float) if not isinstance(nz, str) else np.array(np.nan)
-    if nz_arr.shape not in ((), (2,)) or not np.all(np.isfinite(nz_arr)) or np.any(nz_arr < 0):
-        raise ValueError(f"twr config key 'noise_rms' must be a number >= 0 or [sprung, unsprung] in G, got {nz!r}")
-    out["noise_rms"] = nz_arr.tolist()
-    for key in ("n_iter", "seed"):
-        v = out[key]
-        if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < (1 if key == "n_iter" else 0):
-            raise ValueError(f"twr config key {key!r} must be an integer >= {1 if key == 'n_iter' else 0}, got {v!r}")
-        out[key] = int(v)
-    band = out["band_hz"]
-    try:
-        lo, hi = (float(b) for b in band)
-    except (TypeError, ValueError):
-        raise ValueError(f"twr config key 'band_hz' must be [f_lo, f_hi] in Hz, got {band!r}") from None
-    if not (0.0 <= lo < hi <= fs / 2):
-        raise ValueError(f"twr config key 'band_hz' must satisfy 0 <= f_lo < f_hi <= fs/2 = {fs / 2:g} Hz, got {band!r}")
-    out["band_hz"] = [lo, hi]
-    ref = out["reference"]
-    if isinstance(ref, str):
-        if ref not in ("unsprung", "sprung", "both"):
-            raise ValueError(f"twr config key 'reference' must be 'unsprung', 'sprung', 'both' or [w_sprung, w_unsprung], got {ref!r}")
-    else:
-        try:
-            reference_weights(ref)
-        except ValueError as exc:
-            raise ValueError(f"twr config key 'reference': {exc}") from None
-        out["reference"] = [float(r) for r in ref]
+    out = _SPEC(dict(cfg or {}), where, Ctx(fs=fs))
     n_id = int(round(out["id_duration_s"] * fs))
+    if out["noverlap"] is None:
+        out["noverlap"] = out["nperseg"] // 2
+    if not out["noverlap"] < out["nperseg"]:
+        raise SpecError(join_key(where, "noverlap"), f"must be < nperseg ({out['nperseg']}), got {out['noverlap']}")
+    if out["nperseg"] > n_id:
+        raise SpecError(join_key(where, "nperseg"), f"must be <= the identification record ({n_id} samples = "
+                        f"id_duration_s * fs), got {out['nperseg']}")
     try:
-        nperseg, noverlap = _check_segmenting(n_id, out["nperseg"], out["noverlap"])
+        _window(out["window"], out["nperseg"])
     except ValueError as exc:
-        raise ValueError(f"twr config keys 'nperseg' / 'noverlap' / 'id_duration_s': {exc}") from None
-    out["nperseg"], out["noverlap"] = nperseg, noverlap
-    exc_ = out["excitation"]
-    if not isinstance(exc_, Mapping) or set(exc_) - {"filters", "rms"} or "rms" not in exc_:
-        raise ValueError(f"twr config key 'excitation' must be {{filters: [...], rms: m/s}}, got {exc_!r}")
-    try:
-        _signals.cascade_sos(list(exc_.get("filters", [])), fs)
-    except ValueError as exc:
-        raise ValueError(f"twr config key 'excitation.filters': {exc}") from None
-    rms = exc_["rms"]
-    if not isinstance(rms, (int, float)) or isinstance(rms, bool) or not (rms > 0) or not math.isfinite(rms):
-        raise ValueError(f"twr config key 'excitation.rms' must be a number > 0 (m/s), got {rms!r}")
-    out["excitation"] = {"filters": [dict(f) for f in exc_.get("filters", [])], "rms": float(rms)}
-    _window(out["window"], nperseg)
+        why = (f"unknown window name {short_repr(out['window'])} (scipy.signal.get_window)" if isinstance(out["window"], str)
+               else str(exc).removeprefix("window "))
+        raise SpecError(join_key(where, "window"), why) from None
     return out
 
 

@@ -35,7 +35,7 @@ import numpy as np
 
 from qcar_jax.common.io import join_key, short_repr
 
-__all__ = ["REQUIRED", "Bool", "Ctx", "Custom", "List", "Number", "Section", "SpecError", "Str", "V", "did_you_mean",
+__all__ = ["REQUIRED", "Bool", "Ctx", "Custom", "Filters", "List", "Number", "Section", "SpecError", "Str", "V", "did_you_mean",
            "join_key", "key_path", "setting_key", "setting_parts", "type_name"]
 
 
@@ -262,3 +262,29 @@ class List(V):
         if self.max_len is not None and len(value) > self.max_len:
             raise SpecError(path, f"has {len(value)} entries, more than the {self.max_len} allowed")
         return [self.item(v, join_key(path, i), ctx) for i, v in enumerate(value)]
+
+
+class Filters(V):
+    """A cascade of Butterworth filters: a list of ``{order, cutoff_hz, btype: low | high}``
+    specs (``cutoff_hz`` below fs/2 = ``ctx.fs / 2``), at least ``min_len`` of them, each of
+    order at most ``max_order`` (None: unbounded). Returns the specs with ``btype`` filled in."""
+
+    def __init__(self, default=REQUIRED, *, min_len=1, max_order=None, sweepable=True):
+        self.default, self.min_len, self.max_order, self.sweepable = default, min_len, max_order, sweepable
+        self.spec = Section({
+            "order": Number(integer=True, ge=1, le=max_order),
+            "cutoff_hz": Number(gt=0, unit="Hz"),
+            "btype": Str("low", choices=("low", "high")),
+        })
+
+    def __call__(self, value, path, ctx):
+        if not isinstance(value, list) or len(value) < self.min_len:
+            size = "a non-empty list" if self.min_len else "a list"
+            raise SpecError(path, f"must be {size} of filter specs {{order, cutoff_hz, btype}}, got {short_repr(value)}")
+        out = []
+        for i, f in enumerate(value):
+            s = self.spec(f, join_key(path, i), ctx)
+            if not s["cutoff_hz"] < ctx.fs / 2:
+                raise SpecError(join_key(join_key(path, i), "cutoff_hz"), f"must be below fs/2 = {ctx.fs / 2:g} Hz, got {s['cutoff_hz']:g}")
+            out.append(s)
+        return out

@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from qcar_jax.sweep import recorded, signals_np
-from qcar_jax.sweep.config import Sweep, SweepError, run_samples
+from qcar_jax.sweep.config import Sweep, run_samples
 from qcar_jax.sweep.stages import PATHS, Batch, Phase, _derived, _Keyed, _per_path
 
 __all__ = ["TwrStage", "twr_settings"]
@@ -63,11 +63,8 @@ class TwrStage:
         self.tap_strategy = None
         self.notes: list[str] = []
         self.cfgs = []
-        for i in range(len(sweep)):
-            try:
-                self.cfgs.append(twr.twr_config(twr_settings(sweep, i), self.fs))
-            except ValueError as exc:
-                raise SweepError("twr", str(exc).removeprefix("twr config ")) from None
+        for i in range(len(sweep)):  # (a SweepError naming twr.<key>)
+            self.cfgs.append(twr.twr_config(twr_settings(sweep, i), self.fs, where="twr"))
         cols = {p: sweep.column(p) for p in ("seed", "plant", "control")}
         self.groups = _Keyed()
         self.specs = []
