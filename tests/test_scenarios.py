@@ -48,8 +48,8 @@ def test_drifting_rig_equals_segment_by_segment_simulation_with_the_state_carrie
 
 
 def test_check_drift_errors():
-    with pytest.raises(ValueError, match=r"plant\.drift: unknown key"):
-        scenarios.check_drift({"c": 0.1, "duration_s": 1}, "plant.drift")
+    with pytest.raises(ValueError, match=r"plant\.drift\.cs: unknown key \(did you mean 'c_s'\?\)"):
+        scenarios.check_drift({"cs": 0.1, "duration_s": 1}, "plant.drift")
     with pytest.raises(ValueError, match=r"plant\.drift\.duration_s"):
         scenarios.check_drift({"c_s": 0.1}, "plant.drift")
     with pytest.raises(ValueError, match=r"plant\.drift\.k_s: must be a relative change > -1"):

@@ -150,6 +150,16 @@ def short_repr(value, limit: int = SHORT_REPR_CHARS) -> str:
 
 
 # --------------------------------------------------------------------------- key paths
+def did_you_mean(word: str, options) -> str:
+    """``" (did you mean 'x'?)"`` for the option closest to a misspelt ``word``, else ``""``."""
+    import difflib
+
+    if not isinstance(word, str) or len(word) > 100:
+        return ""
+    close = difflib.get_close_matches(str(word), [str(o) for o in options], n=1, cutoff=0.6)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
 _PLAIN_KEY = re.compile(r"[^.\[\]\"'\s]+")
 
 

@@ -25,23 +25,34 @@ from __future__ import annotations
 
 import numpy as np
 
+from qcar_jax.common.io import did_you_mean, join_key, short_repr
 from qcar_jax.common.wiener import Floors
 from qcar_jax.common.validation import fir_output
 
-__all__ = ["INITS", "check_init", "reference_of", "step_path_weights", "wiener_controller", "initial_controller"]
+__all__ = ["INITS", "check_init", "init_problem", "reference_of", "step_path_weights", "wiener_controller", "initial_controller"]
 
 INITS = ("zeros", "wiener", "file")
 _PATHS = {"sprung": 0, "unsprung": 1}
 
 
-def check_init(init, init_file, where: str) -> None:
-    """``init`` ∈ :data:`INITS`; ``init_file`` a path exactly when ``init == 'file'`` (ValueError naming ``where``)."""
-    if init not in INITS:
-        raise ValueError(f"{where}.init: must be one of {' | '.join(INITS)}, got {init!r}")
+def init_problem(init, init_file) -> tuple[str, str] | None:
+    """What is wrong with a warm start ``init`` / ``init_file`` pair, as ``(key, message)`` (key
+    ``"init"`` or ``"init_file"``), or None: ``init`` ∈ :data:`INITS`; ``init_file`` a path
+    exactly when ``init == 'file'``."""
+    if not isinstance(init, str) or init not in INITS:
+        return "init", f"must be one of {' | '.join(INITS)}, got {short_repr(init)}{did_you_mean(init, INITS)}"
     if init == "file" and not (isinstance(init_file, str) and init_file):
-        raise ValueError(f"{where}.init_file: init: file needs a path to an .npz holding 'weights', got {init_file!r}")
+        return "init_file", f"init: file needs a path to an .npz holding 'weights', got {short_repr(init_file)}"
     if init != "file" and init_file is not None:
-        raise ValueError(f"{where}.init_file: only with init: file (init is {init!r})")
+        return "init_file", f"only with init: file (init is {init!r})"
+    return None
+
+
+def check_init(init, init_file, where: str) -> None:
+    """:func:`init_problem` as a ValueError naming ``<where>.init`` / ``<where>.init_file``."""
+    problem = init_problem(init, init_file)
+    if problem is not None:
+        raise ValueError(f"{join_key(where, problem[0])}: {problem[1]}")
 
 
 def reference_of(desired, reference="unsprung") -> np.ndarray:

@@ -8,8 +8,8 @@ rig time from the start of identification, then stays; the simulation holds it c
 
 from __future__ import annotations
 
-import math
-from collections.abc import Mapping
+from qcar_jax.common.io import short_repr
+from qcar_jax.spec.schema import Ctx, Custom, Number, Section, SpecError
 
 __all__ = ["DRIFT_PARAMS", "DRIFT_KEYS", "check_drift"]
 
@@ -17,27 +17,29 @@ DRIFT_PARAMS = ("m_s", "m_u", "k_s", "k_u", "c_s")
 DRIFT_KEYS = DRIFT_PARAMS + ("duration_s", "segment_s")
 
 
+def _relative_change(value, path, ctx):
+    if value is None:
+        return None
+    try:
+        return Number(gt=-1)(value, path, ctx)
+    except SpecError:
+        raise SpecError(path, f"must be a relative change > -1 (e.g. -0.3 = 30 % less), got {short_repr(value)}") from None
+
+
+_SPEC = Section({
+    **{k: Custom(_relative_change, None) for k in DRIFT_PARAMS},
+    "duration_s": Number(gt=0, unit="s"),
+    "segment_s": Number(1.0, gt=0, unit="s"),
+})
+
+
 def check_drift(drift, where: str) -> dict | None:
-    """Validate a ``plant.drift`` mapping (None = a constant rig); ValueError names the key."""
+    """Validate a ``plant.drift`` mapping (None = a constant rig) ->
+    ``{duration_s, segment_s, rel: {param: change}}``; a :class:`SpecError` names the key under ``where``."""
     if drift is None:
         return None
-    if not isinstance(drift, Mapping):
-        raise ValueError(f"{where}: must be a mapping of {list(DRIFT_KEYS)}, got {drift!r}")
-    unknown = [k for k in drift if k not in DRIFT_KEYS]
-    if unknown:
-        raise ValueError(f"{where}: unknown key(s) {unknown}; allowed: {list(DRIFT_KEYS)}")
-    out = {"duration_s": drift.get("duration_s"), "segment_s": drift.get("segment_s", 1.0), "rel": {}}
-    for k in ("duration_s", "segment_s"):
-        v = out[k]
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
-            raise ValueError(f"{where}.{k}: must be a number > 0 [s], got {v!r}")
-        out[k] = float(v)
-    for k in DRIFT_PARAMS:
-        if k in drift:
-            v = drift[k]
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= -1:
-                raise ValueError(f"{where}.{k}: must be a relative change > -1 (e.g. -0.3 = 30 % less), got {v!r}")
-            out["rel"][k] = float(v)
-    if not out["rel"]:
-        raise ValueError(f"{where}: give at least one of {list(DRIFT_PARAMS)} (relative change over duration_s)")
-    return out
+    s = _SPEC(drift, where, Ctx())
+    rel = {k: s[k] for k in DRIFT_PARAMS if s[k] is not None}
+    if not rel:
+        raise SpecError(where, f"give at least one of {list(DRIFT_PARAMS)} (relative change over duration_s)")
+    return {"duration_s": s["duration_s"], "segment_s": s["segment_s"], "rel": rel}

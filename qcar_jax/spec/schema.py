@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import difflib
 import math
 import re
 from collections.abc import Callable, Mapping
@@ -33,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from qcar_jax.common.io import join_key, short_repr
+from qcar_jax.common.io import did_you_mean, join_key, short_repr
 
 __all__ = ["REQUIRED", "Bool", "Ctx", "Custom", "Filters", "List", "Number", "Section", "SpecError", "Str", "V", "did_you_mean",
            "join_key", "key_path", "setting_key", "setting_parts", "type_name"]
@@ -59,13 +58,6 @@ class SpecError(ValueError):
         if self.source is not None:
             return self
         return SpecError(self.path, self.detail, source=source)
-
-
-def did_you_mean(word: str, options) -> str:
-    if not isinstance(word, str) or len(word) > 100:
-        return ""
-    close = difflib.get_close_matches(str(word), [str(o) for o in options], n=1, cutoff=0.6)
-    return f" (did you mean {close[0]!r}?)" if close else ""
 
 
 def key_path(*keys) -> str:
