@@ -26,7 +26,7 @@ BASE = {
 @pytest.mark.parametrize("path, value, match", [
     (("fxlms", "variants", 0, "init"), "warm", r"fxlms\.variants\[0\]\.init: must be one of zeros \| wiener \| file"),
     (("fxlms", "variants", 0, "init"), "file", r"fxlms\.variants\[0\]\.init_file"),
-    (("cases", 0, "plant", "drift", "c"), 0.1, r"cases\[0\]\.plant\.drift: unknown key"),
+    (("cases", 0, "plant", "drift", "c"), 0.1, r"cases\[0\]\.plant\.drift\.c: unknown key"),
     (("twr", "variants", 1, "frf_update"), "yes", r"twr\.variants\[1\]\.frf_update: must be true or false"),
     (("cases", 0, "new_recording", "prepare_playbacks"), 0, r"new_recording\.prepare_playbacks"),
 ])

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import json
 import math
 import re
 from collections.abc import Callable, Mapping
@@ -35,7 +36,7 @@ import numpy as np
 from qcar_jax.common.io import did_you_mean, join_key, short_repr
 
 __all__ = ["REQUIRED", "Bool", "Ctx", "Custom", "Filters", "List", "Number", "Section", "SpecError", "Str", "V", "did_you_mean",
-           "join_key", "key_path", "setting_key", "setting_parts", "type_name"]
+           "join_key", "key_path", "setting_key", "setting_parts", "split_key", "type_name"]
 
 
 class SpecError(ValueError):
@@ -66,6 +67,25 @@ def key_path(*keys) -> str:
     out = ""
     for k in keys:
         out = join_key(out, k)
+    return out
+
+
+_KEY_TOKEN = re.compile(r'\.?([^.\[\]"\'\s]+)|\[(\d+)\]|\[("(?:[^"\\]|\\.)*")\]')
+
+
+def split_key(path: str) -> list | None:
+    """The keys and list indices of an error path (the inverse of :func:`key_path`):
+    ``'cases[0].twr["a.b"]'`` -> ``["cases", 0, "twr", "a.b"]``; None when ``path`` is not in
+    that syntax (a truncated path, a non-string YAML key)."""
+    out: list = []
+    pos = 0
+    while pos < len(path):
+        m = _KEY_TOKEN.match(path, pos)
+        if m is None or (pos == 0 and path.startswith(".")) or (pos > 0 and m.group(1) is not None and path[pos] != "."):
+            return None
+        name, index, quoted = m.groups()
+        out.append(name if name is not None else int(index) if index is not None else json.loads(quoted))
+        pos = m.end()
     return out
 
 
@@ -259,10 +279,13 @@ class List(V):
 class Filters(V):
     """A cascade of Butterworth filters: a list of ``{order, cutoff_hz, btype: low | high}``
     specs (``cutoff_hz`` below fs/2 = ``ctx.fs / 2``), at least ``min_len`` of them, each of
-    order at most ``max_order`` (None: unbounded). Returns the specs with ``btype`` filled in."""
+    order at most ``max_order`` (None: unbounded); ``nullable``: or null. Returns the specs
+    with ``btype`` filled in, or (``as_given``) copies of the specs as written (for settings a
+    command echoes into its output files unchanged)."""
 
-    def __init__(self, default=REQUIRED, *, min_len=1, max_order=None, sweepable=True):
+    def __init__(self, default=REQUIRED, *, min_len=1, max_order=None, nullable=False, as_given=False, sweepable=True):
         self.default, self.min_len, self.max_order, self.sweepable = default, min_len, max_order, sweepable
+        self.nullable, self.as_given = nullable, as_given
         self.spec = Section({
             "order": Number(integer=True, ge=1, le=max_order),
             "cutoff_hz": Number(gt=0, unit="Hz"),
@@ -270,13 +293,16 @@ class Filters(V):
         })
 
     def __call__(self, value, path, ctx):
+        if value is None and self.nullable:
+            return None
         if not isinstance(value, list) or len(value) < self.min_len:
             size = "a non-empty list" if self.min_len else "a list"
-            raise SpecError(path, f"must be {size} of filter specs {{order, cutoff_hz, btype}}, got {short_repr(value)}")
+            raise SpecError(path, f"must be {size} of filter specs {{order, cutoff_hz, btype}}"
+                                  f"{' or null' if self.nullable else ''}, got {short_repr(value)}")
         out = []
         for i, f in enumerate(value):
             s = self.spec(f, join_key(path, i), ctx)
             if not s["cutoff_hz"] < ctx.fs / 2:
                 raise SpecError(join_key(join_key(path, i), "cutoff_hz"), f"must be below fs/2 = {ctx.fs / 2:g} Hz, got {s['cutoff_hz']:g}")
-            out.append(s)
+            out.append(dict(f) if self.as_given else s)
         return out

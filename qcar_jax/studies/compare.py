@@ -29,28 +29,30 @@ import math
 import os
 from collections.abc import Mapping
 
-from qcar_jax.common.io import MAX_DATA_FILE_BYTES, load_yaml_bounded, read_text_bounded, short_repr
-from qcar_jax.sweep.config import MAX_RUN_SAMPLES, MAX_TAPS  # the sweep's bounds (no JAX import)
+from qcar_jax.common.io import MAX_DATA_FILE_BYTES, join_key, load_yaml_bounded, read_text_bounded, short_repr
 from qcar_jax.common.validation import DEFAULT_VALIDATION_S
+from qcar_jax.spec.schema import (
+    REQUIRED,
+    Bool,
+    Ctx,
+    Custom,
+    Filters,
+    List,
+    Number,
+    Section,
+    SpecError,
+    Str,
+    split_key,
+    type_name,
+)
+from qcar_jax.sweep.config import CONTROL, MAX_FILTER_ORDER, MAX_RUN_SAMPLES, MAX_TAPS  # the sweep's bounds (no JAX import)
 
 SCHEMA = "qcar-compare/1"
 PATHS = ("sprung", "unsprung")
 
-TOP_KEYS = ("schema", "name", "description", "fs", "plant", "identification", "window_s", "thresholds_pct", "fxlms", "twr", "cases", "quick")
-PLANT_KEYS = ("preset", "method", "drift")
-ID_KEYS = ("excitation", "duration_s", "validation_s", "seed", "noise_rms")
-FXLMS_KEYS = ("id", "passes", "variants")
-FXLMS_ID_KEYS = ("n_taps", "mu_normalized", "normalized", "leakage")
-FXLMS_VARIANT_KEYS = ("label", "variant", "n_taps", "delay", "mu_normalized", "reference", "leakage", "power_normalization", "drive_limit", "dac_delay",
-                      "init", "init_file")
-TWR_KEYS = ("common", "variants")
-CASE_KEYS = ("name", "title", "desired", "identification", "fxlms", "twr", "plant", "new_recording")
-NEW_RECORDING_KEYS = ("desired", "prepare_playbacks")
 # TWR variant keys the compare handles itself (the scenario runner), not twr.twr_config
 TWR_SCENARIO_KEYS = ("frf_update", "update_min_coherence")
 DESIRED_KEYS = ("generate", "file")
-GENERATE_KEYS = ("filters", "rms", "duration_s", "source", "lowpass", "zero_phase", "seed", "fade_s")
-QUICK_KEYS = ("desired_duration_s", "id_duration_s", "passes", "n_iter", "nperseg", "window_s")
 QUICK_DEFAULTS = {"desired_duration_s": 4.0, "id_duration_s": 8.0, "passes": 3, "n_iter": 3, "nperseg": 512, "window_s": 1.0}
 SOURCES = ("continuous_zoh", "rig")
 TABLE_THRESHOLDS = (5.0, 2.0, 1.0)  # the per-method table (rig time to reach on both paths)
@@ -67,40 +69,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 # --------------------------------------------------------------------------- validation
 
 
-def _err(where: str, msg: str) -> ValueError:
-    return ValueError(f"{where}: {msg}")
-
-
-def _check_keys(obj, allowed, where: str, required=()) -> dict:
-    if not isinstance(obj, Mapping):
-        raise _err(where, f"must be a mapping, got {type(obj).__name__}")
-    unknown = [k for k in obj if k not in allowed]
-    if unknown:
-        raise _err(where, f"unknown key(s) {short_repr(unknown)}; allowed: {list(allowed)}")
-    for k in required:
-        if k not in obj:
-            raise _err(where, f"missing required key {k!r}")
-    return dict(obj)
-
-
-def _pos(v, where: str, *, integer=False, allow_zero=False, le=None):
-    ok_type = isinstance(v, (int, float)) and not isinstance(v, bool)
-    if integer:
-        ok_type = isinstance(v, int) and not isinstance(v, bool)
-    if (not ok_type or abs(v) >= 2**63 or not math.isfinite(v) or (v < 0 if allow_zero else v <= 0)
-            or (le is not None and v > le)):
-        kind = "an integer" if integer else "a number"
-        bound = f" and <= {le:g}" if le is not None else ""
-        raise _err(where, f"must be {kind} {'>= 0' if allow_zero else '> 0'}{bound}, got {short_repr(v)}")
-    return v
-
-
-def _duration(v, fs: float, where: str) -> float:
+def _duration(default=REQUIRED):
     """A duration [s] > 0 whose run (× fs) stays within the sweep's per-run bound."""
-    _pos(v, where)
-    if not v * fs <= MAX_RUN_SAMPLES:
-        raise _err(where, f"{v:g} s at fs = {fs:g} Hz is {v * fs:.3g} samples, more than the {MAX_RUN_SAMPLES} allowed per run")
-    return v
+
+    def fn(value, path, ctx):
+        v = Number(gt=0, unit="s")(value, path, ctx)
+        if not v * ctx.fs <= MAX_RUN_SAMPLES:
+            raise SpecError(path, f"{v:g} s at fs = {ctx.fs:g} Hz is {v * ctx.fs:.3g} samples, more than the {MAX_RUN_SAMPLES} allowed per run")
+        return v
+
+    return Custom(fn, default)
 
 
 def _merge(base, over):
@@ -113,230 +91,338 @@ def _merge(base, over):
     return copy.deepcopy(over)
 
 
-def _check_filters(filters, fs, where):
-    from qcar_jax import signals
-
-    if not isinstance(filters, list):
-        raise _err(where, f"must be a list of {{order, cutoff_hz[, btype]}}, got {short_repr(filters)}")
-    try:
-        signals.cascade_sos(filters, fs)
-    except ValueError as exc:
-        raise _err(where, str(exc)) from None
-
-
-def _check_mu_pair(v, where):
-    if isinstance(v, Mapping):
-        _check_keys(v, PATHS, where, required=PATHS)
-        return [float(_pos(v["sprung"], f"{where}.sprung", allow_zero=True)), float(_pos(v["unsprung"], f"{where}.unsprung", allow_zero=True))]
-    x = float(_pos(v, where))
+def _mu_pair(value, path, ctx):
+    """``μ_n``: a number > 0 (both paths), or ``{sprung, unsprung}`` (each >= 0) -> [sprung, unsprung]."""
+    if isinstance(value, Mapping):
+        pair = Section({p: Number(ge=0) for p in PATHS})(value, path, ctx)
+        return [pair["sprung"], pair["unsprung"]]
+    x = Number(gt=0)(value, path, ctx)
     return [x, x]
 
 
-def _check_desired(spec, fs: float, where: str, base_dir: str) -> dict:
-    """Validate a ``desired`` spec (``generate`` or ``file``); errors name ``where``."""
-    des = _check_keys(spec, DESIRED_KEYS, f"{where}")
-    if len(des) != 1:
-        raise _err(f"{where}", "give exactly one of 'generate' or 'file'")
-    if "generate" in des:
-        g = _check_keys(des["generate"], GENERATE_KEYS, f"{where}.generate")
-        g = {"filters": [{"order": 4, "cutoff_hz": 50.0}], "rms": 0.05, "duration_s": 60.0, "source": "continuous_zoh",
-             "lowpass": None, "zero_phase": False, "seed": 1, "fade_s": 1.0, **g}
-        _check_filters(g["filters"], fs, f"{where}.generate.filters")
-        _pos(g["rms"], f"{where}.generate.rms")
-        _duration(g["duration_s"], fs, f"{where}.generate.duration_s")
-        _pos(g["seed"], f"{where}.generate.seed", integer=True, allow_zero=True)
-        _pos(g["fade_s"], f"{where}.generate.fade_s", allow_zero=True)
-        if 2 * g["fade_s"] >= g["duration_s"]:
-            raise _err(f"{where}.generate.fade_s", f"must be < duration_s / 2 = {g['duration_s'] / 2:g} s, got {short_repr(g['fade_s'])}")
-        if g["source"] not in SOURCES:
-            raise _err(f"{where}.generate.source", f"must be one of {SOURCES}, got {short_repr(g['source'])}")
-        if g["lowpass"] is not None:
-            _check_filters(g["lowpass"], fs, f"{where}.generate.lowpass")
-        if not isinstance(g["zero_phase"], bool):
-            raise _err(f"{where}.generate.zero_phase", f"must be true or false, got {short_repr(g['zero_phase'])}")
-        des = {"generate": g}
-    else:
-        path = des["file"]
-        if not isinstance(path, str) or not path:
-            raise _err(f"{where}.file", f"must be a path (.npy (n, 2), .npz with 'desired', or .csv), got {short_repr(path)}")
-        if not os.path.isabs(path):
-            path = os.path.join(base_dir, path)
-        if not os.path.exists(path):
-            raise _err(f"{where}.file", f"no such file: {path}")
-        if not os.path.isfile(path):
-            raise _err(f"{where}.file", f"{path} is not a regular file")
-        if os.path.getsize(path) > MAX_DATA_FILE_BYTES:
-            raise _err(f"{where}.file", f"{path} is more than the {MAX_DATA_FILE_BYTES} bytes allowed")
-        des = {"file": path}
-    return des
+def _file_name(value, path, ctx):
+    if not isinstance(value, str) or not value or any(c in value for c in "/\\") or value.startswith("."):
+        raise SpecError(path, f"must be a non-empty file-name-safe string, got {short_repr(value)}")
+    return value
+
+
+def _schema(value, path, ctx):
+    if value != SCHEMA:
+        raise SpecError(path, f"must be {SCHEMA!r}, got {short_repr(value)}")
+    return value
+
+
+def _text(value, path, ctx):
+    return str(value)
+
+
+def _label(value, path, ctx):
+    if value is not None and (isinstance(value, bool) or not isinstance(value, (str, int, float))):
+        raise SpecError(path, f"must be a text, got {type_name(value)} {short_repr(value)}")
+    return value
+
+
+def _section_mapping(value, path, ctx):
+    """A top-level default section: a mapping (null = none), checked key by key inside each case."""
+    if value is None:
+        return {}
+    if not isinstance(value, Mapping):
+        raise SpecError(path, f"must be a mapping, got {type_name(value)} {short_repr(value)}")
+    return value
+
+
+def _drift(value, path, ctx):
+    from qcar_jax.spec.drift import check_drift
+
+    return check_drift(value, path)
+
+
+def _noise_rms(value, path, ctx):
+    if isinstance(value, list):
+        if len(value) != 2:
+            raise SpecError(path, f"must be a number >= 0 or [sprung, unsprung] in G, got {short_repr(value)}")
+        return [Number(ge=0)(v, join_key(path, i), ctx) for i, v in enumerate(value)]
+    return Number(ge=0)(value, path, ctx)
+
+
+def _excitation(value, path, ctx):
+    return Section({"filters": Filters(min_len=0, as_given=True), "rms": Number(gt=0, unit="m/s")})(value, path, ctx)
+
+
+def _desired_file(value, path, ctx):
+    if not isinstance(value, str) or not value:
+        raise SpecError(path, f"must be a path (.npy (n, 2), .npz with 'desired', or .csv), got {short_repr(value)}")
+    p = value if os.path.isabs(value) else os.path.join(ctx.base_dir, value)
+    if not os.path.exists(p):
+        raise SpecError(path, f"no such file: {p}")
+    if not os.path.isfile(p):
+        raise SpecError(path, f"{p} is not a regular file")
+    if os.path.getsize(p) > MAX_DATA_FILE_BYTES:
+        raise SpecError(path, f"{p} is more than the {MAX_DATA_FILE_BYTES} bytes allowed")
+    return p
+
+
+def _generate_check(out, raw, path, ctx):
+    if 2 * out["fade_s"] >= out["duration_s"]:
+        raise SpecError(join_key(path, "fade_s"), f"must be < duration_s / 2 = {out['duration_s'] / 2:g} s, got {short_repr(raw.get('fade_s', out['fade_s']))}")
+
+
+GENERATE = Section({
+    "filters": Filters([{"order": 4, "cutoff_hz": 50.0}], min_len=0, as_given=True),
+    "rms": Number(0.05, gt=0, unit="m/s"),
+    "duration_s": _duration(60.0),
+    "source": Str("continuous_zoh", choices=SOURCES),
+    "lowpass": Filters(None, min_len=0, nullable=True, as_given=True),
+    "zero_phase": Bool(False),
+    "seed": Number(1, integer=True, ge=0),
+    "fade_s": Number(1.0, ge=0, unit="s"),
+}, check=_generate_check)
+
+
+def _desired(value, path, ctx):
+    """``desired``: ``{generate: {...}}`` or ``{file: PATH}`` (exactly one)."""
+    des = Section({"generate": Custom(lambda v, p, c: v, None), "file": Custom(lambda v, p, c: v, None)})(value, path, ctx)
+    given = [k for k in DESIRED_KEYS if k in value]
+    if len(given) != 1:
+        raise SpecError(path, f"give exactly one of 'generate' or 'file', got {given or 'neither'}")
+    if given[0] == "generate":
+        return {"generate": GENERATE(des["generate"], join_key(path, "generate"), ctx)}
+    return {"file": _desired_file(des["file"], join_key(path, "file"), ctx)}
+
+
+IDENTIFICATION = Section({
+    "excitation": Custom(_excitation, {"filters": [{"order": 4, "cutoff_hz": 60.0}], "rms": 0.05}),
+    "duration_s": _duration(60.0),
+    "validation_s": _duration(DEFAULT_VALIDATION_S),
+    "seed": Number(0, integer=True, ge=0),
+    "noise_rms": Custom(_noise_rms, 0.0),  # G, on the identification record
+})
+
+
+def _fxlms_id_check(out, raw, path, ctx):
+    if not all(m > 0 for m in out["mu_normalized"]):
+        raise SpecError(join_key(path, "mu_normalized"), "both paths need a step > 0 for identification")
+
+
+def _power_normalization(value, path, ctx):
+    """``{floor: G² | floor_ratio: x[, cutoff_hz, order]}`` (:func:`qcar_jax.fxlms.control`) -> the keys given, checked."""
+    if value is None:
+        return None
+    out = Section({"floor": Number(None, gt=0, nullable=True, unit="G^2"), "floor_ratio": Number(None, gt=0, nullable=True),
+                   "cutoff_hz": Number(0.3, gt=0, unit="Hz"), "order": Number(2, integer=True, ge=1, le=MAX_FILTER_ORDER)})(value, path, ctx)
+    given = [k for k in ("floor", "floor_ratio") if out[k] is not None]
+    if len(given) != 1:
+        raise SpecError(path, f"give exactly one of floor (G^2) or floor_ratio (a fraction of the desired response's mean square), got {short_repr(value)}")
+    return {k: out[k] for k in value}
+
+
+def _variant_check(out, raw, path, ctx):
+    """``init`` / ``init_file`` together (:func:`qcar_jax.common.warmstart.init_problem`), a step
+    on at least one path, and the default label."""
+    from qcar_jax.common import warmstart
+
+    problem = warmstart.init_problem(out["init"], out["init_file"])
+    if problem is not None:
+        raise SpecError(join_key(path, problem[0]), problem[1])
+    if out["init"] == "file":
+        fpath = out["init_file"] if os.path.isabs(out["init_file"]) else os.path.join(ctx.base_dir, out["init_file"])
+        if not os.path.isfile(fpath):
+            raise SpecError(join_key(path, "init_file"), f"no such file: {fpath}")
+        out["init_file"] = fpath
+    if not any(m > 0 for m in out["mu_normalized"]):
+        raise SpecError(join_key(path, "mu_normalized"), "at least one path must have a step > 0")
+    if out["label"] is None:
+        out["label"] = f"FxLMS {out['variant']} N={out['n_taps']} Δ={out['delay']} μn={out['mu_normalized']}"
+
+
+def _init_file(value, path, ctx):
+    if value is not None and not isinstance(value, str):
+        raise SpecError(path, f"must be the path of an .npz holding 'weights' or null, got {short_repr(value)}")
+    return value
+
+
+FXLMS_VARIANT = Section({  # (in the order compare.json echoes them)
+    "variant": Str("fxlms", choices=("fxlms", "modified", "prewhitened")),
+    "n_taps": Number(350, integer=True, ge=1, le=MAX_TAPS),
+    "delay": Number(115, integer=True, ge=0, le=MAX_TAPS, unit="samples"),
+    "mu_normalized": Custom(_mu_pair, [0.02, 0.02]),
+    "reference": CONTROL.fields["reference"],  # the sweep's control.reference ("unsprung" by default)
+    "leakage": Number(0.0, ge=0),
+    "power_normalization": Custom(_power_normalization, None),
+    "drive_limit": Number(None, gt=0, nullable=True, unit="m/s"),
+    "dac_delay": Number(0, integer=True, ge=0, le=MAX_TAPS, unit="samples"),
+    "init": Custom(lambda v, p, c: v, "zeros"),  # with init_file: warmstart.init_problem (the check)
+    "init_file": Custom(_init_file, None),
+    "label": Custom(_label, None),
+}, check=_variant_check)
+
+FXLMS = Section({
+    "id": Section({
+        "n_taps": Number(150, integer=True, ge=1, le=MAX_TAPS),
+        "mu_normalized": Custom(_mu_pair, [0.2, 0.2]),
+        "normalized": Bool(False),
+        "leakage": Number(0.0, ge=0),
+    }, check=_fxlms_id_check),
+    "passes": Number(10, integer=True, ge=1, le=1000),
+    "variants": List(FXLMS_VARIANT, [{}], what="FxLMS variants"),
+})
+
+# a TWR variant: twr.twr_config's keys but those of the shared identification, and the scenario keys
+TWR_SCENARIO = Section({"frf_update": Bool(False), "update_min_coherence": Number(0.9, ge=0, le=1)})
+
+
+def _twr(value, path, ctx, idc: dict) -> list:
+    """``twr: {common: {...}, variants: [{...}, ...]}`` -> per variant ``{label, config, frf_update,
+    update_min_coherence}`` (``config``: :func:`qcar_jax.twr.twr_config` of common + variant + the
+    shared identification). A key that comes from ``common`` is named there."""
+    from qcar_jax import twr as twr_mod
+
+    tw = Section({"common": Custom(_section_mapping, {}), "variants": List(Custom(_section_mapping), [{}], what="TWR variants")})(value, path, ctx)
+    common = tw["common"]
+    out = []
+    for vi, v in enumerate(tw["variants"]):
+        vw = join_key(join_key(path, "variants"), vi)
+        merged = {**common, **v}
+
+        def where_written(key, vw=vw, v=v):
+            return join_key(vw if key in v else join_key(path, "common"), key)
+
+        label = _label(merged.pop("label", None), where_written("label"), ctx)
+        scen = {k: TWR_SCENARIO.fields[k](merged.pop(k), where_written(k), ctx) if k in merged else TWR_SCENARIO.fields[k].default
+                for k in TWR_SCENARIO_KEYS}
+        owned = [k for k in merged if k in TWR_OWNED]
+        if owned:
+            raise SpecError(where_written(owned[0]), "is set by the shared 'identification' section, not per TWR variant")
+        tc = {**merged, "id_duration_s": float(idc["duration_s"]), "excitation": idc["excitation"], "seed": idc["seed"],
+              "noise_rms": idc["noise_rms"]}
+        try:
+            tc = twr_mod.twr_config(tc, ctx.fs, where=vw)
+        except SpecError as exc:  # a key of common (not overridden by the variant) is named there
+            keys, n = split_key(exc.path), len(split_key(vw) or ())
+            if keys is not None and len(keys) > n and keys[n] not in v and keys[n] in common:
+                raise SpecError(_extend(join_key(path, "common"), keys[n:]), exc.detail) from None
+            raise
+        out.append({"label": label or f"TWR α={tc['alpha']:g} λ={tc['regularization']:g} ref={tc['reference']}" + (" FRF update" if scen["frf_update"] else ""),
+                    "config": tc, **scen})
+    return out
+
+
+def _extend(path: str, keys) -> str:
+    for k in keys:
+        path = join_key(path, k)
+    return path
+
+
+def _case_name(value, path, ctx):
+    if not isinstance(value, str) or not value:
+        raise SpecError(path, f"must be a unique non-empty string, got {short_repr(value)}")
+    return value
+
+
+CASE = Section({
+    "name": Custom(_case_name),
+    "title": Custom(_text, None),
+    "desired": Custom(_desired),
+    "identification": Custom(_section_mapping, {}),  # merged over the top-level section, then checked
+    "fxlms": Custom(_section_mapping, {}),
+    "twr": Custom(_section_mapping, {}),
+    "plant": Section({"drift": Custom(lambda v, p, c: v, None)}),
+    "new_recording": Section({"desired": Custom(_desired), "prepare_playbacks": Number(2, integer=True, ge=1, le=1000)}, nullable=True),
+})
+
+TOP = Section({
+    "schema": Custom(_schema, SCHEMA),
+    "name": Custom(_file_name, "compare"),
+    "description": Custom(_text, ""),
+    "fs": Number(1000.0, gt=0, le=1e6, unit="Hz"),
+    "plant": Section({"preset": Str("thesis", choices=("thesis",)), "method": Str("tustin", choices=("tustin", "zoh")),
+                      "drift": Custom(_drift, None)}),
+    "identification": Custom(_section_mapping, {}),  # the cases' defaults: checked inside each case
+    "window_s": Number(10.0, gt=0, unit="s"),
+    "thresholds_pct": List(Number(gt=0), [20.0, 10.0, 5.0, 2.0, 1.0], what="percentages"),
+    "fxlms": Custom(_section_mapping, {}),
+    "twr": Custom(_section_mapping, {}),
+    "cases": Custom(lambda v, p, c: v),  # checked one by one below
+    "quick": Section({
+        "desired_duration_s": _duration(QUICK_DEFAULTS["desired_duration_s"]),
+        "id_duration_s": _duration(QUICK_DEFAULTS["id_duration_s"]),
+        "passes": Number(QUICK_DEFAULTS["passes"], integer=True, ge=1, le=1000),
+        "n_iter": Number(QUICK_DEFAULTS["n_iter"], integer=True, ge=1, le=1000),
+        "nperseg": Number(QUICK_DEFAULTS["nperseg"], integer=True, ge=1, le=MAX_RUN_SAMPLES),
+        "window_s": Number(QUICK_DEFAULTS["window_s"], gt=0, unit="s"),
+    }),
+})
+
+
+def _written_in_case(case_raw: Mapping, keys: list) -> bool:
+    """Whether the value at ``keys`` (section, key, ...) of a case's merged section is the
+    case's own (mappings merge key by key over the top-level section; a list or a scalar the case
+    gives replaces the top-level one whole)."""
+    node = case_raw
+    for k in keys:
+        if not isinstance(node, Mapping):
+            return True
+        if k not in node:
+            return False
+        node = node[k]
+    return True
+
+
+def _in_case(check, case_raw: Mapping, where: str, section: str):
+    """``check()`` of a case's merged ``section``; an error at a value the case does not write
+    itself is named where the file writes it: in the top-level section."""
+    try:
+        return check()
+    except SpecError as exc:
+        keys, own = split_key(exc.path), split_key(where)
+        if keys is None or own is None or keys[:len(own) + 1] != own + [section]:
+            raise
+        rest = keys[len(own):]
+        if _written_in_case(case_raw, rest):
+            raise
+        raise SpecError(_extend("", rest), exc.detail) from None
 
 
 def validate(raw, *, base_dir: str = ".") -> dict:
-    """Check a comparison definition and fill in defaults; ``ValueError`` names the key.
+    """Check a comparison definition and fill in defaults; a :class:`SpecError` (``ValueError``)
+    names the key (a case's value from a top-level section by that section's key).
 
     Returns a normalised dict: top-level sections as in the YAML, ``cases`` each with its
     own fully merged ``identification`` / ``fxlms`` / ``twr`` sections.
     """
-    from qcar_jax import twr as twr_mod
-
-    cfg = _check_keys(raw, TOP_KEYS, "compare file", required=("cases",))
-    if "schema" in cfg and cfg["schema"] != SCHEMA:
-        raise _err("schema", f"must be {SCHEMA!r}, got {short_repr(cfg['schema'])}")
-    name = cfg.get("name", "compare")
-    if not isinstance(name, str) or not name or any(c in name for c in "/\\") or name.startswith("."):
-        raise _err("name", f"must be a non-empty file-name-safe string, got {short_repr(name)}")
-    fs = float(_pos(cfg.get("fs", 1000.0), "fs", le=1e6))
-    plant_cfg = _check_keys(cfg.get("plant", {}), PLANT_KEYS, "plant")
-    plant_cfg = {"preset": "thesis", "method": "tustin", "drift": None, **plant_cfg}
-    from qcar_jax.spec.drift import check_drift
-
-    plant_cfg["drift"] = check_drift(plant_cfg["drift"], "plant.drift")
-    if plant_cfg["preset"] != "thesis":
-        raise _err("plant.preset", f"must be 'thesis', got {short_repr(plant_cfg['preset'])}")
-    if plant_cfg["method"] not in ("tustin", "zoh"):
-        raise _err("plant.method", f"must be 'tustin' or 'zoh', got {short_repr(plant_cfg['method'])}")
-    window_s = float(_pos(cfg.get("window_s", 10.0), "window_s"))
-    thr = cfg.get("thresholds_pct", [20.0, 10.0, 5.0, 2.0, 1.0])
-    if not isinstance(thr, list) or not thr:
-        raise _err("thresholds_pct", f"must be a non-empty list of percentages, got {short_repr(thr)}")
-    thr = [float(_pos(t, f"thresholds_pct[{i}]")) for i, t in enumerate(thr)]
-    quick = _check_keys(cfg.get("quick", {}), QUICK_KEYS, "quick")
-    quick = {**QUICK_DEFAULTS, **quick}
-    for k, v in quick.items():
-        _pos(v, f"quick.{k}", integer=k in ("passes", "n_iter", "nperseg"), le=1000 if k in ("passes", "n_iter") else None)
-        if k.endswith("duration_s"):
-            _duration(v, fs, f"quick.{k}")
-    id_top = cfg.get("identification", {})
-    fx_top = cfg.get("fxlms", {})
-    tw_top = cfg.get("twr", {})
-    cases_raw = cfg["cases"]
-    if not isinstance(cases_raw, list) or not cases_raw:
-        raise _err("cases", f"must be a non-empty list, got {short_repr(cases_raw)}")
+    ctx = Ctx(base_dir=base_dir)
+    if isinstance(raw, Mapping):
+        ctx.fs = TOP.fields["fs"](raw.get("fs", 1000.0), "fs", ctx)
+    cfg = TOP(raw, "", ctx)
+    cases_raw = List(Custom(lambda v, p, c: v), what="cases")(cfg["cases"], "cases", ctx)
     cases, names = [], set()
-    for ci, c in enumerate(cases_raw):
-        where = f"cases[{ci}]"
-        c = _check_keys(c, CASE_KEYS, where, required=("name", "desired"))
-        cname = c["name"]
-        if not isinstance(cname, str) or not cname or cname in names:
-            raise _err(f"{where}.name", f"must be a unique non-empty string, got {short_repr(cname)}")
-        names.add(cname)
-        idc = _check_keys(_merge(_check_keys(id_top, ID_KEYS, "identification"), c.get("identification", {})), ID_KEYS, f"{where}.identification")
-        idc = {"excitation": {"filters": [{"order": 4, "cutoff_hz": 60.0}], "rms": 0.05}, "duration_s": 60.0,
-               "validation_s": DEFAULT_VALIDATION_S, "seed": 0, "noise_rms": 0.0, **idc}
-        exc = _check_keys(idc["excitation"], ("filters", "rms"), f"{where}.identification.excitation", required=("filters", "rms"))
-        _check_filters(exc["filters"], fs, f"{where}.identification.excitation.filters")
-        _pos(exc["rms"], f"{where}.identification.excitation.rms")
-        _duration(idc["duration_s"], fs, f"{where}.identification.duration_s")
-        _duration(idc["validation_s"], fs, f"{where}.identification.validation_s")
-        _pos(idc["seed"], f"{where}.identification.seed", integer=True, allow_zero=True)
-        nz = idc["noise_rms"]
-        nz_list = nz if isinstance(nz, list) else [nz]
-        if len(nz_list) not in (1, 2):
-            raise _err(f"{where}.identification.noise_rms", f"must be a number or [sprung, unsprung] in G, got {short_repr(nz)}")
-        for v in nz_list:
-            _pos(v, f"{where}.identification.noise_rms", allow_zero=True)
-
-        fx = _check_keys(_merge(_check_keys(fx_top, FXLMS_KEYS, "fxlms"), c.get("fxlms", {})), FXLMS_KEYS, f"{where}.fxlms")
-        fid = _check_keys(fx.get("id", {}), FXLMS_ID_KEYS, f"{where}.fxlms.id")
-        fid = {"n_taps": 150, "mu_normalized": 0.2, "normalized": False, "leakage": 0.0, **fid}
-        _pos(fid["n_taps"], f"{where}.fxlms.id.n_taps", integer=True, le=MAX_TAPS)
-        fid["mu_normalized"] = _check_mu_pair(fid["mu_normalized"], f"{where}.fxlms.id.mu_normalized")
-        if not all(m > 0 for m in fid["mu_normalized"]):
-            raise _err(f"{where}.fxlms.id.mu_normalized", "both paths need a step > 0 for identification")
-        if not isinstance(fid["normalized"], bool):
-            raise _err(f"{where}.fxlms.id.normalized", f"must be true or false, got {short_repr(fid['normalized'])}")
-        _pos(fid["leakage"], f"{where}.fxlms.id.leakage", allow_zero=True)
-        passes = _pos(fx.get("passes", 10), f"{where}.fxlms.passes", integer=True, le=1000)
-        fvars = fx.get("variants", [{}])
-        if not isinstance(fvars, list) or not fvars:
-            raise _err(f"{where}.fxlms.variants", f"must be a non-empty list, got {short_repr(fvars)}")
-        fv_out = []
-        for vi, v in enumerate(fvars):
-            vw = f"{where}.fxlms.variants[{vi}]"
-            v = _check_keys(v, FXLMS_VARIANT_KEYS, vw)
-            v = {"variant": "fxlms", "n_taps": 350, "delay": 115, "mu_normalized": 0.02, "reference": "unsprung", "leakage": 0.0,
-                 "power_normalization": None, "drive_limit": None, "dac_delay": 0, "init": "zeros", "init_file": None, **v}
-            from qcar_jax.common import warmstart
-
-            warmstart.check_init(v["init"], v["init_file"], vw)
-            if v["init"] == "file":
-                fpath = v["init_file"] if os.path.isabs(v["init_file"]) else os.path.join(base_dir, v["init_file"])
-                if not os.path.isfile(fpath):
-                    raise _err(f"{vw}.init_file", f"no such file: {fpath}")
-                v["init_file"] = fpath
-            if v["variant"] not in ("fxlms", "modified", "prewhitened"):
-                raise _err(f"{vw}.variant", f"must be fxlms | modified | prewhitened, got {short_repr(v['variant'])}")
-            _pos(v["n_taps"], f"{vw}.n_taps", integer=True, le=MAX_TAPS)
-            _pos(v["delay"], f"{vw}.delay", integer=True, allow_zero=True, le=MAX_TAPS)
-            _pos(v["dac_delay"], f"{vw}.dac_delay", integer=True, allow_zero=True, le=MAX_TAPS)
-            v["mu_normalized"] = _check_mu_pair(v["mu_normalized"], f"{vw}.mu_normalized")
-            if not any(m > 0 for m in v["mu_normalized"]):
-                raise _err(f"{vw}.mu_normalized", "at least one path must have a step > 0")
-            ref = v["reference"]
-            if not (ref in ("unsprung", "sprung") or (isinstance(ref, list) and len(ref) == 2 and all(isinstance(r, (int, float)) for r in ref))):
-                raise _err(f"{vw}.reference", f"must be 'unsprung', 'sprung' or [w_sprung, w_unsprung], got {short_repr(ref)}")
-            _pos(v["leakage"], f"{vw}.leakage", allow_zero=True)
-            if v["drive_limit"] is not None:
-                _pos(v["drive_limit"], f"{vw}.drive_limit")
-            pn = v["power_normalization"]
-            if pn is not None:
-                pn = _check_keys(pn, ("floor", "floor_ratio", "cutoff_hz", "order"), f"{vw}.power_normalization")
-                given = [k for k in ("floor", "floor_ratio") if pn.get(k) is not None]
-                if len(given) != 1:
-                    raise _err(f"{vw}.power_normalization", f"give exactly one of floor (G^2) or floor_ratio, got {pn!r}")
-                _pos(pn[given[0]], f"{vw}.power_normalization.{given[0]}")
-            v.setdefault("label", f"FxLMS {v['variant']} N={v['n_taps']} Δ={v['delay']} μn={v['mu_normalized']}")
-            fv_out.append(v)
-
-        tw = _check_keys(_merge(_check_keys(tw_top, TWR_KEYS, "twr"), c.get("twr", {})), TWR_KEYS, f"{where}.twr")
-        common = tw.get("common", {})
-        if not isinstance(common, Mapping):
-            raise _err(f"{where}.twr.common", f"must be a mapping, got {short_repr(common)}")
-        tvars = tw.get("variants", [{}])
-        if not isinstance(tvars, list) or not tvars:
-            raise _err(f"{where}.twr.variants", f"must be a non-empty list, got {short_repr(tvars)}")
-        tv_out = []
-        for vi, v in enumerate(tvars):
-            vw = f"{where}.twr.variants[{vi}]"
-            if not isinstance(v, Mapping):
-                raise _err(vw, f"must be a mapping, got {short_repr(v)}")
-            v = {**common, **v}
-            label = v.pop("label", None)
-            scen = {"frf_update": v.pop("frf_update", False), "update_min_coherence": v.pop("update_min_coherence", 0.9)}
-            if not isinstance(scen["frf_update"], bool):
-                raise _err(f"{vw}.frf_update", f"must be true or false, got {short_repr(scen['frf_update'])}")
-            umc = scen["update_min_coherence"]
-            if isinstance(umc, bool) or not isinstance(umc, (int, float)) or not 0 <= umc <= 1:
-                raise _err(f"{vw}.update_min_coherence", f"must be a number in [0, 1], got {short_repr(umc)}")
-            owned = sorted(set(v) & set(TWR_OWNED))
-            if owned:
-                raise _err(vw, f"key(s) {owned} are set by the shared 'identification' section, not per TWR variant")
-            tc = {**v, "id_duration_s": float(idc["duration_s"]), "excitation": exc, "seed": idc["seed"], "noise_rms": nz}
-            try:
-                tc = twr_mod.twr_config(tc, fs)
-            except ValueError as exc_:
-                raise _err(vw, str(exc_)) from None
-            tv_out.append({"label": label or f"TWR α={tc['alpha']:g} λ={tc['regularization']:g} ref={tc['reference']}" + (" FRF update" if scen["frf_update"] else ""),
-                           "config": tc, **scen})
-
-        des = _check_desired(c["desired"], fs, f"{where}.desired", base_dir)
-        nr = c.get("new_recording")
-        if nr is not None:
-            nr = _check_keys(nr, NEW_RECORDING_KEYS, f"{where}.new_recording", required=("desired",))
-            nr = {"desired": _check_desired(nr["desired"], fs, f"{where}.new_recording.desired", base_dir),
-                  "prepare_playbacks": _pos(nr.get("prepare_playbacks", 2), f"{where}.new_recording.prepare_playbacks", integer=True, le=1000)}
-        cplant = _check_keys(c.get("plant", {}), ("drift",), f"{where}.plant")
-        drift = check_drift(cplant["drift"], f"{where}.plant.drift") if "drift" in cplant else plant_cfg["drift"]
-        cases.append({"name": cname, "title": str(c.get("title", cname)), "desired": des, "identification": idc,
-                      "fxlms": {"id": fid, "passes": passes, "variants": fv_out}, "twr": tv_out, "drift": drift, "new_recording": nr})
-    return {"schema": SCHEMA, "name": name, "description": str(cfg.get("description", "")), "fs": fs, "plant": plant_cfg,
-            "window_s": window_s, "thresholds_pct": thr, "quick": quick, "cases": cases}
+    for ci, c_raw in enumerate(cases_raw):
+        where = join_key("cases", ci)
+        c = CASE(c_raw, where, ctx)
+        if c["name"] in names:
+            raise SpecError(join_key(where, "name"), f"must be a unique non-empty string, got {short_repr(c['name'])} again")
+        names.add(c["name"])
+        idc = _in_case(lambda: IDENTIFICATION(_merge(cfg["identification"], c["identification"]), join_key(where, "identification"), ctx),
+                       c_raw, where, "identification")
+        fx = _in_case(lambda: FXLMS(_merge(cfg["fxlms"], c["fxlms"]), join_key(where, "fxlms"), ctx), c_raw, where, "fxlms")
+        tv = _in_case(lambda: _twr(_merge(cfg["twr"], c["twr"]), join_key(where, "twr"), ctx, idc), c_raw, where, "twr")
+        nr = c["new_recording"]
+        drift = _drift(c_raw["plant"]["drift"], _extend(where, ("plant", "drift")), ctx) if "drift" in (c_raw.get("plant") or {}) \
+            else cfg["plant"]["drift"]
+        cases.append({"name": c["name"], "title": c["name"] if c["title"] is None else c["title"], "key": where,
+                      "desired": c["desired"], "identification": idc, "fxlms": fx, "twr": tv, "drift": drift, "new_recording": nr})
+    return {"schema": SCHEMA, "name": cfg["name"], "description": cfg["description"], "fs": cfg["fs"], "plant": cfg["plant"],
+            "window_s": cfg["window_s"], "thresholds_pct": cfg["thresholds_pct"], "quick": cfg["quick"], "cases": cases}
 
 
 def load(path: str) -> dict:
-    """Read and :func:`validate` a comparison YAML file (a regular UTF-8 file of at most 4 MiB)."""
+    """Read and :func:`validate` a comparison YAML file (a regular UTF-8 file of at most 4 MiB);
+    every error names the file."""
     raw = load_yaml_bounded(read_text_bounded(path, what="compare file"), path)
-    return validate(raw, base_dir=os.path.dirname(os.path.abspath(path)))
+    try:
+        return validate(raw, base_dir=os.path.dirname(os.path.abspath(path)))
+    except SpecError as exc:
+        raise exc.in_file(path) from None
 
 
 def apply_quick(cfg: dict) -> dict:
@@ -389,6 +475,7 @@ def desired_response(case: dict, rig, continuous, fs: float, quick_limit_s: floa
     from qcar_jax import plant, signals
 
     des = case["desired"]
+    where = join_key(join_key(case.get("key", "case"), "desired"), "file")
     if "file" in des:
         path = des["file"]
         try:
@@ -404,12 +491,12 @@ def desired_response(case: dict, rig, continuous, fs: float, quick_limit_s: floa
             else:
                 raise ValueError(f"{path}: desired file must be .npy, .npz or .csv")
         except UnicodeDecodeError:
-            raise ValueError(f"cases[{case['name']}].desired.file: {path} is not UTF-8 text") from None
+            raise ValueError(f"{where}: {path} is not UTF-8 text") from None
         except (OSError, ValueError) as exc:  # never echo the file's contents (a numpy parse error quotes them)
             why = str(exc) if str(exc).startswith(path) else f"{path}: cannot be read as a numeric array ({type(exc).__name__})"
-            raise ValueError(f"cases[{case['name']}].desired.file: {why}") from None
+            raise ValueError(f"{where}: {why}") from None
         if d.ndim != 2 or d.shape[1] != 2 or d.shape[0] < 16 or not np.all(np.isfinite(d)):
-            raise ValueError(f"cases[{case['name']}].desired.file: need a finite (n >= 16, 2) array [sprung, unsprung] in G, got shape {d.shape}")
+            raise ValueError(f"{where}: need a finite (n >= 16, 2) array [sprung, unsprung] in G, got shape {d.shape}")
         if quick_limit_s is not None:
             d = d[: max(16, int(quick_limit_s * fs))]
         return d
@@ -876,7 +963,7 @@ def run_comparison(cfg: dict, *, quick: bool = False, log=print) -> dict:
         nz = np.broadcast_to(np.asarray(idc["noise_rms"], float), (2,))
         nperseg0 = c["twr"][0]["config"]["nperseg"]
         if n_id < max(v["config"]["nperseg"] for v in c["twr"]):
-            raise ValueError(f"cases[{c['name']}]: identification.duration_s gives {n_id} samples, fewer than a TWR nperseg")
+            raise ValueError(f"{c['key']}.identification.duration_s: gives {n_id} samples, fewer than a TWR nperseg")
         # the shared identification record: exactly the one twr_sweep draws from the same seed
         _, x_id, y_id = twr.identify_frf(jax.random.PRNGKey(idc["seed"]), rig, n_id, sos, idc["excitation"]["rms"], nperseg0, noise_rms=nz)
         x_id, y_id = np.asarray(x_id, float), np.asarray(y_id, float)
@@ -895,7 +982,7 @@ def run_comparison(cfg: dict, *, quick: bool = False, log=print) -> dict:
                 y_v = np.asarray(rig_s.simulate(x_v, n_id / fs), float) + (y_v - np.asarray(plant.simulate(rig, jax.numpy.asarray(x_v)), float))
             d_b = None
             if c["new_recording"] is not None:
-                d_b = desired_response({"name": c["name"], "desired": c["new_recording"]["desired"]}, rig, cont, fs,
+                d_b = desired_response({"name": c["name"], "key": join_key(c["key"], "new_recording"), "desired": c["new_recording"]["desired"]}, rig, cont, fs,
                                        cfg["quick"]["desired_duration_s"] if quick else None)
             tw, fx = run_scenario_case(c, rig_s, x_id, y_id, (x_v, y_v), d, d_b, fs, cfg["window_s"])
             if d_b is not None:
