@@ -232,11 +232,11 @@ def test_cli_tune_starts_from_the_grid_best_and_beats_it_on_the_same_data(tmp_pa
     doc["tune"] = {"parms": ["control.mu_normalized"]}
     (tmp_path / "bad.yaml").write_text(yaml.safe_dump(doc))
     assert main(["tune", str(tmp_path / "bad.yaml"), "--out", str(tmp_path / "x")]) == 2
-    assert "tune.parms: unknown key (did you mean 'params'?)" in capsys.readouterr().err
+    assert f"{tmp_path / 'bad.yaml'}: tune.parms: unknown key (did you mean 'params'?)" in capsys.readouterr().err
     doc["tune"] = {"params": ["control.n_taps"]}
     (tmp_path / "bad.yaml").write_text(yaml.safe_dump(doc))
     assert main(["tune", str(tmp_path / "bad.yaml"), "--out", str(tmp_path / "x")]) == 2
-    assert "tune.params.0" in capsys.readouterr().err
+    assert f"{tmp_path / 'bad.yaml'}: tune.params[0]: 'control.n_taps' cannot be tuned" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
 
 

@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import copy
 import datetime
-import difflib
 import functools
 import json
 import math
@@ -35,11 +34,14 @@ import numpy as np
 from qcar_jax.common import validation
 from qcar_jax.common.io import (
     decode_text,
+    did_you_mean,
+    join_key,
     load_yaml_bounded,
     read_bytes_bounded,
     short_repr,
     staged_outputs,
 )
+from qcar_jax.spec.schema import Ctx, Custom, List, Number, Section, SpecError, Str
 
 PATHS = ("sprung", "unsprung")
 TUNABLE = {
@@ -70,94 +72,74 @@ MAX_SEEDS = 1000
 OUTPUT_FILES = ("best.yaml", "best_models.npz", "tune_metric.png", "comparison.md", "tune.json")
 
 
-def _fail(where: str, msg: str):
-    raise ValueError(f"{where}: {msg}")
-
-
 # --------------------------------------------------------------------------- the tune section
-def validate_tune(raw, stage: str) -> dict:
-    """Check the ``tune:`` mapping; return it with defaults filled (errors name ``tune.<key>``)."""
-    if raw is None:
-        raw = {}
-    if not isinstance(raw, dict):
-        _fail("tune", f"must be a mapping with keys {list(TUNE_DEFAULTS)}, got {short_repr(raw)}")
-    for k in raw:
-        if k not in TUNE_DEFAULTS:
-            near = difflib.get_close_matches(str(k), TUNE_DEFAULTS, n=1) if len(str(k)) <= 100 else []
-            _fail(f"tune.{str(k)[:100]}", f"unknown key{f' (did you mean {near[0]!r}?)' if near else ''}; allowed: {list(TUNE_DEFAULTS)}")
-    t = {**copy.deepcopy(TUNE_DEFAULTS), **raw}
+def _params(value, path, ctx, stage: str) -> list:
+    """``tune.params``: settings out of :data:`TUNABLE` (a name or a list; null = ``<stage>.mu_normalized``)."""
     allowed = TUNABLE[stage]
-    params = t["params"] if t["params"] is not None else [f"{stage}.mu_normalized"]
-    if isinstance(params, str):
-        params = [params]
+    params = [f"{stage}.mu_normalized"] if value is None else [value] if isinstance(value, str) else value
     if not isinstance(params, list) or not params:
-        _fail("tune.params", f"must be a non-empty list of settings out of {list(allowed)}, got {short_repr(t['params'])}")
+        raise SpecError(path, f"must be a non-empty list of settings out of {list(allowed)}, got {short_repr(value)}")
     for i, p in enumerate(params):
         if p not in allowed:
-            near = difflib.get_close_matches(str(p), allowed, n=1)
-            _fail(f"tune.params.{i}", f"{short_repr(p)} cannot be tuned in a stage {stage} sweep"
-                  f"{f' (did you mean {near[0]!r}?)' if near else ''}; allowed: {list(allowed)}")
+            raise SpecError(join_key(path, i) if isinstance(value, list) else path,
+                            f"{short_repr(p)} cannot be tuned in a stage {stage} sweep{did_you_mean(p, allowed)}; allowed: {list(allowed)}")
     if len(set(params)) != len(params):
-        _fail("tune.params", f"has repeated entries {short_repr(params)}")
-    t["params"] = params
+        raise SpecError(path, f"has repeated entries {short_repr(params)}")
+    return list(params)
 
-    def number(key, *, gt=None, ge=None, le=None, integer=False, nullable=False):
-        v = t[key]
-        if v is None and nullable:
-            return
-        if isinstance(v, str):
-            try:
-                v = float(v)
-            except ValueError:
-                pass
-        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and abs(v) < 2**63 and math.isfinite(v)
-        if ok and integer:
-            ok = float(v).is_integer()
-        if ok and gt is not None:
-            ok = v > gt
-        if ok and ge is not None:
-            ok = v >= ge
-        if ok and le is not None:
-            ok = v <= le
-        if not ok:
-            bound = f" > {gt}" if gt is not None else (f" >= {ge}" if ge is not None else "")
-            bound += f"{' and' if bound else ''} <= {le}" if le is not None else ""
-            _fail(f"tune.{key}", f"must be {'an integer' if integer else 'a number'}{bound}{' or null' if nullable else ''}, "
-                  f"got {short_repr(t[key])}")
-        t[key] = int(v) if integer else float(v)
 
-    if t["metric"] not in ("final_window", "time_weighted"):
-        _fail("tune.metric", f"must be 'final_window' or 'time_weighted', got {short_repr(t['metric'])}")
-    pw = t["path_weights"]
-    if not (isinstance(pw, list) and len(pw) == 2 and all(isinstance(x, (int, float)) and not isinstance(x, bool) and 0 <= x < 1e300 for x in pw) and sum(pw) > 0):
-        _fail("tune.path_weights", f"must be [w_sprung, w_unsprung], both >= 0 and not both 0, got {short_repr(pw)}")
-    t["path_weights"] = [float(x) for x in pw]
-    if t["seeds"] is not None:
-        s = t["seeds"]
-        if not (isinstance(s, list) and s and all(isinstance(x, int) and not isinstance(x, bool) and 0 <= x < 2**63 for x in s)):
-            _fail("tune.seeds", f"must be a non-empty list of integers >= 0, got {short_repr(s)}")
-        if len(s) > MAX_SEEDS:
-            _fail("tune.seeds", f"has {len(s)} seeds, more than the {MAX_SEEDS} allowed")
-    if t["start"] is not None and not isinstance(t["start"], str):
-        _fail("tune.start", f"must be the path of a best.yaml, got {short_repr(t['start'])}")
-    number("duration_s", gt=0, nullable=True)
-    number("starts", ge=1, le=MAX_STARTS, integer=True)
-    number("spread", ge=1)
-    number("iterations", ge=0, le=MAX_ITERATIONS, integer=True)
-    number("learning_rate", gt=0)
-    number("explode_db", gt=0)
-    number("lr_decay", gt=0)
-    if not t["lr_decay"] < 1:
-        _fail("tune.lr_decay", f"must be < 1, got {t['lr_decay']!r}")
-    number("min_learning_rate", gt=0)
+def _path_weights(value, path, ctx) -> list[float]:
+    if not (isinstance(value, list) and len(value) == 2):
+        raise SpecError(path, f"must be [w_sprung, w_unsprung], both >= 0 and not both 0, got {short_repr(value)}")
+    w = [Number(ge=0, le=1e300)(v, join_key(path, i), ctx) for i, v in enumerate(value)]
+    if not sum(w) > 0:
+        raise SpecError(path, f"must be [w_sprung, w_unsprung], both >= 0 and not both 0, got {short_repr(value)}")
+    return w
+
+
+def _seeds(value, path, ctx):
+    if isinstance(value, list) and len(value) > MAX_SEEDS:  # (counted before any entry is checked)
+        raise SpecError(path, f"has {len(value)} seeds, more than the {MAX_SEEDS} allowed")
+    return List(Number(integer=True, ge=0), nullable=True, what="integers >= 0")(value, path, ctx)
+
+
+def _tune_section(stage: str) -> Section:
     from qcar_jax.sweep.config import MAX_RUN_SAMPLES
 
-    number("checkpoint_chunk", ge=0, le=MAX_RUN_SAMPLES, integer=True)
-    return t
+    d = TUNE_DEFAULTS
+
+    def check(out, raw, path, ctx):
+        if not out["lr_decay"] < 1:
+            raise SpecError(join_key(path, "lr_decay"), f"must be < 1, got {short_repr(out['lr_decay'])}")
+        if out["params"] is None:
+            out["params"] = _params(None, join_key(path, "params"), ctx, stage)
+
+    return Section({
+        "start": Str(d["start"], nullable=True),  # a best.yaml, or "sweep"
+        "params": Custom(lambda v, p, c: _params(v, p, c, stage), d["params"]),
+        "metric": Str(d["metric"], choices=("final_window", "time_weighted")),
+        "path_weights": Custom(_path_weights, d["path_weights"]),
+        "seeds": Custom(_seeds, d["seeds"]),
+        "duration_s": Number(d["duration_s"], gt=0, nullable=True, unit="s"),
+        "starts": Number(d["starts"], integer=True, ge=1, le=MAX_STARTS),
+        "spread": Number(d["spread"], ge=1),
+        "iterations": Number(d["iterations"], integer=True, ge=0, le=MAX_ITERATIONS),
+        "learning_rate": Number(d["learning_rate"], gt=0),
+        "explode_db": Number(d["explode_db"], gt=0),
+        "lr_decay": Number(d["lr_decay"], gt=0),
+        "min_learning_rate": Number(d["min_learning_rate"], gt=0),
+        "checkpoint_chunk": Number(d["checkpoint_chunk"], integer=True, ge=0, le=MAX_RUN_SAMPLES, unit="samples"),
+    }, check=check)
+
+
+def validate_tune(raw, stage: str) -> dict:
+    """Check the ``tune:`` mapping; return it with defaults filled (a :class:`SpecError` names ``tune.<key>``)."""
+    return _tune_section(stage)(raw, "tune", Ctx())
 
 
 def load_tune_file(path: str, start: str | None = None):
-    """``(Sweep, tune options)`` from FILE.yaml; ``start`` (CLI ``--start``) overrides ``tune.start``."""
+    """``(Sweep, tune options)`` from FILE.yaml; ``start`` (CLI ``--start``) overrides ``tune.start``.
+    Every error names the file (the tune file, or the sweep file it names) and the key."""
     import hashlib
 
     from qcar_jax.sweep.config import MAX_RUN_SAMPLES, SweepError, parse_sweep
@@ -165,7 +147,7 @@ def load_tune_file(path: str, start: str | None = None):
     data = read_bytes_bounded(path, what="tune file")
     raw = load_yaml_bounded(decode_text(data, f"tune file {path}"), path)
     if not isinstance(raw, dict):
-        raise ValueError(f"{path}: a tune file must be a YAML mapping (a sweep file with an optional tune: section)")
+        raise SpecError("", "a tune file must be a YAML mapping (a sweep file with an optional tune: section)", source=path)
     raw = dict(raw)
     tune_raw = raw.pop("tune", None)
     base_dir = os.path.dirname(os.path.abspath(path))
@@ -173,31 +155,33 @@ def load_tune_file(path: str, start: str | None = None):
     if "sweep" in raw:  # form (b): {sweep: PATH, tune: {...}}
         extra = [k for k in raw if k != "sweep"]
         if extra:
-            raise ValueError(f"{path}: {extra[0]}: a tune file with 'sweep: FILE' has only the keys sweep and tune")
+            raise SpecError(join_key("", extra[0]), f"a tune file with 'sweep: FILE' has only the keys sweep and tune"
+                            f"{did_you_mean(extra[0], ('sweep', 'tune'))}", source=path)
         if not isinstance(raw["sweep"], str):
-            raise ValueError(f"{path}: sweep: must be the path of a sweep file, got {short_repr(raw['sweep'])}")
+            raise SpecError("sweep", f"must be the path of a sweep file, got {short_repr(raw['sweep'])}", source=path)
         source = raw["sweep"] if os.path.isabs(raw["sweep"]) else os.path.join(base_dir, raw["sweep"])
         try:
             data = read_bytes_bounded(source, what="sweep file")
             raw = load_yaml_bounded(decode_text(data, f"sweep file {source}"), source)
         except (ValueError, FileNotFoundError) as exc:
-            raise ValueError(f"{path}: sweep: {exc}") from None
+            raise SpecError("sweep", str(exc), source=path) from None
         base_dir = os.path.dirname(os.path.abspath(source))
     try:
         sweep = parse_sweep(raw, base_dir=base_dir, source=source, sha256=hashlib.sha256(data).hexdigest())
     except SweepError as exc:
-        raise ValueError(f"{source}: {exc}") from None
+        raise exc.in_file(source) from None
     if sweep.stage not in TUNABLE:
-        raise ValueError(f"{path}: stage: {sweep.stage} cannot be tuned; qcar tune handles stage id and stage control")
+        raise SpecError("stage", f"{sweep.stage} cannot be tuned; qcar tune handles stage id and stage control", source=source)
     try:
         opts = validate_tune(tune_raw, sweep.stage)
-    except ValueError as exc:
-        raise ValueError(f"{path}: {exc}") from None
+    except SpecError as exc:
+        raise exc.in_file(path) from None
     if start is not None:
         opts["start"] = start
     if opts["duration_s"] is not None and not opts["duration_s"] * sweep.config["fs"] <= MAX_RUN_SAMPLES:
-        raise ValueError(f"{path}: tune.duration_s: {opts['duration_s']:g} s at fs = {sweep.config['fs']:g} Hz is "
-                         f"{opts['duration_s'] * sweep.config['fs']:.3g} samples, more than the {MAX_RUN_SAMPLES} allowed per run")
+        raise SpecError("tune.duration_s", f"{opts['duration_s']:g} s at fs = {sweep.config['fs']:g} Hz is "
+                        f"{opts['duration_s'] * sweep.config['fs']:.3g} samples, more than the {MAX_RUN_SAMPLES} allowed per run",
+                        source=path)
     if opts["start"] == "sweep":  # this sweep's own result: output.dir/best.yaml
         opts["start"] = os.path.join(sweep.config["output"]["dir"], "best.yaml")
     if opts["start"] is not None:
@@ -338,14 +322,14 @@ class Problem:
         if opts["duration_s"] is not None:
             self.n = int(round(opts["duration_s"] * fs))
         if not self.n > c["n_taps"]:
-            raise ValueError(f"control.n_taps ({c['n_taps']}) must be shorter than the control run ({self.n} samples)")
+            raise SpecError("control.n_taps", f"must be shorter than the control run ({self.n} samples), got {c['n_taps']}")
         des = c["desired"]
         desired = []
         for s in self.seeds:
             if "file" in des:
                 d = recorded.load_desired(des["file"], des.get("columns"), "control.desired.file")[: self.n] * des["scale"]
                 if d.shape[0] < self.n:
-                    raise ValueError(f"tune.duration_s: longer than control.desired.file ({d.shape[0]} samples)")
+                    raise SpecError("tune.duration_s", f"longer than control.desired.file ({d.shape[0]} samples)")
             else:
                 road = signals_np.shaped_noise(s, signals_np.STREAM_DESIRED, self.n, des["filters"], des["rms"], fs)
                 d = signals_np.simulate(signals_np.discrete_matrices(pp, fs, des["plant_method"]), road)
@@ -415,12 +399,12 @@ class Problem:
                 out += list(np.log(self._raw_ratio_pair(sec, raw) if raw is not None else _mu_pair(sec)))
             elif p.endswith("leakage"):
                 if not sec["leakage"] > 0:
-                    _fail(p, "must be > 0 to be tuned (it is tuned on a log scale); start from a small positive value")
+                    raise SpecError(p, "must be > 0 to be tuned (it is tuned on a log scale); start from a small positive value")
                 out.append(math.log(sec["leakage"]))
             elif p.endswith("floor"):
                 pn = sec["power_normalization"]
                 if pn is None:
-                    _fail("control.power_normalization", "is off (null): set {floor: ...} to tune its floor")
+                    raise SpecError("control.power_normalization", "is off (null): set {floor: ...} to tune its floor")
                 out.append(math.log(pn["floor"]))
             else:  # reference -> angle: [w_s, w_u] = [sin φ, cos φ]
                 w = _reference_weights(sec["reference"])
@@ -839,15 +823,15 @@ def run(args) -> int:
     sweep, opts = load_tune_file(args.file, args.start)
     if args.iterations is not None:
         if not 0 <= args.iterations <= MAX_ITERATIONS:
-            raise ValueError(f"--iterations must be in [0, {MAX_ITERATIONS}], got {args.iterations}")
+            raise SpecError("--iterations", f"must be an integer in [0, {MAX_ITERATIONS}], got {args.iterations}")
         opts["iterations"] = args.iterations
     if args.starts is not None:
         if not 1 <= args.starts <= MAX_STARTS:
-            raise ValueError(f"--starts must be in [1, {MAX_STARTS}], got {args.starts}")
+            raise SpecError("--starts", f"must be an integer in [1, {MAX_STARTS}], got {args.starts}")
         opts["starts"] = args.starts
     out_dir = args.out or (sweep.config["output"]["dir"].rstrip("/") + "-tune")
     if os.path.exists(out_dir) and not os.path.isdir(out_dir):
-        raise ValueError(f"--out {out_dir}: exists and is not a directory")
+        raise SpecError("--out", f"{out_dir} exists and is not a directory")
     cfg0, info = start_config(sweep, opts["start"])
     _check_memory(sweep, cfg0, opts, budget, args.file)  # before any signal or start point is made
 
@@ -860,9 +844,12 @@ def run(args) -> int:
     from qcar_jax.tune import gradients as tune
 
     dtype = jnp.float64 if sweep.config["precision"] == "float64" else jnp.float32
-    prob = Problem(sweep, cfg0, opts, dtype)
+    try:
+        prob = Problem(sweep, cfg0, opts, dtype)
+        theta0 = prob.theta_from_cfg(cfg0)
+    except SpecError as exc:  # the run its settings give
+        raise exc.in_file(args.file) from None
     names = prob.theta_names()
-    theta0 = prob.theta_from_cfg(cfg0)
     starts = initial_points(theta0, names, opts["starts"], opts["spread"])
     n_samples = prob.id_n if prob.stage == "id" else prob.n
     loss_label = (f"10·log10 of the {'final-window' if opts['metric'] == 'final_window' else 'time-weighted'} "
