@@ -282,19 +282,19 @@ def _private(path, data: bytes):
 
 FLAG_CASES = {
     # item 6: actuator and signal flags: finite and in range, naming the flag and the range
-    "stroke-1e9": (lambda t: ["--stroke-mm", "1e9"], "--stroke-mm must be a finite number in (0, 250]"),
-    "stroke-nan": (lambda t: ["--stroke-mm", "nan"], "--stroke-mm must be a finite number"),
-    "stroke-neg": (lambda t: ["--stroke-mm", "-1"], "--stroke-mm must be"),
-    "noise-nan": (lambda t: ["--noise-g", "nan"], "--noise-g must be a finite number in [0, 10]"),
-    "noise-neg": (lambda t: ["--noise-g", "-0.1"], "--noise-g must be"),
-    "velocity-inf": (lambda t: ["--velocity-limit", "inf"], "--velocity-limit must be a finite number in (0, 5]"),
-    "accel-range-0": (lambda t: ["--accel-range-g", "0"], "--accel-range-g must be"),
-    "ramp-down-0.8": (lambda t: ["--ramp-down-s", "0.8"], "--ramp-down-s must be a finite number in (0, 0.5] s"),
-    "duration-1e9": (lambda t: ["--duration", "1e9"], "--duration must be a finite number in (0, 3600]"),
-    "id-duration-1e9": (lambda t: ["--id-duration", "1e9"], "--id-duration must be a finite number in (0, 3600]"),
-    "seed-negative": (lambda t: ["--seed", "-1"], "--seed must be an integer in [0,"),
-    "desired-rms-nan": (lambda t: ["--desired-rms", "nan"], "--desired-rms must be"),
-    "max-lost-burst-0": (lambda t: ["--max-lost-burst", "0"], "--max-lost-burst must be an integer in [1, 100000]"),
+    "stroke-1e9": (lambda t: ["--stroke-mm", "1e9"], "--stroke-mm: must be a finite number in (0, 250]"),
+    "stroke-nan": (lambda t: ["--stroke-mm", "nan"], "--stroke-mm: must be a finite number"),
+    "stroke-neg": (lambda t: ["--stroke-mm", "-1"], "--stroke-mm: must be"),
+    "noise-nan": (lambda t: ["--noise-g", "nan"], "--noise-g: must be a finite number in [0, 10]"),
+    "noise-neg": (lambda t: ["--noise-g", "-0.1"], "--noise-g: must be"),
+    "velocity-inf": (lambda t: ["--velocity-limit", "inf"], "--velocity-limit: must be a finite number in (0, 5]"),
+    "accel-range-0": (lambda t: ["--accel-range-g", "0"], "--accel-range-g: must be"),
+    "ramp-down-0.8": (lambda t: ["--ramp-down-s", "0.8"], "--ramp-down-s: must be a finite number in (0, 0.5] s"),
+    "duration-1e9": (lambda t: ["--duration", "1e9"], "--duration: must be a finite number in (0, 3600]"),
+    "id-duration-1e9": (lambda t: ["--id-duration", "1e9"], "--id-duration: must be a finite number in (0, 3600]"),
+    "seed-negative": (lambda t: ["--seed", "-1"], "--seed: must be an integer in [0,"),
+    "desired-rms-nan": (lambda t: ["--desired-rms", "nan"], "--desired-rms: must be"),
+    "max-lost-burst-0": (lambda t: ["--max-lost-burst", "0"], "--max-lost-burst: must be an integer in [1, 100000]"),
     # item 6: a desired signal too short for the controller
     "desired-3-rows": (lambda t: ["--desired", _csv(t / "d.csv", [(0.1, 0.2), (0.0, 0.1), (-0.1, 0.0)])], "samples is too short; at least 500 samples"),
     "desired-zeros": (lambda t: ["--desired", _csv(t / "d.csv", [(0.0, 0.0)] * 600)], "the signal is all zeros"),
@@ -306,14 +306,14 @@ FLAG_CASES = {
     "models-object": (lambda t: ["--models", str(np.savez(t / "m.npz", models=np.array([[1, "a"], [2, "b"]], dtype=object)) or t / "m.npz")], "array 'models' cannot be read: an object array"),
     "models-dev-zero": (lambda t: ["--models", "/dev/zero"], "/dev/zero: not a regular file"),
     # item 8: udp target address
-    "port-99999": (lambda t: ["--backend", "udp", "--desired", _csv(t / "d.csv", [(0.1, 0.2)] * 600), "--port", "99999"], "--port must be an integer in [1, 65535]"),
-    "host-unresolvable": (lambda t: ["--backend", "udp", "--desired", _csv(t / "d.csv", [(0.1, 0.2)] * 600), "--host", "no-such-host.invalid"], "--host no-such-host.invalid: cannot resolve"),
-    "udp-timeout-0": (lambda t: ["--backend", "udp", "--desired", _csv(t / "d.csv", [(0.1, 0.2)] * 600), "--udp-timeout", "0"], "--udp-timeout must be"),
+    "port-99999": (lambda t: ["--backend", "udp", "--desired", _csv(t / "d.csv", [(0.1, 0.2)] * 600), "--port", "99999"], "--port: must be an integer in [1, 65535]"),
+    "host-unresolvable": (lambda t: ["--backend", "udp", "--desired", _csv(t / "d.csv", [(0.1, 0.2)] * 600), "--host", "no-such-host.invalid"], "--host: cannot resolve 'no-such-host.invalid'"),
+    "udp-timeout-0": (lambda t: ["--backend", "udp", "--desired", _csv(t / "d.csv", [(0.1, 0.2)] * 600), "--udp-timeout", "0"], "--udp-timeout: must be"),
     # item 5: key files
     "key-missing": (lambda t: ["--backend", "udp", "--desired", _csv(t / "d.csv", [(0.1, 0.2)] * 600), "--key-file", str(t / "nokey")], "no such file"),
     "key-short": (lambda t: ["--backend", "udp", "--desired", _csv(t / "d.csv", [(0.1, 0.2)] * 600), "--key-file", _private(t / "k", b"short\n")], "a key needs at least 16 bytes"),
     "key-world-readable": (lambda t: ["--backend", "udp", "--desired", _csv(t / "d.csv", [(0.1, 0.2)] * 600), "--key-file", str((t / "k").write_bytes(b"0" * 32) and t / "k")], "other users can read"),
-    "key-with-sim": (lambda t: ["--key-file", _private(t / "k", b"0" * 32)], "--key-file is for --backend udp"),
+    "key-with-sim": (lambda t: ["--key-file", _private(t / "k", b"0" * 32)], "--key-file: only with --backend udp"),
     # item 3 / 8: --log at a file
     "log-is-a-file": (lambda t: ["--log", str((t / "f").write_text("x") and t / "f")], "exists and is not a directory"),
 }
@@ -568,11 +568,11 @@ def test_sim_server_port_in_use_exit_2(capsys):
     one_line_error(capsys.readouterr().err, "qcar rig-sim-server: error:", f"--port {port}", "cannot listen")
 
 
-@pytest.mark.parametrize("extra,needle", [(["--port", "99999"], "--port must be an integer in [0, 65535]"),
-                                          (["--stroke-mm", "1e9"], "--stroke-mm must be"),
-                                          (["--fs", "nan"], "--fs must be"),
-                                          (["--noise-g", "inf"], "--noise-g must be"),
-                                          (["--drop-samples", "1"], "--drop-samples must be")])
+@pytest.mark.parametrize("extra,needle", [(["--port", "99999"], "--port: must be an integer in [0, 65535]"),
+                                          (["--stroke-mm", "1e9"], "--stroke-mm: must be"),
+                                          (["--fs", "nan"], "--fs: must be"),
+                                          (["--noise-g", "inf"], "--noise-g: must be"),
+                                          (["--drop-samples", "1"], "--drop-samples: must be")])
 def test_sim_server_bad_flags_exit_2(capsys, extra, needle):
     assert main(["rig-sim-server", *extra]) == 2
     one_line_error(capsys.readouterr().err, "qcar rig-sim-server: error:", needle)

@@ -357,11 +357,11 @@ def test_cli_rig_sim_writes_summary_and_log(tmp_path, settings_file, capsys):
 @pytest.mark.parametrize(
     "extra,message",
     [
-        (["--ramp-down-s", "0.8"], "--ramp-down-s must be a finite number in (0, 0.5] s"),
-        (["--backend", "udp"], "--desired FILE is required"),
+        (["--ramp-down-s", "0.8"], "--ramp-down-s: must be a finite number in (0, 0.5] s"),
+        (["--backend", "udp"], "--desired: required with --backend udp"),
         (["--desired", "nope.csv"], "no such file"),
         (["--plant", "wobbly"], "--plant: unknown plant"),
-        (["--stroke-mm", "-1"], "--stroke-mm must be"),
+        (["--stroke-mm", "-1"], "--stroke-mm: must be"),
         (["--id-duration", "1.5"], "identification.duration_s (--id-duration) = 1.5 s must exceed twice the ramp"),
         (["--models", "missing.npz"], "no models file"),
     ],

@@ -19,6 +19,8 @@ import os
 import sys
 import time
 
+from qcar_jax.common.io import short_repr
+
 DESIRED_COLUMNS = (("sprung", "unsprung"), ("sprung_g", "unsprung_g"))
 MAX_DESIRED_BYTES = 512 << 20  # a CSV of an hour at 1 kHz is about 150 MB
 #: what ``qcar rig`` writes into its run directory (all of it removed first by --overwrite)
@@ -27,13 +29,16 @@ RUN_OUTPUTS = ("rig.log", "summary.json", "settings.yaml", "models.npz", "contro
 
 def check_range(flag: str, value, low: float, high: float, low_open: bool = False) -> float:
     """``value`` as a float when finite and in [low, high] (``(low, high]`` with ``low_open``);
-    else ``ValueError`` naming ``flag`` and the range."""
+    else a :class:`~qcar_jax.spec.schema.SpecError` naming ``flag`` (``--stroke-mm: must be ...``)
+    and the range."""
+    from qcar_jax.spec.schema import SpecError
+
     try:
         v = float(value)
     except (TypeError, ValueError, OverflowError):
         v = math.nan
     if not (math.isfinite(v) and (v > low if low_open else v >= low) and v <= high):
-        raise ValueError(f"{flag} must be a finite number in {'(' if low_open else '['}{low:g}, {high:g}], got {value}")
+        raise SpecError(flag, f"must be a finite number in {'(' if low_open else '['}{low:g}, {high:g}], got {short_repr(value)}")
     return v
 
 
@@ -85,7 +90,7 @@ def load_desired(path: str):
     """
     import numpy as np
 
-    from qcar_jax.common.io import decode_text, read_bytes_bounded, short_repr
+    from qcar_jax.common.io import decode_text, read_bytes_bounded
 
     if not os.path.exists(path):
         raise FileNotFoundError(f"--desired: no such file {path}")
@@ -157,7 +162,9 @@ def make_plant(name: str, fs: float, noise_g: float, seed: int):
         if noise_g > 0:
             effects.update(sensor_noise=True, noise_rms_g=float(noise_g))
         return NumpyRigPlant(thesis_params(), effects, fs=fs, seed=seed)
-    raise ValueError(f"--plant: unknown plant {name!r}; allowed: {', '.join(PLANTS)}")
+    from qcar_jax.common.io import did_you_mean
+
+    raise ValueError(f"--plant: unknown plant {short_repr(name)}{did_you_mean(name, PLANTS)}; allowed: {', '.join(PLANTS)}")
 
 
 def _options(args):
@@ -188,7 +195,7 @@ def _options(args):
                             ("control_duration_s", "--duration"), ("accel_range_g", "--accel-range-g"), ("divergence_db", "--divergence-db"),
                             ("max_lost_burst", "--max-lost-burst"), ("max_silence_s", "--max-silence"), ("seed", "--seed")):
             if msg.startswith(field + " "):
-                msg = flag + msg[len(field):]
+                msg = flag + ":" + msg[len(field):]
                 break
         raise ValueError(msg) from None
 
@@ -198,12 +205,12 @@ def resolve_host(host: str, port: int) -> None:
     import socket
 
     if isinstance(port, bool) or not 1 <= port <= 65535:
-        raise ValueError(f"--port must be an integer in [1, 65535], got {port}")
+        raise ValueError(f"--port: must be an integer in [1, 65535], got {port}")
     try:
         socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)
     except (socket.gaierror, UnicodeError, ValueError) as exc:
         why = exc.strerror if isinstance(exc, socket.gaierror) and exc.strerror else str(exc)
-        raise ValueError(f"--host {host[:100]}: cannot resolve to an IPv4 address: {why}") from None
+        raise ValueError(f"--host: cannot resolve {short_repr(host)} to an IPv4 address: {why}") from None
 
 
 def check_run_dir(out: str, overwrite: bool) -> bool:
@@ -263,7 +270,7 @@ def run(args) -> int:
         models = settings_mod.load_models(args.models, s["identification"]["n_taps"])
     desired_src = args.desired or ("synthetic" if args.backend == "sim" else None)
     if desired_src is None:
-        raise ValueError(f"--desired FILE is required with --backend {args.backend} (or --desired synthetic)")
+        raise ValueError(f"--desired: required with --backend {args.backend}: a FILE (or synthetic)")
     if desired_src == "synthetic":
         dur = args.duration if args.duration is not None else 60.0
         rms = args.desired_rms if args.desired_rms is not None else s["identification"]["excitation"]["rms"]
@@ -275,7 +282,7 @@ def run(args) -> int:
     pacing = "fast" if args.fast else "realtime"
     if args.backend == "sim":
         if args.key_file:
-            raise ValueError("--key-file is for --backend udp")
+            raise ValueError("--key-file: only with --backend udp")
         backend = backends.SimBackend(make_plant(args.plant, fs, args.noise_g, args.seed + 2), fs=fs, pacing=pacing)
     elif args.backend == "udp":
         check_range("--udp-timeout", args.udp_timeout, 0.0, 1.0, low_open=True)

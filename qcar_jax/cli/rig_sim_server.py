@@ -39,7 +39,7 @@ def run(args) -> int:
     from qcar_jax.rig.wire import load_key
 
     if not 0 <= args.port <= 65535:
-        raise ValueError(f"--port must be an integer in [0, 65535], got {args.port}")
+        raise ValueError(f"--port: must be an integer in [0, 65535], got {args.port}")
     check_range("--fs", args.fs, 1.0, 20000.0)
     check_range("--noise-g", args.noise_g, 0.0, 10.0)
     check_range("--stroke-mm", args.stroke_mm, 0.0, 250.0, low_open=True)
@@ -50,7 +50,7 @@ def run(args) -> int:
     for flag, v in (("--drop-samples", args.drop_samples), ("--drop-commands", args.drop_commands)):
         check_range(flag, v, 0.0, 0.99)
     if args.stall_at is not None and args.stall_at < 0:
-        raise ValueError(f"--stall-at must be an integer >= 0, got {args.stall_at}")
+        raise ValueError(f"--stall-at: must be an integer >= 0, got {args.stall_at}")
     key = load_key(args.key_file) if args.key_file else None
     plant = make_plant(args.plant, args.fs, args.noise_g, args.seed)
     stats = serve(

@@ -47,7 +47,7 @@ def run(args) -> int:
 
     budget = parse_memory(args.max_memory)
     if args.max_configs < 1:
-        raise ValueError(f"--max-configs must be >= 1, got {args.max_configs}")
+        raise ValueError(f"--max-configs: must be an integer >= 1, got {args.max_configs}")
     sweep = load_sweep(args.file, max_configs=args.max_configs, precision=args.precision)  # (errors name the file)
     out_dir = args.out or sweep.config["output"]["dir"]
     _check_out_dir(out_dir)

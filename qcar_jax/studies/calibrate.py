@@ -514,7 +514,7 @@ def run(args) -> int:
     from qcar_jax.common.io import write_json_atomic, write_text_atomic
 
     if not 0 <= args.seed < 2**32:
-        raise ValueError(f"--seed must be in [0, 2**32), got {str(args.seed)[:40]}")
+        raise ValueError(f"--seed: must be an integer in [0, 2**32), got {str(args.seed)[:40]}")
     if os.path.exists(args.out) and not os.path.isdir(args.out):
         raise ValueError(f"--out {args.out}: exists and is not a directory")
     cfg = QUICK if args.quick else FULL

@@ -815,15 +815,15 @@ def parse_memory(text) -> int:
     """``"2GB"``, ``"500MB"``, ``"1.5GiB"``, ``"4096"`` (bytes) -> bytes."""
     m = re.fullmatch(r"\s*([0-9]*\.?[0-9]+)\s*([kKmMgGtT]?)(i?)[bB]?\s*", str(text)[:100])
     if not m:
-        raise ValueError(f"--max-memory must look like 500MB or 2GB, got {short_repr(text)}")
+        raise ValueError(f"--max-memory: must look like 500MB or 2GB, got {short_repr(text)}")
     num, unit, binary = float(m.group(1)), m.group(2).upper(), m.group(3)
     base = 1024 if binary else 1000
     mult = {"": 1, "K": base, "M": base**2, "G": base**3, "T": base**4}[unit]
     if not num * mult < 2**62:
-        raise ValueError(f"--max-memory must be below 4 EiB, got {short_repr(text)}")
+        raise ValueError(f"--max-memory: must be below 4 EiB, got {short_repr(text)}")
     out = int(num * mult)
     if out <= 0:
-        raise ValueError(f"--max-memory must be > 0, got {short_repr(text)}")
+        raise ValueError(f"--max-memory: must be > 0, got {short_repr(text)}")
     return out
 
 
