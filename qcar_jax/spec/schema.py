@@ -278,18 +278,22 @@ class List(V):
 
 class Filters(V):
     """A cascade of Butterworth filters: a list of ``{order, cutoff_hz, btype: low | high}``
-    specs (``cutoff_hz`` below fs/2 = ``ctx.fs / 2``), at least ``min_len`` of them, each of
-    order at most ``max_order`` (None: unbounded); ``nullable``: or null. Returns the specs
-    with ``btype`` filled in, or (``as_given``) copies of the specs as written (for settings a
-    command echoes into its output files unchanged)."""
+    sections (``cutoff_hz`` below fs/2 = ``ctx.fs / 2``), ``min_len`` to ``max_sections`` of
+    them, each of order at most ``max_order`` (None: unbounded); ``nullable``: or null.
 
-    def __init__(self, default=REQUIRED, *, min_len=1, max_order=None, nullable=False, as_given=False, sweepable=True):
-        self.default, self.min_len, self.max_order, self.sweepable = default, min_len, max_order, sweepable
-        self.nullable, self.as_given = nullable, as_given
+    Returns the sections with ``btype`` filled in (``fill_btype=False``: left absent where not
+    given — absent means low), or (``as_given``) copies of the sections as written, for settings
+    a command echoes into its output files unchanged.
+    """
+
+    def __init__(self, default=REQUIRED, *, min_len=1, max_order=None, max_sections=None, fill_btype=True,
+                 nullable=False, as_given=False, sweepable=True):
+        self.default, self.min_len, self.max_order, self.max_sections = default, min_len, max_order, max_sections
+        self.fill_btype, self.nullable, self.as_given, self.sweepable = fill_btype, nullable, as_given, sweepable
         self.spec = Section({
             "order": Number(integer=True, ge=1, le=max_order),
             "cutoff_hz": Number(gt=0, unit="Hz"),
-            "btype": Str("low", choices=("low", "high")),
+            "btype": Str("low" if fill_btype else None, choices=("low", "high"), nullable=not fill_btype),
         })
 
     def __call__(self, value, path, ctx):
@@ -299,10 +303,15 @@ class Filters(V):
             size = "a non-empty list" if self.min_len else "a list"
             raise SpecError(path, f"must be {size} of filter specs {{order, cutoff_hz, btype}}"
                                   f"{' or null' if self.nullable else ''}, got {short_repr(value)}")
+        if self.max_sections is not None and len(value) > self.max_sections:
+            raise SpecError(path, f"at most {self.max_sections} filter sections, got {len(value)}")
         out = []
         for i, f in enumerate(value):
-            s = self.spec(f, join_key(path, i), ctx)
+            where = join_key(path, i)
+            s = self.spec(f, where, ctx)
             if not s["cutoff_hz"] < ctx.fs / 2:
-                raise SpecError(join_key(join_key(path, i), "cutoff_hz"), f"must be below fs/2 = {ctx.fs / 2:g} Hz, got {s['cutoff_hz']:g}")
+                raise SpecError(join_key(where, "cutoff_hz"), f"must be below fs/2 = {ctx.fs / 2:g} Hz, got {s['cutoff_hz']:g}")
+            if s["btype"] is None:
+                del s["btype"]
             out.append(dict(f) if self.as_given else s)
         return out

@@ -39,7 +39,6 @@ from qcar_jax.spec.schema import (
     Bool,
     Ctx,
     Custom,
-    Filters,
     Number,
     Section,
     SpecError,
@@ -82,8 +81,21 @@ SweepError = SpecError  # the sweep's name for it (one class: every settings err
 
 
 # --------------------------------------------------------------------------- composite settings
-# Butterworth cascades: id.excitation, control.desired, twr.excitation (and validation_excitation)
-_filters = Filters(min_len=1, max_order=MAX_FILTER_ORDER)
+def _filters(value, path, ctx: Ctx):
+    if not isinstance(value, list) or not value:
+        raise SweepError(path, f"must be a non-empty list of filter specs {{order, cutoff_hz, btype}}, got {short_repr(value)}")
+    spec = Section({
+        "order": Number(integer=True, ge=1, le=MAX_FILTER_ORDER),
+        "cutoff_hz": Number(gt=0, le=None),
+        "btype": Str("low", choices=("low", "high")),
+    })
+    out = []
+    for i, f in enumerate(value):
+        s = spec(f, join_key(path, i), ctx)
+        if not s["cutoff_hz"] < ctx.fs / 2:
+            raise SweepError(join_key(join_key(path, i), "cutoff_hz"), f"must be below fs/2 = {ctx.fs / 2:g} Hz, got {s['cutoff_hz']:g}")
+        out.append(s)
+    return out
 
 
 def _file_path(value, path, ctx: Ctx) -> str:
