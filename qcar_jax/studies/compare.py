@@ -1027,7 +1027,7 @@ def run(args) -> int:
     cfg = load(args.file)
     out = args.out or os.path.join("runs", "compare-" + cfg["name"] + ("-quick" if args.quick else ""))
     if os.path.exists(out) and not os.path.isdir(out):
-        raise ValueError(f"--out {out!r} exists and is not a folder")
+        raise ValueError(f"--out: {out} exists and is not a folder")
     result = run_comparison(cfg, quick=args.quick)
     md = markdown(result)
     fig = figure(result)

@@ -213,7 +213,7 @@ def _power_normalization(value, path, ctx):
     out = Section({"floor": Number(None, gt=0, nullable=True, unit="G^2"),
                    "floor_ratio": Number(None, gt=0, nullable=True)})(value, path, ctx)
     if (out["floor"] is None) == (out["floor_ratio"] is None):
-        raise SweepError(path, f"give exactly one of floor (G^2) or floor_ratio (a fraction of the desired response's mean square), got {value!r}")
+        raise SweepError(path, f"give exactly one of floor (G^2) or floor_ratio (a fraction of the desired response's mean square), got {short_repr(value)}")
     return out
 
 
