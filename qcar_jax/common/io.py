@@ -223,6 +223,7 @@ def _refuse_duplicate_keys(root, loader, where: str) -> None:
     (``<<: *base``) may still be overridden. Each node is visited once (aliases share it)."""
     import yaml
 
+    scalar = yaml.ScalarNode
     seen: set[int] = set()
     stack = [(root, "")]
     while stack:
@@ -231,7 +232,8 @@ def _refuse_duplicate_keys(root, loader, where: str) -> None:
             continue
         seen.add(id(node))
         if isinstance(node, yaml.SequenceNode):
-            stack.extend((child, join_key(path, i)) for i, child in reversed(list(enumerate(node.value))))
+            nested = [(child, join_key(path, i)) for i, child in enumerate(node.value) if type(child) is not scalar]
+            stack.extend(reversed(nested))
             continue
         first: dict = {}
         children = []
@@ -246,7 +248,8 @@ def _refuse_duplicate_keys(root, loader, where: str) -> None:
                 at = f" at {child_path}" if path else ""
                 raise ValueError(f"{where}: line {line}: duplicate key {short_repr(key)}{at} (first at line {first[key]})")
             first[key] = line
-            children.append((value_node, child_path))
+            if not isinstance(value_node, yaml.ScalarNode):
+                children.append((value_node, child_path))
         stack.extend(reversed(children))
 
 
