@@ -232,10 +232,10 @@ SETTINGS_CASES = {
     "delay-1e6": (lambda p: p.write_text(_settings_text(**{"control.delay": 10**6})), "control.delay"),
     "fs-1e9": (lambda p: p.write_text(_settings_text(fs=1e9)), "fs: must be a number > 0 and <= 20000, got 1000000000"),
     "duration-1e9": (lambda p: p.write_text(_settings_text(**{"identification.duration_s": 1e9})), "identification.duration_s: must be a number > 0 and <= 3600, got 1000000000"),
-    "filter-order": (lambda p: p.write_text(_settings_text(**{"identification.excitation.filters": [{"order": 10**6, "cutoff_hz": 60}]})), "identification.excitation.filters.0.order: must be an integer >= 1 and <= 16"),
+    "filter-order": (lambda p: p.write_text(_settings_text(**{"identification.excitation.filters": [{"order": 10**6, "cutoff_hz": 60}]})), "identification.excitation.filters[0].order: must be an integer >= 1 and <= 16"),
     "rms-inf": (lambda p: p.write_text(_settings_text().replace("rms: 0.05", "rms: .inf")), "identification.excitation.rms: must be a number > 0 and <= 10, got inf"),
     "typo": (lambda p: p.write_text(_settings_text().replace("delay:", "dealy:")), "control.dealy: unknown key (did you mean 'delay'?)"),
-    "alias-bomb": (lambda p: p.write_text(_settings_text() + BOMB), "more than 100000 values"),  # 9**9 leaves, 1 kB of YAML
+    "alias-bomb": (lambda p: p.write_text(_settings_text() + BOMB), "expands to more than 100000 nodes"),  # 9**9 leaves, 1 kB of YAML
     "not-utf8": (lambda p: p.write_bytes(b"schema: qcar-rig-settings/1\nfs: 1000\n# \xff\xfe\n"), "not UTF-8 text"),
     "huge": (lambda p: p.write_bytes(b"#" * (2 << 20)), "larger than the 1048576 bytes allowed"),
     "directory": (lambda p: p.mkdir(), "not a regular file (a directory)"),

@@ -106,8 +106,8 @@ def _with(path, value):
         ("identification.ntaps", 3, "identification.ntaps: unknown key (did you mean 'n_taps'?)"),
         ("identification.mu_normalized", {"sprung": 0.1}, "identification.mu_normalized.unsprung: missing (required)"),
         ("identification.mu_normalized", {"sprung": -0.1, "unsprung": 0.1}, "identification.mu_normalized.sprung: must be a number >= 0, got -0.1"),
-        ("identification.excitation", {"filters": [{"order": 4, "cutoff_hz": 600}], "rms": 0.05}, "identification.excitation.filters.0.cutoff_hz: must be below fs/2 = 500 Hz, got 600"),
-        ("identification.excitation", {"filters": [{"order": 4, "cutof_hz": 60}], "rms": 0.05}, "identification.excitation.filters.0.cutof_hz: unknown key (did you mean 'cutoff_hz'?)"),
+        ("identification.excitation", {"filters": [{"order": 4, "cutoff_hz": 600}], "rms": 0.05}, "identification.excitation.filters[0].cutoff_hz: must be below fs/2 = 500 Hz, got 600"),
+        ("identification.excitation", {"filters": [{"order": 4, "cutof_hz": 60}], "rms": 0.05}, "identification.excitation.filters[0].cutof_hz: unknown key (did you mean 'cutoff_hz'?)"),
         ("identification.excitation", {"filters": [{"order": 4, "cutoff_hz": 60}], "rms": 0}, "identification.excitation.rms: must be a number > 0 and <= 10, got 0"),
         # the checks a sweep makes (sweep.config): a shaping filter, a delay the FIR can use, data for the taps
         ("identification.excitation", {"filters": [], "rms": 0.05}, "identification.excitation.filters: must be a non-empty list of filter specs"),

@@ -227,8 +227,6 @@ control:
 """
 
 
-@pytest.mark.xfail(strict=True, reason="spec/rig_settings.loads parses with yaml.safe_load, not io.load_yaml_bounded "
-                                       "(rig_settings.py belongs to another branch, h1)")
 def test_duplicate_keys_in_best_yaml_are_refused(tmp_path):
     from qcar_jax.spec import rig_settings
 

@@ -62,7 +62,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from qcar_jax.common.io import atomic_path, read_text_bounded, short_repr
+from qcar_jax.common.io import atomic_path, load_yaml_bounded, read_text_bounded, short_repr
 from qcar_jax.common.model_files import (  # the model / controller files beside best.yaml (re-exported)
     MAX_MODELS_BYTES,
     MODELS_FILE,
@@ -315,7 +315,8 @@ class RigSettings:
         if isinstance(source, (str, os.PathLike)):
             path = os.fspath(source)
             text = read_text_bounded(path, MAX_SETTINGS_BYTES)  # (its errors name the file)
-            return _with_source(path, lambda: cls._of_valid(_validate(_parse(text))))
+            obj = _parse(text, path)
+            return _with_source(path, lambda: cls._of_valid(_validate(obj)))
         return cls._of_valid(_validate(source))
 
     def to_rig(self) -> dict:
@@ -560,15 +561,11 @@ def _validate(obj) -> dict:
     return {k: v for k, v in out.items() if v is not None or k not in ("tuned_at", "metrics", "provenance")}
 
 
-def _parse(text: str):
-    try:
-        obj = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise ValueError(f"not valid YAML: {' '.join(str(exc).split())[:300]}") from None
-    except (ValueError, RecursionError) as exc:  # e.g. an integer of more than 4300 digits, deep nesting
-        raise ValueError(f"not usable YAML: {short_repr(str(exc), 200)}") from None
+def _parse(text: str, source: str):
+    """The YAML of a settings file (aliases bounded, duplicate keys refused); errors start with ``source``."""
+    obj = load_yaml_bounded(text, source, max_nodes=MAX_VALUES)
     if obj is None:
-        raise ValueError("empty settings file")
+        raise ValueError(f"{source}: empty settings file")
     return obj
 
 
@@ -593,7 +590,8 @@ def validate(obj: Mapping) -> dict:
 
 def loads(text: str, source: str = "<settings>") -> dict:
     """Parse and validate YAML text. ``source`` names the file in error messages."""
-    return _with_source(source, lambda: RigSettings.from_rig(_parse(text)).to_rig())
+    obj = _parse(text, source)
+    return _with_source(source, lambda: RigSettings.from_rig(obj).to_rig())
 
 
 def load(path: str | os.PathLike) -> dict:
