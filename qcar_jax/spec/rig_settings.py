@@ -74,12 +74,13 @@ from qcar_jax.common.model_files import (  # the model / controller files beside
 from qcar_jax.common.validation import DEFAULT_VALIDATION_S
 from qcar_jax.common.warmstart import INITS
 from qcar_jax.spec import schedules
-from qcar_jax.spec.fields import Filters, Steps, reference
+from qcar_jax.spec.fields import Steps, reference
 from qcar_jax.spec.schema import (
     REQUIRED,
     Bool,
     Ctx,
     Custom,
+    Filters,
     Number,
     Section,
     SpecError,

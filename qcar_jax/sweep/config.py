@@ -35,11 +35,12 @@ from qcar_jax.common.io import (
     read_bytes_bounded,
     short_repr,
 )
-from qcar_jax.spec.fields import Filters, reference
+from qcar_jax.spec.fields import reference
 from qcar_jax.spec.schema import (
     Bool,
     Ctx,
     Custom,
+    Filters,
     Number,
     Section,
     SpecError,
