@@ -257,3 +257,44 @@ def test_power_normalised_sweep_error_is_amplitude_free():
         v = np.asarray(r.rows[f"rms_error_pct_{p}"])
         assert np.all(np.isfinite(v)) and abs(v[1] - 100.0) > 5.0, v  # it adapted (to better or worse)
         np.testing.assert_allclose(v, v[1], rtol=1e-6, err_msg=p)
+
+
+class _HalfStage:
+    """A stage runner that forgets most of the protocol."""
+
+    def __init__(self, sweep, dtype, tap_strategy=None):
+        self.name, self.notes = "half", []
+
+    def phases(self):
+        return []
+
+
+def test_every_registered_stage_implements_the_protocol(monkeypatch):
+    """id / control (ideal and rig-like plant) and twr all build a protocol.Stage with every
+    member; a runner that returns less is refused when the stage is made, naming what is missing."""
+    import dataclasses
+
+    from qcar_jax.sweep import registry
+    from qcar_jax.sweep.engine import make_stage
+    from qcar_jax.sweep.protocol import Phase, Stage, missing_members
+
+    base = {"name": "protocol-test", "id": {"n_taps": 8, "duration_s": 1.0}}  # (twr: the id section is unused)
+    control = {"duration_s": 2.0, "control": {"n_taps": 8, "delay": 2}}
+    cases = [("id", {}), ("control", control), ("id", {"plant": {"effects": "rig-like"}}),
+             ("control", {**control, "plant": {"effects": "rig-like"}}),
+             ("twr", {"duration_s": 2.0, "twr": {"id_duration_s": 1.0, "nperseg": 256}})]
+    kinds = set()
+    for stage_name, extra in cases:
+        st = make_stage(parse_sweep({**copy.deepcopy(base), "stage": stage_name, **extra}), jnp.float64)
+        kinds.add(type(st).__name__)
+        assert isinstance(st, Stage) and missing_members(st) == [] and st.name == stage_name
+        assert isinstance(st.notes, list) and all(isinstance(p, Phase) for p in st.phases())
+        if stage_name == "twr":  # no online rig settings: no best.yaml
+            assert st.tap_strategy is None and st.rig_settings(0, {}) is None
+        else:
+            assert st.tap_strategy in ("masked", "grouped")
+            assert st.write_extra("/nonexistent", 0, None, {}) == []
+    assert kinds == {"IdStage", "ControlStage", "RigIdStage", "RigControlStage", "TwrStage"}
+    monkeypatch.setitem(registry.STAGES, "id", dataclasses.replace(registry.STAGES["id"], runner=f"{__name__}:_HalfStage"))
+    with pytest.raises(TypeError, match=r"lacks tap_strategy, rows, trace, rig_settings, write_extra of qcar_jax\.sweep\.protocol\.Stage"):
+        make_stage(parse_sweep({**copy.deepcopy(base), "stage": "id"}), jnp.float64)

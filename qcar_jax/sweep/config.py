@@ -494,10 +494,6 @@ def _effects(value, path, ctx):
     return {"preset": spec["preset"], **out}
 
 
-def _id_check(out, raw, path, ctx):
-    pass
-
-
 def _control_check(out, raw, path, ctx):
     for key in ("mu_ratio_sprung", "mu_ratio_sprung_raw"):
         if isinstance(out["mu_normalized"], dict) and out[key] is not None:
@@ -534,7 +530,7 @@ ID = Section({
     "validation_s": Number(10.0, gt=0, unit="s"),
     # its shaping: null = id.excitation's (a new realisation; a recorded file: phase-randomised)
     "validation_excitation": Custom(_signal("excitation", nullable=True), None),
-}, check=_id_check)
+})
 
 CONTROL = Section({
     "desired": Custom(_signal("desired"), {"filters": [{"order": 4, "cutoff_hz": 50.0, "btype": "low"}], "rms": 0.05, "plant_method": "zoh"}),

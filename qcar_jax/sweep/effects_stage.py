@@ -31,11 +31,10 @@ import numpy as np
 
 from qcar_jax.sweep import signals_np
 from qcar_jax.sweep.config import Sweep, SweepError
+from qcar_jax.sweep.protocol import Batch, Phase
 from qcar_jax.sweep.stages import (
-    Batch,
     ControlStage,
     IdStage,
-    Phase,
     _identify_full,
     _smooth_s,
     id_signals,

@@ -25,6 +25,7 @@ import numpy as np
 from qcar_jax.sweep.config import Sweep
 from qcar_jax.sweep.execution import Executor
 from qcar_jax.sweep.progress import Progress
+from qcar_jax.sweep.protocol import Batch, Stage, missing_members
 from qcar_jax.sweep.registry import STAGES
 
 __all__ = ["DEFAULT_MAX_MEMORY", "SweepResult", "make_stage", "plan_chunks", "run_sweep"]
@@ -37,18 +38,23 @@ class SweepResult:
     """Everything a sweep computed (see the module docstring)."""
 
     sweep: Sweep
-    stage: object
+    stage: Stage
     rows: dict
     timings: dict
     chunks: list
     dtype: str
 
 
-def make_stage(sweep: Sweep, dtype, tap_strategy: str | None = None):
-    """The stage object of ``sweep.stage`` (imported lazily from the registry)."""
+def make_stage(sweep: Sweep, dtype, tap_strategy: str | None = None) -> Stage:
+    """The stage object of ``sweep.stage`` (its runner imported lazily from the registry)."""
     info = STAGES[sweep.stage]
     mod, _, attr = info.runner.partition(":")
-    return getattr(importlib.import_module(mod), attr)(sweep, dtype, tap_strategy)
+    stage = getattr(importlib.import_module(mod), attr)(sweep, dtype, tap_strategy)
+    missing = missing_members(stage)
+    if missing:  # a stage registered without the whole protocol: say so now, not mid-output
+        raise TypeError(f"stage {sweep.stage!r}: {info.runner} made a {type(stage).__name__}, which lacks "
+                        f"{', '.join(missing)} of qcar_jax.sweep.protocol.Stage")
+    return stage
 
 
 def _split(jobs: np.ndarray, size: int) -> list[np.ndarray]:
@@ -57,7 +63,7 @@ def _split(jobs: np.ndarray, size: int) -> list[np.ndarray]:
     return [jobs[i : i + size] for i in range(0, len(jobs), size)]
 
 
-def split_batch(batch, size: int) -> list[np.ndarray]:
+def split_batch(batch: Batch, size: int) -> list[np.ndarray]:
     """Chunks of ``batch.jobs`` of at most ``size`` (single-group chunks when ``group_pure``)."""
     if not batch.group_pure:
         return _split(batch.jobs, size)
@@ -74,7 +80,7 @@ def _size(b: float) -> str:
     return f"{b:.0f}B"
 
 
-def plan_chunks(batch, budget: float, max_chunk: int) -> tuple[int, int]:
+def plan_chunks(batch: Batch, budget: float, max_chunk: int) -> tuple[int, int]:
     """Largest chunk size C (and the padded group count) whose estimate fits ``budget`` bytes.
 
     Raises ValueError when even one configuration does not fit.

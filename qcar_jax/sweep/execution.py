@@ -97,7 +97,7 @@ class Executor:
             self._info["seconds"] = None  # filled in by gather
             return {}
         t0 = time.perf_counter()
-        label = getattr(batch, "label", "")
+        label = batch.label
         res = self.store.load(self._phase, k, jobs, self._phase_label(label)) if self.store is not None else None
         if res is not None:
             self._info["resumed"] = True

@@ -254,7 +254,7 @@ def _write_run_files(result, out_dir: str, *, plots: bool) -> dict:
     sweep, stage, rows = result.sweep, result.stage, result.rows
     t0 = time.perf_counter()
     sel = select(sweep, rows)
-    notes = list(getattr(stage, "notes", []))
+    notes = list(stage.notes)
     write_results_csv(os.path.join(out_dir, "results.csv"), sweep, rows)
     files = ["results.csv"]
     traces = {}
@@ -271,8 +271,8 @@ def _write_run_files(result, out_dir: str, *, plots: bool) -> dict:
     for i in top_rows + base_rows[:1]:
         traces[i] = stage.trace(i)
     trace_s = time.perf_counter() - t_tr
-    if best_i is not None and getattr(stage, "writes_rig_settings", True):
-        settings = stage.rig_settings(best_i, traces[best_i])
+    settings = stage.rig_settings(best_i, traces[best_i]) if best_i is not None else None
+    if settings is not None:  # (None: the stage has no online rig settings, e.g. stage twr)
         settings["metrics"] = {k: v for k, v in _metrics_of(rows, best_i).items()
                                if v is not None and k.startswith(_METRIC_PREFIXES)}
         _dump_settings(settings, os.path.join(out_dir, "best.yaml"), traces[best_i].get("models"), notes)
@@ -282,13 +282,12 @@ def _write_run_files(result, out_dir: str, *, plots: bool) -> dict:
 
             dump_controller(os.path.join(out_dir, "best_controller.npz"), traces[best_i]["weights"])
             files.append("best_controller.npz")
-    if hasattr(stage, "write_extra"):  # stage-specific files (stage twr: best_twr.yaml, best_drive.npy, ...)
-        best_metrics = {k: v for k, v in _metrics_of(rows, best_i).items()} if best_i is not None else {}
-        files += stage.write_extra(out_dir, best_i, traces.get(best_i), best_metrics)
+    best_metrics = _metrics_of(rows, best_i) if best_i is not None else {}
+    files += stage.write_extra(out_dir, best_i, traces.get(best_i), best_metrics)  # stage twr: best_twr.yaml, best_drive.npy
     if plots:
         from qcar_jax.sweep import plots as plotmod
 
-        files += plotmod.write_plots(out_dir, sweep, rows, sel, traces, base_rows[:1], stage)
+        files += plotmod.write_plots(out_dir, sweep, rows, sel, traces, base_rows[:1])
     summary = {
         "name": sweep.name,
         "stage": sweep.stage,
@@ -305,7 +304,7 @@ def _write_run_files(result, out_dir: str, *, plots: bool) -> dict:
             "dropped": sweep.dropped,
         },
         "engine": {
-            "tap_strategy": getattr(stage, "tap_strategy", None),
+            "tap_strategy": stage.tap_strategy,
             "chunks": result.chunks,
         },
         "timings": {**{k: round(v, 3) for k, v in result.timings.items()}, "traces_s": round(trace_s, 3)},

@@ -63,7 +63,7 @@ def _envelope_db(x: np.ndarray, fs: float, floor: float = 1e-30) -> np.ndarray:
     return 10 * np.log10(np.maximum(p, floor))
 
 
-def write_plots(out_dir: str, sweep, rows: dict, sel: dict, traces: dict, base_rows: list, stage) -> list[str]:
+def write_plots(out_dir: str, sweep, rows: dict, sel: dict, traces: dict, base_rows: list) -> list[str]:
     files = []
     files += _heatmaps(out_dir, sweep, rows, sel)
     if traces:

@@ -2,9 +2,10 @@
 
 A stage is the experiment each configuration runs: ``id`` (LMS identification of both
 paths) or ``control`` (FxLMS inverse control, after an ID stage unless models are given).
-A later stage (e.g. ``twr``) registers itself here with :func:`register_stage`: its YAML
-section schema, the metric paths it reports, and the ``module:function`` that runs it
-(imported only when a sweep of that stage runs). The engine never branches on stage names.
+A later stage (e.g. ``twr``) registers itself here with :func:`register_stage`: the metric
+names it reports and the ``module:function`` that makes it (imported only when a sweep of that
+stage runs; the object implements :class:`qcar_jax.sweep.protocol.Stage`). Its YAML section
+is validated by :mod:`qcar_jax.sweep.config`. The engine never branches on stage names.
 """
 
 from __future__ import annotations
@@ -23,16 +24,14 @@ class StageInfo:
 
     Attributes:
       name: the ``stage:`` value in the YAML.
-      runner: ``"module:attribute"`` of an object with the :class:`qcar_jax.sweep.stages.Stage`
-        interface (imported lazily).
-      sections: the YAML sections (``id``, ``control``, ...) the stage reads.
+      runner: ``"module:attribute"`` of a callable ``(sweep, dtype, tap_strategy)`` that returns a
+        :class:`qcar_jax.sweep.protocol.Stage` (imported lazily).
       extra_metrics: metric names beyond the per-path families (selectable by ``metric.name``).
       default_metric: ``metric.name`` when the sweep file gives none.
     """
 
     name: str
     runner: str
-    sections: tuple[str, ...]
     extra_metrics: tuple[str, ...] = ()
     default_metric: str = "rms_error_pct_max"
 
@@ -61,14 +60,13 @@ def _with_max(families) -> tuple[str, ...]:
     return tuple(f"{m}_{p}" for m in families for p in PATHS) + tuple(f"{m}_max" for m in families)
 
 
-register_stage(StageInfo("id", "qcar_jax.sweep.effects_stage:id_stage", ("id",),
+register_stage(StageInfo("id", "qcar_jax.sweep.effects_stage:id_stage",
                          extra_metrics=_with_max(ID_QUALITY_METRICS),
                          default_metric="validation_rms_error_pct_max"))
 register_stage(
     StageInfo(
         "control",
         "qcar_jax.sweep.effects_stage:control_stage",
-        ("id", "control"),
         extra_metrics=_with_max(tuple(f"id_{m}" for m in ID_QUALITY_METRICS))
         + tuple(f"wiener_joint_rms_error_pct_{p}" for p in PATHS),
     )
@@ -77,7 +75,6 @@ register_stage(
     StageInfo(
         "twr",
         "qcar_jax.sweep.twr_stage:TwrStage",
-        ("twr", "control"),
         extra_metrics=("rig_time_s", "n_iter", "drive_rms", "coherence_band_mean_sprung", "coherence_band_mean_unsprung"),
     )
 )

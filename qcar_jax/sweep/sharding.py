@@ -52,7 +52,7 @@ def local_mesh(n_devices: int | None = None):
 
 def shardable(batch) -> bool:
     """Whether a batch's chunks run through the plain scan (and so can be sharded)."""
-    return getattr(batch, "kernel", "scan") == "scan"
+    return batch.kernel == "scan"
 
 
 def plan(batch, budget: float, max_chunk: int, n_devices: int) -> tuple[int, int]:

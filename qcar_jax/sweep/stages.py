@@ -1,22 +1,22 @@
 """The experiments a sweep runs: identification (``id``) and inverse control (``control``).
 
-A stage turns a validated :class:`~qcar_jax.sweep.config.Sweep` into *phases* of *batches*.
-A batch is a set of jobs that share one compiled scan (same run length, padded tap count,
-static options); the engine chunks each batch to fit the memory budget and calls
-``batch.run(job_indices, on_segment)``, which returns per-job arrays. Jobs of a batch are
-sorted by signal *group* (seed × plant × signal settings): a chunk carries its groups'
-signals once and every job names its group.
+A stage turns a validated :class:`~qcar_jax.sweep.config.Sweep` into *phases* of *batches*
+(:mod:`qcar_jax.sweep.protocol`). A batch is a set of jobs that share one compiled scan (same
+run length, padded tap count, static options); the engine chunks each batch to fit the
+memory budget and calls ``batch.run(jobs, g_max, on_segment)``, which returns per-job arrays.
+Jobs of a batch are sorted by signal *group* (seed × plant × signal settings): a chunk
+carries its groups' signals once and every job names its group.
 
 * :class:`IdStage` — one phase: LMS identification of both paths per configuration.
 * :class:`ControlStage` — phase 1 identifies every distinct (seed, plant, ID settings)
   once (skipped when ``control.models`` gives a file), phase 2 runs FxLMS per configuration
   with those models.
 
-Both expose ``rows()`` (the per-configuration columns of ``results.csv``), ``trace(i)``
-(a full re-run of configuration ``i`` with the algorithms module's one-call functions, for
-plots and ``best_models.npz``) and ``rig_settings(i, trace)`` (the ``qcar-rig-settings/1``
-mapping). A new stage (e.g. ``twr``) implements the same methods and registers in
-:mod:`qcar_jax.sweep.registry`.
+Both implement :class:`qcar_jax.sweep.protocol.Stage`: ``rows()`` (the per-configuration
+columns of ``results.csv``), ``trace(i)`` (a full re-run of configuration ``i`` with the
+algorithms module's one-call functions, for plots and ``best_models.npz``) and
+``rig_settings(i, trace)`` (the ``qcar-rig-settings/1`` mapping). A new stage (e.g. ``twr``)
+implements the same protocol and registers in :mod:`qcar_jax.sweep.registry`.
 """
 
 from __future__ import annotations
@@ -38,10 +38,11 @@ from qcar_jax.sweep import recorded, scan, sharding, signals_np
 from qcar_jax.common import wiener
 from qcar_jax.sweep.accumulate import Accumulator, desired_window_sums, finish
 from qcar_jax.sweep.config import DEFAULT_MU_RATIO_SPRUNG, SCHEDULES, Sweep, _freeze, run_samples
+from qcar_jax.sweep.protocol import Batch, Phase, StageBase
 from qcar_jax.sweep.registry import ID_QUALITY_METRICS
 
 PATHS = ("sprung", "unsprung")
-__all__ = ["TAP_STRATEGY_DEFAULT", "Batch", "ControlStage", "IdStage", "Phase", "schedule_fn"]
+__all__ = ["TAP_STRATEGY_DEFAULT", "ControlStage", "IdStage", "schedule_fn"]
 
 # Measured (docs/sweeps.md, "n_taps: masked or grouped"): padding every length to the longest
 # and masking (one compiled scan) beat one scan per length (3 compilations, and the short
@@ -82,40 +83,6 @@ def _use_kernel(mode: str, eligible: bool, tap_samples: float) -> bool:
 
 def _scan_cap(L: int) -> int:
     return max(1, SCAN_CHUNK_ELEMENTS // max(1, L))
-
-
-@dataclasses.dataclass
-class Batch:
-    """Jobs sharing one compiled scan.
-
-    ``run(jobs, g_max, on_segment) -> {name: (len(jobs), ...)}`` runs one chunk (``g_max``:
-    the group count every chunk of the batch is padded to). ``max_chunk`` caps the chunk
-    size (the plain scan is cache-bound: about 16k filter elements per chunk are fastest on
-    CPU); ``group_pure`` asks for chunks of a single group (the fast kernels share one signal).
-    """
-
-    label: str
-    jobs: np.ndarray
-    groups: np.ndarray
-    n_samples: int
-    config_bytes: int
-    group_bytes: int
-    run: Callable
-    max_chunk: int = 1 << 30
-    group_pure: bool = False
-    kernel: str = "scan"
-
-
-@dataclasses.dataclass
-class Phase:
-    """A list of batches (built lazily by ``make_batches``) over ``n_jobs`` jobs; ``done`` gets
-    the collected per-job results."""
-
-    name: str
-    n_jobs: int
-    work: float
-    make_batches: Callable[[], list]
-    done: Callable[[dict], None]
 
 
 # --------------------------------------------------------------------------- schedules
@@ -452,15 +419,13 @@ def _id_jobs(sweep: Sweep, rows: list[int] | None = None):
 
 
 # --------------------------------------------------------------------------- stage base
-class _StageBase:
+class _StageBase(StageBase):
+    """:class:`~qcar_jax.sweep.protocol.StageBase` with the FIR stages' tap strategy."""
+
     def __init__(self, sweep: Sweep, dtype, tap_strategy: str | None = None):
-        self.sweep = sweep
-        self.dtype = dtype
-        self.fs = sweep.config["fs"]
-        self.engine = sweep.config["engine"]
+        super().__init__(sweep, dtype)
         strat = tap_strategy or self.engine["tap_strategy"]
         self.tap_strategy = TAP_STRATEGY_DEFAULT if strat == "auto" else strat
-        self.notes: list[str] = []
 
 
 def _smooth_s(engine: dict) -> float:

@@ -34,7 +34,8 @@ import numpy as np
 
 from qcar_jax.sweep import recorded, signals_np
 from qcar_jax.sweep.config import Sweep, SweepError, run_samples
-from qcar_jax.sweep.stages import PATHS, Batch, Phase, _derived, _Keyed, _per_path
+from qcar_jax.sweep.protocol import Batch, Phase, StageBase
+from qcar_jax.sweep.stages import PATHS, _derived, _Keyed, _per_path
 
 __all__ = ["TwrStage", "twr_settings"]
 
@@ -48,20 +49,18 @@ def twr_settings(sweep: Sweep, i: int) -> dict:
     return c
 
 
-class TwrStage:
-    """``stage: twr`` (see the module docstring); the :class:`~qcar_jax.sweep.stages.Stage` interface."""
+class TwrStage(StageBase):
+    """``stage: twr`` (see the module docstring): a :class:`~qcar_jax.sweep.protocol.Stage`
+    with no rig settings (no ``best.yaml``); :meth:`write_extra` writes ``best_twr.yaml`` /
+    ``best_drive.npy`` instead. ``tap_strategy`` is None (no FIR filters; the argument is the
+    engine's, unused)."""
 
     name = "twr"
-    writes_rig_settings = False  # outputs: no best.yaml; write_extra writes best_twr.yaml / best_drive.npy
 
     def __init__(self, sweep: Sweep, dtype, tap_strategy: str | None = None):
         from qcar_jax import twr
 
-        self.sweep, self.dtype = sweep, dtype
-        self.fs = sweep.config["fs"]
-        self.engine = sweep.config["engine"]
-        self.tap_strategy = None
-        self.notes: list[str] = []
+        super().__init__(sweep, dtype)
         self.cfgs = []
         for i in range(len(sweep)):
             try:
@@ -176,9 +175,6 @@ class TwrStage:
         d = np.asarray(d, float)
         return {"kind": "control", "fs": self.fs, "delay": 0, "desired": d, "error": d - y, "response": y,
                 "drive": np.asarray(res["final_drive"], float), "models": None, "twr": res}
-
-    def rig_settings(self, i: int, trace: dict) -> dict:  # pragma: no cover - never called (writes_rig_settings)
-        raise NotImplementedError("stage twr has no online rig settings; see best_twr.yaml")
 
     # ---- outputs
     def write_extra(self, out_dir: str, best_i, trace, metrics: dict) -> list[str]:
