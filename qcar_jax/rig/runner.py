@@ -48,6 +48,7 @@ samples (``max_lost_burst``) or ``max_silence_s`` without a sample.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import gc
 import math
@@ -355,44 +356,38 @@ class Runner:
 
     # ------------------------------------------------------------------ the run
     def run(self) -> dict:
-        """Run to the end (or a fault / signal); returns the summary dict."""
-        o, pl = self.options, self.plan
-        fs = pl.fs
-        dt = 1.0 / fs
-        ident, ctrl = self.settings["identification"], self.settings["control"]
+        """Run to the end (or a fault / signal); returns the summary dict.
 
-        # --- constants of the hot path (locals are fastest)
-        lam = math.exp(-2.0 * math.pi * o.drift_corner_hz * dt)
-        stroke = o.stroke_m
-        dx_max = o.velocity_limit_m_s * dt
-        arange = o.accel_range_g
-        a_w = dt / o.watch_tau_s
-        a_m = dt / o.watch_min_tau_s
-        a_c = dt / o.clip_tau_s
-        thr = 10.0 ** (o.divergence_db / 10.0)
-        floor = o.signal_floor_g2
-        r_floor = 10.0 ** (o.divergence_floor_db / 10.0)
-        n_watch = int(round((o.ramp_s + o.watch_delay_s) * fs))
-        rd_gain = 0.5 * (1.0 + np.cos(np.pi * (np.arange(pl.n_ramp_down) + 1) / pl.n_ramp_down))
-        rd_gain[-1] = 0.0
-        rd_gain = rd_gain.tolist()
-        exc = pl.excitation.tolist()
-        ref = pl.reference.tolist()
-        des = pl.desired
-        des_s, des_u = des[:, 0].tolist(), des[:, 1].tolist()
-        mu_factor = pl.mu_factor.tolist()
-        scale = pl.scale
-        delay = ctrl["delay"]
-        drive_limit = ctrl["drive_limit"]
-        c_leak = ctrl["leakage"]
-        id_norm = ident["normalized"]
-        id_leak = ident["leakage"]
-        eps = o.nlms_eps
-        mu_id = pl.mu_id
-        max_burst = int(o.max_lost_burst)
-        period_ns = int(round(1e9 * dt))
+        The steps: the run's results reset and its per-sample machine set up at rest
+        (:class:`_SampleLoop`); the backend opened, then the log; with the stop signals caught
+        and the garbage collector off, the sample loop (idle → identify → validate → hold →
+        control → ramp-down → stopped); after any exception in it, the ramp to zero from where
+        the command was (:meth:`_ramp_after_error`); in every case the backend closed and the
+        log finished with its end record (:meth:`_close_after_run`); then the summary.
+        """
+        self._reset_results()
+        loop = _SampleLoop(self)
+        writer, log_path = self._open_backend_and_log()
+        error = None
+        with _stop_signals_caught(self._on_signal):
+            loop.t0_wall = time.perf_counter()
+            try:
+                loop.run(writer)
+            except BaseException as exc:  # whatever failed, the actuator comes back to zero from where it is
+                error = exc
+                self._record_error(exc, loop)
+                self._ramp_after_error(loop.cmd, loop.last_seq, loop.seq0, writer, loop.counts,
+                                       (loop.compute, loop.latency, loop.states_log), loop.t0_wall)
+            finally:
+                self._close_after_run(writer, error, loop.counts)
+        self._keep_results(loop)
+        wall_s = time.perf_counter() - loop.t0_wall
+        if error is not None:
+            self._raise_after_error(error, wall_s, log_path)
+        return self._finish(self._summary(wall_s), log_path)
 
-        # --- run state
+    def _reset_results(self) -> None:
+        """The run's outward results at their starting values (read by the summary and the log's end record)."""
         self.faults: list[dict] = []
         self.stop_reason = None
         self.mu_control = np.zeros(2)
@@ -401,28 +396,14 @@ class Runner:
         self.whitening = None
         self.weights_at_fault: dict = {}
         self.notes: list[str] = []
-        counts = {"samples": 0, "lost": 0, "lost_bursts": 0, "silences": 0, "clipped_stroke": 0, "clipped_velocity": 0, "clipped_drive": 0, "deadline_misses": 0}
-        state = IDLE
-        state_start = 0
-        end_of_state = pl.n_idle
-        id_state = lms.init(ident["n_taps"]) if pl.n_id else None
-        val_sums = [0.0, 0.0, 0.0, 0.0]  # Σe² sprung, unsprung, Σy² sprung, unsprung over the validation segment
         self.validation_rms_error_pct = None
-        models = pl.models
-        fx_state = None
-        hold_work = None
-        adapting = True
-        ramp_from = None  # state whose source the ramp-down keeps playing
-        ramp_j = 0
-        x_int = 0.0
-        cmd = 0.0
-        pe0 = pe1 = 0.0
-        ps0 = ps1 = 0.0
-        qe0 = qe1 = qs0 = qs1 = 0.0  # slow (watch_min_tau_s) powers of the baseline
-        rmin0 = rmin1 = math.inf
-        clip_ema = 0.0
-        last_seq = -1
+        self.error = None
 
+    def _open_backend_and_log(self):
+        """Open the backend, then create the log (a fresh temporary file when no ``log_path``
+        is given); if the log cannot be created the backend is closed again. Returns
+        ``(writer, log path)``."""
+        pl = self.plan
         backend = self.backend
         backend.open()  # may raise (no target, no driver): then nothing has been written
         try:
@@ -435,7 +416,7 @@ class Runner:
             else:
                 log_path = self.log_path
             header = {
-                "fs": fs,
+                "fs": pl.fs,
                 "settings": self.settings,
                 "options": dataclasses.asdict(self.options),
                 "backend": type(self.backend).__name__,
@@ -447,316 +428,42 @@ class Runner:
         except BaseException:
             backend.close()
             raise
-        append = writer.append
-        maybe_flush = writer.maybe_flush
+        return writer, log_path
 
-        def fault(reason: str, seq: int, detail: str):
-            self.faults.append({"reason": reason, "state": STATES[state], "seq": seq, "t_s": seq * dt, "detail": detail})
-            self.stop_reason = "fault"
-            if state in (IDENTIFY, CONTROL) and not self.weights_at_fault:
-                w = id_state.weights if state == IDENTIFY else fx_state.weights
-                self.weights_at_fault = {STATES[state]: w.copy()}
-            begin_ramp_down(seq)
+    def _record_error(self, exc: BaseException, loop: _SampleLoop) -> None:
+        """``self.error``: where the loop was when ``exc`` stopped it (for the log and the message)."""
+        dt = 1.0 / self.plan.fs
+        self.error = {"state": STATES[loop.state], "seq": loop.last_seq, "t_s": loop.last_seq * dt, "command_m": loop.cmd,
+                      "exception": type(exc).__name__, "detail": " ".join(str(exc).split())[:200]}
+        self.stop_reason = "error"
 
-        def begin_ramp_down(seq: int):
-            nonlocal state, state_start, src_start, adapting, ramp_from, ramp_j
-            if state in (RAMP_DOWN, STOPPED):
-                return
-            ramp_from = state
-            src_start = state_start
-            adapting = False
-            state = RAMP_DOWN
-            state_start = seq
-            ramp_j = 0
+    def _keep_results(self, loop: _SampleLoop) -> None:
+        """What the run leaves on the runner: counts, models, final weights, per-sample timing."""
+        self.counts = loop.counts
+        self.models = loop.models
+        if loop.hold_work is not None and loop.hold_work.worker is not None:
+            loop.hold_work.worker.close()
+        self.controller = None if loop.fx_state is None else loop.fx_state.weights.copy()
+        self.id_weights = None if loop.id_state is None else loop.id_state.weights.copy()
+        self._compute = np.asarray(loop.compute)
+        self._latency = np.asarray(loop.latency)
+        self._states = np.asarray(loop.states_log, dtype=np.int8)
 
-        def reset_watch():
-            nonlocal pe0, pe1, ps0, ps1, qe0, qe1, qs0, qs1, rmin0, rmin1, clip_ema
-            pe0 = pe1 = ps0 = ps1 = 0.0
-            qe0 = qe1 = qs0 = qs1 = 0.0
-            rmin0 = rmin1 = math.inf
-            clip_ema = 0.0
-
-        src_start = 0
-        seq0 = None
-        # install signal handlers (main thread only)
-        old_handlers = {}
-        if threading.current_thread() is threading.main_thread():
-            for sig in STOP_SIGNALS:
-                old_handlers[sig] = signal.signal(sig, self._on_signal)
-        gc_was_enabled = gc.isenabled()
-        gc.disable()
-        compute = []
-        latency = []
-        states_log = []
-        t0_wall = time.perf_counter()
-        perf = time.perf_counter_ns
-        zero2 = (0.0, 0.0)
-        silence_ticks = max(1, int(round(getattr(backend, "timeout_s", dt) * fs)))
-        error = None
-        self.error = None
+    def _raise_after_error(self, error: BaseException, wall_s: float, log_path: str):
+        """After the ramp: a KeyboardInterrupt / SystemExit again as it was, any other
+        exception as a one-line :class:`RigError` carrying the summary (when it can be made)."""
+        if not isinstance(error, Exception):  # KeyboardInterrupt, SystemExit: after the ramp, as they were
+            raise error
+        e = self.error
+        where = f"log {self.log_path}" if self.log_path is not None else "no log kept"
+        message = (f"stopped by an error in state {e['state']} at t = {e['t_s']:.3f} s: {e['exception']}: {e['detail']}; "
+                   f"the command was ramped to zero from {e['command_m'] * 1e3:.3g} mm ({where})")
         try:
-            t_last_sample = perf() / 1e9
-            while True:
-                sample = backend.read()
-                now_ns = perf()
-                if sample is None:
-                    # silence: nothing from the target within the backend's timeout
-                    counts["silences"] += 1
-                    if state == RAMP_DOWN:
-                        # keep the ramp going on our own clock (the target also ramps on silence)
-                        ramp_j += silence_ticks
-                        if ramp_j >= pl.n_ramp_down:
-                            state, state_start = STOPPED, last_seq + 1
-                            x_int = cmd = 0.0
-                        backend.write(cmd)
-                    elif state == STOPPED:
-                        break
-                    else:
-                        silent_for = now_ns / 1e9 - t_last_sample
-                        if silent_for > o.max_silence_s:
-                            fault("lost_samples", last_seq, f"no sample for {silent_for * 1e3:.0f} ms")
-                    continue
-                seq, ys, yu = sample
-                if seq0 is None:
-                    seq0 = seq
-                seq -= seq0
-                t_last_sample = now_ns / 1e9
-                lost_now = seq - last_seq - 1
-                last_seq_before = last_seq
-                last_seq = seq
-                counts["samples"] += 1
-                if lost_now > 0:
-                    counts["lost"] += lost_now
-                    counts["lost_bursts"] += 1
-                    if state == RAMP_DOWN:
-                        ramp_j += lost_now
-                    elif lost_now > max_burst and state != STOPPED:
-                        fault("lost_samples", seq, f"{lost_now} consecutive samples lost before sample {seq}")
-                    elif state == IDENTIFY or state == CONTROL:
-                        # advance the tap lines over the lost samples (no adaptation, no command)
-                        for k in range(last_seq_before + 1, seq):
-                            jk = k - state_start
-                            if state == IDENTIFY and 0 <= jk < pl.n_id:
-                                id_state, _, _ = lms.step(id_state, exc[jk], zero2, mu_id, adapt=False)
-                            elif state == CONTROL and 0 <= jk < pl.n_control:
-                                fx_state, u_k, _ = fxlms.command(fx_state, ref[jk], drive_limit)
-                                fx_state, _ = fxlms.adapt(fx_state, u_k, zero2, zero2, zero2, None, 0.0, False)
-
-                # --- state transitions on the sample clock
-                if self._stop_signal is not None and state not in (RAMP_DOWN, STOPPED):
-                    if self.stop_reason is None:
-                        self.stop_reason = "signal"
-                        self.notes.append(f"stopped by signal {signal.Signals(self._stop_signal).name}")
-                    begin_ramp_down(seq)
-                while state not in (RAMP_DOWN, STOPPED) and seq >= end_of_state:
-                    if state == IDLE:
-                        if pl.n_id:
-                            state, state_start, end_of_state = IDENTIFY, end_of_state, end_of_state + pl.n_id
-                            reset_watch()
-                        else:
-                            state, state_start, end_of_state = HOLD, end_of_state, end_of_state + pl.n_hold
-                            hold_work = _HoldWork(pl, models, ctrl, self._steps)
-                    elif state == IDENTIFY:
-                        models = id_state.weights.copy()
-                        self.validation_rms_error_pct = _validation_pct(val_sums)
-                        state, state_start, end_of_state = HOLD, end_of_state, end_of_state + pl.n_hold
-                        hold_work = _HoldWork(pl, models, ctrl, self._steps)
-                    elif state == HOLD:
-                        if not hold_work.done:
-                            end_of_state = seq + 1  # wait for the slices to finish
-                            break
-                        self.filtered_reference_power = hold_work.power
-                        self.whitening = hold_work.whitening
-                        if hold_work.error is not None:
-                            fault("warm_start", seq, hold_work.error)
-                            break
-                        mu_c = self._steps(hold_work.power)
-                        if np.any(hold_work.power <= 0):
-                            self.notes.append("a filtered reference has zero power (model of zeros?); its step is 0")
-                        if hold_work.solve_s is not None:
-                            self.notes.append(f"control.init: wiener solved in {hold_work.solve_s:.3g} s during hold "
-                                              f"({max(0.0, (seq - state_start - pl.n_hold) / fs):.3g} s beyond hold_s)")
-                        self.mu_control = mu_c
-                        w0 = hold_work.w0 if hold_work.w0 is not None else pl.w0
-                        self.initial_controller = None if w0 is None else np.array(w0, float)
-                        fx_state = fxlms.init(ctrl["n_taps"], models, variant=ctrl["variant"], whitening=hold_work.whitening, w0=w0)
-                        state, state_start, end_of_state = CONTROL, end_of_state, end_of_state + pl.n_control
-                        reset_watch()
-                    elif state == CONTROL:
-                        self.stop_reason = self.stop_reason or "completed"
-                        begin_ramp_down(seq)
-
-                # --- safety on the sensors
-                clip = 0
-                if math.isfinite(ys) and math.isfinite(yu):
-                    ys_ok, yu_ok = ys, yu
-                    if (ys >= arange or ys <= -arange or yu >= arange or yu <= -arange) and state < RAMP_DOWN:
-                        fault("over_range", seq, f"accelerometer read {ys:.3g}, {yu:.3g} G, range ±{arange:g} G")
-                else:
-                    ys_ok = yu_ok = 0.0
-                    if state < RAMP_DOWN:
-                        fault("non_finite", seq, f"accelerometer read {ys!r}, {yu!r}")
-
-                # --- drive source for this sample (before the command goes out)
-                j = seq - state_start
-                v = 0.0
-                t0 = t1 = e0 = e1 = 0.0
-                if state == IDENTIFY:
-                    v = exc[j]
-                elif state == CONTROL:
-                    fx_state, v, dclip = fxlms.command(fx_state, ref[j], drive_limit)
-                    if dclip:
-                        clip |= CLIP_DRIVE
-                    if not math.isfinite(v):
-                        fault("non_finite", seq, f"controller output {v!r}")
-                        v = 0.0
-                elif state == RAMP_DOWN:
-                    js = seq - src_start
-                    if ramp_from == IDENTIFY:
-                        v = exc[js] if 0 <= js < pl.n_id else 0.0
-                    elif ramp_from == CONTROL and 0 <= js < pl.n_control:
-                        fx_state, v, _ = fxlms.command(fx_state, ref[js], drive_limit)
-                        if not math.isfinite(v):
-                            v = 0.0
-                st_cmd = state
-
-                # --- integrate, limit, write
-                x_new = lam * x_int + v * dt
-                if st_cmd == RAMP_DOWN:
-                    target = (rd_gain[ramp_j] if ramp_j < pl.n_ramp_down else 0.0) * x_new
-                elif st_cmd == STOPPED:
-                    target = 0.0
-                else:
-                    target = x_new
-                if target > stroke:
-                    target, clip = stroke, clip | CLIP_STROKE
-                elif target < -stroke:
-                    target, clip = -stroke, clip | CLIP_STROKE
-                dx = target - cmd
-                if dx > dx_max:
-                    target, clip = cmd + dx_max, clip | CLIP_VELOCITY
-                elif dx < -dx_max:
-                    target, clip = cmd - dx_max, clip | CLIP_VELOCITY
-                cmd = target
-                x_int = x_new if st_cmd == RAMP_DOWN else (0.0 if st_cmd == STOPPED else cmd)
-                t_write = perf()
-                backend.write(cmd)
-                t_written = perf()
-
-                # --- adapt and watch (after the command is out)
-                if st_cmd == IDENTIFY:
-                    frozen = j >= pl.n_id_adapt  # the validation segment: the models held fixed
-                    id_state, yhat, err = lms.step(id_state, v, (ys_ok, yu_ok), mu_id, normalized=id_norm, eps=eps, leakage=id_leak,
-                                                   adapt=adapting and not frozen)
-                    t0, t1 = float(yhat[0]), float(yhat[1])
-                    e0, e1 = float(err[0]), float(err[1])
-                    s0, s1 = ys_ok, yu_ok
-                    if frozen:
-                        val_sums[0] += e0 * e0
-                        val_sums[1] += e1 * e1
-                        val_sums[2] += s0 * s0
-                        val_sums[3] += s1 * s1
-                elif st_cmd == CONTROL:
-                    jd = j - delay
-                    if jd >= 0:
-                        t0, t1 = des_s[jd], des_u[jd]
-                    mu_k = self.mu_control * mu_factor[j]
-                    fx_state, err = fxlms.adapt(fx_state, v, (ys_ok, yu_ok), (t0, t1), mu_k, None if scale is None else scale[j], c_leak, adapting)
-                    e0, e1 = float(err[0]), float(err[1])
-                    s0, s1 = t0, t1
-                elif st_cmd == HOLD:
-                    hold_work.slice()
-                if (st_cmd == IDENTIFY or st_cmd == CONTROL) and state == st_cmd:
-                    if not (math.isfinite(e0) and math.isfinite(e1)):
-                        fault("non_finite", seq, "adaptation error is not finite")
-                    else:
-                        pe0 += a_w * (e0 * e0 - pe0)
-                        pe1 += a_w * (e1 * e1 - pe1)
-                        ps0 += a_w * (s0 * s0 - ps0)
-                        ps1 += a_w * (s1 * s1 - ps1)
-                        qe0 += a_m * (e0 * e0 - qe0)
-                        qe1 += a_m * (e1 * e1 - qe1)
-                        qs0 += a_m * (s0 * s0 - qs0)
-                        qs1 += a_m * (s1 * s1 - qs1)
-                        if j >= n_watch:
-                            r0 = pe0 / (ps0 if ps0 > floor else floor)
-                            r1 = pe1 / (ps1 if ps1 > floor else floor)
-                            b0 = qe0 / (qs0 if qs0 > floor else floor)
-                            b1 = qe1 / (qs1 if qs1 > floor else floor)
-                            if b0 < rmin0:
-                                rmin0 = b0 if b0 > r_floor else r_floor
-                            if b1 < rmin1:
-                                rmin1 = b1 if b1 > r_floor else r_floor
-                            if r0 > thr * rmin0 or r1 > thr * rmin1:
-                                which = "sprung" if r0 > thr * rmin0 else "unsprung"
-                                fault("divergence", seq, f"{which} error power rose {o.divergence_db:g} dB above its running minimum (relative to the signal's power; minimum of the {o.watch_min_tau_s:g} s average)")
-                    clip_ema += a_c * ((1.0 if clip & (CLIP_STROKE | CLIP_VELOCITY) else 0.0) - clip_ema)
-                    if clip_ema > o.clip_fraction and state < RAMP_DOWN:
-                        fault("clipping", seq, f"{clip_ema * 100:.0f}% of recent samples hit the stroke or velocity limit")
-                if clip:
-                    if clip & CLIP_STROKE:
-                        counts["clipped_stroke"] += 1
-                    if clip & CLIP_VELOCITY:
-                        counts["clipped_velocity"] += 1
-                    if clip & CLIP_DRIVE:
-                        counts["clipped_drive"] += 1
-                t_done = perf()
-                w_ns = t_written - t_write
-                if t_done - now_ns > period_ns:
-                    counts["deadline_misses"] += 1
-                c_us = (t_done - now_ns - w_ns) * 1e-3
-                l_us = (t_written - now_ns) * 1e-3
-                compute.append(c_us)
-                latency.append(l_us)
-                states_log.append(st_cmd)
-                append((seq, seq * dt, st_cmd, ys, yu, t0, t1, e0, e1, v, cmd, clip, lost_now if lost_now > 0 else 0, c_us, l_us, w_ns * 1e-3, now_ns * 1e-9 - t0_wall))
-                maybe_flush()
-
-                # --- ramp-down / stopped progress
-                if st_cmd == RAMP_DOWN:
-                    ramp_j += 1
-                    if ramp_j >= pl.n_ramp_down:
-                        state, state_start = STOPPED, seq + 1
-                elif st_cmd == STOPPED:
-                    if seq - state_start + 1 >= pl.n_stopped and cmd == 0.0:
-                        break
-        except BaseException as exc:  # whatever failed, the actuator comes back to zero from where it is
-            error = exc
-            self.error = {"state": STATES[state], "seq": last_seq, "t_s": last_seq * dt, "command_m": cmd,
-                          "exception": type(exc).__name__, "detail": " ".join(str(exc).split())[:200]}
-            self.stop_reason = "error"
-            cmd = self._ramp_after_error(cmd, last_seq, seq0, writer, counts, (compute, latency, states_log), t0_wall)
-        finally:
-            try:
-                self._close_after_run(writer, error, counts)
-            finally:
-                for sig, h in old_handlers.items():
-                    signal.signal(sig, h)
-                if gc_was_enabled:
-                    gc.enable()
-        self.counts = counts
-        self.models = models
-        if hold_work is not None and hold_work.worker is not None:
-            hold_work.worker.close()
-        self.controller = None if fx_state is None else fx_state.weights.copy()
-        self.id_weights = None if id_state is None else id_state.weights.copy()
-        self._compute = np.asarray(compute)
-        self._latency = np.asarray(latency)
-        self._states = np.asarray(states_log, dtype=np.int8)
-        if error is not None:
-            if not isinstance(error, Exception):  # KeyboardInterrupt, SystemExit: after the ramp, as they were
-                raise error
-            e = self.error
-            where = f"log {self.log_path}" if self.log_path is not None else "no log kept"
-            message = (f"stopped by an error in state {e['state']} at t = {e['t_s']:.3f} s: {e['exception']}: {e['detail']}; "
-                       f"the command was ramped to zero from {e['command_m'] * 1e3:.3g} mm ({where})")
-            try:
-                summary = self._finish(self._summary(time.perf_counter() - t0_wall), log_path)
-                summary["error"] = e
-            except Exception:  # noqa: BLE001 - the run is over and logged; the summary is a bonus
-                summary = None
-            raise RigError(message, summary) from error
-        return self._finish(self._summary(time.perf_counter() - t0_wall), log_path)
+            summary = self._finish(self._summary(wall_s), log_path)
+            summary["error"] = e
+        except Exception:  # noqa: BLE001 - the run is over and logged; the summary is a bonus
+            summary = None
+        raise RigError(message, summary) from error
 
     def _finish(self, summary: dict, log_path: str) -> dict:
         """Add the metrics read back from the log to ``summary``."""
@@ -937,6 +644,501 @@ class Runner:
             "counts": self.counts,
             "backend": self.backend.stats(),
         }
+
+
+@contextlib.contextmanager
+def _stop_signals_caught(handler):
+    """While the loop runs: SIGINT / SIGTERM / SIGHUP call ``handler`` (main thread only; the
+    loop then ramps down in order) and the garbage collector is off (no pauses at 1 kHz)."""
+    old_handlers = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in STOP_SIGNALS:
+            old_handlers[sig] = signal.signal(sig, handler)
+    gc_was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        for sig, h in old_handlers.items():
+            signal.signal(sig, h)
+        if gc_was_enabled:
+            gc.enable()
+
+
+class _Watchdog:
+    """The adaptation watchdog of the phase that adapts (identify, control): exponentially
+    smoothed powers of the adaptation errors and of their signals (``watch_tau_s``, and the
+    slow ``watch_min_tau_s`` whose running minimum is the divergence baseline), and of the
+    fraction of samples that hit the stroke or velocity limit (``clip_tau_s``). See the module
+    docstring; :meth:`reset` at the start of each adapting phase."""
+
+    def __init__(self, o: RigOptions, fs: float):
+        dt = 1.0 / fs
+        self.a_w = dt / o.watch_tau_s
+        self.a_m = dt / o.watch_min_tau_s
+        self.a_c = dt / o.clip_tau_s
+        self.thr = 10.0 ** (o.divergence_db / 10.0)
+        self.floor = o.signal_floor_g2
+        self.r_floor = 10.0 ** (o.divergence_floor_db / 10.0)
+        self.n_watch = int(round((o.ramp_s + o.watch_delay_s) * fs))  # samples into the phase before the minimum is tracked
+        self.reset()
+
+    def reset(self) -> None:
+        self.pe0 = self.pe1 = self.ps0 = self.ps1 = 0.0
+        self.qe0 = self.qe1 = self.qs0 = self.qs1 = 0.0  # slow (watch_min_tau_s) powers of the baseline
+        self.rmin0 = self.rmin1 = math.inf
+        self.clip_ema = 0.0
+
+    def diverging(self, j: int, e0: float, e1: float, s0: float, s1: float) -> str | None:
+        """Take sample ``j`` of the phase (errors ``e``, signals ``s`` [G], finite); the path
+        (``sprung`` | ``unsprung``) whose error power rose ``divergence_db`` above its running
+        minimum (relative to its signal's power), else None."""
+        a_w, a_m = self.a_w, self.a_m
+        self.pe0 += a_w * (e0 * e0 - self.pe0)
+        self.pe1 += a_w * (e1 * e1 - self.pe1)
+        self.ps0 += a_w * (s0 * s0 - self.ps0)
+        self.ps1 += a_w * (s1 * s1 - self.ps1)
+        self.qe0 += a_m * (e0 * e0 - self.qe0)
+        self.qe1 += a_m * (e1 * e1 - self.qe1)
+        self.qs0 += a_m * (s0 * s0 - self.qs0)
+        self.qs1 += a_m * (s1 * s1 - self.qs1)
+        if j < self.n_watch:
+            return None
+        floor, r_floor, thr = self.floor, self.r_floor, self.thr
+        r0 = self.pe0 / (self.ps0 if self.ps0 > floor else floor)
+        r1 = self.pe1 / (self.ps1 if self.ps1 > floor else floor)
+        b0 = self.qe0 / (self.qs0 if self.qs0 > floor else floor)
+        b1 = self.qe1 / (self.qs1 if self.qs1 > floor else floor)
+        if b0 < self.rmin0:
+            self.rmin0 = b0 if b0 > r_floor else r_floor
+        if b1 < self.rmin1:
+            self.rmin1 = b1 if b1 > r_floor else r_floor
+        if r0 > thr * self.rmin0 or r1 > thr * self.rmin1:
+            return "sprung" if r0 > thr * self.rmin0 else "unsprung"
+        return None
+
+    def clipping(self, clip: int) -> float:
+        """Take one sample's clip bits; the smoothed fraction of samples at a limit."""
+        self.clip_ema += self.a_c * ((1.0 if clip & (CLIP_STROKE | CLIP_VELOCITY) else 0.0) - self.clip_ema)
+        return self.clip_ema
+
+
+class _SampleLoop:
+    """One run of :class:`Runner`, sample by sample: the states of the module docstring, the
+    actuator chain (leaky integrator, stroke and velocity limits), adaptation and watchdog.
+
+    Made at rest before the backend opens (the plan's signals as lists, the ID filter); each
+    sample of :meth:`run` reads the backend, then :meth:`receive` (sample counter, lost
+    samples), :meth:`advance` (the state transitions on the sample clock: :meth:`_end_idle`,
+    :meth:`_end_identify`, :meth:`_end_hold`, :meth:`_end_control`), :meth:`check_sensors`,
+    :meth:`drive_source`, :meth:`limit_command`, the write, :meth:`adapt_and_watch`, the log
+    row and :meth:`progress_ramp`. Faults and the stop reason go to the runner's outward
+    results (``faults``, ``stop_reason``, ``notes``, ...). Its fields stay readable after an
+    exception (state, last sample, command) for the ramp to zero.
+    """
+
+    def __init__(self, runner: Runner):
+        o, pl = runner.options, runner.plan
+        self.runner = runner
+        self.options = o
+        self.plan = pl
+        self.backend = runner.backend
+        fs = pl.fs
+        self.dt = dt = 1.0 / fs
+        ident, ctrl = runner.settings["identification"], runner.settings["control"]
+        self.ctrl = ctrl
+
+        # --- constants of the hot path
+        self.lam = math.exp(-2.0 * math.pi * o.drift_corner_hz * dt)
+        self.stroke = o.stroke_m
+        self.dx_max = o.velocity_limit_m_s * dt
+        self.arange = o.accel_range_g
+        rd_gain = 0.5 * (1.0 + np.cos(np.pi * (np.arange(pl.n_ramp_down) + 1) / pl.n_ramp_down))
+        rd_gain[-1] = 0.0
+        self.rd_gain = rd_gain.tolist()
+        self.exc = pl.excitation.tolist()
+        self.ref = pl.reference.tolist()
+        self.des_s, self.des_u = pl.desired[:, 0].tolist(), pl.desired[:, 1].tolist()
+        self.mu_factor = pl.mu_factor.tolist()
+        self.scale = pl.scale
+        self.delay = ctrl["delay"]
+        self.drive_limit = ctrl["drive_limit"]
+        self.c_leak = ctrl["leakage"]
+        self.id_norm = ident["normalized"]
+        self.id_leak = ident["leakage"]
+        self.eps = o.nlms_eps
+        self.mu_id = pl.mu_id
+        self.max_burst = int(o.max_lost_burst)
+        self.period_ns = int(round(1e9 * dt))
+        self.silence_ticks = max(1, int(round(getattr(self.backend, "timeout_s", dt) * fs)))
+
+        # --- run state
+        self.counts = {"samples": 0, "lost": 0, "lost_bursts": 0, "silences": 0, "clipped_stroke": 0, "clipped_velocity": 0, "clipped_drive": 0, "deadline_misses": 0}
+        self.state = IDLE
+        self.state_start = 0
+        self.end_of_state = pl.n_idle
+        self.id_state = lms.init(ident["n_taps"]) if pl.n_id else None
+        self.val_sums = [0.0, 0.0, 0.0, 0.0]  # Σe² sprung, unsprung, Σy² sprung, unsprung over the validation segment
+        self.models = pl.models
+        self.fx_state = None
+        self.hold_work = None
+        self.adapting = True
+        self.ramp_from = None  # state whose source the ramp-down keeps playing
+        self.src_start = 0  # ... from this sample of that state's source
+        self.ramp_j = 0
+        self.x_int = 0.0
+        self.cmd = 0.0
+        self.watch = _Watchdog(o, fs)
+        self.last_seq = -1
+        self.seq0 = None
+        self.t_last_sample = 0.0
+        self.t0_wall = 0.0
+        self.compute: list[float] = []
+        self.latency: list[float] = []
+        self.states_log: list[int] = []
+
+    # ------------------------------------------------------------------ the loop
+    def run(self, writer) -> None:
+        """Read, act and log every sample until stopped (after the ramp-down, ``stopped_s`` at
+        zero); exceptions propagate (the runner ramps to zero then)."""
+        backend = self.backend
+        append = writer.append
+        maybe_flush = writer.maybe_flush
+        compute, latency, states_log = self.compute, self.latency, self.states_log
+        counts = self.counts
+        perf = time.perf_counter_ns
+        dt, period_ns, t0_wall = self.dt, self.period_ns, self.t0_wall
+        self.t_last_sample = perf() / 1e9
+        while True:
+            sample = backend.read()
+            now_ns = perf()
+            if sample is None:
+                if self.on_silence(now_ns):
+                    break
+                continue
+            seq, ys, yu, lost_now = self.receive(sample, now_ns)
+            self.advance(seq)
+            ys_ok, yu_ok = self.check_sensors(seq, ys, yu)
+            j, v, clip = self.drive_source(seq)
+            st_cmd = self.state
+            clip = self.limit_command(v, st_cmd, clip)
+            t_write = perf()
+            backend.write(self.cmd)
+            t_written = perf()
+            t0, t1, e0, e1 = self.adapt_and_watch(seq, j, st_cmd, v, ys_ok, yu_ok, clip)
+            if clip:
+                self.count_clips(clip)
+            t_done = perf()
+            w_ns = t_written - t_write
+            if t_done - now_ns > period_ns:
+                counts["deadline_misses"] += 1
+            c_us = (t_done - now_ns - w_ns) * 1e-3
+            l_us = (t_written - now_ns) * 1e-3
+            compute.append(c_us)
+            latency.append(l_us)
+            states_log.append(st_cmd)
+            append((seq, seq * dt, st_cmd, ys, yu, t0, t1, e0, e1, v, self.cmd, clip, lost_now if lost_now > 0 else 0, c_us, l_us, w_ns * 1e-3, now_ns * 1e-9 - t0_wall))
+            maybe_flush()
+            if self.progress_ramp(seq, st_cmd):
+                break
+
+    def on_silence(self, now_ns: int) -> bool:
+        """Nothing from the target within the backend's timeout: ramping, the ramp goes on on
+        our own clock (the target also ramps on silence); in an active state a silence longer
+        than ``max_silence_s`` is a fault. True when the run is over (stopped)."""
+        self.counts["silences"] += 1
+        state = self.state
+        if state == RAMP_DOWN:
+            self.ramp_j += self.silence_ticks
+            if self.ramp_j >= self.plan.n_ramp_down:
+                self.state, self.state_start = STOPPED, self.last_seq + 1
+                self.x_int = self.cmd = 0.0
+            self.backend.write(self.cmd)
+        elif state == STOPPED:
+            return True
+        else:
+            silent_for = now_ns / 1e9 - self.t_last_sample
+            if silent_for > self.options.max_silence_s:
+                self.fault("lost_samples", self.last_seq, f"no sample for {silent_for * 1e3:.0f} ms")
+        return False
+
+    def receive(self, sample, now_ns: int):
+        """Take a sample ``(target seq, sprung_g, unsprung_g)``: the run's sample counter (from 0),
+        and the samples lost before it. Returns ``(seq, sprung_g, unsprung_g, lost)``."""
+        seq, ys, yu = sample
+        if self.seq0 is None:
+            self.seq0 = seq
+        seq -= self.seq0
+        self.t_last_sample = now_ns / 1e9
+        lost_now = seq - self.last_seq - 1
+        last_seq_before = self.last_seq
+        self.last_seq = seq
+        self.counts["samples"] += 1
+        if lost_now > 0:
+            self.on_lost(lost_now, last_seq_before, seq)
+        return seq, ys, yu, lost_now
+
+    def on_lost(self, lost_now: int, last_seq_before: int, seq: int) -> None:
+        """``lost_now`` samples lost before ``seq``: counted; ramping, the ramp skips them; a
+        burst over ``max_lost_burst`` is a fault; else the tap lines advance over them (no
+        adaptation, no command)."""
+        counts = self.counts
+        counts["lost"] += lost_now
+        counts["lost_bursts"] += 1
+        state = self.state
+        if state == RAMP_DOWN:
+            self.ramp_j += lost_now
+        elif lost_now > self.max_burst and state != STOPPED:
+            self.fault("lost_samples", seq, f"{lost_now} consecutive samples lost before sample {seq}")
+        elif state == IDENTIFY or state == CONTROL:
+            pl, zero2 = self.plan, (0.0, 0.0)
+            for k in range(last_seq_before + 1, seq):
+                jk = k - self.state_start
+                if state == IDENTIFY and 0 <= jk < pl.n_id:
+                    self.id_state, _, _ = lms.step(self.id_state, self.exc[jk], zero2, self.mu_id, adapt=False)
+                elif state == CONTROL and 0 <= jk < pl.n_control:
+                    self.fx_state, u_k, _ = fxlms.command(self.fx_state, self.ref[jk], self.drive_limit)
+                    self.fx_state, _ = fxlms.adapt(self.fx_state, u_k, zero2, zero2, zero2, None, 0.0, False)
+
+    # ------------------------------------------------------------------ states
+    def advance(self, seq: int) -> None:
+        """The state transitions on the sample clock: a stop signal starts the ramp-down; each
+        state that has run its length ends (hold: once its work is done)."""
+        r = self.runner
+        if r._stop_signal is not None and self.state not in (RAMP_DOWN, STOPPED):
+            if r.stop_reason is None:
+                r.stop_reason = "signal"
+                r.notes.append(f"stopped by signal {signal.Signals(r._stop_signal).name}")
+            self.begin_ramp_down(seq)
+        while self.state not in (RAMP_DOWN, STOPPED) and seq >= self.end_of_state:
+            state = self.state
+            if state == IDLE:
+                self._end_idle()
+            elif state == IDENTIFY:
+                self._end_identify()
+            elif state == HOLD:
+                if not self._end_hold(seq):
+                    break
+            elif state == CONTROL:
+                self._end_control(seq)
+
+    def _enter(self, state: int, n: int) -> None:
+        """Start ``state`` where the last one ended, for ``n`` samples."""
+        self.state, self.state_start, self.end_of_state = state, self.end_of_state, self.end_of_state + n
+
+    def _end_idle(self) -> None:
+        """idle → identify (or → hold with the given models)."""
+        pl = self.plan
+        if pl.n_id:
+            self._enter(IDENTIFY, pl.n_id)
+            self.watch.reset()
+        else:
+            self._enter(HOLD, pl.n_hold)
+            self.hold_work = _HoldWork(pl, self.models, self.ctrl, self.runner._steps)
+
+    def _end_identify(self) -> None:
+        """identify (and its validation segment) → hold: the models are the final weights; the
+        validation error of the segment they were held fixed on."""
+        pl = self.plan
+        self.models = self.id_state.weights.copy()
+        self.runner.validation_rms_error_pct = _validation_pct(self.val_sums)
+        self._enter(HOLD, pl.n_hold)
+        self.hold_work = _HoldWork(pl, self.models, self.ctrl, self.runner._steps)
+
+    def _end_hold(self, seq: int) -> bool:
+        """hold → control once the hold work is done: the control steps from the filtered
+        reference powers measured here, the initial controller, the FxLMS state. False while
+        the work is still going (hold is extended sample by sample) or on a warm-start fault."""
+        r, pl, ctrl, hw = self.runner, self.plan, self.ctrl, self.hold_work
+        if not hw.done:
+            self.end_of_state = seq + 1  # wait for the slices to finish
+            return False
+        r.filtered_reference_power = hw.power
+        r.whitening = hw.whitening
+        if hw.error is not None:
+            self.fault("warm_start", seq, hw.error)
+            return False
+        mu_c = r._steps(hw.power)
+        if np.any(hw.power <= 0):
+            r.notes.append("a filtered reference has zero power (model of zeros?); its step is 0")
+        if hw.solve_s is not None:
+            r.notes.append(f"control.init: wiener solved in {hw.solve_s:.3g} s during hold "
+                           f"({max(0.0, (seq - self.state_start - pl.n_hold) / pl.fs):.3g} s beyond hold_s)")
+        r.mu_control = mu_c
+        w0 = hw.w0 if hw.w0 is not None else pl.w0
+        r.initial_controller = None if w0 is None else np.array(w0, float)
+        self.fx_state = fxlms.init(ctrl["n_taps"], self.models, variant=ctrl["variant"], whitening=hw.whitening, w0=w0)
+        self._enter(CONTROL, pl.n_control)
+        self.watch.reset()
+        return True
+
+    def _end_control(self, seq: int) -> None:
+        """control → ramp-down: the run completed."""
+        r = self.runner
+        r.stop_reason = r.stop_reason or "completed"
+        self.begin_ramp_down(seq)
+
+    def fault(self, reason: str, seq: int, detail: str) -> None:
+        """Record a fault (and the weights at the first one), then ramp down."""
+        r, state = self.runner, self.state
+        r.faults.append({"reason": reason, "state": STATES[state], "seq": seq, "t_s": seq * self.dt, "detail": detail})
+        r.stop_reason = "fault"
+        if state in (IDENTIFY, CONTROL) and not r.weights_at_fault:
+            w = self.id_state.weights if state == IDENTIFY else self.fx_state.weights
+            r.weights_at_fault = {STATES[state]: w.copy()}
+        self.begin_ramp_down(seq)
+
+    def begin_ramp_down(self, seq: int) -> None:
+        """Freeze the weights and fade the command out, still playing the current state's source."""
+        if self.state in (RAMP_DOWN, STOPPED):
+            return
+        self.ramp_from = self.state
+        self.src_start = self.state_start
+        self.adapting = False
+        self.state = RAMP_DOWN
+        self.state_start = seq
+        self.ramp_j = 0
+
+    # ------------------------------------------------------------------ one sample
+    def check_sensors(self, seq: int, ys: float, yu: float):
+        """Non-finite or over-range accelerometer readings are faults (before the ramp-down).
+        Returns the readings ``(sprung, unsprung)`` [G] to adapt on (zeros when not finite)."""
+        arange = self.arange
+        if math.isfinite(ys) and math.isfinite(yu):
+            if (ys >= arange or ys <= -arange or yu >= arange or yu <= -arange) and self.state < RAMP_DOWN:
+                self.fault("over_range", seq, f"accelerometer read {ys:.3g}, {yu:.3g} G, range ±{arange:g} G")
+            return ys, yu
+        if self.state < RAMP_DOWN:
+            self.fault("non_finite", seq, f"accelerometer read {ys!r}, {yu!r}")
+        return 0.0, 0.0
+
+    def drive_source(self, seq: int):
+        """The drive for this sample before the command goes out [m/s]: the excitation
+        (identify), the controller's output (control; its drive-limit clip bit), the source of
+        the state being ramped down, else 0. Returns ``(j = sample of the state, drive, clip bits)``."""
+        state, pl = self.state, self.plan
+        j = seq - self.state_start
+        v = 0.0
+        clip = 0
+        if state == IDENTIFY:
+            v = self.exc[j]
+        elif state == CONTROL:
+            self.fx_state, v, dclip = fxlms.command(self.fx_state, self.ref[j], self.drive_limit)
+            if dclip:
+                clip |= CLIP_DRIVE
+            if not math.isfinite(v):
+                self.fault("non_finite", seq, f"controller output {v!r}")
+                v = 0.0
+        elif state == RAMP_DOWN:
+            js = seq - self.src_start
+            if self.ramp_from == IDENTIFY:
+                v = self.exc[js] if 0 <= js < pl.n_id else 0.0
+            elif self.ramp_from == CONTROL and 0 <= js < pl.n_control:
+                self.fx_state, v, _ = fxlms.command(self.fx_state, self.ref[js], self.drive_limit)
+                if not math.isfinite(v):
+                    v = 0.0
+        return j, v, clip
+
+    def limit_command(self, v: float, st_cmd: int, clip: int) -> int:
+        """Integrate the drive ``v`` (leaky), fade it (ramp-down) or zero it (stopped), limit
+        stroke and velocity (anti-windup: the integrator holds the limited value); sets
+        ``cmd`` [m]. Returns the clip bits."""
+        x_new = self.lam * self.x_int + v * self.dt
+        if st_cmd == RAMP_DOWN:
+            target = (self.rd_gain[self.ramp_j] if self.ramp_j < self.plan.n_ramp_down else 0.0) * x_new
+        elif st_cmd == STOPPED:
+            target = 0.0
+        else:
+            target = x_new
+        stroke, dx_max, cmd = self.stroke, self.dx_max, self.cmd
+        if target > stroke:
+            target, clip = stroke, clip | CLIP_STROKE
+        elif target < -stroke:
+            target, clip = -stroke, clip | CLIP_STROKE
+        dx = target - cmd
+        if dx > dx_max:
+            target, clip = cmd + dx_max, clip | CLIP_VELOCITY
+        elif dx < -dx_max:
+            target, clip = cmd - dx_max, clip | CLIP_VELOCITY
+        self.cmd = target
+        self.x_int = x_new if st_cmd == RAMP_DOWN else (0.0 if st_cmd == STOPPED else target)
+        return clip
+
+    def adapt_and_watch(self, seq: int, j: int, st_cmd: int, v: float, ys: float, yu: float, clip: int):
+        """After the command is out: adapt (identify: LMS, the validation segment held fixed;
+        control: FxLMS; hold: a slice of the hold work) and watch the adapting state. Returns
+        the logged targets and errors ``(t0, t1, e0, e1)``."""
+        t0 = t1 = e0 = e1 = 0.0
+        if st_cmd == IDENTIFY:
+            t0, t1, e0, e1 = self._adapt_identify(j, v, ys, yu)
+            s0, s1 = ys, yu
+        elif st_cmd == CONTROL:
+            t0, t1, e0, e1 = self._adapt_control(j, v, ys, yu)
+            s0, s1 = t0, t1
+        elif st_cmd == HOLD:
+            self.hold_work.slice()
+        if (st_cmd == IDENTIFY or st_cmd == CONTROL) and self.state == st_cmd:
+            if not (math.isfinite(e0) and math.isfinite(e1)):
+                self.fault("non_finite", seq, "adaptation error is not finite")
+            else:
+                which = self.watch.diverging(j, e0, e1, s0, s1)
+                if which is not None:
+                    o = self.options
+                    self.fault("divergence", seq, f"{which} error power rose {o.divergence_db:g} dB above its running minimum (relative to the signal's power; minimum of the {o.watch_min_tau_s:g} s average)")
+            clip_ema = self.watch.clipping(clip)
+            if clip_ema > self.options.clip_fraction and self.state < RAMP_DOWN:
+                self.fault("clipping", seq, f"{clip_ema * 100:.0f}% of recent samples hit the stroke or velocity limit")
+        return t0, t1, e0, e1
+
+    def _adapt_identify(self, j: int, v: float, ys: float, yu: float):
+        """One LMS step of both paths on the excitation ``v`` just written; on the validation
+        segment (after ``n_id_adapt``) the models are held fixed and its error sums kept.
+        Returns ``(model output sprung, unsprung, error sprung, unsprung)``."""
+        frozen = j >= self.plan.n_id_adapt  # the validation segment: the models held fixed
+        self.id_state, yhat, err = lms.step(self.id_state, v, (ys, yu), self.mu_id, normalized=self.id_norm, eps=self.eps,
+                                            leakage=self.id_leak, adapt=self.adapting and not frozen)
+        t0, t1 = float(yhat[0]), float(yhat[1])
+        e0, e1 = float(err[0]), float(err[1])
+        if frozen:
+            val = self.val_sums
+            val[0] += e0 * e0
+            val[1] += e1 * e1
+            val[2] += ys * ys
+            val[3] += yu * yu
+        return t0, t1, e0, e1
+
+    def _adapt_control(self, j: int, v: float, ys: float, yu: float):
+        """One FxLMS step on the delayed desired response (the step times the schedule's
+        multiplier). Returns ``(target sprung, unsprung, error sprung, unsprung)``."""
+        t0 = t1 = 0.0
+        jd = j - self.delay
+        if jd >= 0:
+            t0, t1 = self.des_s[jd], self.des_u[jd]
+        mu_k = self.runner.mu_control * self.mu_factor[j]
+        self.fx_state, err = fxlms.adapt(self.fx_state, v, (ys, yu), (t0, t1), mu_k, None if self.scale is None else self.scale[j],
+                                         self.c_leak, self.adapting)
+        return t0, t1, float(err[0]), float(err[1])
+
+    def count_clips(self, clip: int) -> None:
+        counts = self.counts
+        if clip & CLIP_STROKE:
+            counts["clipped_stroke"] += 1
+        if clip & CLIP_VELOCITY:
+            counts["clipped_velocity"] += 1
+        if clip & CLIP_DRIVE:
+            counts["clipped_drive"] += 1
+
+    def progress_ramp(self, seq: int, st_cmd: int) -> bool:
+        """After the sample: the ramp-down advances (then → stopped); stopped ends the run
+        after ``stopped_s`` at zero. True when the run is over."""
+        if st_cmd == RAMP_DOWN:
+            self.ramp_j += 1
+            if self.ramp_j >= self.plan.n_ramp_down:
+                self.state, self.state_start = STOPPED, seq + 1
+        elif st_cmd == STOPPED:
+            if seq - self.state_start + 1 >= self.plan.n_stopped and self.cmd == 0.0:
+                return True
+        return False
 
 
 def _initial_weights(ctrl: dict, init_weights):
