@@ -158,299 +158,393 @@ def run_study(cfg: StudyConfig, progress=None):
     ``results`` (JSON-ready) has the stable keys ``id``, ``control``, ``resonances_hz``,
     ``wiener``, ``thesis``, ``settings`` plus ``variants``, ``evidence``, ``runtime_s``;
     ``arrays`` holds the time series and filters the figures need.
+
+    The steps (float64): the plant models (:func:`_plant_models`), identification on the μ_n
+    grid and the rule's pick (:func:`_identification`) with its evidence (Wiener floor,
+    impulse-response tail, validation: :func:`_identification_evidence`), the desired
+    response (:func:`_desired_response`), FxLMS per variant on its grid
+    (:func:`_control_variant`), the Wiener controller (:func:`_wiener_controller`); then the
+    results (:func:`_results`).
     """
     import jax
-    import jax.numpy as jnp
-    import numpy as np
-    import scipy.signal
-
-    from qcar_jax import fxlms, lms, metrics, plant, signals
-    from qcar_jax.common import validation
 
     cfg.validate()
     say = progress or (lambda msg: None)
     t_start = time.perf_counter()
     timings = {}
     with jax.enable_x64(True):
-        fs = cfg.fs
-        W = cfg.window
-        params = plant.QuarterCarParams.thesis()
-        css = plant.continuous_ss(params)
-        disc = jax.jit(plant.discretize, static_argnums=(1, 2))  # one compile instead of op by op
-        dss = disc(css, fs, "tustin")._replace(dt=1.0 / fs)
-        zss = disc(css, fs, "zoh")._replace(dt=1.0 / fs)
-        res_hz = plant.resonances(css)
+        models = _plant_models(cfg.fs)
         k_id, k_des = jax.random.split(jax.random.PRNGKey(cfg.seed))
 
-        # ---------------------------------------------------------------- identification
         t0 = time.perf_counter()
-        n_id = int(round(cfg.id_duration_s * fs))
-        L = cfg.id_taps
-        x = signals.band_limited_noise(
-            k_id, n_id, list(cfg.id_filters), cfg.id_rms, fs, dtype=jnp.float64
-        )
-        y = plant.simulate(dss, x)
-        p_x = float(jnp.mean(x**2))
-
-        @jax.jit
-        def id_batch(x, y, mu_n):
-            def one(m):
-                r = lms.identify_plant(x, y, m / (L * jnp.mean(x**2)), L)
-
-                def fir(h):
-                    return jnp.convolve(x, h, precision=jax.lax.Precision.HIGHEST)[: x.shape[0]]
-
-                frozen = y - jax.vmap(fir, out_axes=1)(r.weights)  # the final model, held fixed
-                return (
-                    r,
-                    metrics.convergence_time_s(r.error, fs, final_window=W),
-                    metrics.rms_error_pct(r.error, y, W),
-                    metrics.db_reduction(r.error, y, fs, W),
-                    metrics.rms_error_pct(frozen, y, W),
-                )
-
-            return jax.vmap(one)(mu_n)
-
-        id_all, id_conv, grid_rms, grid_db, grid_frozen = (
-            jax.tree_util.tree_map(np.asarray, o)
-            for o in id_batch(x, y, jnp.asarray(cfg.id_mu_grid, jnp.float64))
-        )
-        scores = [_log_match(id_conv[g], [30.0, 50.0]) for g in range(len(cfg.id_mu_grid))]
-        g_id = int(np.argmin(scores))
-        mu_n_id = float(cfg.id_mu_grid[g_id])
-        ident = jax.tree_util.tree_map(lambda a: a[g_id], id_all)
-        models = ident.weights
-        y_np = np.asarray(y)
-        e_id = ident.error
-        id_rms, id_db, id_frozen = grid_rms[g_id], grid_db[g_id], grid_frozen[g_id]
-        w_id = metrics.wiener_bound(np.asarray(x), y_np, L, window=W)
-        id_rms_g = np.sqrt(np.mean(y_np**2, axis=0))
-        num, den = scipy.signal.ss2tf(*(np.asarray(m, float) for m in dss[:4]))
-        impulse = np.r_[1.0, np.zeros(19999)]
-        h_true = np.stack([scipy.signal.lfilter(num[i], den, impulse) for i in range(2)], axis=1)
-        tail = np.sum(h_true[L:] ** 2, axis=0) / np.sum(h_true**2, axis=0)
-        # the final models held fixed on a fresh realisation of the same shaping
-        x_v = signals.band_limited_noise(jax.random.fold_in(k_id, 1), int(round(cfg.id_validation_s * fs)),
-                                         list(cfg.id_filters), cfg.id_rms, fs, dtype=jnp.float64)
-        y_v = np.asarray(plant.simulate(dss, x_v))
-        id_val = validation.validation_rms_error_pct(np.asarray(models), np.asarray(x_v), y_v)
-        id_mis = validation.misalignment_db(np.asarray(models), h_true.T)
+        ident = _identification(cfg, models["dss"], k_id)
+        ident.update(_identification_evidence(cfg, models["dss"], k_id, ident))
         timings["identification_s"] = time.perf_counter() - t0
+        id_val, id_rms = ident["validation_rms_error_pct"], ident["rms"]
         say(
-            f"identification: mu_n = {mu_n_id:g}, validation error {id_val[0]:.2f} / {id_val[1]:.2f} % "
+            f"identification: mu_n = {ident['mu_n']:g}, validation error {id_val[0]:.2f} / {id_val[1]:.2f} % "
             f"(running {id_rms[0]:.2f} / {id_rms[1]:.2f} %) "
             f"({timings['identification_s']:.1f} s)"
         )
 
-        # ---------------------------------------------------------------- control
         t0 = time.perf_counter()
-        n_c = int(round(cfg.control_duration_s * fs))
-        N, delay = cfg.control_taps, cfg.delay
-        u_des = signals.band_limited_noise(
-            k_des, n_c, list(cfg.desired_filters), 1.0, fs, dtype=jnp.float64
-        )
-        des = plant.simulate(zss, u_des)
-        des = des * (cfg.desired_unsprung_rms_g / jnp.sqrt(jnp.mean(des[:, 1] ** 2)))
-        des_np = np.asarray(des)
-        p_f = np.array([np.mean(np.convolve(des_np[:, 1], models[i])[:n_c] ** 2) for i in range(2)])
-        ratio = cfg.raw_mu_ratio_sprung_to_unsprung
-        mu_n_ratio = ratio * p_f[0] / p_f[1]
-
-        def control_grid(variant, grid_vals):
-            mu_u = jnp.asarray(grid_vals, jnp.float64) / (N * p_f[1])
-            mus = jnp.stack([ratio * mu_u, mu_u], axis=1)
-
-            @jax.jit
-            def batch(des, models, mus):
-                def one(m):
-                    r = fxlms.control(des, dss, models, N, delay, m, variant=variant)
-                    d_del = r.error + r.response
-                    return (
-                        r,
-                        metrics.rms_error_pct(r.error, d_del, W),
-                        metrics.db_reduction(r.error, d_del, fs, W),
-                        metrics.convergence_time_s(r.error, fs, final_window=W),
-                        metrics.time_to_reduction_s(r.error, d_del, fs, 10.0),
-                        metrics.time_to_reduction_s(r.error, d_del, fs, 20.0),
-                        metrics.diverged(r.error, d_del, W),
-                    )
-
-                return jax.vmap(one)(mus)
-
-            out, rms, db, conv, t10, t20, div = (
-                jax.tree_util.tree_map(np.asarray, o) for o in batch(des, jnp.asarray(models), mus)
-            )
-            score = np.where(
-                div.any(axis=1) | ~np.isfinite(rms).all(axis=1), np.inf, rms.sum(axis=1)
-            )
-            g = int(np.argmin(score))
-            best = jax.tree_util.tree_map(lambda a: a[g], out)
-            return dict(
-                g=g,
-                best=best,
-                rms=rms[g],
-                db=db[g],
-                conv=conv[g],
-                t10=t10[g],
-                t20=t20[g],
-                rms_grid=rms,
-                conv_grid=conv,
-                div_grid=div,
-                grid=list(grid_vals),
-                mu_n=np.array([ratio * grid_vals[g] * p_f[0] / p_f[1], grid_vals[g]]),
-            )
-
+        desired = _desired_response(cfg, models["zss"], k_des)
+        p_f = _filtered_reference_power(desired, ident["models"])
         runs = {}
         for variant, gvals in (
             ("fxlms", cfg.control_mu_grid),
             ("modified", cfg.modified_mu_grid),
             ("prewhitened", cfg.prewhitened_mu_grid),
         ):
-            tv = time.perf_counter()
-            run_v = control_grid(variant, gvals)
-            run_v["iq"] = metrics.inverse_quality(
-                run_v["best"].weights, dss, delay, fs, path="unsprung"
-            )
-            run_v["runtime_s"] = time.perf_counter() - tv
-            runs[variant] = run_v
+            runs[variant] = _control_variant(cfg, variant, gvals, desired, models["dss"], ident["models"], p_f)
+            r = runs[variant]
             say(
-                f"control ({variant}): mu_n,unsprung = {gvals[run_v['g']]:g}, RMS error {run_v['rms'][0]:.2f} / "
-                f"{run_v['rms'][1]:.2f} % ({run_v['runtime_s']:.1f} s)"
+                f"control ({variant}): mu_n,unsprung = {gvals[r['g']]:g}, RMS error {r['rms'][0]:.2f} / "
+                f"{r['rms'][1]:.2f} % ({r['runtime_s']:.1f} s)"
             )
-        fx = runs["fxlms"]
         timings["control_s"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
-        mu_raw = fx["best"].mu
-        wc = metrics.wiener_control(des_np, dss, N, delay, window=cfg.window, path_weights=mu_raw)
-        wq = metrics.inverse_quality(wc.joint.weights, dss, delay, fs, path="unsprung")
+        wc, wq = _wiener_controller(cfg, desired, models["dss"], runs["fxlms"]["best"].mu)
         timings["wiener_s"] = time.perf_counter() - t0
 
-    # ------------------------------------------------------------------------ results
-    def variant_block(v):
-        r = runs[v]
-        blk = _per_path(r["rms"], r["db"], r["conv"])
-        for i, p in enumerate(PATHS):
-            blk[p]["time_to_10db_s"] = _f(r["t10"][i])
-            blk[p]["time_to_20db_s"] = _f(r["t20"][i])
-        return {
-            **blk,
-            "inverse_band_hz": [_f(b) for b in r["iq"].band_hz],
-            "mu": {p: _f(r["best"].mu[i]) for i, p in enumerate(PATHS)},
-            "mu_normalized": {p: _f(r["mu_n"][i]) for i, p in enumerate(PATHS)},
-            "mu_normalized_grid_unsprung": r["grid"],
-            "grid_rms_error_pct": {
-                p: [_f(v) for v in r["rms_grid"][:, i]] for i, p in enumerate(PATHS)
-            },
-            "grid_diverged": [bool(d) for d in r["div_grid"].any(axis=1)],
-            "runtime_s": r["runtime_s"],
-        }
-
-    ctrl = variant_block("fxlms")
-    results = {
-        "id": {
-            **{
-                p: {
-                    "rms_error_pct": _f(id_rms[i]),
-                    "db_reduction": _f(id_db[i]),
-                    "convergence_time_s": _f(id_conv[g_id, i]),
-                    "frozen_model_rms_error_pct": _f(id_frozen[i]),
-                    "validation_rms_error_pct": _f(id_val[i]),
-                    "misalignment_db": _f(id_mis[i]),
-                }
-                for i, p in enumerate(PATHS)
-            },
-            "mu": _f(ident.mu[0]),
-            "mu_normalized": mu_n_id,
-        },
-        "control": {
-            k: ctrl[k] for k in ("sprung", "unsprung", "inverse_band_hz", "mu", "mu_normalized")
-        },
-        "resonances_hz": {p: _f(res_hz[p]) for p in PATHS},
-        "wiener": {
-            "id": _per_path(w_id.rms_error_pct, w_id.db_reduction, None),
-            "control": {
-                **_per_path(wc.per_path.rms_error_pct, wc.per_path.db_reduction, None),
-                "inverse_band_hz": [_f(b) for b in wq.band_hz],
-                "joint": {
-                    p: {
-                        "rms_error_pct": _f(wc.joint.rms_error_pct[i]),
-                        "db_reduction": _f(wc.joint.db_reduction[i]),
-                    }
-                    for i, p in enumerate(PATHS)
-                },
-            },
-        },
-        "thesis": THESIS,
-        "settings": {
-            **{
-                k: (list(v) if isinstance(v, tuple) else v)
-                for k, v in dataclasses.asdict(cfg).items()
-            },
-            "plant": {
-                "params": params.as_dict(),
-                "control_plant": "tustin",
-                "desired_from": "zoh (exact sampling of the continuous model)",
-            },
-            "id_rule": "mu_n from id_mu_grid minimising sum_i log^2(t_conv,i / t_thesis,i), t_thesis = 30 s sprung, 50 s unsprung",
-            "control_rule": "mu_n,unsprung from the grid minimising the sum of final RMS errors; raw mu_sprung = ratio * mu_unsprung",
-            "excitation_power": p_x,
-            "filtered_reference_power": {p: _f(p_f[i]) for i, p in enumerate(PATHS)},
-            "desired_rms_g": {
-                p: _f(np.sqrt(np.mean(des_np[:, i] ** 2))) for i, p in enumerate(PATHS)
-            },
-            "id_response_rms_g": {p: _f(id_rms_g[i]) for i, p in enumerate(PATHS)},
-        },
-        "variants": {
-            "fxlms": ctrl,
-            "modified": variant_block("modified"),
-            "prewhitened": variant_block("prewhitened"),
-        },
-        "evidence": {
-            "impulse_tail_energy_fraction_beyond_id_taps": {
-                p: _f(tail[i]) for i, p in enumerate(PATHS)
-            },
-            "id_grid": {
-                "mu_normalized": list(cfg.id_mu_grid),
-                "convergence_time_s": {
-                    p: [_f(v) for v in id_conv[:, i]] for i, p in enumerate(PATHS)
-                },
-                "rms_error_pct": {p: [_f(v) for v in grid_rms[:, i]] for i, p in enumerate(PATHS)},
-                "frozen_model_rms_error_pct": {
-                    p: [_f(v[i]) for v in grid_frozen] for i, p in enumerate(PATHS)
-                },
-            },
-            "control_mu_normalized_ratio_sprung_to_unsprung": _f(mu_n_ratio),
-            "thesis_raw_mu_in_our_units": {
-                "id_mu_normalized": _f(2e-4 * L * p_x),
-                "control_mu_normalized": {
-                    "sprung": _f(2.6e-8 * N * p_f[0]),
-                    "unsprung": _f(1.3e-8 * N * p_f[1]),
-                },
-            },
-            "inverse_max_abs_phase_deg_in_band": _f(fx["iq"].max_abs_phase_deg_in_band),
-        },
-        "runtime_s": {
-            **{k: round(v, 2) for k, v in timings.items()},
-            "total_s": round(time.perf_counter() - t_start, 2),
-        },
+    results = _results(cfg, models, ident, desired, p_f, runs, wc, wq)
+    results["runtime_s"] = {
+        **{k: round(v, 2) for k, v in timings.items()},
+        "total_s": round(time.perf_counter() - t_start, 2),
     }
     arrays = dict(
-        fs=fs,
-        x=np.asarray(x),
-        y=y_np,
-        e_id=e_id,
-        models=models,
-        h_true=h_true,
-        css=css,
-        dss=dss,
-        desired=des_np,
+        fs=cfg.fs,
+        x=ident["x"],
+        y=ident["y"],
+        e_id=ident["error"],
+        models=ident["models"],
+        h_true=ident["h_true"],
+        css=models["css"],
+        dss=models["dss"],
+        desired=desired,
         runs=runs,
         wiener_control=wc,
         wiener_iq=wq,
-        id_conv=id_conv,
+        id_conv=ident["conv_grid"],
     )
     return results, arrays
+
+
+def _plant_models(fs: float) -> dict:
+    """The thesis plant (Table 2 read physically): ``params``, continuous ``css``, ``dss``
+    (Tustin: the controller's and identification's plant) and ``zss`` (exact ZOH sampling of
+    the continuous model: the desired response's), ``resonances_hz``."""
+    import jax
+
+    from qcar_jax import plant
+
+    params = plant.QuarterCarParams.thesis()
+    css = plant.continuous_ss(params)
+    disc = jax.jit(plant.discretize, static_argnums=(1, 2))  # one compile instead of op by op
+    return {
+        "params": params,
+        "css": css,
+        "dss": disc(css, fs, "tustin")._replace(dt=1.0 / fs),
+        "zss": disc(css, fs, "zoh")._replace(dt=1.0 / fs),
+        "resonances_hz": plant.resonances(css),
+    }
+
+
+def _identification(cfg: StudyConfig, dss, k_id) -> dict:
+    """LMS identification of both paths at every grid μ_n at once (``vmap``), then the rule's
+    pick: the grid point whose convergence times best match the thesis' (least squares on log
+    time). Returns the excitation ``x``, response ``y``, power ``p_x``, the grid's metrics and
+    the picked run (``mu_n``, ``models``, ``error``, ``rms``, ``db``, ``frozen``, ``mu``)."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from qcar_jax import lms, metrics, plant, signals
+
+    fs, W, L = cfg.fs, cfg.window, cfg.id_taps
+    n_id = int(round(cfg.id_duration_s * fs))
+    x = signals.band_limited_noise(k_id, n_id, list(cfg.id_filters), cfg.id_rms, fs, dtype=jnp.float64)
+    y = plant.simulate(dss, x)
+
+    @jax.jit
+    def id_batch(x, y, mu_n):
+        def one(m):
+            r = lms.identify_plant(x, y, m / (L * jnp.mean(x**2)), L)
+
+            def fir(h):
+                return jnp.convolve(x, h, precision=jax.lax.Precision.HIGHEST)[: x.shape[0]]
+
+            frozen = y - jax.vmap(fir, out_axes=1)(r.weights)  # the final model, held fixed
+            return (
+                r,
+                metrics.convergence_time_s(r.error, fs, final_window=W),
+                metrics.rms_error_pct(r.error, y, W),
+                metrics.db_reduction(r.error, y, fs, W),
+                metrics.rms_error_pct(frozen, y, W),
+            )
+
+        return jax.vmap(one)(mu_n)
+
+    id_all, id_conv, grid_rms, grid_db, grid_frozen = (
+        jax.tree_util.tree_map(np.asarray, o) for o in id_batch(x, y, jnp.asarray(cfg.id_mu_grid, jnp.float64))
+    )
+    targets = [THESIS["id"][p]["convergence_time_s"] for p in PATHS]
+    scores = [_log_match(id_conv[g], targets) for g in range(len(cfg.id_mu_grid))]
+    g_id = int(np.argmin(scores))
+    picked = jax.tree_util.tree_map(lambda a: a[g_id], id_all)
+    return {
+        "x": np.asarray(x),
+        "y": np.asarray(y),
+        "p_x": float(jnp.mean(x**2)),
+        "g": g_id,
+        "mu_n": float(cfg.id_mu_grid[g_id]),
+        "mu": picked.mu,
+        "models": picked.weights,
+        "error": picked.error,
+        "conv_grid": id_conv,
+        "rms_grid": grid_rms,
+        "frozen_grid": grid_frozen,
+        "rms": grid_rms[g_id],
+        "db": grid_db[g_id],
+        "frozen": grid_frozen[g_id],
+    }
+
+
+def _identification_evidence(cfg: StudyConfig, dss, k_id, ident: dict) -> dict:
+    """What bounds the identification: the Wiener floor of ``id_taps`` on the same data
+    (``wiener``), the true impulse response ``h_true`` and its energy beyond the filter
+    (``tail``), the response RMS ``id_rms_g``, and the picked models held fixed on a fresh
+    realisation of the same shaping (``validation_rms_error_pct``, ``misalignment_db``)."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    import scipy.signal
+
+    from qcar_jax import metrics, plant, signals
+    from qcar_jax.common import validation
+
+    fs, L = cfg.fs, cfg.id_taps
+    y_np = ident["y"]
+    num, den = scipy.signal.ss2tf(*(np.asarray(m, float) for m in dss[:4]))
+    impulse = np.r_[1.0, np.zeros(19999)]
+    h_true = np.stack([scipy.signal.lfilter(num[i], den, impulse) for i in range(2)], axis=1)
+    x_v = signals.band_limited_noise(jax.random.fold_in(k_id, 1), int(round(cfg.id_validation_s * fs)),
+                                     list(cfg.id_filters), cfg.id_rms, fs, dtype=jnp.float64)
+    y_v = np.asarray(plant.simulate(dss, x_v))
+    models = np.asarray(ident["models"])
+    return {
+        "wiener": metrics.wiener_bound(ident["x"], y_np, L, window=cfg.window),
+        "id_rms_g": np.sqrt(np.mean(y_np**2, axis=0)),
+        "h_true": h_true,
+        "tail": np.sum(h_true[L:] ** 2, axis=0) / np.sum(h_true**2, axis=0),
+        "validation_rms_error_pct": validation.validation_rms_error_pct(models, np.asarray(x_v), y_v),
+        "misalignment_db": validation.misalignment_db(models, h_true.T),
+    }
+
+
+def _desired_response(cfg: StudyConfig, zss, k_des):
+    """The desired response ``(n, 2)`` [G] (numpy): ``desired_filters`` noise through the
+    continuous plant (exact ZOH sampling, as ``lsim``, §5.3.2), scaled to
+    ``desired_unsprung_rms_g`` unsprung (Fig 5-16)."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    from qcar_jax import plant, signals
+
+    n_c = int(round(cfg.control_duration_s * cfg.fs))
+    u_des = signals.band_limited_noise(k_des, n_c, list(cfg.desired_filters), 1.0, cfg.fs, dtype=jnp.float64)
+    des = plant.simulate(zss, u_des)
+    des = des * (cfg.desired_unsprung_rms_g / jnp.sqrt(jnp.mean(des[:, 1] ** 2)))
+    return np.asarray(des)
+
+
+def _filtered_reference_power(desired, models):
+    """``P_f (2,)``: mean square of the reference (desired unsprung) through each model."""
+    import numpy as np
+
+    n_c = desired.shape[0]
+    return np.array([np.mean(np.convolve(desired[:, 1], models[i])[:n_c] ** 2) for i in range(2)])
+
+
+def _control_variant(cfg: StudyConfig, variant: str, grid_vals, desired, dss, models, p_f) -> dict:
+    """FxLMS ``variant`` at every μ_n,unsprung of ``grid_vals`` at once (raw μ_sprung = ratio ·
+    μ_unsprung), then the rule's pick: the smallest sum of final RMS errors among the runs that
+    did not diverge. Returns the picked run ``best`` (index ``g``), its metrics, the grid's, the
+    μ_n pair, the inverse quality ``iq`` and ``runtime_s``."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from qcar_jax import fxlms, metrics
+
+    tv = time.perf_counter()
+    fs, W, N, delay = cfg.fs, cfg.window, cfg.control_taps, cfg.delay
+    ratio = cfg.raw_mu_ratio_sprung_to_unsprung
+    mu_u = jnp.asarray(grid_vals, jnp.float64) / (N * p_f[1])
+    mus = jnp.stack([ratio * mu_u, mu_u], axis=1)
+
+    @jax.jit
+    def batch(des, models, mus):
+        def one(m):
+            r = fxlms.control(des, dss, models, N, delay, m, variant=variant)
+            d_del = r.error + r.response
+            return (
+                r,
+                metrics.rms_error_pct(r.error, d_del, W),
+                metrics.db_reduction(r.error, d_del, fs, W),
+                metrics.convergence_time_s(r.error, fs, final_window=W),
+                metrics.time_to_reduction_s(r.error, d_del, fs, 10.0),
+                metrics.time_to_reduction_s(r.error, d_del, fs, 20.0),
+                metrics.diverged(r.error, d_del, W),
+            )
+
+        return jax.vmap(one)(mus)
+
+    out, rms, db, conv, t10, t20, div = (
+        jax.tree_util.tree_map(np.asarray, o) for o in batch(desired, jnp.asarray(models), mus)
+    )
+    score = np.where(div.any(axis=1) | ~np.isfinite(rms).all(axis=1), np.inf, rms.sum(axis=1))
+    g = int(np.argmin(score))
+    best = jax.tree_util.tree_map(lambda a: a[g], out)
+    run = dict(
+        g=g,
+        best=best,
+        rms=rms[g],
+        db=db[g],
+        conv=conv[g],
+        t10=t10[g],
+        t20=t20[g],
+        rms_grid=rms,
+        conv_grid=conv,
+        div_grid=div,
+        grid=list(grid_vals),
+        mu_n=np.array([ratio * grid_vals[g] * p_f[0] / p_f[1], grid_vals[g]]),
+    )
+    run["iq"] = metrics.inverse_quality(best.weights, dss, delay, fs, path="unsprung")
+    run["runtime_s"] = time.perf_counter() - tv
+    return run
+
+
+def _wiener_controller(cfg: StudyConfig, desired, dss, mu_raw):
+    """The least-squares controllers (per path and joint, path-weighted by the raw steps
+    ``mu_raw``: the FxLMS fixed point) of the same taps and delay, and the joint one's inverse quality."""
+    from qcar_jax import metrics
+
+    wc = metrics.wiener_control(desired, dss, cfg.control_taps, cfg.delay, window=cfg.window, path_weights=mu_raw)
+    wq = metrics.inverse_quality(wc.joint.weights, dss, cfg.delay, cfg.fs, path="unsprung")
+    return wc, wq
+
+
+# --------------------------------------------------------------------------- results
+def _variant_results(r: dict) -> dict:
+    """The results block of one control variant's run (:func:`_control_variant`)."""
+    blk = _per_path(r["rms"], r["db"], r["conv"])
+    for i, p in enumerate(PATHS):
+        blk[p]["time_to_10db_s"] = _f(r["t10"][i])
+        blk[p]["time_to_20db_s"] = _f(r["t20"][i])
+    return {
+        **blk,
+        "inverse_band_hz": [_f(b) for b in r["iq"].band_hz],
+        "mu": {p: _f(r["best"].mu[i]) for i, p in enumerate(PATHS)},
+        "mu_normalized": {p: _f(r["mu_n"][i]) for i, p in enumerate(PATHS)},
+        "mu_normalized_grid_unsprung": r["grid"],
+        "grid_rms_error_pct": {p: [_f(v) for v in r["rms_grid"][:, i]] for i, p in enumerate(PATHS)},
+        "grid_diverged": [bool(d) for d in r["div_grid"].any(axis=1)],
+        "runtime_s": r["runtime_s"],
+    }
+
+
+def _identification_results(ident: dict) -> dict:
+    return {
+        **{
+            p: {
+                "rms_error_pct": _f(ident["rms"][i]),
+                "db_reduction": _f(ident["db"][i]),
+                "convergence_time_s": _f(ident["conv_grid"][ident["g"], i]),
+                "frozen_model_rms_error_pct": _f(ident["frozen"][i]),
+                "validation_rms_error_pct": _f(ident["validation_rms_error_pct"][i]),
+                "misalignment_db": _f(ident["misalignment_db"][i]),
+            }
+            for i, p in enumerate(PATHS)
+        },
+        "mu": _f(ident["mu"][0]),
+        "mu_normalized": ident["mu_n"],
+    }
+
+
+def _wiener_results(ident: dict, wc, wq) -> dict:
+    return {
+        "id": _per_path(ident["wiener"].rms_error_pct, ident["wiener"].db_reduction, None),
+        "control": {
+            **_per_path(wc.per_path.rms_error_pct, wc.per_path.db_reduction, None),
+            "inverse_band_hz": [_f(b) for b in wq.band_hz],
+            "joint": {
+                p: {"rms_error_pct": _f(wc.joint.rms_error_pct[i]), "db_reduction": _f(wc.joint.db_reduction[i])}
+                for i, p in enumerate(PATHS)
+            },
+        },
+    }
+
+
+def _settings_results(cfg: StudyConfig, models: dict, ident: dict, desired, p_f) -> dict:
+    import numpy as np
+
+    return {
+        **{k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(cfg).items()},
+        "plant": {
+            "params": models["params"].as_dict(),
+            "control_plant": "tustin",
+            "desired_from": "zoh (exact sampling of the continuous model)",
+        },
+        "id_rule": "mu_n from id_mu_grid minimising sum_i log^2(t_conv,i / t_thesis,i), t_thesis = "
+        + ", ".join(f"{THESIS['id'][p]['convergence_time_s']:g} s {p}" for p in PATHS),
+        "control_rule": "mu_n,unsprung from the grid minimising the sum of final RMS errors; raw mu_sprung = ratio * mu_unsprung",
+        "excitation_power": ident["p_x"],
+        "filtered_reference_power": {p: _f(p_f[i]) for i, p in enumerate(PATHS)},
+        "desired_rms_g": {p: _f(np.sqrt(np.mean(desired[:, i] ** 2))) for i, p in enumerate(PATHS)},
+        "id_response_rms_g": {p: _f(ident["id_rms_g"][i]) for i, p in enumerate(PATHS)},
+    }
+
+
+def _evidence_results(cfg: StudyConfig, ident: dict, p_f, fx: dict) -> dict:
+    thesis_mu = THESIS["settings"]
+    return {
+        "impulse_tail_energy_fraction_beyond_id_taps": {p: _f(ident["tail"][i]) for i, p in enumerate(PATHS)},
+        "id_grid": {
+            "mu_normalized": list(cfg.id_mu_grid),
+            "convergence_time_s": {p: [_f(v) for v in ident["conv_grid"][:, i]] for i, p in enumerate(PATHS)},
+            "rms_error_pct": {p: [_f(v) for v in ident["rms_grid"][:, i]] for i, p in enumerate(PATHS)},
+            "frozen_model_rms_error_pct": {p: [_f(v[i]) for v in ident["frozen_grid"]] for i, p in enumerate(PATHS)},
+        },
+        "control_mu_normalized_ratio_sprung_to_unsprung": _f(cfg.raw_mu_ratio_sprung_to_unsprung * p_f[0] / p_f[1]),
+        "thesis_raw_mu_in_our_units": {  # μ_n = μ · L · P of the thesis' raw steps on our signals
+            "id_mu_normalized": _f(thesis_mu["id"]["mu"] * cfg.id_taps * ident["p_x"]),
+            "control_mu_normalized": {
+                p: _f(thesis_mu["control"]["mu"][p] * cfg.control_taps * p_f[i]) for i, p in enumerate(PATHS)
+            },
+        },
+        "inverse_max_abs_phase_deg_in_band": _f(fx["iq"].max_abs_phase_deg_in_band),
+    }
+
+
+def _results(cfg: StudyConfig, models: dict, ident: dict, desired, p_f, runs: dict, wc, wq) -> dict:
+    """``results.json`` (without ``runtime_s``): see :func:`run_study`."""
+    ctrl = _variant_results(runs["fxlms"])
+    return {
+        "id": _identification_results(ident),
+        "control": {k: ctrl[k] for k in ("sprung", "unsprung", "inverse_band_hz", "mu", "mu_normalized")},
+        "resonances_hz": {p: _f(models["resonances_hz"][p]) for p in PATHS},
+        "wiener": _wiener_results(ident, wc, wq),
+        "thesis": THESIS,
+        "settings": _settings_results(cfg, models, ident, desired, p_f),
+        "variants": {
+            "fxlms": ctrl,
+            "modified": _variant_results(runs["modified"]),
+            "prewhitened": _variant_results(runs["prewhitened"]),
+        },
+        "evidence": _evidence_results(cfg, ident, p_f, runs["fxlms"]),
+    }
 
 
 # --------------------------------------------------------------------------- figures
@@ -464,63 +558,112 @@ def _savefig(fig, path):
     plt.close(fig)
 
 
+class _Figures:
+    """Where the figures go: ``save(fig, name)`` writes ``out_dir/name`` (atomically) and
+    keeps the name; ``power_db`` is the thesis' power envelope (2-pole 0.3 Hz) in dB;
+    ``stride`` thins a time axis to at most 40 000 points."""
+
+    def __init__(self, out_dir, fs: float):
+        import scipy.signal
+
+        self.out_dir, self.fs = out_dir, fs
+        self.names: list[str] = []
+        self._env_sos = scipy.signal.butter(2, 0.3, fs=fs, output="sos")
+
+    def save(self, fig, name: str) -> None:
+        _savefig(fig, os.path.join(self.out_dir, name))
+        self.names.append(name)
+
+    def power_db(self, a):
+        import numpy as np
+        import scipy.signal
+
+        return 10 * np.log10(np.maximum(scipy.signal.sosfilt(self._env_sos, a**2, axis=0), 1e-30))
+
+    @staticmethod
+    def stride(n: int, max_pts: int = 40000) -> int:
+        return max(1, n // max_pts)
+
+
 def make_figures(out_dir, results, arrays) -> list[str]:
-    """Write PNGs like Figs 5-6 … 5-11 and 5-17 … 5-23; returns the file names."""
+    """Write PNGs like Figs 5-6 … 5-11 and 5-17 … 5-23; returns the file names.
+
+    The figures: identification (:func:`_identification_figures`), control
+    (:func:`_control_figures`), the variants' error-power reduction
+    (:func:`_variants_figure`) and the ID μ_n selection (:func:`_mu_selection_figure`).
+    """
     import matplotlib
 
     matplotlib.use("Agg")
+
+    figs = _Figures(out_dir, arrays["fs"])
+    _identification_figures(figs, arrays)
+    _control_figures(figs, arrays)
+    _variants_figure(figs, results, arrays)
+    _mu_selection_figure(figs, results)
+    return figs.names
+
+
+def _signal_and_error_figures(figs: _Figures, t, signal, error, which, labels, title: str, file: str) -> None:
+    """One figure per ``(fig_no, path index)`` of ``which``: the signal and its error over
+    time (``labels``, ``title`` and ``file`` formatted with the path)."""
     import matplotlib.pyplot as plt
-    import numpy as np
-    import scipy.signal
 
-    from qcar_jax import metrics, plant
-
-    fs = arrays["fs"]
-    env_sos = scipy.signal.butter(2, 0.3, fs=fs, output="sos")
-
-    def power_db(a):  # the thesis' power envelope (2-pole 0.3 Hz), numpy
-        return 10 * np.log10(np.maximum(scipy.signal.sosfilt(env_sos, a**2, axis=0), 1e-30))
-
-    names = []
-
-    def save(fig, name):
-        _savefig(fig, os.path.join(out_dir, name))
-        names.append(name)
-
-    def stride(n, max_pts=40000):
-        return max(1, n // max_pts)
-
-    y, e = arrays["y"], arrays["e_id"]
-    t = np.arange(y.shape[0]) / fs
-    s = stride(len(t))
-    for fig_no, i in (("5_06", 0), ("5_07", 1)):
+    s = figs.stride(len(t))
+    for fig_no, i in which:
         fig, ax = plt.subplots(figsize=(8, 3.5))
-        ax.plot(t[::s], y[::s, i], lw=0.4, label=f"{PATHS[i]} acceleration")
-        ax.plot(t[::s], e[::s, i], lw=0.4, label="model error")
+        ax.plot(t[::s], signal[::s, i], lw=0.4, label=labels[0].format(path=PATHS[i]))
+        ax.plot(t[::s], error[::s, i], lw=0.4, label=labels[1].format(path=PATHS[i]))
         ax.set(
             xlabel="time [s]",
             ylabel="acceleration [G]",
-            title=f"Fig {fig_no.replace('_', '-')}: {PATHS[i]} ID error convergence",
+            title=f"Fig {fig_no.replace('_', '-')}: " + title.format(path=PATHS[i]),
         )
         ax.legend(loc="upper right", fontsize=8)
         fig.tight_layout()
-        save(fig, f"fig_{fig_no}_id_error_{PATHS[i]}.png")
-    py, pe = power_db(y), power_db(e)
-    for fig_no, i in (("5_08", 0), ("5_09", 1)):
+        figs.save(fig, f"fig_{fig_no}_{file}_{PATHS[i]}.png")
+
+
+def _power_figures(figs: _Figures, t, signal, error, which, labels, title: str, file: str) -> None:
+    """One figure per ``(fig_no, path index)`` of ``which``: the power envelopes [dB] of the
+    signal and of its error (the axis from just under the error's floor to above the signal)."""
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    s = figs.stride(len(t))
+    p_sig, p_err = figs.power_db(signal), figs.power_db(error)
+    for fig_no, i in which:
         fig, ax = plt.subplots(figsize=(8, 3.5))
-        ax.plot(t[::s], py[::s, i], label=f"{PATHS[i]} accel. power")
-        ax.plot(t[::s], pe[::s, i], label="error power")
-        lo = np.percentile(pe[len(t) // 4 :, i], 1) - 10
-        ax.set_ylim(lo, py[:, i].max() + 5)
+        ax.plot(t[::s], p_sig[::s, i], label=labels[0].format(path=PATHS[i]))
+        ax.plot(t[::s], p_err[::s, i], label=labels[1].format(path=PATHS[i]))
+        lo = np.percentile(p_err[len(t) // 4 :, i], 1) - 10
+        ax.set_ylim(lo, p_sig[:, i].max() + 5)
         ax.set(
             xlabel="time [s]",
             ylabel="power [dB re 1 G²]",
-            title=f"Fig {fig_no.replace('_', '-')}: {PATHS[i]} signal and error power (2-pole 0.3 Hz)",
+            title=f"Fig {fig_no.replace('_', '-')}: " + title.format(path=PATHS[i]),
         )
         ax.legend(fontsize=8)
         ax.grid(alpha=0.3)
         fig.tight_layout()
-        save(fig, f"fig_{fig_no}_id_power_{PATHS[i]}.png")
+        figs.save(fig, f"fig_{fig_no}_{file}_{PATHS[i]}.png")
+
+
+def _identification_figures(figs: _Figures, arrays) -> None:
+    """Figs 5-6/5-7 (ID error), 5-8/5-9 (its power), 5-10 (weights vs the impulse response),
+    5-11 (frequency responses)."""
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from qcar_jax import metrics, plant
+
+    fs = figs.fs
+    y, e = arrays["y"], arrays["e_id"]
+    t = np.arange(y.shape[0]) / fs
+    _signal_and_error_figures(figs, t, y, e, (("5_06", 0), ("5_07", 1)), ("{path} acceleration", "model error"),
+                              "{path} ID error convergence", "id_error")
+    _power_figures(figs, t, y, e, (("5_08", 0), ("5_09", 1)), ("{path} accel. power", "error power"),
+                   "{path} signal and error power (2-pole 0.3 Hz)", "id_power")
     models, h = arrays["models"], arrays["h_true"]
     L = models.shape[1]
     fig, ax = plt.subplots(figsize=(8, 3.5))
@@ -540,7 +683,7 @@ def make_figures(out_dir, results, arrays) -> list[str]:
     )
     ax.legend(fontsize=7)
     fig.tight_layout()
-    save(fig, "fig_5_10_id_weights.png")
+    figs.save(fig, "fig_5_10_id_weights.png")
     f = np.geomspace(0.3, 450, 800)
     hs = np.asarray(plant.frequency_response(arrays["dss"], f))
     hm = metrics.fir_frequency_response(models, f, fs)
@@ -556,24 +699,21 @@ def make_figures(out_dir, results, arrays) -> list[str]:
     for a in (a1, a2):
         a.grid(alpha=0.3, which="both")
     fig.tight_layout()
-    save(fig, "fig_5_11_id_frf.png")
+    figs.save(fig, "fig_5_11_id_frf.png")
 
+
+def _control_figures(figs: _Figures, arrays) -> None:
+    """Figs 5-17/5-18 (desired response and error), 5-19 (0.5 s of desired vs actual),
+    5-20/5-21 (their power), 5-22 (weights), 5-23 (controller ∗ plant / delay) of the FxLMS run."""
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fs = figs.fs
     fx = arrays["runs"]["fxlms"]["best"]
     d_del = fx.error + fx.response
     tc = np.arange(d_del.shape[0]) / fs
-    sc = stride(len(tc))
-    for fig_no, i in (("5_17", 1), ("5_18", 0)):
-        fig, ax = plt.subplots(figsize=(8, 3.5))
-        ax.plot(tc[::sc], d_del[::sc, i], lw=0.4, label=f"desired {PATHS[i]} response")
-        ax.plot(tc[::sc], fx.error[::sc, i], lw=0.4, label=f"{PATHS[i]} error")
-        ax.set(
-            xlabel="time [s]",
-            ylabel="acceleration [G]",
-            title=f"Fig {fig_no.replace('_', '-')}: {PATHS[i]} desired response and error (FxLMS)",
-        )
-        ax.legend(fontsize=8, loc="upper right")
-        fig.tight_layout()
-        save(fig, f"fig_{fig_no}_control_error_{PATHS[i]}.png")
+    _signal_and_error_figures(figs, tc, d_del, fx.error, (("5_17", 1), ("5_18", 0)), ("desired {path} response", "{path} error"),
+                              "{path} desired response and error (FxLMS)", "control_error")
     k0 = max(0, min(int(550 * fs), len(tc) - int(0.5 * fs)))
     if len(tc) < int(550.5 * fs):
         k0 = len(tc) - int(0.5 * fs)
@@ -589,23 +729,9 @@ def make_figures(out_dir, results, arrays) -> list[str]:
     )
     ax.legend(fontsize=7)
     fig.tight_layout()
-    save(fig, "fig_5_19_control_sample.png")
-    pd_, pe_ = power_db(d_del), power_db(fx.error)
-    for fig_no, i in (("5_20", 1), ("5_21", 0)):
-        fig, ax = plt.subplots(figsize=(8, 3.5))
-        ax.plot(tc[::sc], pd_[::sc, i], label=f"desired {PATHS[i]} response")
-        ax.plot(tc[::sc], pe_[::sc, i], label=f"{PATHS[i]} error")
-        lo = np.percentile(pe_[len(tc) // 4 :, i], 1) - 10
-        ax.set_ylim(lo, pd_[:, i].max() + 5)
-        ax.set(
-            xlabel="time [s]",
-            ylabel="power [dB re 1 G²]",
-            title=f"Fig {fig_no.replace('_', '-')}: {PATHS[i]} signal and error power",
-        )
-        ax.legend(fontsize=8)
-        ax.grid(alpha=0.3)
-        fig.tight_layout()
-        save(fig, f"fig_{fig_no}_control_power_{PATHS[i]}.png")
+    figs.save(fig, "fig_5_19_control_sample.png")
+    _power_figures(figs, tc, d_del, fx.error, (("5_20", 1), ("5_21", 0)), ("desired {path} response", "{path} error"),
+                   "{path} signal and error power", "control_power")
     fig, ax = plt.subplots(figsize=(8, 3.5))
     ax.plot(fx.weights, lw=0.9, label="FxLMS controller")
     ax.plot(
@@ -614,7 +740,16 @@ def make_figures(out_dir, results, arrays) -> list[str]:
     ax.set(xlabel="tap", ylabel="m/s per G", title="Fig 5-22: converged control weights")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    save(fig, "fig_5_22_control_weights.png")
+    figs.save(fig, "fig_5_22_control_weights.png")
+    _inverse_figure(figs, arrays)
+
+
+def _inverse_figure(figs: _Figures, arrays) -> None:
+    """Fig 5-23: |W·P/z^-Δ| and its phase for every variant and the Wiener controller, the
+    ±1 dB band of the FxLMS one marked."""
+    import matplotlib.pyplot as plt
+    import numpy as np
+
     iq = arrays["runs"]["fxlms"]["iq"]
     iqm = arrays["runs"]["modified"]["iq"]
     iqp = arrays["runs"]["prewhitened"]["iq"]
@@ -644,8 +779,16 @@ def make_figures(out_dir, results, arrays) -> list[str]:
     for a in (a1, a2):
         a.grid(alpha=0.3, which="both")
     fig.tight_layout()
-    save(fig, "fig_5_23_inverse_frf.png")
+    figs.save(fig, "fig_5_23_inverse_frf.png")
 
+
+def _variants_figure(figs: _Figures, results, arrays) -> None:
+    """The error-power reduction of each FxLMS variant's picked run in 1 s blocks, against
+    the Wiener floor and the thesis."""
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fs = figs.fs
     fig, axs = plt.subplots(1, 2, figsize=(10, 3.8), sharey=True)
     for v, c in (("fxlms", "C0"), ("modified", "C1"), ("prewhitened", "C2")):
         b = arrays["runs"][v]["best"]
@@ -678,7 +821,13 @@ def make_figures(out_dir, results, arrays) -> list[str]:
     axs[0].set_ylabel("10·log10(P_desired / P_error) [dB]")
     axs[0].legend(fontsize=7)
     fig.tight_layout()
-    save(fig, "fig_control_variants.png")
+    figs.save(fig, "fig_control_variants.png")
+
+
+def _mu_selection_figure(figs: _Figures, results) -> None:
+    """Identification over the μ_n grid: convergence times against the thesis', running and
+    frozen-model errors against the Wiener floor; the picked μ_n marked."""
+    import matplotlib.pyplot as plt
 
     ev = results["evidence"]["id_grid"]
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.8))
@@ -701,8 +850,7 @@ def make_figures(out_dir, results, arrays) -> list[str]:
     a1.legend(fontsize=8)
     a2.legend(fontsize=7)
     fig.tight_layout()
-    save(fig, "fig_mu_selection.png")
-    return names
+    figs.save(fig, "fig_mu_selection.png")
 
 
 # --------------------------------------------------------------------------- report
