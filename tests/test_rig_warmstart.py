@@ -116,3 +116,21 @@ def test_cli_rig_init_file_relative_to_the_settings(tmp_path):
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr
     assert (tmp_path / "run" / "controller.npz").exists()
+
+
+def test_a_failed_wiener_solve_is_a_warm_start_fault(tmp_path, monkeypatch):
+    """docs/rig-settings.md: the solve failing is a rig fault (warm_start): the run ramps down
+    from hold, its summary counts the fault (it raised a KeyError making the summary before)."""
+    def singular(*a, **k):
+        raise np.linalg.LinAlgError("Singular matrix")
+
+    monkeypatch.setattr(warmstart, "wiener_controller", singular)
+    des = plant_numpy.simulated_desired(4000, FS, np.random.default_rng(11))
+    r, summ, log = run_sim(small_settings(init="wiener"), des, tmp_path / "w.log")
+    assert summ["stop_reason"] == "fault" and summ["fault_counts"]["warm_start"] == 1
+    (f,) = summ["faults"]
+    assert f["reason"] == "warm_start" and f["state"] == "hold" and "Singular matrix" in f["detail"]
+    assert r.initial_controller is None and r.controller is None  # control never started
+    st = log.column("state").astype(int)
+    assert STATES.index("control") not in st and st[-1] == STATES.index("stopped")
+    assert log.complete and log.end["stop_reason"] == "fault"

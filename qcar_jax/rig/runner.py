@@ -605,8 +605,8 @@ class Runner:
 
         pl = self.plan
         fault_counts = {k: 0 for k in FAULTS}
-        for f in self.faults:
-            fault_counts[f["reason"]] += 1
+        for f in self.faults:  # (a hold fault, warm_start, is counted when it happens)
+            fault_counts[f["reason"]] = fault_counts.get(f["reason"], 0) + 1
         timing = {
             "period_us": 1e6 / pl.fs,
             "compute_us": percentiles(self._compute),
