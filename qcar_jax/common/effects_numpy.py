@@ -44,8 +44,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-G = 9.80665  # m/s² per G (same constant as qcar_jax.plant.G)
-LBF_N = 4.4482216152605
+from qcar_jax.common.plant_numpy import G, LBF_N, continuous_ss, discretize
 
 __all__ = [
     "FIELDS",
@@ -272,33 +271,9 @@ def _params_tuple(params):
 
 
 def _discrete_linear(m_s, m_u, k_s, k_u, c_s, fs, method):
-    A = np.array(
-        [
-            [0.0, 1.0, 0.0, -1.0],
-            [-k_s / m_s, -c_s / m_s, 0.0, c_s / m_s],
-            [0.0, 0.0, 0.0, 1.0],
-            [k_s / m_u, c_s / m_u, -k_u / m_u, -c_s / m_u],
-        ]
-    )
-    B = np.array([[0.0], [0.0], [-1.0], [0.0]])
-    C = A[[1, 3], :] / G
-    D = np.zeros((2, 1))
-    dt = 1.0 / fs
-    eye = np.eye(4)
-    if method == "tustin":
-        ima = eye - 0.5 * dt * A
-        Ad = np.linalg.solve(ima, eye + 0.5 * dt * A)
-        Bd = np.linalg.solve(ima, dt * B)
-        Cd = np.linalg.solve(ima.T, C.T).T
-        Dd = D + 0.5 * C @ Bd
-        return Ad, Bd[:, 0], Cd, Dd[:, 0]
-    import scipy.linalg
-
-    blk = np.zeros((5, 5))
-    blk[:4, :4] = A * dt
-    blk[:4, 4:] = B * dt
-    e = scipy.linalg.expm(blk)
-    return e[:4, :4], e[:4, 4], C, D[:, 0]
+    """The exact discrete linear model ``(A, b, C, d)`` (b, d as vectors) of the numpy plant."""
+    A, B, C, D = discretize(continuous_ss({"m_s": m_s, "m_u": m_u, "k_s": k_s, "k_u": k_u, "c_s": c_s}), fs, method)
+    return A, B[:, 0], C, D[:, 0]
 
 
 class NumpyRigPlant:

@@ -105,6 +105,7 @@ QUICK = {
 
 def plant_variants() -> dict:
     """Named plant variants for robust selection: ``{name: RigEffects}``."""
+    from qcar_jax.common.plant_numpy import LBF_N
     from qcar_jax.sim.effects import RigEffects
 
     return {
@@ -112,14 +113,14 @@ def plant_variants() -> dict:
         "rig_like": RigEffects.rig_like(),
         "rig_mild": RigEffects.rig_like(
             delay_samples=1,
-            friction_n=4.0 * 4.4482216152605,
+            friction_n=4.0 * LBF_N,
             damper_asymmetry=0.15,
             noise_rms_g=0.0025,
         ),
         "rig_harsh": RigEffects.rig_like(
             delay_samples=4,
             actuator_hz=100.0,
-            friction_n=10.0 * 4.4482216152605,
+            friction_n=10.0 * LBF_N,
             damper_asymmetry=0.45,
             noise_rms_g=0.01,
         ),

@@ -32,12 +32,12 @@ from typing import NamedTuple
 
 import numpy as np
 
+from qcar_jax.common.plant_numpy import G, LB_KG
+
 PARAM_NAMES = ("m_s", "m_u", "k_s", "k_u", "c_s")
 FIX_NAMES = PARAM_NAMES + ("total_mass",)
 CSV_HEADER = ("time_s", "road_velocity_m_s", "sprung_g", "unsprung_g")
-LB_KG = 0.45359237
 THESIS_CORNER_MASS_KG = (540.0 + 90.0) * LB_KG  # §3.6: corner weight 630 lb
-G = 9.80665
 
 __all__ = [
     "FitResult",

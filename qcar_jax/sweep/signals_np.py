@@ -1,7 +1,10 @@
 """Sweep signals in numpy/scipy float64: plant matrices, shaped noise, plant responses.
 
 Signals are made once per group in float64, independent of the sweep's precision, so a
-float32 sweep and a float64 sweep see the same noise realisation (then cast).
+float32 sweep and a float64 sweep see the same noise realisation (then cast). The plant model,
+its discretisation and the noise shaping are the numpy plant's
+(:mod:`qcar_jax.common.plant_numpy`, shared with the rig runner); this module adds the sweep's
+vocabulary: a validated ``plant`` section, seeded noise streams, fast whole-record responses.
 Noise streams: ``numpy.random.default_rng([seed, stream])`` with stream 0 = the ID
 excitation, stream 1 = the road velocity behind the desired response, stream 4 = the ID validation
 segment (streams 2 and 3: the rig-like plant's sensor noise, sweep/effects_stage.py).
@@ -14,9 +17,10 @@ from collections.abc import Mapping
 import numpy as np
 import scipy.signal
 
-from qcar_jax import plant, signals
+from qcar_jax import plant
+from qcar_jax.common import plant_numpy
 
-__all__ = ["continuous_matrices", "discrete_matrices", "plant_params", "reference", "shaped_noise", "simulate"]
+__all__ = ["discrete_matrices", "plant_params", "reference", "shaped_noise", "simulate"]
 
 STREAM_EXCITATION = 0
 STREAM_DESIRED = 1
@@ -35,24 +39,11 @@ def plant_params(spec: Mapping) -> plant.QuarterCarParams:
     return plant.QuarterCarParams(**vals)
 
 
-def continuous_matrices(p: plant.QuarterCarParams):
-    """``(A, B, C, D)`` float64 of :func:`qcar_jax.plant.continuous_ss` (same states and units)."""
-    m_s, m_u, k_s, k_u, c_s = (float(getattr(p, f)) for f in ("m_s", "m_u", "k_s", "k_u", "c_s"))
-    row_zdd = [-k_s / m_s, -c_s / m_s, 0.0, c_s / m_s]
-    row_ydd = [k_s / m_u, c_s / m_u, -k_u / m_u, -c_s / m_u]
-    A = np.array([[0.0, 1.0, 0.0, -1.0], row_zdd, [0.0, 0.0, 0.0, 1.0], row_ydd])
-    B = np.array([[0.0], [0.0], [-1.0], [0.0]])
-    C = np.array([row_zdd, row_ydd]) / plant.G
-    D = np.zeros((2, 1))
-    return A, B, C, D
-
-
 def discrete_matrices(p: plant.QuarterCarParams, fs: float, method: str, input_delay: int = 0):
-    """Discretised ``(A, B, C, D)`` float64 (``scipy.signal.cont2discrete``; tustin = bilinear),
-    optionally behind ``input_delay`` samples of pure delay (see :func:`qcar_jax.plant.with_input_delay`)."""
-    A, B, C, D = continuous_matrices(p)
-    m = {"tustin": "bilinear", "zoh": "zoh"}[method]
-    Ad, Bd, Cd, Dd, _ = scipy.signal.cont2discrete((A, B, C, D), 1.0 / fs, method=m)
+    """Discretised ``(A, B, C, D)`` float64 (:func:`qcar_jax.common.plant_numpy.discretize`: tustin
+    or zoh, equal to ``scipy.signal.cont2discrete``), optionally behind ``input_delay`` samples of
+    pure delay (see :func:`qcar_jax.plant.with_input_delay`)."""
+    Ad, Bd, Cd, Dd = plant_numpy.discretize(plant_numpy.continuous_ss(p.as_dict()), fs, method)
     if input_delay:
         d = plant.with_input_delay(plant.StateSpace(Ad, Bd, Cd, Dd, 1.0 / fs), int(input_delay))
         return tuple(np.asarray(x, float) for x in d[:4])
@@ -80,11 +71,9 @@ def simulate(mats, u: np.ndarray) -> np.ndarray:
 
 
 def shaped_noise(seed: int, stream: int, n: int, filters, rms: float, fs: float) -> np.ndarray:
-    """Gaussian white noise through a Butterworth cascade, scaled to sample RMS ``rms``."""
-    rng = np.random.default_rng([int(seed), int(stream)])
-    w = rng.standard_normal(int(n))
-    y = scipy.signal.sosfilt(signals.cascade_sos(filters, fs), w)
-    return y * (rms / np.sqrt(np.mean(y**2)))
+    """Gaussian white noise through a Butterworth cascade, scaled to sample RMS ``rms``
+    (:func:`qcar_jax.common.plant_numpy.shaped_noise`), from noise stream ``stream`` of ``seed``."""
+    return plant_numpy.shaped_noise(n, filters, rms, fs, np.random.default_rng([int(seed), int(stream)]))
 
 
 def reference(desired: np.ndarray, ref) -> np.ndarray:
