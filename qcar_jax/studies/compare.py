@@ -387,6 +387,7 @@ def desired_response(case: dict, rig, continuous, fs: float, quick_limit_s: floa
     import scipy.signal
 
     from qcar_jax import plant, signals
+    from qcar_jax.studies.desired import noise_through_plant
 
     des = case["desired"]
     if "file" in des:
@@ -414,15 +415,9 @@ def desired_response(case: dict, rig, continuous, fs: float, quick_limit_s: floa
             d = d[: max(16, int(quick_limit_s * fs))]
         return d
     g = des["generate"]
-    n = int(round(g["duration_s"] * fs))
-    s = np.array(signals.band_limited_noise(jax.random.PRNGKey(g["seed"]), n, g["filters"], g["rms"], fs), float)
-    nf = int(round(g["fade_s"] * fs))
-    if nf > 0:
-        ramp = 0.5 - 0.5 * np.cos(np.pi * np.arange(nf) / nf)
-        s[:nf] *= ramp
-        s[n - nf :] *= ramp[::-1]
     src = plant.discretize(continuous, fs, "zoh") if g["source"] == "continuous_zoh" else rig
-    d = np.asarray(plant.simulate(src, jax.numpy.asarray(s)), float)
+    d = np.asarray(noise_through_plant(jax.random.PRNGKey(g["seed"]), int(round(g["duration_s"] * fs)), g["filters"], g["rms"],
+                                       fs, src, fade_s=g["fade_s"]), float)
     if g["lowpass"]:
         sos = signals.cascade_sos(g["lowpass"], fs)
         d = scipy.signal.sosfiltfilt(sos, d, axis=0) if g["zero_phase"] else scipy.signal.sosfilt(sos, d, axis=0)

@@ -350,11 +350,10 @@ def _desired_response(cfg: StudyConfig, zss, k_des):
     import jax.numpy as jnp
     import numpy as np
 
-    from qcar_jax import plant, signals
+    from qcar_jax.studies.desired import noise_through_plant
 
     n_c = int(round(cfg.control_duration_s * cfg.fs))
-    u_des = signals.band_limited_noise(k_des, n_c, list(cfg.desired_filters), 1.0, cfg.fs, dtype=jnp.float64)
-    des = plant.simulate(zss, u_des)
+    des = noise_through_plant(k_des, n_c, list(cfg.desired_filters), 1.0, cfg.fs, zss, dtype=jnp.float64)
     des = des * (cfg.desired_unsprung_rms_g / jnp.sqrt(jnp.mean(des[:, 1] ** 2)))
     return np.asarray(des)
 

@@ -20,7 +20,7 @@ import scipy.signal
 from qcar_jax import plant
 from qcar_jax.common import plant_numpy
 
-__all__ = ["discrete_matrices", "plant_params", "reference", "shaped_noise", "simulate"]
+__all__ = ["desired_response", "discrete_matrices", "plant_matrices", "plant_params", "reference", "shaped_noise", "simulate"]
 
 STREAM_EXCITATION = 0
 STREAM_DESIRED = 1
@@ -48,6 +48,26 @@ def discrete_matrices(p: plant.QuarterCarParams, fs: float, method: str, input_d
         d = plant.with_input_delay(plant.StateSpace(Ad, Bd, Cd, Dd, 1.0 / fs), int(input_delay))
         return tuple(np.asarray(x, float) for x in d[:4])
     return Ad, Bd, Cd, Dd
+
+
+def plant_matrices(spec: Mapping, fs: float):
+    """The discrete plant ``(A, B, C, D)`` of a validated ``plant`` section: ``plant.method``,
+    behind ``plant.input_delay_samples`` (the rig's one-sample command delay by default)."""
+    return discrete_matrices(plant_params(spec), fs, spec["method"], spec.get("input_delay_samples", 0))
+
+
+def desired_response(desired: Mapping, plant_spec: Mapping, seed: int, n: int, fs: float) -> np.ndarray:
+    """The desired response ``(n, 2)`` [sprung, unsprung] G of a validated ``control.desired``
+    section, float64: a recorded file's first ``n`` samples times ``scale``, or shaped road
+    velocity noise (noise stream ``STREAM_DESIRED`` of ``seed``; ``filters``, ``rms`` m/s)
+    through the plant discretised with ``plant_method`` (``zoh``: the continuous plant sampled
+    exactly, as ``lsim``, §5.3.2; no input delay)."""
+    from qcar_jax.sweep import recorded
+
+    if "file" in desired:
+        return recorded.load_desired(desired["file"], desired.get("columns"), "control.desired.file")[:n] * desired["scale"]
+    road = shaped_noise(seed, STREAM_DESIRED, n, desired["filters"], desired["rms"], fs)
+    return simulate(discrete_matrices(plant_params(plant_spec), fs, desired["plant_method"]), road)
 
 
 def state_space(mats, fs: float) -> plant.StateSpace:

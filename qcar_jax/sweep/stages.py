@@ -349,8 +349,7 @@ class _IdRunner:
 
 
 def _id_plant_matrices(spec: dict, fs: float):
-    return signals_np.discrete_matrices(signals_np.plant_params(spec["plant"]), fs, spec["plant"]["method"],
-                                        spec["plant"].get("input_delay_samples", 0))
+    return signals_np.plant_matrices(spec["plant"], fs)
 
 
 def _excitation(exc: dict, seed: int, stream: int, n: int, fs: float, where: str) -> np.ndarray:
@@ -674,15 +673,9 @@ class ControlStage(_StageBase):
 
     def _make_signals(self, gkey) -> dict:
         spec = self.group_specs[gkey]
-        fs, n, dtype = self.fs, spec["n"], self.dtype
-        pp = signals_np.plant_params(spec["plant"])
-        des = spec["desired"]
-        if "file" in des:
-            d = recorded.load_desired(des["file"], des.get("columns"), "control.desired.file")[:n] * des["scale"]
-        else:
-            road = signals_np.shaped_noise(spec["seed"], signals_np.STREAM_DESIRED, n, des["filters"], des["rms"], fs)
-            d = signals_np.simulate(signals_np.discrete_matrices(pp, fs, des["plant_method"]), road)
-        mats = signals_np.discrete_matrices(pp, fs, spec["plant"]["method"], spec["plant"].get("input_delay_samples", 0))
+        fs, dtype = self.fs, self.dtype
+        d = signals_np.desired_response(spec["desired"], spec["plant"], spec["seed"], spec["n"], fs)
+        mats = signals_np.plant_matrices(spec["plant"], fs)
         models = self._models(spec["models"])
         ref = spec["reference"]
         inputs, f, wh = fxlms.prepare(jnp.asarray(d, dtype), jnp.asarray(models, dtype), 0, reference=ref,

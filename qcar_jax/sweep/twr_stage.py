@@ -32,7 +32,7 @@ import os
 import jax.numpy as jnp
 import numpy as np
 
-from qcar_jax.sweep import recorded, signals_np
+from qcar_jax.sweep import signals_np
 from qcar_jax.sweep.config import Sweep, SweepError, run_samples
 from qcar_jax.sweep.protocol import Batch, Phase, StageBase
 from qcar_jax.sweep.stages import PATHS, _derived, _Keyed, _per_path
@@ -86,15 +86,8 @@ class TwrStage(StageBase):
         """``(dss, desired (n, 2) G)`` of desired-response group ``g`` (float64 host copies cached)."""
         if g not in self._cache:
             spec = self.groups.values[g]
-            fs, n = self.fs, spec["n"]
-            pp = signals_np.plant_params(spec["plant"])
-            des = spec["desired"]
-            if "file" in des:
-                d = recorded.load_desired(des["file"], des.get("columns"), "control.desired.file")[:n] * des["scale"]
-            else:
-                road = signals_np.shaped_noise(spec["seed"], signals_np.STREAM_DESIRED, n, des["filters"], des["rms"], fs)
-                d = signals_np.simulate(signals_np.discrete_matrices(pp, fs, des["plant_method"]), road)
-            mats = signals_np.discrete_matrices(pp, fs, spec["plant"]["method"], spec["plant"].get("input_delay_samples", 0))
+            d = signals_np.desired_response(spec["desired"], spec["plant"], spec["seed"], spec["n"], self.fs)
+            mats = signals_np.plant_matrices(spec["plant"], self.fs)
             self._cache = {g: (mats, d)}  # one group at a time (batches are sorted by group)
         mats, d = self._cache[g]
         dss = signals_np.state_space(tuple(jnp.asarray(m, self.dtype) for m in mats), self.fs)

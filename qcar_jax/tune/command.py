@@ -304,7 +304,7 @@ class Problem:
         self.seeds = list(opts["seeds"]) if opts["seeds"] is not None else self._sweep_seeds()
         pp = signals_np.plant_params(cfg["plant"])
         self.plant_params = pp
-        mats = signals_np.discrete_matrices(pp, fs, cfg["plant"]["method"], cfg["plant"].get("input_delay_samples", 0))
+        mats = signals_np.plant_matrices(cfg["plant"], fs)
         from qcar_jax.plant import StateSpace
 
         self.dss = StateSpace(*(jnp.asarray(m, dtype) for m in mats), 1.0 / fs)
@@ -342,13 +342,9 @@ class Problem:
         des = c["desired"]
         desired = []
         for s in self.seeds:
-            if "file" in des:
-                d = recorded.load_desired(des["file"], des.get("columns"), "control.desired.file")[: self.n] * des["scale"]
-                if d.shape[0] < self.n:
-                    raise ValueError(f"tune.duration_s: longer than control.desired.file ({d.shape[0]} samples)")
-            else:
-                road = signals_np.shaped_noise(s, signals_np.STREAM_DESIRED, self.n, des["filters"], des["rms"], fs)
-                d = signals_np.simulate(signals_np.discrete_matrices(pp, fs, des["plant_method"]), road)
+            d = signals_np.desired_response(des, cfg["plant"], s, self.n, fs)
+            if d.shape[0] < self.n:  # (a recorded file shorter than the run)
+                raise ValueError(f"tune.duration_s: longer than control.desired.file ({d.shape[0]} samples)")
             desired.append(d)
         self.desired = np.stack(desired)
         if c["models"] is not None:
