@@ -31,26 +31,9 @@ import argparse
 import os
 import time
 
-THESIS = {
-    "id": {
-        "sim": {"unsprung": 2.3, "sprung": 1.0},
-        "rig": {"unsprung": 16.9, "sprung": 9.9},
-        "sim_db": {"unsprung": 30, "sprung": 60},
-        "rig_db": {"unsprung": 15, "sprung": 20},
-    },
-    "control_15hz": {
-        "sim": {"unsprung": 8.4, "sprung": 7.5},
-        "rig": {"unsprung": 36.2, "sprung": 23.4},
-        "sim_db": {"unsprung": 22, "sprung": 23},
-        "rig_db": {"unsprung": 9, "sprung": 13},
-    },
-    "control_30hz": {
-        "sim": {"unsprung": 8.4, "sprung": 7.5},
-        "rig": {"unsprung": 34.4, "sprung": 31.1},
-        "sim_db": {"unsprung": 22, "sprung": 23},
-        "rig_db": {"unsprung": 10, "sprung": 12},
-    },
-}
+from qcar_jax.studies import thesis
+
+THESIS = thesis.TABLES  # Tables 3–5: {experiment: {sim | rig: RMS error %, sim_db | rig_db: dB}}
 
 ID_FILTERS = [{"order": 1, "cutoff_hz": 4.0}, {"order": 4, "cutoff_hz": 85.0}]
 DESIRED_FILTERS = [{"order": 1, "cutoff_hz": 4.0}, {"order": 4, "cutoff_hz": 50.0}]
@@ -449,8 +432,12 @@ def report_markdown(res: dict) -> str:
             for k, *_ in [(r[1],) for r in rows]
         )
     )
+    def db(exp, col):
+        return f"{THESIS[exp][col]['unsprung']:g}/{THESIS[exp][col]['sprung']:g}"
+
     lines.append(
-        "(thesis: ID 30/60 → 15/20 dB; control 22/23 → 9/13 dB at 15 Hz, 10/12 dB at 30 Hz; unsprung/sprung)"
+        f"(thesis: ID {db('id', 'sim_db')} → {db('id', 'rig_db')} dB; control {db('control_15hz', 'sim_db')} → "
+        f"{db('control_15hz', 'rig_db')} dB at 15 Hz, {db('control_30hz', 'rig_db')} dB at 30 Hz; unsprung/sprung)"
     )
     lines.append("")
     lines.append("Control step sizes (unit-free μ_n, both paths), best of the grid per plant:")

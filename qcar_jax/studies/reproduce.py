@@ -32,33 +32,26 @@ import math
 import os
 import time
 
-THESIS = {
-    "id": {
-        "sprung": {"rms_error_pct": 1.0, "db_reduction": 60.0, "convergence_time_s": 30.0},
-        "unsprung": {"rms_error_pct": 2.3, "db_reduction": 30.0, "convergence_time_s": 50.0},
-    },
-    "control": {
-        "sprung": {"rms_error_pct": 7.5, "db_reduction": 23.0, "convergence_time_s": None},
-        "unsprung": {"rms_error_pct": 8.4, "db_reduction": 22.0, "convergence_time_s": None},
-        "inverse_band_hz": [3.0, 60.0],
-    },
-    "resonances_hz": {"sprung": 5.3, "unsprung": 26.0},
-    "settings": {
-        "id": {"n_taps": 150, "mu": 2e-4, "excitation": "4th-order 60 Hz Butterworth noise"},
-        "control": {
-            "n_taps": 350,
-            "delay": 115,
-            "mu": {"sprung": 2.6e-8, "unsprung": 1.3e-8},
-            "duration_s": 600.0,
-        },
-    },
-    "notes": "Table 3: sprung ID error '<1 %' (stored as 1.0, an upper bound); dB values read "
-    "from Figs 5-8, 5-9, 5-20, 5-21 ('nearly 60', 'nearly 30', '~22', '~23'); ID "
-    "convergence 'about thirty' / 'up to about fifty' seconds (§5.2.3); the control "
-    "convergence time is not stated ('very rapidly').",
-}
+from qcar_jax.studies import thesis
 
 PATHS = ("sprung", "unsprung")
+# the thesis' simulation results and settings (qcar_jax.studies.thesis), as results.json["thesis"]
+THESIS = {
+    "id": {
+        p: {"rms_error_pct": float(thesis.ID_SIM["rms_error_pct"][p]), "db_reduction": float(thesis.ID_SIM["db_reduction"][p]),
+            "convergence_time_s": thesis.ID_CONVERGENCE_S[p]}
+        for p in PATHS
+    },
+    "control": {
+        **{p: {"rms_error_pct": float(thesis.CONTROL_SIM["rms_error_pct"][p]),
+               "db_reduction": float(thesis.CONTROL_SIM["db_reduction"][p]), "convergence_time_s": None}
+           for p in PATHS},
+        "inverse_band_hz": list(thesis.INVERSE_BAND_HZ),
+    },
+    "resonances_hz": dict(thesis.RESONANCES_HZ),
+    "settings": thesis.SIMULATION_SETTINGS,
+    "notes": thesis.TABLES_NOTES,
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -874,13 +867,20 @@ def _divergence_sentence(fx, mod) -> str:
 
 def _unsprung_id_sentence(r, w) -> str:
     ours, floor = r["id"]["unsprung"]["rms_error_pct"], w["id"]["unsprung"]["rms_error_pct"]
-    rel = "below" if ours < 2.3 else "above"
+    theirs = r["thesis"]["id"]["unsprung"]["rms_error_pct"]
+    rel = "below" if ours < theirs else "above"
     return (
-        f"- **Unsprung**: ours {_n(ours)} % ({rel} the thesis' 2.3 %) against a Wiener floor of {_n(floor)} %: "
+        f"- **Unsprung**: ours {_n(ours)} % ({rel} the thesis' {theirs:g} %) against a Wiener floor of {_n(floor)} %: "
         "the path is short, so a noise-free simulation could reach the floor; what is left is slow LMS "
         f"convergence at the μ_n = {r['id']['mu_normalized']:g} that matches the thesis' convergence times "
         "(larger μ_n converge further, see the grid in `evidence.id_grid`)."
     )
+
+
+def _sci(x: float) -> str:
+    """``x`` in short scientific notation: 2e-4, 2.6e-8."""
+    mantissa, exponent = f"{x:.1e}".split("e")
+    return f"{float(mantissa):g}e{int(exponent)}"
 
 
 def _n(v, fmt="{:.2f}"):
@@ -892,6 +892,8 @@ def render_report(results, figures, quick: bool) -> str:
     r, th, w, ev = results, results["thesis"], results["wiener"], results["evidence"]
     st = r["settings"]
     mod = r["variants"]["modified"]
+    th_mu = th["settings"]
+    th_band = "–".join(f"{b:g}" for b in th["control"]["inverse_band_hz"])
     lines = [
         "# Reproduction of the thesis' simulation study (§5.2, §5.3)",
         "",
@@ -905,11 +907,12 @@ def render_report(results, figures, quick: bool) -> str:
         "",
         "| study | thesis raw μ | ours raw μ | ours μ_n = μ·L·P | rule |",
         "|---|---|---|---|---|",
-        f"| ID (both paths, L = {st['id_taps']}) | 2e-4 | {r['id']['mu']:.3g} | {r['id']['mu_normalized']:g} | "
-        "best match of the thesis' convergence times (30 s / 50 s) on a log grid |",
-        f"| control sprung (L = {st['control_taps']}) | 2.6e-8 | {r['control']['mu']['sprung']:.3g} | "
+        f"| ID (both paths, L = {st['id_taps']}) | {_sci(th_mu['id']['mu'])} | {r['id']['mu']:.3g} | {r['id']['mu_normalized']:g} | "
+        f"best match of the thesis' convergence times ({th['id']['sprung']['convergence_time_s']:g} s / "
+        f"{th['id']['unsprung']['convergence_time_s']:g} s) on a log grid |",
+        f"| control sprung (L = {st['control_taps']}) | {_sci(th_mu['control']['mu']['sprung'])} | {r['control']['mu']['sprung']:.3g} | "
         f"{r['control']['mu_normalized']['sprung']:.3g} | raw μ_s = 2 μ_u (thesis) |",
-        f"| control unsprung | 1.3e-8 | {r['control']['mu']['unsprung']:.3g} | {r['control']['mu_normalized']['unsprung']:.3g} | "
+        f"| control unsprung | {_sci(th_mu['control']['mu']['unsprung'])} | {r['control']['mu']['unsprung']:.3g} | {r['control']['mu_normalized']['unsprung']:.3g} | "
         "smallest final RMS error on the grid |",
         "",
         f"The thesis' raw ratio μ_sprung = 2·μ_unsprung is a normalised ratio μ_n,s/μ_n,u = "
@@ -1054,7 +1057,7 @@ def render_report(results, figures, quick: bool) -> str:
 
     band = r["control"]["inverse_band_hz"]
     lines += [
-        "| inverse ±1 dB band [Hz] | 3–60 | "
+        f"| inverse ±1 dB band [Hz] | {th_band} | "
         + " | ".join(band_cell(v["inverse_band_hz"]) for v in V)
         + f" | | {band_cell(w['control']['inverse_band_hz'])} |",
         "| μ_n (sprung, unsprung) | — | "
@@ -1094,7 +1097,7 @@ def render_report(results, figures, quick: bool) -> str:
         "objective weights the error by 1/S_f, i.e. emphasises frequencies where the reference is weak.",
         f"- The ID models are imperfect (sprung truncation above); FxLMS tolerates it, and the inverse is flat "
         f"within ±1 dB over {_n(band[0], '{:.1f}')}–{_n(band[1], '{:.1f}')} Hz (max |phase| in band "
-        f"{_n(ev['inverse_max_abs_phase_deg_in_band'], '{:.1f}')}°), against 3–60 Hz in the thesis. Below the band "
+        f"{_n(ev['inverse_max_abs_phase_deg_in_band'], '{:.1f}')}°), against {th_band} Hz in the thesis. Below the band "
         "the desired signal has little power (the plant's velocity→acceleration gain vanishes at DC); above the "
         "band the 4-pole 50 Hz desired spectrum has rolled off, so the controller is not asked to invert there. The "
         "Wiener controller's band is the reach of 350 taps with Δ = 115 on these data.",
