@@ -568,3 +568,21 @@ def test_calibration_metrics_and_report_formatting():
     assert "| ID (Table 3) | unsprung | 2.3 | 2.00 | 16.9 | 2.0 | 7.3 | 1.0 |" in text
     assert calibrate._json_safe({"a": [math.inf, 1.0]}) == {"a": [None, 1.0]}
     assert calibrate.plant_variants()["ideal"].is_linear
+
+
+def test_robust_score_is_goal_aware_and_shared_with_the_sweep():
+    """common.robust.score: the worst case by goal (max to minimise, min to maximise), NaN (or the
+    given value) for a group with a diverged or non-finite member; the sweep's group value and
+    sim.effects.robust are that rule."""
+    from qcar_jax.common import robust as cr
+    from qcar_jax.sweep import robust as sr
+
+    v = np.array([[3.0, 9.0, 4.0], [2.0, 5.0, np.inf], [1.0, 2.0, 3.0]])
+    div = np.array([[False] * 3, [False] * 3, [False, True, False]])
+    np.testing.assert_array_equal(cr.score(v, div, reduce=cr.WORST["minimize"], axis=1), [9.0, np.nan, np.nan])
+    np.testing.assert_array_equal(cr.score(v, div, reduce=cr.WORST["maximize"], axis=1, ineligible=-np.inf), [3.0, -np.inf, -np.inf])
+    np.testing.assert_array_equal(cr.robust(v, div), [9.0, np.inf, np.inf])
+    assert robust is cr.robust and select_robust is cr.select_robust  # sim.effects re-exports the one rule
+    assert sr.group_value(v[0], div[0], sr.aggregate_fn("robust", "maximize")) == 3.0
+    assert sr.group_value(v[0], div[0], sr.aggregate_fn("mean_over_seeds", "minimize")) == pytest.approx(16.0 / 3)
+    assert math.isnan(sr.group_value(v[2], div[2], sr.aggregate_fn("robust", "minimize")))

@@ -51,6 +51,7 @@ from qcar_jax.common.effects_numpy import (
     resolve_effects,
     validate_effects,
 )
+from qcar_jax.common.robust import robust, select_robust  # re-exported: the robust selection's home is common/robust.py
 
 __all__ = [
     "Rig",
@@ -448,34 +449,3 @@ def simulate_rig(
 
 
 # ---- robust selection over plant variants -------------------------------------------------
-
-
-def robust(errors, diverged=None, axis=-1):
-    """Worst case over plant variants: the max of ``errors`` along ``axis``.
-
-    A configuration that diverged (``diverged`` True) or gave a non-finite error on any
-    variant scores ``+inf``, so it is never selected. ``errors`` e.g. ``(n_configs,
-    n_variants)`` RMS error % (reduce the two paths first, e.g. their max). Returns the
-    array without ``axis``. numpy in, numpy out (works on JAX arrays too).
-    """
-    e = np.asarray(errors, float)
-    bad = ~np.isfinite(e)
-    if diverged is not None:
-        bad = bad | np.broadcast_to(np.asarray(diverged, bool), e.shape)
-    return np.max(np.where(bad, np.inf, e), axis=axis)
-
-
-def select_robust(errors, diverged=None) -> int:
-    """Index of the configuration whose worst case over variants is smallest.
-
-    ``errors`` ``(n_configs, n_variants)``. Raises ValueError when every configuration
-    diverged on some variant (nothing safe to select).
-    """
-    score = robust(errors, diverged, axis=-1)
-    if score.ndim != 1:
-        raise ValueError(f"errors must be (n_configs, n_variants), got shape {np.shape(errors)}")
-    if not np.any(np.isfinite(score)):
-        raise ValueError(
-            "every configuration diverged (or was non-finite) on at least one plant variant"
-        )
-    return int(np.argmin(score))

@@ -22,7 +22,7 @@ and writes ``report.md`` + ``results.json`` with our numbers next to Tables 3–
 4. **Robust selection (criterion 3):** candidate control settings (μ_n × variant) on a set
    of plant variants (ideal, rig-like, a milder and a harsher rig); the nominal choice is
    the best on the ideal plant, the robust choice minimises the worst case over variants
-   (:func:`qcar_jax.sim.effects.robust`), never a configuration that diverged anywhere.
+   (:func:`qcar_jax.common.robust.robust`), never a configuration that diverged anywhere.
 """
 
 from __future__ import annotations
@@ -285,7 +285,8 @@ def _robust_study(qc, cfg, signals_, key):
     import numpy as np
     import scipy.signal
 
-    from qcar_jax.sim.effects import robust, select_robust, simulate_rig
+    from qcar_jax.common.robust import robust, select_robust
+    from qcar_jax.sim.effects import simulate_rig
 
     r = cfg["robust"]
     fs = cfg["fs"]

@@ -48,14 +48,6 @@ OWNED_FILES = ("results.csv", "summary.json", "best.yaml", "best_models.npz", "b
                "twr_iterations.csv", "best_twr.yaml", "best_drive.npy")
 _OWNED_PLOT = re.compile(r"(metric|heatmap)_[A-Za-z0-9_.\-]*\.png")
 
-_AGG = {
-    "max_over_seeds": np.max,
-    "mean_over_seeds": np.mean,
-    "median_over_seeds": np.median,
-    "min_over_seeds": np.min,
-    "robust": np.max,  # the worst case of a minimised metric (plots); select() uses robust.aggregate_fn (goal-aware)
-}
-
 
 def _groups(sweep: Sweep) -> tuple[np.ndarray, list[list[int]]]:
     """Rows grouped by their settings up to the seed (``robust``: up to the ``metric.over`` axes)."""
@@ -82,9 +74,8 @@ def select(sweep: Sweep, rows: dict) -> dict:
     conv = np.asarray(rows["convergence_time_s_max"], float)
     table = []
     for g, idx in enumerate(members):
-        v = vals[idx]
         diverged = bool(div[idx].any())
-        value = float(agg(v)) if not diverged and np.all(np.isfinite(v)) else math.nan
+        value = robust.group_value(vals[idx], div[idx], agg)
         c = conv[idx]
         table.append({"group": g, "rows": idx, "value": value, "diverged": diverged,
                       "convergence_time_s": float(np.mean(c)) if np.all(np.isfinite(c)) else math.inf})
@@ -323,8 +314,9 @@ def _write_run_files(result, out_dir: str, *, plots: bool) -> dict:
         summary["selected"]["settings_full"].pop("parameters", None)
     if base_rows:
         bvals = np.asarray(rows[sel["metric"]], float)[base_rows]
-        bdiv = bool(np.asarray(rows["diverged"])[base_rows].any())
-        g = {"rows": base_rows, "value": float(robust.aggregate_fn(sel["aggregate"], sel["goal"])(bvals)) if not bdiv else math.nan, "diverged": bdiv}
+        bdivs = np.asarray(rows["diverged"], bool)[base_rows]
+        g = {"rows": base_rows, "value": robust.group_value(bvals, bdivs, robust.aggregate_fn(sel["aggregate"], sel["goal"])),
+             "diverged": bool(bdivs.any())}
         summary["baseline"] = {"label": sweep.baseline_label, **_group_summary(sweep, rows, g, sel["aggregate"]),
                                "metrics": [_metrics_of(rows, i) for i in base_rows]}
     summary["timings"]["outputs_s"] = round(time.perf_counter() - t0, 3)

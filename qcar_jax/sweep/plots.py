@@ -11,14 +11,14 @@
 
 from __future__ import annotations
 
-import math
 import os
 import re
 
 import numpy as np
 
 from qcar_jax.common.io import atomic_path
-from qcar_jax.sweep.outputs import _AGG, _groups
+from qcar_jax.sweep import robust
+from qcar_jax.sweep.outputs import _groups
 
 PATHS = ("sprung", "unsprung")
 MAX_HEATMAPS = 15
@@ -76,7 +76,7 @@ def write_plots(out_dir: str, sweep, rows: dict, sel: dict, traces: dict, base_r
 def _heatmaps(out_dir, sweep, rows, sel) -> list[str]:
     plt = _plt()
     name = sel["metric"]
-    agg = _AGG[sel["aggregate"]]
+    agg = robust.aggregate_fn(sel["aggregate"], sel["goal"])  # the value select() ranks
     axes = [a for a in sweep.axes if a.path != "seed" and len(a.values) > 1]
     if not axes:
         return []
@@ -88,7 +88,7 @@ def _heatmaps(out_dir, sweep, rows, sel) -> list[str]:
     for g, idx in enumerate(members):
         idx = [i for i in idx if not sweep.is_baseline[i]]
         if idx:
-            gval[g] = math.nan if div[idx].any() or not np.all(np.isfinite(vals[idx])) else float(agg(vals[idx]))
+            gval[g] = robust.group_value(vals[idx], div[idx], agg)
     best = np.nanmin if sel["goal"] == "minimize" else np.nanmax
     pos = {a.path: {repr(v): k for k, v in enumerate(a.values)} for a in axes}
     coords = {a.path: np.array([pos[a.path][repr(sweep.rows[i].get(a.path))] for i in grid_rows]) for a in axes}

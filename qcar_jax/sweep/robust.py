@@ -7,7 +7,8 @@ group with a diverged member (any seed, any plant variant) is never selected (th
 every aggregate). The *nominal* variant is the first value of each non-seed ``over`` axis
 (list the nominal plant first, e.g. ``friction_n: {values: [0, 20, 44]}``): :func:`summary`
 records the pick on it alone next to the robust pick, and what the robust pick costs there.
-Pure python + numpy.
+The worst case and the eligibility rule are :mod:`qcar_jax.common.robust`'s (also
+``qcar calibrate-rig``'s). Pure python + numpy.
 """
 
 from __future__ import annotations
@@ -16,9 +17,10 @@ import math
 
 import numpy as np
 
+from qcar_jax.common.robust import WORST, score
 from qcar_jax.sweep.config import Sweep, _freeze
 
-__all__ = ["aggregate_fn", "group_key", "over_paths", "summary"]
+__all__ = ["aggregate_fn", "group_key", "group_value", "over_paths", "summary"]
 
 
 def over_paths(sweep: Sweep) -> tuple[str, ...]:
@@ -37,9 +39,15 @@ def group_key(sweep: Sweep, i: int, over) -> tuple:
 def aggregate_fn(name: str, goal: str):
     """The reduction of a group's metric values for ``metric.aggregate`` ``name``."""
     if name == "robust":
-        return np.max if goal == "minimize" else np.min
+        return WORST[goal]
     return {"max_over_seeds": np.max, "mean_over_seeds": np.mean, "median_over_seeds": np.median,
             "min_over_seeds": np.min}[name]
+
+
+def group_value(values, diverged, agg) -> float:
+    """A group's metric ``values`` reduced by ``agg`` (:func:`aggregate_fn`); NaN — never
+    selected — when any member diverged or is not finite."""
+    return float(score(values, diverged, reduce=agg))
 
 
 def _num(x):
@@ -60,14 +68,12 @@ def summary(sweep: Sweep, rows: dict, sel: dict, members: list[list[int]]) -> di
 
     def on_nominal(idx):
         nom = [i for i in idx if all(_freeze(sweep.value(i, p)) == _freeze(v) for p, v in nominal.items())]
-        if not nom or div[nom].any() or not np.all(np.isfinite(vals[nom])):
-            return math.nan, nom
-        return float(agg(vals[nom])), nom
+        return (group_value(vals[nom], div[nom], agg) if nom else math.nan), nom
 
     table = []
     for g, idx in enumerate(members):
         v_nom, nom = on_nominal(idx)
-        worst = math.nan if div[idx].any() or not np.all(np.isfinite(vals[idx])) else float(agg(vals[idx]))
+        worst = group_value(vals[idx], div[idx], agg)
         table.append({"group": g, "nominal": v_nom, "worst_case": worst, "diverged_on_a_variant": bool(div[idx].any()),
                       "settings": {q: v for q, v in sweep.rows[idx[0]].items() if q not in ("seed", *over)},
                       "row": int(nom[0]) if nom else int(idx[0])})
