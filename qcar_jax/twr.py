@@ -51,6 +51,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from qcar_jax import plant as _plant
+from qcar_jax.common import twr_defaults as _twr_defaults
 from qcar_jax import signals as _signals
 
 __all__ = [
@@ -522,26 +523,7 @@ def _twr_batch_jit(keys, params, A, B, C, D, desired, excitation_sos, *, dt, win
     return twr_batch(keys, params, dss=dss, desired=desired, excitation_sos=excitation_sos, window=win, **static)
 
 
-DEFAULTS: dict = {
-    "alpha": 1.0,  # learning factor of the correction
-    "regularization": 1e-3,  # Tikhonov λ relative to the in-band peak of Σ w|H|²
-    "rcond": 0.0,  # relative |H| threshold below which bins are not inverted
-    "initial_gain": 1.0,  # scale of the first drive u_1
-    "drive_limit": None,  # |u| clip [m/s]; None = no limit
-    "reference": "unsprung",  # unsprung | sprung | both | [w_sprung, w_unsprung]
-    "band_hz": [0.5, 100.0],  # band of interest of the inverse (cover the desired's content)
-    "taper_hz": 5.0,  # raised-cosine roll-off outside the band edges
-    "min_coherence": 0.0,  # bins with weighted coherence below this are not inverted
-    "nperseg": 4096,  # FRF resolution fs / nperseg; also the inverse kernel length
-    "noverlap": None,  # default nperseg // 2
-    "window": "hann",
-    "id_duration_s": 60.0,  # identification excitation length
-    "excitation": {"filters": [{"order": 4, "cutoff_hz": 60.0}], "rms": 0.05},  # §5.2.2, m/s
-    "noise_rms": 0.0,  # measurement noise on the identification record [G]
-    "n_iter": 8,  # playbacks
-    "seed": 0,  # identification noise seed
-    "overhead_s_per_iteration": 0.0,  # off-line compute / file transfer per iteration (rig time)
-}
+DEFAULTS = _twr_defaults.DEFAULTS  # the settings' defaults (no-JAX home: qcar_jax.common.twr_defaults)
 
 def _num(cfg: Mapping, key: str, *, lo=None, lo_open=False, allow_none=False) -> float | None:
     v = cfg[key]

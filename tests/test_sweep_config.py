@@ -173,3 +173,21 @@ def test_parse_memory():
     assert parse_memory("1.5GiB") == int(1.5 * 2**30)
     with pytest.raises(ValueError, match="--max-memory"):
         parse_memory("lots")
+
+
+def test_twr_section_defaults_are_the_twr_defaults():
+    """The sweep's twr: section, qcar_jax.twr.twr_config and compare read one table
+    (common/twr_defaults.py); only seed differs (null: the configuration's seed)."""
+    from qcar_jax import twr
+    from qcar_jax.common.twr_defaults import DEFAULTS
+
+    assert twr.DEFAULTS is DEFAULTS
+    got = parse_sweep({"name": "twr-defaults", "stage": "twr", "duration_s": 2.0}).value(0, "twr")
+    assert set(got) == set(DEFAULTS)
+    for k, v in DEFAULTS.items():
+        if k == "seed":
+            assert got[k] is None
+        elif k == "excitation":
+            assert got[k] == {"filters": [{**f, "btype": "low"} for f in v["filters"]], "rms": v["rms"]}
+        else:
+            assert got[k] == v, k

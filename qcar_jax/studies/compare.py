@@ -30,6 +30,7 @@ import os
 from collections.abc import Mapping
 
 from qcar_jax.common.io import MAX_DATA_FILE_BYTES, load_yaml_bounded, read_text_bounded, short_repr
+from qcar_jax.common.twr_defaults import DEFAULTS as TWR_DEFAULTS
 from qcar_jax.sweep.config import MAX_RUN_SAMPLES, MAX_TAPS  # the sweep's bounds (no JAX import)
 from qcar_jax.common.validation import DEFAULT_VALIDATION_S
 
@@ -221,8 +222,9 @@ def validate(raw, *, base_dir: str = ".") -> dict:
             raise _err(f"{where}.name", f"must be a unique non-empty string, got {short_repr(cname)}")
         names.add(cname)
         idc = _check_keys(_merge(_check_keys(id_top, ID_KEYS, "identification"), c.get("identification", {})), ID_KEYS, f"{where}.identification")
-        idc = {"excitation": {"filters": [{"order": 4, "cutoff_hz": 60.0}], "rms": 0.05}, "duration_s": 60.0,
-               "validation_s": DEFAULT_VALIDATION_S, "seed": 0, "noise_rms": 0.0, **idc}
+        # (the shared record sets TWR's identification keys, TWR_OWNED: their defaults are TWR's)
+        idc = {"excitation": copy.deepcopy(TWR_DEFAULTS["excitation"]), "duration_s": TWR_DEFAULTS["id_duration_s"],
+               "validation_s": DEFAULT_VALIDATION_S, "seed": TWR_DEFAULTS["seed"], "noise_rms": TWR_DEFAULTS["noise_rms"], **idc}
         exc = _check_keys(idc["excitation"], ("filters", "rms"), f"{where}.identification.excitation", required=("filters", "rms"))
         _check_filters(exc["filters"], fs, f"{where}.identification.excitation.filters")
         _pos(exc["rms"], f"{where}.identification.excitation.rms")

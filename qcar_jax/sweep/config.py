@@ -33,6 +33,7 @@ from qcar_jax.common.io import (
     read_bytes_bounded,
     short_repr,
 )
+from qcar_jax.common import twr_defaults
 from qcar_jax.sweep import recorded
 from qcar_jax.sweep.registry import STAGES
 
@@ -591,27 +592,29 @@ def _twr_check(out, raw, path, ctx):
         raise SweepError(_join(path, "noverlap"), f"must be < nperseg ({out['nperseg']}), got {out['noverlap']}")
 
 
-# stage: twr — the keys of qcar_jax.twr.DEFAULTS (same defaults; twr.twr_config re-validates)
+# stage: twr — the keys of qcar_jax.twr.DEFAULTS, with its defaults (qcar_jax.common.twr_defaults;
+# twr.twr_config re-validates) but seed: null, the configuration's seed
+_TWR = twr_defaults.DEFAULTS
 TWR = Section({
-    "alpha": Number(1.0, gt=0),
-    "regularization": Number(1e-3, ge=0),
-    "rcond": Number(0.0, ge=0),
-    "initial_gain": Number(1.0, gt=0),
-    "drive_limit": Number(None, gt=0, nullable=True, unit="m/s"),
-    "reference": Custom(_twr_reference, "unsprung"),
-    "band_hz": Custom(_band, [0.5, 100.0]),
-    "taper_hz": Number(5.0, ge=0, unit="Hz"),
-    "min_coherence": Number(0.0, ge=0, le=1),
-    "nperseg": Number(4096, integer=True, ge=8, le=MAX_RUN_SAMPLES, unit="samples"),
-    "noverlap": Number(None, integer=True, ge=0, le=MAX_RUN_SAMPLES, nullable=True, unit="samples"),
-    "window": Str("hann"),
-    "id_duration_s": Number(60.0, gt=0, unit="s"),
-    "excitation": Section({"filters": Custom(_filters, [{"order": 4, "cutoff_hz": 60.0, "btype": "low"}]),
-                           "rms": Number(0.05, gt=0, unit="m/s")}),
-    "noise_rms": Custom(_noise_rms, 0.0),
-    "n_iter": Number(8, integer=True, ge=1, le=1000),
+    "alpha": Number(_TWR["alpha"], gt=0),
+    "regularization": Number(_TWR["regularization"], ge=0),
+    "rcond": Number(_TWR["rcond"], ge=0),
+    "initial_gain": Number(_TWR["initial_gain"], gt=0),
+    "drive_limit": Number(_TWR["drive_limit"], gt=0, nullable=True, unit="m/s"),
+    "reference": Custom(_twr_reference, _TWR["reference"]),
+    "band_hz": Custom(_band, _TWR["band_hz"]),
+    "taper_hz": Number(_TWR["taper_hz"], ge=0, unit="Hz"),
+    "min_coherence": Number(_TWR["min_coherence"], ge=0, le=1),
+    "nperseg": Number(_TWR["nperseg"], integer=True, ge=8, le=MAX_RUN_SAMPLES, unit="samples"),
+    "noverlap": Number(_TWR["noverlap"], integer=True, ge=0, le=MAX_RUN_SAMPLES, nullable=True, unit="samples"),
+    "window": Str(_TWR["window"]),
+    "id_duration_s": Number(_TWR["id_duration_s"], gt=0, unit="s"),
+    "excitation": Section({"filters": Custom(_filters, [{**f, "btype": f.get("btype", "low")} for f in _TWR["excitation"]["filters"]]),
+                           "rms": Number(_TWR["excitation"]["rms"], gt=0, unit="m/s")}),
+    "noise_rms": Custom(_noise_rms, _TWR["noise_rms"]),
+    "n_iter": Number(_TWR["n_iter"], integer=True, ge=1, le=1000),
     "seed": Number(None, integer=True, ge=0, nullable=True),  # null: the configuration's seed
-    "overhead_s_per_iteration": Number(0.0, ge=0, unit="s"),
+    "overhead_s_per_iteration": Number(_TWR["overhead_s_per_iteration"], ge=0, unit="s"),
 }, check=_twr_check)
 
 
