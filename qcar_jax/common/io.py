@@ -54,7 +54,7 @@ def write_text_atomic(path, text: str) -> None:
 
 
 def write_json_atomic(path, obj, indent: int = 2) -> None:
-    write_text_atomic(path, json.dumps(obj, indent=indent, sort_keys=False, default=_json_default) + "\n")
+    write_text_atomic(path, json.dumps(obj, indent=indent, sort_keys=False, default=json_default) + "\n")
 
 
 def read_bytes_bounded(path, max_bytes: int = MAX_CONFIG_FILE_BYTES, label: str | None = None, *,
@@ -120,7 +120,8 @@ def read_text_bounded(path, max_bytes: int = MAX_CONFIG_FILE_BYTES, label: str |
     return decode_text(read_bytes_bounded(path, max_bytes, label), label)
 
 
-def _json_default(o):
+def json_default(o):
+    """``json.dumps``' ``default``: numpy scalars and arrays as python numbers and lists."""
     import numpy as np
 
     if isinstance(o, np.generic):

@@ -35,7 +35,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from qcar_jax.common.io import read_bytes_bounded
+from qcar_jax.common.io import json_default, read_bytes_bounded
 
 __all__ = ["COLUMNS", "STATES", "LogWriter", "LogData", "read_log", "LOG_NAME", "MAX_LOG_BYTES"]
 
@@ -93,7 +93,7 @@ class LogWriter:
             self._fd = os.open(self.path, flags, 0o644)
         except FileExistsError:
             raise FileExistsError(f"{self.path}: exists already (a rig log is never overwritten)") from None
-        body = json.dumps({"columns": list(COLUMNS), "states": list(STATES), "log_format": LOG_FORMAT, **header}, default=_json_default).encode()
+        body = json.dumps({"columns": list(COLUMNS), "states": list(STATES), "log_format": LOG_FORMAT, **header}, default=json_default).encode()
         self._write(MAGIC + _REC.pack(b"QHDR", len(body), zlib.crc32(body)) + body)
         self._last_flush = time.monotonic()
 
@@ -145,7 +145,7 @@ class LogWriter:
         if self._fd is None:
             return
         self.flush()
-        body = json.dumps(end or {}, default=_json_default).encode()
+        body = json.dumps(end or {}, default=json_default).encode()
         self._write(_REC.pack(b"QEND", len(body), zlib.crc32(body)) + body)
         os.close(self._fd)
         self._fd = None
@@ -158,14 +158,6 @@ class LogWriter:
 
 
 _LITTLE = struct.pack("=d", 1.0) == struct.pack("<d", 1.0)
-
-
-def _json_default(o):
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
 class LogData(NamedTuple):
