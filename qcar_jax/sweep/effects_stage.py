@@ -253,12 +253,4 @@ class RigControlStage(ControlStage):
 
     def trace(self, i: int) -> dict:
         res, s, _mu, mun = self._control(i)
-        job = self.jobs[i]
-        k = self.id_of_row[i]
-        id_px = self.id_runner.power(self.id_runner.jobs[k]) if k >= 0 else None
-        return {"kind": "control", "fs": self.fs, "desired": s["desired"], "delay": job.delay,
-                "error": np.asarray(res.error, float), "response": np.asarray(res.response, float),
-                "drive": np.asarray(res.drive, float), "weights": np.asarray(res.weights, float),
-                "models": s["models"], "filtered_reference_power": np.asarray(res.filtered_reference_power, float),
-                "mu": np.asarray(res.mu, float), "mu_normalized": mun,
-                "desired_power": s["desired_power"], "excitation_power": id_px}
+        return self._control_trace(i, res, s, mun)

@@ -944,11 +944,14 @@ class ControlStage(_StageBase):
             variant=job.variant, mu_schedule=schedule_fn(job.schedule, self.fs),
             w0=None if w0 is None else jnp.asarray(w0, dt),
         )
-        id_px = None
+        return self._control_trace(i, res, s, mun)
+
+    def _control_trace(self, i: int, res, s: dict, mun) -> dict:
+        """The trace of configuration ``i`` from its control run ``res`` (an FxLMS result) on
+        its group's signals ``s``; ``mun`` its normalised steps."""
         k = self.id_of_row[i]
-        if k >= 0:
-            id_px = self.id_runner.power(self.id_runner.jobs[k])
-        return {"kind": "control", "fs": self.fs, "desired": s["desired"], "delay": job.delay,
+        id_px = self.id_runner.power(self.id_runner.jobs[k]) if k >= 0 else None
+        return {"kind": "control", "fs": self.fs, "desired": s["desired"], "delay": self.jobs[i].delay,
                 "error": np.asarray(res.error, float), "response": np.asarray(res.response, float),
                 "drive": np.asarray(res.drive, float), "weights": np.asarray(res.weights, float),
                 "models": s["models"], "filtered_reference_power": np.asarray(res.filtered_reference_power, float),
