@@ -170,14 +170,9 @@ def _learning_curves(out_dir, sweep, sel, traces, base_rows) -> list[str]:
             ax.plot(t, e_db, lw=1.2, ls="--" if i in base_rows else "-", label=lab)
         if lows:
             ax.set_ylim(min(lows) - 5, np.max(ref_db) + 10)
-        ax.set_ylabel(f"{p} error power [dB re 1 G²]")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=6, loc="upper right")
-    axs[-1].set_xlabel("time [s]")
-    fig.suptitle(f"{sweep.name}: learning curves (1 s moving mean of the error², dB)", fontsize=9)
-    fig.tight_layout()
-    _save(fig, os.path.join(out_dir, "learning_curves.png"))
-    return ["learning_curves.png"]
+        _label_path_axis(ax, f"{p} error power [dB re 1 G²]", legend_fontsize=6)
+    return _save_paths_figure(fig, axs, out_dir, "learning_curves.png",
+                              f"{sweep.name}: learning curves (1 s moving mean of the error², dB)")
 
 
 def _detail(out_dir, sweep, tr) -> list[str]:
@@ -199,11 +194,22 @@ def _detail(out_dir, sweep, tr) -> list[str]:
             plant = model + tr["error"][n - m:, j]
             ax.plot(t, plant, "k", lw=1.2, label="plant response")
             ax.plot(t, model, "C3--", lw=1.0, label="FIR model output")
-        ax.set_ylabel(f"{p} [G]")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="upper right")
+        _label_path_axis(ax, f"{p} [G]", legend_fontsize=7)
+    return _save_paths_figure(fig, axs, out_dir, "detail.png",
+                              f"{sweep.name}: best configuration, last {m / fs:g} s (cf. thesis Fig 5-19)")
+
+
+def _label_path_axis(ax, ylabel: str, legend_fontsize: float) -> None:
+    """One path's axis of a figure over time: its label, a grid, the legend top right."""
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=legend_fontsize, loc="upper right")
+
+
+def _save_paths_figure(fig, axs, out_dir: str, name: str, title: str) -> list[str]:
+    """Finish a figure of the two paths over time (the time axis, the title) and save it as ``name``."""
     axs[-1].set_xlabel("time [s]")
-    fig.suptitle(f"{sweep.name}: best configuration, last {m / fs:g} s (cf. thesis Fig 5-19)", fontsize=9)
+    fig.suptitle(title, fontsize=9)
     fig.tight_layout()
-    _save(fig, os.path.join(out_dir, "detail.png"))
-    return ["detail.png"]
+    _save(fig, os.path.join(out_dir, name))
+    return [name]
