@@ -111,55 +111,64 @@ def _load_npy(path: str, where: str) -> np.ndarray:
     return arr
 
 
-def load_excitation(path: str, column: str | None, where: str) -> np.ndarray:
-    """Road velocity [m/s] ``(n,)`` from a CSV column (``column``, or the only column) or a ``(n,)`` .npy."""
+def _load_signal(path: str, where: str, what: str, csv_key: str, csv_choice, from_csv, from_npy) -> np.ndarray:
+    """A recorded signal (``what``: its name in errors) from a CSV file (``from_csv(columns)``,
+    ``csv_key``: the YAML key choosing columns, ``csv_choice`` its value) or a .npy
+    (``from_npy(array)``); at least 2 samples."""
     ext = _open(path, where)
     if ext == ".csv":
-        cols = read_columns(path, where)
-        if column is None:
-            if len(cols) != 1:
-                _fail(where, f"{path} has columns {list(cols)}; name one with 'column:'")
-            column = next(iter(cols))
-        if column not in cols:
-            _fail(where, f"{path} has no column {column!r}; columns: {list(cols)}")
-        x = cols[column]
+        x = from_csv(read_columns(path, where))
     elif ext == ".npy":
-        if column is not None:
-            _fail(where, "'column' applies to CSV files only")
-        x = _load_npy(path, where)
-        if x.ndim == 2 and 1 in x.shape:
-            x = x.reshape(-1)
-        if x.ndim != 1:
-            _fail(where, f"{path}: an excitation must have shape (n,), got {x.shape}")
+        if csv_choice is not None:
+            _fail(where, f"'{csv_key}' applies to CSV files only")
+        x = from_npy(_load_npy(path, where))
     else:
-        _fail(where, f"{path}: an excitation must be .csv or .npy")
+        _fail(where, f"{path}: {what} must be .csv or .npy")
     if x.shape[0] < 2:
         _fail(where, f"{path}: needs at least 2 samples, got {x.shape[0]}")
     return x
 
 
+def load_excitation(path: str, column: str | None, where: str) -> np.ndarray:
+    """Road velocity [m/s] ``(n,)`` from a CSV column (``column``, or the only column) or a ``(n,)`` .npy."""
+
+    def from_csv(cols):
+        name = column
+        if name is None:
+            if len(cols) != 1:
+                _fail(where, f"{path} has columns {list(cols)}; name one with 'column:'")
+            name = next(iter(cols))
+        if name not in cols:
+            _fail(where, f"{path} has no column {name!r}; columns: {list(cols)}")
+        return cols[name]
+
+    def from_npy(x):
+        if x.ndim == 2 and 1 in x.shape:
+            x = x.reshape(-1)
+        if x.ndim != 1:
+            _fail(where, f"{path}: an excitation must have shape (n,), got {x.shape}")
+        return x
+
+    return _load_signal(path, where, "an excitation", "column", column, from_csv, from_npy)
+
+
 def load_desired(path: str, columns: list[str] | None, where: str) -> np.ndarray:
     """Desired [sprung, unsprung] acceleration [G] ``(n, 2)`` from CSV columns or an ``(n, 2)`` .npy."""
-    ext = _open(path, where)
-    if ext == ".csv":
-        cols = read_columns(path, where)
+
+    def from_csv(cols):
         names = list(columns) if columns is not None else ["sprung", "unsprung"]
         missing = [c for c in names if c not in cols]
         if missing:
             _fail(where, f"{path} has no column(s) {missing}; columns: {list(cols)} "
                   "(name the [sprung, unsprung] columns with 'columns: [a, b]')")
-        d = np.stack([cols[c] for c in names], axis=1)
-    elif ext == ".npy":
-        if columns is not None:
-            _fail(where, "'columns' applies to CSV files only")
-        d = _load_npy(path, where)
+        return np.stack([cols[c] for c in names], axis=1)
+
+    def from_npy(d):
         if d.ndim != 2 or d.shape[1] != 2:
             _fail(where, f"{path}: a desired response must have shape (n, 2) [sprung, unsprung], got {d.shape}")
-    else:
-        _fail(where, f"{path}: a desired response must be .csv or .npy")
-    if d.shape[0] < 2:
-        _fail(where, f"{path}: needs at least 2 samples, got {d.shape[0]}")
-    return d
+        return d
+
+    return _load_signal(path, where, "a desired response", "columns", columns, from_csv, from_npy)
 
 
 def load_models(path: str, where: str) -> np.ndarray:
