@@ -566,6 +566,13 @@ class _Figures:
         _savefig(fig, os.path.join(self.out_dir, name))
         self.names.append(name)
 
+    def finish(self, fig, ax, name: str, *, legend_fontsize: float, **labels) -> None:
+        """Label ``ax`` (``xlabel``, ``ylabel``, ``title``), add its legend, lay out and save."""
+        ax.set(**labels)
+        ax.legend(fontsize=legend_fontsize)
+        fig.tight_layout()
+        self.save(fig, name)
+
     def power_db(self, a):
         import numpy as np
         import scipy.signal
@@ -668,14 +675,8 @@ def _identification_figures(figs: _Figures, arrays) -> None:
             label=f"{PATHS[i]} discretised SS impulse response",
         )
     ax.axvline(L - 0.5, color="k", lw=0.6, ls=":")
-    ax.set(
-        xlabel="sample",
-        ylabel="G per (m/s)",
-        title="Fig 5-10: impulse response vs converged ID weights",
-    )
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    figs.save(fig, "fig_5_10_id_weights.png")
+    figs.finish(fig, ax, "fig_5_10_id_weights.png", legend_fontsize=7, xlabel="sample", ylabel="G per (m/s)",
+                title="Fig 5-10: impulse response vs converged ID weights")
     f = np.geomspace(0.3, 450, 800)
     hs = np.asarray(plant.frequency_response(arrays["dss"], f))
     hm = metrics.fir_frequency_response(models, f, fs)
@@ -714,14 +715,8 @@ def _control_figures(figs: _Figures, arrays) -> None:
     for i, c in ((1, "C1"), (0, "C0")):
         ax.plot(tc[sl], d_del[sl, i], c + "-", lw=1.2, label=f"desired {PATHS[i]}")
         ax.plot(tc[sl], fx.response[sl, i], c + "--", lw=1.0, label=f"actual {PATHS[i]}")
-    ax.set(
-        xlabel="time [s]",
-        ylabel="acceleration [G]",
-        title="Fig 5-19: desired vs actual response (0.5 s)",
-    )
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    figs.save(fig, "fig_5_19_control_sample.png")
+    figs.finish(fig, ax, "fig_5_19_control_sample.png", legend_fontsize=7, xlabel="time [s]", ylabel="acceleration [G]",
+                title="Fig 5-19: desired vs actual response (0.5 s)")
     _power_figures(figs, tc, d_del, fx.error, (("5_20", 1), ("5_21", 0)), ("desired {path} response", "{path} error"),
                    "{path} signal and error power", "control_power")
     fig, ax = plt.subplots(figsize=(8, 3.5))
@@ -729,10 +724,8 @@ def _control_figures(figs: _Figures, arrays) -> None:
     ax.plot(
         arrays["wiener_control"].joint.weights, lw=0.6, ls="--", label="Wiener (joint) controller"
     )
-    ax.set(xlabel="tap", ylabel="m/s per G", title="Fig 5-22: converged control weights")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    figs.save(fig, "fig_5_22_control_weights.png")
+    figs.finish(fig, ax, "fig_5_22_control_weights.png", legend_fontsize=8, xlabel="tap", ylabel="m/s per G",
+                title="Fig 5-22: converged control weights")
     _inverse_figure(figs, arrays)
 
 
