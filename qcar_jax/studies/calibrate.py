@@ -22,33 +22,16 @@ and writes ``report.md`` + ``results.json`` with our numbers next to Tables 3–
 4. **Robust selection (criterion 3):** candidate control settings (μ_n × variant) on a set
    of plant variants (ideal, rig-like, a milder and a harsher rig); the nominal choice is
    the best on the ideal plant, the robust choice minimises the worst case over variants
-   (:func:`qcar_jax.sim.effects.robust`), never a configuration that diverged anywhere.
+   (:func:`qcar_jax.common.robust.robust`), never a configuration that diverged anywhere.
 """
 
 from __future__ import annotations
 
 import time
 
-THESIS = {
-    "id": {
-        "sim": {"unsprung": 2.3, "sprung": 1.0},
-        "rig": {"unsprung": 16.9, "sprung": 9.9},
-        "sim_db": {"unsprung": 30, "sprung": 60},
-        "rig_db": {"unsprung": 15, "sprung": 20},
-    },
-    "control_15hz": {
-        "sim": {"unsprung": 8.4, "sprung": 7.5},
-        "rig": {"unsprung": 36.2, "sprung": 23.4},
-        "sim_db": {"unsprung": 22, "sprung": 23},
-        "rig_db": {"unsprung": 9, "sprung": 13},
-    },
-    "control_30hz": {
-        "sim": {"unsprung": 8.4, "sprung": 7.5},
-        "rig": {"unsprung": 34.4, "sprung": 31.1},
-        "sim_db": {"unsprung": 22, "sprung": 23},
-        "rig_db": {"unsprung": 10, "sprung": 12},
-    },
-}
+from qcar_jax.studies import thesis
+
+THESIS = thesis.TABLES  # Tables 3–5: {experiment: {sim | rig: RMS error %, sim_db | rig_db: dB}}
 
 ID_FILTERS = [{"order": 1, "cutoff_hz": 4.0}, {"order": 4, "cutoff_hz": 85.0}]
 DESIRED_FILTERS = [{"order": 1, "cutoff_hz": 4.0}, {"order": 4, "cutoff_hz": 50.0}]
@@ -103,6 +86,7 @@ QUICK = {
 
 def plant_variants() -> dict:
     """Named plant variants for robust selection: ``{name: RigEffects}``."""
+    from qcar_jax.common.plant_numpy import LBF_N
     from qcar_jax.sim.effects import RigEffects
 
     return {
@@ -110,14 +94,14 @@ def plant_variants() -> dict:
         "rig_like": RigEffects.rig_like(),
         "rig_mild": RigEffects.rig_like(
             delay_samples=1,
-            friction_n=4.0 * 4.4482216152605,
+            friction_n=4.0 * LBF_N,
             damper_asymmetry=0.15,
             noise_rms_g=0.0025,
         ),
         "rig_harsh": RigEffects.rig_like(
             delay_samples=4,
             actuator_hz=100.0,
-            friction_n=10.0 * 4.4482216152605,
+            friction_n=10.0 * LBF_N,
             damper_asymmetry=0.45,
             noise_rms_g=0.01,
         ),
@@ -283,7 +267,8 @@ def _robust_study(qc, cfg, signals_, key):
     import numpy as np
     import scipy.signal
 
-    from qcar_jax.sim.effects import robust, select_robust, simulate_rig
+    from qcar_jax.common.robust import robust, select_robust
+    from qcar_jax.sim.effects import simulate_rig
 
     r = cfg["robust"]
     fs = cfg["fs"]
@@ -430,8 +415,12 @@ def report_markdown(res: dict) -> str:
             for k, *_ in [(r[1],) for r in rows]
         )
     )
+    def db(exp, col):
+        return f"{THESIS[exp][col]['unsprung']:g}/{THESIS[exp][col]['sprung']:g}"
+
     lines.append(
-        "(thesis: ID 30/60 → 15/20 dB; control 22/23 → 9/13 dB at 15 Hz, 10/12 dB at 30 Hz; unsprung/sprung)"
+        f"(thesis: ID {db('id', 'sim_db')} → {db('id', 'rig_db')} dB; control {db('control_15hz', 'sim_db')} → "
+        f"{db('control_15hz', 'rig_db')} dB at 15 Hz, {db('control_30hz', 'rig_db')} dB at 30 Hz; unsprung/sprung)"
     )
     lines.append("")
     lines.append("Control step sizes (unit-free μ_n, both paths), best of the grid per plant:")

@@ -30,6 +30,7 @@ import os
 from collections.abc import Mapping
 
 from qcar_jax.common.io import MAX_DATA_FILE_BYTES, join_key, load_yaml_bounded, read_text_bounded, short_repr
+from qcar_jax.common.twr_defaults import DEFAULTS as TWR_DEFAULTS
 from qcar_jax.common.validation import DEFAULT_VALIDATION_S
 from qcar_jax.spec.stepsize import StepSize
 from qcar_jax.spec.schema import (
@@ -190,12 +191,12 @@ def _desired(value, path, ctx):
     return {"file": _desired_file(des["file"], join_key(path, "file"), ctx)}
 
 
-IDENTIFICATION = Section({
-    "excitation": Custom(_excitation, {"filters": [{"order": 4, "cutoff_hz": 60.0}], "rms": 0.05}),
-    "duration_s": _duration(60.0),
+IDENTIFICATION = Section({  # the shared record sets TWR's identification keys (TWR_OWNED): their defaults are TWR's
+    "excitation": Custom(_excitation, TWR_DEFAULTS["excitation"]),
+    "duration_s": _duration(TWR_DEFAULTS["id_duration_s"]),
     "validation_s": _duration(DEFAULT_VALIDATION_S),
-    "seed": Number(0, integer=True, ge=0),
-    "noise_rms": Custom(_noise_rms, 0.0),  # G, on the identification record
+    "seed": Number(TWR_DEFAULTS["seed"], integer=True, ge=0),
+    "noise_rms": Custom(_noise_rms, TWR_DEFAULTS["noise_rms"]),  # G, on the identification record
 })
 
 
@@ -473,6 +474,7 @@ def desired_response(case: dict, rig, continuous, fs: float, quick_limit_s: floa
     import scipy.signal
 
     from qcar_jax import plant, signals
+    from qcar_jax.studies.desired import noise_through_plant
 
     des = case["desired"]
     where = join_key(join_key(case.get("key", "case"), "desired"), "file")
@@ -501,15 +503,9 @@ def desired_response(case: dict, rig, continuous, fs: float, quick_limit_s: floa
             d = d[: max(16, int(quick_limit_s * fs))]
         return d
     g = des["generate"]
-    n = int(round(g["duration_s"] * fs))
-    s = np.array(signals.band_limited_noise(jax.random.PRNGKey(g["seed"]), n, g["filters"], g["rms"], fs), float)
-    nf = int(round(g["fade_s"] * fs))
-    if nf > 0:
-        ramp = 0.5 - 0.5 * np.cos(np.pi * np.arange(nf) / nf)
-        s[:nf] *= ramp
-        s[n - nf :] *= ramp[::-1]
     src = plant.discretize(continuous, fs, "zoh") if g["source"] == "continuous_zoh" else rig
-    d = np.asarray(plant.simulate(src, jax.numpy.asarray(s)), float)
+    d = np.asarray(noise_through_plant(jax.random.PRNGKey(g["seed"]), int(round(g["duration_s"] * fs)), g["filters"], g["rms"],
+                                       fs, src, fade_s=g["fade_s"]), float)
     if g["lowpass"]:
         sos = signals.cascade_sos(g["lowpass"], fs)
         d = scipy.signal.sosfiltfilt(sos, d, axis=0) if g["zero_phase"] else scipy.signal.sosfilt(sos, d, axis=0)

@@ -25,6 +25,7 @@ from qcar_jax.sweep.chunks import split_batch
 from qcar_jax.sweep.config import Sweep
 from qcar_jax.sweep.execution import Executor
 from qcar_jax.sweep.progress import Progress
+from qcar_jax.sweep.protocol import Stage, missing_members
 from qcar_jax.sweep.registry import STAGES
 
 __all__ = ["DEFAULT_MAX_MEMORY", "SweepResult", "make_stage", "run_sweep"]
@@ -37,18 +38,23 @@ class SweepResult:
     """Everything a sweep computed (see the module docstring)."""
 
     sweep: Sweep
-    stage: object
+    stage: Stage
     rows: dict
     timings: dict
     chunks: list
     dtype: str
 
 
-def make_stage(sweep: Sweep, dtype, tap_strategy: str | None = None):
-    """The stage object of ``sweep.stage`` (imported lazily from the registry)."""
+def make_stage(sweep: Sweep, dtype, tap_strategy: str | None = None) -> Stage:
+    """The stage object of ``sweep.stage`` (its runner imported lazily from the registry)."""
     info = STAGES[sweep.stage]
     mod, _, attr = info.runner.partition(":")
-    return getattr(importlib.import_module(mod), attr)(sweep, dtype, tap_strategy)
+    stage = getattr(importlib.import_module(mod), attr)(sweep, dtype, tap_strategy)
+    missing = missing_members(stage)
+    if missing:  # a stage registered without the whole protocol: say so now, not mid-output
+        raise TypeError(f"stage {sweep.stage!r}: {info.runner} made a {type(stage).__name__}, which lacks "
+                        f"{', '.join(missing)} of qcar_jax.sweep.protocol.Stage")
+    return stage
 
 
 def run_sweep(sweep: Sweep, *, max_memory: float = DEFAULT_MAX_MEMORY, quiet: bool = True,

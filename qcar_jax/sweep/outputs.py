@@ -57,9 +57,8 @@ def select(sweep: Sweep, rows: dict) -> dict:
     conv = np.asarray(rows["convergence_time_s_max"], float)
     table = []
     for g, idx in enumerate(members):
-        v = vals[idx]
         diverged = bool(div[idx].any())
-        value = float(agg(v)) if not diverged and np.all(np.isfinite(v)) else math.nan
+        value = robust.group_value(vals[idx], div[idx], agg)
         c = conv[idx]
         table.append({"group": g, "rows": idx, "value": value, "diverged": diverged,
                       "convergence_time_s": float(np.mean(c)) if np.all(np.isfinite(c)) else math.inf})
@@ -162,18 +161,18 @@ def _num(x):
     return x if math.isfinite(x) else None
 
 
-def _dump_settings(stage, i: int, trace: dict, metrics: dict, path: str) -> None:
-    """``best.yaml`` of configuration ``i`` (``stage.rig_settings``: a checked ``RigSettings``,
-    written by its ``dump``) and ``best_models.npz``. A selection the rig cannot run is an error
-    naming best.yaml and the key (never an unchecked file)."""
+def _dump_settings(settings, metrics: dict, models, path: str) -> None:
+    """``best.yaml`` (``settings``: the stage's checked ``RigSettings``, written by its ``dump``)
+    and ``best_models.npz``. A selection the rig cannot run is an error naming best.yaml and the
+    key (never an unchecked file)."""
     from qcar_jax.common.model_files import dump_models
 
     try:
-        stage.rig_settings(i, trace).replace(metrics=metrics).dump(path)
+        settings.replace(metrics=metrics).dump(path)
     except ValueError as exc:
         raise ValueError(f"best.yaml: the selected configuration has no rig-settings form: {exc}") from None
-    if trace.get("models") is not None:
-        dump_models(os.path.join(os.path.dirname(path), "best_models.npz"), trace["models"])
+    if models is not None:
+        dump_models(os.path.join(os.path.dirname(path), "best_models.npz"), models)
 
 
 def _plain(o):
@@ -222,7 +221,7 @@ def _write_run_files(result, out_dir: str, *, plots: bool) -> dict:
     sweep, stage, rows = result.sweep, result.stage, result.rows
     t0 = time.perf_counter()
     sel = select(sweep, rows)
-    notes = list(getattr(stage, "notes", []))
+    notes = list(stage.notes)
     write_results_csv(os.path.join(out_dir, "results.csv"), sweep, rows)
     files = ["results.csv"]
     traces = {}
@@ -239,23 +238,23 @@ def _write_run_files(result, out_dir: str, *, plots: bool) -> dict:
     for i in top_rows + base_rows[:1]:
         traces[i] = stage.trace(i)
     trace_s = time.perf_counter() - t_tr
-    if best_i is not None and getattr(stage, "writes_rig_settings", True):
+    settings = stage.rig_settings(best_i, traces[best_i]) if best_i is not None else None
+    if settings is not None:  # (None: the stage has no on-line rig settings, e.g. stage twr)
         metrics = {k: v for k, v in _metrics_of(rows, best_i).items() if v is not None and k.startswith(_METRIC_PREFIXES)}
-        _dump_settings(stage, best_i, traces[best_i], metrics, os.path.join(out_dir, "best.yaml"))
-        notes += [n for n in getattr(stage, "notes", []) if n not in notes]  # what best.yaml cannot carry
+        _dump_settings(settings, metrics, traces[best_i].get("models"), os.path.join(out_dir, "best.yaml"))
+        notes += [n for n in stage.notes if n not in notes]  # what best.yaml cannot carry
         files += ["best.yaml", "best_models.npz"]
         if traces[best_i].get("kind") == "control":  # its final controller: control.init: file on the rig
             from qcar_jax.common.model_files import dump_controller
 
             dump_controller(os.path.join(out_dir, "best_controller.npz"), traces[best_i]["weights"])
             files.append("best_controller.npz")
-    if hasattr(stage, "write_extra"):  # stage-specific files (stage twr: best_twr.yaml, best_drive.npy, ...)
-        best_metrics = {k: v for k, v in _metrics_of(rows, best_i).items()} if best_i is not None else {}
-        files += stage.write_extra(out_dir, best_i, traces.get(best_i), best_metrics)
+    best_metrics = _metrics_of(rows, best_i) if best_i is not None else {}
+    files += stage.write_extra(out_dir, best_i, traces.get(best_i), best_metrics)  # stage twr: best_twr.yaml, best_drive.npy
     if plots:
         from qcar_jax.sweep import plots as plotmod
 
-        files += plotmod.write_plots(out_dir, sweep, rows, sel, traces, base_rows[:1], stage)
+        files += plotmod.write_plots(out_dir, sweep, rows, sel, traces, base_rows[:1])
     summary = {
         "name": sweep.name,
         "stage": sweep.stage,
@@ -272,7 +271,7 @@ def _write_run_files(result, out_dir: str, *, plots: bool) -> dict:
             "dropped": sweep.dropped,
         },
         "engine": {
-            "tap_strategy": getattr(stage, "tap_strategy", None),
+            "tap_strategy": stage.tap_strategy,
             "chunks": result.chunks,
         },
         "timings": {**{k: round(v, 3) for k, v in result.timings.items()}, "traces_s": round(trace_s, 3)},
@@ -291,8 +290,9 @@ def _write_run_files(result, out_dir: str, *, plots: bool) -> dict:
         summary["selected"]["settings_full"].pop("parameters", None)
     if base_rows:
         bvals = np.asarray(rows[sel["metric"]], float)[base_rows]
-        bdiv = bool(np.asarray(rows["diverged"])[base_rows].any())
-        g = {"rows": base_rows, "value": float(robust.aggregate_fn(sel["aggregate"], sel["goal"])(bvals)) if not bdiv else math.nan, "diverged": bdiv}
+        bdivs = np.asarray(rows["diverged"], bool)[base_rows]
+        g = {"rows": base_rows, "value": robust.group_value(bvals, bdivs, robust.aggregate_fn(sel["aggregate"], sel["goal"])),
+             "diverged": bool(bdivs.any())}
         summary["baseline"] = {"label": sweep.baseline_label, **_group_summary(sweep, rows, g, sel["aggregate"]),
                                "metrics": [_metrics_of(rows, i) for i in base_rows]}
     summary["timings"]["outputs_s"] = round(time.perf_counter() - t0, 3)

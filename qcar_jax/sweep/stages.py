@@ -1,22 +1,23 @@
 """The experiments a sweep runs: identification (``id``) and inverse control (``control``).
 
-A stage turns a validated :class:`~qcar_jax.sweep.config.Sweep` into *phases* of *batches*.
-A batch is a set of jobs that share one compiled scan (same run length, padded tap count,
-static options); the engine chunks each batch to fit the memory budget and calls
-``batch.run(job_indices, on_segment)``, which returns per-job arrays. Jobs of a batch are
-sorted by signal *group* (seed × plant × signal settings): a chunk carries its groups'
-signals once and every job names its group.
+A stage turns a validated :class:`~qcar_jax.sweep.config.Sweep` into *phases* of *batches*
+(:mod:`qcar_jax.sweep.protocol`). A batch is a set of jobs that share one compiled scan (same
+run length, padded tap count, static options); the engine chunks each batch to fit the
+memory budget and calls ``batch.run(jobs, g_max, on_segment)``, which returns per-job arrays.
+Jobs of a batch are sorted by signal *group* (seed × plant × signal settings): a chunk
+carries its groups' signals once and every job names its group.
 
 * :class:`IdStage` — one phase: LMS identification of both paths per configuration.
 * :class:`ControlStage` — phase 1 identifies every distinct (seed, plant, ID settings)
   once (skipped when ``control.models`` gives a file), phase 2 runs FxLMS per configuration
   with those models.
 
-Both expose ``rows()`` (the per-configuration columns of ``results.csv``), ``trace(i)``
-(a full re-run of configuration ``i`` with the algorithms module's one-call functions, for
-plots and ``best_models.npz``) and ``rig_settings(i, trace)`` (its ``best.yaml``, a
-:class:`~qcar_jax.spec.rig_settings.RigSettings`; :mod:`qcar_jax.sweep.rig_export`). A new stage (e.g. ``twr``) implements the same methods and registers in
-:mod:`qcar_jax.sweep.registry`.
+Both implement :class:`qcar_jax.sweep.protocol.Stage`: ``rows()`` (the per-configuration
+columns of ``results.csv``), ``trace(i)`` (a full re-run of configuration ``i`` with the
+algorithms module's one-call functions, for plots and ``best_models.npz``) and
+``rig_settings(i, trace)`` (its ``best.yaml``, a
+:class:`~qcar_jax.spec.rig_settings.RigSettings` built by :mod:`qcar_jax.sweep.rig_export`). A new stage (e.g. ``twr``)
+implements the same protocol and registers in :mod:`qcar_jax.sweep.registry`.
 """
 
 from __future__ import annotations
@@ -38,10 +39,11 @@ from qcar_jax.spec.stepsize import EQUAL, ScalarRule, StepSize
 from qcar_jax.sweep import recorded, rig_export, scan, sharding, signals_np
 from qcar_jax.sweep.accumulate import Accumulator, desired_window_sums, finish
 from qcar_jax.sweep.config import SCHEDULES, Sweep, freeze, run_samples
+from qcar_jax.sweep.protocol import Batch, Phase, StageBase
 from qcar_jax.sweep.registry import ID_QUALITY_METRICS
 
 PATHS = ("sprung", "unsprung")
-__all__ = ["TAP_STRATEGY_DEFAULT", "Batch", "ControlStage", "IdStage", "Phase", "schedule_fn"]
+__all__ = ["TAP_STRATEGY_DEFAULT", "ControlStage", "IdStage", "schedule_fn"]
 
 # Measured (docs/sweeps.md, "n_taps: masked or grouped"): padding every length to the longest
 # and masking (one compiled scan) beat one scan per length (3 compilations, and the short
@@ -80,40 +82,6 @@ def _use_kernel(mode: str, eligible: bool, tap_samples: float) -> bool:
 
 def _scan_cap(L: int) -> int:
     return max(1, SCAN_CHUNK_ELEMENTS // max(1, L))
-
-
-@dataclasses.dataclass
-class Batch:
-    """Jobs sharing one compiled scan.
-
-    ``run(jobs, g_max, on_segment) -> {name: (len(jobs), ...)}`` runs one chunk (``g_max``:
-    the group count every chunk of the batch is padded to). ``max_chunk`` caps the chunk
-    size (the plain scan is cache-bound: about 16k filter elements per chunk are fastest on
-    CPU); ``group_pure`` asks for chunks of a single group (the fast kernels share one signal).
-    """
-
-    label: str
-    jobs: np.ndarray
-    groups: np.ndarray
-    n_samples: int
-    config_bytes: int
-    group_bytes: int
-    run: Callable
-    max_chunk: int = 1 << 30
-    group_pure: bool = False
-    kernel: str = "scan"
-
-
-@dataclasses.dataclass
-class Phase:
-    """A list of batches (built lazily by ``make_batches``) over ``n_jobs`` jobs; ``done`` gets
-    the collected per-job results."""
-
-    name: str
-    n_jobs: int
-    work: float
-    make_batches: Callable[[], list]
-    done: Callable[[dict], None]
 
 
 # --------------------------------------------------------------------------- schedules
@@ -381,8 +349,7 @@ class _IdRunner:
 
 
 def _id_plant_matrices(spec: dict, fs: float):
-    return signals_np.discrete_matrices(signals_np.plant_params(spec["plant"]), fs, spec["plant"]["method"],
-                                        spec["plant"].get("input_delay_samples", 0))
+    return signals_np.plant_matrices(spec["plant"], fs)
 
 
 def _excitation(exc: dict, seed: int, stream: int, n: int, fs: float, where: str) -> np.ndarray:
@@ -440,15 +407,13 @@ def _id_jobs(sweep: Sweep, rows: list[int] | None = None):
 
 
 # --------------------------------------------------------------------------- stage base
-class _StageBase:
+class _StageBase(StageBase):
+    """:class:`~qcar_jax.sweep.protocol.StageBase` with the FIR stages' tap strategy."""
+
     def __init__(self, sweep: Sweep, dtype, tap_strategy: str | None = None):
-        self.sweep = sweep
-        self.dtype = dtype
-        self.fs = sweep.config["fs"]
-        self.engine = sweep.config["engine"]
+        super().__init__(sweep, dtype)
         strat = tap_strategy or self.engine["tap_strategy"]
         self.tap_strategy = TAP_STRATEGY_DEFAULT if strat == "auto" else strat
-        self.notes: list[str] = []
 
 
 def smooth_s_of(engine: dict) -> float:
@@ -694,15 +659,9 @@ class ControlStage(_StageBase):
 
     def _make_signals(self, gkey) -> dict:
         spec = self.group_specs[gkey]
-        fs, n, dtype = self.fs, spec["n"], self.dtype
-        pp = signals_np.plant_params(spec["plant"])
-        des = spec["desired"]
-        if "file" in des:
-            d = recorded.load_desired(des["file"], des.get("columns"), "control.desired.file")[:n] * des["scale"]
-        else:
-            road = signals_np.shaped_noise(spec["seed"], signals_np.STREAM_DESIRED, n, des["filters"], des["rms"], fs)
-            d = signals_np.simulate(signals_np.discrete_matrices(pp, fs, des["plant_method"]), road)
-        mats = signals_np.discrete_matrices(pp, fs, spec["plant"]["method"], spec["plant"].get("input_delay_samples", 0))
+        fs, dtype = self.fs, self.dtype
+        d = signals_np.desired_response(spec["desired"], spec["plant"], spec["seed"], spec["n"], fs)
+        mats = signals_np.plant_matrices(spec["plant"], fs)
         models = self._models(spec["models"])
         ref = spec["reference"]
         inputs, f, wh = fxlms.prepare(jnp.asarray(d, dtype), jnp.asarray(models, dtype), 0, reference=ref,
@@ -971,11 +930,14 @@ class ControlStage(_StageBase):
             variant=job.variant, mu_schedule=schedule_fn(job.schedule, self.fs),
             w0=None if w0 is None else jnp.asarray(w0, dt),
         )
-        id_px = None
+        return self._control_trace(i, res, s, mun)
+
+    def _control_trace(self, i: int, res, s: dict, mun) -> dict:
+        """The trace of configuration ``i`` from its control run ``res`` (an FxLMS result) on
+        its group's signals ``s``; ``mun`` its normalised steps."""
         k = self.id_of_row[i]
-        if k >= 0:
-            id_px = self.id_runner.power(self.id_runner.jobs[k])
-        return {"kind": "control", "fs": self.fs, "desired": s["desired"], "delay": job.delay,
+        id_px = self.id_runner.power(self.id_runner.jobs[k]) if k >= 0 else None
+        return {"kind": "control", "fs": self.fs, "desired": s["desired"], "delay": self.jobs[i].delay,
                 "error": np.asarray(res.error, float), "response": np.asarray(res.response, float),
                 "drive": np.asarray(res.drive, float), "weights": np.asarray(res.weights, float),
                 "models": s["models"], "filtered_reference_power": np.asarray(res.filtered_reference_power, float),

@@ -32,9 +32,10 @@ import os
 import jax.numpy as jnp
 import numpy as np
 
-from qcar_jax.sweep import recorded, signals_np
+from qcar_jax.sweep import signals_np
 from qcar_jax.sweep.config import Sweep, run_samples
-from qcar_jax.sweep.stages import PATHS, Batch, Keyed, Phase, derive_columns, put_per_path
+from qcar_jax.sweep.protocol import Batch, Phase, StageBase
+from qcar_jax.sweep.stages import PATHS, Keyed, derive_columns, put_per_path
 
 __all__ = ["TwrStage", "twr_settings"]
 
@@ -48,20 +49,18 @@ def twr_settings(sweep: Sweep, i: int) -> dict:
     return c
 
 
-class TwrStage:
-    """``stage: twr`` (see the module docstring); the :class:`~qcar_jax.sweep.stages.Stage` interface."""
+class TwrStage(StageBase):
+    """``stage: twr`` (see the module docstring): a :class:`~qcar_jax.sweep.protocol.Stage`
+    with no rig settings (no ``best.yaml``); :meth:`write_extra` writes ``best_twr.yaml`` /
+    ``best_drive.npy`` instead. ``tap_strategy`` is None (no FIR filters; the argument is the
+    engine's, unused)."""
 
     name = "twr"
-    writes_rig_settings = False  # outputs: no best.yaml; write_extra writes best_twr.yaml / best_drive.npy
 
     def __init__(self, sweep: Sweep, dtype, tap_strategy: str | None = None):
         from qcar_jax import twr
 
-        self.sweep, self.dtype = sweep, dtype
-        self.fs = sweep.config["fs"]
-        self.engine = sweep.config["engine"]
-        self.tap_strategy = None
-        self.notes: list[str] = []
+        super().__init__(sweep, dtype)
         self.cfgs = []
         for i in range(len(sweep)):  # (a SweepError naming twr.<key>)
             self.cfgs.append(twr.twr_config(twr_settings(sweep, i), self.fs, where="twr"))
@@ -84,15 +83,8 @@ class TwrStage:
         """``(dss, desired (n, 2) G)`` of desired-response group ``g`` (float64 host copies cached)."""
         if g not in self._cache:
             spec = self.groups.values[g]
-            fs, n = self.fs, spec["n"]
-            pp = signals_np.plant_params(spec["plant"])
-            des = spec["desired"]
-            if "file" in des:
-                d = recorded.load_desired(des["file"], des.get("columns"), "control.desired.file")[:n] * des["scale"]
-            else:
-                road = signals_np.shaped_noise(spec["seed"], signals_np.STREAM_DESIRED, n, des["filters"], des["rms"], fs)
-                d = signals_np.simulate(signals_np.discrete_matrices(pp, fs, des["plant_method"]), road)
-            mats = signals_np.discrete_matrices(pp, fs, spec["plant"]["method"], spec["plant"].get("input_delay_samples", 0))
+            d = signals_np.desired_response(spec["desired"], spec["plant"], spec["seed"], spec["n"], self.fs)
+            mats = signals_np.plant_matrices(spec["plant"], self.fs)
             self._cache = {g: (mats, d)}  # one group at a time (batches are sorted by group)
         mats, d = self._cache[g]
         dss = signals_np.state_space(tuple(jnp.asarray(m, self.dtype) for m in mats), self.fs)
@@ -173,9 +165,6 @@ class TwrStage:
         d = np.asarray(d, float)
         return {"kind": "control", "fs": self.fs, "delay": 0, "desired": d, "error": d - y, "response": y,
                 "drive": np.asarray(res["final_drive"], float), "models": None, "twr": res}
-
-    def rig_settings(self, i: int, trace: dict) -> dict:  # pragma: no cover - never called (writes_rig_settings)
-        raise NotImplementedError("stage twr has no online rig settings; see best_twr.yaml")
 
     # ---- outputs
     def write_extra(self, out_dir: str, best_i, trace, metrics: dict) -> list[str]:
