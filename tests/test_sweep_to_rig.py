@@ -125,6 +125,6 @@ def test_best_yaml_is_checked_and_says_what_it_cannot_carry(tmp_path):
 
     bad = dict(base, id={**base["id"], "excitation": {"filters": [{"order": 18, "cutoff_hz": 60}], "rms": 0.05}})
     result = run_sweep(parse_sweep(bad))  # a sweep allows order 18, the rig at most 16
-    with pytest.raises(ValueError, match=r"^best\.yaml: .*identification\.excitation\.filters\.0\.order: must be an integer >= 1 and <= 16"):
+    with pytest.raises(ValueError, match=r"^best\.yaml: .*identification\.excitation\.filters\[0\]\.order: must be an integer >= 1 and <= 16"):
         write_outputs(result, str(tmp_path / "bad"), plots=False, log=lambda *a: None)
     assert not (tmp_path / "bad").exists() or not any((tmp_path / "bad").iterdir())

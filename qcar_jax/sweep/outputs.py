@@ -161,6 +161,15 @@ def _num(x):
     return x if math.isfinite(x) else None
 
 
+def _rig_settings(stage, i: int, trace: dict):
+    """The stage's ``RigSettings`` of configuration ``i`` (None: the stage has none); a selection
+    the rig cannot run is an error naming best.yaml and the key."""
+    try:
+        return stage.rig_settings(i, trace)
+    except ValueError as exc:
+        raise ValueError(f"best.yaml: the selected configuration has no rig-settings form: {exc}") from None
+
+
 def _dump_settings(settings, metrics: dict, models, path: str) -> None:
     """``best.yaml`` (``settings``: the stage's checked ``RigSettings``, written by its ``dump``)
     and ``best_models.npz``. A selection the rig cannot run is an error naming best.yaml and the
@@ -238,7 +247,7 @@ def _write_run_files(result, out_dir: str, *, plots: bool) -> dict:
     for i in top_rows + base_rows[:1]:
         traces[i] = stage.trace(i)
     trace_s = time.perf_counter() - t_tr
-    settings = stage.rig_settings(best_i, traces[best_i]) if best_i is not None else None
+    settings = _rig_settings(stage, best_i, traces[best_i]) if best_i is not None else None
     if settings is not None:  # (None: the stage has no on-line rig settings, e.g. stage twr)
         metrics = {k: v for k, v in _metrics_of(rows, best_i).items() if v is not None and k.startswith(_METRIC_PREFIXES)}
         _dump_settings(settings, metrics, traces[best_i].get("models"), os.path.join(out_dir, "best.yaml"))
