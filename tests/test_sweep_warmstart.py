@@ -113,7 +113,7 @@ def test_outputs_best_controller_and_init_in_best_yaml(warm, tmp_path):
     s, r = warm
     write_outputs(r, str(tmp_path), plots=False, log=lambda *a: None)
     best = settings.load(tmp_path / "best.yaml")
-    i = next(k for k in range(len(s)) if r.stage.rig_settings(k, r.stage.trace(k))["control"]["n_taps"] == best["control"]["n_taps"]
+    i = next(k for k in range(len(s)) if r.stage.rig_settings(k, r.stage.trace(k)).control.n_taps == best["control"]["n_taps"]
              and s.value(k, "control.init") == best["control"]["init"]
              and (s.value(k, "control.power_normalization") is None) == (best["control"]["power_normalization"] is None))
     assert best["control"]["init"] in ("zeros", "wiener") and best["control"]["init_file"] is None
