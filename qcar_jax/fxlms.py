@@ -635,18 +635,11 @@ def control(
     pn_key = None if pn is None else ("floor_ratio" if "floor_ratio" in pn else "floor")
     pn_static = None if pn is None else (pn["cutoff_hz"], pn["order"], pn_key)
     pn_floor = None if pn is None else pn[pn_key]
-    dt = _concrete(plant.dt)
-    if dt is None or dt.shape != () or not dt > 0:
-        raise ValueError(
-            f"plant.dt must be a concrete sample period > 0 (close over the plant instead of passing it "
-            f"through jit/vmap), got {plant.dt!r}"
-        )
-    dt = float(dt)
     r = reference_signal(jnp.asarray(desired, dtype), reference)
     return _control_impl(
         jnp.asarray(desired, dtype),
         r,
-        tuple(plant[:4]),
+        plant,
         models,
         delay,
         mu,
@@ -656,8 +649,7 @@ def control(
         n_active,
         pn_floor,
         n_taps=n_taps,
-        fs=1.0 / dt,
-        dt=dt,
+        fs=1.0 / plant.dt,
         pn=pn_static,
         dac_delay=int(dac_delay),
         variant=variant,
@@ -673,7 +665,6 @@ def control(
     static_argnames=(
         "n_taps",
         "fs",
-        "dt",
         "pn",
         "dac_delay",
         "variant",
@@ -686,7 +677,7 @@ def control(
 def _control_impl(
     desired,
     r,
-    plant_mats,
+    plant,
     models,
     delay,
     mu,
@@ -698,7 +689,6 @@ def _control_impl(
     *,
     n_taps,
     fs,
-    dt,
     pn,
     dac_delay,
     variant,
@@ -708,7 +698,6 @@ def _control_impl(
     dtype,
 ):
     """The jitted body of :func:`control` (one compile per static configuration and shape)."""
-    plant = StateSpace(*plant_mats, dt)
     power_normalization = (
         None if pn is None else {pn[2]: pn_floor, "cutoff_hz": pn[0], "order": pn[1]}
     )

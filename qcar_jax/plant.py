@@ -17,11 +17,13 @@ with float64.
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
+import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from qcar_jax.types import FeedThrough, InputMatrix, OutputMatrix, StateMatrix
 
 G = 9.80665  # m/s² per G
 LB_KG = 0.45359237  # kg per lb (mass)
@@ -156,18 +158,54 @@ class QuarterCarParams:
         return {f.name: float(getattr(self, f.name)) for f in dataclasses.fields(self)}
 
 
-class StateSpace(NamedTuple):
+@functools.partial(jax.tree_util.register_dataclass, data_fields=["A", "B", "C", "D"], meta_fields=["dt"])
+@dataclasses.dataclass(frozen=True)
+class StateSpace:
     """x' = A x + B u (continuous) or x[k+1] = A x[k] + B u[k] (discrete); y = C x + D u.
 
     Shapes: A ``(n_states, n_states)``, B ``(n_states, 1)``, C ``(2, n_states)``,
     D ``(2, 1)``. ``dt`` is the sample period in s, or ``None`` for continuous time.
+
+    A JAX pytree whose leaves are the matrices; ``dt`` is static metadata (as python-control
+    and equinox keep it): it is a Python float, part of the tree structure, so a jitted
+    function compiles per sample period and a ``vmap`` over plants batches the matrices of
+    plants that share one ``dt``. It indexes, slices and unpacks as the tuple
+    ``(A, B, C, D, dt)`` (``ss[:4]`` are the matrices, also :attr:`matrices`);
+    ``ss._replace(A=...)`` returns a copy with fields changed.
     """
 
-    A: jax.Array
-    B: jax.Array
-    C: jax.Array
-    D: jax.Array
+    A: StateMatrix
+    B: InputMatrix
+    C: OutputMatrix
+    D: FeedThrough
     dt: float | None = None
+
+    def __post_init__(self):
+        if self.dt is not None:
+            dt = _concrete(self.dt)
+            if dt is None or dt.shape != () or not (np.isfinite(dt) and dt > 0):
+                raise ValueError(
+                    "dt must be None (continuous time) or a concrete sample period > 0 s "
+                    f"(static: not a traced value), got {self.dt!r}"
+                )
+            object.__setattr__(self, "dt", float(dt))
+
+    @property
+    def matrices(self) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+        """``(A, B, C, D)``."""
+        return (self.A, self.B, self.C, self.D)
+
+    def _replace(self, **changes) -> "StateSpace":
+        return dataclasses.replace(self, **changes)
+
+    def __iter__(self):
+        return iter((self.A, self.B, self.C, self.D, self.dt))
+
+    def __len__(self) -> int:
+        return 5
+
+    def __getitem__(self, index):
+        return (self.A, self.B, self.C, self.D, self.dt)[index]
 
 
 def continuous_ss(params: QuarterCarParams) -> StateSpace:
