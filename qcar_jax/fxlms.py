@@ -46,9 +46,10 @@ Unit-free steps (:mod:`qcar_jax.spec.stepsize`): ``μ_i = μ_n,i / (N · P_f,i)`
 square of f_i (``filtered_reference_power``); with power normalisation
 ``μ_i = μ_n,i · P̄_i / (N · P_f,i)``, so that μ_i/max(P, p_min) is unit-free too.
 
-Pieces for sweeps (vmap over μ, leakage, delay, n_active, seeds): :func:`prepare` (the
-per-sample inputs), :func:`make_params`, :func:`init`, :func:`step` and :func:`run` (state in
-→ state out). ``n_taps``, ``dac_delay``, ``variant``, ``mu_schedule`` and ``prewhiten_order``
+Pieces for sweeps (vmap over μ, leakage, delay, n_active, seeds): :func:`setup` gives one
+run's inputs, parameters and initial state (:func:`prepare` the per-sample inputs,
+:func:`make_params`, :func:`init`), :func:`step` and :func:`run` advance it (state in → state
+out), :meth:`FxLMSResult.from_run` reports it; :func:`control` is the three in one jitted call. ``n_taps``, ``dac_delay``, ``variant``, ``mu_schedule`` and ``prewhiten_order``
 are static; ``delay``, ``mu``, ``leakage``, ``drive_limit``, ``n_active`` may be traced.
 """
 
@@ -74,6 +75,7 @@ from qcar_jax.lms import (
     tap_mask,
 )
 from qcar_jax.plant import StateSpace
+from qcar_jax.types import Models, PathPair, PathSignals, Weights
 
 __all__ = [
     "VARIANTS",
@@ -87,6 +89,8 @@ __all__ = [
     "delayed",
     "whitening_filter",
     "prepare",
+    "setup",
+    "FxLMSSetup",
     "make_params",
     "init",
     "step",
@@ -450,6 +454,24 @@ class FxLMSResult(NamedTuple):
     mu_normalized: jax.Array
     filtered_reference_power: jax.Array
 
+    @classmethod
+    def from_run(cls, s: FxLMSSetup, final: FxLMSState, out: FxLMSStepOutput) -> FxLMSResult:
+        """The result of running :func:`setup`'s ``s`` to ``final`` with per-sample ``out``;
+        ``mu_normalized`` is the raw step turned back into μ_n (:mod:`qcar_jax.spec.stepsize`)."""
+        return cls(
+            weights=final.weights,
+            error=out.error,
+            drive=out.drive,
+            response=out.response,
+            reference=s.inputs.reference,
+            filtered_reference=s.filtered_reference,
+            mu=s.params.mu,
+            mu_normalized=stepsize.normalized_step(
+                s.params.mu, s.state.weights.shape[0], s.filtered_reference_power, s.desired_power
+            ),
+            filtered_reference_power=s.filtered_reference_power,
+        )
+
     @property
     def diverged(self):
         """``(2,)`` divergence flags (:func:`qcar_jax.metrics.diverged` against the delayed
@@ -497,22 +519,11 @@ def desired_power(desired):
 
 
 def _validate(
-    desired,
-    plant,
-    models,
-    n_taps,
-    delay,
-    mu,
-    reference,
-    leakage,
-    power_normalization,
-    drive_limit,
-    dac_delay,
-    variant,
-    w0,
-    mu_schedule,
-    n_active,
+    desired, plant, models, n_taps, delay, mu, *, reference, leakage, power_normalization,
+    drive_limit, dac_delay, variant, w0, n_active, mu_name="mu",
 ):
+    """Check the arguments of a control run (values only where they are concrete; a traced
+    value passes). Returns ``n_taps`` as an int; raises ValueError naming the argument."""
     n_taps = check_n_taps(n_taps)
     d = jnp.asarray(desired)
     if d.ndim != 2 or d.shape[1] != 2:
@@ -537,14 +548,14 @@ def _validate(
         raise ValueError(f"delay must be an integer number of samples >= 0, got {delay!r}")
     if jnp.ndim(mu) not in (0, 1) or (jnp.ndim(mu) == 1 and jnp.shape(mu) != (2,)):
         raise ValueError(
-            f"mu must have shape (2,) [sprung, unsprung] (or be a scalar), got shape {jnp.shape(mu)}"
+            f"{mu_name} must have shape (2,) [sprung, unsprung] (or be a scalar), got shape {jnp.shape(mu)}"
         )
     mu_c = _concrete(mu)
     if mu_c is not None and not (
         np.all(mu_c >= 0) and np.any(mu_c > 0) and np.all(np.isfinite(mu_c))
     ):
         raise ValueError(
-            f"mu must be finite, >= 0 per path and > 0 for at least one path, got {mu!r}"
+            f"{mu_name} must be finite, >= 0 per path and > 0 for at least one path, got {mu!r}"
         )
     check_nonnegative("leakage", leakage)
     if drive_limit is not None:
@@ -560,23 +571,111 @@ def _validate(
         _check_power_normalization(power_normalization)
     if w0 is not None and jnp.shape(w0) != (n_taps,):
         raise ValueError(f"w0 must have shape ({n_taps},), got {jnp.shape(w0)}")
-    if mu_schedule is not None and not callable(mu_schedule):
-        raise ValueError(
-            f"mu_schedule must be None or a callable k -> multiplier, got {mu_schedule!r}"
-        )
     if n_active is not None:
         check_n_active(n_active, n_taps)
     reference_signal(d, reference)  # raises ValueError naming reference when malformed
     return n_taps
 
 
-def control(
-    desired,
+def _check_schedule(mu_schedule):
+    if mu_schedule is not None and not callable(mu_schedule):
+        raise ValueError(
+            f"mu_schedule must be None or a callable k -> multiplier, got {mu_schedule!r}"
+        )
+
+
+class FxLMSSetup(NamedTuple):
+    """Everything one control run needs, from :func:`setup`.
+
+    ``inputs`` (:class:`FxLMSInputs`), ``params`` (:class:`FxLMSParams`) and ``state``
+    (:class:`FxLMSState` at k = 0) go to :func:`run` (or to :func:`step` in a loop of one's
+    own); ``filtered_reference (n, 2)`` f_i, ``filtered_reference_power (2,)`` P_f,i = mean(f_i²)
+    and ``desired_power`` P̄_i ``(2,)`` (None without power normalisation) are what
+    :meth:`FxLMSResult.from_run` reports the steps against.
+    """
+
+    inputs: FxLMSInputs
+    params: FxLMSParams
+    state: FxLMSState
+    filtered_reference: PathSignals
+    filtered_reference_power: PathPair
+    desired_power: PathPair | None
+
+
+def setup(
+    desired: PathSignals,
     plant: StateSpace,
-    models,
+    models: Models,
     n_taps: int,
     delay,
-    mu,
+    mu: PathPair | None = None,
+    *,
+    mu_normalized: PathPair | None = None,
+    reference="unsprung",
+    leakage=0.0,
+    power_normalization=None,
+    drive_limit=None,
+    dac_delay: int = 0,
+    variant: str = "fxlms",
+    w0: Weights | None = None,
+    n_active=None,
+    prewhiten_order: int = 16,
+    prewhiten_loading: float = 1e-3,
+    fs: float | None = None,
+    dtype=None,
+) -> FxLMSSetup:
+    """The inputs, parameters and initial state of one control run (no adaptation yet).
+
+    Arguments as :func:`control`, and:
+      mu / mu_normalized: exactly one — the raw steps ``(2,)``, or unit-free steps μ_n
+        ``(2,)`` turned into raw ones against this run's filtered-reference power (and, with
+        power normalisation, the desired power) by :func:`qcar_jax.spec.stepsize.raw_step`.
+      fs: sample rate [Hz] of the power envelope (default ``1 / plant.dt``).
+      dtype: of every array (default: float32 unless ``desired`` or ``models`` is float64).
+
+    ``w0`` is masked to the first ``n_active`` taps. Concrete arguments are checked (a
+    ValueError names the bad one); traced ones pass, so this works inside jit / vmap / grad.
+    Returns :class:`FxLMSSetup`.
+    """
+    if (mu is None) == (mu_normalized is None):
+        raise ValueError("give exactly one of mu (raw steps) or mu_normalized (unit-free steps)")
+    n_taps = _validate(
+        desired, plant, models, n_taps, delay, mu_normalized if mu is None else mu,
+        reference=reference, leakage=leakage, power_normalization=power_normalization,
+        drive_limit=drive_limit, dac_delay=dac_delay, variant=variant, w0=w0, n_active=n_active,
+        mu_name="mu" if mu_normalized is None else "mu_normalized",
+    )
+    dtype = dtype or float_dtype(desired, models)
+    desired = jnp.asarray(desired, dtype)
+    pn = None if power_normalization is None else _check_power_normalization(power_normalization)
+    inputs, f, wh = prepare(
+        desired, models, delay, reference=reference, power_normalization=pn, variant=variant,
+        fs=1.0 / plant.dt if fs is None else fs, prewhiten_order=int(prewhiten_order),
+        prewhiten_loading=float(prewhiten_loading), dtype=dtype,
+    )
+    f_power = jnp.mean(f**2, axis=0)
+    p_bar = None if pn is None else desired_power(desired)
+    if mu is None:
+        mu = stepsize.raw_step(jnp.asarray(mu_normalized, dtype), n_taps, f_power, p_bar)
+    params = make_params(
+        plant, models, mu, n_taps, leakage=leakage, drive_limit=drive_limit, n_active=n_active,
+        whitening=wh, dtype=dtype,
+    )
+    state = init(
+        n_taps, plant, models, dac_delay=int(dac_delay), whitening_len=wh.shape[1], w0=w0, dtype=dtype
+    )
+    if w0 is not None:
+        state = state._replace(weights=state.weights * params.mask)
+    return FxLMSSetup(inputs, params, state, f, f_power, p_bar)
+
+
+def control(
+    desired: PathSignals,
+    plant: StateSpace,
+    models: Models,
+    n_taps: int,
+    delay,
+    mu: PathPair,
     *,
     reference="unsprung",
     leakage=0.0,
@@ -584,13 +683,14 @@ def control(
     drive_limit=None,
     dac_delay: int = 0,
     variant: str = "fxlms",
-    w0=None,
+    w0: Weights | None = None,
     mu_schedule: Callable | None = None,
     n_active=None,
     prewhiten_order: int = 16,
     prewhiten_loading: float = 1e-3,
 ) -> FxLMSResult:
-    """Adaptive inverse control of ``plant`` to reproduce ``desired`` (eq 23 and variants).
+    """Adaptive inverse control of ``plant`` to reproduce ``desired`` (eq 23 and variants):
+    :func:`setup`, then :func:`run`, in one jitted call.
 
     Args:
       desired: ``(n, 2)`` [sprung, unsprung] desired accelerations, G.
@@ -614,43 +714,22 @@ def control(
     Returns :class:`FxLMSResult`; divergence is flagged by ``result.diverged``, never raised.
     """
     n_taps = _validate(
-        desired,
-        plant,
-        models,
-        n_taps,
-        delay,
-        mu,
-        reference,
-        leakage,
-        power_normalization,
-        drive_limit,
-        dac_delay,
-        variant,
-        w0,
-        mu_schedule,
-        n_active,
+        desired, plant, models, n_taps, delay, mu, reference=reference, leakage=leakage,
+        power_normalization=power_normalization, drive_limit=drive_limit, dac_delay=dac_delay,
+        variant=variant, w0=w0, n_active=n_active,
     )
+    _check_schedule(mu_schedule)
     dtype = float_dtype(desired, models)
+    desired = jnp.asarray(desired, dtype)
     pn = None if power_normalization is None else _check_power_normalization(power_normalization)
     pn_key = None if pn is None else ("floor_ratio" if "floor_ratio" in pn else "floor")
-    pn_static = None if pn is None else (pn["cutoff_hz"], pn["order"], pn_key)
-    pn_floor = None if pn is None else pn[pn_key]
-    r = reference_signal(jnp.asarray(desired, dtype), reference)
     return _control_impl(
-        jnp.asarray(desired, dtype),
-        r,
-        plant,
-        models,
-        delay,
-        mu,
-        leakage,
-        drive_limit,
-        w0,
-        n_active,
-        pn_floor,
+        desired,
+        reference_signal(desired, reference),  # a string is no jit argument: pass r itself
+        plant, models, delay, mu, leakage, drive_limit, w0, n_active,
+        None if pn is None else pn[pn_key],
         n_taps=n_taps,
-        fs=1.0 / plant.dt,
-        pn=pn_static,
+        pn=None if pn is None else (pn["cutoff_hz"], pn["order"], pn_key),
         dac_delay=int(dac_delay),
         variant=variant,
         mu_schedule=mu_schedule,
@@ -663,84 +742,21 @@ def control(
 @functools.partial(
     jax.jit,
     static_argnames=(
-        "n_taps",
-        "fs",
-        "pn",
-        "dac_delay",
-        "variant",
-        "mu_schedule",
-        "prewhiten_order",
-        "prewhiten_loading",
-        "dtype",
+        "n_taps", "pn", "dac_delay", "variant", "mu_schedule", "prewhiten_order",
+        "prewhiten_loading", "dtype",
     ),
 )
 def _control_impl(
-    desired,
-    r,
-    plant,
-    models,
-    delay,
-    mu,
-    leakage,
-    drive_limit,
-    w0,
-    n_active,
-    pn_floor,
-    *,
-    n_taps,
-    fs,
-    pn,
-    dac_delay,
-    variant,
-    mu_schedule,
-    prewhiten_order,
-    prewhiten_loading,
-    dtype,
+    desired, r, plant, models, delay, mu, leakage, drive_limit, w0, n_active, pn_floor, *,
+    n_taps, pn, dac_delay, variant, mu_schedule, prewhiten_order, prewhiten_loading, dtype,
 ):
-    """The jitted body of :func:`control` (one compile per static configuration and shape)."""
-    power_normalization = (
-        None if pn is None else {pn[2]: pn_floor, "cutoff_hz": pn[0], "order": pn[1]}
+    """The jitted body of :func:`control` (one compile per static configuration and shape);
+    ``pn`` the static part of the power normalisation ``(cutoff_hz, order, floor key)``."""
+    s = setup(
+        desired, plant, models, n_taps, delay, mu, reference=r, leakage=leakage,
+        power_normalization=None if pn is None else {pn[2]: pn_floor, "cutoff_hz": pn[0], "order": pn[1]},
+        drive_limit=drive_limit, dac_delay=dac_delay, variant=variant, w0=w0, n_active=n_active,
+        prewhiten_order=prewhiten_order, prewhiten_loading=prewhiten_loading, dtype=dtype,
     )
-    inputs, f, wh = prepare(
-        desired,
-        models,
-        delay,
-        reference=r,
-        power_normalization=power_normalization,
-        variant=variant,
-        fs=fs,
-        prewhiten_order=prewhiten_order,
-        prewhiten_loading=prewhiten_loading,
-        dtype=dtype,
-    )
-    params = make_params(
-        plant,
-        models,
-        mu,
-        n_taps,
-        leakage=leakage,
-        drive_limit=drive_limit,
-        n_active=n_active,
-        whitening=wh,
-        dtype=dtype,
-    )
-    state = init(
-        n_taps, plant, models, dac_delay=dac_delay, whitening_len=wh.shape[1], w0=w0, dtype=dtype
-    )
-    if w0 is not None:
-        state = state._replace(weights=state.weights * params.mask)
-    final, out = run(state, inputs, params, variant=variant, mu_schedule=mu_schedule)
-    power = jnp.mean(f**2, axis=0)
-    return FxLMSResult(
-        weights=final.weights,
-        error=out.error,
-        drive=out.drive,
-        response=out.response,
-        reference=inputs.reference,
-        filtered_reference=f,
-        mu=params.mu,
-        mu_normalized=stepsize.normalized_step(
-            params.mu, n_taps, power, None if pn is None else desired_power(desired)
-        ),
-        filtered_reference_power=power,
-    )
+    final, out = run(s.state, s.inputs, s.params, variant=variant, mu_schedule=mu_schedule)
+    return FxLMSResult.from_run(s, final, out)

@@ -229,6 +229,47 @@ def test_block_by_block_equals_one_shot(rig):
     np.testing.assert_allclose(np.concatenate([o1.error, o2.error]), o_full.error, atol=1e-15)
 
 
+def test_setup_then_run_equals_control(rig):
+    """fxlms.setup → run → FxLMSResult.from_run is what control returns (control jits the same
+    pieces), with every option that setup handles: w0 masked to n_active, power
+    normalisation, leakage, the modified variant's drive history, a DAC delay."""
+    d, ss, mdl, N = rig["desired"], rig["dss"], rig["models"], rig["N"]
+    kw = dict(leakage=0.1, power_normalization={"floor_ratio": 0.2}, variant="modified", dac_delay=1,
+              w0=np.full(N, 1e-3), n_active=20, drive_limit=0.5)
+    s = fxlms.setup(d, ss, mdl, N, 5, rig["mu"], **kw)
+    np.testing.assert_array_equal(np.asarray(s.state.weights[20:]), 0.0)
+    np.testing.assert_array_equal(np.asarray(s.state.weights[:20]), 1e-3)
+    final, out = fxlms.run(s.state, s.inputs, s.params, variant="modified")
+    got = fxlms.FxLMSResult.from_run(s, final, out)
+    want = fxlms.control(d, ss, mdl, N, 5, rig["mu"], **kw)
+    for name, a, b in zip(want._fields, got, want):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-15, err_msg=name)
+
+
+@pytest.mark.parametrize("pn", [None, {"floor": 1e-3}])
+def test_setup_turns_mu_normalized_into_raw_steps_by_hand(rig, pn):
+    """μ_n given to setup reaches the raw step μ_n·[P̄]/(N·P_f) with P_f = mean((P̂_i ∗ r)²)
+    and P̄ = mean(d_i²) computed here in numpy, and is reported back as μ_n."""
+    d, ss, mdl, N = rig["desired"], rig["dss"], rig["models"], rig["N"]
+    n = d.shape[0]
+    f = np.stack([np.convolve(d[:, 1], mdl[i])[:n] for i in range(2)], axis=1)
+    pf = np.mean(f**2, axis=0)
+    mu_n = np.array([0.02, 0.1])
+    want = mu_n / (N * pf) if pn is None else mu_n * np.mean(d**2, axis=0) / (N * pf)
+    s = fxlms.setup(d, ss, mdl, N, 5, mu_normalized=mu_n, power_normalization=pn)
+    np.testing.assert_allclose(s.params.mu, want, rtol=1e-12)
+    np.testing.assert_allclose(s.filtered_reference_power, pf, rtol=1e-12)
+    assert (s.desired_power is None) == (pn is None)
+    final, out = fxlms.run(s.state, s.inputs, s.params)
+    np.testing.assert_allclose(fxlms.FxLMSResult.from_run(s, final, out).mu_normalized, mu_n, rtol=1e-12)
+    with pytest.raises(ValueError, match="exactly one of mu"):
+        fxlms.setup(d, ss, mdl, N, 5, want, mu_normalized=mu_n)
+    with pytest.raises(ValueError, match="exactly one of mu"):
+        fxlms.setup(d, ss, mdl, N, 5)
+    with pytest.raises(ValueError, match="mu_normalized"):
+        fxlms.setup(d, ss, mdl, N, 5, mu_normalized=np.array([-1.0, 1.0]))
+
+
 def test_reference_options(rig):
     d = rig["desired"]
     np.testing.assert_array_equal(fxlms.reference_signal(d), d[:, 1])

@@ -164,10 +164,9 @@ def fxlms_adapt(rig: Rig, desired, models, n_taps: int, delay: int, mu, *, t0: f
     dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
     d = jnp.asarray(desired, dtype)
     m = jnp.asarray(models, dtype)
-    inputs, _, wh = fxlms.prepare(d, m, delay, reference=reference, power_normalization=power_normalization,
-                                  variant=variant, fs=rig.fs, dtype=dtype)
-    params = fxlms.make_params(rig.plant0, m, mu, n_taps, leakage=leakage, drive_limit=drive_limit, whitening=wh, dtype=dtype)
-    state = fxlms.init(n_taps, rig.plant0, m, whitening_len=wh.shape[1], w0=w0, dtype=dtype)
+    inputs, params, state, *_ = fxlms.setup(d, rig.plant0, m, n_taps, delay, mu, reference=reference, leakage=leakage,
+                                            power_normalization=power_normalization, drive_limit=drive_limit,
+                                            variant=variant, w0=w0, fs=rig.fs, dtype=dtype)
     n = d.shape[0]
     blk = max(1, int(round(block_s * rig.fs)))
     errs, resp = [], []

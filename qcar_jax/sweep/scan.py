@@ -31,7 +31,6 @@ __all__ = [
     "FxGroups",
     "IdConfigs",
     "IdGroups",
-    "fx_init",
     "fx_segment",
     "id_init",
     "id_segment",
@@ -145,20 +144,6 @@ class FxConfigs(NamedTuple):
     delay: jax.Array
     floor: jax.Array
     params: fxlms.FxLMSParams
-
-
-def fx_init(n_configs: int, n_taps: int, n_states: int, l_id: int, dac_delay: int, whitening_len: int, dtype) -> fxlms.FxLMSState:
-    s = fxlms.FxLMSState(
-        weights=jnp.zeros((n_taps,), dtype),
-        ref_taps=jnp.zeros((n_taps,), dtype),
-        reg_taps=jnp.zeros((2, n_taps), dtype),
-        plant_state=jnp.zeros((n_states,), dtype),
-        dac_line=jnp.zeros((dac_delay,), dtype),
-        drive_taps=jnp.zeros((l_id,), dtype),
-        resid_taps=jnp.zeros((2, whitening_len), dtype),
-        k=jnp.zeros((), jnp.int32),
-    )
-    return jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (n_configs,) + a.shape), s)
 
 
 @functools.partial(jax.jit, static_argnames=("m", "T", "pad", "variant", "accumulate"))

@@ -842,25 +842,23 @@ class ControlStage(_StageBase):
             # zero-padded: the padding states start at zero and stay there
             ns = max(sig[local[g]]["mats"][0].shape[0] for g in self.gid[jobs])
             A = np.zeros((C, ns, ns))
-            B = np.zeros((C, ns))
+            B = np.zeros((C, ns, 1))
             Cm = np.zeros((C, 2, ns))
-            D = np.zeros((C, 2))
+            D = np.zeros((C, 2, 1))
             for c, g in enumerate(self.gid[jobs]):
                 s = sig[local[g]]
                 models[c, :, : s["models"].shape[1]] = s["models"]
                 wh[c, :, : s["whitening"].shape[1]] = np.asarray(s["whitening"], float)
                 a_, b_, c_, d_ = s["mats"]
                 k = a_.shape[0]
-                A[c, :k, :k], B[c, :k], Cm[c, :, :k], D[c] = a_, b_[:, 0], c_, d_[:, 0]
-            params = fxlms.FxLMSParams(
-                mu=jnp.asarray(mu, dtype),
-                leakage=jnp.asarray([j.leakage for j in jl], dtype),
-                drive_limit=jnp.asarray([j.drive_limit for j in jl], dtype),
-                mask=jnp.asarray(np.arange(L)[None, :] < np.array([j.n_taps for j in jl])[:, None], dtype),
-                models=jnp.asarray(models, dtype),
-                A=jnp.asarray(A, dtype), B=jnp.asarray(B, dtype), C=jnp.asarray(Cm, dtype), D=jnp.asarray(D, dtype),
-                whitening=jnp.asarray(wh, dtype),
-            )
+                A[c, :k, :k], B[c, :k], Cm[c, :, :k], D[c] = a_, b_, c_, d_
+            # the per-run pieces of fxlms.setup, one per configuration (the signals are the
+            # groups': their delay and power scaling are applied block by block in scan.fx_segment)
+            plants = signals_np.state_space((A, B, Cm, D), self.fs)
+            n_active = np.array([j.n_taps for j in jl])
+            params = jax.vmap(lambda p, m, mu_c, lk, lim, na, w: fxlms.make_params(
+                p, m, mu_c, L, leakage=lk, drive_limit=lim, n_active=na, whitening=w, dtype=dtype))(
+                plants, models, mu, np.array([j.leakage for j in jl]), np.array([j.drive_limit for j in jl]), n_active, wh)
             sched_rows = sorted(set(self.sched_idx[jobs].tolist()))
             table = schedule_table([self.scheds.values[s] for s in sched_rows], n, self.fs, dtype)
             srow = {s: i for i, s in enumerate(sched_rows)}
@@ -884,7 +882,7 @@ class ControlStage(_StageBase):
                 )
             else:
                 T, S = scan.plan_blocks(n, acc.window, self.engine["block"], int(self.engine["segment_s"] * self.fs))
-                state = scan.fx_init(C, L, ns, l_id, dac, wh_len, dtype)
+                state = jax.vmap(lambda p, m: fxlms.init(L, p, m, dac_delay=dac, whitening_len=wh_len, dtype=dtype))(plants, models)
                 if any(j.init != "zeros" for j in jl):
                     W0 = np.zeros((C, L))
                     for c, j in enumerate(jobs):

@@ -40,7 +40,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from qcar_jax import fxlms, lms, plant
-from qcar_jax.spec import stepsize
 
 METRICS = ("final_window", "time_weighted")
 
@@ -207,24 +206,17 @@ def control_run(hyper, desired, dss: plant.StateSpace, models, *, n_taps: int, d
     Returns ``(error (n, 2), desired_delayed (n, 2), drive (n,), filtered_reference_power (2,))``.
     """
     dtype = lms.float_dtype(desired, models, hyper["log_mu_n"])
-    desired = jnp.asarray(desired, dtype)
-    models = jnp.asarray(models, dtype)
     ref = jnp.asarray(hyper.get("reference", jnp.array([0.0, 1.0])), dtype)
     pn = None
     if "log_power_floor" in hyper:
         pn = {"floor": jnp.exp(jnp.asarray(hyper["log_power_floor"], dtype)), "cutoff_hz": power_cutoff_hz,
               "order": power_order}
-    inputs, f, wh = fxlms.prepare(desired, models, delay, reference=ref, power_normalization=pn, variant=variant,
-                                  fs=fs, dtype=dtype)
-    p_f = jnp.mean(f**2, axis=0)
-    mu = stepsize.raw_step(jnp.exp(jnp.asarray(hyper["log_mu_n"], dtype)), n_taps, p_f,
-                           None if pn is None else fxlms.desired_power(desired))
-    params = fxlms.make_params(dss, models, mu, n_taps, leakage=jnp.asarray(hyper.get("leakage", 0.0), dtype),
-                               drive_limit=drive_limit, whitening=wh, dtype=dtype)
-    state = fxlms.init(n_taps, dss, models, dac_delay=dac_delay, whitening_len=wh.shape[1], dtype=dtype)
-    _, out = chunked_run(lambda s, inp: fxlms.run(s, inp, params, variant=variant, mu_schedule=mu_schedule),
-                         state, inputs, chunk)
-    return out.error, inputs.desired_delayed, out.drive, p_f
+    s = fxlms.setup(desired, dss, models, n_taps, delay, mu_normalized=jnp.exp(jnp.asarray(hyper["log_mu_n"], dtype)),
+                    reference=ref, leakage=hyper.get("leakage", 0.0), power_normalization=pn, drive_limit=drive_limit,
+                    dac_delay=dac_delay, variant=variant, fs=fs, dtype=dtype)
+    _, out = chunked_run(lambda st, inp: fxlms.run(st, inp, s.params, variant=variant, mu_schedule=mu_schedule),
+                         s.state, s.inputs, chunk)
+    return out.error, s.inputs.desired_delayed, out.drive, s.filtered_reference_power
 
 
 def control_metric(hyper, desired, dss, models, *, n_taps: int, delay: int, fs: float, metric: str = "final_window",
