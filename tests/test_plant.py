@@ -173,6 +173,36 @@ def test_vmap_over_inputs_equals_loop(thesis):
         np.testing.assert_allclose(yb[i], plant.simulate(d, U[i]), rtol=1e-12, atol=1e-13)
 
 
+def test_dt_is_static_metadata_not_a_leaf(thesis):
+    """dt travels in the tree structure (python-control / equinox style): the leaves are the
+    four matrices, jit sees dt as a Python float, a traced dt is refused, and a vmap over a
+    batch of plants (stacked matrices, one dt) equals the loop over them."""
+    d = plant.discretize(plant.continuous_ss(thesis), 1000.0, "tustin")
+    assert isinstance(d.dt, float) and d.dt == 1e-3
+    leaves, tree = jax.tree_util.tree_flatten(d)
+    assert len(leaves) == 4
+    assert jax.tree_util.tree_unflatten(tree, leaves).dt == 1e-3
+    seen = []
+    jax.jit(lambda ss: seen.append(type(ss.dt)) or ss.A)(d)
+    assert seen == [float]
+    with pytest.raises(ValueError, match="dt"):
+        jax.jit(lambda dt: StateSpace(d.A, d.B, d.C, d.D, dt).A)(1e-3)
+    with pytest.raises(ValueError, match="dt"):
+        StateSpace(d.A, d.B, d.C, d.D, -1.0)
+    # the tuple view the NamedTuple had: unpacking, slicing, _replace
+    A, B, C, D, dt = d
+    assert dt == d.dt and d[:4][0] is d.A and len(d) == 5
+    assert d._replace(dt=2e-3).dt == 2e-3 and d._replace(dt=2e-3).A is d.A
+    ks = np.array([0.8, 1.3]) * thesis.k_s
+    plants = [plant.discretize(plant.continuous_ss(thesis.replace(k_s=float(k))), 1000.0, "tustin") for k in ks]
+    batch = jax.tree_util.tree_map(lambda *m: jnp.stack(m), *plants)
+    assert batch.dt == 1e-3 and batch.A.shape == (2, 4, 4)
+    u = jnp.asarray(np.random.default_rng(7).standard_normal(300))
+    yb = jax.vmap(lambda ss: plant.simulate(ss, u))(batch)
+    for i, p in enumerate(plants):
+        np.testing.assert_allclose(yb[i], plant.simulate(p, u), rtol=1e-12, atol=1e-14)
+
+
 def test_grad_wrt_k_s_matches_finite_difference(thesis):
     u = jnp.asarray(np.random.default_rng(6).standard_normal(800) * 0.1)
 
