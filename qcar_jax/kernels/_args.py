@@ -31,6 +31,29 @@ def check_int(name: str, value, lo: int) -> int:
     return int(value)
 
 
+def check_sweep_options(n_taps, block, sub, accumulate, acc0) -> tuple[int, int, int]:
+    """The options both sweep kernels take: ``n_taps``, ``block``, ``sub`` as ints ≥ 1, and an
+    ``accumulate`` callable that comes with its ``acc0``."""
+    n_taps, block, sub = check_int("n_taps", n_taps, 1), check_int("block", block, 1), check_int("sub", sub, 1)
+    if accumulate is not None and not callable(accumulate):
+        raise ValueError(
+            f"accumulate must be None or a callable (acc, k0, error_block, aux) -> acc, got {accumulate!r}"
+        )
+    if accumulate is not None and acc0 is None:
+        raise ValueError("acc0 (the initial accumulator) is required when accumulate is given")
+    return n_taps, block, sub
+
+
+def check_w0(w0, n_configs: int, n_taps: int) -> None:
+    if w0 is not None and jnp.shape(w0) != (n_configs, n_taps):
+        raise ValueError(f"w0 must have shape ({n_configs}, {n_taps}), got {jnp.shape(w0)}")
+
+
+def returned(W, acc, info: KernelInfo, return_info: bool):
+    """A kernel's answer: ``(W, acc)``, plus ``info`` when ``return_info``."""
+    return (W, acc, info) if return_info else (W, acc)
+
+
 def check_signal(name: str, x, shape_desc: str, ndim: int, width: int | None = None):
     x = jnp.asarray(x)
     if x.ndim != ndim or (width is not None and x.shape[1] != width) or x.shape[0] < 1:
@@ -86,6 +109,15 @@ class Plan(NamedTuple):
     perm: np.ndarray | None
     inv: np.ndarray | None
     n_active: jax.Array | None
+
+
+    def static(self) -> dict:
+        """The plan as the kernel cores' static arguments ``groups``, ``perm``, ``inv``."""
+        return {
+            "groups": self.groups,
+            "perm": None if self.perm is None else Static(self.perm),
+            "inv": None if self.inv is None else Static(self.inv),
+        }
 
 
 def plan(n_active, n_configs: int, n_taps: int) -> Plan:

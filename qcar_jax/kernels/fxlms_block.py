@@ -172,9 +172,7 @@ def fxlms_sweep(
       ``(C, n, 2)`` — plus ``KernelInfo`` when ``return_info``. Divergence is contained per
       configuration as in :func:`~qcar_jax.kernels.lms_sweep`.
     """
-    n_taps = _args.check_int("n_taps", n_taps, 1)
-    block = _args.check_int("block", block, 1)
-    sub = _args.check_int("sub", sub, 1)
+    n_taps, block, sub = _args.check_sweep_options(n_taps, block, sub, accumulate, acc0)
     reference = _args.check_signal("reference", reference, "(n,)", 1)
     desired = _args.check_signal("desired", desired, "(n, 2) [sprung, unsprung]", 2, 2)
     if reference.shape[0] != desired.shape[0]:
@@ -212,15 +210,8 @@ def fxlms_sweep(
         dlc.dtype.kind not in "iuf" or not (dlc >= 0).all() or not (dlc == dlc.round()).all()
     ):
         raise ValueError(f"delay must be integers >= 0 (samples), got {delay!r}")
-    if accumulate is not None and not callable(accumulate):
-        raise ValueError(
-            f"accumulate must be None or a callable (acc, k0, error_block, aux) -> acc, got {accumulate!r}"
-        )
-    if accumulate is not None and acc0 is None:
-        raise ValueError("acc0 (the initial accumulator) is required when accumulate is given")
     dtype = jnp.promote_types(jnp.result_type(reference, desired, models, mu), jnp.float32)
-    if w0 is not None and jnp.shape(w0) != (C, n_taps):
-        raise ValueError(f"w0 must have shape ({C}, {n_taps}), got {jnp.shape(w0)}")
+    _args.check_w0(w0, C, n_taps)
     devs = _devices.resolve(
         devices, C, reference, desired, models, mu, delay, leakage, n_active, w0, plant[:4],
         acc0=acc0 if accumulate is not None else None,
@@ -242,8 +233,7 @@ def fxlms_sweep(
                 **_devices.part_kwargs(sl, dev, leakage=leakage, n_active=n_active, acc0=acc0, w0=w0),
             )
 
-        W, acc, info = _devices.run_split(part, devs, C)
-        return (W, acc, info) if return_info else (W, acc)
+        return _args.returned(*_devices.run_split(part, devs, C), return_info)
     pl = _args.plan(n_active, C, n_taps)
     shared_delay = dlc is not None and bool(np.all(np.asarray(dlc) == np.asarray(dlc).flat[0]))
     mu = mu.astype(dtype)
@@ -266,11 +256,9 @@ def fxlms_sweep(
         pl.n_active,
         acc0,
         n_taps=n_taps,
-        groups=pl.groups,
-        perm=None if pl.perm is None else _args.Static(pl.perm),
-        inv=None if pl.inv is None else _args.Static(pl.inv),
         block=block,
         sub=sub,
         accumulate=accumulate,
+        **pl.static(),
     )
-    return (W, acc, info) if return_info else (W, acc)
+    return _args.returned(W, acc, info, return_info)

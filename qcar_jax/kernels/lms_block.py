@@ -129,9 +129,7 @@ def lms_sweep(
       frozen at the last finite block start, and its errors/outputs are NaN from the first
       non-finite sample on; other configurations are unaffected.
     """
-    n_taps = _args.check_int("n_taps", n_taps, 1)
-    block = _args.check_int("block", block, 1)
-    sub = _args.check_int("sub", sub, 1)
+    n_taps, block, sub = _args.check_sweep_options(n_taps, block, sub, accumulate, acc0)
     x = _args.check_signal("x", x, "(n,)", 1)
     d = _args.check_signal("d", d, "(n,)", 1)
     if x.shape[0] != d.shape[0]:
@@ -142,16 +140,9 @@ def lms_sweep(
     _args.check_nonneg("mu", mu, positive=True)
     _args.check_nonneg("leakage", leakage)
     _args.check_nonneg("eps", eps, positive=True)
-    if accumulate is not None and not callable(accumulate):
-        raise ValueError(
-            f"accumulate must be None or a callable (acc, k0, error_block, aux) -> acc, got {accumulate!r}"
-        )
-    if accumulate is not None and acc0 is None:
-        raise ValueError("acc0 (the initial accumulator) is required when accumulate is given")
     C = mu.shape[0]
     dtype = jnp.promote_types(jnp.result_type(x, d, mu), jnp.float32)
-    if w0 is not None and jnp.shape(w0) != (C, n_taps):
-        raise ValueError(f"w0 must have shape ({C}, {n_taps}), got {jnp.shape(w0)}")
+    _args.check_w0(w0, C, n_taps)
     devs = _devices.resolve(
         devices, C, x, d, mu, leakage, n_active, w0, acc0=acc0 if accumulate is not None else None
     )
@@ -171,8 +162,7 @@ def lms_sweep(
                 **_devices.part_kwargs(sl, dev, leakage=leakage, n_active=n_active, acc0=acc0, w0=w0),
             )
 
-        W, acc, info = _devices.run_split(part, devs, C)
-        return (W, acc, info) if return_info else (W, acc)
+        return _args.returned(*_devices.run_split(part, devs, C), return_info)
     pl = _args.plan(n_active, C, n_taps)
     mu = mu.astype(dtype)
     leak_rate = (
@@ -188,12 +178,10 @@ def lms_sweep(
         pl.n_active,
         acc0,
         n_taps=n_taps,
-        groups=pl.groups,
-        perm=None if pl.perm is None else _args.Static(pl.perm),
-        inv=None if pl.inv is None else _args.Static(pl.inv),
         block=block,
         sub=sub,
         normalized=bool(normalized),
         accumulate=accumulate,
+        **pl.static(),
     )
-    return (W, acc, info) if return_info else (W, acc)
+    return _args.returned(W, acc, info, return_info)
