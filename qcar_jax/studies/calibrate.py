@@ -357,10 +357,14 @@ def _robust_study(qc, cfg, signals_, key):
 
 
 def calibrate(cfg: dict, seed: int = 0, robust_study: bool = True) -> dict:
-    """Run the calibration described in the module docstring; returns the results dict."""
+    """Run the calibration described in the module docstring; returns the results dict.
+
+    It computes in float64: JAX's x64 mode must be on (``qcar calibrate-rig`` sets it)."""
     import jax
 
-    jax.config.update("jax_enable_x64", True)
+    if not jax.config.jax_enable_x64:  # a process-wide flag: the command's to set
+        raise ValueError("calibrate needs float64 (jax_enable_x64): call jax.config.update('jax_enable_x64', True) "
+                         "before any array, or run `qcar calibrate-rig`")
     from qcar_jax.sim.effects import RigEffects
     from qcar_jax.plant import QuarterCarParams
 
@@ -519,6 +523,9 @@ def run(args) -> int:
         raise ValueError(f"--out {args.out}: exists and is not a directory")
     cfg = QUICK if args.quick else FULL
     os.makedirs(args.out, exist_ok=True)
+    import jax
+
+    jax.config.update("jax_enable_x64", True)  # the calibration computes in float64; before any array
     res = calibrate(cfg, seed=args.seed, robust_study=not args.no_robust)
     text = report_markdown(res)
     write_json_atomic(os.path.join(args.out, "results.json"), _json_safe(res))

@@ -108,11 +108,15 @@ def plan_chunks(batch, budget: float, max_chunk: int) -> tuple[int, int]:
 def run_sweep(sweep: Sweep, *, max_memory: float = DEFAULT_MAX_MEMORY, quiet: bool = True,
               tap_strategy: str | None = None, progress_stream=None, executor: Executor | None = None) -> SweepResult:
     """Run every configuration of ``sweep``; see the module docstring (``executor``: devices,
-    resume records, processes — :mod:`qcar_jax.sweep.execution`; default one device)."""
+    resume records, processes — :mod:`qcar_jax.sweep.execution`; default one device).
+
+    A ``precision: float64`` sweep needs JAX's x64 mode on already (a process-wide flag this
+    function leaves alone; ``qcar sweep`` sets it): a ValueError says so otherwise."""
     executor = executor or Executor()
     precision = sweep.config["precision"]
-    if precision == "float64" and not jax.config.jax_enable_x64:
-        jax.config.update("jax_enable_x64", True)
+    if precision == "float64" and not jax.config.jax_enable_x64:  # a global flag: the command's to set
+        raise ValueError("precision float64 needs jax_enable_x64: call jax.config.update('jax_enable_x64', True) "
+                         "before any array, or run `qcar sweep --precision float64`")
     dtype = jnp.float64 if precision == "float64" else jnp.float32
     t_start = time.perf_counter()
     stage = make_stage(sweep, dtype, tap_strategy)

@@ -1,0 +1,121 @@
+"""Library code leaves JAX's process-wide flags alone: only a command's ``run(args)`` turns x64
+on (``qcar sweep``, ``tune``, ``fit-plant``, ``calibrate-rig``), and only
+``qcar_jax.use_cpu_cores`` edits ``XLA_FLAGS`` or reaches into ``jax._src``. A float64 sweep or
+calibration called as a library function without x64 says what to do instead of flipping it.
+
+The run-time checks start fresh interpreters: this test process has x64 on (conftest)."""
+
+import ast
+import os
+import pathlib
+import subprocess
+import sys
+import textwrap
+
+import yaml
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+PKG = ROOT / "qcar_jax"
+TINY64 = {
+    "name": "tiny64", "stage": "control", "precision": "float64", "duration_s": 2.5,
+    "id": {"n_taps": 20, "mu_normalized": 0.3, "duration_s": 1.5},
+    "control": {"n_taps": 20, "delay": 5, "mu_normalized": 0.1, "mu_ratio_sprung": 0.2},
+    "engine": {"final_window": 800, "kernel": "scan"},
+    "output": {"keep_best": 1, "plots": False},
+}
+
+
+def _modules():
+    for path in sorted(PKG.rglob("*.py")):
+        yield path.relative_to(ROOT).as_posix(), ast.parse(path.read_text(), str(path))
+
+
+def _config_updates(tree):
+    """``(enclosing function name or None, line)`` of every ``<x>.config.update(...)`` call."""
+    found = []
+
+    def visit(node, func):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            func = node.name
+        if (
+            isinstance(node, ast.Call)
+            and isinstance(node.func, ast.Attribute)
+            and node.func.attr == "update"
+            and isinstance(node.func.value, ast.Attribute)
+            and node.func.value.attr == "config"
+        ):
+            found.append((func, node.lineno))
+        for child in ast.iter_child_nodes(node):
+            visit(child, func)
+
+    visit(tree, None)
+    return found
+
+
+def test_only_a_commands_run_sets_jax_config():
+    bad = [f"{mod}:{line} (in {func or 'module level'})"
+           for mod, tree in _modules() for func, line in _config_updates(tree) if func != "run"]
+    assert not bad, "jax.config.update outside a command's run(args): " + ", ".join(bad)
+    # the commands that do set it (their behaviour is unchanged)
+    setters = {mod for mod, tree in _modules() if _config_updates(tree)}
+    assert setters == {"qcar_jax/cli/sweep.py", "qcar_jax/tune/command.py", "qcar_jax/studies/fit.py",
+                       "qcar_jax/studies/calibrate.py"}
+
+
+def test_only_use_cpu_cores_touches_xla_flags_and_private_jax():
+    bad = []
+    for mod, tree in _modules():
+        for node in ast.walk(tree):
+            private = (isinstance(node, ast.ImportFrom) and (node.module or "").startswith("jax._src")) or (
+                isinstance(node, ast.Import) and any(a.name.startswith("jax._src") for a in node.names))
+            writes_flags = isinstance(node, ast.Subscript) and isinstance(node.ctx, ast.Store) and \
+                isinstance(node.slice, ast.Constant) and node.slice.value == "XLA_FLAGS"
+            if (private or writes_flags) and mod != "qcar_jax/__init__.py":
+                bad.append(f"{mod}:{node.lineno}")
+    assert not bad
+
+
+def _python(code, *args, timeout=600):
+    env = dict(os.environ, PYTHONPATH=str(ROOT), MPLBACKEND="Agg")
+    env.pop("JAX_ENABLE_X64", None)
+    return subprocess.run([sys.executable, *args] if code is None else [sys.executable, "-c", code, *args],
+                          capture_output=True, text=True, timeout=timeout, env=env, cwd=str(ROOT))
+
+
+def test_float64_library_calls_refuse_without_x64_and_leave_the_flag(tmp_path):
+    code = textwrap.dedent(f"""
+        import jax
+        from qcar_jax.studies.calibrate import calibrate
+        from qcar_jax.sweep.config import parse_sweep
+        from qcar_jax.sweep.engine import run_sweep
+
+        sweep = parse_sweep({TINY64!r})
+        for call in (lambda: run_sweep(sweep), lambda: calibrate({{}})):
+            try:
+                call()
+            except ValueError as exc:
+                print("ValueError:", exc)
+            else:
+                print("no error")
+        print("x64", jax.config.jax_enable_x64)
+    """)
+    res = _python(code)
+    assert res.returncode == 0, res.stderr[-2000:]
+    lines = res.stdout.strip().splitlines()
+    assert lines == [
+        "ValueError: precision float64 needs jax_enable_x64: call jax.config.update('jax_enable_x64', True) "
+        "before any array, or run `qcar sweep --precision float64`",
+        "ValueError: calibrate needs float64 (jax_enable_x64): call jax.config.update('jax_enable_x64', True) "
+        "before any array, or run `qcar calibrate-rig`",
+        "x64 False",
+    ], res.stdout
+
+
+def test_qcar_sweep_float64_still_runs_in_a_fresh_process(tmp_path):
+    spec = tmp_path / "tiny64.yaml"
+    spec.write_text(yaml.safe_dump(TINY64))
+    out = tmp_path / "run"
+    res = _python(None, "-m", "qcar_jax.cli", "sweep", str(spec), "--out", str(out), "--quiet")
+    assert res.returncode == 0, res.stderr[-2000:]
+    summary = yaml.safe_load((out / "summary.json").read_text())
+    assert summary["precision"] == "float64"
