@@ -75,7 +75,9 @@ from qcar_jax.lms import (
     tap_mask,
 )
 from qcar_jax.plant import StateSpace
-from qcar_jax.types import Models, PathPair, PathSignals, Weights
+from qcar_jax.types import (
+    Models, OutputMatrix, PathPair, PathSignals, PathWeights, Scalar, Signal, StateMatrix, StateVector, Weights,
+)
 
 __all__ = [
     "VARIANTS",
@@ -103,7 +105,7 @@ _PN_KEYS = ("floor", "floor_ratio", "cutoff_hz", "order")
 
 
 # --------------------------------------------------------------------------- signals
-def reference_signal(desired, reference="unsprung"):
+def reference_signal(desired: PathSignals, reference="unsprung") -> Signal:
     """The controller input r ``(n,)`` from ``desired (n, 2)``.
 
     ``reference``: ``"unsprung"`` (default, §5.3.1), ``"sprung"``, a ``(2,)`` mixing weight
@@ -135,7 +137,7 @@ def _causal_fir(h, x):
     return jnp.convolve(x, h, precision=jax.lax.Precision.HIGHEST)[:n]
 
 
-def filtered_reference(r, models):
+def filtered_reference(r: Signal, models: Models) -> PathSignals:
     """``f_i = P̂_i ∗ r`` as ``(n, 2)`` [sprung, unsprung] (causal FIR, zero initial state)."""
     return jax.vmap(lambda h: _causal_fir(h, r), out_axes=1)(models)
 
@@ -149,7 +151,7 @@ def delayed(x, delay):
     return jnp.where(keep, shifted, jnp.zeros_like(shifted))
 
 
-def whitening_filter(f, order: int = 16, loading: float = 1e-3):
+def whitening_filter(f: Signal, order: int = 16, loading: float = 1e-3) -> jax.Array:
     """Prediction-error filter ``(order + 1,)`` that whitens ``f (n,)``, scaled to keep its power.
 
     Autocorrelation method (biased lags 0…order), zero lag times (1 + ``loading``) so the
@@ -178,11 +180,11 @@ class FxLMSInputs(NamedTuple):
     1/max(P_k, floor) or ones.
     """
 
-    reference: jax.Array
-    regressor: jax.Array
-    desired_delayed: jax.Array
-    target: jax.Array
-    error_scale: jax.Array
+    reference: Signal
+    regressor: PathSignals
+    desired_delayed: PathSignals
+    target: PathSignals
+    error_scale: PathSignals
 
 
 class FxLMSParams(NamedTuple):
@@ -193,15 +195,15 @@ class FxLMSParams(NamedTuple):
     ``whitening (2, p+1)`` (``[[1], [1]]`` when not prewhitened).
     """
 
-    mu: jax.Array
-    leakage: jax.Array
-    drive_limit: jax.Array
-    mask: jax.Array
-    models: jax.Array
-    A: jax.Array
-    B: jax.Array
-    C: jax.Array
-    D: jax.Array
+    mu: PathPair
+    leakage: Scalar
+    drive_limit: Scalar
+    mask: Weights
+    models: Models
+    A: StateMatrix
+    B: StateVector
+    C: OutputMatrix
+    D: PathPair
     whitening: jax.Array
 
 
@@ -212,23 +214,23 @@ class FxLMSState(NamedTuple):
     ``drive_taps (L_id,)`` applied drives, newest first (modified / prewhitened);
     ``resid_taps (2, p+1)`` y_i − P̂_i∗u history (prewhitened); ``k`` sample index (int32)."""
 
-    weights: jax.Array
-    ref_taps: jax.Array
-    reg_taps: jax.Array
-    plant_state: jax.Array
+    weights: Weights
+    ref_taps: Weights
+    reg_taps: PathWeights
+    plant_state: StateVector
     dac_line: jax.Array
     drive_taps: jax.Array
     resid_taps: jax.Array
-    k: jax.Array
+    k: Scalar
 
 
 class FxLMSStepOutput(NamedTuple):
     """Per-sample outputs: ``error (2,)`` e_{i,k} = d_{i,k−Δ} − y_{i,k}, ``drive ()`` the
     controller's (clipped) output u_k [m/s], ``response (2,)`` plant output y_k [G]."""
 
-    error: jax.Array
-    drive: jax.Array
-    response: jax.Array
+    error: PathPair
+    drive: Scalar
+    response: PathPair
 
 
 def _shift_in(line, value):
@@ -244,7 +246,7 @@ def step(
     variant: str = "fxlms",
     mu_schedule: Callable | None = None,
     plant_step: Callable | None = None,
-):
+) -> tuple[FxLMSState, FxLMSStepOutput]:
     """One sample of FxLMS (see the module docstring for the exact equations).
 
     Args:
@@ -317,7 +319,7 @@ def run(
     *,
     variant: str = "fxlms",
     mu_schedule=None,
-):
+) -> tuple[FxLMSState, FxLMSStepOutput]:
     """Scan :func:`step` over a block of :class:`FxLMSInputs`.
 
     Returns ``(final FxLMSState, FxLMSStepOutput with error (n, 2), drive (n,), response (n, 2))``.
@@ -331,11 +333,11 @@ def run(
 def init(
     n_taps: int,
     plant: StateSpace,
-    models,
+    models: Models,
     *,
     dac_delay: int = 0,
     whitening_len: int = 1,
-    w0=None,
+    w0: Weights | None = None,
     dtype=jnp.float32,
 ) -> FxLMSState:
     """Zero state (all tap lines and plant state 0, k = 0); weights ``w0 (n_taps,)`` or zeros."""
@@ -359,8 +361,8 @@ def init(
 
 def make_params(
     plant: StateSpace,
-    models,
-    mu,
+    models: Models,
+    mu: PathPair,
     n_taps: int,
     *,
     leakage=0.0,
@@ -387,8 +389,8 @@ def make_params(
 
 
 def prepare(
-    desired,
-    models,
+    desired: PathSignals,
+    models: Models,
     delay,
     *,
     reference="unsprung",
@@ -398,7 +400,7 @@ def prepare(
     prewhiten_order: int = 16,
     prewhiten_loading: float = 1e-3,
     dtype=None,
-):
+) -> tuple[FxLMSInputs, PathSignals, jax.Array]:
     """Precompute the per-sample inputs (no adaptation): reference, filtered references,
     delayed desired, adaptation targets and error scales.
 
@@ -444,15 +446,15 @@ class FxLMSResult(NamedTuple):
       filtered_reference_power: P_f,i = mean(f_i²) ``(2,)``.
     """
 
-    weights: jax.Array
-    error: jax.Array
-    drive: jax.Array
-    response: jax.Array
-    reference: jax.Array
-    filtered_reference: jax.Array
-    mu: jax.Array
-    mu_normalized: jax.Array
-    filtered_reference_power: jax.Array
+    weights: Weights
+    error: PathSignals
+    drive: Signal
+    response: PathSignals
+    reference: Signal
+    filtered_reference: PathSignals
+    mu: PathPair
+    mu_normalized: PathPair
+    filtered_reference_power: PathPair
 
     @classmethod
     def from_run(cls, s: FxLMSSetup, final: FxLMSState, out: FxLMSStepOutput) -> FxLMSResult:
@@ -512,7 +514,7 @@ def _check_power_normalization(pn):
     return out
 
 
-def desired_power(desired):
+def desired_power(desired: PathSignals) -> PathPair:
     """``P̄ (2,)``: the mean square of each desired response over its record [G²] — the
     power the power-normalised step and ``floor_ratio`` refer to (:mod:`qcar_jax.spec.stepsize`)."""
     return jnp.mean(jnp.asarray(desired) ** 2, axis=0)

@@ -31,6 +31,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from qcar_jax.types import PathPair, PathSignals, PathWeights, Scalar, Signal, Weights
+
 __all__ = [
     "LMSResult",
     "LMSState",
@@ -93,7 +95,7 @@ def float_dtype(*arrays):
     return jnp.promote_types(jnp.result_type(*arrays), jnp.float32)
 
 
-def tap_mask(n_taps: int, n_active, dtype) -> jax.Array:
+def tap_mask(n_taps: int, n_active, dtype) -> Weights:
     """``(n_taps,)`` 1 for the first ``n_active`` taps, 0 beyond (all ones when None)."""
     if n_active is None:
         return jnp.ones((n_taps,), dtype)
@@ -126,8 +128,8 @@ def normalized_from_mu(mu, n_taps, power):
 class LMSState(NamedTuple):
     """Adaptive-filter state: ``weights (n_taps,)`` W_k and ``taps (n_taps,)`` = X_{k−1}."""
 
-    weights: jax.Array
-    taps: jax.Array
+    weights: Weights
+    taps: Weights
 
 
 class LMSParams(NamedTuple):
@@ -137,21 +139,21 @@ class LMSParams(NamedTuple):
     ``mask`` ``(n_taps,)`` active-tap mask (see :func:`tap_mask`).
     """
 
-    mu: jax.Array
-    leakage: jax.Array
-    eps: jax.Array
-    normalized: jax.Array
-    mask: jax.Array
+    mu: Scalar
+    leakage: Scalar
+    eps: Scalar
+    normalized: Scalar
+    mask: Weights
 
 
 class LMSStepOutput(NamedTuple):
     """Per-sample outputs: a-priori filter ``output`` y_k and ``error`` e_k = d_k − y_k."""
 
-    output: jax.Array
-    error: jax.Array
+    output: Scalar
+    error: Scalar
 
 
-def init(n_taps: int, dtype=jnp.float32, w0=None) -> LMSState:
+def init(n_taps: int, dtype=jnp.float32, w0: Weights | None = None) -> LMSState:
     """Zero tap line; weights ``w0 (n_taps,)`` or zeros."""
     n_taps = check_n_taps(n_taps)
     w = jnp.zeros((n_taps,), dtype) if w0 is None else jnp.asarray(w0, dtype)
@@ -173,7 +175,7 @@ def make_params(
     )
 
 
-def step(state: LMSState, inputs, params: LMSParams):
+def step(state: LMSState, inputs: tuple[Scalar, Scalar], params: LMSParams) -> tuple[LMSState, LMSStepOutput]:
     """One sample of eq 21.
 
     Args:
@@ -193,7 +195,7 @@ def step(state: LMSState, inputs, params: LMSParams):
     return LMSState(weights=w * params.mask, taps=taps), LMSStepOutput(output=y, error=e)
 
 
-def run(state: LMSState, x, d, params: LMSParams):
+def run(state: LMSState, x: Signal, d: Signal, params: LMSParams) -> tuple[LMSState, LMSStepOutput]:
     """Scan :func:`step` over a block ``x (n,)``, ``d (n,)``.
 
     Returns ``(final LMSState, LMSStepOutput(output (n,), error (n,)))``.
@@ -266,7 +268,8 @@ def _identify_core(x, d, mu, leakage, w0, eps, normalized, n_active, n_taps, dty
 
 
 def identify(
-    x, d, mu, n_taps, *, normalized=False, eps=1e-6, leakage=0.0, w0=None, n_active=None
+    x: Signal, d: Signal, mu: Scalar, n_taps: int, *, normalized=False, eps=1e-6, leakage=0.0,
+    w0: Weights | None = None, n_active=None,
 ) -> LMSResult:
     """Identify an FIR model of ``x → d`` by LMS (eq 21) or NLMS.
 
@@ -298,7 +301,8 @@ def identify(
 
 
 def identify_plant(
-    x, y, mu, n_taps, *, normalized=False, eps=1e-6, leakage=0.0, w0=None, n_active=None
+    x: Signal, y: PathSignals, mu: PathPair | Scalar, n_taps: int, *, normalized=False, eps=1e-6,
+    leakage=0.0, w0: PathWeights | None = None, n_active=None,
 ) -> LMSResult:
     """Identify both paths (x → sprung, x → unsprung) at once.
 

@@ -23,13 +23,17 @@ Frequency-domain and least-squares metrics are eager numpy (post-processing):
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from qcar_jax import signals
+from qcar_jax.types import Columns, Models, PathSignals, PathWeights, PerColumn, Weights
+
+if TYPE_CHECKING:
+    from qcar_jax.plant import StateSpace
 
 __all__ = [
     "rms_error_pct",
@@ -75,7 +79,7 @@ def _check_window(window):
 
 
 # --------------------------------------------------------------------------- time series
-def rms_error_pct(error, response, window: int | None = 10000):
+def rms_error_pct(error: Columns, response: Columns, window: int | None = 10000) -> PerColumn:
     """``100 · RMS(error) / RMS(response)`` over the last ``window`` samples (all when None or
     when the record is shorter). ``response`` is the reference signal (the desired or the
     measured response). ``(n,)`` → scalar, ``(n, c)`` → ``(c,)``."""
@@ -87,13 +91,13 @@ def rms_error_pct(error, response, window: int | None = 10000):
 
 
 def db_reduction(
-    error,
-    signal,
+    error: Columns,
+    signal: Columns,
     fs: float = 1000.0,
     window: int | None = 10000,
     cutoff_hz: float = 0.3,
     order: int = 2,
-):
+) -> PerColumn:
     """Error-power reduction in dB: ``10·log10(mean P_signal / mean P_error)`` over the last
     ``window`` samples, P the power envelopes (square low-passed by an ``order``-pole
     Butterworth at ``cutoff_hz``; 2-pole 0.3 Hz as §5.2.3, 4th-order 0.1 Hz on the rig).
@@ -106,14 +110,14 @@ def db_reduction(
 
 
 def convergence_time_s(
-    error,
+    error: Columns,
     fs: float = 1000.0,
     *,
     window_s: float = 5.0,
     final_window: int | None = 10000,
     tol_db: float = 3.0,
     block_s: float = 0.1,
-):
+) -> PerColumn:
     """Seconds until the error has converged: the first time after which the windowed error
     power stays within ``±tol_db`` of its final value.
 
@@ -159,14 +163,14 @@ def _settled_time(bad, half, block, fs):
 
 
 def time_to_reduction_s(
-    error,
-    signal,
+    error: Columns,
+    signal: Columns,
     fs: float = 1000.0,
     db: float = 20.0,
     *,
     window_s: float = 2.0,
     block_s: float = 0.1,
-):
+) -> PerColumn:
     """Seconds until the error-power reduction ``10·log10(P_signal/P_error)`` (both as centred
     ``window_s`` means, every ``block_s``) reaches ``db`` and stays there to the end (NaN if it
     never does). 10 dB is "acceptable", 20 dB "excellent" (§5.2.3)."""
@@ -178,7 +182,7 @@ def time_to_reduction_s(
     return jnp.where(bad[-1], jnp.nan, t)
 
 
-def diverged(error, signal, window: int | None = 10000):
+def diverged(error: Columns, signal: Columns, window: int | None = 10000) -> PerColumn:
     """True where the adaptation diverged: any non-finite error, or mean error power over the
     last ``window`` samples above the signal's power there. ``(n,)`` → scalar bool, ``(n, c)``
     → ``(c,)``. Never raises on non-finite data."""
@@ -190,7 +194,7 @@ def diverged(error, signal, window: int | None = 10000):
 
 
 # --------------------------------------------------------------------------- frequency domain
-def fir_frequency_response(weights, freqs_hz, fs: float = 1000.0):
+def fir_frequency_response(weights: Weights | PathWeights, freqs_hz, fs: float = 1000.0) -> np.ndarray:
     """``H(f) = Σ_l w_l e^{−j2πfl/fs}``: ``weights (L,)`` → ``(n_f,)``, ``(c, L)`` → ``(n_f, c)``."""
     w = np.asarray(weights)
     f = np.asarray(freqs_hz, float)
@@ -222,8 +226,8 @@ _PATHS = {"sprung": 0, "unsprung": 1}
 
 
 def inverse_quality(
-    controller,
-    plant,
+    controller: Weights,
+    plant: StateSpace | Models | Weights,
     delay,
     fs: float = 1000.0,
     *,
@@ -372,7 +376,7 @@ class WienerResult(NamedTuple):
     db_reduction: np.ndarray
 
 
-def wiener_bound(x, d, n_taps: int, *, window: int | None = 10000) -> WienerResult:
+def wiener_bound(x: Columns, d: Columns, n_taps: int, *, window: int | None = 10000) -> WienerResult:
     """The floor for an FIR of ``n_taps`` mapping ``x`` to ``d`` on the last ``window`` samples.
 
     Solves ``min_W Σ_{k in window} (d_k − WᵀX_k)²`` exactly (X_k newest first with the true
@@ -426,8 +430,8 @@ class WienerControl(NamedTuple):
 
 
 def wiener_control(
-    desired,
-    plant,
+    desired: PathSignals,
+    plant: StateSpace,
     n_taps: int,
     delay: int,
     *,
@@ -474,7 +478,7 @@ def wiener_control(
                 f"reference must be 'unsprung', 'sprung', a (2,) weight or an (n,) array, got shape {ref.shape}"
             )
     r_in = np.concatenate([np.zeros(dac_delay), r[: len(r) - dac_delay]]) if dac_delay else r
-    num, den = scipy.signal.ss2tf(*(np.asarray(m, float) for m in plant[:4]))
+    num, den = scipy.signal.ss2tf(*(np.asarray(m, float) for m in plant.matrices))
     g = np.stack([scipy.signal.lfilter(num[i], den, r_in) for i in range(2)], axis=1)
     d_del = np.zeros_like(des)
     d_del[int(delay) :] = des[: des.shape[0] - int(delay)]

@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qcar_jax.types import FeedThrough, InputMatrix, OutputMatrix, StateMatrix
+from qcar_jax.types import FeedThrough, InputMatrix, OutputMatrix, PathSignals, Signal, StateMatrix, StateVector
 
 G = 9.80665  # m/s² per G
 LB_KG = 0.45359237  # kg per lb (mass)
@@ -245,7 +245,7 @@ def discretize(ss: StateSpace, fs: float, method: str = "tustin") -> StateSpace:
     _check_positive("fs", fs)
     if method not in _METHODS:
         raise ValueError(f"method must be one of {_METHODS}, got {method!r}")
-    A, B, C, D = (jnp.asarray(m) for m in ss[:4])
+    A, B, C, D = (jnp.asarray(m) for m in ss.matrices)
     dt = 1.0 / fs
     n = A.shape[0]
     eye = jnp.eye(n, dtype=A.dtype)
@@ -269,7 +269,9 @@ def _check_discrete(dss: StateSpace, name: str = "dss") -> None:
         raise ValueError(f"{name} must be a discrete StateSpace (dt set); use discretize() first")
 
 
-def simulate(dss: StateSpace, u: jax.Array, x0: jax.Array | None = None, *, return_state: bool = False):
+def simulate(
+    dss: StateSpace, u: Signal, x0: StateVector | None = None, *, return_state: bool = False
+) -> PathSignals | tuple[PathSignals, StateVector]:
     """Run the discrete model over an input sequence.
 
     Args:
@@ -320,7 +322,7 @@ def with_input_delay(dss: StateSpace, n: int) -> StateSpace:
         raise ValueError(f"n (input delay) must be an integer >= 0 samples, got {n!r}")
     if n == 0:
         return dss
-    A, B, C, D = (jnp.asarray(m) for m in dss[:4])
+    A, B, C, D = (jnp.asarray(m) for m in dss.matrices)
     ns = A.shape[0]
     dt = A.dtype
     top = jnp.concatenate([A, B, jnp.zeros((ns, n - 1), dt)], axis=1)
@@ -331,12 +333,12 @@ def with_input_delay(dss: StateSpace, n: int) -> StateSpace:
     return StateSpace(A2, B2, C2, jnp.zeros_like(D), dss.dt)
 
 
-def frequency_response(ss: StateSpace, freqs_hz) -> jax.Array:
+def frequency_response(ss: StateSpace, freqs_hz: Signal) -> jax.Array:
     """Complex frequency response ``(n_freqs, 2)`` [G per (m/s)], continuous or discrete."""
     f = jnp.asarray(freqs_hz)
     if f.ndim != 1:
         raise ValueError(f"freqs_hz must be 1-D, got shape {f.shape}")
-    A, B, C, D = (jnp.asarray(m) for m in ss[:4])
+    A, B, C, D = (jnp.asarray(m) for m in ss.matrices)
     w = 2 * jnp.pi * f
     s = 1j * w if ss.dt is None else jnp.exp(1j * w * ss.dt)
     n = A.shape[0]
@@ -349,7 +351,7 @@ def frequency_response(ss: StateSpace, freqs_hz) -> jax.Array:
     return jax.vmap(one)(s)
 
 
-def impulse_response(dss: StateSpace, n: int) -> jax.Array:
+def impulse_response(dss: StateSpace, n: int) -> PathSignals:
     """First ``n`` samples of the discrete impulse response ``(n, 2)`` (unit sample at k=0)."""
     _check_discrete(dss)
     if int(n) < 1:

@@ -734,7 +734,7 @@ def twr_sweep(
         }
         params = {k: jnp.asarray(np.asarray(v, float), dtype) for k, v in params.items()}
         keys = jnp.stack([jax.random.PRNGKey(c["seed"]) for c in sub])
-        mats = [jnp.asarray(m, dtype) for m in dss[:4]]
+        mats = [jnp.asarray(m, dtype) for m in dss.matrices]
         res, est = _twr_batch_jit(keys, params, *mats, desired.astype(dtype), jnp.asarray(sos, dtype), **static)
         res = jax.tree_util.tree_map(np.asarray, res)
         f = np.asarray(est.freqs_hz[0])

@@ -14,6 +14,7 @@ from typing import Annotated
 import jax
 
 __all__ = [
+    "Columns",
     "FeedThrough",
     "InputMatrix",
     "Models",
@@ -21,6 +22,7 @@ __all__ = [
     "PathPair",
     "PathSignals",
     "PathWeights",
+    "PerColumn",
     "Scalar",
     "Signal",
     "StateMatrix",
@@ -36,6 +38,12 @@ Signal = Annotated[jax.Array, "(n,)"]
 
 PathSignals = Annotated[jax.Array, "(n, 2)"]
 """Two time series, [sprung, unsprung] per sample (accelerations [G], errors, filtered references)."""
+
+Columns = Annotated[jax.Array, "(n,) | (n, c)"]
+"""A time series, or c of them as columns ([sprung, unsprung] when c = 2): what a metric takes."""
+
+PerColumn = Annotated[jax.Array, "() | (c,)"]
+"""A metric of :data:`Columns`: one number, or one per column."""
 
 PathPair = Annotated[jax.Array, "(2,)"]
 """One value per path [sprung, unsprung] (steps μ, powers, metrics)."""

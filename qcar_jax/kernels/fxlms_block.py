@@ -213,7 +213,7 @@ def fxlms_sweep(
     dtype = jnp.promote_types(jnp.result_type(reference, desired, models, mu), jnp.float32)
     _args.check_w0(w0, C, n_taps)
     devs = _devices.resolve(
-        devices, C, reference, desired, models, mu, delay, leakage, n_active, w0, plant[:4],
+        devices, C, reference, desired, models, mu, delay, leakage, n_active, w0, plant.matrices,
         acc0=acc0 if accumulate is not None else None,
     )
     if len(devs) > 1:
@@ -222,7 +222,7 @@ def fxlms_sweep(
             return fxlms_sweep(
                 _devices.put(reference, dev),
                 _devices.put(desired, dev),
-                StateSpace(*_devices.put(tuple(plant[:4]), dev), plant.dt),
+                _devices.put(plant, dev),
                 _devices.put(models, dev),
                 n_taps,
                 _devices.take(jnp.asarray(delay), sl, dev),
@@ -242,7 +242,7 @@ def fxlms_sweep(
         if _args.leak_is_zero(leakage)
         else _args.per_config("leakage", leakage, C, dtype) * jnp.sum(mu, axis=1)
     )
-    pm = PlantMatrices(*(jnp.asarray(m, dtype) for m in plant[:4]))
+    pm = PlantMatrices(*(jnp.asarray(m, dtype) for m in plant.matrices))
     W, acc, info = _fxlms_core(
         reference.astype(dtype),
         desired.astype(dtype),

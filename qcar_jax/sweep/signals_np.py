@@ -55,7 +55,7 @@ def discrete_matrices(p: plant.QuarterCarParams, fs: float, method: str, input_d
     Ad, Bd, Cd, Dd, _ = scipy.signal.cont2discrete((A, B, C, D), 1.0 / fs, method=m)
     if input_delay:
         d = plant.with_input_delay(plant.StateSpace(Ad, Bd, Cd, Dd, 1.0 / fs), int(input_delay))
-        return tuple(np.asarray(x, float) for x in d[:4])
+        return tuple(np.asarray(x, float) for x in d.matrices)
     return Ad, Bd, Cd, Dd
 
 
