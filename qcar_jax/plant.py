@@ -23,7 +23,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qcar_jax.types import FeedThrough, InputMatrix, OutputMatrix, PathSignals, Signal, StateMatrix, StateVector
+from qcar_jax.types import (
+    FeedThrough,
+    InputMatrix,
+    OutputMatrix,
+    PathSignals,
+    Signal,
+    StateMatrix,
+    StateVector,
+)
 
 G = 9.80665  # m/s² per G
 LB_KG = 0.45359237  # kg per lb (mass)
@@ -195,7 +203,7 @@ class StateSpace:
         """``(A, B, C, D)``."""
         return (self.A, self.B, self.C, self.D)
 
-    def _replace(self, **changes) -> "StateSpace":
+    def _replace(self, **changes) -> StateSpace:
         return dataclasses.replace(self, **changes)
 
     def __iter__(self):

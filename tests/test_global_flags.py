@@ -79,7 +79,7 @@ def _python(code, *args, timeout=600):
     env = dict(os.environ, PYTHONPATH=str(ROOT), MPLBACKEND="Agg")
     env.pop("JAX_ENABLE_X64", None)
     return subprocess.run([sys.executable, *args] if code is None else [sys.executable, "-c", code, *args],
-                          capture_output=True, text=True, timeout=timeout, env=env, cwd=str(ROOT))
+                          capture_output=True, text=True, timeout=timeout, env=env, cwd=str(ROOT), check=False)
 
 
 def test_float64_library_calls_refuse_without_x64_and_leave_the_flag(tmp_path):
@@ -103,10 +103,10 @@ def test_float64_library_calls_refuse_without_x64_and_leave_the_flag(tmp_path):
     assert res.returncode == 0, res.stderr[-2000:]
     lines = res.stdout.strip().splitlines()
     assert lines == [
-        "ValueError: precision float64 needs jax_enable_x64: call jax.config.update('jax_enable_x64', True) "
-        "before any array, or run `qcar sweep --precision float64`",
-        "ValueError: calibrate needs float64 (jax_enable_x64): call jax.config.update('jax_enable_x64', True) "
-        "before any array, or run `qcar calibrate-rig`",
+        ("ValueError: precision float64 needs jax_enable_x64: call jax.config.update('jax_enable_x64', True) "
+         "before any array, or run `qcar sweep --precision float64`"),
+        ("ValueError: calibrate needs float64 (jax_enable_x64): call jax.config.update('jax_enable_x64', True) "
+         "before any array, or run `qcar calibrate-rig`"),
         "x64 False",
     ], res.stdout
 

@@ -190,8 +190,9 @@ def test_dt_is_static_metadata_not_a_leaf(thesis):
     with pytest.raises(ValueError, match="dt"):
         StateSpace(d.A, d.B, d.C, d.D, -1.0)
     # the tuple view the NamedTuple had: unpacking, slicing, _replace
-    A, B, C, D, dt = d
-    assert dt == d.dt and d[:4][0] is d.A and len(d) == 5
+    a, b, c, dd, dt = d
+    assert all(x is y for x, y in zip((a, b, c, dd), d.matrices)) and dt == d.dt and len(d) == 5
+    assert all(x is y for x, y in zip(d[:4], (d.A, d.B, d.C, d.D)))
     assert d._replace(dt=2e-3).dt == 2e-3 and d._replace(dt=2e-3).A is d.A
     ks = np.array([0.8, 1.3]) * thesis.k_s
     plants = [plant.discretize(plant.continuous_ss(thesis.replace(k_s=float(k))), 1000.0, "tustin") for k in ks]
