@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import functools
 import math
 from collections.abc import Callable
 
@@ -855,10 +856,9 @@ class ControlStage(_StageBase):
             # the per-run pieces of fxlms.setup, one per configuration (the signals are the
             # groups': their delay and power scaling are applied block by block in scan.fx_segment)
             plants = signals_np.state_space((A, B, Cm, D), self.fs)
-            n_active = np.array([j.n_taps for j in jl])
-            params = jax.vmap(lambda p, m, mu_c, lk, lim, na, w: fxlms.make_params(
-                p, m, mu_c, L, leakage=lk, drive_limit=lim, n_active=na, whitening=w, dtype=dtype))(
-                plants, models, mu, np.array([j.leakage for j in jl]), np.array([j.drive_limit for j in jl]), n_active, wh)
+            per_config = {"leakage": np.array([j.leakage for j in jl]), "drive_limit": np.array([j.drive_limit for j in jl]),
+                          "n_active": np.array([j.n_taps for j in jl]), "whitening": wh}
+            params = jax.vmap(functools.partial(fxlms.make_params, n_taps=L, dtype=dtype))(plants, models, mu, **per_config)
             sched_rows = sorted(set(self.sched_idx[jobs].tolist()))
             table = schedule_table([self.scheds.values[s] for s in sched_rows], n, self.fs, dtype)
             srow = {s: i for i, s in enumerate(sched_rows)}
@@ -882,7 +882,7 @@ class ControlStage(_StageBase):
                 )
             else:
                 T, S = scan.plan_blocks(n, acc.window, self.engine["block"], int(self.engine["segment_s"] * self.fs))
-                state = jax.vmap(lambda p, m: fxlms.init(L, p, m, dac_delay=dac, whitening_len=wh_len, dtype=dtype))(plants, models)
+                state = jax.vmap(functools.partial(fxlms.init, L, dac_delay=dac, whitening_len=wh_len, dtype=dtype))(plants, models)
                 if any(j.init != "zeros" for j in jl):
                     W0 = np.zeros((C, L))
                     for c, j in enumerate(jobs):
