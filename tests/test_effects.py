@@ -496,6 +496,25 @@ def test_control_on_ideal_rig_equals_fxlms_control(qc, variant):
         control_on_rig(d, qc, RigEffects.ideal(), models, 48, 16, mu, variant="prewhitened")
 
 
+def test_control_on_rig_takes_fxlms_setup_options(qc):
+    """control_on_rig's keywords are fxlms.setup's: n_active, w0 (masked), leakage and power
+    normalisation reach the run as they do in fxlms.control (ideal rig: the same numbers)."""
+    dss = plant.discretize(plant.continuous_ss(qc), FS)
+    x = signals.band_limited_noise(jax.random.PRNGKey(5), 2000, [{"order": 4, "cutoff_hz": 50.0}], 0.05)
+    d = plant.simulate(dss, x)
+    models = np.asarray(plant.impulse_response(dss, 60)).T
+    f = fxlms.filtered_reference(d[:, 1], jnp.asarray(models))
+    mu = 0.02 * jnp.mean(d**2, axis=0) / (40 * jnp.mean(f**2, axis=0))  # μ_n = 0.02, power-normalised
+    kw = dict(n_active=25, w0=np.full(40, 1e-4), leakage=1e-3, power_normalization={"floor_ratio": 0.5})
+    a = fxlms.control(d, dss, models, 40, 16, mu, **kw)
+    b = control_on_rig(d, qc, RigEffects.ideal(), models, 40, 16, mu, **kw)
+    np.testing.assert_array_equal(np.asarray(b.weights[25:]), 0.0)
+    for name in ("weights", "error", "drive", "mu", "mu_normalized", "filtered_reference_power"):
+        np.testing.assert_allclose(getattr(b, name), getattr(a, name), rtol=1e-9, atol=1e-10, err_msg=name)  # G, m/s: rounding only
+    assert not np.any(np.asarray(a.diverged))
+    np.testing.assert_allclose(a.mu_normalized, 0.02, rtol=1e-12)
+
+
 def test_robust_aggregate_is_worst_case_and_never_picks_a_diverged_config():
     errors = np.array([[1.0, 50.0, 3.0], [5.0, 6.0, 7.0], [2.0, np.nan, 2.0], [0.5, 4.0, 4.5]])
     diverged = np.array([[False] * 3, [False] * 3, [False] * 3, [False, False, True]])
