@@ -17,11 +17,21 @@ with float64.
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
+import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from qcar_jax.types import (
+    FeedThrough,
+    InputMatrix,
+    OutputMatrix,
+    PathSignals,
+    Signal,
+    StateMatrix,
+    StateVector,
+)
 
 G = 9.80665  # m/s² per G
 LB_KG = 0.45359237  # kg per lb (mass)
@@ -156,18 +166,54 @@ class QuarterCarParams:
         return {f.name: float(getattr(self, f.name)) for f in dataclasses.fields(self)}
 
 
-class StateSpace(NamedTuple):
+@functools.partial(jax.tree_util.register_dataclass, data_fields=["A", "B", "C", "D"], meta_fields=["dt"])
+@dataclasses.dataclass(frozen=True)
+class StateSpace:
     """x' = A x + B u (continuous) or x[k+1] = A x[k] + B u[k] (discrete); y = C x + D u.
 
     Shapes: A ``(n_states, n_states)``, B ``(n_states, 1)``, C ``(2, n_states)``,
     D ``(2, 1)``. ``dt`` is the sample period in s, or ``None`` for continuous time.
+
+    A JAX pytree whose leaves are the matrices; ``dt`` is static metadata (as python-control
+    and equinox keep it): it is a Python float, part of the tree structure, so a jitted
+    function compiles per sample period and a ``vmap`` over plants batches the matrices of
+    plants that share one ``dt``. It indexes, slices and unpacks as the tuple
+    ``(A, B, C, D, dt)`` (``ss[:4]`` are the matrices, also :attr:`matrices`);
+    ``ss._replace(A=...)`` returns a copy with fields changed.
     """
 
-    A: jax.Array
-    B: jax.Array
-    C: jax.Array
-    D: jax.Array
+    A: StateMatrix
+    B: InputMatrix
+    C: OutputMatrix
+    D: FeedThrough
     dt: float | None = None
+
+    def __post_init__(self):
+        if self.dt is not None:
+            dt = _concrete(self.dt)
+            if dt is None or dt.shape != () or not (np.isfinite(dt) and dt > 0):
+                raise ValueError(
+                    "dt must be None (continuous time) or a concrete sample period > 0 s "
+                    f"(static: not a traced value), got {self.dt!r}"
+                )
+            object.__setattr__(self, "dt", float(dt))
+
+    @property
+    def matrices(self) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+        """``(A, B, C, D)``."""
+        return (self.A, self.B, self.C, self.D)
+
+    def _replace(self, **changes) -> StateSpace:
+        return dataclasses.replace(self, **changes)
+
+    def __iter__(self):
+        return iter((self.A, self.B, self.C, self.D, self.dt))
+
+    def __len__(self) -> int:
+        return 5
+
+    def __getitem__(self, index):
+        return (self.A, self.B, self.C, self.D, self.dt)[index]
 
 
 def continuous_ss(params: QuarterCarParams) -> StateSpace:
@@ -207,7 +253,7 @@ def discretize(ss: StateSpace, fs: float, method: str = "tustin") -> StateSpace:
     _check_positive("fs", fs)
     if method not in _METHODS:
         raise ValueError(f"method must be one of {_METHODS}, got {method!r}")
-    A, B, C, D = (jnp.asarray(m) for m in ss[:4])
+    A, B, C, D = (jnp.asarray(m) for m in ss.matrices)
     dt = 1.0 / fs
     n = A.shape[0]
     eye = jnp.eye(n, dtype=A.dtype)
@@ -231,7 +277,9 @@ def _check_discrete(dss: StateSpace, name: str = "dss") -> None:
         raise ValueError(f"{name} must be a discrete StateSpace (dt set); use discretize() first")
 
 
-def simulate(dss: StateSpace, u: jax.Array, x0: jax.Array | None = None, *, return_state: bool = False):
+def simulate(
+    dss: StateSpace, u: Signal, x0: StateVector | None = None, *, return_state: bool = False
+) -> PathSignals | tuple[PathSignals, StateVector]:
     """Run the discrete model over an input sequence.
 
     Args:
@@ -282,7 +330,7 @@ def with_input_delay(dss: StateSpace, n: int) -> StateSpace:
         raise ValueError(f"n (input delay) must be an integer >= 0 samples, got {n!r}")
     if n == 0:
         return dss
-    A, B, C, D = (jnp.asarray(m) for m in dss[:4])
+    A, B, C, D = (jnp.asarray(m) for m in dss.matrices)
     ns = A.shape[0]
     dt = A.dtype
     top = jnp.concatenate([A, B, jnp.zeros((ns, n - 1), dt)], axis=1)
@@ -293,12 +341,12 @@ def with_input_delay(dss: StateSpace, n: int) -> StateSpace:
     return StateSpace(A2, B2, C2, jnp.zeros_like(D), dss.dt)
 
 
-def frequency_response(ss: StateSpace, freqs_hz) -> jax.Array:
+def frequency_response(ss: StateSpace, freqs_hz: Signal) -> jax.Array:
     """Complex frequency response ``(n_freqs, 2)`` [G per (m/s)], continuous or discrete."""
     f = jnp.asarray(freqs_hz)
     if f.ndim != 1:
         raise ValueError(f"freqs_hz must be 1-D, got shape {f.shape}")
-    A, B, C, D = (jnp.asarray(m) for m in ss[:4])
+    A, B, C, D = (jnp.asarray(m) for m in ss.matrices)
     w = 2 * jnp.pi * f
     s = 1j * w if ss.dt is None else jnp.exp(1j * w * ss.dt)
     n = A.shape[0]
@@ -311,7 +359,7 @@ def frequency_response(ss: StateSpace, freqs_hz) -> jax.Array:
     return jax.vmap(one)(s)
 
 
-def impulse_response(dss: StateSpace, n: int) -> jax.Array:
+def impulse_response(dss: StateSpace, n: int) -> PathSignals:
     """First ``n`` samples of the discrete impulse response ``(n, 2)`` (unit sample at k=0)."""
     _check_discrete(dss)
     if int(n) < 1:

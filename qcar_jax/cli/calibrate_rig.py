@@ -36,6 +36,9 @@ def run(args) -> int:
         raise ValueError(f"--out {args.out}: exists and is not a directory")
     cfg = calibrate.QUICK if args.quick else calibrate.FULL
     os.makedirs(args.out, exist_ok=True)
+    import jax
+
+    jax.config.update("jax_enable_x64", True)  # the calibration computes in float64; before any array
     res = calibrate.calibrate(cfg, seed=args.seed, robust_study=not args.no_robust)
     text = calibrate.report_markdown(res)
     write_json_atomic(os.path.join(args.out, "results.json"), strict_json(res))

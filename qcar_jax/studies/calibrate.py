@@ -324,10 +324,14 @@ def _robust_study(qc, cfg, signals_, key):
 
 
 def calibrate(cfg: dict, seed: int = 0, robust_study: bool = True) -> dict:
-    """Run the calibration described in the module docstring; returns the results dict."""
+    """Run the calibration described in the module docstring; returns the results dict.
+
+    It computes in float64: JAX's x64 mode must be on (``qcar calibrate-rig`` sets it)."""
     import jax
 
-    jax.config.update("jax_enable_x64", True)
+    if not jax.config.jax_enable_x64:  # a process-wide flag: the command's to set
+        raise ValueError("calibrate needs float64 (jax_enable_x64): call jax.config.update('jax_enable_x64', True) "
+                         "before any array, or run `qcar calibrate-rig`")
     from qcar_jax.plant import QuarterCarParams
     from qcar_jax.sim.effects import RigEffects
 

@@ -46,7 +46,7 @@ def discrete_matrices(p: plant.QuarterCarParams, fs: float, method: str, input_d
     Ad, Bd, Cd, Dd = plant_numpy.discretize(plant_numpy.continuous_ss(p.as_dict()), fs, method)
     if input_delay:
         d = plant.with_input_delay(plant.StateSpace(Ad, Bd, Cd, Dd, 1.0 / fs), int(input_delay))
-        return tuple(np.asarray(x, float) for x in d[:4])
+        return tuple(np.asarray(x, float) for x in d.matrices)
     return Ad, Bd, Cd, Dd
 
 
