@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from qcar_jax.checks import check_nonnegative, check_positive, concrete_or_none
 from qcar_jax.types import (
     FeedThrough,
     InputMatrix,
@@ -53,31 +54,6 @@ __all__ = [
 ]
 
 
-def _concrete(value):
-    """``value`` as a float numpy array, or None when it is traced / not numeric."""
-    if isinstance(value, jax.core.Tracer):
-        return None
-    try:
-        arr = np.asarray(value)
-    except Exception:  # noqa: BLE001 - anything non-numeric is left to JAX
-        return None
-    if arr.dtype.kind not in "iuf":
-        return None
-    return arr.astype(float)
-
-
-def _check_positive(name: str, value) -> None:
-    arr = _concrete(value)
-    if arr is not None and not (np.all(arr > 0.0) and np.all(np.isfinite(arr))):
-        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
-
-
-def _check_nonnegative(name: str, value) -> None:
-    arr = _concrete(value)
-    if arr is not None and not (np.all(arr >= 0.0) and np.all(np.isfinite(arr))):
-        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
-
-
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class QuarterCarParams:
@@ -102,17 +78,17 @@ class QuarterCarParams:
 
     def __post_init__(self):
         for name in ("m_s", "m_u", "k_s", "k_u"):
-            _check_positive(name, getattr(self, name))
-        _check_nonnegative("c_s", self.c_s)
+            check_positive(name, getattr(self, name))
+        check_nonnegative("c_s", self.c_s)
 
     @classmethod
     def from_damping_ratio(
         cls, m_s: float, m_u: float, k_s: float, k_u: float, zeta: float
     ) -> "QuarterCarParams":
         """SI masses/stiffnesses and a suspension damping ratio ζ: c_s = 2ζ√(k_s m_s) (eq 18)."""
-        _check_positive("k_s", k_s)
-        _check_positive("m_s", m_s)
-        _check_nonnegative("zeta", zeta)
+        check_positive("k_s", k_s)
+        check_positive("m_s", m_s)
+        check_nonnegative("zeta", zeta)
         return cls(m_s=m_s, m_u=m_u, k_s=k_s, k_u=k_u, c_s=2.0 * zeta * (k_s * m_s) ** 0.5)
 
     @classmethod
@@ -136,14 +112,14 @@ class QuarterCarParams:
             ("k_s_lbf_per_in", k_s_lbf_per_in),
             ("k_u_lbf_per_in", k_u_lbf_per_in),
         ):
-            _check_positive(name, v)
+            check_positive(name, v)
         m_s = sprung_lb * LB_KG
         m_u = unsprung_lb * LB_KG
         k_s = k_s_lbf_per_in * LBF_N / INCH_M
         k_u = k_u_lbf_per_in * LBF_N / INCH_M
         if zeta is not None:
             return cls.from_damping_ratio(m_s, m_u, k_s, k_u, zeta)
-        _check_nonnegative("c_s_lbf_s_per_in", c_s_lbf_s_per_in)
+        check_nonnegative("c_s_lbf_s_per_in", c_s_lbf_s_per_in)
         return cls(m_s=m_s, m_u=m_u, k_s=k_s, k_u=k_u, c_s=c_s_lbf_s_per_in * LBF_N / INCH_M)
 
     @classmethod
@@ -190,7 +166,7 @@ class StateSpace:
 
     def __post_init__(self):
         if self.dt is not None:
-            dt = _concrete(self.dt)
+            dt = concrete_or_none(self.dt)
             if dt is None or dt.shape != () or not (np.isfinite(dt) and dt > 0):
                 raise ValueError(
                     "dt must be None (continuous time) or a concrete sample period > 0 s "
@@ -250,7 +226,7 @@ def discretize(ss: StateSpace, fs: float, method: str = "tustin") -> StateSpace:
     """
     if ss.dt is not None:
         raise ValueError("ss must be a continuous-time StateSpace (dt=None)")
-    _check_positive("fs", fs)
+    check_positive("fs", fs)
     if method not in _METHODS:
         raise ValueError(f"method must be one of {_METHODS}, got {method!r}")
     A, B, C, D = (jnp.asarray(m) for m in ss.matrices)
