@@ -149,7 +149,7 @@ def test_init_file_of_the_wrong_length_names_both_keys(tmp_path):
 
 
 def test_rig_like_plant_rows_start_from_the_least_squares_controller():
-    """plant.effects (RigControlStage): a wiener row equals effects_loop.control_on_rig from
+    """plant.effects (RigControlStage): a wiener row equals sim.loop.control_on_rig from
     W₀ = the least-squares controller on the models identified on the rig-like plant."""
     from qcar_jax.sim.loop import control_on_rig
     from qcar_jax.sweep.effects_stage import STREAM_CONTROL_NOISE, _key, _rig_of

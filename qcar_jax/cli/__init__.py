@@ -1,8 +1,9 @@
 """The ``qcar`` command line.
 
-Each subcommand lives beside the feature it drives: a module exposing
-``add_arguments(parser)`` and ``run(args) -> int``. Modules are imported only when their
-subcommand runs, so e.g. ``qcar rig`` never imports JAX. Exit status 2 means bad input.
+Each subcommand is a module exposing ``add_arguments(parser)`` and ``run(args) -> int``: in
+this package (``qcar_jax.cli.<command>``), or — for reproduce, compare and tune, until they
+move here — beside their library. Modules are imported only when their subcommand runs, so
+e.g. ``qcar rig`` never imports JAX. Exit status 2 means bad input.
 """
 
 from __future__ import annotations

@@ -32,7 +32,7 @@ Layout (defaults marked *default*)::
       delay: 115                                # samples
       mu_normalized: {sprung: 0.01, unsprung: 0.2}  # mu_i = mu_n,i / (n_taps * P_f,i); one number: both paths
       mu_schedule: constant                     # default; or an optax schedule {name: {args}}
-                                                # (seconds forms: transition_s, ...; see rig.schedules)
+                                                # (seconds forms: transition_s, ...; see spec.schedules)
       leakage: 0.0                              # default
       power_normalization: null                 # default; or {floor: 0.002 | floor_ratio: 0.05[, cutoff_hz: 0.3, order: 2]}
                                                 # (then mu_i = mu_n,i * P̄_i / (n_taps * P_f,i), P̄ the desired's mean square)

@@ -159,7 +159,7 @@ class _RigIdentifier:
         return _collect(outs)
 
 
-_NOTE = ("plant effects on: every configuration ran on the rig-like plant (qcar_jax.sim.effects / effects_loop), "
+_NOTE = ("plant effects on: every configuration ran on the rig-like plant (qcar_jax.sim.effects / qcar_jax.sim.loop), "
          "one after another; the Wiener floors assume a linear plant and are NaN")
 
 
