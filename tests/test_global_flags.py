@@ -58,8 +58,8 @@ def test_only_a_commands_run_sets_jax_config():
     assert not bad, "jax.config.update outside a command's run(args): " + ", ".join(bad)
     # the commands that do set it (their behaviour is unchanged)
     setters = {mod for mod, tree in _modules() if _config_updates(tree)}
-    assert setters == {"qcar_jax/cli/sweep.py", "qcar_jax/tune/command.py", "qcar_jax/studies/fit.py",
-                       "qcar_jax/studies/calibrate.py"}
+    assert setters == {"qcar_jax/cli/sweep.py", "qcar_jax/tune/command.py", "qcar_jax/cli/fit_plant.py",
+                       "qcar_jax/cli/calibrate_rig.py"}
 
 
 def test_only_use_cpu_cores_touches_xla_flags_and_private_jax():
