@@ -25,13 +25,15 @@ optional raised-cosine ``taper_hz`` outside each edge). The inverse is applied a
 (non-causal: this is offline) FIR kernel of ``nperseg`` taps — the inverse FRF's impulse
 response — by FFT convolution of the whole record.
 
+The settings (every knob, its default and its validation) are
+:class:`qcar_jax.spec.twr.TwrSettings` / :func:`~qcar_jax.spec.twr.parse_twr` (no JAX).
 Everything after configuration is JAX: ``h1_estimate`` (a Welch implementation, equal to
 ``scipy.signal.csd`` / ``welch`` / ``coherence``), ``inverse_gain``, ``inverse_kernel``,
 ``apply_inverse``, and ``iterate`` (``lax.scan`` over iterations, each playback a
 ``lax.scan`` over samples); ``twr_pipeline`` chains identification → inversion →
 iteration for one config and is ``vmap``-ed over α, regularisation, rcond, gains, limits,
 weights, band edges and seeds by :func:`twr_batch`. :func:`twr_sweep` is the entry point for
-a sweep engine: a list of config mappings in, per-iteration metrics per config out;
+a sweep engine: a list of settings in, per-iteration metrics per configuration out;
 shape-changing keys (``nperseg``, ``noverlap``, ``id_duration_s``, excitation, ``n_iter``)
 are grouped at Python level, one compilation per group.
 
@@ -52,11 +54,9 @@ import numpy as np
 
 from qcar_jax import plant as _plant
 from qcar_jax import signals as _signals
-from qcar_jax.common.io import join_key, short_repr
-from qcar_jax.spec.schema import Ctx, Custom, Filters, Number, Section, SpecError, Str
+from qcar_jax.spec.twr import TwrSettings, parse_twr, window_weights
 
 __all__ = [
-    "DEFAULTS",
     "FRFEstimate",
     "TWRResult",
     "apply_inverse",
@@ -70,7 +70,6 @@ __all__ = [
     "reference_weights",
     "static_signature",
     "twr_batch",
-    "twr_config",
     "twr_pipeline",
     "twr_sweep",
     "welch_segments",
@@ -98,18 +97,6 @@ class FRFEstimate(NamedTuple):
     coherence: jax.Array
     input_psd: jax.Array
     output_psd: jax.Array
-
-
-def _window(window, nperseg: int) -> np.ndarray:
-    import scipy.signal
-
-    if isinstance(window, str):
-        name = "hann" if window in ("hann", "hann_periodic") else window
-        return np.asarray(scipy.signal.get_window(name, nperseg), float)
-    w = np.asarray(window, float)
-    if w.shape != (nperseg,):
-        raise ValueError(f"window must be a name or an array of shape ({nperseg},), got shape {w.shape}")
-    return w
 
 
 def _check_segmenting(n: int, nperseg, noverlap) -> tuple[int, int]:
@@ -161,7 +148,7 @@ def cross_spectra(x, y, fs: float, nperseg: int, noverlap: int | None = None, wi
     if y.ndim not in (1, 2) or y.shape[0] != x.shape[0]:
         raise ValueError(f"y must be (n,) or (n, c) with n = {x.shape[0]}, got shape {y.shape}")
     nperseg, noverlap = _check_segmenting(x.shape[0], nperseg, noverlap)
-    w_np = _window(window, nperseg)
+    w_np = window_weights(window, nperseg)
     dtype = jnp.result_type(x.dtype, y.dtype, jnp.float32)
     w = jnp.asarray(w_np, dtype)
     xs = welch_segments(x.astype(dtype), nperseg, noverlap)  # (S, L)
@@ -524,135 +511,10 @@ def _twr_batch_jit(keys, params, A, B, C, D, desired, excitation_sos, *, dt, win
     return twr_batch(keys, params, dss=dss, desired=desired, excitation_sos=excitation_sos, window=win, **static)
 
 
-DEFAULTS: dict = {
-    "alpha": 1.0,  # learning factor of the correction
-    "regularization": 1e-3,  # Tikhonov λ relative to the in-band peak of Σ w|H|²
-    "rcond": 0.0,  # relative |H| threshold below which bins are not inverted
-    "initial_gain": 1.0,  # scale of the first drive u_1
-    "drive_limit": None,  # |u| clip [m/s]; None = no limit
-    "reference": "unsprung",  # unsprung | sprung | both | [w_sprung, w_unsprung]
-    "band_hz": [0.5, 100.0],  # band of interest of the inverse (cover the desired's content)
-    "taper_hz": 5.0,  # raised-cosine roll-off outside the band edges
-    "min_coherence": 0.0,  # bins with weighted coherence below this are not inverted
-    "nperseg": 4096,  # FRF resolution fs / nperseg; also the inverse kernel length
-    "noverlap": None,  # default nperseg // 2
-    "window": "hann",
-    "id_duration_s": 60.0,  # identification excitation length
-    "excitation": {"filters": [{"order": 4, "cutoff_hz": 60.0}], "rms": 0.05},  # §5.2.2, m/s
-    "noise_rms": 0.0,  # measurement noise on the identification record [G]
-    "n_iter": 8,  # playbacks
-    "seed": 0,  # identification noise seed
-    "overhead_s_per_iteration": 0.0,  # off-line compute / file transfer per iteration (rig time)
-}
-
-def _twr_reference(value, path, ctx):
-    """``reference``: a path name, or weights [w_sprung, w_unsprung] (two finite numbers >= 0, not both 0)."""
-    if isinstance(value, str):
-        return Str(choices=("unsprung", "sprung", "both"))(value, path, ctx)
-    if isinstance(value, (list, tuple, np.ndarray)) and len(value) == 2:
-        w = [Number(ge=0)(v, join_key(path, i), ctx) for i, v in enumerate(value)]
-        if w[0] == 0 and w[1] == 0:
-            raise SpecError(path, "weights [w_sprung, w_unsprung] must not both be 0")
-        return w
-    raise SpecError(path, f"must be 'unsprung', 'sprung', 'both' or weights [w_sprung, w_unsprung], got {short_repr(value)}")
-
-
-def _band(value, path, ctx):
-    if not (isinstance(value, (list, tuple, np.ndarray)) and len(value) == 2):
-        raise SpecError(path, f"must be [f_lo, f_hi] in Hz, got {short_repr(value)}")
-    lo, hi = (Number(ge=0)(v, join_key(path, i), ctx) for i, v in enumerate(value))
-    if not lo < hi <= ctx.fs / 2:
-        raise SpecError(path, f"must satisfy 0 <= f_lo < f_hi <= fs/2 = {ctx.fs / 2:g} Hz, got {short_repr(value)}")
-    return [lo, hi]
-
-
-def _noise_rms(value, path, ctx):
-    """A number >= 0 [G], or one per path [sprung, unsprung] (a list of floats)."""
-    if isinstance(value, (list, tuple, np.ndarray)):
-        if len(value) != 2:
-            raise SpecError(path, f"must be a number >= 0 or [sprung, unsprung] in G, got {short_repr(value)}")
-        return [Number(ge=0)(v, join_key(path, i), ctx) for i, v in enumerate(value)]
-    return Number(ge=0)(value, path, ctx)
-
-
-def _window_spec(value, path, ctx):
-    """A scipy window name (checked against ``nperseg`` below) or an array of ``nperseg`` weights."""
-    if isinstance(value, str):
-        return value
-    if isinstance(value, (list, tuple, np.ndarray)):
-        return value
-    raise SpecError(path, f"must be a window name (e.g. hann) or an array of nperseg weights, got {short_repr(value)}")
-
-
-def _excitation_filters(value, path, ctx):
-    """The Butterworth specs as given (validated: ``Filters``; empty = white noise): the config
-    keeps what was written."""
-    _FILTERS(value, path, ctx)
-    return [dict(f) for f in value]
-
-
-_FILTERS = Filters(min_len=0)
-_EXCITATION = Section({"filters": Custom(_excitation_filters, []), "rms": Number(gt=0, unit="m/s")})
-
-# every key of DEFAULTS, with its default
-_SPEC = Section({
-    "alpha": Number(DEFAULTS["alpha"], gt=0),
-    "regularization": Number(DEFAULTS["regularization"], ge=0),
-    "rcond": Number(DEFAULTS["rcond"], ge=0),
-    "initial_gain": Number(DEFAULTS["initial_gain"], gt=0),
-    "drive_limit": Number(DEFAULTS["drive_limit"], gt=0, nullable=True, unit="m/s"),
-    "reference": Custom(_twr_reference, DEFAULTS["reference"]),
-    "band_hz": Custom(_band, DEFAULTS["band_hz"]),
-    "taper_hz": Number(DEFAULTS["taper_hz"], ge=0, unit="Hz"),
-    "min_coherence": Number(DEFAULTS["min_coherence"], ge=0, le=1),
-    "nperseg": Number(DEFAULTS["nperseg"], integer=True, ge=8, unit="samples"),
-    "noverlap": Number(DEFAULTS["noverlap"], integer=True, ge=0, nullable=True, unit="samples"),
-    "window": Custom(_window_spec, DEFAULTS["window"]),
-    "id_duration_s": Number(DEFAULTS["id_duration_s"], gt=0, unit="s"),
-    "excitation": Custom(_EXCITATION, DEFAULTS["excitation"]),
-    "noise_rms": Custom(_noise_rms, DEFAULTS["noise_rms"]),
-    "n_iter": Number(DEFAULTS["n_iter"], integer=True, ge=1),
-    "seed": Number(DEFAULTS["seed"], integer=True, ge=0),
-    "overhead_s_per_iteration": Number(DEFAULTS["overhead_s_per_iteration"], ge=0, unit="s"),
-})
-
-
-def twr_config(cfg: Mapping | None = None, fs: float = 1000.0, where: str = "") -> dict:
-    """Validated TWR config: ``DEFAULTS`` overlaid with ``cfg``; unknown keys are errors.
-
-    Raises :class:`~qcar_jax.spec.schema.SpecError` (a ``ValueError``) naming the offending key
-    under ``where`` (``cases[0].twr.variants[1].alpha``), what is allowed, and "did you mean"
-    for a misspelt key.
-    """
-    out = _SPEC(dict(cfg or {}), where, Ctx(fs=fs))
-    n_id = int(round(out["id_duration_s"] * fs))
-    if out["noverlap"] is None:
-        out["noverlap"] = out["nperseg"] // 2
-    if not out["noverlap"] < out["nperseg"]:
-        raise SpecError(join_key(where, "noverlap"), f"must be < nperseg ({out['nperseg']}), got {out['noverlap']}")
-    if out["nperseg"] > n_id:
-        raise SpecError(join_key(where, "nperseg"), f"must be <= the identification record ({n_id} samples = "
-                        f"id_duration_s * fs), got {out['nperseg']}")
-    try:
-        _window(out["window"], out["nperseg"])
-    except ValueError as exc:
-        why = (f"unknown window name {short_repr(out['window'])} (scipy.signal.get_window)" if isinstance(out["window"], str)
-               else str(exc).removeprefix("window "))
-        raise SpecError(join_key(where, "window"), why) from None
-    return out
-
-
-def static_signature(cfg: dict) -> tuple:
-    """The shape-setting part of a validated config: configs with equal signatures share one
+def static_signature(s: TwrSettings) -> tuple:
+    """The shape-setting part of validated settings: settings with equal signatures share one
     compilation in :func:`twr_sweep` (a sweep engine groups its batches by it)."""
-    return (
-        cfg["nperseg"],
-        cfg["noverlap"],
-        repr(cfg["window"]),
-        cfg["id_duration_s"],
-        repr(cfg["excitation"]["filters"]),
-        cfg["n_iter"],
-    )
+    return (s.nperseg, s.noverlap, repr(s.window), s.id_duration_s, repr(s.excitation.filters), s.n_iter)
 
 
 def convergence_iteration(rms_error_pct, tol_db: float = 3.0) -> np.ndarray:
@@ -669,7 +531,7 @@ def convergence_iteration(rms_error_pct, tol_db: float = 3.0) -> np.ndarray:
 
 
 def twr_sweep(
-    configs: Sequence[Mapping],
+    configs: Sequence[TwrSettings | Mapping],
     *,
     dss: _plant.StateSpace,
     desired,
@@ -678,7 +540,9 @@ def twr_sweep(
     """Run many TWR configs on one rig and one desired response; the sweep-engine entry point.
 
     Args:
-      configs: mappings of :data:`DEFAULTS` keys (unknown keys → ``ValueError``). Keys
+      configs: :class:`~qcar_jax.spec.twr.TwrSettings`, or mappings of its fields (each
+        checked by :func:`~qcar_jax.spec.twr.parse_twr` at the rig's rate; a bad one raises
+        a ``ValueError`` named ``configs[i].<key>``). Keys
         that change shapes (``nperseg``, ``noverlap``, ``window``, ``id_duration_s``,
         ``excitation.filters``) split the list into groups, one jit compilation each;
         within a group everything else (``alpha``, ``regularization``, ``rcond``,
@@ -689,7 +553,8 @@ def twr_sweep(
       dss: discrete plant (the rig). desired: ``(n, 2)`` [G] [sprung, unsprung].
       metrics_window: samples at the end of each playback for the metrics (default all).
 
-    Returns, in input order, one dict per config: ``config`` (validated), ``rms_error_pct``
+    Returns, in input order, one dict per config: ``config`` (the validated
+    :class:`~qcar_jax.spec.twr.TwrSettings`), ``rms_error_pct``
     and ``db_reduction`` ``(n_iter, 2)`` numpy [sprung, unsprung] per playback,
     ``drive_rms`` / ``drive_peak`` ``(n_iter,)`` [m/s], ``rig_time_s (n_iter,)`` =
     identification + n × (playback + overhead), ``convergence_rig_time_s (2,)`` (rig time at
@@ -706,12 +571,7 @@ def twr_sweep(
         raise ValueError("desired contains non-finite values")
     if len(configs) == 0:
         raise ValueError("configs is empty")
-    cfgs = []
-    for i, c in enumerate(configs):
-        try:
-            cfgs.append(twr_config(c, fs))
-        except ValueError as exc:
-            raise ValueError(f"configs[{i}]: {exc}") from None
+    cfgs = [parse_twr(c, fs, where=f"configs[{i}]") for i, c in enumerate(configs)]
     n_play = desired.shape[0]
     t_play = n_play / fs
     groups: dict[tuple, list[int]] = {}
@@ -721,34 +581,33 @@ def twr_sweep(
     dtype = jnp.result_type(desired.dtype, dss.A.dtype, jnp.float32)
     for idxs in groups.values():
         c0 = cfgs[idxs[0]]
-        n_iter = c0["n_iter"]
-        sos = _signals.cascade_sos(c0["excitation"]["filters"], fs)
-        win = c0["window"]
+        n_iter = c0.n_iter
+        sos = _signals.cascade_sos(c0.excitation.filter_dicts(), fs)
         static = dict(
             dt=float(dss.dt),
-            id_samples=int(round(c0["id_duration_s"] * fs)),
-            nperseg=c0["nperseg"],
-            noverlap=c0["noverlap"],
+            id_samples=c0.id_samples_at(fs),
+            nperseg=c0.nperseg,
+            noverlap=c0.noverlap,
             n_iter=n_iter,
-            window=win if isinstance(win, str) else tuple(float(v) for v in np.asarray(win, float)),
+            window=c0.window,  # a name or a tuple of floats (hashable: a static argument)
             metrics_window=metrics_window,
         )
         sub = [cfgs[i] for i in idxs]
         params = {
-            "alpha": [c["alpha"] for c in sub],
-            "regularization": [c["regularization"] for c in sub],
-            "rcond": [c["rcond"] for c in sub],
-            "initial_gain": [c["initial_gain"] for c in sub],
-            "drive_limit": [np.inf if c["drive_limit"] is None else c["drive_limit"] for c in sub],
-            "weights": [reference_weights(c["reference"], desired) for c in sub],
-            "band_hz": [c["band_hz"] for c in sub],
-            "taper_hz": [c["taper_hz"] for c in sub],
-            "min_coherence": [c["min_coherence"] for c in sub],
-            "excitation_rms": [c["excitation"]["rms"] for c in sub],
-            "noise_rms": [np.broadcast_to(np.asarray(c["noise_rms"], float), (2,)) for c in sub],
+            "alpha": [c.alpha for c in sub],
+            "regularization": [c.regularization for c in sub],
+            "rcond": [c.rcond for c in sub],
+            "initial_gain": [c.initial_gain for c in sub],
+            "drive_limit": [c.drive_limit_or_inf for c in sub],
+            "weights": [reference_weights(c.reference, desired) for c in sub],
+            "band_hz": [c.band_hz for c in sub],
+            "taper_hz": [c.taper_hz for c in sub],
+            "min_coherence": [c.min_coherence for c in sub],
+            "excitation_rms": [c.excitation.rms for c in sub],
+            "noise_rms": [c.noise_rms_pair for c in sub],
         }
         params = {k: jnp.asarray(np.asarray(v, float), dtype) for k, v in params.items()}
-        keys = jnp.stack([jax.random.PRNGKey(c["seed"]) for c in sub])
+        keys = jnp.stack([jax.random.PRNGKey(c.seed) for c in sub])
         mats = [jnp.asarray(m, dtype) for m in dss[:4]]
         res, est = _twr_batch_jit(keys, params, *mats, desired.astype(dtype), jnp.asarray(sos, dtype), **static)
         res = jax.tree_util.tree_map(np.asarray, res)
@@ -756,9 +615,9 @@ def twr_sweep(
         coh = np.asarray(est.coherence)
         for j, i in enumerate(idxs):
             c = cfgs[i]
-            lo, hi = c["band_hz"]
+            lo, hi = c.band_hz
             inb = (f >= lo) & (f <= hi)
-            rig_t = c["id_duration_s"] + np.arange(1, n_iter + 1) * (t_play + c["overhead_s_per_iteration"])
+            rig_t = c.id_duration_s + np.arange(1, n_iter + 1) * (t_play + c.overhead_s_per_iteration)
             conv = np.minimum(convergence_iteration(res.rms_error_pct[j]), n_iter - 1)
             results[i] = {
                 "config": c,

@@ -88,8 +88,8 @@ def test_shipped_yaml_validates():
     rig15 = cfg["cases"][1]
     assert rig15["desired"]["generate"]["lowpass"] == [{"order": 4, "cutoff_hz": 15.0}]
     assert rig15["fxlms"]["variants"][0]["n_taps"] == 1700  # case override of the top-level list
-    assert cfg["cases"][3]["twr"][0]["config"]["n_iter"] == 3  # merged override inside twr.common
-    assert all(v["config"]["id_duration_s"] == 60.0 for c in cfg["cases"] for v in c["twr"])
+    assert cfg["cases"][3]["twr"][0]["config"].n_iter == 3  # merged override inside twr.common
+    assert all(v["config"].id_duration_s == 60.0 for c in cfg["cases"] for v in c["twr"])
 
 
 def _bad(tmp_path, mutate):

@@ -71,11 +71,11 @@ def test_fxlms_adapt_on_a_constant_rig_equals_fxlms_control():
 def test_twr_playbacks_without_update_equal_twr_iterate_and_the_update_tracks_a_changed_rig():
     rig = scenarios.Rig(P0, FS)
     d = np.asarray(plant.simulate(rig.plant0, jnp.asarray(_noise(8192, 4))), float)
-    cfg = twr.twr_config({"nperseg": 1024, "n_iter": 3, "band_hz": [0.5, 100.0], "id_duration_s": 20.0}, FS)
+    cfg = twr.parse_twr({"nperseg": 1024, "n_iter": 3, "band_hz": [0.5, 100.0], "id_duration_s": 20.0}, FS)
     est, _, _ = twr.identify_frf(__import__("jax").random.PRNGKey(0), rig.plant0, 20000, scipy.signal.butter(4, 60.0, fs=FS, output="sos"), 0.05, 1024)
     out = scenarios.twr_playbacks(rig, d, est, cfg, t0=20.0, n_iter=3)
-    gain = twr.inverse_gain(est.frf, est.freqs_hz, weights=(0.0, 1.0), band_hz=cfg["band_hz"], regularization=cfg["regularization"],
-                            taper_hz=cfg["taper_hz"], coherence=est.coherence)
+    gain = twr.inverse_gain(est.frf, est.freqs_hz, weights=(0.0, 1.0), band_hz=cfg.band_hz, regularization=cfg.regularization,
+                            taper_hz=cfg.taper_hz, coherence=est.coherence)
     ref = twr.iterate(rig.plant0, d, twr.inverse_kernel(gain, 1024), n_iter=3)
     np.testing.assert_allclose(out["rms_error_pct"], np.asarray(ref.rms_error_pct), rtol=1e-4)
     np.testing.assert_allclose(out["rig_time_s"], 20.0 + 8.192 * np.arange(1, 4))

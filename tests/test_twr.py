@@ -268,13 +268,13 @@ def test_twr_sweep_batches_and_groups_like_single_runs():
         {**base, "alpha": 1.0, "nperseg": 256},
     ]
     out = twr.twr_sweep(cfgs, dss=rig, desired=yd)
-    assert [o["config"]["alpha"] for o in out] == [1.0, 0.5, 1.0]
+    assert [o["config"].alpha for o in out] == [1.0, 0.5, 1.0]
     for c, o in zip(cfgs[:2], out[:2], strict=True):
-        cc = twr.twr_config(c, FS)
-        sos = signals.cascade_sos(cc["excitation"]["filters"], FS)
-        est, _, _ = twr.identify_frf(jax.random.PRNGKey(cc["seed"]), rig, 2000, sos, 0.05, cc["nperseg"])
-        G = twr.inverse_gain(est.frf, est.freqs_hz, weights=twr.reference_weights(cc["reference"], yd), band_hz=cc["band_hz"], regularization=cc["regularization"], taper_hz=cc["taper_hz"])
-        r = twr.iterate(rig, yd, twr.inverse_kernel(G, cc["nperseg"]), alpha=cc["alpha"], n_iter=3)
+        cc = twr.parse_twr(c, FS)
+        sos = signals.cascade_sos(cc.excitation.filter_dicts(), FS)
+        est, _, _ = twr.identify_frf(jax.random.PRNGKey(cc.seed), rig, 2000, sos, 0.05, cc.nperseg)
+        G = twr.inverse_gain(est.frf, est.freqs_hz, weights=twr.reference_weights(cc.reference, yd), band_hz=cc.band_hz, regularization=cc.regularization, taper_hz=cc.taper_hz)
+        r = twr.iterate(rig, yd, twr.inverse_kernel(G, cc.nperseg), alpha=cc.alpha, n_iter=3)
         np.testing.assert_allclose(o["rms_error_pct"], np.asarray(r.rms_error_pct), rtol=1e-8)
     for o in out:
         np.testing.assert_allclose(o["rig_time_s"], [3.0, 4.0, 5.0])
@@ -309,7 +309,7 @@ def test_convergence_iteration():
 )
 def test_bad_config_names_the_key(cfg, key):
     with pytest.raises(ValueError, match=key):
-        twr.twr_config(cfg, FS)
+        twr.parse_twr(cfg, FS)
 
 
 def test_bad_arrays():

@@ -3,6 +3,9 @@
 Imports only :mod:`qcar_jax.common`; everything above (the JAX core, engines, studies, the
 rig runner, the commands) reads its settings through here.
 
+  limits        bounds on the sizes a settings file may ask for (sweep, compare, tune, TWR)
+  signals       Butterworth filter specs, shaped noise
+  twr           TwrSettings: the TWR / RPC batch method's knobs, defaults and validator
   stepsize      the one unit-free step conversion μ_n ↔ μ and the power floor
   schedules     step-size schedules (optax formulas restated in numpy)
   drift         ``plant.drift``: relative parameter drift over rig time

@@ -25,12 +25,15 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import math
 import os
 from collections.abc import Mapping
 
 from qcar_jax.common.io import MAX_DATA_FILE_BYTES, join_key, load_yaml_bounded, read_text_bounded, short_repr
 from qcar_jax.common.validation import DEFAULT_VALIDATION_S
+from qcar_jax.spec import twr as twr_spec
+from qcar_jax.spec.limits import MAX_FILTER_ORDER, MAX_ITERATIONS, MAX_RUN_SAMPLES, MAX_TAPS
 from qcar_jax.spec.schema import (
     REQUIRED,
     Bool,
@@ -45,12 +48,12 @@ from qcar_jax.spec.schema import (
     split_key,
     type_name,
 )
-from qcar_jax.sweep.config import CONTROL, MAX_FILTER_ORDER, MAX_RUN_SAMPLES, MAX_TAPS  # the sweep's bounds (no JAX import)
+from qcar_jax.sweep.config import CONTROL  # the sweep's control.reference (no JAX import)
 
 SCHEMA = "qcar-compare/1"
 PATHS = ("sprung", "unsprung")
 
-# TWR variant keys the compare handles itself (the scenario runner), not twr.twr_config
+# TWR variant keys the compare handles itself (the scenario runner), not spec.twr.parse_twr
 TWR_SCENARIO_KEYS = ("frf_update", "update_min_coherence")
 DESIRED_KEYS = ("generate", "file")
 QUICK_DEFAULTS = {"desired_duration_s": 4.0, "id_duration_s": 8.0, "passes": 3, "n_iter": 3, "nperseg": 512, "window_s": 1.0}
@@ -137,14 +140,6 @@ def _drift(value, path, ctx):
     return check_drift(value, path)
 
 
-def _noise_rms(value, path, ctx):
-    if isinstance(value, list):
-        if len(value) != 2:
-            raise SpecError(path, f"must be a number >= 0 or [sprung, unsprung] in G, got {short_repr(value)}")
-        return [Number(ge=0)(v, join_key(path, i), ctx) for i, v in enumerate(value)]
-    return Number(ge=0)(value, path, ctx)
-
-
 def _excitation(value, path, ctx):
     return Section({"filters": Filters(min_len=0, as_given=True), "rms": Number(gt=0, unit="m/s")})(value, path, ctx)
 
@@ -190,12 +185,14 @@ def _desired(value, path, ctx):
     return {"file": _desired_file(des["file"], join_key(path, "file"), ctx)}
 
 
+# the shared identification record: TWR's (its keys and defaults: TwrSettings'), and FxLMS' validation segment
+_TWR_ID = twr_spec.TwrSettings()
 IDENTIFICATION = Section({
-    "excitation": Custom(_excitation, {"filters": [{"order": 4, "cutoff_hz": 60.0}], "rms": 0.05}),
-    "duration_s": _duration(60.0),
+    "excitation": Custom(_excitation, _TWR_ID.excitation.to_dict()),
+    "duration_s": _duration(_TWR_ID.id_duration_s),
     "validation_s": _duration(DEFAULT_VALIDATION_S),
-    "seed": Number(0, integer=True, ge=0),
-    "noise_rms": Custom(_noise_rms, 0.0),  # G, on the identification record
+    "seed": twr_spec.FIELDS["seed"],
+    "noise_rms": twr_spec.noise_rms,  # G, on the identification record
 })
 
 
@@ -263,20 +260,18 @@ FXLMS = Section({
         "normalized": Bool(False),
         "leakage": Number(0.0, ge=0),
     }, check=_fxlms_id_check),
-    "passes": Number(10, integer=True, ge=1, le=1000),
+    "passes": Number(10, integer=True, ge=1, le=MAX_ITERATIONS),
     "variants": List(FXLMS_VARIANT, [{}], what="FxLMS variants"),
 })
 
-# a TWR variant: twr.twr_config's keys but those of the shared identification, and the scenario keys
+# a TWR variant: TwrSettings' fields but those of the shared identification, and the scenario keys
 TWR_SCENARIO = Section({"frf_update": Bool(False), "update_min_coherence": Number(0.9, ge=0, le=1)})
 
 
 def _twr(value, path, ctx, idc: dict) -> list:
     """``twr: {common: {...}, variants: [{...}, ...]}`` -> per variant ``{label, config, frf_update,
-    update_min_coherence}`` (``config``: :func:`qcar_jax.twr.twr_config` of common + variant + the
-    shared identification). A key that comes from ``common`` is named there."""
-    from qcar_jax import twr as twr_mod
-
+    update_min_coherence}`` (``config``: the :class:`~qcar_jax.spec.twr.TwrSettings` of common +
+    variant + the shared identification). A key that comes from ``common`` is named there."""
     tw = Section({"common": Custom(_section_mapping, {}), "variants": List(Custom(_section_mapping), [{}], what="TWR variants")})(value, path, ctx)
     common = tw["common"]
     out = []
@@ -296,13 +291,14 @@ def _twr(value, path, ctx, idc: dict) -> list:
         tc = {**merged, "id_duration_s": float(idc["duration_s"]), "excitation": idc["excitation"], "seed": idc["seed"],
               "noise_rms": idc["noise_rms"]}
         try:
-            tc = twr_mod.twr_config(tc, ctx.fs, where=vw)
+            tc = twr_spec.parse_twr(tc, ctx.fs, where=vw)
         except SpecError as exc:  # a key of common (not overridden by the variant) is named there
             keys, n = split_key(exc.path), len(split_key(vw) or ())
             if keys is not None and len(keys) > n and keys[n] not in v and keys[n] in common:
                 raise SpecError(_extend(join_key(path, "common"), keys[n:]), exc.detail) from None
             raise
-        out.append({"label": label or f"TWR α={tc['alpha']:g} λ={tc['regularization']:g} ref={tc['reference']}" + (" FRF update" if scen["frf_update"] else ""),
+        ref = tc.reference if isinstance(tc.reference, str) else list(tc.reference)
+        out.append({"label": label or f"TWR α={tc.alpha:g} λ={tc.regularization:g} ref={ref}" + (" FRF update" if scen["frf_update"] else ""),
                     "config": tc, **scen})
     return out
 
@@ -327,7 +323,7 @@ CASE = Section({
     "fxlms": Custom(_section_mapping, {}),
     "twr": Custom(_section_mapping, {}),
     "plant": Section({"drift": Custom(lambda v, p, c: v, None)}),
-    "new_recording": Section({"desired": Custom(_desired), "prepare_playbacks": Number(2, integer=True, ge=1, le=1000)}, nullable=True),
+    "new_recording": Section({"desired": Custom(_desired), "prepare_playbacks": Number(2, integer=True, ge=1, le=MAX_ITERATIONS)}, nullable=True),
 })
 
 TOP = Section({
@@ -346,8 +342,8 @@ TOP = Section({
     "quick": Section({
         "desired_duration_s": _duration(QUICK_DEFAULTS["desired_duration_s"]),
         "id_duration_s": _duration(QUICK_DEFAULTS["id_duration_s"]),
-        "passes": Number(QUICK_DEFAULTS["passes"], integer=True, ge=1, le=1000),
-        "n_iter": Number(QUICK_DEFAULTS["n_iter"], integer=True, ge=1, le=1000),
+        "passes": Number(QUICK_DEFAULTS["passes"], integer=True, ge=1, le=MAX_ITERATIONS),
+        "n_iter": Number(QUICK_DEFAULTS["n_iter"], integer=True, ge=1, le=MAX_ITERATIONS),
         "nperseg": Number(QUICK_DEFAULTS["nperseg"], integer=True, ge=1, le=MAX_RUN_SAMPLES),
         "window_s": Number(QUICK_DEFAULTS["window_s"], gt=0, unit="s"),
     }),
@@ -447,11 +443,10 @@ def apply_quick(cfg: dict) -> dict:
         c["fxlms"]["passes"] = min(c["fxlms"]["passes"], q["passes"])
         for v in c["twr"]:
             tc = v["config"]
-            tc["id_duration_s"] = idc["duration_s"]
-            tc["n_iter"] = min(tc["n_iter"], q["n_iter"])
-            if tc["nperseg"] > q["nperseg"]:
-                tc["nperseg"], tc["noverlap"] = q["nperseg"], None
-            tc["noverlap"] = tc["nperseg"] // 2 if tc["noverlap"] is None or tc["noverlap"] >= tc["nperseg"] else tc["noverlap"]
+            nperseg = min(tc.nperseg, q["nperseg"])
+            noverlap = tc.noverlap if nperseg == tc.nperseg and tc.noverlap < nperseg else nperseg // 2
+            v["config"] = dataclasses.replace(tc, id_duration_s=idc["duration_s"], n_iter=min(tc.n_iter, q["n_iter"]),
+                                              nperseg=nperseg, noverlap=noverlap)
     return cfg
 
 
@@ -651,16 +646,16 @@ def run_scenario_case(case: dict, rig_s, x_id, y_id, validation_record, desired_
     tw_out = []
     for v in case["twr"]:
         tc = v["config"]
-        est = twr.h1_estimate(jnp.asarray(x_id), jnp.asarray(y_id), fs, tc["nperseg"], tc["noverlap"], tc["window"])
+        est = twr.h1_estimate(jnp.asarray(x_id), jnp.asarray(y_id), fs, tc.nperseg, tc.noverlap, tc.window)
         f = np.asarray(est.freqs_hz)
-        inb = (f >= tc["band_hz"][0]) & (f <= tc["band_hz"][1])
+        inb = (f >= tc.band_hz[0]) & (f <= tc.band_hz[1])
         coh = np.asarray(est.coherence)[inb].mean(axis=0)
         t0 = t_id
         if prep:
             pa = scenarios.twr_playbacks(rig_s, desired_a, est, tc, t0=t0, n_iter=prep, frf_update=v["frf_update"],
                                          update_min_coherence=v["update_min_coherence"])
             est, t0 = pa["frf"], float(pa["rig_time_s"][-1])
-        r = scenarios.twr_playbacks(rig_s, target, est, tc, t0=t0, n_iter=tc["n_iter"], frf_update=v["frf_update"],
+        r = scenarios.twr_playbacks(rig_s, target, est, tc, t0=t0, n_iter=tc.n_iter, frf_update=v["frf_update"],
                                     update_min_coherence=v["update_min_coherence"])
         pct = r["rms_error_pct"]
         times = r["rig_time_s"] - (t0 if nr else 0.0)
@@ -961,8 +956,8 @@ def run_comparison(cfg: dict, *, quick: bool = False, log=print) -> dict:
         n_id = int(round(idc["duration_s"] * fs))
         sos = signals.cascade_sos(idc["excitation"]["filters"], fs)
         nz = np.broadcast_to(np.asarray(idc["noise_rms"], float), (2,))
-        nperseg0 = c["twr"][0]["config"]["nperseg"]
-        if n_id < max(v["config"]["nperseg"] for v in c["twr"]):
+        nperseg0 = c["twr"][0]["config"].nperseg
+        if n_id < max(v["config"].nperseg for v in c["twr"]):
             raise ValueError(f"{c['key']}.identification.duration_s: gives {n_id} samples, fewer than a TWR nperseg")
         # the shared identification record: exactly the one twr_sweep draws from the same seed
         _, x_id, y_id = twr.identify_frf(jax.random.PRNGKey(idc["seed"]), rig, n_id, sos, idc["excitation"]["rms"], nperseg0, noise_rms=nz)
@@ -1008,6 +1003,8 @@ def run_comparison(cfg: dict, *, quick: bool = False, log=print) -> dict:
 def _jsonable(obj):
     import numpy as np
 
+    if isinstance(obj, twr_spec.TwrSettings):
+        return _jsonable(obj.to_dict())
     if isinstance(obj, dict):
         return {k: _jsonable(v) for k, v in obj.items() if k not in ("final_drive", "final_weights", "frf")}
     if isinstance(obj, (list, tuple)):

@@ -21,7 +21,6 @@ Units: drive road velocity [m/s]; responses [G]; times [s].
 from __future__ import annotations
 
 import functools
-from collections.abc import Mapping
 
 import jax
 import jax.numpy as jnp
@@ -32,6 +31,7 @@ from qcar_jax import fxlms, plant, twr
 __all__ = ["DRIFT_PARAMS", "check_drift", "Rig", "twr_playbacks", "fxlms_adapt"]
 
 from qcar_jax.spec.drift import DRIFT_PARAMS, check_drift  # noqa: F401 (re-exported)
+from qcar_jax.spec.twr import TwrSettings
 
 
 @functools.partial(jax.jit, static_argnames=("return_state",))
@@ -99,18 +99,18 @@ class Rig:
                             jnp.asarray(D[..., 0], u.dtype), jnp.asarray(seg), u, x0, return_state=return_state)
 
 
-def _inverse(cfg: Mapping, est: twr.FRFEstimate, weights):
-    gain = twr.inverse_gain(est.frf, est.freqs_hz, weights=weights, band_hz=cfg["band_hz"], regularization=cfg["regularization"],
-                            rcond=cfg["rcond"], taper_hz=cfg["taper_hz"], coherence=est.coherence, min_coherence=cfg["min_coherence"])
-    return twr.inverse_kernel(gain, cfg["nperseg"])
+def _inverse(cfg: TwrSettings, est: twr.FRFEstimate, weights):
+    gain = twr.inverse_gain(est.frf, est.freqs_hz, weights=weights, band_hz=cfg.band_hz, regularization=cfg.regularization,
+                            rcond=cfg.rcond, taper_hz=cfg.taper_hz, coherence=est.coherence, min_coherence=cfg.min_coherence)
+    return twr.inverse_kernel(gain, cfg.nperseg)
 
 
-def twr_playbacks(rig: Rig, desired, est: twr.FRFEstimate, cfg: Mapping, *, t0: float, n_iter: int,
+def twr_playbacks(rig: Rig, desired, est: twr.FRFEstimate, cfg: TwrSettings, *, t0: float, n_iter: int,
                   frf_update: bool = False, update_min_coherence: float = 0.9, divergence_pct: float = 1e3) -> dict:
     """``n_iter`` TWR playbacks of ``desired (n, 2)`` on ``rig`` from rig time ``t0``.
 
     ``est``: the FRF to invert first (identification, or an earlier recording's last update);
-    ``cfg``: a validated :func:`qcar_jax.twr.twr_config`. With ``frf_update`` the FRF is
+    ``cfg``: validated settings (:func:`qcar_jax.spec.twr.parse_twr`). With ``frf_update`` the FRF is
     replaced, bin by bin where the playback's coherence ≥ ``update_min_coherence`` (both paths),
     by the H1 estimate from that playback's drive and response, and the inverse rebuilt before
     the next correction. Divergence (error > ``divergence_pct`` or non-finite) freezes the drive.
@@ -122,11 +122,11 @@ def twr_playbacks(rig: Rig, desired, est: twr.FRFEstimate, cfg: Mapping, *, t0: 
 
     d = jnp.asarray(desired)
     n = d.shape[0]
-    weights = twr.reference_weights(cfg["reference"], np.asarray(desired))
-    lim = np.inf if cfg["drive_limit"] is None else cfg["drive_limit"]
+    weights = twr.reference_weights(cfg.reference, np.asarray(desired))
+    lim = cfg.drive_limit_or_inf
     kernel = _inverse(cfg, est, weights)
-    u = jnp.clip(cfg["initial_gain"] * twr.apply_inverse(kernel, d), -lim, lim)
-    t_play = n / rig.fs + cfg["overhead_s_per_iteration"]
+    u = jnp.clip(cfg.initial_gain * twr.apply_inverse(kernel, d), -lim, lim)
+    t_play = n / rig.fs + cfg.overhead_s_per_iteration
     pct, times, urms, div = [], [], [], False
     t = t0
     for _ in range(int(n_iter)):
@@ -141,12 +141,12 @@ def twr_playbacks(rig: Rig, desired, est: twr.FRFEstimate, cfg: Mapping, *, t0: 
         times.append(t)
         if div:
             continue
-        if frf_update and n >= cfg["nperseg"]:
-            new = twr.h1_estimate(u, y, rig.fs, cfg["nperseg"], cfg["noverlap"], cfg["window"])
+        if frf_update and n >= cfg.nperseg:
+            new = twr.h1_estimate(u, y, rig.fs, cfg.nperseg, cfg.noverlap, cfg.window)
             ok = jnp.all(new.coherence >= update_min_coherence, axis=1)[:, None]
             est = est._replace(frf=jnp.where(ok, new.frf, est.frf), coherence=jnp.where(ok, new.coherence, est.coherence))
             kernel = _inverse(cfg, est, weights)
-        u_next = jnp.clip(u + cfg["alpha"] * twr.apply_inverse(kernel, e), -lim, lim)
+        u_next = jnp.clip(u + cfg.alpha * twr.apply_inverse(kernel, e), -lim, lim)
         if bool(jnp.all(jnp.isfinite(u_next))):
             u = u_next
     return {"rms_error_pct": np.array(pct), "rig_time_s": np.array(times), "drive_rms": np.array(urms), "diverged": div, "frf": est}

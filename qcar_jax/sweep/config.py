@@ -35,6 +35,8 @@ from qcar_jax.common.io import (
     read_bytes_bounded,
     short_repr,
 )
+from qcar_jax.spec import twr as twr_spec
+from qcar_jax.spec.limits import MAX_FILTER_ORDER, MAX_RUN_SAMPLES, MAX_TAPS  # (docs/sweeps.md "Limits"; re-exported)
 from qcar_jax.spec.schema import (
     Bool,
     Ctx,
@@ -71,10 +73,6 @@ __all__ = [
 ]
 
 DEFAULT_MAX_CONFIGS = 100_000
-# sizes bounded before anything is allocated (docs/sweeps.md "Limits")
-MAX_TAPS = 65_536  # FIR taps, delays (samples)
-MAX_RUN_SAMPLES = 100_000_000  # samples of one run (duration_s * fs): 27.8 h at 1 kHz
-MAX_FILTER_ORDER = 20
 DEFAULT_MU_RATIO_SPRUNG = 0.05  # normalised μ_n,sprung / μ_n,unsprung when not given (≈ thesis' raw 2)
 
 
@@ -402,67 +400,16 @@ CONTROL = Section({
     "init_file": Custom(_init_file, None),
 }, check=_control_check)
 
-def _twr_reference(value, path, ctx):
-    if isinstance(value, str):
-        return Str(choices=("unsprung", "sprung", "both"))(value, path, ctx)
-    if isinstance(value, list) and len(value) == 2:
-        w = [Number(ge=0)(v, join_key(path, i), ctx) for i, v in enumerate(value)]
-        if w[0] == 0 and w[1] == 0:
-            raise SweepError(path, "weights [w_sprung, w_unsprung] must not both be 0")
-        return w
-    raise SweepError(path, f"must be 'unsprung', 'sprung', 'both' or weights [w_sprung, w_unsprung], got {short_repr(value)}")
-
-
-def _band(value, path, ctx):
-    if not (isinstance(value, list) and len(value) == 2):
-        raise SweepError(path, f"must be [f_lo, f_hi] in Hz, got {short_repr(value)}")
-    lo, hi = (Number(ge=0)(v, join_key(path, i), ctx) for i, v in enumerate(value))
-    if not lo < hi <= ctx.fs / 2:
-        raise SweepError(path, f"must satisfy 0 <= f_lo < f_hi <= fs/2 = {ctx.fs / 2:g} Hz, got {short_repr(value)}")
-    return [lo, hi]
-
-
-def _noise_rms(value, path, ctx):
-    if isinstance(value, list):
-        if len(value) != 2:
-            raise SweepError(path, f"must be a number >= 0 or [sprung, unsprung] in G, got {short_repr(value)}")
-        return [Number(ge=0)(v, join_key(path, i), ctx) for i, v in enumerate(value)]
-    return Number(ge=0)(value, path, ctx)
-
-
-def _twr_check(out, raw, path, ctx):
-    if not out["id_duration_s"] * ctx.fs <= MAX_RUN_SAMPLES:
-        raise SweepError(join_key(path, "id_duration_s"), f"{out['id_duration_s']:g} s at fs = {ctx.fs:g} Hz is "
-                         f"{out['id_duration_s'] * ctx.fs:.3g} samples, more than the {MAX_RUN_SAMPLES} allowed per run")
-    n_id = round(out["id_duration_s"] * ctx.fs)
-    if out["nperseg"] > n_id:
-        raise SweepError(join_key(path, "nperseg"), f"must be <= the identification record ({n_id} samples = twr.id_duration_s * fs), got {out['nperseg']}")
-    if out["noverlap"] is not None and out["noverlap"] >= out["nperseg"]:
-        raise SweepError(join_key(path, "noverlap"), f"must be < nperseg ({out['nperseg']}), got {out['noverlap']}")
-
-
-# stage: twr — the keys of qcar_jax.twr.DEFAULTS (same defaults; twr.twr_config re-validates)
+# stage: twr — TwrSettings' fields (qcar_jax.spec.twr: the defaults, the checks), but seed:
+# null (the configuration's seed) and the sweep's excitation filters (at least one, normalised)
 TWR = Section({
-    "alpha": Number(1.0, gt=0),
-    "regularization": Number(1e-3, ge=0),
-    "rcond": Number(0.0, ge=0),
-    "initial_gain": Number(1.0, gt=0),
-    "drive_limit": Number(None, gt=0, nullable=True, unit="m/s"),
-    "reference": Custom(_twr_reference, "unsprung"),
-    "band_hz": Custom(_band, [0.5, 100.0]),
-    "taper_hz": Number(5.0, ge=0, unit="Hz"),
-    "min_coherence": Number(0.0, ge=0, le=1),
-    "nperseg": Number(4096, integer=True, ge=8, le=MAX_RUN_SAMPLES, unit="samples"),
-    "noverlap": Number(None, integer=True, ge=0, le=MAX_RUN_SAMPLES, nullable=True, unit="samples"),
-    "window": Str("hann"),
-    "id_duration_s": Number(60.0, gt=0, unit="s"),
-    "excitation": Section({"filters": Custom(_filters, [{"order": 4, "cutoff_hz": 60.0, "btype": "low"}]),
-                           "rms": Number(0.05, gt=0, unit="m/s")}),
-    "noise_rms": Custom(_noise_rms, 0.0),
-    "n_iter": Number(8, integer=True, ge=1, le=1000),
+    **twr_spec.FIELDS,
+    "excitation": Section({
+        "filters": Custom(_filters, _filters(twr_spec.FIELDS["excitation"].fields["filters"].default, "twr.excitation.filters", Ctx())),
+        "rms": twr_spec.FIELDS["excitation"].fields["rms"],
+    }),
     "seed": Number(None, integer=True, ge=0, nullable=True),  # null: the configuration's seed
-    "overhead_s_per_iteration": Number(0.0, ge=0, unit="s"),
-}, check=_twr_check)
+}, check=twr_spec.check)
 
 
 AGGREGATES = ("max_over_seeds", "mean_over_seeds", "median_over_seeds", "min_over_seeds", "robust")

@@ -1,7 +1,7 @@
 """``stage: twr`` — FRF-inverse iterative drive correction (:mod:`qcar_jax.twr`) as a sweep.
 
-The ``twr:`` section holds the keys of :data:`qcar_jax.twr.DEFAULTS` (every one may be an
-axis, ``twr.alpha``, ``twr.nperseg``, …); ``twr.seed: null`` (the default) uses the
+The ``twr:`` section holds the fields of :class:`qcar_jax.spec.twr.TwrSettings` (every one may
+be an axis, ``twr.alpha``, ``twr.nperseg``, …); ``twr.seed: null`` (the default) uses the
 configuration's ``seed`` for the identification noise. The desired response is the control
 stage's: ``control.desired`` (shaped road noise through the plant, or a recorded file), of
 ``duration_s`` (default 600 s; give it). The rig is the linear ``plant`` (discretised with
@@ -32,6 +32,7 @@ import os
 import jax.numpy as jnp
 import numpy as np
 
+from qcar_jax.spec.twr import TwrSettings, parse_twr
 from qcar_jax.sweep import recorded, signals_np
 from qcar_jax.sweep.config import Sweep, run_samples
 from qcar_jax.sweep.stages import PATHS, Batch, Phase, _derived, _Keyed, _per_path
@@ -39,13 +40,13 @@ from qcar_jax.sweep.stages import PATHS, Batch, Phase, _derived, _Keyed, _per_pa
 __all__ = ["TwrStage", "twr_settings"]
 
 
-def twr_settings(sweep: Sweep, i: int) -> dict:
-    """The :func:`qcar_jax.twr.twr_config` input of configuration ``i`` (plain mapping)."""
+def twr_settings(sweep: Sweep, i: int) -> TwrSettings:
+    """The TWR settings of configuration ``i`` (``twr.seed: null``: the configuration's seed);
+    a :class:`~qcar_jax.spec.schema.SpecError` names ``twr.<key>``."""
     c = dict(sweep.value(i, "twr"))
     if c.get("seed") is None:
         c["seed"] = int(sweep.value(i, "seed"))
-    c["excitation"] = {"filters": [dict(f) for f in c["excitation"]["filters"]], "rms": c["excitation"]["rms"]}
-    return c
+    return parse_twr(c, sweep.config["fs"], where="twr")
 
 
 class TwrStage:
@@ -62,9 +63,7 @@ class TwrStage:
         self.engine = sweep.config["engine"]
         self.tap_strategy = None
         self.notes: list[str] = []
-        self.cfgs = []
-        for i in range(len(sweep)):  # (a SweepError naming twr.<key>)
-            self.cfgs.append(twr.twr_config(twr_settings(sweep, i), self.fs, where="twr"))
+        self.cfgs = [twr_settings(sweep, i) for i in range(len(sweep))]
         cols = {p: sweep.column(p) for p in ("seed", "plant", "control")}
         self.groups = _Keyed()
         self.specs = []
@@ -75,7 +74,7 @@ class TwrStage:
             gid.append(self.groups.add(spec))
         self.gid = np.array(gid, int)
         self.sig = [twr.static_signature(c) for c in self.cfgs]
-        self.n_iter_max = max(c["n_iter"] for c in self.cfgs)
+        self.n_iter_max = max(c.n_iter for c in self.cfgs)
         self._cache: dict = {}
         self._results = None
 
@@ -119,7 +118,7 @@ class TwrStage:
             "iter_rig_time_s": np.stack([pad(r["rig_time_s"]) for r in res]),
             "convergence_rig_time_s": np.stack([r["convergence_rig_time_s"] for r in res]).astype(float),
             "coherence_band_mean": np.stack([r["coherence_band_mean"] for r in res]).astype(float),
-            "n_iter": np.array([r["config"]["n_iter"] for r in res], int),
+            "n_iter": np.array([r["config"].n_iter for r in res], int),
             "diverged": np.array([r["diverged"] for r in res], bool),
         }
 
@@ -133,13 +132,13 @@ class TwrStage:
                 g = key[0]
                 n = int(self.groups.values[g]["n"])
                 c0 = self.cfgs[int(idx[0])]
-                n_id = round(c0["id_duration_s"] * self.fs)
-                cb = item * (12 * n + 4 * n_id + 8 * c0["nperseg"]) + 1024
-                out.append(Batch(f"twr nperseg={c0['nperseg']} n_iter={c0['n_iter']}", idx, np.full(len(idx), g), n, cb,
+                n_id = c0.id_samples_at(self.fs)
+                cb = item * (12 * n + 4 * n_id + 8 * c0.nperseg) + 1024
+                out.append(Batch(f"twr nperseg={c0.nperseg} n_iter={c0.n_iter}", idx, np.full(len(idx), g), n, cb,
                                  item * 4 * n, lambda jobs, g_max, cb_, g=g: self._run(jobs, g), kernel="twr"))
             return out
 
-        work = float(sum(c["n_iter"] * self.groups.values[g]["n"] for c, g in zip(self.cfgs, self.gid)))
+        work = float(sum(c.n_iter * self.groups.values[g]["n"] for c, g in zip(self.cfgs, self.gid)))
         return [Phase("twr", len(self.cfgs), work, batches, self._done)]
 
     def _done(self, results: dict) -> None:
@@ -205,7 +204,7 @@ class TwrStage:
         doc = {
             "schema": "qcar-twr-settings/1",
             "fs": float(self.fs),
-            "twr": {k: (list(v) if isinstance(v, tuple) else v) for k, v in c.items()},
+            "twr": c.to_dict(),
             "playback_s": float(trace["desired"].shape[0] / self.fs),
             "per_iteration": {
                 "rig_time_s": [float(v) for v in tw["rig_time_s"]],
