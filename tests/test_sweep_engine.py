@@ -4,6 +4,7 @@ run of the algorithms module scored by qcar_jax.metrics; masked tap counts equal
 floors match metrics.wiener_bound; selection never picks a diverged configuration."""
 
 import copy
+import dataclasses
 import math
 
 import jax
@@ -216,7 +217,7 @@ def test_selection_skips_diverged_and_breaks_ties_by_convergence():
     assert s.value(sel["index"], "seed") == 1  # the worst seed is exported for max_over_seeds
     rows["rms_error_pct_max"] = rms.copy()
     rows["rms_error_pct_max"][6] = 2.6
-    s.config["metric"]["aggregate"] = "mean_over_seeds"
+    s.metric = dataclasses.replace(s.metric, aggregate="mean_over_seeds")
     sel = select(s, rows)
     assert s.value(sel["index"], "id.mu_normalized") == 0.1 and sel["value"] == 2.0
     rows["diverged"] = np.ones(8, bool)

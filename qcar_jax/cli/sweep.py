@@ -49,7 +49,7 @@ def run(args) -> int:
     if args.max_configs < 1:
         raise ValueError(f"--max-configs must be >= 1, got {args.max_configs}")
     sweep = load_sweep(args.file, max_configs=args.max_configs, precision=args.precision)  # (errors name the file)
-    out_dir = args.out or sweep.config["output"]["dir"]
+    out_dir = args.out or sweep.output.dir
     _check_out_dir(out_dir)
 
     if sweep.config["precision"] == "float64":
@@ -73,7 +73,7 @@ def run(args) -> int:
         raise exc.in_file(args.file) from None
     if not executor.is_writer:
         return executor.finish()  # process 0 writes the outputs
-    summary = write_outputs(result, out_dir, plots=not (args.no_plots or not sweep.config["output"]["plots"]))
+    summary = write_outputs(result, out_dir, plots=not (args.no_plots or not sweep.output.plots))
     executor.finish()  # the run is complete: its resume records go
     if not args.quiet:
         _print_summary(summary, out_dir)

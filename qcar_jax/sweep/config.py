@@ -36,6 +36,7 @@ from qcar_jax.common.io import (
     short_repr,
 )
 from qcar_jax.spec import twr as twr_spec
+from qcar_jax.spec.sweep import AGGREGATES, ENGINE, GOALS, GRID, OUTPUT, EngineSpec, GridSpec, MetricSpec, OutputSpec
 from qcar_jax.spec.limits import MAX_FILTER_ORDER, MAX_RUN_SAMPLES, MAX_TAPS  # (docs/sweeps.md "Limits"; re-exported)
 from qcar_jax.spec.schema import (
     Bool,
@@ -412,9 +413,6 @@ TWR = Section({
 }, check=twr_spec.check)
 
 
-AGGREGATES = ("max_over_seeds", "mean_over_seeds", "median_over_seeds", "min_over_seeds", "robust")
-
-
 def _over(value, path, ctx):
     """``metric.over``: the axes a ``robust`` aggregate takes the worst case over."""
     if value is None:
@@ -426,25 +424,7 @@ def _over(value, path, ctx):
         raise SweepError(path, f"has repeated paths {short_repr(value)}")
     return value
 
-ENGINE = Section({
-    "tap_strategy": Str("auto", choices=("auto", "masked", "grouped"), sweepable=False),
-    "kernel": Str("auto", choices=("auto", "scan", "fast"), sweepable=False),
-    "block": Number(64, integer=True, ge=1, le=MAX_TAPS, sweepable=False),
-    "window_s": Number(0.1, gt=0, sweepable=False, unit="s"),  # metrics.convergence_time_s block_s
-    "convergence_window_s": Number(None, gt=0, nullable=True, sweepable=False, unit="s"),  # its window_s
-    "final_window": Number(10000, integer=True, ge=1, le=MAX_RUN_SAMPLES, sweepable=False, unit="samples"),
-    "segment_s": Number(60.0, gt=0, sweepable=False, unit="s"),
-    "max_chunk": Number(4096, integer=True, ge=1, le=1_000_000, sweepable=False),
-}, sweepable=False)
-
-OUTPUT = Section({
-    "dir": Str(None, nullable=True, sweepable=False),
-    "plots": Bool(True, sweepable=False),
-    "keep_best": Number(3, integer=True, ge=1, le=100, sweepable=False),
-    "detail_s": Number(2.0, gt=0, sweepable=False, unit="s"),
-}, sweepable=False)
-
-GRID = Section({"skip_invalid": Bool(False, sweepable=False)}, sweepable=False)
+_METRIC_DEFAULT = MetricSpec("")
 
 # top-level keys that configure the run rather than a configuration (never axes)
 RUN_KEYS = ("name", "description", "stage", "fs", "precision", "parameters", "baseline", "metric", "output", "engine", "grid")
@@ -465,13 +445,13 @@ def _top_fields(stage: str | None) -> dict[str, V]:
         "control": CONTROL,
         "parameters": Custom(lambda v, p, c: v, {}, sweepable=False),  # validated separately
         "baseline": Custom(lambda v, p, c: v, None, sweepable=False),  # validated separately
-        "metric": Section({
+        "metric": Section({  # (MetricSpec's defaults; the stage's metric names)
             "name": Str(STAGES[stage].default_metric if stage in STAGES else "rms_error_pct_max",
                         choices=metric_names, sweepable=False),
-            "goal": Str("minimize", choices=("minimize", "maximize"), sweepable=False),
-            "aggregate": Str("max_over_seeds", choices=AGGREGATES, sweepable=False),
-            "tolerance": Number(0.0, ge=0, sweepable=False),
-            "over": Custom(_over, None, sweepable=False),  # aggregate: robust only
+            "goal": Str(_METRIC_DEFAULT.goal, choices=GOALS, sweepable=False),
+            "aggregate": Str(_METRIC_DEFAULT.aggregate, choices=AGGREGATES, sweepable=False),
+            "tolerance": Number(_METRIC_DEFAULT.tolerance, ge=0, sweepable=False),
+            "over": Custom(_over, _METRIC_DEFAULT.over, sweepable=False),  # aggregate: robust only
         }, sweepable=False),
         "output": OUTPUT,
         "engine": ENGINE,
@@ -676,6 +656,9 @@ class Sweep:
       is_baseline: per configuration.
       dropped: combinations removed by ``grid.skip_invalid`` (with the reason), if any.
       source: the sweep file (or None); sha256: hash of its bytes (or of the YAML text).
+      raw: the file's mapping as read.
+      metric, engine_spec, output, grid: the run-level sections (:mod:`qcar_jax.spec.sweep`;
+        ``config`` holds them too, as the file's normalised mapping).
     """
 
     config: dict
@@ -687,6 +670,10 @@ class Sweep:
     source: str | None
     sha256: str
     raw: dict
+    metric: MetricSpec
+    engine_spec: EngineSpec
+    output: OutputSpec
+    grid: GridSpec
 
     @property
     def name(self) -> str:
@@ -843,7 +830,8 @@ def parse_sweep(raw, *, base_dir: str = ".", source: str | None = None, sha256: 
             raise SweepError(where, f"has repeated values {short_repr(values)}")
         axes.append(Axis(path, tuple(values), dict(spec)))
 
-    _check_metric_over(cfg, axes)
+    metric = MetricSpec.from_mapping(cfg["metric"])
+    _check_metric_over(metric, cfg, axes)
     n_grid = math.prod(len(a.values) for a in axes)
     # baseline
     bl = cfg["baseline"]
@@ -889,7 +877,8 @@ def parse_sweep(raw, *, base_dir: str = ".", source: str | None = None, sha256: 
     rows = [dict(zip((a.path for a in axes), combo)) for combo in itertools.product(*(a.values for a in axes))]
     is_baseline = [False] * len(rows) + [True] * len(base_rows)
     rows += base_rows
-    sweep = Sweep(cfg, axes, rows, is_baseline, label, [], source, sha256, raw if isinstance(raw, dict) else {})
+    sweep = Sweep(cfg, axes, rows, is_baseline, label, [], source, sha256, raw if isinstance(raw, dict) else {},
+                  metric, EngineSpec.from_mapping(cfg["engine"]), OutputSpec.from_mapping(cfg["output"]), GridSpec.from_mapping(cfg["grid"]))
     _check_combinations(sweep)
     return sweep
 
@@ -911,19 +900,18 @@ def _relocated(exc: SweepError, setting: str, where: str) -> SweepError:
     return SweepError(where, f"{exc.path}: {exc.detail}" if exc.path else exc.detail)
 
 
-def _check_metric_over(cfg: dict, axes: list) -> None:
+def _check_metric_over(m: MetricSpec, cfg: dict, axes: list) -> None:
     """``metric.over`` names axes (or ``seed``) and goes with ``aggregate: robust`` only;
     plant effects only for the id / control stages."""
-    m = cfg["metric"]
     paths = [a.path for a in axes]
-    if m["aggregate"] == "robust":
-        if m["over"] is None:
+    if m.aggregate == "robust":
+        if m.over is None:
             raise SweepError("metric.over", "missing: aggregate: robust needs over: [seed, plant.effects.<field>, ...] (axes to take the worst case over)")
-        for i, p in enumerate(m["over"]):
+        for i, p in enumerate(m.over):
             if p != "seed" and p not in paths:
                 raise SweepError(join_key("metric.over", i), f"{short_repr(p)} is not an axis of this sweep{did_you_mean(p, paths)}; axes: {paths}")
-    elif m["over"] is not None:
-        raise SweepError("metric.over", f"applies to aggregate: robust only (aggregate is {m['aggregate']!r})")
+    elif m.over is not None:
+        raise SweepError("metric.over", f"applies to aggregate: robust only (aggregate is {m.aggregate!r})")
     eff = [cfg["plant"].get("effects")] + [a for a in axes if a.path.startswith("plant.effects")]
     if cfg["stage"] == "twr" and any(e is not None for e in eff):
         raise SweepError("plant.effects", "stage twr runs on the linear plant only (twr.twr_sweep takes a StateSpace); remove plant.effects")
@@ -996,7 +984,7 @@ def _check_combinations(sweep: Sweep) -> None:
                 out.append(setting_key(p))
         return " / ".join(out)
 
-    if cfg["grid"]["skip_invalid"]:
+    if sweep.grid.skip_invalid:
         drop = np.zeros(n, bool)
         for paths, bad, why in problems:
             drop |= bad

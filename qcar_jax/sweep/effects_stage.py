@@ -29,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from qcar_jax.spec.sweep import EngineSpec
 from qcar_jax.sweep import signals_np
 from qcar_jax.sweep.config import Sweep, SweepError
 from qcar_jax.sweep.stages import (
@@ -86,15 +87,15 @@ def _key(seed: int, stream: int):
     return jax.random.fold_in(jax.random.PRNGKey(int(seed)), stream)
 
 
-def _metrics(error: np.ndarray, signal: np.ndarray, fs: float, engine: dict) -> dict:
+def _metrics(error: np.ndarray, signal: np.ndarray, fs: float, engine: EngineSpec) -> dict:
     """RMS error %, dB reduction, convergence time (each (2,)) and divergence (bool)."""
     from qcar_jax import metrics
 
     n = error.shape[0]
-    w = min(int(engine["final_window"]), n)
+    w = min(int(engine.final_window), n)
     e, s = jnp.asarray(error), jnp.asarray(signal)  # float64 only when jax x64 is on
     smooth = min(_smooth_s(engine), 0.4 * n / fs)  # (a short record: the window must fit)
-    block = min(float(engine["window_s"]), smooth)
+    block = min(float(engine.window_s), smooth)
     div = bool(np.any(np.asarray(metrics.diverged(e, s, w))))
     with np.errstate(all="ignore"):
         conv = np.asarray(metrics.convergence_time_s(e, fs, window_s=smooth, final_window=w, block_s=block), float)

@@ -121,7 +121,7 @@ def run_sweep(sweep: Sweep, *, max_memory: float = DEFAULT_MAX_MEMORY, quiet: bo
     progress = Progress(total, quiet=quiet, stream=progress_stream)
     timings: dict[str, float] = {"setup_s": time.perf_counter() - t_start}
     chunk_log = []
-    max_chunk = sweep.config["engine"]["max_chunk"]
+    max_chunk = sweep.engine_spec.max_chunk
     done_work = 0.0
     try:
         for phase in phases:

@@ -74,8 +74,8 @@ def _groups(sweep: Sweep) -> tuple[np.ndarray, list[list[int]]]:
 def select(sweep: Sweep, rows: dict) -> dict:
     """Pick the best configuration; returns a dict with ``index`` (row for best.yaml, or None),
     ``group`` rows, the aggregated ``value``, and a ranked ``top`` list of groups."""
-    m = sweep.config["metric"]
-    name, goal, agg, tol = m["name"], m["goal"], robust.aggregate_fn(m["aggregate"], m["goal"]), m["tolerance"]
+    m = sweep.metric
+    name, goal, agg, tol = m.name, m.goal, robust.aggregate_fn(m.aggregate, m.goal), m.tolerance
     _gid, members = _groups(sweep)
     vals = np.asarray(rows[name], float)
     div = np.asarray(rows["diverged"], bool)
@@ -91,7 +91,7 @@ def select(sweep: Sweep, rows: dict) -> dict:
     ok = [t for t in table if math.isfinite(t["value"])]
     sign = 1.0 if goal == "minimize" else -1.0
     ranked = sorted(ok, key=lambda t: (sign * t["value"], t["convergence_time_s"]))
-    out = {"metric": name, "goal": goal, "aggregate": m["aggregate"], "n_groups": len(table),
+    out = {"metric": name, "goal": goal, "aggregate": m.aggregate, "n_groups": len(table),
            "n_eligible": len(ok), "n_diverged_groups": sum(t["diverged"] for t in table)}
     if not ranked:
         out.update(index=None, group=None, value=None, top=[], ties=0)
@@ -259,7 +259,7 @@ def _write_run_files(result, out_dir: str, *, plots: bool) -> dict:
     files = ["results.csv"]
     traces = {}
     best_i = sel["index"]
-    keep = sweep.config["output"]["keep_best"]
+    keep = sweep.output.keep_best
     top_rows = []
     for t in sel["top"][:keep]:
         r = t["rows"][int(np.argmin(np.abs(np.asarray(rows[sel["metric"]], float)[t["rows"]] - t["value"])))]
@@ -309,7 +309,7 @@ def _write_run_files(result, out_dir: str, *, plots: bool) -> dict:
             "chunks": result.chunks,
         },
         "timings": {**{k: round(v, 3) for k, v in result.timings.items()}, "traces_s": round(trace_s, 3)},
-        "metric": sweep.config["metric"],
+        "metric": sweep.metric.to_dict(),
         "selection": {k: v for k, v in sel.items() if k not in ("group", "top")},
         "selected": None,
         "baseline": None,

@@ -184,7 +184,7 @@ def _detail(out_dir, sweep, tr) -> list[str]:
     plt = _plt()
     fs = tr["fs"]
     n = tr["error"].shape[0]
-    m = max(2, min(n, round(sweep.config["output"]["detail_s"] * fs)))
+    m = max(2, min(n, round(sweep.output.detail_s * fs)))
     t = np.arange(n - m, n) / fs
     fig, axs = plt.subplots(2, 1, sharex=True, figsize=(9, 5.5))
     for j, p in enumerate(PATHS):

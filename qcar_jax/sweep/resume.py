@@ -104,7 +104,7 @@ def fingerprint(sweep, *, max_memory: int, tap_strategy, devices: int, processes
         "sweep_sha256": sweep.sha256,
         "data_files_sha256": _file_hashes(sweep),
         "precision": sweep.config["precision"],
-        "tap_strategy": tap_strategy or sweep.config["engine"]["tap_strategy"],
+        "tap_strategy": tap_strategy or sweep.engine_spec.tap_strategy,
         "max_memory": int(max_memory),
         "devices": int(devices),
         "processes": int(processes),

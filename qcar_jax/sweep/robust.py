@@ -23,9 +23,9 @@ __all__ = ["aggregate_fn", "group_key", "over_paths", "summary"]
 
 def over_paths(sweep: Sweep) -> tuple[str, ...]:
     """The axes a group spans: ``metric.over`` for ``robust``, else just ``seed``."""
-    m = sweep.config["metric"]
-    if m["aggregate"] == "robust":
-        return tuple(dict.fromkeys(["seed", *m["over"]]))
+    m = sweep.metric
+    if m.aggregate == "robust":
+        return tuple(dict.fromkeys(["seed", *m.over]))
     return ("seed",)
 
 
@@ -48,15 +48,15 @@ def _num(x):
 
 def summary(sweep: Sweep, rows: dict, sel: dict, members: list[list[int]]) -> dict | None:
     """``summary.json``'s ``robust`` record: nominal vs robust pick (None unless ``robust``)."""
-    m = sweep.config["metric"]
-    if m["aggregate"] != "robust":
+    m = sweep.metric
+    if m.aggregate != "robust":
         return None
-    over = [p for p in m["over"] if p != "seed"]
+    over = [p for p in m.over if p != "seed"]
     nominal = {p: next(a.values[0] for a in sweep.axes if a.path == p) for p in over}
-    vals = np.asarray(rows[m["name"]], float)
+    vals = np.asarray(rows[m.name], float)
     div = np.asarray(rows["diverged"], bool)
-    agg = aggregate_fn("robust", m["goal"])
-    sign = 1.0 if m["goal"] == "minimize" else -1.0
+    agg = aggregate_fn("robust", m.goal)
+    sign = 1.0 if m.goal == "minimize" else -1.0
 
     def on_nominal(idx):
         nom = [i for i in idx if all(_freeze(sweep.value(i, p)) == _freeze(v) for p, v in nominal.items())]
@@ -85,7 +85,7 @@ def summary(sweep: Sweep, rows: dict, sel: dict, members: list[list[int]]) -> di
     if nominal_pick is not None and robust_pick is not None and math.isfinite(robust_pick["nominal"]):
         cost = sign * (robust_pick["nominal"] - nominal_pick["nominal"])
     return {
-        "metric": m["name"], "goal": m["goal"], "over": list(m["over"]), "nominal_variant": nominal,
+        "metric": m.name, "goal": m.goal, "over": list(m.over), "nominal_variant": nominal,
         "robust_pick": plain(robust_pick), "nominal_pick": plain(nominal_pick),
         "same_choice": bool(robust_pick is not None and nominal_pick is not None and robust_pick["group"] == nominal_pick["group"]),
         "cost_on_nominal": _num(cost),

@@ -36,6 +36,7 @@ from qcar_jax.common import validation
 from qcar_jax.common import warmstart
 from qcar_jax.sweep import recorded, scan, sharding, signals_np
 from qcar_jax.common import wiener
+from qcar_jax.spec.sweep import EngineSpec
 from qcar_jax.sweep.accumulate import Accumulator, desired_window_sums, finish
 from qcar_jax.sweep.config import DEFAULT_MU_RATIO_SPRUNG, SCHEDULES, Sweep, _freeze, run_samples
 from qcar_jax.sweep.registry import ID_QUALITY_METRICS
@@ -274,7 +275,7 @@ class _IdRunner:
                     idx = idx[np.argsort(self.gid[idx], kind="stable")]
                     acc = self._accumulator(int(n))
                     work = float(np.sum(L_arr[idx])) * n * 2
-                    kern = _use_kernel(self.engine["kernel"], bool(const[idx].all()), work)
+                    kern = _use_kernel(self.engine.kernel, bool(const[idx].all()), work)
                     cb = item * (20 * 2 * L + 3 * acc.n_blocks * 2 + 64 * 8) + 256
                     gb = item * 3 * int(n) + 8 * 3 * int(n)
                     lab = f"identification n_taps={L}" if self.strategy != "masked" else f"identification n_taps<={L}"
@@ -321,7 +322,7 @@ class _IdRunner:
             if use_kernel:
                 state, accv = self._run_kernel(sig[0], jl, mu, L, acc, dtype)
             else:
-                T, S = scan.plan_blocks(n, acc.window, self.engine["block"], int(self.engine["segment_s"] * self.fs))
+                T, S = scan.plan_blocks(n, acc.window, self.engine.block, int(self.engine.segment_s * self.fs))
                 state = scan.id_init(C, L, dtype)
                 state, accv = scan.run_segments(scan.id_segment, state, acc.init(C, dtype), n, S, on_segment,
                                                 groups=groups, cfg=cfg, table=table, T=T, accumulate=acc)
@@ -373,7 +374,7 @@ class _IdRunner:
             if self.gid[j] != cur:
                 cur = self.gid[j]
                 x, d, _ = self.signals(job.group)
-                floors = wiener.Floors(np.stack([x, x], 1), d, self.engine["final_window"])
+                floors = wiener.Floors(np.stack([x, x], 1), d, self.engine.final_window)
             key = (cur, job.n_taps)
             if key not in cache:
                 cache[key] = floors.per_path(job.n_taps)
@@ -457,21 +458,21 @@ class _StageBase:
         self.sweep = sweep
         self.dtype = dtype
         self.fs = sweep.config["fs"]
-        self.engine = sweep.config["engine"]
-        strat = tap_strategy or self.engine["tap_strategy"]
+        self.engine = sweep.engine_spec
+        strat = tap_strategy or self.engine.tap_strategy
         self.tap_strategy = TAP_STRATEGY_DEFAULT if strat == "auto" else strat
         self.notes: list[str] = []
 
 
-def _smooth_s(engine: dict) -> float:
+def _smooth_s(engine: EngineSpec) -> float:
     from qcar_jax.sweep.accumulate import SMOOTH_S
 
-    return SMOOTH_S if engine.get("convergence_window_s") is None else float(engine["convergence_window_s"])
+    return SMOOTH_S if engine.convergence_window_s is None else float(engine.convergence_window_s)
 
 
-def _make_accumulator(n: int, engine: dict, fs: float) -> Accumulator:
-    w = max(1, round(engine["window_s"] * fs))
-    return Accumulator(n=n, window=min(w, n), final=engine["final_window"], fs=float(fs))
+def _make_accumulator(n: int, engine: EngineSpec, fs: float) -> Accumulator:
+    w = max(1, round(engine.window_s * fs))
+    return Accumulator(n=n, window=min(w, n), final=engine.final_window, fs=float(fs))
 
 
 def _per_path(res: dict, prefix: str, name: str, arr) -> None:
@@ -757,7 +758,7 @@ class ControlStage(_StageBase):
             sel = np.array([k == key for k in keys])
             j0 = self.jobs[int(np.flatnonzero(sel)[0])]
             work = float(np.sum(L_arr[sel])) * j0.n
-            kern = _use_kernel(self.engine["kernel"], key[3], work)
+            kern = _use_kernel(self.engine.kernel, key[3], work)
             # the kernel groups exact lengths itself: one batch over every length
             tap_sets = [(int(L_arr[sel].max()), np.ones(int(sel.sum()), bool))] if kern else _tap_batches(L_arr[sel], self.tap_strategy)
             for L, selL in tap_sets:
@@ -883,7 +884,7 @@ class ControlStage(_StageBase):
                     accumulate=acc, acc0=acc.init(C, dtype), devices=sharding.kernel_devices(),
                 )
             else:
-                T, S = scan.plan_blocks(n, acc.window, self.engine["block"], int(self.engine["segment_s"] * self.fs))
+                T, S = scan.plan_blocks(n, acc.window, self.engine.block, int(self.engine.segment_s * self.fs))
                 state = scan.fx_init(C, L, ns, l_id, dac, wh_len, dtype)
                 if any(j.init != "zeros" for j in jl):
                     W0 = np.zeros((C, L))
@@ -929,7 +930,7 @@ class ControlStage(_StageBase):
                 if job.dac_delay:
                     r_in = np.concatenate([np.zeros(job.dac_delay), r_in[: r_in.shape[0] - job.dac_delay]])
                 g_true = signals_np.simulate(s["mats"], r_in)  # the TRUE plant's response to r
-                floors = wiener.Floors(g_true, s["desired"], self.engine["final_window"])
+                floors = wiener.Floors(g_true, s["desired"], self.engine.final_window)
             kp = (cur, job.n_taps, job.delay, job.dac_delay)
             if kp not in cache_p:
                 cache_p[kp] = floors.per_path(job.n_taps, job.delay)

@@ -60,7 +60,7 @@ class TwrStage:
 
         self.sweep, self.dtype = sweep, dtype
         self.fs = sweep.config["fs"]
-        self.engine = sweep.config["engine"]
+        self.engine = sweep.engine_spec
         self.tap_strategy = None
         self.notes: list[str] = []
         self.cfgs = [twr_settings(sweep, i) for i in range(len(sweep))]
@@ -98,7 +98,7 @@ class TwrStage:
         return dss, jnp.asarray(d, self.dtype)
 
     def _window(self, g: int) -> int:
-        return min(int(self.engine["final_window"]), int(self.groups.values[g]["n"]))
+        return min(self.engine.final_window, int(self.groups.values[g]["n"]))
 
     def _run(self, jobs: np.ndarray, g: int) -> dict:
         from qcar_jax import twr

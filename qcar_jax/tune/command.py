@@ -199,7 +199,7 @@ def load_tune_file(path: str, start: str | None = None):
         raise ValueError(f"{path}: tune.duration_s: {opts['duration_s']:g} s at fs = {sweep.config['fs']:g} Hz is "
                          f"{opts['duration_s'] * sweep.config['fs']:.3g} samples, more than the {MAX_RUN_SAMPLES} allowed per run")
     if opts["start"] == "sweep":  # this sweep's own result: output.dir/best.yaml
-        opts["start"] = os.path.join(sweep.config["output"]["dir"], "best.yaml")
+        opts["start"] = os.path.join(sweep.output.dir, "best.yaml")
     if opts["start"] is not None:
         opts["start"] = os.path.abspath(opts["start"])  # relative to the current folder, like output.dir
     return sweep, opts
@@ -487,7 +487,7 @@ class Problem:
         from qcar_jax.tune import gradients as tune
 
         o = self.opts
-        window = self.cfg["engine"]["final_window"]
+        window = self.sweep.engine_spec.final_window
         if self.stage == "id":
             idc = self.cfg["id"]
             x, y = jnp.asarray(self.x_id, self.dtype), jnp.asarray(self.y_id, self.dtype)
@@ -545,7 +545,7 @@ class Problem:
         """Sweep-style metrics of ``cfg`` on every seed (forward runs), means over seeds."""
         import jax.numpy as jnp
 
-        window = self.cfg["engine"]["final_window"]
+        window = self.sweep.engine_spec.final_window
         run = self._runner(cfg)
         h = self.hyper(None, cfg)
         pairs = zip(self.x_id, self.y_id) if self.stage == "id" else zip(self.desired, self.models)
@@ -845,7 +845,7 @@ def run(args) -> int:
         if not 1 <= args.starts <= MAX_STARTS:
             raise ValueError(f"--starts must be in [1, {MAX_STARTS}], got {args.starts}")
         opts["starts"] = args.starts
-    out_dir = args.out or (sweep.config["output"]["dir"].rstrip("/") + "-tune")
+    out_dir = args.out or (sweep.output.dir.rstrip("/") + "-tune")
     if os.path.exists(out_dir) and not os.path.isdir(out_dir):
         raise ValueError(f"--out {out_dir}: exists and is not a directory")
     cfg0, info = start_config(sweep, opts["start"])
