@@ -8,8 +8,10 @@ import pytest
 import yaml
 from PIL import Image
 
-from qcar_jax.studies import compare
 from qcar_jax.cli import main
+from qcar_jax.spec.signals import Butterworth
+from qcar_jax.spec.twr import TwrSettings
+from qcar_jax.studies import compare
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -83,13 +85,22 @@ def test_compare_runs_end_to_end(small_run, capsys):
 
 def test_shipped_yaml_validates():
     cfg = compare.load(os.path.join(ROOT, "sweeps", "compare_thesis.yaml"))
-    names = [c["name"] for c in cfg["cases"]]
+    names = [c.name for c in cfg.cases]
     assert names[:3] == ["thesis_simulation", "rig_15hz", "rig_30hz"]
-    rig15 = cfg["cases"][1]
-    assert rig15["desired"]["generate"]["lowpass"] == [{"order": 4, "cutoff_hz": 15.0}]
-    assert rig15["fxlms"]["variants"][0]["n_taps"] == 1700  # case override of the top-level list
-    assert cfg["cases"][3]["twr"][0]["config"].n_iter == 3  # merged override inside twr.common
-    assert all(v["config"].id_duration_s == 60.0 for c in cfg["cases"] for v in c["twr"])
+    rig15 = cfg.cases[1]
+    assert rig15.desired.lowpass == (Butterworth(4, 15.0),) and rig15.desired.lowpass_dicts() == [{"order": 4, "cutoff_hz": 15.0}]
+    assert rig15.fxlms.variants[0].n_taps == 1700  # case override of the top-level list
+    assert cfg.cases[3].twr[0].config.n_iter == 3  # merged override inside twr.common
+    assert all(v.config.id_duration_s == 60.0 for c in cfg.cases for v in c.twr)
+    # the identification is TWR's: its defaults are TwrSettings'
+    assert cfg.cases[0].identification.excitation == TwrSettings().excitation
+    # --quick shrinks a copy (frozen values): records, passes, playbacks, FRF resolution
+    q = compare.apply_quick(cfg)
+    assert q.cases[0].identification.duration_s == 8.0 and cfg.cases[0].identification.duration_s == 60.0
+    assert q.cases[0].desired.duration_s == 4.0 and q.cases[0].desired.fade_s == pytest.approx(0.4)
+    assert q.cases[0].fxlms.passes == 3 and q.window_s == 1.0
+    tq = q.cases[0].twr[0].config
+    assert (tq.nperseg, tq.noverlap, tq.n_iter, tq.id_duration_s) == (512, 256, 3, 8.0)
 
 
 def _bad(tmp_path, mutate):

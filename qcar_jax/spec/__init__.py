@@ -6,6 +6,8 @@ rig runner, the commands) reads its settings through here.
   limits        bounds on the sizes a settings file may ask for (sweep, compare, tune, TWR)
   signals       Butterworth filter specs, shaped noise
   twr           TwrSettings: the TWR / RPC batch method's knobs, defaults and validator
+  sweep         a sweep's run-level sections: MetricSpec, EngineSpec, OutputSpec, GridSpec
+  compare       a ``qcar compare`` file: CompareSpec, CompareCase and their parts
   stepsize      the one unit-free step conversion μ_n ↔ μ and the power floor
   schedules     step-size schedules (optax formulas restated in numpy)
   drift         ``plant.drift``: relative parameter drift over rig time

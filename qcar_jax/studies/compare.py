@@ -33,6 +33,7 @@ from collections.abc import Mapping
 from qcar_jax.common.io import MAX_DATA_FILE_BYTES, join_key, load_yaml_bounded, read_text_bounded, short_repr
 from qcar_jax.common.validation import DEFAULT_VALIDATION_S
 from qcar_jax.spec import twr as twr_spec
+from qcar_jax.spec.compare import SCHEMA, CompareCase, CompareSpec, DesiredFile, FxlmsVariant, GeneratedDesired, QuickSizes
 from qcar_jax.spec.limits import MAX_FILTER_ORDER, MAX_ITERATIONS, MAX_RUN_SAMPLES, MAX_TAPS
 from qcar_jax.spec.schema import (
     REQUIRED,
@@ -50,13 +51,11 @@ from qcar_jax.spec.schema import (
 )
 from qcar_jax.sweep.config import CONTROL  # the sweep's control.reference (no JAX import)
 
-SCHEMA = "qcar-compare/1"
 PATHS = ("sprung", "unsprung")
 
 # TWR variant keys the compare handles itself (the scenario runner), not spec.twr.parse_twr
 TWR_SCENARIO_KEYS = ("frf_update", "update_min_coherence")
 DESIRED_KEYS = ("generate", "file")
-QUICK_DEFAULTS = {"desired_duration_s": 4.0, "id_duration_s": 8.0, "passes": 3, "n_iter": 3, "nperseg": 512, "window_s": 1.0}
 SOURCES = ("continuous_zoh", "rig")
 TABLE_THRESHOLDS = (5.0, 2.0, 1.0)  # the per-method table (rig time to reach on both paths)
 # twr.* keys the compare sets itself (shared with FxLMS: the same identification record)
@@ -162,15 +161,16 @@ def _generate_check(out, raw, path, ctx):
         raise SpecError(join_key(path, "fade_s"), f"must be < duration_s / 2 = {out['duration_s'] / 2:g} s, got {short_repr(raw.get('fade_s', out['fade_s']))}")
 
 
+_GENERATED = GeneratedDesired()  # (the defaults)
 GENERATE = Section({
-    "filters": Filters([{"order": 4, "cutoff_hz": 50.0}], min_len=0, as_given=True),
-    "rms": Number(0.05, gt=0, unit="m/s"),
-    "duration_s": _duration(60.0),
-    "source": Str("continuous_zoh", choices=SOURCES),
-    "lowpass": Filters(None, min_len=0, nullable=True, as_given=True),
-    "zero_phase": Bool(False),
-    "seed": Number(1, integer=True, ge=0),
-    "fade_s": Number(1.0, ge=0, unit="s"),
+    "filters": Filters(_GENERATED.filter_dicts(), min_len=0, as_given=True),
+    "rms": Number(_GENERATED.rms, gt=0, unit="m/s"),
+    "duration_s": _duration(_GENERATED.duration_s),
+    "source": Str(_GENERATED.source, choices=SOURCES),
+    "lowpass": Filters(_GENERATED.lowpass_dicts(), min_len=0, nullable=True, as_given=True),
+    "zero_phase": Bool(_GENERATED.zero_phase),
+    "seed": Number(_GENERATED.seed, integer=True, ge=0),
+    "fade_s": Number(_GENERATED.fade_s, ge=0, unit="s"),
 }, check=_generate_check)
 
 
@@ -326,6 +326,7 @@ CASE = Section({
     "new_recording": Section({"desired": Custom(_desired), "prepare_playbacks": Number(2, integer=True, ge=1, le=MAX_ITERATIONS)}, nullable=True),
 })
 
+_QUICK = QuickSizes()  # (the defaults)
 TOP = Section({
     "schema": Custom(_schema, SCHEMA),
     "name": Custom(_file_name, "compare"),
@@ -340,12 +341,12 @@ TOP = Section({
     "twr": Custom(_section_mapping, {}),
     "cases": Custom(lambda v, p, c: v),  # checked one by one below
     "quick": Section({
-        "desired_duration_s": _duration(QUICK_DEFAULTS["desired_duration_s"]),
-        "id_duration_s": _duration(QUICK_DEFAULTS["id_duration_s"]),
-        "passes": Number(QUICK_DEFAULTS["passes"], integer=True, ge=1, le=MAX_ITERATIONS),
-        "n_iter": Number(QUICK_DEFAULTS["n_iter"], integer=True, ge=1, le=MAX_ITERATIONS),
-        "nperseg": Number(QUICK_DEFAULTS["nperseg"], integer=True, ge=1, le=MAX_RUN_SAMPLES),
-        "window_s": Number(QUICK_DEFAULTS["window_s"], gt=0, unit="s"),
+        "desired_duration_s": _duration(_QUICK.desired_duration_s),
+        "id_duration_s": _duration(_QUICK.id_duration_s),
+        "passes": Number(_QUICK.passes, integer=True, ge=1, le=MAX_ITERATIONS),
+        "n_iter": Number(_QUICK.n_iter, integer=True, ge=1, le=MAX_ITERATIONS),
+        "nperseg": Number(_QUICK.nperseg, integer=True, ge=1, le=MAX_RUN_SAMPLES),
+        "window_s": Number(_QUICK.window_s, gt=0, unit="s"),
     }),
 })
 
@@ -379,12 +380,12 @@ def _in_case(check, case_raw: Mapping, where: str, section: str):
         raise SpecError(_extend("", rest), exc.detail) from None
 
 
-def validate(raw, *, base_dir: str = ".") -> dict:
+def validate(raw, *, base_dir: str = ".") -> CompareSpec:
     """Check a comparison definition and fill in defaults; a :class:`SpecError` (``ValueError``)
     names the key (a case's value from a top-level section by that section's key).
 
-    Returns a normalised dict: top-level sections as in the YAML, ``cases`` each with its
-    own fully merged ``identification`` / ``fxlms`` / ``twr`` sections.
+    Returns the :class:`~qcar_jax.spec.compare.CompareSpec`: top-level settings, and the cases
+    each with its own fully merged identification / FxLMS / TWR sections.
     """
     ctx = Ctx(base_dir=base_dir)
     if isinstance(raw, Mapping):
@@ -407,11 +408,12 @@ def validate(raw, *, base_dir: str = ".") -> dict:
             else cfg["plant"]["drift"]
         cases.append({"name": c["name"], "title": c["name"] if c["title"] is None else c["title"], "key": where,
                       "desired": c["desired"], "identification": idc, "fxlms": fx, "twr": tv, "drift": drift, "new_recording": nr})
-    return {"schema": SCHEMA, "name": cfg["name"], "description": cfg["description"], "fs": cfg["fs"], "plant": cfg["plant"],
-            "window_s": cfg["window_s"], "thresholds_pct": cfg["thresholds_pct"], "quick": cfg["quick"], "cases": cases}
+    return CompareSpec.from_mapping({"name": cfg["name"], "description": cfg["description"], "fs": cfg["fs"], "plant": cfg["plant"],
+                                     "window_s": cfg["window_s"], "thresholds_pct": cfg["thresholds_pct"], "quick": cfg["quick"],
+                                     "cases": cases})
 
 
-def load(path: str) -> dict:
+def load(path: str) -> CompareSpec:
     """Read and :func:`validate` a comparison YAML file (a regular UTF-8 file of at most 4 MiB);
     every error names the file."""
     raw = load_yaml_bounded(read_text_bounded(path, what="compare file"), path)
@@ -421,40 +423,42 @@ def load(path: str) -> dict:
         raise exc.in_file(path) from None
 
 
-def apply_quick(cfg: dict) -> dict:
+def apply_quick(cfg: CompareSpec) -> CompareSpec:
     """Shrink every case for a smoke run (``--quick``): short records, few passes."""
-    q = cfg["quick"]
-    cfg = copy.deepcopy(cfg)
-    cfg["window_s"] = min(cfg["window_s"], q["window_s"])
-    for c in cfg["cases"]:
-        idc = c["identification"]
-        idc["duration_s"] = min(idc["duration_s"], q["id_duration_s"])
-        if "generate" in c["desired"]:
-            g = c["desired"]["generate"]
-            g["duration_s"] = min(g["duration_s"], q["desired_duration_s"])
-            g["fade_s"] = min(g["fade_s"], 0.1 * g["duration_s"])
-        nr = c.get("new_recording")
-        if nr is not None and "generate" in nr["desired"]:
-            g = nr["desired"]["generate"]
-            g["duration_s"] = min(g["duration_s"], q["desired_duration_s"])
-            g["fade_s"] = min(g["fade_s"], 0.1 * g["duration_s"])
-        if nr is not None:
-            nr["prepare_playbacks"] = min(nr["prepare_playbacks"], q["n_iter"])
-        c["fxlms"]["passes"] = min(c["fxlms"]["passes"], q["passes"])
-        for v in c["twr"]:
-            tc = v["config"]
-            nperseg = min(tc.nperseg, q["nperseg"])
-            noverlap = tc.noverlap if nperseg == tc.nperseg and tc.noverlap < nperseg else nperseg // 2
-            v["config"] = dataclasses.replace(tc, id_duration_s=idc["duration_s"], n_iter=min(tc.n_iter, q["n_iter"]),
-                                              nperseg=nperseg, noverlap=noverlap)
-    return cfg
+    q = cfg.quick
+    return dataclasses.replace(cfg, window_s=min(cfg.window_s, q.window_s), cases=tuple(_quick_case(c, q) for c in cfg.cases))
+
+
+def _quick_desired(des, q: QuickSizes):
+    if not isinstance(des, GeneratedDesired):
+        return des
+    duration_s = min(des.duration_s, q.desired_duration_s)
+    return dataclasses.replace(des, duration_s=duration_s, fade_s=min(des.fade_s, 0.1 * duration_s))
+
+
+def _quick_case(c: CompareCase, q: QuickSizes) -> CompareCase:
+    idc = dataclasses.replace(c.identification, duration_s=min(c.identification.duration_s, q.id_duration_s))
+    nr = c.new_recording
+    if nr is not None:
+        nr = dataclasses.replace(nr, desired=_quick_desired(nr.desired, q), prepare_playbacks=min(nr.prepare_playbacks, q.n_iter))
+    twr = []
+    for v in c.twr:
+        tc = v.config
+        nperseg = min(tc.nperseg, q.nperseg)
+        noverlap = tc.noverlap if nperseg == tc.nperseg and tc.noverlap < nperseg else nperseg // 2
+        twr.append(dataclasses.replace(v, config=dataclasses.replace(tc, id_duration_s=idc.duration_s, n_iter=min(tc.n_iter, q.n_iter),
+                                                                    nperseg=nperseg, noverlap=noverlap)))
+    return dataclasses.replace(c, identification=idc, desired=_quick_desired(c.desired, q), new_recording=nr,
+                               fxlms=dataclasses.replace(c.fxlms, passes=min(c.fxlms.passes, q.passes)), twr=tuple(twr))
 
 
 # --------------------------------------------------------------------------- signals
 
 
-def desired_response(case: dict, rig, continuous, fs: float, quick_limit_s: float | None = None):
-    """The desired ``(n, 2)`` [sprung, unsprung] in G for a case (numpy float64).
+def desired_response(des: GeneratedDesired | DesiredFile, key: str, rig, continuous, fs: float,
+                     quick_limit_s: float | None = None):
+    """The desired ``(n, 2)`` [sprung, unsprung] in G (numpy float64); ``key`` names the
+    setting in errors (``cases[0].desired``).
 
     ``generate``: Gaussian noise shaped by ``filters`` (RMS ``rms`` m/s, raised-cosine
     fades of ``fade_s`` at both ends so the record starts and ends at rest), through the
@@ -469,10 +473,9 @@ def desired_response(case: dict, rig, continuous, fs: float, quick_limit_s: floa
 
     from qcar_jax import plant, signals
 
-    des = case["desired"]
-    where = join_key(join_key(case.get("key", "case"), "desired"), "file")
-    if "file" in des:
-        path = des["file"]
+    where = join_key(key, "file")
+    if isinstance(des, DesiredFile):
+        path = des.path
         try:
             if path.endswith(".npz"):
                 with np.load(path) as z:
@@ -495,19 +498,19 @@ def desired_response(case: dict, rig, continuous, fs: float, quick_limit_s: floa
         if quick_limit_s is not None:
             d = d[: max(16, int(quick_limit_s * fs))]
         return d
-    g = des["generate"]
-    n = int(round(g["duration_s"] * fs))
-    s = np.array(signals.band_limited_noise(jax.random.PRNGKey(g["seed"]), n, g["filters"], g["rms"], fs), float)
-    nf = int(round(g["fade_s"] * fs))
+    g = des
+    n = int(round(g.duration_s * fs))
+    s = np.array(signals.band_limited_noise(jax.random.PRNGKey(g.seed), n, g.filter_dicts(), g.rms, fs), float)
+    nf = int(round(g.fade_s * fs))
     if nf > 0:
         ramp = 0.5 - 0.5 * np.cos(np.pi * np.arange(nf) / nf)
         s[:nf] *= ramp
         s[n - nf :] *= ramp[::-1]
-    src = plant.discretize(continuous, fs, "zoh") if g["source"] == "continuous_zoh" else rig
+    src = plant.discretize(continuous, fs, "zoh") if g.source == "continuous_zoh" else rig
     d = np.asarray(plant.simulate(src, jax.numpy.asarray(s)), float)
-    if g["lowpass"]:
-        sos = signals.cascade_sos(g["lowpass"], fs)
-        d = scipy.signal.sosfiltfilt(sos, d, axis=0) if g["zero_phase"] else scipy.signal.sosfilt(sos, d, axis=0)
+    if g.lowpass:
+        sos = signals.cascade_sos(g.lowpass_dicts(), fs)
+        d = scipy.signal.sosfiltfilt(sos, d, axis=0) if g.zero_phase else scipy.signal.sosfilt(sos, d, axis=0)
     return d
 
 
@@ -533,7 +536,7 @@ def _block_metrics(error, desired, block: int, fs: float):
     return np.asarray(pct, float), np.asarray(db, float)
 
 
-def run_fxlms(case: dict, rig, desired, x_id, y_id, fs: float, window_s: float, validation_record=None) -> dict:
+def run_fxlms(case: CompareCase, rig, desired, x_id, y_id, fs: float, window_s: float, validation_record=None) -> dict:
     """LMS identification on the shared record, then each FxLMS variant over ``passes`` loops."""
     import jax.numpy as jnp
     import numpy as np
@@ -542,18 +545,18 @@ def run_fxlms(case: dict, rig, desired, x_id, y_id, fs: float, window_s: float, 
     from qcar_jax.spec import stepsize
     from qcar_jax.common import validation
 
-    fx = case["fxlms"]
-    fid = fx["id"]
+    fx = case.fxlms
+    fid = fx.id
     x = jnp.asarray(x_id)
     y = jnp.asarray(y_id)
     p_x = float(np.mean(np.asarray(x_id) ** 2))
-    mu_n = np.asarray(fid["mu_normalized"], float)
-    mu_id = mu_n if fid["normalized"] else np.asarray(lms.mu_from_normalized(mu_n, fid["n_taps"], p_x))
-    ident = lms.identify_plant(x, y, jnp.asarray(mu_id), fid["n_taps"], normalized=fid["normalized"], leakage=fid["leakage"])
+    mu_n = np.asarray(fid.mu_normalized, float)
+    mu_id = mu_n if fid.normalized else np.asarray(lms.mu_from_normalized(mu_n, fid.n_taps, p_x))
+    ident = lms.identify_plant(x, y, jnp.asarray(mu_id), fid.n_taps, normalized=fid.normalized, leakage=fid.leakage)
     models = np.asarray(ident.weights)
     id_pct = np.asarray(metrics.rms_error_pct(ident.error, y, window=int(10 * fs)), float)
     n = desired.shape[0]
-    passes = fx["passes"]
+    passes = fx.passes
     d_loop = np.tile(desired, (passes, 1))
     t_id = x_id.shape[0] / fs  # identification, then the validation segment (both rig time)
     out = {"models_running_rms_error_pct_last_10s": id_pct, "variants": []}
@@ -562,18 +565,18 @@ def run_fxlms(case: dict, rig, desired, x_id, y_id, fs: float, window_s: float, 
         out["models_validation_rms_error_pct"] = validation.validation_rms_error_pct(models, x_v, y_v)
         t_id += x_v.shape[0] / fs
     win = max(1, int(round(window_s * fs)))
-    for v in fx["variants"]:
-        ref = v["reference"] if isinstance(v["reference"], str) else jnp.asarray(v["reference"], float)
+    for v in fx.variants:
+        ref = v.reference if isinstance(v.reference, str) else jnp.asarray(v.reference, float)
         r = fxlms.reference_signal(jnp.asarray(d_loop), ref)
         p_f = np.asarray(jnp.mean(fxlms.filtered_reference(r, jnp.asarray(models)) ** 2, axis=0), float)
-        mu_nv = np.asarray(v["mu_normalized"], float)
-        pbar = None if v["power_normalization"] is None else np.mean(d_loop**2, axis=0)
-        mu = np.asarray(stepsize.raw_step(mu_nv, v["n_taps"], p_f, pbar), float)
+        mu_nv = np.asarray(v.mu_normalized, float)
+        pbar = None if v.power_normalization is None else np.mean(d_loop**2, axis=0)
+        mu = np.asarray(stepsize.raw_step(mu_nv, v.n_taps, p_f, pbar), float)
         w0 = initial_weights(v, models, desired, mu)
         res = fxlms.control(
-            jnp.asarray(d_loop), rig, jnp.asarray(models), v["n_taps"], v["delay"], jnp.asarray(mu),
-            reference=ref, leakage=v["leakage"], power_normalization=v["power_normalization"],
-            drive_limit=v["drive_limit"], dac_delay=v["dac_delay"], variant=v["variant"],
+            jnp.asarray(d_loop), rig, jnp.asarray(models), v.n_taps, v.delay, jnp.asarray(mu),
+            reference=ref, leakage=v.leakage, power_normalization=v.power_normalization,
+            drive_limit=v.drive_limit, dac_delay=v.dac_delay, variant=v.variant,
             w0=None if w0 is None else jnp.asarray(w0),
         )
         e = np.asarray(res.error, float)
@@ -584,7 +587,7 @@ def run_fxlms(case: dict, rig, desired, x_id, y_id, fs: float, window_s: float, 
         p_t = t_id + np.arange(1, passes + 1) * n / fs
         div = np.asarray(res.diverged)
         out["variants"].append({
-            "label": v["label"], "settings": v, "mu": mu, "filtered_reference_power": p_f,
+            "label": v.label, "settings": v, "mu": mu, "filtered_reference_power": p_f,
             "window_rig_time_s": np.asarray(w_t), "window_rms_error_pct": np.asarray(w_pct), "window_db_reduction": np.asarray(w_db),
             "pass_rig_time_s": np.asarray(p_t), "pass_rms_error_pct": np.asarray(p_pct), "pass_db_reduction": np.asarray(p_db),
             "diverged": bool(np.any(div)) or not np.all(np.isfinite(e)),
@@ -592,20 +595,16 @@ def run_fxlms(case: dict, rig, desired, x_id, y_id, fs: float, window_s: float, 
     return out
 
 
-def initial_weights(v: dict, models, desired, mu):
+def initial_weights(v: FxlmsVariant, models, desired, mu):
     """W₀ of an FxLMS variant (``init``; :mod:`qcar_jax.common.warmstart`): None (zeros), the Wiener
     controller on the identified ``models`` and the ``desired`` record (path weights: the raw
     steps ``mu``, over P̄ with power normalisation — eq 23's fixed point), or a file's."""
     from qcar_jax.common import warmstart
 
-    c = warmstart.step_path_weights(mu, desired, v["power_normalization"] is not None)
-    ref = v["reference"] if isinstance(v["reference"], str) else list(v["reference"])
-    return warmstart.initial_controller(v["init"], v["n_taps"], init_file=v["init_file"], models=models, desired=desired,
-                                        delay=v["delay"], reference=ref, path_weights=c)
-
-
-def _needs_scenarios(case: dict) -> bool:
-    return case["drift"] is not None or case["new_recording"] is not None or any(v["frf_update"] for v in case["twr"])
+    c = warmstart.step_path_weights(mu, desired, v.power_normalization is not None)
+    ref = v.reference if isinstance(v.reference, str) else list(v.reference)
+    return warmstart.initial_controller(v.init, v.n_taps, init_file=v.init_file, models=models, desired=desired,
+                                        delay=v.delay, reference=ref, path_weights=c)
 
 
 def _metrics_pct_db(error, desired):
@@ -615,7 +614,7 @@ def _metrics_pct_db(error, desired):
     return pct, -20.0 * np.log10(pct / 100.0)
 
 
-def run_scenario_case(case: dict, rig_s, x_id, y_id, validation_record, desired_a, desired_b, fs: float, window_s: float) -> tuple:
+def run_scenario_case(case: CompareCase, rig_s, x_id, y_id, validation_record, desired_a, desired_b, fs: float, window_s: float) -> tuple:
     """One case on a :class:`qcar_jax.studies.scenarios.Rig` (drifting or not; recording A, then B when
     ``new_recording``): every TWR variant (FRF update or not) and FxLMS variant (any ``init``).
 
@@ -638,62 +637,62 @@ def run_scenario_case(case: dict, rig_s, x_id, y_id, validation_record, desired_
         seg, mats = rig_s.schedule(t, 1)
         return validation.impulse_response(tuple(m[0] for m in mats), 20000)
 
-    nr = case["new_recording"]
+    nr = case.new_recording
     t_id = x_id.shape[0] / fs
     n_a = desired_a.shape[0]
-    prep = nr["prepare_playbacks"] if nr else 0
+    prep = nr.prepare_playbacks if nr else 0
     target = desired_b if nr else desired_a
     tw_out = []
-    for v in case["twr"]:
-        tc = v["config"]
+    for v in case.twr:
+        tc = v.config
         est = twr.h1_estimate(jnp.asarray(x_id), jnp.asarray(y_id), fs, tc.nperseg, tc.noverlap, tc.window)
         f = np.asarray(est.freqs_hz)
         inb = (f >= tc.band_hz[0]) & (f <= tc.band_hz[1])
         coh = np.asarray(est.coherence)[inb].mean(axis=0)
         t0 = t_id
         if prep:
-            pa = scenarios.twr_playbacks(rig_s, desired_a, est, tc, t0=t0, n_iter=prep, frf_update=v["frf_update"],
-                                         update_min_coherence=v["update_min_coherence"])
+            pa = scenarios.twr_playbacks(rig_s, desired_a, est, tc, t0=t0, n_iter=prep, frf_update=v.frf_update,
+                                         update_min_coherence=v.update_min_coherence)
             est, t0 = pa["frf"], float(pa["rig_time_s"][-1])
-        r = scenarios.twr_playbacks(rig_s, target, est, tc, t0=t0, n_iter=tc.n_iter, frf_update=v["frf_update"],
-                                    update_min_coherence=v["update_min_coherence"])
+        r = scenarios.twr_playbacks(rig_s, target, est, tc, t0=t0, n_iter=tc.n_iter, frf_update=v.frf_update,
+                                    update_min_coherence=v.update_min_coherence)
         pct = r["rms_error_pct"]
         times = r["rig_time_s"] - (t0 if nr else 0.0)
-        tw_out.append({"label": v["label"], "config": tc, "frf_update": v["frf_update"], "rms_error_pct": pct,
+        tw_out.append({"label": v.label, "config": tc, "frf_update": v.frf_update, "rms_error_pct": pct,
                        "db_reduction": -20.0 * np.log10(pct / 100.0), "drive_rms": r["drive_rms"], "rig_time_s": times,
                        "diverged": r["diverged"], "coherence_band_mean": coh})
     # FxLMS: LMS models from the same identification record, validated on the fresh segment
-    fid = case["fxlms"]["id"]
+    fid = case.fxlms.id
     p_x = float(np.mean(x_id**2))
-    mu_n = np.asarray(fid["mu_normalized"], float)
-    mu_id = mu_n if fid["normalized"] else np.asarray(lms.mu_from_normalized(mu_n, fid["n_taps"], p_x))
-    ident = lms.identify_plant(jnp.asarray(x_id), jnp.asarray(y_id), jnp.asarray(mu_id), fid["n_taps"], normalized=fid["normalized"], leakage=fid["leakage"])
+    mu_n = np.asarray(fid.mu_normalized, float)
+    mu_id = mu_n if fid.normalized else np.asarray(lms.mu_from_normalized(mu_n, fid.n_taps, p_x))
+    ident = lms.identify_plant(jnp.asarray(x_id), jnp.asarray(y_id), jnp.asarray(mu_id), fid.n_taps, normalized=fid.normalized, leakage=fid.leakage)
     models = np.asarray(ident.weights, float)
     x_v, y_v = validation_record
     out = {"models_running_rms_error_pct_last_10s": np.asarray(metrics.rms_error_pct(ident.error, jnp.asarray(y_id), window=int(10 * fs)), float),
            "models_validation_rms_error_pct": validation.validation_rms_error_pct(models, x_v, y_v), "variants": []}
     t0 = t_id + x_v.shape[0] / fs
-    passes = case["fxlms"]["passes"]
+    passes = case.fxlms.passes
     win = max(1, int(round(window_s * fs)))
-    for v in case["fxlms"]["variants"]:
-        ref = v["reference"] if isinstance(v["reference"], str) else jnp.asarray(v["reference"], float)
+    for v in case.fxlms.variants:
+        ref = v.reference if isinstance(v.reference, str) else jnp.asarray(v.reference, float)
 
         def steps(record):
             r = fxlms.reference_signal(jnp.asarray(record), ref)
             p_f = np.asarray(jnp.mean(fxlms.filtered_reference(r, jnp.asarray(models)) ** 2, axis=0), float)
-            pbar = None if v["power_normalization"] is None else np.mean(record**2, axis=0)
-            return np.asarray(stepsize.raw_step(np.asarray(v["mu_normalized"], float), v["n_taps"], p_f, pbar), float), p_f
+            pbar = None if v.power_normalization is None else np.mean(record**2, axis=0)
+            return np.asarray(stepsize.raw_step(np.asarray(v.mu_normalized, float), v.n_taps, p_f, pbar), float), p_f
 
-        kw = dict(reference=ref, leakage=v["leakage"], power_normalization=v["power_normalization"], drive_limit=v["drive_limit"], variant=v["variant"])
+        kw = dict(reference=ref, leakage=v.leakage, power_normalization=v.power_normalization, drive_limit=v.drive_limit, variant=v.variant)
         mu_a, _ = steps(desired_a)
         w0 = initial_weights(v, models, desired_a, mu_a)
         tc0 = t0
         if prep:
-            w0, _, _ = scenarios.fxlms_adapt(rig_s, np.tile(desired_a, (prep, 1)), models, v["n_taps"], v["delay"], mu_a, t0=tc0, w0=w0, **kw)
+            w0, _, _ = scenarios.fxlms_adapt(rig_s, np.tile(desired_a, (prep, 1)), models, v.n_taps, v.delay, mu_a, t0=tc0, w0=w0, **kw)
             tc0 += prep * n_a / fs
         mu, p_f = steps(target)
         loop = np.tile(target, (passes, 1))
-        w, e, y = scenarios.fxlms_adapt(rig_s, loop, models, v["n_taps"], v["delay"], mu, t0=tc0, w0=w0, **kw)
+        w, e, y = scenarios.fxlms_adapt(rig_s, loop, models, v.n_taps, v.delay, mu, t0=tc0, w0=w0, **kw)
         dd = e + y
         w_pct, w_db = _block_metrics(e, dd, win, fs)
         n = target.shape[0]
@@ -702,9 +701,9 @@ def run_scenario_case(case: dict, rig_s, x_id, y_id, validation_record, desired_
         div = np.asarray(metrics.diverged(jnp.asarray(e), jnp.asarray(dd)))
         # the limiting term: the floor of this N, Δ on the rig at the start of control (true plant)
         g_true = fir_output(np.asarray(twr_impulse(rig_s, tc0), float), np.asarray(fxlms.reference_signal(jnp.asarray(target), ref), float)).T
-        floor = wiener.Floors(g_true, target, final=target.shape[0]).joint(v["n_taps"], v["delay"], mu if v["power_normalization"] is None else mu / np.mean(target**2, axis=0))
+        floor = wiener.Floors(g_true, target, final=target.shape[0]).joint(v.n_taps, v.delay, mu if v.power_normalization is None else mu / np.mean(target**2, axis=0))
         out["variants"].append({
-            "label": v["label"], "settings": v, "mu": mu, "filtered_reference_power": p_f, "final_weights": w, "wiener_floor_pct": floor,
+            "label": v.label, "settings": v, "mu": mu, "filtered_reference_power": p_f, "final_weights": w, "wiener_floor_pct": floor,
             "window_rig_time_s": base + np.arange(1, w_pct.shape[0] + 1) * win / fs, "window_rms_error_pct": w_pct, "window_db_reduction": w_db,
             "pass_rig_time_s": base + np.arange(1, passes + 1) * n / fs, "pass_rms_error_pct": p_pct, "pass_db_reduction": p_db,
             "diverged": bool(np.any(div)) or not np.all(np.isfinite(e)),
@@ -712,12 +711,12 @@ def run_scenario_case(case: dict, rig_s, x_id, y_id, validation_record, desired_
     return tw_out, out
 
 
-def run_twr(case: dict, rig, desired) -> list[dict]:
+def run_twr(case: CompareCase, rig, desired) -> list[dict]:
     """Every TWR variant of the case, through :func:`qcar_jax.twr.twr_sweep` (one vmap per shape group)."""
     from qcar_jax import twr
 
-    res = twr.twr_sweep([v["config"] for v in case["twr"]], dss=rig, desired=desired)
-    return [{"label": v["label"], **r} for v, r in zip(case["twr"], res, strict=True)]
+    res = twr.twr_sweep([v.config for v in case.twr], dss=rig, desired=desired)
+    return [{"label": v.label, **r} for v, r in zip(case.twr, res, strict=True)]
 
 
 # --------------------------------------------------------------------------- summary
@@ -933,8 +932,9 @@ def figure(result: dict):
 # --------------------------------------------------------------------------- command
 
 
-def run_comparison(cfg: dict, *, quick: bool = False, log=print) -> dict:
-    """Run every case of a validated config; returns the result dict (numpy arrays inside)."""
+def run_comparison(cfg: CompareSpec, *, quick: bool = False, log=print) -> dict:
+    """Run every case of a validated comparison; returns the result dict (numpy arrays inside;
+    ``compare.json`` once :func:`_jsonable`)."""
     import time
 
     import jax
@@ -944,66 +944,67 @@ def run_comparison(cfg: dict, *, quick: bool = False, log=print) -> dict:
 
     if quick:
         cfg = apply_quick(cfg)
-    fs = cfg["fs"]
+    fs = cfg.fs
     params = plant.QuarterCarParams.thesis()
     cont = plant.continuous_ss(params)
-    rig = plant.discretize(cont, fs, cfg["plant"]["method"])
+    rig = plant.discretize(cont, fs, cfg.plant.method)
+    quick_limit_s = cfg.quick.desired_duration_s if quick else None
     out_cases = []
-    for c in cfg["cases"]:
+    for c in cfg.cases:
         t0 = time.time()
-        d = desired_response(c, rig, cont, fs, cfg["quick"]["desired_duration_s"] if quick else None)
-        idc = c["identification"]
-        n_id = int(round(idc["duration_s"] * fs))
-        sos = signals.cascade_sos(idc["excitation"]["filters"], fs)
-        nz = np.broadcast_to(np.asarray(idc["noise_rms"], float), (2,))
-        nperseg0 = c["twr"][0]["config"].nperseg
-        if n_id < max(v["config"].nperseg for v in c["twr"]):
-            raise ValueError(f"{c['key']}.identification.duration_s: gives {n_id} samples, fewer than a TWR nperseg")
+        d = desired_response(c.desired, join_key(c.key, "desired"), rig, cont, fs, quick_limit_s)
+        idc = c.identification
+        n_id = int(round(idc.duration_s * fs))
+        sos = signals.cascade_sos(idc.excitation.filter_dicts(), fs)
+        nz = np.broadcast_to(np.asarray(idc.noise_rms, float), (2,))
+        nperseg0 = c.twr[0].config.nperseg
+        if n_id < max(v.config.nperseg for v in c.twr):
+            raise ValueError(f"{c.key}.identification.duration_s: gives {n_id} samples, fewer than a TWR nperseg")
         # the shared identification record: exactly the one twr_sweep draws from the same seed
-        _, x_id, y_id = twr.identify_frf(jax.random.PRNGKey(idc["seed"]), rig, n_id, sos, idc["excitation"]["rms"], nperseg0, noise_rms=nz)
+        _, x_id, y_id = twr.identify_frf(jax.random.PRNGKey(idc.seed), rig, n_id, sos, idc.excitation.rms, nperseg0, noise_rms=nz)
         x_id, y_id = np.asarray(x_id, float), np.asarray(y_id, float)
         # the validation segment: fresh excitation of the same shaping, another key
-        n_v = max(1, int(round(idc["validation_s"] * fs)))
-        _, x_v, y_v = twr.identify_frf(jax.random.fold_in(jax.random.PRNGKey(idc["seed"]), 1), rig, n_v, sos,
-                                       idc["excitation"]["rms"], min(nperseg0, n_v), noise_rms=nz)
-        log(f"[{c['name']}] desired {d.shape[0] / fs:g} s, identification {n_id / fs:g} s")
-        if _needs_scenarios(c):
+        n_v = max(1, int(round(idc.validation_s * fs)))
+        _, x_v, y_v = twr.identify_frf(jax.random.fold_in(jax.random.PRNGKey(idc.seed), 1), rig, n_v, sos,
+                                       idc.excitation.rms, min(nperseg0, n_v), noise_rms=nz)
+        log(f"[{c.name}] desired {d.shape[0] / fs:g} s, identification {n_id / fs:g} s")
+        if c.needs_scenarios:
             from qcar_jax.studies import scenarios
 
-            rig_s = scenarios.Rig(params, fs, cfg["plant"]["method"], drift=c["drift"])
+            rig_s = scenarios.Rig(params, fs, cfg.plant.method, drift=c.drift)
             x_v, y_v = np.asarray(x_v, float), np.asarray(y_v, float)
             if not rig_s.constant:  # the same excitation (and sensor noise) on the rig of its time
                 y_id = np.asarray(rig_s.simulate(x_id, 0.0), float) + (y_id - np.asarray(plant.simulate(rig, jax.numpy.asarray(x_id)), float))
                 y_v = np.asarray(rig_s.simulate(x_v, n_id / fs), float) + (y_v - np.asarray(plant.simulate(rig, jax.numpy.asarray(x_v)), float))
             d_b = None
-            if c["new_recording"] is not None:
-                d_b = desired_response({"name": c["name"], "key": join_key(c["key"], "new_recording"), "desired": c["new_recording"]["desired"]}, rig, cont, fs,
-                                       cfg["quick"]["desired_duration_s"] if quick else None)
-            tw, fx = run_scenario_case(c, rig_s, x_id, y_id, (x_v, y_v), d, d_b, fs, cfg["window_s"])
+            if c.new_recording is not None:
+                d_b = desired_response(c.new_recording.desired, join_key(join_key(c.key, "new_recording"), "desired"), rig, cont, fs,
+                                       quick_limit_s)
+            tw, fx = run_scenario_case(c, rig_s, x_id, y_id, (x_v, y_v), d, d_b, fs, cfg.window_s)
             if d_b is not None:
                 d = d_b
-            log(f"[{c['name']}] scenario done ({time.time() - t0:.1f} s)")
+            log(f"[{c.name}] scenario done ({time.time() - t0:.1f} s)")
         else:
             tw = run_twr(c, rig, d)
-            log(f"[{c['name']}] TWR done ({time.time() - t0:.1f} s)")
-            fx = run_fxlms(c, rig, d, x_id, y_id, fs, cfg["window_s"], (np.asarray(x_v, float), np.asarray(y_v, float)))
-            log(f"[{c['name']}] FxLMS done ({time.time() - t0:.1f} s)")
-        co = {"name": c["name"], "title": c["title"], "record_s": d.shape[0] / fs, "id_s": n_id / fs, "validation_s": n_v / fs,
+            log(f"[{c.name}] TWR done ({time.time() - t0:.1f} s)")
+            fx = run_fxlms(c, rig, d, x_id, y_id, fs, cfg.window_s, (np.asarray(x_v, float), np.asarray(y_v, float)))
+            log(f"[{c.name}] FxLMS done ({time.time() - t0:.1f} s)")
+        co = {"name": c.name, "title": c.title, "record_s": d.shape[0] / fs, "id_s": n_id / fs, "validation_s": n_v / fs,
               "desired_rms": np.sqrt(np.mean(d**2, axis=0)), "twr": tw, "fxlms": fx, "compute_s": time.time() - t0,
-              "scenario": "new recording" if c["new_recording"] is not None else "drifting rig" if c["drift"] is not None else "same recording",
-              "time_origin": "start of recording B" if c["new_recording"] is not None else "start of identification",
-              "drift": c["drift"]}
-        co["summary"] = summarise(co, cfg["thresholds_pct"])
+              "scenario": "new recording" if c.new_recording is not None else "drifting rig" if c.drift is not None else "same recording",
+              "time_origin": "start of recording B" if c.new_recording is not None else "start of identification",
+              "drift": c.drift}
+        co["summary"] = summarise(co, cfg.thresholds_pct)
         co["method_table"] = method_table(co, TABLE_THRESHOLDS)
         out_cases.append(co)
-    return {"schema": SCHEMA, "name": cfg["name"], "description": cfg["description"], "fs": fs, "plant": cfg["plant"],
-            "window_s": cfg["window_s"], "quick": quick, "cases": out_cases}
+    return {"schema": SCHEMA, "name": cfg.name, "description": cfg.description, "fs": fs, "plant": cfg.plant.to_dict(),
+            "window_s": cfg.window_s, "quick": quick, "cases": out_cases}
 
 
 def _jsonable(obj):
     import numpy as np
 
-    if isinstance(obj, twr_spec.TwrSettings):
+    if dataclasses.is_dataclass(obj) and hasattr(obj, "to_dict"):  # settings echoed (TwrSettings, FxlmsVariant)
         return _jsonable(obj.to_dict())
     if isinstance(obj, dict):
         return {k: _jsonable(v) for k, v in obj.items() if k not in ("final_drive", "final_weights", "frf")}
@@ -1022,7 +1023,7 @@ def run(args) -> int:
     from qcar_jax.common.io import atomic_path, write_json_atomic, write_text_atomic
 
     cfg = load(args.file)
-    out = args.out or os.path.join("runs", "compare-" + cfg["name"] + ("-quick" if args.quick else ""))
+    out = args.out or os.path.join("runs", "compare-" + cfg.name + ("-quick" if args.quick else ""))
     if os.path.exists(out) and not os.path.isdir(out):
         raise ValueError(f"--out {out!r} exists and is not a folder")
     result = run_comparison(cfg, quick=args.quick)
