@@ -16,6 +16,7 @@ import pytest
 import yaml
 
 from qcar_jax import cli
+from qcar_jax.spec.plant import PlantSpec
 from qcar_jax.sweep import outputs, robust, signals_np
 from qcar_jax.sweep.config import SweepError, parse_sweep
 from qcar_jax.sweep.engine import run_sweep
@@ -45,7 +46,7 @@ def _twr_reference(sweep, rows):
     p = sweep.value(i, "plant")
     des = sweep.value(i, "control")["desired"]
     n = round(sweep.value(i, "duration_s") * fs)
-    pp = signals_np.plant_params(p)
+    pp = signals_np.plant_params(PlantSpec.from_mapping(p))
     road = signals_np.shaped_noise(sweep.value(i, "seed"), signals_np.STREAM_DESIRED, n, des["filters"], des["rms"], fs)
     d = signals_np.simulate(signals_np.discrete_matrices(pp, fs, des["plant_method"]), road)
     mats = signals_np.discrete_matrices(pp, fs, p["method"], p.get("input_delay_samples", 0))
@@ -110,7 +111,7 @@ def test_effects_on_id_row_equals_direct_rig_identification():
     fs = 1000.0
     exc = sweep.config["id"]["excitation"]
     x = signals_np.shaped_noise(0, signals_np.STREAM_EXCITATION, 2000, exc["filters"], exc["rms"], fs)
-    pp = signals_np.plant_params(sweep.config["plant"])
+    pp = signals_np.plant_params(PlantSpec.from_mapping(sweep.config["plant"]))
     for i, a in enumerate((0.0, 0.3)):
         eff = RigEffects.rig_like(friction_n=20.0, damper_asymmetry=a,
                                   delay_samples=2 + sweep.config["plant"].get("input_delay_samples", 0))

@@ -64,9 +64,10 @@ def test_misalignment_analytic():
 
 
 def test_impulse_response_equals_lfilter_of_a_unit_impulse():
+    from qcar_jax.spec.plant import PlantSpec
     from qcar_jax.sweep import signals_np
 
-    mats = signals_np.discrete_matrices(signals_np.plant_params({"preset": "thesis"}), 1000.0, "tustin", 1)
+    mats = signals_np.discrete_matrices(signals_np.plant_params(PlantSpec()), 1000.0, "tustin", 1)
     h = validation.impulse_response(mats, 400)
     imp = np.zeros(400)
     imp[0] = 1.0

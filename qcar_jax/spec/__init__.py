@@ -4,7 +4,8 @@ Imports only :mod:`qcar_jax.common`; everything above (the JAX core, engines, st
 rig runner, the commands) reads its settings through here.
 
   limits        bounds on the sizes a settings file may ask for (sweep, compare, tune, TWR)
-  signals       Butterworth filter specs, shaped noise
+  signals       Butterworth filter specs, shaped noise, excitation / desired-response sources
+  plant         PlantSpec: a sweep's plant (preset, overrides, method, input delay, effects)
   twr           TwrSettings: the TWR / RPC batch method's knobs, defaults and validator
   sweep         a sweep's run-level sections: MetricSpec, EngineSpec, OutputSpec, GridSpec
   compare       a ``qcar compare`` file: CompareSpec, CompareCase and their parts

@@ -36,6 +36,7 @@ from qcar_jax.common.io import (
     short_repr,
 )
 from qcar_jax.spec import twr as twr_spec
+from qcar_jax.spec.plant import PlantSpec
 from qcar_jax.spec.sweep import AGGREGATES, ENGINE, GOALS, GRID, OUTPUT, EngineSpec, GridSpec, MetricSpec, OutputSpec
 from qcar_jax.spec.limits import MAX_FILTER_ORDER, MAX_RUN_SAMPLES, MAX_TAPS  # (docs/sweeps.md "Limits"; re-exported)
 from qcar_jax.spec.schema import (
@@ -352,17 +353,18 @@ def _control_check(out, raw, path, ctx):
         raise SweepError(join_key(path, "mu_ratio_sprung_raw"), "give mu_ratio_sprung (normalised) or mu_ratio_sprung_raw, not both")
 
 
+_PLANT = PlantSpec()  # (the defaults)
 PLANT = Section({
-    "preset": Str("thesis", choices=("thesis",), nullable=True, sweepable=False),
+    "preset": Str(_PLANT.preset, choices=("thesis",), nullable=True, sweepable=False),
     "m_s": Number(None, gt=0, nullable=True, unit="kg"),
     "m_u": Number(None, gt=0, nullable=True, unit="kg"),
     "k_s": Number(None, gt=0, nullable=True, unit="N/m"),
     "k_u": Number(None, gt=0, nullable=True, unit="N/m"),
     "c_s": Number(None, ge=0, nullable=True, unit="N s/m"),
     "zeta": Number(None, ge=0, nullable=True),
-    "method": Str("tustin", choices=("tustin", "zoh")),
+    "method": Str(_PLANT.method, choices=("tustin", "zoh")),
     # qcar rig reads the sensors, then writes the command: on the rig the plant acts one sample late
-    "input_delay_samples": Number(1, integer=True, ge=0, le=MAX_TAPS, unit="samples"),
+    "input_delay_samples": Number(_PLANT.input_delay_samples, integer=True, ge=0, le=MAX_TAPS, unit="samples"),
     "effects": Custom(_effects, None),  # rig effects (docs/rig_effects.md); absent = the linear plant
 }, check=_plant_check)
 

@@ -29,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from qcar_jax.spec.plant import PlantSpec
 from qcar_jax.spec.sweep import EngineSpec
 from qcar_jax.sweep import signals_np
 from qcar_jax.sweep.config import Sweep, SweepError
@@ -78,9 +79,10 @@ def _rig_of(plant_spec: dict):
     """``(QuarterCarParams, RigEffects)`` of a validated ``plant`` section with effects."""
     from qcar_jax.sim.effects import RigEffects
 
-    eff = {k: v for k, v in plant_spec["effects"].items() if k != "preset"}
-    eff["delay_samples"] = int(eff["delay_samples"]) + int(plant_spec.get("input_delay_samples", 0) or 0)
-    return signals_np.plant_params(plant_spec), RigEffects.from_dict(eff)
+    p = PlantSpec.from_mapping(plant_spec)
+    eff = {k: v for k, v in p.effects.items() if k != "preset"}
+    eff["delay_samples"] = int(eff["delay_samples"]) + int(p.input_delay_samples or 0)
+    return signals_np.plant_params(p), RigEffects.from_dict(eff)
 
 
 def _key(seed: int, stream: int):

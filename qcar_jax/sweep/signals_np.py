@@ -9,30 +9,36 @@ segment (streams 2 and 3: the rig-like plant's sensor noise, sweep/effects_stage
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-
 import numpy as np
 import scipy.signal
 
 from qcar_jax import plant, signals
+from qcar_jax.spec.plant import PARAMETERS, PlantSpec
+from qcar_jax.spec.signals import DesiredSpec, ExcitationSpec, RecordedDesired, RecordedExcitation
+from qcar_jax.sweep import recorded
 
-__all__ = ["continuous_matrices", "discrete_matrices", "plant_params", "reference", "shaped_noise", "simulate"]
+__all__ = ["continuous_matrices", "desired_response", "discrete_matrices", "excitation", "plant_params", "reference",
+           "rig_matrices", "shaped_noise", "simulate"]
 
 STREAM_EXCITATION = 0
 STREAM_DESIRED = 1
 STREAM_VALIDATION = 4  # the ID validation segment (2, 3: the rig-like plant's sensor noise)
 
 
-def plant_params(spec: Mapping) -> plant.QuarterCarParams:
-    """QuarterCarParams (python floats, SI) from a validated ``plant`` section."""
-    base = plant.QuarterCarParams.thesis().as_dict() if spec.get("preset") == "thesis" else {}
-    vals = dict(base)
-    for k in ("m_s", "m_u", "k_s", "k_u", "c_s"):
-        if spec.get(k) is not None:
-            vals[k] = float(spec[k])
-    if spec.get("zeta") is not None:
-        vals["c_s"] = 2.0 * float(spec["zeta"]) * (vals["k_s"] * vals["m_s"]) ** 0.5
+def plant_params(spec: PlantSpec) -> plant.QuarterCarParams:
+    """QuarterCarParams (python floats, SI) of the plant settings: the preset's, overridden by
+    the parameters given (``zeta`` → ``c_s = 2 ζ √(k_s m_s)``)."""
+    vals = plant.QuarterCarParams.thesis().as_dict() if spec.preset == "thesis" else {}
+    vals = {k: float(v) for k, v in vals.items() if k in PARAMETERS} | spec.overrides()
+    if spec.zeta is not None:
+        vals["c_s"] = 2.0 * float(spec.zeta) * (vals["k_s"] * vals["m_s"]) ** 0.5
     return plant.QuarterCarParams(**vals)
+
+
+def rig_matrices(spec: PlantSpec, fs: float):
+    """The rig's discrete ``(A, B, C, D)`` float64: the linear plant discretised with
+    ``spec.method`` behind ``spec.input_delay_samples`` of delay."""
+    return discrete_matrices(plant_params(spec), fs, spec.method, spec.input_delay_samples)
 
 
 def continuous_matrices(p: plant.QuarterCarParams):
@@ -85,6 +91,25 @@ def shaped_noise(seed: int, stream: int, n: int, filters, rms: float, fs: float)
     w = rng.standard_normal(int(n))
     y = scipy.signal.sosfilt(signals.cascade_sos(filters, fs), w)
     return y * (rms / np.sqrt(np.mean(y**2)))
+
+
+def excitation(exc: ExcitationSpec, seed: int, stream: int, n: int, fs: float, where: str) -> np.ndarray:
+    """An excitation ``(n,)`` [m/s]: shaped noise (noise stream ``(seed, stream)``), or the first
+    ``n`` samples of a recording times its scale (``where`` names the file's key in errors)."""
+    if isinstance(exc, RecordedExcitation):
+        return recorded.load_excitation(exc.file, exc.column, where)[:n] * exc.scale
+    return shaped_noise(seed, stream, n, exc.filter_dicts(), exc.rms, fs)
+
+
+def desired_response(des: DesiredSpec, plant_spec: PlantSpec, seed: int, n: int, fs: float) -> np.ndarray:
+    """A desired response ``(n, 2)`` [G] (float64): the first ``n`` samples of a recording
+    (``control.desired.file``) times its scale, or road noise (stream ``STREAM_DESIRED`` of
+    ``seed``) through the plant discretised with ``des.plant_method`` (no input delay)."""
+    if isinstance(des, RecordedDesired):
+        cols = None if des.columns is None else list(des.columns)
+        return recorded.load_desired(des.file, cols, "control.desired.file")[:n] * des.scale
+    road = shaped_noise(seed, STREAM_DESIRED, n, des.road.filter_dicts(), des.road.rms, fs)
+    return simulate(discrete_matrices(plant_params(plant_spec), fs, des.plant_method), road)
 
 
 def reference(desired: np.ndarray, ref) -> np.ndarray:

@@ -36,6 +36,8 @@ from qcar_jax.common import validation
 from qcar_jax.common import warmstart
 from qcar_jax.sweep import recorded, scan, sharding, signals_np
 from qcar_jax.common import wiener
+from qcar_jax.spec.plant import PlantSpec
+from qcar_jax.spec.signals import desired_spec, excitation_spec
 from qcar_jax.spec.sweep import EngineSpec
 from qcar_jax.sweep.accumulate import Accumulator, desired_window_sums, finish
 from qcar_jax.sweep.config import DEFAULT_MU_RATIO_SPRUNG, SCHEDULES, Sweep, _freeze, run_samples
@@ -383,14 +385,11 @@ class _IdRunner:
 
 
 def _id_plant_matrices(spec: dict, fs: float):
-    return signals_np.discrete_matrices(signals_np.plant_params(spec["plant"]), fs, spec["plant"]["method"],
-                                        spec["plant"].get("input_delay_samples", 0))
+    return signals_np.rig_matrices(PlantSpec.from_mapping(spec["plant"]), fs)
 
 
 def _excitation(exc: dict, seed: int, stream: int, n: int, fs: float, where: str) -> np.ndarray:
-    if "file" in exc:
-        return recorded.load_excitation(exc["file"], exc.get("column"), where)[:n] * exc["scale"]
-    return signals_np.shaped_noise(seed, stream, n, exc["filters"], exc["rms"], fs)
+    return signals_np.excitation(excitation_spec(exc), seed, stream, n, fs, where)
 
 
 def id_signals(spec: dict, fs: float):
@@ -711,14 +710,9 @@ class ControlStage(_StageBase):
     def _make_signals(self, gkey) -> dict:
         spec = self.group_specs[gkey]
         fs, n, dtype = self.fs, spec["n"], self.dtype
-        pp = signals_np.plant_params(spec["plant"])
-        des = spec["desired"]
-        if "file" in des:
-            d = recorded.load_desired(des["file"], des.get("columns"), "control.desired.file")[:n] * des["scale"]
-        else:
-            road = signals_np.shaped_noise(spec["seed"], signals_np.STREAM_DESIRED, n, des["filters"], des["rms"], fs)
-            d = signals_np.simulate(signals_np.discrete_matrices(pp, fs, des["plant_method"]), road)
-        mats = signals_np.discrete_matrices(pp, fs, spec["plant"]["method"], spec["plant"].get("input_delay_samples", 0))
+        plant_spec = PlantSpec.from_mapping(spec["plant"])
+        d = signals_np.desired_response(desired_spec(spec["desired"]), plant_spec, spec["seed"], n, fs)
+        mats = signals_np.rig_matrices(plant_spec, fs)
         models = self._models(spec["models"])
         ref = spec["reference"]
         inputs, f, wh = fxlms.prepare(jnp.asarray(d, dtype), jnp.asarray(models, dtype), 0, reference=ref,

@@ -32,8 +32,10 @@ import os
 import jax.numpy as jnp
 import numpy as np
 
+from qcar_jax.spec.plant import PlantSpec
+from qcar_jax.spec.signals import desired_spec
 from qcar_jax.spec.twr import TwrSettings, parse_twr
-from qcar_jax.sweep import recorded, signals_np
+from qcar_jax.sweep import signals_np
 from qcar_jax.sweep.config import Sweep, run_samples
 from qcar_jax.sweep.stages import PATHS, Batch, Phase, _derived, _Keyed, _per_path
 
@@ -84,14 +86,9 @@ class TwrStage:
         if g not in self._cache:
             spec = self.groups.values[g]
             fs, n = self.fs, spec["n"]
-            pp = signals_np.plant_params(spec["plant"])
-            des = spec["desired"]
-            if "file" in des:
-                d = recorded.load_desired(des["file"], des.get("columns"), "control.desired.file")[:n] * des["scale"]
-            else:
-                road = signals_np.shaped_noise(spec["seed"], signals_np.STREAM_DESIRED, n, des["filters"], des["rms"], fs)
-                d = signals_np.simulate(signals_np.discrete_matrices(pp, fs, des["plant_method"]), road)
-            mats = signals_np.discrete_matrices(pp, fs, spec["plant"]["method"], spec["plant"].get("input_delay_samples", 0))
+            plant_spec = PlantSpec.from_mapping(spec["plant"])
+            d = signals_np.desired_response(desired_spec(spec["desired"]), plant_spec, spec["seed"], n, fs)
+            mats = signals_np.rig_matrices(plant_spec, fs)
             self._cache = {g: (mats, d)}  # one group at a time (batches are sorted by group)
         mats, d = self._cache[g]
         dss = signals_np.state_space(tuple(jnp.asarray(m, self.dtype) for m in mats), self.fs)

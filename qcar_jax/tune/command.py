@@ -295,6 +295,8 @@ class Problem:
     def __init__(self, sweep, cfg: dict, opts: dict, dtype):
         import jax.numpy as jnp
 
+        from qcar_jax.spec.plant import PlantSpec
+        from qcar_jax.spec.signals import desired_spec
         from qcar_jax.sweep import recorded, signals_np
         from qcar_jax.sweep import stages as sweep_stages
 
@@ -302,9 +304,9 @@ class Problem:
         self.stage = sweep.stage
         self.fs = fs = float(cfg["fs"])
         self.seeds = list(opts["seeds"]) if opts["seeds"] is not None else self._sweep_seeds()
-        pp = signals_np.plant_params(cfg["plant"])
-        self.plant_params = pp
-        mats = signals_np.discrete_matrices(pp, fs, cfg["plant"]["method"], cfg["plant"].get("input_delay_samples", 0))
+        plant_spec = PlantSpec.from_mapping(cfg["plant"])
+        self.plant_params = signals_np.plant_params(plant_spec)
+        mats = signals_np.rig_matrices(plant_spec, fs)
         from qcar_jax.plant import StateSpace
 
         self.dss = StateSpace(*(jnp.asarray(m, dtype) for m in mats), 1.0 / fs)
@@ -339,16 +341,12 @@ class Problem:
             self.n = int(round(opts["duration_s"] * fs))
         if not self.n > c["n_taps"]:
             raise ValueError(f"control.n_taps ({c['n_taps']}) must be shorter than the control run ({self.n} samples)")
-        des = c["desired"]
+        des = desired_spec(c["desired"])
         desired = []
         for s in self.seeds:
-            if "file" in des:
-                d = recorded.load_desired(des["file"], des.get("columns"), "control.desired.file")[: self.n] * des["scale"]
-                if d.shape[0] < self.n:
-                    raise ValueError(f"tune.duration_s: longer than control.desired.file ({d.shape[0]} samples)")
-            else:
-                road = signals_np.shaped_noise(s, signals_np.STREAM_DESIRED, self.n, des["filters"], des["rms"], fs)
-                d = signals_np.simulate(signals_np.discrete_matrices(pp, fs, des["plant_method"]), road)
+            d = signals_np.desired_response(des, plant_spec, s, self.n, fs)
+            if d.shape[0] < self.n:
+                raise ValueError(f"tune.duration_s: longer than control.desired.file ({d.shape[0]} samples)")
             desired.append(d)
         self.desired = np.stack(desired)
         if c["models"] is not None:
