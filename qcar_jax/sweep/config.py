@@ -36,9 +36,12 @@ from qcar_jax.common.io import (
     short_repr,
 )
 from qcar_jax.spec import twr as twr_spec
+from qcar_jax.spec.limits import (  # (docs/sweeps.md "Limits"; re-exported)
+    MAX_FILTER_ORDER,
+    MAX_RUN_SAMPLES,
+    MAX_TAPS,
+)
 from qcar_jax.spec.plant import PlantSpec
-from qcar_jax.spec.sweep import AGGREGATES, ENGINE, GOALS, GRID, OUTPUT, EngineSpec, GridSpec, MetricSpec, OutputSpec
-from qcar_jax.spec.limits import MAX_FILTER_ORDER, MAX_RUN_SAMPLES, MAX_TAPS  # (docs/sweeps.md "Limits"; re-exported)
 from qcar_jax.spec.schema import (
     Bool,
     Ctx,
@@ -54,6 +57,17 @@ from qcar_jax.spec.schema import (
     setting_key,
     setting_parts,
     type_name,
+)
+from qcar_jax.spec.sweep import (
+    AGGREGATES,
+    ENGINE,
+    GOALS,
+    GRID,
+    OUTPUT,
+    EngineSpec,
+    GridSpec,
+    MetricSpec,
+    OutputSpec,
 )
 from qcar_jax.sweep import recorded
 from qcar_jax.sweep.registry import STAGES
