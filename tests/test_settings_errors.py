@@ -156,7 +156,7 @@ def _compare_error(tmp_path, text) -> tuple[str, SpecError]:
 
 @pytest.mark.parametrize("mutate, where, words", [
     (lambda r: r["twr"]["common"].update(alpah=1.0), "twr.common.alpah", "unknown key (did you mean 'alpha'?)"),
-    (lambda r: r["twr"]["common"].update(nperseg=4), "twr.common.nperseg", "must be an integer >= 8, got 4"),
+    (lambda r: r["twr"]["common"].update(nperseg=4), "twr.common.nperseg", "must be an integer >= 8 and <= 1e+08, got 4"),
     (lambda r: r["cases"][1]["twr"]["variants"][0].update(alpha=-1), "cases[1].twr.variants[0].alpha", "must be a number > 0"),
     (lambda r: r["fxlms"]["variants"][0].update(variant="modifed"), "fxlms.variants[0].variant", "(did you mean 'modified'?)"),
     (lambda r: r["fxlms"]["variants"][0].update(init="wienr"), "fxlms.variants[0].init", "(did you mean 'wiener'?)"),
@@ -239,17 +239,17 @@ def test_duplicate_keys_in_best_yaml_are_refused(tmp_path):
 
 
 # --------------------------------------------------------------------------- TWR config, rig flags
-def test_twr_config_names_the_key_under_its_section():
-    from qcar_jax import twr
+def test_twr_settings_name_the_key_under_its_section():
+    from qcar_jax.spec.twr import parse_twr
 
     with pytest.raises(SpecError) as e:
-        twr.twr_config({"alpah": 1.0}, 1000.0, where="twr")
+        parse_twr({"alpah": 1.0}, 1000.0, where="twr")
     assert str(e.value).startswith("twr.alpah: unknown key (did you mean 'alpha'?); allowed: ['alpha',")
     with pytest.raises(SpecError) as e:
-        twr.twr_config({"excitation": {"filters": [{"order": 4, "cutoff_hz": 700}], "rms": 0.05}}, 1000.0)
+        parse_twr({"excitation": {"filters": [{"order": 4, "cutoff_hz": 700}], "rms": 0.05}}, 1000.0)
     assert str(e.value) == "excitation.filters[0].cutoff_hz: must be below fs/2 = 500 Hz, got 700"
     with pytest.raises(SpecError, match=r"^reference: must be one of \['unsprung', 'sprung', 'both'\], got 'spring' \(did you mean 'sprung'\?\)$"):
-        twr.twr_config({"reference": "spring"})
+        parse_twr({"reference": "spring"})
 
 
 def test_rig_flags_are_named_as_flags(tmp_path, capsys):

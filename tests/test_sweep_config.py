@@ -176,15 +176,14 @@ def test_parse_memory():
 
 
 def test_twr_section_defaults_are_the_twr_defaults():
-    """The sweep's twr: section, qcar_jax.twr.twr_config and compare read one table
-    (common/twr_defaults.py); only seed differs (null: the configuration's seed)."""
-    from qcar_jax import twr
-    from qcar_jax.common.twr_defaults import DEFAULTS
+    """The sweep's twr: section, parse_twr and compare read one set of defaults
+    (spec/twr.py's TwrSettings); only seed differs (null: the configuration's seed)."""
+    from qcar_jax.spec.twr import TwrSettings
 
-    assert twr.DEFAULTS is DEFAULTS
+    defaults = TwrSettings().to_dict()
     got = parse_sweep({"name": "twr-defaults", "stage": "twr", "duration_s": 2.0}).value(0, "twr")
-    assert set(got) == set(DEFAULTS)
-    for k, v in DEFAULTS.items():
+    assert set(got) == set(defaults)
+    for k, v in defaults.items():
         if k == "seed":
             assert got[k] is None
         elif k == "excitation":

@@ -36,6 +36,13 @@ from qcar_jax.common.io import (
     short_repr,
 )
 from qcar_jax.spec.fields import reference
+from qcar_jax.spec import twr as twr_spec
+from qcar_jax.spec.limits import (  # (docs/sweeps.md "Limits"; re-exported)
+    MAX_FILTER_ORDER,
+    MAX_RUN_SAMPLES,
+    MAX_TAPS,
+)
+from qcar_jax.spec.plant import PlantSpec
 from qcar_jax.spec.schema import (
     Bool,
     Ctx,
@@ -52,7 +59,17 @@ from qcar_jax.spec.schema import (
     setting_parts,
     type_name,
 )
-from qcar_jax.common import twr_defaults
+from qcar_jax.spec.sweep import (
+    AGGREGATES,
+    ENGINE,
+    GOALS,
+    GRID,
+    OUTPUT,
+    EngineSpec,
+    GridSpec,
+    MetricSpec,
+    OutputSpec,
+)
 from qcar_jax.sweep import recorded
 from qcar_jax.sweep.registry import STAGES
 
@@ -74,10 +91,6 @@ __all__ = [
 ]
 
 DEFAULT_MAX_CONFIGS = 100_000
-# sizes bounded before anything is allocated (docs/sweeps.md "Limits")
-MAX_TAPS = 65_536  # FIR taps, delays (samples)
-MAX_RUN_SAMPLES = 100_000_000  # samples of one run (duration_s * fs): 27.8 h at 1 kHz
-MAX_FILTER_ORDER = 20
 
 
 SweepError = SpecError  # the sweep's name for it (one class: every settings error is a SpecError)
@@ -340,17 +353,18 @@ def _control_check(out, raw, path, ctx):
         raise SweepError(join_key(path, "mu_ratio_sprung_raw"), "give mu_ratio_sprung (normalised) or mu_ratio_sprung_raw, not both")
 
 
+_PLANT = PlantSpec()  # (the defaults)
 PLANT = Section({
-    "preset": Str("thesis", choices=("thesis",), nullable=True, sweepable=False),
+    "preset": Str(_PLANT.preset, choices=("thesis",), nullable=True, sweepable=False),
     "m_s": Number(None, gt=0, nullable=True, unit="kg"),
     "m_u": Number(None, gt=0, nullable=True, unit="kg"),
     "k_s": Number(None, gt=0, nullable=True, unit="N/m"),
     "k_u": Number(None, gt=0, nullable=True, unit="N/m"),
     "c_s": Number(None, ge=0, nullable=True, unit="N s/m"),
     "zeta": Number(None, ge=0, nullable=True),
-    "method": Str("tustin", choices=("tustin", "zoh")),
+    "method": Str(_PLANT.method, choices=("tustin", "zoh")),
     # qcar rig reads the sensors, then writes the command: on the rig the plant acts one sample late
-    "input_delay_samples": Number(1, integer=True, ge=0, le=MAX_TAPS, unit="samples"),
+    "input_delay_samples": Number(_PLANT.input_delay_samples, integer=True, ge=0, le=MAX_TAPS, unit="samples"),
     "effects": Custom(_effects, None),  # rig effects (docs/rig_effects.md); absent = the linear plant
 }, check=_plant_check)
 
@@ -389,72 +403,16 @@ CONTROL = Section({
     "init_file": Custom(_init_file, None),
 }, check=_control_check)
 
-def _twr_reference(value, path, ctx):
-    if isinstance(value, str):
-        return Str(choices=("unsprung", "sprung", "both"))(value, path, ctx)
-    if isinstance(value, list) and len(value) == 2:
-        w = [Number(ge=0)(v, join_key(path, i), ctx) for i, v in enumerate(value)]
-        if w[0] == 0 and w[1] == 0:
-            raise SweepError(path, "weights [w_sprung, w_unsprung] must not both be 0")
-        return w
-    raise SweepError(path, f"must be 'unsprung', 'sprung', 'both' or weights [w_sprung, w_unsprung], got {short_repr(value)}")
-
-
-def _band(value, path, ctx):
-    if not (isinstance(value, list) and len(value) == 2):
-        raise SweepError(path, f"must be [f_lo, f_hi] in Hz, got {short_repr(value)}")
-    lo, hi = (Number(ge=0)(v, join_key(path, i), ctx) for i, v in enumerate(value))
-    if not lo < hi <= ctx.fs / 2:
-        raise SweepError(path, f"must satisfy 0 <= f_lo < f_hi <= fs/2 = {ctx.fs / 2:g} Hz, got {short_repr(value)}")
-    return [lo, hi]
-
-
-def _noise_rms(value, path, ctx):
-    if isinstance(value, list):
-        if len(value) != 2:
-            raise SweepError(path, f"must be a number >= 0 or [sprung, unsprung] in G, got {short_repr(value)}")
-        return [Number(ge=0)(v, join_key(path, i), ctx) for i, v in enumerate(value)]
-    return Number(ge=0)(value, path, ctx)
-
-
-def _twr_check(out, raw, path, ctx):
-    if not out["id_duration_s"] * ctx.fs <= MAX_RUN_SAMPLES:
-        raise SweepError(join_key(path, "id_duration_s"), f"{out['id_duration_s']:g} s at fs = {ctx.fs:g} Hz is "
-                         f"{out['id_duration_s'] * ctx.fs:.3g} samples, more than the {MAX_RUN_SAMPLES} allowed per run")
-    n_id = round(out["id_duration_s"] * ctx.fs)
-    if out["nperseg"] > n_id:
-        raise SweepError(join_key(path, "nperseg"), f"must be <= the identification record ({n_id} samples = twr.id_duration_s * fs), got {out['nperseg']}")
-    if out["noverlap"] is not None and out["noverlap"] >= out["nperseg"]:
-        raise SweepError(join_key(path, "noverlap"), f"must be < nperseg ({out['nperseg']}), got {out['noverlap']}")
-
-
-# stage: twr — the keys of qcar_jax.twr.DEFAULTS, with its defaults (qcar_jax.common.twr_defaults;
-# twr.twr_config re-validates) but seed: null, the configuration's seed
-_TWR = twr_defaults.DEFAULTS
+# stage: twr — TwrSettings' fields (qcar_jax.spec.twr: the defaults, the checks), but seed:
+# null (the configuration's seed) and the sweep's excitation filters (at least one, normalised)
 TWR = Section({
-    "alpha": Number(_TWR["alpha"], gt=0),
-    "regularization": Number(_TWR["regularization"], ge=0),
-    "rcond": Number(_TWR["rcond"], ge=0),
-    "initial_gain": Number(_TWR["initial_gain"], gt=0),
-    "drive_limit": Number(_TWR["drive_limit"], gt=0, nullable=True, unit="m/s"),
-    "reference": Custom(_twr_reference, _TWR["reference"]),
-    "band_hz": Custom(_band, _TWR["band_hz"]),
-    "taper_hz": Number(_TWR["taper_hz"], ge=0, unit="Hz"),
-    "min_coherence": Number(_TWR["min_coherence"], ge=0, le=1),
-    "nperseg": Number(_TWR["nperseg"], integer=True, ge=8, le=MAX_RUN_SAMPLES, unit="samples"),
-    "noverlap": Number(_TWR["noverlap"], integer=True, ge=0, le=MAX_RUN_SAMPLES, nullable=True, unit="samples"),
-    "window": Str(_TWR["window"]),
-    "id_duration_s": Number(_TWR["id_duration_s"], gt=0, unit="s"),
-    "excitation": Section({"filters": Custom(_filters, [{**f, "btype": f.get("btype", "low")} for f in _TWR["excitation"]["filters"]]),
-                           "rms": Number(_TWR["excitation"]["rms"], gt=0, unit="m/s")}),
-    "noise_rms": Custom(_noise_rms, _TWR["noise_rms"]),
-    "n_iter": Number(_TWR["n_iter"], integer=True, ge=1, le=1000),
+    **twr_spec.FIELDS,
+    "excitation": Section({
+        "filters": Custom(_filters, _filters(twr_spec.FIELDS["excitation"].fields["filters"].default, "twr.excitation.filters", Ctx())),
+        "rms": twr_spec.FIELDS["excitation"].fields["rms"],
+    }),
     "seed": Number(None, integer=True, ge=0, nullable=True),  # null: the configuration's seed
-    "overhead_s_per_iteration": Number(_TWR["overhead_s_per_iteration"], ge=0, unit="s"),
-}, check=_twr_check)
-
-
-AGGREGATES = ("max_over_seeds", "mean_over_seeds", "median_over_seeds", "min_over_seeds", "robust")
+}, check=twr_spec.check)
 
 
 def _over(value, path, ctx):
@@ -468,25 +426,7 @@ def _over(value, path, ctx):
         raise SweepError(path, f"has repeated paths {short_repr(value)}")
     return value
 
-ENGINE = Section({
-    "tap_strategy": Str("auto", choices=("auto", "masked", "grouped"), sweepable=False),
-    "kernel": Str("auto", choices=("auto", "scan", "fast"), sweepable=False),
-    "block": Number(64, integer=True, ge=1, le=MAX_TAPS, sweepable=False),
-    "window_s": Number(0.1, gt=0, sweepable=False, unit="s"),  # metrics.convergence_time_s block_s
-    "convergence_window_s": Number(None, gt=0, nullable=True, sweepable=False, unit="s"),  # its window_s
-    "final_window": Number(10000, integer=True, ge=1, le=MAX_RUN_SAMPLES, sweepable=False, unit="samples"),
-    "segment_s": Number(60.0, gt=0, sweepable=False, unit="s"),
-    "max_chunk": Number(4096, integer=True, ge=1, le=1_000_000, sweepable=False),
-}, sweepable=False)
-
-OUTPUT = Section({
-    "dir": Str(None, nullable=True, sweepable=False),
-    "plots": Bool(True, sweepable=False),
-    "keep_best": Number(3, integer=True, ge=1, le=100, sweepable=False),
-    "detail_s": Number(2.0, gt=0, sweepable=False, unit="s"),
-}, sweepable=False)
-
-GRID = Section({"skip_invalid": Bool(False, sweepable=False)}, sweepable=False)
+_METRIC_DEFAULT = MetricSpec("")
 
 # top-level keys that configure the run rather than a configuration (never axes)
 RUN_KEYS = ("name", "description", "stage", "fs", "precision", "parameters", "baseline", "metric", "output", "engine", "grid")
@@ -507,13 +447,13 @@ def _top_fields(stage: str | None) -> dict[str, V]:
         "control": CONTROL,
         "parameters": Custom(lambda v, p, c: v, {}, sweepable=False),  # validated separately
         "baseline": Custom(lambda v, p, c: v, None, sweepable=False),  # validated separately
-        "metric": Section({
+        "metric": Section({  # (MetricSpec's defaults; the stage's metric names)
             "name": Str(STAGES[stage].default_metric if stage in STAGES else "rms_error_pct_max",
                         choices=metric_names, sweepable=False),
-            "goal": Str("minimize", choices=("minimize", "maximize"), sweepable=False),
-            "aggregate": Str("max_over_seeds", choices=AGGREGATES, sweepable=False),
-            "tolerance": Number(0.0, ge=0, sweepable=False),
-            "over": Custom(_over, None, sweepable=False),  # aggregate: robust only
+            "goal": Str(_METRIC_DEFAULT.goal, choices=GOALS, sweepable=False),
+            "aggregate": Str(_METRIC_DEFAULT.aggregate, choices=AGGREGATES, sweepable=False),
+            "tolerance": Number(_METRIC_DEFAULT.tolerance, ge=0, sweepable=False),
+            "over": Custom(_over, _METRIC_DEFAULT.over, sweepable=False),  # aggregate: robust only
         }, sweepable=False),
         "output": OUTPUT,
         "engine": ENGINE,
@@ -718,6 +658,9 @@ class Sweep:
       is_baseline: per configuration.
       dropped: combinations removed by ``grid.skip_invalid`` (with the reason), if any.
       source: the sweep file (or None); sha256: hash of its bytes (or of the YAML text).
+      raw: the file's mapping as read.
+      metric, engine_spec, output, grid: the run-level sections (:mod:`qcar_jax.spec.sweep`;
+        ``config`` holds them too, as the file's normalised mapping).
     """
 
     config: dict
@@ -729,6 +672,10 @@ class Sweep:
     source: str | None
     sha256: str
     raw: dict
+    metric: MetricSpec
+    engine_spec: EngineSpec
+    output: OutputSpec
+    grid: GridSpec
 
     @property
     def name(self) -> str:
@@ -885,7 +832,8 @@ def parse_sweep(raw, *, base_dir: str = ".", source: str | None = None, sha256: 
             raise SweepError(where, f"has repeated values {short_repr(values)}")
         axes.append(Axis(path, tuple(values), dict(spec)))
 
-    _check_metric_over(cfg, axes)
+    metric = MetricSpec.from_mapping(cfg["metric"])
+    _check_metric_over(metric, cfg, axes)
     n_grid = math.prod(len(a.values) for a in axes)
     # baseline
     bl = cfg["baseline"]
@@ -931,7 +879,8 @@ def parse_sweep(raw, *, base_dir: str = ".", source: str | None = None, sha256: 
     rows = [dict(zip((a.path for a in axes), combo)) for combo in itertools.product(*(a.values for a in axes))]
     is_baseline = [False] * len(rows) + [True] * len(base_rows)
     rows += base_rows
-    sweep = Sweep(cfg, axes, rows, is_baseline, label, [], source, sha256, raw if isinstance(raw, dict) else {})
+    sweep = Sweep(cfg, axes, rows, is_baseline, label, [], source, sha256, raw if isinstance(raw, dict) else {},
+                  metric, EngineSpec.from_mapping(cfg["engine"]), OutputSpec.from_mapping(cfg["output"]), GridSpec.from_mapping(cfg["grid"]))
     _check_combinations(sweep)
     return sweep
 
@@ -953,19 +902,18 @@ def _relocated(exc: SweepError, setting: str, where: str) -> SweepError:
     return SweepError(where, f"{exc.path}: {exc.detail}" if exc.path else exc.detail)
 
 
-def _check_metric_over(cfg: dict, axes: list) -> None:
+def _check_metric_over(m: MetricSpec, cfg: dict, axes: list) -> None:
     """``metric.over`` names axes (or ``seed``) and goes with ``aggregate: robust`` only;
     plant effects only for the id / control stages."""
-    m = cfg["metric"]
     paths = [a.path for a in axes]
-    if m["aggregate"] == "robust":
-        if m["over"] is None:
+    if m.aggregate == "robust":
+        if m.over is None:
             raise SweepError("metric.over", "missing: aggregate: robust needs over: [seed, plant.effects.<field>, ...] (axes to take the worst case over)")
-        for i, p in enumerate(m["over"]):
+        for i, p in enumerate(m.over):
             if p != "seed" and p not in paths:
                 raise SweepError(join_key("metric.over", i), f"{short_repr(p)} is not an axis of this sweep{did_you_mean(p, paths)}; axes: {paths}")
-    elif m["over"] is not None:
-        raise SweepError("metric.over", f"applies to aggregate: robust only (aggregate is {m['aggregate']!r})")
+    elif m.over is not None:
+        raise SweepError("metric.over", f"applies to aggregate: robust only (aggregate is {m.aggregate!r})")
     eff = [cfg["plant"].get("effects")] + [a for a in axes if a.path.startswith("plant.effects")]
     if cfg["stage"] == "twr" and any(e is not None for e in eff):
         raise SweepError("plant.effects", "stage twr runs on the linear plant only (twr.twr_sweep takes a StateSpace); remove plant.effects")
@@ -1038,7 +986,7 @@ def _check_combinations(sweep: Sweep) -> None:
                 out.append(setting_key(p))
         return " / ".join(out)
 
-    if cfg["grid"]["skip_invalid"]:
+    if sweep.grid.skip_invalid:
         drop = np.zeros(n, bool)
         for paths, bad, why in problems:
             drop |= bad

@@ -29,6 +29,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from qcar_jax.spec.plant import PlantSpec
+from qcar_jax.spec.sweep import EngineSpec
 from qcar_jax.sweep import signals_np
 from qcar_jax.sweep.config import Sweep, SweepError
 from qcar_jax.sweep.protocol import Batch, Phase
@@ -76,24 +78,25 @@ def _rig_of(plant_spec: dict):
     """``(QuarterCarParams, RigEffects)`` of a validated ``plant`` section with effects."""
     from qcar_jax.sim.effects import RigEffects
 
-    eff = {k: v for k, v in plant_spec["effects"].items() if k != "preset"}
-    eff["delay_samples"] = int(eff["delay_samples"]) + int(plant_spec.get("input_delay_samples", 0) or 0)
-    return signals_np.plant_params(plant_spec), RigEffects.from_dict(eff)
+    p = PlantSpec.from_mapping(plant_spec)
+    eff = {k: v for k, v in p.effects.items() if k != "preset"}
+    eff["delay_samples"] = int(eff["delay_samples"]) + int(p.input_delay_samples or 0)
+    return signals_np.plant_params(p), RigEffects.from_dict(eff)
 
 
 def _key(seed: int, stream: int):
     return jax.random.fold_in(jax.random.PRNGKey(int(seed)), stream)
 
 
-def _metrics(error: np.ndarray, signal: np.ndarray, fs: float, engine: dict) -> dict:
+def _metrics(error: np.ndarray, signal: np.ndarray, fs: float, engine: EngineSpec) -> dict:
     """RMS error %, dB reduction, convergence time (each (2,)) and divergence (bool)."""
     from qcar_jax import metrics
 
     n = error.shape[0]
-    w = min(int(engine["final_window"]), n)
+    w = min(int(engine.final_window), n)
     e, s = jnp.asarray(error), jnp.asarray(signal)  # float64 only when jax x64 is on
     smooth = min(smooth_s_of(engine), 0.4 * n / fs)  # (a short record: the window must fit)
-    block = min(float(engine["window_s"]), smooth)
+    block = min(float(engine.window_s), smooth)
     div = bool(np.any(np.asarray(metrics.diverged(e, s, w))))
     with np.errstate(all="ignore"):
         conv = np.asarray(metrics.convergence_time_s(e, fs, window_s=smooth, final_window=w, block_s=block), float)

@@ -122,7 +122,7 @@ class StageBase:
         self.sweep = sweep
         self.dtype = dtype
         self.fs = sweep.config["fs"]
-        self.engine = sweep.config["engine"]
+        self.engine = sweep.engine_spec
         self.notes: list[str] = []
 
     def rig_settings(self, i: int, trace: dict) -> RigSettings | None:

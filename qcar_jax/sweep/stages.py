@@ -38,6 +38,9 @@ from qcar_jax.spec import stepsize
 from qcar_jax.spec.rig_settings import RigSettings, TunedAt
 from qcar_jax.spec.stepsize import EQUAL, ScalarRule, StepSize
 from qcar_jax.sweep import recorded, rig_export, scan, sharding, signals_np
+from qcar_jax.spec.plant import PlantSpec
+from qcar_jax.spec.signals import desired_spec, excitation_spec
+from qcar_jax.spec.sweep import EngineSpec
 from qcar_jax.sweep.accumulate import Accumulator, desired_window_sums, finish
 from qcar_jax.sweep.config import SCHEDULES, Sweep, freeze, run_samples
 from qcar_jax.sweep.protocol import Batch, Phase, StageBase
@@ -245,7 +248,7 @@ class _IdRunner:
                     idx = idx[np.argsort(self.gid[idx], kind="stable")]
                     acc = self._accumulator(int(n))
                     work = float(np.sum(L_arr[idx])) * n * 2
-                    kern = _use_kernel(self.engine["kernel"], bool(const[idx].all()), work)
+                    kern = _use_kernel(self.engine.kernel, bool(const[idx].all()), work)
                     cb = item * (20 * 2 * L + 3 * acc.n_blocks * 2 + 64 * 8) + 256
                     gb = item * 3 * int(n) + 8 * 3 * int(n)
                     lab = f"identification n_taps={L}" if self.strategy != "masked" else f"identification n_taps<={L}"
@@ -289,7 +292,7 @@ class _IdRunner:
             if use_kernel:
                 state, accv = self._run_kernel(sig[0], jl, mu, L, acc, dtype)
             else:
-                T, S = scan.plan_blocks(n, acc.window, self.engine["block"], int(self.engine["segment_s"] * self.fs))
+                T, S = scan.plan_blocks(n, acc.window, self.engine.block, int(self.engine.segment_s * self.fs))
                 state = scan.id_init(C, L, dtype)
                 state, accv = scan.run_segments(scan.id_segment, state, acc.init(C, dtype), n, S, on_segment,
                                                 groups=groups, cfg=cfg, table=table, T=T, accumulate=acc)
@@ -341,7 +344,7 @@ class _IdRunner:
             if self.gid[j] != cur:
                 cur = self.gid[j]
                 x, d, _ = self.signals(job.group)
-                floors = wiener.Floors(np.stack([x, x], 1), d, self.engine["final_window"])
+                floors = wiener.Floors(np.stack([x, x], 1), d, self.engine.final_window)
             key = (cur, job.n_taps)
             if key not in cache:
                 cache[key] = floors.per_path(job.n_taps)
@@ -350,13 +353,11 @@ class _IdRunner:
 
 
 def _id_plant_matrices(spec: dict, fs: float):
-    return signals_np.plant_matrices(spec["plant"], fs)
+    return signals_np.rig_matrices(PlantSpec.from_mapping(spec["plant"]), fs)
 
 
 def _excitation(exc: dict, seed: int, stream: int, n: int, fs: float, where: str) -> np.ndarray:
-    if "file" in exc:
-        return recorded.load_excitation(exc["file"], exc.get("column"), where)[:n] * exc["scale"]
-    return signals_np.shaped_noise(seed, stream, n, exc["filters"], exc["rms"], fs)
+    return signals_np.excitation(excitation_spec(exc), seed, stream, n, fs, where)
 
 
 def id_signals(spec: dict, fs: float):
@@ -413,19 +414,19 @@ class _StageBase(StageBase):
 
     def __init__(self, sweep: Sweep, dtype, tap_strategy: str | None = None):
         super().__init__(sweep, dtype)
-        strat = tap_strategy or self.engine["tap_strategy"]
+        strat = tap_strategy or self.engine.tap_strategy
         self.tap_strategy = TAP_STRATEGY_DEFAULT if strat == "auto" else strat
 
 
-def smooth_s_of(engine: dict) -> float:
+def smooth_s_of(engine: EngineSpec) -> float:
     from qcar_jax.sweep.accumulate import SMOOTH_S
 
-    return SMOOTH_S if engine.get("convergence_window_s") is None else float(engine["convergence_window_s"])
+    return SMOOTH_S if engine.convergence_window_s is None else float(engine.convergence_window_s)
 
 
-def _make_accumulator(n: int, engine: dict, fs: float) -> Accumulator:
-    w = max(1, round(engine["window_s"] * fs))
-    return Accumulator(n=n, window=min(w, n), final=engine["final_window"], fs=float(fs))
+def _make_accumulator(n: int, engine: EngineSpec, fs: float) -> Accumulator:
+    w = max(1, round(engine.window_s * fs))
+    return Accumulator(n=n, window=min(w, n), final=engine.final_window, fs=float(fs))
 
 
 def put_per_path(res: dict, prefix: str, name: str, arr) -> None:
@@ -660,9 +661,10 @@ class ControlStage(_StageBase):
 
     def _make_signals(self, gkey) -> dict:
         spec = self.group_specs[gkey]
-        fs, dtype = self.fs, self.dtype
-        d = signals_np.desired_response(spec["desired"], spec["plant"], spec["seed"], spec["n"], fs)
-        mats = signals_np.plant_matrices(spec["plant"], fs)
+        fs, n, dtype = self.fs, spec["n"], self.dtype
+        plant_spec = PlantSpec.from_mapping(spec["plant"])
+        d = signals_np.desired_response(desired_spec(spec["desired"]), plant_spec, spec["seed"], n, fs)
+        mats = signals_np.rig_matrices(plant_spec, fs)
         models = self._models(spec["models"])
         ref = spec["reference"]
         inputs, f, wh = fxlms.prepare(jnp.asarray(d, dtype), jnp.asarray(models, dtype), 0, reference=ref,
@@ -702,7 +704,7 @@ class ControlStage(_StageBase):
             sel = np.array([k == key for k in keys])
             j0 = self.jobs[int(np.flatnonzero(sel)[0])]
             work = float(np.sum(L_arr[sel])) * j0.n
-            kern = _use_kernel(self.engine["kernel"], key[3], work)
+            kern = _use_kernel(self.engine.kernel, key[3], work)
             # the kernel groups exact lengths itself: one batch over every length
             tap_sets = [(int(L_arr[sel].max()), np.ones(int(sel.sum()), bool))] if kern else _tap_batches(L_arr[sel], self.tap_strategy)
             for L, selL in tap_sets:
@@ -825,7 +827,7 @@ class ControlStage(_StageBase):
                     accumulate=acc, acc0=acc.init(C, dtype), devices=sharding.kernel_devices(),
                 )
             else:
-                T, S = scan.plan_blocks(n, acc.window, self.engine["block"], int(self.engine["segment_s"] * self.fs))
+                T, S = scan.plan_blocks(n, acc.window, self.engine.block, int(self.engine.segment_s * self.fs))
                 state = jax.vmap(functools.partial(fxlms.init, L, dac_delay=dac, whitening_len=wh_len, dtype=dtype))(plants, models)
                 if any(j.init != "zeros" for j in jl):
                     W0 = np.zeros((C, L))
@@ -871,7 +873,7 @@ class ControlStage(_StageBase):
                 if job.dac_delay:
                     r_in = np.concatenate([np.zeros(job.dac_delay), r_in[: r_in.shape[0] - job.dac_delay]])
                 g_true = signals_np.simulate(s["mats"], r_in)  # the TRUE plant's response to r
-                floors = wiener.Floors(g_true, s["desired"], self.engine["final_window"])
+                floors = wiener.Floors(g_true, s["desired"], self.engine.final_window)
             kp = (cur, job.n_taps, job.delay, job.dac_delay)
             if kp not in cache_p:
                 cache_p[kp] = floors.per_path(job.n_taps, job.delay)

@@ -185,7 +185,7 @@ def load_tune_file(path: str, start: str | None = None):
                         f"{opts['duration_s'] * sweep.config['fs']:.3g} samples, more than the {MAX_RUN_SAMPLES} allowed per run",
                         source=path)
     if opts["start"] == "sweep":  # this sweep's own result: output.dir/best.yaml
-        opts["start"] = os.path.join(sweep.config["output"]["dir"], "best.yaml")
+        opts["start"] = os.path.join(sweep.output.dir, "best.yaml")
     if opts["start"] is not None:
         opts["start"] = os.path.abspath(opts["start"])  # relative to the current folder, like output.dir
     return sweep, opts
@@ -263,6 +263,8 @@ class Problem:
     def __init__(self, sweep, cfg: dict, opts: dict, dtype):
         import jax.numpy as jnp
 
+        from qcar_jax.spec.plant import PlantSpec
+        from qcar_jax.spec.signals import desired_spec
         from qcar_jax.sweep import recorded, signals_np
         from qcar_jax.sweep import stages as sweep_stages
 
@@ -271,9 +273,9 @@ class Problem:
         self._powers: dict = {}  # reference -> (P_f, P̄) over the seeds (control.mu_ratio_sprung_raw)
         self.fs = fs = float(cfg["fs"])
         self.seeds = list(opts["seeds"]) if opts["seeds"] is not None else self._sweep_seeds()
-        pp = signals_np.plant_params(cfg["plant"])
-        self.plant_params = pp
-        mats = signals_np.plant_matrices(cfg["plant"], fs)
+        plant_spec = PlantSpec.from_mapping(cfg["plant"])
+        self.plant_params = signals_np.plant_params(plant_spec)
+        mats = signals_np.rig_matrices(plant_spec, fs)
         from qcar_jax.plant import StateSpace
 
         self.dss = StateSpace(*(jnp.asarray(m, dtype) for m in mats), 1.0 / fs)
@@ -308,10 +310,10 @@ class Problem:
             self.n = int(round(opts["duration_s"] * fs))
         if not self.n > c["n_taps"]:
             raise SpecError("control.n_taps", f"must be shorter than the control run ({self.n} samples), got {c['n_taps']}")
-        des = c["desired"]
+        des = desired_spec(c["desired"])
         desired = []
         for s in self.seeds:
-            d = signals_np.desired_response(des, cfg["plant"], s, self.n, fs)
+            d = signals_np.desired_response(des, plant_spec, s, self.n, fs)
             if d.shape[0] < self.n:  # (a recorded file shorter than the run)
                 raise SpecError("tune.duration_s", f"longer than control.desired.file ({d.shape[0]} samples)")
             desired.append(d)
@@ -460,7 +462,7 @@ class Problem:
         from qcar_jax.tune import gradients as tune
 
         o = self.opts
-        window = self.cfg["engine"]["final_window"]
+        window = self.sweep.engine_spec.final_window
         if self.stage == "id":
             idc = self.cfg["id"]
             x, y = jnp.asarray(self.x_id, self.dtype), jnp.asarray(self.y_id, self.dtype)
@@ -518,7 +520,7 @@ class Problem:
         """Sweep-style metrics of ``cfg`` on every seed (forward runs), means over seeds."""
         import jax.numpy as jnp
 
-        window = self.cfg["engine"]["final_window"]
+        window = self.sweep.engine_spec.final_window
         run = self._runner(cfg)
         h = self.hyper(None, cfg)
         pairs = zip(self.x_id, self.y_id) if self.stage == "id" else zip(self.desired, self.models)
@@ -755,7 +757,7 @@ def run(args) -> int:
         if not 1 <= args.starts <= MAX_STARTS:
             raise SpecError("--starts", f"must be an integer in [1, {MAX_STARTS}], got {args.starts}")
         opts["starts"] = args.starts
-    out_dir = args.out or (sweep.config["output"]["dir"].rstrip("/") + "-tune")
+    out_dir = args.out or (sweep.output.dir.rstrip("/") + "-tune")
     if os.path.exists(out_dir) and not os.path.isdir(out_dir):
         raise SpecError("--out", f"{out_dir} exists and is not a directory")
     cfg0, info = start_config(sweep, opts["start"])
