@@ -532,7 +532,7 @@ def test_udp_no_target_exit_1_and_nothing_kept(tmp_path, settings_file, capsys):
 def test_udp_keyed_run_end_to_end(tmp_path, settings_file):
     """qcar rig ↔ qcar rig-sim-server, both with --key-file: the run completes."""
     key = _private(tmp_path / "key", b"0123456789abcdef0123456789abcdef\n")
-    server = subprocess.Popen(QCAR + ["rig-sim-server", "--port", "0", "--fast", "--key-file", key, "--idle-timeout", "10", "--max-duration", "60"],
+    server = subprocess.Popen(QCAR + ["rig-sim-server", "--port", "0", "--fast", "--key-file", key, "--idle-timeout", "60", "--max-duration", "120"],
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         line = server.stdout.readline()

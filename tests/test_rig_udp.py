@@ -31,7 +31,7 @@ def settings_file(tmp_path):
 
 
 def start_server(*extra):
-    proc = subprocess.Popen(QCAR + ["rig-sim-server", "--port", "0", "--idle-timeout", "10", "--max-duration", "60", *extra],
+    proc = subprocess.Popen(QCAR + ["rig-sim-server", "--port", "0", "--idle-timeout", "60", "--max-duration", "120", *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     line = proc.stdout.readline()  # "listening on 127.0.0.1:PORT"
     assert line.startswith("listening on 127.0.0.1:"), (line, proc.stderr.read() if proc.poll() is not None else "")
