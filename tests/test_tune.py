@@ -273,11 +273,12 @@ def test_raw_step_ratio_reaches_every_use_of_the_start_point(tmp_path):
     import yaml
 
     from qcar_jax.sweep import parse_sweep
-    from qcar_jax.tune.command import Problem, rig_settings, validate_tune
+    from qcar_jax.spec.tune import parse_tune
+    from qcar_jax.tune.command import Problem, rig_settings
 
     text = SWEEP_YAML.replace("OUT", str(tmp_path)).replace("mu_ratio_sprung: 0.05", "mu_ratio_sprung_raw: 10.0")
     sweep = parse_sweep(yaml.safe_load(text))
-    prob = Problem(sweep, copy.deepcopy(sweep.config), validate_tune({"params": ["control.reference"]}, "control"), jnp.float64)
+    prob = Problem(sweep, copy.deepcopy(sweep.config), parse_tune({"params": ["control.reference"]}, "control"), jnp.float64)
     # by hand: P_f,i = mean over seeds of mean((P̂_i * d_unsprung)^2); μ_u = 0.01 / (32 P_f,u); μ_n,s = 10 μ_u · 32 P_f,s
     n = prob.desired.shape[1]
     pf = np.mean([[np.mean(np.convolve(d[:, 1], m[i])[:n] ** 2) for i in range(2)]

@@ -1,32 +1,34 @@
-"""``qcar tune FILE.yaml [--out DIR]``: gradient-based tuning of a sweep's continuous settings.
+"""What ``qcar tune FILE.yaml [--out DIR]`` does (its arguments: :mod:`qcar_jax.cli.tune`):
+gradient-based tuning of a sweep's continuous settings.
 
 FILE.yaml is a sweep file (``docs/sweeps.md``, loaded by :mod:`qcar_jax.sweep.config`)
-with an optional top-level ``tune:`` section, or ``{sweep: SWEEP.yaml, tune: {...}}``
-(``docs/tuning.md``). The sweep's base values
-— or, with ``tune.start``, a sweep's ``best.yaml`` — are the start; the data are the
+with an optional top-level ``tune:`` section (:class:`qcar_jax.spec.tune.TuneSettings`), or
+``{sweep: SWEEP.yaml, tune: {...}}`` (``docs/tuning.md``): :func:`load_tune_file`. The sweep's
+base values — or, with ``tune.start``, a sweep's ``best.yaml`` — are the start; the data are the
 sweep's own (same noise streams, plant, identification, run length) for every seed of its
 ``seed`` axis. Adam on log-parameters (:func:`qcar_jax.tune.gradients.multistart_adam`) minimises the
-seed-averaged error-power metric from several starts at once, rejecting diverging steps.
+seed-averaged error-power metric from several starts at once, rejecting diverging steps
+(:func:`tune_sweep`).
 
-Writes (atomically) into DIR: ``best.yaml`` (``qcar-rig-settings/1``) + ``best_models.npz``,
-``tune_metric.png`` (metric vs iteration), ``comparison.md`` (tuned vs the grid's best or
-the start, evaluated on the same data) and ``tune.json`` (the full history) — staged and
-swapped in together (an earlier run's files never stay beside a new run's).
+:func:`write_outputs` writes (atomically) into DIR: ``best.yaml`` (``qcar-rig-settings/1``) +
+``best_models.npz``, ``tune_metric.png`` (metric vs iteration), ``comparison.md`` (tuned vs the
+grid's best or the start, evaluated on the same data) and ``tune.json`` (the full history) —
+staged and swapped in together (an earlier run's files never stay beside a new run's).
 
-Sizes are bounded before anything is allocated: ``tune.starts`` ≤ ``MAX_STARTS``,
-``tune.iterations`` ≤ ``MAX_ITERATIONS``, ``tune.seeds`` ≤ ``MAX_SEEDS`` entries, the run ≤
-the sweep's ``MAX_RUN_SAMPLES``, and the gradient's estimated memory
-(:func:`gradient_memory_bytes`) ≤ ``--max-memory``.
+Sizes are bounded before anything is allocated: ``tune.starts``, ``tune.iterations`` and
+``tune.seeds`` by :mod:`qcar_jax.spec.tune`'s bounds, the run by the sweep's ``MAX_RUN_SAMPLES``,
+and the gradient's estimated memory (:func:`gradient_memory_bytes`) by ``--max-memory``.
 """
 
 from __future__ import annotations
 
-import argparse
 import copy
+import dataclasses
 import functools
 import json
 import math
 import os
+from typing import Any
 
 import numpy as np
 
@@ -40,111 +42,24 @@ from qcar_jax.common.io import (
     short_repr,
     staged_outputs,
 )
+from qcar_jax.spec.limits import MAX_RUN_SAMPLES
+from qcar_jax.spec.schema import SpecError
 from qcar_jax.spec.stepsize import StepSize
+from qcar_jax.spec.tune import TUNABLE, TuneSettings, parse_tune
 from qcar_jax.sweep import rig_export
 from qcar_jax.sweep.config import run_length
-from qcar_jax.spec.schema import Ctx, Custom, List, Number, Section, SpecError, Str
 
 PATHS = ("sprung", "unsprung")
-TUNABLE = {
-    "control": ("control.mu_normalized", "control.leakage", "control.power_normalization.floor", "control.reference"),
-    "id": ("id.mu_normalized", "id.leakage"),
-}
-TUNE_DEFAULTS = {
-    "start": None,  # a sweep's best.yaml, or "sweep" = output.dir/best.yaml of this very file
-    "params": None,  # default: [<stage>.mu_normalized]
-    "metric": "final_window",  # final_window | time_weighted
-    "path_weights": [0.5, 0.5],  # [sprung, unsprung]
-    "seeds": None,  # default: the sweep's seed axis, else its seed
-    "duration_s": None,  # override the run length (s) of the tuned stage
-    "starts": 4,
-    "spread": 2.0,  # the extra starts: log-parameters moved by up to ±log(spread) (angle ±0.5 rad)
-    "iterations": 30,
-    "learning_rate": 0.1,  # Adam, in log-parameter units (0.1 ≈ 10 % per step)
-    "explode_db": 3.0,  # a step that raises the metric by more than this is rejected
-    "lr_decay": 0.5,  # learning-rate factor after a rejected step
-    "min_learning_rate": 1e-3,
-    "checkpoint_chunk": 1000,  # samples per jax.checkpoint block; 0 = no checkpointing
-}
-
-
-MAX_STARTS = 1024
-MAX_ITERATIONS = 100_000
-MAX_SEEDS = 1000
 OUTPUT_FILES = ("best.yaml", "best_models.npz", "tune_metric.png", "comparison.md", "tune.json")
 
 
-# --------------------------------------------------------------------------- the tune section
-def _params(value, path, ctx, stage: str) -> list:
-    """``tune.params``: settings out of :data:`TUNABLE` (a name or a list; null = ``<stage>.mu_normalized``)."""
-    allowed = TUNABLE[stage]
-    params = [f"{stage}.mu_normalized"] if value is None else [value] if isinstance(value, str) else value
-    if not isinstance(params, list) or not params:
-        raise SpecError(path, f"must be a non-empty list of settings out of {list(allowed)}, got {short_repr(value)}")
-    for i, p in enumerate(params):
-        if p not in allowed:
-            raise SpecError(join_key(path, i) if isinstance(value, list) else path,
-                            f"{short_repr(p)} cannot be tuned in a stage {stage} sweep{did_you_mean(p, allowed)}; allowed: {list(allowed)}")
-    if len(set(params)) != len(params):
-        raise SpecError(path, f"has repeated entries {short_repr(params)}")
-    return list(params)
-
-
-def _path_weights(value, path, ctx) -> list[float]:
-    if not (isinstance(value, list) and len(value) == 2):
-        raise SpecError(path, f"must be [w_sprung, w_unsprung], both >= 0 and not both 0, got {short_repr(value)}")
-    w = [Number(ge=0, le=1e300)(v, join_key(path, i), ctx) for i, v in enumerate(value)]
-    if not sum(w) > 0:
-        raise SpecError(path, f"must be [w_sprung, w_unsprung], both >= 0 and not both 0, got {short_repr(value)}")
-    return w
-
-
-def _seeds(value, path, ctx):
-    if isinstance(value, list) and len(value) > MAX_SEEDS:  # (counted before any entry is checked)
-        raise SpecError(path, f"has {len(value)} seeds, more than the {MAX_SEEDS} allowed")
-    return List(Number(integer=True, ge=0), nullable=True, what="integers >= 0")(value, path, ctx)
-
-
-def _tune_section(stage: str) -> Section:
-    from qcar_jax.sweep.config import MAX_RUN_SAMPLES
-
-    d = TUNE_DEFAULTS
-
-    def check(out, raw, path, ctx):
-        if not out["lr_decay"] < 1:
-            raise SpecError(join_key(path, "lr_decay"), f"must be < 1, got {short_repr(out['lr_decay'])}")
-        if out["params"] is None:
-            out["params"] = _params(None, join_key(path, "params"), ctx, stage)
-
-    return Section({
-        "start": Str(d["start"], nullable=True),  # a best.yaml, or "sweep"
-        "params": Custom(lambda v, p, c: _params(v, p, c, stage), d["params"]),
-        "metric": Str(d["metric"], choices=("final_window", "time_weighted")),
-        "path_weights": Custom(_path_weights, d["path_weights"]),
-        "seeds": Custom(_seeds, d["seeds"]),
-        "duration_s": Number(d["duration_s"], gt=0, nullable=True, unit="s"),
-        "starts": Number(d["starts"], integer=True, ge=1, le=MAX_STARTS),
-        "spread": Number(d["spread"], ge=1),
-        "iterations": Number(d["iterations"], integer=True, ge=0, le=MAX_ITERATIONS),
-        "learning_rate": Number(d["learning_rate"], gt=0),
-        "explode_db": Number(d["explode_db"], gt=0),
-        "lr_decay": Number(d["lr_decay"], gt=0),
-        "min_learning_rate": Number(d["min_learning_rate"], gt=0),
-        "checkpoint_chunk": Number(d["checkpoint_chunk"], integer=True, ge=0, le=MAX_RUN_SAMPLES, unit="samples"),
-    }, check=check)
-
-
-def validate_tune(raw, stage: str) -> dict:
-    """Check the ``tune:`` mapping; return it with defaults filled (a :class:`SpecError` names ``tune.<key>``)."""
-    return _tune_section(stage)(raw, "tune", Ctx())
-
-
-def load_tune_file(path: str, start: str | None = None):
-    """``(Sweep, tune options)`` from FILE.yaml; ``start`` (CLI ``--start``) overrides ``tune.start``.
+# --------------------------------------------------------------------------- the tune file
+def load_tune_file(path: str, start: str | None = None) -> tuple[Any, TuneSettings]:
+    """``(Sweep, TuneSettings)`` from FILE.yaml; ``start`` (CLI ``--start``) overrides ``tune.start``.
     Every error names the file (the tune file, or the sweep file it names) and the key."""
     import hashlib
 
-    from qcar_jax.sweep.config import MAX_RUN_SAMPLES, SweepError, parse_sweep
+    from qcar_jax.sweep.config import SweepError, parse_sweep
 
     data = read_bytes_bounded(path, what="tune file")
     raw = load_yaml_bounded(decode_text(data, f"tune file {path}"), path)
@@ -175,20 +90,20 @@ def load_tune_file(path: str, start: str | None = None):
     if sweep.stage not in TUNABLE:
         raise SpecError("stage", f"{sweep.stage} cannot be tuned; qcar tune handles stage id and stage control", source=source)
     try:
-        opts = validate_tune(tune_raw, sweep.stage)
+        settings = parse_tune(tune_raw, sweep.stage)
     except SpecError as exc:
         raise exc.in_file(path) from None
-    if start is not None:
-        opts["start"] = start
-    if opts["duration_s"] is not None and not opts["duration_s"] * sweep.config["fs"] <= MAX_RUN_SAMPLES:
-        raise SpecError("tune.duration_s", f"{opts['duration_s']:g} s at fs = {sweep.config['fs']:g} Hz is "
-                        f"{opts['duration_s'] * sweep.config['fs']:.3g} samples, more than the {MAX_RUN_SAMPLES} allowed per run",
+    start = settings.start if start is None else start
+    duration_s = settings.duration_s
+    if duration_s is not None and not duration_s * sweep.config["fs"] <= MAX_RUN_SAMPLES:
+        raise SpecError("tune.duration_s", f"{duration_s:g} s at fs = {sweep.config['fs']:g} Hz is "
+                        f"{duration_s * sweep.config['fs']:.3g} samples, more than the {MAX_RUN_SAMPLES} allowed per run",
                         source=path)
-    if opts["start"] == "sweep":  # this sweep's own result: output.dir/best.yaml
-        opts["start"] = os.path.join(sweep.output.dir, "best.yaml")
-    if opts["start"] is not None:
-        opts["start"] = os.path.abspath(opts["start"])  # relative to the current folder, like output.dir
-    return sweep, opts
+    if start == "sweep":  # this sweep's own result: output.dir/best.yaml
+        start = os.path.join(sweep.output.dir, "best.yaml")
+    if start is not None:
+        start = os.path.abspath(start)  # relative to the current folder, like output.dir
+    return sweep, dataclasses.replace(settings, start=start)
 
 
 # --------------------------------------------------------------------------- start values
@@ -260,7 +175,7 @@ def _merge_section(base: dict, new: dict, where: str) -> dict:
 class Problem:
     """Signals of every seed and the map θ ↔ settings for one stage (see module docstring)."""
 
-    def __init__(self, sweep, cfg: dict, opts: dict, dtype):
+    def __init__(self, sweep, cfg: dict, settings: TuneSettings, dtype):
         import jax.numpy as jnp
 
         from qcar_jax.spec.plant import PlantSpec
@@ -268,11 +183,11 @@ class Problem:
         from qcar_jax.sweep import recorded, signals_np
         from qcar_jax.sweep import stages as sweep_stages
 
-        self.sweep, self.cfg, self.opts, self.dtype = sweep, cfg, opts, dtype
+        self.sweep, self.cfg, self.settings, self.dtype = sweep, cfg, settings, dtype
         self.stage = sweep.stage
         self._powers: dict = {}  # reference -> (P_f, P̄) over the seeds (control.mu_ratio_sprung_raw)
         self.fs = fs = float(cfg["fs"])
-        self.seeds = list(opts["seeds"]) if opts["seeds"] is not None else self._sweep_seeds()
+        self.seeds = list(settings.seeds) if settings.seeds is not None else self._sweep_seeds()
         plant_spec = PlantSpec.from_mapping(cfg["plant"])
         self.plant_params = signals_np.plant_params(plant_spec)
         mats = signals_np.rig_matrices(plant_spec, fs)
@@ -281,8 +196,8 @@ class Problem:
         self.dss = StateSpace(*(jnp.asarray(m, dtype) for m in mats), 1.0 / fs)
         idc = cfg["id"]
         self.id_n = run_length(idc["duration_s"], idc["excitation"], fs, 60.0)
-        if self.stage == "id" and opts["duration_s"] is not None:
-            self.id_n = int(round(opts["duration_s"] * fs))
+        if self.stage == "id" and settings.duration_s is not None:
+            self.id_n = int(round(settings.duration_s * fs))
         self.id_mu = StepSize.of(idc["mu_normalized"]).values
         self.id_schedule = sweep_stages.schedule_fn(idc["mu_schedule"], fs)
         xs, ys = [], []
@@ -306,8 +221,8 @@ class Problem:
             return
         c = cfg["control"]
         self.n = run_length(cfg["duration_s"], c["desired"], fs, 600.0)
-        if opts["duration_s"] is not None:
-            self.n = int(round(opts["duration_s"] * fs))
+        if settings.duration_s is not None:
+            self.n = int(round(settings.duration_s * fs))
         if not self.n > c["n_taps"]:
             raise SpecError("control.n_taps", f"must be shorter than the control run ({self.n} samples), got {c['n_taps']}")
         des = desired_spec(c["desired"])
@@ -368,7 +283,7 @@ class Problem:
 
     # ---- θ <-> settings
     def theta_layout(self) -> list[tuple[str, int]]:
-        return [(p, 2 if p.endswith("mu_normalized") else 1) for p in self.opts["params"]]
+        return [(p, 2 if p.endswith("mu_normalized") else 1) for p in self.settings.params]
 
     def theta_names(self) -> list[str]:
         names = []
@@ -450,10 +365,6 @@ class Problem:
         return h
 
     # ---- metrics
-    def _chunk(self):
-        c = self.opts["checkpoint_chunk"]
-        return None if c == 0 else c
-
     def loss_fn(self):
         """``(loss(theta, *args) -> seed-mean metric [dB], args)`` for
         :func:`qcar_jax.tune.gradients.multistart_adam` (the signals travel as ``args``)."""
@@ -461,16 +372,16 @@ class Problem:
 
         from qcar_jax.tune import gradients as tune
 
-        o = self.opts
+        o = self.settings
         window = self.sweep.engine_spec.final_window
         if self.stage == "id":
             idc = self.cfg["id"]
             x, y = jnp.asarray(self.x_id, self.dtype), jnp.asarray(self.y_id, self.dtype)
 
             def loss(theta, x_, y_):
-                return tune.id_metric(self.hyper(theta), x_, y_, idc["n_taps"], metric=o["metric"], window=window,
-                                      path_weights=o["path_weights"], normalized=idc["normalized"], eps=idc["eps"],
-                                      chunk=self._chunk(), mu_schedule=self.id_schedule)
+                return tune.id_metric(self.hyper(theta), x_, y_, idc["n_taps"], metric=o.metric, window=window,
+                                      path_weights=list(o.path_weights), normalized=idc["normalized"], eps=idc["eps"],
+                                      chunk=self.settings.chunk, mu_schedule=self.id_schedule)
 
             return loss, (x, y)
         c = self.cfg["control"]
@@ -478,14 +389,14 @@ class Problem:
 
         def loss(theta, d_, m_, dss_):
             return tune.control_metric(self.hyper(theta), d_, dss_, m_, n_taps=c["n_taps"], delay=c["delay"],
-                                       fs=self.fs, metric=o["metric"], window=window, path_weights=o["path_weights"],
+                                       fs=self.fs, metric=o.metric, window=window, path_weights=list(o.path_weights),
                                        **self._control_static(c))
 
         return loss, (d, m, self.dss)
 
     def _control_static(self, c):
         return {"variant": c["variant"], "drive_limit": c["drive_limit"], "dac_delay": int(c["dac_delay"]),
-                "mu_schedule": self.schedule, "chunk": self._chunk()}
+                "mu_schedule": self.schedule, "chunk": self.settings.chunk}
 
     def _runner(self, cfg: dict):
         """Jitted forward run of ``cfg`` (cached by its static settings): ``(hyper, a, b) ->
@@ -615,8 +526,8 @@ def gradient_memory_bytes(*, starts: int, seeds: int, n: int, n_taps: int, model
     return int(itemsize) * (int(starts) * int(seeds) * per_run + int(seeds) * n * 4)
 
 
-def _check_memory(sweep, cfg: dict, opts: dict, budget: int, where: str) -> None:
-    """Refuse (ValueError naming the options) a tune whose gradient would not fit ``budget``."""
+def check_memory(sweep, cfg: dict, settings: TuneSettings, budget: int, where: str) -> None:
+    """Refuse (ValueError naming the settings) a tune whose gradient would not fit ``budget`` [bytes]."""
     fs = float(cfg["fs"])
     idc, c = cfg["id"], cfg["control"]
     if sweep.stage == "id":
@@ -626,17 +537,17 @@ def _check_memory(sweep, cfg: dict, opts: dict, budget: int, where: str) -> None
         n = run_length(cfg["duration_s"], c["desired"], fs, 600.0)
         taps = int(c["n_taps"])
         model_taps = int(c["models"]["n_taps"]) if c["models"] is not None else int(idc["n_taps"])
-    if opts["duration_s"] is not None:
-        n = int(round(opts["duration_s"] * fs))
-    seeds = len(opts["seeds"]) if opts["seeds"] is not None else next(
+    if settings.duration_s is not None:
+        n = int(round(settings.duration_s * fs))
+    seeds = len(settings.seeds) if settings.seeds is not None else next(
         (len(a.values) for a in sweep.axes if a.path == "seed"), 1)
     itemsize = 8 if sweep.config["precision"] == "float64" else 4
-    need = gradient_memory_bytes(starts=opts["starts"], seeds=seeds, n=n, n_taps=taps, model_taps=model_taps,
-                                 chunk=opts["checkpoint_chunk"], itemsize=itemsize)
+    need = gradient_memory_bytes(starts=settings.starts, seeds=seeds, n=n, n_taps=taps, model_taps=model_taps,
+                                 chunk=settings.checkpoint_chunk, itemsize=itemsize)
     if need > budget:
         raise ValueError(
-            f"{where}: tune: the gradient needs about {need / 1e9:.3g} GB ({opts['starts']} starts x {seeds} seeds x {n} samples, "
-            f"checkpoint_chunk {opts['checkpoint_chunk']}), more than --max-memory {budget / 1e9:.3g} GB; lower "
+            f"{where}: tune: the gradient needs about {need / 1e9:.3g} GB ({settings.starts} starts x {seeds} seeds x {n} samples, "
+            f"checkpoint_chunk {settings.checkpoint_chunk}), more than --max-memory {budget / 1e9:.3g} GB; lower "
             "tune.starts, tune.seeds or tune.duration_s, set tune.checkpoint_chunk (e.g. 1000), or raise --max-memory")
 
 
@@ -731,70 +642,92 @@ def comparison_markdown(rows: list[tuple[str, dict]], loss_label: str, info: dic
     return "\n".join(lines) + "\n"
 
 
-# --------------------------------------------------------------------------- CLI
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("file", metavar="FILE.yaml",
-                   help="a sweep file with an optional tune: section, or {sweep: SWEEP.yaml, tune: {...}} (docs/tuning.md)")
-    p.add_argument("--out", metavar="DIR", help="output folder (default: <output.dir of the sweep>-tune, else runs/<name>-tune)")
-    p.add_argument("--start", metavar="BEST.yaml", help="start from a sweep's best.yaml (overrides tune.start)")
-    p.add_argument("--iterations", type=int, help="override tune.iterations")
-    p.add_argument("--starts", type=int, help="override tune.starts")
-    p.add_argument("--max-memory", default="2GB", metavar="SIZE",
-                   help="refuse a tune whose gradient needs more memory (estimate), e.g. 500MB (default 2GB)")
-    p.add_argument("--quiet", action="store_true", help="no per-iteration progress")
+# --------------------------------------------------------------------------- the pipeline
+@dataclasses.dataclass
+class TuneResult:
+    """What one tune found (:func:`tune_sweep`), everything :func:`write_outputs` writes.
+
+    Attributes:
+      sweep: the sweep tuned; settings: its tune settings; info: where the start came from
+        (:func:`start_config`); problem: the :class:`Problem` (seeds, sample rate, stage).
+      names: the parameters' names; starts: ``(n_starts, P)`` start points; adam: the
+        :func:`qcar_jax.tune.gradients.multistart_adam` result; best_start: the start whose
+        final metric is lowest.
+      start_evaluation, tuned_evaluation: :meth:`Problem.evaluate` of the start and of the
+        tuned settings; rig_settings: ``best.yaml`` of the tuned settings.
+      loss_label: what the metric is (in words); n_samples: the tuned stage's run length.
+    """
+
+    sweep: Any
+    settings: TuneSettings
+    info: dict
+    problem: Problem
+    names: list
+    starts: np.ndarray
+    adam: Any
+    best_start: int
+    start_evaluation: dict
+    tuned_evaluation: dict
+    rig_settings: Any
+    loss_label: str
+    n_samples: int
+
+    def comparison_markdown(self) -> str:
+        """``comparison.md``: the tuned settings against the start, on the same data."""
+        p = self.problem
+        return comparison_markdown([(_start_label(self.info), self.start_evaluation), ("tuned", self.tuned_evaluation)],
+                                   self.loss_label, self.info, p.seeds, self.n_samples, p.fs)
 
 
-def run(args) -> int:
-    from qcar_jax.sweep.config import parse_memory
+def default_out_dir(sweep) -> str:
+    """Where a tune of ``sweep`` writes when no folder is named: ``<output.dir>-tune``."""
+    return sweep.output.dir.rstrip("/") + "-tune"
 
-    budget = parse_memory(args.max_memory)
-    sweep, opts = load_tune_file(args.file, args.start)
-    if args.iterations is not None:
-        if not 0 <= args.iterations <= MAX_ITERATIONS:
-            raise SpecError("--iterations", f"must be an integer in [0, {MAX_ITERATIONS}], got {args.iterations}")
-        opts["iterations"] = args.iterations
-    if args.starts is not None:
-        if not 1 <= args.starts <= MAX_STARTS:
-            raise SpecError("--starts", f"must be an integer in [1, {MAX_STARTS}], got {args.starts}")
-        opts["starts"] = args.starts
-    out_dir = args.out or (sweep.output.dir.rstrip("/") + "-tune")
-    if os.path.exists(out_dir) and not os.path.isdir(out_dir):
-        raise SpecError("--out", f"{out_dir} exists and is not a directory")
-    cfg0, info = start_config(sweep, opts["start"])
-    _check_memory(sweep, cfg0, opts, budget, args.file)  # before any signal or start point is made
+
+def tune_sweep(sweep, settings: TuneSettings, *, max_memory: int, where: str, say=None) -> TuneResult:
+    """Tune ``sweep`` as ``settings`` say (the module docstring): the start point, the memory
+    check against ``max_memory`` [bytes] (before any signal is made), the :class:`Problem`,
+    multi-start Adam, and the start's and the tuned settings' evaluations. ``where`` (the tune
+    file) is named in errors; ``say(line)``, when given, gets the progress lines.
+
+    A float64 sweep needs JAX's x64 mode on (``qcar tune`` sets it): a ``ValueError`` says so.
+    """
+    cfg0, info = start_config(sweep, settings.start)
+    check_memory(sweep, cfg0, settings, max_memory, where)  # before any signal or start point is made
 
     import jax
 
-    if sweep.config["precision"] == "float64":
-        jax.config.update("jax_enable_x64", True)
+    if sweep.config["precision"] == "float64" and not jax.config.jax_enable_x64:  # a global flag: the command's to set
+        raise ValueError("precision float64 needs jax_enable_x64: call jax.config.update('jax_enable_x64', True) "
+                         "before any array, or run `qcar tune`")
     import jax.numpy as jnp
 
     from qcar_jax.tune import gradients as tune
 
     dtype = jnp.float64 if sweep.config["precision"] == "float64" else jnp.float32
     try:
-        prob = Problem(sweep, cfg0, opts, dtype)
+        prob = Problem(sweep, cfg0, settings, dtype)
         theta0 = prob.theta_from_cfg(cfg0)
     except SpecError as exc:  # the run its settings give
-        raise exc.in_file(args.file) from None
+        raise exc.in_file(where) from None
     names = prob.theta_names()
-    starts = initial_points(theta0, names, opts["starts"], opts["spread"])
+    starts = initial_points(theta0, names, settings.starts, settings.spread)
     n_samples = prob.id_n if prob.stage == "id" else prob.n
-    loss_label = (f"10·log10 of the {'final-window' if opts['metric'] == 'final_window' else 'time-weighted'} "
-                  f"error power / desired power, weights {opts['path_weights']} [sprung, unsprung]")
-    if not args.quiet:
-        print(f"qcar tune {sweep.name!r} (stage {prob.stage}): {len(names)} parameters ({', '.join(names)}), "
-              f"{opts['starts']} starts, seeds {prob.seeds}, {n_samples} samples, {opts['iterations']} iterations")
+    loss_label = (f"10·log10 of the {'final-window' if settings.metric == 'final_window' else 'time-weighted'} "
+                  f"error power / desired power, weights {list(settings.path_weights)} [sprung, unsprung]")
+    if say is not None:
+        say(f"qcar tune {sweep.name!r} (stage {prob.stage}): {len(names)} parameters ({', '.join(names)}), "
+            f"{settings.starts} starts, seeds {prob.seeds}, {n_samples} samples, {settings.iterations} iterations")
 
     def progress(it, loss, ok):
-        if not args.quiet:
-            print(f"  iteration {it:3d}: metric " + " ".join(f"{v:8.3f}" for v in loss)
-                  + "  accepted " + "".join("+" if a else "x" for a in ok) + " dB", flush=True)
+        if say is not None:
+            say(f"  iteration {it:3d}: metric " + " ".join(f"{v:8.3f}" for v in loss)
+                + "  accepted " + "".join("+" if a else "x" for a in ok) + " dB")
 
     loss, loss_args = prob.loss_fn()
-    res = tune.multistart_adam(loss, jnp.asarray(starts, dtype), args=loss_args, iterations=opts["iterations"],
-                               learning_rate=opts["learning_rate"], explode=opts["explode_db"],
-                               lr_decay=opts["lr_decay"], min_learning_rate=opts["min_learning_rate"],
+    res = tune.multistart_adam(loss, jnp.asarray(starts, dtype), args=loss_args, iterations=settings.iterations,
+                               learning_rate=settings.learning_rate, explode=settings.explode_db,
+                               lr_decay=settings.lr_decay, min_learning_rate=settings.min_learning_rate,
                                callback=progress)
     finite = np.isfinite(res.loss)
     if not finite.any():
@@ -805,41 +738,36 @@ def run(args) -> int:
     ev_best = prob.evaluate(cfg_best)
     ev_start["tune_metric_db"] = float(res.start_loss[0])
     ev_best["tune_metric_db"] = float(res.loss[k_best])
-    settings = rig_settings(sweep, cfg_best, ev_best, res.loss[k_best], res.start_loss[0],
-                            prob.step("control", cfg_best["control"]) if prob.stage == "control" else None)
-
-    with staged_outputs(out_dir, owned=lambda nm: nm in OUTPUT_FILES, last="tune.json") as stage_dir:
-        _write_outputs(stage_dir, sweep, prob, opts, info, names, starts, res, k_best, ev_start, ev_best, settings,
-                       loss_label, n_samples)
-    if not args.quiet:
-        print(comparison_markdown([(_start_label(info), ev_start), ("tuned", ev_best)], loss_label, info, prob.seeds,
-                                  n_samples, prob.fs))
-        print(f"Wrote {', '.join(OUTPUT_FILES)} to {out_dir}")
-    return 0
+    best = rig_settings(sweep, cfg_best, ev_best, res.loss[k_best], res.start_loss[0],
+                        prob.step("control", cfg_best["control"]) if prob.stage == "control" else None)
+    return TuneResult(sweep, settings, info, prob, names, starts, res, k_best, ev_start, ev_best, best, loss_label, n_samples)
 
 
 def _start_label(info: dict) -> str:
     return "grid best (tune.start, re-evaluated here)" if info["kind"] == "best.yaml" else "start (the file's values)"
 
 
-def _write_outputs(out_dir, sweep, prob, opts, info, names, starts, res, k_best, ev_start, ev_best, settings,
-                   loss_label, n_samples) -> None:
+def write_outputs(out_dir: str, result: TuneResult) -> None:
+    """Write :data:`OUTPUT_FILES` of ``result`` into ``out_dir``: staged and swapped in together
+    (``tune.json`` last), so an earlier run's files never stay beside a new run's."""
     from qcar_jax.common.io import atomic_path, write_json_atomic, write_text_atomic
     from qcar_jax.common.model_files import dump_models
 
-    settings.dump(os.path.join(out_dir, "best.yaml"))
-    dump_models(os.path.join(out_dir, "best_models.npz"), ev_best["_extra"]["models"])
-    fig = metric_figure(res, names)
-    with atomic_path(os.path.join(out_dir, "tune_metric.png")) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    md = comparison_markdown([(_start_label(info), ev_start), ("tuned", ev_best)], loss_label, info, prob.seeds,
-                             n_samples, prob.fs)
-    write_text_atomic(os.path.join(out_dir, "comparison.md"), md)
-    strip = lambda ev: {k: v for k, v in ev.items() if k != "_extra"}
-    write_json_atomic(os.path.join(out_dir, "tune.json"), {
-        "sweep": sweep.name, "sweep_file": sweep.source, "stage": prob.stage, "start": info, "options": opts,
-        "parameters": names, "seeds": prob.seeds, "n_samples": n_samples,
-        "starts": starts, "theta": res.theta, "loss_db": res.loss, "start_loss_db": res.start_loss,
-        "history_db": res.history, "accepted": res.accepted.astype(int), "learning_rate": res.learning_rate,
-        "best_start": k_best, "start_evaluation": strip(ev_start), "tuned_evaluation": strip(ev_best),
-    })
+    r, prob = result, result.problem
+    with staged_outputs(out_dir, owned=lambda nm: nm in OUTPUT_FILES, last="tune.json") as stage_dir:
+        r.rig_settings.dump(os.path.join(stage_dir, "best.yaml"))
+        dump_models(os.path.join(stage_dir, "best_models.npz"), r.tuned_evaluation["_extra"]["models"])
+        fig = metric_figure(r.adam, r.names)
+        with atomic_path(os.path.join(stage_dir, "tune_metric.png")) as tmp:
+            fig.savefig(tmp, dpi=110, format="png")
+        write_text_atomic(os.path.join(stage_dir, "comparison.md"), r.comparison_markdown())
+        strip = lambda ev: {k: v for k, v in ev.items() if k != "_extra"}
+        res = r.adam
+        write_json_atomic(os.path.join(stage_dir, "tune.json"), {
+            "sweep": r.sweep.name, "sweep_file": r.sweep.source, "stage": prob.stage, "start": r.info,
+            "options": r.settings.to_dict(), "parameters": r.names, "seeds": prob.seeds, "n_samples": r.n_samples,
+            "starts": r.starts, "theta": res.theta, "loss_db": res.loss, "start_loss_db": res.start_loss,
+            "history_db": res.history, "accepted": res.accepted.astype(int), "learning_rate": res.learning_rate,
+            "best_start": r.best_start, "start_evaluation": strip(r.start_evaluation),
+            "tuned_evaluation": strip(r.tuned_evaluation),
+        })
