@@ -1,7 +1,9 @@
-"""Library code leaves JAX's process-wide flags alone: only a command's ``run(args)`` turns x64
-on (``qcar sweep``, ``tune``, ``fit-plant``, ``calibrate-rig``), and only
-``qcar_jax.use_cpu_cores`` edits ``XLA_FLAGS`` or reaches into ``jax._src``. A float64 sweep or
-calibration called as a library function without x64 says what to do instead of flipping it.
+"""Library code leaves JAX's process-wide flags alone: only a command's ``run(args)`` in
+``qcar_jax/cli/`` turns x64 on (``qcar sweep``, ``tune``, ``fit-plant``, ``calibrate-rig`` with
+``jax.config.update``; ``reproduce`` with ``jax.enable_x64``), and only
+``qcar_jax.use_cpu_cores`` edits ``XLA_FLAGS`` or reaches into ``jax._src``. A float64 sweep,
+tune, calibration or reproduction called as a library function without x64 says what to do
+instead of flipping it.
 
 The run-time checks start fresh interpreters: this test process has x64 on (conftest)."""
 
@@ -52,14 +54,43 @@ def _config_updates(tree):
     return found
 
 
+def _x64_contexts(tree):
+    """``(enclosing function name or None, line)`` of every use of ``<x>.enable_x64`` (the
+    context manager that turns x64 on, process-wide for its duration)."""
+    found = []
+
+    def visit(node, func):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            func = node.name
+        if isinstance(node, ast.Attribute) and node.attr == "enable_x64":
+            found.append((func, node.lineno))
+        elif isinstance(node, ast.ImportFrom) and any(a.name == "enable_x64" for a in node.names):
+            found.append((func, node.lineno))
+        for child in ast.iter_child_nodes(node):
+            visit(child, func)
+
+    visit(tree, None)
+    return found
+
+
 def test_only_a_commands_run_sets_jax_config():
     bad = [f"{mod}:{line} (in {func or 'module level'})"
-           for mod, tree in _modules() for func, line in _config_updates(tree) if func != "run"]
-    assert not bad, "jax.config.update outside a command's run(args): " + ", ".join(bad)
+           for mod, tree in _modules() for func, line in _config_updates(tree) + _x64_contexts(tree)
+           if func != "run" or not mod.startswith("qcar_jax/cli/")]
+    assert not bad, "jax.config.update / jax.enable_x64 outside a cli command's run(args): " + ", ".join(bad)
     # the commands that do set it (their behaviour is unchanged)
     setters = {mod for mod, tree in _modules() if _config_updates(tree)}
-    assert setters == {"qcar_jax/cli/sweep.py", "qcar_jax/tune/command.py", "qcar_jax/cli/fit_plant.py",
+    assert setters == {"qcar_jax/cli/sweep.py", "qcar_jax/cli/tune.py", "qcar_jax/cli/fit_plant.py",
                        "qcar_jax/cli/calibrate_rig.py"}
+    assert {mod for mod, tree in _modules() if _x64_contexts(tree)} == {"qcar_jax/cli/reproduce.py"}
+
+
+def test_the_finder_sees_both_forms():
+    """The AST checks above find what they look for (else they could never fail)."""
+    tree = ast.parse("import jax\ndef f():\n    jax.config.update('jax_enable_x64', True)\n"
+                     "    with jax.enable_x64(True):\n        pass\nfrom jax import enable_x64\n")
+    assert _config_updates(tree) == [("f", 3)]
+    assert _x64_contexts(tree) == [("f", 4), (None, 6)]
 
 
 def test_only_use_cpu_cores_touches_xla_flags_and_private_jax():
@@ -85,12 +116,16 @@ def _python(code, *args, timeout=600):
 def test_float64_library_calls_refuse_without_x64_and_leave_the_flag(tmp_path):
     code = textwrap.dedent(f"""
         import jax
+        from qcar_jax.spec.tune import parse_tune
         from qcar_jax.studies.calibrate import calibrate
+        from qcar_jax.studies.reproduce import StudyConfig, run_study
         from qcar_jax.sweep.config import parse_sweep
         from qcar_jax.sweep.engine import run_sweep
+        from qcar_jax.tune.command import tune_sweep
 
         sweep = parse_sweep({TINY64!r})
-        for call in (lambda: run_sweep(sweep), lambda: calibrate({{}})):
+        tune = lambda: tune_sweep(sweep, parse_tune(None, "control"), max_memory=2**31, where="t.yaml")
+        for call in (lambda: run_sweep(sweep), lambda: calibrate({{}}), tune, lambda: run_study(StudyConfig.quick())):
             try:
                 call()
             except ValueError as exc:
@@ -107,6 +142,10 @@ def test_float64_library_calls_refuse_without_x64_and_leave_the_flag(tmp_path):
          "before any array, or run `qcar sweep --precision float64`"),
         ("ValueError: calibrate needs float64 (jax_enable_x64): call jax.config.update('jax_enable_x64', True) "
          "before any array, or run `qcar calibrate-rig`"),
+        ("ValueError: precision float64 needs jax_enable_x64: call jax.config.update('jax_enable_x64', True) "
+         "before any array, or run `qcar tune`"),
+        ("ValueError: reproduce needs float64 (jax_enable_x64): call jax.config.update('jax_enable_x64', True) "
+         "before any array, or run `qcar reproduce`"),
         "x64 False",
     ], res.stdout
 

@@ -1,9 +1,11 @@
 """The ``qcar`` command line.
 
-Each subcommand is a module exposing ``add_arguments(parser)`` and ``run(args) -> int``: in
-this package (``qcar_jax.cli.<command>``), or — for reproduce, compare and tune, until they
-move here — beside their library. Modules are imported only when their subcommand runs, so
-e.g. ``qcar rig`` never imports JAX. Exit status 2 means bad input.
+Each subcommand is a module of this package (``qcar_jax.cli.<command>``) exposing
+``add_arguments(parser)`` and ``run(args) -> int``: it parses, calls its library (the work
+itself lives in the layer below: ``studies/``, ``sweep/``, ``tune/``, ``rig/``) and prints. Only
+a command's ``run`` sets JAX's process-wide flags (``jax_enable_x64``). Modules are imported
+only when their subcommand runs, so e.g. ``qcar rig`` never imports JAX. Exit status 2 means
+bad input.
 """
 
 from __future__ import annotations
@@ -16,13 +18,13 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     "plant": ("qcar_jax.cli.plant", "print the quarter-car model, its resonances, and a Bode plot"),
     "calibrate-rig": ("qcar_jax.cli.calibrate_rig", "rig-like plant vs the thesis' rig (Tables 3-5) and robust selection; write report.md, results.json"),
-    "tune": ("qcar_jax.tune.command", "tune a sweep's step sizes etc. by gradient descent (optax Adam, multi-start); write best.yaml"),
-    "reproduce": ("qcar_jax.studies.reproduce", "rerun the thesis simulation study (ID + FxLMS control); write results.json, report.md, figures"),
+    "tune": ("qcar_jax.cli.tune", "tune a sweep's step sizes etc. by gradient descent (optax Adam, multi-start); write best.yaml"),
+    "reproduce": ("qcar_jax.cli.reproduce", "rerun the thesis simulation study (ID + FxLMS control); write results.json, report.md, figures"),
     "sweep": ("qcar_jax.cli.sweep", "run a YAML-defined vectorised sweep; write results.csv, summary.json, best.yaml, plots"),
     "rig": ("qcar_jax.cli.rig", "drive the rig at 1 kHz from best.yaml: identify, hold, control, safety, log"),
     "rig-sim-server": ("qcar_jax.cli.rig_sim_server", "play the simulated rig over UDP on 127.0.0.1 (for qcar rig --backend udp)"),
     "rig-log": ("qcar_jax.cli.rig_log", "summarize a rig log: RMS errors, dB reductions, timing, faults; plot"),
-    "compare": ("qcar_jax.studies.compare", "FxLMS vs the industry batch method (TWR/RPC FRF-inverse iteration): error vs rig time"),
+    "compare": ("qcar_jax.cli.compare", "FxLMS vs the industry batch method (TWR/RPC FRF-inverse iteration): error vs rig time"),
     "fit-plant": ("qcar_jax.cli.fit_plant", "fit m_s, m_u, k_s, k_u, c_s to recorded input/acceleration data"),
 }
 

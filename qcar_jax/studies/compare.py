@@ -17,13 +17,13 @@ d(k − Δ), TWR's against d(k) (off-line, non-causal).
 
 Writes ``compare.json`` (everything), ``compare.md`` (tables) and ``compare.png`` (one
 figure: a row per case, sprung | unsprung) into ``--out`` (default
-``runs/compare-<name>``), each atomically. The YAML schema is documented in
-``sweeps/compare_thesis.yaml``. JAX is imported only inside :func:`run`.
+``runs/compare-<name>``), each atomically (:func:`write_outputs`). The YAML schema is documented
+in ``sweeps/compare_thesis.yaml``; the command's arguments are :mod:`qcar_jax.cli.compare`'s.
+JAX is imported only inside :func:`run_comparison`.
 """
 
 from __future__ import annotations
 
-import argparse
 import copy
 import dataclasses
 import math
@@ -61,12 +61,6 @@ SOURCES = ("continuous_zoh", "rig")
 TABLE_THRESHOLDS = (5.0, 2.0, 1.0)  # the per-method table (rig time to reach on both paths)
 # twr.* keys the compare sets itself (shared with FxLMS: the same identification record)
 TWR_OWNED = ("id_duration_s", "excitation", "seed", "noise_rms")
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("file", metavar="FILE.yaml", help="comparison definition (see sweeps/compare_thesis.yaml)")
-    p.add_argument("--out", metavar="DIR", help="output folder (default runs/compare-<name>)")
-    p.add_argument("--quick", action="store_true", help="short signals and few iterations (smoke test; numbers not meaningful)")
 
 
 # --------------------------------------------------------------------------- validation
@@ -1010,21 +1004,24 @@ def _jsonable(obj):
     return strict_json(drop_arrays(obj))
 
 
-def run(args) -> int:
+OUTPUT_FILES = ("compare.json", "compare.md", "compare.png")
+
+
+def default_out_dir(cfg: CompareSpec, quick: bool = False) -> str:
+    """Where a comparison writes when no folder is named: ``runs/compare-<name>[-quick]``."""
+    return os.path.join("runs", "compare-" + cfg.name + ("-quick" if quick else ""))
+
+
+def write_outputs(out_dir: str, result: dict) -> str:
+    """Write :data:`OUTPUT_FILES` of a :func:`run_comparison` result into ``out_dir`` (made if
+    missing), each atomically; returns ``compare.md``'s text."""
     from qcar_jax.common.io import atomic_path, write_json_atomic, write_text_atomic
 
-    cfg = load(args.file)
-    out = args.out or os.path.join("runs", "compare-" + cfg.name + ("-quick" if args.quick else ""))
-    if os.path.exists(out) and not os.path.isdir(out):
-        raise ValueError(f"--out: {out} exists and is not a folder")
-    result = run_comparison(cfg, quick=args.quick)
     md = markdown(result)
     fig = figure(result)
-    os.makedirs(out, exist_ok=True)
-    write_json_atomic(os.path.join(out, "compare.json"), _jsonable(result))
-    write_text_atomic(os.path.join(out, "compare.md"), md)
-    with atomic_path(os.path.join(out, "compare.png")) as tmp:
+    os.makedirs(out_dir, exist_ok=True)
+    write_json_atomic(os.path.join(out_dir, "compare.json"), _jsonable(result))
+    write_text_atomic(os.path.join(out_dir, "compare.md"), md)
+    with atomic_path(os.path.join(out_dir, "compare.png")) as tmp:
         fig.savefig(tmp, dpi=110, format="png")
-    print(md)
-    print(f"written: {out}/compare.json, compare.md, compare.png")
-    return 0
+    return md

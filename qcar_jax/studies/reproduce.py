@@ -1,4 +1,5 @@
-"""``qcar reproduce``: rerun the thesis' simulation study (§5.2 identification, §5.3 control).
+"""What ``qcar reproduce`` does (its arguments: :mod:`qcar_jax.cli.reproduce`): rerun the
+thesis' simulation study (§5.2 identification, §5.3 control).
 
 Study (thesis settings unless noted):
 
@@ -21,12 +22,13 @@ Study (thesis settings unless noted):
 
 Outputs (each written atomically): ``DIR/results.json`` (stable keys, see
 :func:`run_study`), ``DIR/report.md`` and PNG figures ``DIR/fig_5_06_….png`` …
-``DIR/fig_5_23_….png``. The study runs in float64 (as the thesis' MATLAB did).
+``DIR/fig_5_23_….png`` (:func:`write_outputs`). The study runs in float64 (as the thesis'
+MATLAB did): JAX's x64 mode must be on (``qcar reproduce`` turns it on; :func:`run_study` refuses
+without it).
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import math
 import os
@@ -162,44 +164,46 @@ def run_study(cfg: StudyConfig, progress=None):
     import jax
 
     cfg.validate()
+    if not jax.config.jax_enable_x64:  # a process-wide flag: the command's to set
+        raise ValueError("reproduce needs float64 (jax_enable_x64): call jax.config.update('jax_enable_x64', True) "
+                         "before any array, or run `qcar reproduce`")
     say = progress or (lambda msg: None)
     t_start = time.perf_counter()
     timings = {}
-    with jax.enable_x64(True):
-        models = _plant_models(cfg.fs)
-        k_id, k_des = jax.random.split(jax.random.PRNGKey(cfg.seed))
+    models = _plant_models(cfg.fs)
+    k_id, k_des = jax.random.split(jax.random.PRNGKey(cfg.seed))
 
-        t0 = time.perf_counter()
-        ident = _identification(cfg, models["dss"], k_id)
-        ident.update(_identification_evidence(cfg, models["dss"], k_id, ident))
-        timings["identification_s"] = time.perf_counter() - t0
-        id_val, id_rms = ident["validation_rms_error_pct"], ident["rms"]
+    t0 = time.perf_counter()
+    ident = _identification(cfg, models["dss"], k_id)
+    ident.update(_identification_evidence(cfg, models["dss"], k_id, ident))
+    timings["identification_s"] = time.perf_counter() - t0
+    id_val, id_rms = ident["validation_rms_error_pct"], ident["rms"]
+    say(
+        f"identification: mu_n = {ident['mu_n']:g}, validation error {id_val[0]:.2f} / {id_val[1]:.2f} % "
+        f"(running {id_rms[0]:.2f} / {id_rms[1]:.2f} %) "
+        f"({timings['identification_s']:.1f} s)"
+    )
+
+    t0 = time.perf_counter()
+    desired = _desired_response(cfg, models["zss"], k_des)
+    p_f = _filtered_reference_power(desired, ident["models"])
+    runs = {}
+    for variant, gvals in (
+        ("fxlms", cfg.control_mu_grid),
+        ("modified", cfg.modified_mu_grid),
+        ("prewhitened", cfg.prewhitened_mu_grid),
+    ):
+        runs[variant] = _control_variant(cfg, variant, gvals, desired, models["dss"], ident["models"], p_f)
+        r = runs[variant]
         say(
-            f"identification: mu_n = {ident['mu_n']:g}, validation error {id_val[0]:.2f} / {id_val[1]:.2f} % "
-            f"(running {id_rms[0]:.2f} / {id_rms[1]:.2f} %) "
-            f"({timings['identification_s']:.1f} s)"
+            f"control ({variant}): mu_n,unsprung = {gvals[r['g']]:g}, RMS error {r['rms'][0]:.2f} / "
+            f"{r['rms'][1]:.2f} % ({r['runtime_s']:.1f} s)"
         )
+    timings["control_s"] = time.perf_counter() - t0
 
-        t0 = time.perf_counter()
-        desired = _desired_response(cfg, models["zss"], k_des)
-        p_f = _filtered_reference_power(desired, ident["models"])
-        runs = {}
-        for variant, gvals in (
-            ("fxlms", cfg.control_mu_grid),
-            ("modified", cfg.modified_mu_grid),
-            ("prewhitened", cfg.prewhitened_mu_grid),
-        ):
-            runs[variant] = _control_variant(cfg, variant, gvals, desired, models["dss"], ident["models"], p_f)
-            r = runs[variant]
-            say(
-                f"control ({variant}): mu_n,unsprung = {gvals[r['g']]:g}, RMS error {r['rms'][0]:.2f} / "
-                f"{r['rms'][1]:.2f} % ({r['runtime_s']:.1f} s)"
-            )
-        timings["control_s"] = time.perf_counter() - t0
-
-        t0 = time.perf_counter()
-        wc, wq = _wiener_controller(cfg, desired, models["dss"], runs["fxlms"]["best"].mu)
-        timings["wiener_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    wc, wq = _wiener_controller(cfg, desired, models["dss"], runs["fxlms"]["best"].mu)
+    timings["wiener_s"] = time.perf_counter() - t0
 
     results = _results(cfg, models, ident, desired, p_f, runs, wc, wq)
     results["runtime_s"] = {
@@ -1123,23 +1127,7 @@ def render_report(results, figures, quick: bool) -> str:
     return "\n".join(lines)
 
 
-# --------------------------------------------------------------------------- CLI
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--out",
-        default=os.path.join("runs", "reproduce"),
-        metavar="DIR",
-        help="output folder (default runs/reproduce)",
-    )
-    p.add_argument(
-        "--quick", action="store_true", help="shortened study for CI (< 60 s on 2 cores)"
-    )
-    p.add_argument(
-        "--seed", type=int, default=0, help="random seed of the excitation and desired signals"
-    )
-    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
-
-
+# --------------------------------------------------------------------------- outputs
 def write_outputs(out_dir, results, arrays, quick: bool, figures: bool = True) -> list[str]:
     """Write figures, ``report.md`` and ``results.json`` (last) into ``out_dir``."""
     from qcar_jax.common.io import write_json_atomic, write_text_atomic
@@ -1148,32 +1136,3 @@ def write_outputs(out_dir, results, arrays, quick: bool, figures: bool = True) -
     write_text_atomic(os.path.join(out_dir, "report.md"), render_report(results, names, quick))
     write_json_atomic(os.path.join(out_dir, "results.json"), results)
     return names
-
-
-def _prepare_out(out) -> str:
-    out = os.fspath(out)
-    if os.path.exists(out) and not os.path.isdir(out):
-        raise ValueError(f"--out must be a folder, but {out!r} is a file")
-    os.makedirs(out, exist_ok=True)
-    return out
-
-
-def run(args) -> int:
-    out = _prepare_out(args.out)
-    cfg = StudyConfig.quick() if args.quick else StudyConfig()
-    cfg = dataclasses.replace(cfg, seed=int(args.seed), figures=not args.no_figures)
-    t0 = time.perf_counter()
-    import jax
-
-    with jax.enable_x64(True):
-        results, arrays = run_study(cfg, progress=lambda m: print(m, flush=True))
-        names = write_outputs(out, results, arrays, args.quick, cfg.figures)
-    results["runtime_s"]["with_outputs_s"] = round(time.perf_counter() - t0, 2)
-    from qcar_jax.common.io import write_json_atomic
-
-    write_json_atomic(os.path.join(out, "results.json"), results)
-    print(
-        f"wrote {os.path.join(out, 'results.json')}, report.md and {len(names)} figures "
-        f"in {time.perf_counter() - t0:.1f} s"
-    )
-    return 0
