@@ -55,6 +55,41 @@ def _load_npz_array(path, key: str, max_values: int) -> np.ndarray:
         return np.asarray(raw, dtype=float)
 
 
+def _fir_shape_error(path_prefix: str, key: str, shape: tuple, rows: int | None) -> str | None:
+    """Why an array ``key`` of ``shape`` is not FIRs of ``rows`` paths (``(rows, L)``; None: one
+    ``(L,)`` filter), or None when it is."""
+    if rows is None:
+        return None if len(shape) == 1 else f"{path_prefix}{key} must have shape (n_taps,), got {shape}"
+    if len(shape) == 2 and shape[0] == rows:
+        return None
+    return f"{path_prefix}{key} must have shape ({rows}, L_id) [sprung, unsprung], got {shape}"
+
+
+def _load_fir(path, key: str, rows: int | None, n_taps: int | None, taps_setting: str) -> np.ndarray:
+    """FIR array ``key`` of an ``.npz`` (:func:`_fir_shape_error`'s shapes), finite, its length
+    ``n_taps`` when given (``taps_setting`` names the setting in the error)."""
+    path = os.fspath(path)
+    a = _load_npz_array(path, key, (rows or 1) * MAX_FIR_TAPS)
+    why = _fir_shape_error(f"{path}: ", key, a.shape, rows)
+    if why is not None:
+        raise ValueError(why)
+    if n_taps is not None and a.shape[-1] != n_taps:
+        raise ValueError(f"{path}: {key} have {a.shape[-1]} taps but {taps_setting} is {n_taps}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{path}: {key} contain non-finite values")
+    return a
+
+
+def _dump_fir(path, key: str, values, rows: int | None) -> None:
+    """Write FIR array ``values`` as ``key`` of an ``.npz`` atomically (shape checked first)."""
+    a = np.asarray(values, dtype=float)
+    why = _fir_shape_error("", key, a.shape, rows)
+    if why is not None:
+        raise ValueError(why)
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        np.savez(fh, **{key: a})
+
+
 def load_models(path: str | os.PathLike, n_taps: int | None = None) -> np.ndarray:
     """``models`` ``(2, L_id)`` float64 [sprung, unsprung] from an ``.npz``.
 
@@ -62,47 +97,21 @@ def load_models(path: str | os.PathLike, n_taps: int | None = None) -> np.ndarra
     a regular file of at most ``MAX_MODELS_BYTES``; arrays are loaded with
     ``allow_pickle=False`` (an object array is an error naming the key and the file).
     """
-    path = os.fspath(path)
-    models = _load_npz_array(path, "models", 2 * MAX_FIR_TAPS)
-    if models.ndim != 2 or models.shape[0] != 2:
-        raise ValueError(f"{path}: models must have shape (2, L_id) [sprung, unsprung], got {models.shape}")
-    if n_taps is not None and models.shape[1] != n_taps:
-        raise ValueError(f"{path}: models have {models.shape[1]} taps but identification.n_taps is {n_taps}")
-    if not np.all(np.isfinite(models)):
-        raise ValueError(f"{path}: models contain non-finite values")
-    return models
+    return _load_fir(path, "models", 2, n_taps, "identification.n_taps")
 
 
 def load_controller(path: str | os.PathLike, n_taps: int | None = None) -> np.ndarray:
     """Controller ``weights`` ``(n_taps,)`` float64 [m/s per G] from an ``.npz`` (``controller.npz``
     of ``qcar rig``, ``best_controller.npz`` of a sweep); ``n_taps`` must match when given
     (``control.n_taps``). Same file rules as :func:`load_models`."""
-    path = os.fspath(path)
-    w = _load_npz_array(path, "weights", MAX_FIR_TAPS)
-    if w.ndim != 1:
-        raise ValueError(f"{path}: weights must have shape (n_taps,), got {w.shape}")
-    if n_taps is not None and w.shape[0] != n_taps:
-        raise ValueError(f"{path}: weights have {w.shape[0]} taps but control.n_taps is {n_taps}")
-    if not np.all(np.isfinite(w)):
-        raise ValueError(f"{path}: weights contain non-finite values")
-    return w
+    return _load_fir(path, "weights", None, n_taps, "control.n_taps")
 
 
 def dump_controller(path: str | os.PathLike, weights) -> None:
     """Write controller ``weights`` ``(n_taps,)`` to an ``.npz`` atomically."""
-    w = np.asarray(weights, dtype=float)
-    if w.ndim != 1:
-        raise ValueError(f"weights must have shape (n_taps,), got {w.shape}")
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as fh:
-            np.savez(fh, weights=w)
+    _dump_fir(path, "weights", weights, None)
 
 
 def dump_models(path: str | os.PathLike, models) -> None:
     """Write ``models`` ``(2, L_id)`` to an ``.npz`` atomically."""
-    models = np.asarray(models, dtype=float)
-    if models.ndim != 2 or models.shape[0] != 2:
-        raise ValueError(f"models must have shape (2, L_id) [sprung, unsprung], got {models.shape}")
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as fh:
-            np.savez(fh, models=models)
+    _dump_fir(path, "models", models, 2)
