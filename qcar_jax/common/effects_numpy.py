@@ -54,6 +54,7 @@ __all__ = [
     "RIG_LIKE_FLAGS",
     "VALUE_DEFAULTS",
     "NumpyRigPlant",
+    "butter_rows",
     "butter_sections",
     "resolve_effects",
     "validate_effects",
@@ -225,13 +226,15 @@ def is_linear(eff: Mapping) -> bool:
     return all(not eff[k] for k in FLAG_DEFAULTS)
 
 
-def butter_sections(order: int, cutoff_hz: float, fs: float, btype: str) -> np.ndarray:
-    """Digital Butterworth (bilinear, pre-warped) as ``(n_sections, 6)`` rows [b0 b1 b2 1 a1 a2].
+def butter_rows(K, order: int, btype: str, *, row=list, one=1.0, zero=0.0) -> list:
+    """The sections [b0 b1 b2 1 a1 a2] of a digital Butterworth low / high pass (bilinear,
+    pre-warped) of ``order``, for ``K = tan(π·cutoff_hz / fs)``: the one formula of the numpy
+    :func:`butter_sections` and the JAX :func:`qcar_jax.sim.effects.butter_sections`.
 
-    The same cascade as ``scipy.signal.butter(order, cutoff_hz, btype, fs=fs, output="sos")``
-    (closed form, so the JAX version is traceable in ``cutoff_hz``).
+    Plain arithmetic on ``K``, so a traced JAX scalar works as well as a float: ``row`` builds a
+    section from its six entries (``list``; ``jnp.stack`` to stay traceable), ``one`` / ``zero``
+    are the constant entries (floats, or arrays like ``K``).
     """
-    K = math.tan(math.pi * cutoff_hz / fs)
     rows = []
     for k in range(order // 2):
         q = 1.0 / (2.0 * math.sin((2 * k + 1) * math.pi / (2 * order)))
@@ -240,17 +243,27 @@ def butter_sections(order: int, cutoff_hz: float, fs: float, btype: str) -> np.n
         a2 = (1.0 - K / q + K * K) * norm
         if btype == "low":
             b0 = K * K * norm
-            rows.append([b0, 2.0 * b0, b0, 1.0, a1, a2])
+            rows.append(row([b0, 2.0 * b0, b0, one, a1, a2]))
         else:
-            rows.append([norm, -2.0 * norm, norm, 1.0, a1, a2])
+            rows.append(row([norm, -2.0 * norm, norm, one, a1, a2]))
     if order % 2:
         a1 = (K - 1.0) / (K + 1.0)
         if btype == "low":
             b0 = K / (1.0 + K)
-            rows.append([b0, b0, 0.0, 1.0, a1, 0.0])
+            rows.append(row([b0, b0, zero, one, a1, zero]))
         else:
             b0 = 1.0 / (1.0 + K)
-            rows.append([b0, -b0, 0.0, 1.0, a1, 0.0])
+            rows.append(row([b0, -b0, zero, one, a1, zero]))
+    return rows
+
+
+def butter_sections(order: int, cutoff_hz: float, fs: float, btype: str) -> np.ndarray:
+    """Digital Butterworth (bilinear, pre-warped) as ``(n_sections, 6)`` rows [b0 b1 b2 1 a1 a2].
+
+    The same cascade as ``scipy.signal.butter(order, cutoff_hz, btype, fs=fs, output="sos")``
+    (closed form: :func:`butter_rows`, which the JAX version shares, traceable in ``cutoff_hz``).
+    """
+    rows = butter_rows(math.tan(math.pi * cutoff_hz / fs), order, btype)
     return np.asarray(rows, dtype=float).reshape(-1, 6)
 
 

@@ -33,7 +33,6 @@ batch axis) or take gradients with respect to them.
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -48,6 +47,7 @@ from qcar_jax.common.effects_numpy import (
     OPTION_DEFAULTS,
     RIG_LIKE_FLAGS,
     VALUE_DEFAULTS,
+    butter_rows,
     resolve_effects,
     validate_effects,
 )
@@ -187,30 +187,11 @@ class Rig(NamedTuple):
 def butter_sections(order: int, cutoff_hz, fs: float, btype: str, dtype=None) -> jax.Array:
     """Digital Butterworth (bilinear, pre-warped) ``(n_sections, 6)``, traceable in ``cutoff_hz``.
 
-    Same cascade as ``scipy.signal.butter(order, cutoff_hz, btype, fs=fs, output="sos")``.
+    Same cascade as ``scipy.signal.butter(order, cutoff_hz, btype, fs=fs, output="sos")``
+    (:func:`qcar_jax.common.effects_numpy.butter_rows`, the numpy port's formula too).
     """
     K = jnp.tan(jnp.pi * jnp.asarray(cutoff_hz, dtype) / fs)
-    one = jnp.ones_like(K)
-    zero = jnp.zeros_like(K)
-    rows = []
-    for k in range(order // 2):
-        q = 1.0 / (2.0 * math.sin((2 * k + 1) * math.pi / (2 * order)))
-        norm = 1.0 / (1.0 + K / q + K * K)
-        a1 = 2.0 * (K * K - 1.0) * norm
-        a2 = (1.0 - K / q + K * K) * norm
-        if btype == "low":
-            b0 = K * K * norm
-            rows.append(jnp.stack([b0, 2.0 * b0, b0, one, a1, a2]))
-        else:
-            rows.append(jnp.stack([norm, -2.0 * norm, norm, one, a1, a2]))
-    if order % 2:
-        a1 = (K - 1.0) / (K + 1.0)
-        if btype == "low":
-            b0 = K / (1.0 + K)
-            rows.append(jnp.stack([b0, b0, zero, one, a1, zero]))
-        else:
-            b0 = 1.0 / (1.0 + K)
-            rows.append(jnp.stack([b0, -b0, zero, one, a1, zero]))
+    rows = butter_rows(K, order, btype, row=jnp.stack, one=jnp.ones_like(K), zero=jnp.zeros_like(K))
     if not rows:
         return jnp.zeros((0, 6), K.dtype)
     return jnp.stack(rows)
