@@ -9,6 +9,7 @@ rig runner, the commands) reads its settings through here.
   twr           TwrSettings: the TWR / RPC batch method's knobs, defaults and validator
   sweep         a sweep's run-level sections: MetricSpec, EngineSpec, OutputSpec, GridSpec
   compare       a ``qcar compare`` file: CompareSpec, CompareCase and their parts
+  tune          TuneSettings: a tune file's ``tune:`` section, its defaults and validator
   stepsize      the one unit-free step conversion μ_n ↔ μ and the power floor
   schedules     step-size schedules (optax formulas restated in numpy)
   drift         ``plant.drift``: relative parameter drift over rig time
