@@ -102,8 +102,10 @@ def test_bad_input(tmp_path):
         reproduce.StudyConfig(id_duration_s=5.0).validate()
 
 
-def test_add_arguments_does_not_import_jax():
-    code = "import argparse, sys, qcar_jax.studies.reproduce as r; r.add_arguments(argparse.ArgumentParser()); print('jax' in sys.modules)"
+@pytest.mark.parametrize("command", ["reproduce", "compare", "tune"])
+def test_add_arguments_does_not_import_jax(command):
+    code = (f"import argparse, sys, qcar_jax.cli.{command} as r; r.add_arguments(argparse.ArgumentParser()); "
+            "print('jax' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
 
