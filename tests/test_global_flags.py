@@ -62,9 +62,8 @@ def _x64_contexts(tree):
     def visit(node, func):
         if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
             func = node.name
-        if isinstance(node, ast.Attribute) and node.attr == "enable_x64":
-            found.append((func, node.lineno))
-        elif isinstance(node, ast.ImportFrom) and any(a.name == "enable_x64" for a in node.names):
+        if (isinstance(node, ast.Attribute) and node.attr == "enable_x64") or (
+                isinstance(node, ast.ImportFrom) and any(a.name == "enable_x64" for a in node.names)):
             found.append((func, node.lineno))
         for child in ast.iter_child_nodes(node):
             visit(child, func)

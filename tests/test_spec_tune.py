@@ -46,8 +46,8 @@ def test_round_trip_through_to_dict_keeps_every_value_and_type():
     ({"starts": 0}, "control", f"tune.starts: must be an integer >= 1 and <= {MAX_STARTS}, got 0"),
     ({"starts": 2.5}, "control", "tune.starts: must be an integer"),
     ({"iterations": MAX_ITERATIONS + 1}, "id", f"tune.iterations: must be an integer >= 0 and <= {MAX_ITERATIONS}"),
-    ({"metric": "final_windw"}, "id", "tune.metric: must be one of ['final_window', 'time_weighted'], got 'final_windw' "
-                                      "(did you mean 'final_window'?)"),
+    ({"metric": "final_windw"}, "id", ("tune.metric: must be one of ['final_window', 'time_weighted'], got 'final_windw' "
+                                       "(did you mean 'final_window'?)")),
     ({"path_weights": [0, 0]}, "id", "tune.path_weights: must be [w_sprung, w_unsprung], both >= 0 and not both 0"),
     ({"path_weights": [1, -1]}, "id", "tune.path_weights[1]: must be a number >= 0"),
     ({"seeds": [0, -1]}, "id", "tune.seeds[1]: must be an integer >= 0"),
