@@ -1,7 +1,14 @@
-"""The linear two-mass quarter-car model of the thesis (§5.1, Appendix C).
+"""The linear two-mass quarter-car model of the thesis (§5.1, Appendix C), and the 7-DOF
+full car of a four-post rig (issue #19, :class:`FullCarParams`).
 
 Input: road (tire-pan) **velocity** in m/s. Outputs: ``[sprung, unsprung]``
 **acceleration in G** (standard gravity, 9.80665 m/s²), always in that column order.
+The full car: four inputs (pan velocity under FL, FR, RL, RR [m/s]) and eight outputs
+(:data:`FULL_CAR_OUTPUTS`: body acceleration at the four suspension mounts, then the four
+unsprung accelerations [G]); its equations are
+:func:`qcar_jax.common.plant_numpy.full_car_matrices` (one home, numpy and JAX). Every
+function below takes either model; an output axis is ``n_outputs`` (2 or 8), an input axis
+``n_inputs`` (1 or 4).
 
 States (our choice, not the thesis'): deflection coordinates
 
@@ -24,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from qcar_jax.checks import check_nonnegative, check_positive, concrete_or_none
+from qcar_jax.common import plant_numpy
 from qcar_jax.types import (
     FeedThrough,
     InputMatrix,
@@ -39,9 +47,20 @@ LB_KG = 0.45359237  # kg per lb (mass)
 LBF_N = 4.4482216152605  # N per lbf
 INCH_M = 0.0254  # m per inch
 
+CORNERS = plant_numpy.CORNERS
+FULL_CAR_OUTPUTS = plant_numpy.FULL_CAR_OUTPUTS
+QUARTER_CAR_OUTPUTS = ("sprung", "unsprung")
+
 __all__ = [
+    "CORNERS",
+    "FULL_CAR_OUTPUTS",
     "G",
+    "QUARTER_CAR_OUTPUTS",
+    "FullCarParams",
     "QuarterCarParams",
+    "frequency_response_matrix",
+    "full_car_modes",
+    "output_names",
     "StateSpace",
     "continuous_ss",
     "discretize",
@@ -142,13 +161,95 @@ class QuarterCarParams:
         return {f.name: float(getattr(self, f.name)) for f in dataclasses.fields(self)}
 
 
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class FullCarParams:
+    """Physical constants of the 7-DOF full car (body heave, pitch, roll; four unsprung
+    masses), SI units; per-axle values apply to both wheels of that axle.
+
+    Attributes:
+      m_s: body (sprung) mass [kg]; i_pitch, i_roll: body pitch / roll inertia about the CG
+        [kg m²] (principal axes).
+      a, b: CG to front / rear axle [m] (wheelbase a + b); track_front, track_rear [m].
+      m_u_front, m_u_rear: unsprung mass per wheel [kg].
+      k_s_front, k_s_rear: suspension stiffness per wheel [N/m]; c_s_front, c_s_rear: its
+        damping [N s/m].
+      k_u_front, k_u_rear: tyre stiffness [N/m] (no tyre damping, as the quarter car).
+      k_roll_front, k_roll_rear: anti-roll bar roll stiffness [N m/rad] per axle (0: none).
+
+    ``FullCarParams.full_car()`` is the ``full_car`` preset (documented there). A JAX pytree
+    like :class:`QuarterCarParams`. The equations:
+    :func:`qcar_jax.common.plant_numpy.full_car_matrices`.
+    """
+
+    m_s: float
+    i_pitch: float
+    i_roll: float
+    a: float
+    b: float
+    track_front: float
+    track_rear: float
+    m_u_front: float
+    m_u_rear: float
+    k_s_front: float
+    k_s_rear: float
+    c_s_front: float
+    c_s_rear: float
+    k_u_front: float
+    k_u_rear: float
+    k_roll_front: float = 0.0
+    k_roll_rear: float = 0.0
+
+    _NONNEGATIVE = ("c_s_front", "c_s_rear", "k_roll_front", "k_roll_rear")
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            check = check_nonnegative if f.name in self._NONNEGATIVE else check_positive
+            check(f.name, getattr(self, f.name))
+
+    @classmethod
+    def full_car(cls) -> "FullCarParams":
+        """The ``full_car`` preset, a generic mid-size sedan (issue #19): body 1200 kg, pitch
+        inertia 1800 kg m², roll inertia 450 kg m², CG 1.2 m behind the front axle and 1.5 m
+        ahead of the rear, track 1.55 m front and rear, unsprung 45 kg front / 40 kg rear per
+        wheel, suspension 22 / 20 kN/m and 1800 / 1600 N s/m front / rear, tyres 200 kN/m (no
+        tyre damping), no anti-roll bars (:func:`qcar_jax.common.plant_numpy.full_car_params`)."""
+        return cls(**plant_numpy.full_car_params())
+
+    @property
+    def wheelbase(self) -> float:
+        """``a + b`` [m]: the rear wheels see the front track delayed by wheelbase / speed."""
+        return self.a + self.b
+
+    def replace(self, **changes) -> "FullCarParams":
+        return dataclasses.replace(self, **changes)
+
+    def as_dict(self) -> dict[str, float]:
+        return {f.name: float(getattr(self, f.name)) for f in dataclasses.fields(self)}
+
+
+def output_names(ss_or_params) -> tuple[str, ...]:
+    """The output (column) names of a model or its parameters: ``("sprung", "unsprung")`` for
+    the quarter car, :data:`FULL_CAR_OUTPUTS` for the full car."""
+    if isinstance(ss_or_params, FullCarParams):
+        return FULL_CAR_OUTPUTS
+    if isinstance(ss_or_params, QuarterCarParams):
+        return QUARTER_CAR_OUTPUTS
+    n_out = ss_or_params.C.shape[0]
+    if n_out == 2:
+        return QUARTER_CAR_OUTPUTS
+    if n_out == 8:
+        return FULL_CAR_OUTPUTS
+    return tuple(f"y{i}" for i in range(n_out))
+
+
 @functools.partial(jax.tree_util.register_dataclass, data_fields=["A", "B", "C", "D"], meta_fields=["dt"])
 @dataclasses.dataclass(frozen=True)
 class StateSpace:
     """x' = A x + B u (continuous) or x[k+1] = A x[k] + B u[k] (discrete); y = C x + D u.
 
-    Shapes: A ``(n_states, n_states)``, B ``(n_states, 1)``, C ``(2, n_states)``,
-    D ``(2, 1)``. ``dt`` is the sample period in s, or ``None`` for continuous time.
+    Shapes: A ``(n_states, n_states)``, B ``(n_states, n_inputs)``, C ``(n_outputs, n_states)``,
+    D ``(n_outputs, n_inputs)`` (the quarter car: 1 input, 2 outputs; the full car: 4, 8). ``dt`` is the sample period in s, or ``None`` for continuous time.
 
     A JAX pytree whose leaves are the matrices; ``dt`` is static metadata (as python-control
     and equinox keep it): it is a Python float, part of the tree structure, so a jitted
@@ -192,8 +293,12 @@ class StateSpace:
         return (self.A, self.B, self.C, self.D, self.dt)[index]
 
 
-def continuous_ss(params: QuarterCarParams) -> StateSpace:
-    """Continuous-time model; input road velocity [m/s], outputs [sprung, unsprung] in G."""
+def continuous_ss(params: QuarterCarParams | FullCarParams) -> StateSpace:
+    """Continuous-time model; input road velocity [m/s], outputs [sprung, unsprung] in G
+    (a :class:`FullCarParams`: 4 pan velocities in, :data:`FULL_CAR_OUTPUTS` out, 15 states,
+    :func:`qcar_jax.common.plant_numpy.full_car_matrices`)."""
+    if isinstance(params, FullCarParams):
+        return StateSpace(*plant_numpy.full_car_matrices(params, jnp), None)
     m_s, m_u, k_s, k_u, c_s = (jnp.asarray(getattr(params, f)) for f in ("m_s", "m_u", "k_s", "k_u", "c_s"))
     zero = jnp.zeros_like(m_s)
     one = jnp.ones_like(m_s)
@@ -260,19 +365,24 @@ def simulate(
 
     Args:
       dss: discrete StateSpace.
-      u: ``(n_samples,)`` road velocity [m/s].
+      u: ``(n_samples,)`` road velocity [m/s] (a one-input model), or ``(n_samples, n_inputs)``
+        (the full car: the pan velocities FL, FR, RL, RR).
       x0: ``(n_states,)`` initial state, zeros by default.
       return_state: also return the final state (so block-by-block equals one shot).
 
     Returns:
-      ``(n_samples, 2)`` [sprung, unsprung] acceleration in G (and the final state
-      ``(n_states,)`` when ``return_state``).
+      ``(n_samples, n_outputs)`` accelerations in G ([sprung, unsprung]; the full car's
+      :data:`FULL_CAR_OUTPUTS`), and the final state ``(n_states,)`` when ``return_state``.
     """
     _check_discrete(dss)
     u = jnp.asarray(u)
-    if u.ndim != 1:
-        raise ValueError(f"u must be 1-D (n_samples,), got shape {u.shape}")
     A, B, C, D = dss.A, dss.B, dss.C, dss.D
+    m = B.shape[1]
+    if m == 1:
+        if u.ndim != 1:
+            raise ValueError(f"u must be 1-D (n_samples,), got shape {u.shape}")
+    elif u.ndim != 2 or u.shape[1] != m:
+        raise ValueError(f"u must have shape (n_samples, {m}) (one column per input), got shape {u.shape}")
     n = A.shape[0]
     dtype = jnp.result_type(A.dtype, u.dtype)
     if x0 is None:
@@ -281,12 +391,18 @@ def simulate(
         x0 = jnp.asarray(x0, dtype=dtype)
         if x0.shape != (n,):
             raise ValueError(f"x0 must have shape ({n},), got {x0.shape}")
-    b = B[:, 0]
-    d = D[:, 0]
+    if m == 1:
+        b = B[:, 0]
+        d = D[:, 0]
 
-    def step(x, uk):
-        y = C @ x + d * uk
-        return A @ x + b * uk, y
+        def step(x, uk):
+            y = C @ x + d * uk
+            return A @ x + b * uk, y
+    else:
+
+        def step(x, uk):
+            y = C @ x + D @ uk
+            return A @ x + B @ uk, y
 
     xf, y = jax.lax.scan(step, x0, u.astype(dtype))
     return (y, xf) if return_state else y
@@ -296,7 +412,8 @@ def with_input_delay(dss: StateSpace, n: int) -> StateSpace:
     """The discrete model behind ``n`` samples of pure input delay: y_k = P(u_{k−n}).
 
     States ``[x, q_1 … q_n]`` with q_1 the oldest held input: x' = A x + B q_1,
-    q_i' = q_{i+1}, q_n' = u, y = C x + D q_1. The delay line is appended to the state (``n_states + n`` states), so it simulates,
+    q_i' = q_{i+1}, q_n' = u, y = C x + D q_1 (each q_i holds all ``n_inputs`` inputs). The
+    delay line is appended to the state (``n_states + n · n_inputs`` states), so it simulates,
     vmaps and differentiates like any other model. A rig loop that reads the sensors, then
     computes and writes the command, acts one sample late: ``qcar rig`` is ``n = 1``.
     """
@@ -307,18 +424,30 @@ def with_input_delay(dss: StateSpace, n: int) -> StateSpace:
     if n == 0:
         return dss
     A, B, C, D = (jnp.asarray(m) for m in dss.matrices)
-    ns = A.shape[0]
+    ns, m = B.shape
+    nq = n * m
     dt = A.dtype
-    top = jnp.concatenate([A, B, jnp.zeros((ns, n - 1), dt)], axis=1)
-    shift = jnp.concatenate([jnp.zeros((n, ns), dt), jnp.eye(n, n, 1, dtype=dt)], axis=1)
+    top = jnp.concatenate([A, B, jnp.zeros((ns, nq - m), dt)], axis=1)
+    shift = jnp.concatenate([jnp.zeros((nq, ns), dt), jnp.eye(nq, nq, m, dtype=dt)], axis=1)
     A2 = jnp.concatenate([top, shift], axis=0)
-    B2 = jnp.zeros((ns + n, 1), dt).at[ns + n - 1, 0].set(1.0)  # newest input enters the end
-    C2 = jnp.concatenate([C, D, jnp.zeros((C.shape[0], n - 1), dt)], axis=1)
+    B2 = jnp.zeros((ns + nq, m), dt).at[ns + nq - m :, :].set(jnp.eye(m, dtype=dt))  # newest input enters the end
+    C2 = jnp.concatenate([C, D, jnp.zeros((C.shape[0], nq - m), dt)], axis=1)
     return StateSpace(A2, B2, C2, jnp.zeros_like(D), dss.dt)
 
 
 def frequency_response(ss: StateSpace, freqs_hz: Signal) -> jax.Array:
-    """Complex frequency response ``(n_freqs, 2)`` [G per (m/s)], continuous or discrete."""
+    """Complex frequency response ``(n_freqs, 2)`` [G per (m/s)], continuous or discrete.
+
+    A model with several inputs (the full car) gives its FRF matrix
+    ``(n_freqs, n_outputs, n_inputs)`` (:func:`frequency_response_matrix`).
+    """
+    h = frequency_response_matrix(ss, freqs_hz)
+    return h[:, :, 0] if h.shape[2] == 1 else h
+
+
+def frequency_response_matrix(ss: StateSpace, freqs_hz: Signal) -> jax.Array:
+    """Complex FRF matrix ``(n_freqs, n_outputs, n_inputs)`` [G per (m/s)]: entry ``[k, i, j]``
+    is output i's response to input j at ``freqs_hz[k]``; continuous or discrete."""
     f = jnp.asarray(freqs_hz)
     if f.ndim != 1:
         raise ValueError(f"freqs_hz must be 1-D, got shape {f.shape}")
@@ -330,18 +459,23 @@ def frequency_response(ss: StateSpace, freqs_hz: Signal) -> jax.Array:
 
     def one(sk):
         x = jnp.linalg.solve(sk * eye - A, B.astype(eye.dtype))
-        return (C @ x + D)[:, 0]
+        return C @ x + D
 
     return jax.vmap(one)(s)
 
 
 def impulse_response(dss: StateSpace, n: int) -> PathSignals:
-    """First ``n`` samples of the discrete impulse response ``(n, 2)`` (unit sample at k=0)."""
+    """First ``n`` samples of the discrete impulse response ``(n, 2)`` (unit sample at k=0);
+    a several-input model: ``(n, n_outputs, n_inputs)``, column j the response to input j."""
     _check_discrete(dss)
     if int(n) < 1:
         raise ValueError(f"n must be >= 1, got {n!r}")
-    u = jnp.zeros((int(n),), dtype=dss.A.dtype).at[0].set(1.0)
-    return simulate(dss, u)
+    m = dss.B.shape[1]
+    if m == 1:
+        u = jnp.zeros((int(n),), dtype=dss.A.dtype).at[0].set(1.0)
+        return simulate(dss, u)
+    pulses = jnp.zeros((m, int(n), m), dtype=dss.A.dtype).at[jnp.arange(m), 0, jnp.arange(m)].set(1.0)
+    return jnp.stack([simulate(dss, p) for p in pulses], axis=2)
 
 
 def modes(ss: StateSpace) -> list[dict[str, float]]:
@@ -361,17 +495,49 @@ def modes(ss: StateSpace) -> list[dict[str, float]]:
     return sorted(out, key=lambda m: m["natural_hz"])
 
 
+def full_car_modes(params: FullCarParams) -> list[dict]:
+    """The full car's 7 modes (:func:`modes` of its continuous model), each named by where its
+    kinetic energy is: ``"label"`` is ``"body heave"``, ``"body pitch"``, ``"body roll"``,
+    ``"front wheel hop (in phase)"`` / ``"(anti-phase)"`` or the same for ``"rear"`` — the
+    degree of freedom (a wheel pair counted together) holding most of the mode's kinetic
+    energy — and ``"share"`` that fraction (numpy, eager)."""
+    A = np.asarray(continuous_ss(params).A, dtype=float)
+    lam, vec = np.linalg.eig(A)
+    p = params.as_dict()
+    m_u = [p["m_u_front"]] * 2 + [p["m_u_rear"]] * 2
+    inertia = np.array([p["m_s"], p["i_pitch"], p["i_roll"]] + m_u)
+    out = []
+    for s, v in zip(lam, vec.T):
+        if s.imag <= 1e-9:
+            continue
+        vel = np.concatenate([v[4:7], v[11:15]])  # [zdot, thetadot, phidot, ydot x4]
+        energy = inertia * np.abs(vel) ** 2
+        groups = {"body heave": energy[0], "body pitch": energy[1], "body roll": energy[2],
+                  "front wheel hop": energy[3] + energy[4], "rear wheel hop": energy[5] + energy[6]}
+        label = max(groups, key=groups.get)
+        if label.endswith("wheel hop"):
+            left, right = (vel[3], vel[4]) if label.startswith("front") else (vel[5], vel[6])
+            label += " (in phase)" if np.real(left * np.conj(right)) > 0 else " (anti-phase)"
+        wn = abs(s)
+        out.append({"natural_hz": wn / (2 * np.pi), "damped_hz": s.imag / (2 * np.pi), "zeta": -s.real / wn,
+                    "label": label, "share": float(max(groups.values()) / energy.sum())})
+    return sorted(out, key=lambda m: m["natural_hz"])
+
+
 def resonances(ss: StateSpace, f_min: float = 0.5, f_max: float | None = None) -> dict[str, float]:
     """Peak frequency [Hz] of |H| per output, ``{"sprung": f, "unsprung": f}``.
 
+    A several-input model (the full car): per output (:func:`output_names`), the peak of
+    its row's RMS over the inputs ``√(Σ_j |H_ij|² / n_inputs)``.
     Found on a dense log grid and refined by a parabola through the peak (numpy, eager).
     """
     if f_max is None:
         f_max = 200.0 if ss.dt is None else 0.45 / ss.dt
     f = np.geomspace(f_min, f_max, 20000)
-    mag = np.abs(np.asarray(frequency_response(ss, jnp.asarray(f))))
+    h = np.asarray(frequency_response_matrix(ss, jnp.asarray(f)))
+    mag = np.sqrt(np.mean(np.abs(h) ** 2, axis=2))
     out = {}
-    for j, name in enumerate(("sprung", "unsprung")):
+    for j, name in enumerate(output_names(ss)):
         i = int(np.argmax(mag[:, j]))
         i = min(max(i, 1), len(f) - 2)
         lf = np.log(f[i - 1 : i + 2])

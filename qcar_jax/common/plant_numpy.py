@@ -15,6 +15,10 @@ Plant objects used by the sim backend follow a two-method protocol::
 
 :class:`LinearQuarterCar` and :class:`qcar_jax.common.effects_numpy.NumpyRigPlant` are
 ``velocity`` plants; the sim backend differentiates the displacement command for them.
+
+The 7-DOF full car (the four-post rig's plant, issue #19) is built here once,
+:func:`full_car_matrices`, for any array module (numpy here; :mod:`qcar_jax.plant` passes
+``jax.numpy``), so the JAX model and this numpy one are the same equations.
 """
 
 from __future__ import annotations
@@ -31,6 +35,11 @@ LBF_N = 4.4482216152605
 INCH_M = 0.0254
 
 __all__ = [
+    "CORNERS",
+    "FULL_CAR_OUTPUTS",
+    "full_car_matrices",
+    "full_car_params",
+    "full_car_ss",
     "thesis_params",
     "continuous_ss",
     "discretize",
@@ -49,6 +58,109 @@ def thesis_params() -> dict[str, float]:
     k_s = 1480.0 * LBF_N / INCH_M
     k_u = 5 * k_s
     return {"m_s": m_s, "m_u": m_u, "k_s": k_s, "k_u": k_u, "c_s": 2 * 0.4 * np.sqrt(k_s * m_s)}
+
+
+CORNERS = ("fl", "fr", "rl", "rr")  # front left, front right, rear left, rear right
+FULL_CAR_OUTPUTS = tuple(f"sprung_{c}" for c in CORNERS) + tuple(f"unsprung_{c}" for c in CORNERS)
+"""The full car's output names, in the model's output order (issue #19)."""
+
+
+def full_car_params() -> dict[str, float]:
+    """The ``full_car`` preset: a generic mid-size sedan (issue #19), SI.
+
+    body 1200 kg, pitch inertia 1800 kg m², roll inertia 450 kg m²; CG 1.2 m behind the front
+    axle and 1.5 m ahead of the rear one (wheelbase 2.7 m); track 1.55 m front and rear;
+    unsprung 45 kg per front wheel, 40 kg per rear wheel; suspension 22 kN/m / 1800 N s/m
+    front, 20 kN/m / 1600 N s/m rear (per wheel); tyres 200 kN/m, no tyre damping; no
+    anti-roll bars (roll stiffness 0 N m/rad front and rear)."""
+    return {
+        "m_s": 1200.0, "i_pitch": 1800.0, "i_roll": 450.0,
+        "a": 1.2, "b": 1.5, "track_front": 1.55, "track_rear": 1.55,
+        "m_u_front": 45.0, "m_u_rear": 40.0,
+        "k_s_front": 22000.0, "k_s_rear": 20000.0,
+        "c_s_front": 1800.0, "c_s_rear": 1600.0,
+        "k_u_front": 200000.0, "k_u_rear": 200000.0,
+        "k_roll_front": 0.0, "k_roll_rear": 0.0,
+    }
+
+
+def full_car_matrices(p, xp=np):
+    """``(A (15,15), B (15,4), C (8,15), D (8,4))`` of the continuous 7-DOF full car.
+
+    ``p``: any object or mapping with the :func:`full_car_params` names (attributes or keys);
+    ``xp``: the array module (``numpy`` or ``jax.numpy``: only ``asarray``, ``stack``,
+    ``concatenate``, ``zeros``, ``eye``, ``diag`` are used, so JAX can trace and differentiate it).
+
+    Geometry (small angles): body heave z [m] up, pitch θ [rad] nose up, roll φ [rad] left
+    side up; corner i sits at (x_i, y_i) from the CG, x forward, y left: FL (a, t_f/2),
+    FR (a, −t_f/2), RL (−b, t_r/2), RR (−b, −t_r/2), so the body's vertical position there is
+    ``z_i = z + x_i θ + y_i φ`` = ``(J q)_i`` with ``q = [z, θ, φ]``.
+
+    States, the quarter car's per corner (corner order FL, FR, RL, RR)::
+
+        x = [s (4): suspension deflections z_i − y_i [m],  q̇ (3): ż [m/s], θ̇, φ̇ [rad/s],
+             t (4): tyre deflections y_i − x_in,i [m],   ẏ (4): unsprung velocities [m/s]]
+
+    Input: pan (road) vertical velocity under each wheel [m/s]. Outputs: the body's vertical
+    acceleration at the four suspension mounts ``J q̈``, then the four unsprung accelerations
+    ``ÿ`` [G] (:data:`FULL_CAR_OUTPUTS`).
+
+    Forces: on the body at corner i, ``f = −K s − C_s ṡ`` with ``K = diag(k_s) + K_arb``, the
+    anti-roll bar of an axle adding ``(k_roll / t²) [[1, −1], [−1, 1]]`` on its two wheels
+    (a bar of roll stiffness ``k_roll`` [N m/rad] resisting the axle's relative roll angle
+    ``(s_L − s_R)/t``); ``M_b q̈ = Jᵀ f`` (``M_b = diag(m_s, i_pitch, i_roll)``, principal axes);
+    ``m_u ÿ = −f − k_u t``; ``ṡ = J q̇ − ẏ``; ``ṫ = ẏ − u``.
+
+    Eight deflections for a 7-DOF body: the combination ``εᵀ(s + t)``, ε = (1/t_f, −1/t_f,
+    −1/t_r, 1/t_r) (the road's warp, which a rigid body cannot follow) has ``d/dt = −εᵀu``: A has
+    one zero eigenvalue, whose mode (a static, self-balanced warp load) is invisible in every
+    output. It is kept because it is physical: it is what the springs hold on a warped road.
+    """
+    def g(name):
+        return xp.asarray(p[name] if isinstance(p, Mapping) else getattr(p, name))
+
+    a, b, tf, tr = g("a"), g("b"), g("track_front"), g("track_rear")
+    one = xp.ones_like(a)
+    J = xp.stack([
+        xp.stack([one, a, tf / 2]),
+        xp.stack([one, a, -tf / 2]),
+        xp.stack([one, -b, tr / 2]),
+        xp.stack([one, -b, -tr / 2]),
+    ])
+    per_corner = lambda front, rear: xp.stack([g(front), g(front), g(rear), g(rear)])  # noqa: E731
+    k_s, c_s = per_corner("k_s_front", "k_s_rear"), per_corner("c_s_front", "c_s_rear")
+    k_u, m_u = per_corner("k_u_front", "k_u_rear"), per_corner("m_u_front", "m_u_rear")
+    arb_f, arb_r = g("k_roll_front") / tf**2, g("k_roll_rear") / tr**2
+    zero = xp.zeros_like(a)
+    K = xp.diag(k_s) + xp.stack([
+        xp.stack([arb_f, -arb_f, zero, zero]),
+        xp.stack([-arb_f, arb_f, zero, zero]),
+        xp.stack([zero, zero, arb_r, -arb_r]),
+        xp.stack([zero, zero, -arb_r, arb_r]),
+    ])
+    Cs = xp.diag(c_s)
+    mb_inv = 1.0 / xp.stack([g("m_s"), g("i_pitch"), g("i_roll")])
+    # f = -K s - Cs (J qdot - ydot);  qdd = Mb^-1 J^T f;  ydd = Mu^-1 (-f - Ku t)
+    f_rows = xp.concatenate([-K, -Cs @ J, xp.zeros((4, 4), dtype=J.dtype), Cs], axis=1)  # f = f_rows @ x
+    ku_rows = xp.concatenate([xp.zeros((4, 7), dtype=J.dtype), xp.diag(k_u), xp.zeros((4, 4), dtype=J.dtype)], axis=1)
+    qdd = mb_inv[:, None] * (J.T @ f_rows)
+    ydd = (-f_rows - ku_rows) / m_u[:, None]
+    z44 = xp.zeros((4, 4), dtype=J.dtype)
+    eye4 = xp.eye(4, dtype=J.dtype)
+    sdot = xp.concatenate([z44, J, z44, -eye4], axis=1)
+    tdot = xp.concatenate([z44, xp.zeros((4, 3), dtype=J.dtype), z44, eye4], axis=1)
+    A = xp.concatenate([sdot, qdd, tdot, ydd], axis=0)
+    B = xp.concatenate([xp.zeros((7, 4), dtype=J.dtype), -eye4, xp.zeros((4, 4), dtype=J.dtype)], axis=0)
+    C = xp.concatenate([J @ qdd, ydd], axis=0) / G
+    D = xp.zeros((8, 4), dtype=J.dtype)
+    return A, B, C, D
+
+
+def full_car_ss(params: Mapping[str, float] | None = None):
+    """``(A, B, C, D)`` of the continuous full car (numpy float64; :func:`full_car_matrices`),
+    the ``full_car`` preset's parameters overridden by ``params``."""
+    p = full_car_params() | ({} if params is None else {k: float(v) for k, v in dict(params).items()})
+    return tuple(np.asarray(m, float) for m in full_car_matrices(p, np))
 
 
 def continuous_ss(params: Mapping[str, float] | None = None):
@@ -89,9 +201,19 @@ def discretize(ss, fs: float, method: str = "tustin"):
 
 
 def simulate(dss, u) -> np.ndarray:
-    """Discrete model over ``u (n,)`` road velocity [m/s] → ``(n, 2)`` [sprung, unsprung] G."""
+    """Discrete model over ``u (n,)`` road velocity [m/s] → ``(n, 2)`` [sprung, unsprung] G;
+    a several-input model (the full car) takes ``u (n, n_inputs)`` → ``(n, n_outputs)``."""
     A, B, C, D = (np.asarray(m, float) for m in dss)
     u = np.asarray(u, float)
+    if B.shape[1] > 1:
+        if u.ndim != 2 or u.shape[1] != B.shape[1]:
+            raise ValueError(f"u must have shape (n_samples, {B.shape[1]}) (one column per input), got shape {u.shape}")
+        x = np.zeros(A.shape[0])
+        states = np.empty((u.shape[0], A.shape[0]))
+        for k in range(u.shape[0]):
+            states[k] = x
+            x = A @ x + B @ u[k]
+        return states @ C.T + u @ D.T
     b, d = B[:, 0], D[:, 0]
     x = np.zeros(A.shape[0])
     states = np.empty((u.shape[0], A.shape[0]))
