@@ -23,3 +23,29 @@ def test_console_script_entry_point():
 
 def test_no_command_is_usage_error(capsys):
     assert main([]) == 2
+
+
+def test_qcar_plant_full_car_lists_seven_modes_and_eight_outputs(tmp_path, capsys):
+    out = tmp_path / "fc.png"
+    assert main(["plant", "--preset", "full_car", "--bode", str(out)]) == 0
+    text = capsys.readouterr().out
+    modes = [line for line in text.splitlines() if line.strip().startswith("natural")]
+    assert len(modes) == 7
+    for label in ("body heave", "body pitch", "body roll", "front wheel hop (in phase)", "front wheel hop (anti-phase)",
+                  "rear wheel hop (in phase)", "rear wheel hop (anti-phase)"):
+        assert sum(label in m for m in modes) == 1, label
+    assert "1.276 Hz" in modes[0]  # body heave of the preset
+    for name in ("sprung_fl", "sprung_rr", "unsprung_fl", "unsprung_rr"):
+        assert any(line.strip().startswith(name) for line in text.splitlines())
+    assert "k_s_front    =   22000.0000 N/m" in text and "i_pitch      =    1800.0000 kg m^2" in text
+    with Image.open(out) as im:
+        assert im.size[0] > 500
+
+
+def test_qcar_plant_bad_preset_is_usage_error(capsys):
+    try:
+        rc = main(["plant", "--preset", "eight_post"])
+    except SystemExit as e:
+        rc = e.code
+    assert rc == 2
+    assert "full_car" in capsys.readouterr().err

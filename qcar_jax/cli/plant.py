@@ -7,14 +7,27 @@ from __future__ import annotations
 
 import argparse
 
-PRESETS = ("thesis",)
+PRESETS = ("thesis", "full_car")
+UNITS = {"m": "kg", "i": "kg m^2", "k": "N/m", "c": "N s/m", "a": "m", "b": "m", "t": "m"}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default="thesis", choices=PRESETS, help="parameter preset (default: thesis)")
     p.add_argument("--fs", type=float, default=1000.0, help="sample rate for the discrete model [Hz] (default 1000)")
     p.add_argument("--method", default="tustin", choices=("tustin", "zoh"), help="discretisation (default tustin, §5.1.3)")
-    p.add_argument("--bode", metavar="FILE.png", help="save a Bode plot of both paths")
+    p.add_argument("--bode", metavar="FILE.png", help="save a Bode plot of both paths (full_car: each output's own corner)")
+
+
+def preset_params(name: str):
+    """The parameters of a preset: ``thesis`` (the quarter car) or ``full_car`` (the 7-DOF car)."""
+    from qcar_jax import plant
+
+    return plant.FullCarParams.full_car() if name == "full_car" else plant.QuarterCarParams.thesis()
+
+
+def unit_of(name: str) -> str:
+    """The SI unit of a model parameter, from its name (``k_roll_*``: N m/rad)."""
+    return "N m/rad" if name.startswith("k_roll") else UNITS[name[0]]
 
 
 def bode_figure(params, fs: float, method: str):
@@ -30,10 +43,15 @@ def bode_figure(params, fs: float, method: str):
     c = plant.continuous_ss(params)
     d = plant.discretize(c, fs, method)
     f = np.geomspace(0.5, fs / 2 * 0.98, 800)
-    hc = np.asarray(plant.frequency_response(c, f))
-    hd = np.asarray(plant.frequency_response(d, f))
+    hc = np.asarray(plant.frequency_response_matrix(c, f))
+    hd = np.asarray(plant.frequency_response_matrix(d, f))
+    names = plant.output_names(params)
+    own_input = [j % hc.shape[2] for j in range(len(names))]  # full car: output i's own corner
+    hc = hc[:, np.arange(len(names)), own_input]
+    hd = hd[:, np.arange(len(names)), own_input]
     fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(8, 6))
-    for j, (name, col) in enumerate((("sprung", "C0"), ("unsprung", "C1"))):
+    for j, name in enumerate(names):
+        col = f"C{j}"
         ax1.semilogx(f, 20 * np.log10(np.abs(hc[:, j])), col, label=f"{name} (continuous)")
         ax1.semilogx(f, 20 * np.log10(np.abs(hd[:, j])), col + "--", label=f"{name} ({method} {fs:g} Hz)")
         ax2.semilogx(f, np.degrees(np.unwrap(np.angle(hc[:, j]))), col)
@@ -44,18 +62,20 @@ def bode_figure(params, fs: float, method: str):
     ax2.set_ylabel("phase [deg]")
     ax2.set_xlabel("frequency [Hz]")
     ax2.grid(True, which="both", alpha=0.3)
-    fig.suptitle("Quarter car: road velocity → acceleration (cf. thesis Fig 5-2)")
+    if len(names) == 2:
+        fig.suptitle("Quarter car: road velocity → acceleration (cf. thesis Fig 5-2)")
+    else:
+        fig.suptitle("Full car: each corner's pan velocity → its mount / wheel acceleration")
     fig.tight_layout()
     return fig
 
 
 def run(args) -> int:
-    import os
-
     from qcar_jax import plant
-    from qcar_jax.common.io import atomic_path
 
-    params = plant.QuarterCarParams.thesis()
+    params = preset_params(args.preset)
+    if isinstance(params, plant.FullCarParams):
+        return print_full_car(params, args)
     c = plant.continuous_ss(params)
     d = plant.discretize(c, args.fs, args.method)
     print(f"Quarter-car model, preset {args.preset!r} (SI):")
@@ -69,10 +89,41 @@ def run(args) -> int:
     print("Resonance peaks of |H| (thesis Fig 5-2: 5.3 / 26 Hz; rig FIR model Fig 6-17: 5.2 / 29 Hz):")
     print(f"  sprung   {rc['sprung']:7.3f} Hz continuous, {rd['sprung']:7.3f} Hz {args.method} @ {args.fs:g} Hz")
     print(f"  unsprung {rc['unsprung']:7.3f} Hz continuous, {rd['unsprung']:7.3f} Hz {args.method} @ {args.fs:g} Hz")
-    if args.bode:
-        fig = bode_figure(params, args.fs, args.method)
-        os.makedirs(os.path.dirname(os.path.abspath(args.bode)), exist_ok=True)
-        with atomic_path(args.bode) as tmp:
-            fig.savefig(tmp, dpi=120, format="png")
-        print(f"Bode plot written to {args.bode}")
+    write_bode(params, args)
     return 0
+
+
+def print_full_car(params, args) -> int:
+    """``qcar plant --preset full_car``: parameters, the 7 modes (named), resonances per output."""
+    from qcar_jax import plant
+
+    c = plant.continuous_ss(params)
+    d = plant.discretize(c, args.fs, args.method)
+    print(f"Full-car model (7 DOF, corners FL FR RL RR; 4 pan velocities in, 8 accelerations out), preset {args.preset!r} (SI):")
+    for k, v in params.as_dict().items():
+        print(f"  {k:12s} = {v:12.4f} {unit_of(k)}")
+    print("Modes (continuous eigenvalues):")
+    for m in plant.full_car_modes(params):
+        print(f"  natural {m['natural_hz']:7.3f} Hz   damped {m['damped_hz']:7.3f} Hz   zeta {m['zeta']:.3f}   "
+              f"{m['label']} ({100 * m['share']:.0f} % of its kinetic energy)")
+    rc, rd = plant.resonances(c), plant.resonances(d)
+    print("Resonance peaks of |H| per output (RMS over the 4 inputs):")
+    for name in plant.output_names(params):
+        print(f"  {name:12s} {rc[name]:7.3f} Hz continuous, {rd[name]:7.3f} Hz {args.method} @ {args.fs:g} Hz")
+    write_bode(params, args)
+    return 0
+
+
+def write_bode(params, args) -> None:
+    """Save the Bode plot to ``args.bode`` (atomically), when asked."""
+    import os
+
+    from qcar_jax.common.io import atomic_path
+
+    if not args.bode:
+        return
+    fig = bode_figure(params, args.fs, args.method)
+    os.makedirs(os.path.dirname(os.path.abspath(args.bode)), exist_ok=True)
+    with atomic_path(args.bode) as tmp:
+        fig.savefig(tmp, dpi=120, format="png")
+    print(f"Bode plot written to {args.bode}")
