@@ -16,13 +16,13 @@ import numpy as np
 import scipy.signal
 
 from qcar_jax import plant
-from qcar_jax.common import plant_numpy
+from qcar_jax.common import plant_numpy, road
 from qcar_jax.spec.plant import PARAMETERS, PlantSpec
-from qcar_jax.spec.signals import DesiredSpec, ExcitationSpec, RecordedDesired, RecordedExcitation
+from qcar_jax.spec.signals import DesiredSpec, ExcitationSpec, Iso8608Road, RecordedDesired, RecordedExcitation
 from qcar_jax.sweep import recorded
 
 __all__ = ["desired_response", "discrete_matrices", "excitation", "plant_params", "reference", "rig_matrices",
-           "shaped_noise", "simulate"]
+           "road_response", "road_velocity", "shaped_noise", "simulate"]
 
 STREAM_EXCITATION = 0
 STREAM_DESIRED = 1
@@ -100,6 +100,32 @@ def desired_response(des: DesiredSpec, plant_spec: PlantSpec, seed: int, n: int,
         return recorded.load_desired(des.file, cols, "control.desired.file")[:n] * des.scale
     road = shaped_noise(seed, STREAM_DESIRED, n, des.road.filter_dicts(), des.road.rms, fs)
     return simulate(discrete_matrices(plant_params(plant_spec), fs, des.plant_method), road)
+
+
+def road_velocity(spec: Iso8608Road, fs: float, params: plant.QuarterCarParams | plant.FullCarParams | None = None) -> np.ndarray:
+    """The ISO 8608 road as pan velocity [m/s] (:mod:`qcar_jax.common.road`): ``(n,)``, one
+    track, for the quarter car (``params`` None or :class:`~qcar_jax.plant.QuarterCarParams`);
+    ``(n, 4)`` wheels FL, FR, RL, RR for a :class:`~qcar_jax.plant.FullCarParams` (the rear
+    delayed by its wheelbase / speed)."""
+    n = spec.n_samples(fs)
+    if isinstance(params, plant.FullCarParams):
+        return road.wheel_velocities(spec.roughness, spec.speed_m_s, n, fs, params.wheelbase, spec.seed,
+                                     spec.left_right_coherence)
+    return road.track_velocity(spec.roughness, spec.speed_m_s, n, fs, spec.seed)
+
+
+def road_response(spec: Iso8608Road, params: plant.QuarterCarParams | plant.FullCarParams, fs: float,
+                  method: str = "zoh") -> np.ndarray:
+    """The plant's response ``(n, n_outputs)`` [G] to the road (:func:`road_velocity`): the
+    continuous model discretised with ``method`` (zoh: as the desired responses today), no
+    input delay, zero initial state, float64. The full car's is run as its state recursion
+    (:func:`qcar_jax.common.plant_numpy.simulate`): its warp mode (a pole at z = 1 the outputs
+    do not see) rules out a transfer-function filter."""
+    u = road_velocity(spec, fs, params)
+    if isinstance(params, plant.FullCarParams):
+        mats = plant_numpy.discretize(plant_numpy.full_car_ss(params.as_dict()), fs, method)
+        return plant_numpy.simulate(mats, u)
+    return simulate(discrete_matrices(params, fs, method), u)
 
 
 def reference(desired: np.ndarray, ref) -> np.ndarray:
