@@ -280,3 +280,44 @@ def test_quarter_car_is_unchanged():
     np.testing.assert_array_equal(np.asarray(dd.B)[:, 0], [0, 0, 0, 0, 0, 1])
     assert plant.impulse_response(d, 5).shape == (5, 2)
     assert list(plant.resonances(d)) == ["sprung", "unsprung"]
+
+
+def test_params_are_a_pytree_vmap_jit_and_grad(car):
+    """As the quarter car: a batch of parameters vmaps, the model jits, gradients flow (checked
+    against a central difference)."""
+    import jax
+
+    f = jnp.asarray([1.3, 10.9])
+
+    def gain(k_s_front):
+        p = car.replace(k_s_front=k_s_front)
+        h = plant.frequency_response_matrix(plant.discretize(plant.continuous_ss(p), 1000.0, "zoh"), f)
+        return jnp.sum(jnp.abs(h) ** 2)
+
+    g = jax.jit(jax.grad(gain))(22000.0)
+    gain_jit = jax.jit(gain)
+    fd = (gain_jit(22000.0 + 1.0) - gain_jit(22000.0 - 1.0)) / 2.0
+    assert float(g) == pytest.approx(float(fd), rel=1e-6)
+    batch = jax.tree_util.tree_map(lambda v: jnp.full((3,), v), car)
+    batch = dataclasses.replace(batch, k_roll_front=jnp.array([0.0, 1e4, 3e4]))
+    A = jax.vmap(lambda p: plant.continuous_ss(p).A)(batch)
+    assert A.shape == (3, 15, 15)
+    np.testing.assert_allclose(np.asarray(A[1]), np.asarray(plant.continuous_ss(car.replace(k_roll_front=1e4)).A), rtol=1e-14)
+
+
+def test_float32_run_on_a_road_does_not_drift(car):
+    """The warp state integrates the road's warp (a random walk), yet the outputs never see it:
+    a 100 s float32 run on a class-D road agrees with float64 to 1e-4 of the RMS, as well at the
+    end as at the start (measured over 600 s on class C: 2e-5 at both ends)."""
+    from qcar_jax.common import road
+
+    d = plant.discretize(plant.continuous_ss(car), 1000.0, "tustin")
+    u = road.wheel_velocities(1024e-6, 20.0, 100_000, 1000.0, car.wheelbase, seed=0, coherence=0.0)
+    y64 = np.asarray(plant.simulate(d, jnp.asarray(u)))
+    d32 = plant.StateSpace(*(jnp.asarray(m, jnp.float32) for m in d.matrices), d.dt)
+    y32 = np.asarray(plant.simulate(d32, jnp.asarray(u, jnp.float32)))
+    assert y32.dtype == np.float32
+    scale = y64.std(axis=0)
+    for part in (slice(0, 10_000), slice(-10_000, None)):
+        err = np.sqrt(np.mean((y32[part] - y64[part]) ** 2, axis=0)) / scale
+        assert err.max() < 1e-4
