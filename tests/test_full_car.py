@@ -291,7 +291,7 @@ def test_params_are_a_pytree_vmap_jit_and_grad(car):
 
     def gain(k_s_front):
         p = car.replace(k_s_front=k_s_front)
-        h = plant.frequency_response_matrix(plant.discretize(plant.continuous_ss(p), 1000.0, "zoh"), f)
+        h = plant.frequency_response_matrix(plant.continuous_ss(p), f)
         return jnp.sum(jnp.abs(h) ** 2)
 
     g = jax.jit(jax.grad(gain))(22000.0)
