@@ -208,7 +208,7 @@ class FullCarParams:
             check(f.name, getattr(self, f.name))
 
     @classmethod
-    def full_car(cls) -> "FullCarParams":
+    def full_car(cls) -> FullCarParams:
         """The ``full_car`` preset, a generic mid-size sedan (issue #19): body 1200 kg, pitch
         inertia 1800 kg m², roll inertia 450 kg m², CG 1.2 m behind the front axle and 1.5 m
         ahead of the rear, track 1.55 m front and rear, unsprung 45 kg front / 40 kg rear per
@@ -221,7 +221,7 @@ class FullCarParams:
         """``a + b`` [m]: the rear wheels see the front track delayed by wheelbase / speed."""
         return self.a + self.b
 
-    def replace(self, **changes) -> "FullCarParams":
+    def replace(self, **changes) -> FullCarParams:
         return dataclasses.replace(self, **changes)
 
     def as_dict(self) -> dict[str, float]:

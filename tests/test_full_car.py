@@ -17,7 +17,7 @@ import scipy.signal
 
 from qcar_jax import plant
 from qcar_jax.common import plant_numpy
-from qcar_jax.plant import G, FullCarParams, QuarterCarParams
+from qcar_jax.plant import FullCarParams, G, QuarterCarParams
 
 FREQS = np.geomspace(0.05, 300.0, 400)
 
@@ -141,8 +141,8 @@ def test_front_axle_inputs_reduce_to_front_quarter_cars():
     different), driven axle by axle (both wheels of an axle alike, the other axle at rest or
     moving differently): each corner is the quarter car of its own mass, spring, damper,
     wheel and tyre, to 1e-9."""
-    kw = dict(m_u_front=45.0, m_u_rear=40.0, k_s_front=22000.0, k_s_rear=20000.0, c_s_front=1800.0,
-              c_s_rear=1600.0, k_u_front=200000.0, k_u_rear=190000.0)
+    kw = {"m_u_front": 45.0, "m_u_rear": 40.0, "k_s_front": 22000.0, "k_s_rear": 20000.0, "c_s_front": 1800.0,
+          "c_s_rear": 1600.0, "k_u_front": 200000.0, "k_u_rear": 190000.0}
     p = point_mass_car(330.0, 270.0, a=1.2, **kw)
     h = frf(p)
     q_front = np.asarray(plant.frequency_response(plant.continuous_ss(QuarterCarParams(

@@ -127,7 +127,7 @@ def full_car_matrices(p, xp=np):
         xp.stack([one, -b, tr / 2]),
         xp.stack([one, -b, -tr / 2]),
     ])
-    per_corner = lambda front, rear: xp.stack([g(front), g(front), g(rear), g(rear)])  # noqa: E731
+    per_corner = lambda front, rear: xp.stack([g(front), g(front), g(rear), g(rear)])
     k_s, c_s = per_corner("k_s_front", "k_s_rear"), per_corner("c_s_front", "c_s_rear")
     k_u, m_u = per_corner("k_u_front", "k_u_rear"), per_corner("m_u_front", "m_u_rear")
     arb_f, arb_r = g("k_roll_front") / tf**2, g("k_roll_rear") / tr**2

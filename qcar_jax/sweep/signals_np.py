@@ -18,7 +18,13 @@ import scipy.signal
 from qcar_jax import plant
 from qcar_jax.common import plant_numpy, road
 from qcar_jax.spec.plant import PARAMETERS, PlantSpec
-from qcar_jax.spec.signals import DesiredSpec, ExcitationSpec, Iso8608Road, RecordedDesired, RecordedExcitation
+from qcar_jax.spec.signals import (
+    DesiredSpec,
+    ExcitationSpec,
+    Iso8608Road,
+    RecordedDesired,
+    RecordedExcitation,
+)
 from qcar_jax.sweep import recorded
 
 __all__ = ["desired_response", "discrete_matrices", "excitation", "plant_params", "reference", "rig_matrices",
