@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "rig-log": ("qcar_jax.cli.rig_log", "summarize a rig log: RMS errors, dB reductions, timing, faults; plot"),
     "compare": ("qcar_jax.studies.compare", "FxLMS vs the industry batch method (TWR/RPC FRF-inverse iteration): error vs rig time"),
     "fit-plant": ("qcar_jax.cli.fit_plant", "fit m_s, m_u, k_s, k_u, c_s to recorded input/acceleration data"),
+    "fit-rig": ("qcar_jax.cli.fit_rig", "fit a digital twin of the rig (quarter car + rig effects) to qcar rig logs; write twin.yaml, fit.md"),
 }
 
 
