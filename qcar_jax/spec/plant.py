@@ -1,17 +1,31 @@
 """The simulated rig's plant settings (no JAX): a sweep's (and ``qcar tune``'s) ``plant:`` section.
 
-:class:`PlantSpec` is the frozen value; :func:`qcar_jax.sweep.signals_np.plant_params` /
-``rig_matrices`` turn it into the quarter-car parameters and the rig's discrete model (the one
-place that does). Its defaults are the ``plant:`` section's (:data:`qcar_jax.sweep.config.PLANT`
-reads them from here).
+:class:`PlantSpec` is the frozen value; :data:`PLANT` the section's validator (the sweep's
+``plant:``, ``qcar rig --plant FILE``, and the ``plant`` of a twin file all go through it);
+:func:`qcar_jax.sweep.signals_np.plant_params` / ``rig_matrices`` turn it into the quarter-car
+parameters and the rig's discrete model (the one place that does).
+
+``plant: {twin: twin.yaml}`` takes the whole plant from a digital twin written by ``qcar
+fit-rig`` (schema ``qcar-twin/1``; its ``plant`` mapping is validated by :data:`PLANT` as if
+written in place); the path is resolved like the sweep's other files (relative to the sweep
+file's folder), and ``twin`` is then the only key of the section.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import os
+import re
 from collections.abc import Mapping
 
-__all__ = ["PARAMETERS", "PlantSpec"]
+from qcar_jax.common.io import did_you_mean, short_repr
+from qcar_jax.spec.limits import MAX_TAPS
+from qcar_jax.spec.schema import Ctx, Custom, Number, Section, SpecError, Str, join_key
+
+__all__ = ["EFFECT_PRESETS", "PARAMETERS", "PLANT", "TWIN_SCHEMA", "PlantSpec", "load_twin_plant"]
+
+TWIN_SCHEMA = "qcar-twin/1"  # the file qcar fit-rig writes
+SweepError = SpecError
 
 PARAMETERS = ("m_s", "m_u", "k_s", "k_u", "c_s")  # the quarter car's physical parameters (SI)
 
@@ -31,6 +45,8 @@ class PlantSpec:
         sensors, then writes the command: the plant acts one sample late).
       effects: the rig-like plant's effects (every :class:`qcar_jax.sim.effects.RigEffects`
         field resolved, with its ``preset``), or None: the linear plant.
+      twin: the digital-twin file (``qcar fit-rig``) the other fields were read from (an
+        absolute path), or None.
     """
 
     preset: str | None = "thesis"
@@ -43,6 +59,7 @@ class PlantSpec:
     method: str = "tustin"
     input_delay_samples: int = 1
     effects: Mapping | None = None
+    twin: str | None = None
 
     @classmethod
     def from_mapping(cls, spec: Mapping) -> PlantSpec:
@@ -52,3 +69,122 @@ class PlantSpec:
     def overrides(self) -> dict[str, float]:
         """The physical parameters given (SI), ``zeta`` not resolved."""
         return {k: float(getattr(self, k)) for k in PARAMETERS if getattr(self, k) is not None}
+
+
+# --------------------------------------------------------------------------- the plant: section
+
+def _plant_check(out, raw, path, ctx):
+    if out.get("twin") is not None:
+        others = sorted(k for k in raw if k != "twin")
+        if others:
+            raise SweepError(join_key(path, others[0]), "give plant.twin alone: the twin file holds the whole plant "
+                             f"(got also {others})")
+        out.update(load_twin_plant(out["twin"], path))
+        return
+    out.pop("twin", None)  # no twin: the plant mapping is exactly the one written
+    if out["preset"] is None:
+        missing = [k for k in ("m_s", "m_u", "k_s", "k_u") if out[k] is None]
+        if out["c_s"] is None and out["zeta"] is None:
+            missing.append("c_s (or zeta)")
+        if missing:
+            raise SweepError(join_key(path, missing[0].split()[0]), f"missing: with preset: null give all of m_s, m_u, k_s, k_u and c_s or zeta (missing {missing})")
+    if out["c_s"] is not None and out["zeta"] is not None:
+        raise SweepError(join_key(path, "zeta"), "give c_s or zeta, not both")
+    if out.get("effects", 0) is None:
+        del out["effects"]  # no effects section: the plant mapping is exactly the linear one's
+
+
+EFFECT_PRESETS = {"ideal": "ideal", "rig-like": "rig_like", "rig_like": "rig_like"}
+
+
+def _effects(value, path, ctx):
+    """``plant.effects``: ``{preset: ideal | rig-like, <RigEffects field>: value, ...}`` (or a
+    preset name) -> every field resolved (``qcar_jax.common.effects_numpy.resolve_effects``)."""
+    if value is None:
+        return None
+    from qcar_jax.common import effects_numpy
+
+    if isinstance(value, str):
+        value = {"preset": value}
+    if not isinstance(value, Mapping):
+        raise SweepError(path, f"must be a preset name {list(EFFECT_PRESETS)} or a mapping {{preset, <field>: value}}, got {short_repr(value)}")
+    spec = dict(value)
+    preset = spec.get("preset", "ideal")
+    if preset not in EFFECT_PRESETS:
+        raise SweepError(join_key(path, "preset"), f"must be one of {list(EFFECT_PRESETS)}, got {short_repr(preset)}{did_you_mean(preset, EFFECT_PRESETS)}")
+    spec["preset"] = EFFECT_PRESETS[preset]
+    fields = effects_numpy.FIELDS
+    for k in spec:
+        if k != "preset" and k not in fields:
+            raise SweepError(join_key(path, k), f"unknown key{did_you_mean(k, fields)}; allowed: preset, {', '.join(fields)}")
+    for k, v in spec.items():  # YAML 1.1 reads 1e-3 as a string
+        if isinstance(v, str) and k in effects_numpy.VALUE_DEFAULTS:
+            try:
+                spec[k] = float(v)
+            except ValueError:
+                raise SweepError(join_key(path, k), f"must be a number, got the string {short_repr(v)}") from None
+    try:
+        out = effects_numpy.resolve_effects(spec)
+    except (ValueError, TypeError) as exc:
+        msg = str(exc)
+        m = re.match(r"effects\.([A-Za-z_]+)", msg)
+        where = join_key(path, m.group(1)) if m and m.group(1) in fields else path
+        raise SweepError(where, msg) from None
+    return {"preset": spec["preset"], **out}
+
+
+
+
+
+def _twin_path(value, path, ctx):
+    if value is None:
+        return None
+    if not isinstance(value, str) or not value:
+        raise SweepError(path, f"must be the path of a twin file (qcar fit-rig --out), got {short_repr(value)}")
+    return os.path.abspath(value if os.path.isabs(value) else os.path.join(ctx.base_dir, value))
+
+
+def load_twin_plant(file: str, path: str = "plant") -> dict:
+    """The validated ``plant`` mapping of a twin file (schema ``qcar-twin/1``), ``twin`` set to
+    the file. Errors name ``<path>.twin`` and the file."""
+    from qcar_jax.common.io import load_yaml_bounded, read_text_bounded
+
+    where = join_key(path, "twin")
+    if not os.path.isfile(file):
+        raise SweepError(where, f"no such twin file {file}")
+    try:
+        doc = load_yaml_bounded(read_text_bounded(file, what="twin file"), file)
+    except (ValueError, OSError) as exc:
+        raise SweepError(where, str(exc)) from None
+    if not isinstance(doc, Mapping) or doc.get("schema") != TWIN_SCHEMA:
+        got = doc.get("schema") if isinstance(doc, Mapping) else type(doc).__name__
+        raise SweepError(where, f"{file}: not a twin file (schema must be {TWIN_SCHEMA!r}, got {short_repr(got)}); write one with qcar fit-rig")
+    plant = doc.get("plant")
+    if not isinstance(plant, Mapping):
+        raise SweepError(where, f"{file}: plant: must be a mapping (the sweep's plant: schema)")
+    if "twin" in plant:
+        raise SweepError(where, f"{file}: plant.twin: a twin file cannot point at another twin")
+    try:
+        out = PLANT(plant, "plant", Ctx(base_dir=os.path.dirname(file)))
+    except SpecError as exc:
+        raise SweepError(where, f"{file}: {exc}") from None
+    out["twin"] = file
+    return out
+
+
+_PLANT = PlantSpec()  # (the defaults)
+PLANT = Section({
+    "preset": Str(_PLANT.preset, choices=("thesis",), nullable=True, sweepable=False),
+    "m_s": Number(None, gt=0, nullable=True, unit="kg"),
+    "m_u": Number(None, gt=0, nullable=True, unit="kg"),
+    "k_s": Number(None, gt=0, nullable=True, unit="N/m"),
+    "k_u": Number(None, gt=0, nullable=True, unit="N/m"),
+    "c_s": Number(None, ge=0, nullable=True, unit="N s/m"),
+    "zeta": Number(None, ge=0, nullable=True),
+    "method": Str(_PLANT.method, choices=("tustin", "zoh")),
+    # qcar rig reads the sensors, then writes the command: on the rig the plant acts one sample late
+    "input_delay_samples": Number(_PLANT.input_delay_samples, integer=True, ge=0, le=MAX_TAPS, unit="samples"),
+    "effects": Custom(_effects, None),  # rig effects (docs/rig_effects.md); absent = the linear plant
+    "twin": Custom(_twin_path, None, sweepable=False),  # a qcar fit-rig twin file: the whole plant from it
+}, check=_plant_check)
+

@@ -42,7 +42,7 @@ from qcar_jax.spec.limits import (  # (docs/sweeps.md "Limits"; re-exported)
     MAX_RUN_SAMPLES,
     MAX_TAPS,
 )
-from qcar_jax.spec.plant import PlantSpec
+from qcar_jax.spec.plant import EFFECT_PRESETS, PLANT, PlantSpec  # (the plant section's home; re-exported)
 from qcar_jax.spec.schema import (
     Bool,
     Ctx,
@@ -292,58 +292,6 @@ def _mu_schedule(value, path, ctx):
     return {name: out}
 
 
-def _plant_check(out, raw, path, ctx):
-    if out["preset"] is None:
-        missing = [k for k in ("m_s", "m_u", "k_s", "k_u") if out[k] is None]
-        if out["c_s"] is None and out["zeta"] is None:
-            missing.append("c_s (or zeta)")
-        if missing:
-            raise SweepError(join_key(path, missing[0].split()[0]), f"missing: with preset: null give all of m_s, m_u, k_s, k_u and c_s or zeta (missing {missing})")
-    if out["c_s"] is not None and out["zeta"] is not None:
-        raise SweepError(join_key(path, "zeta"), "give c_s or zeta, not both")
-    if out.get("effects", 0) is None:
-        del out["effects"]  # no effects section: the plant mapping is exactly the linear one's
-
-
-EFFECT_PRESETS = {"ideal": "ideal", "rig-like": "rig_like", "rig_like": "rig_like"}
-
-
-def _effects(value, path, ctx):
-    """``plant.effects``: ``{preset: ideal | rig-like, <RigEffects field>: value, ...}`` (or a
-    preset name) -> every field resolved (``qcar_jax.common.effects_numpy.resolve_effects``)."""
-    if value is None:
-        return None
-    from qcar_jax.common import effects_numpy
-
-    if isinstance(value, str):
-        value = {"preset": value}
-    if not isinstance(value, Mapping):
-        raise SweepError(path, f"must be a preset name {list(EFFECT_PRESETS)} or a mapping {{preset, <field>: value}}, got {short_repr(value)}")
-    spec = dict(value)
-    preset = spec.get("preset", "ideal")
-    if preset not in EFFECT_PRESETS:
-        raise SweepError(join_key(path, "preset"), f"must be one of {list(EFFECT_PRESETS)}, got {short_repr(preset)}{did_you_mean(preset, EFFECT_PRESETS)}")
-    spec["preset"] = EFFECT_PRESETS[preset]
-    fields = effects_numpy.FIELDS
-    for k in spec:
-        if k != "preset" and k not in fields:
-            raise SweepError(join_key(path, k), f"unknown key{did_you_mean(k, fields)}; allowed: preset, {', '.join(fields)}")
-    for k, v in spec.items():  # YAML 1.1 reads 1e-3 as a string
-        if isinstance(v, str) and k in effects_numpy.VALUE_DEFAULTS:
-            try:
-                spec[k] = float(v)
-            except ValueError:
-                raise SweepError(join_key(path, k), f"must be a number, got the string {short_repr(v)}") from None
-    try:
-        out = effects_numpy.resolve_effects(spec)
-    except (ValueError, TypeError) as exc:
-        msg = str(exc)
-        m = re.match(r"effects\.([A-Za-z_]+)", msg)
-        where = join_key(path, m.group(1)) if m and m.group(1) in fields else path
-        raise SweepError(where, msg) from None
-    return {"preset": spec["preset"], **out}
-
-
 def _control_check(out, raw, path, ctx):
     for key in ("mu_ratio_sprung", "mu_ratio_sprung_raw"):
         if isinstance(out["mu_normalized"], dict) and out[key] is not None:
@@ -352,21 +300,6 @@ def _control_check(out, raw, path, ctx):
     if out["mu_ratio_sprung"] is not None and out["mu_ratio_sprung_raw"] is not None:
         raise SweepError(join_key(path, "mu_ratio_sprung_raw"), "give mu_ratio_sprung (normalised) or mu_ratio_sprung_raw, not both")
 
-
-_PLANT = PlantSpec()  # (the defaults)
-PLANT = Section({
-    "preset": Str(_PLANT.preset, choices=("thesis",), nullable=True, sweepable=False),
-    "m_s": Number(None, gt=0, nullable=True, unit="kg"),
-    "m_u": Number(None, gt=0, nullable=True, unit="kg"),
-    "k_s": Number(None, gt=0, nullable=True, unit="N/m"),
-    "k_u": Number(None, gt=0, nullable=True, unit="N/m"),
-    "c_s": Number(None, ge=0, nullable=True, unit="N s/m"),
-    "zeta": Number(None, ge=0, nullable=True),
-    "method": Str(_PLANT.method, choices=("tustin", "zoh")),
-    # qcar rig reads the sensors, then writes the command: on the rig the plant acts one sample late
-    "input_delay_samples": Number(_PLANT.input_delay_samples, integer=True, ge=0, le=MAX_TAPS, unit="samples"),
-    "effects": Custom(_effects, None),  # rig effects (docs/rig_effects.md); absent = the linear plant
-}, check=_plant_check)
 
 ID = Section({
     "excitation": Custom(_signal("excitation"), {"filters": [{"order": 4, "cutoff_hz": 60.0, "btype": "low"}], "rms": 0.05}),
