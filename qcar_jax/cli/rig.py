@@ -56,7 +56,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fast", action="store_true", help="sim/udp: run as fast as possible instead of real time")
     p.add_argument("--seed", type=int, default=0, help="seed of the excitation and synthetic signals (default 0)")
     g = p.add_argument_group("sim backend")
-    g.add_argument("--plant", default="linear", help="simulated plant: linear (default, the thesis quarter car), ideal, rig_like")
+    g.add_argument("--plant", default="linear", metavar="NAME|FILE.yaml",
+                   help="simulated plant: linear (default, the thesis quarter car), ideal, rig_like, or a YAML file in the sweep's "
+                        "plant: schema (parameters, effects; a qcar fit-rig twin too); its input_delay_samples is the rig protocol's own")
     g.add_argument("--noise-g", type=float, default=0.0, help="rms sensor noise [G] (default 0)")
     g = p.add_argument_group("udp backend")
     g.add_argument("--host", default="127.0.0.1", help="target host (default 127.0.0.1)")
@@ -155,6 +157,8 @@ def make_plant(name: str, fs: float, noise_g: float, seed: int):
 
     if name == "linear":
         return LinearQuarterCar(fs=fs, noise_g=noise_g, seed=seed)
+    if name.endswith((".yaml", ".yml")) or os.path.isfile(name):
+        return plant_from_file(name, fs, noise_g, seed)
     if name in ("ideal", "rig_like"):
         from qcar_jax.common.effects_numpy import NumpyRigPlant
 
@@ -165,6 +169,24 @@ def make_plant(name: str, fs: float, noise_g: float, seed: int):
     from qcar_jax.common.io import did_you_mean
 
     raise ValueError(f"--plant: unknown plant {short_repr(name)}{did_you_mean(name, PLANTS)}; allowed: {', '.join(PLANTS)}")
+
+
+def plant_from_file(path: str, fs: float, noise_g: float, seed: int):
+    """``--plant FILE.yaml``: the plant file's quarter car and effects as the numpy rig plant.
+    The file's ``input_delay_samples`` (the sweep's model of the rig's read-then-write delay) is
+    not added: the runner's loop makes that delay itself. ``noise_g`` > 0 overrides the sensor
+    noise floor [G rms]."""
+    from qcar_jax.common.effects_numpy import NumpyRigPlant
+    from qcar_jax.spec.plant import load_plant_file
+
+    spec = load_plant_file(path)
+    if spec.effects is None:
+        effects = {"preset": "ideal", "method": spec.method}
+    else:
+        effects = {k: v for k, v in spec.effects.items() if k != "preset"}
+    if noise_g > 0:
+        effects.update(sensor_noise=True, noise_rms_g=float(noise_g))
+    return NumpyRigPlant(spec.physical_parameters(), effects, fs=fs, seed=seed)
 
 
 def _options(args):

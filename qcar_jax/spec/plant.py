@@ -22,7 +22,7 @@ from qcar_jax.common.io import did_you_mean, short_repr
 from qcar_jax.spec.limits import MAX_TAPS
 from qcar_jax.spec.schema import Ctx, Custom, Number, Section, SpecError, Str, join_key
 
-__all__ = ["EFFECT_PRESETS", "PARAMETERS", "PLANT", "TWIN_SCHEMA", "PlantSpec", "load_twin_plant"]
+__all__ = ["EFFECT_PRESETS", "PARAMETERS", "PLANT", "TWIN_SCHEMA", "PlantSpec", "load_plant_file", "load_twin_plant"]
 
 TWIN_SCHEMA = "qcar-twin/1"  # the file qcar fit-rig writes
 SweepError = SpecError
@@ -65,6 +65,17 @@ class PlantSpec:
     def from_mapping(cls, spec: Mapping) -> PlantSpec:
         """From a validated ``plant`` section (``effects`` absent: the linear plant)."""
         return cls(**{f.name: spec.get(f.name, f.default) for f in dataclasses.fields(cls)})
+
+    def physical_parameters(self) -> dict[str, float]:
+        """m_s, m_u, k_s, k_u, c_s [SI] (python floats): the preset's, overridden by those given
+        (``zeta`` → ``c_s = 2 ζ √(k_s m_s)``)."""
+        from qcar_jax.common.plant_numpy import thesis_params
+
+        vals = thesis_params() if self.preset == "thesis" else {}
+        vals = {k: float(v) for k, v in vals.items() if k in PARAMETERS} | self.overrides()
+        if self.zeta is not None:
+            vals["c_s"] = 2.0 * float(self.zeta) * (vals["k_s"] * vals["m_s"]) ** 0.5
+        return vals
 
     def overrides(self) -> dict[str, float]:
         """The physical parameters given (SI), ``zeta`` not resolved."""
@@ -142,6 +153,29 @@ def _twin_path(value, path, ctx):
     if not isinstance(value, str) or not value:
         raise SweepError(path, f"must be the path of a twin file (qcar fit-rig --out), got {short_repr(value)}")
     return os.path.abspath(value if os.path.isabs(value) else os.path.join(ctx.base_dir, value))
+
+
+def load_plant_file(file: str, label: str = "--plant") -> PlantSpec:
+    """A plant file: a YAML mapping in the sweep's ``plant:`` schema (at the top level or under
+    ``plant:``; a twin file from ``qcar fit-rig`` too). Errors name ``label`` and the file."""
+    from qcar_jax.common.io import load_yaml_bounded, read_text_bounded
+
+    if not os.path.isfile(file):
+        raise SpecError(label, f"no such plant file {file}")
+    try:
+        doc = load_yaml_bounded(read_text_bounded(file, what="plant file"), file)
+    except (ValueError, OSError) as exc:
+        raise SpecError(label, str(exc)) from None
+    if isinstance(doc, Mapping) and doc.get("schema") == TWIN_SCHEMA:
+        doc = {"twin": os.path.abspath(file)}
+    elif isinstance(doc, Mapping) and isinstance(doc.get("plant"), Mapping) and len(doc) == 1:
+        doc = doc["plant"]
+    if not isinstance(doc, Mapping):
+        raise SpecError(label, f"{file}: must hold a mapping in the sweep's plant: schema (m_s, ..., effects)")
+    try:
+        return PlantSpec.from_mapping(PLANT(doc, "plant", Ctx(base_dir=os.path.dirname(os.path.abspath(file)))))
+    except SpecError as exc:
+        raise SpecError(label, f"{file}: {exc}") from None
 
 
 def load_twin_plant(file: str, path: str = "plant") -> dict:

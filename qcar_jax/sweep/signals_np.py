@@ -31,12 +31,8 @@ STREAM_VALIDATION = 4  # the ID validation segment (2, 3: the rig-like plant's s
 
 def plant_params(spec: PlantSpec) -> plant.QuarterCarParams:
     """QuarterCarParams (python floats, SI) of the plant settings: the preset's, overridden by
-    the parameters given (``zeta`` → ``c_s = 2 ζ √(k_s m_s)``)."""
-    vals = plant.QuarterCarParams.thesis().as_dict() if spec.preset == "thesis" else {}
-    vals = {k: float(v) for k, v in vals.items() if k in PARAMETERS} | spec.overrides()
-    if spec.zeta is not None:
-        vals["c_s"] = 2.0 * float(spec.zeta) * (vals["k_s"] * vals["m_s"]) ** 0.5
-    return plant.QuarterCarParams(**vals)
+    the parameters given (``zeta`` → ``c_s = 2 ζ √(k_s m_s)``; :meth:`PlantSpec.physical_parameters`)."""
+    return plant.QuarterCarParams(**spec.physical_parameters())
 
 
 def rig_matrices(spec: PlantSpec, fs: float):
