@@ -101,6 +101,25 @@ EFFECT_RANGES = {
 }
 
 
+
+def bounds(name: str, fs: float, start: float) -> tuple[float, float]:
+    """The box a free parameter is kept in [its unit]: physically plausible, and where the RK4
+    integration and the sensor filters stay well defined (``lowpass_hz`` below fs/2)."""
+    if name in LINEAR_RATIOS:
+        return start / 10.0, start * 10.0
+    return {
+        "actuator_hz": (5.0, 0.4 * fs),
+        "actuator_zeta": (0.05, 5.0),
+        "actuator_velocity_limit": (0.01, 100.0),
+        "friction_n": (1e-3, 1e4),
+        "damper_asymmetry": (1e-4, 0.95),
+        "spring_cubic": (1e-2, 1e6),
+        "tire_preload_scale": (0.05, 20.0),
+        "highpass_hz": (1e-3, 0.1 * fs),
+        "lowpass_hz": (1.0, 0.45 * fs),
+    }[name]
+
+
 # --------------------------------------------------------------------------- data
 
 
@@ -160,6 +179,12 @@ class Layout:
     free: np.ndarray  # (n,) bool
     fix: tuple
     structure: dict  # every effect field (switches, options, constants)
+    log_lo: np.ndarray = None  # (n,) log of the lower / upper bounds
+    log_hi: np.ndarray = None
+
+    def clip(self, theta):
+        """``theta`` (..., n) log-parameters projected into the bounds."""
+        return np.clip(theta, self.log_lo, self.log_hi)
 
 
 def _structure(effects) -> dict:
@@ -172,7 +197,7 @@ def _structure(effects) -> dict:
     return eff
 
 
-def make_layout(structure: dict, ratios: Mapping, fix, free_effects=None) -> Layout:
+def make_layout(structure: dict, ratios: Mapping, fix, fs: float, free_effects=None) -> Layout:
     names = list(LINEAR_RATIOS)
     prior = [float(ratios[k]) for k in LINEAR_RATIOS]
     for k, switch in EFFECT_PARAMETERS.items():
@@ -182,7 +207,9 @@ def make_layout(structure: dict, ratios: Mapping, fix, free_effects=None) -> Lay
             names.append(k)
             prior.append(float(structure[k]))
     free = np.array([n in LINEAR_RATIOS or free_effects is None or n in free_effects for n in names])
-    return Layout(tuple(names), np.asarray(prior, float), free, fix, structure)
+    bx = np.log(np.asarray([bounds(n, fs, v) for n, v in zip(names, prior)]))
+    prior = np.clip(np.asarray(prior, float), np.exp(bx[:, 0]), np.exp(bx[:, 1]))
+    return Layout(tuple(names), prior, free, fix, structure, bx[:, 0], bx[:, 1])
 
 
 def linear_params(ratios: Mapping, fix) -> dict:
@@ -273,7 +300,7 @@ class _Windows:
         return float(rw @ rw), 2.0 * Jw.T @ rw, 2.0 * Jw.T @ Jw, r
 
 
-def _adam_explore(windows: _Windows, lanes: np.ndarray, delays, window_index: int, free, steps: int, lr: float):
+def _adam_explore(windows: _Windows, layout: Layout, lanes: np.ndarray, delays, window_index: int, free, steps: int, lr: float):
     """Multi-start exploration with optax Adam: every lane (start) on the same window, its
     gradient from the window Jacobian (``2 Jᵀ r``, forward mode). Returns the final lanes and
     their loss history ``(steps + 1, n_lanes)``."""
@@ -294,16 +321,18 @@ def _adam_explore(windows: _Windows, lanes: np.ndarray, delays, window_index: in
         g = 2.0 * np.einsum("msc,mscn->mn", rw * windows.w, J) / r.shape[1]
         g = np.where(np.isfinite(g), g, 0.0) * mask
         upd, state = opt.update(g, state, th)
-        th = np.asarray(optax.apply_updates(th, upd))
+        th = layout.clip(np.asarray(optax.apply_updates(th, upd)))
     return th, np.asarray(hist)
 
 
-def _levenberg_marquardt(windows: _Windows, theta, delay, idx, free, iterations: int, tol: float = 1e-7):
+def _levenberg_marquardt(windows: _Windows, layout: Layout, theta, delay, idx, free, iterations: int, tol: float = 1e-5):
     """Damped Gauss-Newton on the free log-parameters; returns theta and the loss history."""
     theta = np.asarray(theta, float).copy()
     fi = np.flatnonzero(free)
     loss, g, H, _ = windows.normal_equations(theta, delay, idx)
     hist, lam = [loss], 1e-3
+    if not math.isfinite(loss):
+        return theta, np.asarray(hist)
     for _ in range(iterations):
         Hf, gf = H[np.ix_(fi, fi)], g[fi]
         d = np.diag(Hf).copy()
@@ -318,6 +347,7 @@ def _levenberg_marquardt(windows: _Windows, theta, delay, idx, free, iterations:
             step = np.clip(step, -1.0, 1.0)  # at most a factor e per iteration
             cand = theta.copy()
             cand[fi] += step
+            cand = layout.clip(cand)
             l2, g2, H2, _ = windows.normal_equations(cand, delay, idx)
             if math.isfinite(l2) and l2 < loss:
                 theta, g, H = cand, g2, H2
@@ -462,12 +492,11 @@ def fit_rig(recs: Sequence[Recording], *, effects=None, fix=("total_mass", THESI
     structure = _structure(effects)
     dtype = np.float64 if jax.config.jax_enable_x64 else np.float32
 
-    # the linear quarter car first: the start of the four ratios
+    # the linear quarter car first (the start of the four ratios), behind the input lag that fits best
     longest = max(recs, key=lambda r: r.accel_g.shape[0])
-    lin = fit_plant_lib.fit_plant(longest.road_velocity_m_s, longest.accel_g, fs, fix=fix, max_iter=40)
-    ratios0 = fit_plant_lib.identifiable_ratios(lin.params)
-    layout = make_layout(structure, ratios0, fix)
-    say(f"linear start: {lin.rms_error_pct[0]:.2f} % / {lin.rms_error_pct[1]:.2f} % rms error (sprung / unsprung)")
+    ratios0, lin_err = _linear_start(longest, fix)
+    layout = make_layout(structure, ratios0, fix, fs)
+    say(f"linear start: {lin_err[0]:.2f} % / {lin_err[1]:.2f} % rms error (sprung / unsprung)")
 
     u_all, y_all, warm = segments(recs, segment_s, warmup_s, max_delay)
     n_seg = y_all.shape[0]
@@ -492,7 +521,7 @@ def fit_rig(recs: Sequence[Recording], *, effects=None, fix=("total_mass", THESI
             lanes.append(th)
             delays.append(d)
     say(f"exploring {len(lanes)} starts (delays 0..{max_delay} x {starts}) with {adam_steps} Adam steps")
-    th_lanes, hist = _adam_explore(windows, np.asarray(lanes), delays, int(pick[len(pick) // 2]), layout.free, adam_steps, lr)
+    th_lanes, hist = _adam_explore(windows, layout, np.asarray(lanes), delays, int(pick[len(pick) // 2]), layout.free, adam_steps, lr)
     final = np.where(np.isfinite(hist[-1]), hist[-1], np.inf)
     delays = np.asarray(delays)
     # every candidate delay: its best start, a few Levenberg-Marquardt steps on the descent windows
@@ -501,13 +530,13 @@ def fit_rig(recs: Sequence[Recording], *, effects=None, fix=("total_mass", THESI
     screened = []
     for d in range(max_delay + 1):
         j = int(np.flatnonzero(delays == d)[np.argmin(final[delays == d])])
-        th_d, h_d = _levenberg_marquardt(windows, th_lanes[j], d, pick, layout.free, screen_iterations)
+        th_d, h_d = _levenberg_marquardt(windows, layout, th_lanes[j], d, pick, layout.free, screen_iterations)
         screened.append((h_d[-1], d, th_d, np.concatenate([hist[:, j], h_d])))
         say(f"delay {d}: loss {h_d[-1]:.4g} after {h_d.size - 1} Levenberg-Marquardt iterations")
     delay_losses = {int(d): float(l) for l, d, _, _ in screened}
     finals = []
     for l, d, th_d, h_d in sorted(screened, key=lambda f: f[0])[:finalists]:
-        th_f, h_f = _levenberg_marquardt(windows, th_d, d, pick, layout.free, lm_iterations)
+        th_f, h_f = _levenberg_marquardt(windows, layout, th_d, d, pick, layout.free, lm_iterations)
         finals.append((h_f[-1], d, th_f, np.concatenate([h_d, h_f])))
         delay_losses[int(d)] = float(h_f[-1])
         say(f"delay {d}: loss {h_f[-1]:.4g} after {h_f.size - 1} more iterations")
@@ -533,7 +562,7 @@ def fit_rig(recs: Sequence[Recording], *, effects=None, fix=("total_mass", THESI
         say(f"fixed {layout.names[i]}: relative std {worst[0]:.3g}")
         theta = theta.copy()
         theta[i] = th_prior[i]
-        theta, h = _levenberg_marquardt(windows, theta, delay, pick, free, lm_iterations)
+        theta, h = _levenberg_marquardt(windows, layout, theta, delay, pick, free, screen_iterations)
         history.append(h)
     std_full = np.full(len(layout.names), np.nan)
     std_full[np.flatnonzero(free)] = np.sqrt(np.clip(np.diag(cov), 0, None))
@@ -591,6 +620,28 @@ def fit_rig(recs: Sequence[Recording], *, effects=None, fix=("total_mass", THESI
               "linear_start": ratios0, "loss": float(np.min(final))},
         traces=traces,
     )
+
+
+def _linear_start(rec: Recording, fix, lags=(0, 2, 4, 6, 8, 10)):
+    """The four ratios of the linear quarter car fitted (``qcar fit-plant``'s L-BFGS) to the data
+    with the drive delayed by each of ``lags`` samples (the rig's delay and the actuator's and
+    sensor filters' lag), the best kept; and its rms error [%] per channel. A fit that fails
+    everywhere falls back on the frequency-domain initial guess."""
+    best = None
+    u = rec.road_velocity_m_s
+    for lag in lags:
+        ul = np.concatenate([np.zeros(lag), u[: u.size - lag]])
+        try:
+            res = fit_plant_lib.fit_plant(ul, rec.accel_g, rec.fs, fix=fix, max_iter=30)
+        except ValueError:
+            continue
+        err = np.asarray(res.rms_error_pct, float)
+        if np.all(np.isfinite(err)) and (best is None or err.sum() < best[1].sum()):
+            best = (res.params, err)
+    if best is None:
+        f, H, coh = fit_plant_lib.h1_estimate(u, rec.accel_g, rec.fs)
+        return fit_plant_lib.identifiable_ratios(fit_plant_lib.initial_guess(f, H, coh, rec.fs, fix)), np.full(2, np.nan)
+    return fit_plant_lib.identifiable_ratios(best[0]), best[1]
 
 
 def _log_jacobian(ratios: Mapping, fix, h: float = 1e-6) -> np.ndarray:

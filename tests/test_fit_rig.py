@@ -1,0 +1,137 @@
+"""qcar fit-rig (issue 20): a digital twin of a rig whose effects the test draws at random.
+
+End to end: effect parameters drawn within the documented ranges (``fit_rig.EFFECT_RANGES``,
+not a preset) → ``qcar rig --backend sim --plant FILE.yaml`` writes an identification log →
+``qcar fit-rig`` → every parameter the fit calls identifiable is within 10 % of the truth, the
+delay is exact, and ``plant: {twin: twin.yaml}`` is a sweep plant with exactly those values.
+The log is short (CI time): the 60 s measurement is in the report of issue 20.
+"""
+
+import os
+
+import numpy as np
+import pytest
+import yaml
+
+from qcar_jax.cli import main
+from qcar_jax.common.plant_numpy import thesis_params
+from qcar_jax.spec import rig_settings as settings
+from qcar_jax.studies import fit_rig
+
+SEED = 20  # the unknown rig of this test (any seed: the draw is within the documented ranges)
+
+
+def _truth_ratios(p):
+    return {"k_s/m_s": p["k_s"] / p["m_s"], "c_s/m_s": p["c_s"] / p["m_s"], "m_u/m_s": p["m_u"] / p["m_s"],
+            "k_u/m_s": p["k_u"] / p["m_s"]}
+
+
+@pytest.fixture(scope="module")
+def fitted(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("fit_rig")
+    rng = np.random.default_rng(SEED)
+    truth = fit_rig.draw_effects(rng)
+    truth["delay_samples"] = min(truth["delay_samples"], 3)
+    # a plant file in the sweep's plant: schema: the thesis car, these effects
+    plant_file = tmp / "rig_plant.yaml"
+    plant_file.write_text(yaml.safe_dump({"plant": {"preset": "thesis", "effects": {"preset": "ideal", **truth}}}))
+    s = settings.example()
+    s["identification"].update(n_taps=32, duration_s=6.0, validation_s=2.0)
+    s["control"].update(n_taps=32, delay=10)
+    best = tmp / "best.yaml"
+    settings.dump(settings.validate(s), best)
+    log = tmp / "run"
+    rc = main(["rig", "--settings", str(best), "--backend", "sim", "--plant", str(plant_file), "--fast",
+               "--duration", "0.5", "--log", str(log), "--quiet", "--seed", "3"])
+    assert rc == 0
+    twin = tmp / "twin.yaml"
+    rc = main(["fit-rig", str(log), "--out", str(twin), "--max-delay", "3", "--starts", "1", "--adam-steps", "5",
+               "--segment-s", "2", "--warmup-s", "0.5", "--quiet"])
+    assert rc == 0
+    return truth, twin, yaml.safe_load(twin.read_text())
+
+
+def test_identifiable_parameters_within_10_percent(fitted):
+    truth, twin, doc = fitted
+    unc = doc["uncertainty"]
+    ratios = _truth_ratios(thesis_params())
+    checked = []
+    for name, v in unc.items():
+        if name in ratios:
+            want = ratios[name]
+        elif name in ("m_s", "m_u", "k_s", "k_u", "c_s"):
+            want = thesis_params()[name]  # total mass fixed at the thesis' 630 lb: the true one
+        elif name == "noise_rms_g":
+            assert v["value"] == pytest.approx([truth["noise_rms_g"]] * 2, rel=0.10), name
+            checked.append(name)
+            continue
+        elif name == "delay_samples":
+            assert v["value"] == truth["delay_samples"]
+            checked.append(name)
+            continue
+        else:
+            want = truth[name]
+        assert v["value"] == pytest.approx(want, rel=0.10), (name, v, want)
+        checked.append(name)
+    # what a short identification log must determine (the rest may be stated as not identifiable)
+    for name in ("k_s/m_s", "c_s/m_s", "m_u/m_s", "k_u/m_s", "friction_n", "damper_asymmetry", "actuator_hz",
+                 "delay_samples", "noise_rms_g"):
+        assert name in checked, (name, doc["fixed"])
+    for name, why in doc["fixed"].items():  # stated, with the reason
+        assert name not in unc and why
+    # lift-off never happens at this excitation: the fit must say so, not invent a value
+    assert "tire_preload_scale" in doc["fixed"] and "not identifiable" in doc["fixed"]["tire_preload_scale"]
+    # the residual is the sensor noise, not a model error: a few % of the signal
+    assert doc["residual"]["sprung"]["pct"] < 10 and doc["residual"]["unsprung"]["pct"] < 5
+    assert (twin.parent / "fit.md").is_file() and (twin.parent / "fit.png").stat().st_size > 10_000
+
+
+def test_twin_is_a_sweep_plant(fitted, tmp_path):
+    from qcar_jax.spec.plant import PlantSpec
+    from qcar_jax.sweep.config import load_sweep
+    from qcar_jax.sweep import signals_np
+
+    truth, twin, doc = fitted
+    sweep = tmp_path / "s.yaml"
+    rel = os.path.relpath(twin, tmp_path)  # resolved from the sweep file's folder
+    sweep.write_text(yaml.safe_dump({"name": "t", "stage": "id", "plant": {"twin": rel}}))
+    sw = load_sweep(str(sweep))
+    p = PlantSpec.from_mapping(sw.config["plant"])
+    assert p.twin == str(twin)
+    assert signals_np.plant_params(p).as_dict() == pytest.approx({k: doc["plant"][k] for k in ("m_s", "m_u", "k_s", "k_u", "c_s")}, rel=1e-12)
+    assert p.effects["friction_n"] == pytest.approx(doc["plant"]["effects"]["friction_n"], rel=1e-12)
+    assert p.effects["delay_samples"] == truth["delay_samples"] and p.input_delay_samples == 1
+    # the twin alone: a key beside it is an error naming it
+    sweep.write_text(yaml.safe_dump({"name": "t", "stage": "id", "plant": {"twin": rel, "k_s": 1.0}}))
+    with pytest.raises(ValueError, match=r"plant\.k_s: give plant\.twin alone"):
+        load_sweep(str(sweep))
+
+
+def test_bad_twin_and_bad_input_are_one_line_errors(tmp_path, capsys):
+    from qcar_jax.sweep.config import load_sweep
+
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("schema: qcar-twin/1\nplant: {preset: null, m_s: 1.0}\n")
+    sweep = tmp_path / "s.yaml"
+    sweep.write_text(yaml.safe_dump({"name": "t", "stage": "id", "plant": {"twin": "bad.yaml"}}))
+    with pytest.raises(ValueError, match=r"plant\.twin: .*bad\.yaml: plant\.m_u: missing"):
+        load_sweep(str(sweep))
+    sweep.write_text(yaml.safe_dump({"name": "t", "stage": "id", "plant": {"twin": "nope.yaml"}}))
+    with pytest.raises(ValueError, match=r"plant\.twin: no such twin file"):
+        load_sweep(str(sweep))
+    assert main(["fit-rig", str(tmp_path / "missing"), "--out", str(tmp_path / "t.yaml")]) == 2
+    err = capsys.readouterr().err
+    assert "LOG_DIR" in err and "missing" in err and len(err.strip().splitlines()) == 1
+    assert main(["fit-rig", str(tmp_path), "--out", str(tmp_path / "t.yaml"), "--max-delay", "-1"]) == 2
+    assert "--max-delay" in capsys.readouterr().err
+    assert not (tmp_path / "t.yaml").exists()
+
+
+def test_draw_effects_stays_in_the_documented_ranges():
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        e = fit_rig.draw_effects(rng)
+        for k, (lo, hi) in fit_rig.EFFECT_RANGES.items():
+            assert lo <= e[k] <= hi, k
+    # a draw is not a preset
+    assert e["friction_n"] != fit_rig.resolve_effects("rig_like")["friction_n"]
