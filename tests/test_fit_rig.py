@@ -101,9 +101,16 @@ def test_twin_is_a_sweep_plant(fitted, tmp_path):
     assert signals_np.plant_params(p).as_dict() == pytest.approx({k: doc["plant"][k] for k in ("m_s", "m_u", "k_s", "k_u", "c_s")}, rel=1e-12)
     assert p.effects["friction_n"] == pytest.approx(doc["plant"]["effects"]["friction_n"], rel=1e-12)
     assert p.effects["delay_samples"] == truth["delay_samples"] and p.input_delay_samples == 1
-    # the twin alone: a key beside it is an error naming it
-    sweep.write_text(yaml.safe_dump({"name": "t", "stage": "id", "plant": {"twin": rel, "k_s": 1.0}}))
-    with pytest.raises(ValueError, match=r"plant\.k_s: give plant\.twin alone"):
+    # keys beside the twin override it; effects fields merge onto the twin's effects
+    sweep.write_text(yaml.safe_dump({"name": "t", "stage": "id", "plant": {"twin": rel, "k_s": 1.5e5, "effects": {"friction_n": 3.0}},
+                                     "parameters": {"plant.effects.damper_asymmetry": {"values": [0.1, 0.2]}}}))
+    sw = load_sweep(str(sweep))
+    rows = [PlantSpec.from_mapping(sw.settings(i)["plant"]) for i in range(2)]
+    for q, asym in zip(rows, (0.1, 0.2)):
+        assert q.k_s == 1.5e5 and q.m_s == doc["plant"]["m_s"] and q.effects["friction_n"] == 3.0
+        assert q.effects["damper_asymmetry"] == asym and q.effects["actuator_hz"] == doc["plant"]["effects"]["actuator_hz"]
+    sweep.write_text(yaml.safe_dump({"name": "t", "stage": "id", "plant": {"twin": rel, "zeta": 0.3, "c_s": 10.0}}))
+    with pytest.raises(ValueError, match=r"plant\.zeta: give c_s or zeta"):
         load_sweep(str(sweep))
 
 

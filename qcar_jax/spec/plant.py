@@ -5,10 +5,11 @@
 :func:`qcar_jax.sweep.signals_np.plant_params` / ``rig_matrices`` turn it into the quarter-car
 parameters and the rig's discrete model (the one place that does).
 
-``plant: {twin: twin.yaml}`` takes the whole plant from a digital twin written by ``qcar
-fit-rig`` (schema ``qcar-twin/1``; its ``plant`` mapping is validated by :data:`PLANT` as if
-written in place); the path is resolved like the sweep's other files (relative to the sweep
-file's folder), and ``twin`` is then the only key of the section.
+``plant: {twin: twin.yaml}`` takes the plant from a digital twin written by ``qcar fit-rig``
+(schema ``qcar-twin/1``; its ``plant`` mapping is validated by :data:`PLANT` as if written in
+place); the path is resolved like the sweep's other files (relative to the sweep file's
+folder). Keys given beside ``twin`` override the twin's (``effects`` fields are merged onto
+the twin's effects), so a grid axis such as ``plant.effects.friction_n`` works on a twin.
 """
 
 from __future__ import annotations
@@ -86,11 +87,7 @@ class PlantSpec:
 
 def _plant_check(out, raw, path, ctx):
     if out.get("twin") is not None:
-        others = sorted(k for k in raw if k != "twin")
-        if others:
-            raise SweepError(join_key(path, others[0]), "give plant.twin alone: the twin file holds the whole plant "
-                             f"(got also {others})")
-        out.update(load_twin_plant(out["twin"], path))
+        _twin_with_overrides(out, raw, path, ctx)
         return
     out.pop("twin", None)  # no twin: the plant mapping is exactly the one written
     if out["preset"] is None:
@@ -153,6 +150,32 @@ def _twin_path(value, path, ctx):
     if not isinstance(value, str) or not value:
         raise SweepError(path, f"must be the path of a twin file (qcar fit-rig --out), got {short_repr(value)}")
     return os.path.abspath(value if os.path.isabs(value) else os.path.join(ctx.base_dir, value))
+
+
+def _twin_with_overrides(out, raw, path, ctx) -> None:
+    """``plant: {twin: FILE, <key>: value, ...}``: the twin's plant, with the keys given beside
+    ``twin`` overriding it (``effects`` fields merged onto the twin's effects). A grid axis over
+    ``plant.effects.<field>`` on a twin is such an override."""
+    twin = load_twin_plant(out["twin"], path)
+    given = {k: out[k] for k in raw if k != "twin"}
+    if "effects" in raw and raw["effects"] is not None and twin.get("effects") is not None:
+        extra = raw["effects"]
+        extra = {"preset": extra} if isinstance(extra, str) else dict(extra)
+        base = dict(twin["effects"])
+        if "preset" in extra and extra["preset"] != base.get("preset"):
+            base = {}  # a preset named beside the twin starts the effects afresh
+        given["effects"] = _effects({**base, **extra}, join_key(path, "effects"), ctx)
+    if "zeta" in given and "c_s" not in given:
+        given["c_s"] = None
+    if "c_s" in given and "zeta" not in given:
+        given["zeta"] = None
+    merged = {**twin, **given}
+    if merged.get("c_s") is not None and merged.get("zeta") is not None:
+        raise SweepError(join_key(path, "zeta"), "give c_s or zeta, not both")
+    if merged.get("effects", 0) is None:
+        del merged["effects"]
+    out.clear()
+    out.update(merged)
 
 
 def load_plant_file(file: str, label: str = "--plant") -> PlantSpec:
