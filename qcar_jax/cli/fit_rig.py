@@ -21,7 +21,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"the scale the data cannot determine, SI: one of {', '.join(FIX_NAMES)} (default: the thesis' 630 lb corner)")
     p.add_argument("--max-delay", type=int, default=4, metavar="SAMPLES", help="candidate transport delays 0..N beyond the protocol's one sample (default 4)")
     p.add_argument("--starts", type=int, default=2, help="starts per candidate delay (default 2)")
-    p.add_argument("--adam-steps", type=int, default=15, help="Adam steps of the multi-start exploration (default 15)")
+    p.add_argument("--adam-steps", type=int, default=10, help="Adam steps of the multi-start exploration (default 10)")
     p.add_argument("--lm-iterations", type=int, default=30, help="Levenberg-Marquardt iterations of the refinement at most (default 30)")
     p.add_argument("--segment-s", type=float, default=4.0, help="scored window length [s] (default 4)")
     p.add_argument("--warmup-s", type=float, default=1.0, help="unscored lead-in of each window, simulated from rest [s] (default 1)")

@@ -458,7 +458,7 @@ class RigFit:
 
 
 def fit_rig(recs: Sequence[Recording], *, effects=None, fix=("total_mass", THESIS_CORNER_MASS_KG),
-            max_delay: int = 4, starts: int = 2, adam_steps: int = 15, lr: float = 0.05, screen_iterations: int = 6,
+            max_delay: int = 4, starts: int = 2, adam_steps: int = 10, lr: float = 0.05, screen_iterations: int = 6,
             lm_iterations: int = 30,
             finalists: int = 2, segment_s: float = 4.0, warmup_s: float = 1.0, batch: int = 6,
             max_rel_std: float = 0.03, seed: int = 0, progress=None) -> RigFit:
@@ -541,6 +541,8 @@ def fit_rig(recs: Sequence[Recording], *, effects=None, fix=("total_mass", THESI
         delay_losses[int(d)] = float(h_f[-1])
         say(f"delay {d}: loss {h_f[-1]:.4g} after {h_f.size - 1} more iterations")
     loss, delay, theta, history = min(finals, key=lambda f: f[0])
+    if delay == max_delay and max_delay > 0:
+        say(f"the best delay is the largest candidate ({max_delay} samples): the rig's may be longer (raise --max-delay)")
     history = [history]
 
     # identifiability: fix the worst-determined free parameter while it is too uncertain
@@ -555,13 +557,16 @@ def fit_rig(recs: Sequence[Recording], *, effects=None, fix=("total_mass", THESI
         worst = max(cand) if cand else (0.0, None)
         if worst[1] is None or worst[0] <= max_rel_std:
             break
-        i = worst[1]
-        free[i] = False
-        reasons[layout.names[i]] = (f"not identifiable from these data (relative std {worst[0]:.3g} > {max_rel_std:g}); "
-                                    f"fixed at the prior {layout.prior[i]:.6g} {UNITS[layout.names[i]]}")
-        say(f"fixed {layout.names[i]}: relative std {worst[0]:.3g}")
+        # the worst one; with it every one the data plainly do not see (rel. std > 1: e.g. no lift-off in the log)
+        out = [i for r, i in cand if r > 1.0] or [worst[1]]
         theta = theta.copy()
-        theta[i] = th_prior[i]
+        for i in out:
+            rs = dict((i_, r) for r, i_ in cand)[i]
+            free[i] = False
+            reasons[layout.names[i]] = (f"not identifiable from these data (relative std {rs:.3g} > {max_rel_std:g}); "
+                                        f"fixed at the prior {layout.prior[i]:.6g} {UNITS[layout.names[i]]}")
+            say(f"fixed {layout.names[i]}: relative std {rs:.3g}")
+            theta[i] = th_prior[i]
         theta, h = _levenberg_marquardt(windows, layout, theta, delay, pick, free, screen_iterations)
         history.append(h)
     std_full = np.full(len(layout.names), np.nan)
@@ -596,7 +601,8 @@ def fit_rig(recs: Sequence[Recording], *, effects=None, fix=("total_mass", THESI
         parameters[k] = {"value": params[k], "std": params[k] * float(std_p[j]), "rel_std": float(std_p[j]), "unit": UNITS[k],
                          "status": "fitted", "reason": f"from the four ratios and {fix[0]} = {fix[1]:g} (fixed)"}
     parameters["delay_samples"] = {"value": delay, "std": None, "rel_std": None, "unit": "samples", "status": "fitted",
-                                   "reason": "best of the candidate delays 0.." + str(max_delay)}
+                                   "reason": "best of the candidate delays 0.." + str(max_delay)
+                                   + (" (the largest candidate: raise --max-delay to be sure)" if delay == max_delay and max_delay else "")}
     parameters["noise_rms_g"] = {"value": [float(x) for x in noise], "std": None, "rel_std": None, "unit": "G",
                                  "status": "fitted", "reason": "residual rms / sqrt(sum h^2) of the sensor filters"}
     for k in CONSTANTS:
@@ -622,7 +628,7 @@ def fit_rig(recs: Sequence[Recording], *, effects=None, fix=("total_mass", THESI
     )
 
 
-def _linear_start(rec: Recording, fix, lags=(0, 2, 4, 6, 8, 10)):
+def _linear_start(rec: Recording, fix, lags=(0, 3, 6, 9)):
     """The four ratios of the linear quarter car fitted (``qcar fit-plant``'s L-BFGS) to the data
     with the drive delayed by each of ``lags`` samples (the rig's delay and the actuator's and
     sensor filters' lag), the best kept; and its rms error [%] per channel. A fit that fails
@@ -632,7 +638,7 @@ def _linear_start(rec: Recording, fix, lags=(0, 2, 4, 6, 8, 10)):
     for lag in lags:
         ul = np.concatenate([np.zeros(lag), u[: u.size - lag]])
         try:
-            res = fit_plant_lib.fit_plant(ul, rec.accel_g, rec.fs, fix=fix, max_iter=30)
+            res = fit_plant_lib.fit_plant(ul, rec.accel_g, rec.fs, fix=fix, max_iter=25)
         except ValueError:
             continue
         err = np.asarray(res.rms_error_pct, float)
