@@ -142,3 +142,34 @@ def test_draw_effects_stays_in_the_documented_ranges():
             assert lo <= e[k] <= hi, k
     # a draw is not a preset
     assert e["friction_n"] != fit_rig.resolve_effects("rig_like")["friction_n"]
+
+
+def test_rig_plant_file_errors_name_the_flag(tmp_path, capsys):
+    best = tmp_path / "best.yaml"
+    settings.dump(settings.example(), best)
+    bad = tmp_path / "p.yaml"
+    for text, want in (("plant: {effects: {friction_nn: 3}}\n", r"--plant: .*p\.yaml: plant\.effects\.friction_nn: unknown key"),
+                       ("[1, 2]\n", r"--plant: .*p\.yaml: must hold a mapping")):
+        bad.write_text(text)
+        rc = main(["rig", "--settings", str(best), "--plant", str(bad), "--fast", "--log", str(tmp_path / "r")])
+        err = capsys.readouterr().err
+        assert rc == 2 and len(err.strip().splitlines()) == 1
+        assert __import__("re").search(want, err), err
+        assert not (tmp_path / "r").exists()
+    rc = main(["rig", "--settings", str(best), "--plant", str(tmp_path / "none.yaml"), "--fast", "--log", str(tmp_path / "r")])
+    assert rc == 2 and "--plant: no such plant file" in capsys.readouterr().err
+
+
+def test_rig_plant_file_is_the_numpy_rig_plant_of_the_sweep_schema(tmp_path):
+    from qcar_jax.cli.rig import plant_from_file
+    from qcar_jax.common.effects_numpy import NumpyRigPlant
+
+    f = tmp_path / "p.yaml"
+    f.write_text(yaml.safe_dump({"plant": {"k_s": 2.0e5, "zeta": 0.3, "effects": {"preset": "rig-like", "friction_n": 12.0}}}))
+    got = plant_from_file(str(f), 1000.0, 0.0, 7)
+    p = thesis_params()
+    want = NumpyRigPlant({**p, "k_s": 2.0e5, "c_s": 2 * 0.3 * (2.0e5 * p["m_s"]) ** 0.5},
+                         {"preset": "rig_like", "friction_n": 12.0}, fs=1000.0, seed=7)
+    u = 0.05 * np.sin(2 * np.pi * 7.0 * np.arange(300) / 1000.0)
+    np.testing.assert_array_equal(got.simulate(u), want.simulate(u))
+    assert got.e["friction_n"] == 12.0 and got.e["delay_samples"] == 2  # the file's input_delay_samples is not added

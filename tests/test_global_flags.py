@@ -1,5 +1,5 @@
 """Library code leaves JAX's process-wide flags alone: only a command's ``run(args)`` turns x64
-on (``qcar sweep``, ``tune``, ``fit-plant``, ``calibrate-rig``), and only
+on (``qcar sweep``, ``tune``, ``fit-plant``, ``fit-rig``, ``calibrate-rig``), and only
 ``qcar_jax.use_cpu_cores`` edits ``XLA_FLAGS`` or reaches into ``jax._src``. A float64 sweep or
 calibration called as a library function without x64 says what to do instead of flipping it.
 
@@ -59,7 +59,7 @@ def test_only_a_commands_run_sets_jax_config():
     # the commands that do set it (their behaviour is unchanged)
     setters = {mod for mod, tree in _modules() if _config_updates(tree)}
     assert setters == {"qcar_jax/cli/sweep.py", "qcar_jax/tune/command.py", "qcar_jax/cli/fit_plant.py",
-                       "qcar_jax/cli/calibrate_rig.py"}
+                       "qcar_jax/cli/calibrate_rig.py", "qcar_jax/cli/fit_rig.py"}
 
 
 def test_only_use_cpu_cores_touches_xla_flags_and_private_jax():

@@ -490,7 +490,10 @@ def fit_rig(recs: Sequence[Recording], *, effects=None, fix=("total_mass", THESI
             raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
     fs = recs[0].fs
     structure = _structure(effects)
-    dtype = np.float64 if jax.config.jax_enable_x64 else np.float32
+    if not jax.config.jax_enable_x64:
+        raise ValueError("fit_rig needs float64: call jax.config.update('jax_enable_x64', True) before any array "
+                         "(qcar fit-rig does)")
+    dtype = np.float64
 
     # the linear quarter car first (the start of the four ratios), behind the input lag that fits best
     longest = max(recs, key=lambda r: r.accel_g.shape[0])
