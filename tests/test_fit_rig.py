@@ -88,8 +88,8 @@ def test_identifiable_parameters_within_10_percent(fitted):
 
 def test_twin_is_a_sweep_plant(fitted, tmp_path):
     from qcar_jax.spec.plant import PlantSpec
-    from qcar_jax.sweep.config import load_sweep
     from qcar_jax.sweep import signals_np
+    from qcar_jax.sweep.config import load_sweep
 
     truth, twin, doc = fitted
     sweep = tmp_path / "s.yaml"

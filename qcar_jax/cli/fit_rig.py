@@ -5,6 +5,7 @@ beside it, ``fit.md`` and ``fit.png``."""
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 
@@ -57,7 +58,7 @@ def _effects_arg(text: str):
 def _check(flag: str, value, low, integer: bool = False):
     if integer and (isinstance(value, bool) or not isinstance(value, int)):
         raise ValueError(f"{flag}: must be an integer, got {value!r}")
-    if not (value >= low) or value != value or value == float("inf"):
+    if not (math.isfinite(value) and value >= low):
         raise ValueError(f"{flag}: must be {'an integer' if integer else 'a finite number'} >= {low:g}, got {value!r}")
 
 

@@ -48,7 +48,12 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from qcar_jax.common.effects_numpy import FLAG_DEFAULTS, OPTION_DEFAULTS, VALUE_DEFAULTS, resolve_effects
+from qcar_jax.common.effects_numpy import (
+    FLAG_DEFAULTS,
+    OPTION_DEFAULTS,
+    VALUE_DEFAULTS,
+    resolve_effects,
+)
 from qcar_jax.common.plant_numpy import LBF_N
 from qcar_jax.studies import fit as fit_plant_lib
 from qcar_jax.studies.fit import THESIS_CORNER_MASS_KG, Recording
@@ -564,7 +569,7 @@ def fit_rig(recs: Sequence[Recording], *, effects=None, fix=("total_mass", THESI
         out = [i for r, i in cand if r > 1.0] or [worst[1]]
         theta = theta.copy()
         for i in out:
-            rs = dict((i_, r) for r, i_ in cand)[i]
+            rs = {i_: r for r, i_ in cand}[i]
             free[i] = False
             reasons[layout.names[i]] = (f"not identifiable from these data (relative std {rs:.3g} > {max_rel_std:g}); "
                                         f"fixed at the prior {layout.prior[i]:.6g} {UNITS[layout.names[i]]}")

@@ -42,7 +42,7 @@ from qcar_jax.spec.limits import (  # (docs/sweeps.md "Limits"; re-exported)
     MAX_RUN_SAMPLES,
     MAX_TAPS,
 )
-from qcar_jax.spec.plant import EFFECT_PRESETS, PLANT, PlantSpec  # (the plant section's home; re-exported)
+from qcar_jax.spec.plant import PLANT  # (the plant section; its home is spec/plant.py)
 from qcar_jax.spec.schema import (
     Bool,
     Ctx,

@@ -17,7 +17,7 @@ import scipy.signal
 
 from qcar_jax import plant
 from qcar_jax.common import plant_numpy
-from qcar_jax.spec.plant import PARAMETERS, PlantSpec
+from qcar_jax.spec.plant import PlantSpec
 from qcar_jax.spec.signals import DesiredSpec, ExcitationSpec, RecordedDesired, RecordedExcitation
 from qcar_jax.sweep import recorded
 
