@@ -36,8 +36,8 @@ def fitted(tmp_path_factory):
     plant_file = tmp / "rig_plant.yaml"
     plant_file.write_text(yaml.safe_dump({"plant": {"preset": "thesis", "effects": {"preset": "ideal", **truth}}}))
     s = settings.example()
-    s["identification"].update(n_taps=32, duration_s=6.0, validation_s=2.0)
-    s["control"].update(n_taps=32, delay=10)
+    s["identification"].update(n_taps=32, duration_s=5.0, validation_s=1.0)
+    s["control"].update(n_taps=32, delay=10, mu_normalized={"sprung": 0.001, "unsprung": 0.001})  # only the ID log is used
     best = tmp / "best.yaml"
     settings.dump(settings.validate(s), best)
     log = tmp / "run"
@@ -45,7 +45,7 @@ def fitted(tmp_path_factory):
                "--duration", "0.5", "--log", str(log), "--quiet", "--seed", "3"])
     assert rc == 0
     twin = tmp / "twin.yaml"
-    rc = main(["fit-rig", str(log), "--out", str(twin), "--max-delay", "3", "--starts", "1", "--adam-steps", "5",
+    rc = main(["fit-rig", str(log), "--out", str(twin), "--max-delay", "3", "--starts", "1", "--adam-steps", "3",
                "--segment-s", "2", "--warmup-s", "0.5", "--quiet"])
     assert rc == 0
     return truth, twin, yaml.safe_load(twin.read_text())

@@ -504,7 +504,7 @@ def fit_rig(recs: Sequence[Recording], *, effects=None, fix=("total_mass", THESI
     longest = max(recs, key=lambda r: r.accel_g.shape[0])
     ratios0, lin_err = _linear_start(longest, fix)
     layout = make_layout(structure, ratios0, fix, fs)
-    say(f"linear start: {lin_err[0]:.2f} % / {lin_err[1]:.2f} % rms error (sprung / unsprung)")
+    say(f"linear start: FRF misfit {lin_err[0]:.2f} % / {lin_err[1]:.2f} % (sprung / unsprung)")
 
     u_all, y_all, warm = segments(recs, segment_s, warmup_s, max_delay)
     n_seg = y_all.shape[0]
@@ -543,7 +543,9 @@ def fit_rig(recs: Sequence[Recording], *, effects=None, fix=("total_mass", THESI
         say(f"delay {d}: loss {h_d[-1]:.4g} after {h_d.size - 1} Levenberg-Marquardt iterations")
     delay_losses = {int(d): float(l) for l, d, _, _ in screened}
     finals = []
-    for l, d, th_d, h_d in sorted(screened, key=lambda f: f[0])[:finalists]:
+    ranked = sorted(screened, key=lambda f: f[0])
+    # the runners-up go on only when they are close (a delay 3x worse after screening never wins)
+    for l, d, th_d, h_d in [f for f in ranked[:finalists] if f[0] <= 3.0 * ranked[0][0]]:
         th_f, h_f = _levenberg_marquardt(windows, layout, th_d, d, pick, layout.free, lm_iterations)
         finals.append((h_f[-1], d, th_f, np.concatenate([h_d, h_f])))
         delay_losses[int(d)] = float(h_f[-1])
@@ -636,25 +638,34 @@ def fit_rig(recs: Sequence[Recording], *, effects=None, fix=("total_mass", THESI
     )
 
 
-def _linear_start(rec: Recording, fix, lags=(0, 3, 6, 9)):
-    """The four ratios of the linear quarter car fitted (``qcar fit-plant``'s L-BFGS) to the data
-    with the drive delayed by each of ``lags`` samples (the rig's delay and the actuator's and
-    sensor filters' lag), the best kept; and its rms error [%] per channel. A fit that fails
-    everywhere falls back on the frequency-domain initial guess."""
+def _linear_start(rec: Recording, fix, max_lag: int = 12):
+    """The four ratios of a linear quarter car as a start, and its FRF misfit [%] per channel.
+
+    The rig's delay and the actuator's and sensor filters' lags make the measured FRF (H1) a
+    delayed quarter car: for each lag 0..``max_lag`` samples the lag is taken out of the
+    phase and ``qcar fit-plant``'s frequency-domain fit (:func:`~qcar_jax.studies.fit.initial_guess`,
+    Sanathanan–Koerner) is made; the lag whose model fits the FRF best is kept. Numpy only."""
+    u, y, fs = rec.road_velocity_m_s, rec.accel_g, rec.fs
+    f, H, coh = fit_plant_lib.h1_estimate(u, y, fs)
+    sel = (f > 0) & (f < 0.45 * fs) & np.all(coh >= 0.9, axis=1)
     best = None
-    u = rec.road_velocity_m_s
-    for lag in lags:
-        ul = np.concatenate([np.zeros(lag), u[: u.size - lag]])
+    for lag in range(max_lag + 1):
+        Hc = H * np.exp(2j * np.pi * f * lag / fs)[:, None]
         try:
-            res = fit_plant_lib.fit_plant(ul, rec.accel_g, rec.fs, fix=fix, max_iter=25)
+            p = fit_plant_lib.initial_guess(f, Hc, coh, fs, fix)
         except ValueError:
             continue
-        err = np.asarray(res.rms_error_pct, float)
+        from qcar_jax.common.plant_numpy import continuous_ss, discretize
+
+        A, B, C, D = discretize(continuous_ss(p.as_dict()), fs, "tustin")
+        z = np.exp(2j * np.pi * f[sel] / fs)
+        Hm = np.stack([(C[i] @ np.linalg.solve(zk * np.eye(4) - A, B[:, 0]) + D[i, 0]) for zk in z for i in range(2)]).reshape(-1, 2)
+        err = 100 * np.sqrt(np.sum(np.abs(Hm - Hc[sel]) ** 2, axis=0) / np.sum(np.abs(Hc[sel]) ** 2, axis=0))
         if np.all(np.isfinite(err)) and (best is None or err.sum() < best[1].sum()):
-            best = (res.params, err)
+            best = (p, err)
     if best is None:
-        f, H, coh = fit_plant_lib.h1_estimate(u, rec.accel_g, rec.fs)
-        return fit_plant_lib.identifiable_ratios(fit_plant_lib.initial_guess(f, H, coh, rec.fs, fix)), np.full(2, np.nan)
+        raise ValueError("LOG_DIR: the identification data do not excite the plant enough for a fit "
+                         "(too few frequencies with coherence >= 0.9)")
     return fit_plant_lib.identifiable_ratios(best[0]), best[1]
 
 
