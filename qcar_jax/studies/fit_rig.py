@@ -141,7 +141,11 @@ def load_logs(paths: Sequence, states=("identify",)) -> list[Recording]:
             raise FileNotFoundError(f"LOG_DIR {p!r}: no such file or folder")
         if os.path.isdir(p) and not os.path.exists(os.path.join(p, "rig.log")):
             raise FileNotFoundError(f"LOG_DIR {p!r}: the folder holds no rig.log (a qcar rig --log folder)")
-        recs.append(fit_plant_lib.load_rig_log(p, input_delay=1, states=tuple(states)))
+        try:
+            recs.append(fit_plant_lib.load_rig_log(p, input_delay=1, states=tuple(states)))
+        except ValueError as exc:  # (fit-plant names its argument DATA; here it is LOG_DIR)
+            msg = str(exc).replace("neither a .csv file nor a rig log", "not a readable rig log")
+            raise ValueError("LOG_DIR " + msg[5:] if msg.startswith("DATA ") else msg) from None
     fs = recs[0].fs
     for r in recs[1:]:
         if r.fs != fs:
