@@ -1,5 +1,5 @@
 """Library code leaves JAX's process-wide flags alone: only a command's ``run(args)`` in
-``qcar_jax/cli/`` turns x64 on (``qcar sweep``, ``tune``, ``fit-plant``, ``calibrate-rig`` with
+``qcar_jax/cli/`` turns x64 on (``qcar sweep``, ``tune``, ``fit-plant``, ``fit-rig``, ``calibrate-rig`` with
 ``jax.config.update``; ``reproduce`` with ``jax.enable_x64``), and only
 ``qcar_jax.use_cpu_cores`` edits ``XLA_FLAGS`` or reaches into ``jax._src``. A float64 sweep,
 tune, calibration or reproduction called as a library function without x64 says what to do
@@ -80,7 +80,7 @@ def test_only_a_commands_run_sets_jax_config():
     # the commands that do set it (their behaviour is unchanged)
     setters = {mod for mod, tree in _modules() if _config_updates(tree)}
     assert setters == {"qcar_jax/cli/sweep.py", "qcar_jax/cli/tune.py", "qcar_jax/cli/fit_plant.py",
-                       "qcar_jax/cli/calibrate_rig.py"}
+                       "qcar_jax/cli/calibrate_rig.py", "qcar_jax/cli/fit_rig.py"}
     assert {mod for mod, tree in _modules() if _x64_contexts(tree)} == {"qcar_jax/cli/reproduce.py"}
 
 

@@ -1,17 +1,32 @@
 """The simulated rig's plant settings (no JAX): a sweep's (and ``qcar tune``'s) ``plant:`` section.
 
-:class:`PlantSpec` is the frozen value; :func:`qcar_jax.sweep.signals_np.plant_params` /
-``rig_matrices`` turn it into the quarter-car parameters and the rig's discrete model (the one
-place that does). Its defaults are the ``plant:`` section's (:data:`qcar_jax.sweep.config.PLANT`
-reads them from here).
+:class:`PlantSpec` is the frozen value; :data:`PLANT` the section's validator (the sweep's
+``plant:``, ``qcar rig --plant FILE``, and the ``plant`` of a twin file all go through it);
+:func:`qcar_jax.sweep.signals_np.plant_params` / ``rig_matrices`` turn it into the quarter-car
+parameters and the rig's discrete model (the one place that does).
+
+``plant: {twin: twin.yaml}`` takes the plant from a digital twin written by ``qcar fit-rig``
+(schema ``qcar-twin/1``; its ``plant`` mapping is validated by :data:`PLANT` as if written in
+place); the path is resolved like the sweep's other files (relative to the sweep file's
+folder). Keys given beside ``twin`` override the twin's (``effects`` fields are merged onto
+the twin's effects), so a grid axis such as ``plant.effects.friction_n`` works on a twin.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import os
+import re
 from collections.abc import Mapping
 
-__all__ = ["PARAMETERS", "PlantSpec"]
+from qcar_jax.common.io import did_you_mean, short_repr
+from qcar_jax.spec.limits import MAX_TAPS
+from qcar_jax.spec.schema import Ctx, Custom, Number, Section, SpecError, Str, join_key
+
+__all__ = ["EFFECT_PRESETS", "PARAMETERS", "PLANT", "TWIN_SCHEMA", "PlantSpec", "load_plant_file", "load_twin_plant"]
+
+TWIN_SCHEMA = "qcar-twin/1"  # the file qcar fit-rig writes
+SweepError = SpecError
 
 PARAMETERS = ("m_s", "m_u", "k_s", "k_u", "c_s")  # the quarter car's physical parameters (SI)
 
@@ -31,6 +46,8 @@ class PlantSpec:
         sensors, then writes the command: the plant acts one sample late).
       effects: the rig-like plant's effects (every :class:`qcar_jax.sim.effects.RigEffects`
         field resolved, with its ``preset``), or None: the linear plant.
+      twin: the digital-twin file (``qcar fit-rig``) the other fields were read from (an
+        absolute path), or None.
     """
 
     preset: str | None = "thesis"
@@ -43,12 +60,188 @@ class PlantSpec:
     method: str = "tustin"
     input_delay_samples: int = 1
     effects: Mapping | None = None
+    twin: str | None = None
 
     @classmethod
     def from_mapping(cls, spec: Mapping) -> PlantSpec:
         """From a validated ``plant`` section (``effects`` absent: the linear plant)."""
         return cls(**{f.name: spec.get(f.name, f.default) for f in dataclasses.fields(cls)})
 
+    def physical_parameters(self) -> dict[str, float]:
+        """m_s, m_u, k_s, k_u, c_s [SI] (python floats): the preset's, overridden by those given
+        (``zeta`` → ``c_s = 2 ζ √(k_s m_s)``)."""
+        from qcar_jax.common.plant_numpy import thesis_params
+
+        vals = thesis_params() if self.preset == "thesis" else {}
+        vals = {k: float(v) for k, v in vals.items() if k in PARAMETERS} | self.overrides()
+        if self.zeta is not None:
+            vals["c_s"] = 2.0 * float(self.zeta) * (vals["k_s"] * vals["m_s"]) ** 0.5
+        return vals
+
     def overrides(self) -> dict[str, float]:
         """The physical parameters given (SI), ``zeta`` not resolved."""
         return {k: float(getattr(self, k)) for k in PARAMETERS if getattr(self, k) is not None}
+
+
+# --------------------------------------------------------------------------- the plant: section
+
+def _plant_check(out, raw, path, ctx):
+    if out.get("twin") is not None:
+        _twin_with_overrides(out, raw, path, ctx)
+        return
+    out.pop("twin", None)  # no twin: the plant mapping is exactly the one written
+    if out["preset"] is None:
+        missing = [k for k in ("m_s", "m_u", "k_s", "k_u") if out[k] is None]
+        if out["c_s"] is None and out["zeta"] is None:
+            missing.append("c_s (or zeta)")
+        if missing:
+            raise SweepError(join_key(path, missing[0].split()[0]), f"missing: with preset: null give all of m_s, m_u, k_s, k_u and c_s or zeta (missing {missing})")
+    if out["c_s"] is not None and out["zeta"] is not None:
+        raise SweepError(join_key(path, "zeta"), "give c_s or zeta, not both")
+    if out.get("effects", 0) is None:
+        del out["effects"]  # no effects section: the plant mapping is exactly the linear one's
+
+
+EFFECT_PRESETS = {"ideal": "ideal", "rig-like": "rig_like", "rig_like": "rig_like"}
+
+
+def _effects(value, path, ctx):
+    """``plant.effects``: ``{preset: ideal | rig-like, <RigEffects field>: value, ...}`` (or a
+    preset name) -> every field resolved (``qcar_jax.common.effects_numpy.resolve_effects``)."""
+    if value is None:
+        return None
+    from qcar_jax.common import effects_numpy
+
+    if isinstance(value, str):
+        value = {"preset": value}
+    if not isinstance(value, Mapping):
+        raise SweepError(path, f"must be a preset name {list(EFFECT_PRESETS)} or a mapping {{preset, <field>: value}}, got {short_repr(value)}")
+    spec = dict(value)
+    preset = spec.get("preset", "ideal")
+    if preset not in EFFECT_PRESETS:
+        raise SweepError(join_key(path, "preset"), f"must be one of {list(EFFECT_PRESETS)}, got {short_repr(preset)}{did_you_mean(preset, EFFECT_PRESETS)}")
+    spec["preset"] = EFFECT_PRESETS[preset]
+    fields = effects_numpy.FIELDS
+    for k in spec:
+        if k != "preset" and k not in fields:
+            raise SweepError(join_key(path, k), f"unknown key{did_you_mean(k, fields)}; allowed: preset, {', '.join(fields)}")
+    for k, v in spec.items():  # YAML 1.1 reads 1e-3 as a string
+        if isinstance(v, str) and k in effects_numpy.VALUE_DEFAULTS:
+            try:
+                spec[k] = float(v)
+            except ValueError:
+                raise SweepError(join_key(path, k), f"must be a number, got the string {short_repr(v)}") from None
+    try:
+        out = effects_numpy.resolve_effects(spec)
+    except (ValueError, TypeError) as exc:
+        msg = str(exc)
+        m = re.match(r"effects\.([A-Za-z_]+)", msg)
+        where = join_key(path, m.group(1)) if m and m.group(1) in fields else path
+        raise SweepError(where, msg) from None
+    return {"preset": spec["preset"], **out}
+
+
+
+
+
+def _twin_path(value, path, ctx):
+    if value is None:
+        return None
+    if not isinstance(value, str) or not value:
+        raise SweepError(path, f"must be the path of a twin file (qcar fit-rig --out), got {short_repr(value)}")
+    return os.path.abspath(value if os.path.isabs(value) else os.path.join(ctx.base_dir, value))
+
+
+def _twin_with_overrides(out, raw, path, ctx) -> None:
+    """``plant: {twin: FILE, <key>: value, ...}``: the twin's plant, with the keys given beside
+    ``twin`` overriding it (``effects`` fields merged onto the twin's effects). A grid axis over
+    ``plant.effects.<field>`` on a twin is such an override."""
+    twin = load_twin_plant(out["twin"], path)
+    given = {k: out[k] for k in raw if k != "twin"}
+    if "effects" in raw and raw["effects"] is not None and twin.get("effects") is not None:
+        extra = raw["effects"]
+        extra = {"preset": extra} if isinstance(extra, str) else dict(extra)
+        base = dict(twin["effects"])
+        if "preset" in extra and extra["preset"] != base.get("preset"):
+            base = {}  # a preset named beside the twin starts the effects afresh
+        given["effects"] = _effects({**base, **extra}, join_key(path, "effects"), ctx)
+    if "zeta" in given and "c_s" not in given:
+        given["c_s"] = None
+    if "c_s" in given and "zeta" not in given:
+        given["zeta"] = None
+    merged = {**twin, **given}
+    if merged.get("c_s") is not None and merged.get("zeta") is not None:
+        raise SweepError(join_key(path, "zeta"), "give c_s or zeta, not both")
+    if merged.get("effects", 0) is None:
+        del merged["effects"]
+    out.clear()
+    out.update(merged)
+
+
+def load_plant_file(file: str, label: str = "--plant") -> PlantSpec:
+    """A plant file: a YAML mapping in the sweep's ``plant:`` schema (at the top level or under
+    ``plant:``; a twin file from ``qcar fit-rig`` too). Errors name ``label`` and the file."""
+    from qcar_jax.common.io import load_yaml_bounded, read_text_bounded
+
+    if not os.path.isfile(file):
+        raise SpecError(label, f"no such plant file {file}")
+    try:
+        doc = load_yaml_bounded(read_text_bounded(file, what="plant file"), file)
+    except (ValueError, OSError) as exc:
+        raise SpecError(label, str(exc)) from None
+    if isinstance(doc, Mapping) and doc.get("schema") == TWIN_SCHEMA:
+        doc = {"twin": os.path.abspath(file)}
+    elif isinstance(doc, Mapping) and isinstance(doc.get("plant"), Mapping) and len(doc) == 1:
+        doc = doc["plant"]
+    if not isinstance(doc, Mapping):
+        raise SpecError(label, f"{file}: must hold a mapping in the sweep's plant: schema (m_s, ..., effects)")
+    try:
+        return PlantSpec.from_mapping(PLANT(doc, "plant", Ctx(base_dir=os.path.dirname(os.path.abspath(file)))))
+    except SpecError as exc:
+        raise SpecError(label, f"{file}: {exc}") from None
+
+
+def load_twin_plant(file: str, path: str = "plant") -> dict:
+    """The validated ``plant`` mapping of a twin file (schema ``qcar-twin/1``), ``twin`` set to
+    the file. Errors name ``<path>.twin`` and the file."""
+    from qcar_jax.common.io import load_yaml_bounded, read_text_bounded
+
+    where = join_key(path, "twin")
+    if not os.path.isfile(file):
+        raise SweepError(where, f"no such twin file {file}")
+    try:
+        doc = load_yaml_bounded(read_text_bounded(file, what="twin file"), file)
+    except (ValueError, OSError) as exc:
+        raise SweepError(where, str(exc)) from None
+    if not isinstance(doc, Mapping) or doc.get("schema") != TWIN_SCHEMA:
+        got = doc.get("schema") if isinstance(doc, Mapping) else type(doc).__name__
+        raise SweepError(where, f"{file}: not a twin file (schema must be {TWIN_SCHEMA!r}, got {short_repr(got)}); write one with qcar fit-rig")
+    plant = doc.get("plant")
+    if not isinstance(plant, Mapping):
+        raise SweepError(where, f"{file}: plant: must be a mapping (the sweep's plant: schema)")
+    if "twin" in plant:
+        raise SweepError(where, f"{file}: plant.twin: a twin file cannot point at another twin")
+    try:
+        out = PLANT(plant, "plant", Ctx(base_dir=os.path.dirname(file)))
+    except SpecError as exc:
+        raise SweepError(where, f"{file}: {exc}") from None
+    out["twin"] = file
+    return out
+
+
+_PLANT = PlantSpec()  # (the defaults)
+PLANT = Section({
+    "preset": Str(_PLANT.preset, choices=("thesis",), nullable=True, sweepable=False),
+    "m_s": Number(None, gt=0, nullable=True, unit="kg"),
+    "m_u": Number(None, gt=0, nullable=True, unit="kg"),
+    "k_s": Number(None, gt=0, nullable=True, unit="N/m"),
+    "k_u": Number(None, gt=0, nullable=True, unit="N/m"),
+    "c_s": Number(None, ge=0, nullable=True, unit="N s/m"),
+    "zeta": Number(None, ge=0, nullable=True),
+    "method": Str(_PLANT.method, choices=("tustin", "zoh")),
+    # qcar rig reads the sensors, then writes the command: on the rig the plant acts one sample late
+    "input_delay_samples": Number(_PLANT.input_delay_samples, integer=True, ge=0, le=MAX_TAPS, unit="samples"),
+    "effects": Custom(_effects, None),  # rig effects (docs/rig_effects.md); absent = the linear plant
+    "twin": Custom(_twin_path, None, sweepable=False),  # a qcar fit-rig twin file: the whole plant from it
+}, check=_plant_check)
+
