@@ -20,9 +20,10 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.linalg
+import scipy.fft
 import scipy.signal
 
-__all__ = ["Floors"]
+__all__ = ["Floors", "single_input_bound"]
 
 
 def _window_gram(x: np.ndarray, L: int, start: int, stop: int) -> np.ndarray:
@@ -169,3 +170,33 @@ class Floors:
         """One FIR for all paths minimising the ``weights``-weighted sum of squared errors ``(P,)``."""
         w = self.joint_weights(L, delay, weights)
         return np.array([self._pct(i, w, delay) for i in range(self.x.shape[1])])
+
+
+def single_input_bound(h, d, weights) -> np.ndarray:
+    """The least RMS error % per path ``(P,)`` that **any** single drive can reach on a 1×P plant.
+
+    ``h (P, L)``: the plant's impulse responses from the one input to each output; ``d (n, P)``:
+    the target responses; ``weights (P,)``: path weights c_i ≥ 0 (one > 0). Per frequency bin of
+    an FFT of length ≥ n + L (the record and the plant's tail, zero-padded) the drive is the
+    weighted least-squares one, ``U = Σ c_i H_i* D_i / Σ c_i |H_i|²``, and the error ``E_i = D_i −
+    H_i U``; the result is ``100·sqrt(Σ|E_i|² / Σ|D_i|²)``. The drive is non-causal and of any
+    length, so no FIR controller and no TWR drive of the same weighting does better: the error
+    that remains is the part of the targets no single input can produce — zero when ``d`` came
+    from this plant, and the floor that opens when the plant drifts away from the one the target
+    was recorded on (the ratio of the paths' responses changes).
+    """
+    h = np.asarray(h, float)
+    d = np.asarray(d, float)
+    c = np.asarray(weights, float)
+    if h.ndim != 2 or d.ndim != 2 or d.shape[1] != h.shape[0] or c.shape != (h.shape[0],):
+        raise ValueError(f"need h (P, L), d (n, P), weights (P,); got {h.shape}, {d.shape}, {c.shape}")
+    if not np.all(np.isfinite(c)) or np.any(c < 0) or not np.any(c > 0):
+        raise ValueError(f"path weights must be finite numbers >= 0, one > 0, got {weights!r}")
+    nfft = scipy.fft.next_fast_len(d.shape[0] + h.shape[1], real=True)
+    H = scipy.fft.rfft(h, nfft, axis=1)
+    D = scipy.fft.rfft(d.T, nfft, axis=1)
+    den = np.sum(c[:, None] * np.abs(H) ** 2, axis=0)
+    num = np.sum(c[:, None] * np.conj(H) * D, axis=0)
+    U = np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.0)
+    E = D - H * U
+    return 100.0 * np.sqrt(np.sum(np.abs(E) ** 2, axis=1) / np.sum(np.abs(D) ** 2, axis=1))
