@@ -19,7 +19,7 @@ from qcar_jax.spec.signals import Butterworth, ShapedNoise, butterworths
 from qcar_jax.spec.twr import TwrSettings
 
 __all__ = ["SCHEMA", "CompareCase", "ComparePlant", "CompareSpec", "DesiredFile", "FxlmsIdentification", "FxlmsSettings",
-           "FxlmsVariant", "GeneratedDesired", "Identification", "NewRecording", "QuickSizes", "TwrVariant", "desired_from_mapping"]
+           "FxlmsVariant", "DriftTracking", "GeneratedDesired", "Identification", "NewRecording", "QuickSizes", "TwrVariant", "desired_from_mapping"]
 
 SCHEMA = "qcar-compare/1"
 
@@ -110,12 +110,47 @@ class FxlmsIdentification:
 
 
 @dataclasses.dataclass(frozen=True)
+class DriftTracking:
+    """``tracking`` of an FxLMS variant: follow a drifting rig during control, at no extra rig time
+    (:func:`qcar_jax.studies.scenarios.fxlms_track`).
+
+    * ``model_mu_normalized``: NLMS step of the secondary-path models' on-line re-identification
+      from the drive u the plant receives and the measured response y (an LMS running alongside
+      the controller; no auxiliary noise, so the models are corrected only where the drive has
+      power — the band the controller works in). 0 = models fixed.
+    * ``refresh_s`` [s]: how often the models FxLMS filters its reference with (and the modified
+      error's model) are replaced by the re-identified ones.
+    * ``resolve_s`` [s] or None: every ``resolve_s`` the warm-start Wiener controller is
+      re-computed off-line from the current models and the desired record; FxLMS continues from
+      it. The rig keeps running with the old controller while it computes: the new one is
+      applied ``resolve_latency_s`` [s] after the models were taken (at the next refresh), so the
+      compute time is charged as staleness, not as extra rig time.
+    """
+
+    model_mu_normalized: float = 0.1
+    refresh_s: float = 10.0
+    resolve_s: float | None = 60.0
+    resolve_latency_s: float = 30.0
+
+    @classmethod
+    def from_mapping(cls, t: Mapping | None) -> DriftTracking | None:
+        if t is None:
+            return None
+        return cls(float(t["model_mu_normalized"]), float(t["refresh_s"]), None if t["resolve_s"] is None else float(t["resolve_s"]),
+                   float(t["resolve_latency_s"]))
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclasses.dataclass(frozen=True)
 class FxlmsVariant:
     """One FxLMS controller: ``variant`` (fxlms | modified | prewhitened), ``n_taps``, ``delay``
     [samples], ``mu_normalized`` (sprung, unsprung), ``reference`` (a path name or weights),
     ``leakage``, ``power_normalization`` (``{floor | floor_ratio[, cutoff_hz, order]}`` as given,
     or None), ``drive_limit`` [m/s] or None, ``dac_delay`` [samples], ``init`` (zeros | wiener |
-    file) with ``init_file`` (absolute, or None), and its ``label``."""
+    file) with ``init_file`` (absolute, or None), its ``label``, and the drift ``tracking``
+    (:class:`DriftTracking`, or None: off)."""
 
     variant: str
     n_taps: int
@@ -129,10 +164,12 @@ class FxlmsVariant:
     init: str
     init_file: str | None
     label: Any
+    tracking: DriftTracking | None = None
 
     @classmethod
     def from_mapping(cls, v: Mapping) -> FxlmsVariant:
         out = dict(v)
+        out["tracking"] = DriftTracking.from_mapping(v.get("tracking"))
         out["mu_normalized"] = _pair(v["mu_normalized"])
         out["reference"] = v["reference"] if isinstance(v["reference"], str) else _pair(v["reference"])
         out["power_normalization"] = None if v["power_normalization"] is None else dict(v["power_normalization"])
@@ -142,6 +179,7 @@ class FxlmsVariant:
         """As ``compare.json`` echoes it (``settings``)."""
         out = {f.name: _plain(getattr(self, f.name)) for f in dataclasses.fields(self)}
         out["power_normalization"] = None if self.power_normalization is None else dict(self.power_normalization)
+        out["tracking"] = None if self.tracking is None else self.tracking.to_dict()
         return out
 
 
@@ -212,8 +250,9 @@ class CompareCase:
 
     @property
     def needs_scenarios(self) -> bool:
-        """Whether the scenario runner is needed: a drifting rig, a new recording or an FRF update."""
-        return self.drift is not None or self.new_recording is not None or any(v.frf_update for v in self.twr)
+        """Whether the scenario runner is needed: a drifting rig, a new recording, an FRF update or drift tracking."""
+        return self.drift is not None or self.new_recording is not None or any(v.frf_update for v in self.twr) \
+            or any(v.tracking is not None for v in self.fxlms.variants)
 
 
 @dataclasses.dataclass(frozen=True)

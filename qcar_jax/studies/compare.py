@@ -34,7 +34,7 @@ from qcar_jax.common.io import MAX_DATA_FILE_BYTES, join_key, load_yaml_bounded,
 from qcar_jax.common.validation import DEFAULT_VALIDATION_S
 from qcar_jax.spec.stepsize import StepSize
 from qcar_jax.spec import twr as twr_spec
-from qcar_jax.spec.compare import SCHEMA, CompareCase, CompareSpec, DesiredFile, FxlmsVariant, GeneratedDesired, QuickSizes
+from qcar_jax.spec.compare import SCHEMA, CompareCase, CompareSpec, DesiredFile, DriftTracking, FxlmsVariant, GeneratedDesired, QuickSizes
 from qcar_jax.spec.limits import MAX_FILTER_ORDER, MAX_ITERATIONS, MAX_RUN_SAMPLES, MAX_TAPS
 from qcar_jax.spec.schema import (
     REQUIRED,
@@ -228,6 +228,8 @@ def _variant_check(out, raw, path, ctx):
         out["init_file"] = fpath
     if not any(m > 0 for m in out["mu_normalized"]):
         raise SpecError(join_key(path, "mu_normalized"), "at least one path must have a step > 0")
+    if out["tracking"] is not None and out["variant"] == "prewhitened":
+        raise SpecError(join_key(path, "tracking"), "drift tracking runs with variant fxlms or modified, not prewhitened (its whitening is fitted once)")
     if out["label"] is None:
         out["label"] = f"FxLMS {out['variant']} N={out['n_taps']} Δ={out['delay']} μn={out['mu_normalized']}"
 
@@ -251,6 +253,12 @@ FXLMS_VARIANT = Section({  # (in the order compare.json echoes them)
     "init": Custom(lambda v, p, c: v, "zeros"),  # with init_file: warmstart.init_problem (the check)
     "init_file": Custom(_init_file, None),
     "label": Custom(_label, None),
+    "tracking": Section({  # spec.compare.DriftTracking (defaults there); null = off
+        "model_mu_normalized": Number(DriftTracking.model_mu_normalized, ge=0, le=2),
+        "refresh_s": Number(DriftTracking.refresh_s, gt=0, unit="s"),
+        "resolve_s": Number(DriftTracking.resolve_s, gt=0, nullable=True, unit="s"),
+        "resolve_latency_s": Number(DriftTracking.resolve_latency_s, ge=0, unit="s"),
+    }, nullable=True),
 }, check=_variant_check)
 
 FXLMS = Section({
@@ -601,6 +609,15 @@ def initial_weights(v: FxlmsVariant, models, desired, mu):
                                         delay=v.delay, reference=ref, path_weights=c)
 
 
+def floor_weights(v: FxlmsVariant, mu, record):
+    """The path weights of a variant's floor (and of its re-computed Wiener controller): its raw
+    steps ``mu``, over P̄ with power normalisation (eq 23's fixed point)."""
+    import numpy as np
+
+    mu = np.asarray(mu, float)
+    return mu if v.power_normalization is None else mu / np.mean(np.asarray(record, float) ** 2, axis=0)
+
+
 def _metrics_pct_db(error, desired):
     import numpy as np
 
@@ -624,12 +641,6 @@ def run_scenario_case(case: CompareCase, rig_s, x_id, y_id, validation_record, d
     from qcar_jax.studies import scenarios
     from qcar_jax.spec import stepsize
     from qcar_jax.common import validation
-    from qcar_jax.common import wiener
-    from qcar_jax.common.validation import fir_output
-
-    def twr_impulse(rig_s, t):
-        seg, mats = rig_s.schedule(t, 1)
-        return validation.impulse_response(tuple(m[0] for m in mats), 20000)
 
     nr = case.new_recording
     t_id = x_id.shape[0] / fs
@@ -666,6 +677,7 @@ def run_scenario_case(case: CompareCase, rig_s, x_id, y_id, validation_record, d
            "models_validation_rms_error_pct": validation.validation_rms_error_pct(models, x_v, y_v), "variants": []}
     t0 = t_id + x_v.shape[0] / fs
     passes = case.fxlms.passes
+    floor_cache = {}
     win = max(1, int(round(window_s * fs)))
     for v in case.fxlms.variants:
         ref = v.reference if isinstance(v.reference, str) else jnp.asarray(v.reference, float)
@@ -685,18 +697,39 @@ def run_scenario_case(case: CompareCase, rig_s, x_id, y_id, validation_record, d
             tc0 += prep * n_a / fs
         mu, p_f = steps(target)
         loop = np.tile(target, (passes, 1))
-        w, e, y = scenarios.fxlms_adapt(rig_s, loop, models, v.n_taps, v.delay, mu, t0=tc0, w0=w0, **kw)
+        track = None
+        if v.tracking is None:
+            w, e, y = scenarios.fxlms_adapt(rig_s, loop, models, v.n_taps, v.delay, mu, t0=tc0, w0=w0, **kw)
+        else:
+            tr = scenarios.fxlms_track(rig_s, loop, models, v.n_taps, v.delay, mu, t0=tc0, w0=w0, tracking=v.tracking, record=target,
+                                       path_weights=floor_weights(v, mu, target), **kw)
+            w, e, y = tr.weights, tr.error, tr.response
+            t_end = tc0 + loop.shape[0] / fs
+            h_end = scenarios.plant_impulse(rig_s, t_end - 0.5 / fs, models.shape[1])
+            track = {"resolves": tr.resolves, "models_final_misalignment_db": validation.misalignment_db(tr.models, h_end),
+                     "models_initial_misalignment_db": validation.misalignment_db(models, h_end)}
         dd = e + y
         w_pct, w_db = _block_metrics(e, dd, win, fs)
         n = target.shape[0]
         p_pct, p_db = _block_metrics(e, dd, n, fs)
         base = 0.0 if nr else tc0
         div = np.asarray(metrics.diverged(jnp.asarray(e), jnp.asarray(dd)))
-        # the limiting term: the floor of this N, Δ on the rig at the start of control (true plant)
-        g_true = fir_output(np.asarray(twr_impulse(rig_s, tc0), float), np.asarray(fxlms.reference_signal(jnp.asarray(target), ref), float)).T
-        floor = wiener.Floors(g_true, target, final=target.shape[0]).joint(v.n_taps, v.delay, mu if v.power_normalization is None else mu / np.mean(target**2, axis=0))
+        # the limiting terms: the floor of this N, Δ on the rig at the start (and, drifting, the end) of
+        # control (true plant), and the bound of any drive over the run (every window)
+        c_w = floor_weights(v, mu, target)
+        t_end = tc0 + loop.shape[0] / fs
+        ends = (tc0,) if rig_s.constant else (tc0, t_end - 0.5 / fs)
+        key = (v.n_taps, v.delay, tuple(np.round(c_w / np.max(c_w), 12)), ref if isinstance(ref, str) else tuple(np.asarray(ref)), ends)
+        if key not in floor_cache:
+            floor_cache[key] = scenarios.floors_over_time(rig_s, target, v.reference, c_w, ends, n_taps=v.n_taps, delay=v.delay)["fir_floor_pct"]
+        floor = floor_cache[key]
+        w_t_abs = tc0 + np.arange(1, w_pct.shape[0] + 1) * win / fs
+        bound = scenarios.floors_over_time(rig_s, target, v.reference, c_w, w_t_abs - win / (2 * fs))["single_input_bound_pct"] \
+            if not rig_s.constant else None
         out["variants"].append({
-            "label": v.label, "settings": v, "mu": mu, "filtered_reference_power": p_f, "final_weights": w, "wiener_floor_pct": floor,
+            "label": v.label, "settings": v, "mu": mu, "filtered_reference_power": p_f, "final_weights": w, "wiener_floor_pct": floor[0],
+            **({} if rig_s.constant else {"wiener_floor_end_pct": floor[-1], "window_single_input_bound_pct": bound}),
+            **({} if track is None else {"tracking": track}),
             "window_rig_time_s": base + np.arange(1, w_pct.shape[0] + 1) * win / fs, "window_rms_error_pct": w_pct, "window_db_reduction": w_db,
             "pass_rig_time_s": base + np.arange(1, passes + 1) * n / fs, "pass_rms_error_pct": p_pct, "pass_db_reduction": p_db,
             "diverged": bool(np.any(div)) or not np.all(np.isfinite(e)),
