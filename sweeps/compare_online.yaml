@@ -6,7 +6,7 @@
 # controller on the identified models: control.init: wiener — computed off-line, no rig time).
 # Schema and keys: sweeps/compare_thesis.yaml (new keys: plant.drift, cases[].plant.drift,
 # cases[].new_recording, twr variants' frf_update / update_min_coherence, fxlms variants'
-# init / init_file).
+# init / init_file / tracking).
 schema: qcar-compare/1
 name: online
 description: >-
@@ -61,5 +61,18 @@ cases:
     desired: {generate: {filters: [{order: 4, cutoff_hz: 50.0}], rms: 0.05, duration_s: 60.0, source: continuous_zoh, seed: 1, fade_s: 1.0}}
     plant: {drift: {c_s: -0.3, k_u: -0.1, duration_s: 600.0}}
     twr: {variants: [{label: "TWR"}, {label: "TWR + FRF update", frf_update: true, update_min_coherence: 0.9}]}
+    # the drifting cases add the warm start with drift tracking (models re-identified on line from the
+    # drive and the response, Wiener controller re-computed every resolve_s, applied resolve_latency_s later)
+    fxlms:
+      variants: &drift_variants
+        - {label: "FxLMS (zeros)", variant: modified, n_taps: 3000, delay: 1000, mu_normalized: 0.2}
+        - {label: "FxLMS warm (wiener)", variant: modified, n_taps: 3000, delay: 1000, mu_normalized: 0.2, init: wiener}
+        - {label: "FxLMS warm + tracking", variant: modified, n_taps: 3000, delay: 1000, mu_normalized: 0.2, init: wiener,
+           tracking: {model_mu_normalized: 0.1, refresh_s: 10.0, resolve_s: 60.0, resolve_latency_s: 30.0}}
+  - name: drifting_tyre
+    title: "Drifting tyre: k_u −20 % over 600 s (the sprung / unsprung ratio, and so the floor, unchanged)"
+    desired: {generate: {filters: [{order: 4, cutoff_hz: 50.0}], rms: 0.05, duration_s: 60.0, source: continuous_zoh, seed: 1, fade_s: 1.0}}
+    plant: {drift: {k_u: -0.2, duration_s: 600.0}}
+    fxlms: {variants: *drift_variants}
 
 quick: {desired_duration_s: 4.0, id_duration_s: 8.0, passes: 3, n_iter: 3, nperseg: 512, window_s: 1.0}

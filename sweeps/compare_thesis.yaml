@@ -15,6 +15,16 @@
 #       off-line: no rig time; qcar_jax.common.warmstart); file = init_file's weights.
 #   fxlms.variants[].init_file: PATH   (init: file only) an .npz holding `weights` (n_taps,)
 #       — best_controller.npz of `qcar sweep`, controller.npz of `qcar rig`; relative to this file.
+#   fxlms.variants[].tracking: null | {model_mu_normalized: 0.1, refresh_s: 10.0, resolve_s: 60.0,
+#       resolve_latency_s: 30.0}   (default null = off; variant fxlms or modified) follow a drifting
+#       rig at no extra rig time (qcar_jax.studies.scenarios.fxlms_track): the LMS models are
+#       re-identified on line by NLMS (step model_mu_normalized, 0 = fixed) from the drive the rig
+#       receives and its measured response — no auxiliary noise, so they improve in the drive's band
+#       only — and FxLMS' filtered reference uses them, refreshed every refresh_s [s]; every
+#       resolve_s [s] (null = never) the Wiener controller (as init: wiener) is re-computed from
+#       the current models while the rig keeps running, and replaces the weights resolve_latency_s
+#       [s] after the models were taken (the compute time, charged as staleness; compare.md shows
+#       the wall time each solve took here); FxLMS continues from it.
 #   twr.variants[].frf_update: false | true   (default false) re-estimate the FRF from each
 #       playback's drive and response (commercial RPC practice) and rebuild the inverse;
 #   twr.variants[].update_min_coherence: 0.9   (default 0.9, in [0, 1]) only bins whose

@@ -839,9 +839,33 @@ def method_table(case_out: dict, thresholds=(5.0, 2.0, 1.0)) -> list[dict]:
             v = next(x for x in case_out["fxlms"]["variants"] if x["label"] == label)
             if "wiener_floor_pct" in v:
                 r["floor_pct"] = np.asarray(v["wiener_floor_pct"], float).tolist()
+            if "wiener_floor_end_pct" in v:
+                r["floor_end_pct"] = np.asarray(v["wiener_floor_end_pct"], float).tolist()
             r["model_validation_pct"] = np.asarray(case_out["fxlms"]["models_validation_rms_error_pct"], float).tolist()
+            if "tracking" in v:
+                rs = v["tracking"]["resolves"]
+                r["tracking"] = {"resolves": len(rs), "applied": sum(q["applied_s"] is not None for q in rs),
+                                 "compute_s_max": max((q["compute_s"] for q in rs), default=None),
+                                 "latency_s": v["settings"].tracking.resolve_latency_s,
+                                 "models_misalignment_db": [np.asarray(v["tracking"]["models_initial_misalignment_db"], float).tolist(),
+                                                            np.asarray(v["tracking"]["models_final_misalignment_db"], float).tolist()]}
+        r.update(_bound_terms(case_out, t))
         rows.append(r)
     return rows
+
+
+def _bound_terms(case_out: dict, t) -> dict:
+    """On a drifting rig: the single-input bound (any drive, the first FxLMS variant's path weights)
+    at a method's last point ``t[-1]`` and the rig time from which it exceeds 1 % on a path."""
+    import numpy as np
+
+    v = next((x for x in case_out["fxlms"]["variants"] if "window_single_input_bound_pct" in x), None)
+    if v is None or not len(t):
+        return {}
+    bt, b = np.asarray(v["window_rig_time_s"], float), np.asarray(v["window_single_input_bound_pct"], float)
+    over = np.nonzero(np.max(b, axis=1) > 1.0)[0]
+    at = np.argmin(np.abs(bt - t[-1]))
+    return {"bound_final_pct": b[at].tolist(), "bound_over_1_s": float(bt[over[0]]) if over.size else None}
 
 
 def _pair(v):
@@ -859,9 +883,21 @@ def method_table_markdown(cases: list[dict], thresholds=(5.0, 2.0, 1.0)) -> list
             for t in thresholds:
                 v = r[f"t_{t:g}"]
                 cells.append("not reached" if v is None else f"{v:g}" + ("" if r[f"holds_{t:g}"] else " (not held)"))
-            lim = ""
+            lim = []
             if "floor_pct" in r:
-                lim = f"floor {_pair(r['floor_pct'])}; models {_fmt(r['model_validation_pct'][0], '.3f')} / {_fmt(r['model_validation_pct'][1], '.3f')} %"
+                lim.append(f"floor {_pair(r['floor_pct'])}" + (f" → {_pair(r['floor_end_pct'])} at the end" if "floor_end_pct" in r else ""))
+            if "bound_final_pct" in r:
+                lim.append(f"any drive ≥ {_pair(r['bound_final_pct'])} at its end" +
+                           (f", > 1 % from {r['bound_over_1_s']:g} s" if r["bound_over_1_s"] is not None else ""))
+            if "model_validation_pct" in r:
+                lim.append(f"models {_fmt(r['model_validation_pct'][0], '.3f')} / {_fmt(r['model_validation_pct'][1], '.3f')} %")
+            if "tracking" in r:
+                tr = r["tracking"]
+                mis = tr["models_misalignment_db"]
+                lim.append(f"tracking: {tr['applied']} Wiener re-solves applied (≤ {_fmt(tr['compute_s_max'], '.0f')} s compute each, "
+                           f"charged {tr['latency_s']:g} s), models vs the final plant {_fmt(mis[0][0], '.0f')} / {_fmt(mis[0][1], '.0f')} → "
+                           f"{_fmt(mis[1][0], '.0f')} / {_fmt(mis[1][1], '.0f')} dB")
+            lim = "; ".join(lim)
             lines.append(f"| {c.get('scenario', c['name'])} | {r['method']} | " + " | ".join(cells) +
                          f" | {_pair(r['at_equal_pct'])} ({r['t_equal_s']:g} s) | {_pair(r['final_pct'])} ({_fmt(r['final_t_s'], 'g')} s) | {_pair(r['best_pct'])} | {lim} |")
     return lines
@@ -887,7 +923,12 @@ def markdown(result: dict) -> str:
               "Rig time from the start of identification (new recording: from the start of recording B; its preparation on A "
               "— identification + validation + the same A budget for every method — not counted). TWR points = playbacks (whole "
               "record); FxLMS = its windows. *not held*: a later point is above it again. Limiting terms (FxLMS): the Wiener floor "
-              "of its N, Δ on the true plant at the start of control, and the LMS models' validation error.", ""]
+              "of its N, Δ on the true plant at the start of control (drifting: and at its end), and the LMS models' validation error. "
+              "Drifting rig: *any drive* is the single-input bound on the plant of that time (per FFT bin the least-squares drive, "
+              "non-causal, of any length; FxLMS' path weights) — what no method, TWR included, can beat: a drift of c_s, k_s or m_s "
+              "changes the ratio of the sprung to the unsprung response, so one actuator can no longer reproduce both paths of a record "
+              "made on the undrifted car. *tracking*: models re-identified on line from the drive and the response, the Wiener "
+              "controller re-computed from them and applied after the latency charged (compute time on this machine shown).", ""]
     lines += method_table_markdown(result["cases"], TABLE_THRESHOLDS) + [""]
     for c in result["cases"]:
         s = c["summary"]
@@ -1017,7 +1058,7 @@ def run_comparison(cfg: CompareSpec, *, quick: bool = False, log=print) -> dict:
             log(f"[{c.name}] FxLMS done ({time.time() - t0:.1f} s)")
         co = {"name": c.name, "title": c.title, "record_s": d.shape[0] / fs, "id_s": n_id / fs, "validation_s": n_v / fs,
               "desired_rms": np.sqrt(np.mean(d**2, axis=0)), "twr": tw, "fxlms": fx, "compute_s": time.time() - t0,
-              "scenario": "new recording" if c.new_recording is not None else "drifting rig" if c.drift is not None else "same recording",
+              "scenario": "new recording" if c.new_recording is not None else drift_label(c.drift) if c.drift is not None else "same recording",
               "time_origin": "start of recording B" if c.new_recording is not None else "start of identification",
               "drift": c.drift}
         co["summary"] = summarise(co, cfg.thresholds_pct)
@@ -1025,6 +1066,12 @@ def run_comparison(cfg: CompareSpec, *, quick: bool = False, log=print) -> dict:
         out_cases.append(co)
     return {"schema": SCHEMA, "name": cfg.name, "description": cfg.description, "fs": fs, "plant": cfg.plant.to_dict(),
             "window_s": cfg.window_s, "quick": quick, "cases": out_cases}
+
+
+def drift_label(drift) -> str:
+    """``drifting rig (c_s −30 %, k_u −10 % / 600 s)``."""
+    parts = ", ".join(f"{k} {'−' if r < 0 else '+'}{abs(r) * 100:g} %" for k, r in drift["rel"].items())
+    return f"drifting rig ({parts} / {drift['duration_s']:g} s)"
 
 
 def _jsonable(obj):
