@@ -60,19 +60,22 @@ cases:
     title: "Drifting rig: c_s −30 %, k_u −10 % over 600 s from the start of identification"
     desired: {generate: {filters: [{order: 4, cutoff_hz: 50.0}], rms: 0.05, duration_s: 60.0, source: continuous_zoh, seed: 1, fade_s: 1.0}}
     plant: {drift: {c_s: -0.3, k_u: -0.1, duration_s: 600.0}}
-    twr: {variants: [{label: "TWR"}, {label: "TWR + FRF update", frf_update: true, update_min_coherence: 0.9}]}
+    # TWR keeps iterating over the same rig-time span as FxLMS (10 playbacks)
+    twr: {common: {n_iter: 10}, variants: [{label: "TWR"}, {label: "TWR + FRF update", frf_update: true, update_min_coherence: 0.9}]}
     # the drifting cases add the warm start with drift tracking (models re-identified on line from the
-    # drive and the response, Wiener controller re-computed every resolve_s, applied resolve_latency_s later)
+    # drive and the response, Wiener controller re-computed every resolve_s, applied resolve_latency_s later:
+    # 120 s covers the slowest solve measured on the loaded 2-core VM, 91 s; 25 s when idle)
     fxlms:
       variants: &drift_variants
         - {label: "FxLMS (zeros)", variant: modified, n_taps: 3000, delay: 1000, mu_normalized: 0.2}
         - {label: "FxLMS warm (wiener)", variant: modified, n_taps: 3000, delay: 1000, mu_normalized: 0.2, init: wiener}
         - {label: "FxLMS warm + tracking", variant: modified, n_taps: 3000, delay: 1000, mu_normalized: 0.2, init: wiener,
-           tracking: {model_mu_normalized: 0.1, refresh_s: 10.0, resolve_s: 60.0, resolve_latency_s: 30.0}}
+           tracking: {model_mu_normalized: 0.1, refresh_s: 10.0, resolve_s: 60.0, resolve_latency_s: 120.0}}
   - name: drifting_tyre
     title: "Drifting tyre: k_u −20 % over 600 s (the sprung / unsprung ratio, and so the floor, unchanged)"
     desired: {generate: {filters: [{order: 4, cutoff_hz: 50.0}], rms: 0.05, duration_s: 60.0, source: continuous_zoh, seed: 1, fade_s: 1.0}}
     plant: {drift: {k_u: -0.2, duration_s: 600.0}}
+    twr: {common: {n_iter: 10}}
     fxlms: {variants: *drift_variants}
 
 quick: {desired_duration_s: 4.0, id_duration_s: 8.0, passes: 3, n_iter: 3, nperseg: 512, window_s: 1.0}

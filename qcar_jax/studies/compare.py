@@ -706,7 +706,7 @@ def run_scenario_case(case: CompareCase, rig_s, x_id, y_id, validation_record, d
             w, e, y = tr.weights, tr.error, tr.response
             t_end = tc0 + loop.shape[0] / fs
             h_end = scenarios.plant_impulse(rig_s, t_end - 0.5 / fs, models.shape[1])
-            track = {"resolves": tr.resolves, "models_final_misalignment_db": validation.misalignment_db(tr.models, h_end),
+            track = {"resolves": tr.resolves, "resolve_latency_s": v.tracking.resolve_latency_s, "models_final_misalignment_db": validation.misalignment_db(tr.models, h_end),
                      "models_initial_misalignment_db": validation.misalignment_db(models, h_end)}
         dd = e + y
         w_pct, w_db = _block_metrics(e, dd, win, fs)
@@ -846,7 +846,7 @@ def method_table(case_out: dict, thresholds=(5.0, 2.0, 1.0)) -> list[dict]:
                 rs = v["tracking"]["resolves"]
                 r["tracking"] = {"resolves": len(rs), "applied": sum(q["applied_s"] is not None for q in rs),
                                  "compute_s_max": max((q["compute_s"] for q in rs), default=None),
-                                 "latency_s": v["settings"].tracking.resolve_latency_s,
+                                 "latency_s": v["tracking"]["resolve_latency_s"],
                                  "models_misalignment_db": [np.asarray(v["tracking"]["models_initial_misalignment_db"], float).tolist(),
                                                             np.asarray(v["tracking"]["models_final_misalignment_db"], float).tolist()]}
         r.update(_bound_terms(case_out, t))
