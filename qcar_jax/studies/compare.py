@@ -34,7 +34,7 @@ from qcar_jax.common.io import MAX_DATA_FILE_BYTES, join_key, load_yaml_bounded,
 from qcar_jax.common.validation import DEFAULT_VALIDATION_S
 from qcar_jax.spec.stepsize import StepSize
 from qcar_jax.spec import twr as twr_spec
-from qcar_jax.spec.compare import SCHEMA, CompareCase, CompareSpec, DesiredFile, FxlmsVariant, GeneratedDesired, QuickSizes
+from qcar_jax.spec.compare import SCHEMA, CompareCase, CompareSpec, DesiredFile, DriftTracking, FxlmsVariant, GeneratedDesired, QuickSizes
 from qcar_jax.spec.limits import MAX_FILTER_ORDER, MAX_ITERATIONS, MAX_RUN_SAMPLES, MAX_TAPS
 from qcar_jax.spec.schema import (
     REQUIRED,
@@ -222,6 +222,8 @@ def _variant_check(out, raw, path, ctx):
         out["init_file"] = fpath
     if not any(m > 0 for m in out["mu_normalized"]):
         raise SpecError(join_key(path, "mu_normalized"), "at least one path must have a step > 0")
+    if out["tracking"] is not None and out["variant"] == "prewhitened":
+        raise SpecError(join_key(path, "tracking"), "drift tracking runs with variant fxlms or modified, not prewhitened (its whitening is fitted once)")
     if out["label"] is None:
         out["label"] = f"FxLMS {out['variant']} N={out['n_taps']} Δ={out['delay']} μn={out['mu_normalized']}"
 
@@ -245,6 +247,12 @@ FXLMS_VARIANT = Section({  # (in the order compare.json echoes them)
     "init": Custom(lambda v, p, c: v, "zeros"),  # with init_file: warmstart.init_problem (the check)
     "init_file": Custom(_init_file, None),
     "label": Custom(_label, None),
+    "tracking": Section({  # spec.compare.DriftTracking (defaults there); null = off
+        "model_mu_normalized": Number(DriftTracking.model_mu_normalized, ge=0, le=2),
+        "refresh_s": Number(DriftTracking.refresh_s, gt=0, unit="s"),
+        "resolve_s": Number(DriftTracking.resolve_s, gt=0, nullable=True, unit="s"),
+        "resolve_latency_s": Number(DriftTracking.resolve_latency_s, ge=0, unit="s"),
+    }, nullable=True),
 }, check=_variant_check)
 
 FXLMS = Section({
@@ -595,6 +603,15 @@ def initial_weights(v: FxlmsVariant, models, desired, mu):
                                         delay=v.delay, reference=ref, path_weights=c)
 
 
+def floor_weights(v: FxlmsVariant, mu, record):
+    """The path weights of a variant's floor (and of its re-computed Wiener controller): its raw
+    steps ``mu``, over P̄ with power normalisation (eq 23's fixed point)."""
+    import numpy as np
+
+    mu = np.asarray(mu, float)
+    return mu if v.power_normalization is None else mu / np.mean(np.asarray(record, float) ** 2, axis=0)
+
+
 def _metrics_pct_db(error, desired):
     import numpy as np
 
@@ -618,12 +635,6 @@ def run_scenario_case(case: CompareCase, rig_s, x_id, y_id, validation_record, d
     from qcar_jax.studies import scenarios
     from qcar_jax.spec import stepsize
     from qcar_jax.common import validation
-    from qcar_jax.common import wiener
-    from qcar_jax.common.validation import fir_output
-
-    def twr_impulse(rig_s, t):
-        seg, mats = rig_s.schedule(t, 1)
-        return validation.impulse_response(tuple(m[0] for m in mats), 20000)
 
     nr = case.new_recording
     t_id = x_id.shape[0] / fs
@@ -660,6 +671,7 @@ def run_scenario_case(case: CompareCase, rig_s, x_id, y_id, validation_record, d
            "models_validation_rms_error_pct": validation.validation_rms_error_pct(models, x_v, y_v), "variants": []}
     t0 = t_id + x_v.shape[0] / fs
     passes = case.fxlms.passes
+    floor_cache = {}
     win = max(1, int(round(window_s * fs)))
     for v in case.fxlms.variants:
         ref = v.reference if isinstance(v.reference, str) else jnp.asarray(v.reference, float)
@@ -679,18 +691,39 @@ def run_scenario_case(case: CompareCase, rig_s, x_id, y_id, validation_record, d
             tc0 += prep * n_a / fs
         mu, p_f = steps(target)
         loop = np.tile(target, (passes, 1))
-        w, e, y = scenarios.fxlms_adapt(rig_s, loop, models, v.n_taps, v.delay, mu, t0=tc0, w0=w0, **kw)
+        track = None
+        if v.tracking is None:
+            w, e, y = scenarios.fxlms_adapt(rig_s, loop, models, v.n_taps, v.delay, mu, t0=tc0, w0=w0, **kw)
+        else:
+            tr = scenarios.fxlms_track(rig_s, loop, models, v.n_taps, v.delay, mu, t0=tc0, w0=w0, tracking=v.tracking, record=target,
+                                       path_weights=floor_weights(v, mu, target), **kw)
+            w, e, y = tr.weights, tr.error, tr.response
+            t_end = tc0 + loop.shape[0] / fs
+            h_end = scenarios.plant_impulse(rig_s, t_end - 0.5 / fs, models.shape[1])
+            track = {"resolves": tr.resolves, "resolve_latency_s": v.tracking.resolve_latency_s, "models_final_misalignment_db": validation.misalignment_db(tr.models, h_end),
+                     "models_initial_misalignment_db": validation.misalignment_db(models, h_end)}
         dd = e + y
         w_pct, w_db = _block_metrics(e, dd, win, fs)
         n = target.shape[0]
         p_pct, p_db = _block_metrics(e, dd, n, fs)
         base = 0.0 if nr else tc0
         div = np.asarray(metrics.diverged(jnp.asarray(e), jnp.asarray(dd)))
-        # the limiting term: the floor of this N, Δ on the rig at the start of control (true plant)
-        g_true = fir_output(np.asarray(twr_impulse(rig_s, tc0), float), np.asarray(fxlms.reference_signal(jnp.asarray(target), ref), float)).T
-        floor = wiener.Floors(g_true, target, final=target.shape[0]).joint(v.n_taps, v.delay, mu if v.power_normalization is None else mu / np.mean(target**2, axis=0))
+        # the limiting terms: the floor of this N, Δ on the rig at the start (and, drifting, the end) of
+        # control (true plant), and the bound of any drive over the run (every window)
+        c_w = floor_weights(v, mu, target)
+        t_end = tc0 + loop.shape[0] / fs
+        ends = (tc0,) if rig_s.constant else (tc0, t_end - 0.5 / fs)
+        key = (v.n_taps, v.delay, tuple(np.round(c_w / np.max(c_w), 12)), ref if isinstance(ref, str) else tuple(np.asarray(ref)), ends)
+        if key not in floor_cache:
+            floor_cache[key] = scenarios.floors_over_time(rig_s, target, v.reference, c_w, ends, n_taps=v.n_taps, delay=v.delay)["fir_floor_pct"]
+        floor = floor_cache[key]
+        w_t_abs = tc0 + np.arange(1, w_pct.shape[0] + 1) * win / fs
+        bound = scenarios.floors_over_time(rig_s, target, v.reference, c_w, w_t_abs - win / (2 * fs))["single_input_bound_pct"] \
+            if not rig_s.constant else None
         out["variants"].append({
-            "label": v.label, "settings": v, "mu": mu, "filtered_reference_power": p_f, "final_weights": w, "wiener_floor_pct": floor,
+            "label": v.label, "settings": v, "mu": mu, "filtered_reference_power": p_f, "final_weights": w, "wiener_floor_pct": floor[0],
+            **({} if rig_s.constant else {"wiener_floor_end_pct": floor[-1], "window_single_input_bound_pct": bound}),
+            **({} if track is None else {"tracking": track}),
             "window_rig_time_s": base + np.arange(1, w_pct.shape[0] + 1) * win / fs, "window_rms_error_pct": w_pct, "window_db_reduction": w_db,
             "pass_rig_time_s": base + np.arange(1, passes + 1) * n / fs, "pass_rms_error_pct": p_pct, "pass_db_reduction": p_db,
             "diverged": bool(np.any(div)) or not np.all(np.isfinite(e)),
@@ -800,9 +833,33 @@ def method_table(case_out: dict, thresholds=(5.0, 2.0, 1.0)) -> list[dict]:
             v = next(x for x in case_out["fxlms"]["variants"] if x["label"] == label)
             if "wiener_floor_pct" in v:
                 r["floor_pct"] = np.asarray(v["wiener_floor_pct"], float).tolist()
+            if "wiener_floor_end_pct" in v:
+                r["floor_end_pct"] = np.asarray(v["wiener_floor_end_pct"], float).tolist()
             r["model_validation_pct"] = np.asarray(case_out["fxlms"]["models_validation_rms_error_pct"], float).tolist()
+            if "tracking" in v:
+                rs = v["tracking"]["resolves"]
+                r["tracking"] = {"resolves": len(rs), "applied": sum(q["applied_s"] is not None for q in rs),
+                                 "compute_s_max": max((q["compute_s"] for q in rs), default=None),
+                                 "latency_s": v["tracking"]["resolve_latency_s"],
+                                 "models_misalignment_db": [np.asarray(v["tracking"]["models_initial_misalignment_db"], float).tolist(),
+                                                            np.asarray(v["tracking"]["models_final_misalignment_db"], float).tolist()]}
+        r.update(_bound_terms(case_out, t))
         rows.append(r)
     return rows
+
+
+def _bound_terms(case_out: dict, t) -> dict:
+    """On a drifting rig: the single-input bound (any drive, the first FxLMS variant's path weights)
+    at a method's last point ``t[-1]`` and the rig time from which it exceeds 1 % on a path."""
+    import numpy as np
+
+    v = next((x for x in case_out["fxlms"]["variants"] if "window_single_input_bound_pct" in x), None)
+    if v is None or not len(t):
+        return {}
+    bt, b = np.asarray(v["window_rig_time_s"], float), np.asarray(v["window_single_input_bound_pct"], float)
+    over = np.nonzero(np.max(b, axis=1) > 1.0)[0]
+    at = np.argmin(np.abs(bt - t[-1]))
+    return {"bound_final_pct": b[at].tolist(), "bound_over_1_s": float(bt[over[0]]) if over.size else None}
 
 
 def _pair(v):
@@ -820,9 +877,21 @@ def method_table_markdown(cases: list[dict], thresholds=(5.0, 2.0, 1.0)) -> list
             for t in thresholds:
                 v = r[f"t_{t:g}"]
                 cells.append("not reached" if v is None else f"{v:g}" + ("" if r[f"holds_{t:g}"] else " (not held)"))
-            lim = ""
+            lim = []
             if "floor_pct" in r:
-                lim = f"floor {_pair(r['floor_pct'])}; models {_fmt(r['model_validation_pct'][0], '.3f')} / {_fmt(r['model_validation_pct'][1], '.3f')} %"
+                lim.append(f"floor {_pair(r['floor_pct'])}" + (f" → {_pair(r['floor_end_pct'])} at the end" if "floor_end_pct" in r else ""))
+            if "bound_final_pct" in r:
+                lim.append(f"any drive ≥ {_pair(r['bound_final_pct'])} at its end" +
+                           (f", > 1 % from {r['bound_over_1_s']:g} s" if r["bound_over_1_s"] is not None else ""))
+            if "model_validation_pct" in r:
+                lim.append(f"models {_fmt(r['model_validation_pct'][0], '.3f')} / {_fmt(r['model_validation_pct'][1], '.3f')} %")
+            if "tracking" in r:
+                tr = r["tracking"]
+                mis = tr["models_misalignment_db"]
+                lim.append(f"tracking: {tr['applied']} Wiener re-solves applied (≤ {_fmt(tr['compute_s_max'], '.0f')} s compute each, "
+                           f"charged {tr['latency_s']:g} s), models vs the final plant {_fmt(mis[0][0], '.0f')} / {_fmt(mis[0][1], '.0f')} → "
+                           f"{_fmt(mis[1][0], '.0f')} / {_fmt(mis[1][1], '.0f')} dB")
+            lim = "; ".join(lim)
             lines.append(f"| {c.get('scenario', c['name'])} | {r['method']} | " + " | ".join(cells) +
                          f" | {_pair(r['at_equal_pct'])} ({r['t_equal_s']:g} s) | {_pair(r['final_pct'])} ({_fmt(r['final_t_s'], 'g')} s) | {_pair(r['best_pct'])} | {lim} |")
     return lines
@@ -848,7 +917,12 @@ def markdown(result: dict) -> str:
               "Rig time from the start of identification (new recording: from the start of recording B; its preparation on A "
               "— identification + validation + the same A budget for every method — not counted). TWR points = playbacks (whole "
               "record); FxLMS = its windows. *not held*: a later point is above it again. Limiting terms (FxLMS): the Wiener floor "
-              "of its N, Δ on the true plant at the start of control, and the LMS models' validation error.", ""]
+              "of its N, Δ on the true plant at the start of control (drifting: and at its end), and the LMS models' validation error. "
+              "Drifting rig: *any drive* is the single-input bound on the plant of that time (per FFT bin the least-squares drive, "
+              "non-causal, of any length; FxLMS' path weights) — what no method, TWR included, can beat: a drift of c_s, k_s or m_s "
+              "changes the ratio of the sprung to the unsprung response, so one actuator can no longer reproduce both paths of a record "
+              "made on the undrifted car. *tracking*: models re-identified on line from the drive and the response, the Wiener "
+              "controller re-computed from them and applied after the latency charged (compute time on this machine shown).", ""]
     lines += method_table_markdown(result["cases"], TABLE_THRESHOLDS) + [""]
     for c in result["cases"]:
         s = c["summary"]
@@ -978,7 +1052,7 @@ def run_comparison(cfg: CompareSpec, *, quick: bool = False, log=print) -> dict:
             log(f"[{c.name}] FxLMS done ({time.time() - t0:.1f} s)")
         co = {"name": c.name, "title": c.title, "record_s": d.shape[0] / fs, "id_s": n_id / fs, "validation_s": n_v / fs,
               "desired_rms": np.sqrt(np.mean(d**2, axis=0)), "twr": tw, "fxlms": fx, "compute_s": time.time() - t0,
-              "scenario": "new recording" if c.new_recording is not None else "drifting rig" if c.drift is not None else "same recording",
+              "scenario": "new recording" if c.new_recording is not None else drift_label(c.drift) if c.drift is not None else "same recording",
               "time_origin": "start of recording B" if c.new_recording is not None else "start of identification",
               "drift": c.drift}
         co["summary"] = summarise(co, cfg.thresholds_pct)
@@ -986,6 +1060,12 @@ def run_comparison(cfg: CompareSpec, *, quick: bool = False, log=print) -> dict:
         out_cases.append(co)
     return {"schema": SCHEMA, "name": cfg.name, "description": cfg.description, "fs": fs, "plant": cfg.plant.to_dict(),
             "window_s": cfg.window_s, "quick": quick, "cases": out_cases}
+
+
+def drift_label(drift) -> str:
+    """``drifting rig (c_s −30 %, k_u −10 % / 600 s)``."""
+    parts = ", ".join(f"{k} {'−' if r < 0 else '+'}{abs(r) * 100:g} %" for k, r in drift["rel"].items())
+    return f"drifting rig ({parts} / {drift['duration_s']:g} s)"
 
 
 def _jsonable(obj):
