@@ -1,7 +1,6 @@
 """Issue 18, the drifting rig: the floor of the plant of each time (checked against numpy lstsq and a
 per-bin least-squares drive) and FxLMS with drift tracking (checked against a per-sample numpy loop)."""
 
-import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.signal
