@@ -178,17 +178,22 @@ def _twin_with_overrides(out, raw, path, ctx) -> None:
     out.update(merged)
 
 
-def load_plant_file(file: str, label: str = "--plant") -> PlantSpec:
-    """A plant file: a YAML mapping in the sweep's ``plant:`` schema (at the top level or under
-    ``plant:``; a twin file from ``qcar fit-rig`` too). Errors name ``label`` and the file."""
+def _read_yaml(file: str, where: str, what: str):
+    """The YAML document in ``file`` (bounded, duplicate keys refused); errors name ``where``."""
     from qcar_jax.common.io import load_yaml_bounded, read_text_bounded
 
     if not os.path.isfile(file):
-        raise SpecError(label, f"no such plant file {file}")
+        raise SpecError(where, f"no such {what} {file}")
     try:
-        doc = load_yaml_bounded(read_text_bounded(file, what="plant file"), file)
+        return load_yaml_bounded(read_text_bounded(file, what=what), file)
     except (ValueError, OSError) as exc:
-        raise SpecError(label, str(exc)) from None
+        raise SpecError(where, str(exc)) from None
+
+
+def load_plant_file(file: str, label: str = "--plant") -> PlantSpec:
+    """A plant file: a YAML mapping in the sweep's ``plant:`` schema (at the top level or under
+    ``plant:``; a twin file from ``qcar fit-rig`` too). Errors name ``label`` and the file."""
+    doc = _read_yaml(file, label, "plant file")
     if isinstance(doc, Mapping) and doc.get("schema") == TWIN_SCHEMA:
         doc = {"twin": os.path.abspath(file)}
     elif isinstance(doc, Mapping) and isinstance(doc.get("plant"), Mapping) and len(doc) == 1:
@@ -204,15 +209,8 @@ def load_plant_file(file: str, label: str = "--plant") -> PlantSpec:
 def load_twin_plant(file: str, path: str = "plant") -> dict:
     """The validated ``plant`` mapping of a twin file (schema ``qcar-twin/1``), ``twin`` set to
     the file. Errors name ``<path>.twin`` and the file."""
-    from qcar_jax.common.io import load_yaml_bounded, read_text_bounded
-
     where = join_key(path, "twin")
-    if not os.path.isfile(file):
-        raise SweepError(where, f"no such twin file {file}")
-    try:
-        doc = load_yaml_bounded(read_text_bounded(file, what="twin file"), file)
-    except (ValueError, OSError) as exc:
-        raise SweepError(where, str(exc)) from None
+    doc = _read_yaml(file, where, "twin file")
     if not isinstance(doc, Mapping) or doc.get("schema") != TWIN_SCHEMA:
         got = doc.get("schema") if isinstance(doc, Mapping) else type(doc).__name__
         raise SweepError(where, f"{file}: not a twin file (schema must be {TWIN_SCHEMA!r}, got {short_repr(got)}); write one with qcar fit-rig")
