@@ -501,13 +501,12 @@ def desired_response(des: GeneratedDesired | DesiredFile, key: str, rig, continu
         if quick_limit_s is not None:
             d = d[: max(16, int(quick_limit_s * fs))]
         return d
-    g = des
-    src = plant.discretize(continuous, fs, "zoh") if g.source == "continuous_zoh" else rig
-    d = np.asarray(noise_through_plant(jax.random.PRNGKey(g.seed), int(round(g.duration_s * fs)), g.filter_dicts(), g.rms,
-                                       fs, src, fade_s=g.fade_s), float)
-    if g.lowpass:
-        sos = signals.cascade_sos(g.lowpass_dicts(), fs)
-        d = scipy.signal.sosfiltfilt(sos, d, axis=0) if g.zero_phase else scipy.signal.sosfilt(sos, d, axis=0)
+    src = plant.discretize(continuous, fs, "zoh") if des.source == "continuous_zoh" else rig
+    d = np.asarray(noise_through_plant(jax.random.PRNGKey(des.seed), int(round(des.duration_s * fs)), des.filter_dicts(), des.rms,
+                                       fs, src, fade_s=des.fade_s), float)
+    if des.lowpass:
+        sos = signals.cascade_sos(des.lowpass_dicts(), fs)
+        d = scipy.signal.sosfiltfilt(sos, d, axis=0) if des.zero_phase else scipy.signal.sosfilt(sos, d, axis=0)
     return d
 
 

@@ -971,8 +971,6 @@ def run_length(duration_s, signal, fs: float, default_s: float) -> int:
     return round(default_s * fs)
 
 
-_samples = run_length
-
 
 def run_samples(sweep: Sweep, i: int, which: str) -> int:
     """Number of samples of configuration ``i``'s ``"id"`` or ``"control"`` run."""
