@@ -78,6 +78,15 @@ def _load_sweep_error(tmp_path, text) -> tuple[str, SpecError]:
     return str(f), e.value
 
 
+def _assert_error_names(load_error, base: dict, tmp_path, mutate, where: str, words: str) -> None:
+    """``base`` mutated and loaded from a file: the error names the file, then ``where``, and says ``words``."""
+    raw = json.loads(json.dumps(base))
+    mutate(raw)
+    f, e = load_error(tmp_path, yaml.safe_dump(raw))
+    assert e.path == where and str(e).startswith(f"{f}: {where}: "), str(e)
+    assert words in str(e), str(e)
+
+
 @pytest.mark.parametrize("mutate, where, words", [
     (lambda r: r["control"].update(dealy=3), "control.dealy", "unknown key (did you mean 'delay'?)"),
     (lambda r: r["control"].update(variant="modifed"), "control.variant", "got 'modifed' (did you mean 'modified'?)"),
@@ -95,11 +104,7 @@ def _load_sweep_error(tmp_path, text) -> tuple[str, SpecError]:
     (lambda r: r.update(baseline={"settings": {"control.delay": -1}}), 'baseline.settings["control.delay"]', ">= 0"),
 ])
 def test_a_sweep_file_error_names_the_file_the_key_and_the_value(tmp_path, mutate, where, words):
-    raw = json.loads(json.dumps(SWEEP))
-    mutate(raw)
-    f, e = _load_sweep_error(tmp_path, yaml.safe_dump(raw))
-    assert e.path == where and str(e).startswith(f"{f}: {where}: "), str(e)
-    assert words in str(e), str(e)
+    _assert_error_names(_load_sweep_error, SWEEP, tmp_path, mutate, where, words)
 
 
 def test_an_axis_key_may_index_a_list_with_brackets():
@@ -168,11 +173,7 @@ def _compare_error(tmp_path, text) -> tuple[str, SpecError]:
     (lambda r: r["cases"][0].update(nam="x"), "cases[0].nam", "(did you mean 'name'?)"),
 ])
 def test_a_compare_file_error_names_the_file_the_key_and_the_value(tmp_path, mutate, where, words):
-    raw = json.loads(json.dumps(COMPARE))
-    mutate(raw)
-    f, e = _compare_error(tmp_path, yaml.safe_dump(raw))
-    assert e.path == where and str(e).startswith(f"{f}: {where}: "), str(e)
-    assert words in str(e), str(e)
+    _assert_error_names(_compare_error, COMPARE, tmp_path, mutate, where, words)
 
 
 def test_duplicate_keys_in_a_compare_file_are_refused(tmp_path):

@@ -27,13 +27,13 @@ def test_parse_sweep_builds_the_specs():
     raw = {**BASE, "parameters": {"seed": {"values": [0, 1]}, "id.n_taps": {"values": [4, 8]}},
            "metric": {"name": "rms_error_pct_unsprung", "goal": "minimize", "aggregate": "robust", "over": ["id.n_taps"], "tolerance": 0.1},
            "engine": {"final_window": 500, "kernel": "scan", "convergence_window_s": 0.5},
-           "output": {"dir": "/tmp/x", "plots": False, "keep_best": 2}, "grid": {"skip_invalid": True}}
+           "output": {"dir": os.path.join("runs", "x"), "plots": False, "keep_best": 2}, "grid": {"skip_invalid": True}}
     s = parse_sweep(raw)
     assert s.metric == MetricSpec("rms_error_pct_unsprung", "minimize", "robust", 0.1, ("id.n_taps",))
     assert s.metric.to_dict() == {"name": "rms_error_pct_unsprung", "goal": "minimize", "aggregate": "robust",
                                   "tolerance": 0.1, "over": ["id.n_taps"]} == s.config["metric"]
     assert s.engine_spec == EngineSpec(final_window=500, kernel="scan", convergence_window_s=0.5)
-    assert s.output == OutputSpec("/tmp/x", plots=False, keep_best=2) and s.grid.skip_invalid
+    assert s.output == OutputSpec(os.path.join("runs", "x"), plots=False, keep_best=2) and s.grid.skip_invalid
     with pytest.raises(dataclasses.FrozenInstanceError):
         s.engine_spec.final_window = 1
     with pytest.raises(SweepError, match="metric.over"):
