@@ -201,6 +201,27 @@ def _lstsq_w(m, d, n_taps, delay):
     return np.linalg.solve(GtG + 1e-3 * np.trace(GtG) / n_taps * np.eye(n_taps), G.T @ t)  # runs' 1e-12 model differences stay small
 
 
+def test_fxlms_track_default_resolve_by_conjugate_gradients_equals_direct_solves():
+    """The default re-solve (conjugate gradients from the previous solution) gives the run that a
+    direct Wiener solve at every re-solve gives, and reports its iterations."""
+    from qcar_jax.common import warmstart
+
+    rig = _rig(k_u=-0.2)
+    d = _record(1500, 8)
+    models = np.asarray(plant.impulse_response(scenarios.Rig(P0, FS).plant0, 60), float).T
+    n_taps, delay, mu = 40, 10, np.array([2e-4, 6e-4])
+    c = np.array([1.0, 0.5])
+    tracking = DriftTracking(model_mu_normalized=0.3, refresh_s=0.25, resolve_s=0.5, resolve_latency_s=0.0)
+    kw = dict(t0=1.0, tracking=tracking, variant="modified", path_weights=c)
+    got = scenarios.fxlms_track(rig, d, models, n_taps, delay, mu, **kw)
+    ref = scenarios.fxlms_track(rig, d, models, n_taps, delay, mu, **kw,
+                                resolve=lambda m: warmstart.wiener_controller(m, d, n_taps, delay, path_weights=c))
+    assert len(got.resolves) == 2 and all(q["converged"] and 0 < q["iterations"] <= 60 for q in got.resolves)
+    assert all(q["applied_s"] is not None for q in got.resolves)
+    np.testing.assert_allclose(got.error, ref.error, rtol=1e-5, atol=1e-7 * np.abs(ref.error).max())
+    np.testing.assert_allclose(got.weights, ref.weights, rtol=1e-5, atol=1e-6 * np.abs(ref.weights).max())
+
+
 def test_fxlms_track_with_tracking_off_is_fxlms_adapt():
     rig = _rig(c_s=-0.3)
     d = _record(2500, 6)

@@ -34,6 +34,38 @@ def test_wiener_controller_equals_weighted_lstsq_of_the_explicit_regression():
     np.testing.assert_allclose(w, ref, rtol=1e-6, atol=1e-9 * np.abs(ref).max())
 
 
+def _weighted_lstsq(models, desired, L, delay, c):
+    n = desired.shape[0]
+    r = desired[:, 1]
+    rows, rhs = [], []
+    for i in range(2):
+        t = np.zeros(n)
+        t[delay:] = desired[: n - delay, i]
+        rows.append(np.sqrt(c[i] / c.max()) * _regression(np.convolve(r, models[i])[:n], L))
+        rhs.append(np.sqrt(c[i] / c.max()) * t)
+    return np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)[0]
+
+
+def test_wiener_resolve_from_a_previous_solution_equals_lstsq_on_the_new_models():
+    """Drift tracking's re-solve: conjugate gradients from the solution on other (older) models,
+    preconditioned by its factor, reach the explicit weighted lstsq of the new models."""
+    rng = np.random.default_rng(5)
+    n, L, delay = 800, 30, 6
+    decay = np.exp(-0.25 * np.arange(12))
+    old = rng.normal(size=(2, 12)) * decay
+    new = old * (1 + 0.2 * rng.normal(size=old.shape))  # models 20 % (per tap) away
+    desired = rng.normal(size=(n, 2)) * [0.4, 1.1]
+    c = np.array([1.5, 0.7])
+    before = warmstart.wiener_solution(old, desired, L, delay, path_weights=c)
+    again = warmstart.wiener_solution(new, desired, L, delay, path_weights=c, previous=before)
+    ref = _weighted_lstsq(new, desired, L, delay, c)
+    assert again.converged and 0 < again.iterations <= 30
+    np.testing.assert_allclose(again.weights, ref, rtol=1e-5, atol=1e-6 * np.abs(ref).max())
+    assert np.abs(before.weights - ref).max() > 1e-2 * np.abs(ref).max()  # the start was not already the answer
+    with pytest.raises(ValueError, match="previous solution has 30 taps, need 31"):
+        warmstart.wiener_solution(new, desired, L + 1, delay, path_weights=c, previous=before)
+
+
 def test_wiener_controller_default_weights_are_inverse_desired_power_and_mixing_reference():
     rng = np.random.default_rng(4)
     models = rng.normal(size=(2, 5))

@@ -27,10 +27,10 @@ import numpy as np
 
 from qcar_jax.common.model_files import load_controller
 from qcar_jax.common.io import did_you_mean, join_key, short_repr
-from qcar_jax.common.wiener import Floors
+from qcar_jax.common.wiener import Floors, JointSolution
 from qcar_jax.common.validation import fir_output
 
-__all__ = ["INITS", "check_init", "init_problem", "reference_of", "step_path_weights", "wiener_controller", "initial_controller"]
+__all__ = ["INITS", "check_init", "init_problem", "reference_of", "step_path_weights", "wiener_controller", "wiener_solution", "initial_controller"]
 
 INITS = ("zeros", "wiener", "file")
 _PATHS = {"sprung": 0, "unsprung": 1}
@@ -83,7 +83,8 @@ def step_path_weights(mu, desired, power_normalized: bool) -> np.ndarray | None:
 
 
 def wiener_controller(models, desired, n_taps: int, delay: int, *, reference="unsprung", path_weights=None) -> np.ndarray:
-    """W₀ ``(n_taps,)``: the least-squares controller on the identified ``models (2, L_id)``.
+    """W₀ ``(n_taps,)``: the least-squares controller on the identified ``models (2, L_id)``
+    (:func:`wiener_solution`'s weights).
 
     Args:
       models: identified FIR models P̂ [sprung, unsprung] (G per m/s), newest tap first.
@@ -92,6 +93,16 @@ def wiener_controller(models, desired, n_taps: int, delay: int, *, reference="un
       reference: as ``control.reference``.
       path_weights: ``(2,)`` c_i ≥ 0 (default ``1 / P̄_i``).
     """
+    return wiener_solution(models, desired, n_taps, delay, reference=reference, path_weights=path_weights).weights
+
+
+def wiener_solution(models, desired, n_taps: int, delay: int, *, reference="unsprung", path_weights=None,
+                    previous: JointSolution | None = None) -> JointSolution:
+    """:func:`wiener_controller` as a :class:`~qcar_jax.common.wiener.JointSolution`; with
+    ``previous`` (the solution for earlier models of the same rig, same sizes) the re-solve builds no
+    Gram matrix or factor: conjugate gradients from the previous weights, preconditioned by its
+    factor (:meth:`~qcar_jax.common.wiener.Floors.joint_solution`) — drift tracking's re-computed
+    controller in a fraction of a direct solve's time."""
     m = np.asarray(models, float)
     d = np.asarray(desired, float)
     if m.ndim != 2 or m.shape[0] != 2 or not np.all(np.isfinite(m)):
@@ -105,7 +116,7 @@ def wiener_controller(models, desired, n_taps: int, delay: int, *, reference="un
         path_weights = 1.0 / np.maximum(np.mean(d**2, axis=0), np.finfo(float).tiny)
     r = reference_of(d, reference)
     g = fir_output(m, r).T  # (n, 2): g_i = P̂_i ∗ r
-    return Floors(g, d, final=d.shape[0]).joint_weights(n_taps, delay, path_weights)
+    return Floors(g, d, final=d.shape[0]).joint_solution(n_taps, delay, path_weights, previous=previous)
 
 
 def initial_controller(init: str, n_taps: int, *, init_file=None, models=None, desired=None, delay=0,

@@ -18,12 +18,14 @@ is cached per (group, length) and reused for every delay and weighting; it is bu
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 import scipy.linalg
 import scipy.fft
 import scipy.signal
 
-__all__ = ["Floors", "single_input_bound"]
+__all__ = ["Floors", "JointSolution", "single_input_bound"]
 
 
 def _window_gram(x: np.ndarray, L: int, start: int, stop: int) -> np.ndarray:
@@ -86,6 +88,20 @@ def _adjoint_window(x: np.ndarray, r: np.ndarray, L: int, start: int, stop: int)
     ok = idx < full.shape[0]
     out[ok] = full[idx[ok]]
     return out
+
+
+class JointSolution(NamedTuple):
+    """A joint least-squares controller and what a later re-solve can start from.
+
+    ``weights (L,)``; ``factor``: the loaded Cholesky factor of the normal matrix it was solved
+    with (the preconditioner of a re-solve on nearby data); ``iterations``: refinement or
+    conjugate-gradient steps taken; ``converged``: a conjugate-gradient re-solve met its tolerance
+    (a direct solve: True)."""
+
+    weights: np.ndarray
+    factor: tuple
+    iterations: int
+    converged: bool
 
 
 class Floors:
@@ -157,14 +173,63 @@ class Floors:
         are (loaded Cholesky + refinement): the weakest directions of a band-limited regressor —
         which LMS never reaches either — stay regularised, so the error is within ~2 % (relative)
         above the exact lstsq floor."""
+        return self.joint_solution(L, delay, weights).weights
+
+    def _parts(self, weights) -> list[tuple[int, float]]:
         c = np.asarray(weights, float)
         if c.shape != (self.x.shape[1],) or not np.all(np.isfinite(c)) or np.any(c < 0) or not np.any(c > 0):
             raise ValueError(f"path weights must be {self.x.shape[1]} finite numbers >= 0, one > 0, got {weights!r}")
         c = c / np.max(c)
-        parts = [(i, float(c[i])) for i in range(len(c)) if c[i] > 0]
-        G = sum(ci * self.gram(i, L) for i, ci in parts)
-        p = sum(ci * _window_cross(self.x[:, i], self._target(i, delay), L, self.start, self.stop) for i, ci in parts)
-        return self._solve(_factor(G), p, parts, delay)
+        return [(i, float(c[i])) for i in range(len(c)) if c[i] > 0]
+
+    def joint_solution(self, L: int, delay: int, weights, *, previous: JointSolution | None = None,
+                       rtol: float = 1e-6, max_iter: int = 60) -> JointSolution:
+        """:meth:`joint_weights` with what a re-solve needs. With ``previous`` (a solution on nearby
+        data: the same L, slowly changed regressors — drift tracking's re-computed controller), no
+        new Gram matrix or Cholesky factor is built: preconditioned conjugate gradients on the
+        exact window normal equations, from ``previous.weights`` and preconditioned by
+        ``previous.factor``, until the residual is ``rtol`` of the right side (or ``max_iter``
+        steps; ``converged`` says which). Each step costs two FFT convolutions per path."""
+        parts = self._parts(weights)
+        if previous is None:
+            G = sum(ci * self.gram(i, L) for i, ci in parts)
+            p = sum(ci * _window_cross(self.x[:, i], self._target(i, delay), L, self.start, self.stop) for i, ci in parts)
+            factor = _factor(G)
+            return JointSolution(self._solve(factor, p, parts, delay), factor, REFINEMENT_STEPS, True)
+        if previous.weights.shape != (L,):
+            raise ValueError(f"previous solution has {previous.weights.shape[0]} taps, need {L}")
+        return self._pcg(previous, parts, delay, rtol, max_iter)
+
+    def _normal_product(self, v: np.ndarray, parts) -> np.ndarray:
+        """``Σ_i c_i X_iᵀ X_i v`` over the window (exact, by FFT convolution)."""
+        L = v.shape[0]
+        out = np.zeros(L)
+        for i, c in parts:
+            out += c * _adjoint_window(self.x[:, i], _fir_window(self.x[:, i], v, self.start, self.stop), L, self.start, self.stop)
+        return out
+
+    def _pcg(self, previous: JointSolution, parts, delay: int, rtol: float, max_iter: int) -> JointSolution:
+        L = previous.weights.shape[0]
+        p = np.zeros(L)
+        for i, c in parts:
+            t = self._target(i, delay)[self.start : self.stop]
+            p += c * _adjoint_window(self.x[:, i], t, L, self.start, self.stop)
+        w = np.array(previous.weights, float)
+        r = p - self._normal_product(w, parts)
+        goal = rtol * np.linalg.norm(p)
+        z = scipy.linalg.cho_solve(previous.factor, r, check_finite=False)
+        s, rz = z.copy(), float(r @ z)
+        k = 0
+        while k < max_iter and np.linalg.norm(r) > goal:
+            q = self._normal_product(s, parts)
+            alpha = rz / float(s @ q)
+            w += alpha * s
+            r -= alpha * q
+            z = scipy.linalg.cho_solve(previous.factor, r, check_finite=False)
+            rz, rz_old = float(r @ z), rz
+            s = z + (rz / rz_old) * s
+            k += 1
+        return JointSolution(w, previous.factor, k, bool(np.linalg.norm(r) <= goal))
 
     def joint(self, L: int, delay: int, weights) -> np.ndarray:
         """One FIR for all paths minimising the ``weights``-weighted sum of squared errors ``(P,)``."""

@@ -887,7 +887,7 @@ def method_table_markdown(cases: list[dict], thresholds=(5.0, 2.0, 1.0)) -> list
             if "tracking" in r:
                 tr = r["tracking"]
                 mis = tr["models_misalignment_db"]
-                lim.append(f"tracking: {tr['applied']} Wiener re-solves applied (≤ {_fmt(tr['compute_s_max'], '.0f')} s compute each, "
+                lim.append(f"tracking: {tr['applied']} Wiener re-solves applied (≤ {_fmt(tr['compute_s_max'], '.1f')} s compute each, "
                            f"charged {tr['latency_s']:g} s), models vs the final plant {_fmt(mis[0][0], '.0f')} / {_fmt(mis[0][1], '.0f')} → "
                            f"{_fmt(mis[1][0], '.0f')} / {_fmt(mis[1][1], '.0f')} dB")
             lim = "; ".join(lim)

@@ -282,6 +282,11 @@ def _filtered_history(models, r, a: int, b: int, n_taps: int):
     return blk, taps
 
 
+def _resolved(out) -> tuple[np.ndarray, dict]:
+    """A re-solve's weights and what it reports (the default: iterations, converged)."""
+    return out if isinstance(out, tuple) else (out, {})
+
+
 def fxlms_track(rig: Rig, desired, models, n_taps: int, delay: int, mu, *, t0: float, tracking: DriftTracking, record=None,
                 path_weights=None, w0=None, reference="unsprung", leakage=0.0, power_normalization=None, drive_limit=None,
                 variant="fxlms", resolve=None) -> TrackResult:
@@ -297,9 +302,12 @@ def fxlms_track(rig: Rig, desired, models, n_taps: int, delay: int, mu, *, t0: f
        a block;
     3. every ``tracking.resolve_s`` the Wiener controller on the current models and ``record``
        (one period of ``desired``, default all of it) with ``path_weights`` is computed
-       (``resolve(models) -> W`` overrides :func:`qcar_jax.common.warmstart.wiener_controller`)
        and replaces the weights at the first block boundary ``tracking.resolve_latency_s`` after
-       the models were taken; FxLMS continues from it.
+       the models were taken; FxLMS continues from it. By default
+       (:func:`qcar_jax.common.warmstart.wiener_solution`) a direct solve on the initial models
+       before the run (off-line, like ``init: wiener``), then each re-solve by conjugate gradients
+       from the previous solution (its factor the preconditioner; iterations recorded);
+       ``resolve(models) -> W`` overrides it.
 
     ``variant``: fxlms | modified. Returns :class:`TrackResult`.
     """
@@ -318,8 +326,13 @@ def fxlms_track(rig: Rig, desired, models, n_taps: int, delay: int, mu, *, t0: f
                                             reference=reference, leakage=leakage, power_normalization=power_normalization,
                                             drive_limit=drive_limit, variant=variant, w0=w0, fs=rig.fs, dtype=dtype)
     if resolve is None:
+        solution = warmstart.wiener_solution(m, rec, n_taps, delay, reference=ref, path_weights=path_weights)
+
         def resolve(models_now):
-            return warmstart.wiener_controller(models_now, rec, n_taps, delay, reference=ref, path_weights=path_weights)
+            nonlocal solution
+            solution = warmstart.wiener_solution(models_now, rec, n_taps, delay, reference=ref, path_weights=path_weights,
+                                                 previous=solution)
+            return solution.weights, {"iterations": solution.iterations, "converged": solution.converged}
     n = d.shape[0]
     blk = max(1, int(round(tracking.refresh_s * rig.fs)))
     lms_params = lms.make_params(tracking.model_mu_normalized, m.shape[1], normalized=True, dtype=dtype)
@@ -353,8 +366,8 @@ def fxlms_track(rig: Rig, desired, models, n_taps: int, delay: int, mu, *, t0: f
         models_at.append(m)
         if next_resolve is not None and b / rig.fs >= next_resolve - 1e-9 and b < n:
             tic = time.perf_counter()
-            w_new = resolve(m)
-            resolves.append({"taken_s": b / rig.fs, "applied_s": None, "compute_s": time.perf_counter() - tic})
+            w_new, info = _resolved(resolve(m))
+            resolves.append({"taken_s": b / rig.fs, "applied_s": None, "compute_s": time.perf_counter() - tic, **info})
             pending.append({"due_s": b / rig.fs + tracking.resolve_latency_s, "weights": w_new, "entry": resolves[-1]})
             next_resolve += tracking.resolve_s
     return TrackResult(np.asarray(state.weights, float), np.concatenate(errs), np.concatenate(resp), np.concatenate(drv), m,
