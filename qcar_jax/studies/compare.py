@@ -839,6 +839,8 @@ def method_table(case_out: dict, thresholds=(5.0, 2.0, 1.0)) -> list[dict]:
                 rs = v["tracking"]["resolves"]
                 r["tracking"] = {"resolves": len(rs), "applied": sum(q["applied_s"] is not None for q in rs),
                                  "compute_s_max": max((q["compute_s"] for q in rs), default=None),
+                                 "iterations_max": max((q.get("iterations", 0) for q in rs), default=None),
+                                 "all_converged": all(q.get("converged", True) for q in rs),
                                  "latency_s": v["tracking"]["resolve_latency_s"],
                                  "models_misalignment_db": [np.asarray(v["tracking"]["models_initial_misalignment_db"], float).tolist(),
                                                             np.asarray(v["tracking"]["models_final_misalignment_db"], float).tolist()]}
@@ -887,7 +889,9 @@ def method_table_markdown(cases: list[dict], thresholds=(5.0, 2.0, 1.0)) -> list
             if "tracking" in r:
                 tr = r["tracking"]
                 mis = tr["models_misalignment_db"]
-                lim.append(f"tracking: {tr['applied']} Wiener re-solves applied (≤ {_fmt(tr['compute_s_max'], '.1f')} s compute each, "
+                cg = "" if not tr.get("iterations_max") else \
+                    f", ≤ {tr['iterations_max']} CG steps{'' if tr.get('all_converged', True) else ', not all converged'}"
+                lim.append(f"tracking: {tr['applied']} Wiener re-solves applied (≤ {_fmt(tr['compute_s_max'], '.1f')} s compute each{cg}, "
                            f"charged {tr['latency_s']:g} s), models vs the final plant {_fmt(mis[0][0], '.0f')} / {_fmt(mis[0][1], '.0f')} → "
                            f"{_fmt(mis[1][0], '.0f')} / {_fmt(mis[1][1], '.0f')} dB")
             lim = "; ".join(lim)
