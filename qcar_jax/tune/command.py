@@ -8,7 +8,9 @@ base values — or, with ``tune.start``, a sweep's ``best.yaml`` — are the sta
 sweep's own (same noise streams, plant, identification, run length) for every seed of its
 ``seed`` axis. Adam on log-parameters (:func:`qcar_jax.tune.gradients.multistart_adam`) minimises the
 seed-averaged error-power metric from several starts at once, rejecting diverging steps
-(:func:`tune_sweep`).
+(:func:`tune_sweep`). ``control.init: wiener | file`` is honoured: FxLMS adapts from the warm
+start the sweep's control stage would compute (:meth:`Problem.initial_weights`; held fixed while
+Adam runs, recomputed for each evaluated setting), and ``best.yaml`` keeps that ``init``.
 
 :func:`write_outputs` writes (atomically) into DIR: ``best.yaml`` (``qcar-rig-settings/1``) +
 ``best_models.npz``, ``tune_metric.png`` (metric vs iteration), ``comparison.md`` (tuned vs the
@@ -115,7 +117,7 @@ def start_config(sweep, start: str | None) -> tuple[dict, dict]:
     when present, else the rig-settings fields mapped back).
     """
     from qcar_jax.spec import schedules
-    from qcar_jax.spec.rig_settings import RigSettings
+    from qcar_jax.spec.rig_settings import RigSettings, init_file_path
 
     cfg = copy.deepcopy(sweep.config)
     info = {"kind": "base", "path": None, "reported_metrics": None, "selection": None}
@@ -158,7 +160,8 @@ def start_config(sweep, start: str | None) -> tuple[dict, dict]:
                 variant=ctrl.variant, reference=ctrl.reference if isinstance(ctrl.reference, str) else list(ctrl.reference),
                 n_taps=ctrl.n_taps, delay=ctrl.delay, mu_normalized=ctrl.step.to_mapping(), mu_ratio_sprung=None,
                 mu_ratio_sprung_raw=None, leakage=ctrl.leakage, power_normalization=None if pn is None else pn.to_rig(),
-                drive_limit=ctrl.drive_limit, mu_schedule=schedules.sweep_form(ctrl.mu_schedule))
+                drive_limit=ctrl.drive_limit, mu_schedule=schedules.sweep_form(ctrl.mu_schedule), init=ctrl.init,
+                init_file=None if ctrl.init_file is None else init_file_path(start, ctrl.init_file))
         info["from"] = "best.yaml"
     return cfg, info
 
@@ -247,6 +250,37 @@ class Problem:
             self.models = np.stack([np.asarray(ident(jnp.asarray(x, dtype), jnp.asarray(y, dtype)), float)
                                     for x, y in zip(self.x_id, self.y_id)])
         self.schedule = sweep_stages.schedule_fn(c["mu_schedule"], fs)
+        self.w0 = self.initial_weights(cfg)  # control.init at the start: held fixed while Adam runs
+
+    def initial_weights(self, cfg: dict) -> np.ndarray | None:
+        """``(n_seeds, n_taps)`` W₀ of ``cfg``'s ``control.init`` per seed (None for zeros), as the
+        sweep's control stage computes it (:func:`qcar_jax.common.warmstart.initial_controller`):
+        ``wiener`` from the seed's models and desired record with the path weights of its raw steps
+        (:func:`qcar_jax.common.warmstart.step_path_weights`), ``file`` the ``init_file``'s weights."""
+        from qcar_jax.common import warmstart
+
+        c = cfg["control"]
+        init = c.get("init", "zeros")
+        if init == "zeros":
+            return None
+        step = self.step("control", c)
+        ref = c["reference"] if isinstance(c["reference"], str) else list(c["reference"])
+        out = []
+        for d, m in zip(self.desired, self.models):
+            pf, pbar = self._seed_powers(d, m, c["reference"])
+            mu = np.asarray(step.raw(c["n_taps"], pf, None if c["power_normalization"] is None else pbar), float)
+            pw = warmstart.step_path_weights(mu, d, c["power_normalization"] is not None)
+            out.append(warmstart.initial_controller(init, c["n_taps"], init_file=c.get("init_file"), models=m, desired=d,
+                                                    delay=c["delay"], reference=ref, path_weights=pw))
+        return np.stack([np.asarray(w, float) for w in out])
+
+    @staticmethod
+    def _seed_powers(d, m, reference) -> tuple[np.ndarray, np.ndarray]:
+        """``(P_f (2,), P̄ (2,))`` of one seed: mean squares of P̂_i ∗ r and of the desired response."""
+        from qcar_jax.sweep import signals_np
+
+        r = signals_np.reference(d, reference)
+        return np.array([np.mean(np.convolve(r, m[i])[: r.shape[0]] ** 2) for i in range(2)]), np.mean(d**2, axis=0)
 
     def step(self, section: str, sec: dict) -> StepSize:
         """μ_n per path of the ``section`` (``id`` / ``control``) settings ``sec`` by the sweep's
@@ -263,15 +297,9 @@ class Problem:
 
     def _control_powers(self, reference) -> tuple[np.ndarray, np.ndarray]:
         """``(P_f (2,), P̄ (2,))``: mean squares of the filtered reference and of the desired response, over the seeds."""
-        from qcar_jax.sweep import signals_np
-
         key = repr(reference)
         if key not in self._powers:
-            pf, pbar = [], []
-            for d, m in zip(self.desired, self.models):
-                r = signals_np.reference(d, reference)
-                pf.append([np.mean(np.convolve(r, m[i])[: r.shape[0]] ** 2) for i in range(2)])
-                pbar.append(np.mean(d**2, axis=0))
+            pf, pbar = zip(*(self._seed_powers(d, m, reference) for d, m in zip(self.desired, self.models)))
             self._powers[key] = (np.mean(pf, axis=0), np.mean(pbar, axis=0))
         return self._powers[key]
 
@@ -387,12 +415,14 @@ class Problem:
         c = self.cfg["control"]
         d, m = jnp.asarray(self.desired, self.dtype), jnp.asarray(self.models, self.dtype)
 
-        def loss(theta, d_, m_, dss_):
+        def loss(theta, d_, m_, dss_, w0_=None):
             return tune.control_metric(self.hyper(theta), d_, dss_, m_, n_taps=c["n_taps"], delay=c["delay"],
                                        fs=self.fs, metric=o.metric, window=window, path_weights=list(o.path_weights),
-                                       **self._control_static(c))
+                                       w0=w0_, **self._control_static(c))
 
-        return loss, (d, m, self.dss)
+        if self.w0 is None:
+            return loss, (d, m, self.dss)
+        return loss, (d, m, self.dss, jnp.asarray(self.w0, self.dtype))
 
     def _control_static(self, c):
         return {"variant": c["variant"], "drive_limit": c["drive_limit"], "dac_delay": int(c["dac_delay"]),
@@ -420,9 +450,9 @@ class Problem:
             c = cfg["control"]
             key = ("control", c["n_taps"], c["delay"], c["variant"], c["drive_limit"], int(c["dac_delay"]))
             if key not in self._runners:
-                def run(h, d, m):
+                def run(h, d, m, w0=None):
                     e, d_del, _, p_f = tune.control_run(h, d, self.dss, m, n_taps=c["n_taps"], delay=c["delay"],
-                                                        fs=self.fs, **self._control_static(c))
+                                                        fs=self.fs, w0=w0, **self._control_static(c))
                     return e, d_del, p_f
                 self._runners[key] = jax.jit(run)
         return self._runners[key]
@@ -435,9 +465,11 @@ class Problem:
         run = self._runner(cfg)
         h = self.hyper(None, cfg)
         pairs = zip(self.x_id, self.y_id) if self.stage == "id" else zip(self.desired, self.models)
+        w0 = None if self.stage == "id" else self.initial_weights(cfg)  # control.init of cfg, as the sweep computes it
         rows, third = [], []
         for i, (a, b) in enumerate(pairs):
-            e, ref, x3 = run(h, jnp.asarray(a, self.dtype), jnp.asarray(b, self.dtype))
+            extra_args = () if w0 is None else (jnp.asarray(w0[i], self.dtype),)
+            e, ref, x3 = run(h, jnp.asarray(a, self.dtype), jnp.asarray(b, self.dtype), *extra_args)
             rows.append(_row(e, ref, window, self.fs))
             third.append(np.asarray(x3, float))
             if self.x_id is not None:  # the ID models (tuned, or the control stage's) on fresh data
@@ -564,7 +596,7 @@ def initial_points(theta0: np.ndarray, names: list[str], n_starts: int, spread: 
 def rig_settings(sweep, cfg: dict, evaluation: dict, loss_db: float, start_db: float, control_step=None):
     """``best.yaml`` of a tuned configuration (a :class:`~qcar_jax.spec.rig_settings.RigSettings`):
     ``control_step`` its control μ_n per path (:meth:`Problem.step`; None: stage id, the file's
-    control section). The rig starts FxLMS from zeros, as tune evaluated it."""
+    control section). ``control.init`` / ``init_file`` are ``cfg``'s (the warm start tune adapted from)."""
     from qcar_jax.spec.rig_settings import TunedAt
 
     ex = evaluation["_extra"]
@@ -576,8 +608,7 @@ def rig_settings(sweep, cfg: dict, evaluation: dict, loss_db: float, start_db: f
     m["diverged"] = bool(evaluation["diverged"])
     m["tune_metric_db"] = float(loss_db)
     m["tune_start_metric_db"] = float(start_db)
-    s = {**cfg, "control": {**cfg["control"], "init": "zeros", "init_file": None}}
-    return rig_export.rig_settings(s, provenance=rig_export.provenance(f"{sweep.name} (qcar tune)", sweep.sha256),
+    return rig_export.rig_settings(cfg, provenance=rig_export.provenance(f"{sweep.name} (qcar tune)", sweep.sha256),
                                    notes=[], control_step=control_step, tuned_at=tuned, metrics=m)
 
 

@@ -193,7 +193,7 @@ def exponential_decay_schedule(fs: float, decay_rate: float, transition_s: float
 def control_run(hyper, desired, dss: plant.StateSpace, models, *, n_taps: int, delay: int, fs: float,
                 variant: str = "fxlms", power_cutoff_hz: float = 0.3, power_order: int = 2,
                 drive_limit=None, dac_delay: int = 0, mu_schedule: Callable | None = None,
-                chunk: int | None = None):
+                chunk: int | None = None, w0=None):
     """FxLMS control as a differentiable function of ``hyper``.
 
     Args:
@@ -203,6 +203,8 @@ def control_run(hyper, desired, dss: plant.StateSpace, models, *, n_taps: int, d
       desired: ``(n, 2)`` [G]. dss: discrete plant (the rig). models: ``(2, L_id)``.
       n_taps, delay, fs, variant, dac_delay, mu_schedule: static, as :func:`qcar_jax.fxlms.control`.
       chunk: checkpoint block length in samples (None: no checkpointing).
+      w0: the initial controller ``(n_taps,)`` FxLMS adapts from (``control.init``; None:
+        zeros) — a constant of the run (no gradient flows into it).
 
     Returns ``(error (n, 2), desired_delayed (n, 2), drive (n,), filtered_reference_power (2,))``.
     """
@@ -214,25 +216,34 @@ def control_run(hyper, desired, dss: plant.StateSpace, models, *, n_taps: int, d
               "order": power_order}
     s = fxlms.setup(desired, dss, models, n_taps, delay, mu_normalized=jnp.exp(jnp.asarray(hyper["log_mu_n"], dtype)),
                     reference=ref, leakage=hyper.get("leakage", 0.0), power_normalization=pn, drive_limit=drive_limit,
-                    dac_delay=dac_delay, variant=variant, fs=fs, dtype=dtype)
+                    dac_delay=dac_delay, variant=variant, fs=fs, dtype=dtype,
+                    w0=None if w0 is None else jax.lax.stop_gradient(jnp.asarray(w0, dtype)))
     _, out = chunked_run(lambda st, inp: fxlms.run(st, inp, s.params, variant=variant, mu_schedule=mu_schedule),
                          s.state, s.inputs, chunk)
     return out.error, s.inputs.desired_delayed, out.drive, s.filtered_reference_power
 
 
 def control_metric(hyper, desired, dss, models, *, n_taps: int, delay: int, fs: float, metric: str = "final_window",
-                   window: int = 10000, path_weights=(0.5, 0.5), db: bool = True, **kw):
+                   window: int = 10000, path_weights=(0.5, 0.5), db: bool = True, w0=None, **kw):
     """Seed-averaged control metric. ``desired`` ``(n, 2)`` or ``(n_seeds, n, 2)``; ``models``
-    ``(2, L)`` (shared) or ``(n_seeds, 2, L)``; ``kw`` as :func:`control_run`."""
+    ``(2, L)`` (shared) or ``(n_seeds, 2, L)``; ``w0`` None (zeros), ``(n_taps,)`` (shared) or
+    ``(n_seeds, n_taps)`` initial controllers; ``kw`` as :func:`control_run`."""
     ds = _seeds(desired, 2)
     ms = jnp.asarray(models)
     in_m = None if ms.ndim == 2 else 0
+    if w0 is None:
+        def one(d, m):
+            e, d_del, _, _ = control_run(hyper, d, dss, m, n_taps=n_taps, delay=delay, fs=fs, **kw)
+            return error_power_ratio(e, d_del, metric, window)
 
-    def one(d, m):
-        e, d_del, _, _ = control_run(hyper, d, dss, m, n_taps=n_taps, delay=delay, fs=fs, **kw)
+        return combine(jax.vmap(one, in_axes=(0, in_m))(ds, ms), path_weights, db)
+    ws = jnp.asarray(w0)
+
+    def one_w(d, m, w):
+        e, d_del, _, _ = control_run(hyper, d, dss, m, n_taps=n_taps, delay=delay, fs=fs, w0=w, **kw)
         return error_power_ratio(e, d_del, metric, window)
 
-    return combine(jax.vmap(one, in_axes=(0, in_m))(ds, ms), path_weights, db)
+    return combine(jax.vmap(one_w, in_axes=(0, in_m, None if ws.ndim == 1 else 0))(ds, ms, ws), path_weights, db)
 
 
 def chain_metric(log_params, id_hyper, control_hyper, x_id, desired, *, fs: float, method: str = "tustin",
