@@ -196,6 +196,7 @@ def identify_frf(
     noverlap: int | None = None,
     window="hann",
     noise_rms=0.0,
+    simulate=None,
 ):
     """Excite the (simulated) rig with shaped noise from rest and estimate its FRF.
 
@@ -206,6 +207,8 @@ def identify_frf(
       excitation_rms: RMS of the road-velocity excitation [m/s].
       noise_rms: scalar or ``(2,)`` RMS of white measurement noise added to the
         responses [G].
+      simulate: None (the LTI ``dss``), or ``x -> y (n, 2)``: another rig's response (e.g. a
+        drifting rig, :class:`qcar_jax.sim.drift.DriftingRig`; ``dss`` then gives dtype and dt).
 
     Returns ``(FRFEstimate, x (n,), y (n, 2))``.
     """
@@ -214,7 +217,7 @@ def identify_frf(
     w = jax.random.normal(k_x, (int(n),), dtype=dtype)
     x = _signals.sosfilt(jnp.asarray(excitation_sos, dtype), w)
     x = x * (excitation_rms / jnp.sqrt(jnp.mean(x**2)))
-    y = _plant.simulate(dss, x)
+    y = _plant.simulate(dss, x) if simulate is None else simulate(x)
     y = y + jnp.asarray(noise_rms, dtype) * jax.random.normal(k_n, y.shape, dtype=dtype)
     fs = 1.0 / dss.dt
     return h1_estimate(x, y, fs, nperseg, noverlap, window), x, y

@@ -281,3 +281,48 @@ def simulated_desired(n: int, fs: float, rng: np.random.Generator, filters=({"or
     model, §5.3.2, so the controller sees a small model mismatch by construction)."""
     u = shaped_noise(n, list(filters), rms, fs, rng)
     return simulate(discretize(continuous_ss(params), fs, method), u)
+
+
+def simulate_segments(seg, mats, u, x0=None, return_state: bool = False):
+    """A piecewise-constant plant over ``u (n,)``: ``y_k = C_s x_k + D_s u_k``, ``x_{k+1} = A_s x_k +
+    B_s u_k`` with ``s = seg[k]`` (float64; the state carried across segment edges).
+
+    ``seg (n,)`` int, constant over runs (a new run = a new segment); ``mats`` the stacked
+    ``(A (S, nx, nx), B (S, nx, 1), C (S, no, nx), D (S, no, 1))``; ``x0 (nx,)`` (default rest).
+    Each run is exact up to rounding: its zero-state response and end state as transfer
+    functions (``lfilter``, as :func:`qcar_jax.sweep.signals_np.simulate`), its zero-input response
+    ``C A^k x0`` as the impulse response of ``(A, x0, C)``. Returns ``y (n, no)`` (and the final
+    state with ``return_state``).
+    """
+    A, B, C, D = (np.asarray(m, float) for m in mats)
+    u = np.asarray(u, float)
+    seg = np.asarray(seg)
+    nx, no = A.shape[1], C.shape[1]
+    x = np.zeros(nx) if x0 is None else np.array(x0, float)
+    y = np.empty((u.shape[0], no))
+    starts = np.concatenate([[0], np.flatnonzero(np.diff(seg)) + 1, [u.shape[0]]]) if u.shape[0] else np.array([0, 0])
+    for a, b in zip(starts[:-1], starts[1:]):
+        s = int(seg[a])
+        y[a:b], x = _lti_run(A[s], B[s][:, 0], C[s], D[s][:, 0], u[a:b], x)
+    return (y, x) if return_state else y
+
+
+def _lti_run(A, b, C, d, u, x0):
+    """``(y (m, no), x_m)`` of one LTI run from state ``x0`` (see :func:`simulate_segments`)."""
+    m, nx, no = u.shape[0], A.shape[0], C.shape[0]
+    rows = np.vstack([C, np.eye(nx)])  # outputs, then the states (their value at sample m: the end state)
+    feed = np.concatenate([d, np.zeros(nx)])
+    upad = np.append(u, 0.0)
+    out = np.empty((m + 1, no + nx))
+    for i in range(no + nx):
+        num, den = scipy.signal.ss2tf(A, b[:, None], rows[i : i + 1], feed[i : i + 1, None])
+        out[:, i] = scipy.signal.lfilter(num[0], den, upad)
+    y, x_end = out[:m, :no], out[m, no:]
+    if np.any(x0 != 0):
+        delta = np.zeros(m + 1)
+        delta[0] = 1.0
+        for i in range(no):  # impulse response of (A, x0, C_i, 0): h_{k+1} = C_i A^k x0
+            num, den = scipy.signal.ss2tf(A, x0[:, None], C[i : i + 1], np.zeros((1, 1)))
+            y[:, i] += scipy.signal.lfilter(num[0], den, delta)[1:]
+        x_end = x_end + np.linalg.matrix_power(A, m) @ x0
+    return y, x_end

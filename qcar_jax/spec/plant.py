@@ -20,6 +20,7 @@ import re
 from collections.abc import Mapping
 
 from qcar_jax.common.io import did_you_mean, short_repr
+from qcar_jax.spec.drift import drift_setting
 from qcar_jax.spec.limits import MAX_TAPS
 from qcar_jax.spec.schema import Ctx, Custom, Number, Section, SpecError, Str, join_key
 
@@ -48,6 +49,9 @@ class PlantSpec:
         field resolved, with its ``preset``), or None: the linear plant.
       twin: the digital-twin file (``qcar fit-rig``) the other fields were read from (an
         absolute path), or None.
+      drift: ``plant.drift`` (:mod:`qcar_jax.spec.drift`, key form ``{c_s: -0.3, ...,
+        duration_s, segment_s}``): the parameters drift linearly over rig time from the start of
+        identification (:class:`qcar_jax.sim.drift.DriftingRig`), or None: a constant plant.
     """
 
     preset: str | None = "thesis"
@@ -61,6 +65,7 @@ class PlantSpec:
     input_delay_samples: int = 1
     effects: Mapping | None = None
     twin: str | None = None
+    drift: Mapping | None = None
 
     @classmethod
     def from_mapping(cls, spec: Mapping) -> PlantSpec:
@@ -100,6 +105,10 @@ def _plant_check(out, raw, path, ctx):
         raise SweepError(join_key(path, "zeta"), "give c_s or zeta, not both")
     if out.get("effects", 0) is None:
         del out["effects"]  # no effects section: the plant mapping is exactly the linear one's
+    if out.get("drift", 0) is None:
+        del out["drift"]  # no drift: the plant mapping is exactly the constant plant's (results unchanged)
+    elif out.get("effects") is not None:
+        raise SweepError(join_key(path, "drift"), "a drifting plant is the linear plant only; remove plant.effects or plant.drift")
 
 
 EFFECT_PRESETS = {"ideal": "ideal", "rig-like": "rig_like", "rig_like": "rig_like"}
@@ -201,9 +210,12 @@ def load_plant_file(file: str, label: str = "--plant") -> PlantSpec:
     if not isinstance(doc, Mapping):
         raise SpecError(label, f"{file}: must hold a mapping in the sweep's plant: schema (m_s, ..., effects)")
     try:
-        return PlantSpec.from_mapping(PLANT(doc, "plant", Ctx(base_dir=os.path.dirname(os.path.abspath(file)))))
+        spec = PlantSpec.from_mapping(PLANT(doc, "plant", Ctx(base_dir=os.path.dirname(os.path.abspath(file)))))
     except SpecError as exc:
         raise SpecError(label, f"{file}: {exc}") from None
+    if spec.drift is not None:
+        raise SpecError(label, f"{file}: plant.drift: a plant file is a constant rig (drift is a sweep's scenario); remove it")
+    return spec
 
 
 def load_twin_plant(file: str, path: str = "plant") -> dict:
@@ -219,6 +231,8 @@ def load_twin_plant(file: str, path: str = "plant") -> dict:
         raise SweepError(where, f"{file}: plant: must be a mapping (the sweep's plant: schema)")
     if "twin" in plant:
         raise SweepError(where, f"{file}: plant.twin: a twin file cannot point at another twin")
+    if "drift" in plant:
+        raise SweepError(where, f"{file}: plant.drift: a twin is a constant rig; give drift beside twin in the sweep's plant:")
     try:
         out = PLANT(plant, "plant", Ctx(base_dir=os.path.dirname(file)))
     except SpecError as exc:
@@ -241,5 +255,6 @@ PLANT = Section({
     "input_delay_samples": Number(_PLANT.input_delay_samples, integer=True, ge=0, le=MAX_TAPS, unit="samples"),
     "effects": Custom(_effects, None),  # rig effects (docs/rig_effects.md); absent = the linear plant
     "twin": Custom(_twin_path, None, sweepable=False),  # a qcar fit-rig twin file: the whole plant from it
+    "drift": Custom(drift_setting, None, sweepable=False),  # relative linear drift over rig time (spec/drift.py)
 }, check=_plant_check)
 
