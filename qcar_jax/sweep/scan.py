@@ -29,6 +29,7 @@ from qcar_jax import fxlms, lms
 __all__ = [
     "FxConfigs",
     "FxGroups",
+    "FxPlants",
     "IdConfigs",
     "IdGroups",
     "fx_segment",
@@ -135,6 +136,18 @@ class FxGroups(NamedTuple):
     envpad: jax.Array
 
 
+class FxPlants(NamedTuple):
+    """The plant in the loop per sample, for a drifting rig (``plant.drift``): ``seg (G, n)`` each
+    group's segment at sample k, and its segments' matrices ``A (G, S, nx, nx)``, ``B (G, S, nx)``,
+    ``C (G, S, 2, nx)``, ``D (G, S, 2)`` (a constant group: one segment)."""
+
+    seg: jax.Array
+    A: jax.Array
+    B: jax.Array
+    C: jax.Array
+    D: jax.Array
+
+
 class FxConfigs(NamedTuple):
     """Per configuration (leading axis C): ``group``, ``sched`` (int), ``delay`` Δ (int),
     ``floor (C, 2)`` power-normalisation floors per path [G²] (0 = off), and :class:`qcar_jax.fxlms.FxLMSParams`."""
@@ -147,9 +160,10 @@ class FxConfigs(NamedTuple):
 
 
 @functools.partial(jax.jit, static_argnames=("m", "T", "pad", "variant", "accumulate"))
-def fx_segment(state, acc, k_start, groups: FxGroups, cfg: FxConfigs, table, *, m: int, T: int, pad: int,
-               variant: str, accumulate: Callable):
-    """Advance C FxLMS runs by ``m`` samples from ``k_start`` (``m`` a multiple of ``T``)."""
+def fx_segment(state, acc, k_start, groups: FxGroups, cfg: FxConfigs, table, tv: FxPlants | None = None, *, m: int, T: int,
+               pad: int, variant: str, accumulate: Callable):
+    """Advance C FxLMS runs by ``m`` samples from ``k_start`` (``m`` a multiple of ``T``); ``tv``
+    (None: each configuration's constant plant of ``cfg.params``) the plants per sample."""
     step = jax.vmap(functools.partial(fxlms.step, variant=variant))
     dtype = groups.reference.dtype
 
@@ -170,12 +184,17 @@ def fx_segment(state, acc, k_start, groups: FxGroups, cfg: FxConfigs, table, *, 
         mult = _take_block(table, k0, T)[cfg.sched]  # (C, T)
 
         def sample(s, inp):
-            rk, fk, dk, tk, sk, mk = inp
+            rk, fk, dk, tk, sk, mk = inp[:6]
             p = cfg.params._replace(mu=cfg.params.mu * mk[:, None])
+            if tv is not None:  # the plant each configuration's group has at this sample
+                g, sg = cfg.group, inp[6]
+                p = p._replace(A=tv.A[g, sg], B=tv.B[g, sg], C=tv.C[g, sg], D=tv.D[g, sg])
             s, out = step(s, (rk, fk, dk, tk, sk), p)
             return s, out.error
 
         xs = (r.T, jnp.swapaxes(reg, 0, 1), jnp.swapaxes(dd, 0, 1), jnp.swapaxes(tg, 0, 1), jnp.swapaxes(scale, 0, 1), mult.T)
+        if tv is not None:
+            xs = xs + (_take_block(tv.seg, k0, T)[cfg.group].T,)
         st, err = jax.lax.scan(sample, st, xs)
         ac = accumulate(ac, k0, jnp.swapaxes(err, 0, 1), None)
         return (st, ac), None

@@ -27,7 +27,7 @@ from qcar_jax.spec.signals import (
 )
 from qcar_jax.sweep import recorded
 
-__all__ = ["desired_response", "discrete_matrices", "excitation", "plant_params", "reference", "rig_matrices",
+__all__ = ["desired_response", "discrete_matrices", "drifting_rig", "excitation", "plant_params", "reference", "rig_matrices",
            "road_response", "road_velocity", "shaped_noise", "simulate"]
 
 STREAM_EXCITATION = 0
@@ -46,6 +46,20 @@ def rig_matrices(spec: PlantSpec, fs: float):
     ``spec.method`` behind ``spec.input_delay_samples`` of delay (the rig's one-sample command
     delay by default)."""
     return discrete_matrices(plant_params(spec), fs, spec.method, spec.input_delay_samples)
+
+
+def drifting_rig(spec: PlantSpec, fs: float):
+    """The rig of a ``plant`` section with ``plant.drift`` as a :class:`qcar_jax.sim.drift.DriftingRig`
+    (its matrices :func:`discrete_matrices` with ``spec.method`` and ``spec.input_delay_samples``,
+    float64), or None for a constant plant (the LTI path, :func:`rig_matrices`)."""
+    if spec.drift is None:
+        return None
+    from qcar_jax.sim.drift import DriftingRig
+    from qcar_jax.spec.drift import check_drift
+
+    return DriftingRig(plant_params(spec), fs, spec.method, check_drift(dict(spec.drift), "plant.drift"),
+                       input_delay=spec.input_delay_samples,
+                       matrices=lambda p: discrete_matrices(p, fs, spec.method, spec.input_delay_samples))
 
 
 def discrete_matrices(p: plant.QuarterCarParams, fs: float, method: str, input_delay: int = 0):

@@ -353,7 +353,16 @@ class _IdRunner:
 
 
 def _id_plant_matrices(spec: dict, fs: float):
+    """The rig's matrices of an ID group; drifting (``plant.drift``): those it has at the end of identification."""
+    rig = _drifting_rig(spec, fs)
+    if rig is not None:
+        return rig.matrices_at((spec["n"] - 0.5) / fs)
     return signals_np.rig_matrices(PlantSpec.from_mapping(spec["plant"]), fs)
+
+
+def _drifting_rig(spec: dict, fs: float):
+    """:func:`qcar_jax.sweep.signals_np.drifting_rig` of a group spec's plant (None: constant)."""
+    return signals_np.drifting_rig(PlantSpec.from_mapping(spec["plant"]), fs) if spec["plant"].get("drift") else None
 
 
 def _excitation(exc: dict, seed: int, stream: int, n: int, fs: float, where: str) -> np.ndarray:
@@ -363,6 +372,9 @@ def _excitation(exc: dict, seed: int, stream: int, n: int, fs: float, where: str
 def id_signals(spec: dict, fs: float):
     """``(x (n,), d (n, 2))`` float64 for an ID group spec ``{seed, plant, excitation, n, validation}``."""
     x = _excitation(spec["excitation"], spec["seed"], signals_np.STREAM_EXCITATION, spec["n"], fs, "id.excitation.file")
+    rig = _drifting_rig(spec, fs)
+    if rig is not None:  # plant.drift: the record on the rig of each sample's time, from rig time 0
+        return x, rig.simulate_numpy(x, 0.0)
     return x, signals_np.simulate(_id_plant_matrices(spec, fs), x)
 
 
@@ -384,8 +396,12 @@ def id_validation_excitation(spec: dict, fs: float, x_id: np.ndarray) -> np.ndar
 
 
 def id_validation_signals(spec: dict, fs: float, x_id: np.ndarray):
-    """``(x_v (n_v,), measured (n_v, 2))``: the validation segment on the linear plant, from rest."""
+    """``(x_v (n_v,), measured (n_v, 2))``: the validation segment on the linear plant, from rest
+    (drifting: played right after identification, on the rig of its time)."""
     xv = id_validation_excitation(spec, fs, x_id)
+    rig = _drifting_rig(spec, fs)
+    if rig is not None:
+        return xv, rig.simulate_numpy(xv, spec["n"] / fs)
     return xv, signals_np.simulate(_id_plant_matrices(spec, fs), xv)
 
 
@@ -572,6 +588,7 @@ class FxJob:
     rule: ScalarRule = EQUAL
     init: str = "zeros"  # control.init (qcar_jax.common.warmstart)
     init_file: str | None = None
+    drifting: bool = False  # plant.drift: the plant in the loop changes over rig time (the scan, not the kernels)
 
     @property
     def pn(self) -> dict | None:
@@ -633,6 +650,10 @@ class ControlStage(_StageBase):
             model_key = ("file", c["models"]["file"]) if c["models"] is not None else ("id", int(self.id_of_row[i]))
             gspec = {"seed": cols["seed"][i], "plant": cols["plant"][i], "desired": c["desired"], "n": n,
                      "reference": c["reference"], "models": model_key, "variant": c["variant"]}
+            drifting = bool(cols["plant"][i].get("drift"))
+            if drifting:  # control starts after identification and its validation segment (rig time from 0)
+                gspec["t0_s"] = 0.0 if c["models"] is not None else \
+                    (run_samples(sweep, i, "id") + id_validation_spec(sweep.value(i, "id"), self.fs)["n"]) / self.fs
             gkey = freeze(gspec)
             self.group_specs[gkey] = gspec
             rule = rig_export.control_rule(c)
@@ -643,7 +664,7 @@ class ControlStage(_StageBase):
                                    None if pn is None else next((k, float(v)) for k, v in pn.items() if v is not None),
                                    float(c["drive_limit"]) if c["drive_limit"] is not None else math.inf,
                                    c["mu_schedule"], c["variant"], int(c["dac_delay"]), rule,
-                                   c.get("init", "zeros"), c.get("init_file")))
+                                   c.get("init", "zeros"), c.get("init_file"), drifting))
         self.group_ids = Keyed()
         self.gid = np.array([self.group_ids.add(j.group) for j in self.jobs], int)
         self.scheds = Keyed()
@@ -665,6 +686,11 @@ class ControlStage(_StageBase):
         plant_spec = PlantSpec.from_mapping(spec["plant"])
         d = signals_np.desired_response(desired_spec(spec["desired"]), plant_spec, spec["seed"], n, fs)
         mats = signals_np.rig_matrices(plant_spec, fs)
+        rig = signals_np.drifting_rig(plant_spec, fs)
+        tv = None
+        if rig is not None:  # plant.drift: the loop's plant per sample; mats = the plant at the start of control
+            tv = (rig, *rig.schedule(spec["t0_s"], n))
+            mats = rig.matrices_at(spec["t0_s"])
         models = self._models(spec["models"])
         ref = spec["reference"]
         inputs, f, wh = fxlms.prepare(jnp.asarray(d, dtype), jnp.asarray(models, dtype), 0, reference=ref,
@@ -676,7 +702,7 @@ class ControlStage(_StageBase):
             "reference": inputs.reference, "regressor": inputs.regressor, "target": inputs.target,
             "env": env, "whitening": wh, "f": np.asarray(f, float),
             "f_power": np.asarray(jnp.mean(f.astype(jnp.float64 if dtype == jnp.float64 else f.dtype) ** 2, axis=0), float),
-            "r64": r64, "desired_power": np.mean(d**2, axis=0),
+            "r64": r64, "desired_power": np.mean(d**2, axis=0), "tv": tv,
         }
 
     def phases(self) -> list[Phase]:
@@ -698,7 +724,8 @@ class ControlStage(_StageBase):
         item = jnp.dtype(self.dtype).itemsize
         L_arr = np.array([j.n_taps for j in self.jobs])
         eligible = np.array([j.variant == "fxlms" and j.schedule == "constant" and j.pn is None
-                             and math.isinf(j.drive_limit) and j.dac_delay == 0 and j.init == "zeros" for j in self.jobs])
+                             and math.isinf(j.drive_limit) and j.dac_delay == 0 and j.init == "zeros" and not j.drifting
+                             for j in self.jobs])
         keys = [(j.n, j.variant, j.dac_delay, bool(e)) for j, e in zip(self.jobs, eligible)]
         for key in dict.fromkeys(keys):
             sel = np.array([k == key for k in keys])
@@ -836,8 +863,10 @@ class ControlStage(_StageBase):
                         if w0 is not None:
                             W0[c, : w0.shape[0]] = w0
                     state = state._replace(weights=jnp.asarray(W0, dtype))
+                tv = self._time_varying(sig, g_max, ns, dtype) if any(s["tv"] is not None for s in sig) else None
                 state, accv = scan.run_segments(scan.fx_segment, state, acc.init(C, dtype), n, S, on_segment,
-                                                groups=groups, cfg=cfg, table=table, T=T, pad=pad, variant=variant, accumulate=acc)
+                                                groups=groups, cfg=cfg, table=table, T=T, pad=pad, variant=variant, accumulate=acc,
+                                                **({} if tv is None else {"tv": tv}))
             fin_d2 = np.empty((C, 2))
             fin_env = np.empty((C, 2))
             sums = {}
@@ -854,6 +883,31 @@ class ControlStage(_StageBase):
             return res
 
         return run
+
+    @staticmethod
+    def _time_varying(sig: list, g_max: int, ns: int, dtype) -> scan.FxPlants:
+        """The chunk's plants per sample (:class:`qcar_jax.sweep.scan.FxPlants`): a drifting group's
+        segments (:meth:`qcar_jax.sim.drift.DriftingRig.schedule` from the start of control), a
+        constant group's one plant; states zero-padded to ``ns``, segments to the chunk's most."""
+        scheds = []
+        for s in sig:
+            if s["tv"] is not None:
+                scheds.append(s["tv"][1:])
+            else:
+                scheds.append((np.zeros(s["reference"].shape[0], np.int32), tuple(np.asarray(m, float)[None] for m in s["mats"])))
+        n_seg = max(m[0].shape[0] for _, m in scheds)
+        G = g_max
+        A = np.zeros((G, n_seg, ns, ns))
+        B = np.zeros((G, n_seg, ns))
+        Cm = np.zeros((G, n_seg, 2, ns))
+        D = np.zeros((G, n_seg, 2))
+        seg = np.zeros((G, scheds[0][0].shape[0]), np.int32)
+        for g, (sg, (a_, b_, c_, d_)) in enumerate(scheds):
+            k, S_g = a_.shape[1], a_.shape[0]
+            A[g, :S_g, :k, :k], B[g, :S_g, :k], Cm[g, :S_g, :, :k], D[g, :S_g] = a_, b_[..., 0], c_, d_[..., 0]
+            seg[g] = sg
+        return scan.FxPlants(jnp.asarray(seg), jnp.asarray(A, dtype), jnp.asarray(B, dtype), jnp.asarray(Cm, dtype),
+                             jnp.asarray(D, dtype))
 
     def _done(self, results: dict) -> None:
         self._results = results
@@ -922,6 +976,8 @@ class ControlStage(_StageBase):
         plant_ss = plant_ss._replace(A=jnp.asarray(plant_ss.A, dt), B=jnp.asarray(plant_ss.B, dt),
                                      C=jnp.asarray(plant_ss.C, dt), D=jnp.asarray(plant_ss.D, dt))
         w0 = self.initial_weights(i, mu)
+        if s["tv"] is not None:
+            return self._control_trace(i, self._drifting_run(i, s, mu, w0), s, mun)
         res = fxlms.control(
             jnp.asarray(s["desired"], dt), plant_ss, jnp.asarray(s["models"], dt), job.n_taps, job.delay,
             jnp.asarray(mu, dt), reference=spec["reference"], leakage=job.leakage,
@@ -931,6 +987,27 @@ class ControlStage(_StageBase):
             w0=None if w0 is None else jnp.asarray(w0, dt),
         )
         return self._control_trace(i, res, s, mun)
+
+    def _drifting_run(self, i: int, s: dict, mu, w0):
+        """Configuration ``i`` on its drifting rig (:func:`qcar_jax.sim.drift.fxlms_run` from the start
+        of control): an object with the fields of an FxLMS result that :meth:`_control_trace` reads."""
+        import types
+
+        from qcar_jax.sim import drift
+
+        job = self.jobs[i]
+        spec = self.group_specs[job.group]
+        rig = s["tv"][0]
+        dt = self.dtype
+        plant0 = signals_np.state_space(tuple(jnp.asarray(m, dt) for m in rig.matrices_at(spec["t0_s"])), self.fs)
+        st = fxlms.setup(jnp.asarray(s["desired"], dt), plant0, jnp.asarray(s["models"], dt), job.n_taps, job.delay,
+                         jnp.asarray(mu, dt), reference=spec["reference"], leakage=job.leakage, power_normalization=job.pn,
+                         drive_limit=None if math.isinf(job.drive_limit) else job.drive_limit, dac_delay=job.dac_delay,
+                         variant=job.variant, w0=None if w0 is None else jnp.asarray(w0, dt), fs=self.fs, dtype=dt)
+        final, out = drift.fxlms_run(rig, st.inputs, st.params, st.state, t0=spec["t0_s"], variant=job.variant,
+                                     mu_schedule=schedule_fn(job.schedule, self.fs))
+        return types.SimpleNamespace(error=out.error, response=out.response, drive=out.drive, weights=final.weights,
+                                     filtered_reference_power=st.filtered_reference_power, mu=st.params.mu)
 
     def _control_trace(self, i: int, res, s: dict, mun) -> dict:
         """The trace of configuration ``i`` from its control run ``res`` (an FxLMS result) on

@@ -5,7 +5,9 @@ be an axis, ``twr.alpha``, ``twr.nperseg``, …); ``twr.seed: null`` (the defaul
 configuration's ``seed`` for the identification noise. The desired response is the control
 stage's: ``control.desired`` (shaped road noise through the plant, or a recorded file), of
 ``duration_s`` (default 600 s; give it). The rig is the linear ``plant`` (discretised with
-``plant.method`` and ``plant.input_delay_samples``).
+``plant.method`` and ``plant.input_delay_samples``); with ``plant.drift`` it changes over rig time
+from the start of identification (:mod:`qcar_jax.sim.drift`): the identification record and each
+playback see the plant of their time (configurations then run one by one).
 
 Configurations are batched by desired-response group (seed × plant × desired × length) and
 :func:`qcar_jax.twr.static_signature` (one compilation each); each batch is one
@@ -88,19 +90,52 @@ class TwrStage(StageBase):
             plant_spec = PlantSpec.from_mapping(spec["plant"])
             d = signals_np.desired_response(desired_spec(spec["desired"]), plant_spec, spec["seed"], n, fs)
             mats = signals_np.rig_matrices(plant_spec, fs)
-            self._cache = {g: (mats, d)}  # one group at a time (batches are sorted by group)
-        mats, d = self._cache[g]
+            self._cache = {g: (mats, d, signals_np.drifting_rig(plant_spec, fs))}  # one group at a time (batches are sorted by group)
+        mats, d, _ = self._cache[g]
         dss = signals_np.state_space(tuple(jnp.asarray(m, self.dtype) for m in mats), self.fs)
         return dss, jnp.asarray(d, self.dtype)
+
+    def rig(self, g: int):
+        """Group ``g``'s :class:`qcar_jax.sim.drift.DriftingRig` (``plant.drift``), or None: constant."""
+        self.signals(g)
+        return self._cache[g][2]
+
+    def _drifting(self, jobs, g: int) -> list[dict]:
+        """Configurations ``jobs`` of drifting group ``g``, one by one: identification from rig time 0
+        (:func:`qcar_jax.sim.drift.twr_identify`), then the playbacks each on the plant of its time
+        (:func:`qcar_jax.sim.drift.twr_playbacks`); dicts as :func:`qcar_jax.twr.twr_sweep` gives."""
+        from qcar_jax import twr
+        from qcar_jax.sim import drift
+
+        rig = self.rig(g)
+        _, d = self.signals(g)
+        out = []
+        for j in jobs:
+            c = self.cfgs[int(j)]
+            est, _, _ = drift.twr_identify(rig, c, dtype=d.dtype)
+            r = drift.twr_playbacks(rig, d, est, c, t0=c.id_duration_s, n_iter=c.n_iter, metrics_window=self._window(g))
+            f = np.asarray(est.freqs_hz)
+            inb = (f >= c.band_hz[0]) & (f <= c.band_hz[1])
+            conv = np.minimum(twr.convergence_iteration(r["rms_error_pct"]), c.n_iter - 1)
+            out.append({"config": c, **{k: r[k] for k in ("rms_error_pct", "db_reduction", "drive_rms", "drive_peak",
+                                                            "rig_time_s", "diverged", "final_drive")},
+                        "convergence_rig_time_s": r["rig_time_s"][conv],
+                        "coherence_band_mean": np.asarray(est.coherence)[inb].mean(axis=0) if inb.any() else np.full(2, np.nan)})
+        return out
+
+    def _results_of(self, jobs, g: int) -> list[dict]:
+        from qcar_jax import twr
+
+        if self.rig(g) is not None:
+            return self._drifting(jobs, g)
+        dss, d = self.signals(g)
+        return twr.twr_sweep([self.cfgs[int(j)] for j in jobs], dss=dss, desired=d, metrics_window=self._window(g))
 
     def _window(self, g: int) -> int:
         return min(self.engine.final_window, int(self.groups.values[g]["n"]))
 
     def _run(self, jobs: np.ndarray, g: int) -> dict:
-        from qcar_jax import twr
-
-        dss, d = self.signals(g)
-        res = twr.twr_sweep([self.cfgs[int(j)] for j in jobs], dss=dss, desired=d, metrics_window=self._window(g))
+        res = self._results_of(jobs, g)
         N = self.n_iter_max
 
         def pad(a):
@@ -159,12 +194,18 @@ class TwrStage(StageBase):
 
     def trace(self, i: int) -> dict:
         """Configuration ``i`` re-run by :func:`qcar_jax.twr.twr_sweep`: its last playback."""
-        from qcar_jax import plant, twr
+        from qcar_jax import plant
 
         g = int(self.gid[i])
         dss, d = self.signals(g)
-        res = twr.twr_sweep([self.cfgs[i]], dss=dss, desired=d, metrics_window=self._window(g))[0]
-        y = np.asarray(plant.simulate(dss, jnp.asarray(res["final_drive"], d.dtype)), float)
+        res = self._results_of([i], g)[0]
+        rig = self.rig(g)
+        if rig is None:
+            y = np.asarray(plant.simulate(dss, jnp.asarray(res["final_drive"], d.dtype)), float)
+        else:  # the last playback on the plant of its time
+            c = self.cfgs[i]
+            t_last = c.id_duration_s + (c.n_iter - 1) * (d.shape[0] / self.fs + c.overhead_s_per_iteration)
+            y = np.asarray(rig.simulate(jnp.asarray(res["final_drive"], d.dtype), t_last), float)
         d = np.asarray(d, float)
         return {"kind": "control", "fs": self.fs, "delay": 0, "desired": d, "error": d - y, "response": y,
                 "drive": np.asarray(res["final_drive"], float), "models": None, "twr": res}

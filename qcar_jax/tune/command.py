@@ -192,6 +192,8 @@ class Problem:
         self.fs = fs = float(cfg["fs"])
         self.seeds = list(settings.seeds) if settings.seeds is not None else self._sweep_seeds()
         plant_spec = PlantSpec.from_mapping(cfg["plant"])
+        if plant_spec.drift is not None:
+            raise SpecError("plant.drift", "qcar tune runs on a constant plant (its gradient is through the LTI loop); remove plant.drift to tune")
         self.plant_params = signals_np.plant_params(plant_spec)
         mats = signals_np.rig_matrices(plant_spec, fs)
         from qcar_jax.plant import StateSpace
