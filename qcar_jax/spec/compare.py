@@ -215,10 +215,16 @@ class TwrVariant:
 @dataclasses.dataclass(frozen=True)
 class NewRecording:
     """``new_recording``: each method is prepared on the case's recording A (identification,
-    then ``prepare_playbacks`` playbacks / passes of A, not counted), then replicates ``desired``."""
+    then ``prepare_playbacks`` playbacks / passes of A, not counted), then replicates ``desired``.
 
-    desired: GeneratedDesired | DesiredFile
+    The same keys in ``qcar compare`` (``desired`` in compare's form, :class:`GeneratedDesired` |
+    :class:`DesiredFile`) and in a sweep (``desired`` in the form of ``control.desired``, None:
+    ``control.desired``'s; ``seed``: its noise realisation, None: the configuration's seed + 1;
+    :mod:`qcar_jax.sweep.config`)."""
+
+    desired: Any
     prepare_playbacks: int = 2
+    seed: int | None = None  # (a sweep's: compare's generate has its own seed)
 
     @classmethod
     def from_mapping(cls, c: Mapping | None) -> NewRecording | None:

@@ -35,10 +35,12 @@ from qcar_jax.common.io import (
     read_bytes_bounded,
     short_repr,
 )
+from qcar_jax.spec.compare import NewRecording
 from qcar_jax.spec.fields import reference
 from qcar_jax.spec import twr as twr_spec
 from qcar_jax.spec.limits import (  # (docs/sweeps.md "Limits"; re-exported)
     MAX_FILTER_ORDER,
+    MAX_ITERATIONS,
     MAX_RUN_SAMPLES,
     MAX_TAPS,
 )
@@ -316,6 +318,13 @@ ID = Section({
     "validation_excitation": Custom(_signal("excitation", nullable=True), None),
 })
 
+_NEW_RECORDING = NewRecording(None)  # (the defaults: compare's)
+NEW_RECORDING = Section({  # compare's keys (qcar_jax.spec.compare.NewRecording), desired in control.desired's form
+    "desired": Custom(_signal("desired", nullable=True), None),  # null: control.desired's (same spectrum)
+    "seed": Number(None, integer=True, ge=0, nullable=True),  # null: the configuration's seed + 1 (another realisation)
+    "prepare_playbacks": Number(_NEW_RECORDING.prepare_playbacks, integer=True, ge=1, le=MAX_ITERATIONS),
+}, nullable=True, sweepable=False)
+
 CONTROL = Section({
     "desired": Custom(_signal("desired"), {"filters": [{"order": 4, "cutoff_hz": 50.0, "btype": "low"}], "rms": 0.05, "plant_method": "zoh"}),
     "models": Custom(_models, None),
@@ -391,6 +400,7 @@ def _top_fields(stage: str | None) -> dict[str, V]:
         "output": OUTPUT,
         "engine": ENGINE,
         "grid": GRID,
+        "new_recording": NEW_RECORDING,  # stages control and twr: prepare on recording A, evaluate on B
         **({"twr": TWR} if stage == "twr" else {}),
     }
 
@@ -411,7 +421,30 @@ def _validate_config(raw, ctx: Ctx) -> dict:
     ctx.fs = Number(1000.0, gt=0)(raw.get("fs", 1000.0), "fs", ctx)
     cfg = Section(fields)(raw, "", ctx)
     _check_lengths(cfg, raw)
+    _check_new_recording(cfg)
     return cfg
+
+
+def _check_new_recording(cfg: dict) -> None:
+    """``new_recording`` (dropped when null, so a sweep without it is normalised as before)."""
+    nr = cfg.pop("new_recording", None)
+    if nr is None:
+        return
+    if cfg["stage"] not in ("control", "twr"):
+        raise SweepError("new_recording", f"applies to stages control and twr (prepare on recording A, evaluate on B), not {cfg['stage']}")
+    if cfg["stage"] == "control" and cfg["control"]["mu_schedule"] != "constant":
+        raise SweepError("new_recording", "runs with control.mu_schedule: constant (a schedule would restart on each record)")
+    des = nr["desired"] if nr["desired"] is not None else cfg["control"]["desired"]
+    if "file" in des and cfg["duration_s"] is None and "file" not in cfg["control"]["desired"]:
+        raise SweepError("new_recording.desired", "a recorded B needs duration_s (B is played for the run length of A)")
+    cfg["new_recording"] = nr
+
+
+def new_recording(sweep: Sweep):
+    """The sweep's ``new_recording`` as :class:`qcar_jax.spec.compare.NewRecording` (desired: a
+    validated ``control.desired``-form mapping or None), or None."""
+    nr = sweep.config.get("new_recording")
+    return None if nr is None else NewRecording(nr["desired"], int(nr["prepare_playbacks"]), nr["seed"])
 
 
 def _check_lengths(cfg: dict, raw) -> None:

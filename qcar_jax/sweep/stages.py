@@ -36,13 +36,14 @@ from qcar_jax import fxlms, lms, signals
 from qcar_jax.common import validation, warmstart, wiener
 from qcar_jax.spec import stepsize
 from qcar_jax.spec.rig_settings import RigSettings, TunedAt
+from qcar_jax.spec.schema import SpecError
 from qcar_jax.spec.stepsize import EQUAL, ScalarRule, StepSize
 from qcar_jax.sweep import recorded, rig_export, scan, sharding, signals_np
 from qcar_jax.spec.plant import PlantSpec
 from qcar_jax.spec.signals import desired_spec, excitation_spec
 from qcar_jax.spec.sweep import EngineSpec
 from qcar_jax.sweep.accumulate import Accumulator, desired_window_sums, finish
-from qcar_jax.sweep.config import SCHEDULES, Sweep, freeze, run_samples
+from qcar_jax.sweep.config import SCHEDULES, Sweep, freeze, new_recording, run_samples
 from qcar_jax.sweep.protocol import Batch, Phase, StageBase
 from qcar_jax.sweep.registry import ID_QUALITY_METRICS
 
@@ -465,6 +466,15 @@ def derive_columns(rows: dict, quality: str = "rms_error_pct") -> None:
     rows["db_reduction_min"] = np.minimum(rows["db_reduction_sprung"], rows["db_reduction_unsprung"])
 
 
+def new_recording_columns(rows: dict, r: dict) -> None:
+    """``new_recording_<metric>_<path>`` (and ``_max``) of recording B from the run's ``nr_<metric>``
+    arrays; B diverging marks the row ``diverged``."""
+    for m in ("rms_error_pct", "db_reduction", "convergence_time_s"):
+        put_per_path(rows, "new_recording_", m, r[f"nr_{m}"])
+    rows["new_recording_rms_error_pct_max"] = np.maximum(rows["new_recording_rms_error_pct_sprung"], rows["new_recording_rms_error_pct_unsprung"])
+    rows["new_recording_diverged"] = np.asarray(r["nr_diverged"], bool)
+
+
 # --------------------------------------------------------------------------- ID stage
 class IdStage(_StageBase):
     """``stage: id`` — LMS identification of both paths per configuration."""
@@ -644,6 +654,8 @@ class ControlStage(_StageBase):
         # control jobs
         self.jobs: list[FxJob] = []
         self.group_specs: dict = {}
+        self.new_recording = new_recording(sweep)  # (qcar_jax.spec.compare.NewRecording, or None)
+        self.group_b: dict = {}  # group key -> its recording B's group key
         for i in range(len(sweep)):
             c = cols["control"][i]
             n = run_samples(sweep, i, "control")
@@ -656,6 +668,8 @@ class ControlStage(_StageBase):
                     (run_samples(sweep, i, "id") + id_validation_spec(sweep.value(i, "id"), self.fs)["n"]) / self.fs
             gkey = freeze(gspec)
             self.group_specs[gkey] = gspec
+            if self.new_recording is not None:  # recording B of this group (evaluated after A, from A's weights)
+                self.group_b[gkey] = self._recording_b(gspec, i)
             rule = rig_export.control_rule(c)
             mun = (math.nan, float(c["mu_normalized"])) if rule.needs_powers and not isinstance(c["mu_normalized"], dict) \
                 else StepSize.of(c["mu_normalized"], rule).values
@@ -673,6 +687,19 @@ class ControlStage(_StageBase):
         self._w0_cache: dict = {}
         self._results = None
 
+    def _recording_b(self, gspec: dict, i: int):
+        """The group key of recording B for the group ``gspec`` of configuration ``i``: ``new_recording.desired``
+        (default ``control.desired``) with noise seed ``new_recording.seed`` (default seed + 1); drifting, played
+        after the ``prepare_playbacks`` passes of A."""
+        nr = self.new_recording
+        b = {**gspec, "desired": nr.desired if nr.desired is not None else gspec["desired"],
+             "seed": int(nr.seed) if nr.seed is not None else int(gspec["seed"]) + 1, "recording": "B"}
+        if "t0_s" in gspec:
+            b["t0_s"] = gspec["t0_s"] + nr.prepare_playbacks * gspec["n"] / self.fs
+        key = freeze(b)
+        self.group_specs[key] = b
+        return key
+
     # ---- signals of a control group
     def _models(self, key) -> np.ndarray:
         kind, v = key
@@ -685,11 +712,13 @@ class ControlStage(_StageBase):
         fs, n, dtype = self.fs, spec["n"], self.dtype
         plant_spec = PlantSpec.from_mapping(spec["plant"])
         d = signals_np.desired_response(desired_spec(spec["desired"]), plant_spec, spec["seed"], n, fs)
+        if d.shape[0] < n:
+            raise SpecError("new_recording.desired.file", f"has {d.shape[0]} samples, fewer than the run's {n} (recording B is played as long as A)")
         mats = signals_np.rig_matrices(plant_spec, fs)
         rig = signals_np.drifting_rig(plant_spec, fs)
         tv = None
         if rig is not None:  # plant.drift: the loop's plant per sample; mats = the plant at the start of control
-            tv = (rig, *rig.schedule(spec["t0_s"], n))
+            tv = (rig, *rig.schedule(spec["t0_s"], n), spec["t0_s"])
             mats = rig.matrices_at(spec["t0_s"])
         models = self._models(spec["models"])
         ref = spec["reference"]
@@ -725,7 +754,7 @@ class ControlStage(_StageBase):
         L_arr = np.array([j.n_taps for j in self.jobs])
         eligible = np.array([j.variant == "fxlms" and j.schedule == "constant" and j.pn is None
                              and math.isinf(j.drive_limit) and j.dac_delay == 0 and j.init == "zeros" and not j.drifting
-                             for j in self.jobs])
+                             and self.new_recording is None for j in self.jobs])
         keys = [(j.n, j.variant, j.dac_delay, bool(e)) for j, e in zip(self.jobs, eligible)]
         for key in dict.fromkeys(keys):
             sel = np.array([k == key for k in keys])
@@ -784,18 +813,21 @@ class ControlStage(_StageBase):
             gids = list(dict.fromkeys(self.gid[jobs].tolist()))
             local = {g: i for i, g in enumerate(gids)}
             sig = [self.signals(self.group_ids.values[g]) for g in gids]
-
-            def padded(name):
-                return _pad_groups([np.concatenate([np.zeros((pad,) + np.shape(s[name])[1:]), np.asarray(s[name], float)]) for s in sig], g_max)
-
             wh_len = max(int(s["whitening"].shape[1]) for s in sig)
-            groups = scan.FxGroups(
-                reference=jnp.asarray(_pad_groups([np.asarray(s["reference"]) for s in sig], g_max), dtype),
-                regressor=jnp.asarray(_pad_groups([np.asarray(s["regressor"]) for s in sig], g_max), dtype),
-                dpad=jnp.asarray(padded("desired"), dtype),
-                tpad=jnp.asarray(padded("target"), dtype),
-                envpad=jnp.asarray(padded("env"), dtype),
-            )
+
+            def fx_groups(sig):
+                def padded(name):
+                    return _pad_groups([np.concatenate([np.zeros((pad,) + np.shape(s[name])[1:]), np.asarray(s[name], float)]) for s in sig], g_max)
+
+                return scan.FxGroups(
+                    reference=jnp.asarray(_pad_groups([np.asarray(s["reference"]) for s in sig], g_max), dtype),
+                    regressor=jnp.asarray(_pad_groups([np.asarray(s["regressor"]) for s in sig], g_max), dtype),
+                    dpad=jnp.asarray(padded("desired"), dtype),
+                    tpad=jnp.asarray(padded("target"), dtype),
+                    envpad=jnp.asarray(padded("env"), dtype),
+                )
+
+            groups = fx_groups(sig)
             C = len(jobs)
             jl = [self.jobs[j] for j in jobs]
             mu = np.empty((C, 2))
@@ -864,9 +896,19 @@ class ControlStage(_StageBase):
                             W0[c, : w0.shape[0]] = w0
                     state = state._replace(weights=jnp.asarray(W0, dtype))
                 tv = self._time_varying(sig, g_max, ns, dtype) if any(s["tv"] is not None for s in sig) else None
+                seg_kw = {"cfg": cfg, "table": table, "T": T, "pad": pad, "variant": variant, "accumulate": acc}
+                rest = state  # every configuration at rest, with its initial weights
                 state, accv = scan.run_segments(scan.fx_segment, state, acc.init(C, dtype), n, S, on_segment,
-                                                groups=groups, cfg=cfg, table=table, T=T, pad=pad, variant=variant, accumulate=acc,
-                                                **({} if tv is None else {"tv": tv}))
+                                                groups=groups, **seg_kw, **({} if tv is None else {"tv": tv}))
+                if self.new_recording is not None:  # A's further passes, then B: each from rest with the weights so far
+                    for p in range(1, self.new_recording.prepare_playbacks):
+                        tv_p = None if tv is None else self._time_varying(sig, g_max, ns, dtype, offset_s=p * n / self.fs)
+                        state, accv = scan.run_segments(scan.fx_segment, rest._replace(weights=state.weights), acc.init(C, dtype), n, S,
+                                                        None, groups=groups, **seg_kw, **({} if tv_p is None else {"tv": tv_p}))
+                    sig_b = [self.signals(self.group_b[self.group_ids.values[g]]) for g in gids]
+                    tv_b = self._time_varying(sig_b, g_max, ns, dtype) if tv is not None else None
+                    _, acc_b = scan.run_segments(scan.fx_segment, rest._replace(weights=state.weights), acc.init(C, dtype), n, S,
+                                                 None, groups=fx_groups(sig_b), **seg_kw, **({} if tv_b is None else {"tv": tv_b}))
             fin_d2 = np.empty((C, 2))
             fin_env = np.empty((C, 2))
             sums = {}
@@ -876,6 +918,10 @@ class ControlStage(_StageBase):
                 fin_d2[c], fin_env[c] = sums[(g, j.delay)]
             m = finish(accv, acc, fin_d2, fin_env, smooth_s=smooth_s_of(self.engine))
             res = {k: m[k] for k in ("rms_error_pct", "db_reduction", "convergence_time_s", "diverged")}
+            if self.new_recording is not None:
+                fb = [desired_window_sums(sig_b[local[g]]["desired"], n, acc.final, self.fs, j.delay) for g, j in zip(self.gid[jobs], jl)]
+                mb = finish(acc_b, acc, np.stack([f[0] for f in fb]), np.stack([f[1] for f in fb]), smooth_s=smooth_s_of(self.engine))
+                res.update({f"nr_{k}": mb[k] for k in ("rms_error_pct", "db_reduction", "convergence_time_s", "diverged")})
             res["mu"] = mu
             res["mu_normalized"] = mun
             res["f_power"] = gather("f_power")
@@ -885,14 +931,15 @@ class ControlStage(_StageBase):
         return run
 
     @staticmethod
-    def _time_varying(sig: list, g_max: int, ns: int, dtype) -> scan.FxPlants:
+    def _time_varying(sig: list, g_max: int, ns: int, dtype, offset_s: float = 0.0) -> scan.FxPlants:
         """The chunk's plants per sample (:class:`qcar_jax.sweep.scan.FxPlants`): a drifting group's
-        segments (:meth:`qcar_jax.sim.drift.DriftingRig.schedule` from the start of control), a
-        constant group's one plant; states zero-padded to ``ns``, segments to the chunk's most."""
+        segments (:meth:`qcar_jax.sim.drift.DriftingRig.schedule` from the start of control, plus
+        ``offset_s``), a constant group's one plant; states zero-padded to ``ns``, segments to the chunk's most."""
         scheds = []
         for s in sig:
             if s["tv"] is not None:
-                scheds.append(s["tv"][1:])
+                rig, t0 = s["tv"][0], s["tv"][3]
+                scheds.append(rig.schedule(t0 + offset_s, s["reference"].shape[0]) if offset_s else s["tv"][1:3])
             else:
                 scheds.append((np.zeros(s["reference"].shape[0], np.int32), tuple(np.asarray(m, float)[None] for m in s["mats"])))
         n_seg = max(m[0].shape[0] for _, m in scheds)
@@ -963,22 +1010,35 @@ class ControlStage(_StageBase):
             put_per_path(rows, "", f"id_{name}", idr)
         rows["diverged"] = r["diverged"].astype(bool)
         derive_columns(rows)
+        if self.new_recording is not None:
+            new_recording_columns(rows, r)
         return rows
 
     def trace(self, i: int) -> dict:
-        """Full re-run of configuration ``i`` with :func:`qcar_jax.fxlms.control`."""
+        """Full re-run of configuration ``i`` with :func:`qcar_jax.fxlms.control` (with
+        ``new_recording``: its last pass of A, each pass from rest with the weights so far)."""
         job = self.jobs[i]
-        spec = self.group_specs[job.group]
         s = self.signals(job.group)
         mu, mun = job.steps(s["f_power"], s["desired_power"])
-        plant_ss = signals_np.state_space(tuple(np.asarray(m) for m in s["mats"]), self.fs)
+        w0 = self.initial_weights(i, mu)
+        passes = 1 if self.new_recording is None else self.new_recording.prepare_playbacks
+        for p in range(passes):
+            res = self._one_pass(i, s, mu, w0, p)
+            w0 = np.asarray(res.weights, float)
+        return self._control_trace(i, res, s, mun)
+
+    def _one_pass(self, i: int, s: dict, mu, w0, p: int = 0):
+        """One run of configuration ``i`` over its group's record ``s`` from rest with weights ``w0``
+        (pass ``p``: a drifting rig's time advanced by p records)."""
+        job = self.jobs[i]
+        spec = self.group_specs[job.group]
         dt = self.dtype
+        if s["tv"] is not None:
+            return self._drifting_run(i, s, mu, w0, p)
+        plant_ss = signals_np.state_space(tuple(np.asarray(m) for m in s["mats"]), self.fs)
         plant_ss = plant_ss._replace(A=jnp.asarray(plant_ss.A, dt), B=jnp.asarray(plant_ss.B, dt),
                                      C=jnp.asarray(plant_ss.C, dt), D=jnp.asarray(plant_ss.D, dt))
-        w0 = self.initial_weights(i, mu)
-        if s["tv"] is not None:
-            return self._control_trace(i, self._drifting_run(i, s, mu, w0), s, mun)
-        res = fxlms.control(
+        return fxlms.control(
             jnp.asarray(s["desired"], dt), plant_ss, jnp.asarray(s["models"], dt), job.n_taps, job.delay,
             jnp.asarray(mu, dt), reference=spec["reference"], leakage=job.leakage,
             power_normalization=job.pn,
@@ -986,9 +1046,8 @@ class ControlStage(_StageBase):
             variant=job.variant, mu_schedule=schedule_fn(job.schedule, self.fs),
             w0=None if w0 is None else jnp.asarray(w0, dt),
         )
-        return self._control_trace(i, res, s, mun)
 
-    def _drifting_run(self, i: int, s: dict, mu, w0):
+    def _drifting_run(self, i: int, s: dict, mu, w0, p: int = 0):
         """Configuration ``i`` on its drifting rig (:func:`qcar_jax.sim.drift.fxlms_run` from the start
         of control): an object with the fields of an FxLMS result that :meth:`_control_trace` reads."""
         import types
@@ -1004,7 +1063,7 @@ class ControlStage(_StageBase):
                          jnp.asarray(mu, dt), reference=spec["reference"], leakage=job.leakage, power_normalization=job.pn,
                          drive_limit=None if math.isinf(job.drive_limit) else job.drive_limit, dac_delay=job.dac_delay,
                          variant=job.variant, w0=None if w0 is None else jnp.asarray(w0, dt), fs=self.fs, dtype=dt)
-        final, out = drift.fxlms_run(rig, st.inputs, st.params, st.state, t0=spec["t0_s"], variant=job.variant,
+        final, out = drift.fxlms_run(rig, st.inputs, st.params, st.state, t0=spec["t0_s"] + p * job.n / self.fs, variant=job.variant,
                                      mu_schedule=schedule_fn(job.schedule, self.fs))
         return types.SimpleNamespace(error=out.error, response=out.response, drive=out.drive, weights=final.weights,
                                      filtered_reference_power=st.filtered_reference_power, mu=st.params.mu)

@@ -38,9 +38,9 @@ from qcar_jax.spec.plant import PlantSpec
 from qcar_jax.spec.signals import desired_spec
 from qcar_jax.spec.twr import TwrSettings, parse_twr
 from qcar_jax.sweep import signals_np
-from qcar_jax.sweep.config import Sweep, run_samples
+from qcar_jax.sweep.config import Sweep, new_recording, run_samples
 from qcar_jax.sweep.protocol import Batch, Phase, StageBase
-from qcar_jax.sweep.stages import PATHS, Keyed, derive_columns, put_per_path
+from qcar_jax.sweep.stages import PATHS, Keyed, derive_columns, new_recording_columns, put_per_path
 
 __all__ = ["TwrStage", "twr_settings"]
 
@@ -78,7 +78,9 @@ class TwrStage(StageBase):
         self.gid = np.array(gid, int)
         self.sig = [twr.static_signature(c) for c in self.cfgs]
         self.n_iter_max = max(c.n_iter for c in self.cfgs)
+        self.new_recording = new_recording(sweep)  # (qcar_jax.spec.compare.NewRecording, or None)
         self._cache: dict = {}
+        self._cache_b: dict = {}
         self._results = None
 
     # ---- signals
@@ -94,6 +96,50 @@ class TwrStage(StageBase):
         mats, d, _ = self._cache[g]
         dss = signals_np.state_space(tuple(jnp.asarray(m, self.dtype) for m in mats), self.fs)
         return dss, jnp.asarray(d, self.dtype)
+
+    def desired_b(self, g: int):
+        """Recording B of group ``g`` (``new_recording``: its ``desired``, default ``control.desired``'s,
+        with noise seed ``new_recording.seed``, default the group's seed + 1) as ``(n, 2)`` [G]."""
+        if g not in self._cache_b:
+            from qcar_jax.spec.schema import SpecError
+
+            spec, nr = self.groups.values[g], self.new_recording
+            des = nr.desired if nr.desired is not None else spec["desired"]
+            seed = int(nr.seed) if nr.seed is not None else int(spec["seed"]) + 1
+            d = signals_np.desired_response(desired_spec(des), PlantSpec.from_mapping(spec["plant"]), seed, spec["n"], self.fs)
+            if d.shape[0] < spec["n"]:
+                raise SpecError("new_recording.desired.file", f"has {d.shape[0]} samples, fewer than the run's {spec['n']} (B is played as long as A)")
+            self._cache_b = {g: d}
+        return jnp.asarray(self._cache_b[g], self.dtype)
+
+    def _on_b(self, jobs, g: int) -> list[dict]:
+        """Configurations ``jobs`` prepared on A (identification, ``prepare_playbacks`` playbacks of A:
+        without an FRF update they leave B's start unchanged, they only take rig time) and played
+        on B; rig times from B's first playback."""
+        from qcar_jax import twr
+        from qcar_jax.sim import drift
+
+        d_b = self.desired_b(g)
+        rig = self.rig(g)
+        prep = self.new_recording.prepare_playbacks
+        n = int(self.groups.values[g]["n"])
+        if rig is None:
+            dss, _ = self.signals(g)
+            out = twr.twr_sweep([self.cfgs[int(j)] for j in jobs], dss=dss, desired=d_b, metrics_window=self._window(g))
+            for r in out:
+                r["rig_time_s"] = r["rig_time_s"] - r["config"].id_duration_s
+                r["convergence_rig_time_s"] = r["convergence_rig_time_s"] - r["config"].id_duration_s
+            return out
+        out = []
+        for j in jobs:
+            c = self.cfgs[int(j)]
+            est, _, _ = drift.twr_identify(rig, c, dtype=d_b.dtype)
+            t0 = c.id_duration_s + prep * (n / self.fs + c.overhead_s_per_iteration)
+            r = drift.twr_playbacks(rig, d_b, est, c, t0=t0, n_iter=c.n_iter, metrics_window=self._window(g))
+            conv = np.minimum(twr.convergence_iteration(r["rms_error_pct"]), c.n_iter - 1)
+            out.append({"rms_error_pct": r["rms_error_pct"], "db_reduction": r["db_reduction"], "diverged": r["diverged"],
+                        "rig_time_s": r["rig_time_s"] - t0, "convergence_rig_time_s": r["rig_time_s"][conv] - t0})
+        return out
 
     def rig(self, g: int):
         """Group ``g``'s :class:`qcar_jax.sim.drift.DriftingRig` (``plant.drift``), or None: constant."""
@@ -142,7 +188,16 @@ class TwrStage(StageBase):
             a = np.asarray(a, float)
             return np.concatenate([a, np.full((N - a.shape[0],) + a.shape[1:], np.nan)])
 
-        return {
+        out = {}
+        if self.new_recording is not None:
+            rb = self._on_b(jobs, g)
+            last = [r["rms_error_pct"].shape[0] - 1 for r in rb]
+            out = {"nr_rms_error_pct": np.stack([r["rms_error_pct"][k] for r, k in zip(rb, last)]).astype(float),
+                   "nr_db_reduction": np.stack([r["db_reduction"][k] for r, k in zip(rb, last)]).astype(float),
+                   "nr_convergence_time_s": np.stack([r["convergence_rig_time_s"] for r in rb]).astype(float),
+                   "nr_diverged": np.array([r["diverged"] for r in rb], bool),
+                   "nr_rig_time_s": np.array([r["rig_time_s"][k] for r, k in zip(rb, last)], float)}
+        return out | {
             "iter_rms_error_pct": np.stack([pad(r["rms_error_pct"]) for r in res]),
             "iter_db_reduction": np.stack([pad(r["db_reduction"]) for r in res]),
             "iter_drive_rms": np.stack([pad(r["drive_rms"]) for r in res]),
@@ -190,6 +245,9 @@ class TwrStage(StageBase):
         rows["drive_rms"] = r["iter_drive_rms"][np.arange(n), last]
         rows["diverged"] = r["diverged"].astype(bool)
         derive_columns(rows)
+        if self.new_recording is not None:
+            new_recording_columns(rows, r)
+            rows["new_recording_rig_time_s"] = r["nr_rig_time_s"]
         return rows
 
     def trace(self, i: int) -> dict:
