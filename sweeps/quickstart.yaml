@@ -7,6 +7,10 @@ name: quickstart
 description: ID then prewhitened FxLMS on the thesis plant, 120 s of control, 6 configurations
 stage: control
 plant: {preset: thesis}
+# scenarios (docs/sweeps.md): a drifting rig over rig time from the start of identification,
+#   plant: {preset: thesis, drift: {c_s: -0.3, k_u: -0.1, duration_s: 1800}}
+# and a new recording (prepare on this desired response A, then replicate B; new_recording_* columns):
+#   new_recording: {seed: 1, prepare_playbacks: 2}      # B: same spectrum, another realisation (or desired: {file: B.npy})
 fs: 1000
 duration_s: 120                       # control run, s
 id:
