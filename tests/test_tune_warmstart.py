@@ -44,7 +44,7 @@ def test_tune_starts_from_the_wiener_controller_of_the_identified_models(tmp_pat
     from qcar_jax.common import warmstart
     from qcar_jax.tune import gradients
 
-    sweep, prob = _problem(tmp_path)
+    _, prob = _problem(tmp_path)
     n = prob.desired.shape[1]
     assert prob.w0 is not None and prob.w0.shape == (2, 32)
     for k, (d, m) in enumerate(zip(prob.desired, prob.models)):
