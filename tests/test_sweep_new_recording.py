@@ -102,3 +102,25 @@ def test_bad_new_recording_keys_name_the_key(tmp_path, stage, nr, message):
     with pytest.raises(SpecError) as exc:
         parse_sweep(doc)
     assert message in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_selection_on_recording_b(tmp_path):
+    """``metric.name: new_recording_rms_error_pct_max`` selects on B (the row with B's lowest error);
+    without new_recording it is refused naming metric.name."""
+    from qcar_jax.spec.schema import SpecError
+    from qcar_jax.sweep import parse_sweep, run_sweep, write_outputs
+
+    doc = _doc(tmp_path, "control", {"seed": 7, "prepare_playbacks": 1})
+    doc["parameters"] = {"control.mu_normalized": {"values": [0.002, 0.05]}}
+    doc["metric"] = {"name": "new_recording_rms_error_pct_max"}
+    res = run_sweep(parse_sweep(doc))
+    b = res.rows["new_recording_rms_error_pct_max"]
+    assert b[0] != pytest.approx(b[1], rel=1e-3)
+    write_outputs(res, str(tmp_path / "out"), plots=False, log=lambda *a: None)
+    import json
+
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["selection"]["value"] == pytest.approx(float(np.min(b)), rel=1e-6)
+    del doc["new_recording"]
+    with pytest.raises(SpecError, match=r"^metric\.name: new_recording_rms_error_pct_max is recording B's"):
+        parse_sweep(doc)

@@ -429,6 +429,8 @@ def _check_new_recording(cfg: dict) -> None:
     """``new_recording`` (dropped when null, so a sweep without it is normalised as before)."""
     nr = cfg.pop("new_recording", None)
     if nr is None:
+        if str(cfg["metric"]["name"]).startswith("new_recording_"):
+            raise SweepError("metric.name", f"{cfg['metric']['name']} is recording B's: give new_recording (prepare on A, evaluate on B)")
         return
     if cfg["stage"] not in ("control", "twr"):
         raise SweepError("new_recording", f"applies to stages control and twr (prepare on recording A, evaluate on B), not {cfg['stage']}")

@@ -60,6 +60,11 @@ def _with_max(families) -> tuple[str, ...]:
     return tuple(f"{m}_{p}" for m in families for p in PATHS) + tuple(f"{m}_max" for m in families)
 
 
+# recording B's metrics (new_recording: prepare on A, evaluate on B; stages control and twr)
+NEW_RECORDING_METRICS = tuple(f"new_recording_{m}_{p}" for m in ("rms_error_pct", "db_reduction", "convergence_time_s")
+                              for p in PATHS) + ("new_recording_rms_error_pct_max",)
+
+
 register_stage(StageInfo("id", "qcar_jax.sweep.effects_stage:id_stage",
                          extra_metrics=_with_max(ID_QUALITY_METRICS),
                          default_metric="validation_rms_error_pct_max"))
@@ -68,13 +73,14 @@ register_stage(
         "control",
         "qcar_jax.sweep.effects_stage:control_stage",
         extra_metrics=_with_max(tuple(f"id_{m}" for m in ID_QUALITY_METRICS))
-        + tuple(f"wiener_joint_rms_error_pct_{p}" for p in PATHS),
+        + tuple(f"wiener_joint_rms_error_pct_{p}" for p in PATHS) + NEW_RECORDING_METRICS,
     )
 )
 register_stage(
     StageInfo(
         "twr",
         "qcar_jax.sweep.twr_stage:TwrStage",
-        extra_metrics=("rig_time_s", "n_iter", "drive_rms", "coherence_band_mean_sprung", "coherence_band_mean_unsprung"),
+        extra_metrics=("rig_time_s", "n_iter", "drive_rms", "coherence_band_mean_sprung", "coherence_band_mean_unsprung")
+        + NEW_RECORDING_METRICS,
     )
 )
