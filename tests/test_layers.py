@@ -17,7 +17,7 @@ import pathlib
 import pytest
 
 PKG = pathlib.Path(__file__).resolve().parents[1] / "qcar_jax"
-CORE = {"plant", "signals", "lms", "fxlms", "metrics", "twr", "checks", "types"}
+CORE = {"plant", "signals", "lms", "lms_multi", "fxlms", "metrics", "twr", "twr_multi", "checks", "types"}
 RANK = {"common": 0, "spec": 1, "core": 2, "rig": 2, "kernels": 3, "sim": 4, "sweep": 5, "tune": 6, "studies": 6, "cli": 7}
 NO_JAX = {"common", "spec", "rig"}
 

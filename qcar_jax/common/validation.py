@@ -13,6 +13,21 @@ needs is the quality of the **final** model, so every identification here is jud
 numpy/scipy only (no JAX), so the sweep, the studies and the numpy rig runner share one
 definition. Weights follow the rest of the package: ``(paths, n_taps)`` newest tap first,
 path order [sprung, unsprung].
+
+A rig of several actuators (issue #19, the full car: weights ``(n_outputs, n_inputs, n_taps)``,
+:mod:`qcar_jax.lms_multi`) is judged the same way on a validation record ``u (n, n_inputs)``:
+
+* per output o, :func:`mimo_validation_rms_error_pct`: ``100 · RMS(y_o − Σ_i ĥ_oi ∗ u_i) /
+  RMS(y_o)`` — the quarter car's number, columns ``rms_error_pct_<output>``;
+* per path (o, i), :func:`path_validation_rms_error_pct`: ``100 · RMS(c_oi − ĥ_oi ∗ u_i) /
+  RMS(c_oi)`` with ``c_oi = h_oi ∗ u_i`` the path's **contribution** — output o's response to
+  input i's validation signal played alone, from rest (what a rig measures when the
+  validation record is played one actuator at a time; in simulation, the plant run with the
+  other inputs at 0, so ``c_oi`` has the true, untruncated impulse response). Columns
+  ``rms_error_pct_<output>_from_<input>`` (:func:`path_metric_names`), e.g.
+  ``rms_error_pct_sprung_fl_from_rr``: the model of the path from the rear-right actuator to
+  the body acceleration at the front-left mount. Each path is judged against its own size, so
+  a weak cross path is held to the same 1 % as a direct one.
 """
 
 from __future__ import annotations
@@ -24,6 +39,10 @@ import scipy.signal
 __all__ = [
     "DEFAULT_VALIDATION_S",
     "fir_output",
+    "mimo_validation_rms_error_pct",
+    "path_metric_names",
+    "path_outputs",
+    "path_validation_rms_error_pct",
     "validation_rms_error_pct",
     "misalignment_db",
     "impulse_response",
@@ -90,6 +109,77 @@ def validation_rms_error_pct(weights, x, measured) -> np.ndarray:
     with np.errstate(divide="ignore", invalid="ignore"):
         out = 100.0 * num / den
     return np.where(finite, out, np.nan)
+
+
+def _as_mimo(weights, x):
+    w = np.asarray(weights, float)
+    x = np.asarray(x, float)
+    if w.ndim < 3 or w.shape[-1] < 1:
+        raise ValueError(f"weights must have shape (..., n_outputs, n_inputs, n_taps), got {w.shape}")
+    if x.ndim != 2 or x.shape[1] != w.shape[-2] or x.shape[0] < 1:
+        raise ValueError(f"x must have shape (n, n_inputs={w.shape[-2]}), got {x.shape}")
+    return w, x
+
+
+def path_outputs(weights, x) -> np.ndarray:
+    """Each path's model output ``ĥ_oi ∗ u_i`` from rest: ``weights (..., O, I, L)``, ``x (n, I)``
+    → ``(..., n, O, I)`` (sum over the last axis: the models' outputs)."""
+    w, x = _as_mimo(weights, x)
+    ok = np.where(np.isfinite(w), w, 0.0)
+    per_input = [fir_output(ok[..., i, :], x[:, i]) for i in range(x.shape[1])]  # each (..., O, n)
+    return np.moveaxis(np.stack(per_input, axis=-1), -2, -3)  # (..., O, n, I) -> (..., n, O, I)
+
+
+def _pct(err, ref, axis=-3):
+    num = np.sqrt(np.mean(err**2, axis=axis))
+    den = np.sqrt(np.mean(ref**2, axis=axis))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return 100.0 * num / den
+
+
+def mimo_validation_rms_error_pct(weights, x, measured) -> np.ndarray:
+    """Per output: ``100 · RMS(y_o − Σ_i ĥ_oi ∗ u_i) / RMS(y_o)`` of fixed models on a validation record.
+
+    Args:
+      weights: ``(..., O, I, L)`` final model weights. x: ``(n, I)`` validation excitation [m/s].
+      measured: ``(n, O)`` the responses [G], the plant at rest at the record's start.
+
+    Returns ``(..., O)`` (NaN where a model has non-finite weights).
+    """
+    w, x = _as_mimo(weights, x)
+    m = np.asarray(measured, float)
+    if m.shape != (x.shape[0], w.shape[-3]):
+        raise ValueError(f"measured must have shape (n={x.shape[0]}, n_outputs={w.shape[-3]}), got {m.shape}")
+    y = path_outputs(w, x).sum(axis=-1)  # (..., n, O)
+    out = _pct(m - y, m, axis=-2)
+    return np.where(np.all(np.isfinite(w), axis=(-2, -1)), out, np.nan)
+
+
+def path_validation_rms_error_pct(weights, x, contributions) -> np.ndarray:
+    """Per path: ``100 · RMS(c_oi − ĥ_oi ∗ u_i) / RMS(c_oi)`` (the module docstring's definition).
+
+    Args:
+      weights: ``(..., O, I, L)``. x: ``(n, I)`` validation excitation [m/s].
+      contributions: ``(n, O, I)`` ``c_oi``: output o's response to input i's column of ``x``
+        alone (the other inputs at 0), from rest [G].
+
+    Returns ``(..., O, I)`` (NaN for a path with non-finite weights; inf for a path whose
+    contribution is identically zero).
+    """
+    w, x = _as_mimo(weights, x)
+    c = np.asarray(contributions, float)
+    if c.shape != (x.shape[0],) + w.shape[-3:-1]:
+        raise ValueError(f"contributions must have shape (n={x.shape[0]}, n_outputs, n_inputs) = "
+                         f"{(x.shape[0],) + w.shape[-3:-1]}, got {c.shape}")
+    out = _pct(c - path_outputs(w, x), c, axis=-3)
+    return np.where(np.all(np.isfinite(w), axis=-1), out, np.nan)
+
+
+def path_metric_names(outputs, inputs, prefix: str = "rms_error_pct") -> list[list[str]]:
+    """``[[f"{prefix}_{o}_from_{i}" for i in inputs] for o in outputs]`` — the per-path column
+    names (the full car: outputs :data:`qcar_jax.common.plant_numpy.FULL_CAR_OUTPUTS`, inputs
+    :data:`~qcar_jax.common.plant_numpy.CORNERS`)."""
+    return [[f"{prefix}_{o}_from_{i}" for i in inputs] for o in outputs]
 
 
 def misalignment_db(weights, h) -> np.ndarray:
