@@ -146,7 +146,7 @@ class TwrSetup:
     filters: tuple = ()
     rms: float = 0.05
     nperseg: int = 4096
-    band_hz: tuple = (0.2, 300.0)
+    band_hz: tuple = (0.2, 490.0)
     regularization: float = 1e-4
     taper_hz: float = 0.1
     relative_weights: bool = True
@@ -187,7 +187,8 @@ def twr_measurement(setup: TwrSetup = TwrSetup()) -> dict:
                             n_iter=setup.n_iter)
     pct = np.asarray(res.rms_error_pct)
     in_band = band_limited_error_pct(np.asarray(res.error), desired, fs, setup.band_hz)
-    above = 100.0 - band_limited_error_pct(desired, desired, fs, (0.0, setup.band_hz[1])) ** 2 / 100.0
+    spec = np.abs(np.fft.rfft(desired, axis=0)) ** 2
+    above = 100.0 * spec[np.fft.rfftfreq(desired.shape[0], 1.0 / fs) > setup.band_hz[1]].sum(axis=0) / spec.sum(axis=0)
     outputs = plant.FULL_CAR_OUTPUTS
     bands = {"0.5-2": (0.5, 2.0), "2-90": (2.0, 90.0), "90-300": (90.0, 300.0)}
     return {
@@ -219,16 +220,18 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--mode", choices=excitation.MODES, default=IdentificationSetup.mode)
     p.add_argument("--mu-normalized", type=float, default=IdentificationSetup.mu_normalized)
+    p.add_argument("--band-hz", type=float, nargs=2, default=TwrSetup.band_hz, metavar=("LO", "HI"),
+                   help="twr: the inverse's band [Hz]")
     p.add_argument("--out", default=None, help="write the result as JSON to this file")
     args = p.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
     if args.what == "twr":
-        result = twr_measurement(TwrSetup(seed=args.seed))
+        result = twr_measurement(TwrSetup(seed=args.seed, band_hz=tuple(args.band_hz)))
         for o in plant.FULL_CAR_OUTPUTS:
             it = " ".join(f"{v:6.3f}" for v in result["rms_error_pct_by_iteration"][o])
             print(f"{o:<12} {it}   in band {result['final_in_band'][f'rms_error_pct_{o}']:.3f} %, "
                   f"desired above band {result['desired_energy_pct_above_band'][o]:.3f} % of energy")
-        print("H1 max |error| / row peak:", {k: round(v, 4) for k, v in result["h1_max_error_rel_row_peak"].items()})
+        print("H1 max |error| / the output's peak |H|:", {k: f"{v:.2e}" for k, v in result["h1_max_error_rel_row_peak"].items()})
         _write(args.out, result)
         return 0
     setup = IdentificationSetup(seed=args.seed, mode=args.mode, mu_normalized=args.mu_normalized,
