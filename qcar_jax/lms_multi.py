@@ -186,7 +186,9 @@ class MultiLMSResult(NamedTuple):
       weights: ``(n_outputs, n_inputs, n_taps)`` final W_n [output units per input unit].
       error: ``(n, n_outputs)`` a-priori errors e_k. output: ``(n, n_outputs)`` y_k.
       mu: ``(n_outputs, n_inputs)`` raw steps. mu_normalized: ``μ · n_taps · P_i`` (LMS) or the
-      NLMS step itself. input_power: ``(n_inputs,)`` mean squares of the inputs over the run.
+      NLMS step itself. input_power: ``(n_inputs,)`` mean squares of the inputs over the run
+      (a sequential record's input plays 1/n_inputs of it: its μ_n here is that fraction of the
+      μ_n over its own segment, which :func:`raw_steps` takes with the segment's power).
     """
 
     weights: jax.Array
