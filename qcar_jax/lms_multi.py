@@ -157,7 +157,9 @@ def excitation(key, n_samples: int, n_inputs: int, sos, rms, mode: str = "simult
     RMS ``rms`` [m/s] over its playing time. ``mode``: ``"simultaneous"`` (all columns play at
     once, mutually uncorrelated) or ``"sequential"`` (column i plays in segment i of
     :func:`qcar_jax.common.excitation.segments`, ``gap_samples`` of silence between segments,
-    and is 0 elsewhere), as :mod:`qcar_jax.common.excitation` defines them.
+    and is 0 elsewhere), as :mod:`qcar_jax.common.excitation` defines them. A sequential
+    column is the first ``hi − lo`` samples of its key's shaped noise of the longest segment's
+    length (one filter pass for all four).
     """
     if mode not in MODES:
         raise ValueError(f"mode must be one of {list(MODES)}, got {mode!r}")
@@ -171,9 +173,13 @@ def excitation(key, n_samples: int, n_inputs: int, sos, rms, mode: str = "simult
         w = jax.vmap(lambda k: jax.random.normal(k, (n,), dtype))(keys)
         x = jax.vmap(lambda c: _signals.sosfilt(sos, c))(w)
         return (x * (rms / jnp.sqrt(jnp.mean(x**2, axis=1, keepdims=True)))).T
+    segs = segments(n, m, gap_samples)
+    longest = max(hi - lo for lo, hi in segs)
+    w = jax.vmap(lambda k: jax.random.normal(k, (longest,), dtype))(keys)
+    x = jax.vmap(lambda c: _signals.sosfilt(sos, c))(w)  # each segment filtered from rest
     out = jnp.zeros((n, m), dtype)
-    for i, (lo, hi) in enumerate(segments(n, m, gap_samples)):
-        c = _signals.sosfilt(sos, jax.random.normal(keys[i], (hi - lo,), dtype))
+    for i, (lo, hi) in enumerate(segs):
+        c = x[i, : hi - lo]
         out = out.at[lo:hi, i].set(c * (rms / jnp.sqrt(jnp.mean(c**2))))
     return out
 

@@ -37,6 +37,7 @@ records); the full car's axes are :data:`qcar_jax.plant.CORNERS` and
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import NamedTuple
 
@@ -99,25 +100,32 @@ def spectral_matrices(u, y, fs: float, nperseg: int, noverlap: int | None = None
     u, y = jnp.asarray(u), jnp.asarray(y)
     if u.ndim != 2 or y.ndim != 2 or u.shape[0] != y.shape[0]:
         raise ValueError(f"u must be (n, n_inputs) and y (n, n_outputs) with the same n, got {u.shape} and {y.shape}")
-    dtype = jnp.result_type(u.dtype, y.dtype, jnp.float32)
-    us = welch_segments(u.astype(dtype), nperseg, noverlap)  # (S, L, I); checks nperseg / noverlap
-    ys = welch_segments(y.astype(dtype), nperseg, noverlap)  # (S, L, O)
-    nperseg = us.shape[1]
+    welch_segments(u[:, :1], nperseg, noverlap)  # checks nperseg / noverlap against the record
+    nperseg = int(nperseg)
+    noverlap = nperseg // 2 if noverlap is None else int(noverlap)
     w_np = window_weights(window, nperseg)
-    w = jnp.asarray(w_np, dtype)[None, :, None]
+    scale = np.ones(nperseg // 2 + 1) / (float(fs) * float(np.sum(w_np**2)))
+    scale[1 : (nperseg + 1) // 2] *= 2.0  # one-sided: double all but DC (and Nyquist, n even)
+    dtype = jnp.result_type(u.dtype, y.dtype, jnp.float32)
+    suu, syu, syy = _spectral_core(u.astype(dtype), y.astype(dtype), jnp.asarray(w_np, dtype), jnp.asarray(scale, dtype),
+                                   nperseg, noverlap, bool(detrend))
+    freqs = jnp.asarray(np.fft.rfftfreq(nperseg, 1.0 / float(fs)), dtype)
+    return freqs, suu, syu, syy
+
+
+@functools.partial(jax.jit, static_argnames=("nperseg", "noverlap", "detrend"))
+def _spectral_core(u, y, w, scale, nperseg, noverlap, detrend):
+    us = welch_segments(u, nperseg, noverlap)  # (S, L, I)
+    ys = welch_segments(y, nperseg, noverlap)  # (S, L, O)
     if detrend:
         us = us - jnp.mean(us, axis=1, keepdims=True)
         ys = ys - jnp.mean(ys, axis=1, keepdims=True)
-    U = jnp.fft.rfft(us * w, axis=1)  # (S, n_f, I)
-    Y = jnp.fft.rfft(ys * w, axis=1)  # (S, n_f, O)
+    U = jnp.fft.rfft(us * w[None, :, None], axis=1)  # (S, n_f, I)
+    Y = jnp.fft.rfft(ys * w[None, :, None], axis=1)  # (S, n_f, O)
     suu = jnp.mean(U[..., :, None] * jnp.conj(U[..., None, :]), axis=0)
     syu = jnp.mean(Y[..., :, None] * jnp.conj(U[..., None, :]), axis=0)
     syy = jnp.mean(jnp.abs(Y) ** 2, axis=0)
-    scale = np.ones(nperseg // 2 + 1) / (float(fs) * float(np.sum(w_np**2)))
-    scale[1 : (nperseg + 1) // 2] *= 2.0
-    sc = jnp.asarray(scale, dtype)
-    freqs = jnp.asarray(np.fft.rfftfreq(nperseg, 1.0 / float(fs)), dtype)
-    return freqs, suu * sc[:, None, None], syu * sc[:, None, None], syy * sc[:, None]
+    return suu * scale[:, None, None], syu * scale[:, None, None], syy * scale[:, None]
 
 
 def h1_estimate(u, y, fs: float, nperseg: int, noverlap: int | None = None, window="hann") -> MimoFRFEstimate:
@@ -127,12 +135,17 @@ def h1_estimate(u, y, fs: float, nperseg: int, noverlap: int | None = None, wind
     of interest (simultaneous independent excitation; one actuator at a time also works).
     """
     f, suu, syu, syy = spectral_matrices(u, y, fs, nperseg, noverlap, window)
+    frf, coh = _h1_core(suu, syu, syy)
+    return MimoFRFEstimate(f, frf, coh, suu, syu, syy)
+
+
+@jax.jit
+def _h1_core(suu, syu, syy):
     # H S_uu = S_yu  <=>  S_uuᵀ Hᵀ = S_yuᵀ
     frf = jnp.swapaxes(jnp.linalg.solve(jnp.swapaxes(suu, -1, -2), jnp.swapaxes(syu, -1, -2)), -1, -2)
     explained = jnp.real(jnp.einsum("foi,foi->fo", frf, jnp.conj(syu)))  # (H S_uy)_oo
     tiny = jnp.finfo(syy.dtype).tiny
-    coh = jnp.clip(explained / jnp.maximum(syy, tiny), 0.0, 1.0)
-    return MimoFRFEstimate(f, frf, coh, suu, syu, syy)
+    return frf, jnp.clip(explained / jnp.maximum(syy, tiny), 0.0, 1.0)
 
 
 def identify_frf(key, dss: _plant.StateSpace, n: int, excitation_sos, excitation_rms, nperseg: int,
@@ -182,9 +195,14 @@ def inverse_gain(frf, freqs_hz, *, weights=None, band_hz=(0.5, 100.0), regulariz
     if frf.ndim != 3:
         raise ValueError(f"frf must be (n_f, n_outputs, n_inputs), got shape {frf.shape}")
     rdt = jnp.real(frf).dtype
-    f = jnp.asarray(freqs_hz, rdt)
-    n_out = frf.shape[1]
-    w = jnp.ones((n_out,), rdt) if weights is None else jnp.asarray(weights, rdt)
+    w = jnp.ones((frf.shape[1],), rdt) if weights is None else jnp.asarray(weights, rdt)
+    return _inverse_gain_core(frf, jnp.asarray(freqs_hz, rdt), w, jnp.asarray(band_hz, rdt), regularization, rcond,
+                              taper_hz, coherence, min_coherence)
+
+
+@jax.jit
+def _inverse_gain_core(frf, f, w, band_hz, regularization, rcond, taper_hz, coherence, min_coherence):
+    rdt = f.dtype
     sw = jnp.sqrt(w)
     U, s, Vh = jnp.linalg.svd(sw[None, :, None] * frf, full_matrices=False)  # (n_f,O,K), (n_f,K), (n_f,K,I)
     inside, mask = _band_mask(f, band_hz, taper_hz)

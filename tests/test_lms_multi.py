@@ -259,3 +259,16 @@ def test_full_car_sequential_identifies_every_path(full_car_100hz):
     uv = excitation.simultaneous_noise(2000, 4, [], rms, fs, seed=0, stream=4)
     per_path = validation.path_validation_rms_error_pct(w, uv, four_post.path_contributions(dss, uv))
     assert np.max(per_path) < 1.0, per_path
+
+
+def test_four_post_study_reports_every_path_by_name():
+    from qcar_jax.studies import four_post
+
+    setup = four_post.IdentificationSetup(fs=100.0, n_taps=300, duration_s=300.0, gap_s=3.0, filters=(),
+                                          mu_normalized=0.8, validation_s=20.0)
+    res = four_post.identification_acceptance(setup)
+    names = [n for row in validation.path_metric_names(plant.FULL_CAR_OUTPUTS, plant.CORNERS) for n in row]
+    assert list(res["per_path"]) == names and len(names) == 32
+    assert list(res["per_output"]) == [f"rms_error_pct_{o}" for o in plant.FULL_CAR_OUTPUTS]
+    assert res["paths_within_1pct"] == 32 and res["max_per_path_pct"] == max(res["per_path"].values())
+    assert not any(res["diverged"])
