@@ -36,7 +36,14 @@ import jax
 import jax.numpy as jnp
 
 from qcar_jax import signals as _signals
-from qcar_jax.checks import check_n_active, check_n_taps, check_nonnegative, check_positive, float_dtype, tap_mask
+from qcar_jax.checks import (
+    check_n_active,
+    check_n_taps,
+    check_nonnegative,
+    check_positive,
+    float_dtype,
+    tap_mask,
+)
 from qcar_jax.common.excitation import MODES, segments
 from qcar_jax.spec import stepsize
 

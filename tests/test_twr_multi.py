@@ -118,7 +118,7 @@ def full_car_200hz():
 
 
 def test_h1_matches_the_models_frf_matrix_on_noise_free_data(full_car_200hz):
-    fs, nper, dss, est = full_car_200hz
+    _, _, dss, est = full_car_200hz
     f = np.asarray(est.freqs_hz)
     H, Ht = np.asarray(est.frf), np.asarray(plant.frequency_response_matrix(dss, jnp.asarray(f)))
     peak = np.abs(Ht).max(axis=(0, 2))[None, :, None]  # each output's largest |H| over f and inputs
