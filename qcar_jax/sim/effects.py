@@ -59,6 +59,7 @@ __all__ = [
     "RigState",
     "butter_sections",
     "make_rig",
+    "rig_of_plant",
     "robust",
     "select_robust",
     "sensor_noise",
@@ -182,6 +183,16 @@ class Rig(NamedTuple):
 
     state0: RigState
     step: Callable
+
+
+def rig_of_plant(spec) -> tuple[QuarterCarParams, RigEffects]:
+    """``(QuarterCarParams, RigEffects)`` of a :class:`qcar_jax.spec.plant.PlantSpec` (the sweep's
+    and the compare's ``plant:`` with ``effects`` or ``twin``): its physical parameters, and its
+    effects (none: ``RigEffects.ideal(spec.method)``) with ``spec.input_delay_samples`` added to
+    ``effects.delay_samples`` (one transport delay)."""
+    eff = {k: v for k, v in (spec.effects or {"method": spec.method}).items() if k != "preset"}
+    eff["delay_samples"] = int(eff.get("delay_samples", 0)) + int(spec.input_delay_samples or 0)
+    return QuarterCarParams(**spec.physical_parameters()), RigEffects.from_dict(eff)
 
 
 def butter_sections(order: int, cutoff_hz, fs: float, btype: str, dtype=None) -> jax.Array:

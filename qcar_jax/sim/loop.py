@@ -16,10 +16,10 @@ import jax
 
 from qcar_jax import fxlms, lms, plant
 from qcar_jax.plant import QuarterCarParams
-from qcar_jax.sim.effects import RigEffects, make_rig, sensor_noise, simulate_rig
+from qcar_jax.sim.effects import RigEffects, RigState, make_rig, sensor_noise, simulate_rig
 from qcar_jax.types import Models, PathPair, PathSignals
 
-__all__ = ["LOOP_VARIANTS", "control_on_rig", "identify_on_rig"]
+__all__ = ["LOOP_VARIANTS", "control_on_rig", "fxlms_block_on_rig", "identify_on_rig", "rest_state"]
 
 LOOP_VARIANTS = ("fxlms", "modified")
 
@@ -45,9 +45,10 @@ def identify_on_rig(
     return lms.identify_plant(x, y, mu, n_taps, **lms_kw), y
 
 
-def _run(params_qc, effects, inputs, noise, fx_params, state, fs, variant, mu_schedule):
+def _run(params_qc, effects, inputs, noise, fx_params, state, fs, variant, mu_schedule, from_rest=True):
     """``fxlms.step`` scanned with its plant replaced by the rig's (state carried in
-    ``plant_state``; the sensor noise of sample k fed alongside its inputs)."""
+    ``plant_state``, the rig's rest state when ``from_rest``; the sensor noise of sample k fed
+    alongside its inputs)."""
     rig = make_rig(params_qc, effects, fs, dtype=inputs.reference.dtype)
 
     def body(st, xs):
@@ -57,11 +58,32 @@ def _run(params_qc, effects, inputs, noise, fx_params, state, fs, variant, mu_sc
             plant_step=lambda ps, u: rig.step(ps, u, n_k),
         )
 
-    final, out = jax.lax.scan(body, state._replace(plant_state=rig.state0), (inputs, noise))
+    s0 = state._replace(plant_state=rig.state0) if from_rest else state
+    final, out = jax.lax.scan(body, s0, (inputs, noise))
     return final, out
 
 
-_run_jit = jax.jit(_run, static_argnames=("fs", "variant", "mu_schedule"))
+_run_jit = jax.jit(_run, static_argnames=("fs", "variant", "mu_schedule", "from_rest"))
+
+
+def rest_state(params: QuarterCarParams, effects: RigEffects, fs: float, dtype) -> RigState:
+    """The rig-like plant's rest state (:class:`qcar_jax.sim.effects.RigState`) in ``dtype``."""
+    return make_rig(params, effects, fs, dtype=dtype).state0
+
+
+def fxlms_block_on_rig(params: QuarterCarParams, effects: RigEffects, inputs, noise, fx_params, state, *, fs: float,
+                       variant: str = "fxlms", mu_schedule: Callable | None = None):
+    """One block of FxLMS on the rig-like plant, continuing from ``state`` (an
+    :class:`qcar_jax.fxlms.FxLMSState` whose ``plant_state`` is a :class:`RigState`, e.g.
+    :func:`rest_state` or the previous block's): ``inputs`` / ``fx_params`` as
+    :func:`qcar_jax.fxlms.setup` gives them (sliced to the block, a regressor or models
+    replaced as the caller wants), ``noise (n, 2)`` standard normal for the sensor noise.
+
+    Returns ``(final state, per-sample FxLMSStepOutput)``, the same step as :func:`control_on_rig`
+    (which is this from rest over the whole record)."""
+    if variant not in LOOP_VARIANTS:
+        raise ValueError(f"variant must be one of {LOOP_VARIANTS} on the rig-like plant, got {variant!r}")
+    return _run_jit(params, effects, inputs, noise, fx_params, state, float(fs), variant, mu_schedule, False)
 
 
 def control_on_rig(

@@ -7,6 +7,13 @@
   ``segment_s`` (default 1 s; the value at each segment's middle), simulated as one scan with
   per-sample matrices (the state carried across segment edges), so every stage — the
   identification record, each TWR playback, FxLMS' adaptation — sees the plant of its time.
+* :class:`EffectsRig` — the rig-like plant (:mod:`qcar_jax.sim.effects`: servo, delay, friction,
+  damper asymmetry, progressive spring, lift-off, the sensor chain with its noise) with the same
+  interface: ``simulate`` is :func:`qcar_jax.sim.effects.simulate_rig`, FxLMS runs through
+  :func:`qcar_jax.sim.loop.fxlms_block_on_rig` (``fxlms.step`` with ``rig.step`` in the loop), and
+  the sensor noise is a function of rig time (one draw per ``noise_block_s`` of rig time from
+  ``fold_in(key, block)``), so every playback / pass sees fresh noise however it is chunked.
+  It does not drift (``drift`` is None).
 * :func:`twr_playbacks` — TWR / RPC drive iteration on such a rig (``u₁ = g·K⋆y_d``,
   ``u_{n+1} = u_n + α·K⋆e_n``), optionally with the industry's **FRF update**: after each
   playback the 1×2 FRF is re-estimated (H1) from that playback's drive and response where its
@@ -41,7 +48,7 @@ import numpy as np
 
 from qcar_jax import fxlms, plant, twr
 
-__all__ = ["DRIFT_PARAMS", "check_drift", "Rig", "twr_playbacks", "fxlms_adapt", "fxlms_track", "TrackResult", "plant_impulse",
+__all__ = ["DRIFT_PARAMS", "check_drift", "Rig", "EffectsRig", "floor_on_models", "twr_playbacks", "fxlms_adapt", "fxlms_track", "TrackResult", "plant_impulse",
            "floors_over_time"]
 
 from qcar_jax.spec.drift import DRIFT_PARAMS, check_drift  # noqa: F401 (re-exported)
@@ -113,6 +120,75 @@ class Rig:
         return _simulate_tv(jnp.asarray(A, u.dtype), jnp.asarray(B[..., 0], u.dtype), jnp.asarray(C, u.dtype),
                             jnp.asarray(D[..., 0], u.dtype), jnp.asarray(seg), u, x0, return_state=return_state)
 
+    def rest_state(self, dtype):
+        """The plant state at rest ``(n_x,)``."""
+        return jnp.zeros(self.plant0.A.shape[0], dtype)
+
+    def fxlms_block(self, state, inputs, params, t0: float, variant: str):
+        """:func:`qcar_jax.fxlms.step` scanned over the block ``inputs`` played from rig time ``t0``
+        on the plant of its time (``state.plant_state``: this rig's state, carried)."""
+        dtype = inputs.reference.dtype
+        seg, mats = self.schedule(t0, inputs.reference.shape[0])
+        mats = (jnp.asarray(mats[0], dtype), jnp.asarray(mats[1][..., 0], dtype), jnp.asarray(mats[2], dtype), jnp.asarray(mats[3][..., 0], dtype))
+        state, out = _fxlms_block(state._replace(plant_state=(state.plant_state, jnp.asarray(0, jnp.int32))), inputs, params, mats,
+                                  jnp.asarray(seg), variant=variant)
+        return state._replace(plant_state=state.plant_state[0]), out
+
+
+class EffectsRig:
+    """The rig-like plant at rig time t (see the module docstring): ``params`` (quarter car),
+    ``effects`` (:class:`~qcar_jax.sim.effects.RigEffects`), ``fs`` [Hz], ``key`` (the sensor
+    noise's ``jax.random`` key), ``noise_block_s`` [s].
+
+    ``plant0`` is the linear plant of the same parameters (``effects.method``): what
+    :func:`qcar_jax.fxlms.setup` sizes its state by; the loop's plant is the rig-like one."""
+
+    drift = None
+    constant = True
+
+    def __init__(self, params: plant.QuarterCarParams, effects, fs: float, key, noise_block_s: float = 1.0):
+        self.params0, self.effects, self.fs, self.key = params, effects, float(fs), key
+        self.method = effects.method
+        self.plant0 = plant.discretize(plant.continuous_ss(params), self.fs, self.method)
+        self.noise_block = max(1, int(round(noise_block_s * self.fs)))
+
+    def noise(self, t0: float, n: int, dtype=None):
+        """The standard-normal sensor noise ``(n, 2)`` of the samples from rig time ``t0`` [s]
+        (zeros when ``effects.sensor_noise`` is off)."""
+        dtype = dtype or (jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)
+        if not self.effects.sensor_noise or self.effects.is_linear or n == 0:
+            return jnp.zeros((n, 2), dtype)
+        k0 = int(round(t0 * self.fs))
+        first, last = k0 // self.noise_block, (k0 + n - 1) // self.noise_block
+        blocks = jnp.arange(first, last + 1)
+        z = jax.vmap(lambda b: jax.random.normal(jax.random.fold_in(self.key, b), (self.noise_block, 2), dtype))(blocks)
+        a = k0 - first * self.noise_block
+        return z.reshape(-1, 2)[a:a + n]
+
+    def simulate(self, u, t0: float, x0=None, return_state: bool = False):
+        """Measured response ``(n, 2)`` [G] to drive ``u (n,)`` [m/s] played from rig time ``t0`` (from
+        rest, or the :class:`~qcar_jax.sim.effects.RigState` ``x0``):
+        :func:`qcar_jax.sim.effects.simulate_rig` with this rig's noise of that time."""
+        from qcar_jax.sim.effects import simulate_rig
+
+        u = jnp.asarray(u, jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)
+        return simulate_rig(self.params0, self.effects, u, self.fs, noise=self.noise(t0, u.shape[0], u.dtype), state=x0,
+                            return_state=return_state)
+
+    def rest_state(self, dtype):
+        from qcar_jax.sim.loop import rest_state
+
+        return rest_state(self.params0, self.effects, self.fs, dtype)
+
+    def fxlms_block(self, state, inputs, params, t0: float, variant: str):
+        """:func:`qcar_jax.sim.loop.fxlms_block_on_rig` over the block ``inputs`` played from rig
+        time ``t0`` (``state.plant_state``: a RigState, carried)."""
+        from qcar_jax.sim.loop import fxlms_block_on_rig
+
+        n = inputs.reference.shape[0]
+        return fxlms_block_on_rig(self.params0, self.effects, inputs, self.noise(t0, n, inputs.reference.dtype), params, state,
+                                  fs=self.fs, variant=variant)
+
 
 def _inverse(cfg: TwrSettings, est: twr.FRFEstimate, weights):
     gain = twr.inverse_gain(est.frf, est.freqs_hz, weights=weights, band_hz=cfg.band_hz, regularization=cfg.regularization,
@@ -168,13 +244,16 @@ def twr_playbacks(rig: Rig, desired, est: twr.FRFEstimate, cfg: TwrSettings, *, 
 
 
 def fxlms_adapt(rig: Rig, desired, models, n_taps: int, delay: int, mu, *, t0: float, w0=None, reference="unsprung",
-                leakage=0.0, power_normalization=None, drive_limit=None, variant="fxlms", block_s: float = 60.0):
+                leakage=0.0, power_normalization=None, drive_limit=None, variant="fxlms", block_s: float = 60.0,
+                return_drive: bool = False):
     """FxLMS (:func:`qcar_jax.fxlms.step`) over ``desired (n, 2)`` on ``rig`` from rig time ``t0``,
     starting from rest with weights ``w0`` (zeros when None).
 
     The record is run in blocks of ``block_s`` (one jitted scan each, state carried), so a
-    time-varying rig needs only the matrices of the block in memory. Returns ``(weights (N,),
-    error (n, 2), response (n, 2))`` numpy; e = d(k − Δ) − y(k) as :func:`qcar_jax.fxlms.control`.
+    time-varying rig needs only the matrices of the block in memory; ``rig`` is a :class:`Rig` or an
+    :class:`EffectsRig` (its ``fxlms_block``). Returns ``(weights (N,), error (n, 2), response (n, 2))``
+    numpy (and the drive ``(n,)`` [m/s] with ``return_drive``); e = d(k − Δ) − y(k) as
+    :func:`qcar_jax.fxlms.control`.
     """
     dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
     d = jnp.asarray(desired, dtype)
@@ -184,19 +263,17 @@ def fxlms_adapt(rig: Rig, desired, models, n_taps: int, delay: int, mu, *, t0: f
                                             variant=variant, w0=w0, fs=rig.fs, dtype=dtype)
     n = d.shape[0]
     blk = max(1, int(round(block_s * rig.fs)))
-    errs, resp = [], []
-    x = state.plant_state
+    errs, resp, drv = [], [], []
+    state = state._replace(plant_state=rig.rest_state(dtype))
     for a in range(0, n, blk):
         b = min(n, a + blk)
-        seg, mats = rig.schedule(t0 + a / rig.fs, b - a)
-        mats = (jnp.asarray(mats[0], dtype), jnp.asarray(mats[1][..., 0], dtype), jnp.asarray(mats[2], dtype), jnp.asarray(mats[3][..., 0], dtype))
         sl = jax.tree_util.tree_map(lambda v: v[a:b], inputs)
-        state, out = _fxlms_block(state._replace(plant_state=(x, jnp.asarray(0, jnp.int32))), sl, params, mats, jnp.asarray(seg), variant=variant)
-        x = state.plant_state[0]
-        state = state._replace(plant_state=x)
+        state, out = rig.fxlms_block(state, sl, params, t0 + a / rig.fs, variant)
         errs.append(np.asarray(out.error, float))
         resp.append(np.asarray(out.response, float))
-    return np.asarray(state.weights, float), np.concatenate(errs), np.concatenate(resp)
+        drv.append(np.asarray(out.drive, float))
+    res = (np.asarray(state.weights, float), np.concatenate(errs), np.concatenate(resp))
+    return (*res, np.concatenate(drv)) if return_drive else res
 
 
 @functools.partial(jax.jit, static_argnames=("variant",))
@@ -248,6 +325,19 @@ def floors_over_time(rig: Rig, record, reference, path_weights, times, *, n_taps
     else:
         out["fir_floor_pct"] = np.array(out["fir_floor_pct"]).reshape(-1, 2)
     return out
+
+
+def floor_on_models(models, record, reference, path_weights, n_taps: int, delay: int) -> np.ndarray:
+    """The joint Wiener floor ``(2,)`` [%] of an ``n_taps`` / ``delay`` controller on ``record (n, 2)``
+    [G] through the FIR ``models (2, L)`` (what a linear controller reaches if the plant were its
+    models; :meth:`qcar_jax.common.wiener.Floors.joint` with ``path_weights (2,)``) — the floor's
+    stand-in on a plant without an impulse response (the rig-like one)."""
+    from qcar_jax.common import warmstart, wiener
+    from qcar_jax.common.validation import fir_output
+
+    d = np.asarray(record, float)
+    g = fir_output(np.asarray(models, float), warmstart.reference_of(d, reference)).T
+    return np.asarray(wiener.Floors(g, d, final=d.shape[0]).joint(int(n_taps), int(delay), path_weights), float)
 
 
 class TrackResult(NamedTuple):
@@ -327,7 +417,7 @@ def fxlms_track(rig: Rig, desired, models, n_taps: int, delay: int, mu, *, t0: f
     lms_run = jax.jit(jax.vmap(lms.run, in_axes=(0, None, 1, None)))
     errs, resp, drv, times, models_at, resolves, pending = [], [], [], [], [], [], []
     next_resolve = tracking.resolve_s
-    x = state.plant_state
+    state = state._replace(plant_state=rig.rest_state(dtype))
     for a in range(0, n, blk):
         b = min(n, a + blk)
         for p in [p for p in pending if p["due_s"] <= a / rig.fs + 1e-9]:  # a re-computed controller arrives
@@ -337,12 +427,7 @@ def fxlms_track(rig: Rig, desired, models, n_taps: int, delay: int, mu, *, t0: f
         f_blk, f_taps = _filtered_history(m, r, a, b, n_taps)
         sl = jax.tree_util.tree_map(lambda v: v[a:b], inputs)._replace(regressor=jnp.asarray(f_blk, dtype))
         params = params._replace(models=jnp.asarray(m, dtype))
-        seg, mats = rig.schedule(t0 + a / rig.fs, b - a)
-        mats = (jnp.asarray(mats[0], dtype), jnp.asarray(mats[1][..., 0], dtype), jnp.asarray(mats[2], dtype), jnp.asarray(mats[3][..., 0], dtype))
-        state = state._replace(plant_state=(x, jnp.asarray(0, jnp.int32)), reg_taps=jnp.asarray(f_taps, dtype))
-        state, out = _fxlms_block(state, sl, params, mats, jnp.asarray(seg), variant=variant)
-        x = state.plant_state[0]
-        state = state._replace(plant_state=x)
+        state, out = rig.fxlms_block(state._replace(reg_taps=jnp.asarray(f_taps, dtype)), sl, params, t0 + a / rig.fs, variant)
         errs.append(np.asarray(out.error, float))
         resp.append(np.asarray(out.response, float))
         drv.append(np.asarray(out.drive, float))

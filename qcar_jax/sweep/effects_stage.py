@@ -31,7 +31,6 @@ import numpy as np
 
 from qcar_jax.spec.plant import PlantSpec
 from qcar_jax.spec.sweep import EngineSpec
-from qcar_jax.sweep import signals_np
 from qcar_jax.sweep.config import Sweep, SweepError
 from qcar_jax.sweep.protocol import Batch, Phase
 from qcar_jax.sweep.stages import (
@@ -76,12 +75,9 @@ def control_stage(sweep: Sweep, dtype, tap_strategy: str | None = None):
 
 def _rig_of(plant_spec: dict):
     """``(QuarterCarParams, RigEffects)`` of a validated ``plant`` section with effects."""
-    from qcar_jax.sim.effects import RigEffects
+    from qcar_jax.sim.effects import rig_of_plant
 
-    p = PlantSpec.from_mapping(plant_spec)
-    eff = {k: v for k, v in p.effects.items() if k != "preset"}
-    eff["delay_samples"] = int(eff["delay_samples"]) + int(p.input_delay_samples or 0)
-    return signals_np.plant_params(p), RigEffects.from_dict(eff)
+    return rig_of_plant(PlantSpec.from_mapping(plant_spec))
 
 
 def _key(seed: int, stream: int):
