@@ -6,7 +6,18 @@
 # controller on the identified models: control.init: wiener — computed off-line, no rig time).
 # Schema and keys: sweeps/compare_thesis.yaml (new keys: plant.drift, cases[].plant.drift,
 # cases[].new_recording, twr variants' frf_update / update_min_coherence, fxlms variants'
-# init / init_file / tracking).
+# init / init_file / tracking; plant.effects / plant.twin below).
+#
+# The rig-like plant (issue 18, docs/compare.md): `plant: {effects: ...}` — at the top level (every
+# case) or in a case (each key a case writes replaces the top-level one) — runs the case on
+# qcar_jax.sim.effects' rig-like plant instead of the linear one: `effects` is the sweep's
+# plant.effects (a preset name, ideal | rig-like, or a mapping {preset, <RigEffects field>: value};
+# docs/rig_effects.md), `twin: FILE` a digital twin from `qcar fit-rig` (its quarter car, input
+# delay and effects; `effects` fields beside it merge onto the twin's), both checked by the sweep's
+# plant: definition (qcar_jax/spec/plant.py). The identification record, every TWR playback (and
+# its FRF update) and FxLMS' adaptation (variants fxlms | modified, warm start and tracking
+# included) run through it with its sensor chain and noise (a function of rig time, from
+# identification.seed). Not with plant.drift (the rig-like plant does not drift here).
 schema: qcar-compare/1
 name: online
 description: >-
@@ -77,6 +88,12 @@ cases:
     desired: {generate: {filters: [{order: 4, cutoff_hz: 50.0}], rms: 0.05, duration_s: 60.0, source: continuous_zoh, seed: 1, fade_s: 1.0}}
     plant: {drift: {k_u: -0.2, duration_s: 600.0}}
     twr: {common: {n_iter: 10}}
+    fxlms: {variants: *drift_variants}
+  - name: rig_like_plant
+    title: "Rig-like plant: the calibrated effects of qcar calibrate-rig (servo, delay, friction, damper 2:1, sensors 0.005 G)"
+    desired: {generate: {filters: [{order: 4, cutoff_hz: 50.0}], rms: 0.05, duration_s: 60.0, source: continuous_zoh, seed: 1, fade_s: 1.0}}
+    # RigEffects.rig_like() (docs/rig_effects.md): every effect on with the rig-like numbers
+    plant: {effects: rig-like}
     fxlms: {variants: *drift_variants}
 
 quick: {desired_duration_s: 4.0, id_duration_s: 8.0, passes: 3, n_iter: 3, nperseg: 512, window_s: 1.0}

@@ -15,6 +15,7 @@ import dataclasses
 from collections.abc import Mapping
 from typing import Any
 
+from qcar_jax.spec.plant import PlantSpec
 from qcar_jax.spec.signals import Butterworth, ShapedNoise, butterworths
 from qcar_jax.spec.twr import TwrSettings
 
@@ -229,8 +230,10 @@ class NewRecording:
 class CompareCase:
     """One comparison: ``name``, ``title``, ``key`` (where the file writes it: ``cases[2]``, for
     run-time errors), the ``desired`` response, the merged sections, the plant's ``drift``
-    (:func:`qcar_jax.spec.drift.check_drift`'s mapping, or None: a constant rig) and the
-    optional ``new_recording``."""
+    (:func:`qcar_jax.spec.drift.check_drift`'s mapping, or None: a constant rig), the
+    optional ``new_recording``, and the ``rig_plant``: the rig-like plant
+    (:class:`~qcar_jax.spec.plant.PlantSpec` from ``plant.effects`` / ``plant.twin``, validated by
+    :data:`qcar_jax.spec.plant.PLANT`), or None: the compare's linear plant."""
 
     name: str
     title: str
@@ -241,31 +244,39 @@ class CompareCase:
     twr: tuple[TwrVariant, ...]
     drift: Mapping | None = None
     new_recording: NewRecording | None = None
+    rig_plant: PlantSpec | None = None
 
     @classmethod
     def from_mapping(cls, c: Mapping) -> CompareCase:
+        rp = c.get("rig_plant")
         return cls(c["name"], c["title"], c["key"], desired_from_mapping(c["desired"]), Identification.from_mapping(c["identification"]),
                    FxlmsSettings.from_mapping(c["fxlms"]), tuple(TwrVariant.from_mapping(v) for v in c["twr"]), c["drift"],
-                   NewRecording.from_mapping(c["new_recording"]))
+                   NewRecording.from_mapping(c["new_recording"]), None if rp is None else PlantSpec.from_mapping(rp))
 
     @property
     def needs_scenarios(self) -> bool:
-        """Whether the scenario runner is needed: a drifting rig, a new recording, an FRF update or drift tracking."""
+        """Whether the scenario runner is needed: a drifting rig, a new recording, an FRF update, drift
+        tracking or the rig-like plant."""
         return self.drift is not None or self.new_recording is not None or any(v.frf_update for v in self.twr) \
-            or any(v.tracking is not None for v in self.fxlms.variants)
+            or any(v.tracking is not None for v in self.fxlms.variants) or self.rig_plant is not None
 
 
 @dataclasses.dataclass(frozen=True)
 class ComparePlant:
     """The simulated rig: ``preset`` (thesis), discretised by ``method`` (tustin | zoh), with
-    the default ``drift`` of the cases (or None)."""
+    the default ``drift`` of the cases (or None) and their default rig-like plant ``rig``
+    (from ``effects`` / ``twin``; :class:`CompareCase` ``rig_plant``), or None."""
 
     preset: str = "thesis"
     method: str = "tustin"
     drift: Mapping | None = None
+    rig: PlantSpec | None = None
 
     def to_dict(self) -> dict:
-        return {"preset": self.preset, "method": self.method, "drift": self.drift}
+        out = {"preset": self.preset, "method": self.method, "drift": self.drift}
+        if self.rig is not None:
+            out["rig_like"] = dataclasses.asdict(self.rig)
+        return out
 
 
 @dataclasses.dataclass(frozen=True)
@@ -297,6 +308,8 @@ class CompareSpec:
     @classmethod
     def from_mapping(cls, c: Mapping) -> CompareSpec:
         p = c["plant"]
-        return cls(c["name"], c["description"], float(c["fs"]), ComparePlant(p["preset"], p["method"], p["drift"]),
+        rig = p.get("rig")
+        return cls(c["name"], c["description"], float(c["fs"]),
+                   ComparePlant(p["preset"], p["method"], p["drift"], None if rig is None else PlantSpec.from_mapping(rig)),
                    float(c["window_s"]), tuple(float(t) for t in c["thresholds_pct"]), QuickSizes(**c["quick"]),
                    tuple(CompareCase.from_mapping(x) for x in c["cases"]))

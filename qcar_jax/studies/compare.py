@@ -61,6 +61,7 @@ SOURCES = ("continuous_zoh", "rig")
 TABLE_THRESHOLDS = (5.0, 2.0, 1.0)  # the per-method table (rig time to reach on both paths)
 # twr.* keys the compare sets itself (shared with FxLMS: the same identification record)
 TWR_OWNED = ("id_duration_s", "excitation", "seed", "noise_rms")
+STREAM_RIG_NOISE = 7  # the rig-like plant's sensor noise: fold_in(PRNGKey(identification.seed), 7)
 
 
 # --------------------------------------------------------------------------- validation
@@ -324,7 +325,9 @@ CASE = Section({
     "identification": Custom(_section_mapping, {}),  # merged over the top-level section, then checked
     "fxlms": Custom(_section_mapping, {}),
     "twr": Custom(_section_mapping, {}),
-    "plant": Section({"drift": Custom(lambda v, p, c: v, None)}),
+    # each key given replaces the top-level plant's (drift; effects / twin: the rig-like plant)
+    "plant": Section({"drift": Custom(lambda v, p, c: v, None), "effects": Custom(lambda v, p, c: v, None),
+                      "twin": Custom(lambda v, p, c: v, None)}),
     "new_recording": Section({"desired": Custom(_desired), "prepare_playbacks": Number(2, integer=True, ge=1, le=MAX_ITERATIONS)}, nullable=True),
 })
 
@@ -335,7 +338,9 @@ TOP = Section({
     "description": Custom(_text, ""),
     "fs": Number(1000.0, gt=0, le=1e6, unit="Hz"),
     "plant": Section({"preset": Str("thesis", choices=("thesis",)), "method": Str("tustin", choices=("tustin", "zoh")),
-                      "drift": Custom(_drift, None)}),
+                      "drift": Custom(_drift, None),
+                      # the rig-like plant: checked by spec.plant.PLANT in rig_plant() (the sweep's plant: schema)
+                      "effects": Custom(lambda v, p, c: v, None), "twin": Custom(lambda v, p, c: v, None)}),
     "identification": Custom(_section_mapping, {}),  # the cases' defaults: checked inside each case
     "window_s": Number(10.0, gt=0, unit="s"),
     "thresholds_pct": List(Number(gt=0), [20.0, 10.0, 5.0, 2.0, 1.0], what="percentages"),
@@ -382,6 +387,49 @@ def _in_case(check, case_raw: Mapping, where: str, section: str):
         raise SpecError(_extend("", rest), exc.detail) from None
 
 
+def rig_plant(effects, twin, method: str, path: str, ctx) -> dict | None:
+    """The rig-like plant of ``plant: {effects: ..., twin: FILE}`` (as written; None: absent), checked
+    by the sweep's one definition, :data:`qcar_jax.spec.plant.PLANT`, at ``path`` (errors name
+    ``<path>.effects.<field>`` / ``<path>.twin``): with ``twin`` the twin's plant, ``effects``
+    fields merged onto the twin's (the sweep's meaning); without, the thesis quarter car
+    discretised by ``method`` with those effects and no input delay (the compare's linear plant has
+    none). Returns the validated mapping (:class:`~qcar_jax.spec.plant.PlantSpec` fields), or None
+    when neither is given."""
+    from qcar_jax.spec.plant import PLANT
+
+    if effects is None and twin is None:
+        return None
+    raw = {"twin": twin} if twin is not None else {"preset": "thesis", "method": method, "input_delay_samples": 0}
+    if effects is not None:
+        raw["effects"] = effects
+    return PLANT(raw, path, ctx)
+
+
+def _case_rig_plant(top: Mapping, case_plant: Mapping, top_rig, where: str, ctx):
+    """A case's rig-like plant: the top-level one unless the case writes ``plant.effects`` or
+    ``plant.twin`` (each key it writes replaces the top-level's)."""
+    if not any(k in case_plant for k in ("effects", "twin")):
+        return top_rig
+    eff = case_plant["effects"] if "effects" in case_plant else top.get("effects")
+    twin = case_plant["twin"] if "twin" in case_plant else top.get("twin")
+    return rig_plant(eff, twin, top["method"], _extend(where, ("plant",)), ctx)
+
+
+def _check_rig_like(case_raw, where: str, rp, drift, fx) -> None:
+    """What the rig-like plant does not run: a drift, the prewhitened variant (no rig-like loop)."""
+    if rp is None:
+        return
+    from qcar_jax.sim.loop import LOOP_VARIANTS
+
+    if drift is not None:
+        key = _extend(where, ("plant", "drift")) if "drift" in (case_raw.get("plant") or {}) else "plant.drift"
+        raise SpecError(key, "the rig-like plant (plant.effects / plant.twin) does not drift here: give drift or the rig-like plant, not both")
+    for vi, v in enumerate(fx["variants"]):
+        if v["variant"] not in LOOP_VARIANTS:
+            raise SpecError(_extend(where, ("fxlms", "variants", vi, "variant")),
+                            f"{v['variant']!r} has no rig-like-plant loop; with plant.effects / plant.twin use one of {list(LOOP_VARIANTS)}")
+
+
 def validate(raw, *, base_dir: str = ".") -> CompareSpec:
     """Check a comparison definition and fill in defaults; a :class:`SpecError` (``ValueError``)
     names the key (a case's value from a top-level section by that section's key).
@@ -393,6 +441,8 @@ def validate(raw, *, base_dir: str = ".") -> CompareSpec:
     if isinstance(raw, Mapping):
         ctx.fs = TOP.fields["fs"](raw.get("fs", 1000.0), "fs", ctx)
     cfg = TOP(raw, "", ctx)
+    top_plant = cfg["plant"]
+    top_rig = rig_plant(top_plant["effects"], top_plant["twin"], top_plant["method"], "plant", ctx)
     cases_raw = List(Custom(lambda v, p, c: v), what="cases")(cfg["cases"], "cases", ctx)
     cases, names = [], set()
     for ci, c_raw in enumerate(cases_raw):
@@ -408,9 +458,13 @@ def validate(raw, *, base_dir: str = ".") -> CompareSpec:
         nr = c["new_recording"]
         drift = _drift(c_raw["plant"]["drift"], _extend(where, ("plant", "drift")), ctx) if "drift" in (c_raw.get("plant") or {}) \
             else cfg["plant"]["drift"]
+        rp = _case_rig_plant(top_plant, c_raw.get("plant") or {}, top_rig, where, ctx)
+        _check_rig_like(c_raw, where, rp, drift, fx)
         cases.append({"name": c["name"], "title": c["name"] if c["title"] is None else c["title"], "key": where,
-                      "desired": c["desired"], "identification": idc, "fxlms": fx, "twr": tv, "drift": drift, "new_recording": nr})
-    return CompareSpec.from_mapping({"name": cfg["name"], "description": cfg["description"], "fs": cfg["fs"], "plant": cfg["plant"],
+                      "desired": c["desired"], "identification": idc, "fxlms": fx, "twr": tv, "drift": drift, "new_recording": nr,
+                      "rig_plant": rp})
+    return CompareSpec.from_mapping({"name": cfg["name"], "description": cfg["description"], "fs": cfg["fs"],
+                                     "plant": {**top_plant, "rig": top_rig},
                                      "window_s": cfg["window_s"], "thresholds_pct": cfg["thresholds_pct"], "quick": cfg["quick"],
                                      "cases": cases})
 
@@ -636,6 +690,7 @@ def run_scenario_case(case: CompareCase, rig_s, x_id, y_id, validation_record, d
     from qcar_jax.common import validation
 
     nr = case.new_recording
+    rig_like = isinstance(rig_s, scenarios.EffectsRig)
     t_id = x_id.shape[0] / fs
     n_a = desired_a.shape[0]
     prep = nr.prepare_playbacks if nr else 0
@@ -668,6 +723,8 @@ def run_scenario_case(case: CompareCase, rig_s, x_id, y_id, validation_record, d
     x_v, y_v = validation_record
     out = {"models_running_rms_error_pct_last_10s": np.asarray(metrics.rms_error_pct(ident.error, jnp.asarray(y_id), window=int(10 * fs)), float),
            "models_validation_rms_error_pct": validation.validation_rms_error_pct(models, x_v, y_v), "variants": []}
+    if rig_like:  # what the sensors read on the rig at rest, relative to the desired: no method measures below it
+        out["sensor_noise_floor_pct"] = sensor_noise_floor_pct(rig_s, target)
     t0 = t_id + x_v.shape[0] / fs
     passes = case.fxlms.passes
     floor_cache = {}
@@ -692,15 +749,17 @@ def run_scenario_case(case: CompareCase, rig_s, x_id, y_id, validation_record, d
         loop = np.tile(target, (passes, 1))
         track = None
         if v.tracking is None:
-            w, e, y = scenarios.fxlms_adapt(rig_s, loop, models, v.n_taps, v.delay, mu, t0=tc0, w0=w0, **kw)
+            w, e, y, u = scenarios.fxlms_adapt(rig_s, loop, models, v.n_taps, v.delay, mu, t0=tc0, w0=w0, return_drive=True, **kw)
         else:
             tr = scenarios.fxlms_track(rig_s, loop, models, v.n_taps, v.delay, mu, t0=tc0, w0=w0, tracking=v.tracking, record=target,
                                        path_weights=floor_weights(v, mu, target), **kw)
-            w, e, y = tr.weights, tr.error, tr.response
-            t_end = tc0 + loop.shape[0] / fs
-            h_end = scenarios.plant_impulse(rig_s, t_end - 0.5 / fs, models.shape[1])
-            track = {"resolves": tr.resolves, "resolve_latency_s": v.tracking.resolve_latency_s, "models_final_misalignment_db": validation.misalignment_db(tr.models, h_end),
-                     "models_initial_misalignment_db": validation.misalignment_db(models, h_end)}
+            w, e, y, u = tr.weights, tr.error, tr.response, tr.drive
+            track = {"resolves": tr.resolves, "resolve_latency_s": v.tracking.resolve_latency_s}
+            if not rig_like:  # (the rig-like plant has no impulse response to compare the models with)
+                t_end = tc0 + loop.shape[0] / fs
+                h_end = scenarios.plant_impulse(rig_s, t_end - 0.5 / fs, models.shape[1])
+                track.update(models_final_misalignment_db=validation.misalignment_db(tr.models, h_end),
+                             models_initial_misalignment_db=validation.misalignment_db(models, h_end))
         dd = e + y
         w_pct, w_db = _block_metrics(e, dd, win, fs)
         n = target.shape[0]
@@ -714,13 +773,19 @@ def run_scenario_case(case: CompareCase, rig_s, x_id, y_id, validation_record, d
         ends = (tc0,) if rig_s.constant else (tc0, t_end - 0.5 / fs)
         key = (v.n_taps, v.delay, tuple(np.round(c_w / np.max(c_w), 12)), ref if isinstance(ref, str) else tuple(np.asarray(ref)), ends)
         if key not in floor_cache:
-            floor_cache[key] = scenarios.floors_over_time(rig_s, target, v.reference, c_w, ends, n_taps=v.n_taps, delay=v.delay)["fir_floor_pct"]
+            if rig_like:  # no impulse response: the floor on the identified models, and the models' error under this drive
+                floor_cache[key] = scenarios.floor_on_models(models, target, v.reference, c_w, v.n_taps, v.delay)[None]
+            else:
+                floor_cache[key] = scenarios.floors_over_time(rig_s, target, v.reference, c_w, ends, n_taps=v.n_taps, delay=v.delay)["fir_floor_pct"]
         floor = floor_cache[key]
+        limits = {"wiener_floor_pct": floor[0]}
+        if rig_like:
+            limits = {"models_floor_pct": floor[0], "model_error_control_pct": model_error_pct(models, u, y, target)}
         w_t_abs = tc0 + np.arange(1, w_pct.shape[0] + 1) * win / fs
         bound = scenarios.floors_over_time(rig_s, target, v.reference, c_w, w_t_abs - win / (2 * fs))["single_input_bound_pct"] \
             if not rig_s.constant else None
         out["variants"].append({
-            "label": v.label, "settings": v, "mu": mu, "filtered_reference_power": p_f, "final_weights": w, "wiener_floor_pct": floor[0],
+            "label": v.label, "settings": v, "mu": mu, "filtered_reference_power": p_f, "final_weights": w, **limits,
             **({} if rig_s.constant else {"wiener_floor_end_pct": floor[-1], "window_single_input_bound_pct": bound}),
             **({} if track is None else {"tracking": track}),
             "window_rig_time_s": base + np.arange(1, w_pct.shape[0] + 1) * win / fs, "window_rms_error_pct": w_pct, "window_db_reduction": w_db,
@@ -728,6 +793,31 @@ def run_scenario_case(case: CompareCase, rig_s, x_id, y_id, validation_record, d
             "diverged": bool(np.any(div)) or not np.all(np.isfinite(e)),
         })
     return tw_out, out
+
+
+def sensor_noise_floor_pct(rig_s, record):
+    """RMS of what the rig-like plant's sensors read at rest (zero drive: the noise through the
+    sensor chain) over one ``record (n, 2)`` length, in % of the record's RMS per path ``(2,)``."""
+    import numpy as np
+
+    d = np.asarray(record, float)
+    y0 = np.asarray(rig_s.simulate(np.zeros(d.shape[0]), 0.0), float)
+    return 100.0 * np.sqrt(np.mean(y0**2, axis=0) / np.mean(d**2, axis=0))
+
+
+def model_error_pct(models, drive, response, record):
+    """The FIR ``models (2, L)``' error under a control run's ``drive (n,)``: RMS of ``response − models ∗
+    drive`` over the last ``record`` length, in % of the ``record (m, 2)``'s RMS per path ``(2,)`` —
+    the part of the measured response (sensor noise included) the linear models do not explain."""
+    import numpy as np
+
+    from qcar_jax.common.validation import fir_output
+
+    d = np.asarray(record, float)
+    m = d.shape[0]
+    pred = fir_output(np.asarray(models, float), np.asarray(drive, float)).T
+    r = np.asarray(response, float)[-m:] - pred[-m:]
+    return 100.0 * np.sqrt(np.mean(r**2, axis=0) / np.mean(d**2, axis=0))
 
 
 def run_twr(case: CompareCase, rig, desired) -> list[dict]:
@@ -828,8 +918,13 @@ def method_table(case_out: dict, thresholds=(5.0, 2.0, 1.0)) -> list[dict]:
         r["final_pct"] = p[-1].tolist() if len(t) else None
         r["final_t_s"] = float(t[-1]) if len(t) else None
         r["best_pct"] = np.nanmin(np.where(np.isfinite(p), p, np.nan), axis=0).tolist() if len(t) else None
+        if "sensor_noise_floor_pct" in case_out["fxlms"]:
+            r["sensor_noise_pct"] = np.asarray(case_out["fxlms"]["sensor_noise_floor_pct"], float).tolist()
         if kind == "FxLMS":
             v = next(x for x in case_out["fxlms"]["variants"] if x["label"] == label)
+            for k in ("models_floor_pct", "model_error_control_pct"):
+                if k in v:
+                    r[k] = np.asarray(v[k], float).tolist()
             if "wiener_floor_pct" in v:
                 r["floor_pct"] = np.asarray(v["wiener_floor_pct"], float).tolist()
             if "wiener_floor_end_pct" in v:
@@ -839,9 +934,10 @@ def method_table(case_out: dict, thresholds=(5.0, 2.0, 1.0)) -> list[dict]:
                 rs = v["tracking"]["resolves"]
                 r["tracking"] = {"resolves": len(rs), "applied": sum(q["applied_s"] is not None for q in rs),
                                  "compute_s_max": max((q["compute_s"] for q in rs), default=None),
-                                 "latency_s": v["tracking"]["resolve_latency_s"],
-                                 "models_misalignment_db": [np.asarray(v["tracking"]["models_initial_misalignment_db"], float).tolist(),
-                                                            np.asarray(v["tracking"]["models_final_misalignment_db"], float).tolist()]}
+                                 "latency_s": v["tracking"]["resolve_latency_s"]}
+                if "models_final_misalignment_db" in v["tracking"]:
+                    r["tracking"]["models_misalignment_db"] = [np.asarray(v["tracking"]["models_initial_misalignment_db"], float).tolist(),
+                                                               np.asarray(v["tracking"]["models_final_misalignment_db"], float).tolist()]
         r.update(_bound_terms(case_out, t))
         rows.append(r)
     return rows
@@ -882,14 +978,23 @@ def method_table_markdown(cases: list[dict], thresholds=(5.0, 2.0, 1.0)) -> list
             if "bound_final_pct" in r:
                 lim.append(f"any drive ≥ {_pair(r['bound_final_pct'])} at its end" +
                            (f", > 1 % from {r['bound_over_1_s']:g} s" if r["bound_over_1_s"] is not None else ""))
+            if "models_floor_pct" in r:
+                lim.append(f"floor on the models {_pair(r['models_floor_pct'])}")
             if "model_validation_pct" in r:
                 lim.append(f"models {_fmt(r['model_validation_pct'][0], '.3f')} / {_fmt(r['model_validation_pct'][1], '.3f')} %")
+            if "model_error_control_pct" in r:
+                lim.append(f"models under the control drive {_pair(r['model_error_control_pct'])} %")
+            if "sensor_noise_pct" in r:
+                lim.append(f"sensor noise {_pair(r['sensor_noise_pct'])} %")
             if "tracking" in r:
                 tr = r["tracking"]
-                mis = tr["models_misalignment_db"]
-                lim.append(f"tracking: {tr['applied']} Wiener re-solves applied (≤ {_fmt(tr['compute_s_max'], '.0f')} s compute each, "
-                           f"charged {tr['latency_s']:g} s), models vs the final plant {_fmt(mis[0][0], '.0f')} / {_fmt(mis[0][1], '.0f')} → "
-                           f"{_fmt(mis[1][0], '.0f')} / {_fmt(mis[1][1], '.0f')} dB")
+                txt = (f"tracking: {tr['applied']} Wiener re-solves applied (≤ {_fmt(tr['compute_s_max'], '.0f')} s compute each, "
+                       f"charged {tr['latency_s']:g} s)")
+                if "models_misalignment_db" in tr:
+                    mis = tr["models_misalignment_db"]
+                    txt += (f", models vs the final plant {_fmt(mis[0][0], '.0f')} / {_fmt(mis[0][1], '.0f')} → "
+                            f"{_fmt(mis[1][0], '.0f')} / {_fmt(mis[1][1], '.0f')} dB")
+                lim.append(txt)
             lim = "; ".join(lim)
             lines.append(f"| {c.get('scenario', c['name'])} | {r['method']} | " + " | ".join(cells) +
                          f" | {_pair(r['at_equal_pct'])} ({r['t_equal_s']:g} s) | {_pair(r['final_pct'])} ({_fmt(r['final_t_s'], 'g')} s) | {_pair(r['best_pct'])} | {lim} |")
@@ -921,7 +1026,11 @@ def markdown(result: dict) -> str:
               "non-causal, of any length; FxLMS' path weights) — what no method, TWR included, can beat: a drift of c_s, k_s or m_s "
               "changes the ratio of the sprung to the unsprung response, so one actuator can no longer reproduce both paths of a record "
               "made on the undrifted car. *tracking*: models re-identified on line from the drive and the response, the Wiener "
-              "controller re-computed from them and applied after the latency charged (compute time on this machine shown).", ""]
+              "controller re-computed from them and applied after the latency charged (compute time on this machine shown). "
+              "Rig-like plant: *sensor noise* = what its sensors read at rest, in % of the desired (every method's measured error "
+              "contains it); *floor on the models* = the Wiener floor of the N, Δ through the identified models (the rig-like plant "
+              "has no impulse response); *models under the control drive* = RMS(y − P̂∗u) over the last pass (what the linear models "
+              "do not explain: nonlinearity and noise).", ""]
     lines += method_table_markdown(result["cases"], TABLE_THRESHOLDS) + [""]
     for c in result["cases"]:
         s = c["summary"]
@@ -933,6 +1042,7 @@ def markdown(result: dict) -> str:
                   f"(running a-priori error over the last 10 s of ID: "
                   f"{_fmt(float(c['fxlms']['models_running_rms_error_pct_last_10s'][0]))} / {_fmt(float(c['fxlms']['models_running_rms_error_pct_last_10s'][1]))} %); "
                   f"H1 mean coherence in band: {_fmt(float(c['twr'][0]['coherence_band_mean'][0]), '.3f')} / {_fmt(float(c['twr'][0]['coherence_band_mean'][1]), '.3f')}.", "",
+                  *_rig_plant_lines(c),
                   "| method | rig time [s] | RMS error % sprung | unsprung | dB reduction sprung | unsprung | diverged |",
                   "|---|---:|---:|---:|---:|---:|---|"]
         for v in c["twr"]:
@@ -956,6 +1066,22 @@ def markdown(result: dict) -> str:
                          f"{_fmt(r['twr_s_unsprung'], 'g')} | {_fmt(r['fxlms_s_unsprung'], 'g')} | {r['winner_unsprung']} |")
         lines.append("")
     return "\n".join(lines)
+
+
+def _rig_plant_lines(c: dict) -> list[str]:
+    """A case's rig-like plant in words (none: [])."""
+    rp = c.get("rig_plant")
+    if rp is None:
+        return []
+    from qcar_jax.common.effects_numpy import FLAG_DEFAULTS
+
+    eff = rp.get("effects") or {}
+    on = [k if isinstance(eff[k], bool) else f"{k} {eff[k]}" for k in FLAG_DEFAULTS if eff.get(k)]
+    src = f"the twin {rp['twin']}" if rp.get("twin") else f"preset {eff.get('preset', 'ideal')}"
+    noise = c["fxlms"].get("sensor_noise_floor_pct")
+    return [f"Rig-like plant ({src}; qcar_jax.sim.effects, RK4): {', '.join(on) or 'every effect off'}; input delay "
+            f"{rp.get('input_delay_samples', 0)} samples. Sensors at rest read {_pair(noise)} % of the desired (RMS): "
+            "no measured error goes below it.", ""]
 
 
 def figure(result: dict):
@@ -1012,7 +1138,14 @@ def run_comparison(cfg: CompareSpec, *, quick: bool = False, log=print) -> dict:
     out_cases = []
     for c in cfg.cases:
         t0 = time.time()
-        d = desired_response(c.desired, join_key(c.key, "desired"), rig, cont, fs, quick_limit_s)
+        params_c, cont_c, rig_c, effects_c = params, cont, rig, None
+        if c.rig_plant is not None:  # the rig-like plant: its quarter car (a twin's own) and effects
+            from qcar_jax.sim.effects import rig_of_plant
+
+            params_c, effects_c = rig_of_plant(c.rig_plant)
+            cont_c = plant.continuous_ss(params_c)
+            rig_c = plant.discretize(cont_c, fs, effects_c.method)
+        d = desired_response(c.desired, join_key(c.key, "desired"), rig_c, cont_c, fs, quick_limit_s)
         idc = c.identification
         n_id = int(round(idc.duration_s * fs))
         sos = signals.cascade_sos(idc.excitation.filter_dicts(), fs)
@@ -1021,24 +1154,28 @@ def run_comparison(cfg: CompareSpec, *, quick: bool = False, log=print) -> dict:
         if n_id < max(v.config.nperseg for v in c.twr):
             raise ValueError(f"{c.key}.identification.duration_s: gives {n_id} samples, fewer than a TWR nperseg")
         # the shared identification record: exactly the one twr_sweep draws from the same seed
-        _, x_id, y_id = twr.identify_frf(jax.random.PRNGKey(idc.seed), rig, n_id, sos, idc.excitation.rms, nperseg0, noise_rms=nz)
+        _, x_id, y_id = twr.identify_frf(jax.random.PRNGKey(idc.seed), rig_c, n_id, sos, idc.excitation.rms, nperseg0, noise_rms=nz)
         x_id, y_id = np.asarray(x_id, float), np.asarray(y_id, float)
         # the validation segment: fresh excitation of the same shaping, another key
         n_v = max(1, int(round(idc.validation_s * fs)))
-        _, x_v, y_v = twr.identify_frf(jax.random.fold_in(jax.random.PRNGKey(idc.seed), 1), rig, n_v, sos,
+        _, x_v, y_v = twr.identify_frf(jax.random.fold_in(jax.random.PRNGKey(idc.seed), 1), rig_c, n_v, sos,
                                        idc.excitation.rms, min(nperseg0, n_v), noise_rms=nz)
         log(f"[{c.name}] desired {d.shape[0] / fs:g} s, identification {n_id / fs:g} s")
         if c.needs_scenarios:
             from qcar_jax.studies import scenarios
 
-            rig_s = scenarios.Rig(params, fs, cfg.plant.method, drift=c.drift)
+            if effects_c is not None:  # the sensor noise: a function of rig time, from the identification's seed
+                rig_s = scenarios.EffectsRig(params_c, effects_c, fs, jax.random.fold_in(jax.random.PRNGKey(idc.seed), STREAM_RIG_NOISE))
+            else:
+                rig_s = scenarios.Rig(params, fs, cfg.plant.method, drift=c.drift)
             x_v, y_v = np.asarray(x_v, float), np.asarray(y_v, float)
-            if not rig_s.constant:  # the same excitation (and sensor noise) on the rig of its time
-                y_id = np.asarray(rig_s.simulate(x_id, 0.0), float) + (y_id - np.asarray(plant.simulate(rig, jax.numpy.asarray(x_id)), float))
-                y_v = np.asarray(rig_s.simulate(x_v, n_id / fs), float) + (y_v - np.asarray(plant.simulate(rig, jax.numpy.asarray(x_v)), float))
+            if c.drift is not None or effects_c is not None:
+                # the same excitation (and identification noise) on the rig of its time / the rig-like plant
+                y_id = np.asarray(rig_s.simulate(x_id, 0.0), float) + (y_id - np.asarray(plant.simulate(rig_c, jax.numpy.asarray(x_id)), float))
+                y_v = np.asarray(rig_s.simulate(x_v, n_id / fs), float) + (y_v - np.asarray(plant.simulate(rig_c, jax.numpy.asarray(x_v)), float))
             d_b = None
             if c.new_recording is not None:
-                d_b = desired_response(c.new_recording.desired, join_key(join_key(c.key, "new_recording"), "desired"), rig, cont, fs,
+                d_b = desired_response(c.new_recording.desired, join_key(join_key(c.key, "new_recording"), "desired"), rig_c, cont_c, fs,
                                        quick_limit_s)
             tw, fx = run_scenario_case(c, rig_s, x_id, y_id, (x_v, y_v), d, d_b, fs, cfg.window_s)
             if d_b is not None:
@@ -1051,7 +1188,8 @@ def run_comparison(cfg: CompareSpec, *, quick: bool = False, log=print) -> dict:
             log(f"[{c.name}] FxLMS done ({time.time() - t0:.1f} s)")
         co = {"name": c.name, "title": c.title, "record_s": d.shape[0] / fs, "id_s": n_id / fs, "validation_s": n_v / fs,
               "desired_rms": np.sqrt(np.mean(d**2, axis=0)), "twr": tw, "fxlms": fx, "compute_s": time.time() - t0,
-              "scenario": "new recording" if c.new_recording is not None else drift_label(c.drift) if c.drift is not None else "same recording",
+              "scenario": scenario_label(c),
+              "rig_plant": None if c.rig_plant is None else dataclasses.asdict(c.rig_plant),
               "time_origin": "start of recording B" if c.new_recording is not None else "start of identification",
               "drift": c.drift}
         co["summary"] = summarise(co, cfg.thresholds_pct)
@@ -1059,6 +1197,18 @@ def run_comparison(cfg: CompareSpec, *, quick: bool = False, log=print) -> dict:
         out_cases.append(co)
     return {"schema": SCHEMA, "name": cfg.name, "description": cfg.description, "fs": fs, "plant": cfg.plant.to_dict(),
             "window_s": cfg.window_s, "quick": quick, "cases": out_cases}
+
+
+def scenario_label(case: CompareCase) -> str:
+    """The table's scenario: ``new recording``, ``drifting rig (...)``, ``rig-like plant`` (with the
+    twin's file name: ``rig-like plant (twin twin.yaml)``), else ``same recording``."""
+    if case.new_recording is not None:
+        return "new recording" + (" on the rig-like plant" if case.rig_plant is not None else "")
+    if case.drift is not None:
+        return drift_label(case.drift)
+    if case.rig_plant is not None:
+        return "rig-like plant" + (f" (twin {os.path.basename(case.rig_plant.twin)})" if case.rig_plant.twin else "")
+    return "same recording"
 
 
 def drift_label(drift) -> str:
