@@ -934,6 +934,8 @@ def method_table(case_out: dict, thresholds=(5.0, 2.0, 1.0)) -> list[dict]:
                 rs = v["tracking"]["resolves"]
                 r["tracking"] = {"resolves": len(rs), "applied": sum(q["applied_s"] is not None for q in rs),
                                  "compute_s_max": max((q["compute_s"] for q in rs), default=None),
+                                 "iterations_max": max((q.get("iterations", 0) for q in rs), default=None),
+                                 "all_converged": all(q.get("converged", True) for q in rs),
                                  "latency_s": v["tracking"]["resolve_latency_s"]}
                 if "models_final_misalignment_db" in v["tracking"]:
                     r["tracking"]["models_misalignment_db"] = [np.asarray(v["tracking"]["models_initial_misalignment_db"], float).tolist(),
@@ -988,7 +990,9 @@ def method_table_markdown(cases: list[dict], thresholds=(5.0, 2.0, 1.0)) -> list
                 lim.append(f"sensor noise {_pair(r['sensor_noise_pct'])} %")
             if "tracking" in r:
                 tr = r["tracking"]
-                txt = (f"tracking: {tr['applied']} Wiener re-solves applied (≤ {_fmt(tr['compute_s_max'], '.0f')} s compute each, "
+                cg = "" if not tr.get("iterations_max") else \
+                    f", ≤ {tr['iterations_max']} CG steps{'' if tr.get('all_converged', True) else ', not all converged'}"
+                txt = (f"tracking: {tr['applied']} Wiener re-solves applied (≤ {_fmt(tr['compute_s_max'], '.1f')} s compute each{cg}, "
                        f"charged {tr['latency_s']:g} s)")
                 if "models_misalignment_db" in tr:
                     mis = tr["models_misalignment_db"]
