@@ -129,6 +129,19 @@ def test_a_bad_rig_like_plant_is_a_one_line_error_naming_the_key(tmp_path, where
     assert e.path == key and words in e.detail, str(e)
 
 
+def test_qcar_compare_with_a_bad_twin_exits_2_with_one_line(tmp_path, capsys):
+    from qcar_jax.cli import main
+
+    raw = copy.deepcopy(BASE)
+    raw["cases"][1]["plant"] = {"twin": "nope.yaml"}
+    f = tmp_path / "c.yaml"
+    f.write_text(yaml.safe_dump(raw))
+    assert main(["compare", str(f), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == f"qcar compare: error: {f}: cases[1].plant.twin: no such twin file {tmp_path / 'nope.yaml'}", err
+    assert not (tmp_path / "out").exists()
+
+
 def test_the_twin_and_the_effects_keys_resolve_as_in_the_sweep(tmp_path):
     from qcar_jax.spec.plant import PlantSpec
 
