@@ -184,11 +184,14 @@ def test_a_quick_compare_with_a_rig_like_case_runs(tmp_path):
     assert noise.shape == (2,) and np.all((noise > 0.05) & (noise < 10))
     rows = {r["method"]: r for r in c["method_table"]}
     assert set(rows) == {"TWR", "warm"}
+    tw = np.asarray(c["twr"][0]["rms_error_pct"])
+    assert tw.shape == (2, 2) and np.all(np.isfinite(tw)) and np.all(tw > noise * 0.9)  # nothing measures below the noise
     assert rows["TWR"]["sensor_noise_pct"] == pytest.approx(noise.tolist())
     w = rows["warm"]
     assert all(len(w[k]) == 2 and np.all(np.isfinite(w[k])) for k in ("models_floor_pct", "model_error_control_pct", "best_pct"))
     assert "floor_pct" not in w  # no true-plant floor on the rig-like plant
-    tw = np.asarray(c["twr"][0]["rms_error_pct"])
-    assert tw.shape == (2, 2) and np.all(np.isfinite(tw)) and np.all(tw > noise * 0.9)  # nothing measures below the noise
+    bound = np.asarray(c["fxlms"]["models_single_input_bound_pct"])
+    assert bound.shape == (2,) and np.all(bound >= 0) and w["models_bound_pct"] == pytest.approx(bound.tolist())
+    assert rows["TWR"]["last_change_pct"] == pytest.approx((tw[1] - tw[0]).tolist())
     md = (out / "compare.md").read_text()
     assert "| rig-like plant | warm |" in md and "sensor noise" in md and "Rig-like plant (preset rig_like" in md

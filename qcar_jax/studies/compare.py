@@ -725,6 +725,12 @@ def run_scenario_case(case: CompareCase, rig_s, x_id, y_id, validation_record, d
            "models_validation_rms_error_pct": validation.validation_rms_error_pct(models, x_v, y_v), "variants": []}
     if rig_like:  # what the sensors read on the rig at rest, relative to the desired: no method measures below it
         out["sensor_noise_floor_pct"] = sensor_noise_floor_pct(rig_s, target)
+        # what one drive can reach through the linear models (the first variant's path weights): the record was
+        # made on the linear car, and the rig-like plant's linearisation has another sprung / unsprung ratio
+        from qcar_jax.common import wiener
+
+        v0 = case.fxlms.variants[0]
+        out["models_single_input_bound_pct"] = wiener.single_input_bound(models, target, floor_weights(v0, steps_of(v0, models, target), target))
     t0 = t_id + x_v.shape[0] / fs
     passes = case.fxlms.passes
     floor_cache = {}
@@ -793,6 +799,22 @@ def run_scenario_case(case: CompareCase, rig_s, x_id, y_id, validation_record, d
             "diverged": bool(np.any(div)) or not np.all(np.isfinite(e)),
         })
     return tw_out, out
+
+
+def steps_of(v: FxlmsVariant, models, record):
+    """The raw steps ``(2,)`` of an FxLMS variant on ``record (n, 2)`` with ``models (2, L)``
+    (:func:`qcar_jax.spec.stepsize.raw_step` against the filtered reference's power)."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    from qcar_jax import fxlms
+    from qcar_jax.spec import stepsize
+
+    ref = v.reference if isinstance(v.reference, str) else jnp.asarray(v.reference, float)
+    r = fxlms.reference_signal(jnp.asarray(record), ref)
+    p_f = np.asarray(jnp.mean(fxlms.filtered_reference(r, jnp.asarray(models)) ** 2, axis=0), float)
+    pbar = None if v.power_normalization is None else np.mean(np.asarray(record) ** 2, axis=0)
+    return np.asarray(stepsize.raw_step(np.asarray(v.mu_normalized, float), v.n_taps, p_f, pbar), float)
 
 
 def sensor_noise_floor_pct(rig_s, record):
@@ -918,8 +940,11 @@ def method_table(case_out: dict, thresholds=(5.0, 2.0, 1.0)) -> list[dict]:
         r["final_pct"] = p[-1].tolist() if len(t) else None
         r["final_t_s"] = float(t[-1]) if len(t) else None
         r["best_pct"] = np.nanmin(np.where(np.isfinite(p), p, np.nan), axis=0).tolist() if len(t) else None
-        if "sensor_noise_floor_pct" in case_out["fxlms"]:
+        if "sensor_noise_floor_pct" in case_out["fxlms"]:  # the rig-like plant
             r["sensor_noise_pct"] = np.asarray(case_out["fxlms"]["sensor_noise_floor_pct"], float).tolist()
+            r["models_bound_pct"] = np.asarray(case_out["fxlms"]["models_single_input_bound_pct"], float).tolist()
+            if kind == "TWR" and len(t) >= 2:
+                r["last_change_pct"] = (p[-1] - p[-2]).tolist()
         if kind == "FxLMS":
             v = next(x for x in case_out["fxlms"]["variants"] if x["label"] == label)
             for k in ("models_floor_pct", "model_error_control_pct"):
@@ -986,6 +1011,10 @@ def method_table_markdown(cases: list[dict], thresholds=(5.0, 2.0, 1.0)) -> list
                 lim.append(f"models {_fmt(r['model_validation_pct'][0], '.3f')} / {_fmt(r['model_validation_pct'][1], '.3f')} %")
             if "model_error_control_pct" in r:
                 lim.append(f"models under the control drive {_pair(r['model_error_control_pct'])} %")
+            if "last_change_pct" in r:
+                lim.append(f"converged: last playback {_fmt(r['last_change_pct'][0], '+.2f')} / {_fmt(r['last_change_pct'][1], '+.2f')} %")
+            if "models_bound_pct" in r:
+                lim.append(f"any drive through the models ≥ {_pair(r['models_bound_pct'])} %")
             if "sensor_noise_pct" in r:
                 lim.append(f"sensor noise {_pair(r['sensor_noise_pct'])} %")
             if "tracking" in r:
@@ -1034,7 +1063,8 @@ def markdown(result: dict) -> str:
               "Rig-like plant: *sensor noise* = what its sensors read at rest, in % of the desired (every method's measured error "
               "contains it); *floor on the models* = the Wiener floor of the N, Δ through the identified models (the rig-like plant "
               "has no impulse response); *models under the control drive* = RMS(y − P̂∗u) over the last pass (what the linear models "
-              "do not explain: nonlinearity and noise).", ""]
+              "do not explain: nonlinearity and noise); *any drive through the models* = the single-input bound on the identified "
+              "models (the record was made on the linear car); TWR *converged*: the change of its last playback.", ""]
     lines += method_table_markdown(result["cases"], TABLE_THRESHOLDS) + [""]
     for c in result["cases"]:
         s = c["summary"]
