@@ -121,6 +121,21 @@ class DriftingRig:
         return simulate_tv(jnp.asarray(A, u.dtype), jnp.asarray(B[..., 0], u.dtype), jnp.asarray(C, u.dtype),
                            jnp.asarray(D[..., 0], u.dtype), jnp.asarray(seg), u, x0, return_state=return_state)
 
+    def rest_state(self, dtype):
+        """The plant state at rest ``(n_x,)``."""
+        return jnp.zeros(np.asarray(self.plant0.A).shape[0], dtype)
+
+    def fxlms_block(self, state, inputs, params, t0: float, variant: str, mu_schedule=None):
+        """:func:`fxlms_block` over the block ``inputs`` played from rig time ``t0`` on the plant of
+        its time (``state.plant_state``: this rig's state ``(n_x,)``, carried)."""
+        dtype = inputs.reference.dtype
+        seg, mats = self.schedule(t0, inputs.reference.shape[0])
+        mats = (jnp.asarray(mats[0], dtype), jnp.asarray(mats[1][..., 0], dtype), jnp.asarray(mats[2], dtype),
+                jnp.asarray(mats[3][..., 0], dtype))
+        state, out = fxlms_block(state._replace(plant_state=(state.plant_state, jnp.asarray(0, jnp.int32))), inputs, params, mats,
+                                 jnp.asarray(seg), variant=variant, mu_schedule=mu_schedule)
+        return state._replace(plant_state=state.plant_state[0]), out
+
     def simulate_numpy(self, u, t0: float, x0=None, return_state: bool = False):
         """:meth:`simulate` in numpy float64 (whatever JAX's precision)."""
         from qcar_jax.common.plant_numpy import simulate_segments
@@ -148,25 +163,18 @@ def fxlms_block(state, inputs, params, mats, seg, *, variant, mu_schedule=None):
 
 def fxlms_run(rig: DriftingRig, inputs, params, state, *, t0: float, variant: str = "fxlms", mu_schedule=None,
               block_s: float = 60.0):
-    """FxLMS from ``state`` over ``inputs`` (:func:`qcar_jax.fxlms.setup`'s) on ``rig`` from rig
+    """FxLMS from ``state`` over ``inputs`` (:func:`qcar_jax.fxlms.setup`'s) on ``rig`` (anything with
+    this rig's ``fxlms_block``, e.g. compare's rig-like plant) from rig
     time ``t0``, in blocks of ``block_s`` (one jitted scan each, state carried: a time-varying rig
     needs only the matrices of the block in memory). Returns ``(final state, outputs)`` like
     :func:`qcar_jax.fxlms.run` (error, drive, response numpy over the whole record)."""
-    dtype = inputs.reference.dtype
     n = inputs.reference.shape[0]
     blk = max(1, int(round(block_s * rig.fs)))
     outs = []
-    x = state.plant_state
     for a in range(0, n, blk):
         b = min(n, a + blk)
-        seg, mats = rig.schedule(t0 + a / rig.fs, b - a)
-        mats = (jnp.asarray(mats[0], dtype), jnp.asarray(mats[1][..., 0], dtype), jnp.asarray(mats[2], dtype),
-                jnp.asarray(mats[3][..., 0], dtype))
         sl = jax.tree_util.tree_map(lambda v, a=a, b=b: v[a:b], inputs)
-        state, out = fxlms_block(state._replace(plant_state=(x, jnp.asarray(0, jnp.int32))), sl, params, mats, jnp.asarray(seg),
-                                 variant=variant, mu_schedule=mu_schedule)
-        x = state.plant_state[0]
-        state = state._replace(plant_state=x)
+        state, out = rig.fxlms_block(state, sl, params, t0 + a / rig.fs, variant, mu_schedule=mu_schedule)
         outs.append(jax.tree_util.tree_map(lambda v: np.asarray(v, float), out))
     return state, jax.tree_util.tree_map(lambda *v: np.concatenate(v), *outs)
 
