@@ -45,7 +45,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qcar_jax import fxlms
+from qcar_jax import fxlms, plant
 from qcar_jax.sim.drift import DriftingRig, fxlms_run, twr_playbacks
 
 __all__ = ["DRIFT_PARAMS", "check_drift", "Rig", "EffectsRig", "floor_on_models", "twr_playbacks", "fxlms_adapt", "fxlms_track", "TrackResult", "plant_impulse",
