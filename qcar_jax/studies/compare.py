@@ -1113,9 +1113,9 @@ def _rig_plant_lines(c: dict) -> list[str]:
     on = [k if isinstance(eff[k], bool) else f"{k} {eff[k]}" for k in FLAG_DEFAULTS if eff.get(k)]
     src = f"the twin {rp['twin']}" if rp.get("twin") else f"preset {eff.get('preset', 'ideal')}"
     noise = c["fxlms"].get("sensor_noise_floor_pct")
-    return [f"Rig-like plant ({src}; qcar_jax.sim.effects, RK4): {', '.join(on) or 'every effect off'}; input delay "
-            f"{rp.get('input_delay_samples', 0)} samples. Sensors at rest read {_pair(noise)} % of the desired (RMS): "
-            "no measured error goes below it.", ""]
+    return [(f"Rig-like plant ({src}; qcar_jax.sim.effects, RK4): {', '.join(on) or 'every effect off'}; input delay "
+             f"{rp.get('input_delay_samples', 0)} samples. Sensors at rest read {_pair(noise)} % of the desired (RMS): "
+             "no measured error goes below it."), ""]
 
 
 def figure(result: dict):

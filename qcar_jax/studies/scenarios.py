@@ -150,7 +150,7 @@ class EffectsRig:
         self.params0, self.effects, self.fs, self.key = params, effects, float(fs), key
         self.method = effects.method
         self.plant0 = plant.discretize(plant.continuous_ss(params), self.fs, self.method)
-        self.noise_block = max(1, int(round(noise_block_s * self.fs)))
+        self.noise_block = max(1, round(noise_block_s * self.fs))
 
     def noise(self, t0: float, n: int, dtype=None):
         """The standard-normal sensor noise ``(n, 2)`` of the samples from rig time ``t0`` [s]
@@ -158,7 +158,7 @@ class EffectsRig:
         dtype = dtype or (jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)
         if not self.effects.sensor_noise or self.effects.is_linear or n == 0:
             return jnp.zeros((n, 2), dtype)
-        k0 = int(round(t0 * self.fs))
+        k0 = round(t0 * self.fs)
         first, last = k0 // self.noise_block, (k0 + n - 1) // self.noise_block
         blocks = jnp.arange(first, last + 1)
         z = jax.vmap(lambda b: jax.random.normal(jax.random.fold_in(self.key, b), (self.noise_block, 2), dtype))(blocks)
