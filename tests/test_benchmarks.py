@@ -126,3 +126,28 @@ def test_readme_table_rewrites_only_the_marked_block(tmp_path, capsys):
     res.write_text(json.dumps(quick))
     assert readme_table.main(args) == 2
     assert "--allow-quick" in capsys.readouterr().err
+
+
+@needs_numba
+def test_parallel_numba_peers_equal_the_kernels():
+    """The peers compute what the kernels compute: the benchmark's own problems (thesis plant,
+    filtered references through the models, shared delay), tiny sizes, float64."""
+    from benchmarks import run as bench
+    from qcar_jax.kernels import fxlms_sweep, lms_sweep
+
+    n, L, l_id, delay = 600, 24, 16, 7
+    prob = bench.fxlms_problem(n, L, l_id, delay)
+    mus = bench.fxlms_mus(prob, 5)
+    A, B, C, D = (np.asarray(m, float) for m in prob["dss"][:4])
+    W_p, E_p = baselines.fxlms_numba(prob["r"], prob["f"], prob["dd"], A, B, C, D, L, mus, parallel=True)
+    W_k, E_k = fxlms_sweep(prob["r"], prob["desired"], prob["dss"], prob["models"], L, delay, mus, block=16, sub=4)
+    scale = np.max(np.abs(W_p))
+    np.testing.assert_allclose(np.asarray(W_k), W_p, rtol=0, atol=1e-10 * scale)
+    np.testing.assert_allclose(np.asarray(E_k), E_p, rtol=0, atol=1e-10 * np.max(np.abs(E_p)))
+    lp = bench.lms_problem(n, 20)
+    lmus = bench.lms_mus(lp, 5)
+    W_p, E_p = baselines.lms_numba(lp["x"], lp["d"], lmus, 20, parallel=True)
+    W_k, E_k = lms_sweep(lp["x"], lp["d"], lmus, 20, block=16, sub=4)
+    np.testing.assert_allclose(np.asarray(W_k), W_p, rtol=0, atol=1e-10 * np.max(np.abs(W_p)))
+    np.testing.assert_allclose(np.asarray(E_k)[..., 0] if np.ndim(E_k) == 3 else np.asarray(E_k), E_p,
+                               rtol=0, atol=1e-10 * np.max(np.abs(E_p)))

@@ -299,3 +299,44 @@ def test_every_registered_stage_implements_the_protocol(monkeypatch):
     monkeypatch.setitem(registry.STAGES, "id", dataclasses.replace(registry.STAGES["id"], runner=f"{__name__}:_HalfStage"))
     with pytest.raises(TypeError, match=r"lacks tap_strategy, rows, trace, rig_settings, write_extra of qcar_jax\.sweep\.protocol\.Stage"):
         make_stage(parse_sweep({**copy.deepcopy(base), "stage": "id"}), jnp.float64)
+
+
+def test_wiener_floors_computed_once_per_signal_set(monkeypatch):
+    """Rows that differ only in ID settings or the variant share their signals: their floors
+    are built once per (seed, DAC delay) and equal metrics.wiener_control of each row."""
+    from qcar_jax.sweep import stages
+
+    built = []
+
+    class CountingFloors(wiener.Floors):
+        def __init__(self, *a, **k):
+            built.append(1)
+            super().__init__(*a, **k)
+
+    monkeypatch.setattr(stages.wiener, "Floors", CountingFloors)
+    cfg = {
+        "name": "floors-once", "stage": "control", "precision": "float64", "duration_s": 2.0,
+        "id": {"n_taps": 12, "mu_normalized": 0.3, "duration_s": 1.0},
+        "control": {"n_taps": 16, "delay": 4, "mu_normalized": 0.1, "mu_ratio_sprung": 0.3},
+        "engine": {"final_window": 800, "kernel": "scan"},
+        "parameters": {
+            "id.mu_normalized": {"values": [0.1, 0.3]},
+            "control.variant": {"values": ["fxlms", "prewhitened"]},
+            "control.dac_delay": {"values": [0, 1]},
+            "seed": {"values": [0, 1]},
+        },
+    }
+    s = parse_sweep(cfg)
+    r = run_sweep(s)
+    st = r.stage
+    assert len(st.group_ids.values) == 8  # seed × ID model × variant
+    assert len(built) == 4  # seed × DAC delay
+    for i in range(len(s)):
+        sig = st.signals(st.jobs[i].group)
+        lam = [r.rows["mu_sprung"][i], r.rows["mu_unsprung"][i]]
+        ref = metrics.wiener_control(sig["desired"], signals_np.state_space(sig["mats"], FS), 16, 4,
+                                     window=800, dac_delay=st.jobs[i].dac_delay, path_weights=lam)
+        per = np.array([r.rows[f"wiener_rms_error_pct_{p}"][i] for p in ("sprung", "unsprung")])
+        joint = np.array([r.rows[f"wiener_joint_rms_error_pct_{p}"][i] for p in ("sprung", "unsprung")])
+        assert np.all(per >= ref.per_path.rms_error_pct * (1 - 1e-9)) and np.all(per <= ref.per_path.rms_error_pct * 1.03), i
+        np.testing.assert_allclose(joint, ref.joint.rms_error_pct, rtol=0.03, err_msg=f"row {i}")

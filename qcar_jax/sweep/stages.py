@@ -600,6 +600,15 @@ class FxJob:
         return np.asarray(step.raw(self.n_taps, fp, pbar), float), step.array()
 
 
+FLOOR_SIGNAL_KEYS = ("seed", "plant", "desired", "n", "reference")
+
+
+def floor_signal_spec(group_spec: dict) -> dict:
+    """The part of a control group's spec its Wiener floors depend on: the desired signal
+    (seed, plant, desired, length) and the reference — not the ID models nor the variant."""
+    return {k: group_spec[k] for k in FLOOR_SIGNAL_KEYS}
+
+
 class ControlStage(_StageBase):
     """``stage: control`` — identification (unless ``control.models``), then FxLMS per configuration."""
 
@@ -646,6 +655,10 @@ class ControlStage(_StageBase):
                                    c.get("init", "zeros"), c.get("init_file")))
         self.group_ids = Keyed()
         self.gid = np.array([self.group_ids.add(j.group) for j in self.jobs], int)
+        # Wiener floors depend on the desired signal, the true plant and the reference only (not
+        # on the ID models or the variant): groups that share those share their floors
+        self.floor_ids = Keyed()
+        self.fid = np.array([self.floor_ids.add(floor_signal_spec(self.group_specs[j.group])) for j in self.jobs], int)
         self.scheds = Keyed()
         self.sched_idx = np.array([self.scheds.add(j.schedule) for j in self.jobs], int)
         self.signals = _LRU(4, self._make_signals)  # host float64 copies: ~100 MB per group at 600 s
@@ -659,18 +672,22 @@ class ControlStage(_StageBase):
             return recorded.load_models(v, "control.models.file")
         return self.models[v]
 
+    def _floor_signals(self, spec: dict) -> tuple[np.ndarray, tuple, np.ndarray]:
+        """``(desired (n, 2) G, true plant matrices, reference r (n,) float64)`` of a group spec
+        (numpy only: everything a control Wiener floor needs)."""
+        plant_spec = PlantSpec.from_mapping(spec["plant"])
+        d = signals_np.desired_response(desired_spec(spec["desired"]), plant_spec, spec["seed"], spec["n"], self.fs)
+        return d, signals_np.rig_matrices(plant_spec, self.fs), signals_np.reference(d, spec["reference"])
+
     def _make_signals(self, gkey) -> dict:
         spec = self.group_specs[gkey]
-        fs, n, dtype = self.fs, spec["n"], self.dtype
-        plant_spec = PlantSpec.from_mapping(spec["plant"])
-        d = signals_np.desired_response(desired_spec(spec["desired"]), plant_spec, spec["seed"], n, fs)
-        mats = signals_np.rig_matrices(plant_spec, fs)
+        fs, dtype = self.fs, self.dtype
+        d, mats, r64 = self._floor_signals(spec)
         models = self._models(spec["models"])
         ref = spec["reference"]
         inputs, f, wh = fxlms.prepare(jnp.asarray(d, dtype), jnp.asarray(models, dtype), 0, reference=ref,
                                       variant=spec["variant"], fs=fs, dtype=dtype)
         env = signals.power_envelope(jnp.asarray(d, dtype), fs, 0.3, 2)
-        r64 = signals_np.reference(d, ref)
         return {
             "desired": d, "mats": mats, "models": models,
             "reference": inputs.reference, "regressor": inputs.regressor, "target": inputs.target,
@@ -859,22 +876,22 @@ class ControlStage(_StageBase):
         self._results = results
 
     def _wiener(self, r: dict) -> tuple[np.ndarray, np.ndarray]:
-        """``(per_path, joint)`` floors ``(n_jobs, 2)`` each (cached per group/length/delay/weights)."""
+        """``(per_path, joint)`` floors ``(n_jobs, 2)`` each, computed once per signal set
+        (:func:`floor_signal_spec`), DAC delay, length, delay and path weighting."""
         per = np.full((len(self.jobs), 2), np.nan)
         joint = np.full((len(self.jobs), 2), np.nan)
         cache_p, cache_j = {}, {}
         cur, floors = None, None
-        for j in np.argsort(self.gid, kind="stable"):
+        for j in np.lexsort((np.array([job.dac_delay for job in self.jobs]), self.fid)):
             job = self.jobs[j]
-            if self.gid[j] != cur:
-                cur = self.gid[j]
-                s = self.signals(job.group)
-                r_in = s["r64"]
+            if (self.fid[j], job.dac_delay) != cur:
+                cur = (self.fid[j], job.dac_delay)
+                d, mats, r_in = self._floor_signals(self.floor_ids.values[self.fid[j]])
                 if job.dac_delay:
                     r_in = np.concatenate([np.zeros(job.dac_delay), r_in[: r_in.shape[0] - job.dac_delay]])
-                g_true = signals_np.simulate(s["mats"], r_in)  # the TRUE plant's response to r
-                floors = wiener.Floors(g_true, s["desired"], self.engine.final_window)
-            kp = (cur, job.n_taps, job.delay, job.dac_delay)
+                g_true = signals_np.simulate(mats, r_in)  # the TRUE plant's response to r
+                floors = wiener.Floors(g_true, d, self.engine.final_window)
+            kp = cur + (job.n_taps, job.delay)
             if kp not in cache_p:
                 cache_p[kp] = floors.per_path(job.n_taps, job.delay)
             per[j] = cache_p[kp]
