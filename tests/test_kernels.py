@@ -460,3 +460,18 @@ def test_fxlms_bad_input_names_the_argument(fx_data):
         args = {**good, **change}
         with pytest.raises(ValueError, match=match):
             fxlms_sweep(**args)
+
+
+@pytest.mark.parametrize("n, K", [(1, 1), (5, 3), (37, 16), (100, 150), (1000, 17), (2401, 256), (2000, 257), (3000, 700)])
+def test_filtered_references_equal_numpy_convolution(n, K):
+    """The GEMM form of f_i = P̂_i ∗ r (banded Toeplitz blocks) against np.convolve, float64:
+    models longer than the signal, one tap, and block-boundary lengths included."""
+    from qcar_jax.kernels.fxlms_block import filtered_references
+
+    rng = np.random.default_rng(n + K)
+    r = rng.standard_normal(n)
+    h = rng.standard_normal((2, K))
+    want = np.stack([np.convolve(r, h[i])[:n] for i in range(2)])
+    got = np.asarray(filtered_references(jnp.asarray(r), jnp.asarray(h)))
+    assert got.shape == (2, n)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-13 * np.max(np.abs(want)))

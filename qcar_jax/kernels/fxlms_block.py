@@ -25,12 +25,33 @@ from qcar_jax.plant import StateSpace
 __all__ = ["filtered_references", "fxlms_sweep"]
 
 
+def _conv_block(n_models: int) -> int:
+    """Output samples per GEMM row of :func:`filtered_references`: a power of two near the
+    model length (16 … 256), so the band matrix wastes at most about half its products."""
+    return int(min(256, max(16, 1 << max(0, (n_models - 1).bit_length()))))
+
+
 def filtered_references(reference, models):
-    """``f_i = P̂_i ∗ r`` as ``(P, n)`` (causal FIR, zero initial state, full precision)."""
+    """``f_i = P̂_i ∗ r`` as ``(P, n)`` (causal FIR, zero initial state, full precision).
+
+    Computed as one GEMM (XLA's CPU convolution of a long signal with a long FIR is ~100×
+    slower than its matmuls): output block b of B samples is ``H_band · r[bB − MB : bB + B]``
+    with the banded Toeplitz matrix ``H_band[t, u] = h[t + MB − u]`` (zero outside the
+    model), M = ⌈(L_id − 1)/B⌉. The same products as the direct sum, reassociated.
+    """
     n = reference.shape[0]
-    return jax.vmap(lambda h: jnp.convolve(reference, h, precision=jax.lax.Precision.HIGHEST)[:n])(
-        models
-    )
+    n_models, K = models.shape
+    B = _conv_block(K)
+    M = -(-(K - 1) // B)
+    W = (M + 1) * B
+    nb = -(-n // B)
+    r_ext = jnp.concatenate([jnp.zeros((M * B,), reference.dtype), reference, jnp.zeros((nb * B - n,), reference.dtype)])
+    windows = jax.vmap(lambda s: jax.lax.dynamic_slice_in_dim(r_ext, s, W))(jnp.arange(nb) * B)  # (nb, W)
+    lag = np.arange(B)[:, None] + M * B - np.arange(W)[None, :]  # (B, W)
+    valid = (lag >= 0) & (lag < K)
+    band = jnp.where(valid[None], models[:, np.where(valid, lag, 0)], 0.0)  # (P, B, W)
+    f = jnp.einsum("bw,ptw->pbt", windows, band.astype(reference.dtype), precision=jax.lax.Precision.HIGHEST)
+    return f.reshape(n_models, nb * B)[:, :n]
 
 
 @functools.partial(
