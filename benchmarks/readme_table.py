@@ -163,7 +163,57 @@ def render(res: dict, source: str = "benchmarks/results.json") -> str:
     if crit:
         lines += ["", "Issue 21's criteria in this run: " + "; ".join(
             f"`{k}` {'met' if ok else '**not met**'}" for k, ok in crit.items()) + "."]
+    lines += block_cost_lines(res.get("block_cost")) + sweep_overhead_lines(res.get("sweep_overhead"))
     return "\n".join(lines) + "\n"
+
+
+def _load(r: dict) -> str:
+    return f"load average {r['load_avg']['start']} before, {r['load_avg']['end']} after"
+
+
+def block_cost_lines(bc: dict | None) -> list:
+    """The kernel's time against its two GEMMs alone (``python -m benchmarks.block_cost``)."""
+    if not bc:
+        return []
+    p = bc["problem"]
+    nb = bc["numba_parallel"]
+    out = ["", f"Block cost (`python -m benchmarks.block_cost`, {bc['created']}, {_load(bc)}): FxLMS at thesis rig "
+           f"sizes, {p['configs']} configurations on {p['devices']} devices, {p['samples']} samples; parallel numba "
+           f"{_m(nb['config_samples_per_s'])} ({nb['threads']} threads) in the same run.", "",
+           "| block T | kernel | kernel / parallel numba | the two GEMMs alone | GEMMs alone / parallel numba "
+           "| GEMMs' share of the kernel's time |", "|---|---|---|---|---|---|"]
+    for r in bc["blocks"]:
+        out.append(f"| {r['block']} | {_m(r['kernel_config_samples_per_s'])} | {_x(r['kernel_vs_numba_parallel'])} "
+                   f"| {_m(r['gemm_only_config_samples_per_s'])} | {_x(r['gemm_only_vs_numba_parallel'])} "
+                   f"| {100 * r['gemm_share_of_kernel_time']:.0f} % |")
+    best = max(bc["blocks"], key=lambda r: r["gemm_only_vs_numba_parallel"])
+    fr = bc["filtered_references"]
+    out += ["", f"A kernel that were nothing but its two GEMMs would be {_x(best['gemm_only_vs_numba_parallel'])} the "
+            f"parallel numba loop here (block {best['block']}): that, not the in-block solve, bounds the lead at these "
+            f"sizes. The filtered references (2 × {p['l_id']} taps) as one GEMM took {1e3 * fr['gemm_s']:.1f} ms, "
+            f"XLA's convolution {1e3 * fr['conv_s']:.1f} ms."]
+    return out
+
+
+def sweep_overhead_lines(so: dict | None) -> list:
+    """End-to-end ``qcar sweep`` shares (``python -m benchmarks.sweep_overhead``)."""
+    if not so:
+        return []
+    sh, sec = so["share"], so["seconds"]
+    c = so["control"]
+    names = {"setup_s": "setup", "identification_s": "identification", "control_s": "control",
+             "wiener_s": "Wiener floors", "traces_s": "traces of the best rows", "outputs_s": "outputs"}
+    parts = ", ".join(f"{names[k]} {sec[k]:.1f} s ({100 * sh[k]:.0f} %)" for k in names if k in sec)
+    line = (f"End to end (`python -m benchmarks.sweep_overhead`, {so['created']}, {_load(so)}): `qcar sweep` of "
+            f"{so['configurations']} control configurations × {so['control_samples'] / 1000:g} s took "
+            f"{so['end_to_end_s']:.1f} s: {parts}. The control phase ran {c['chunks']} chunks of "
+            f"{c['configs_per_chunk']} (one per signal group; the first {c['first_chunk_s']:.1f} s, it compiles) at "
+            f"{_m(c['config_samples_per_s'])} = {_x(c['vs_numba_parallel'])} the parallel numba loop "
+            f"({_m(so['numba_parallel']['config_samples_per_s'])})")
+    if "after_compile_vs_numba_parallel" in c:
+        line += (f"; after the compile {_m(c['config_samples_per_s_after_compile'])} = "
+                 f"{_x(c['after_compile_vs_numba_parallel'])}")
+    return ["", line + "."]
 
 
 def replace_block(text: str, block: str, readme: str = "README.md") -> str:

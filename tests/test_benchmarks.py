@@ -151,3 +151,43 @@ def test_parallel_numba_peers_equal_the_kernels():
     np.testing.assert_allclose(np.asarray(W_k), W_p, rtol=0, atol=1e-10 * np.max(np.abs(W_p)))
     np.testing.assert_allclose(np.asarray(E_k)[..., 0] if np.ndim(E_k) == 3 else np.asarray(E_k), E_p,
                                rtol=0, atol=1e-10 * np.max(np.abs(E_p)))
+
+
+def test_readme_table_renders_block_cost_and_sweep_overhead_from_the_results():
+    res = _fake_results()
+    assert "Block cost" not in readme_table.render(res) and "End to end" not in readme_table.render(res)
+    load = {"start": [1.0, 1.0, 1.0], "end": [2.0, 2.0, 2.0]}
+    res["block_cost"] = {
+        "created": "2026-01-02T03:04:05Z", "load_avg": load,
+        "problem": {"configs": 256, "devices": 2, "samples": 6000, "l_id": 700},
+        "numba_parallel": {"config_samples_per_s": 2e6, "threads": 2},
+        "blocks": [
+            {"block": 24, "kernel_config_samples_per_s": 3e6, "kernel_vs_numba_parallel": 1.5,
+             "gemm_only_config_samples_per_s": 5e6, "gemm_only_vs_numba_parallel": 2.5, "gemm_share_of_kernel_time": 0.6},
+            {"block": 48, "kernel_config_samples_per_s": 2e6, "kernel_vs_numba_parallel": 1.0,
+             "gemm_only_config_samples_per_s": 5.6e6, "gemm_only_vs_numba_parallel": 2.8, "gemm_share_of_kernel_time": 0.36},
+        ],
+        "filtered_references": {"conv_s": 0.05, "gemm_s": 0.005},
+    }
+    res["sweep_overhead"] = {
+        "created": "2026-01-02T03:04:05Z", "load_avg": load, "configurations": 1024, "control_samples": 20000,
+        "end_to_end_s": 100.0,
+        "seconds": {"setup_s": 1.0, "identification_s": 9.0, "control_s": 60.0, "wiener_s": 20.0,
+                    "traces_s": 4.0, "outputs_s": 6.0},
+        "share": {"setup_s": 0.01, "identification_s": 0.09, "control_s": 0.6, "wiener_s": 0.2,
+                  "traces_s": 0.04, "outputs_s": 0.06},
+        "control": {"chunks": 16, "configs_per_chunk": 64, "first_chunk_s": 30.0, "config_samples_per_s": 0.34e6,
+                    "vs_numba_parallel": 0.5, "config_samples_per_s_after_compile": 0.7e6,
+                    "after_compile_vs_numba_parallel": 1.03},
+        "numba_parallel": {"config_samples_per_s": 0.68e6},
+    }
+    block = readme_table.render(res)
+    assert "| 24 | 3 M | 1.50× | 5 M | 2.50× | 60 % |" in block
+    assert "| 48 | 2 M | 1.00× | 5.6 M | 2.80× | 36 % |" in block
+    assert "would be 2.80× the parallel numba loop here (block 48)" in block
+    assert "as one GEMM took 5.0 ms, XLA's convolution 50.0 ms" in block
+    assert "load average [1.0, 1.0, 1.0] before, [2.0, 2.0, 2.0] after" in block
+    assert "1024 control configurations × 20 s took 100.0 s" in block
+    assert "Wiener floors 20.0 s (20 %)" in block and "control 60.0 s (60 %)" in block
+    assert "16 chunks of 64" in block and "0.34 M = 0.50× the parallel numba loop (0.68 M)" in block
+    assert "after the compile 0.7 M = 1.03×" in block
