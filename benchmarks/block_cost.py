@@ -185,7 +185,7 @@ def main(argv=None) -> int:
     from benchmarks.run import machine_info
     from benchmarks.scaling import merge_results
 
-    n, reps = (2400, 2) if args.quick else (6000, 3)
+    n, reps = (2400, 2) if args.quick else (6000, 5)
     res = {"created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "quick": args.quick,
            "machine": machine_info(), **measure(n, blocks, reps, numba_configs=16)}
     merge_results(args.out, "block_cost", res)

@@ -189,8 +189,8 @@ def block_cost_lines(bc: dict | None) -> list:
     best = max(bc["blocks"], key=lambda r: r["gemm_only_vs_numba_parallel"])
     fr = bc["filtered_references"]
     out += ["", f"A kernel that were nothing but its two GEMMs would be {_x(best['gemm_only_vs_numba_parallel'])} the "
-            f"parallel numba loop here (block {best['block']}): that, not the in-block solve, bounds the lead at these "
-            f"sizes. The filtered references (2 × {p['l_id']} taps) as one GEMM took {1e3 * fr['gemm_s']:.1f} ms, "
+            f"parallel numba loop here (block {best['block']}): with these GEMMs, the most that restructuring the rest of "
+            f"the block could give. The filtered references (2 × {p['l_id']} taps) as one GEMM took {1e3 * fr['gemm_s']:.1f} ms, "
             f"XLA's convolution {1e3 * fr['conv_s']:.1f} ms."]
     return out
 

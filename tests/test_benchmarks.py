@@ -184,10 +184,35 @@ def test_readme_table_renders_block_cost_and_sweep_overhead_from_the_results():
     block = readme_table.render(res)
     assert "| 24 | 3 M | 1.50× | 5 M | 2.50× | 60 % |" in block
     assert "| 48 | 2 M | 1.00× | 5.6 M | 2.80× | 36 % |" in block
-    assert "would be 2.80× the parallel numba loop here (block 48)" in block
+    assert "would be 2.80× the parallel numba loop here (block 48): with these GEMMs, the most" in block
     assert "as one GEMM took 5.0 ms, XLA's convolution 50.0 ms" in block
     assert "load average [1.0, 1.0, 1.0] before, [2.0, 2.0, 2.0] after" in block
     assert "1024 control configurations × 20 s took 100.0 s" in block
     assert "Wiener floors 20.0 s (20 %)" in block and "control 60.0 s (60 %)" in block
     assert "16 chunks of 64" in block and "0.34 M = 0.50× the parallel numba loop (0.68 M)" in block
     assert "after the compile 0.7 M = 1.03×" in block
+
+
+def test_sweep_overhead_summary_splits_the_run_from_its_summary_json():
+    from benchmarks import sweep_overhead
+
+    chunks = [{"phase": "identification", "configs": 4, "samples": 1000, "seconds": 5.0},
+              {"phase": "identification", "configs": 4, "samples": 1000, "seconds": 1.0}]
+    chunks += [{"phase": "control", "configs": 64, "samples": 2000, "seconds": s} for s in (10.0, 2.0, 2.0)]
+    summary = {"timings": {"setup_s": 1.0, "identification_s": 6.0, "control_s": 14.0, "wiener_s": 3.0,
+                           "total_s": 24.0, "traces_s": 2.0, "outputs_s": 4.0},
+               "engine": {"chunks": chunks}}
+    out = sweep_overhead.summarize(summary, 2000, {"config_samples_per_s": 64_000.0})
+    assert out["end_to_end_s"] == 30.0  # engine total + traces + outputs
+    assert out["share"]["control_s"] == 14.0 / 30.0 and out["share"]["wiener_s"] == 0.1
+    c = out["control"]
+    assert (c["chunks"], c["configs_per_chunk"], c["first_chunk_s"], c["other_chunks_s"]) == (3, 64, 10.0, 4.0)
+    assert c["config_samples_per_s"] == 3 * 64 * 2000 / 14.0
+    assert c["config_samples_per_s_after_compile"] == 2 * 64 * 2000 / 4.0
+    assert c["vs_numba_parallel"] == c["config_samples_per_s"] / 64_000.0
+    assert c["after_compile_vs_numba_parallel"] == 2.0 * 64 * 2000 / 4.0 / 64_000.0
+    assert out["identification"]["first_chunk_s"] == 5.0
+    cfg = sweep_overhead.sweep_config(20.0, "runs/x")
+    from qcar_jax.sweep.config import parse_sweep
+
+    assert len(parse_sweep(cfg)) == 1024
