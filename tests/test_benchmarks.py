@@ -126,3 +126,93 @@ def test_readme_table_rewrites_only_the_marked_block(tmp_path, capsys):
     res.write_text(json.dumps(quick))
     assert readme_table.main(args) == 2
     assert "--allow-quick" in capsys.readouterr().err
+
+
+@needs_numba
+def test_parallel_numba_peers_equal_the_kernels():
+    """The peers compute what the kernels compute: the benchmark's own problems (thesis plant,
+    filtered references through the models, shared delay), tiny sizes, float64."""
+    from benchmarks import run as bench
+    from qcar_jax.kernels import fxlms_sweep, lms_sweep
+
+    n, L, l_id, delay = 600, 24, 16, 7
+    prob = bench.fxlms_problem(n, L, l_id, delay)
+    mus = bench.fxlms_mus(prob, 5)
+    A, B, C, D = (np.asarray(m, float) for m in prob["dss"][:4])
+    W_p, E_p = baselines.fxlms_numba(prob["r"], prob["f"], prob["dd"], A, B, C, D, L, mus, parallel=True)
+    W_k, E_k = fxlms_sweep(prob["r"], prob["desired"], prob["dss"], prob["models"], L, delay, mus, block=16, sub=4)
+    scale = np.max(np.abs(W_p))
+    np.testing.assert_allclose(np.asarray(W_k), W_p, rtol=0, atol=1e-10 * scale)
+    np.testing.assert_allclose(np.asarray(E_k), E_p, rtol=0, atol=1e-10 * np.max(np.abs(E_p)))
+    lp = bench.lms_problem(n, 20)
+    lmus = bench.lms_mus(lp, 5)
+    W_p, E_p = baselines.lms_numba(lp["x"], lp["d"], lmus, 20, parallel=True)
+    W_k, E_k = lms_sweep(lp["x"], lp["d"], lmus, 20, block=16, sub=4)
+    np.testing.assert_allclose(np.asarray(W_k), W_p, rtol=0, atol=1e-10 * np.max(np.abs(W_p)))
+    np.testing.assert_allclose(np.asarray(E_k)[..., 0] if np.ndim(E_k) == 3 else np.asarray(E_k), E_p,
+                               rtol=0, atol=1e-10 * np.max(np.abs(E_p)))
+
+
+def test_readme_table_renders_block_cost_and_sweep_overhead_from_the_results():
+    res = _fake_results()
+    assert "Block cost" not in readme_table.render(res) and "End to end" not in readme_table.render(res)
+    load = {"start": [1.0, 1.0, 1.0], "end": [2.0, 2.0, 2.0]}
+    res["block_cost"] = {
+        "created": "2026-01-02T03:04:05Z", "load_avg": load,
+        "problem": {"configs": 256, "devices": 2, "samples": 6000, "l_id": 700},
+        "numba_parallel": {"config_samples_per_s": 2e6, "threads": 2},
+        "blocks": [
+            {"block": 24, "kernel_config_samples_per_s": 3e6, "kernel_vs_numba_parallel": 1.5,
+             "gemm_only_config_samples_per_s": 5e6, "gemm_only_vs_numba_parallel": 2.5, "gemm_share_of_kernel_time": 0.6},
+            {"block": 48, "kernel_config_samples_per_s": 2e6, "kernel_vs_numba_parallel": 1.0,
+             "gemm_only_config_samples_per_s": 5.6e6, "gemm_only_vs_numba_parallel": 2.8, "gemm_share_of_kernel_time": 0.36},
+        ],
+        "filtered_references": {"conv_s": 0.05, "gemm_s": 0.005},
+    }
+    res["sweep_overhead"] = {
+        "created": "2026-01-02T03:04:05Z", "load_avg": load, "configurations": 1024, "control_samples": 20000,
+        "end_to_end_s": 100.0,
+        "seconds": {"setup_s": 1.0, "identification_s": 9.0, "control_s": 60.0, "wiener_s": 20.0,
+                    "traces_s": 4.0, "outputs_s": 6.0},
+        "share": {"setup_s": 0.01, "identification_s": 0.09, "control_s": 0.6, "wiener_s": 0.2,
+                  "traces_s": 0.04, "outputs_s": 0.06},
+        "control": {"chunks": 16, "configs_per_chunk": 64, "first_chunk_s": 30.0, "config_samples_per_s": 0.34e6,
+                    "vs_numba_parallel": 0.5, "config_samples_per_s_after_compile": 0.7e6,
+                    "after_compile_vs_numba_parallel": 1.03},
+        "numba_parallel": {"config_samples_per_s": 0.68e6},
+    }
+    block = readme_table.render(res)
+    assert "| 24 | 3 M | 1.50× | 5 M | 2.50× | 60 % |" in block
+    assert "| 48 | 2 M | 1.00× | 5.6 M | 2.80× | 36 % |" in block
+    assert "would be 2.80× the parallel numba loop here (block 48): with these GEMMs, the most" in block
+    assert "as one GEMM took 5.0 ms, XLA's convolution 50.0 ms" in block
+    assert "load average [1.0, 1.0, 1.0] before, [2.0, 2.0, 2.0] after" in block
+    assert "1024 control configurations × 20 s took 100.0 s" in block
+    assert "Wiener floors 20.0 s (20 %)" in block and "control 60.0 s (60 %)" in block
+    assert "16 chunks of 64" in block and "0.34 M = 0.50× the parallel numba loop (0.68 M)" in block
+    assert "after the compile 0.7 M = 1.03×" in block
+
+
+def test_sweep_overhead_summary_splits_the_run_from_its_summary_json():
+    from benchmarks import sweep_overhead
+
+    chunks = [{"phase": "identification", "configs": 4, "samples": 1000, "seconds": 5.0},
+              {"phase": "identification", "configs": 4, "samples": 1000, "seconds": 1.0}]
+    chunks += [{"phase": "control", "configs": 64, "samples": 2000, "seconds": s} for s in (10.0, 2.0, 2.0)]
+    summary = {"timings": {"setup_s": 1.0, "identification_s": 6.0, "control_s": 14.0, "wiener_s": 3.0,
+                           "total_s": 24.0, "traces_s": 2.0, "outputs_s": 4.0},
+               "engine": {"chunks": chunks}}
+    out = sweep_overhead.summarize(summary, 2000, {"config_samples_per_s": 64_000.0})
+    assert out["end_to_end_s"] == 30.0  # engine total + traces + outputs
+    assert out["share"]["control_s"] == 14.0 / 30.0 and out["share"]["wiener_s"] == 0.1
+    c = out["control"]
+    assert (c["chunks"], c["configs_per_chunk"], c["first_chunk_s"], c["other_chunks_s"]) == (3, 64, 10.0, 4.0)
+    assert c["config_samples_per_s"] == 3 * 64 * 2000 / 14.0
+    assert c["config_samples_per_s_after_compile"] == 2 * 64 * 2000 / 4.0
+    assert c["vs_numba_parallel"] == c["config_samples_per_s"] / 64_000.0
+    assert c["after_compile_vs_numba_parallel"] == 2.0 * 64 * 2000 / 4.0 / 64_000.0
+    assert out["identification"]["first_chunk_s"] == 5.0
+    cfg = sweep_overhead.sweep_config(20.0, "runs/x")
+    from qcar_jax.sweep.config import parse_sweep
+
+    assert len(parse_sweep(cfg)) == 1024
