@@ -23,7 +23,7 @@ import scipy.linalg
 import scipy.fft
 import scipy.signal
 
-__all__ = ["Floors", "single_input_bound"]
+__all__ = ["Floors", "loaded_cholesky", "single_input_bound"]
 
 
 def _window_gram(x: np.ndarray, L: int, start: int, stop: int) -> np.ndarray:
@@ -49,7 +49,7 @@ def _window_cross(x: np.ndarray, t: np.ndarray, L: int, start: int, stop: int) -
     return np.array([seg @ xp[start - j + L : stop - j + L] for j in range(L)])
 
 
-def _factor(G: np.ndarray):
+def loaded_cholesky(G: np.ndarray):
     """Cholesky factor of ``G`` with the smallest diagonal loading (1e-12 … of the mean
     eigenvalue) that succeeds: the window Gram of a band-limited regressor is numerically
     singular."""
@@ -140,7 +140,7 @@ class Floors:
     def _factor(self, i: int, L: int):
         key = ("f", i, L)
         if key not in self._gram:
-            self._gram[key] = _factor(self.gram(i, L))
+            self._gram[key] = loaded_cholesky(self.gram(i, L))
         return self._gram[key]
 
     def per_path(self, L: int, delay: int = 0) -> np.ndarray:
@@ -164,7 +164,7 @@ class Floors:
         parts = [(i, float(c[i])) for i in range(len(c)) if c[i] > 0]
         G = sum(ci * self.gram(i, L) for i, ci in parts)
         p = sum(ci * _window_cross(self.x[:, i], self._target(i, delay), L, self.start, self.stop) for i, ci in parts)
-        return self._solve(_factor(G), p, parts, delay)
+        return self._solve(loaded_cholesky(G), p, parts, delay)
 
     def joint(self, L: int, delay: int, weights) -> np.ndarray:
         """One FIR for all paths minimising the ``weights``-weighted sum of squared errors ``(P,)``."""
