@@ -2,7 +2,7 @@
 
 Layers, lowest first; a module may import from its own package or from a lower layer only:
 
-  common (no JAX) ← spec (no JAX) ← core (plant, signals, lms, fxlms, metrics, twr, checks, types) ← kernels
+  common (no JAX) ← spec (no JAX) ← core (plant, signals, lms, fxlms, fxlms_multi, metrics, twr, checks, types) ← kernels
   ← sim ← sweep ← tune, studies ← cli;  rig (no JAX) ← cli, with rig importing only common, spec.
 
 Also: no import cycles between modules (lazy imports inside functions included), no module
@@ -17,7 +17,7 @@ import pathlib
 import pytest
 
 PKG = pathlib.Path(__file__).resolve().parents[1] / "qcar_jax"
-CORE = {"plant", "signals", "lms", "fxlms", "metrics", "twr", "checks", "types"}
+CORE = {"plant", "signals", "lms", "fxlms", "fxlms_multi", "metrics", "twr", "checks", "types"}
 RANK = {"common": 0, "spec": 1, "core": 2, "rig": 2, "kernels": 3, "sim": 4, "sweep": 5, "tune": 6, "studies": 6, "cli": 7}
 NO_JAX = {"common", "spec", "rig"}
 
