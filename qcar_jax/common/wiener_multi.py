@@ -90,15 +90,16 @@ def plant_regressors(mats, r: np.ndarray, dac_delay: int = 0) -> np.ndarray:
     n, n_ref = r.shape
     n_act = B.shape[1]
     rin = delayed(r, int(dac_delay))
-    # all (input, reference) pairs at once: state (n_x, n_act, n_ref)
-    x = np.zeros((A.shape[0], n_act, n_ref))
-    states = np.empty((n, A.shape[0], n_act, n_ref))
-    Bd = B[:, :, None]
+    # all (input, reference) pairs at once: state (n_x, n_act · n_ref), input (n_act, n_act · n_ref)
+    K = n_act * n_ref
+    sel = np.repeat(np.eye(n_act), n_ref, axis=1)  # column (i, r) drives input i
+    x = np.zeros((A.shape[0], K))
+    g = np.empty((n, C.shape[0], K))
     for k in range(n):
-        states[k] = x
-        x = np.tensordot(A, x, axes=1) + Bd * rin[k][None, None, :]
-    g = np.einsum("os,ksir->koir", C, states) + D[None, :, :, None] * rin[:, None, None, :]
-    return g
+        uk = sel * np.tile(rin[k], n_act)[None, :]
+        g[k] = C @ x + D @ uk
+        x = A @ x + B @ uk
+    return g.reshape(n, C.shape[0], n_act, n_ref)
 
 
 def _flat(g: np.ndarray) -> np.ndarray:
