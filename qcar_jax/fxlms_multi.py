@@ -462,6 +462,9 @@ def channel_metrics(error, desired_delayed, names, *, fs: float = 1000.0, window
     return out
 
 
+_run_jit = jax.jit(run, static_argnames=("variant", "mu_schedule"))  # one compile per configuration and shape
+
+
 def control(desired, plant: StateSpace, models, n_taps: int, delay, mu=None, *, mu_normalized=None,
             mu_schedule: Callable | None = None, **kw) -> MultiResult:
     """:func:`setup` (arguments as there), then :func:`run` jitted, then :meth:`MultiResult.from_run`.
@@ -470,6 +473,5 @@ def control(desired, plant: StateSpace, models, n_taps: int, delay, mu=None, *, 
         raise ValueError(f"mu_schedule must be None or a callable k -> multiplier, got {mu_schedule!r}")
     s = setup(desired, plant, models, n_taps, delay, mu, mu_normalized=mu_normalized, **kw)
     variant = kw.get("variant", "fxlms")
-    final, out = jax.jit(run, static_argnames=("variant", "mu_schedule"))(
-        s.state, s.inputs, s.params, variant=variant, mu_schedule=mu_schedule)
+    final, out = _run_jit(s.state, s.inputs, s.params, variant=variant, mu_schedule=mu_schedule)
     return MultiResult.from_run(s, final, out)
