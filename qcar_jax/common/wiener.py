@@ -25,7 +25,7 @@ import scipy.linalg
 import scipy.fft
 import scipy.signal
 
-__all__ = ["Floors", "JointSolution", "single_input_bound"]
+__all__ = ["Floors", "JointSolution", "loaded_cholesky", "single_input_bound"]
 
 
 def _window_gram(x: np.ndarray, L: int, start: int, stop: int) -> np.ndarray:
@@ -51,7 +51,7 @@ def _window_cross(x: np.ndarray, t: np.ndarray, L: int, start: int, stop: int) -
     return np.array([seg @ xp[start - j + L : stop - j + L] for j in range(L)])
 
 
-def _factor(G: np.ndarray):
+def loaded_cholesky(G: np.ndarray):
     """Cholesky factor of ``G`` with the smallest diagonal loading (1e-12 … of the mean
     eigenvalue) that succeeds: the window Gram of a band-limited regressor is numerically
     singular."""
@@ -156,7 +156,7 @@ class Floors:
     def _factor(self, i: int, L: int):
         key = ("f", i, L)
         if key not in self._gram:
-            self._gram[key] = _factor(self.gram(i, L))
+            self._gram[key] = loaded_cholesky(self.gram(i, L))
         return self._gram[key]
 
     def per_path(self, L: int, delay: int = 0) -> np.ndarray:
@@ -194,7 +194,7 @@ class Floors:
         if previous is None:
             G = sum(ci * self.gram(i, L) for i, ci in parts)
             p = sum(ci * _window_cross(self.x[:, i], self._target(i, delay), L, self.start, self.stop) for i, ci in parts)
-            factor = _factor(G)
+            factor = loaded_cholesky(G)
             return JointSolution(self._solve(factor, p, parts, delay), factor, REFINEMENT_STEPS, True)
         if previous.weights.shape != (L,):
             raise ValueError(f"previous solution has {previous.weights.shape[0]} taps, need {L}")
