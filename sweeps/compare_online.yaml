@@ -17,7 +17,7 @@
 # plant: definition (qcar_jax/spec/plant.py). The identification record, every TWR playback (and
 # its FRF update) and FxLMS' adaptation (variants fxlms | modified, warm start and tracking
 # included) run through it with its sensor chain and noise (a function of rig time, from
-# identification.seed). Not with plant.drift (the rig-like plant does not drift here).
+# identification.seed). With plant.drift its quarter car drifts too (docs/compare.md).
 schema: qcar-compare/1
 name: online
 description: >-

@@ -36,6 +36,56 @@ def rig():
     return scenarios.EffectsRig(QC, RigEffects.rig_like(), FS, jax.random.PRNGKey(11), noise_block_s=0.25)
 
 
+def _drift(**rel):
+    return scenarios.check_drift({**rel, "duration_s": 2.0, "segment_s": 0.25}, "plant.drift")
+
+
+def test_a_drifting_rig_like_plant_without_effects_is_the_drifting_linear_rig():
+    """Ideal effects (the linear plant): the drifting rig-like rig equals the drifting linear
+    :class:`scenarios.Rig` (tested against per-sample numpy loops), segment for segment."""
+    drift = _drift(c_s=-0.3, k_u=-0.2)
+    ideal = scenarios.EffectsRig(QC, RigEffects.ideal(), FS, jax.random.PRNGKey(0), drift=drift)
+    lin = scenarios.Rig(QC, FS, "tustin", drift=drift)
+    u = _drive(2600, seed=5)
+    t0 = 0.3  # the record crosses ten segment edges, one of them inside the first
+    y = np.asarray(ideal.simulate(u, t0), float)
+    ref = np.asarray(lin.simulate(u, t0), float)
+    scale = np.max(np.abs(ref))
+    np.testing.assert_allclose(y, ref, rtol=0, atol=2e-5 * scale)
+    still = np.asarray(scenarios.Rig(QC, FS, "tustin").simulate(u, t0), float)
+    assert np.max(np.abs(still - ref)) > 1e-2 * scale  # the drift is there to be followed
+
+
+def test_a_drifting_rig_like_plant_runs_each_segment_with_its_parameters_and_fxlms_closes_the_loop_through_it(rig):
+    drift = _drift(k_s=0.4, c_s=-0.3)
+    dr = scenarios.EffectsRig(QC, RigEffects.rig_like(), FS, rig.key, noise_block_s=0.25, drift=drift)
+    n, t0 = 1400, 1.1
+    u = _drive(n, seed=7)
+    y = np.asarray(dr.simulate(u, t0), float)
+    noise = np.asarray(dr.noise(t0, n), float)
+    # by hand: the numpy port, its parameters switched at 1.25, 1.5, 1.75 and 2.0 s (each segment's middle value)
+    port = NumpyRigPlant(QC, RigEffects.rig_like(), FS, noise=noise)
+    ys = []
+    for k in range(n):
+        t = t0 + k / FS
+        s = np.floor(t / 0.25 + 1e-9)
+        frac = min((s + 0.5) * 0.25 / 2.0, 1.0)
+        q = QC.replace(k_s=QC.k_s * (1 + 0.4 * frac), c_s=QC.c_s * (1 - 0.3 * frac))
+        port.p = tuple(float(getattr(q, k)) for k in ("m_s", "m_u", "k_s", "k_u", "c_s"))  # the port's parameters
+        ys.append(port.step(float(u[k])))
+    ys = np.array(ys)
+    scale = np.max(np.abs(ys))
+    np.testing.assert_allclose(y, ys, rtol=0, atol=1e-5 * scale)
+    assert np.max(np.abs(y - np.asarray(rig.simulate(u, t0), float))) > 1e-2 * scale
+    # FxLMS on it: the closed-loop response equals the open-loop replay of the drive it applied
+    d = y  # a record to replicate (n, 2) [G]
+    models = np.asarray(plant.impulse_response(dr.plant0, 200), float).T
+    w, e, resp, drv = scenarios.fxlms_adapt(dr, d, models, 64, 16, np.array([1e-3, 3e-3]), t0=t0, return_drive=True, block_s=0.4)
+    replay = np.asarray(dr.simulate(drv, t0), float)
+    np.testing.assert_allclose(resp, replay, rtol=0, atol=1e-5 * np.max(np.abs(replay)))
+    assert np.all(np.isfinite(w)) and np.max(np.abs(w)) > 0
+
+
 def test_rig_like_response_equals_the_numpy_port_and_chunks_join(rig):
     n, t0 = 1500, 3.1234  # starts inside a noise block: the noise is a function of rig time
     u = _drive(n)
@@ -115,7 +165,7 @@ def _load_error(tmp_path, raw) -> SpecError:
     (("plant", "effects"), {"preset": "rig-like", "noise_rms_g": -1}, "plant.effects.noise_rms_g", "noise_rms_g"),
     (("cases", 1, "plant", "twin"), "nope.yaml", "cases[1].plant.twin", "no such twin file"),
     (("plant", "twin"), "bad_twin.yaml", "plant.twin", "not a twin file"),
-    (("cases", 1, "plant", "drift"), {"c_s": -0.1, "duration_s": 10.0}, "cases[1].plant.drift", "does not drift"),
+    (("cases", 1, "plant", "drift"), {"c_z": -0.1, "duration_s": 10.0}, "cases[1].plant.drift.c_z", "did you mean 'c_s'"),
     (("cases", 1, "fxlms"), {"variants": [{"variant": "prewhitened"}]}, "cases[1].fxlms.variants[0].variant", "no rig-like-plant loop"),
 ])
 def test_a_bad_rig_like_plant_is_a_one_line_error_naming_the_key(tmp_path, where, value, key, words):

@@ -33,7 +33,7 @@ import numpy as np
 from qcar_jax import fxlms, plant, twr
 from qcar_jax.spec.twr import TwrSettings
 
-__all__ = ["DriftingRig", "fxlms_block", "fxlms_run", "simulate_tv", "twr_identify", "twr_playbacks"]
+__all__ = ["DriftingRig", "drifted_params", "segment_runs", "fxlms_block", "fxlms_run", "simulate_tv", "twr_identify", "twr_playbacks"]
 
 
 @functools.partial(jax.jit, static_argnames=("return_state",))
@@ -53,6 +53,26 @@ def simulate_tv(A, B, C, D, seg, u, x0, return_state=False):
 def _jax_matrices(params: plant.QuarterCarParams, fs: float, method: str, input_delay: int):
     d = plant.discretize(plant.continuous_ss(params), fs, method)
     return plant.with_input_delay(d, int(input_delay)) if input_delay else d
+
+
+def drifted_params(params0, drift: dict | None, t: float):
+    """The physical parameters at rig time ``t`` [s] under ``drift`` (:func:`qcar_jax.spec.drift.check_drift`'s
+    output, None = constant): ``p(t) = p₀·(1 + rel·min(t/T, 1))``."""
+    if drift is None:
+        return params0
+    frac = min(max(t, 0.0) / drift["duration_s"], 1.0)
+    return params0.replace(**{k: getattr(params0, k) * (1.0 + r * frac) for k, r in drift["rel"].items()})
+
+
+def segment_runs(t0: float, n: int, fs: float, segment_s: float) -> list[tuple[int, int, int]]:
+    """The ``n`` samples from rig time ``t0`` split where the drift segment changes: ``(a, b, s)`` —
+    samples ``[a, b)`` of the block lie in segment ``s`` (rig time ``[s, s + 1)·segment_s``), the
+    segmentation :meth:`DriftingRig.schedule` uses."""
+    gseg = np.floor((t0 + np.arange(n) / fs) / segment_s + 1e-9).astype(np.int64)
+    edges = np.flatnonzero(np.diff(gseg)) + 1
+    starts = np.concatenate([[0], edges]).astype(int)
+    stops = np.concatenate([edges, [n]]).astype(int)
+    return [(int(a), int(b), int(gseg[a])) for a, b in zip(starts, stops) if b > a]
 
 
 class DriftingRig:
@@ -84,10 +104,7 @@ class DriftingRig:
 
     def params_at(self, t: float) -> plant.QuarterCarParams:
         """Physical parameters at rig time ``t`` [s]."""
-        if self.drift is None:
-            return self.params0
-        frac = min(max(t, 0.0) / self.drift["duration_s"], 1.0)
-        return self.params0.replace(**{k: getattr(self.params0, k) * (1.0 + r * frac) for k, r in self.drift["rel"].items()})
+        return drifted_params(self.params0, self.drift, t)
 
     def _segment_mats(self, s: int):
         if s not in self._cache:

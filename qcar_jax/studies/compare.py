@@ -415,15 +415,12 @@ def _case_rig_plant(top: Mapping, case_plant: Mapping, top_rig, where: str, ctx)
     return rig_plant(eff, twin, top["method"], _extend(where, ("plant",)), ctx)
 
 
-def _check_rig_like(case_raw, where: str, rp, drift, fx) -> None:
-    """What the rig-like plant does not run: a drift, the prewhitened variant (no rig-like loop)."""
+def _check_rig_like(where: str, rp, fx) -> None:
+    """What the rig-like plant does not run: the prewhitened variant (no rig-like loop)."""
     if rp is None:
         return
     from qcar_jax.sim.loop import LOOP_VARIANTS
 
-    if drift is not None:
-        key = _extend(where, ("plant", "drift")) if "drift" in (case_raw.get("plant") or {}) else "plant.drift"
-        raise SpecError(key, "the rig-like plant (plant.effects / plant.twin) does not drift here: give drift or the rig-like plant, not both")
     for vi, v in enumerate(fx["variants"]):
         if v["variant"] not in LOOP_VARIANTS:
             raise SpecError(_extend(where, ("fxlms", "variants", vi, "variant")),
@@ -459,7 +456,7 @@ def validate(raw, *, base_dir: str = ".") -> CompareSpec:
         drift = _drift(c_raw["plant"]["drift"], _extend(where, ("plant", "drift")), ctx) if "drift" in (c_raw.get("plant") or {}) \
             else cfg["plant"]["drift"]
         rp = _case_rig_plant(top_plant, c_raw.get("plant") or {}, top_rig, where, ctx)
-        _check_rig_like(c_raw, where, rp, drift, fx)
+        _check_rig_like(where, rp, fx)
         cases.append({"name": c["name"], "title": c["name"] if c["title"] is None else c["title"], "key": where,
                       "desired": c["desired"], "identification": idc, "fxlms": fx, "twr": tv, "drift": drift, "new_recording": nr,
                       "rig_plant": rp})
@@ -776,7 +773,7 @@ def run_scenario_case(case: CompareCase, rig_s, x_id, y_id, validation_record, d
         # control (true plant), and the bound of any drive over the run (every window)
         c_w = floor_weights(v, mu, target)
         t_end = tc0 + loop.shape[0] / fs
-        ends = (tc0,) if rig_s.constant else (tc0, t_end - 0.5 / fs)
+        ends = (tc0,) if rig_s.constant or rig_like else (tc0, t_end - 0.5 / fs)  # (models' floor: no plant of time t)
         key = (v.n_taps, v.delay, tuple(np.round(c_w / np.max(c_w), 12)), ref if isinstance(ref, str) else tuple(np.asarray(ref)), ends)
         if key not in floor_cache:
             if rig_like:  # no impulse response: the floor on the identified models, and the models' error under this drive
@@ -789,10 +786,10 @@ def run_scenario_case(case: CompareCase, rig_s, x_id, y_id, validation_record, d
             limits = {"models_floor_pct": floor[0], "model_error_control_pct": model_error_pct(models, u, y, target)}
         w_t_abs = tc0 + np.arange(1, w_pct.shape[0] + 1) * win / fs
         bound = scenarios.floors_over_time(rig_s, target, v.reference, c_w, w_t_abs - win / (2 * fs))["single_input_bound_pct"] \
-            if not rig_s.constant else None
+            if not (rig_s.constant or rig_like) else None
         out["variants"].append({
             "label": v.label, "settings": v, "mu": mu, "filtered_reference_power": p_f, "final_weights": w, **limits,
-            **({} if rig_s.constant else {"wiener_floor_end_pct": floor[-1], "window_single_input_bound_pct": bound}),
+            **({} if rig_s.constant or rig_like else {"wiener_floor_end_pct": floor[-1], "window_single_input_bound_pct": bound}),
             **({} if track is None else {"tracking": track}),
             "window_rig_time_s": base + np.arange(1, w_pct.shape[0] + 1) * win / fs, "window_rms_error_pct": w_pct, "window_db_reduction": w_db,
             "pass_rig_time_s": base + np.arange(1, passes + 1) * n / fs, "pass_rms_error_pct": p_pct, "pass_db_reduction": p_db,
@@ -1199,7 +1196,8 @@ def run_comparison(cfg: CompareSpec, *, quick: bool = False, log=print) -> dict:
             from qcar_jax.studies import scenarios
 
             if effects_c is not None:  # the sensor noise: a function of rig time, from the identification's seed
-                rig_s = scenarios.EffectsRig(params_c, effects_c, fs, jax.random.fold_in(jax.random.PRNGKey(idc.seed), STREAM_RIG_NOISE))
+                rig_s = scenarios.EffectsRig(params_c, effects_c, fs, jax.random.fold_in(jax.random.PRNGKey(idc.seed), STREAM_RIG_NOISE),
+                                             drift=c.drift)
             else:
                 rig_s = scenarios.Rig(params, fs, cfg.plant.method, drift=c.drift)
             x_v, y_v = np.asarray(x_v, float), np.asarray(y_v, float)
@@ -1239,7 +1237,7 @@ def scenario_label(case: CompareCase) -> str:
     if case.new_recording is not None:
         return "new recording" + (" on the rig-like plant" if case.rig_plant is not None else "")
     if case.drift is not None:
-        return drift_label(case.drift)
+        return drift_label(case.drift) + (" on the rig-like plant" if case.rig_plant is not None else "")
     if case.rig_plant is not None:
         return "rig-like plant" + (f" (twin {os.path.basename(case.rig_plant.twin)})" if case.rig_plant.twin else "")
     return "same recording"

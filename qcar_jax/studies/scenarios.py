@@ -13,7 +13,7 @@
   :func:`qcar_jax.sim.loop.fxlms_block_on_rig` (``fxlms.step`` with ``rig.step`` in the loop), and
   the sensor noise is a function of rig time (one draw per ``noise_block_s`` of rig time from
   ``fold_in(key, block)``), so every playback / pass sees fresh noise however it is chunked.
-  It does not drift (``drift`` is None).
+  With ``drift`` its quarter-car parameters drift as :class:`Rig`'s (per segment; the effects stay).
 * :func:`twr_playbacks` (:mod:`qcar_jax.sim.drift`) — TWR / RPC drive iteration on such a rig (``u₁ = g·K⋆y_d``,
   ``u_{n+1} = u_n + α·K⋆e_n``), optionally with the industry's **FRF update**: after each
   playback the 1×2 FRF is re-estimated (H1) from that playback's drive and response where its
@@ -46,7 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from qcar_jax import fxlms, plant
-from qcar_jax.sim.drift import DriftingRig, fxlms_run, twr_playbacks
+from qcar_jax.sim.drift import DriftingRig, drifted_params, fxlms_run, segment_runs, twr_playbacks
 
 __all__ = ["DRIFT_PARAMS", "check_drift", "Rig", "EffectsRig", "floor_on_models", "twr_playbacks", "fxlms_adapt", "fxlms_track", "TrackResult", "plant_impulse",
            "floors_over_time"]
@@ -59,21 +59,32 @@ Rig = DriftingRig  # (the rig moved down to qcar_jax.sim.drift, where the sweep'
 
 
 class EffectsRig:
-    """The rig-like plant at rig time t (see the module docstring): ``params`` (quarter car),
-    ``effects`` (:class:`~qcar_jax.sim.effects.RigEffects`), ``fs`` [Hz], ``key`` (the sensor
-    noise's ``jax.random`` key), ``noise_block_s`` [s].
+    """The rig-like plant at rig time t (see the module docstring): ``params`` (quarter car at
+    t = 0), ``effects`` (:class:`~qcar_jax.sim.effects.RigEffects`), ``fs`` [Hz], ``key`` (the
+    sensor noise's ``jax.random`` key), ``noise_block_s`` [s], ``drift`` (as :class:`Rig`'s: the
+    quarter-car parameters drift, piecewise constant per ``drift.segment_s``, the state carried
+    across segment edges; the effects stay).
 
-    ``plant0`` is the linear plant of the same parameters (``effects.method``): what
+    ``plant0`` is the linear plant of the t = 0 parameters (``effects.method``): what
     :func:`qcar_jax.fxlms.setup` sizes its state by; the loop's plant is the rig-like one."""
 
-    drift = None
-    constant = True
-
-    def __init__(self, params: plant.QuarterCarParams, effects, fs: float, key, noise_block_s: float = 1.0):
-        self.params0, self.effects, self.fs, self.key = params, effects, float(fs), key
+    def __init__(self, params: plant.QuarterCarParams, effects, fs: float, key, noise_block_s: float = 1.0,
+                 drift: dict | None = None):
+        self.params0, self.effects, self.fs, self.key, self.drift = params, effects, float(fs), key, drift
         self.method = effects.method
         self.plant0 = plant.discretize(plant.continuous_ss(params), self.fs, self.method)
         self.noise_block = max(1, round(noise_block_s * self.fs))
+
+    @property
+    def constant(self) -> bool:
+        return self.drift is None
+
+    def _runs(self, t0: float, n: int):
+        """``(a, b, params)``: the block's samples ``[a, b)`` and the quarter car they see."""
+        if self.drift is None:
+            return [(0, n, self.params0)]
+        seg = self.drift["segment_s"]
+        return [(a, b, drifted_params(self.params0, self.drift, (s + 0.5) * seg)) for a, b, s in segment_runs(t0, n, self.fs, seg)]
 
     def noise(self, t0: float, n: int, dtype=None):
         """The standard-normal sensor noise ``(n, 2)`` of the samples from rig time ``t0`` [s]
@@ -91,12 +102,18 @@ class EffectsRig:
     def simulate(self, u, t0: float, x0=None, return_state: bool = False):
         """Measured response ``(n, 2)`` [G] to drive ``u (n,)`` [m/s] played from rig time ``t0`` (from
         rest, or the :class:`~qcar_jax.sim.effects.RigState` ``x0``):
-        :func:`qcar_jax.sim.effects.simulate_rig` with this rig's noise of that time."""
+        :func:`qcar_jax.sim.effects.simulate_rig` with this rig's noise of that time (per drift
+        segment with that segment's parameters)."""
         from qcar_jax.sim.effects import simulate_rig
 
         u = jnp.asarray(u, jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)
-        return simulate_rig(self.params0, self.effects, u, self.fs, noise=self.noise(t0, u.shape[0], u.dtype), state=x0,
-                            return_state=return_state)
+        noise = self.noise(t0, u.shape[0], u.dtype)
+        state, ys = x0, []
+        for a, b, p in self._runs(t0, u.shape[0]):
+            y, state = simulate_rig(p, self.effects, u[a:b], self.fs, noise=noise[a:b], state=state, return_state=True)
+            ys.append(y)
+        y = jnp.concatenate(ys) if ys else jnp.zeros((0, 2), u.dtype)
+        return (y, state) if return_state else y
 
     def rest_state(self, dtype):
         from qcar_jax.sim.loop import rest_state
@@ -105,14 +122,20 @@ class EffectsRig:
 
     def fxlms_block(self, state, inputs, params, t0: float, variant: str, mu_schedule=None):
         """:func:`qcar_jax.sim.loop.fxlms_block_on_rig` over the block ``inputs`` played from rig
-        time ``t0`` (``state.plant_state``: a RigState, carried); no step-size schedule."""
+        time ``t0`` (``state.plant_state``: a RigState, carried; per drift segment with that
+        segment's parameters); no step-size schedule."""
         if mu_schedule is not None:
             raise ValueError("a step-size schedule is not supported on the rig-like compare plant")
         from qcar_jax.sim.loop import fxlms_block_on_rig
 
         n = inputs.reference.shape[0]
-        return fxlms_block_on_rig(self.params0, self.effects, inputs, self.noise(t0, n, inputs.reference.dtype), params, state,
-                                  fs=self.fs, variant=variant)
+        noise = self.noise(t0, n, inputs.reference.dtype)
+        outs = []
+        for a, b, p in self._runs(t0, n):
+            sl = jax.tree_util.tree_map(lambda v, a=a, b=b: v[a:b], inputs)
+            state, out = fxlms_block_on_rig(p, self.effects, sl, noise[a:b], params, state, fs=self.fs, variant=variant)
+            outs.append(out)
+        return state, jax.tree_util.tree_map(lambda *v: jnp.concatenate(v), *outs)
 
 
 def fxlms_adapt(rig: Rig, desired, models, n_taps: int, delay: int, mu, *, t0: float, w0=None, reference="unsprung",
