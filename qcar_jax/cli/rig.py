@@ -172,21 +172,11 @@ def make_plant(name: str, fs: float, noise_g: float, seed: int):
 
 
 def plant_from_file(path: str, fs: float, noise_g: float, seed: int):
-    """``--plant FILE.yaml``: the plant file's quarter car and effects as the numpy rig plant.
-    The file's ``input_delay_samples`` (the sweep's model of the rig's read-then-write delay) is
-    not added: the runner's loop makes that delay itself. ``noise_g`` > 0 overrides the sensor
-    noise floor [G rms]."""
-    from qcar_jax.common.effects_numpy import NumpyRigPlant
-    from qcar_jax.spec.plant import load_plant_file
+    """``--plant FILE.yaml``: :func:`qcar_jax.rig.backends.plant_from_file` (the plant file's
+    quarter car and effects as the numpy rig plant)."""
+    from qcar_jax.rig.backends import plant_from_file as from_file
 
-    spec = load_plant_file(path)
-    if spec.effects is None:
-        effects = {"preset": "ideal", "method": spec.method}
-    else:
-        effects = {k: v for k, v in spec.effects.items() if k != "preset"}
-    if noise_g > 0:
-        effects.update(sensor_noise=True, noise_rms_g=float(noise_g))
-    return NumpyRigPlant(spec.physical_parameters(), effects, fs=fs, seed=seed)
+    return from_file(path, fs, noise_g, seed)
 
 
 def _options(args):

@@ -34,7 +34,7 @@ from typing import Protocol
 
 from qcar_jax.rig import wire
 
-__all__ = ["Backend", "SimBackend", "UDPBackend", "DAQmxBackend"]
+__all__ = ["Backend", "SimBackend", "UDPBackend", "DAQmxBackend", "plant_from_file"]
 
 
 class Backend(Protocol):
@@ -52,6 +52,25 @@ class Backend(Protocol):
 
 
 # --------------------------------------------------------------------------- sim
+
+
+def plant_from_file(path: str, fs: float, noise_g: float = 0.0, seed: int = 0):
+    """The sim backend's plant from a plant file (``qcar rig --plant FILE.yaml``): the file's
+    quarter car and effects (the sweep's ``plant:`` schema, a twin file too) as
+    :class:`~qcar_jax.common.effects_numpy.NumpyRigPlant`. The file's ``input_delay_samples``
+    (the sweep's model of the rig's read-then-write delay) is not added: the runner's loop
+    makes that delay itself. ``noise_g`` > 0 overrides the sensor noise floor [G rms]."""
+    from qcar_jax.common.effects_numpy import NumpyRigPlant
+    from qcar_jax.spec.plant import load_plant_file
+
+    spec = load_plant_file(path)
+    if spec.effects is None:
+        effects = {"preset": "ideal", "method": spec.method}
+    else:
+        effects = {k: v for k, v in spec.effects.items() if k != "preset"}
+    if noise_g > 0:
+        effects.update(sensor_noise=True, noise_rms_g=float(noise_g))
+    return NumpyRigPlant(spec.physical_parameters(), effects, fs=fs, seed=seed)
 
 
 class SimBackend:
