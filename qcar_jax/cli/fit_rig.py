@@ -87,9 +87,6 @@ def run(args) -> int:
 
     jax.config.update("jax_enable_x64", True)  # a parameter fit wants float64; set before any array
 
-    import yaml
-
-    from qcar_jax.common.io import atomic_path, write_text_atomic
     from qcar_jax.studies import fit_rig
 
     recs = fit_rig.load_logs(args.logs)
@@ -97,16 +94,7 @@ def run(args) -> int:
     res = fit_rig.fit_rig(recs, effects=effects, fix=fix, max_delay=args.max_delay, starts=args.starts,
                           adam_steps=args.adam_steps, lm_iterations=args.lm_iterations, segment_s=args.segment_s,
                           warmup_s=args.warmup_s, max_rel_std=args.max_rel_std, seed=args.seed, progress=say)
-    doc = fit_rig.twin_document(res)
-    base = os.path.splitext(os.path.basename(out))[0]
-    md = os.path.join(folder, "fit.md" if base == "twin" else f"{base}.fit.md")
-    png = os.path.join(folder, "fit.png" if base == "twin" else f"{base}.fit.png")
-    fig = fit_rig.report_figure(res)
-    with atomic_path(png) as tmp:
-        fig.savefig(tmp, dpi=100, format="png")
-    write_text_atomic(md, fit_rig.report_markdown(res, os.path.basename(out), os.path.basename(png)))
-    write_text_atomic(out, f"# qcar fit-rig: the digital twin of {', '.join(res.info['logs'])}\n"
-                      + yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, width=120))
+    md, png = fit_rig.write_twin(res, out)
     print(f"qcar fit-rig: {res.info['n_samples']} samples in {res.seconds:.1f} s; residual "
           f"{res.residual['sprung']['pct']:.2f} % sprung, {res.residual['unsprung']['pct']:.2f} % unsprung; "
           f"delay {res.parameters['delay_samples']['value']} samples")

@@ -68,6 +68,7 @@ __all__ = [
     "fit_rig",
     "load_logs",
     "twin_document",
+    "write_twin",
 ]
 
 TWIN_SCHEMA = "qcar-twin/1"
@@ -704,6 +705,29 @@ def twin_document(res: RigFit) -> dict:
         "fit": {**{k: _plain(v) for k, v in res.info.items()}, "delay_losses": {int(k): float(v) for k, v in res.delay_losses.items()},
                 "seconds": round(float(res.seconds), 2)},
     }
+
+
+def write_twin(res: RigFit, out: str) -> tuple[str, str]:
+    """Write ``out`` (``twin.yaml``), the report beside it (``fit.md``, ``fit.png``; for another
+    name ``<name>.fit.md`` / ``.png``), each atomically. Returns the report's two paths."""
+    import yaml
+
+    from qcar_jax.common.io import atomic_path, write_text_atomic
+
+    folder = os.path.dirname(os.path.abspath(out))
+    base = os.path.splitext(os.path.basename(out))[0]
+    md = os.path.join(folder, "fit.md" if base == "twin" else f"{base}.fit.md")
+    png = os.path.join(folder, "fit.png" if base == "twin" else f"{base}.fit.png")
+    fig = report_figure(res)
+    with atomic_path(png) as tmp:
+        fig.savefig(tmp, dpi=100, format="png")
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    write_text_atomic(md, report_markdown(res, os.path.basename(out), os.path.basename(png)))
+    write_text_atomic(out, f"# qcar fit-rig: the digital twin of {', '.join(res.info['logs'])}\n"
+                      + yaml.safe_dump(twin_document(res), sort_keys=False, default_flow_style=None, width=120))
+    return md, png
 
 
 def _plain(v):
