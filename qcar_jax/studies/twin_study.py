@@ -1,0 +1,346 @@
+"""The acceptance study of issue 20: tune on the twin, run on the rig — over several random rigs.
+
+For each of K simulated rigs whose effect parameters are drawn at random within the documented
+ranges (:func:`qcar_jax.studies.fit_rig.draw_effects`; the thesis quarter car), unknown to the
+tools:
+
+1. ``rig_k/rig_plant.yaml``: the true plant (the sweep's ``plant:`` schema, with effects);
+2. a 60 s identification log (+ validation) from the numpy rig runner on the sim backend with
+   that plant — what ``qcar rig --backend sim --plant rig_plant.yaml --fast`` does;
+3. ``qcar fit-rig`` of the log (:func:`~qcar_jax.studies.fit_rig.fit_rig`, its defaults) →
+   ``rig_k/twin.yaml``; every parameter's fit error against the truth;
+4. the same small settings grid (``sweeps/twin_study.yaml``: μ_n × controller length) tuned on
+   (a) the twin, (b) the true rig plant, (c) the ideal linear plant → three ``best.yaml``;
+5. each ``best.yaml`` run on the TRUE rig (the rig runner, sim backend, the true plant file; its
+   own identification, then control of the same desired response): RMS error per path, and
+   whether it diverged (a fault stop, or a non-finite / runaway error).
+
+Writes ``results.json`` (rewritten after every rig, ``complete: false`` until the last) and
+``study.md`` into ``--out``. ``python -m qcar_jax.studies.twin_study --rigs 3 --out runs/twin_study``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import time
+
+import numpy as np
+
+__all__ = ["DEFAULT_SWEEP", "TARGET_RATIO", "fit_errors", "run_on_rig", "run_study", "simulate_identification_log", "study_markdown", "tune"]
+
+DEFAULT_SWEEP = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))), "sweeps", "twin_study.yaml")
+TARGET_RATIO = 1.2  # twin-tuned / true-tuned RMS error on the true rig (issue 20)
+WITHIN = 0.10  # identifiable parameters within 10 % (issue 20)
+#: an error this large on the rig is a runaway even when no fault stopped the run [% of the desired rms]
+RUNAWAY_PCT = 100.0
+PLANTS = ("twin", "true", "ideal")
+
+
+def true_plant(truth: dict) -> dict:
+    """The true rig's ``plant:`` mapping: the thesis quarter car with the drawn effects."""
+    return {"preset": "thesis", "effects": {"preset": "ideal", **truth}}
+
+
+def simulate_identification_log(plant_file: str, log_dir: str, *, id_s: float, validation_s: float, seed: int) -> str:
+    """An identification log of the true rig: the rig runner on the sim backend with the plant
+    file (``qcar rig --backend sim --plant FILE --fast`` with the example settings, a 0.5 s
+    control at a tiny step size: only the identification is used). Returns the log's folder."""
+    from qcar_jax.common.plant_numpy import simulated_desired
+    from qcar_jax.rig import backends
+    from qcar_jax.rig.log import LOG_NAME
+    from qcar_jax.rig.runner import RigOptions, Runner
+    from qcar_jax.spec import rig_settings as settings
+
+    s = settings.example()
+    s["identification"].update(duration_s=float(id_s), validation_s=float(validation_s))
+    s["control"].update(n_taps=32, delay=10, mu_normalized={"sprung": 0.001, "unsprung": 0.001})
+    os.makedirs(log_dir, exist_ok=True)
+    best = os.path.join(log_dir, "id_settings.yaml")
+    settings.dump(settings.validate(s), best)
+    fs = float(s["fs"])
+    desired = simulated_desired(int(0.5 * fs), fs, np.random.default_rng(seed + 1), rms=0.05)
+    backend = backends.SimBackend(backends.plant_from_file(plant_file, fs, 0.0, seed + 2), fs=fs, pacing="fast")
+    runner = Runner(best, backend, desired, RigOptions(control_duration_s=0.5, max_silence_s=0.5, seed=seed),
+                    log_path=os.path.join(log_dir, LOG_NAME), log_header={"command": "twin_study", "settings_file": best})
+    summary = runner.run()
+    if summary["stop_reason"] != "completed":
+        raise RuntimeError(f"the identification run on {plant_file} stopped: {summary['stop_reason']}")
+    return log_dir
+
+
+def fit_errors(truth: dict, doc: dict) -> dict:
+    """Per parameter of the twin (``doc``: a twin file's mapping): true value, twin value,
+    relative error, status (fitted / fixed) and, fixed, the reason; ``within`` for fitted ones."""
+    from qcar_jax.common.effects_numpy import resolve_effects
+    from qcar_jax.common.plant_numpy import thesis_params
+
+    p = thesis_params()
+    ratios = {"k_s/m_s": p["k_s"] / p["m_s"], "c_s/m_s": p["c_s"] / p["m_s"], "m_u/m_s": p["m_u"] / p["m_s"], "k_u/m_s": p["k_u"] / p["m_s"]}
+    eff = resolve_effects({"preset": "ideal", **truth})
+    out = {}
+    for name, v in doc["uncertainty"].items():
+        want = ratios.get(name, p.get(name, eff.get(name)))
+        got = v["value"]
+        if isinstance(got, list):  # noise_rms_g, one per channel
+            err = max(abs(g / want - 1.0) for g in got)
+        elif name == "delay_samples":
+            err = abs(got - want) / max(want, 1)
+        else:
+            err = abs(got / want - 1.0)
+        out[name] = {"true": want, "twin": got, "rel_error": float(err), "rel_std": v.get("rel_std"), "status": "fitted",
+                     "within_10pct": bool(err <= WITHIN)}
+    for name, why in doc["fixed"].items():
+        want = eff.get(name)
+        out[name] = {"true": want, "twin": doc["plant"]["effects"].get(name), "status": "fixed", "reason": why}
+    return out
+
+
+def tune(sweep_file: str, plant: dict, out_dir: str, base_dir: str) -> dict:
+    """The sweep of ``sweep_file`` with its ``plant:`` replaced by ``plant`` (file paths relative
+    to ``base_dir``), outputs in ``out_dir`` (``best.yaml`` there). Returns the pick, its metric
+    on the plant it was tuned on, every configuration's value, and the wall time."""
+    import yaml
+
+    from qcar_jax.sweep.config import parse_sweep
+    from qcar_jax.sweep.engine import run_sweep
+    from qcar_jax.sweep.outputs import write_outputs
+
+    with open(sweep_file, encoding="utf-8") as f:
+        raw = yaml.safe_load(f)
+    raw["plant"] = plant
+    raw["output"] = dict(raw.get("output") or {}, dir=out_dir)
+    sweep = parse_sweep(raw, base_dir=base_dir, source=sweep_file)
+    t0 = time.perf_counter()
+    result = run_sweep(sweep, quiet=True)
+    summary = write_outputs(result, out_dir, plots=False)
+    seconds = time.perf_counter() - t0
+    metric = sweep.metric.name
+    sel = summary.get("selected") or {}
+    grid = [{"settings": dict(sweep.rows[i]), metric: _num(result.rows[metric][i]), "diverged": bool(result.rows["diverged"][i])}
+            for i in range(len(sweep))]
+    return {"best_yaml": os.path.join(out_dir, "best.yaml") if sel else None, "settings": sel.get("settings"),
+            "metric": metric, "value_on_tuning_plant": _num(sel.get(sweep.metric.aggregate)) if sel else None,
+            "grid": grid, "seconds": round(seconds, 1)}
+
+
+def run_on_rig(best_yaml: str, plant_file: str, desired: np.ndarray, seed: int, log_dir: str) -> dict:
+    """``best_yaml`` run on the rig of ``plant_file`` (rig runner, sim backend, fast): its own
+    identification, then control of ``desired`` ``(n, 2)`` [G]. RMS error per path [% of the
+    desired rms, the final window], and ``diverged``: a fault stop, an error, a non-finite
+    error, or one above :data:`RUNAWAY_PCT`."""
+    from qcar_jax.rig import backends
+    from qcar_jax.rig.log import LOG_NAME
+    from qcar_jax.rig.runner import RigError, RigOptions, Runner
+
+    fs = 1000.0
+    os.makedirs(log_dir, exist_ok=True)
+    backend = backends.SimBackend(backends.plant_from_file(plant_file, fs, 0.0, seed + 2), fs=fs, pacing="fast")
+    runner = Runner(best_yaml, backend, desired, RigOptions(max_silence_s=0.5, seed=seed), log_path=os.path.join(log_dir, LOG_NAME),
+                    log_header={"command": "twin_study", "settings_file": best_yaml})
+    t0 = time.perf_counter()
+    try:
+        summary = runner.run()
+        error = None
+    except RigError as exc:
+        summary, error = exc.summary or {}, str(exc)
+    flat = summary.get("metrics_flat") or {}
+    rms = {p: _num(flat.get(f"rms_error_pct_{p}")) for p in ("sprung", "unsprung")}
+    finite = all(v is not None for v in rms.values())
+    worst = max(rms.values()) if finite else None
+    faults = [f.get("reason", f) if isinstance(f, dict) else f for f in summary.get("faults") or []]
+    diverged = bool(error is not None or summary.get("stop_reason") != "completed" or not finite or worst > RUNAWAY_PCT)
+    return {"rms_error_pct": rms, "rms_error_pct_max": worst, "diverged": diverged, "stop_reason": summary.get("stop_reason"),
+            "faults": faults, "error": error, "seconds": round(time.perf_counter() - t0, 1)}
+
+
+def _num(x):
+    try:
+        x = float(x)
+    except (TypeError, ValueError):
+        return None
+    return x if math.isfinite(x) else None
+
+
+def study_rig(k: int, seed: int, out: str, sweep_file: str, *, id_s: float, validation_s: float, say) -> dict:
+    """One random rig of the study (see the module docstring)."""
+    import yaml
+
+    from qcar_jax.common.io import write_text_atomic
+    from qcar_jax.common.plant_numpy import simulated_desired, thesis_params
+    from qcar_jax.studies import fit_rig
+
+    rig_dir = os.path.join(out, f"rig_{k}")
+    os.makedirs(rig_dir, exist_ok=True)
+    truth = fit_rig.draw_effects(np.random.default_rng(seed))
+    plant_file = os.path.join(rig_dir, "rig_plant.yaml")
+    write_text_atomic(plant_file, yaml.safe_dump({"plant": true_plant(truth)}, sort_keys=False))
+    say(f"rig {k} (seed {seed}): {', '.join(f'{n} {truth[n]:.4g}' for n in fit_rig.EFFECT_RANGES)}")
+    t0 = time.perf_counter()
+    log = simulate_identification_log(plant_file, os.path.join(rig_dir, "id_log"), id_s=id_s, validation_s=validation_s, seed=seed)
+    log_s = time.perf_counter() - t0
+    res = fit_rig.fit_rig(fit_rig.load_logs([log]), seed=0)
+    twin_file = os.path.join(rig_dir, "twin.yaml")
+    fit_rig.write_twin(res, twin_file)
+    with open(twin_file, encoding="utf-8") as f:
+        doc = yaml.safe_load(f)
+    errors = fit_errors(truth, doc)
+    bad = [n for n, e in errors.items() if e["status"] == "fitted" and not e["within_10pct"]]
+    say(f"  fit {res.seconds:.0f} s; fitted {sum(e['status'] == 'fitted' for e in errors.values())}, outside 10 %: {bad or 'none'}")
+    plants = {"twin": {"twin": twin_file}, "true": true_plant(truth), "ideal": {"preset": "thesis", "method": "tustin"}}
+    with open(sweep_file, encoding="utf-8") as f:
+        ctrl = yaml.safe_load(f)
+    fs, dur = float(ctrl.get("fs", 1000.0)), float(ctrl["duration_s"])
+    des = ctrl["control"]["desired"]
+    desired = simulated_desired(int(round(dur * fs)), fs, np.random.default_rng(seed + 7), filters=des["filters"], rms=des["rms"],
+                                params=thesis_params(), method=des.get("plant_method", "zoh"))
+    tuned, on_rig = {}, {}
+    for which in PLANTS:
+        tuned[which] = tune(sweep_file, plants[which], os.path.join(rig_dir, f"tune_{which}"), rig_dir)
+        say(f"  tuned on {which} ({tuned[which]['seconds']:.0f} s): {tuned[which]['settings']} -> {tuned[which]['value_on_tuning_plant']}")
+    for which in PLANTS:
+        if tuned[which]["best_yaml"] is None:
+            on_rig[which] = {"rms_error_pct": None, "rms_error_pct_max": None, "diverged": True, "stop_reason": None,
+                             "error": "every configuration diverged on the tuning plant: no best.yaml"}
+            continue
+        on_rig[which] = run_on_rig(tuned[which]["best_yaml"], plant_file, desired, seed + 11, os.path.join(rig_dir, f"rig_run_{which}"))
+        r = on_rig[which]
+        say(f"  {which}-tuned on the true rig: {r['rms_error_pct_max']} % max{' DIVERGED' if r['diverged'] else ''}")
+    t, tr = on_rig["twin"], on_rig["true"]
+    ratio = (t["rms_error_pct_max"] / tr["rms_error_pct_max"]) if not t["diverged"] and not tr["diverged"] else None
+    ideal = on_rig["ideal"]
+    ideal_ratio = (ideal["rms_error_pct_max"] / tr["rms_error_pct_max"]) if not ideal["diverged"] and not tr["diverged"] else None
+    return {
+        "rig": k, "seed": seed, "truth": truth, "plant_file": plant_file, "twin_file": twin_file,
+        "log": {"identification_s": id_s, "validation_s": validation_s, "seconds": round(log_s, 1)},
+        "fit": {"seconds": round(float(res.seconds), 1), "residual": res.residual, "delay_losses": res.delay_losses},
+        "fit_errors": errors, "identifiable_within_10pct": not bad, "outside_10pct": bad,
+        "tuned": tuned, "on_true_rig": on_rig,
+        "ratio_twin_over_true": ratio, "ratio_ideal_over_true": ideal_ratio,
+        "twin_meets_target": bool(ratio is not None and ratio <= TARGET_RATIO and not t["diverged"]),
+        "same_pick_twin_true": tuned["twin"]["settings"] == tuned["true"]["settings"],
+    }
+
+
+def run_study(rigs: int, out: str, *, seed: int = 2000, sweep_file: str = DEFAULT_SWEEP, id_s: float = 60.0,
+              validation_s: float = 10.0, progress=None) -> dict:
+    """The whole study: ``rigs`` random rigs (seeds ``seed``, ``seed + 1``, ...); ``results.json``
+    and ``study.md`` in ``out`` (rewritten after each rig). Needs JAX's x64 mode (the fit)."""
+    import jax
+
+    from qcar_jax.common.io import write_json_atomic, write_text_atomic
+
+    if not jax.config.jax_enable_x64:
+        raise ValueError("run_study needs float64 for the fit: call jax.config.update('jax_enable_x64', True) first")
+    say = progress or (lambda msg: None)
+    os.makedirs(out, exist_ok=True)
+    for name in ("results.json", "study.md"):  # no stale result of an earlier run beside this one
+        if os.path.exists(os.path.join(out, name)):
+            os.unlink(os.path.join(out, name))
+    t0 = time.perf_counter()
+    results = {"schema": "qcar-twin-study/1", "command": f"python -m qcar_jax.studies.twin_study --rigs {rigs} --seed {seed} --out {out}",
+               "sweep": os.path.abspath(sweep_file), "rigs_requested": rigs, "target_ratio": TARGET_RATIO, "within": WITHIN,
+               "runaway_pct": RUNAWAY_PCT, "rigs": [], "complete": False}
+    for k in range(rigs):
+        results["rigs"].append(study_rig(k, seed + k, out, sweep_file, id_s=id_s, validation_s=validation_s, say=say))
+        results["seconds"] = round(time.perf_counter() - t0, 1)
+        results["complete"] = k == rigs - 1
+        results["summary"] = summarize(results["rigs"])
+        write_json_atomic(os.path.join(out, "results.json"), results)
+        write_text_atomic(os.path.join(out, "study.md"), study_markdown(results))
+    return results
+
+
+def summarize(rigs: list) -> dict:
+    ratios = [r["ratio_twin_over_true"] for r in rigs]
+    return {
+        "rigs": len(rigs),
+        "identifiable_within_10pct": sum(r["identifiable_within_10pct"] for r in rigs),
+        "twin_meets_target": sum(r["twin_meets_target"] for r in rigs),
+        "twin_tuned_diverged": sum(r["on_true_rig"]["twin"]["diverged"] for r in rigs),
+        "ideal_tuned_diverged": sum(r["on_true_rig"]["ideal"]["diverged"] for r in rigs),
+        "worst_ratio_twin_over_true": max((x for x in ratios if x is not None), default=None),
+        "fit_seconds_max": max(r["fit"]["seconds"] for r in rigs),
+    }
+
+
+def _f(x, fmt=".3g"):
+    return "—" if x is None else format(x, fmt)
+
+
+def study_markdown(results: dict) -> str:
+    """``study.md``: per rig the fit errors, the three picks and their errors on the true rig."""
+    s = results["summary"]
+    lines = ["# Twin study (issue 20): tune on the twin, run on the rig", "",
+             f"`{results['command']}`; grid `{os.path.basename(results['sweep'])}`; {s['rigs']} of {results['rigs_requested']} rigs"
+             f"{'' if results['complete'] else ' (incomplete)'}; {results.get('seconds', 0):.0f} s.", "",
+             f"- identifiable parameters within {100 * results['within']:.0f} %: {s['identifiable_within_10pct']} / {s['rigs']} rigs",
+             f"- twin-tuned ≤ {results['target_ratio']}× true-tuned on the true rig, not diverged: {s['twin_meets_target']} / {s['rigs']} "
+             f"(worst ratio {_f(s['worst_ratio_twin_over_true'])})",
+             f"- twin-tuned diverged: {s['twin_tuned_diverged']}; ideal-tuned diverged: {s['ideal_tuned_diverged']}",
+             f"- fit wall time: at most {s['fit_seconds_max']:.0f} s", ""]
+    for r in results["rigs"]:
+        tr = r["truth"]
+        lines += [f"## Rig {r['rig']} (seed {r['seed']})", "",
+                  "Drawn: " + ", ".join(f"{n} {tr[n]:.4g}" for n in ("actuator_hz", "actuator_zeta", "delay_samples", "friction_n",
+                                                                      "damper_asymmetry", "spring_cubic", "noise_rms_g")) + ".",
+                  f"Fit {r['fit']['seconds']:.0f} s; residual {r['fit']['residual']['sprung']['pct']:.2f} % / "
+                  f"{r['fit']['residual']['unsprung']['pct']:.2f} % (sprung / unsprung).", "",
+                  "| parameter | true | twin | error | status |", "|---|---|---|---|---|"]
+        for n, e in r["fit_errors"].items():
+            tw = e["twin"]
+            tw_s = ", ".join(f"{x:.4g}" for x in tw) if isinstance(tw, list) else _f(tw, ".5g")
+            if e["status"] == "fitted":
+                lines.append(f"| {n} | {_f(e['true'], '.5g')} | {tw_s} | {100 * e['rel_error']:.2f} %{'' if e['within_10pct'] else ' **> 10 %**'} | fitted |")
+            else:
+                lines.append(f"| {n} | {_f(e['true'], '.5g')} | {tw_s} | | fixed: {e['reason']} |")
+        lines += ["", "| tuned on | pick | metric there | on the true rig: sprung / unsprung / max [%] | diverged |", "|---|---|---|---|---|"]
+        for which in PLANTS:
+            t, o = r["tuned"][which], r["on_true_rig"][which]
+            rms = o.get("rms_error_pct") or {}
+            lines.append(f"| {which} | {t['settings']} | {_f(t['value_on_tuning_plant'])} | {_f(rms.get('sprung'))} / "
+                         f"{_f(rms.get('unsprung'))} / {_f(o['rms_error_pct_max'])} | {'**yes**' if o['diverged'] else 'no'} |")
+        lines += ["", f"Twin-tuned / true-tuned on the true rig: {_f(r['ratio_twin_over_true'])} (target ≤ {results['target_ratio']}); "
+                  f"ideal-tuned / true-tuned: {_f(r['ratio_ideal_over_true'])}"
+                  f"{' (ideal-tuned diverged)' if r['on_true_rig']['ideal']['diverged'] else ''}.", ""]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m qcar_jax.studies.twin_study", description=__doc__.split("\n")[0])
+    p.add_argument("--rigs", type=int, default=3, help="random rigs (default 3)")
+    p.add_argument("--seed", type=int, default=2000, help="rig k draws its effects from default_rng(seed + k) (default 2000)")
+    p.add_argument("--out", default="runs/twin_study", help="folder for results.json, study.md and rig_k/ (default runs/twin_study)")
+    p.add_argument("--sweep", default=DEFAULT_SWEEP, help="the settings grid (a control-stage sweep file; its plant: is replaced)")
+    p.add_argument("--id-s", type=float, default=60.0, help="identification log length [s] (default 60)")
+    p.add_argument("--validation-s", type=float, default=10.0, help="validation after it [s] (default 10)")
+    p.add_argument("--quiet", action="store_true")
+    args = p.parse_args(argv)
+    for flag, v, lo in (("--rigs", args.rigs, 1), ("--seed", args.seed, 0)):
+        if v < lo:
+            print(f"twin_study: error: {flag}: must be an integer >= {lo}, got {v}", file=sys.stderr)
+            return 2
+    for flag, v in (("--id-s", args.id_s), ("--validation-s", args.validation_s)):
+        if not (math.isfinite(v) and v > 0):
+            print(f"twin_study: error: {flag}: must be a number > 0, got {v}", file=sys.stderr)
+            return 2
+    if not os.path.isfile(args.sweep):
+        print(f"twin_study: error: --sweep {args.sweep}: no such file", file=sys.stderr)
+        return 2
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    say = (lambda msg: None) if args.quiet else (lambda msg: print(msg, flush=True))
+    try:
+        res = run_study(args.rigs, args.out, seed=args.seed, sweep_file=args.sweep, id_s=args.id_s, validation_s=args.validation_s, progress=say)
+    except KeyboardInterrupt:
+        print("twin_study: interrupted (results.json holds the rigs finished)", file=sys.stderr)
+        return 130
+    print(f"wrote {os.path.join(args.out, 'results.json')}, {os.path.join(args.out, 'study.md')}: {res['summary']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
