@@ -55,6 +55,8 @@ from qcar_jax.common.effects_numpy import (
     resolve_effects,
 )
 from qcar_jax.common.plant_numpy import LBF_N
+from qcar_jax.common.twin import LINEAR_RATIOS, linear_params  # (the twin's parameters: one home)
+from qcar_jax.common.twin import parameter_bounds as bounds
 from qcar_jax.studies import fit as fit_plant_lib
 from qcar_jax.studies.fit import THESIS_CORNER_MASS_KG, Recording
 
@@ -72,7 +74,6 @@ __all__ = [
 ]
 
 TWIN_SCHEMA = "qcar-twin/1"
-LINEAR_RATIOS = ("k_s/m_s", "c_s/m_s", "m_u/m_s", "k_u/m_s")  # what the data determine [1/s², 1/s, -, 1/s²]
 # effect parameter -> the switch that must be on for it to matter
 EFFECT_PARAMETERS = {
     "actuator_hz": "actuator",
@@ -106,24 +107,6 @@ EFFECT_RANGES = {
     "noise_rms_g": (0.001, 0.01),
 }
 
-
-
-def bounds(name: str, fs: float, start: float) -> tuple[float, float]:
-    """The box a free parameter is kept in [its unit]: physically plausible, and where the RK4
-    integration and the sensor filters stay well defined (``lowpass_hz`` below fs/2)."""
-    if name in LINEAR_RATIOS:
-        return start / 10.0, start * 10.0
-    return {
-        "actuator_hz": (5.0, 0.4 * fs),
-        "actuator_zeta": (0.05, 5.0),
-        "actuator_velocity_limit": (0.01, 100.0),
-        "friction_n": (1e-3, 1e4),
-        "damper_asymmetry": (1e-4, 0.95),
-        "spring_cubic": (1e-2, 1e6),
-        "tire_preload_scale": (0.05, 20.0),
-        "highpass_hz": (1e-3, 0.1 * fs),
-        "lowpass_hz": (1.0, 0.45 * fs),
-    }[name]
 
 
 # --------------------------------------------------------------------------- data
@@ -220,16 +203,6 @@ def make_layout(structure: dict, ratios: Mapping, fix, fs: float, free_effects=N
     bx = np.log(np.asarray([bounds(n, fs, v) for n, v in zip(names, prior)]))
     prior = np.clip(np.asarray(prior, float), np.exp(bx[:, 0]), np.exp(bx[:, 1]))
     return Layout(tuple(names), prior, free, fix, structure, bx[:, 0], bx[:, 1])
-
-
-def linear_params(ratios: Mapping, fix) -> dict:
-    """m_s, m_u, k_s, k_u, c_s [SI] of the four ratios and the fixed scale ``fix = (name, value)``
-    (works on numpy and traced values)."""
-    a, b, mu, q = (ratios[k] for k in LINEAR_RATIOS)
-    name, value = fix
-    m_s = {"total_mass": value / (1.0 + mu), "m_s": value, "m_u": value / mu, "k_s": value / a,
-           "k_u": value / q, "c_s": value / b}[name]
-    return {"m_s": m_s, "m_u": mu * m_s, "k_s": a * m_s, "k_u": q * m_s, "c_s": b * m_s}
 
 
 # --------------------------------------------------------------------------- the simulation
