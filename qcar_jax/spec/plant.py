@@ -23,12 +23,25 @@ from qcar_jax.common.io import did_you_mean, short_repr
 from qcar_jax.spec.limits import MAX_TAPS
 from qcar_jax.spec.schema import Ctx, Custom, Number, Section, SpecError, Str, join_key
 
-__all__ = ["EFFECT_PRESETS", "PARAMETERS", "PLANT", "TWIN_SCHEMA", "PlantSpec", "load_plant_file", "load_twin_plant"]
+__all__ = ["EFFECT_PRESETS", "MAX_TWIN_VARIANTS", "PARAMETERS", "PLANT", "TWIN_SCHEMA", "VARIANTS", "PlantSpec", "PlantVariants",
+           "load_plant_file", "load_twin_plant", "twin_variants"]
 
 TWIN_SCHEMA = "qcar-twin/1"  # the file qcar fit-rig writes
 SweepError = SpecError
 
 PARAMETERS = ("m_s", "m_u", "k_s", "k_u", "c_s")  # the quarter car's physical parameters (SI)
+MAX_TWIN_VARIANTS = 1000  # plant.variants.from_twin at most
+
+
+@dataclasses.dataclass(frozen=True)
+class PlantVariants:
+    """``plant.variants: {from_twin: N, seed: S}`` (with ``plant.twin``): ``from_twin`` plants
+    drawn from the twin's uncertainty (:func:`twin_variants`; ``seed`` seeds the draw) for a
+    sweep's ``aggregate: robust``; the sweep runs every configuration on the twin itself (the
+    nominal variant, first) and on each drawn plant."""
+
+    from_twin: int
+    seed: int = 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,6 +61,7 @@ class PlantSpec:
         field resolved, with its ``preset``), or None: the linear plant.
       twin: the digital-twin file (``qcar fit-rig``) the other fields were read from (an
         absolute path), or None.
+      variants: plants drawn from the twin's uncertainty (:class:`PlantVariants`), or None.
     """
 
     preset: str | None = "thesis"
@@ -61,11 +75,15 @@ class PlantSpec:
     input_delay_samples: int = 1
     effects: Mapping | None = None
     twin: str | None = None
+    variants: PlantVariants | None = None
 
     @classmethod
     def from_mapping(cls, spec: Mapping) -> PlantSpec:
         """From a validated ``plant`` section (``effects`` absent: the linear plant)."""
-        return cls(**{f.name: spec.get(f.name, f.default) for f in dataclasses.fields(cls)})
+        vals = {f.name: spec.get(f.name, f.default) for f in dataclasses.fields(cls)}
+        if isinstance(vals["variants"], Mapping):
+            vals["variants"] = PlantVariants(**vals["variants"])
+        return cls(**vals)
 
     def physical_parameters(self) -> dict[str, float]:
         """m_s, m_u, k_s, k_u, c_s [SI] (python floats): the preset's, overridden by those given
@@ -86,6 +104,18 @@ class PlantSpec:
 # --------------------------------------------------------------------------- the plant: section
 
 def _plant_check(out, raw, path, ctx):
+    if out.get("variants") is None:
+        out.pop("variants", None)  # no variants: the plant mapping is exactly the one written
+    elif out.get("twin") is None:
+        raise SweepError(join_key(path, "variants"), "needs plant.twin: the variants are drawn from a twin's uncertainty "
+                         "(plant: {twin: twin.yaml, variants: {from_twin: N}})")
+    else:
+        twin = load_twin_plant(out["twin"], path)
+        given = [k for k in raw if k not in ("twin", "variants", "effects", "method", "input_delay_samples")
+                 and out.get(k) != twin.get(k)]  # (a normalised plant re-validated repeats the twin's own values)
+        if given:
+            raise SweepError(join_key(path, given[0]), "cannot be given with plant.variants: the variants draw the quarter car "
+                             "around the twin's own values (effects fields beside twin are held at the value given)")
     if out.get("twin") is not None:
         _twin_with_overrides(out, raw, path, ctx)
         return
@@ -157,7 +187,7 @@ def _twin_with_overrides(out, raw, path, ctx) -> None:
     ``twin`` overriding it (``effects`` fields merged onto the twin's effects). A grid axis over
     ``plant.effects.<field>`` on a twin is such an override."""
     twin = load_twin_plant(out["twin"], path)
-    given = {k: out[k] for k in raw if k != "twin"}
+    given = {k: out[k] for k in raw if k != "twin" and k in out}
     if "effects" in raw and raw["effects"] is not None and twin.get("effects") is not None:
         extra = raw["effects"]
         extra = {"preset": extra} if isinstance(extra, str) else dict(extra)
@@ -201,9 +231,12 @@ def load_plant_file(file: str, label: str = "--plant") -> PlantSpec:
     if not isinstance(doc, Mapping):
         raise SpecError(label, f"{file}: must hold a mapping in the sweep's plant: schema (m_s, ..., effects)")
     try:
-        return PlantSpec.from_mapping(PLANT(doc, "plant", Ctx(base_dir=os.path.dirname(os.path.abspath(file)))))
+        spec = PlantSpec.from_mapping(PLANT(doc, "plant", Ctx(base_dir=os.path.dirname(os.path.abspath(file)))))
     except SpecError as exc:
         raise SpecError(label, f"{file}: {exc}") from None
+    if spec.variants is not None:
+        raise SpecError(label, f"{file}: plant.variants: draws plants for a sweep's aggregate: robust; a plant file is one plant (remove it)")
+    return spec
 
 
 def load_twin_plant(file: str, path: str = "plant") -> dict:
@@ -227,7 +260,43 @@ def load_twin_plant(file: str, path: str = "plant") -> dict:
     return out
 
 
+def twin_variants(plant: Mapping, path: str = "plant") -> list[dict]:
+    """The plants of ``plant.variants`` (``plant``: a validated ``plant`` section with ``twin``
+    and ``variants``): the twin itself (the nominal variant, ``variants`` removed), then
+    ``from_twin`` plants drawn from the twin's uncertainty by
+    :func:`qcar_jax.common.twin.draw_variants` (the four ratios and the fitted effect values,
+    Gaussian with the twin's std, clipped to the fit's bounds; what the fit fixed, the delay and
+    the noise floor held; effects fields given beside ``twin`` held at the value given), each
+    validated as a ``plant`` section. Errors name ``<path>.variants`` / ``<path>.twin``."""
+    from qcar_jax.common.twin import draw_variants
+
+    spec = plant["variants"]
+    file = plant["twin"]
+    doc = _read_yaml(file, join_key(path, "twin"), "twin file")
+    twin_eff = (doc.get("plant") or {}).get("effects") or {}
+    eff = plant.get("effects") or {}
+    held = [k for k in eff if k in twin_eff and eff[k] != twin_eff[k]]  # given beside twin
+    nominal = {k: v for k, v in plant.items() if k != "variants"}
+    base = {**doc, "plant": {**doc["plant"], **{k: v for k, v in nominal.items() if k in ("method", "input_delay_samples")},
+                             **({"effects": eff} if eff else {})}}
+    try:
+        drawn = draw_variants(base, spec["from_twin"], spec["seed"], held=held)
+    except ValueError as exc:
+        raise SweepError(join_key(path, "variants"), f"{file}: {exc}") from None
+    out = [nominal]
+    for i, v in enumerate(drawn):
+        try:
+            out.append(PLANT(v, path, Ctx(base_dir=os.path.dirname(file))))
+        except SpecError as exc:
+            raise SweepError(join_key(join_key(path, "variants"), "from_twin"), f"variant {i + 1} drawn from {file}: {exc}") from None
+    return out
+
+
 _PLANT = PlantSpec()  # (the defaults)
+VARIANTS = Section({
+    "from_twin": Number(integer=True, ge=1, le=MAX_TWIN_VARIANTS, sweepable=False),
+    "seed": Number(PlantVariants.seed, integer=True, ge=0, le=2**63 - 1, sweepable=False),
+}, nullable=True, sweepable=False)
 PLANT = Section({
     "preset": Str(_PLANT.preset, choices=("thesis",), nullable=True, sweepable=False),
     "m_s": Number(None, gt=0, nullable=True, unit="kg"),
@@ -241,5 +310,6 @@ PLANT = Section({
     "input_delay_samples": Number(_PLANT.input_delay_samples, integer=True, ge=0, le=MAX_TAPS, unit="samples"),
     "effects": Custom(_effects, None),  # rig effects (docs/rig_effects.md); absent = the linear plant
     "twin": Custom(_twin_path, None, sweepable=False),  # a qcar fit-rig twin file: the whole plant from it
+    "variants": VARIANTS,  # plants drawn from the twin's uncertainty (aggregate: robust)
 }, check=_plant_check)
 

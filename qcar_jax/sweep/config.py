@@ -42,7 +42,7 @@ from qcar_jax.spec.limits import (  # (docs/sweeps.md "Limits"; re-exported)
     MAX_RUN_SAMPLES,
     MAX_TAPS,
 )
-from qcar_jax.spec.plant import PLANT  # (the plant section; its home is spec/plant.py)
+from qcar_jax.spec.plant import PLANT, twin_variants  # (the plant section; its home is spec/plant.py)
 from qcar_jax.spec.schema import (
     Bool,
     Ctx,
@@ -766,6 +766,8 @@ def parse_sweep(raw, *, base_dir: str = ".", source: str | None = None, sha256: 
         axes.append(Axis(path, tuple(values), dict(spec)))
 
     metric = MetricSpec.from_mapping(cfg["metric"])
+    if cfg["plant"].get("variants") is not None:
+        axes.append(_variants_axis(cfg, axes, metric, max_configs))
     _check_metric_over(metric, cfg, axes)
     n_grid = math.prod(len(a.values) for a in axes)
     # baseline
@@ -850,6 +852,28 @@ def _check_metric_over(m: MetricSpec, cfg: dict, axes: list) -> None:
     eff = [cfg["plant"].get("effects")] + [a for a in axes if a.path.startswith("plant.effects")]
     if cfg["stage"] == "twr" and any(e is not None for e in eff):
         raise SweepError("plant.effects", "stage twr runs on the linear plant only (twr.twr_sweep takes a StateSpace); remove plant.effects")
+
+
+def _variants_axis(cfg: dict, axes: list, metric: MetricSpec, max_configs: int) -> Axis:
+    """``plant.variants: {from_twin: N}``: the axis ``plant`` over the twin and N plants drawn
+    from its uncertainty (:func:`qcar_jax.spec.plant.twin_variants`), for ``aggregate: robust``
+    with ``plant`` in ``metric.over`` (the worst case over the variants)."""
+    for a in axes:
+        if a.path == "plant" or a.path.startswith("plant."):
+            raise SweepError(join_key("parameters", a.path), "cannot be swept with plant.variants (the variants are the sweep's "
+                             "plant axis); remove the axis or plant.variants")
+    if metric.aggregate != "robust":
+        raise SweepError("plant.variants", f"needs metric: {{aggregate: robust, over: [seed, plant]}} (the worst case over the "
+                         f"variants), got aggregate {metric.aggregate!r}")
+    if "plant" not in (metric.over or ()):
+        raise SweepError("metric.over", f"plant.variants needs plant in over (the worst case over the variants), got {short_repr(metric.over)}")
+    n = cfg["plant"]["variants"]["from_twin"] + 1
+    n_grid = math.prod(len(a.values) for a in axes)
+    if n_grid * n > max_configs:
+        raise SweepError("plant.variants.from_twin", f"the grid has {n_grid * n} configurations ({n} plants x {n_grid}), "
+                         f"more than --max-configs {max_configs}")
+    values = twin_variants(cfg["plant"], "plant")
+    return Axis("plant", tuple(values), {"variants": dict(cfg["plant"]["variants"])})
 
 
 def _validator_at(path: str) -> V | None:
