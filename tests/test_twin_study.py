@@ -1,0 +1,38 @@
+"""The twin study's bookkeeping (issue 20; the study itself: python -m qcar_jax.studies.twin_study,
+minutes per rig): the fit errors against the truth, and bad input as one-line exit-2 errors."""
+
+import pytest
+
+from qcar_jax.common.effects_numpy import resolve_effects
+from qcar_jax.common.plant_numpy import thesis_params
+from qcar_jax.studies import twin_study
+
+
+def test_fit_errors_against_the_truth():
+    p = thesis_params()
+    truth = {"actuator_hz": 120.0, "friction_n": 20.0, "delay_samples": 2, "noise_rms_g": 0.005, "sensor_noise": True}
+    eff = resolve_effects({"preset": "rig_like", **truth})
+    doc = {"uncertainty": {
+        "k_s/m_s": {"value": 1.05 * p["k_s"] / p["m_s"], "rel_std": 0.01},  # 5 % off
+        "actuator_hz": {"value": 138.0, "rel_std": 0.01},  # 15 % off
+        "friction_n": {"value": 19.0, "rel_std": 0.01},  # 5 % off
+        "k_u": {"value": float(p["k_u"]), "rel_std": 0.01},
+        "delay_samples": {"value": 2, "rel_std": None},
+        "noise_rms_g": {"value": [0.0051, 0.0056], "rel_std": None},  # 2 % and 12 % off
+    }, "fixed": {"spring_cubic": "not identifiable"}, "plant": {"effects": {**eff, "spring_cubic": 400.0}}}
+    e = twin_study.fit_errors(truth, doc)
+    assert e["k_s/m_s"]["rel_error"] == pytest.approx(0.05) and e["k_s/m_s"]["within_10pct"]
+    assert e["actuator_hz"]["rel_error"] == pytest.approx(0.15) and not e["actuator_hz"]["within_10pct"]
+    assert e["friction_n"]["rel_error"] == pytest.approx(0.05)
+    assert e["k_u"]["rel_error"] == pytest.approx(0.0, abs=1e-12)
+    assert e["delay_samples"]["rel_error"] == 0 and e["noise_rms_g"]["rel_error"] == pytest.approx(0.12)
+    assert e["spring_cubic"] == {"true": eff["spring_cubic"], "twin": 400.0, "status": "fixed", "reason": "not identifiable"}
+
+
+@pytest.mark.parametrize("argv, flag", [(["--rigs", "0"], "--rigs"), (["--id-s", "nan"], "--id-s"),
+                                        (["--sweep", "no/such.yaml"], "--sweep")])
+def test_bad_input_exits_2(argv, flag, capsys, tmp_path):
+    assert twin_study.main([*argv, "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"twin_study: error: {flag}") and err.count("\n") == 1
+    assert not (tmp_path / "o").exists()
