@@ -181,7 +181,9 @@ def study_rig(k: int, seed: int, out: str, sweep_file: str, *, id_s: float, vali
     t0 = time.perf_counter()
     log = simulate_identification_log(plant_file, os.path.join(rig_dir, "id_log"), id_s=id_s, validation_s=validation_s, seed=seed)
     log_s = time.perf_counter() - t0
+    cpu0, load0 = time.process_time(), os.getloadavg()[0]
     res = fit_rig.fit_rig(fit_rig.load_logs([log]), seed=0)
+    fit_cpu, load1 = time.process_time() - cpu0, os.getloadavg()[0]
     twin_file = os.path.join(rig_dir, "twin.yaml")
     fit_rig.write_twin(res, twin_file)
     with open(twin_file, encoding="utf-8") as f:
@@ -215,7 +217,8 @@ def study_rig(k: int, seed: int, out: str, sweep_file: str, *, id_s: float, vali
     return {
         "rig": k, "seed": seed, "truth": truth, "plant_file": plant_file, "twin_file": twin_file,
         "log": {"identification_s": id_s, "validation_s": validation_s, "seconds": round(log_s, 1)},
-        "fit": {"seconds": round(float(res.seconds), 1), "residual": res.residual, "delay_losses": res.delay_losses},
+        "fit": {"seconds": round(float(res.seconds), 1), "cpu_seconds": round(fit_cpu, 1), "load_average_1min": [load0, load1],
+                "residual": res.residual, "delay_losses": res.delay_losses},
         "fit_errors": errors, "identifiable_within_10pct": not bad, "outside_10pct": bad,
         "tuned": tuned, "on_true_rig": on_rig,
         "ratio_twin_over_true": ratio, "ratio_ideal_over_true": ideal_ratio,
@@ -263,6 +266,7 @@ def summarize(rigs: list) -> dict:
         "ideal_tuned_diverged": sum(r["on_true_rig"]["ideal"]["diverged"] for r in rigs),
         "worst_ratio_twin_over_true": max((x for x in ratios if x is not None), default=None),
         "fit_seconds_max": max(r["fit"]["seconds"] for r in rigs),
+        "fit_cpu_seconds_max": max((r["fit"].get("cpu_seconds") for r in rigs if r["fit"].get("cpu_seconds") is not None), default=None),
     }
 
 
@@ -280,13 +284,13 @@ def study_markdown(results: dict) -> str:
              f"- twin-tuned ≤ {results['target_ratio']}× true-tuned on the true rig, not diverged: {s['twin_meets_target']} / {s['rigs']} "
              f"(worst ratio {_f(s['worst_ratio_twin_over_true'])})",
              f"- twin-tuned diverged: {s['twin_tuned_diverged']}; ideal-tuned diverged: {s['ideal_tuned_diverged']}",
-             f"- fit wall time: at most {s['fit_seconds_max']:.0f} s", ""]
+             f"- fit wall time: at most {s['fit_seconds_max']:.0f} s (CPU time of the process: at most {_f(s.get('fit_cpu_seconds_max'), '.0f')} s)", ""]
     for r in results["rigs"]:
         tr = r["truth"]
         lines += [f"## Rig {r['rig']} (seed {r['seed']})", "",
                   "Drawn: " + ", ".join(f"{n} {tr[n]:.4g}" for n in ("actuator_hz", "actuator_zeta", "delay_samples", "friction_n",
                                                                       "damper_asymmetry", "spring_cubic", "noise_rms_g")) + ".",
-                  f"Fit {r['fit']['seconds']:.0f} s; residual {r['fit']['residual']['sprung']['pct']:.2f} % / "
+                  f"Fit {r['fit']['seconds']:.0f} s wall ({_f(r['fit'].get('cpu_seconds'), '.0f')} s CPU); residual {r['fit']['residual']['sprung']['pct']:.2f} % / "
                   f"{r['fit']['residual']['unsprung']['pct']:.2f} % (sprung / unsprung).", "",
                   "| parameter | true | twin | error | status |", "|---|---|---|---|---|"]
         for n, e in r["fit_errors"].items():
