@@ -36,3 +36,13 @@ def test_bad_input_exits_2(argv, flag, capsys, tmp_path):
     err = capsys.readouterr().err
     assert err.startswith(f"twin_study: error: {flag}") and err.count("\n") == 1
     assert not (tmp_path / "o").exists()
+
+
+def test_grid_agreement():
+    m = "rms_error_pct_max"
+    row = lambda mu, v, d: {"settings": {"control.mu_normalized": mu}, m: v, "diverged": d}  # noqa: E731
+    tuned = {"twin": {"metric": m, "grid": [row(0.01, 10.5, False), row(0.1, 20.0, False), row(0.3, None, True), row(1.0, 50.0, False)]},
+             "true": {"metric": m, "grid": [row(0.01, 10.0, False), row(0.1, 21.0, False), row(0.3, None, True), row(1.0, None, True)]}}
+    g = twin_study.grid_agreement(tuned)
+    assert g["compared"] == 2 and g["max_rel_diff"] == pytest.approx(0.05)
+    assert g["diverged_on_both"] == 1 and g["divergence_disagrees"] == [{"control.mu_normalized": 1.0}]

@@ -14,7 +14,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-__all__ = ["FITTED_EFFECTS", "LINEAR_RATIOS", "drawn_parameters", "draw_variants", "linear_params", "parameter_bounds"]
+__all__ = ["FITTED_EFFECTS", "LINEAR_RATIOS", "draw_variants", "drawn_parameters", "linear_params", "parameter_bounds"]
 
 LINEAR_RATIOS = ("k_s/m_s", "c_s/m_s", "m_u/m_s", "k_u/m_s")  # what the data determine [1/s², 1/s, -, 1/s²]
 #: the effect parameters ``qcar fit-rig`` may fit (log-parameters, with a std when fitted)

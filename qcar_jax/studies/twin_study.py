@@ -156,6 +156,23 @@ def run_on_rig(best_yaml: str, plant_file: str, desired: np.ndarray, seed: int, 
             "faults": faults, "error": error, "seconds": round(time.perf_counter() - t0, 1)}
 
 
+def grid_agreement(tuned: dict) -> dict:
+    """How well the twin predicts the true plant over the whole grid: per configuration, the
+    twin sweep's metric against the true-plant sweep's — the largest relative difference where
+    neither diverged, and the configurations whose divergence the two disagree on."""
+    twin, true = tuned["twin"]["grid"], tuned["true"]["grid"]
+    metric = tuned["twin"]["metric"]
+    diffs, disagree = [], []
+    for a, b in zip(twin, true):
+        if a["diverged"] != b["diverged"]:
+            disagree.append(a["settings"])
+        elif not a["diverged"] and a[metric] is not None and b[metric] is not None:
+            diffs.append(abs(a[metric] / b[metric] - 1.0))
+    return {"configurations": len(twin), "compared": len(diffs), "max_rel_diff": max(diffs, default=None),
+            "diverged_on_both": sum(a["diverged"] and b["diverged"] for a, b in zip(twin, true)),
+            "divergence_disagrees": disagree}
+
+
 def _num(x):
     try:
         x = float(x)
@@ -224,6 +241,7 @@ def study_rig(k: int, seed: int, out: str, sweep_file: str, *, id_s: float, vali
         "ratio_twin_over_true": ratio, "ratio_ideal_over_true": ideal_ratio,
         "twin_meets_target": bool(ratio is not None and ratio <= TARGET_RATIO and not t["diverged"]),
         "same_pick_twin_true": tuned["twin"]["settings"] == tuned["true"]["settings"],
+        "grid_twin_vs_true": grid_agreement(tuned),
     }
 
 
@@ -258,6 +276,8 @@ def run_study(rigs: int, out: str, *, seed: int = 2000, sweep_file: str = DEFAUL
 
 def summarize(rigs: list) -> dict:
     ratios = [r["ratio_twin_over_true"] for r in rigs]
+    for r in rigs:  # (a results.json of an earlier version: computed from its grids)
+        r.setdefault("grid_twin_vs_true", grid_agreement(r["tuned"]))
     return {
         "rigs": len(rigs),
         "identifiable_within_10pct": sum(r["identifiable_within_10pct"] for r in rigs),
@@ -265,6 +285,10 @@ def summarize(rigs: list) -> dict:
         "twin_tuned_diverged": sum(r["on_true_rig"]["twin"]["diverged"] for r in rigs),
         "ideal_tuned_diverged": sum(r["on_true_rig"]["ideal"]["diverged"] for r in rigs),
         "worst_ratio_twin_over_true": max((x for x in ratios if x is not None), default=None),
+        "same_pick_twin_true": sum(r["same_pick_twin_true"] for r in rigs),
+        "grid_max_rel_diff_twin_vs_true": max((r["grid_twin_vs_true"]["max_rel_diff"] for r in rigs
+                                               if r["grid_twin_vs_true"]["max_rel_diff"] is not None), default=None),
+        "grid_divergence_disagrees": sum(len(r["grid_twin_vs_true"]["divergence_disagrees"]) for r in rigs),
         "fit_seconds_max": max(r["fit"]["seconds"] for r in rigs),
         "fit_cpu_seconds_max": max((r["fit"].get("cpu_seconds") for r in rigs if r["fit"].get("cpu_seconds") is not None), default=None),
     }
@@ -284,6 +308,9 @@ def study_markdown(results: dict) -> str:
              f"- twin-tuned ≤ {results['target_ratio']}× true-tuned on the true rig, not diverged: {s['twin_meets_target']} / {s['rigs']} "
              f"(worst ratio {_f(s['worst_ratio_twin_over_true'])})",
              f"- twin-tuned diverged: {s['twin_tuned_diverged']}; ideal-tuned diverged: {s['ideal_tuned_diverged']}",
+             f"- the twin picked the true plant's own settings on {s['same_pick_twin_true']} / {s['rigs']} rigs; over the whole grid the "
+             f"twin's metric is within {_f(None if s['grid_max_rel_diff_twin_vs_true'] is None else 100 * s['grid_max_rel_diff_twin_vs_true'], '.2f')} % "
+             f"of the true plant's (where neither diverged); divergence predicted differently: {s['grid_divergence_disagrees']} configurations",
              f"- fit wall time: at most {s['fit_seconds_max']:.0f} s (CPU time of the process: at most {_f(s.get('fit_cpu_seconds_max'), '.0f')} s)", ""]
     for r in results["rigs"]:
         tr = r["truth"]
@@ -306,10 +333,34 @@ def study_markdown(results: dict) -> str:
             rms = o.get("rms_error_pct") or {}
             lines.append(f"| {which} | {t['settings']} | {_f(t['value_on_tuning_plant'])} | {_f(rms.get('sprung'))} / "
                          f"{_f(rms.get('unsprung'))} / {_f(o['rms_error_pct_max'])} | {'**yes**' if o['diverged'] else 'no'} |")
+        g = r["grid_twin_vs_true"]
+        lines += ["", f"Grid ({g['configurations']} configurations): twin vs true plant within "
+                  f"{_f(None if g['max_rel_diff'] is None else 100 * g['max_rel_diff'], '.2f')} % where neither diverged; diverged on both: "
+                  f"{g['diverged_on_both']}; divergence disagrees: {g['divergence_disagrees'] or 'none'}."]
         lines += ["", f"Twin-tuned / true-tuned on the true rig: {_f(r['ratio_twin_over_true'])} (target ≤ {results['target_ratio']}); "
                   f"ideal-tuned / true-tuned: {_f(r['ratio_ideal_over_true'])}"
                   f"{' (ideal-tuned diverged)' if r['on_true_rig']['ideal']['diverged'] else ''}.", ""]
     return "\n".join(lines)
+
+
+def rewrite_report(out: str) -> int:
+    """``--report``: the summary and ``study.md`` again from ``out/results.json`` (the rigs as run)."""
+    import json
+
+    from qcar_jax.common.io import write_json_atomic, write_text_atomic
+
+    path = os.path.join(out, "results.json")
+    try:
+        with open(path, encoding="utf-8") as f:
+            results = json.load(f)
+        results["summary"] = summarize(results["rigs"])
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        print(f"twin_study: error: --out {out}: no readable results.json ({type(exc).__name__}: {str(exc)[:200]})", file=sys.stderr)
+        return 2
+    write_json_atomic(path, results)
+    write_text_atomic(os.path.join(out, "study.md"), study_markdown(results))
+    print(f"rewrote {os.path.join(out, 'study.md')}: {results['summary']}")
+    return 0
 
 
 def main(argv=None) -> int:
@@ -320,8 +371,11 @@ def main(argv=None) -> int:
     p.add_argument("--sweep", default=DEFAULT_SWEEP, help="the settings grid (a control-stage sweep file; its plant: is replaced)")
     p.add_argument("--id-s", type=float, default=60.0, help="identification log length [s] (default 60)")
     p.add_argument("--validation-s", type=float, default=10.0, help="validation after it [s] (default 10)")
+    p.add_argument("--report", action="store_true", help="only rewrite study.md (and the summary) from --out's results.json")
     p.add_argument("--quiet", action="store_true")
     args = p.parse_args(argv)
+    if args.report:
+        return rewrite_report(args.out)
     for flag, v, lo in (("--rigs", args.rigs, 1), ("--seed", args.seed, 0)):
         if v < lo:
             print(f"twin_study: error: {flag}: must be an integer >= {lo}, got {v}", file=sys.stderr)
