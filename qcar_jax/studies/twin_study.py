@@ -245,10 +245,33 @@ def study_rig(k: int, seed: int, out: str, sweep_file: str, *, id_s: float, vali
     }
 
 
+def _earlier_rigs(out: str, seed: int, sweep_file: str, id_s: float, validation_s: float) -> list:
+    """``--resume``: the rigs of ``out/results.json`` made with the same seeds, grid and log lengths."""
+    import json
+
+    path = os.path.join(out, "results.json")
+    if not os.path.exists(path):
+        return []
+    with open(path, encoding="utf-8") as f:
+        old = json.load(f)
+    with open(sweep_file, encoding="utf-8") as f:
+        grid = f.read()
+    with open(old["sweep"], encoding="utf-8") if os.path.exists(old["sweep"]) else open(os.devnull) as f:
+        same_grid = f.read() == grid
+    keep = []
+    for k, r in enumerate(old.get("rigs", [])):
+        if not same_grid or r["seed"] != seed + k or r["log"]["identification_s"] != id_s or r["log"]["validation_s"] != validation_s:
+            break
+        keep.append(r)
+    return keep
+
+
 def run_study(rigs: int, out: str, *, seed: int = 2000, sweep_file: str = DEFAULT_SWEEP, id_s: float = 60.0,
-              validation_s: float = 10.0, progress=None) -> dict:
+              validation_s: float = 10.0, resume: bool = False, progress=None) -> dict:
     """The whole study: ``rigs`` random rigs (seeds ``seed``, ``seed + 1``, ...); ``results.json``
-    and ``study.md`` in ``out`` (rewritten after each rig). Needs JAX's x64 mode (the fit)."""
+    and ``study.md`` in ``out`` (rewritten after each rig). ``resume``: the rigs an earlier
+    ``results.json`` there holds for the same seeds, grid and log lengths are kept, not rerun.
+    Needs JAX's x64 mode (the fit)."""
     import jax
 
     from qcar_jax.common.io import write_json_atomic, write_text_atomic
@@ -257,15 +280,23 @@ def run_study(rigs: int, out: str, *, seed: int = 2000, sweep_file: str = DEFAUL
         raise ValueError("run_study needs float64 for the fit: call jax.config.update('jax_enable_x64', True) first")
     say = progress or (lambda msg: None)
     os.makedirs(out, exist_ok=True)
+    earlier = _earlier_rigs(out, seed, sweep_file, id_s, validation_s)[:rigs] if resume else []
     for name in ("results.json", "study.md"):  # no stale result of an earlier run beside this one
         if os.path.exists(os.path.join(out, name)):
             os.unlink(os.path.join(out, name))
     t0 = time.perf_counter()
-    results = {"schema": "qcar-twin-study/1", "command": f"python -m qcar_jax.studies.twin_study --rigs {rigs} --seed {seed} --out {out}",
+    results = {"schema": "qcar-twin-study/1", "command": f"python -m qcar_jax.studies.twin_study --rigs {rigs} --seed {seed} --out {out}"
+               + (f" --resume (rigs 0..{len(earlier) - 1} kept from the earlier run)" if earlier else ""),
                "sweep": os.path.abspath(sweep_file), "rigs_requested": rigs, "target_ratio": TARGET_RATIO, "within": WITHIN,
                "runaway_pct": RUNAWAY_PCT, "rigs": [], "complete": False}
     for k in range(rigs):
-        results["rigs"].append(study_rig(k, seed + k, out, sweep_file, id_s=id_s, validation_s=validation_s, say=say))
+        if k < len(earlier):
+            say(f"rig {k} (seed {seed + k}): kept from the earlier results.json (--resume)")
+            results["rigs"].append(earlier[k])
+            if k < rigs - 1:
+                continue
+        else:
+            results["rigs"].append(study_rig(k, seed + k, out, sweep_file, id_s=id_s, validation_s=validation_s, say=say))
         results["seconds"] = round(time.perf_counter() - t0, 1)
         results["complete"] = k == rigs - 1
         results["summary"] = summarize(results["rigs"])
@@ -371,6 +402,7 @@ def main(argv=None) -> int:
     p.add_argument("--sweep", default=DEFAULT_SWEEP, help="the settings grid (a control-stage sweep file; its plant: is replaced)")
     p.add_argument("--id-s", type=float, default=60.0, help="identification log length [s] (default 60)")
     p.add_argument("--validation-s", type=float, default=10.0, help="validation after it [s] (default 10)")
+    p.add_argument("--resume", action="store_true", help="keep the rigs of --out's results.json made with the same seeds, grid and log lengths")
     p.add_argument("--report", action="store_true", help="only rewrite study.md (and the summary) from --out's results.json")
     p.add_argument("--quiet", action="store_true")
     args = p.parse_args(argv)
@@ -392,7 +424,8 @@ def main(argv=None) -> int:
     jax.config.update("jax_enable_x64", True)
     say = (lambda msg: None) if args.quiet else (lambda msg: print(msg, flush=True))
     try:
-        res = run_study(args.rigs, args.out, seed=args.seed, sweep_file=args.sweep, id_s=args.id_s, validation_s=args.validation_s, progress=say)
+        res = run_study(args.rigs, args.out, seed=args.seed, sweep_file=args.sweep, id_s=args.id_s, validation_s=args.validation_s,
+                        resume=args.resume, progress=say)
     except KeyboardInterrupt:
         print("twin_study: interrupted (results.json holds the rigs finished)", file=sys.stderr)
         return 130
