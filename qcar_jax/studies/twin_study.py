@@ -329,6 +329,34 @@ def _f(x, fmt=".3g"):
     return "—" if x is None else format(x, fmt)
 
 
+def _pick(settings) -> str:
+    if not settings:
+        return "—"
+    return ", ".join(f"{k.split('.')[-1].replace('mu_normalized', 'μ_n').replace('n_taps', 'taps')} {v}" for k, v in settings.items())
+
+
+def summary_table(rigs: list) -> list[str]:
+    """One row per rig: what was drawn, the fit's largest error, the picks and their errors on the true rig."""
+    lines = ["| rig (seed) | drawn: actuator Hz / ζ / delay / friction N / asymmetry / noise G | largest error of an identifiable parameter "
+             "| fit wall | pick on twin / on true | twin- / true-tuned on the true rig [% max path] | ideal-tuned pick → on the true rig |",
+             "|---|---|---|---|---|---|---|"]
+    for r in rigs:
+        tr, o, t = r["truth"], r["on_true_rig"], r["tuned"]
+        fitted = {k: e for k, e in r["fit_errors"].items() if e["status"] == "fitted"}
+        worst = max(fitted, key=lambda k: fitted[k]["rel_error"])
+        same = "same" if r["same_pick_twin_true"] else "**differ**"
+        ratio = r["ratio_twin_over_true"]
+        ideal = o["ideal"]
+        ideal_s = (f"diverged ({', '.join(ideal.get('faults') or []) or ideal.get('stop_reason')}, {_f(ideal['rms_error_pct_max'])} %)"
+                   if ideal["diverged"] else f"{_f(ideal['rms_error_pct_max'])} % ({_f(r['ratio_ideal_over_true'])}×)")
+        lines.append(
+            f"| {r['rig']} ({r['seed']}) | {tr['actuator_hz']:.4g} / {tr['actuator_zeta']:.3g} / {tr['delay_samples']} / {tr['friction_n']:.3g} / "
+            f"{tr['damper_asymmetry']:.3g} / {tr['noise_rms_g']:.2g} | {worst} {100 * fitted[worst]['rel_error']:.2f} % | {r['fit']['seconds']:.0f} s | "
+            f"{_pick(t['twin']['settings'])} ({same}) | {_f(o['twin']['rms_error_pct_max'])} / {_f(o['true']['rms_error_pct_max'])} "
+            f"({_f(ratio, '.2f')}×){' **twin-tuned diverged**' if o['twin']['diverged'] else ''} | {_pick(t['ideal']['settings'])} → {ideal_s} |")
+    return lines
+
+
 def study_markdown(results: dict) -> str:
     """``study.md``: per rig the fit errors, the three picks and their errors on the true rig."""
     s = results["summary"]
@@ -343,6 +371,7 @@ def study_markdown(results: dict) -> str:
              f"twin's metric is within {_f(None if s['grid_max_rel_diff_twin_vs_true'] is None else 100 * s['grid_max_rel_diff_twin_vs_true'], '.2f')} % "
              f"of the true plant's (where neither diverged); divergence predicted differently: {s['grid_divergence_disagrees']} configurations",
              f"- fit wall time: at most {s['fit_seconds_max']:.0f} s (CPU time of the process: at most {_f(s.get('fit_cpu_seconds_max'), '.0f')} s)", ""]
+    lines += summary_table(results["rigs"]) + [""]
     for r in results["rigs"]:
         tr = r["truth"]
         lines += [f"## Rig {r['rig']} (seed {r['seed']})", "",
