@@ -27,9 +27,15 @@ spring_cubic, tire_preload_scale, highpass_hz, lowpass_hz``. The tanh smoothing 
 **Identifiability.** After the fit the Gauss-Newton covariance ``(JᵀJ)⁻¹`` of the
 noise-whitened residual (inflated by the residual's integrated autocorrelation time: the
 noise is coloured by the sensor low-pass) gives each free parameter a relative standard
-deviation. While the worst one exceeds ``max_rel_std`` it is fixed at its prior value (the
-structure's, i.e. the data sheet's or the rig-like default) and the fit is refined with the
-rest. A parameter whose effect the data do not excite (no lift-off in the log; a velocity far
+deviation ``std_noise``. A parameter held at its prior biases the free ones: with ``J_f``,
+``J_x`` the Jacobian columns of the free and the fixed effect parameters (the same forward-mode
+Jacobian), the free log-parameters move by ``b_x = −(J_fᵀWJ_f)⁻¹J_fᵀWJ_x`` per relative change of
+fixed parameter x (W the fit's channel weights); over x's plausible range (:func:`fixed_range`:
+the farther end of its documented range from the prior) that is ``std_fixed = √Σ_x (b_x·range_x)²``,
+and ``std = √(std_noise² + std_fixed²)``, with the fixed parameter that dominates it. While the
+worst total relative std exceeds ``max_rel_std`` that parameter is fixed at its prior value (the
+structure's, i.e. the data sheet's or the rig-like default; the reason says whether the noise or
+a fixed parameter made it uncertain) and the fit is refined with the rest. A parameter whose effect the data do not excite (no lift-off in the log; a velocity far
 below the valve limit) has a huge relative std and ends up fixed; so does one of two
 parameters the data cannot tell apart (an actuator low-pass in front of the car and a sensor
 low-pass behind it commute in the linear regime). Everything fixed is listed with the reason.
@@ -68,6 +74,7 @@ __all__ = [
     "RigFit",
     "draw_effects",
     "fit_rig",
+    "fixed_range",
     "load_logs",
     "twin_document",
     "write_twin",
@@ -106,6 +113,17 @@ EFFECT_RANGES = {
     "spring_cubic": (100.0, 1000.0),
     "noise_rms_g": (0.001, 0.01),
 }
+#: a fitted effect without a documented range: its plausible range, this factor either side of the prior
+PRIOR_FACTOR = 1.5
+
+
+def fixed_range(name: str, prior: float) -> float:
+    """How far a parameter held at ``prior`` may be from the truth, as a relative change of its
+    value: the farther end of its documented range (:data:`EFFECT_RANGES`; else the prior
+    ÷/× :data:`PRIOR_FACTOR`) from the prior, ``max(|lo/prior − 1|, |hi/prior − 1|)`` [-]
+    (spring_cubic at 400 with the range 100..1000: 1.5)."""
+    lo, hi = EFFECT_RANGES.get(name, (prior / PRIOR_FACTOR, prior * PRIOR_FACTOR))
+    return float(max(abs(lo / prior - 1.0), abs(hi / prior - 1.0)))
 
 
 
@@ -346,21 +364,70 @@ def _levenberg_marquardt(windows: _Windows, layout: Layout, theta, delay, idx, f
     return theta, np.asarray(hist)
 
 
-def _covariance(windows: _Windows, theta, delay, idx, free):
-    """Covariance of the free log-parameters (Gauss-Newton curvature of the noise-whitened
-    residual over windows ``idx``, inflated by the residual's integrated autocorrelation
-    time), and the residual ``(m, S, 2)`` [G]."""
+@dataclasses.dataclass(frozen=True)
+class Uncertainty:
+    """The free log-parameters' spread at the fit (index ``j`` over ``free``).
+
+    ``cov`` (nf, nf) the noise covariance; ``std_noise`` its diagonal's root; ``bias`` (nf, nx)
+    ``∂θ_free / ∂(Δx/x)``: the shift of the free log-parameters (the weighted least-squares
+    minimiser, linearised: ``−(J_fᵀWJ_f)⁻¹J_fᵀWJ_x``) per relative change of each fixed one
+    (``fixed`` their indices, ``ranges`` their :func:`fixed_range`); ``shift = |bias|·range``;
+    ``std_fixed = √Σ_x shift²``, ``std_total = √(std_noise² + std_fixed²)``."""
+
+    cov: np.ndarray
+    std_noise: np.ndarray
+    bias: np.ndarray
+    fixed: np.ndarray
+    ranges: np.ndarray
+    residual: np.ndarray
+    tau: float
+
+    @property
+    def shift(self) -> np.ndarray:
+        return np.abs(self.bias) * self.ranges[None, :]
+
+    @property
+    def std_fixed(self) -> np.ndarray:
+        return np.sqrt(np.sum(self.shift**2, axis=1))
+
+    @property
+    def std_total(self) -> np.ndarray:
+        return np.sqrt(self.std_noise**2 + self.std_fixed**2)
+
+    def dominant(self, j: int):
+        """``(index, shift)`` of the fixed parameter that moves free parameter ``j`` most, or None."""
+        if not self.fixed.size:
+            return None
+        k = int(np.argmax(self.shift[j]))
+        return int(self.fixed[k]), float(self.shift[j, k])
+
+
+def _uncertainty(windows: _Windows, layout: Layout, theta, delay, idx, free) -> Uncertainty:
+    """Noise covariance of the free log-parameters (Gauss-Newton curvature of the noise-whitened
+    residual over windows ``idx``, inflated by the residual's integrated autocorrelation time)
+    and their bias from the fixed effect parameters (the same Jacobian: its columns of the
+    fixed parameters, under the fit's own channel weights)."""
     r, J = windows.evaluate(np.repeat(np.asarray(theta)[None], len(idx), 0), np.full(len(idx), delay), idx)
     sigma = np.sqrt(np.mean(r**2, axis=(0, 1)))
     sigma = np.where(sigma > 0, sigma, 1.0)
     fi = np.flatnonzero(free)
+    xi = np.asarray([i for i in np.flatnonzero(~np.asarray(free)) if layout.names[i] not in LINEAR_RATIOS], int)
     Jw = (J[..., fi] / sigma[:, None]).reshape(-1, fi.size)
     tau = max(_autocorrelation_time(r[:, :, c]) for c in range(2))
     JtJ = Jw.T @ Jw
     # a direction the data do not see (a zero column: no lift-off in the log) gets a huge variance
     ridge = 1e-12 * max(float(np.max(np.diag(JtJ))), 1e-300)
     cov = np.linalg.inv(JtJ + ridge * np.eye(fi.size)) * tau
-    return cov, r, tau
+    # the bias: the fit minimises the residual weighted by windows.w per channel
+    rows = int(np.prod(J.shape[:-1]))
+    Jf = (J[..., fi] * windows.w[:, None]).reshape(rows, fi.size)
+    Jx = (J[..., xi] * windows.w[:, None]).reshape(rows, xi.size)
+    H = Jf.T @ Jf
+    H = H + 1e-12 * max(float(np.max(np.diag(H))), 1e-300) * np.eye(fi.size)
+    bias_log = -np.linalg.solve(H, Jf.T @ Jx) if xi.size else np.zeros((fi.size, 0))  # per unit log-change of x
+    ranges = np.asarray([fixed_range(layout.names[i], float(np.exp(theta[i]))) for i in xi], float)
+    # per relative change of x (∂/∂(Δx/x) = ∂/∂log x at the prior): linear in the fixed value
+    return Uncertainty(cov, np.sqrt(np.clip(np.diag(cov), 0, None)), bias_log, xi, ranges, r, tau)
 
 
 def _autocorrelation_time(r: np.ndarray, max_lag: int = 200) -> float:
@@ -444,7 +511,7 @@ def fit_rig(recs: Sequence[Recording], *, effects=None, fix=("total_mass", THESI
             max_delay: int = 4, starts: int = 2, adam_steps: int = 10, lr: float = 0.05, screen_iterations: int = 6,
             lm_iterations: int = 30,
             finalists: int = 2, segment_s: float = 4.0, warmup_s: float = 1.0, batch: int = 6,
-            max_rel_std: float = 0.03, seed: int = 0, progress=None) -> RigFit:
+            max_rel_std: float = 0.03, hold: Sequence[str] = (), seed: int = 0, progress=None) -> RigFit:
     """Fit the rig-like plant to recordings (see the module docstring).
 
     Args:
@@ -459,7 +526,10 @@ def fit_rig(recs: Sequence[Recording], *, effects=None, fix=("total_mass", THESI
         ``screen_iterations`` of Levenberg-Marquardt on ``batch`` windows spread over the data,
         the ``finalists`` best up to ``lm_iterations`` more, and the best of those is kept.
       segment_s, warmup_s: scored / unscored (from rest) length of the windows [s].
-      max_rel_std: a free parameter whose relative standard deviation exceeds this is fixed.
+      max_rel_std: a free parameter whose total relative standard deviation (the noise's and the
+        fixed parameters' over their plausible range, see the module docstring) exceeds this is fixed.
+      hold: effect parameters (of :data:`EFFECT_PARAMETERS`) held at the structure's value, not
+        fitted (known from a data sheet, say); they bias the fitted ones like any fixed one.
       progress: optional ``callable(str)`` told what the fit is doing.
     """
     import jax
@@ -473,6 +543,10 @@ def fit_rig(recs: Sequence[Recording], *, effects=None, fix=("total_mass", THESI
             raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
     fs = recs[0].fs
     structure = _structure(effects)
+    hold = tuple(hold)
+    for name in hold:
+        if name not in EFFECT_PARAMETERS:
+            raise ValueError(f"hold: {name!r} is not an effect parameter of the fit; allowed: {', '.join(EFFECT_PARAMETERS)}")
     if not jax.config.jax_enable_x64:
         raise ValueError("fit_rig needs float64: call jax.config.update('jax_enable_x64', True) before any array "
                          "(qcar fit-rig does)")
@@ -481,7 +555,7 @@ def fit_rig(recs: Sequence[Recording], *, effects=None, fix=("total_mass", THESI
     # the linear quarter car first (the start of the four ratios), behind the input lag that fits best
     longest = max(recs, key=lambda r: r.accel_g.shape[0])
     ratios0, lin_err = _linear_start(longest, fix)
-    layout = make_layout(structure, ratios0, fix, fs)
+    layout = make_layout(structure, ratios0, fix, fs, None if not hold else [n for n in EFFECT_PARAMETERS if n not in hold])
     say(f"linear start: FRF misfit {lin_err[0]:.2f} % / {lin_err[1]:.2f} % (sprung / unsprung)")
 
     u_all, y_all, warm = segments(recs, segment_s, warmup_s, max_delay)
@@ -501,7 +575,7 @@ def fit_rig(recs: Sequence[Recording], *, effects=None, fix=("total_mass", THESI
             th = th_prior.copy()
             if k:
                 for i, n in enumerate(layout.names):
-                    if n in EFFECT_RANGES:
+                    if n in EFFECT_RANGES and layout.free[i]:  # (a held parameter stays at its value)
                         lo, hi = EFFECT_RANGES[n]
                         th[i] = rng.uniform(np.log(lo), np.log(hi))
             lanes.append(th)
@@ -533,32 +607,48 @@ def fit_rig(recs: Sequence[Recording], *, effects=None, fix=("total_mass", THESI
         say(f"the best delay is the largest candidate ({max_delay} samples): the rig's may be longer (raise --max-delay)")
     history = [history]
 
-    # identifiability: fix the worst-determined free parameter while it is too uncertain
+    # identifiability: fix the worst-determined free parameter while its total relative std (the
+    # noise's and what the fixed parameters over their plausible range can shift it) is too large
     free = layout.free.copy()
     reasons = {}
     all_idx = np.arange(n_seg)
     while True:
-        cov, r0, tau = _covariance(windows, theta, delay, all_idx, free)
+        unc = _uncertainty(windows, layout, theta, delay, all_idx, free)
         fi = np.flatnonzero(free)
-        rel = np.sqrt(np.clip(np.diag(cov), 0, None))
-        cand = [(rel[j], i) for j, i in enumerate(fi) if layout.names[i] not in LINEAR_RATIOS]
-        worst = max(cand) if cand else (0.0, None)
+        tot, noise_rel = unc.std_total, unc.std_noise
+        cand = [(float(tot[j]), int(i)) for j, i in enumerate(fi) if layout.names[i] not in LINEAR_RATIOS]
+        worst = max(cand) if cand else (0.0, None)  # (ties: the later parameter; deterministic)
         if worst[1] is None or worst[0] <= max_rel_std:
             break
-        # the worst one; with it every one the data plainly do not see (rel. std > 1: e.g. no lift-off in the log)
-        out = [i for r, i in cand if r > 1.0] or [worst[1]]
+        # the worst one; with it every one the data plainly do not see (noise rel. std > 1: e.g. no lift-off in the log)
+        pos = {int(i): j for j, i in enumerate(fi)}
+        out = [i for r, i in cand if noise_rel[pos[i]] > 1.0] or [worst[1]]
         theta = theta.copy()
         for i in out:
-            rs = {i_: r for r, i_ in cand}[i]
+            j = pos[i]
+            name = layout.names[i]
             free[i] = False
-            reasons[layout.names[i]] = (f"not identifiable from these data (relative std {rs:.3g} > {max_rel_std:g}); "
-                                        f"fixed at the prior {layout.prior[i]:.6g} {UNITS[layout.names[i]]}")
-            say(f"fixed {layout.names[i]}: relative std {rs:.3g}")
+            at = f"fixed at the prior {layout.prior[i]:.6g} {UNITS[name]}"
+            if noise_rel[j] > max_rel_std:
+                reasons[name] = f"not identifiable from these data (relative std {noise_rel[j]:.3g} > {max_rel_std:g}); {at}"
+            else:
+                k, sh = unc.dominant(j)
+                reasons[name] = (f"shifted by up to {100 * sh:.3g} % by {layout.names[k]}, fixed at its prior "
+                                 f"{np.exp(theta[k]):.6g} {UNITS[layout.names[k]]} (total relative std {tot[j]:.3g} = noise "
+                                 f"{noise_rel[j]:.3g} and fixed parameters {unc.std_fixed[j]:.3g}, > {max_rel_std:g}); {at}")
+            say(f"fixed {name}: {reasons[name]}")
             theta[i] = th_prior[i]
         theta, h = _levenberg_marquardt(windows, layout, theta, delay, pick, free, screen_iterations)
         history.append(h)
+    cov, r0, tau = unc.cov, unc.residual, unc.tau
+    fi = np.flatnonzero(free)
     std_full = np.full(len(layout.names), np.nan)
-    std_full[np.flatnonzero(free)] = np.sqrt(np.clip(np.diag(cov), 0, None))
+    std_full[fi] = unc.std_total
+    noise_full = np.full(len(layout.names), np.nan)
+    noise_full[fi] = unc.std_noise
+    fixed_full = np.full(len(layout.names), np.nan)
+    fixed_full[fi] = unc.std_fixed
+    dominant_full = {int(i): unc.dominant(j) for j, i in enumerate(fi)}
     final = np.asarray([loss])
     vals = {n: float(np.exp(theta[i])) for i, n in enumerate(layout.names)}
     ratios = {k: vals[k] for k in LINEAR_RATIOS}
@@ -568,33 +658,52 @@ def fit_rig(recs: Sequence[Recording], *, effects=None, fix=("total_mass", THESI
     rms_y = np.sqrt(np.mean(y_all[:, warm:, :] ** 2, axis=(0, 1)))
     noise = rms_res / gain
 
+    fixed_names = [layout.names[i] for i in unc.fixed]
+
+    def spread(value, rel_total, rel_noise, rel_fixed, dom, sens):
+        return {"std": value * rel_total, "rel_std": rel_total, "std_noise": value * rel_noise, "std_fixed": value * rel_fixed,
+                "dominant_fixed": None if dom is None or not dom[1] > 0 else {"name": dom[0], "rel_shift": dom[1]},
+                # d log(value) / d(Δx/x) of each fixed effect parameter x: the linearised bias per relative error of x
+                "sensitivity_to_fixed": {x: float(b) for x, b in zip(fixed_names, sens)}}
+
     parameters = {}
+    pos_all = {int(i): j for j, i in enumerate(fi)}
     for i, n in enumerate(layout.names):
         fitted = bool(free[i])
-        rs = float(std_full[i]) if fitted else None
-        parameters[n] = {"value": vals[n], "std": None if rs is None else vals[n] * rs, "rel_std": rs,
-                         "unit": UNITS[n], "status": "fitted" if fitted else "fixed",
-                         "reason": "" if fitted else reasons.get(n, "fixed by --free")}
-    # the physical parameters: their spread from the ratios' (delta method, in log space)
+        d = dominant_full.get(i)
+        sp = (spread(vals[n], float(std_full[i]), float(noise_full[i]), float(fixed_full[i]),
+                     None if d is None else (layout.names[d[0]], d[1]), unc.bias[pos_all[i]]) if fitted
+              else {"std": None, "rel_std": None, "std_noise": None, "std_fixed": None, "dominant_fixed": None,
+                    "sensitivity_to_fixed": None})
+        parameters[n] = {"value": vals[n], **sp, "unit": UNITS[n], "status": "fitted" if fitted else "fixed",
+                         "reason": "" if fitted else reasons.get(n, f"held at the given value {vals[n]:.6g} {UNITS[n]} (hold)")}
+    # the physical parameters: their spread from the ratios' (delta method, in log space): the noise
+    # covariance, and each fixed parameter's shift of the ratios carried through the same Jacobian
     lin_idx = [layout.names.index(k) for k in LINEAR_RATIOS]
-    cov_lin = np.zeros((4, 4))
-    fi = np.flatnonzero(free)
-    pos = {i: j for j, i in enumerate(fi)}
-    for a, ia in enumerate(lin_idx):
-        for b, ib in enumerate(lin_idx):
-            cov_lin[a, b] = cov[pos[ia], pos[ib]]
+    pos = {int(i): j for j, i in enumerate(fi)}
+    lin_pos = [pos[i] for i in lin_idx]
+    cov_lin = cov[np.ix_(lin_pos, lin_pos)]
     Jp = _log_jacobian(ratios, fix)
     std_p = np.sqrt(np.clip(np.diag(Jp @ cov_lin @ Jp.T), 0, None))
+    sens_p = Jp @ unc.bias[lin_pos]  # (5, n_fixed)
+    shift_p = np.abs(sens_p) * unc.ranges[None, :]
+    fixed_p = np.sqrt(np.sum(shift_p**2, axis=1))
     for j, k in enumerate(("m_s", "m_u", "k_s", "k_u", "c_s")):
-        parameters[k] = {"value": params[k], "std": params[k] * float(std_p[j]), "rel_std": float(std_p[j]), "unit": UNITS[k],
+        dom = None
+        if unc.fixed.size:
+            m = int(np.argmax(shift_p[j]))
+            dom = (layout.names[unc.fixed[m]], float(shift_p[j, m]))
+        tot = float(math.hypot(std_p[j], fixed_p[j]))
+        parameters[k] = {"value": params[k], **spread(params[k], tot, float(std_p[j]), float(fixed_p[j]), dom, sens_p[j]), "unit": UNITS[k],
                          "status": "fitted", "reason": f"from the four ratios and {fix[0]} = {fix[1]:g} (fixed)"}
-    parameters["delay_samples"] = {"value": delay, "std": None, "rel_std": None, "unit": "samples", "status": "fitted",
+    none = {"std": None, "rel_std": None, "std_noise": None, "std_fixed": None, "dominant_fixed": None, "sensitivity_to_fixed": None}
+    parameters["delay_samples"] = {"value": delay, **none, "unit": "samples", "status": "fitted",
                                    "reason": "best of the candidate delays 0.." + str(max_delay)
                                    + (" (the largest candidate: raise --max-delay to be sure)" if delay == max_delay and max_delay else "")}
-    parameters["noise_rms_g"] = {"value": [float(x) for x in noise], "std": None, "rel_std": None, "unit": "G",
+    parameters["noise_rms_g"] = {"value": [float(x) for x in noise], **none, "unit": "G",
                                  "status": "fitted", "reason": "residual rms / sqrt(sum h^2) of the sensor filters"}
     for k in CONSTANTS:
-        parameters[k] = {"value": float(structure[k]), "std": None, "rel_std": None, "unit": "", "status": "fixed",
+        parameters[k] = {"value": float(structure[k]), **none, "unit": "", "status": "fixed",
                          "reason": "model constant (smoothing width / sensor range), never fitted"}
 
     eff = {k: structure[k] for k in list(FLAG_DEFAULTS) + list(OPTION_DEFAULTS)}
@@ -667,7 +776,8 @@ def twin_document(res: RigFit) -> dict:
     each parameter's uncertainty, what was fixed and why, the residual per channel, the fit."""
     plant = {"preset": None, **{k: float(v) for k, v in res.params.items()}, "method": "tustin", "input_delay_samples": 1,
              "effects": {"preset": "ideal", **{k: _plain(v) for k, v in res.effects.items()}}}
-    unc = {k: {kk: _plain(vv) for kk, vv in v.items() if kk in ("value", "std", "rel_std", "unit")}
+    unc = {k: {kk: _plain(vv) for kk, vv in v.items()
+               if kk in ("value", "std", "rel_std", "std_noise", "std_fixed", "dominant_fixed", "unit")}
            for k, v in res.parameters.items() if v["status"] == "fitted"}
     return {
         "schema": TWIN_SCHEMA,
@@ -726,16 +836,23 @@ def report_markdown(res: RigFit, twin_name: str, png_name: str) -> str:
         f"{res.info['segments']} windows of {res.info['segment_s']:g} s scored after {res.info['warmup_s']:g} s from rest). "
         f"Fit took {res.seconds:.1f} s. Twin: `{twin_name}` (use it as `plant: {{twin: {twin_name}}}`).", "",
         "## Parameters", "",
-        "| parameter | value | std | rel. std | unit | status |", "|---|---|---|---|---|---|",
+        "| parameter | value | std (total) | rel. std | of it: noise / fixed parameters | dominant fixed parameter | unit | status |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for k, v in res.parameters.items():
         val = v["value"]
         val_s = ", ".join(f"{x:.5g}" for x in val) if isinstance(val, list) else f"{val:.6g}"
         std = "" if v["std"] is None else f"{v['std']:.3g}"
         rel = "" if v["rel_std"] is None else f"{100 * v['rel_std']:.2f} %"
-        lines.append(f"| {k} | {val_s} | {std} | {rel} | {v['unit']} | {v['status']} |")
-    lines += ["", "Uncertainty: Gauss-Newton curvature of the noise-whitened output error, inflated by the residual's "
-              f"autocorrelation time ({res.info['autocorrelation_samples']:.2f} samples); a model error is not in it.", "",
+        parts = "" if v.get("std_noise") is None else f"{v['std_noise']:.3g} / {v['std_fixed']:.3g}"
+        dom = v.get("dominant_fixed")
+        dom_s = "" if not dom else f"{dom['name']} (up to {100 * dom['rel_shift']:.2g} %)"
+        lines.append(f"| {k} | {val_s} | {std} | {rel} | {parts} | {dom_s} | {v['unit']} | {v['status']} |")
+    lines += ["", "Uncertainty: std_noise from the Gauss-Newton curvature of the noise-whitened output error, inflated by the "
+              f"residual's autocorrelation time ({res.info['autocorrelation_samples']:.2f} samples); std_fixed = √Σ_x (b_x·range_x)², "
+              "b_x = −(J_fᵀWJ_f)⁻¹J_fᵀWJ_x the linearised shift of the fitted parameters per relative change of the fixed effect "
+              "parameter x, range_x the farther end of x's documented range from its prior (EFFECT_RANGES; else ÷/× "
+              f"{PRIOR_FACTOR:g}); std = √(std_noise² + std_fixed²). A model error is not in it.", "",
               "## Fixed, and why", ""]
     lines += [f"- **{k}**: {v['reason']}" for k, v in res.parameters.items() if v["status"] == "fixed"]
     lines += ["", "## Transport delay", "", "| delay [samples] | loss |", "|---|---|"]
