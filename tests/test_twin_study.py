@@ -46,3 +46,41 @@ def test_grid_agreement():
     g = twin_study.grid_agreement(tuned)
     assert g["compared"] == 2 and g["max_rel_diff"] == pytest.approx(0.05)
     assert g["diverged_on_both"] == 1 and g["divergence_disagrees"] == [{"control.mu_normalized": 1.0}]
+
+
+def test_a_failed_run_leaves_the_earlier_results(tmp_path, monkeypatch):
+    """--resume / a new run never deletes results.json before the new one is complete (issue 20)."""
+    import json
+
+    out = tmp_path / "o"
+    out.mkdir()
+    old = {"schema": "qcar-twin-study/1", "sweep": twin_study.DEFAULT_SWEEP, "rigs": [], "complete": True}
+    (out / "results.json").write_text(json.dumps(old))
+    (out / "study.md").write_text("# the earlier study\n")
+
+    def fail(*a, **k):
+        raise RuntimeError("the rig runner stopped")
+
+    monkeypatch.setattr(twin_study, "study_rig", fail)
+    for resume in (False, True):
+        with pytest.raises(RuntimeError, match="stopped"):
+            twin_study.run_study(2, str(out), resume=resume)
+        assert json.loads((out / "results.json").read_text()) == old
+        assert (out / "study.md").read_text() == "# the earlier study\n"
+        assert sorted(p.name for p in out.iterdir()) == ["results.json", "study.md"]  # no temporary file left
+
+
+def test_refit_without_an_earlier_run_is_a_one_line_error(tmp_path, capsys):
+    assert twin_study.main(["--rigs", "2", "--refit", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("twin_study: error: --refit: ") and "holds 0 rigs" in err and err.count("\n") == 1
+    assert not (tmp_path / "o").exists()
+
+
+def test_relative_paths_for_the_committed_copy(tmp_path):
+    root = str(tmp_path)
+    doc = {"command": f"python -m x --out {root}/runs/t", "rigs": [{"twin_file": f"{root}/runs/t/rig_0/twin.yaml", "n": 3}],
+           "sweep": f"{root}/sweeps/t.yaml", "other": "/elsewhere/x.yaml"}
+    rel = twin_study.relative_paths(doc, root)
+    assert rel == {"command": "python -m x --out runs/t", "rigs": [{"twin_file": "runs/t/rig_0/twin.yaml", "n": 3}],
+                   "sweep": "sweeps/t.yaml", "other": "/elsewhere/x.yaml"}

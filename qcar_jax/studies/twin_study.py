@@ -15,8 +15,10 @@ tools:
    own identification, then control of the same desired response): RMS error per path, and
    whether it diverged (a fault stop, or a non-finite / runaway error).
 
-Writes ``results.json`` (rewritten after every rig, ``complete: false`` until the last) and
-``study.md`` into ``--out``. ``python -m qcar_jax.studies.twin_study --rigs 3 --out runs/twin_study``.
+Writes ``results.json`` and ``study.md`` into ``--out`` when the study is complete (progress in
+``results.partial.json``, ``complete: false``, after every rig; an earlier results.json stays
+until the new one replaces it). ``--refit`` fits an earlier run's identification logs again;
+``--copy-to docs/twin_study`` writes a copy with relative paths. ``python -m qcar_jax.studies.twin_study --rigs 3 --out runs/twin_study``.
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ WITHIN = 0.10  # identifiable parameters within 10 % (issue 20)
 #: an error this large on the rig is a runaway even when no fault stopped the run [% of the desired rms]
 RUNAWAY_PCT = 100.0
 PLANTS = ("twin", "true", "ideal")
+RESULTS_NAME, PARTIAL_NAME = "results.json", "results.partial.json"
 
 
 def true_plant(truth: dict) -> dict:
@@ -181,8 +184,25 @@ def _num(x):
     return x if math.isfinite(x) else None
 
 
-def study_rig(k: int, seed: int, out: str, sweep_file: str, *, id_s: float, validation_s: float, say) -> dict:
-    """One random rig of the study (see the module docstring)."""
+def _twin_plant(twin_file: str):
+    """The ``plant:`` mapping of a twin file, or None when there is none (yet)."""
+    import yaml
+
+    if not os.path.isfile(twin_file):
+        return None
+    with open(twin_file, encoding="utf-8") as f:
+        doc = yaml.safe_load(f)
+    return doc.get("plant") if isinstance(doc, dict) else None
+
+
+def study_rig(k: int, seed: int, out: str, sweep_file: str, *, id_s: float, validation_s: float, say, earlier: dict | None = None) -> dict:
+    """One random rig of the study (see the module docstring).
+
+    ``earlier`` (``--refit``): this rig's record of an earlier results.json (same seed, grid and
+    log lengths). Its identification log in ``rig_k/id_log`` is fitted again (not re-simulated);
+    the sweeps on the true and the ideal plant and their runs on the true rig are kept; the
+    sweep on the twin and its run are kept too when the new twin's plant equals the earlier
+    twin's, and done again when it differs."""
     import yaml
 
     from qcar_jax.common.io import write_text_atomic
@@ -193,18 +213,30 @@ def study_rig(k: int, seed: int, out: str, sweep_file: str, *, id_s: float, vali
     os.makedirs(rig_dir, exist_ok=True)
     truth = fit_rig.draw_effects(np.random.default_rng(seed))
     plant_file = os.path.join(rig_dir, "rig_plant.yaml")
-    write_text_atomic(plant_file, yaml.safe_dump({"plant": true_plant(truth)}, sort_keys=False))
+    twin_file = os.path.join(rig_dir, "twin.yaml")
     say(f"rig {k} (seed {seed}): {', '.join(f'{n} {truth[n]:.4g}' for n in fit_rig.EFFECT_RANGES)}")
-    t0 = time.perf_counter()
-    log = simulate_identification_log(plant_file, os.path.join(rig_dir, "id_log"), id_s=id_s, validation_s=validation_s, seed=seed)
-    log_s = time.perf_counter() - t0
+    if earlier is None:
+        write_text_atomic(plant_file, yaml.safe_dump({"plant": true_plant(truth)}, sort_keys=False))
+        t0 = time.perf_counter()
+        log = simulate_identification_log(plant_file, os.path.join(rig_dir, "id_log"), id_s=id_s, validation_s=validation_s, seed=seed)
+        log_info = {"identification_s": id_s, "validation_s": validation_s, "seconds": round(time.perf_counter() - t0, 1)}
+        old_twin = None
+    else:
+        log = os.path.join(rig_dir, "id_log")
+        if not os.path.isfile(os.path.join(log, "rig.log")) or not os.path.isfile(plant_file):
+            raise FileNotFoundError(f"--refit: {rig_dir} holds no id_log/rig.log and rig_plant.yaml of the earlier run")
+        with open(plant_file, encoding="utf-8") as f:
+            if yaml.safe_load(f) != {"plant": true_plant(truth)}:
+                raise ValueError(f"--refit: {plant_file} is not the plant seed {seed} draws")
+        log_info = dict(earlier["log"], reused=True)
+        old_twin = _twin_plant(twin_file)
     cpu0, load0 = time.process_time(), os.getloadavg()[0]
     res = fit_rig.fit_rig(fit_rig.load_logs([log]), seed=0)
     fit_cpu, load1 = time.process_time() - cpu0, os.getloadavg()[0]
-    twin_file = os.path.join(rig_dir, "twin.yaml")
     fit_rig.write_twin(res, twin_file)
     with open(twin_file, encoding="utf-8") as f:
         doc = yaml.safe_load(f)
+    twin_changed = old_twin != doc["plant"]
     errors = fit_errors(truth, doc)
     bad = [n for n, e in errors.items() if e["status"] == "fitted" and not e["within_10pct"]]
     say(f"  fit {res.seconds:.0f} s; fitted {sum(e['status'] == 'fitted' for e in errors.values())}, outside 10 %: {bad or 'none'}")
@@ -216,10 +248,19 @@ def study_rig(k: int, seed: int, out: str, sweep_file: str, *, id_s: float, vali
     desired = simulated_desired(int(round(dur * fs)), fs, np.random.default_rng(seed + 7), filters=des["filters"], rms=des["rms"],
                                 params=thesis_params(), method=des.get("plant_method", "zoh"))
     tuned, on_rig = {}, {}
+    # --refit: what does not depend on the twin is kept; the twin's sweep too while the twin is the same
+    kept = [] if earlier is None else [w for w in PLANTS if w != "twin" or not twin_changed]
+    for which in kept:
+        tuned[which], on_rig[which] = earlier["tuned"][which], earlier["on_true_rig"][which]
+        say(f"  tuned on {which}: kept from the earlier run ({tuned[which]['settings']})")
     for which in PLANTS:
+        if which in kept:
+            continue
         tuned[which] = tune(sweep_file, plants[which], os.path.join(rig_dir, f"tune_{which}"), rig_dir)
         say(f"  tuned on {which} ({tuned[which]['seconds']:.0f} s): {tuned[which]['settings']} -> {tuned[which]['value_on_tuning_plant']}")
     for which in PLANTS:
+        if which in kept:
+            continue
         if tuned[which]["best_yaml"] is None:
             on_rig[which] = {"rms_error_pct": None, "rms_error_pct_max": None, "diverged": True, "stop_reason": None,
                              "error": "every configuration diverged on the tuning plant: no best.yaml"}
@@ -233,7 +274,7 @@ def study_rig(k: int, seed: int, out: str, sweep_file: str, *, id_s: float, vali
     ideal_ratio = (ideal["rms_error_pct_max"] / tr["rms_error_pct_max"]) if not ideal["diverged"] and not tr["diverged"] else None
     return {
         "rig": k, "seed": seed, "truth": truth, "plant_file": plant_file, "twin_file": twin_file,
-        "log": {"identification_s": id_s, "validation_s": validation_s, "seconds": round(log_s, 1)},
+        "log": log_info,
         "fit": {"seconds": round(float(res.seconds), 1), "cpu_seconds": round(fit_cpu, 1), "load_average_1min": [load0, load1],
                 "residual": res.residual, "delay_losses": res.delay_losses},
         "fit_errors": errors, "identifiable_within_10pct": not bad, "outside_10pct": bad,
@@ -242,22 +283,37 @@ def study_rig(k: int, seed: int, out: str, sweep_file: str, *, id_s: float, vali
         "twin_meets_target": bool(ratio is not None and ratio <= TARGET_RATIO and not t["diverged"]),
         "same_pick_twin_true": tuned["twin"]["settings"] == tuned["true"]["settings"],
         "grid_twin_vs_true": grid_agreement(tuned),
+        **({} if earlier is None else {"refit": {"twin_changed": bool(twin_changed), "kept": kept}}),
     }
 
 
 def _earlier_rigs(out: str, seed: int, sweep_file: str, id_s: float, validation_s: float) -> list:
-    """``--resume``: the rigs of ``out/results.json`` made with the same seeds, grid and log lengths."""
+    """``--resume`` / ``--refit``: the rigs of ``out/results.json`` (or of the newer
+    ``results.partial.json`` an unfinished run left) made with the same seeds, grid and log
+    lengths. The grid is the same when the recorded sweep file reads the same, or, that file
+    gone, when its recorded SHA-256 or (older results) every rig's grid of configurations is
+    the sweep file's."""
+    import hashlib
     import json
 
-    path = os.path.join(out, "results.json")
-    if not os.path.exists(path):
+    paths = [os.path.join(out, n) for n in (PARTIAL_NAME, RESULTS_NAME)]
+    path = next((p for p in paths if os.path.exists(p)), None)
+    if path is None:
         return []
     with open(path, encoding="utf-8") as f:
         old = json.load(f)
     with open(sweep_file, encoding="utf-8") as f:
         grid = f.read()
-    with open(old["sweep"], encoding="utf-8") if os.path.exists(old["sweep"]) else open(os.devnull) as f:
-        same_grid = f.read() == grid
+    digest = hashlib.sha256(grid.encode()).hexdigest()
+    old_sweep = _resolve(old["sweep"], out)
+    if os.path.exists(old_sweep):
+        with open(old_sweep, encoding="utf-8") as f:
+            same_grid = f.read() == grid
+    elif old.get("sweep_sha256"):
+        same_grid = old["sweep_sha256"] == digest
+    else:
+        rows = _grid_rows(sweep_file)
+        same_grid = all([g["settings"] for g in r["tuned"][w]["grid"]] == rows for r in old.get("rigs", []) for w in PLANTS)
     keep = []
     for k, r in enumerate(old.get("rigs", [])):
         if not same_grid or r["seed"] != seed + k or r["log"]["identification_s"] != id_s or r["log"]["validation_s"] != validation_s:
@@ -266,12 +322,53 @@ def _earlier_rigs(out: str, seed: int, sweep_file: str, id_s: float, validation_
     return keep
 
 
+def _grid_rows(sweep_file: str) -> list:
+    """The configurations of the sweep file's grid (its plant: replaced by the ideal one)."""
+    import yaml
+
+    from qcar_jax.sweep.config import parse_sweep
+
+    with open(sweep_file, encoding="utf-8") as f:
+        raw = yaml.safe_load(f)
+    raw["plant"] = {"preset": "thesis", "method": "tustin"}
+    sweep = parse_sweep(raw, base_dir=os.path.dirname(os.path.abspath(sweep_file)), source=sweep_file)
+    return [dict(sweep.rows[i]) for i in range(len(sweep))]
+
+
+def _resolve(path: str, out: str) -> str:
+    """A path of a results file: absolute, or relative to the working directory it was written from."""
+    return path if os.path.isabs(path) else os.path.abspath(path)
+
+
+def relative_paths(obj, root: str):
+    """``obj`` (a results mapping) with every machine path under ``root`` written relative to it
+    (also inside strings such as the command line) — what the copy in docs/ holds."""
+    root = os.path.abspath(root).rstrip(os.sep) + os.sep
+    if isinstance(obj, dict):
+        return {k: relative_paths(v, root) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [relative_paths(v, root) for v in obj]
+    if isinstance(obj, str):
+        return obj.replace(root, "")
+    return obj
+
+
 def run_study(rigs: int, out: str, *, seed: int = 2000, sweep_file: str = DEFAULT_SWEEP, id_s: float = 60.0,
-              validation_s: float = 10.0, resume: bool = False, progress=None) -> dict:
+              validation_s: float = 10.0, resume: bool = False, refit: bool = False, copy_to: str | None = None,
+              progress=None) -> dict:
     """The whole study: ``rigs`` random rigs (seeds ``seed``, ``seed + 1``, ...); ``results.json``
-    and ``study.md`` in ``out`` (rewritten after each rig). ``resume``: the rigs an earlier
-    ``results.json`` there holds for the same seeds, grid and log lengths are kept, not rerun.
-    Needs JAX's x64 mode (the fit)."""
+    and ``study.md`` in ``out``.
+
+    While it runs, ``results.partial.json`` (``complete: false``) and ``study.partial.md`` are
+    rewritten after each rig; only the complete study replaces ``results.json`` / ``study.md``
+    (each atomically: a temporary file renamed), so a run that fails or is interrupted leaves
+    the earlier results as they were. ``resume``: the rigs an earlier results file there holds
+    for the same seeds, grid and log lengths are kept, not rerun. ``refit``: those rigs'
+    identification logs are fitted again (:func:`study_rig` with ``earlier``). ``copy_to``: a
+    folder that also gets both files with the paths relative to the working directory (the
+    repository root), e.g. ``docs/twin_study``. Needs JAX's x64 mode (the fit)."""
+    import hashlib
+
     import jax
 
     from qcar_jax.common.io import write_json_atomic, write_text_atomic
@@ -279,19 +376,26 @@ def run_study(rigs: int, out: str, *, seed: int = 2000, sweep_file: str = DEFAUL
     if not jax.config.jax_enable_x64:
         raise ValueError("run_study needs float64 for the fit: call jax.config.update('jax_enable_x64', True) first")
     say = progress or (lambda msg: None)
+    out = os.path.abspath(out)  # (the twin's path in the sweeps is resolved from the rig's folder)
+    earlier = _earlier_rigs(out, seed, sweep_file, id_s, validation_s)[:rigs] if (resume or refit) else []
+    if refit and len(earlier) < rigs:
+        raise ValueError(f"--refit: {out} holds {len(earlier)} rigs of an earlier run with these seeds, grid and log lengths, "
+                         f"--rigs asks for {rigs}")
     os.makedirs(out, exist_ok=True)
-    earlier = _earlier_rigs(out, seed, sweep_file, id_s, validation_s)[:rigs] if resume else []
-    for name in ("results.json", "study.md"):  # no stale result of an earlier run beside this one
-        if os.path.exists(os.path.join(out, name)):
-            os.unlink(os.path.join(out, name))
+    with open(sweep_file, encoding="utf-8") as f:
+        digest = hashlib.sha256(f.read().encode()).hexdigest()
     t0 = time.perf_counter()
-    results = {"schema": "qcar-twin-study/1", "command": f"python -m qcar_jax.studies.twin_study --rigs {rigs} --seed {seed} --out {out}"
-               + (f" --resume (rigs 0..{len(earlier) - 1} kept from the earlier run)" if earlier else ""),
-               "sweep": os.path.abspath(sweep_file), "rigs_requested": rigs, "target_ratio": TARGET_RATIO, "within": WITHIN,
-               "runaway_pct": RUNAWAY_PCT, "rigs": [], "complete": False}
+    flag = (" --refit (the identification logs of the earlier run fitted again)" if refit
+            else f" --resume (rigs 0..{len(earlier) - 1} kept from the earlier run)" if earlier else "")
+    results = {"schema": "qcar-twin-study/1", "command": f"python -m qcar_jax.studies.twin_study --rigs {rigs} --seed {seed} --out {out}" + flag,
+               "sweep": os.path.abspath(sweep_file), "sweep_sha256": digest, "rigs_requested": rigs, "target_ratio": TARGET_RATIO,
+               "within": WITHIN, "runaway_pct": RUNAWAY_PCT, "rigs": [], "complete": False}
     for k in range(rigs):
-        if k < len(earlier):
-            say(f"rig {k} (seed {seed + k}): kept from the earlier results.json (--resume)")
+        if refit:
+            results["rigs"].append(study_rig(k, seed + k, out, sweep_file, id_s=id_s, validation_s=validation_s, say=say,
+                                             earlier=earlier[k]))
+        elif k < len(earlier):
+            say(f"rig {k} (seed {seed + k}): kept from the earlier results (--resume)")
             results["rigs"].append(earlier[k])
             if k < rigs - 1:
                 continue
@@ -300,9 +404,28 @@ def run_study(rigs: int, out: str, *, seed: int = 2000, sweep_file: str = DEFAUL
         results["seconds"] = round(time.perf_counter() - t0, 1)
         results["complete"] = k == rigs - 1
         results["summary"] = summarize(results["rigs"])
-        write_json_atomic(os.path.join(out, "results.json"), results)
-        write_text_atomic(os.path.join(out, "study.md"), study_markdown(results))
+        if not results["complete"]:
+            write_json_atomic(os.path.join(out, PARTIAL_NAME), results)
+            write_text_atomic(os.path.join(out, "study.partial.md"), study_markdown(results))
+    write_results(results, out, copy_to)
+    for name in (PARTIAL_NAME, "study.partial.md"):
+        if os.path.exists(os.path.join(out, name)):
+            os.unlink(os.path.join(out, name))
     return results
+
+
+def write_results(results: dict, out: str, copy_to: str | None = None) -> None:
+    """``out/results.json`` and ``out/study.md`` (each atomically); with ``copy_to`` the same
+    two files there, every path under the working directory written relative to it."""
+    from qcar_jax.common.io import write_json_atomic, write_text_atomic
+
+    write_json_atomic(os.path.join(out, RESULTS_NAME), results)
+    write_text_atomic(os.path.join(out, "study.md"), study_markdown(results))
+    if copy_to:
+        rel = relative_paths(results, os.getcwd())
+        os.makedirs(copy_to, exist_ok=True)
+        write_json_atomic(os.path.join(copy_to, RESULTS_NAME), rel)
+        write_text_atomic(os.path.join(copy_to, "study.md"), study_markdown(rel))
 
 
 def summarize(rigs: list) -> dict:
@@ -403,11 +526,9 @@ def study_markdown(results: dict) -> str:
     return "\n".join(lines)
 
 
-def rewrite_report(out: str) -> int:
+def rewrite_report(out: str, copy_to: str | None = None) -> int:
     """``--report``: the summary and ``study.md`` again from ``out/results.json`` (the rigs as run)."""
     import json
-
-    from qcar_jax.common.io import write_json_atomic, write_text_atomic
 
     path = os.path.join(out, "results.json")
     try:
@@ -417,8 +538,7 @@ def rewrite_report(out: str) -> int:
     except (OSError, ValueError, KeyError, TypeError) as exc:
         print(f"twin_study: error: --out {out}: no readable results.json ({type(exc).__name__}: {str(exc)[:200]})", file=sys.stderr)
         return 2
-    write_json_atomic(path, results)
-    write_text_atomic(os.path.join(out, "study.md"), study_markdown(results))
+    write_results(results, out, copy_to)
     print(f"rewrote {os.path.join(out, 'study.md')}: {results['summary']}")
     return 0
 
@@ -432,11 +552,18 @@ def main(argv=None) -> int:
     p.add_argument("--id-s", type=float, default=60.0, help="identification log length [s] (default 60)")
     p.add_argument("--validation-s", type=float, default=10.0, help="validation after it [s] (default 10)")
     p.add_argument("--resume", action="store_true", help="keep the rigs of --out's results.json made with the same seeds, grid and log lengths")
+    p.add_argument("--refit", action="store_true", help="fit the identification logs of --out's earlier rigs again (same seeds, grid and "
+                   "log lengths; not re-simulated); the true- and ideal-plant sweeps are kept, the twin's redone where the twin changed")
+    p.add_argument("--copy-to", default=None, metavar="DIR", help="also write results.json and study.md to DIR with the paths relative "
+                   "to the working directory (e.g. docs/twin_study, run from the repository root)")
     p.add_argument("--report", action="store_true", help="only rewrite study.md (and the summary) from --out's results.json")
     p.add_argument("--quiet", action="store_true")
     args = p.parse_args(argv)
     if args.report:
-        return rewrite_report(args.out)
+        return rewrite_report(args.out, args.copy_to)
+    if args.refit and args.resume:
+        print("twin_study: error: --refit: give --refit or --resume, not both", file=sys.stderr)
+        return 2
     for flag, v, lo in (("--rigs", args.rigs, 1), ("--seed", args.seed, 0)):
         if v < lo:
             print(f"twin_study: error: {flag}: must be an integer >= {lo}, got {v}", file=sys.stderr)
@@ -454,10 +581,15 @@ def main(argv=None) -> int:
     say = (lambda msg: None) if args.quiet else (lambda msg: print(msg, flush=True))
     try:
         res = run_study(args.rigs, args.out, seed=args.seed, sweep_file=args.sweep, id_s=args.id_s, validation_s=args.validation_s,
-                        resume=args.resume, progress=say)
+                        resume=args.resume, refit=args.refit, copy_to=args.copy_to, progress=say)
     except KeyboardInterrupt:
-        print("twin_study: interrupted (results.json holds the rigs finished)", file=sys.stderr)
+        print(f"twin_study: interrupted ({PARTIAL_NAME} holds the rigs finished; {RESULTS_NAME} is the earlier run's)", file=sys.stderr)
         return 130
+    except (ValueError, FileNotFoundError) as exc:
+        if not args.refit:
+            raise
+        print(f"twin_study: error: {str(exc).splitlines()[0]}", file=sys.stderr)
+        return 2
     print(f"wrote {os.path.join(args.out, 'results.json')}, {os.path.join(args.out, 'study.md')}: {res['summary']}")
     return 0
 
