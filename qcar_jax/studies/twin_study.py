@@ -93,7 +93,9 @@ def fit_errors(truth: dict, doc: dict) -> dict:
             err = abs(got - want) / max(want, 1)
         else:
             err = abs(got / want - 1.0)
-        out[name] = {"true": want, "twin": got, "rel_error": float(err), "rel_std": v.get("rel_std"), "status": "fitted",
+        rel = lambda key: None if v.get(key) is None or isinstance(got, list) else v[key] / got  # noqa: E731
+        out[name] = {"true": want, "twin": got, "rel_error": float(err), "rel_std": v.get("rel_std"), "rel_std_noise": rel("std_noise"),
+                     "rel_std_fixed": rel("std_fixed"), "dominant_fixed": v.get("dominant_fixed"), "status": "fitted",
                      "within_10pct": bool(err <= WITHIN)}
     for name, why in doc["fixed"].items():
         want = eff.get(name)
@@ -443,9 +445,17 @@ def summarize(rigs: list) -> dict:
         "grid_max_rel_diff_twin_vs_true": max((r["grid_twin_vs_true"]["max_rel_diff"] for r in rigs
                                                if r["grid_twin_vs_true"]["max_rel_diff"] is not None), default=None),
         "grid_divergence_disagrees": sum(len(r["grid_twin_vs_true"]["divergence_disagrees"]) for r in rigs),
+        "fitted_outside_2_total_std": sum(_outside_2_std(r) for r in rigs),
+        "fitted_outside_2_noise_std": sum(_outside_2_std(r, "rel_std_noise") for r in rigs),
         "fit_seconds_max": max(r["fit"]["seconds"] for r in rigs),
         "fit_cpu_seconds_max": max((r["fit"].get("cpu_seconds") for r in rigs if r["fit"].get("cpu_seconds") is not None), default=None),
     }
+
+
+def _outside_2_std(rig: dict, key: str = "rel_std") -> int:
+    """Fitted parameters (with a std) whose error is more than twice their relative std ``key``."""
+    return sum(1 for e in rig["fit_errors"].values()
+               if e["status"] == "fitted" and e.get(key) is not None and e["rel_error"] > 2.0 * e[key])
 
 
 def _f(x, fmt=".3g"):
@@ -493,6 +503,9 @@ def study_markdown(results: dict) -> str:
              f"- the twin picked the true plant's own settings on {s['same_pick_twin_true']} / {s['rigs']} rigs; over the whole grid the "
              f"twin's metric is within {_f(None if s['grid_max_rel_diff_twin_vs_true'] is None else 100 * s['grid_max_rel_diff_twin_vs_true'], '.2f')} % "
              f"of the true plant's (where neither diverged); divergence predicted differently: {s['grid_divergence_disagrees']} configurations",
+             f"- fitted parameters whose error exceeds 2× their total std: {_f(s.get('fitted_outside_2_total_std'), 'd')}; 2× the "
+             f"noise-only std: {_f(s.get('fitted_outside_2_noise_std'), 'd')} (std: the noise's and what the fixed parameters can shift, "
+             "see docs/fit_rig.md)",
              f"- fit wall time: at most {s['fit_seconds_max']:.0f} s (CPU time of the process: at most {_f(s.get('fit_cpu_seconds_max'), '.0f')} s)", ""]
     lines += summary_table(results["rigs"]) + [""]
     for r in results["rigs"]:
@@ -502,14 +515,15 @@ def study_markdown(results: dict) -> str:
                                                                       "damper_asymmetry", "spring_cubic", "noise_rms_g")) + ".",
                   f"Fit {r['fit']['seconds']:.0f} s wall ({_f(r['fit'].get('cpu_seconds'), '.0f')} s CPU); residual {r['fit']['residual']['sprung']['pct']:.2f} % / "
                   f"{r['fit']['residual']['unsprung']['pct']:.2f} % (sprung / unsprung).", "",
-                  "| parameter | true | twin | error | status |", "|---|---|---|---|---|"]
+                  "| parameter | true | twin | error | rel. std: total (noise / fixed; dominant fixed) | status |", "|---|---|---|---|---|---|"]
         for n, e in r["fit_errors"].items():
             tw = e["twin"]
             tw_s = ", ".join(f"{x:.4g}" for x in tw) if isinstance(tw, list) else _f(tw, ".5g")
             if e["status"] == "fitted":
-                lines.append(f"| {n} | {_f(e['true'], '.5g')} | {tw_s} | {100 * e['rel_error']:.2f} %{'' if e['within_10pct'] else ' **> 10 %**'} | fitted |")
+                lines.append(f"| {n} | {_f(e['true'], '.5g')} | {tw_s} | {100 * e['rel_error']:.2f} %{'' if e['within_10pct'] else ' **> 10 %**'} "
+                             f"| {_std_cell(e)} | fitted |")
             else:
-                lines.append(f"| {n} | {_f(e['true'], '.5g')} | {tw_s} | | fixed: {e['reason']} |")
+                lines.append(f"| {n} | {_f(e['true'], '.5g')} | {tw_s} | | | fixed: {e['reason']} |")
         lines += ["", "| tuned on | pick | metric there | on the true rig: sprung / unsprung / max [%] | diverged |", "|---|---|---|---|---|"]
         for which in PLANTS:
             t, o = r["tuned"][which], r["on_true_rig"][which]
@@ -526,14 +540,34 @@ def study_markdown(results: dict) -> str:
     return "\n".join(lines)
 
 
+def _std_cell(e: dict) -> str:
+    if e.get("rel_std") is None:
+        return ""
+    if e.get("rel_std_noise") is None:
+        return f"{100 * e['rel_std']:.3g} %"
+    dom = e.get("dominant_fixed")
+    return (f"{100 * e['rel_std']:.3g} % ({100 * e['rel_std_noise']:.2g} / {100 * e['rel_std_fixed']:.2g} %"
+            f"{'; ' + dom['name'] if dom else ''})")
+
+
 def rewrite_report(out: str, copy_to: str | None = None) -> int:
-    """``--report``: the summary and ``study.md`` again from ``out/results.json`` (the rigs as run)."""
+    """``--report``: the fit errors (from each rig's twin file, where it is there), the summary
+    and ``study.md`` again from ``out/results.json`` (the rigs as run)."""
     import json
+
+    import yaml
 
     path = os.path.join(out, "results.json")
     try:
         with open(path, encoding="utf-8") as f:
             results = json.load(f)
+        for r in results["rigs"]:
+            twin_file = _resolve(r["twin_file"], out)
+            if os.path.isfile(twin_file):
+                with open(twin_file, encoding="utf-8") as f:
+                    r["fit_errors"] = fit_errors(r["truth"], yaml.safe_load(f))
+                bad = [n for n, e in r["fit_errors"].items() if e["status"] == "fitted" and not e["within_10pct"]]
+                r["identifiable_within_10pct"], r["outside_10pct"] = not bad, bad
         results["summary"] = summarize(results["rigs"])
     except (OSError, ValueError, KeyError, TypeError) as exc:
         print(f"twin_study: error: --out {out}: no readable results.json ({type(exc).__name__}: {str(exc)[:200]})", file=sys.stderr)
