@@ -93,14 +93,21 @@ def fit_errors(truth: dict, doc: dict) -> dict:
             err = abs(got - want) / max(want, 1)
         else:
             err = abs(got / want - 1.0)
-        rel = lambda key: None if v.get(key) is None or isinstance(got, list) else v[key] / got  # noqa: E731
-        out[name] = {"true": want, "twin": got, "rel_error": float(err), "rel_std": v.get("rel_std"), "rel_std_noise": rel("std_noise"),
-                     "rel_std_fixed": rel("std_fixed"), "dominant_fixed": v.get("dominant_fixed"), "status": "fitted",
+        out[name] = {"true": want, "twin": got, "rel_error": float(err), "rel_std": v.get("rel_std"),
+                     "rel_std_noise": _relative(v, "std_noise"), "rel_std_fixed": _relative(v, "std_fixed"),
+                     "dominant_fixed": v.get("dominant_fixed"), "status": "fitted",
                      "within_10pct": bool(err <= WITHIN)}
     for name, why in doc["fixed"].items():
         want = eff.get(name)
         out[name] = {"true": want, "twin": doc["plant"]["effects"].get(name), "status": "fixed", "reason": why}
     return out
+
+
+def _relative(u: dict, key: str):
+    """``u[key] / u["value"]`` of a twin's uncertainty entry, None where either is missing or a list."""
+    if u.get(key) is None or not isinstance(u.get("value"), (int, float)) or not u["value"]:
+        return None
+    return u[key] / u["value"]
 
 
 def tune(sweep_file: str, plant: dict, out_dir: str, base_dir: str) -> dict:
