@@ -238,7 +238,13 @@ def study_rig(k: int, seed: int, out: str, sweep_file: str, *, id_s: float, vali
             if yaml.safe_load(f) != {"plant": true_plant(truth)}:
                 raise ValueError(f"--refit: {plant_file} is not the plant seed {seed} draws")
         log_info = dict(earlier["log"], reused=True)
-        old_twin = _twin_plant(twin_file)
+        # the earlier twin, kept aside the first time (a refit that failed later has overwritten twin.yaml)
+        before = os.path.join(rig_dir, "twin.before_refit.yaml")
+        if not os.path.isfile(before) and os.path.isfile(twin_file):
+            import shutil
+
+            shutil.copy2(twin_file, before)
+        old_twin = _twin_plant(before)
     cpu0, load0 = time.process_time(), os.getloadavg()[0]
     res = fit_rig.fit_rig(fit_rig.load_logs([log]), seed=0)
     fit_cpu, load1 = time.process_time() - cpu0, os.getloadavg()[0]
@@ -274,7 +280,15 @@ def study_rig(k: int, seed: int, out: str, sweep_file: str, *, id_s: float, vali
             on_rig[which] = {"rms_error_pct": None, "rms_error_pct_max": None, "diverged": True, "stop_reason": None,
                              "error": "every configuration diverged on the tuning plant: no best.yaml"}
             continue
-        on_rig[which] = run_on_rig(tuned[which]["best_yaml"], plant_file, desired, seed + 11, os.path.join(rig_dir, f"rig_run_{which}"))
+        run_dir = os.path.join(rig_dir, f"rig_run_{which}")
+        if earlier is not None and os.path.isdir(run_dir):  # (--refit: a rig log is never overwritten; the earlier one is kept aside)
+            aside = run_dir + ".before_refit"
+            if os.path.isdir(aside):
+                import shutil
+
+                shutil.rmtree(aside)
+            os.rename(run_dir, aside)
+        on_rig[which] = run_on_rig(tuned[which]["best_yaml"], plant_file, desired, seed + 11, run_dir)
         r = on_rig[which]
         say(f"  {which}-tuned on the true rig: {r['rms_error_pct_max']} % max{' DIVERGED' if r['diverged'] else ''}")
     t, tr = on_rig["twin"], on_rig["true"]
@@ -296,7 +310,7 @@ def study_rig(k: int, seed: int, out: str, sweep_file: str, *, id_s: float, vali
     }
 
 
-def _earlier_rigs(out: str, seed: int, sweep_file: str, id_s: float, validation_s: float) -> list:
+def _earlier_rigs(out: str, seed: int, sweep_file: str, id_s: float, validation_s: float, names=None) -> list:
     """``--resume`` / ``--refit``: the rigs of ``out/results.json`` (or of the newer
     ``results.partial.json`` an unfinished run left) made with the same seeds, grid and log
     lengths. The grid is the same when the recorded sweep file reads the same, or, that file
@@ -305,7 +319,7 @@ def _earlier_rigs(out: str, seed: int, sweep_file: str, id_s: float, validation_
     import hashlib
     import json
 
-    paths = [os.path.join(out, n) for n in (PARTIAL_NAME, RESULTS_NAME)]
+    paths = [os.path.join(out, n) for n in (names or (PARTIAL_NAME, RESULTS_NAME))]
     path = next((p for p in paths if os.path.exists(p)), None)
     if path is None:
         return []
@@ -386,7 +400,11 @@ def run_study(rigs: int, out: str, *, seed: int = 2000, sweep_file: str = DEFAUL
         raise ValueError("run_study needs float64 for the fit: call jax.config.update('jax_enable_x64', True) first")
     say = progress or (lambda msg: None)
     out = os.path.abspath(out)  # (the twin's path in the sweeps is resolved from the rig's folder)
-    earlier = _earlier_rigs(out, seed, sweep_file, id_s, validation_s)[:rigs] if (resume or refit) else []
+    earlier = (_earlier_rigs(out, seed, sweep_file, id_s, validation_s, (RESULTS_NAME,) if refit else None)[:rigs]
+               if (resume or refit) else [])
+    # --refit after an unfinished --refit: the rigs it fitted again already (results.partial.json) are kept
+    refitted = ([r for r in _earlier_rigs(out, seed, sweep_file, id_s, validation_s, (PARTIAL_NAME,)) if "refit" in r]
+                if refit else [])
     if refit and len(earlier) < rigs:
         raise ValueError(f"--refit: {out} holds {len(earlier)} rigs of an earlier run with these seeds, grid and log lengths, "
                          f"--rigs asks for {rigs}")
@@ -400,7 +418,10 @@ def run_study(rigs: int, out: str, *, seed: int = 2000, sweep_file: str = DEFAUL
                "sweep": os.path.abspath(sweep_file), "sweep_sha256": digest, "rigs_requested": rigs, "target_ratio": TARGET_RATIO,
                "within": WITHIN, "runaway_pct": RUNAWAY_PCT, "rigs": [], "complete": False}
     for k in range(rigs):
-        if refit:
+        if refit and k < len(refitted):
+            say(f"rig {k} (seed {seed + k}): already fitted again by the unfinished --refit ({PARTIAL_NAME})")
+            results["rigs"].append(refitted[k])
+        elif refit:
             results["rigs"].append(study_rig(k, seed + k, out, sweep_file, id_s=id_s, validation_s=validation_s, say=say,
                                              earlier=earlier[k]))
         elif k < len(earlier):
