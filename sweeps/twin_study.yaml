@@ -1,4 +1,4 @@
-# The acceptance study of issue 20 (python -m qcar_jax.studies.twin_study): the small settings
+# The acceptance study of issue 20 (qcar study twin-study): the small settings
 # grid tuned on (a) a rig's twin, (b) the true rig plant, (c) the ideal linear plant. The study
 # replaces plant: with each of the three; written here on the ideal linear plant (c).
 #   qcar sweep sweeps/twin_study.yaml            (the ideal-plant tuning alone)

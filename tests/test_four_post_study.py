@@ -1,4 +1,4 @@
-"""The four-post acceptance study (python -m qcar_jax.studies.four_post_control) end to end at tiny sizes."""
+"""The four-post acceptance study (qcar study four-post-control) end to end at tiny sizes."""
 
 import json
 
@@ -9,9 +9,12 @@ from qcar_jax.studies import four_post_control as four_post
 
 
 def test_study_writes_per_channel_results(tmp_path):
+    """Through the command that runs it (``qcar study four-post-control``, which sets float64)."""
+    from qcar_jax import cli
+
     out = tmp_path / "fp"
-    rc = four_post.main(["--out", str(out), "--duration-s", "3", "--n-taps", "16", "--delay", "4",
-                         "--model-taps", "200", "--warm-start-s", "1", "--window-s", "1"])
+    rc = cli.main(["study", "four-post-control", "--out", str(out), "--duration-s", "3", "--n-taps", "16", "--delay", "4",
+                   "--model-taps", "200", "--warm-start-s", "1", "--window-s", "1"])
     assert rc == 0
     r = json.loads((out / "results.json").read_text())
     names = r["channels"]
@@ -39,3 +42,12 @@ def test_bad_delay_exits_2(tmp_path, capsys):
     assert four_post.main(["--out", str(tmp_path / "x"), "--n-taps", "10", "--delay", "10"]) == 2
     assert "--delay" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_an_unknown_study_is_a_usage_error(capsys):
+    from qcar_jax import cli
+
+    with pytest.raises(SystemExit) as e:
+        cli.main(["study", "four-pots"])
+    assert e.value.code == 2 and "invalid choice: 'four-pots'" in capsys.readouterr().err
+

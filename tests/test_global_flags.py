@@ -80,7 +80,7 @@ def test_only_a_commands_run_sets_jax_config():
     # the commands that do set it (their behaviour is unchanged)
     setters = {mod for mod, tree in _modules() if _config_updates(tree)}
     assert setters == {"qcar_jax/cli/sweep.py", "qcar_jax/cli/tune.py", "qcar_jax/cli/fit_plant.py",
-                       "qcar_jax/cli/calibrate_rig.py", "qcar_jax/cli/fit_rig.py"}
+                       "qcar_jax/cli/calibrate_rig.py", "qcar_jax/cli/fit_rig.py", "qcar_jax/cli/study.py"}
     assert {mod for mod, tree in _modules() if _x64_contexts(tree)} == {"qcar_jax/cli/reproduce.py"}
 
 

@@ -1,4 +1,4 @@
-"""The twin study's bookkeeping (issue 20; the study itself: python -m qcar_jax.studies.twin_study,
+"""The twin study's bookkeeping (issue 20; the study itself: qcar study twin-study,
 minutes per rig): the fit errors against the truth, and bad input as one-line exit-2 errors."""
 
 import pytest

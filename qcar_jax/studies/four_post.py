@@ -9,9 +9,9 @@ per output ``rms_error_pct_<output>`` and per path ``rms_error_pct_<output>_from
 :func:`twr_measurement` runs the multi-channel TWR (:mod:`qcar_jax.twr_multi`) on the same rig
 against an ISO 8608 class-C road at 20 m/s.
 
-Run ``python -m qcar_jax.studies.four_post [id] [--seed N] [--mode simultaneous|sequential]
+Run ``qcar study four-post [id] [--seed N] [--mode simultaneous|sequential]
 [--out FILE.json]``: it prints the 32 per-path numbers and writes them (with the setup) to
-``FILE.json``; ``python -m qcar_jax.studies.four_post twr [--out FILE.json]`` the TWR's
+``FILE.json``; ``qcar study four-post twr [--out FILE.json]`` the TWR's
 per-iteration errors. The numbers in docs/four_post.md come from these commands.
 """
 
@@ -212,8 +212,8 @@ def _table(result: dict) -> str:
     return "\n".join(lines)
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m qcar_jax.studies.four_post",
+def main(argv=None, prog: str = "qcar study four-post") -> int:
+    p = argparse.ArgumentParser(prog=prog,
                                 description="The full car's 32-path identification, validated per path (issue #19).")
     p.add_argument("what", nargs="?", choices=("id", "twr"), default="id",
                    help="id: the 32-path identification (default); twr: the multi-channel TWR on a class-C road")
@@ -224,7 +224,9 @@ def main(argv=None) -> int:
                    help="twr: the inverse's band [Hz]")
     p.add_argument("--out", default=None, help="write the result as JSON to this file")
     args = p.parse_args(argv)
-    jax.config.update("jax_enable_x64", True)
+    if not jax.config.jax_enable_x64:  # the process-wide flag is the command's (qcar study four-post) to set
+        print("four_post: error: needs float64: run it as `qcar study four-post ...`", file=sys.stderr)
+        return 2
     if args.what == "twr":
         result = twr_measurement(TwrSetup(seed=args.seed, band_hz=tuple(args.band_hz)))
         for o in plant.FULL_CAR_OUTPUTS:
@@ -254,6 +256,3 @@ def _write(path, result: dict) -> None:
         json.dump(result, f, indent=2)
     os.replace(tmp, path)
 
-
-if __name__ == "__main__":
-    sys.exit(main())

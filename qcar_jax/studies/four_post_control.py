@@ -1,7 +1,7 @@
 """The four-post acceptance measurement (issue #19 item 4): multi-channel FxLMS on the full car
 replaying an ISO 8608 road, against the multi-channel Wiener floor of the same sizes.
 
-    python -m qcar_jax.studies.four_post_control --out runs/four_post  # writes results.json
+    qcar study four-post-control --out runs/four_post  # writes results.json
 
 The run: the ``full_car`` preset, zoh at ``fs``; desired = the plant's response to an ISO 8608
 road (:func:`qcar_jax.sweep.signals_np.road_response`: class, speed, duration, seed); the loop's
@@ -44,8 +44,8 @@ def measure(*, fs=1000.0, road_class="C", speed_m_s=20.0, duration_s=600.0, seed
     """The measurement (see the module docstring); returns the results as a JSON-able dict."""
     import jax
 
-    if dtype == "float64":
-        jax.config.update("jax_enable_x64", True)
+    if dtype == "float64" and not jax.config.jax_enable_x64:  # the process-wide flag is the command's to set
+        raise ValueError("dtype float64 needs jax_enable_x64 (qcar study four-post-control sets it)")
     import jax.numpy as jnp
 
     from qcar_jax import fxlms_multi, plant
@@ -120,8 +120,8 @@ def _positive(kind):
     return parse
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m qcar_jax.studies.four_post_control", description=__doc__.splitlines()[0])
+def main(argv=None, prog: str = "qcar study four-post-control") -> int:
+    p = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
     p.add_argument("--out", required=True, help="output directory (results.json)")
     p.add_argument("--road-class", default="C", choices=list("ABCDEFGH"))
     p.add_argument("--speed-m-s", type=_positive(float), default=20.0)
@@ -145,7 +145,7 @@ def main(argv=None) -> int:
                       warm_start_s=a.warm_start_s, window_s=a.window_s, dtype=a.dtype)
     except KeyboardInterrupt:
         return 130
-    res["command"] = "python -m qcar_jax.studies.four_post_control " + " ".join(sys.argv[1:] if argv is None else argv)
+    res["command"] = "qcar study four-post-control " + " ".join(sys.argv[1:] if argv is None else argv)
     os.makedirs(a.out, exist_ok=True)
     path = os.path.join(a.out, "results.json")
     tmp = path + ".tmp"
@@ -156,6 +156,3 @@ def main(argv=None) -> int:
     print(f"{path}: max RMS error {acc['max_rms_error_pct']:.2f} %, max ratio to the floor {acc['max_ratio_to_floor']:.2f}")
     return 0
 
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -18,7 +18,7 @@ tools:
 Writes ``results.json`` and ``study.md`` into ``--out`` when the study is complete (progress in
 ``results.partial.json``, ``complete: false``, after every rig; an earlier results.json stays
 until the new one replaces it). ``--refit`` fits an earlier run's identification logs again;
-``--copy-to docs/twin_study`` writes a copy with relative paths. ``python -m qcar_jax.studies.twin_study --rigs 3 --out runs/twin_study``.
+``--copy-to docs/twin_study`` writes a copy with relative paths. ``qcar study twin-study --rigs 3 --out runs/twin_study``.
 """
 
 from __future__ import annotations
@@ -414,7 +414,7 @@ def run_study(rigs: int, out: str, *, seed: int = 2000, sweep_file: str = DEFAUL
     t0 = time.perf_counter()
     flag = (" --refit (the identification logs of the earlier run fitted again)" if refit
             else f" --resume (rigs 0..{len(earlier) - 1} kept from the earlier run)" if earlier else "")
-    results = {"schema": "qcar-twin-study/1", "command": f"python -m qcar_jax.studies.twin_study --rigs {rigs} --seed {seed} --out {out}" + flag,
+    results = {"schema": "qcar-twin-study/1", "command": f"qcar study twin-study --rigs {rigs} --seed {seed} --out {out}" + flag,
                "sweep": os.path.abspath(sweep_file), "sweep_sha256": digest, "rigs_requested": rigs, "target_ratio": TARGET_RATIO,
                "within": WITHIN, "runaway_pct": RUNAWAY_PCT, "rigs": [], "complete": False}
     for k in range(rigs):
@@ -605,8 +605,8 @@ def rewrite_report(out: str, copy_to: str | None = None) -> int:
     return 0
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m qcar_jax.studies.twin_study", description=__doc__.split("\n")[0])
+def main(argv=None, prog: str = "qcar study twin-study") -> int:
+    p = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n")[0])
     p.add_argument("--rigs", type=int, default=3, help="random rigs (default 3)")
     p.add_argument("--seed", type=int, default=2000, help="rig k draws its effects from default_rng(seed + k) (default 2000)")
     p.add_argument("--out", default="runs/twin_study", help="folder for results.json, study.md and rig_k/ (default runs/twin_study)")
@@ -639,7 +639,9 @@ def main(argv=None) -> int:
         return 2
     import jax
 
-    jax.config.update("jax_enable_x64", True)
+    if not jax.config.jax_enable_x64:  # the process-wide flag is the command's (qcar study twin-study) to set
+        print("twin_study: error: needs float64: run it as `qcar study twin-study ...`", file=sys.stderr)
+        return 2
     say = (lambda msg: None) if args.quiet else (lambda msg: print(msg, flush=True))
     try:
         res = run_study(args.rigs, args.out, seed=args.seed, sweep_file=args.sweep, id_s=args.id_s, validation_s=args.validation_s,
@@ -655,6 +657,3 @@ def main(argv=None) -> int:
     print(f"wrote {os.path.join(args.out, 'results.json')}, {os.path.join(args.out, 'study.md')}: {res['summary']}")
     return 0
 
-
-if __name__ == "__main__":
-    sys.exit(main())
