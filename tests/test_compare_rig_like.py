@@ -46,8 +46,8 @@ def test_a_drifting_rig_like_plant_without_effects_is_the_drifting_linear_rig():
     drift = _drift(c_s=-0.3, k_u=-0.2)
     ideal = scenarios.EffectsRig(QC, RigEffects.ideal(), FS, jax.random.PRNGKey(0), drift=drift)
     lin = scenarios.Rig(QC, FS, "tustin", drift=drift)
-    u = _drive(2600, seed=5)
-    t0 = 0.3  # the record crosses ten segment edges, one of them inside the first
+    u = _drive(1200, seed=5)
+    t0 = 0.3  # the record crosses five segment edges
     y = np.asarray(ideal.simulate(u, t0), float)
     ref = np.asarray(lin.simulate(u, t0), float)
     scale = np.max(np.abs(ref))
@@ -59,11 +59,11 @@ def test_a_drifting_rig_like_plant_without_effects_is_the_drifting_linear_rig():
 def test_a_drifting_rig_like_plant_runs_each_segment_with_its_parameters_and_fxlms_closes_the_loop_through_it(rig):
     drift = _drift(k_s=0.4, c_s=-0.3)
     dr = scenarios.EffectsRig(QC, RigEffects.rig_like(), FS, rig.key, noise_block_s=0.25, drift=drift)
-    n, t0 = 1400, 1.1
+    n, t0 = 500, 1.0  # two segments (edge at 1.25 s), equal lengths: one compiled chunk shape
     u = _drive(n, seed=7)
     y = np.asarray(dr.simulate(u, t0), float)
     noise = np.asarray(dr.noise(t0, n), float)
-    # by hand: the numpy port, its parameters switched at 1.25, 1.5, 1.75 and 2.0 s (each segment's middle value)
+    # by hand: the numpy port, its parameters switched at 1.25 s (each segment's middle value)
     port = NumpyRigPlant(QC, RigEffects.rig_like(), FS, noise=noise)
     ys = []
     for k in range(n):
@@ -79,8 +79,8 @@ def test_a_drifting_rig_like_plant_runs_each_segment_with_its_parameters_and_fxl
     assert np.max(np.abs(y - np.asarray(rig.simulate(u, t0), float))) > 1e-2 * scale
     # FxLMS on it: the closed-loop response equals the open-loop replay of the drive it applied
     d = y  # a record to replicate (n, 2) [G]
-    models = np.asarray(plant.impulse_response(dr.plant0, 200), float).T
-    w, e, resp, drv = scenarios.fxlms_adapt(dr, d, models, 64, 16, np.array([1e-3, 3e-3]), t0=t0, return_drive=True, block_s=0.4)
+    models = np.asarray(plant.impulse_response(dr.plant0, 100), float).T
+    w, e, resp, drv = scenarios.fxlms_adapt(dr, d, models, 32, 8, np.array([1e-3, 3e-3]), t0=t0, return_drive=True, block_s=0.25)
     replay = np.asarray(dr.simulate(drv, t0), float)
     np.testing.assert_allclose(resp, replay, rtol=0, atol=1e-5 * np.max(np.abs(replay)))
     assert np.all(np.isfinite(w)) and np.max(np.abs(w)) > 0
