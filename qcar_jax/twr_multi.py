@@ -59,6 +59,7 @@ __all__ = [
     "inverse_gain",
     "inverse_kernel",
     "iterate",
+    "relative_output_weights",
     "spectral_matrices",
 ]
 
@@ -165,6 +166,14 @@ def identify_frf(key, dss: _plant.StateSpace, n: int, excitation_sos, excitation
 
 
 # --------------------------------------------------------------------------- inversion
+def relative_output_weights(desired) -> np.ndarray:
+    """Output weights ``1 / mean square`` of each desired channel ``(n, O)``, largest 1 (numpy):
+    the least-squares inverse then weighs every channel's *relative* error alike (the quarter
+    car's ``both``; the four-post study's and a full-car sweep's)."""
+    w = 1.0 / np.mean(np.asarray(desired, float) ** 2, axis=0)
+    return w / w.max()
+
+
 def _band_mask(f, band_hz, taper_hz):
     band = jnp.asarray(band_hz, f.dtype)
     lo, hi = band[0], band[1]

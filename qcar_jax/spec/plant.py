@@ -20,6 +20,7 @@ import re
 from collections.abc import Mapping
 
 from qcar_jax.common.io import did_you_mean, short_repr
+from qcar_jax.spec import full_car as _full_car_spec
 from qcar_jax.spec.drift import drift_setting
 from qcar_jax.spec.limits import MAX_TAPS
 from qcar_jax.spec.schema import Ctx, Custom, Number, Section, SpecError, Str, join_key
@@ -31,6 +32,7 @@ TWIN_SCHEMA = "qcar-twin/1"  # the file qcar fit-rig writes
 SweepError = SpecError
 
 PARAMETERS = ("m_s", "m_u", "k_s", "k_u", "c_s")  # the quarter car's physical parameters (SI)
+FULL_CAR_PARAMETERS = _full_car_spec.PARAMETERS  # the full car's (preset: full_car; m_s shared), SI
 MAX_TWIN_VARIANTS = 1000  # plant.variants.from_twin at most
 
 
@@ -50,8 +52,10 @@ class PlantSpec:
     """The linear quarter car the sweep simulates, and its rig effects.
 
     Attributes:
-      preset: ``"thesis"`` (the thesis rig's parameters, overridden by those given), or None
-        (then every parameter is given).
+      preset: ``"thesis"`` (the thesis rig's parameters, overridden by those given), ``"full_car"``
+        (the 7-DOF full car of :func:`qcar_jax.common.plant_numpy.full_car_params`, overridden by
+        the :data:`FULL_CAR_PARAMETERS` given; :meth:`full_car_parameters`), or None (then every
+        quarter-car parameter is given).
       m_s, m_u: sprung / unsprung mass [kg]; k_s, k_u: suspension / tyre stiffness [N/m];
         c_s: damping [N s/m] — each None: the preset's.
       zeta: damping ratio ``c_s / (2 √(k_s m_s))`` instead of ``c_s`` (or None).
@@ -66,6 +70,8 @@ class PlantSpec:
       drift: ``plant.drift`` (:mod:`qcar_jax.spec.drift`, key form ``{c_s: -0.3, ...,
         duration_s, segment_s}``): the parameters drift linearly over rig time from the start of
         identification (:class:`qcar_jax.sim.drift.DriftingRig`), or None: a constant plant.
+      i_pitch … k_roll_rear: the full car's parameters (:data:`FULL_CAR_PARAMETERS` but m_s),
+        each None: the ``full_car`` preset's.
     """
 
     preset: str | None = "thesis"
@@ -81,6 +87,22 @@ class PlantSpec:
     twin: str | None = None
     variants: PlantVariants | None = None
     drift: Mapping | None = None
+    i_pitch: float | None = None
+    i_roll: float | None = None
+    a: float | None = None
+    b: float | None = None
+    track_front: float | None = None
+    track_rear: float | None = None
+    m_u_front: float | None = None
+    m_u_rear: float | None = None
+    k_s_front: float | None = None
+    k_s_rear: float | None = None
+    c_s_front: float | None = None
+    c_s_rear: float | None = None
+    k_u_front: float | None = None
+    k_u_rear: float | None = None
+    k_roll_front: float | None = None
+    k_roll_rear: float | None = None
 
     @classmethod
     def from_mapping(cls, spec: Mapping) -> PlantSpec:
@@ -105,10 +127,38 @@ class PlantSpec:
         """The physical parameters given (SI), ``zeta`` not resolved."""
         return {k: float(getattr(self, k)) for k in PARAMETERS if getattr(self, k) is not None}
 
+    @property
+    def is_full_car(self) -> bool:
+        return self.preset == _full_car_spec.PRESET
+
+    def full_car_parameters(self) -> dict[str, float]:
+        """The full car's :data:`FULL_CAR_PARAMETERS` [SI] (python floats): the ``full_car``
+        preset's, overridden by those given."""
+        from qcar_jax.common.plant_numpy import full_car_params
+
+        return full_car_params() | {k: float(getattr(self, k)) for k in FULL_CAR_PARAMETERS if getattr(self, k) is not None}
+
 
 # --------------------------------------------------------------------------- the plant: section
 
 def _plant_check(out, raw, path, ctx):
+    full_only = [k for k in FULL_CAR_PARAMETERS if k != "m_s"]
+    if out["preset"] == _full_car_spec.PRESET:
+        for k in ("twin", "variants", "effects", "drift"):  # (check_sweep names them; a plant file refuses them here)
+            if out.get(k) is not None:
+                raise SweepError(join_key(path, k), f"{_full_car_spec.QUARTER_CAR_ONLY['plant.' + k]} (plant.preset: full_car)")
+        for k in _full_car_spec.QUARTER_CAR_PARAMETERS:
+            if out.get(k) is not None:
+                raise SweepError(join_key(path, k), f"is a quarter-car parameter; the full car's are "
+                                                    f"{', '.join(FULL_CAR_PARAMETERS)} (plant.preset: full_car)")
+        for k in ("twin", "variants", "effects", "drift"):
+            out.pop(k, None)
+        return
+    given = [k for k in full_only if out.get(k) is not None]
+    if given:
+        raise SweepError(join_key(path, given[0]), "is a full-car parameter: give it with plant.preset: full_car")
+    for k in full_only:
+        out.pop(k, None)  # the quarter car's plant mapping is exactly the one written
     if out.get("variants") is None:
         out.pop("variants", None)  # no variants: the plant mapping is exactly the one written
     elif out.get("twin") is None:
@@ -311,7 +361,7 @@ VARIANTS = Section({
     "seed": Number(PlantVariants.seed, integer=True, ge=0, le=2**63 - 1, sweepable=False),
 }, nullable=True, sweepable=False)
 PLANT = Section({
-    "preset": Str(_PLANT.preset, choices=("thesis",), nullable=True, sweepable=False),
+    "preset": Str(_PLANT.preset, choices=("thesis", _full_car_spec.PRESET), nullable=True, sweepable=False),
     "m_s": Number(None, gt=0, nullable=True, unit="kg"),
     "m_u": Number(None, gt=0, nullable=True, unit="kg"),
     "k_s": Number(None, gt=0, nullable=True, unit="N/m"),
@@ -325,5 +375,8 @@ PLANT = Section({
     "twin": Custom(_twin_path, None, sweepable=False),  # a qcar fit-rig twin file: the whole plant from it
     "variants": VARIANTS,  # plants drawn from the twin's uncertainty (aggregate: robust)
     "drift": Custom(drift_setting, None, sweepable=False),  # relative linear drift over rig time (spec/drift.py)
+    # the full car's parameters (preset: full_car; dropped from a quarter car's mapping)
+    **{k: Number(None, ge=0 if k.startswith("k_roll") else None, gt=None if k.startswith("k_roll") else 0, nullable=True)
+       for k in FULL_CAR_PARAMETERS if k != "m_s"},
 }, check=_plant_check)
 

@@ -121,10 +121,12 @@ REQUIRED = object()
 
 @dataclasses.dataclass
 class Ctx:
-    """What validators need beyond the value: the sweep file's folder and the sample rate."""
+    """What validators need beyond the value: the sweep file's folder, the sample rate, and the
+    plant preset a sweep's sections are read for (``plant.preset``; None: not a sweep's)."""
 
     base_dir: str = "."
     fs: float = 1000.0
+    preset: str | None = None
 
 
 class V:

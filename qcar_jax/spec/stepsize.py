@@ -102,6 +102,18 @@ def raw_step(mu_n, n_taps, power, normalization_power=None, *, nlms=False):
     return _select(xp, nlms, mu_n, xp.where(ok, num / (n_taps * safe), 0.0 * num))
 
 
+def relative_error_steps(mu_n: float, filtered_power, desired_power):
+    """μ_n per error channel of a multi-channel FxLMS whose raw steps are ∝ 1/P̄_o (P̄_o the
+    desired's mean square on channel o), the largest μ_n being ``mu_n``: μ_n,o = μ_n · r_o /
+    max(r), r_o = P_f,o / P̄_o (``filtered_power`` P_f,o). The update's fixed point (exact
+    models) then weighs every channel's *relative* error alike — the multi-channel Wiener
+    floor's default weighting (the four-post study's rule, and a full-car sweep's)."""
+    import numpy as np
+
+    ratio = np.asarray(filtered_power, float) / np.asarray(desired_power, float)
+    return mu_n * ratio / np.max(ratio)
+
+
 def normalized_step(mu, n_taps, power, normalization_power=None, *, nlms=False):
     """Inverse of :func:`raw_step`: ``μ_n = μ · n_taps · power [/ P̄]`` (0 where a power is not
     finite and > 0); μ for NLMS."""

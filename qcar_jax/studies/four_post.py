@@ -115,10 +115,11 @@ def identification_acceptance(setup: IdentificationSetup = IdentificationSetup()
 
 
 def relative_weights(desired) -> np.ndarray:
-    """Output weights ``1 / mean square`` of each desired channel, largest 1: the least-squares
-    inverse then weighs every channel's *relative* error alike (the quarter car's ``both``)."""
-    w = 1.0 / np.mean(np.asarray(desired, float) ** 2, axis=0)
-    return w / w.max()
+    """Output weights ``1 / mean square`` of each desired channel, largest 1
+    (:func:`qcar_jax.twr_multi.relative_output_weights`, its home)."""
+    from qcar_jax import twr_multi
+
+    return twr_multi.relative_output_weights(desired)
 
 
 def band_limited_error_pct(error, desired, fs: float, band_hz) -> np.ndarray:

@@ -30,12 +30,7 @@ import numpy as np
 __all__ = ["measure", "main", "relative_error_steps"]
 
 
-def relative_error_steps(mu_n: float, filtered_power, desired_power) -> np.ndarray:
-    """μ_n per error channel ``(n_out,)`` whose raw steps are ∝ 1/P̄_o (P̄_o the desired's mean
-    square), the largest μ_n being ``mu_n``: the update's fixed point (exact models) then weighs
-    every channel's *relative* error alike — the Wiener floor's default weighting."""
-    ratio = np.asarray(filtered_power, float) / np.asarray(desired_power, float)
-    return mu_n * ratio / np.max(ratio)
+from qcar_jax.spec.stepsize import relative_error_steps  # (its home; re-exported here)
 
 
 def measure(*, fs=1000.0, road_class="C", speed_m_s=20.0, duration_s=600.0, seed=0, n_taps=400, delay=100,

@@ -35,6 +35,7 @@ from qcar_jax.common.io import (
     read_bytes_bounded,
     short_repr,
 )
+from qcar_jax.spec import full_car
 from qcar_jax.spec.compare import NewRecording
 from qcar_jax.spec.fields import reference
 from qcar_jax.spec import twr as twr_spec
@@ -44,7 +45,7 @@ from qcar_jax.spec.limits import (  # (docs/sweeps.md "Limits"; re-exported)
     MAX_RUN_SAMPLES,
     MAX_TAPS,
 )
-from qcar_jax.spec.plant import PLANT, twin_variants  # (the plant section; its home is spec/plant.py)
+from qcar_jax.spec.plant import PLANT, PlantSpec, twin_variants  # (the plant section; its home is spec/plant.py)
 from qcar_jax.spec.schema import (
     Bool,
     Ctx,
@@ -126,6 +127,11 @@ def _signal(kind: str, nullable: bool = False):
     def fn(value, path, ctx):
         if value is None and nullable:
             return None
+        if kind == "desired" and isinstance(value, Mapping) and "road" in value:
+            if not full_car.is_full_car(ctx.preset):
+                raise SweepError(join_key(path, "road"), "an ISO 8608 road desired is the full car's (plant.preset: full_car); "
+                                                         "the quarter car's is {filters, rms, plant_method} or {file: PATH}")
+            return Section({"road": full_car.ROAD_DESIRED})(value, path, ctx)
         if not isinstance(value, Mapping):
             raise SweepError(path, f"must be a mapping: either {{filters, rms}} (shaped noise) or {{file: PATH}}, got {short_repr(value)}")
         if "file" in value:
@@ -160,6 +166,34 @@ def _two_strings(value, path, ctx):
     if not (isinstance(value, list) and len(value) == 2 and all(isinstance(v, str) for v in value)):
         raise SweepError(path, f"must be a list of two column names [sprung, unsprung], got {short_repr(value)}")
     return list(value)
+
+
+def _id_mu_normalized(value, path, ctx):
+    """``id.mu_normalized``: the quarter car's (:func:`_mu_normalized`) or the full car's
+    (:func:`qcar_jax.spec.full_car.id_mu_normalized`)."""
+    return (full_car.id_mu_normalized if full_car.is_full_car(ctx.preset) else _mu_normalized)(value, path, ctx)
+
+
+def _control_mu_normalized(value, path, ctx):
+    """``control.mu_normalized``: the quarter car's or the full car's (per error channel)."""
+    return (full_car.control_mu_normalized if full_car.is_full_car(ctx.preset) else _mu_normalized)(value, path, ctx)
+
+
+def _reference(value, path, ctx):
+    """``control.reference``: the quarter car's (:func:`qcar_jax.spec.fields.reference`) or the
+    full car's (a channel selection or mixing matrix, :func:`qcar_jax.spec.full_car.reference`)."""
+    return (full_car.reference if full_car.is_full_car(ctx.preset) else reference)(value, path, ctx)
+
+
+def _full_car_only(out, raw, path, ctx, keys):
+    """Drop the full car's ``keys`` of a quarter car's section when not given (its normalised
+    mapping is the one before them); refuse them when given."""
+    if full_car.is_full_car(ctx.preset):
+        return
+    for k in keys:
+        if out.get(k) is not None:
+            raise SweepError(join_key(path, k), "applies to plant.preset: full_car only")
+        out.pop(k, None)
 
 
 def _mu_normalized(value, path, ctx):
@@ -294,7 +328,12 @@ def _mu_schedule(value, path, ctx):
     return {name: out}
 
 
+def _id_check(out, raw, path, ctx):
+    _full_car_only(out, raw, path, ctx, ("mode", "gap_s"))
+
+
 def _control_check(out, raw, path, ctx):
+    _full_car_only(out, raw, path, ctx, ("error_channels",))
     for key in ("mu_ratio_sprung", "mu_ratio_sprung_raw"):
         if isinstance(out["mu_normalized"], dict) and out[key] is not None:
             raise SweepError(join_key(path, key),
@@ -306,7 +345,7 @@ def _control_check(out, raw, path, ctx):
 ID = Section({
     "excitation": Custom(_signal("excitation"), {"filters": [{"order": 4, "cutoff_hz": 60.0, "btype": "low"}], "rms": 0.05}),
     "n_taps": Number(150, integer=True, ge=1, le=MAX_TAPS),
-    "mu_normalized": Custom(_mu_normalized, 0.2),
+    "mu_normalized": Custom(_id_mu_normalized, 0.2),
     "normalized": Bool(False),
     "eps": Number(1e-6, gt=0),
     "leakage": Number(0.0, ge=0),
@@ -316,7 +355,10 @@ ID = Section({
     "validation_s": Number(10.0, gt=0, unit="s"),
     # its shaping: null = id.excitation's (a new realisation; a recorded file: phase-randomised)
     "validation_excitation": Custom(_signal("excitation", nullable=True), None),
-})
+    # the full car's (spec/full_car.py): simultaneous | sequential excitation, the sequential gap [s]
+    "mode": Str(None, choices=full_car.MODES, nullable=True),
+    "gap_s": Number(None, ge=0, nullable=True, unit="s"),
+}, check=_id_check)
 
 _NEW_RECORDING = NewRecording(None)  # (the defaults: compare's)
 NEW_RECORDING = Section({  # compare's keys (qcar_jax.spec.compare.NewRecording), desired in control.desired's form
@@ -328,11 +370,11 @@ NEW_RECORDING = Section({  # compare's keys (qcar_jax.spec.compare.NewRecording)
 CONTROL = Section({
     "desired": Custom(_signal("desired"), {"filters": [{"order": 4, "cutoff_hz": 50.0, "btype": "low"}], "rms": 0.05, "plant_method": "zoh"}),
     "models": Custom(_models, None),
-    "reference": Custom(reference, "unsprung"),
+    "reference": Custom(_reference, "unsprung"),
     "variant": Str("fxlms", choices=("fxlms", "modified", "prewhitened")),
     "n_taps": Number(350, integer=True, ge=1, le=MAX_TAPS),
     "delay": Number(115, integer=True, ge=0, le=MAX_TAPS, unit="samples"),
-    "mu_normalized": Custom(_mu_normalized, 0.1),
+    "mu_normalized": Custom(_control_mu_normalized, 0.1),
     "mu_ratio_sprung": Number(None, gt=0, nullable=True),
     "mu_ratio_sprung_raw": Number(None, gt=0, nullable=True),
     "mu_schedule": Custom(_mu_schedule, "constant"),
@@ -343,6 +385,7 @@ CONTROL = Section({
     # warm start (qcar_jax.common.warmstart): zeros | wiener (from the identified models) | file (init_file)
     "init": Custom(_init, "zeros"),
     "init_file": Custom(_init_file, None),
+    "error_channels": Custom(full_car.error_channels, None),  # the full car's (a channel selection; null: all)
 }, check=_control_check)
 
 # stage: twr — TwrSettings' fields (qcar_jax.spec.twr: the defaults, the checks), but seed:
@@ -374,8 +417,12 @@ _METRIC_DEFAULT = MetricSpec("")
 RUN_KEYS = ("name", "description", "stage", "fs", "precision", "parameters", "baseline", "metric", "output", "engine", "grid")
 
 
-def _top_fields(stage: str | None) -> dict[str, V]:
-    metric_names = STAGES[stage].metric_names() if stage in STAGES else ()
+def _top_fields(stage: str | None, preset: str | None = None) -> dict[str, V]:
+    fc = full_car.is_full_car(preset)
+    metric_names = (STAGES[stage].full_car_metric_names() if fc else STAGES[stage].metric_names()) if stage in STAGES else ()
+    default_metric = STAGES[stage].default_metric if stage in STAGES else "rms_error_pct_max"
+    if fc and stage in STAGES:
+        default_metric = STAGES[stage].full_car_default_metric
     return {
         "name": Str(pattern=r"[A-Za-z0-9][A-Za-z0-9_.\-]*", sweepable=False),
         "description": Str("", sweepable=False),
@@ -390,8 +437,7 @@ def _top_fields(stage: str | None) -> dict[str, V]:
         "parameters": Custom(lambda v, p, c: v, {}, sweepable=False),  # validated separately
         "baseline": Custom(lambda v, p, c: v, None, sweepable=False),  # validated separately
         "metric": Section({  # (MetricSpec's defaults; the stage's metric names)
-            "name": Str(STAGES[stage].default_metric if stage in STAGES else "rms_error_pct_max",
-                        choices=metric_names, sweepable=False),
+            "name": Str(default_metric, choices=metric_names, sweepable=False),
             "goal": Str(_METRIC_DEFAULT.goal, choices=GOALS, sweepable=False),
             "aggregate": Str(_METRIC_DEFAULT.aggregate, choices=AGGREGATES, sweepable=False),
             "tolerance": Number(_METRIC_DEFAULT.tolerance, ge=0, sweepable=False),
@@ -410,7 +456,10 @@ def _validate_config(raw, ctx: Ctx) -> dict:
     if not isinstance(raw, Mapping):
         raise SweepError("", f"a sweep file must be a YAML mapping, got {type_name(raw)}")
     stage = raw.get("stage")
-    fields = _top_fields(stage if isinstance(stage, str) else None)
+    plant = raw.get("plant")
+    preset = plant.get("preset", PlantSpec.preset) if isinstance(plant, Mapping) else PlantSpec.preset
+    preset = preset if isinstance(preset, str) else None
+    fields = _top_fields(stage if isinstance(stage, str) else None, preset)
     if "stage" not in raw:
         known = list(_top_fields(None)) + ["twr"]
         unknown = [k for k in raw if k not in known]
@@ -419,8 +468,15 @@ def _validate_config(raw, ctx: Ctx) -> dict:
         raise SweepError("stage", f"missing (required): one of {list(STAGES)}")
     Str(choices=tuple(STAGES))(stage, "stage", ctx)
     ctx.fs = Number(1000.0, gt=0)(raw.get("fs", 1000.0), "fs", ctx)
+    ctx.preset = preset
+    if full_car.is_full_car(preset):
+        ctl = raw.get("control")
+        if ctl is None or isinstance(ctl, Mapping) and "desired" not in ctl:  # the full car's default desired: a road
+            raw = {**raw, "control": {**(ctl or {}), "desired": copy.deepcopy(full_car.DEFAULT_ROAD)}}
     cfg = Section(fields)(raw, "", ctx)
     _check_lengths(cfg, raw)
+    if full_car.is_full_car(preset):
+        full_car.check_sweep(cfg)
     _check_new_recording(cfg)
     return cfg
 
@@ -801,6 +857,11 @@ def parse_sweep(raw, *, base_dir: str = ".", source: str | None = None, sha256: 
         axes.append(Axis(path, tuple(values), dict(spec)))
 
     metric = MetricSpec.from_mapping(cfg["metric"])
+    if full_car.is_full_car(cfg["plant"]["preset"]):
+        for a in axes:
+            if a.path == "plant":
+                raise SweepError(join_key("parameters", a.path), "a full-car sweep sweeps the plant's parameters "
+                                 "(plant.k_s_front, ...), not the whole plant section")
     if cfg["plant"].get("variants") is not None:
         axes.append(_variants_axis(cfg, axes, metric, max_configs))
     _check_metric_over(metric, cfg, axes)

@@ -66,6 +66,8 @@ def _envelope_db(x: np.ndarray, fs: float, floor: float = 1e-30) -> np.ndarray:
 def write_plots(out_dir: str, sweep, rows: dict, sel: dict, traces: dict, base_rows: list) -> list[str]:
     files = []
     files += _heatmaps(out_dir, sweep, rows, sel)
+    if any(str(t.get("kind", "")).startswith("full_car") for t in traces.values()):
+        return files  # (the full car's traces carry settings and models, no time series to plot)
     if traces:
         files += _learning_curves(out_dir, sweep, sel, traces, base_rows)
     if sel["index"] is not None and sel["index"] in traces:

@@ -34,14 +34,40 @@ class StageInfo:
     runner: str
     extra_metrics: tuple[str, ...] = ()
     default_metric: str = "rms_error_pct_max"
+    full_car_metrics: tuple[str, ...] = ()
+    full_car_default_metric: str = "rms_error_pct_max"
 
     def metric_names(self) -> tuple[str, ...]:
         per_path = tuple(f"{m}_{p}" for m in PER_PATH_METRICS for p in PATHS)
         worst = tuple(f"{m}_max" for m in ("rms_error_pct", "wiener_ratio", "convergence_time_s"))
         return per_path + worst + ("db_reduction_min",) + self.extra_metrics
 
+    def full_car_metric_names(self) -> tuple[str, ...]:
+        """The metrics a ``plant.preset: full_car`` sweep of this stage may select by (per
+        channel :data:`FULL_CAR_CHANNELS`, and their worst: ``*_max`` / ``*_min``)."""
+        return self.full_car_metrics
+
 
 STAGES: dict[str, StageInfo] = {}
+
+# the full car's channels (qcar_jax.common.plant_numpy.FULL_CAR_OUTPUTS) and actuators (CORNERS)
+FULL_CAR_CHANNELS = tuple(f"{k}_{c}" for k in ("sprung", "unsprung") for c in ("fl", "fr", "rl", "rr"))
+FULL_CAR_CORNERS = ("fl", "fr", "rl", "rr")
+
+
+def _per_channel(families, worst=("max",)) -> tuple[str, ...]:
+    return tuple(f"{m}_{c}" for m in families for c in FULL_CAR_CHANNELS) + tuple(f"{m}_{w}" for m in families for w in worst)
+
+
+# stage id on the full car: the validation error per output (rms_error_pct_<o>) and per path
+# (rms_error_pct_<o>_from_<corner>), their worst (rms_error_pct_max: the worst output,
+# rms_error_pct_max_path: the worst of the 32 paths), the running a-priori error
+FULL_CAR_ID_METRICS = (_per_channel(("rms_error_pct", "running_rms_error_pct"))
+                       + tuple(f"rms_error_pct_{o}_from_{c}" for o in FULL_CAR_CHANNELS for c in FULL_CAR_CORNERS)
+                       + ("rms_error_pct_max_path",))
+FULL_CAR_CONTROL_METRICS = (_per_channel(("rms_error_pct", "wiener_rms_error_pct", "wiener_ratio", "convergence_time_s"))
+                            + _per_channel(("db_reduction",), ("min",)) + ("id_rms_error_pct_max", "id_rms_error_pct_max_path"))
+FULL_CAR_TWR_METRICS = _per_channel(("rms_error_pct",)) + _per_channel(("db_reduction",), ("min",)) + ("rig_time_s", "n_iter")
 
 
 def register_stage(info: StageInfo) -> None:
@@ -67,20 +93,23 @@ NEW_RECORDING_METRICS = tuple(f"new_recording_{m}_{p}" for m in ("rms_error_pct"
 
 register_stage(StageInfo("id", "qcar_jax.sweep.effects_stage:id_stage",
                          extra_metrics=_with_max(ID_QUALITY_METRICS),
-                         default_metric="validation_rms_error_pct_max"))
+                         default_metric="validation_rms_error_pct_max",
+                         full_car_metrics=FULL_CAR_ID_METRICS, full_car_default_metric="rms_error_pct_max_path"))
 register_stage(
     StageInfo(
         "control",
         "qcar_jax.sweep.effects_stage:control_stage",
         extra_metrics=_with_max(tuple(f"id_{m}" for m in ID_QUALITY_METRICS))
         + tuple(f"wiener_joint_rms_error_pct_{p}" for p in PATHS) + NEW_RECORDING_METRICS,
+        full_car_metrics=FULL_CAR_CONTROL_METRICS,
     )
 )
 register_stage(
     StageInfo(
         "twr",
-        "qcar_jax.sweep.twr_stage:TwrStage",
+        "qcar_jax.sweep.full_car_stage:twr_stage",
         extra_metrics=("rig_time_s", "n_iter", "drive_rms", "coherence_band_mean_sprung", "coherence_band_mean_unsprung")
         + NEW_RECORDING_METRICS,
+        full_car_metrics=FULL_CAR_TWR_METRICS,
     )
 )

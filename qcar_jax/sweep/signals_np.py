@@ -27,7 +27,8 @@ from qcar_jax.spec.signals import (
 )
 from qcar_jax.sweep import recorded
 
-__all__ = ["desired_response", "discrete_matrices", "drifting_rig", "excitation", "plant_params", "reference", "rig_matrices",
+__all__ = ["desired_response", "discrete_matrices", "drifting_rig", "excitation", "full_car_params", "full_car_rig_matrices",
+           "plant_params", "reference", "rig_matrices",
            "road_response", "road_velocity", "shaped_noise", "simulate"]
 
 STREAM_EXCITATION = 0
@@ -46,6 +47,23 @@ def rig_matrices(spec: PlantSpec, fs: float):
     ``spec.method`` behind ``spec.input_delay_samples`` of delay (the rig's one-sample command
     delay by default)."""
     return discrete_matrices(plant_params(spec), fs, spec.method, spec.input_delay_samples)
+
+
+def full_car_params(spec: PlantSpec) -> plant.FullCarParams:
+    """FullCarParams (python floats, SI) of a ``plant.preset: full_car`` section: the preset's,
+    overridden by the parameters given (:meth:`PlantSpec.full_car_parameters`)."""
+    return plant.FullCarParams(**spec.full_car_parameters())
+
+
+def full_car_rig_matrices(spec: PlantSpec, fs: float):
+    """The full car's discrete rig ``(A, B, C, D)`` float64 (4 pan velocities in, 8 accelerations
+    out): the continuous model (:func:`qcar_jax.common.plant_numpy.full_car_ss`) discretised with
+    ``spec.method`` behind ``spec.input_delay_samples`` of delay per actuator (as :func:`rig_matrices`)."""
+    mats = plant_numpy.discretize(plant_numpy.full_car_ss(spec.full_car_parameters()), fs, spec.method)
+    if spec.input_delay_samples:
+        d = plant.with_input_delay(plant.StateSpace(*mats, 1.0 / fs), int(spec.input_delay_samples))
+        return tuple(np.asarray(x, float) for x in d.matrices)
+    return tuple(np.asarray(x, float) for x in mats)
 
 
 def drifting_rig(spec: PlantSpec, fs: float):
