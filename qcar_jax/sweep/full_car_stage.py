@@ -47,7 +47,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qcar_jax import fxlms_multi, lms_multi, twr_multi
+from qcar_jax import fxlms_multi, lms_multi, metrics, twr_multi
 from qcar_jax import plant as _plant
 from qcar_jax.common import channels, excitation, plant_numpy, validation, wiener_multi
 from qcar_jax.spec import full_car as spec_fc
@@ -179,16 +179,23 @@ class _IdRunner:
         err = np.asarray(outs.error, float)
         padded = np.zeros(weights.shape[:3] + (self.l_max,))
         padded[..., :L] = weights
-        res = {"weights": padded, "running": [], "diverged": [], "validation": [], "per_path": []}
+        e_cols, d_cols = _columns(err), _columns(np.stack([s[1] for s in sig]))  # every configuration's channels at once
+        res = {"weights": padded, "validation": [], "per_path": [],
+               "running": np.asarray(metrics.rms_error_pct(e_cols, d_cols, self.window), float).reshape(len(jobs), -1),
+               "diverged": np.asarray(metrics.diverged(e_cols, d_cols, self.window), bool).reshape(len(jobs), -1).any(axis=1)
+               | ~np.all(np.isfinite(weights), axis=(1, 2, 3))}
         for c, k in enumerate(jobs):
-            m = fxlms_multi.channel_metrics(err[c], sig[c][1], OUTPUTS, fs=self.fs, window=self.window)
-            res["running"].append([m[f"rms_error_pct_{o}"] for o in OUTPUTS])
             uv, contrib = self.validation_record(int(k))
             res["validation"].append(validation.mimo_validation_rms_error_pct(weights[c], uv, contrib.sum(axis=2)))
             res["per_path"].append(validation.path_validation_rms_error_pct(weights[c], uv, contrib))
-            res["diverged"].append(m["diverged_any"] or not np.all(np.isfinite(weights[c])))
         on_segment(1, 1)
         return {k: np.asarray(v) for k, v in res.items()}
+
+
+def _columns(x) -> np.ndarray:
+    """``(C, n, k)`` → ``(n, C·k)``: every configuration's channels as columns (one metrics call)."""
+    x = np.asarray(x)
+    return np.moveaxis(x, 0, 1).reshape(x.shape[1], -1)
 
 
 def _id_run(state, u, d, params):
@@ -365,14 +372,14 @@ class FullCarControlStage(_Base):
         final, outs = fn(_stack([s.state for s in setups]), _stack([s.inputs for s in setups]),
                          _stack([s.params for s in setups]))
         err = np.asarray(outs.error, float)
-        res = {k: [] for k in ("pct", "db", "conv", "div", "mu_normalized")}
+        res = {k: [] for k in ("mu_normalized",)}
+        names = [f"{c}:{o}" for c in range(len(jobs)) for o in OUTPUTS]  # every configuration's channels at once
+        m = fxlms_multi.channel_metrics(_columns(err), _columns(np.stack([np.asarray(s.inputs.desired_delayed, float)
+                                                                          for s in setups])),
+                                        names, fs=self.fs, window=self.window, **self._conv_kw())
+        for key, family in (("pct", "rms_error_pct"), ("db", "db_reduction"), ("conv", "convergence_time_s"), ("div", "diverged")):
+            res[key] = [[m[f"{family}_{c}:{o}"] for o in OUTPUTS] for c in range(len(jobs))]
         for c, s in enumerate(setups):
-            m = fxlms_multi.channel_metrics(err[c], np.asarray(s.inputs.desired_delayed, float), OUTPUTS, fs=self.fs,
-                                            window=self.window, **self._conv_kw())
-            res["pct"].append([m[f"rms_error_pct_{o}"] for o in OUTPUTS])
-            res["db"].append([m[f"db_reduction_{o}"] for o in OUTPUTS])
-            res["conv"].append([m[f"convergence_time_s_{o}"] for o in OUTPUTS])
-            res["div"].append([m[f"diverged_{o}"] for o in OUTPUTS])
             mun = np.full(len(OUTPUTS), np.nan)
             mun[list(s.error_channels)] = np.asarray(stepsize.normalized_step(s.params.mu, fc.n_taps, s.filtered_reference_power))
             res["mu_normalized"].append(mun)
