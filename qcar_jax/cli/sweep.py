@@ -94,6 +94,16 @@ def _print_summary(summary: dict, out_dir: str) -> None:
     if sel is not None:
         print(f"selected ({m['name']}, {m['goal']}, {m['aggregate']}): {sel['settings'] or 'base settings'}")
         mm = sel["metrics"]
+    if sel is not None and "rms_error_pct_sprung_fl" in mm:  # the full car: one line per channel
+        from qcar_jax.common.plant_numpy import FULL_CAR_OUTPUTS
+
+        for c in FULL_CAR_OUTPUTS:
+            extra = (f"  (Wiener floor {_f(mm.get(f'wiener_rms_error_pct_{c}'))} %, ratio {_f(mm.get(f'wiener_ratio_{c}'))})"
+                     if f"wiener_rms_error_pct_{c}" in mm else "")
+            print(f"  {c:12s} rms error {_f(mm.get(f'rms_error_pct_{c}'))} %{extra}")
+        if "rms_error_pct_max_path" in mm:
+            print(f"  worst of the 32 paths {_f(mm['rms_error_pct_max_path'])} % (validation, models held fixed)")
+    elif sel is not None:
         for p in ("sprung", "unsprung"):
             w, ratio = mm.get(f"wiener_rms_error_pct_{p}"), mm.get(f"wiener_ratio_{p}")
             if f"validation_rms_error_pct_{p}" in mm:  # identification: the frozen models on fresh data

@@ -117,6 +117,9 @@ class PlantSpec:
         (``zeta`` → ``c_s = 2 ζ √(k_s m_s)``)."""
         from qcar_jax.common.plant_numpy import thesis_params
 
+        if self.is_full_car:
+            raise SweepError("plant.preset", "full_car has no quarter-car parameters: this command runs the quarter car "
+                             "(preset thesis); the full car runs in qcar sweep")
         vals = thesis_params() if self.preset == "thesis" else {}
         vals = {k: float(v) for k, v in vals.items() if k in PARAMETERS} | self.overrides()
         if self.zeta is not None:

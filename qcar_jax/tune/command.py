@@ -89,6 +89,8 @@ def load_tune_file(path: str, start: str | None = None) -> tuple[Any, TuneSettin
         sweep = parse_sweep(raw, base_dir=base_dir, source=source, sha256=hashlib.sha256(data).hexdigest())
     except SweepError as exc:
         raise exc.in_file(source) from None
+    if sweep.config["plant"]["preset"] == "full_car":
+        raise SpecError("plant.preset", "qcar tune tunes the quarter car; tune the full car with qcar sweep (a grid)", source=source)
     if sweep.config["plant"].get("variants") is not None:
         raise SpecError("plant.variants", "qcar tune optimises on one plant; plant.variants is for a sweep's aggregate: robust", source=source)
     if sweep.stage not in TUNABLE:
