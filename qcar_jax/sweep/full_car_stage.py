@@ -422,11 +422,20 @@ class FullCarControlStage(_Base):
         with np.errstate(divide="ignore", invalid="ignore"):
             ratio = r["pct"] / floors
         _per_channel(rows, "wiener_ratio", ratio)
-        rows["rms_error_pct_max"] = _nanmax(r["pct"], axis=1)
-        rows["wiener_rms_error_pct_max"] = _nanmax(floors, axis=1)
-        rows["wiener_ratio_max"] = _nanmax(ratio, axis=1)
-        rows["convergence_time_s_max"] = _nanmax(r["conv"], axis=1)
-        rows["db_reduction_min"] = -_nanmax(-r["db"], axis=1)
+        err = np.zeros((len(self.sweep), len(OUTPUTS)), bool)  # the worst over the error channels (those adapted)
+        for i, fc in enumerate(self.ctl):
+            err[i, list(fc.error_index())] = True
+
+        def worst(x, sign=1.0):  # (NaN when an error channel's value is not finite)
+            v = sign * np.asarray(x, float)
+            ok = np.all(np.isfinite(v) | ~err, axis=1)
+            return sign * np.where(ok, np.max(np.where(err, v, -np.inf), axis=1), np.nan)
+
+        rows["rms_error_pct_max"] = worst(r["pct"])
+        rows["wiener_rms_error_pct_max"] = worst(floors)
+        rows["wiener_ratio_max"] = worst(ratio)
+        rows["convergence_time_s_max"] = worst(r["conv"])
+        rows["db_reduction_min"] = worst(r["db"], -1.0)
         idr = {k: v[self.item_of] for k, v in self._id.items()}
         rows["id_rms_error_pct_max"] = _nanmax(idr["validation"], axis=1)
         rows["id_rms_error_pct_max_path"] = _nanmax(idr["per_path"].reshape(len(self.sweep), -1), axis=1)
