@@ -177,11 +177,11 @@ class FullCarId:
         mun = idc["mu_normalized"]
         mun = tuple(float(mun[c]) for c in CORNERS) if isinstance(mun, Mapping) else (float(mun),) * len(CORNERS)
         L = int(idc["n_taps"])
-        gap = L if idc.get("gap_s") is None else int(round(idc["gap_s"] * fs))
+        gap = L if idc.get("gap_s") is None else round(idc["gap_s"] * fs)
         n = round((idc["duration_s"] if idc["duration_s"] is not None else 60.0) * fs)
         exc = idc["excitation"]
         return cls(idc.get("mode") or "simultaneous", gap if idc.get("mode") == "sequential" else 0, mun, L, int(n),
-                   int(round(idc["validation_s"] * fs)), tuple(tuple(sorted(f.items())) for f in exc["filters"]), float(exc["rms"]),
+                   round(idc["validation_s"] * fs), tuple(tuple(sorted(f.items())) for f in exc["filters"]), float(exc["rms"]),
                    bool(idc["normalized"]), float(idc["eps"]), float(idc["leakage"]))
 
     def filter_dicts(self) -> list[dict]:

@@ -157,7 +157,7 @@ class _IdRunner:
         for k, (idc, _seed, plant_cfg) in enumerate(self.items):
             keyed.setdefault((idc.static_key(), freeze(plant_cfg)), []).append(k)
         out = []
-        for (skey, _p), ks in keyed.items():
+        for ks in keyed.values():
             idc = self.items[ks[0]][0]
             n, L = idc.n_samples, idc.n_taps
             width = jnp.zeros((), self.dtype).dtype.itemsize
@@ -356,7 +356,7 @@ class FullCarControlStage(_Base):
             keyed.setdefault(self.static_key(i), []).append(i)
         out = []
         width = jnp.zeros((), self.dtype).dtype.itemsize
-        for key, rows in keyed.items():
+        for rows in keyed.values():
             fc = self.ctl[rows[0]]
             n_e, n_ref = len(fc.error_index()), self.n_ref(rows[0])
             n = fc.n_samples
