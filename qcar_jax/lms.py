@@ -61,7 +61,8 @@ __all__ = [
 
 # --------------------------------------------------------------------------- pieces
 class LMSState(NamedTuple):
-    """Adaptive-filter state: ``weights (n_taps,)`` W_k and ``taps (n_taps,)`` = X_{k−1}."""
+    """Adaptive-filter state: ``weights (n_taps,)`` W_k and ``taps (n_taps,)`` = X_{k−1}
+    (:mod:`qcar_jax.lms_multi`'s too, with its multi-input shapes)."""
 
     weights: Weights
     taps: Weights
@@ -71,7 +72,8 @@ class LMSParams(NamedTuple):
     """Per-run constants; every field may be a traced value (vmap over them).
 
     ``mu`` raw step; ``leakage`` ≥ 0; ``eps`` NLMS regulariser; ``normalized`` bool (NLMS);
-    ``mask`` ``(n_taps,)`` active-tap mask (see :func:`tap_mask`).
+    ``mask`` ``(n_taps,)`` active-tap mask (see :func:`tap_mask`). :mod:`qcar_jax.lms_multi`'s
+    too (``mu`` ``(n_outputs, n_inputs)`` there).
     """
 
     mu: Scalar
@@ -82,7 +84,8 @@ class LMSParams(NamedTuple):
 
 
 class LMSStepOutput(NamedTuple):
-    """Per-sample outputs: a-priori filter ``output`` y_k and ``error`` e_k = d_k − y_k."""
+    """Per-sample outputs: a-priori filter ``output`` y_k and ``error`` e_k = d_k − y_k
+    (``(n_outputs,)`` each in :mod:`qcar_jax.lms_multi`)."""
 
     output: Scalar
     error: Scalar
@@ -154,6 +157,10 @@ class LMSResult(NamedTuple):
       mu_normalized: ``μ · n_taps · input_power`` (LMS); for NLMS the NLMS step itself
         (μ/(eps+XᵀX) ≈ μ/(L·P), so the NLMS step already is unit-free).
       input_power: mean square of x over the run [``(2,)``, equal entries].
+
+    :func:`qcar_jax.lms_multi.identify`'s result too, with its shapes (weights ``(n_outputs,
+    n_inputs, n_taps)``, error / output ``(n, n_outputs)``, mu ``(n_outputs, n_inputs)``,
+    input_power ``(n_inputs,)``).
     """
 
     weights: jax.Array

@@ -30,11 +30,11 @@ Units: inputs are pan velocities [m/s], outputs accelerations [G]; weights G per
 from __future__ import annotations
 
 import functools
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
+from qcar_jax import lms
 from qcar_jax import signals as _signals
 from qcar_jax.checks import (
     check_n_active,
@@ -42,7 +42,6 @@ from qcar_jax.checks import (
     check_nonnegative,
     check_positive,
     float_dtype,
-    tap_mask,
 )
 from qcar_jax.common.excitation import MODES, segments
 from qcar_jax.spec import stepsize
@@ -63,33 +62,19 @@ __all__ = [
 
 
 # --------------------------------------------------------------------------- pieces
-class MultiLMSState(NamedTuple):
-    """``weights (n_outputs, n_inputs, n_taps)`` W_k and ``taps (n_inputs, n_taps)`` = X_{k−1}."""
-
-    weights: jax.Array
-    taps: jax.Array
-
-
-class MultiLMSParams(NamedTuple):
-    """Per-run constants; every field may be traced (vmap over them).
-
-    ``mu`` ``(n_outputs, n_inputs)`` raw steps (or anything broadcasting to it); ``leakage``
-    ≥ 0 (scalar or broadcasting to ``(n_outputs, n_inputs)``); ``eps`` NLMS regulariser;
-    ``normalized`` bool (NLMS); ``mask`` ``(n_taps,)`` active-tap mask.
-    """
-
-    mu: jax.Array
-    leakage: jax.Array
-    eps: jax.Array
-    normalized: jax.Array
-    mask: jax.Array
-
-
-class MultiLMSStepOutput(NamedTuple):
-    """Per-sample ``output`` y_k ``(n_outputs,)`` (a priori) and ``error`` e_k = d_k − y_k."""
-
-    output: jax.Array
-    error: jax.Array
+# The state, parameters, per-sample outputs and result are the quarter car's (qcar_jax.lms), with
+# the multi-input shapes: weights (n_outputs, n_inputs, n_taps) W_k, taps (n_inputs, n_taps) =
+# X_{k-1}; mu (n_outputs, n_inputs) raw steps (or anything broadcasting to it), leakage scalar or
+# broadcasting to it, mask (n_taps,); output / error y_k, e_k (n_outputs,) per sample, (n, n_outputs)
+# over a run; the result's mu_normalized ``mu * n_taps * P_i`` (LMS) or the NLMS step itself, its
+# input_power (n_inputs,) the inputs' mean squares over the run (a sequential record's input plays
+# 1/n_inputs of it: its mu_n here is that fraction of the mu_n over its own segment, which
+# :func:`raw_steps` takes with the segment's power).
+MultiLMSState = lms.LMSState
+MultiLMSParams = lms.LMSParams
+MultiLMSStepOutput = lms.LMSStepOutput
+MultiLMSResult = lms.LMSResult
+make_params = lms.make_params
 
 
 def init(n_outputs: int, n_inputs: int, n_taps: int, dtype=jnp.float32, w0=None) -> MultiLMSState:
@@ -100,18 +85,6 @@ def init(n_outputs: int, n_inputs: int, n_taps: int, dtype=jnp.float32, w0=None)
     if w.shape != shape:
         raise ValueError(f"w0 must have shape {shape}, got {w.shape}")
     return MultiLMSState(weights=w, taps=jnp.zeros(shape[1:], dtype))
-
-
-def make_params(mu, n_taps: int, *, normalized=False, eps=1e-6, leakage=0.0, n_active=None,
-                dtype=jnp.float32) -> MultiLMSParams:
-    """Bundle the run constants (cast to ``dtype``); see :class:`MultiLMSParams`."""
-    return MultiLMSParams(
-        mu=jnp.asarray(mu, dtype),
-        leakage=jnp.asarray(leakage, dtype),
-        eps=jnp.asarray(eps, dtype),
-        normalized=jnp.asarray(normalized, bool),
-        mask=tap_mask(n_taps, n_active, dtype),
-    )
 
 
 def raw_steps(mu_normalized, n_taps: int, input_power):
@@ -192,34 +165,6 @@ def excitation(key, n_samples: int, n_inputs: int, sos, rms, mode: str = "simult
 
 
 # --------------------------------------------------------------------------- one-call form
-class MultiLMSResult(NamedTuple):
-    """Result of :func:`identify`.
-
-    Attributes:
-      weights: ``(n_outputs, n_inputs, n_taps)`` final W_n [output units per input unit].
-      error: ``(n, n_outputs)`` a-priori errors e_k. output: ``(n, n_outputs)`` y_k.
-      mu: ``(n_outputs, n_inputs)`` raw steps. mu_normalized: ``μ · n_taps · P_i`` (LMS) or the
-      NLMS step itself. input_power: ``(n_inputs,)`` mean squares of the inputs over the run
-      (a sequential record's input plays 1/n_inputs of it: its μ_n here is that fraction of the
-      μ_n over its own segment, which :func:`raw_steps` takes with the segment's power).
-    """
-
-    weights: jax.Array
-    error: jax.Array
-    output: jax.Array
-    mu: jax.Array
-    mu_normalized: jax.Array
-    input_power: jax.Array
-
-    @property
-    def diverged(self):
-        """Per output: non-finite errors, or error power over the last 10 000 samples above the
-        measured response's (:func:`qcar_jax.metrics.diverged`)."""
-        from qcar_jax import metrics
-
-        return metrics.diverged(self.error, self.error + self.output)
-
-
 @functools.partial(jax.jit, static_argnames=("n_taps", "dtype"))
 def _identify_core(u, d, mu, leakage, w0, eps, normalized, n_active, n_taps, dtype):
     params = make_params(mu, n_taps, normalized=normalized, eps=eps, leakage=leakage, n_active=n_active, dtype=dtype)

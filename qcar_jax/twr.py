@@ -58,6 +58,7 @@ from qcar_jax.spec.twr import TwrSettings, parse_twr, window_weights
 
 __all__ = [
     "FRFEstimate",
+    "PlaybackSetup",
     "TWRResult",
     "apply_inverse",
     "convergence_iteration",
@@ -67,6 +68,7 @@ __all__ = [
     "inverse_gain",
     "inverse_kernel",
     "iterate",
+    "playback_setup",
     "reference_weights",
     "static_signature",
     "twr_batch",
@@ -350,6 +352,48 @@ def _window_stats(error, desired, window: int, fs: float):
     return metrics.rms_error_pct(error, desired, window), metrics.db_reduction(error, desired, fs, window)
 
 
+class PlaybackSetup(NamedTuple):
+    """What an iterative drive correction starts from (:func:`playback_setup`): ``desired (n, O)``
+    [G], ``kernel`` and the scalars ``alpha``, ``drive_limit`` [m/s] in the loop's dtype, the
+    first drive ``first_drive = clip(g · K⋆y_d)`` [m/s] and the metrics ``window`` [samples]."""
+
+    desired: jax.Array
+    kernel: jax.Array
+    alpha: jax.Array
+    drive_limit: jax.Array
+    first_drive: jax.Array
+    window: int
+
+
+def playback_setup(dss: _plant.StateSpace, desired, kernel, *, alpha, n_iter: int, initial_gain, drive_limit,
+                   window: int | None, columns: str = "(one column per output)", kernel_shape: tuple | None = None,
+                   inverse=None) -> PlaybackSetup:
+    """The argument checks and set-up of an iteration on ``dss`` (:func:`iterate`, and the
+    multi-actuator :func:`qcar_jax.twr_multi.iterate`): ``desired`` must be ``(n, O)`` with ``O``
+    the plant's outputs (``columns`` says what they are), ``kernel`` ``(L, *kernel_shape)`` when
+    ``kernel_shape`` is given, ``n_iter >= 1``, ``window`` in ``[1, n]`` (None: ``n``); the dtype
+    is the promotion of ``desired``'s, the plant's and float32. ``inverse(kernel, signal)``
+    applies the kernel (default :func:`apply_inverse`). ``ValueError`` names a bad argument."""
+    desired = jnp.asarray(desired)
+    n_out = dss.C.shape[0]
+    if desired.ndim != 2 or desired.shape[1] != n_out:
+        raise ValueError(f"desired must be (n, {n_out}) {columns}, got shape {desired.shape}")
+    if kernel_shape is not None and jnp.shape(kernel)[1:] != tuple(kernel_shape):
+        raise ValueError(f"kernel must be (L, {', '.join(str(k) for k in kernel_shape)}), got shape {jnp.shape(kernel)}")
+    if int(n_iter) < 1:
+        raise ValueError(f"n_iter must be >= 1, got {n_iter!r}")
+    n = desired.shape[0]
+    window = n if window is None else int(window)
+    if not (1 <= window <= n):
+        raise ValueError(f"window must be in [1, {n}] samples, got {window}")
+    dtype = jnp.result_type(desired.dtype, dss.A.dtype, jnp.float32)
+    desired = desired.astype(dtype)
+    kernel = jnp.asarray(kernel, dtype)
+    lim = jnp.asarray(drive_limit, dtype)
+    u1 = jnp.clip(jnp.asarray(initial_gain, dtype) * (inverse or apply_inverse)(kernel, desired), -lim, lim)
+    return PlaybackSetup(desired, kernel, jnp.asarray(alpha, dtype), lim, u1, window)
+
+
 def iterate(
     dss: _plant.StateSpace,
     desired,
@@ -376,21 +420,10 @@ def iterate(
 
     Returns a :class:`TWRResult`.
     """
-    desired = jnp.asarray(desired)
-    if desired.ndim != 2 or desired.shape[1] != 2:
-        raise ValueError(f"desired must be (n, 2) [sprung, unsprung], got shape {desired.shape}")
-    if int(n_iter) < 1:
-        raise ValueError(f"n_iter must be >= 1, got {n_iter!r}")
-    n = desired.shape[0]
-    window = n if window is None else int(window)
-    if not (1 <= window <= n):
-        raise ValueError(f"window must be in [1, {n}] samples, got {window}")
-    dtype = jnp.result_type(desired.dtype, dss.A.dtype, jnp.float32)
-    desired = desired.astype(dtype)
-    kernel = jnp.asarray(kernel, dtype)
-    alpha = jnp.asarray(alpha, dtype)
-    lim = jnp.asarray(drive_limit, dtype)
-    u1 = jnp.clip(jnp.asarray(initial_gain, dtype) * apply_inverse(kernel, desired), -lim, lim)
+    desired, kernel, alpha, lim, u1, window = playback_setup(dss, desired, kernel, alpha=alpha, n_iter=n_iter,
+                                                             initial_gain=initial_gain, drive_limit=drive_limit,
+                                                             window=window, columns="[sprung, unsprung]")
+    n, dtype = desired.shape[0], desired.dtype
 
     def body(carry, _):
         u, _, _, _, div = carry

@@ -48,7 +48,7 @@ import numpy as np
 from qcar_jax import lms_multi
 from qcar_jax import plant as _plant
 from qcar_jax.spec.twr import window_weights
-from qcar_jax.twr import welch_segments
+from qcar_jax.twr import playback_setup, welch_segments
 
 __all__ = [
     "MimoFRFEstimate",
@@ -277,24 +277,11 @@ def iterate(dss: _plant.StateSpace, desired, kernel, *, alpha=1.0, n_iter: int =
       alpha, initial_gain, drive_limit, divergence_pct: may be traced. n_iter: static.
       window: samples for the metrics (default: the whole playback).
     """
-    desired = jnp.asarray(desired)
     n_out, n_in = dss.C.shape[0], dss.B.shape[1]
-    if desired.ndim != 2 or desired.shape[1] != n_out:
-        raise ValueError(f"desired must be (n, {n_out}) (one column per output), got shape {desired.shape}")
-    if jnp.shape(kernel)[1:] != (n_in, n_out):
-        raise ValueError(f"kernel must be (L, {n_in}, {n_out}), got shape {jnp.shape(kernel)}")
-    if int(n_iter) < 1:
-        raise ValueError(f"n_iter must be >= 1, got {n_iter!r}")
-    n = desired.shape[0]
-    window = n if window is None else int(window)
-    if not (1 <= window <= n):
-        raise ValueError(f"window must be in [1, {n}] samples, got {window}")
-    dtype = jnp.result_type(desired.dtype, dss.A.dtype, jnp.float32)
-    desired = desired.astype(dtype)
-    kernel = jnp.asarray(kernel, dtype)
-    alpha = jnp.asarray(alpha, dtype)
-    lim = jnp.asarray(drive_limit, dtype)
-    u1 = jnp.clip(jnp.asarray(initial_gain, dtype) * apply_inverse(kernel, desired), -lim, lim)
+    desired, kernel, alpha, lim, u1, window = playback_setup(dss, desired, kernel, alpha=alpha, n_iter=n_iter,
+                                                             initial_gain=initial_gain, drive_limit=drive_limit,
+                                                             window=window, kernel_shape=(n_in, n_out), inverse=apply_inverse)
+    n, dtype = desired.shape[0], desired.dtype
     ref = jnp.sqrt(jnp.mean(desired[-window:] ** 2, axis=0))
 
     def body(carry, _):
