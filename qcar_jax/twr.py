@@ -608,6 +608,10 @@ def twr_sweep(
     if len(configs) == 0:
         raise ValueError("configs is empty")
     cfgs = [parse_twr(c, fs, where=f"configs[{i}]") for i, c in enumerate(configs)]
+    upd = [i for i, c in enumerate(cfgs) if c.frf_update]
+    if upd:
+        raise ValueError(f"configs[{upd[0]}].frf_update: twr_sweep iterates on the identified FRF only; a run with the FRF "
+                         "update is qcar_jax.sim.drift.twr_playbacks (the sweep's stage twr routes it there)")
     n_play = desired.shape[0]
     t_play = n_play / fs
     groups: dict[tuple, list[int]] = {}

@@ -82,7 +82,7 @@ def test_twr_playbacks_without_update_equal_twr_iterate_and_the_update_tracks_a_
     # the rig is 40 % softer in damping than the FRF: the update brings playback 3 closer
     soft = scenarios.Rig(P0.replace(c_s=0.6 * P0.c_s), FS)
     plain = scenarios.twr_playbacks(soft, d, est, cfg, t0=0.0, n_iter=3)
-    upd = scenarios.twr_playbacks(soft, d, est, cfg, t0=0.0, n_iter=3, frf_update=True)
+    upd = scenarios.twr_playbacks(soft, d, est, twr.parse_twr({**cfg.to_dict(), "frf_update": True}, FS), t0=0.0, n_iter=3)
     np.testing.assert_allclose(upd["rms_error_pct"][0], plain["rms_error_pct"][0])
     # (unsprung reference: the unsprung path is the one TWR corrects)
     assert upd["rms_error_pct"][2, 1] < 0.2 * plain["rms_error_pct"][2, 1], (upd["rms_error_pct"], plain["rms_error_pct"])

@@ -219,13 +219,12 @@ def _inverse(cfg: TwrSettings, est: twr.FRFEstimate, weights):
 
 
 def twr_playbacks(rig: DriftingRig, desired, est: twr.FRFEstimate, cfg: TwrSettings, *, t0: float, n_iter: int,
-                  frf_update: bool = False, update_min_coherence: float = 0.9, divergence_pct: float = 1e3,
-                  metrics_window: int | None = None) -> dict:
+                  divergence_pct: float = 1e3, metrics_window: int | None = None) -> dict:
     """``n_iter`` TWR playbacks of ``desired (n, 2)`` on ``rig`` from rig time ``t0``.
 
     ``est``: the FRF to invert first (identification, or an earlier recording's last update);
-    ``cfg``: validated settings (:func:`qcar_jax.spec.twr.parse_twr`). With ``frf_update`` the FRF is
-    replaced, bin by bin where the playback's coherence ≥ ``update_min_coherence`` (both paths),
+    ``cfg``: validated settings (:func:`qcar_jax.spec.twr.parse_twr`). With ``cfg.frf_update`` the FRF is
+    replaced, bin by bin where the playback's coherence ≥ ``cfg.update_min_coherence`` (both paths),
     by the H1 estimate from that playback's drive and response, and the inverse rebuilt before
     the next correction. Divergence (error > ``divergence_pct`` or non-finite) freezes the drive.
 
@@ -261,9 +260,9 @@ def twr_playbacks(rig: DriftingRig, desired, est: twr.FRFEstimate, cfg: TwrSetti
         times.append(t)
         if div:
             continue
-        if frf_update and n >= cfg.nperseg:
+        if cfg.frf_update and n >= cfg.nperseg:
             new = twr.h1_estimate(u, y, rig.fs, cfg.nperseg, cfg.noverlap, cfg.window)
-            ok = jnp.all(new.coherence >= update_min_coherence, axis=1)[:, None]
+            ok = jnp.all(new.coherence >= cfg.update_min_coherence, axis=1)[:, None]
             est = est._replace(frf=jnp.where(ok, new.frf, est.frf), coherence=jnp.where(ok, new.coherence, est.coherence))
             kernel = _inverse(cfg, est, weights)
         u_next = jnp.clip(u + cfg.alpha * twr.apply_inverse(kernel, e), -lim, lim)

@@ -199,18 +199,21 @@ class FxlmsSettings:
 
 @dataclasses.dataclass(frozen=True)
 class TwrVariant:
-    """One TWR variant: its ``label``, ``config`` (the identification keys are the case's), and
-    the scenario runner's ``frf_update`` (re-estimate the FRF from each playback, bins whose
-    coherence is at least ``update_min_coherence``)."""
+    """One TWR variant: its ``label`` and ``config`` (the identification keys are the case's; the
+    FRF update, ``config.frf_update`` / ``config.update_min_coherence``, is a TWR setting:
+    :class:`~qcar_jax.spec.twr.TwrSettings`)."""
 
     label: Any
     config: TwrSettings
-    frf_update: bool = False
-    update_min_coherence: float = 0.9
+
+    @property
+    def frf_update(self) -> bool:
+        """Whether the FRF is re-estimated from each playback (``config.frf_update``)."""
+        return self.config.frf_update
 
     @classmethod
     def from_mapping(cls, v: Mapping) -> TwrVariant:
-        return cls(v["label"], v["config"], bool(v["frf_update"]), float(v["update_min_coherence"]))
+        return cls(v["label"], v["config"])
 
 
 @dataclasses.dataclass(frozen=True)

@@ -20,7 +20,7 @@ import numpy as np
 
 from qcar_jax.common.io import join_key, short_repr
 from qcar_jax.spec.limits import MAX_FILTER_ORDER, MAX_ITERATIONS, MAX_RUN_SAMPLES
-from qcar_jax.spec.schema import Ctx, Custom, Filters, Number, Section, SpecError, Str, V
+from qcar_jax.spec.schema import Bool, Ctx, Custom, Filters, Number, Section, SpecError, Str, V
 from qcar_jax.spec.signals import Butterworth, ShapedNoise
 
 __all__ = ["FIELDS", "REFERENCES", "TwrSettings", "check", "noise_rms", "parse_twr", "window_weights"]
@@ -55,6 +55,11 @@ class TwrSettings:
       n_iter: playbacks.
       seed: identification noise seed.
       overhead_s_per_iteration: off-line compute / file transfer per iteration (rig time) [s].
+      frf_update: re-estimate the FRF from each playback's drive and response (H1, as commercial
+        RPC iterations do) and rebuild the inverse before the next correction
+        (:func:`qcar_jax.sim.drift.twr_playbacks`).
+      update_min_coherence: with ``frf_update``, only bins whose playback coherence is at least
+        this on both paths are replaced (in [0, 1]).
     """
 
     alpha: float = 1.0
@@ -75,6 +80,8 @@ class TwrSettings:
     n_iter: int = 8
     seed: int = 0
     overhead_s_per_iteration: float = 0.0
+    frf_update: bool = False
+    update_min_coherence: float = 0.9
 
     @classmethod
     def from_mapping(cls, cfg: Mapping) -> TwrSettings:
@@ -193,6 +200,8 @@ FIELDS: dict[str, V] = {
     "n_iter": Number(_DEFAULTS["n_iter"], integer=True, ge=1, le=MAX_ITERATIONS),
     "seed": Number(_DEFAULTS["seed"], integer=True, ge=0),
     "overhead_s_per_iteration": Number(_DEFAULTS["overhead_s_per_iteration"], ge=0, unit="s"),
+    "frf_update": Bool(_DEFAULTS["frf_update"]),
+    "update_min_coherence": Number(_DEFAULTS["update_min_coherence"], ge=0, le=1),
 }
 assert list(FIELDS) == [f.name for f in dataclasses.fields(TwrSettings)]
 

@@ -54,8 +54,6 @@ from qcar_jax.sweep.config import CONTROL  # the sweep's control.reference (no J
 
 PATHS = ("sprung", "unsprung")
 
-# TWR variant keys the compare handles itself (the scenario runner), not spec.twr.parse_twr
-TWR_SCENARIO_KEYS = ("frf_update", "update_min_coherence")
 DESIRED_KEYS = ("generate", "file")
 SOURCES = ("continuous_zoh", "rig")
 TABLE_THRESHOLDS = (5.0, 2.0, 1.0)  # the per-method table (rig time to reach on both paths)
@@ -267,14 +265,10 @@ FXLMS = Section({
     "variants": List(FXLMS_VARIANT, [{}], what="FxLMS variants"),
 })
 
-# a TWR variant: TwrSettings' fields but those of the shared identification, and the scenario keys
-TWR_SCENARIO = Section({"frf_update": Bool(False), "update_min_coherence": Number(0.9, ge=0, le=1)})
-
-
 def _twr(value, path, ctx, idc: dict) -> list:
-    """``twr: {common: {...}, variants: [{...}, ...]}`` -> per variant ``{label, config, frf_update,
-    update_min_coherence}`` (``config``: the :class:`~qcar_jax.spec.twr.TwrSettings` of common +
-    variant + the shared identification). A key that comes from ``common`` is named there."""
+    """``twr: {common: {...}, variants: [{...}, ...]}`` -> per variant ``{label, config}`` (``config``:
+    the :class:`~qcar_jax.spec.twr.TwrSettings` of common + variant + the shared identification,
+    ``frf_update`` / ``update_min_coherence`` included). A key that comes from ``common`` is named there."""
     tw = Section({"common": Custom(_section_mapping, {}), "variants": List(Custom(_section_mapping), [{}], what="TWR variants")})(value, path, ctx)
     common = tw["common"]
     out = []
@@ -286,8 +280,6 @@ def _twr(value, path, ctx, idc: dict) -> list:
             return join_key(vw if key in v else join_key(path, "common"), key)
 
         label = _label(merged.pop("label", None), where_written("label"), ctx)
-        scen = {k: TWR_SCENARIO.fields[k](merged.pop(k), where_written(k), ctx) if k in merged else TWR_SCENARIO.fields[k].default
-                for k in TWR_SCENARIO_KEYS}
         owned = [k for k in merged if k in TWR_OWNED]
         if owned:
             raise SpecError(where_written(owned[0]), "is set by the shared 'identification' section, not per TWR variant")
@@ -301,8 +293,8 @@ def _twr(value, path, ctx, idc: dict) -> list:
                 raise SpecError(_extend(join_key(path, "common"), keys[n:]), exc.detail) from None
             raise
         ref = tc.reference if isinstance(tc.reference, str) else list(tc.reference)
-        out.append({"label": label or f"TWR α={tc.alpha:g} λ={tc.regularization:g} ref={ref}" + (" FRF update" if scen["frf_update"] else ""),
-                    "config": tc, **scen})
+        out.append({"label": label or f"TWR α={tc.alpha:g} λ={tc.regularization:g} ref={ref}" + (" FRF update" if tc.frf_update else ""),
+                    "config": tc})
     return out
 
 
@@ -701,11 +693,9 @@ def run_scenario_case(case: CompareCase, rig_s, x_id, y_id, validation_record, d
         coh = np.asarray(est.coherence)[inb].mean(axis=0)
         t0 = t_id
         if prep:
-            pa = scenarios.twr_playbacks(rig_s, desired_a, est, tc, t0=t0, n_iter=prep, frf_update=v.frf_update,
-                                         update_min_coherence=v.update_min_coherence)
+            pa = scenarios.twr_playbacks(rig_s, desired_a, est, tc, t0=t0, n_iter=prep)
             est, t0 = pa["frf"], float(pa["rig_time_s"][-1])
-        r = scenarios.twr_playbacks(rig_s, target, est, tc, t0=t0, n_iter=tc.n_iter, frf_update=v.frf_update,
-                                    update_min_coherence=v.update_min_coherence)
+        r = scenarios.twr_playbacks(rig_s, target, est, tc, t0=t0, n_iter=tc.n_iter)
         pct = r["rms_error_pct"]
         times = r["rig_time_s"] - (t0 if nr else 0.0)
         tw_out.append({"label": v.label, "config": tc, "frf_update": v.frf_update, "rms_error_pct": pct,

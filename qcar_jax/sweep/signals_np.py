@@ -48,16 +48,18 @@ def rig_matrices(spec: PlantSpec, fs: float):
     return discrete_matrices(plant_params(spec), fs, spec.method, spec.input_delay_samples)
 
 
-def drifting_rig(spec: PlantSpec, fs: float):
+def drifting_rig(spec: PlantSpec, fs: float, constant_too: bool = False):
     """The rig of a ``plant`` section with ``plant.drift`` as a :class:`qcar_jax.sim.drift.DriftingRig`
     (its matrices :func:`discrete_matrices` with ``spec.method`` and ``spec.input_delay_samples``,
-    float64), or None for a constant plant (the LTI path, :func:`rig_matrices`)."""
-    if spec.drift is None:
+    float64), or None for a constant plant (the LTI path, :func:`rig_matrices`) — with
+    ``constant_too`` a constant plant's DriftingRig (drift None) instead."""
+    if spec.drift is None and not constant_too:
         return None
     from qcar_jax.sim.drift import DriftingRig
     from qcar_jax.spec.drift import check_drift
 
-    return DriftingRig(plant_params(spec), fs, spec.method, check_drift(dict(spec.drift), "plant.drift"),
+    drift = None if spec.drift is None else check_drift(dict(spec.drift), "plant.drift")
+    return DriftingRig(plant_params(spec), fs, spec.method, drift,
                        input_delay=spec.input_delay_samples,
                        matrices=lambda p: discrete_matrices(p, fs, spec.method, spec.input_delay_samples))
 

@@ -7,11 +7,17 @@ stage's: ``control.desired`` (shaped road noise through the plant, or a recorded
 ``duration_s`` (default 600 s; give it). The rig is the linear ``plant`` (discretised with
 ``plant.method`` and ``plant.input_delay_samples``); with ``plant.drift`` it changes over rig time
 from the start of identification (:mod:`qcar_jax.sim.drift`): the identification record and each
-playback see the plant of their time (configurations then run one by one).
+playback see the plant of their time (configurations then run one by one). ``twr.frf_update: true``
+(sweepable like every ``twr`` key) re-estimates the FRF from each playback, bins whose coherence is
+at least ``twr.update_min_coherence``, as commercial RPC iterations do — the one update of
+:func:`qcar_jax.sim.drift.twr_playbacks` that ``qcar compare`` runs too (such configurations run one
+by one); with ``new_recording`` the preparation's playbacks of A are then played and B starts from
+the FRF they leave.
 
 Configurations are batched by desired-response group (seed × plant × desired × length) and
 :func:`qcar_jax.twr.static_signature` (one compilation each); each batch is one
-:func:`qcar_jax.twr.twr_sweep` call (a ``vmap`` over the rest).
+:func:`qcar_jax.twr.twr_sweep` call (a ``vmap`` over the rest) for its configurations on a
+constant plant without the FRF update.
 
 Columns (``results.csv``): ``rms_error_pct_<path>`` / ``db_reduction_<path>`` of the last
 playback (over the last ``engine.final_window`` samples), ``convergence_time_s_<path>`` = the
@@ -81,6 +87,7 @@ class TwrStage(StageBase):
         self.new_recording = new_recording(sweep)  # (qcar_jax.spec.compare.NewRecording, or None)
         self._cache: dict = {}
         self._cache_b: dict = {}
+        self._constant_rig: dict = {}
         self._results = None
 
     # ---- signals
@@ -114,46 +121,77 @@ class TwrStage(StageBase):
 
     def _on_b(self, jobs, g: int) -> list[dict]:
         """Configurations ``jobs`` prepared on A (identification, ``prepare_playbacks`` playbacks of A:
-        without an FRF update they leave B's start unchanged, they only take rig time) and played
-        on B; rig times from B's first playback."""
+        without an FRF update they leave B's start unchanged and only take rig time; with
+        ``twr.frf_update`` they are played and B starts from the FRF they leave) and played on B;
+        rig times from B's first playback."""
+        from qcar_jax import twr
+
+        d_b = self.desired_b(g)
+        vec, one = self._split(jobs, g)
+        out = {}
+        if vec:
+            dss, _ = self.signals(g)
+            for j, r in zip(vec, twr.twr_sweep([self.cfgs[j] for j in vec], dss=dss, desired=d_b, metrics_window=self._window(g))):
+                r["rig_time_s"] = r["rig_time_s"] - r["config"].id_duration_s
+                r["convergence_rig_time_s"] = r["convergence_rig_time_s"] - r["config"].id_duration_s
+                out[j] = r
+        for j in one:
+            out[j] = self._one_on_b(self.cfgs[j], g, d_b)
+        return [out[int(j)] for j in jobs]
+
+    def _one_on_b(self, c: TwrSettings, g: int, d_b) -> dict:
+        """One configuration prepared on A and played on B, on the rig of each playback's time."""
         from qcar_jax import twr
         from qcar_jax.sim import drift
 
-        d_b = self.desired_b(g)
-        rig = self.rig(g)
+        rig = self.playback_rig(g)
         prep = self.new_recording.prepare_playbacks
         n = int(self.groups.values[g]["n"])
-        if rig is None:
-            dss, _ = self.signals(g)
-            out = twr.twr_sweep([self.cfgs[int(j)] for j in jobs], dss=dss, desired=d_b, metrics_window=self._window(g))
-            for r in out:
-                r["rig_time_s"] = r["rig_time_s"] - r["config"].id_duration_s
-                r["convergence_rig_time_s"] = r["convergence_rig_time_s"] - r["config"].id_duration_s
-            return out
-        out = []
-        for j in jobs:
-            c = self.cfgs[int(j)]
-            est, _, _ = drift.twr_identify(rig, c, dtype=d_b.dtype)
-            t0 = c.id_duration_s + prep * (n / self.fs + c.overhead_s_per_iteration)
-            r = drift.twr_playbacks(rig, d_b, est, c, t0=t0, n_iter=c.n_iter, metrics_window=self._window(g))
-            conv = np.minimum(twr.convergence_iteration(r["rms_error_pct"]), c.n_iter - 1)
-            out.append({"rms_error_pct": r["rms_error_pct"], "db_reduction": r["db_reduction"], "diverged": r["diverged"],
-                        "rig_time_s": r["rig_time_s"] - t0, "convergence_rig_time_s": r["rig_time_s"][conv] - t0})
-        return out
+        est, _, _ = drift.twr_identify(rig, c, dtype=d_b.dtype)
+        t0 = c.id_duration_s
+        if c.frf_update and prep:  # the preparation's playbacks of A update the FRF B starts from
+            _, d_a = self.signals(g)
+            pa = drift.twr_playbacks(rig, d_a, est, c, t0=t0, n_iter=prep, metrics_window=self._window(g))
+            est, t0 = pa["frf"], float(pa["rig_time_s"][-1])
+        else:
+            t0 += prep * (n / self.fs + c.overhead_s_per_iteration)
+        r = drift.twr_playbacks(rig, d_b, est, c, t0=t0, n_iter=c.n_iter, metrics_window=self._window(g))
+        conv = np.minimum(twr.convergence_iteration(r["rms_error_pct"]), c.n_iter - 1)
+        return {"rms_error_pct": r["rms_error_pct"], "db_reduction": r["db_reduction"], "diverged": r["diverged"],
+                "rig_time_s": r["rig_time_s"] - t0, "convergence_rig_time_s": r["rig_time_s"][conv] - t0}
 
     def rig(self, g: int):
         """Group ``g``'s :class:`qcar_jax.sim.drift.DriftingRig` (``plant.drift``), or None: constant."""
         self.signals(g)
         return self._cache[g][2]
 
-    def _drifting(self, jobs, g: int) -> list[dict]:
-        """Configurations ``jobs`` of drifting group ``g``, one by one: identification from rig time 0
-        (:func:`qcar_jax.sim.drift.twr_identify`), then the playbacks each on the plant of its time
-        (:func:`qcar_jax.sim.drift.twr_playbacks`); dicts as :func:`qcar_jax.twr.twr_sweep` gives."""
+    def playback_rig(self, g: int):
+        """The rig the one-by-one runs play on: :meth:`rig`, or the constant plant's
+        :class:`~qcar_jax.sim.drift.DriftingRig` (``twr.frf_update`` on a constant plant)."""
+        rig = self.rig(g)
+        if rig is None:
+            if self._constant_rig.get(g) is None:
+                self._constant_rig = {g: signals_np.drifting_rig(PlantSpec.from_mapping(self.groups.values[g]["plant"]), self.fs, constant_too=True)}
+            rig = self._constant_rig[g]
+        return rig
+
+    def _split(self, jobs, g: int) -> tuple[list[int], list[int]]:
+        """``jobs`` as (those :func:`qcar_jax.twr.twr_sweep` runs vectorised: a constant plant, no FRF
+        update; those run one by one: a drifting plant or ``twr.frf_update``)."""
+        jobs = [int(j) for j in jobs]
+        if self.rig(g) is not None:
+            return [], jobs
+        return [j for j in jobs if not self.cfgs[j].frf_update], [j for j in jobs if self.cfgs[j].frf_update]
+
+    def _one_by_one(self, jobs, g: int) -> list[dict]:
+        """Configurations ``jobs`` of group ``g``, one by one: identification from rig time 0
+        (:func:`qcar_jax.sim.drift.twr_identify`), then the playbacks each on the plant of its time,
+        with the FRF update where ``twr.frf_update`` (:func:`qcar_jax.sim.drift.twr_playbacks`);
+        dicts as :func:`qcar_jax.twr.twr_sweep` gives."""
         from qcar_jax import twr
         from qcar_jax.sim import drift
 
-        rig = self.rig(g)
+        rig = self.playback_rig(g)
         _, d = self.signals(g)
         out = []
         for j in jobs:
@@ -172,10 +210,13 @@ class TwrStage(StageBase):
     def _results_of(self, jobs, g: int) -> list[dict]:
         from qcar_jax import twr
 
-        if self.rig(g) is not None:
-            return self._drifting(jobs, g)
-        dss, d = self.signals(g)
-        return twr.twr_sweep([self.cfgs[int(j)] for j in jobs], dss=dss, desired=d, metrics_window=self._window(g))
+        vec, one = self._split(jobs, g)
+        out = {}
+        if vec:
+            dss, d = self.signals(g)
+            out.update(zip(vec, twr.twr_sweep([self.cfgs[j] for j in vec], dss=dss, desired=d, metrics_window=self._window(g))))
+        out.update(zip(one, self._one_by_one(one, g)))
+        return [out[int(j)] for j in jobs]
 
     def _window(self, g: int) -> int:
         return min(self.engine.final_window, int(self.groups.values[g]["n"]))
