@@ -45,7 +45,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qcar_jax import lms_multi
+from qcar_jax import lms_multi, twr
 from qcar_jax import plant as _plant
 from qcar_jax.spec.twr import window_weights
 from qcar_jax.twr import playback_setup, welch_segments
@@ -217,16 +217,9 @@ def _inverse_gain_core(frf, f, w, band_hz, regularization, rcond, taper_hz, cohe
     return g * mask[:, None, None]
 
 
-def inverse_kernel(gain, nperseg: int | None = None):
-    """Two-sided FIR kernel ``(nperseg, n_inputs, n_outputs)`` of the gains ``(n_f, I, O)``
-    (zero lag at ``nperseg // 2``), as :func:`qcar_jax.twr.inverse_kernel` per entry."""
-    gain = jnp.asarray(gain)
-    n_f = gain.shape[0]
-    if nperseg is None:
-        nperseg = 2 * (n_f - 1)
-    if nperseg // 2 + 1 != n_f:
-        raise ValueError(f"gain has {n_f} bins; nperseg must satisfy nperseg // 2 + 1 = {n_f}, got {nperseg}")
-    return jnp.roll(jnp.fft.irfft(gain, n=nperseg, axis=0), nperseg // 2, axis=0)
+# the two-sided FIR kernel (nperseg, n_inputs, n_outputs) of the gains (n_f, I, O), zero lag at
+# nperseg // 2: the quarter car's, per entry (its inverse real FFT runs along the bin axis)
+inverse_kernel = twr.inverse_kernel
 
 
 def apply_inverse(kernel, signal):
