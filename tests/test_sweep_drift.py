@@ -148,9 +148,3 @@ def test_bad_drift_keys_name_the_key_in_one_line(tmp_path, capsys, drift, messag
     assert f"{f}: {message}" in err and len(err.splitlines()) == 1
     assert not (tmp_path / "o").exists()
 
-
-def test_drift_with_effects_is_refused(tmp_path):
-    from qcar_jax.spec.schema import SpecError
-
-    with pytest.raises(SpecError, match=r"^plant\.drift: a drifting plant is the linear plant only"):
-        _sweep(tmp_path, "id", extra={"plant": {"preset": "thesis", "effects": "rig-like", "drift": DRIFT}})

@@ -12,6 +12,9 @@ edges.
 * :class:`DriftingRig` — the rig at rig time t: :meth:`~DriftingRig.schedule` (per-sample
   segment index and stacked matrices of a block), :meth:`~DriftingRig.simulate` (JAX, one
   scan), :meth:`~DriftingRig.simulate_numpy` (float64, :func:`qcar_jax.common.plant_numpy.simulate_segments`).
+* :class:`EffectsRig` — the rig-like plant (:mod:`qcar_jax.sim.effects`) with the same interface,
+  its quarter car drifting per segment (each segment one scan with its parameters, the rig state
+  carried across the edges); :func:`control_on_effects_rig` — the sweep's FxLMS on it.
 * :func:`fxlms_run` — :func:`qcar_jax.fxlms.step` scanned over a record on the rig, in blocks
   (the ``plant_step`` hook; weights, tap lines and plant state carried).
 * :func:`twr_identify`, :func:`twr_playbacks` — TWR / RPC on the rig: the identification record
@@ -33,7 +36,7 @@ import numpy as np
 from qcar_jax import fxlms, plant, twr
 from qcar_jax.spec.twr import TwrSettings
 
-__all__ = ["DriftingRig", "drifted_params", "segment_runs", "fxlms_block", "fxlms_run", "simulate_tv", "twr_identify", "twr_playbacks"]
+__all__ = ["DriftingRig", "EffectsRig", "control_on_effects_rig", "drifted_params", "segment_runs", "fxlms_block", "fxlms_run", "simulate_tv", "twr_identify", "twr_playbacks"]
 
 
 @functools.partial(jax.jit, static_argnames=("return_state",))
@@ -160,6 +163,123 @@ class DriftingRig:
         u = np.asarray(u, float)
         seg, mats = self.schedule(t0, u.shape[0])
         return simulate_segments(seg, mats, u, x0, return_state)
+
+
+class EffectsRig:
+    """The rig-like plant (:mod:`qcar_jax.sim.effects`) at rig time t, the interface of
+    :class:`DriftingRig`: ``params`` (quarter car at t = 0), ``effects``
+    (:class:`~qcar_jax.sim.effects.RigEffects`), ``fs`` [Hz], ``key`` (the sensor noise's
+    ``jax.random`` key: one draw per ``noise_block_s`` [s] of rig time from ``fold_in(key, block)``,
+    so every playback / pass sees fresh noise however it is chunked), ``drift`` (as
+    :class:`DriftingRig`'s: the quarter-car parameters drift, piecewise constant per
+    ``drift.segment_s`` — each segment one :func:`~qcar_jax.sim.effects.simulate_rig` /
+    :func:`~qcar_jax.sim.loop.fxlms_block_on_rig` scan with that segment's parameters, the rig
+    state carried across segment edges; the effects stay). ``simulate`` / ``fxlms_block`` take
+    ``noise=`` (standard normal ``(n, 2)`` for the block's samples) in place of the rig-time
+    noise (the sweep's stages: their own noise streams).
+
+    ``plant0`` is the linear plant of the t = 0 parameters (``effects.method``): what
+    :func:`qcar_jax.fxlms.setup` sizes its state by; the loop's plant is the rig-like one."""
+
+    def __init__(self, params: plant.QuarterCarParams, effects, fs: float, key, noise_block_s: float = 1.0,
+                 drift: dict | None = None):
+        self.params0, self.effects, self.fs, self.key, self.drift = params, effects, float(fs), key, drift
+        self.method = effects.method
+        self.plant0 = plant.discretize(plant.continuous_ss(params), self.fs, self.method)
+        self.noise_block = max(1, round(noise_block_s * self.fs))
+
+    @property
+    def constant(self) -> bool:
+        return self.drift is None
+
+    def _runs(self, t0: float, n: int):
+        """``(a, b, params)``: the block's samples ``[a, b)`` and the quarter car they see."""
+        if self.drift is None:
+            return [(0, n, self.params0)]
+        seg = self.drift["segment_s"]
+        return [(a, b, drifted_params(self.params0, self.drift, (s + 0.5) * seg)) for a, b, s in segment_runs(t0, n, self.fs, seg)]
+
+    def noise(self, t0: float, n: int, dtype=None):
+        """The standard-normal sensor noise ``(n, 2)`` of the samples from rig time ``t0`` [s]
+        (zeros when ``effects.sensor_noise`` is off)."""
+        dtype = dtype or (jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)
+        if not self.effects.sensor_noise or self.effects.is_linear or n == 0:
+            return jnp.zeros((n, 2), dtype)
+        k0 = round(t0 * self.fs)
+        first, last = k0 // self.noise_block, (k0 + n - 1) // self.noise_block
+        blocks = jnp.arange(first, last + 1)
+        z = jax.vmap(lambda b: jax.random.normal(jax.random.fold_in(self.key, b), (self.noise_block, 2), dtype))(blocks)
+        a = k0 - first * self.noise_block
+        return z.reshape(-1, 2)[a:a + n]
+
+    def simulate(self, u, t0: float, x0=None, return_state: bool = False, noise=None):
+        """Measured response ``(n, 2)`` [G] to drive ``u (n,)`` [m/s] played from rig time ``t0`` (from
+        rest, or the :class:`~qcar_jax.sim.effects.RigState` ``x0``):
+        :func:`qcar_jax.sim.effects.simulate_rig` with this rig's noise of that time (per drift
+        segment with that segment's parameters; ``noise``: the block's standard-normal noise
+        instead). A JAX float ``u`` keeps its dtype."""
+        from qcar_jax.sim.effects import simulate_rig
+
+        u = _float_array(u)
+        noise = self.noise(t0, u.shape[0], u.dtype) if noise is None else jnp.asarray(noise, u.dtype)
+        state, ys = x0, []
+        for a, b, p in self._runs(t0, u.shape[0]):
+            y, state = simulate_rig(p, self.effects, u[a:b], self.fs, noise=noise[a:b], state=state, return_state=True)
+            ys.append(y)
+        y = jnp.concatenate(ys) if ys else jnp.zeros((0, 2), u.dtype)
+        return (y, state) if return_state else y
+
+    def rest_state(self, dtype):
+        from qcar_jax.sim.loop import rest_state
+
+        return rest_state(self.params0, self.effects, self.fs, dtype)
+
+    def fxlms_block(self, state, inputs, params, t0: float, variant: str, mu_schedule=None, noise=None):
+        """:func:`qcar_jax.sim.loop.fxlms_block_on_rig` over the block ``inputs`` played from rig
+        time ``t0`` (``state.plant_state``: a RigState, carried; per drift segment with that
+        segment's parameters; the step-size schedule's sample count ``state.k`` carried with it;
+        ``noise``: the block's standard-normal noise instead of the rig-time noise)."""
+        from qcar_jax.sim.loop import fxlms_block_on_rig
+
+        n = inputs.reference.shape[0]
+        noise = self.noise(t0, n, inputs.reference.dtype) if noise is None else jnp.asarray(noise, inputs.reference.dtype)
+        outs = []
+        for a, b, p in self._runs(t0, n):
+            sl = jax.tree_util.tree_map(lambda v, a=a, b=b: v[a:b], inputs)
+            state, out = fxlms_block_on_rig(p, self.effects, sl, noise[a:b], params, state, fs=self.fs, variant=variant,
+                                            mu_schedule=mu_schedule)
+            outs.append(out)
+        return state, jax.tree_util.tree_map(lambda *v: jnp.concatenate(v), *outs)
+
+
+def _float_array(u):
+    """``u`` as a JAX array: a JAX float array as it is, anything else in the default float
+    (float64 with x64 on, else float32)."""
+    if isinstance(u, jax.Array) and jnp.issubdtype(u.dtype, jnp.floating):
+        return u
+    return jnp.asarray(u, jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)
+
+
+def control_on_effects_rig(rig: EffectsRig, desired, models, n_taps: int, delay, mu, *, t0: float, key=None, noise=None,
+                           mu_schedule=None, **options) -> fxlms.FxLMSResult:
+    """:func:`qcar_jax.sim.loop.control_on_rig` on an :class:`EffectsRig` played from rig time
+    ``t0`` [s] (a drifting one: each segment with its parameters, the rig state, weights and tap
+    lines carried): the same :func:`qcar_jax.fxlms.setup` on ``rig.plant0``, from the rig's rest
+    state, the sensor noise ``noise (n, 2)`` or drawn from ``key`` as ``control_on_rig`` draws it
+    (:func:`qcar_jax.sim.effects.sensor_noise`); ``options`` are ``fxlms.setup``'s (``variant``
+    fxlms | modified). Returns :class:`qcar_jax.fxlms.FxLMSResult`."""
+    from qcar_jax.sim.effects import sensor_noise
+    from qcar_jax.sim.loop import LOOP_VARIANTS
+
+    variant = options.get("variant", "fxlms")
+    if variant not in LOOP_VARIANTS:
+        raise ValueError(f"variant must be one of {LOOP_VARIANTS} on the rig-like plant, got {variant!r}")
+    s = fxlms.setup(desired, rig.plant0, models, n_taps, delay, mu, fs=rig.fs, **options)
+    ref = s.inputs.reference
+    noise = sensor_noise(rig.effects, ref.shape[0], ref.dtype, key, noise)
+    state = s.state._replace(plant_state=rig.rest_state(ref.dtype))
+    final, out = rig.fxlms_block(state, s.inputs, s.params, t0, variant, mu_schedule=mu_schedule, noise=noise)
+    return fxlms.FxLMSResult.from_run(s, final, out)
 
 
 @functools.partial(jax.jit, static_argnames=("variant", "mu_schedule"))

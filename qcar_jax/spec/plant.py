@@ -137,8 +137,6 @@ def _plant_check(out, raw, path, ctx):
         del out["effects"]  # no effects section: the plant mapping is exactly the linear one's
     if out.get("drift", 0) is None:
         del out["drift"]  # no drift: the plant mapping is exactly the constant plant's (results unchanged)
-    elif out.get("effects") is not None:
-        raise SweepError(join_key(path, "drift"), "a drifting plant is the linear plant only; remove plant.effects or plant.drift")
 
 
 EFFECT_PRESETS = {"ideal": "ideal", "rig-like": "rig_like", "rig_like": "rig_like"}

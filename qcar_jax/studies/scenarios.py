@@ -45,8 +45,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qcar_jax import fxlms, plant
-from qcar_jax.sim.drift import DriftingRig, drifted_params, fxlms_run, segment_runs, twr_playbacks
+from qcar_jax import fxlms
+from qcar_jax.sim.drift import DriftingRig, EffectsRig, fxlms_run, twr_playbacks
 
 __all__ = ["DRIFT_PARAMS", "check_drift", "Rig", "EffectsRig", "floor_on_models", "twr_playbacks", "fxlms_adapt", "fxlms_track", "TrackResult", "plant_impulse",
            "floors_over_time"]
@@ -55,87 +55,8 @@ from qcar_jax.spec.drift import DRIFT_PARAMS, check_drift  # noqa: F401 (re-expo
 from qcar_jax.spec.compare import DriftTracking
 
 
-Rig = DriftingRig  # (the rig moved down to qcar_jax.sim.drift, where the sweep's stages use it too)
-
-
-class EffectsRig:
-    """The rig-like plant at rig time t (see the module docstring): ``params`` (quarter car at
-    t = 0), ``effects`` (:class:`~qcar_jax.sim.effects.RigEffects`), ``fs`` [Hz], ``key`` (the
-    sensor noise's ``jax.random`` key), ``noise_block_s`` [s], ``drift`` (as :class:`Rig`'s: the
-    quarter-car parameters drift, piecewise constant per ``drift.segment_s``, the state carried
-    across segment edges; the effects stay).
-
-    ``plant0`` is the linear plant of the t = 0 parameters (``effects.method``): what
-    :func:`qcar_jax.fxlms.setup` sizes its state by; the loop's plant is the rig-like one."""
-
-    def __init__(self, params: plant.QuarterCarParams, effects, fs: float, key, noise_block_s: float = 1.0,
-                 drift: dict | None = None):
-        self.params0, self.effects, self.fs, self.key, self.drift = params, effects, float(fs), key, drift
-        self.method = effects.method
-        self.plant0 = plant.discretize(plant.continuous_ss(params), self.fs, self.method)
-        self.noise_block = max(1, round(noise_block_s * self.fs))
-
-    @property
-    def constant(self) -> bool:
-        return self.drift is None
-
-    def _runs(self, t0: float, n: int):
-        """``(a, b, params)``: the block's samples ``[a, b)`` and the quarter car they see."""
-        if self.drift is None:
-            return [(0, n, self.params0)]
-        seg = self.drift["segment_s"]
-        return [(a, b, drifted_params(self.params0, self.drift, (s + 0.5) * seg)) for a, b, s in segment_runs(t0, n, self.fs, seg)]
-
-    def noise(self, t0: float, n: int, dtype=None):
-        """The standard-normal sensor noise ``(n, 2)`` of the samples from rig time ``t0`` [s]
-        (zeros when ``effects.sensor_noise`` is off)."""
-        dtype = dtype or (jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)
-        if not self.effects.sensor_noise or self.effects.is_linear or n == 0:
-            return jnp.zeros((n, 2), dtype)
-        k0 = round(t0 * self.fs)
-        first, last = k0 // self.noise_block, (k0 + n - 1) // self.noise_block
-        blocks = jnp.arange(first, last + 1)
-        z = jax.vmap(lambda b: jax.random.normal(jax.random.fold_in(self.key, b), (self.noise_block, 2), dtype))(blocks)
-        a = k0 - first * self.noise_block
-        return z.reshape(-1, 2)[a:a + n]
-
-    def simulate(self, u, t0: float, x0=None, return_state: bool = False):
-        """Measured response ``(n, 2)`` [G] to drive ``u (n,)`` [m/s] played from rig time ``t0`` (from
-        rest, or the :class:`~qcar_jax.sim.effects.RigState` ``x0``):
-        :func:`qcar_jax.sim.effects.simulate_rig` with this rig's noise of that time (per drift
-        segment with that segment's parameters)."""
-        from qcar_jax.sim.effects import simulate_rig
-
-        u = jnp.asarray(u, jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)
-        noise = self.noise(t0, u.shape[0], u.dtype)
-        state, ys = x0, []
-        for a, b, p in self._runs(t0, u.shape[0]):
-            y, state = simulate_rig(p, self.effects, u[a:b], self.fs, noise=noise[a:b], state=state, return_state=True)
-            ys.append(y)
-        y = jnp.concatenate(ys) if ys else jnp.zeros((0, 2), u.dtype)
-        return (y, state) if return_state else y
-
-    def rest_state(self, dtype):
-        from qcar_jax.sim.loop import rest_state
-
-        return rest_state(self.params0, self.effects, self.fs, dtype)
-
-    def fxlms_block(self, state, inputs, params, t0: float, variant: str, mu_schedule=None):
-        """:func:`qcar_jax.sim.loop.fxlms_block_on_rig` over the block ``inputs`` played from rig
-        time ``t0`` (``state.plant_state``: a RigState, carried; per drift segment with that
-        segment's parameters); no step-size schedule."""
-        if mu_schedule is not None:
-            raise ValueError("a step-size schedule is not supported on the rig-like compare plant")
-        from qcar_jax.sim.loop import fxlms_block_on_rig
-
-        n = inputs.reference.shape[0]
-        noise = self.noise(t0, n, inputs.reference.dtype)
-        outs = []
-        for a, b, p in self._runs(t0, n):
-            sl = jax.tree_util.tree_map(lambda v, a=a, b=b: v[a:b], inputs)
-            state, out = fxlms_block_on_rig(p, self.effects, sl, noise[a:b], params, state, fs=self.fs, variant=variant)
-            outs.append(out)
-        return state, jax.tree_util.tree_map(lambda *v: jnp.concatenate(v), *outs)
+Rig = DriftingRig  # (the rigs moved down to qcar_jax.sim.drift, where the sweep's stages use them too;
+# EffectsRig: the rig-like plant's)
 
 
 def fxlms_adapt(rig: Rig, desired, models, n_taps: int, delay: int, mu, *, t0: float, w0=None, reference="unsprung",

@@ -19,6 +19,12 @@ effect parameters are pytree leaves, so a new value does not recompile). Metrics
 (``engine.final_window``; convergence: ``engine.convergence_window_s`` / ``window_s``).
 The Wiener floors assume a linear plant and are NaN here. ``plant.input_delay_samples`` adds
 to ``plant.effects.delay_samples`` (one transport delay).
+
+With ``plant.drift`` the quarter car of the rig-like plant drifts over rig time from the start of
+identification (:class:`qcar_jax.sim.drift.EffectsRig`: per drift segment its parameters, the rig
+state carried across segment edges; the effects stay): the identification record from rig time
+0, its validation segment right after it, control from the end of both (as on the linear plant),
+with the same sensor-noise streams as the constant rig's.
 """
 
 from __future__ import annotations
@@ -80,6 +86,32 @@ def _rig_of(plant_spec: dict):
     return rig_of_plant(PlantSpec.from_mapping(plant_spec))
 
 
+def _drifting_rig_like(plant_spec: dict, fs: float):
+    """The rig-like plant of a validated ``plant`` section with ``plant.drift`` as a
+    :class:`qcar_jax.sim.drift.EffectsRig` (its quarter car per drift segment), or None: constant."""
+    if not plant_spec.get("drift"):
+        return None
+    from qcar_jax.sim.drift import EffectsRig
+    from qcar_jax.spec.drift import check_drift
+
+    pp, eff = _rig_of(plant_spec)
+    return EffectsRig(pp, eff, fs, None, drift=check_drift(dict(plant_spec["drift"]), "plant.drift"))
+
+
+def _rig_response(plant_spec: dict, x, fs: float, dtype, key, t0_s: float) -> np.ndarray:
+    """The rig-like plant's measured response ``(n, 2)`` [G] to ``x (n,)`` [m/s] from rest, with
+    the sensor noise of ``key`` (:func:`qcar_jax.sim.effects.simulate_rig`); with ``plant.drift``
+    played from rig time ``t0_s`` [s] on the plant of each sample's time (the same noise)."""
+    from qcar_jax.sim.effects import sensor_noise, simulate_rig
+
+    u = jnp.asarray(x, dtype)
+    rig = _drifting_rig_like(plant_spec, fs)
+    if rig is None:
+        pp, eff = _rig_of(plant_spec)
+        return np.asarray(simulate_rig(pp, eff, u, fs, key), float)
+    return np.asarray(rig.simulate(u, t0_s, noise=sensor_noise(rig.effects, u.shape[0], u.dtype, key)), float)
+
+
 def _key(seed: int, stream: int):
     return jax.random.fold_in(jax.random.PRNGKey(int(seed)), stream)
 
@@ -119,10 +151,7 @@ class _RigIdentifier:
     def identify(self, job) -> dict:
         spec = self.runner.group_specs[job.group]
         x, _ = id_signals(spec, self.fs)
-        pp, eff = _rig_of(spec["plant"])
-        from qcar_jax.sim.effects import simulate_rig
-
-        y = np.asarray(simulate_rig(pp, eff, jnp.asarray(x, self.dtype), self.fs, _key(spec["seed"], STREAM_ID_NOISE)), float)
+        y = _rig_response(spec["plant"], x, self.fs, self.dtype, _key(spec["seed"], STREAM_ID_NOISE), 0.0)
         px = float(np.mean(x**2))
         mun = np.asarray(job.mu_normalized, float)
         mu = job.raw_steps(px)
@@ -131,14 +160,13 @@ class _RigIdentifier:
 
     def validate(self, job, weights: np.ndarray, x_id: np.ndarray) -> dict:
         """The final models held fixed on a validation segment played through the same rig
-        (its own sensor-noise stream); misalignment is NaN (the rig-like plant has no impulse response)."""
+        (its own sensor-noise stream; drifting: right after identification, on the plant of its time);
+        misalignment is NaN (the rig-like plant has no impulse response)."""
         from qcar_jax.common import validation
-        from qcar_jax.sim.effects import simulate_rig
 
         spec = self.runner.group_specs[job.group]
         xv = id_validation_excitation(spec, self.fs, x_id)
-        pp, eff = _rig_of(spec["plant"])
-        yv = np.asarray(simulate_rig(pp, eff, jnp.asarray(xv, self.dtype), self.fs, _key(spec["seed"], STREAM_VALIDATION_NOISE)), float)
+        yv = _rig_response(spec["plant"], xv, self.fs, self.dtype, _key(spec["seed"], STREAM_VALIDATION_NOISE), spec["n"] / self.fs)
         return {"validation_rms_error_pct": validation.validation_rms_error_pct(weights, xv, yv),
                 "misalignment_db": np.full(2, np.nan)}
 
@@ -224,14 +252,18 @@ class RigControlStage(ControlStage):
         pp, eff = _rig_of(spec["plant"])
         dt = self.dtype
         w0 = self.initial_weights(i, mu)  # control.init: from the models identified on the rig-like plant
-        res = control_on_rig(
-            jnp.asarray(s["desired"], dt), pp, eff, jnp.asarray(s["models"], dt), job.n_taps, job.delay,
-            jnp.asarray(mu, dt), fs=self.fs, reference=spec["reference"], leakage=job.leakage,
-            power_normalization=job.pn,
-            drive_limit=None if math.isinf(job.drive_limit) else job.drive_limit, dac_delay=job.dac_delay,
-            variant=job.variant, mu_schedule=schedule_fn(job.schedule, self.fs), key=_key(spec["seed"], STREAM_CONTROL_NOISE),
-            w0=None if w0 is None else jnp.asarray(w0, dt),
-        )
+        args = (jnp.asarray(s["desired"], dt), jnp.asarray(s["models"], dt), job.n_taps, job.delay, jnp.asarray(mu, dt))
+        kw = {"reference": spec["reference"], "leakage": job.leakage, "power_normalization": job.pn,
+              "drive_limit": None if math.isinf(job.drive_limit) else job.drive_limit, "dac_delay": job.dac_delay,
+              "variant": job.variant, "mu_schedule": schedule_fn(job.schedule, self.fs),
+              "key": _key(spec["seed"], STREAM_CONTROL_NOISE), "w0": None if w0 is None else jnp.asarray(w0, dt)}
+        rig = _drifting_rig_like(spec["plant"], self.fs)
+        if rig is None:
+            res = control_on_rig(args[0], pp, eff, *args[1:], fs=self.fs, **kw)
+        else:  # plant.drift: from the rig time control starts at, each drift segment with its quarter car
+            from qcar_jax.sim.drift import control_on_effects_rig
+
+            res = control_on_effects_rig(rig, *args, t0=spec["t0_s"], **kw)
         return res, s, mu, mun
 
     def _run_jobs(self, jobs: np.ndarray) -> dict:
