@@ -25,7 +25,8 @@
 #       the current models while the rig keeps running, and replaces the weights resolve_latency_s
 #       [s] after the models were taken (the compute time, charged as staleness; compare.md shows
 #       the wall time each solve took here); FxLMS continues from it.
-#   twr.variants[].frf_update: false | true   (default false) re-estimate the FRF from each
+#   twr.variants[].frf_update: false | true   (default false; a TWR setting, spec/twr.py TwrSettings,
+#       also the sweep's twr.frf_update) re-estimate the FRF from each
 #       playback's drive and response (commercial RPC practice) and rebuild the inverse;
 #   twr.variants[].update_min_coherence: 0.9   (default 0.9, in [0, 1]) only bins whose
 #       playback coherence is at least this (both paths) are replaced.

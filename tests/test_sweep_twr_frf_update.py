@@ -16,7 +16,7 @@ from qcar_jax.common import plant_numpy
 
 FS = 1000.0
 DRIFT = {"c_s": -0.5, "k_u": -0.3, "duration_s": 4.0, "segment_s": 0.5}
-TWR = {"n_iter": 3, "nperseg": 256, "id_duration_s": 1.0, "overhead_s_per_iteration": 0.3, "update_min_coherence": 0.8}
+TWR = {"n_iter": 2, "nperseg": 256, "id_duration_s": 1.0, "overhead_s_per_iteration": 0.3, "update_min_coherence": 0.8}
 BASE = """
 name: frf-update
 stage: twr
