@@ -1,7 +1,7 @@
 """``plant.drift`` with ``plant.effects`` in a sweep (issue 18): the rig-like plant's quarter car
 drifts over rig time from the start of identification, per drift segment, the rig state carried
-across segment edges — the identification record (stage id) and FxLMS' plant in the loop (stage
-control).
+across segment edges — the identification record (stage id), FxLMS' plant in the loop (stage
+control) and each TWR playback (stage twr, which runs on the rig-like plant too).
 
 Reference: the numpy port of the rig-like plant (:class:`qcar_jax.common.effects_numpy.NumpyRigPlant`,
 a per-sample python loop, float64) with its parameters switched per segment by hand (each
@@ -39,18 +39,23 @@ def _sweep(tmp_path, stage, drift=DRIFT):
     doc = yaml.safe_load(BASE.replace("STAGE", stage).replace("OUT", str(tmp_path / stage)))
     if drift is not None:
         doc["plant"]["drift"] = drift
-    if stage == "control":
+    if stage != "id":
         doc["duration_s"] = 1.0
+    if stage == "twr":
+        del doc["id"]
+        # every record starts on a segment edge (0, 1.0, 2.25 s): one compiled segment length (250 samples)
+        doc["twr"] = {"n_iter": 2, "nperseg": 256, "id_duration_s": 1.0, "overhead_s_per_iteration": 0.25}
     return parse_sweep(doc)
 
 
-def _port_response(sweep, u, t0, stream, drifting=True):
-    """The numpy port, its quarter car switched per drift segment, the sweep's noise stream."""
+def _port_response(sweep, u, t0, stream, drifting=True, noise=None):
+    """The numpy port, its quarter car switched per drift segment, the sweep's noise stream (or ``noise``)."""
     from qcar_jax.sim.effects import rig_of_plant
     from qcar_jax.spec.plant import PlantSpec
 
     qc, eff = rig_of_plant(PlantSpec.from_mapping(sweep.config["plant"]))
-    noise = np.asarray(jax.random.normal(jax.random.fold_in(jax.random.PRNGKey(4), stream), (len(u), 2), jax.numpy.float64))
+    if noise is None:
+        noise = np.asarray(jax.random.normal(jax.random.fold_in(jax.random.PRNGKey(4), stream), (len(u), 2), jax.numpy.float64))
     port = NumpyRigPlant(qc, eff, FS, noise=noise)
     out = []
     for k, uk in enumerate(np.asarray(u, float)):
@@ -90,3 +95,21 @@ def test_fxlms_on_the_drifting_rig_like_plant_sees_the_plant_of_its_time(tmp_pat
     w = 400
     pct = 100 * np.sqrt(np.mean(tr["error"][-w:] ** 2, axis=0) / np.mean(d_del[-w:] ** 2, axis=0))
     np.testing.assert_allclose([res.rows["rms_error_pct_sprung"][0], res.rows["rms_error_pct_unsprung"][0]], pct, rtol=1e-9)
+
+
+def test_twr_playbacks_on_the_drifting_rig_like_plant_see_the_plant_and_noise_of_their_time(tmp_path):
+    from qcar_jax.sweep import run_sweep
+
+    res = run_sweep(_sweep(tmp_path, "twr"))
+    st = res.stage
+    tr = st.trace(0)
+    n = tr["drive"].shape[0]
+    t_last = 1.0 + 1 * (1.0 + 0.25)  # identification (1 s), then one playback (1 s + 0.25 s overhead) before the last
+    noise = np.asarray(st.playback_rig(0).noise(t_last, n), float)  # the rig-time noise (tests/test_compare_rig_like.py)
+    want = _port_response(st.sweep, tr["drive"], t_last, None, noise=noise)
+    _close(tr["response"], want)
+    w = 400
+    d = tr["desired"]
+    pct = 100 * np.sqrt(np.mean((d - want)[-w:] ** 2, axis=0) / np.mean(d[-w:] ** 2, axis=0))
+    np.testing.assert_allclose([res.rows["rms_error_pct_sprung"][0], res.rows["rms_error_pct_unsprung"][0]], pct, rtol=1e-6)
+    np.testing.assert_allclose(tr["twr"]["rig_time_s"], 1.0 + np.arange(1, 3) * 1.25, rtol=1e-12)

@@ -181,7 +181,6 @@ def _write(tmp_path, spec) -> str:
     ({**CONTROL_TINY, "plant": {"effects": {"preset": "rig-ish"}}}, "plant.effects.preset"),
     ({**CONTROL_TINY, "metric": {"aggregate": "robust", "over": ["seed", "plant.effects.friction_n"]}}, "metric.over[1]"),
     ({**CONTROL_TINY, "metric": {"aggregate": "robust"}}, "metric.over"),
-    ({**TWR_TINY, "plant": {"effects": {"preset": "rig-like"}}}, "plant.effects"),
 ])
 def test_bad_keys_exit_2_naming_the_yaml_path(tmp_path, capsys, spec, where):
     out = tmp_path / "run"

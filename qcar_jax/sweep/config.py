@@ -873,8 +873,7 @@ def _relocated(exc: SweepError, setting: str, where: str) -> SweepError:
 
 
 def _check_metric_over(m: MetricSpec, cfg: dict, axes: list) -> None:
-    """``metric.over`` names axes (or ``seed``) and goes with ``aggregate: robust`` only;
-    plant effects only for the id / control stages."""
+    """``metric.over`` names axes (or ``seed``) and goes with ``aggregate: robust`` only."""
     paths = [a.path for a in axes]
     if m.aggregate == "robust":
         if m.over is None:
@@ -884,9 +883,6 @@ def _check_metric_over(m: MetricSpec, cfg: dict, axes: list) -> None:
                 raise SweepError(join_key("metric.over", i), f"{short_repr(p)} is not an axis of this sweep{did_you_mean(p, paths)}; axes: {paths}")
     elif m.over is not None:
         raise SweepError("metric.over", f"applies to aggregate: robust only (aggregate is {m.aggregate!r})")
-    eff = [cfg["plant"].get("effects")] + [a for a in axes if a.path.startswith("plant.effects")]
-    if cfg["stage"] == "twr" and any(e is not None for e in eff):
-        raise SweepError("plant.effects", "stage twr runs on the linear plant only (twr.twr_sweep takes a StateSpace); remove plant.effects")
 
 
 def _variants_axis(cfg: dict, axes: list, metric: MetricSpec, max_configs: int) -> Axis:

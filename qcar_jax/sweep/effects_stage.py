@@ -49,17 +49,16 @@ from qcar_jax.sweep.stages import (
     smooth_s_of,
 )
 
-__all__ = ["RigControlStage", "RigIdStage", "control_stage", "effects_on", "id_stage"]
+__all__ = ["RigControlStage", "RigIdStage", "control_stage", "effects_on", "id_stage", "plant_effects_on", "rig_like_rig"]
 
 STREAM_ID_NOISE, STREAM_CONTROL_NOISE = 2, 3  # sensor-noise key = fold_in(PRNGKey(seed), stream)
 STREAM_VALIDATION_NOISE = 5  # the ID validation segment's sensor noise
+STREAM_TWR_NOISE = 6  # stage twr on the rig-like plant: its rig-time sensor noise (sweep/twr_stage.py)
 
 
 def effects_on(sweep: Sweep) -> bool:
     """True when any configuration turns a rig effect on."""
-    from qcar_jax.common import effects_numpy
-
-    return any(p.get("effects") is not None and not effects_numpy.is_linear(p["effects"]) for p in sweep.column("plant"))
+    return any(plant_effects_on(p) for p in sweep.column("plant"))
 
 
 def id_stage(sweep: Sweep, dtype, tap_strategy: str | None = None):
@@ -86,16 +85,28 @@ def _rig_of(plant_spec: dict):
     return rig_of_plant(PlantSpec.from_mapping(plant_spec))
 
 
-def _drifting_rig_like(plant_spec: dict, fs: float):
-    """The rig-like plant of a validated ``plant`` section with ``plant.drift`` as a
-    :class:`qcar_jax.sim.drift.EffectsRig` (its quarter car per drift segment), or None: constant."""
-    if not plant_spec.get("drift"):
-        return None
+def plant_effects_on(plant_spec: dict) -> bool:
+    """True when a validated ``plant`` section turns a rig effect on."""
+    from qcar_jax.common import effects_numpy
+
+    return plant_spec.get("effects") is not None and not effects_numpy.is_linear(plant_spec["effects"])
+
+
+def rig_like_rig(plant_spec: dict, fs: float, key=None):
+    """The rig-like plant of a validated ``plant`` section as a :class:`qcar_jax.sim.drift.EffectsRig`
+    (with ``plant.drift``: its quarter car per drift segment; else constant); ``key``: its sensor
+    noise as a function of rig time (None: give ``noise=`` to its ``simulate`` / ``fxlms_block``)."""
     from qcar_jax.sim.drift import EffectsRig
     from qcar_jax.spec.drift import check_drift
 
     pp, eff = _rig_of(plant_spec)
-    return EffectsRig(pp, eff, fs, None, drift=check_drift(dict(plant_spec["drift"]), "plant.drift"))
+    drift = plant_spec.get("drift")
+    return EffectsRig(pp, eff, fs, key, drift=check_drift(dict(drift), "plant.drift") if drift else None)
+
+
+def _drifting_rig_like(plant_spec: dict, fs: float):
+    """:func:`rig_like_rig` with ``plant.drift``, or None: constant."""
+    return rig_like_rig(plant_spec, fs) if plant_spec.get("drift") else None
 
 
 def _rig_response(plant_spec: dict, x, fs: float, dtype, key, t0_s: float) -> np.ndarray:

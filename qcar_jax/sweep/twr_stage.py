@@ -5,7 +5,10 @@ be an axis, ``twr.alpha``, ``twr.nperseg``, …); ``twr.seed: null`` (the defaul
 configuration's ``seed`` for the identification noise. The desired response is the control
 stage's: ``control.desired`` (shaped road noise through the plant, or a recorded file), of
 ``duration_s`` (default 600 s; give it). The rig is the linear ``plant`` (discretised with
-``plant.method`` and ``plant.input_delay_samples``); with ``plant.drift`` it changes over rig time
+``plant.method`` and ``plant.input_delay_samples``), or with ``plant.effects`` (an effect on) the
+rig-like plant (:class:`qcar_jax.sim.drift.EffectsRig`: the identification record and every
+playback through :func:`qcar_jax.sim.effects.simulate_rig`, its sensor noise a function of rig time,
+stream ``STREAM_TWR_NOISE`` of the configuration's seed; configurations run one by one); with ``plant.drift`` it changes over rig time
 from the start of identification (:mod:`qcar_jax.sim.drift`): the identification record and each
 playback see the plant of their time (configurations then run one by one). ``twr.frf_update: true``
 (sweepable like every ``twr`` key) re-estimates the FRF from each playback, bins whose coherence is
@@ -87,7 +90,7 @@ class TwrStage(StageBase):
         self.new_recording = new_recording(sweep)  # (qcar_jax.spec.compare.NewRecording, or None)
         self._cache: dict = {}
         self._cache_b: dict = {}
-        self._constant_rig: dict = {}
+        self._playback_rigs: dict = {}
         self._results = None
 
     # ---- signals
@@ -165,21 +168,37 @@ class TwrStage(StageBase):
         self.signals(g)
         return self._cache[g][2]
 
+    def rig_like(self, g: int) -> bool:
+        """Whether group ``g`` plays on the rig-like plant (``plant.effects`` with an effect on)."""
+        from qcar_jax.sweep.effects_stage import plant_effects_on
+
+        return plant_effects_on(self.groups.values[g]["plant"])
+
     def playback_rig(self, g: int):
-        """The rig the one-by-one runs play on: :meth:`rig`, or the constant plant's
-        :class:`~qcar_jax.sim.drift.DriftingRig` (``twr.frf_update`` on a constant plant)."""
-        rig = self.rig(g)
-        if rig is None:
-            if self._constant_rig.get(g) is None:
-                self._constant_rig = {g: signals_np.drifting_rig(PlantSpec.from_mapping(self.groups.values[g]["plant"]), self.fs, constant_too=True)}
-            rig = self._constant_rig[g]
-        return rig
+        """The rig the one-by-one runs play on: the rig-like plant (``plant.effects``:
+        :func:`qcar_jax.sweep.effects_stage.rig_like_rig`, drifting with ``plant.drift``, its sensor
+        noise a function of rig time from ``fold_in(PRNGKey(seed), STREAM_TWR_NOISE)``), else
+        :meth:`rig`, or the constant plant's :class:`~qcar_jax.sim.drift.DriftingRig`
+        (``twr.frf_update`` on a constant plant)."""
+        if g not in self._playback_rigs:
+            spec = self.groups.values[g]
+            if self.rig_like(g):
+                import jax
+
+                from qcar_jax.sweep.effects_stage import STREAM_TWR_NOISE, rig_like_rig
+
+                key = jax.random.fold_in(jax.random.PRNGKey(int(spec["seed"])), STREAM_TWR_NOISE)
+                rig = rig_like_rig(spec["plant"], self.fs, key)
+            else:
+                rig = self.rig(g) or signals_np.drifting_rig(PlantSpec.from_mapping(spec["plant"]), self.fs, constant_too=True)
+            self._playback_rigs = {g: rig}  # one group at a time (batches are sorted by group)
+        return self._playback_rigs[g]
 
     def _split(self, jobs, g: int) -> tuple[list[int], list[int]]:
-        """``jobs`` as (those :func:`qcar_jax.twr.twr_sweep` runs vectorised: a constant plant, no FRF
-        update; those run one by one: a drifting plant or ``twr.frf_update``)."""
+        """``jobs`` as (those :func:`qcar_jax.twr.twr_sweep` runs vectorised: a constant linear plant,
+        no FRF update; those run one by one: a drifting or rig-like plant, or ``twr.frf_update``)."""
         jobs = [int(j) for j in jobs]
-        if self.rig(g) is not None:
+        if self.rig(g) is not None or self.rig_like(g):
             return [], jobs
         return [j for j in jobs if not self.cfgs[j].frf_update], [j for j in jobs if self.cfgs[j].frf_update]
 
@@ -298,13 +317,12 @@ class TwrStage(StageBase):
         g = int(self.gid[i])
         dss, d = self.signals(g)
         res = self._results_of([i], g)[0]
-        rig = self.rig(g)
-        if rig is None:
+        if self._split([i], g)[0]:
             y = np.asarray(plant.simulate(dss, jnp.asarray(res["final_drive"], d.dtype)), float)
-        else:  # the last playback on the plant of its time
+        else:  # the last playback on the rig of its time (drifting; rig-like: its noise of that time)
             c = self.cfgs[i]
             t_last = c.id_duration_s + (c.n_iter - 1) * (d.shape[0] / self.fs + c.overhead_s_per_iteration)
-            y = np.asarray(rig.simulate(jnp.asarray(res["final_drive"], d.dtype), t_last), float)
+            y = np.asarray(self.playback_rig(g).simulate(jnp.asarray(res["final_drive"], d.dtype), t_last), float)
         d = np.asarray(d, float)
         return {"kind": "control", "fs": self.fs, "delay": 0, "desired": d, "error": d - y, "response": y,
                 "drive": np.asarray(res["final_drive"], float), "models": None, "twr": res}
