@@ -19,6 +19,12 @@ effect parameters are pytree leaves, so a new value does not recompile). Metrics
 (``engine.final_window``; convergence: ``engine.convergence_window_s`` / ``window_s``).
 The Wiener floors assume a linear plant and are NaN here. ``plant.input_delay_samples`` adds
 to ``plant.effects.delay_samples`` (one transport delay).
+
+With ``plant.drift`` the quarter car of the rig-like plant drifts over rig time from the start of
+identification (:class:`qcar_jax.sim.drift.EffectsRig`: per drift segment its parameters, the rig
+state carried across segment edges; the effects stay): the identification record from rig time
+0, its validation segment right after it, control from the end of both (as on the linear plant),
+with the same sensor-noise streams as the constant rig's.
 """
 
 from __future__ import annotations
@@ -43,17 +49,16 @@ from qcar_jax.sweep.stages import (
     smooth_s_of,
 )
 
-__all__ = ["RigControlStage", "RigIdStage", "control_stage", "effects_on", "id_stage"]
+__all__ = ["RigControlStage", "RigIdStage", "control_stage", "effects_on", "id_stage", "plant_effects_on", "rig_like_rig"]
 
 STREAM_ID_NOISE, STREAM_CONTROL_NOISE = 2, 3  # sensor-noise key = fold_in(PRNGKey(seed), stream)
 STREAM_VALIDATION_NOISE = 5  # the ID validation segment's sensor noise
+STREAM_TWR_NOISE = 6  # stage twr on the rig-like plant: its rig-time sensor noise (sweep/twr_stage.py)
 
 
 def effects_on(sweep: Sweep) -> bool:
     """True when any configuration turns a rig effect on."""
-    from qcar_jax.common import effects_numpy
-
-    return any(p.get("effects") is not None and not effects_numpy.is_linear(p["effects"]) for p in sweep.column("plant"))
+    return any(plant_effects_on(p) for p in sweep.column("plant"))
 
 
 def id_stage(sweep: Sweep, dtype, tap_strategy: str | None = None):
@@ -89,6 +94,44 @@ def _rig_of(plant_spec: dict):
     from qcar_jax.sim.effects import rig_of_plant
 
     return rig_of_plant(PlantSpec.from_mapping(plant_spec))
+
+
+def plant_effects_on(plant_spec: dict) -> bool:
+    """True when a validated ``plant`` section turns a rig effect on."""
+    from qcar_jax.common import effects_numpy
+
+    return plant_spec.get("effects") is not None and not effects_numpy.is_linear(plant_spec["effects"])
+
+
+def rig_like_rig(plant_spec: dict, fs: float, key=None):
+    """The rig-like plant of a validated ``plant`` section as a :class:`qcar_jax.sim.drift.EffectsRig`
+    (with ``plant.drift``: its quarter car per drift segment; else constant); ``key``: its sensor
+    noise as a function of rig time (None: give ``noise=`` to its ``simulate`` / ``fxlms_block``)."""
+    from qcar_jax.sim.drift import EffectsRig
+    from qcar_jax.spec.drift import check_drift
+
+    pp, eff = _rig_of(plant_spec)
+    drift = plant_spec.get("drift")
+    return EffectsRig(pp, eff, fs, key, drift=check_drift(dict(drift), "plant.drift") if drift else None)
+
+
+def _drifting_rig_like(plant_spec: dict, fs: float):
+    """:func:`rig_like_rig` with ``plant.drift``, or None: constant."""
+    return rig_like_rig(plant_spec, fs) if plant_spec.get("drift") else None
+
+
+def _rig_response(plant_spec: dict, x, fs: float, dtype, key, t0_s: float) -> np.ndarray:
+    """The rig-like plant's measured response ``(n, 2)`` [G] to ``x (n,)`` [m/s] from rest, with
+    the sensor noise of ``key`` (:func:`qcar_jax.sim.effects.simulate_rig`); with ``plant.drift``
+    played from rig time ``t0_s`` [s] on the plant of each sample's time (the same noise)."""
+    from qcar_jax.sim.effects import sensor_noise, simulate_rig
+
+    u = jnp.asarray(x, dtype)
+    rig = _drifting_rig_like(plant_spec, fs)
+    if rig is None:
+        pp, eff = _rig_of(plant_spec)
+        return np.asarray(simulate_rig(pp, eff, u, fs, key), float)
+    return np.asarray(rig.simulate(u, t0_s, noise=sensor_noise(rig.effects, u.shape[0], u.dtype, key)), float)
 
 
 def _key(seed: int, stream: int):
@@ -130,10 +173,7 @@ class _RigIdentifier:
     def identify(self, job) -> dict:
         spec = self.runner.group_specs[job.group]
         x, _ = id_signals(spec, self.fs)
-        pp, eff = _rig_of(spec["plant"])
-        from qcar_jax.sim.effects import simulate_rig
-
-        y = np.asarray(simulate_rig(pp, eff, jnp.asarray(x, self.dtype), self.fs, _key(spec["seed"], STREAM_ID_NOISE)), float)
+        y = _rig_response(spec["plant"], x, self.fs, self.dtype, _key(spec["seed"], STREAM_ID_NOISE), 0.0)
         px = float(np.mean(x**2))
         mun = np.asarray(job.mu_normalized, float)
         mu = job.raw_steps(px)
@@ -142,14 +182,13 @@ class _RigIdentifier:
 
     def validate(self, job, weights: np.ndarray, x_id: np.ndarray) -> dict:
         """The final models held fixed on a validation segment played through the same rig
-        (its own sensor-noise stream); misalignment is NaN (the rig-like plant has no impulse response)."""
+        (its own sensor-noise stream; drifting: right after identification, on the plant of its time);
+        misalignment is NaN (the rig-like plant has no impulse response)."""
         from qcar_jax.common import validation
-        from qcar_jax.sim.effects import simulate_rig
 
         spec = self.runner.group_specs[job.group]
         xv = id_validation_excitation(spec, self.fs, x_id)
-        pp, eff = _rig_of(spec["plant"])
-        yv = np.asarray(simulate_rig(pp, eff, jnp.asarray(xv, self.dtype), self.fs, _key(spec["seed"], STREAM_VALIDATION_NOISE)), float)
+        yv = _rig_response(spec["plant"], xv, self.fs, self.dtype, _key(spec["seed"], STREAM_VALIDATION_NOISE), spec["n"] / self.fs)
         return {"validation_rms_error_pct": validation.validation_rms_error_pct(weights, xv, yv),
                 "misalignment_db": np.full(2, np.nan)}
 
@@ -235,14 +274,18 @@ class RigControlStage(ControlStage):
         pp, eff = _rig_of(spec["plant"])
         dt = self.dtype
         w0 = self.initial_weights(i, mu)  # control.init: from the models identified on the rig-like plant
-        res = control_on_rig(
-            jnp.asarray(s["desired"], dt), pp, eff, jnp.asarray(s["models"], dt), job.n_taps, job.delay,
-            jnp.asarray(mu, dt), fs=self.fs, reference=spec["reference"], leakage=job.leakage,
-            power_normalization=job.pn,
-            drive_limit=None if math.isinf(job.drive_limit) else job.drive_limit, dac_delay=job.dac_delay,
-            variant=job.variant, mu_schedule=schedule_fn(job.schedule, self.fs), key=_key(spec["seed"], STREAM_CONTROL_NOISE),
-            w0=None if w0 is None else jnp.asarray(w0, dt),
-        )
+        args = (jnp.asarray(s["desired"], dt), jnp.asarray(s["models"], dt), job.n_taps, job.delay, jnp.asarray(mu, dt))
+        kw = {"reference": spec["reference"], "leakage": job.leakage, "power_normalization": job.pn,
+              "drive_limit": None if math.isinf(job.drive_limit) else job.drive_limit, "dac_delay": job.dac_delay,
+              "variant": job.variant, "mu_schedule": schedule_fn(job.schedule, self.fs),
+              "key": _key(spec["seed"], STREAM_CONTROL_NOISE), "w0": None if w0 is None else jnp.asarray(w0, dt)}
+        rig = _drifting_rig_like(spec["plant"], self.fs)
+        if rig is None:
+            res = control_on_rig(args[0], pp, eff, *args[1:], fs=self.fs, **kw)
+        else:  # plant.drift: from the rig time control starts at, each drift segment with its quarter car
+            from qcar_jax.sim.drift import control_on_effects_rig
+
+            res = control_on_effects_rig(rig, *args, t0=spec["t0_s"], **kw)
         return res, s, mu, mun
 
     def _run_jobs(self, jobs: np.ndarray) -> dict:
