@@ -62,23 +62,14 @@ def effects_on(sweep: Sweep) -> bool:
 
 
 def id_stage(sweep: Sweep, dtype, tap_strategy: str | None = None):
-    """The ``id`` stage: the full car's (``plant.preset: full_car``,
-    :class:`qcar_jax.sweep.full_car_stage.FullCarIdStage`), :class:`RigIdStage` when effects are
-    on, else ``stages.IdStage``."""
-    if sweep.config["plant"]["preset"] == "full_car":
-        from qcar_jax.sweep.full_car_stage import FullCarIdStage
-
-        return FullCarIdStage(sweep, dtype, tap_strategy)
+    """The quarter car's ``id`` stage: :class:`RigIdStage` when effects are on, else
+    ``stages.IdStage`` (the full car's is chosen before, by :mod:`qcar_jax.sweep.stage_select`)."""
     return (RigIdStage if effects_on(sweep) else IdStage)(sweep, dtype, tap_strategy)
 
 
 def control_stage(sweep: Sweep, dtype, tap_strategy: str | None = None):
-    """The ``control`` stage: the full car's (:class:`qcar_jax.sweep.full_car_stage.FullCarControlStage`),
-    :class:`RigControlStage` when effects are on, else ``stages.ControlStage``."""
-    if sweep.config["plant"]["preset"] == "full_car":
-        from qcar_jax.sweep.full_car_stage import FullCarControlStage
-
-        return FullCarControlStage(sweep, dtype, tap_strategy)
+    """The quarter car's ``control`` stage: :class:`RigControlStage` when effects are on, else
+    ``stages.ControlStage`` (the full car's is chosen before, by :mod:`qcar_jax.sweep.stage_select`)."""
     if not effects_on(sweep):
         return ControlStage(sweep, dtype, tap_strategy)
     from qcar_jax.sim.loop import LOOP_VARIANTS

@@ -1,7 +1,6 @@
 """``stage: id | control | twr`` on the full car (``plant.preset: full_car``, issue #19 item 6).
 
-The registry's runners (:func:`id_stage`, :func:`control_stage` via
-:mod:`qcar_jax.sweep.effects_stage`, and :func:`twr_stage`) return these stages for a full-car
+The registry's runners (:mod:`qcar_jax.sweep.stage_select`) return these stages for a full-car
 sweep and the quarter car's otherwise (whose results are unchanged). Each configuration runs the
 multi-channel modules' own pieces, ``jax.vmap`` ped over the configurations of a batch (those
 sharing every static size and option) — no copy of their equations:
@@ -58,7 +57,7 @@ from qcar_jax.sweep.config import Sweep, freeze
 from qcar_jax.sweep.protocol import Batch, Phase, StageBase
 from qcar_jax.sweep.stages import schedule_fn
 
-__all__ = ["FullCarControlStage", "FullCarIdStage", "FullCarTwrStage", "is_full_car", "twr_stage"]
+__all__ = ["FullCarControlStage", "FullCarIdStage", "FullCarTwrStage", "is_full_car"]
 
 OUTPUTS, CORNERS = plant_numpy.FULL_CAR_OUTPUTS, plant_numpy.CORNERS
 STREAM_ID, STREAM_VALIDATION = signals_np.STREAM_EXCITATION, signals_np.STREAM_VALIDATION
@@ -69,15 +68,6 @@ NO_BEST_YAML = ("plant.preset full_car: no best.yaml / best_models.npz yet (the 
 def is_full_car(sweep: Sweep) -> bool:
     """Whether ``sweep`` runs the full car (``plant.preset: full_car``; every configuration alike)."""
     return spec_fc.is_full_car(sweep.config["plant"]["preset"])
-
-
-def twr_stage(sweep: Sweep, dtype, tap_strategy: str | None = None):
-    """The ``twr`` stage: :class:`FullCarTwrStage` on the full car, else :class:`qcar_jax.sweep.twr_stage.TwrStage`."""
-    if is_full_car(sweep):
-        return FullCarTwrStage(sweep, dtype, tap_strategy)
-    from qcar_jax.sweep.twr_stage import TwrStage
-
-    return TwrStage(sweep, dtype, tap_strategy)
 
 
 @functools.lru_cache(maxsize=8)

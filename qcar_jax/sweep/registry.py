@@ -91,14 +91,14 @@ NEW_RECORDING_METRICS = tuple(f"new_recording_{m}_{p}" for m in ("rms_error_pct"
                               for p in PATHS) + ("new_recording_rms_error_pct_max",)
 
 
-register_stage(StageInfo("id", "qcar_jax.sweep.effects_stage:id_stage",
+register_stage(StageInfo("id", "qcar_jax.sweep.stage_select:id_stage",
                          extra_metrics=_with_max(ID_QUALITY_METRICS),
                          default_metric="validation_rms_error_pct_max",
                          full_car_metrics=FULL_CAR_ID_METRICS, full_car_default_metric="rms_error_pct_max_path"))
 register_stage(
     StageInfo(
         "control",
-        "qcar_jax.sweep.effects_stage:control_stage",
+        "qcar_jax.sweep.stage_select:control_stage",
         extra_metrics=_with_max(tuple(f"id_{m}" for m in ID_QUALITY_METRICS))
         + tuple(f"wiener_joint_rms_error_pct_{p}" for p in PATHS) + NEW_RECORDING_METRICS,
         full_car_metrics=FULL_CAR_CONTROL_METRICS,
@@ -107,7 +107,7 @@ register_stage(
 register_stage(
     StageInfo(
         "twr",
-        "qcar_jax.sweep.full_car_stage:twr_stage",
+        "qcar_jax.sweep.stage_select:twr_stage",
         extra_metrics=("rig_time_s", "n_iter", "drive_rms", "coherence_band_mean_sprung", "coherence_band_mean_unsprung")
         + NEW_RECORDING_METRICS,
         full_car_metrics=FULL_CAR_TWR_METRICS,
