@@ -17,8 +17,9 @@ import numpy as np
 
 from qcar_jax.common.io import atomic_path, read_bytes_bounded, short_repr
 
-__all__ = ["MAX_FIR_TAPS", "MAX_MODELS_BYTES", "MODELS_FILE", "dump_controller", "dump_models", "load_controller",
-           "load_models"]
+__all__ = ["MAX_FIR_TAPS", "MAX_MODELS_BYTES", "MODELS_FILE", "MULTI_CONTROLLER_FILE", "dump_controller", "dump_models",
+           "dump_multi_controller", "dump_multi_models", "load_controller", "load_models", "load_multi_controller",
+           "load_multi_models"]
 
 MODELS_FILE = "best_models.npz"  # beside best.yaml
 MAX_MODELS_BYTES = 64 << 20
@@ -115,3 +116,80 @@ def dump_controller(path: str | os.PathLike, weights) -> None:
 def dump_models(path: str | os.PathLike, models) -> None:
     """Write ``models`` ``(2, L_id)`` to an ``.npz`` atomically."""
     _dump_fir(path, "models", models, 2)
+
+
+# --------------------------------------------------------------------------- multi-channel (the full car, issue #19)
+MULTI_CONTROLLER_FILE = "best_controller.npz"  # beside a multi-channel best.yaml (control.init: file)
+
+
+def _load_names(path, key: str, n: int) -> tuple[str, ...]:
+    """String array ``key`` ``(n,)`` of an ``.npz`` (no pickles) as a tuple of names."""
+    import zipfile
+
+    data = read_bytes_bounded(os.fspath(path), MAX_MODELS_BYTES)
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as z:
+            if key not in z.files:
+                raise ValueError(f"{path}: no array {key!r} (found {short_repr(z.files)})")
+            raw = z[key]
+    except (OSError, EOFError, zipfile.BadZipFile) as exc:
+        raise ValueError(f"{path}: not a readable .npz file: {short_repr(str(exc), 120)}") from None
+    except ValueError as exc:
+        if "allow_pickle" in str(exc):
+            raise ValueError(f"{path}: array {key!r} is an object array (pickled Python objects are not loaded)") from None
+        raise
+    if raw.dtype.kind != "U" or raw.shape != (n,):
+        raise ValueError(f"{path}: {key} must be {n} channel names (a string array), got dtype {raw.dtype}, shape {raw.shape}")
+    return tuple(str(x) for x in raw)
+
+
+def load_multi_models(path: str | os.PathLike, measurements, commands, n_taps: int | None = None) -> np.ndarray:
+    """``models`` ``(n_meas, n_cmd, L)`` float64 from a multi-channel ``best_models.npz``; its
+    ``names`` (measurement channels) and ``commands`` (actuators) must equal those given (the
+    settings' ``channels``), its length ``n_taps`` when given (``identification.n_taps``)."""
+    path = os.fspath(path)
+    measurements, commands = tuple(measurements), tuple(commands)
+    shape = (len(measurements), len(commands))
+    a = _load_npz_array(path, "models", shape[0] * shape[1] * MAX_FIR_TAPS)
+    if a.ndim != 3 or a.shape[:2] != shape or a.shape[2] < 1:
+        raise ValueError(f"{path}: models must have shape ({shape[0]}, {shape[1]}, L) (measurement, command, tap), got {a.shape}")
+    if n_taps is not None and a.shape[2] != n_taps:
+        raise ValueError(f"{path}: models have {a.shape[2]} taps but identification.n_taps is {n_taps}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{path}: models contain non-finite values")
+    for key, want in (("names", measurements), ("commands", commands)):
+        got = _load_names(path, key, len(want))
+        if got != want:
+            raise ValueError(f"{path}: {key} {list(got)} differ from the settings' channels {list(want)}")
+    return a
+
+
+def dump_multi_models(path: str | os.PathLike, models, measurements, commands) -> None:
+    """Write ``models (n_meas, n_cmd, L)`` with the channel ``names`` and ``commands`` atomically."""
+    a = np.asarray(models, dtype=float)
+    measurements, commands = tuple(measurements), tuple(commands)
+    if a.ndim != 3 or a.shape[:2] != (len(measurements), len(commands)):
+        raise ValueError(f"models must have shape ({len(measurements)}, {len(commands)}, L), got {a.shape}")
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        np.savez(fh, models=a, names=np.array(measurements, dtype=str), commands=np.array(commands, dtype=str))
+
+
+def load_multi_controller(path: str | os.PathLike, shape: tuple) -> np.ndarray:
+    """Controller ``weights`` ``(n_act, n_ref, n_taps)`` [m/s per G] of a multi-channel rig
+    (``shape`` must match: control.n_taps, the references, the commands)."""
+    path = os.fspath(path)
+    a = _load_npz_array(path, "weights", int(np.prod(shape)))
+    if a.shape != tuple(shape):
+        raise ValueError(f"{path}: weights must have shape {tuple(shape)} (command, reference, tap), got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{path}: weights contain non-finite values")
+    return a
+
+
+def dump_multi_controller(path: str | os.PathLike, weights) -> None:
+    """Write a multi-channel controller ``weights (n_act, n_ref, n_taps)`` atomically."""
+    a = np.asarray(weights, dtype=float)
+    if a.ndim != 3:
+        raise ValueError(f"weights must have shape (n_act, n_ref, n_taps), got {a.shape}")
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        np.savez(fh, weights=a)

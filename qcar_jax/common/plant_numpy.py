@@ -44,6 +44,8 @@ __all__ = [
     "continuous_ss",
     "discretize",
     "LinearQuarterCar",
+    "LinearFullCar",
+    "full_car_paths",
     "cascade_sos",
     "shaped_noise",
     "simulate",
@@ -257,6 +259,58 @@ class LinearQuarterCar:
         if self.noise_g:
             y = y + self.noise_g * self._rng.standard_normal(2)
         return float(y[0]), float(y[1])
+
+
+class LinearFullCar:
+    """Discrete linear full car stepping one sample at a time (``input = "velocity"``): four pan
+    velocities in [m/s] (FL, FR, RL, RR), the eight :data:`FULL_CAR_OUTPUTS` out [G].
+
+    ``step(u (4,))``: ``y_k = C x_k + D u_k``, then ``x_{k+1} = A x_k + B u_k``; returns ``y``
+    ``(8,)``. ``params``: overrides of :func:`full_car_params`. ``noise_g``: rms of white sensor
+    noise per output [G] (seeded by ``seed``).
+    """
+
+    input = "velocity"
+    n_inputs, n_outputs = 4, len(FULL_CAR_OUTPUTS)
+
+    def __init__(self, fs: float = 1000.0, params: Mapping[str, float] | None = None, method: str = "zoh",
+                 noise_g: float = 0.0, seed: int = 0):
+        self.fs = float(fs)
+        self.dss = discretize(full_car_ss(params), self.fs, method)
+        self._A, self._B, self._C, self._D = self.dss
+        self.noise_g = float(noise_g)
+        self._seed = seed
+        self.reset()
+
+    def reset(self) -> None:
+        self._x = np.zeros(self._A.shape[0])
+        self._rng = np.random.default_rng(self._seed)
+
+    def step(self, u) -> np.ndarray:
+        x = self._x
+        y = self._C @ x + self._D @ u
+        self._x = self._A @ x + self._B @ u
+        if self.noise_g:
+            y = y + self.noise_g * self._rng.standard_normal(y.shape[0])
+        return y
+
+
+def full_car_paths(n_taps: int, fs: float = 1000.0, params: Mapping[str, float] | None = None, method: str = "zoh",
+                   input_delay: int = 1) -> np.ndarray:
+    """The full car's command → sensor FIR paths ``(8, 4, n_taps)`` [G per m/s]: the impulse
+    responses of the discrete model behind ``input_delay`` samples (the rig's read-then-write
+    delay: 1), truncated to ``n_taps`` (newest tap first, as identified models are)."""
+    A, B, C, D = discretize(full_car_ss(params), fs, method)
+    n = int(n_taps)
+    out = np.zeros((C.shape[0], B.shape[1], n))
+    d = int(input_delay)
+    if d < n:
+        out[:, :, d] = D
+        x = B.copy()  # state after the impulse, one column per input
+        for k in range(d + 1, n):
+            out[:, :, k] = C @ x
+            x = A @ x
+    return out
 
 
 def cascade_sos(filters: Sequence[Mapping], fs: float) -> np.ndarray:

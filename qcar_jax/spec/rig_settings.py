@@ -62,7 +62,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from qcar_jax.common.io import atomic_path, load_yaml_bounded, read_text_bounded, short_repr
+from qcar_jax.common.io import atomic_path, did_you_mean, load_yaml_bounded, read_text_bounded, short_repr
 from qcar_jax.common.model_files import (  # the model / controller files beside best.yaml (re-exported)
     MAX_MODELS_BYTES,
     MODELS_FILE,
@@ -73,7 +73,7 @@ from qcar_jax.common.model_files import (  # the model / controller files beside
 )
 from qcar_jax.common.validation import DEFAULT_VALIDATION_S
 from qcar_jax.common.warmstart import INITS
-from qcar_jax.spec import schedules
+from qcar_jax.spec import schedules, stepsize
 from qcar_jax.spec.fields import Steps, reference
 from qcar_jax.spec.schema import (
     REQUIRED,
@@ -81,6 +81,7 @@ from qcar_jax.spec.schema import (
     Ctx,
     Custom,
     Filters,
+    List,
     Number,
     Section,
     SpecError,
@@ -130,6 +131,11 @@ __all__ = [
     "MAX_RUN_SAMPLES",
     "MAX_MODELS_BYTES",
     "MODELS_FILE",
+    "MULTI_SCHEMA",
+    "MultiRigSettings",
+    "FULL_CAR_COMMANDS",
+    "full_car_best",
+    "settings_schema",
 ]
 
 
@@ -649,3 +655,431 @@ def init_file_path(settings_path: str | os.PathLike, init_file: str) -> str:
 def models_path(settings_path: str | os.PathLike) -> str:
     """``best_models.npz`` beside a settings file."""
     return os.path.join(os.path.dirname(os.path.abspath(settings_path)), MODELS_FILE)
+
+
+# =========================================================================== the multi-channel rig (issue #19)
+MULTI_SCHEMA = "qcar-rig-settings-multi/1"
+MULTI_VARIANTS = ("fxlms", "modified")  # what the numpy multi-channel runner implements (qcar_jax.rig.fxlms_multi)
+MULTI_INITS = ("zeros", "file")
+MAX_CHANNELS = 64
+FULL_CAR_COMMANDS = ("fl", "fr", "rl", "rr")  # the four corners' pan actuators (qcar_jax.common.plant_numpy.CORNERS)
+
+
+@dataclasses.dataclass(frozen=True)
+class MultiRigSettings:
+    """The multi-channel rig-settings file ``qcar-rig-settings-multi/1`` (the full car: 4
+    command channels, 8 measurement channels), checked on construction (a
+    :class:`~qcar_jax.spec.schema.SpecError` naming the dotted key). Layout (*default*)::
+
+        schema: qcar-rig-settings-multi/1
+        fs: 1000.0                                   # Hz
+        channels:
+          commands: [fl, fr, rl, rr]                 # actuator (pan) channels, in the models' input order
+          measurements: [sprung_fl, ..., unsprung_rr]  # accelerometer channels, the models' output order
+        identification:
+          n_taps: 700                                # L of best_models.npz (n_meas, n_cmd, L); the runner
+                                                     # reads the models (no identification on the rig here)
+        control:
+          variant: modified                          # fxlms | modified
+          reference: unsprung                        # measurement channels (a group, names or indices)
+                                                     # or a mixing matrix: n_meas rows of n_ref numbers
+          error_channels: all                        # default; the channels whose errors adapt W
+          n_taps: 300                                # per controller path (n_cmd x n_ref paths)
+          delay: 100                                 # samples, < n_taps
+          mu_normalized: 0.003                       # one per error channel {name: mu_n}, or one for all:
+                                                     # mu_o = mu_n,o / (n_taps * P_f,o), P_f,o = sum_{i,r} mean(f_oir^2)
+          leakage: 0.0                               # default
+          init: zeros                                # default; zeros | file
+          init_file: null                            # init: file: an .npz with weights (n_cmd, n_ref, n_taps)
+        limits:                                      # per actuator: one number, or {fl: x, ...}; null: the run's
+          drive_m_s: null                            #   option (qcar rig --stroke-mm / --velocity-limit; no drive limit)
+          stroke_m: null
+          velocity_m_s: null
+        tuned_at: {filtered_reference_power: {sprung_fl: ...}, desired_power: {...}}   # optional, per error / measured channel
+        metrics: {rms_error_pct_sprung_fl: 1.2, ...}  # optional
+        provenance: {sweep: name, ...}               # optional
+
+    ``best_models.npz`` beside it: ``models (n_meas, n_cmd, L)``, ``names`` (the measurement
+    channels), ``commands`` (:func:`qcar_jax.common.model_files.load_multi_models`)."""
+
+    fs: float
+    commands: tuple[str, ...]
+    measurements: tuple[str, ...]
+    id_n_taps: int
+    n_taps: int
+    delay: int
+    mu_normalized: tuple[float, ...]  # one per error channel
+    variant: str = "modified"
+    reference: Any = "unsprung"  # selection or mixing matrix (tuple of rows)
+    error_channels: Any = "all"
+    leakage: float = 0.0
+    init: str = "zeros"
+    init_file: str | None = None
+    drive_limit: tuple[float, ...] | None = None  # m/s per actuator
+    stroke_m: tuple[float, ...] | None = None
+    velocity_m_s: tuple[float, ...] | None = None
+    tuned_at: Mapping | None = None
+    metrics: Mapping | None = None
+    provenance: Provenance | None = None
+    _rig: dict = dataclasses.field(init=False, repr=False, compare=False)
+
+    def __post_init__(self):
+        object.__setattr__(self, "_rig", _validate_multi(self._mapping()))
+
+    # ---- derived
+    @property
+    def error_index(self) -> tuple[int, ...]:
+        """The error channels' indices among the measurements."""
+        from qcar_jax.common.channels import select
+
+        return select(self.error_channels, self.measurements, "control.error_channels")
+
+    @property
+    def reference_mix(self) -> np.ndarray:
+        """The reference mixing matrix ``(n_meas, n_ref)`` (:func:`qcar_jax.common.channels.reference_mix`)."""
+        from qcar_jax.common.channels import reference_mix
+
+        ref = self.reference if isinstance(self.reference, str) else list(self.reference)
+        if isinstance(ref, list) and ref and isinstance(ref[0], (list, tuple)):
+            ref = np.asarray(ref, float)
+        return reference_mix(ref, self.measurements)
+
+    def raw_steps(self, filtered_reference_power) -> np.ndarray:
+        """Raw steps ``(n_e,)`` μ_o = μ_n,o / (n_taps · P_f,o) for the error channels' powers."""
+        return np.asarray(stepsize.raw_step(np.asarray(self.mu_normalized, float), self.n_taps,
+                                            np.asarray(filtered_reference_power, float)), float)
+
+    # ---- the file's form
+    @classmethod
+    def from_rig(cls, source) -> MultiRigSettings:
+        """From a ``best.yaml`` path (errors name the file) or its mapping (errors name the key)."""
+        if isinstance(source, MultiRigSettings):
+            return source
+        if isinstance(source, (str, os.PathLike)):
+            path = os.fspath(source)
+            obj = _parse(read_text_bounded(path, MAX_SETTINGS_BYTES), path)
+            return _with_source(path, lambda: cls._of_valid(_validate_multi(obj)))
+        return cls._of_valid(_validate_multi(source))
+
+    def to_rig(self) -> dict:
+        return copy.deepcopy(self._rig)
+
+    def dumps(self) -> str:
+        buf = io.StringIO()
+        buf.write(f"# multi-channel rig settings ({MULTI_SCHEMA}); read by `qcar rig --settings FILE`\n")
+        yaml.safe_dump(self.to_rig(), buf, sort_keys=False, default_flow_style=None, width=100)
+        return buf.getvalue()
+
+    def dump(self, path: str | os.PathLike) -> None:
+        text = self.dumps()
+        with atomic_path(path) as tmp:
+            with open(tmp, "w", encoding="utf-8") as fh:
+                fh.write(text)
+
+    def replace(self, **changes) -> MultiRigSettings:
+        return dataclasses.replace(self, **changes)
+
+    def _mapping(self) -> dict:
+        def per_act(v):
+            return None if v is None else {c: float(x) for c, x in zip(self.commands, v)}
+
+        err = self.error_index_unchecked()
+        ref = self.reference if isinstance(self.reference, str) else [list(r) if isinstance(r, (list, tuple)) else r for r in self.reference]
+        ec = self.error_channels if isinstance(self.error_channels, str) else list(self.error_channels)
+        mu = self.mu_normalized
+        mu_map = {self.measurements[o]: float(m) for o, m in zip(err, mu)} if err is not None and len(err) == len(mu) else list(mu)
+        out: dict[str, Any] = {
+            "schema": MULTI_SCHEMA, "fs": self.fs,
+            "channels": {"commands": list(self.commands), "measurements": list(self.measurements)},
+            "identification": {"n_taps": self.id_n_taps},
+            "control": {"variant": self.variant, "reference": ref, "error_channels": ec, "n_taps": self.n_taps,
+                        "delay": self.delay, "mu_normalized": mu_map, "leakage": self.leakage, "init": self.init,
+                        "init_file": self.init_file},
+            "limits": {"drive_m_s": per_act(self.drive_limit), "stroke_m": per_act(self.stroke_m),
+                       "velocity_m_s": per_act(self.velocity_m_s)},
+        }
+        if self.tuned_at is not None:
+            out["tuned_at"] = copy.deepcopy(dict(self.tuned_at))
+        if self.metrics is not None:
+            out["metrics"] = dict(self.metrics)
+        if self.provenance is not None:
+            out["provenance"] = self.provenance.to_rig()
+        return out
+
+    def error_index_unchecked(self):
+        try:
+            return self.error_index
+        except (ValueError, TypeError):
+            return None
+
+    @classmethod
+    def _of_valid(cls, m: dict) -> MultiRigSettings:
+        ch, c, lim = m["channels"], m["control"], m["limits"]
+        meas = tuple(ch["measurements"])
+
+        def per_act(v):
+            return None if v is None else tuple(v[a] for a in ch["commands"])
+
+        ref = c["reference"] if isinstance(c["reference"], str) else tuple(tuple(r) if isinstance(r, list) else r for r in c["reference"])
+        ec = c["error_channels"] if isinstance(c["error_channels"], str) else tuple(c["error_channels"])
+        mu = tuple(c["mu_normalized"].values())
+        p = m.get("provenance")
+        return cls(m["fs"], tuple(ch["commands"]), meas, m["identification"]["n_taps"], c["n_taps"], c["delay"], mu,
+                   c["variant"], ref, ec, c["leakage"], c["init"], c["init_file"], per_act(lim["drive_m_s"]),
+                   per_act(lim["stroke_m"]), per_act(lim["velocity_m_s"]), m.get("tuned_at"), m.get("metrics"),
+                   None if p is None else Provenance(**p))
+
+
+def _multi_schema(value, path, ctx):
+    if value != MULTI_SCHEMA:
+        raise SpecError(path, f"must be {MULTI_SCHEMA!r}, got {short_repr(value)}")
+    return MULTI_SCHEMA
+
+
+def _names(value, path, ctx):
+    names = List(Str(pattern=r"^[A-Za-z_][A-Za-z0-9_]*$"), max_len=MAX_CHANNELS, what="channel names")(value, path, ctx)
+    if len(set(names)) != len(names):
+        raise SpecError(path, f"a channel is named twice: {names}")
+    return names
+
+
+def _multi_channels_check(out, raw, path, ctx):
+    ctx.commands, ctx.measurements = tuple(out["commands"]), tuple(out["measurements"])
+
+
+def _selection(what):
+    def check(value, path, ctx):
+        from qcar_jax.common.channels import select
+
+        if not (isinstance(value, str) or isinstance(value, list)):
+            raise SpecError(path, f"must be a channel group ('all', 'sprung', 'unsprung') or a list of channel names, "
+                                  f"got {short_repr(value)}")
+        try:
+            idx = select(value, ctx.measurements, what)
+        except ValueError as exc:
+            raise SpecError(path, str(exc).partition(": ")[2]) from None
+        return value if isinstance(value, str) else [ctx.measurements[i] for i in idx]
+    return check
+
+
+def _multi_reference(value, path, ctx):
+    """A selection of measurement channels, or a mixing matrix (n_meas rows of n_ref numbers)."""
+    if isinstance(value, list) and value and all(isinstance(r, list) for r in value):
+        rows = [List(Number(), what="numbers")(r, join_key(path, i), ctx) for i, r in enumerate(value)]
+        n = len(ctx.measurements)
+        if len(rows) != n or len({len(r) for r in rows}) != 1:
+            raise SpecError(path, f"a mixing matrix has one row per measurement channel ({n}) of n_ref numbers each, "
+                                  f"got {len(rows)} rows of lengths {sorted({len(r) for r in rows})}")
+        if not np.any(np.asarray(rows)):
+            raise SpecError(path, "the mixing matrix is all zeros")
+        return rows
+    out = _selection("control.reference")(value, path, ctx)
+    return out
+
+
+def _multi_mu(value, path, ctx):
+    """μ_n: one number (every error channel), or {channel: μ_n} over exactly the error channels."""
+    from qcar_jax.common.channels import select
+
+    err = [ctx.measurements[i] for i in select(ctx.error_channels, ctx.measurements, "control.error_channels")]
+    if isinstance(value, Mapping):
+        extra = [k for k in value if k not in err]
+        if extra:
+            raise SpecError(join_key(path, extra[0]), f"not an error channel; error channels: {err}")
+        missing = [k for k in err if k not in value]
+        if missing:
+            raise SpecError(join_key(path, missing[0]), "missing: give mu_normalized for every error channel (or one number for all)")
+        out = {k: Number(ge=0)(value[k], join_key(path, k), ctx) for k in err}
+    else:
+        v = Number(ge=0)(value, path, ctx)
+        out = {k: v for k in err}
+    if not any(v > 0 for v in out.values()):
+        raise SpecError(path, "must be > 0 for at least one error channel")
+    return out
+
+
+def _per_actuator(value, path, ctx):
+    """One number > 0 (every actuator) or {actuator: number > 0} over exactly the commands; null: the run's option."""
+    if value is None:
+        return None
+    cmds = ctx.commands
+    if isinstance(value, Mapping):
+        for k in value:
+            if k not in cmds:
+                raise SpecError(join_key(path, k), f"not a command channel; commands: {list(cmds)}")
+        missing = [k for k in cmds if k not in value]
+        if missing:
+            raise SpecError(join_key(path, missing[0]), f"missing: give one value per command channel {list(cmds)} (or one number for all)")
+        return {k: Number(gt=0)(value[k], join_key(path, k), ctx) for k in cmds}
+    v = Number(gt=0)(value, path, ctx)
+    return {k: v for k in cmds}
+
+
+def _multi_control_check(out, raw, path, ctx):
+    if out["delay"] >= out["n_taps"]:
+        raise SpecError(join_key(path, "delay"), f"must be < control.n_taps = {out['n_taps']}, got {out['delay']}")
+    if out["init"] == "file" and out["init_file"] is None:
+        raise SpecError(join_key(path, "init_file"), "init: file needs a path to an .npz holding 'weights' (n_cmd, n_ref, n_taps)")
+    if out["init"] != "file" and out["init_file"] is not None:
+        raise SpecError(join_key(path, "init_file"), f"only with init: file (init is {out['init']!r})")
+
+
+def _error_channels(value, path, ctx):
+    out = _selection("control.error_channels")(value, path, ctx)
+    ctx.error_channels = out
+    return out
+
+
+def _multi_tuned_at(value, path, ctx):
+    if value is None:
+        return None
+    if not isinstance(value, Mapping):
+        raise SpecError(path, f"must be a mapping {{filtered_reference_power: {{channel: x}}, desired_power: {{channel: x}}}}, got {short_repr(value)}")
+    out = {}
+    for key, v in value.items():
+        if key not in ("filtered_reference_power", "desired_power"):
+            raise SpecError(join_key(path, key), f"unknown key{did_you_mean(str(key), ('filtered_reference_power', 'desired_power'))}; "
+                                                 "allowed: ['filtered_reference_power', 'desired_power']")
+        if not isinstance(v, Mapping):
+            raise SpecError(join_key(path, key), f"must be a mapping channel -> power, got {short_repr(v)}")
+        for ch in v:
+            if ch not in ctx.measurements:
+                raise SpecError(join_key(path, key, ch), f"unknown channel{did_you_mean(str(ch), ctx.measurements)}; channels: {list(ctx.measurements)}")
+        out[key] = {ch: Number(ge=0)(v[ch], join_key(path, key, ch), ctx) for ch in v}
+    return out
+
+
+_MULTI_SETTINGS = Section({
+    "schema": Custom(_multi_schema),
+    "fs": Custom(_fs),
+    "channels": _required(Section({"commands": Custom(_names), "measurements": Custom(_names)}, check=_multi_channels_check)),
+    "identification": _required(Section({"n_taps": Number(integer=True, ge=1, le=MAX_TAPS)})),
+    "control": _required(Section({
+        "variant": Str("modified", choices=MULTI_VARIANTS),
+        "reference": Custom(_multi_reference, "unsprung"),
+        "error_channels": Custom(_error_channels, "all"),
+        "n_taps": Number(integer=True, ge=1, le=MAX_TAPS),
+        "delay": Number(integer=True, ge=0, le=MAX_TAPS),
+        "mu_normalized": Custom(_multi_mu),
+        "leakage": Number(0.0, ge=0),
+        "init": Str("zeros", choices=MULTI_INITS),
+        "init_file": Custom(_init_file, None),
+    }, check=_multi_control_check)),
+    "limits": Section({"drive_m_s": Custom(_per_actuator, None), "stroke_m": Custom(_per_actuator, None),
+                       "velocity_m_s": Custom(_per_actuator, None)}),
+    "tuned_at": Custom(_multi_tuned_at, None),
+    "metrics": Custom(_metrics, None),
+    "provenance": Custom(_provenance, None),
+})
+
+
+def _validate_multi(obj) -> dict:
+    """The normalised mapping of a multi-channel settings mapping (defaults filled)."""
+    ctx = Ctx()
+    ctx.error_channels = "all"
+    out = _MULTI_SETTINGS(_plain(obj), "", ctx)
+    return {k: v for k, v in out.items() if v is not None or k not in ("tuned_at", "metrics", "provenance")}
+
+
+def settings_schema(source) -> str:
+    """The ``schema`` of a settings file or mapping (:data:`SCHEMA` or :data:`MULTI_SCHEMA`), checked; errors name the file."""
+    if isinstance(source, (RigSettings, MultiRigSettings)):
+        return SCHEMA if isinstance(source, RigSettings) else MULTI_SCHEMA
+    if isinstance(source, (str, os.PathLike)):
+        path = os.fspath(source)
+        obj = _parse(read_text_bounded(path, MAX_SETTINGS_BYTES), path)
+        where = f"{path}: schema"
+    else:
+        obj, where = source, "schema"
+    value = obj.get("schema") if isinstance(obj, Mapping) else None
+    if value not in (SCHEMA, MULTI_SCHEMA):
+        raise ValueError(f"{where}: must be {SCHEMA!r} (one actuator) or {MULTI_SCHEMA!r} (several), got {short_repr(value)}")
+    return value
+
+
+def full_car_best(out_dir, *, models, n_taps: int, delay: int, mu_normalized, fs: float = 1000.0,
+                  variant: str = "modified", reference="unsprung", error_channels="all", leakage: float = 0.0,
+                  weights=None, drive_limit=None, stroke_m=None, velocity_m_s=None, tuned_at=None, metrics=None,
+                  provenance=None) -> MultiRigSettings:
+    """Export a full-car controller configuration as ``out_dir/best.yaml`` (``qcar-rig-settings-multi/1``)
+    + ``best_models.npz`` (+ ``best_controller.npz`` when ``weights`` are given: ``init: file``).
+
+    Args:
+      out_dir: the folder (made if absent). Every file is written atomically; ``best.yaml`` (the
+        file ``qcar rig --settings`` reads) last, so a reader never sees settings without their models.
+      models: ``(8, 4, L)`` the identified (or true) command → sensor paths [G per m/s], rows
+        :data:`qcar_jax.common.plant_numpy.FULL_CAR_OUTPUTS`, columns FL, FR, RL, RR, *including*
+        the rig's one-sample read-then-write delay (as identification on the rig measures them).
+      n_taps, delay: the controller's taps per path and its delay Δ [samples].
+      mu_normalized: unit-free μ_n, one number or one per error channel (a sequence in the error
+        channels' order, or a mapping channel -> μ_n).
+      fs: Hz. variant: ``fxlms | modified``. reference: a selection of the 8 channels or a mixing
+        matrix (8, n_ref). error_channels: a selection (default all).
+      weights: ``(4, n_ref, n_taps)`` the controller to start from (e.g. the sweep's final
+        weights or :func:`qcar_jax.common.wiener_multi.warm_start`), or None (``init: zeros``).
+      drive_limit, stroke_m, velocity_m_s: per-actuator limits (a number, a sequence of 4, or
+        None: the rig run's options).
+      tuned_at: ``{filtered_reference_power: {channel: P_f,o}, desired_power: {channel: P̄_o}}`` or None.
+      metrics: name -> number (e.g. ``rms_error_pct_sprung_fl``); provenance: a mapping of
+        :class:`Provenance`'s fields.
+
+    Returns the settings written (checked before anything is written: a
+    :class:`~qcar_jax.spec.schema.SpecError` naming the key, and no file)."""
+    from qcar_jax.common.model_files import MULTI_CONTROLLER_FILE, dump_multi_controller, dump_multi_models
+    from qcar_jax.common.plant_numpy import FULL_CAR_OUTPUTS
+
+    models = np.asarray(models, dtype=float)
+    if models.ndim != 3 or models.shape[:2] != (8, 4):
+        raise SpecError("models", f"must have shape (8, 4, L) (full-car output, corner, tap), got {models.shape}")
+    if not np.all(np.isfinite(models)):
+        raise SpecError("models", "contain non-finite values")
+    cmds = FULL_CAR_COMMANDS
+
+    def per_act(v):
+        if v is None:
+            return None
+        v = np.broadcast_to(np.asarray(v, float), (4,))
+        return {c: float(x) for c, x in zip(cmds, v)}
+
+    if isinstance(mu_normalized, Mapping):
+        mu = dict(mu_normalized)
+    elif np.ndim(mu_normalized) == 0:
+        mu = float(mu_normalized)
+    else:
+        from qcar_jax.common.channels import select
+
+        err = select(error_channels if isinstance(error_channels, str) else list(error_channels), FULL_CAR_OUTPUTS, "error_channels")
+        vals = np.asarray(mu_normalized, float)
+        if vals.shape != (len(err),):
+            raise SpecError("control.mu_normalized", f"must be one number or {len(err)} (one per error channel), got shape {vals.shape}")
+        mu = {FULL_CAR_OUTPUTS[i]: float(v) for i, v in zip(err, vals)}
+    ref = reference.tolist() if isinstance(reference, np.ndarray) else reference
+    mapping = {
+        "schema": MULTI_SCHEMA, "fs": float(fs),
+        "channels": {"commands": list(cmds), "measurements": list(FULL_CAR_OUTPUTS)},
+        "identification": {"n_taps": int(models.shape[2])},
+        "control": {"variant": variant, "reference": ref,
+                    "error_channels": error_channels if isinstance(error_channels, str) else list(error_channels),
+                    "n_taps": int(n_taps), "delay": int(delay), "mu_normalized": mu, "leakage": float(leakage),
+                    "init": "zeros" if weights is None else "file",
+                    "init_file": None if weights is None else MULTI_CONTROLLER_FILE},
+        "limits": {"drive_m_s": per_act(drive_limit), "stroke_m": per_act(stroke_m), "velocity_m_s": per_act(velocity_m_s)},
+    }
+    if tuned_at is not None:
+        mapping["tuned_at"] = tuned_at
+    if metrics is not None:
+        mapping["metrics"] = metrics
+    if provenance is not None:
+        mapping["provenance"] = dict(provenance)
+    spec = MultiRigSettings.from_rig(mapping)
+    if weights is not None:
+        w = np.asarray(weights, float)
+        shape = (4, spec.reference_mix.shape[1], spec.n_taps)
+        if w.shape != shape or not np.all(np.isfinite(w)):
+            raise SpecError("weights", f"must be finite, of shape {shape} (corner, reference, tap), got {w.shape}")
+    os.makedirs(out_dir, exist_ok=True)
+    dump_multi_models(os.path.join(out_dir, MODELS_FILE), models, FULL_CAR_OUTPUTS, cmds)
+    if weights is not None:
+        dump_multi_controller(os.path.join(out_dir, MULTI_CONTROLLER_FILE), weights)
+    spec.dump(os.path.join(out_dir, "best.yaml"))
+    return spec
