@@ -32,9 +32,11 @@ import socket
 import time
 from typing import Protocol
 
+from qcar_jax.common.io import short_repr
 from qcar_jax.rig import wire
 
-__all__ = ["Backend", "SimBackend", "UDPBackend", "DAQmxBackend", "plant_from_file"]
+__all__ = ["Backend", "SimBackend", "UDPBackend", "DAQmxBackend", "plant_from_file", "MultiSimBackend", "MultiUDPBackend",
+           "MultiDAQmxBackend", "parse_channel_list"]
 
 
 class Backend(Protocol):
@@ -224,10 +226,10 @@ class UDPBackend:
             # the first sample of the session
             while True:
                 try:
-                    data = sock.recv(wire.MAX_DATAGRAM)
+                    data = sock.recv(self._max_datagram)
                 except (TimeoutError, ConnectionRefusedError):
                     data = None
-                if data is not None and session.unpack_sample(data) is not None:
+                if data is not None and self._unpack(session, data) is not None:
                     self._pending = data
                     break
                 if time.monotonic() > deadline:
@@ -246,7 +248,7 @@ class UDPBackend:
                 data, self._pending = self._pending, None
             else:
                 try:
-                    data = sock.recv(wire.MAX_DATAGRAM)
+                    data = sock.recv(self._max_datagram)
                 except TimeoutError:
                     self.timeouts += 1
                     return None
@@ -255,14 +257,14 @@ class UDPBackend:
                     self.timeouts += 1
                     time.sleep(self.timeout_s)
                     return None
-            msg = session.unpack_sample(data)
+            msg = self._unpack(session, data)
             if msg is None:
                 self.rejected += 1
                 continue
             if msg[0] <= self._last_seq:
                 self.stale += 1
                 continue
-            seq, s, u, applied, status = msg
+            seq, applied, status = msg[0], msg[-2], msg[-1]
             if self._last_seq >= 0:
                 self.lost += seq - self._last_seq - 1
             self._last_seq = seq
@@ -275,12 +277,12 @@ class UDPBackend:
                 # the command answering seq−1 did not reach the target in time
                 self.commands_not_applied += 1
             self._last_applied = applied
-            return seq, s, u
+            return self._reading(msg)
 
     def write(self, displacement_m: float) -> None:
         self._last_sent = self._last_seq
         try:
-            self._sock.send(self._session.pack_command(self._last_seq, displacement_m))
+            self._sock.send(self._pack(self._last_seq, displacement_m, 0))
         except ConnectionRefusedError:
             pass
 
@@ -288,11 +290,24 @@ class UDPBackend:
         if self._sock is not None:
             for _ in range(3):
                 try:
-                    self._sock.send(self._session.pack_command(max(self._last_seq, 0), 0.0, wire.CMD_BYE))
+                    self._sock.send(self._pack(max(self._last_seq, 0), self._rest, wire.CMD_BYE))
                 except OSError:
                     pass
             self._sock.close()
             self._sock = None
+
+    # the datagrams of the one-actuator protocol (MultiUDPBackend: the multi-channel ones)
+    _max_datagram = wire.MAX_DATAGRAM
+    _rest = 0.0  # the command of a bye
+
+    def _unpack(self, session, data):
+        return session.unpack_sample(data)
+
+    def _reading(self, msg):
+        return msg[0], msg[1], msg[2]
+
+    def _pack(self, seq, displacement, flags):
+        return self._session.pack_command(seq, displacement, flags)
 
     def stats(self) -> dict:
         return {
@@ -428,3 +443,234 @@ class DAQmxBackend:
 
     def stats(self) -> dict:
         return {"backend": "daqmx", "samples": self._seq + 1, "late": self.late, "ao_clipped": self.ao_clipped}
+
+
+# =========================================================================== several channels (the full car)
+# The multi-channel protocol of qcar_jax.rig.runner_multi: read() -> (seq, y (M,)) | None,
+# write(displacements (N,)); the same clock and timing convention as above.
+
+
+class MultiSimBackend:
+    """A numpy multi-input plant behind the multi-channel protocol (the full car:
+    :class:`~qcar_jax.common.plant_numpy.LinearFullCar`, ``step(u (N,)) -> y (M,)``, input road
+    velocity: the displacement commands are differentiated, ``v_k = (x_k − x_{k−1})·fs``).
+    ``pacing`` as :class:`SimBackend`. ``fault_at``: test hook ``{sample: channel}`` — that
+    measurement channel reads NaN at that sample (an accelerometer cable pulled)."""
+
+    def __init__(self, plant, fs: float = 1000.0, pacing: str = "fast", fault_at: dict | None = None):
+        if pacing not in ("realtime", "fast"):
+            raise ValueError(f"pacing must be 'realtime' or 'fast', got {pacing!r}")
+        self.plant = plant
+        self.fs = float(fs)
+        self.pacing = pacing
+        self.fault_at = dict(fault_at or {})
+        self.n_inputs = int(plant.n_inputs)
+        self._seq = -1
+        self.lost = 0
+        self._t0 = None
+        self.commands: list = []  # every displacement vector written [m] (tests)
+
+    def open(self) -> None:
+        import numpy as np
+
+        self.plant.reset()
+        self._seq = -1
+        self._cmd = np.zeros(self.n_inputs)
+        self._prev = np.zeros(self.n_inputs)
+        self.lost = 0
+        self._t0 = None
+
+    def _plant_step(self):
+        u = (self._cmd - self._prev) * self.fs
+        self._prev = self._cmd
+        return self.plant.step(u)
+
+    def read(self):
+        if self.pacing == "realtime":
+            if self._t0 is None:
+                self._t0 = time.perf_counter()
+            dt = 1.0 / self.fs
+            target = self._t0 + (self._seq + 1) * dt
+            now = time.perf_counter()
+            if now < target:
+                if target - now > 3e-4:
+                    time.sleep(target - now - 2e-4)
+                while time.perf_counter() < target:
+                    pass
+            else:
+                missed = int((now - target) / dt)
+                for _ in range(missed):
+                    self._seq += 1
+                    self._plant_step()
+                self.lost += missed
+        self._seq += 1
+        y = self._plant_step()
+        if self._seq in self.fault_at:
+            y = y.copy()
+            y[self.fault_at[self._seq]] = float("nan")
+        return self._seq, y
+
+    def write(self, displacements_m) -> None:
+        import numpy as np
+
+        self._cmd = np.array(displacements_m, dtype=float)
+        self.commands.append(self._cmd)
+
+    def close(self) -> None:
+        pass
+
+    def stats(self) -> dict:
+        return {"backend": "sim", "pacing": self.pacing, "samples": self._seq + 1, "lost": self.lost, "channels_in": self.n_inputs}
+
+
+class MultiUDPBackend(UDPBackend):
+    """:class:`UDPBackend` with the multi-channel datagrams of :mod:`qcar_jax.rig.wire`
+    (``n_measurements`` accelerations in, ``n_commands`` displacements out, per sample)."""
+
+    _max_datagram = wire.MAX_MULTI_DATAGRAM
+
+    def __init__(self, n_measurements: int, n_commands: int, **kw):
+        super().__init__(**kw)
+        self.n_measurements, self.n_commands = int(n_measurements), int(n_commands)
+        self._rest = [0.0] * self.n_commands
+
+    def _unpack(self, session, data):
+        return wire.unpack_multi_sample(session, data, self.n_measurements)
+
+    def _reading(self, msg):
+        return msg[0], msg[1]
+
+    def _pack(self, seq, displacements, flags):
+        return wire.pack_multi_command(self._session, seq, displacements, flags)
+
+    def stats(self) -> dict:
+        return {**super().stats(), "channels": {"measurements": self.n_measurements, "commands": self.n_commands}}
+
+
+def parse_channel_list(text: str, flag: str, kind: str, n_expected: int) -> tuple[str, ...]:
+    """NI-DAQmx physical channels from ``text``: comma-separated names and ranges
+    (``Dev1/ai0:7`` = ``Dev1/ai0`` … ``Dev1/ai7``; ``Dev1/ai0:3, Dev1/ai8:11``), each
+    ``DEVICE/<kind>N``; exactly ``n_expected`` of them, none twice, all on one device (one
+    sample clock). A ``ValueError`` naming ``flag`` otherwise."""
+    import re
+
+    pat = re.compile(rf"^([A-Za-z][A-Za-z0-9_]*)/{kind}(\d+)(?::(\d+))?$")
+    out = []
+    for part in (p.strip() for p in str(text).split(",")):
+        m = pat.match(part)
+        if not m:
+            raise ValueError(f"{flag}: {short_repr(part)} is not a channel DEVICE/{kind}N or a range DEVICE/{kind}N:M "
+                             f"(e.g. Dev1/{kind}0:{max(0, n_expected - 1)})")
+        dev, lo = m.group(1), int(m.group(2))
+        hi = lo if m.group(3) is None else int(m.group(3))
+        if hi < lo:
+            raise ValueError(f"{flag}: the range {part} runs backwards; write DEVICE/{kind}LOW:HIGH")
+        out += [f"{dev}/{kind}{i}" for i in range(lo, hi + 1)]
+        if len(out) > 1024:
+            raise ValueError(f"{flag}: more than 1024 channels")
+    if len(set(out)) != len(out):
+        dup = next(c for c in out if out.count(c) > 1)
+        raise ValueError(f"{flag}: channel {dup} is listed twice")
+    devices = sorted({c.split("/")[0] for c in out})
+    if len(devices) > 1:
+        raise ValueError(f"{flag}: the channels are on several devices {devices}; one device (one sample clock) only")
+    if len(out) != n_expected:
+        raise ValueError(f"{flag}: {len(out)} channels ({', '.join(out)}), but the settings have {n_expected}")
+    return tuple(out)
+
+
+class MultiDAQmxBackend(DAQmxBackend):
+    """:class:`DAQmxBackend` with ``M`` accelerometer inputs and ``N`` command outputs on one
+    device's sample clock (channel lists: :func:`parse_channel_list`); ``read`` returns
+    ``(seq, y (M,))`` [G] (each channel divided by its sensitivity), ``write`` takes ``(N,)`` [m]
+    (each scaled by ``volts_per_m``, clipped to ±``ao_range_v`` and counted per channel).
+
+    Args: ``ai_channels (M,)``, ``ao_channels (N,)``, ``fs``; ``sensitivity_v_per_g`` a number
+    or ``(M,)``; ``volts_per_m`` a number or ``(N,)``; ranges, timeout, ``driver`` as the base."""
+
+    def __init__(self, ai_channels, ao_channels, fs: float = 1000.0, sensitivity_v_per_g=0.5,
+                 volts_per_m=10.0 / 0.0762, ai_range_v: float = 10.0, ao_range_v: float = 10.0,
+                 timeout_s: float = 0.1, driver=None):
+        import numpy as np
+
+        self.ai_channels, self.ao_channels = tuple(ai_channels), tuple(ao_channels)
+        if not self.ai_channels or not self.ao_channels:
+            raise ValueError("ai_channels and ao_channels must each name at least one channel")
+        self.ao_channel = self.ao_channels[0]
+        self.fs = float(fs)
+        sens = np.broadcast_to(np.asarray(sensitivity_v_per_g, float), (len(self.ai_channels),))
+        vpm = np.broadcast_to(np.asarray(volts_per_m, float), (len(self.ao_channels),))
+        if not (np.all(sens > 0) and np.all(np.isfinite(sens))):
+            raise ValueError(f"sensitivity_v_per_g must be > 0 per input channel, got {sensitivity_v_per_g!r}")
+        if not (np.all(vpm > 0) and np.all(np.isfinite(vpm))):
+            raise ValueError(f"volts_per_m must be > 0 per output channel, got {volts_per_m!r}")
+        self.sensitivity, self.volts_per_m = sens.copy(), vpm.copy()
+        self.ai_range_v, self.ao_range_v = float(ai_range_v), float(ao_range_v)
+        self.timeout_s = float(timeout_s)
+        self._driver = driver
+        self._ai = self._ao = None
+        self._seq = -1
+        self.late = 0
+        self.ao_clipped_by_channel = [0] * len(self.ao_channels)
+
+    @property
+    def ao_clipped(self) -> int:
+        return sum(self.ao_clipped_by_channel)
+
+    def open(self) -> None:
+        nidaqmx = self._driver if self._driver is not None else _import_nidaqmx()
+        const = nidaqmx.constants
+        ai, ao = nidaqmx.Task(), nidaqmx.Task()
+        try:
+            for ch in self.ai_channels:
+                ai.ai_channels.add_ai_voltage_chan(ch, min_val=-self.ai_range_v, max_val=self.ai_range_v)
+            ai.timing.cfg_samp_clk_timing(self.fs, sample_mode=const.AcquisitionType.HW_TIMED_SINGLE_POINT)
+            for ch in self.ao_channels:
+                ao.ao_channels.add_ao_voltage_chan(ch, min_val=-self.ao_range_v, max_val=self.ao_range_v)
+            dev = self.ai_channels[0].split("/")[0]
+            ao.timing.cfg_samp_clk_timing(self.fs, source=f"/{dev}/ai/SampleClock",
+                                          sample_mode=const.AcquisitionType.HW_TIMED_SINGLE_POINT)
+            ao.write([0.0] * len(self.ao_channels))
+            ao.start()
+            ai.start()
+        except BaseException:
+            ai.close()
+            ao.close()
+            raise
+        self._ai, self._ao = ai, ao
+        self._seq = -1
+
+    def read(self):
+        import numpy as np
+
+        if self._ai.wait_for_next_sample_clock(timeout=self.timeout_s):
+            self.late += 1
+        v = np.asarray(self._ai.read(), dtype=float)
+        self._seq += 1
+        return self._seq, v / self.sensitivity
+
+    def write(self, displacements_m) -> None:
+        import numpy as np
+
+        v = np.asarray(displacements_m, dtype=float) * self.volts_per_m
+        over = np.abs(v) > self.ao_range_v
+        if over.any():
+            for i in np.flatnonzero(over):
+                self.ao_clipped_by_channel[i] += 1
+            v = np.clip(v, -self.ao_range_v, self.ao_range_v)
+        self._ao.write(v.tolist())
+
+    def close(self) -> None:
+        for task in (self._ao, self._ai):
+            if task is not None:
+                try:
+                    if task is self._ao:
+                        task.write([0.0] * len(self.ao_channels))
+                    task.stop()
+                finally:
+                    task.close()
+        self._ai = self._ao = None
+
+    def stats(self) -> dict:
+        return {"backend": "daqmx", "samples": self._seq + 1, "late": self.late, "ao_clipped": self.ao_clipped,
+                "ao_clipped_by_channel": dict(zip(self.ao_channels, self.ao_clipped_by_channel))}

@@ -74,14 +74,18 @@ STATES = ("idle", "identify", "hold", "control", "ramp_down", "stopped")
 class LogWriter:
     """Append rows to a chunked log file (see module docstring).
 
-    ``append(row)`` takes a tuple of ``len(COLUMNS)`` floats (cheap: an ``array`` extend);
+    ``columns``: the row's column names (default :data:`COLUMNS`, the one-actuator rig's; the
+    multi-channel runner names its own, written to the header so :func:`read_log` reads either).
+    ``append(row)`` takes a tuple of ``len(columns)`` floats (cheap: an ``array`` extend),
+    ``append_array(row)`` a float64 numpy row;
     ``maybe_flush(now)`` writes the pending chunk when it is full or old; ``close(end)`` writes
     the last chunk and the end record.
     """
 
-    def __init__(self, path, header: dict, chunk_rows: int = 1000, flush_interval_s: float = 1.0, fsync: bool = False):
+    def __init__(self, path, header: dict, chunk_rows: int = 1000, flush_interval_s: float = 1.0, fsync: bool = False,
+                 columns: tuple = COLUMNS):
         self.path = os.fspath(path)
-        self.n_cols = len(COLUMNS)
+        self.n_cols = len(columns)
         self.chunk_rows = int(chunk_rows)
         self.flush_interval_s = float(flush_interval_s)
         self.fsync = fsync
@@ -93,7 +97,7 @@ class LogWriter:
             self._fd = os.open(self.path, flags, 0o644)
         except FileExistsError:
             raise FileExistsError(f"{self.path}: exists already (a rig log is never overwritten)") from None
-        body = json.dumps({"columns": list(COLUMNS), "states": list(STATES), "log_format": LOG_FORMAT, **header}, default=json_default).encode()
+        body = json.dumps({"columns": list(columns), "states": list(STATES), "log_format": LOG_FORMAT, **header}, default=json_default).encode()
         self._write(MAGIC + _REC.pack(b"QHDR", len(body), zlib.crc32(body)) + body)
         self._last_flush = time.monotonic()
 
@@ -107,6 +111,10 @@ class LogWriter:
 
     def append(self, row) -> None:
         self._buf.extend(row)
+
+    def append_array(self, row: np.ndarray) -> None:
+        """Append a C-contiguous float64 row of ``n_cols`` values (a byte copy)."""
+        self._buf.frombytes(row.tobytes())
 
     @property
     def pending_rows(self) -> int:

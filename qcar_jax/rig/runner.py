@@ -69,7 +69,7 @@ from qcar_jax.rig.log import STATES, LogWriter
 from qcar_jax.spec import schedules, stepsize
 from qcar_jax.spec.rig_settings import RigSettings
 
-__all__ = ["RigOptions", "Runner", "RigError", "Plan", "FAULTS", "STOP_SIGNALS", "min_desired_samples", "IDLE", "IDENTIFY", "HOLD", "CONTROL", "RAMP_DOWN", "STOPPED"]
+__all__ = ["RigOptions", "Runner", "RigError", "Plan", "FAULTS", "STOP_SIGNALS", "min_desired_samples", "stop_signals_caught", "IDLE", "IDENTIFY", "HOLD", "CONTROL", "RAMP_DOWN", "STOPPED"]
 
 IDLE, IDENTIFY, HOLD, CONTROL, RAMP_DOWN, STOPPED = range(6)
 FAULTS = ("divergence", "non_finite", "over_range", "clipping", "lost_samples")
@@ -663,6 +663,9 @@ def _stop_signals_caught(handler):
             signal.signal(sig, h)
         if gc_was_enabled:
             gc.enable()
+
+
+stop_signals_caught = _stop_signals_caught  # (the multi-channel runner's too: qcar_jax.rig.runner_multi)
 
 
 class _Watchdog:

@@ -16,6 +16,19 @@ the session nonce::
     command  b"QCC2" | session nonce | uint64 seq (of the sample answered) | f64 displacement m
              | uint32 flags (2: bye)                                              [| mac]
 
+Several channels (the full car: 8 accelerometers, 4 actuators; :mod:`qcar_jax.rig.runner_multi`)
+use the same handshake and two more datagrams, one per sample each way, carrying every channel
+of that sample (one datagram, so a sample's channels arrive together or not at all)::
+
+    multi sample   b"QCM2" | session nonce | uint64 seq | uint16 n | n × f64 accelerations G
+                   (the settings' measurement channels, in order) | int64 seq of the command
+                   applied (−1 none) | uint32 status                                   [| mac]
+    multi command  b"QCN2" | session nonce | uint64 seq (of the sample answered) | uint16 n
+                   | n × f64 displacements m (the command channels, in order) | uint32 flags  [| mac]
+
+``n`` must be the number of channels the receiver expects (a datagram with another count is
+dropped, as a foreign one), at most :data:`MAX_CHANNELS`.
+
 ``mac`` = HMAC-SHA256(key, every byte before it), 32 bytes, checked with
 ``hmac.compare_digest``; it is present exactly when a key is configured (``--key-file``), on
 both sides. Without a key the session nonce only binds datagrams to the session (an off-path
@@ -57,6 +70,12 @@ __all__ = [
     "pack_refuse",
     "unpack_refuse",
     "load_key",
+    "MAX_CHANNELS",
+    "MAX_MULTI_DATAGRAM",
+    "pack_multi_sample",
+    "unpack_multi_sample",
+    "pack_multi_command",
+    "unpack_multi_command",
 ]
 
 NONCE_BYTES = 16
@@ -70,6 +89,10 @@ WELCOME_FMT = struct.Struct(f"<4sI{NONCE_BYTES}s{NONCE_BYTES}s")
 REFUSE_FMT = struct.Struct(f"<4sI{NONCE_BYTES}s")
 SAMPLE_FMT = struct.Struct(f"<4s{NONCE_BYTES}sQddqI")
 COMMAND_FMT = struct.Struct(f"<4s{NONCE_BYTES}sQdI")
+
+MAX_CHANNELS = 64
+_MULTI_HEAD = struct.Struct(f"<4s{NONCE_BYTES}sQH")  # tag, nonce, seq, n
+MAX_MULTI_DATAGRAM = _MULTI_HEAD.size + 8 * MAX_CHANNELS + 12 + MAC_BYTES
 
 FLAG_KEYED = 1  # hello / welcome: the sender authenticates its datagrams
 CMD_BYE = 2  # command flags: the host is done; the target ramps to zero and stops
@@ -201,6 +224,60 @@ class Session:
         if not hmac.compare_digest(nonce, self.nonce):
             return None
         return seq, x, flags
+
+
+def _multi_struct(n: int, tail: str) -> struct.Struct:
+    return struct.Struct(f"<4s{NONCE_BYTES}sQH{n}d{tail}")
+
+
+def _check_channels(n: int) -> int:
+    n = int(n)
+    if not 1 <= n <= MAX_CHANNELS:
+        raise ValueError(f"a multi-channel datagram carries 1 to {MAX_CHANNELS} channels, got {n}")
+    return n
+
+
+def pack_multi_sample(session: Session, seq: int, values, applied: int = -1, status: int = 0) -> bytes:
+    """A multi sample datagram: the accelerations ``values (n,)`` [G] of sample ``seq``."""
+    vals = [float(v) for v in values]
+    fmt = _multi_struct(_check_channels(len(vals)), "qI")
+    return _seal(fmt.pack(b"QCM2", session.nonce, seq, len(vals), *vals, applied, status), session.key)
+
+
+def unpack_multi_sample(session: Session, data: bytes, n: int):
+    """``(seq, values (n,) tuple, applied_cmd_seq, status)`` of a multi sample of this session with
+    ``n`` channels, or None (foreign, forged, damaged, another channel count)."""
+    if data[:4] != b"QCM2":
+        return None
+    fmt = _multi_struct(n, "qI")
+    body = _open(data, fmt.size, session.key)
+    if body is None:
+        return None
+    f = fmt.unpack(body)
+    if f[3] != n or not hmac.compare_digest(f[1], session.nonce):
+        return None
+    return f[2], f[4 : 4 + n], f[4 + n], f[5 + n]
+
+
+def pack_multi_command(session: Session, seq: int, displacements_m, flags: int = 0) -> bytes:
+    """A multi command datagram: the displacements ``(n,)`` [m] answering sample ``seq``."""
+    vals = [float(v) for v in displacements_m]
+    fmt = _multi_struct(_check_channels(len(vals)), "I")
+    return _seal(fmt.pack(b"QCN2", session.nonce, seq, len(vals), *vals, flags), session.key)
+
+
+def unpack_multi_command(session: Session, data: bytes, n: int):
+    """``(seq, displacements (n,) tuple, flags)`` of a multi command of this session, or None."""
+    if data[:4] != b"QCN2":
+        return None
+    fmt = _multi_struct(n, "I")
+    body = _open(data, fmt.size, session.key)
+    if body is None:
+        return None
+    f = fmt.unpack(body)
+    if f[3] != n or not hmac.compare_digest(f[1], session.nonce):
+        return None
+    return f[2], f[4 : 4 + n], f[4 + n]
 
 
 def load_key(path, flag: str = "--key-file") -> bytes:
