@@ -4,6 +4,12 @@ Never imports JAX. Writes into ``--log DIR`` (a new or empty directory; an earli
 directory only with ``--overwrite``, which first removes the files listed here):
 ``rig.log`` (every sample), ``summary.json``, ``settings.yaml`` (the validated settings used),
 ``models.npz`` (the identified models), ``controller.npz`` (the final controller).
+A multi-channel settings file (``schema: qcar-rig-settings-multi/1``, the full car: 4 actuators,
+8 accelerometers) runs :class:`qcar_jax.rig.runner_multi.MultiRunner` instead (no identification:
+the models are ``best_models.npz`` beside the settings, or ``--models``; ``controller.npz`` holds
+weights (n_cmd, n_ref, n_taps)); ``--backend sim`` is then the linear full car and the synthetic
+desired its response to an ISO 8608 class-C road at 20 m/s; ``--daq-ai`` / ``--daq-ao`` take
+channel lists with ranges (``Dev1/ai0:7``, ``Dev1/ao0:3``; the defaults become those).
 Exit status: 0 completed, 3 stopped by a fault or an error in the loop (after the ramp to
 zero), 130 stopped by SIGINT/SIGTERM/SIGHUP (after an orderly ramp-down), 2 bad input,
 1 no target answered / no driver (nothing ran).
@@ -256,8 +262,22 @@ def clear_run_dir(out: str) -> None:
             pass
 
 
+def _is_multi(path: str) -> bool:
+    """Whether ``path`` is a multi-channel settings file (anything unreadable: not; the
+    one-actuator path then reports the problem as before)."""
+    from qcar_jax.spec.rig_settings import MULTI_SCHEMA, settings_schema
+
+    try:
+        return settings_schema(path) == MULTI_SCHEMA
+    except (ValueError, OSError):
+        return False
+
+
 def run(args) -> int:
     import numpy as np
+
+    if _is_multi(args.settings):
+        return run_multi(args)
 
     from qcar_jax.common import model_files
     from qcar_jax.common.io import write_json_atomic
@@ -368,3 +388,165 @@ def _say(text: str, stream) -> None:
         print(text, file=stream, flush=True)
     except OSError:
         pass
+
+
+# --------------------------------------------------------------------------- several channels (the full car)
+QUARTER_DAQ_AI, QUARTER_DAQ_AO = "Dev1/ai0,Dev1/ai1", "Dev1/ao0"  # the flags' defaults (one actuator)
+SYNTHETIC_ROAD = {"iso8608_class": "C", "speed_m_s": 20.0}  # --desired synthetic, full car
+
+
+def load_desired_multi(path: str, names) -> "np.ndarray":
+    """``(n, M)`` [G] from a ``.npy`` ``(n, M)`` or a CSV whose header names every measurement
+    channel (``names``; other columns ignored), in the settings' channel order."""
+    import numpy as np
+
+    from qcar_jax.common.io import decode_text, read_bytes_bounded
+
+    names = list(names)
+    label = f"--desired {path}"
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"--desired: no such file {path}")
+    raw = read_bytes_bounded(path, MAX_DESIRED_BYTES, label)
+    if path.endswith(".npy"):
+        try:
+            d = np.load(io.BytesIO(raw), allow_pickle=False)
+        except Exception as exc:
+            raise ValueError(f"{label}: not a readable .npy file: {short_repr(str(exc), 120)}") from None
+        if not isinstance(d, np.ndarray) or d.dtype.kind not in "iuf":
+            raise ValueError(f"{label}: must hold real numbers (float64)")
+    else:
+        rows = list(csv.reader(io.StringIO(decode_text(raw, label), newline="")))
+        if len(rows) < 2:
+            raise ValueError(f"{label}: needs a header row and at least one data row")
+        header = [h.strip().lower() for h in rows[0]]
+        missing = [c for c in names if c not in header]
+        if missing:
+            raise ValueError(f"{label}: the header has no column {missing[0]!r}; it needs one per measurement channel {names}")
+        idx = [header.index(c) for c in names]
+        try:
+            d = np.array([[float(r[i]) for i in idx] for r in rows[1:] if r], dtype=float)
+        except (ValueError, IndexError):
+            raise ValueError(f"{label}: a non-numeric or missing value in the channel columns") from None
+    d = np.asarray(d, dtype=float)
+    if d.ndim != 2 or d.shape[1] != len(names) or d.shape[0] < 1:
+        raise ValueError(f"{label}: must be (n, {len(names)}) (one column per measurement channel {names}) in G, got shape {d.shape}")
+    if not np.all(np.isfinite(d)):
+        raise ValueError(f"{label}: contains non-finite values")
+    return d
+
+
+def synthetic_full_car_desired(duration_s: float, fs: float, seed: int):
+    """The full car's response ``(n, 8)`` [G] to an ISO 8608 road (:data:`SYNTHETIC_ROAD`; zoh, zero initial state)."""
+    from qcar_jax.common import plant_numpy, road
+
+    p = plant_numpy.full_car_params()
+    n = int(round(duration_s * fs))
+    u = road.wheel_velocities(road.ISO8608_CLASSES[SYNTHETIC_ROAD["iso8608_class"]], SYNTHETIC_ROAD["speed_m_s"], n, fs,
+                              p["a"] + p["b"], seed=seed)
+    return plant_numpy.simulate(plant_numpy.discretize(plant_numpy.full_car_ss(), fs, "zoh"), u)
+
+
+def _multi_backend(args, spec, pacing):
+    from qcar_jax.common.plant_numpy import CORNERS, FULL_CAR_OUTPUTS, LinearFullCar
+    from qcar_jax.rig import backends
+    from qcar_jax.rig.wire import load_key
+
+    M, N, fs = len(spec.measurements), len(spec.commands), spec.fs
+    if args.backend == "sim":
+        if args.key_file:
+            raise ValueError("--key-file: only with --backend udp")
+        if args.plant != "linear":
+            raise ValueError(f"--plant: the multi-channel sim backend has the linear full car only (linear), got {short_repr(args.plant)}")
+        if spec.measurements != FULL_CAR_OUTPUTS or spec.commands != CORNERS:
+            raise ValueError(f"--backend sim: the simulated full car has channels commands {list(CORNERS)}, measurements "
+                             f"{list(FULL_CAR_OUTPUTS)}; the settings have {list(spec.commands)}, {list(spec.measurements)}")
+        return backends.MultiSimBackend(LinearFullCar(fs, noise_g=args.noise_g, seed=args.seed + 2), fs=fs, pacing=pacing)
+    if args.backend == "udp":
+        check_range("--udp-timeout", args.udp_timeout, 0.0, 1.0, low_open=True)
+        resolve_host(args.host, args.port)
+        key = load_key(args.key_file) if args.key_file else None
+        return backends.MultiUDPBackend(M, N, host=args.host, port=args.port, fs=fs, timeout_s=args.udp_timeout, key=key)
+    check_range("--daq-sensitivity", args.daq_sensitivity, 0.0, 100.0, low_open=True)
+    check_range("--daq-volts-per-mm", args.daq_volts_per_mm, 0.0, 100.0, low_open=True)
+    ai = args.daq_ai if args.daq_ai != QUARTER_DAQ_AI else f"Dev1/ai0:{M - 1}"
+    ao = args.daq_ao if args.daq_ao != QUARTER_DAQ_AO else f"Dev1/ao0:{N - 1}"
+    return backends.MultiDAQmxBackend(
+        backends.parse_channel_list(ai, "--daq-ai", "ai", M), backends.parse_channel_list(ao, "--daq-ao", "ao", N),
+        fs=fs, sensitivity_v_per_g=args.daq_sensitivity, volts_per_m=args.daq_volts_per_mm * 1e3)
+
+
+def run_multi(args) -> int:
+    """``qcar rig`` with a multi-channel settings file (the module docstring)."""
+    from qcar_jax.common import model_files
+    from qcar_jax.common.io import write_json_atomic
+    from qcar_jax.rig.log import LOG_NAME
+    from qcar_jax.rig.runner import RigError
+    from qcar_jax.rig.runner_multi import MultiRunner
+    from qcar_jax.rig.summary import format_multi_summary
+    from qcar_jax.spec.rig_settings import MultiRigSettings, init_file_path, models_path
+
+    out = args.log or os.path.join("rig_runs", time.strftime("%Y%m%d-%H%M%S", time.gmtime()))
+    existed = check_run_dir(out, args.overwrite)
+    spec = MultiRigSettings.from_rig(args.settings)
+    options = _options(args)
+    check_range("--noise-g", args.noise_g, 0.0, 10.0)
+    for flag, value in (("--id-duration", args.id_duration), ("--desired-rms", args.desired_rms)):
+        if value is not None:
+            raise ValueError(f"{flag}: not with a multi-channel settings file (no identification on the rig; the synthetic "
+                             "desired is a road response)")
+    models = model_files.load_multi_models(args.models or models_path(args.settings), spec.measurements, spec.commands,
+                                           spec.id_n_taps)
+    init_weights = None
+    if spec.init == "file":
+        shape = (len(spec.commands), spec.reference_mix.shape[1], spec.n_taps)
+        init_weights = model_files.load_multi_controller(init_file_path(args.settings, spec.init_file), shape)
+    desired_src = args.desired or ("synthetic" if args.backend == "sim" else None)
+    if desired_src is None:
+        raise ValueError(f"--desired: required with --backend {args.backend}: a FILE (.npy or CSV, one column per measurement channel)")
+    if desired_src == "synthetic":
+        if args.backend != "sim":
+            raise ValueError("--desired synthetic: only with --backend sim")
+        desired = synthetic_full_car_desired(args.duration if args.duration is not None else 60.0, spec.fs, args.seed + 1)
+    else:
+        desired = load_desired_multi(desired_src, spec.measurements)
+    pacing = "fast" if args.fast else "realtime"
+    backend = _multi_backend(args, spec, pacing)
+    try:
+        runner = MultiRunner(spec, backend, desired, models, options, log_path=os.path.join(out, LOG_NAME), init_weights=init_weights,
+                             log_header={"command": "qcar rig", "settings_file": os.path.abspath(args.settings),
+                                         "desired": desired_src, "backend_name": args.backend})
+    except ValueError as exc:
+        msg = str(exc)
+        if msg.startswith("desired:"):
+            msg = f"--desired {desired_src}:" + msg[len("desired:"):]
+        raise ValueError(msg) from None
+    if existed:
+        clear_run_dir(out)
+    else:
+        os.makedirs(out)
+    spec.dump(os.path.join(out, "settings.yaml"))
+    if not args.quiet:
+        pl = runner.plan
+        print(f"qcar rig: {len(spec.commands)} actuators, {len(spec.measurements)} accelerometers; backend {args.backend}"
+              f"{f' ({pacing})' if args.backend == 'sim' else ''}, log {out}; control {pl.n_control / spec.fs:g} s")
+    error = None
+    try:
+        summary = runner.run()
+    except (ImportError, ConnectionError) as exc:
+        os.unlink(os.path.join(out, "settings.yaml"))
+        if not existed:
+            os.rmdir(out)
+        print(f"qcar rig: error: {exc}", file=sys.stderr)
+        return 1
+    except RigError as exc:
+        error, summary = exc, exc.summary
+    if getattr(runner, "controller", None) is not None:
+        model_files.dump_multi_controller(os.path.join(out, "controller.npz"), runner.controller)
+    if summary is not None:
+        summary["log"] = os.path.join(out, LOG_NAME)
+        write_json_atomic(os.path.join(out, "summary.json"), summary)
+    if error is not None:
+        _say(f"qcar rig: error: {error}", sys.stderr)
+        return 3
+    _say(format_multi_summary(summary) + f"\nsummary: {os.path.join(out, 'summary.json')}", sys.stdout)
+    return {"completed": 0, "fault": 3, "signal": 130}.get(summary["stop_reason"], 1)

@@ -20,7 +20,7 @@ import numpy as np
 
 from qcar_jax.rig.log import STATES, LogData
 
-__all__ = ["percentiles", "phase_metrics", "summarize", "format_summary", "plot"]
+__all__ = ["percentiles", "phase_metrics", "summarize", "format_summary", "format_multi_summary", "plot"]
 
 PATHS = ("sprung", "unsprung")
 
@@ -173,6 +173,37 @@ def format_summary(s: dict) -> str:
         lines.append("fault counts: " + ", ".join(f"{k} {v}" for k, v in s["fault_counts"].items()))
     for p in s.get("problems", []):
         lines.append(f"log problem: {p}")
+    return "\n".join(lines)
+
+
+def format_multi_summary(s: dict) -> str:
+    """Human-readable lines of a multi-channel runner summary (:mod:`qcar_jax.rig.runner_multi`)."""
+    lines = [f"stop: {s.get('stop_reason')}"]
+    for f in s.get("faults", []):
+        lines.append(f"  fault: {f['reason']} in {f['state']} at sample {f['seq']} (t = {f['t_s']:.3f} s): {f['detail']}; every actuator ramped down")
+    e = s.get("error")
+    if isinstance(e, dict):
+        lines.append(f"  error: {e.get('exception')} in {e.get('state')} at sample {e.get('seq')}: {e.get('detail')}; every actuator ramped to zero")
+    m = (s.get("metrics") or {}).get("control") or {}
+    ch = s.get("channels", {}).get("measurements", [])
+    if m:
+        lines.append(f"control (last {m.get('window')} samples): RMS error % " + ", ".join(f"{c} {_fmt(m.get(f'rms_error_pct_{c}'))}" for c in ch)
+                     + f"; max {_fmt(m.get('rms_error_pct_max'))}")
+    mu = s.get("mu") or {}
+    if mu:
+        lines.append("steps: μ " + ", ".join(f"{c} {v:.3g}" for c, v in mu["raw"].items()))
+    t = s.get("timing", {})
+    c, lat = t.get("compute_us", {}), t.get("latency_us", {})
+    lines.append(f"timing: compute p50 {_fmt(c.get('p50'), '.1f')} µs, p99 {_fmt(c.get('p99'), '.1f')} µs, max {_fmt(c.get('max'), '.0f')} µs; "
+                 f"latency p99 {_fmt(lat.get('p99'), '.1f')} µs; deadline misses {t.get('deadline_misses', 0)} (period {_fmt(t.get('period_us'), '.0f')} µs)")
+    for name, p in (t.get("compute_us_by_state") or {}).items():
+        lines.append(f"  {name:9s} compute p50 {_fmt(p['p50'], '.1f')} µs, p99 {_fmt(p['p99'], '.1f')} µs, max {_fmt(p['max'], '.0f')} µs")
+    cnt = s.get("counts", {})
+    if cnt:
+        lines.append("counts: " + ", ".join(f"{k} {v}" for k, v in cnt.items()))
+    b = s.get("backend")
+    if b:
+        lines.append("backend: " + ", ".join(f"{k} {v}" for k, v in b.items()))
     return "\n".join(lines)
 
 
