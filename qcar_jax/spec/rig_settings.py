@@ -944,8 +944,8 @@ def _multi_tuned_at(value, path, ctx):
             raise SpecError(join_key(path, key), f"must be a mapping channel -> power, got {short_repr(v)}")
         for ch in v:
             if ch not in ctx.measurements:
-                raise SpecError(join_key(path, key, ch), f"unknown channel{did_you_mean(str(ch), ctx.measurements)}; channels: {list(ctx.measurements)}")
-        out[key] = {ch: Number(ge=0)(v[ch], join_key(path, key, ch), ctx) for ch in v}
+                raise SpecError(join_key(join_key(path, key), ch), f"unknown channel{did_you_mean(str(ch), ctx.measurements)}; channels: {list(ctx.measurements)}")
+        out[key] = {ch: Number(ge=0)(v[ch], join_key(join_key(path, key), ch), ctx) for ch in v}
     return out
 
 

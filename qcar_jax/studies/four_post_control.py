@@ -2,6 +2,7 @@
 replaying an ISO 8608 road, against the multi-channel Wiener floor of the same sizes.
 
     qcar study four-post-control --out runs/four_post  # writes results.json
+    qcar study four-post-control --out runs/four_post --export runs/four_post/rig  # + best.yaml for qcar rig
 
 The run: the ``full_car`` preset, zoh at ``fs``; desired = the plant's response to an ISO 8608
 road (:func:`qcar_jax.sweep.signals_np.road_response`: class, speed, duration, seed); the loop's
@@ -12,6 +13,10 @@ responses, errors of all 8 outputs, ``--n-taps`` / ``--delay``, warm start ``ini
 (:func:`qcar_jax.common.wiener_multi.warm_start` on the models over the first
 ``--warm-start-s`` of the record), then ``--variant`` FxLMS, the largest μ_n ``--mu-n``, per channel ∝ P_f,o / P̄_o
 (:func:`relative_error_steps`).
+``--export DIR`` writes the configuration for the multi-channel rig runner
+(:func:`qcar_jax.spec.rig_settings.full_car_best`: ``best.yaml`` ``qcar-rig-settings-multi/1``,
+``best_models.npz`` the models (8, 4, L), ``best_controller.npz`` the final weights as
+``init: file``); ``qcar rig --settings DIR/best.yaml --backend sim`` then runs it.
 Reported per channel over the last ``--window-s``: the RMS error % and dB, convergence time,
 divergence (:func:`qcar_jax.fxlms_multi.channel_metrics`), the warm start's error held fixed
 (the first window), and the Wiener floor (true plant, same window), and their ratio.
@@ -40,7 +45,7 @@ def relative_error_steps(mu_n: float, filtered_power, desired_power) -> np.ndarr
 
 def measure(*, fs=1000.0, road_class="C", speed_m_s=20.0, duration_s=600.0, seed=0, n_taps=400, delay=100,
             model_taps=1000, variant="modified", mu_n=0.003, warm_start_s=60.0, window_s=10.0,
-            dtype="float32") -> dict:
+            dtype="float32", export_dir=None) -> dict:
     """The measurement (see the module docstring); returns the results as a JSON-able dict."""
     import jax
 
@@ -106,6 +111,17 @@ def measure(*, fs=1000.0, road_class="C", speed_m_s=20.0, duration_s=600.0, seed
     }
     pct = np.array([m[f"rms_error_pct_{c}"] for c in names])
     ratio = np.array(list(out["ratio_to_floor"].values()))
+    if export_dir is not None:
+        from qcar_jax.spec.rig_settings import full_car_best
+
+        p_f = np.asarray(s.filtered_reference_power, float)
+        full_car_best(export_dir, models=models, n_taps=n_taps, delay=delay, mu_normalized=mu_per_channel, fs=fs,
+                      variant=variant, reference="unsprung", error_channels="all", weights=np.asarray(res.weights, float),
+                      tuned_at={"filtered_reference_power": dict(zip(names, p_f.tolist())),
+                                "desired_power": dict(zip(names, np.mean(desired**2, axis=0).tolist()))},
+                      metrics={k: v for k, v in m.items() if k.startswith("rms_error_pct")},
+                      provenance={"sweep": "qcar study four-post-control", "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
+        out["export"] = os.path.abspath(export_dir)
     out["acceptance"] = {"all_le_2_pct": bool(np.all(pct <= 2.0)), "all_within_1p5x_floor": bool(np.all(ratio <= 1.5)),
                          "max_rms_error_pct": float(np.max(pct)), "max_ratio_to_floor": float(np.max(ratio))}
     return out
@@ -135,14 +151,19 @@ def main(argv=None, prog: str = "qcar study four-post-control") -> int:
     p.add_argument("--warm-start-s", type=_positive(float), default=60.0)
     p.add_argument("--window-s", type=_positive(float), default=10.0)
     p.add_argument("--dtype", default="float32", choices=["float32", "float64"])
+    p.add_argument("--export", metavar="DIR", help="also write best.yaml + best_models.npz + best_controller.npz for qcar rig "
+                   "(the multi-channel rig runner; variants fxlms | modified)")
     a = p.parse_args(argv)
+    if a.export is not None and a.variant not in ("fxlms", "modified"):
+        print(f"error: --export: the multi-channel rig runner runs fxlms | modified, not --variant {a.variant}", file=sys.stderr)
+        return 2
     if not 0 <= a.delay < a.n_taps:
         print(f"error: --delay must be in [0, --n-taps), got {a.delay}", file=sys.stderr)
         return 2
     try:
         res = measure(road_class=a.road_class, speed_m_s=a.speed_m_s, duration_s=a.duration_s, seed=a.seed,
                       n_taps=a.n_taps, delay=a.delay, model_taps=a.model_taps, variant=a.variant, mu_n=a.mu_n,
-                      warm_start_s=a.warm_start_s, window_s=a.window_s, dtype=a.dtype)
+                      warm_start_s=a.warm_start_s, window_s=a.window_s, dtype=a.dtype, export_dir=a.export)
     except KeyboardInterrupt:
         return 130
     res["command"] = "qcar study four-post-control " + " ".join(sys.argv[1:] if argv is None else argv)
