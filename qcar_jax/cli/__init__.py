@@ -27,7 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "compare": ("qcar_jax.cli.compare", "FxLMS vs the industry batch method (TWR/RPC FRF-inverse iteration): error vs rig time"),
     "fit-plant": ("qcar_jax.cli.fit_plant", "fit m_s, m_u, k_s, k_u, c_s to recorded input/acceleration data"),
     "fit-rig": ("qcar_jax.cli.fit_rig", "fit a digital twin of the rig (quarter car + rig effects) to qcar rig logs; write twin.yaml, fit.md"),
-    "study": ("qcar_jax.cli.study", "the acceptance studies (twin-study, four-post, four-post-control): write their results files"),
+    "study": ("qcar_jax.cli.study", "the acceptance studies (twin-study, four-post, four-post-control, rig-full-car-timing): write their results files"),
 }
 
 

@@ -435,17 +435,6 @@ def load_desired_multi(path: str, names) -> "np.ndarray":
     return d
 
 
-def synthetic_full_car_desired(duration_s: float, fs: float, seed: int):
-    """The full car's response ``(n, 8)`` [G] to an ISO 8608 road (:data:`SYNTHETIC_ROAD`; zoh, zero initial state)."""
-    from qcar_jax.common import plant_numpy, road
-
-    p = plant_numpy.full_car_params()
-    n = int(round(duration_s * fs))
-    u = road.wheel_velocities(road.ISO8608_CLASSES[SYNTHETIC_ROAD["iso8608_class"]], SYNTHETIC_ROAD["speed_m_s"], n, fs,
-                              p["a"] + p["b"], seed=seed)
-    return plant_numpy.simulate(plant_numpy.discretize(plant_numpy.full_car_ss(), fs, "zoh"), u)
-
-
 def _multi_backend(args, spec, pacing):
     from qcar_jax.common.plant_numpy import CORNERS, FULL_CAR_OUTPUTS, LinearFullCar
     from qcar_jax.rig import backends
@@ -506,7 +495,10 @@ def run_multi(args) -> int:
     if desired_src == "synthetic":
         if args.backend != "sim":
             raise ValueError("--desired synthetic: only with --backend sim")
-        desired = synthetic_full_car_desired(args.duration if args.duration is not None else 60.0, spec.fs, args.seed + 1)
+        from qcar_jax.common.road import full_car_road_response
+
+        desired = full_car_road_response(args.duration if args.duration is not None else 60.0, spec.fs, args.seed + 1,
+                                         SYNTHETIC_ROAD["iso8608_class"], SYNTHETIC_ROAD["speed_m_s"])
     else:
         desired = load_desired_multi(desired_src, spec.measurements)
     pacing = "fast" if args.fast else "realtime"

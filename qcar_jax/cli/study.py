@@ -3,7 +3,9 @@
 
 * ``twin-study`` — :mod:`qcar_jax.studies.twin_study` (the digital twin over random rigs, #20);
 * ``four-post`` — :mod:`qcar_jax.studies.four_post` (full-car identification and TWR, #19);
-* ``four-post-control`` — :mod:`qcar_jax.studies.four_post_control` (full-car FxLMS, #19).
+* ``four-post-control`` — :mod:`qcar_jax.studies.four_post_control` (full-car FxLMS, #19);
+* ``rig-full-car-timing`` — :mod:`qcar_jax.studies.rig_full_car_timing` (the numpy rig runner's
+  compute time per sample on the full car, #19).
 
 ``qcar study NAME --help`` lists a study's own options. This command's ``run`` sets
 ``jax_enable_x64`` (the process-wide flag is a command's to set, never a library's).
@@ -18,6 +20,7 @@ STUDIES = {
     "twin-study": "qcar_jax.studies.twin_study",
     "four-post": "qcar_jax.studies.four_post",
     "four-post-control": "qcar_jax.studies.four_post_control",
+    "rig-full-car-timing": "qcar_jax.studies.rig_full_car_timing",
 }
 
 

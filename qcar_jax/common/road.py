@@ -34,7 +34,8 @@ import math
 import numpy as np
 import scipy.fft
 
-__all__ = ["ISO8608_CLASSES", "N0", "displacement_psd", "track_velocity", "velocity_psd", "wheel_velocities"]
+__all__ = ["ISO8608_CLASSES", "N0", "displacement_psd", "full_car_road_response", "track_velocity", "velocity_psd",
+           "wheel_velocities"]
 
 N0 = 0.1  # reference spatial frequency [cycles/m]
 
@@ -114,3 +115,16 @@ def wheel_velocities(roughness_m3: float, speed_m_s: float, n_samples: int, fs: 
     left, right = _tracks(roughness_m3, speed_m_s, n, fs, seed, coherence, n_lead)
     rear_left, rear_right = _delayed(left, delay), _delayed(right, delay)
     return np.stack([left[n_lead:], right[n_lead:], rear_left[n_lead:], rear_right[n_lead:]], axis=1)
+
+
+def full_car_road_response(duration_s: float, fs: float, seed: int = 0, iso8608_class: str = "C", speed_m_s: float = 20.0,
+                           coherence: float = 0.0) -> np.ndarray:
+    """The ``full_car`` preset's response ``(n, 8)`` [G] (:data:`qcar_jax.common.plant_numpy.FULL_CAR_OUTPUTS`) to
+    an ISO 8608 road (:func:`wheel_velocities`; zoh, zero initial state): the multi-channel rig's
+    synthetic desired signal (``qcar rig --backend sim`` with a full-car settings file)."""
+    from qcar_jax.common import plant_numpy
+
+    p = plant_numpy.full_car_params()
+    n = int(round(duration_s * fs))
+    u = wheel_velocities(ISO8608_CLASSES[iso8608_class], speed_m_s, n, fs, p["a"] + p["b"], seed=seed, coherence=coherence)
+    return plant_numpy.simulate(plant_numpy.discretize(plant_numpy.full_car_ss(), fs, "zoh"), u)

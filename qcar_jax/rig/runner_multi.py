@@ -261,6 +261,8 @@ class MultiRunner:
         self.counts = loop.counts
         self.controller = None if loop.fx is None else fxlms_multi.weights_matrix(loop.fx.weights)
         self._compute = np.asarray(loop.compute)
+        self._cpu = np.asarray(loop.cpu)
+        self._cpu_states = np.asarray(loop.states_log[: len(loop.cpu)], dtype=np.int8)
         self._latency = np.asarray(loop.latency)
         self._states = np.asarray(loop.states_log, dtype=np.int8)
         wall_s = time.perf_counter() - loop.t0_wall
@@ -341,6 +343,7 @@ class MultiRunner:
             "timing": {"period_us": 1e6 / pl.fs, "compute_us": percentiles(self._compute), "latency_us": percentiles(self._latency),
                        "compute_us_by_state": {STATES[s]: percentiles(self._compute[self._states == s])
                                                for s in (HOLD, CONTROL) if np.any(self._states == s)},
+                       "cpu_us_control": percentiles(self._cpu[self._cpu_states == CONTROL]),
                        "deadline_misses": self.counts["deadline_misses"], "wall_s": wall_s},
             "counts": self.counts,
             "backend": self.backend.stats(),
@@ -402,14 +405,17 @@ class _MultiLoop:
         self.t0_wall = 0.0
         self.compute: list[float] = []
         self.latency: list[float] = []
+        self.cpu: list[float] = []  # the sample's thread CPU time [µs] (immune to preemption; the write call included)
         self.states_log: list[int] = []
         # watchdog (per error channel; clipping per actuator)
         self.a_w, self.a_m, self.a_c = dt / o.watch_tau_s, dt / o.watch_min_tau_s, dt / o.clip_tau_s
         self.thr = 10.0 ** (o.divergence_db / 10.0)
         self.r_floor = 10.0 ** (o.divergence_floor_db / 10.0)
         self.n_watch = int(round((o.ramp_s + o.watch_delay_s) * pl.fs))
-        n_e = self.err_idx.size
-        self.pe, self.ps, self.qe, self.qs = (np.zeros(n_e) for _ in range(4))
+        n_e = self.n_e = self.err_idx.size
+        # smoothed powers, one flat vector: [error (watch_tau_s), signal (watch_tau_s), error, signal (watch_min_tau_s)]
+        self.powers = np.zeros(4 * n_e)
+        self.alpha = np.repeat([self.a_w, self.a_w, self.a_m, self.a_m], n_e)
         self.rmin = np.full(n_e, math.inf)
         self.clip_ema = np.zeros(self.N)
         # the log row
@@ -423,13 +429,14 @@ class _MultiLoop:
     # ------------------------------------------------------------------ the loop
     def run(self, writer) -> None:
         backend, counts = self.backend, self.counts
-        perf = time.perf_counter_ns
+        perf, cpu = time.perf_counter_ns, time.thread_time_ns
         dt, period_ns, t0_wall = self.dt, self.period_ns, self.t0_wall
         row = self.row
         self.t_last_sample = perf() / 1e9
         while True:
             sample = backend.read()
             now_ns = perf()
+            cpu_in = cpu()
             if sample is None:
                 if self.on_silence(now_ns):
                     break
@@ -445,6 +452,7 @@ class _MultiLoop:
             t_written = perf()
             target, err = self.adapt_and_watch(seq, j, st, v, y_ok, clip)
             t_done = perf()
+            self.cpu.append((cpu() - cpu_in) * 1e-3)
             w_ns = t_written - t_write
             if t_done - now_ns > period_ns:
                 counts["deadline_misses"] += 1
@@ -557,6 +565,8 @@ class _MultiLoop:
         """A non-finite or over-range channel is a fault (named); returns the readings to adapt on."""
         if y.shape != (self.M,):
             raise ValueError(f"the backend returned {y.shape} measurements, expected ({self.M},)")
+        if np.abs(y).max() < self.arange:  # the usual case in two operations (NaN compares False)
+            return y
         finite = np.isfinite(y)
         if not finite.all():
             if self.state < RAMP_DOWN:
@@ -629,16 +639,15 @@ class _MultiLoop:
         if not np.all(np.isfinite(e)):
             self.fault("non_finite", seq, "adaptation error is not finite")
             return target, e
-        ee, ss = e[self.err_idx], target[self.err_idx]
-        a_w, a_m = self.a_w, self.a_m
-        self.pe += a_w * (ee * ee - self.pe)
-        self.ps += a_w * (ss * ss - self.ps)
-        self.qe += a_m * (ee * ee - self.qe)
-        self.qs += a_m * (ss * ss - self.qs)
+        es = np.concatenate((e[self.err_idx], target[self.err_idx]))
+        es *= es
+        P = self.powers
+        P += self.alpha * (np.concatenate((es, es)) - P)
         if j >= self.n_watch:
-            floor = self.options.signal_floor_g2
-            r_now = self.pe / np.maximum(self.ps, floor)
-            base = np.maximum(self.qe / np.maximum(self.qs, floor), self.r_floor)
+            n_e, floor = self.n_e, self.options.signal_floor_g2
+            ratio = P.reshape(4, n_e)  # rows: fast error, fast signal, slow error, slow signal
+            sig = np.maximum(ratio[1::2], floor)
+            r_now, base = ratio[0] / sig[0], np.maximum(ratio[2] / sig[1], self.r_floor)
             np.minimum(self.rmin, base, out=self.rmin)
             bad = r_now > self.thr * self.rmin
             if bad.any():
@@ -647,6 +656,9 @@ class _MultiLoop:
                 self.fault("divergence", seq, f"{c} error power rose {o.divergence_db:g} dB above its running minimum "
                                               f"(relative to the signal's power; minimum of the {o.watch_min_tau_s:g} s average)")
                 return target, e
+        if not clip.any():  # decaying: no new fault possible
+            self.clip_ema *= 1.0 - self.a_c
+            return target, e
         self.clip_ema += self.a_c * (((clip & (CLIP_STROKE | CLIP_VELOCITY)) != 0) - self.clip_ema)
         hot = self.clip_ema > self.options.clip_fraction
         if hot.any():
