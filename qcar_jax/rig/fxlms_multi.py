@@ -49,8 +49,9 @@ class MultiState:
     (L, n_act, n_e)`` ĥ of the error channels; ``error_index (n_e,)`` their measured-channel
     indices; ``variant``; ``k`` samples adapted."""
 
-    __slots__ = ("weights", "ref", "reg", "pos", "mref", "drive", "mpos", "models", "models2", "error_index",
-                 "variant", "n_taps", "n_ref", "n_act", "n_err", "L", "k", "_wflat", "_f")
+    __slots__ = ("weights", "ref", "reg", "pos", "mref", "drive", "mpos", "models", "models2", "models_flat", "error_index",
+                 "all_errors", "variant", "n_taps", "n_ref", "n_act", "n_err", "L", "k", "_wflat", "_wmat", "_f", "_f3",
+                 "_ref_win", "_reg_win", "_mref_win_t", "_drive_win")
 
     def __init__(self, weights, models, error_index, variant):
         self.weights = weights
@@ -59,6 +60,8 @@ class MultiState:
         self.L, _, self.n_err = models.shape
         self.models2 = models.reshape(self.L, self.n_act * self.n_err)  # (L, n_act·n_e) for ĥ ∗ r
         self.error_index = np.asarray(error_index, dtype=np.intp)
+        self.all_errors = bool(np.array_equal(self.error_index, np.arange(self.error_index.size)))  # e[idx] is e[:n_e]
+        self.models_flat = models.reshape(-1, self.n_err)  # (L·n_act, n_e) for Σ_i ĥ_oi ∗ u_i
         self.variant = variant
         n, L = self.n_taps, self.L
         self.ref = np.zeros((2 * n, self.n_ref))
@@ -69,7 +72,14 @@ class MultiState:
         self.mpos = 0
         self.k = 0
         self._wflat = weights.reshape(-1)  # (N·n_ref·n_act,) view
+        self._wmat = weights.reshape(-1, self.n_act)  # (N·n_ref, n_act) view
         self._f = np.empty((self.n_ref, self.n_act * self.n_err))
+        self._f3 = self._f.reshape(self.n_ref, self.n_act, self.n_err)
+        # the newest-N (newest-L) windows of every ring position, as ready views (no slicing per sample)
+        self._ref_win = [self.ref[p : p + n].reshape(-1) for p in range(n)]
+        self._reg_win = [self.reg[p : p + n].reshape(-1, self.n_err) for p in range(n)]
+        self._mref_win_t = [self.mref[q : q + L].T for q in range(L)]
+        self._drive_win = [self.drive[q : q + L].reshape(-1) for q in range(L)]
 
 
 def init(n_taps: int, models, error_channels, *, n_ref: int, variant: str = "fxlms", w0=None) -> MultiState:
@@ -116,7 +126,7 @@ def command(state: MultiState, r, drive_limit=None):
     mref[q] = r
     mref[q + L] = r
     state.pos, state.mpos = p, q
-    u = ref[p : p + n].reshape(-1) @ state.weights.reshape(-1, state.n_act)
+    u = state._ref_win[p] @ state._wmat
     if drive_limit is None:
         return u, None
     clipped = np.abs(u) > drive_limit
@@ -138,23 +148,20 @@ def adapt(state: MultiState, u_applied, y, d_delayed, mu, leakage: float = 0.0, 
     Returns ``e = d_{k−Δ} − y`` ``(n_meas,)`` (the reported errors)."""
     n, L = state.n_taps, state.L
     p, q = state.pos, state.mpos
-    np.matmul(state.mref[q : q + L].T, state.models2, out=state._f)  # f (n_ref, n_act·n_e)
-    f = state._f.reshape(state.n_ref, state.n_act, state.n_err)
+    np.matmul(state._mref_win_t[q], state.models2, out=state._f)  # f (n_ref, n_act·n_e)
+    f = state._f3
     reg = state.reg
     reg[p] = f
     reg[p + n] = f
-    F = reg[p : p + n].reshape(-1, state.n_err)  # (N·n_ref·n_act, n_e)
+    F = state._reg_win[p]  # (N·n_ref·n_act, n_e)
     e = np.subtract(d_delayed, y)
-    idx = state.error_index
-    if state.variant == "fxlms":
-        ea = e[idx]
-    else:
+    ea = e if state.all_errors else e[state.error_index]
+    if state.variant != "fxlms":
         drive = state.drive
         drive[q] = u_applied
         drive[q + L] = u_applied
-        pred = drive[q : q + L].reshape(-1) @ state.models.reshape(-1, state.n_err)  # Σ_i ĥ_oi ∗ u_i
-        fw = state._wflat @ F
-        ea = np.asarray(d_delayed)[idx] - (np.asarray(y)[idx] - pred) - fw
+        pred = state._drive_win[q] @ state.models_flat  # Σ_i ĥ_oi ∗ u_i
+        ea = ea + pred - state._wflat @ F  # d − (y − ĥ∗u) − WᵀF
     if enabled:
         w = state._wflat
         if leakage:

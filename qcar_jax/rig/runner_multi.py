@@ -413,6 +413,7 @@ class _MultiLoop:
         self.r_floor = 10.0 ** (o.divergence_floor_db / 10.0)
         self.n_watch = int(round((o.ramp_s + o.watch_delay_s) * pl.fs))
         n_e = self.n_e = self.err_idx.size
+        self.all_err = bool(np.array_equal(self.err_idx, np.arange(self.M)))
         # smoothed powers, one flat vector: [error (watch_tau_s), signal (watch_tau_s), error, signal (watch_min_tau_s)]
         self.powers = np.zeros(4 * n_e)
         self.alpha = np.repeat([self.a_w, self.a_w, self.a_m, self.a_m], n_e)
@@ -431,7 +432,6 @@ class _MultiLoop:
         backend, counts = self.backend, self.counts
         perf, cpu = time.perf_counter_ns, time.thread_time_ns
         dt, period_ns, t0_wall = self.dt, self.period_ns, self.t0_wall
-        row = self.row
         self.t_last_sample = perf() / 1e9
         while True:
             sample = backend.read()
@@ -461,16 +461,8 @@ class _MultiLoop:
             self.compute.append(c_us)
             self.latency.append(l_us)
             self.states_log.append(st)
-            row[0], row[1], row[2] = seq, seq * dt, st
-            row[self.sl_y] = y
-            row[self.sl_t] = target
-            row[self.sl_e] = err
-            row[self.sl_v] = v
-            row[self.sl_x] = self.cmd
-            row[self.sl_c] = clip
-            k = self.i_tail
-            row[k], row[k + 1], row[k + 2], row[k + 3], row[k + 4] = max(lost_now, 0), c_us, l_us, w_ns * 1e-3, now_ns * 1e-9 - t0_wall
-            writer.append_array(row)
+            writer.append_array(np.concatenate(((seq, seq * dt, st), y, target, err, v, self.cmd, clip,
+                                                (max(lost_now, 0), c_us, l_us, w_ns * 1e-3, now_ns * 1e-9 - t0_wall))))
             writer.maybe_flush()
             if self.progress_ramp(seq, st):
                 break
@@ -639,7 +631,7 @@ class _MultiLoop:
         if not np.all(np.isfinite(e)):
             self.fault("non_finite", seq, "adaptation error is not finite")
             return target, e
-        es = np.concatenate((e[self.err_idx], target[self.err_idx]))
+        es = np.concatenate((e, target) if self.all_err else (e[self.err_idx], target[self.err_idx]))
         es *= es
         P = self.powers
         P += self.alpha * (np.concatenate((es, es)) - P)
