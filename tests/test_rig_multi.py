@@ -385,6 +385,14 @@ def test_qcar_rig_runs_an_exported_full_car(car, tmp_path, capsys):
     assert "stop: completed" in out and "rms error" in out.lower()
     assert sorted(os.listdir(tmp_path / "run")) == ["controller.npz", "rig.log", "settings.yaml", "summary.json"]
     assert model_files.load_multi_controller(tmp_path / "run" / "controller.npz", (4, 4, N)).any()
+    # qcar rig-log reads the multi-channel log: the same per-channel metrics as the run's summary
+    import json
+
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert main(["rig-log", "summarize", str(tmp_path / "run"), "--json"]) == 0
+    again = json.loads(capsys.readouterr().out)
+    assert again["metrics"]["control"] == pytest.approx(summary["metrics"]["control"], rel=1e-12)
+    assert again["samples_by_state"]["control"] == desired.shape[0] and again["stop_reason"] == "completed"
     # bad input: one line naming the flag, exit 2
     rc = main(["rig", "--settings", str(tmp_path / "exp" / "best.yaml"), "--backend", "sim", "--fast", "--desired-rms", "0.1",
                "--log", str(tmp_path / "run2")])

@@ -25,7 +25,7 @@ def run(args) -> int:
     import os
 
     from qcar_jax.rig.log import read_log
-    from qcar_jax.rig.summary import format_summary, plot, summarize
+    from qcar_jax.rig.summary import format_multi_summary, format_summary, plot, summarize, summarize_multi
 
     if args.plot:
         folder = os.path.dirname(os.path.abspath(args.plot))
@@ -34,12 +34,15 @@ def run(args) -> int:
         if os.path.isdir(args.plot):
             raise ValueError(f"--plot {args.plot}: is a directory; give a file name such as {os.path.join(args.plot, 'summary.png')}")
     log = read_log(args.log)
-    s = summarize(log)
+    multi = "commands" in log.header  # a multi-channel runner's log (qcar_jax.rig.runner_multi)
+    if multi and args.plot:
+        raise ValueError(f"--plot: not for a multi-channel log ({args.log}); the summary and --json are")
+    s = summarize_multi(log) if multi else summarize(log)
     if args.json:
         print(json.dumps(s, indent=2))
     else:
         print(f"log: {args.log} ({s['rows']} samples in {s['chunks']} chunks, {'complete' if s['complete'] else 'INCOMPLETE'})")
-        print(format_summary(s))
+        print(format_multi_summary(s) if multi else format_summary(s))
     if args.plot:
         plot(log, args.plot)
         print(f"plot written to {args.plot}")

@@ -66,7 +66,7 @@ from qcar_jax.rig.runner import (
 )
 from qcar_jax.spec.rig_settings import MultiRigSettings
 
-__all__ = ["MultiPlan", "MultiRunner", "log_columns", "filtered_reference_power", "channel_metrics"]
+__all__ = ["MultiPlan", "MultiRunner", "log_columns", "filtered_reference_power"]
 
 
 def log_columns(measurements, commands) -> tuple[str, ...]:
@@ -93,22 +93,6 @@ def filtered_reference_power(models, r, error_index) -> np.ndarray:
         for i in range(models.shape[1]):
             f = scipy.signal.fftconvolve(r, models[o, i][:, None], axes=0)[:n]
             out[j] += float(np.sum(np.mean(f**2, axis=0)))
-    return out
-
-
-def channel_metrics(error, target, names, window: int) -> dict:
-    """``rms_error_pct_c`` = 100 RMS(e_c)/RMS(d_c,Δ) over the last ``window`` rows, per channel, and the max."""
-    w = min(int(window), error.shape[0])
-    out = {}
-    if w == 0:
-        return out
-    pe = np.mean(error[-w:] ** 2, axis=0)
-    pd = np.mean(target[-w:] ** 2, axis=0)
-    pct = np.where(pd > 0, 100.0 * np.sqrt(pe / np.where(pd > 0, pd, 1.0)), np.nan)
-    for c, v in zip(names, pct):
-        out[f"rms_error_pct_{c}"] = float(v)
-    out["rms_error_pct_max"] = float(np.max(pct)) if np.all(np.isfinite(pct)) else float("nan")
-    out["window"] = int(w)
     return out
 
 
@@ -351,13 +335,10 @@ class MultiRunner:
 
     def _finish(self, summary: dict, log_path: str) -> dict:
         from qcar_jax.rig.log import read_log
+        from qcar_jax.rig.summary import multi_control_metrics
 
-        sp = self.spec
         log = read_log(log_path)
-        rows = np.flatnonzero(log.column("state") == CONTROL)
-        e = np.stack([log.column(f"error_{c}_g")[rows] for c in sp.measurements], axis=1)
-        t = np.stack([log.column(f"target_{c}_g")[rows] for c in sp.measurements], axis=1)
-        summary["metrics"] = {"control": channel_metrics(e, t, sp.measurements, self.options.rms_window)}
+        summary["metrics"] = {"control": multi_control_metrics(log, self.options.rms_window)}
         if self.log_path is None:
             os.remove(log_path)
         else:

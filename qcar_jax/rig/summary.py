@@ -20,7 +20,8 @@ import numpy as np
 
 from qcar_jax.rig.log import STATES, LogData
 
-__all__ = ["percentiles", "phase_metrics", "summarize", "format_summary", "format_multi_summary", "plot"]
+__all__ = ["percentiles", "phase_metrics", "summarize", "format_summary", "multi_control_metrics", "summarize_multi",
+           "format_multi_summary", "plot"]
 
 PATHS = ("sprung", "unsprung")
 
@@ -174,6 +175,53 @@ def format_summary(s: dict) -> str:
     for p in s.get("problems", []):
         lines.append(f"log problem: {p}")
     return "\n".join(lines)
+
+
+def multi_control_metrics(log: LogData, rms_window: int | None = None) -> dict:
+    """A multi-channel log's control metrics: per measurement channel c ``rms_error_pct_c`` =
+    100·RMS(error_c)/RMS(target_c) over the last ``rms_window`` control samples, and the max."""
+    names = log.header.get("measurements", [])
+    window = int(rms_window or log.header.get("options", {}).get("rms_window", 10000))
+    rows = np.flatnonzero(log.column("state") == STATES.index("control"))
+    w = min(window, rows.size)
+    if w == 0:
+        return {}
+    out = {}
+    pct = []
+    for c in names:
+        e = log.column(f"error_{c}_g")[rows][-w:]
+        t = log.column(f"target_{c}_g")[rows][-w:]
+        pd = float(np.mean(t**2))
+        pct.append(100.0 * float(np.sqrt(np.mean(e**2) / pd)) if pd > 0 else float("nan"))
+        out[f"rms_error_pct_{c}"] = pct[-1]
+    out["rms_error_pct_max"] = float(np.max(pct)) if np.all(np.isfinite(pct)) else float("nan")
+    out["samples"], out["window"] = int(rows.size), int(w)
+    return out
+
+
+def summarize_multi(log: LogData) -> dict:
+    """``qcar rig-log summarize`` of a multi-channel log (:mod:`qcar_jax.rig.runner_multi`)."""
+    hdr = log.header
+    period_us = 1e6 / float(hdr.get("fs", 1000.0))
+    n = log.data.shape[0]
+    st = log.column("state") if n else np.zeros(0)
+    comp = log.column("compute_us") if n else np.zeros(0)
+    end = log.end or {}
+    return {
+        "rows": int(n), "chunks": log.chunks, "complete": log.complete, "problems": list(log.problems),
+        "stop_reason": end.get("stop_reason", "unknown (no end record)"), "faults": end.get("faults", []),
+        **({"error": end["error"]} if isinstance(end.get("error"), dict) else {}),
+        "channels": {"commands": hdr.get("commands", []), "measurements": hdr.get("measurements", [])},
+        "metrics": {"control": multi_control_metrics(log) if n else {}},
+        "timing": {"period_us": period_us, "compute_us": percentiles(comp),
+                   "latency_us": percentiles(log.column("latency_us") if n else np.zeros(0)),
+                   "compute_us_by_state": {s: percentiles(comp[st == STATES.index(s)]) for s in ("hold", "control")
+                                           if np.any(st == STATES.index(s))},
+                   "deadline_misses": int(np.sum(comp + (log.column("write_us") if n else 0) > period_us))},
+        "counts": {"lost": int(np.sum(log.column("lost"))) if n else 0,
+                   **{f"clipped_{a}": int(np.sum(log.column(f"clip_{a}") > 0)) if n else 0 for a in hdr.get("commands", [])}},
+        "samples_by_state": {name: int(np.sum(st == i)) for i, name in enumerate(STATES)},
+    }
 
 
 def format_multi_summary(s: dict) -> str:

@@ -61,6 +61,34 @@ def _size(n_taps: int, model_taps: int, seconds: float, variant: str, pacing: st
     }
 
 
+def _one_actuator_reference(seconds: float, pacing: str) -> dict:
+    """The one-actuator runner at the thesis' sizes (controller 1700 taps, models 2 × 700, delay 550,
+    ``fxlms``, models given) under the same conditions: the machine's yardstick (docs/rig.md
+    measured it at p50 11-16 µs, p99 27-110 µs on this VM at load 6-11)."""
+    from qcar_jax.common import plant_numpy
+    from qcar_jax.rig import backends
+    from qcar_jax.rig.runner import RigOptions, Runner
+    from qcar_jax.spec import rig_settings
+
+    fs = 1000.0
+    st = rig_settings.example()
+    st["identification"].update(n_taps=700)
+    st["control"].update(n_taps=1700, delay=550, variant="fxlms")
+    car = plant_numpy.LinearQuarterCar(fs)
+    A, B, C, D = car.dss
+    models = np.zeros((2, 700))
+    x = B[:, 0].copy()  # the paths behind the rig's one-sample delay
+    for k in range(1, 700):
+        models[:, k] = C @ x
+        x = A @ x
+    desired = plant_numpy.simulated_desired(int(round(seconds * fs)), fs, np.random.default_rng(1))
+    opts = RigOptions(ramp_s=0.5, idle_s=0.1, hold_s=0.2, max_lost_burst=100_000, max_silence_s=10.0)
+    s = Runner(st, backends.SimBackend(car, fs, pacing), desired, opts, models=models).run()
+    c = s["timing"]["compute_us_by_state"]["control"]
+    return {"n_taps": 1700, "model_taps": 700, "variant": "fxlms", "control_s": seconds,
+            "compute_us": {k: c[k] for k in ("p50", "p99", "p999", "max", "n")}, "deadline_misses": s["timing"]["deadline_misses"]}
+
+
 def measure(*, taps=(200, 300, 400), model_taps=(200, 400, 700), seconds=10.0, variant="modified", pacing="realtime",
             budget_us=250.0, seed=0) -> dict:
     """The grid of sizes (the module docstring); a JSON-able dict."""
@@ -74,8 +102,12 @@ def measure(*, taps=(200, 300, 400), model_taps=(200, 400, 700), seconds=10.0, v
             rows.append(r)
             print(f"N {n:4d}  L {L:4d}: compute p50 {r['compute_us']['p50']:7.1f} µs, p99 {r['compute_us']['p99']:8.1f} µs; "
                   f"cpu p99 {r['cpu_us']['p99']:7.1f} µs; misses {r['deadline_misses']}", flush=True)
+    ref = _one_actuator_reference(float(seconds), pacing)
+    print(f"one-actuator runner (N 1700, L 2 x 700, fxlms): compute p50 {ref['compute_us']['p50']:.1f} µs, "
+          f"p99 {ref['compute_us']['p99']:.1f} µs", flush=True)
     load1 = os.getloadavg() if hasattr(os, "getloadavg") else None
     return {
+        "one_actuator_reference": ref,
         "settings": {"fs": 1000.0, "road": "ISO 8608 class C, 20 m/s", "plant": "linear full car (zoh)", "variant": variant,
                      "pacing": pacing, "seconds_per_size": seconds, "budget_us": budget_us},
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
