@@ -200,6 +200,24 @@ def test_exception_ramps_every_actuator(car, settings, tmp_path):
     _check_all_ramped(log, settings[1], be, 601, r.plan.n_ramp_down, failed_write=600)
 
 
+def test_stop_signal_ramps_every_actuator(car, settings, tmp_path):
+    models, desired = car
+    holder = {}
+
+    class Stopping(backends.MultiSimBackend):
+        def read(self):
+            out = super().read()
+            if out[0] == 650:
+                holder["runner"].request_stop()  # what SIGINT / SIGTERM / SIGHUP do
+            return out
+
+    be = Stopping(plant_numpy.LinearFullCar(FS), FS)
+    r = holder["runner"] = runner_multi.MultiRunner(settings[1], be, desired, models, OPTS, log_path=tmp_path / "rig.log")
+    s = r.run()
+    assert s["stop_reason"] == "signal" and s["faults"] == [] and "SIGINT" in s["notes"][0]
+    _check_all_ramped(read_log(tmp_path / "rig.log"), settings[1], be, 650, r.plan.n_ramp_down)
+
+
 def test_stroke_limit_per_actuator_faults_and_ramps_all(car, settings, tmp_path):
     models, desired = car
     spec = settings[1].replace(stroke_m=(0.05, 0.05, 2e-3, 0.05), mu_normalized=(0.3,) * 8)
