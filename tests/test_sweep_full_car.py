@@ -74,7 +74,7 @@ def test_id_sweep_equals_lms_multi_and_validation():
     assert res.stage.rig_settings(0, {}) is None  # no best.yaml for the full car yet
 
 
-def test_control_sweep_equals_fxlms_multi_and_floor():
+def test_control_sweep_equals_fxlms_multi_and_floor(tmp_path):
     n_taps, dur, delay = 16, 1.5, 4
     # two identifications (the id test's: one vmapped compilation for both tests), one controller each
     sw = _sweep("control", {"duration_s": dur, "control": {"n_taps": n_taps, "delay": delay, "variant": "modified",
@@ -84,6 +84,7 @@ def test_control_sweep_equals_fxlms_multi_and_floor():
     road = Iso8608Road(speed_m_s=20.0, duration_s=dur, iso8608_class="C", seed=0)
     desired = signals_np.road_response(road, plant.FullCarParams.full_car(), FS, "zoh")
     dss = _rig()
+    want_mu = []
     for row, mun in enumerate([[0.05] * 4, [PER_INPUT[c] for c in CORNERS]]):
         models = np.asarray(_identify(0, mun).weights)
         np.testing.assert_allclose(res.stage.trace(row)["models"], models, rtol=1e-9, atol=1e-14)
@@ -100,6 +101,21 @@ def test_control_sweep_equals_fxlms_multi_and_floor():
         got = np.array([res.rows[f"wiener_rms_error_pct_{o}"][row] for o in OUT])
         np.testing.assert_allclose(got, fl.rms_error_pct, rtol=1e-9)
         assert res.rows["rms_error_pct_max"][row] == pytest.approx(pct.max(), rel=1e-12)
+        want_mu.append(0.002 * ratio / ratio.max())
+    # the selected row as the multi-channel rig's best.yaml: its models, final controller and μ_n per channel
+    from qcar_jax.common import model_files
+    from qcar_jax.spec import rig_settings as rs
+
+    best = 1  # (write_outputs hands the selected row to write_extra; these tiny runs count as diverged)
+    files = res.stage.write_extra(str(tmp_path), best, res.stage.trace(best), {k: res.rows[k][best] for k in res.rows})
+    assert files == ["best.yaml", "best_models.npz", "best_controller.npz"]
+    spec = rs.MultiRigSettings.from_rig(tmp_path / "best.yaml")
+    assert spec.n_taps == n_taps and spec.delay == delay and spec.init == "file" and spec.error_index == tuple(range(8))
+    assert spec.mu_normalized == pytest.approx(want_mu[best], rel=1e-9)
+    np.testing.assert_array_equal(model_files.load_multi_models(tmp_path / "best_models.npz", OUT, rs.FULL_CAR_COMMANDS),
+                                  res.stage.trace(best)["models"])
+    np.testing.assert_array_equal(model_files.load_multi_controller(tmp_path / "best_controller.npz", (4, 4, n_taps)),
+                                  res.stage.trace(best)["weights"])
 
 
 def test_twr_sweep_equals_twr_multi():

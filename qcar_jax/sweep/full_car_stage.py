@@ -49,6 +49,7 @@ import numpy as np
 from qcar_jax import fxlms_multi, lms_multi, metrics, twr_multi
 from qcar_jax import plant as _plant
 from qcar_jax.common import channels, excitation, plant_numpy, validation, wiener_multi
+from qcar_jax.common.model_files import MODELS_FILE, MULTI_CONTROLLER_FILE
 from qcar_jax.spec import full_car as spec_fc
 from qcar_jax.spec import stepsize
 from qcar_jax.spec.plant import PlantSpec
@@ -61,8 +62,8 @@ __all__ = ["FullCarControlStage", "FullCarIdStage", "FullCarTwrStage", "is_full_
 
 OUTPUTS, CORNERS = plant_numpy.FULL_CAR_OUTPUTS, plant_numpy.CORNERS
 STREAM_ID, STREAM_VALIDATION = signals_np.STREAM_EXCITATION, signals_np.STREAM_VALIDATION
-NO_BEST_YAML = ("plant.preset full_car: no best.yaml / best_models.npz yet (the multi-channel rig settings are "
-                "connected at integration); the selected row's settings and models are in summary.json / the stage's trace")
+NO_BEST_YAML = ("plant.preset full_car: best.yaml (the multi-channel rig settings) comes from stage control only; "
+                "this stage's selected row's settings and models are in summary.json / the stage's trace")
 
 
 def is_full_car(sweep: Sweep) -> bool:
@@ -78,6 +79,13 @@ def _rig(plant_key, fs: float):
 
 def _plant_spec(plant_cfg) -> PlantSpec:
     return PlantSpec.from_mapping(plant_cfg)
+
+
+def _plain_list(x):
+    """A YAML-able copy of a setting (tuples and arrays as lists)."""
+    if isinstance(x, str):
+        return x
+    return np.asarray(x).tolist() if isinstance(x, np.ndarray) else [_plain_list(v) for v in x] if isinstance(x, (list, tuple)) else x
 
 
 def _stack(trees):
@@ -97,14 +105,16 @@ def _nanmax(a, axis):
 
 class _Base(StageBase):
     tap_strategy = None
+    writes_best_yaml = False
 
     def __init__(self, sweep: Sweep, dtype, tap_strategy=None):
         super().__init__(sweep, dtype)
-        self.notes.append(NO_BEST_YAML)
+        if not self.writes_best_yaml:
+            self.notes.append(NO_BEST_YAML)
         self.window = int(self.engine.final_window)
 
     def rig_settings(self, i: int, trace: dict):
-        return None  # (see NO_BEST_YAML)
+        return None  # (the quarter car's RigSettings; the full car's best.yaml is FullCarControlStage.write_extra's)
 
 
 # --------------------------------------------------------------------------- identification
@@ -271,6 +281,7 @@ class FullCarControlStage(_Base):
     """``stage: control`` on the full car (see the module docstring)."""
 
     name = "control"
+    writes_best_yaml = True
 
     def __init__(self, sweep: Sweep, dtype, tap_strategy: str | None = None):
         super().__init__(sweep, dtype)
@@ -315,12 +326,46 @@ class FullCarControlStage(_Base):
                               drive_limit=fc.drive_limit, dac_delay=fc.dac_delay, variant=fc.variant,
                               w0=None if w0 is None else jnp.asarray(w0, dt), dtype=dt)
         p_f = np.asarray(s.filtered_reference_power, float)
+        mun = self.channel_mu_normalized(i, s)
+        return s._replace(params=s.params._replace(mu=jnp.asarray(stepsize.raw_step(mun, fc.n_taps, p_f), dt)))
+
+    def channel_mu_normalized(self, i: int, s: fxlms_multi.MultiSetup) -> np.ndarray:
+        """Configuration ``i``'s unit-free μ_n per error channel (``s.error_channels`` order): the
+        mapping's, or the relative rule of a number (:func:`qcar_jax.spec.stepsize.relative_error_steps`)."""
+        fc, desired = self.ctl[i], self.desired(i)
         err = list(s.error_channels)
         if isinstance(fc.mu_normalized, dict):
-            mun = np.array([fc.mu_normalized[OUTPUTS[o]] for o in err])
-        else:
-            mun = stepsize.relative_error_steps(float(fc.mu_normalized), p_f, np.mean(desired[:, err] ** 2, axis=0))
-        return s._replace(params=s.params._replace(mu=jnp.asarray(stepsize.raw_step(mun, fc.n_taps, p_f), dt)))
+            return np.array([fc.mu_normalized[OUTPUTS[o]] for o in err])
+        p_f = np.asarray(s.filtered_reference_power, float)
+        return stepsize.relative_error_steps(float(fc.mu_normalized), p_f, np.mean(desired[:, err] ** 2, axis=0))
+
+    def write_extra(self, out_dir: str, best_i: int | None, trace: dict | None, metrics: dict) -> list[str]:
+        """The selected configuration as the multi-channel rig's ``best.yaml`` + ``best_models.npz`` +
+        ``best_controller.npz`` (:func:`qcar_jax.spec.rig_settings.full_car_best`: the identified
+        models, the final controller as ``init: file``, μ_n per error channel and the powers it was
+        tuned at). None where the rig runner cannot run the configuration (a note says why)."""
+        from qcar_jax.spec.rig_settings import full_car_best
+
+        if best_i is None or trace is None:
+            return []
+        fc = self.ctl[best_i]
+        if fc.variant not in ("fxlms", "modified") or fc.mu_schedule not in (None, "constant"):
+            self.notes.append(f"no best.yaml: the multi-channel rig runner runs control.variant fxlms | modified without "
+                              f"control.mu_schedule (selected: {fc.variant}, schedule {fc.mu_schedule})")
+            return []
+        s = self.setup(best_i)
+        err = [OUTPUTS[o] for o in s.error_channels]
+        p_f = np.asarray(s.filtered_reference_power, float)
+        desired_power = np.mean(self.desired(best_i)[:, list(s.error_channels)] ** 2, axis=0)
+        full_car_best(
+            out_dir, models=trace["models"], n_taps=fc.n_taps, delay=fc.delay,
+            mu_normalized=dict(zip(err, self.channel_mu_normalized(best_i, s).tolist())), fs=self.fs, variant=fc.variant,
+            reference=_plain_list(fc.reference), error_channels=err, leakage=fc.leakage, weights=np.asarray(trace["weights"], float),
+            drive_limit=fc.drive_limit,
+            tuned_at={"filtered_reference_power": dict(zip(err, p_f.tolist())), "desired_power": dict(zip(err, desired_power.tolist()))},
+            metrics={k: float(v) for k, v in metrics.items() if k.startswith("rms_error_pct") and v is not None and np.isfinite(v)},
+            provenance={"sweep": self.sweep.source or self.sweep.name})
+        return ["best.yaml", MODELS_FILE, MULTI_CONTROLLER_FILE]
 
     # ---- phases
     def phases(self) -> list[Phase]:
