@@ -9,6 +9,10 @@ device, jit/vmap/grad-able.
 
   lms_sweep     identification, (C,) step sizes          -> (weights (C, L), acc)
   fxlms_sweep   adaptive inverse control, (C, 2) steps   -> (weights (C, N), acc)
+  lms_multi_sweep    multi-input identification (the full car's 8 × 4 paths), (C, n_out, n_in)
+                     steps -> (weights (C, n_out, n_in, L), acc)
+  fxlms_multi_sweep  multi-channel control (n_act × n_ref controller, errors of any output
+                     subset through every cross path), (C, n_e) steps -> (weights (C, n_act, n_ref, N), acc)
   KernelInfo    divergence flags returned with ``return_info=True``
 
 Configurations are split over all local devices by default (``devices=``; one contiguous part
@@ -28,6 +32,8 @@ shared), so pass a few hundred or more. In an ``accumulate`` use ``jnp.square(e)
 
 from qcar_jax.kernels._block import KernelInfo
 from qcar_jax.kernels.fxlms_block import fxlms_sweep
+from qcar_jax.kernels.fxlms_multi_block import fxlms_multi_sweep
 from qcar_jax.kernels.lms_block import lms_sweep
+from qcar_jax.kernels.lms_multi_block import lms_multi_sweep
 
-__all__ = ["KernelInfo", "fxlms_sweep", "lms_sweep"]
+__all__ = ["KernelInfo", "fxlms_multi_sweep", "fxlms_sweep", "lms_multi_sweep", "lms_sweep"]
