@@ -164,6 +164,7 @@ def render(res: dict, source: str = "benchmarks/results.json") -> str:
         lines += ["", "Issue 21's criteria in this run: " + "; ".join(
             f"`{k}` {'met' if ok else '**not met**'}" for k, ok in crit.items()) + "."]
     lines += block_cost_lines(res.get("block_cost")) + sweep_overhead_lines(res.get("sweep_overhead"))
+    lines += multi_channel_lines(res.get("multi_channel"))
     return "\n".join(lines) + "\n"
 
 
@@ -214,6 +215,34 @@ def sweep_overhead_lines(so: dict | None) -> list:
         line += (f"; after the compile {_m(c['config_samples_per_s_after_compile'])} = "
                  f"{_x(c['after_compile_vs_numba_parallel'])}")
     return ["", line + "."]
+
+
+def multi_channel_lines(mc: dict | None) -> list:
+    """The full car's multi-channel kernels (``python -m benchmarks.multi_channel``)."""
+    if not mc:
+        return []
+    fx, lm = mc["fxlms"]["problem"], mc["lms"]["problem"]
+    labels = {
+        "fxlms": f"FxLMS {fx['n_act']}×{fx['n_ref']}×{fx['n_taps']} controller, models {fx['n_outputs']}×{fx['n_act']}×"
+                 f"{fx['l_models']}, {fx['error_channels']} error channels, delay {fx['delay']}",
+        "lms": f"LMS identification {lm['n_outputs']}×{lm['n_inputs']}×{lm['n_taps']} paths",
+    }
+    out = ["", f"Multi-channel, the full car (`python -m benchmarks.multi_channel`, {mc['created']}"
+           f"{', quick run' if mc.get('quick') else ''}, {_load(mc)}; {mc['matmul_peak']['n']}² float32 matmul "
+           f"{mc['matmul_peak']['gflops']:.0f} GFLOP/s in the same run), float32, {fx['samples']} samples:", "",
+           "| full car, float32 | configs | block kernel | vmapped `lax.scan` (same devices) | kernel / scan "
+           "| parallel numba (prange) | kernel / parallel numba | kernel / serial numba | kernel, % of matmul peak "
+           "| float32 metric vs float64 |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for name in ("fxlms", "lms"):
+        e = mc["summary"][name]
+        out.append(
+            f"| {labels[name]} | {e['configs']} | {_m(e['kernel_config_samples_per_s'])} ({e['devices']} devices) "
+            f"| {_m(e['scan_config_samples_per_s'])} | {_x(e['speedup_vs_scan'])} "
+            f"| {_m(e['numba_parallel_config_samples_per_s'])} ({e['numba_threads']} threads) "
+            f"| **{_x(e['speedup_vs_numba_parallel'])}** — {verdict(e['speedup_vs_numba_parallel'])} "
+            f"| {_x(e['speedup_vs_numba_serial'])} | {100 * e['kernel_fraction_of_matmul_peak']:.0f} % "
+            f"| {e['float32_metric_max_rel_diff']:.1e} |")
+    return out
 
 
 def replace_block(text: str, block: str, readme: str = "README.md") -> str:
