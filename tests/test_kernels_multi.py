@@ -6,6 +6,7 @@ delays, an error-channel subset; float32 metrics to 1e-5; divergence contained p
 Small problems: 2 inputs, 3 outputs, a few taps, a few hundred samples."""
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -21,10 +22,10 @@ TOL = 1e-12
 
 
 @jax.jit
-def _vmapped_lms_scan(u, d, mus, leak):
-    """The plain vmapped lax.scan of qcar_jax.lms_multi over configurations (NLMS)."""
+def _vmapped_lms_scan(u, d, mus, leak, normalized):
+    """The plain vmapped lax.scan of qcar_jax.lms_multi over configurations (6 taps)."""
     def one(mu, lk):
-        p = lm.make_params(mu, 6, normalized=True, leakage=lk, dtype=u.dtype)
+        p = lm.make_params(mu, 6, normalized=normalized, leakage=lk, dtype=u.dtype)
         final, out = lm.run(lm.init(3, 2, 6, u.dtype), u, d, p)
         return final.weights, out.error
     return jax.vmap(one)(mus, leak)
@@ -57,9 +58,9 @@ def test_lms_multi_equals_scan_and_contains_divergence(lms_case):
     np.testing.assert_array_equal(np.asarray(info.diverged), [False, False, True, False])
     assert 0 <= int(info.diverged_at[2]) < len(u) and np.all(np.asarray(info.diverged_at)[[0, 1, 3]] == -1)
     assert np.isnan(np.asarray(E[2, -1])).all()
+    Wr, Er = _vmapped_lms_scan(jnp.asarray(u), jnp.asarray(d), jnp.asarray(mus), jnp.zeros(4), False)
     for c in (0, 1, 3):
-        ref = lm.identify(u, d, mus[c], L)
-        assert rel(W[c], ref.weights) < TOL and rel(E[c], ref.error) < TOL
+        assert rel(W[c], Wr[c]) < TOL and rel(E[c], Er[c]) < TOL
 
 
 def test_lms_multi_nlms_leakage_per_config(lms_case):
@@ -69,7 +70,7 @@ def test_lms_multi_nlms_leakage_per_config(lms_case):
     mus = np.broadcast_to(mus[:, :, None], (3, 3, 2)) * np.array([1.0, 0.7])
     leak = np.array([0.0, 0.05, 0.2])
     W, E = lms_multi_sweep(u, d, mus, L, normalized=True, leakage=leak, block=10)  # divides 230
-    Wr, Er = _vmapped_lms_scan(jnp.asarray(u), jnp.asarray(d), jnp.asarray(mus), jnp.asarray(leak))
+    Wr, Er = _vmapped_lms_scan(jnp.asarray(u), jnp.asarray(d), jnp.asarray(mus), jnp.asarray(leak), True)
     for c in range(3):
         assert rel(W[c], Wr[c]) < TOL and rel(E[c], Er[c]) < TOL
 
@@ -89,10 +90,11 @@ def fx_case():
     return ss, models, desired, mix
 
 
-def _scan(fx_case, mus, delays, err, leakage):
-    """fxlms_multi.setup + run (the lax.scan) vmapped over configurations' μ, Δ and leakage:
-    (weights, errors, desired_delayed) per configuration."""
-    ss, models, desired, mix = fx_case
+@functools.cache
+def _scan_fn(fx_id, err):
+    """fxlms_multi.setup + run (the lax.scan) vmapped over configurations' μ, Δ and leakage,
+    jitted once per error-channel selection."""
+    ss, models, desired, mix = _FX[fx_id]
 
     @jax.jit
     def run(mus, delays, leakage):
@@ -102,6 +104,16 @@ def _scan(fx_case, mus, delays, err, leakage):
             return final.weights, out.error, s.inputs.desired_delayed
         return jax.vmap(one)(mus, delays, leakage)
 
+    return run
+
+
+_FX = {}
+
+
+def _scan(fx_case, mus, delays, err, leakage):
+    """(weights, errors, desired_delayed) of the scan per configuration."""
+    _FX[id(fx_case)] = fx_case
+    run = _scan_fn(id(fx_case), tuple(err))
     C = len(mus)
     return run(jnp.asarray(mus), jnp.broadcast_to(jnp.asarray(delays), (C,)), jnp.broadcast_to(jnp.asarray(leakage, float), (C,)))
 
@@ -138,10 +150,10 @@ def test_float32_metrics_match_float64_scan(fx_case):
     """The kernel in float32, metrics through ``accumulate``: per-channel RMS error % of the last
     100 samples equals the float64 scan's to 1e-5 (relative)."""
     ss, models, desired, mix = fx_case
-    mus = np.array([[0.01, 0.01, 0.02], [0.02, 0.005, 0.01]])
+    mus = np.array([[0.01, 0.01, 0.02], [0.02, 0.005, 0.01], [0.005, 0.02, 0.01]])
     f32 = np.float32
     ss32 = plant.StateSpace(*(np.asarray(m, f32) for m in ss[:4]), ss.dt)
-    acc0 = jnp.zeros((2, 3, 2), jnp.float32)
+    acc0 = jnp.zeros((3, 3, 2), jnp.float32)
     start = len(desired) - 100
     W, acc = fxlms_multi_sweep((desired @ mix).astype(f32), desired.astype(f32), ss32, models.astype(f32), 6, 1,
                                mus.astype(f32), block=10, accumulate=LastWindowSq(start), acc0=acc0)
