@@ -226,21 +226,30 @@ def test_selection_skips_diverged_and_breaks_ties_by_convergence():
 
 def test_fast_kernels_equal_the_plain_scan():
     """engine.kernel: fast runs eligible batches through qcar_jax.kernels (ID: lms_sweep per
-    path; control: fxlms_sweep) with the same streaming accumulator."""
+    path; control: fxlms_sweep) with the same streaming accumulator. The control phase's two
+    signal groups (seeds) run as ONE kernel call (the groups' signals a batched argument); with
+    ``engine.max_chunk: 6`` a chunk cuts a group (padded slabs): the same rows."""
     raw = {"name": "k", "stage": "control", "precision": "float64", "duration_s": 2.0,
            "id": {"n_taps": 16, "mu_normalized": 0.3, "duration_s": 1.0},
            "control": {"n_taps": 24, "delay": 5, "mu_normalized": 0.1, "mu_ratio_sprung": 0.3},
            "engine": {"final_window": 800, "kernel": "fast", "block": 16, "convergence_window_s": 0.5},
            "parameters": {"control.mu_normalized": {"values": [0.05, 0.2]}, "control.n_taps": {"values": [12, 24]},
-                          "control.delay": {"values": [3, 7]}}}
+                          "control.delay": {"values": [3, 7]}, "seed": {"values": [0, 1]}}}
     fast = run_sweep(parse_sweep(copy.deepcopy(raw)))
     assert {c["kernel"] for c in fast.chunks} == {"fast"}
+    control = [c for c in fast.chunks if c["phase"] == "control"]
+    assert [(c["configs"], c["groups"]) for c in control] == [(16, 2)]
+    cut = copy.deepcopy(raw)
+    cut["engine"]["max_chunk"] = 6
+    cut = run_sweep(parse_sweep(cut))
+    assert [(c["configs"], c["groups"]) for c in cut.chunks if c["phase"] == "control"] == [(6, 2), (6, 2), (4, 2)]
     raw["engine"]["kernel"] = "scan"
     plain = run_sweep(parse_sweep(raw))
     for m in ("rms_error_pct_sprung", "rms_error_pct_unsprung", "db_reduction_sprung", "convergence_time_s_unsprung",
               "id_validation_rms_error_pct_sprung", "id_validation_rms_error_pct_unsprung", "id_misalignment_db_sprung"):
-        np.testing.assert_allclose(fast.rows[m], plain.rows[m], rtol=1e-9, equal_nan=True, err_msg=m)
-    assert list(fast.rows["diverged"]) == list(plain.rows["diverged"])
+        for r in (fast, cut):
+            np.testing.assert_allclose(r.rows[m], plain.rows[m], rtol=1e-9, equal_nan=True, err_msg=m)
+    assert list(fast.rows["diverged"]) == list(plain.rows["diverged"]) == list(cut.rows["diverged"])
 
 
 def test_power_normalised_sweep_error_is_amplitude_free():

@@ -25,7 +25,8 @@ import math
 
 import numpy as np
 
-__all__ = ["AXIS", "kernel_devices", "kernels_on", "local_mesh", "on_mesh", "padded_size", "plan", "run_segments_on_mesh", "shardable"]
+__all__ = ["AXIS", "kernel_devices", "kernels_on", "local_mesh", "on_mesh", "padded_size", "plan", "run_segments_on_mesh",
+           "shardable", "slab_count", "slab_map"]
 
 AXIS = "configs"
 # scan.run_segments keyword arguments that carry per-configuration arrays (leading axis C)
@@ -165,6 +166,42 @@ def kernels_on(mesh):
         yield
     finally:
         _KERNEL_DEVICES[0] = before
+
+
+def _device_list(devices) -> tuple:
+    import jax
+
+    if devices is None or isinstance(devices, (int, np.integer)):
+        return tuple(jax.local_devices()[: 1 if devices is None else int(devices)])
+    return tuple(devices)
+
+
+def slab_count(n_slabs: int, devices) -> int:
+    """``n_slabs`` rounded up to a multiple of the device count of ``devices`` (a
+    :func:`kernel_devices` value): the leading-axis length :func:`slab_map` splits evenly."""
+    return padded_size(max(1, int(n_slabs)), len(_device_list(devices)))
+
+
+@functools.lru_cache(maxsize=32)
+def _slab_fn(fn, devices: tuple):
+    import jax
+    from jax.sharding import PartitionSpec as P
+
+    if len(devices) == 1:
+        return jax.jit(jax.vmap(fn))
+    mesh = jax.sharding.Mesh(np.array(devices), (AXIS,))
+    # one SPMD program (one compilation) whose shards run concurrently, one per device;
+    # check_vma off: the kernels' scans carry device-invariant constants (plant powers)
+    return jax.jit(jax.shard_map(jax.vmap(fn), mesh=mesh, in_specs=P(AXIS), out_specs=P(AXIS), check_vma=False))
+
+
+def slab_map(fn, devices):
+    """``fn`` (a stable, hashable function of arrays) vmapped over a leading *slab* axis and
+    jitted once: with several ``devices`` (a :func:`kernel_devices` value) the slabs are split
+    evenly over them (``jax.shard_map``; the slab count must be a multiple of the device
+    count, :func:`slab_count`). Slabs never interact, so each slab's result is exactly the
+    one it has alone. Cached per ``(fn, devices)``."""
+    return _slab_fn(fn, _device_list(devices))
 
 
 @contextlib.contextmanager

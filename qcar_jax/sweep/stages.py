@@ -79,6 +79,29 @@ def _kernels():
     return kernels
 
 
+@functools.lru_cache(maxsize=16)
+def _fx_slab(n_taps: int, block: int, acc: Accumulator, dt: float, n_active, shared_delay: int | None, leaky: bool):
+    """One slab's :func:`qcar_jax.kernels.fxlms_sweep` (its accumulator) as a function of
+    arrays (see :meth:`ControlStage._run_kernel`); the same object for the same static
+    options, so :func:`qcar_jax.sweep.sharding.slab_map` compiles it once. ``n_active``:
+    None (every filter ``n_taps`` long), a tuple (the static lengths of every slab) or
+    ``"traced"``; ``shared_delay``: the one delay of every configuration, or None."""
+    from qcar_jax.plant import StateSpace
+
+    k = _kernels()
+    static_lengths = None if n_active in (None, "traced") else np.array(n_active)
+
+    def slab(reference, desired, A, B, C, D, models, mu, delay, leakage, taps):
+        _, a = k.fxlms_sweep(
+            reference, desired, StateSpace(A, B, C, D, dt), models, n_taps,
+            delay if shared_delay is None else shared_delay, mu, leakage=leakage if leaky else 0.0,
+            n_active=taps if n_active == "traced" else static_lengths, block=block,
+            accumulate=acc, acc0=acc.init(mu.shape[0], mu.dtype), devices=1)
+        return a
+
+    return slab
+
+
 def _use_kernel(mode: str, eligible: bool, tap_samples: float) -> bool:
     if mode == "scan" or not eligible:
         return False
@@ -792,10 +815,12 @@ class ControlStage(_StageBase):
                 cb = item * (16 * L + 6 * l_id + 3 * acc.n_blocks * 2 + 128 * 12) + 512
                 gb = item * (12 * (j0.n + pad)) + 8 * 14 * j0.n
                 lab = f"control {j0.variant} n_taps={L}" if (self.tap_strategy != "masked" and not kern) else f"control {j0.variant} n_taps<={L}"
+                # the kernel: chunks over several groups, each group a slab of one batched call
+                slab = int(np.bincount(self.gid[idx]).max())
+                uniform = len({tuple(sorted(L_arr[idx][self.gid[idx] == g])) for g in np.unique(self.gid[idx])}) == 1
                 out.append(Batch(lab + (" [kernel]" if kern else ""), idx, self.gid[idx], j0.n, cb, gb,
-                                 self._make_run(j0, L, pad, l_id, acc, kern),
-                                 max_chunk=1 << 30 if kern else _scan_cap(L), group_pure=kern,
-                                 kernel="fast" if kern else "scan"))
+                                 self._make_run(j0, L, pad, l_id, acc, kern, slab, uniform),
+                                 max_chunk=1 << 30 if kern else _scan_cap(L), kernel="fast" if kern else "scan"))
         return out
 
     def initial_weights(self, i: int, mu) -> np.ndarray | None:
@@ -825,7 +850,8 @@ class ControlStage(_StageBase):
     def _accumulator(self, n: int) -> Accumulator:
         return _make_accumulator(n, self.engine, self.fs)
 
-    def _make_run(self, j0: FxJob, L: int, pad: int, l_id: int, acc: Accumulator, use_kernel: bool = False):
+    def _make_run(self, j0: FxJob, L: int, pad: int, l_id: int, acc: Accumulator, use_kernel: bool = False,
+                  slab_size: int = 1, uniform: bool = True):
         n, variant, dac = j0.n, j0.variant, j0.dac_delay
 
         def run(jobs: np.ndarray, g_max: int, on_segment) -> dict:
@@ -847,7 +873,6 @@ class ControlStage(_StageBase):
                     envpad=jnp.asarray(padded("env"), dtype),
                 )
 
-            groups = fx_groups(sig)
             C = len(jobs)
             jl = [self.jobs[j] for j in jobs]
             mu = np.empty((C, 2))
@@ -862,50 +887,42 @@ class ControlStage(_StageBase):
                     arrs.append(a)
                 return np.stack(arrs)
 
-            models = np.zeros((C, 2, l_id))
-            wh = np.zeros((C, 2, wh_len))
-            # plants of different state counts (plant.input_delay_samples) share one scan,
-            # zero-padded: the padding states start at zero and stay there
-            ns = max(sig[local[g]]["mats"][0].shape[0] for g in self.gid[jobs])
-            A = np.zeros((C, ns, ns))
-            B = np.zeros((C, ns, 1))
-            Cm = np.zeros((C, 2, ns))
-            D = np.zeros((C, 2, 1))
-            for c, g in enumerate(self.gid[jobs]):
-                s = sig[local[g]]
-                models[c, :, : s["models"].shape[1]] = s["models"]
-                wh[c, :, : s["whitening"].shape[1]] = np.asarray(s["whitening"], float)
-                a_, b_, c_, d_ = s["mats"]
-                k = a_.shape[0]
-                A[c, :k, :k], B[c, :k], Cm[c, :, :k], D[c] = a_, b_, c_, d_
-            # the per-run pieces of fxlms.setup, one per configuration (the signals are the
-            # groups': their delay and power scaling are applied block by block in scan.fx_segment)
-            plants = signals_np.state_space((A, B, Cm, D), self.fs)
-            per_config = {"leakage": np.array([j.leakage for j in jl]), "drive_limit": np.array([j.drive_limit for j in jl]),
-                          "n_active": np.array([j.n_taps for j in jl]), "whitening": wh}
-            params = jax.vmap(functools.partial(fxlms.make_params, n_taps=L, dtype=dtype))(plants, models, mu, **per_config)
-            sched_rows = sorted(set(self.sched_idx[jobs].tolist()))
-            table = schedule_table([self.scheds.values[s] for s in sched_rows], n, self.fs, dtype)
-            srow = {s: i for i, s in enumerate(sched_rows)}
-            cfg = scan.FxConfigs(
-                group=jnp.asarray([local[g] for g in self.gid[jobs]], jnp.int32),
-                sched=jnp.asarray([srow[s] for s in self.sched_idx[jobs]], jnp.int32),
-                delay=jnp.asarray([j.delay for j in jl], jnp.int32),
-                floor=jnp.asarray([j.floors(sig[local[g]]["desired_power"]) for j, g in zip(jl, self.gid[jobs])], dtype),
-                params=params,
-            )
-            if use_kernel:
-                s0 = sig[0]
-                k = _kernels()
-                plant_ss = signals_np.state_space(tuple(jnp.asarray(m, dtype) for m in s0["mats"]), self.fs)
-                _, accv = k.fxlms_sweep(
-                    jnp.asarray(s0["reference"], dtype), jnp.asarray(s0["desired"], dtype), plant_ss,
-                    jnp.asarray(s0["models"], dtype), L, jnp.asarray([j.delay for j in jl], jnp.int32),
-                    jnp.asarray(mu, dtype), leakage=jnp.asarray([j.leakage for j in jl], dtype),
-                    n_active=np.array([j.n_taps for j in jl]), block=_kernel_block(k.fxlms_sweep, acc.window),
-                    accumulate=acc, acc0=acc.init(C, dtype), devices=sharding.kernel_devices(),
-                )
+            if use_kernel:  # the signals are the slabs' batched arguments: one call, one compilation
+                accv = self._run_kernel(jobs, jl, sig, local, mu, L, l_id, acc, g_max, slab_size, uniform)
             else:
+                groups = fx_groups(sig)
+                models = np.zeros((C, 2, l_id))
+                wh = np.zeros((C, 2, wh_len))
+                # plants of different state counts (plant.input_delay_samples) share one scan,
+                # zero-padded: the padding states start at zero and stay there
+                ns = max(sig[local[g]]["mats"][0].shape[0] for g in self.gid[jobs])
+                A = np.zeros((C, ns, ns))
+                B = np.zeros((C, ns, 1))
+                Cm = np.zeros((C, 2, ns))
+                D = np.zeros((C, 2, 1))
+                for c, g in enumerate(self.gid[jobs]):
+                    s = sig[local[g]]
+                    models[c, :, : s["models"].shape[1]] = s["models"]
+                    wh[c, :, : s["whitening"].shape[1]] = np.asarray(s["whitening"], float)
+                    a_, b_, c_, d_ = s["mats"]
+                    k = a_.shape[0]
+                    A[c, :k, :k], B[c, :k], Cm[c, :, :k], D[c] = a_, b_, c_, d_
+                # the per-run pieces of fxlms.setup, one per configuration (the signals are the
+                # groups': their delay and power scaling are applied block by block in scan.fx_segment)
+                plants = signals_np.state_space((A, B, Cm, D), self.fs)
+                per_config = {"leakage": np.array([j.leakage for j in jl]), "drive_limit": np.array([j.drive_limit for j in jl]),
+                              "n_active": np.array([j.n_taps for j in jl]), "whitening": wh}
+                params = jax.vmap(functools.partial(fxlms.make_params, n_taps=L, dtype=dtype))(plants, models, mu, **per_config)
+                sched_rows = sorted(set(self.sched_idx[jobs].tolist()))
+                table = schedule_table([self.scheds.values[s] for s in sched_rows], n, self.fs, dtype)
+                srow = {s: i for i, s in enumerate(sched_rows)}
+                cfg = scan.FxConfigs(
+                    group=jnp.asarray([local[g] for g in self.gid[jobs]], jnp.int32),
+                    sched=jnp.asarray([srow[s] for s in self.sched_idx[jobs]], jnp.int32),
+                    delay=jnp.asarray([j.delay for j in jl], jnp.int32),
+                    floor=jnp.asarray([j.floors(sig[local[g]]["desired_power"]) for j, g in zip(jl, self.gid[jobs])], dtype),
+                    params=params,
+                )
                 T, S = scan.plan_blocks(n, acc.window, self.engine.block, int(self.engine.segment_s * self.fs))
                 state = jax.vmap(functools.partial(fxlms.init, L, dac_delay=dac, whitening_len=wh_len, dtype=dtype))(plants, models)
                 if any(j.init != "zeros" for j in jl):
@@ -949,6 +966,67 @@ class ControlStage(_StageBase):
             return res
 
         return run
+
+    def _run_kernel(self, jobs: np.ndarray, jl: list, sig: list, local: dict, mu: np.ndarray, L: int, l_id: int,
+                    acc: Accumulator, g_max: int, slab_size: int, uniform: bool = True):
+        """The streaming accumulator ``(len(jobs), ...)`` of a chunk through
+        :func:`qcar_jax.kernels.fxlms_sweep`, every signal group of the chunk in ONE call.
+
+        A *slab* is (a part of) one group's configurations: its reference, desired signal,
+        plant and models are the slab's batched arguments (:func:`qcar_jax.sweep.sharding.slab_map`:
+        vmapped, the slabs split over the kernel devices), steps, delays, leakages and
+        lengths its configurations'. The slab count (``g_max`` groups, each in ``parts``
+        slabs when there are fewer groups than devices) and the slab size are the batch's,
+        so every chunk has one shape and the batch compiles once. Padding — repeats of a
+        slab's last configuration, empty slabs as copies of the first — is discarded. Within
+        a slab the configurations are sorted by length (a group split in ``parts`` slabs deals
+        them out in turn); when every group of the batch has the same lengths (``uniform``)
+        and every slab of the chunk the same pattern, the pattern is static (one exact filter
+        per length, as a one-group call), otherwise the lengths are traced (masked taps, the
+        same result): at most two compilations per batch.
+        """
+        dtype = self.dtype
+        devices = sharding.kernel_devices()
+        n_dev = 1 if isinstance(devices, (int, np.integer)) else len(devices)
+        parts = -(-n_dev // g_max) if g_max < n_dev else 1
+        cs = -(-slab_size // parts)
+        uniq, inverse = np.unique(jobs, return_inverse=True)  # the engine's padding repeats jobs
+        first = {int(j): c for c, j in reversed(list(enumerate(jobs)))}
+        slabs = []  # lists of positions in `jobs`, per slab
+        for g in dict.fromkeys(self.gid[uniq].tolist()):
+            pos = [first[int(j)] for j in uniq[self.gid[uniq] == g]]
+            pos.sort(key=lambda c: (jl[c].n_taps, int(jobs[c])))
+            slabs += [pos[p::parts] for p in range(parts) if pos[p::parts]] if len(pos) > cs else [pos]
+        S = sharding.slab_count(max(len(slabs), g_max * parts), devices)
+        slabs = [sl + sl[-1:] * (cs - len(sl)) for sl in slabs]
+        slabs += [slabs[0]] * (S - len(slabs))
+        index = np.array(slabs)  # (S, cs) positions in `jobs`
+        gs = [sig[local[self.gid[jobs[sl[0]]]]] for sl in slabs]
+        ns = max(s["mats"][0].shape[0] for s in gs)
+        mats = [np.zeros((S, ns, ns)), np.zeros((S, ns, 1)), np.zeros((S, 2, ns)), np.zeros((S, 2, 1))]
+        models = np.zeros((S, 2, l_id))
+        for i, s in enumerate(gs):  # zero-padded states start at zero and stay there; zero taps add nothing
+            a_, b_, c_, d_ = s["mats"]
+            k = a_.shape[0]
+            mats[0][i, :k, :k], mats[1][i, :k], mats[2][i, :, :k], mats[3][i] = a_, b_, c_, d_
+            models[i, :, : s["models"].shape[1]] = s["models"]
+        taps = np.array([[jl[c].n_taps for c in sl] for sl in slabs])
+        delays = np.array([[jl[c].delay for c in sl] for sl in slabs], np.int32)
+        leak = np.array([[jl[c].leakage for c in sl] for sl in slabs])
+        n_active = None if np.all(taps == L) else \
+            (tuple(int(t) for t in taps[0]) if uniform and np.all(taps == taps[:1]) else "traced")
+        shared = int(delays.flat[0]) if np.all(delays == delays.flat[0]) else None
+        fn = _fx_slab(L, _kernel_block(_kernels().fxlms_sweep, acc.window), acc, 1.0 / self.fs, n_active, shared,
+                      bool(np.any(leak != 0)))
+        out = sharding.slab_map(fn, devices)(
+            jnp.asarray(np.stack([np.asarray(s["reference"]) for s in gs]), dtype),
+            jnp.asarray(np.stack([s["desired"] for s in gs]), dtype),
+            *(jnp.asarray(m, dtype) for m in mats), jnp.asarray(models, dtype),
+            jnp.asarray(mu[index], dtype), jnp.asarray(delays), jnp.asarray(leak, dtype), jnp.asarray(taps, jnp.int32))
+        flat = jax.tree_util.tree_map(lambda a: np.asarray(a).reshape((-1,) + a.shape[2:]), out)
+        row = {c: r for r, c in reversed(list(enumerate(index.ravel())))}  # a job's first row in the (S·cs) results
+        take = np.array([row[first[int(j)]] for j in jobs])
+        return jax.tree_util.tree_map(lambda a: a[take], flat)
 
     @staticmethod
     def _time_varying(sig: list, g_max: int, ns: int, dtype, offset_s: float = 0.0) -> scan.FxPlants:
