@@ -71,6 +71,38 @@ def numba_parallel_rate(n: int, configs: int = 16) -> dict:
             "config_samples_per_s": configs * n / best}
 
 
+class CompileLog:
+    """XLA backend compilations (count, seconds, per function name) while it is installed:
+    JAX's ``/jax/core/compile/backend_compile_duration`` monitoring event (a cache miss
+    of a jitted function compiles once; a hit records nothing)."""
+
+    EVENT = "/jax/core/compile/backend_compile_duration"
+
+    def __init__(self):
+        self.events: list = []
+        self.active = False
+
+    def __call__(self, event, duration, **kw):
+        if self.active and event == self.EVENT:
+            self.events.append((str(kw.get("fun_name", "?")), float(duration)))
+
+    def install(self) -> "CompileLog":
+        import jax
+
+        jax.monitoring.register_event_duration_secs_listener(self)
+        self.active = True
+        return self
+
+    def summary(self, top: int = 6) -> dict:
+        by: dict = {}
+        for name, d in self.events:
+            c, s = by.get(name, (0, 0.0))
+            by[name] = (c + 1, s + d)
+        big = sorted(by.items(), key=lambda kv: -kv[1][1])[:top]
+        return {"count": len(self.events), "seconds": round(sum(d for _, d in self.events), 3),
+                "largest": [{"function": k, "count": c, "seconds": round(s, 3)} for k, (c, s) in big]}
+
+
 def summarize(summary: dict, n_control: int, numba: dict) -> dict:
     t = summary["timings"]
     chunks = summary["engine"]["chunks"]
@@ -84,6 +116,8 @@ def summarize(summary: dict, n_control: int, numba: dict) -> dict:
         rest = ch[1:]
         out[phase] = {"chunks": len(ch), "configs_per_chunk": ch[0]["configs"], "first_chunk_s": ch[0]["seconds"],
                       "other_chunks_s": sum(c["seconds"] for c in rest)}
+        if "groups" in ch[0]:
+            out[phase]["groups_per_chunk"] = ch[0]["groups"]
         if phase == "control":
             samples = sum(c["configs"] * c["samples"] for c in ch)
             out[phase]["config_samples_per_s"] = samples / t["control_s"]
@@ -123,9 +157,11 @@ def main(argv=None) -> int:
         path = os.path.join(tmp, "sweep.yaml")
         with open(path, "w", encoding="utf-8") as fh:
             yaml.safe_dump(sweep_config(args.duration, run_dir), fh)
+        compiles = CompileLog().install()
         t = time.perf_counter()
         rc = qcar(["sweep", path, "--quiet"])
         wall = time.perf_counter() - t
+        compiles.active = False
         if rc != 0:
             print(f"qcar sweep failed (exit {rc})", file=sys.stderr)
             return 1
@@ -134,7 +170,7 @@ def main(argv=None) -> int:
     numba = numba_parallel_rate(min(n, 20000))
     res = {"created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "machine": machine_info(),
            "configurations": 1024, "control_samples": n, "command_wall_s": wall,
-           **summarize(summary, n, numba),
+           **summarize(summary, n, numba), "compilations": compiles.summary(),
            "load_avg": {"start": load0, "end": [round(v, 2) for v in os.getloadavg()]}}
     merge_results(args.out, "sweep_overhead", res)
     s = res["share"]
@@ -146,6 +182,9 @@ def main(argv=None) -> int:
           f"({numba['config_samples_per_s'] / 1e6:.2f} M)" + (
               f"; after the compile {c['config_samples_per_s_after_compile'] / 1e6:.2f} M = "
               f"{c['after_compile_vs_numba_parallel']:.2f}×" if "config_samples_per_s_after_compile" in c else ""))
+    cl = res["compilations"]
+    print(f"  XLA compilations during the sweep: {cl['count']}, {cl['seconds']:.1f} s; largest: " + ", ".join(
+        f"{e['function']} ×{e['count']} {e['seconds']:.1f} s" for e in cl["largest"][:3]))
     print(f"  load {res['load_avg']}; wrote {args.out} (sweep_overhead)")
     return 0
 

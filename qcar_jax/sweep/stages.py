@@ -102,6 +102,62 @@ def _fx_slab(n_taps: int, block: int, acc: Accumulator, dt: float, n_active, sha
     return slab
 
 
+@functools.lru_cache(maxsize=16)
+def _lms_slab(n_taps: int, block: int, acc: Accumulator, n_active, leaky: bool, normalized: bool, eps: float):
+    """One slab's :func:`qcar_jax.kernels.lms_sweep` of both paths (``(weights (C, 2, L), acc)``)
+    as a function of arrays; cached as :func:`_fx_slab`."""
+    k = _kernels()
+    static_lengths = None if n_active in (None, "traced") else np.array(n_active)
+    one = _OnePath(acc)
+
+    def slab(x, d, mu, leakage, taps):
+        out = [k.lms_sweep(x, d[:, i], mu[:, i], n_taps, leakage=leakage if leaky else 0.0,
+                           n_active=taps if n_active == "traced" else static_lengths, normalized=normalized, eps=eps,
+                           block=block, accumulate=one, acc0=one.init(mu.shape[0], mu.dtype), devices=1) for i in range(2)]
+        return jnp.stack([w for w, _ in out], axis=1), _merge_paths([a for _, a in out])
+
+    return slab
+
+
+class _Slabs:
+    """How a kernel chunk's configurations are laid out as *slabs* (see
+    :meth:`ControlStage._run_kernel`) from the runner's group of every job (``gid``) and the
+    chunk's filter ``lengths`` (one per position in ``jobs``): ``index (S, cs)`` positions in ``jobs``,
+    ``take (len(jobs),)`` each job's row in the flattened ``(S·cs)`` results, ``lengths``
+    ``(S, cs)`` filter lengths and ``n_active`` (None: all ``L`` long; a tuple: the static
+    pattern every slab has; ``"traced"``)."""
+
+    def __init__(self, jobs: np.ndarray, gid: np.ndarray, lengths: np.ndarray, L: int, g_max: int, slab_size: int,
+                 uniform: bool, devices):
+        n_dev = 1 if isinstance(devices, (int, np.integer)) else len(devices)
+        parts = -(-n_dev // g_max) if g_max < n_dev else 1  # fewer groups than devices: split them
+        cs = -(-slab_size // parts)
+        uniq = np.unique(jobs)  # the engine's padding repeats jobs
+        first = {int(j): c for c, j in reversed(list(enumerate(jobs)))}
+        slabs = []
+        for g in dict.fromkeys(gid[uniq].tolist()):
+            pos = sorted((first[int(j)] for j in uniq[gid[uniq] == g]), key=lambda c: (lengths[c], int(jobs[c])))
+            slabs += [pos[p::parts] for p in range(parts) if pos[p::parts]] if len(pos) > cs else [pos]
+        S = sharding.slab_count(max(len(slabs), g_max * parts), devices)
+        slabs = [sl + sl[-1:] * (cs - len(sl)) for sl in slabs]
+        slabs += [slabs[0]] * (S - len(slabs))  # empty slabs: copies of the first (discarded)
+        self.index = np.array(slabs)
+        row = {c: r for r, c in reversed(list(enumerate(self.index.ravel())))}
+        self.take = np.array([row[first[int(j)]] for j in jobs])
+        self.lengths = np.asarray(lengths)[self.index]
+        t = self.lengths
+        self.n_active = None if np.all(t == L) else \
+            (tuple(int(v) for v in t[0]) if uniform and np.all(t == t[:1]) else "traced")
+
+    def first_jobs(self, jobs: np.ndarray) -> np.ndarray:
+        """``(S,)`` a job of each slab (its group's)."""
+        return jobs[self.index[:, 0]]
+
+    def results(self, out):
+        """A slab result tree ``(S, cs, ...)`` as per-job ``(len(jobs), ...)`` numpy arrays."""
+        return jax.tree_util.tree_map(lambda a: np.asarray(a).reshape((-1,) + a.shape[2:])[self.take], out)
+
+
 def _use_kernel(mode: str, eligible: bool, tap_samples: float) -> bool:
     if mode == "scan" or not eligible:
         return False
@@ -276,46 +332,50 @@ class _IdRunner:
                     cb = item * (20 * 2 * L + 3 * acc.n_blocks * 2 + 64 * 8) + 256
                     gb = item * 3 * int(n) + 8 * 3 * int(n)
                     lab = f"identification n_taps={L}" if self.strategy != "masked" else f"identification n_taps<={L}"
+                    # the kernel: chunks over several groups, each group a slab of one batched call
+                    slab = int(np.bincount(self.gid[idx]).max())
+                    uniform = len({tuple(sorted(L_arr[idx][self.gid[idx] == g])) for g in np.unique(self.gid[idx])}) == 1
                     out.append(Batch(lab + (" [kernel]" if kern else ""), idx, self.gid[idx], int(n), cb, gb,
-                                     self._make_run(int(n), int(L), acc, kern), max_chunk=1 << 30 if kern else _scan_cap(2 * L),
-                                     group_pure=kern, kernel="fast" if kern else "scan"))
+                                     self._make_run(int(n), int(L), acc, kern, slab, uniform),
+                                     max_chunk=1 << 30 if kern else _scan_cap(2 * L), kernel="fast" if kern else "scan"))
         return out
 
     def _accumulator(self, n: int) -> Accumulator:
         return _make_accumulator(n, self.engine, self.fs)
 
-    def _make_run(self, n: int, L: int, acc: Accumulator, use_kernel: bool = False):
+    def _make_run(self, n: int, L: int, acc: Accumulator, use_kernel: bool = False, slab_size: int = 1,
+                  uniform: bool = True):
         def run(jobs: np.ndarray, g_max: int, on_segment) -> dict:
             dtype = self.dtype
             gids = list(dict.fromkeys(self.gid[jobs].tolist()))
             local = {g: i for i, g in enumerate(gids)}
             sig = [self.signals(self.group_ids.values[g]) for g in gids]
-            x = _pad_groups([s[0] for s in sig], g_max)
-            d = _pad_groups([s[1] for s in sig], g_max)
-            groups = scan.IdGroups(jnp.asarray(x, dtype), jnp.asarray(d, dtype))
-            sched_rows = sorted(set(self.sched_idx[jobs].tolist()))
-            table = schedule_table([self.scheds.values[s] for s in sched_rows], n, self.fs, dtype)
-            srow = {s: i for i, s in enumerate(sched_rows)}
             C = len(jobs)
             mu = np.empty((C, 2))
             for c, j in enumerate(jobs):
                 mu[c] = self.jobs[j].raw_steps(sig[local[self.gid[j]]][2])
             jl = [self.jobs[j] for j in jobs]
-            params = lms.LMSParams(
-                mu=jnp.asarray(mu, dtype),
-                leakage=jnp.asarray(np.repeat([[j.leakage] for j in jl], 2, axis=1), dtype),
-                eps=jnp.asarray(np.repeat([[j.eps] for j in jl], 2, axis=1), dtype),
-                normalized=jnp.asarray(np.repeat([[j.normalized] for j in jl], 2, axis=1), bool),
-                mask=jnp.asarray((np.arange(L)[None, None, :] < np.array([j.n_taps for j in jl])[:, None, None]) * np.ones((1, 2, 1)), dtype),
-            )
-            cfg = scan.IdConfigs(
-                group=jnp.asarray([local[g] for g in self.gid[jobs]], jnp.int32),
-                sched=jnp.asarray([srow[s] for s in self.sched_idx[jobs]], jnp.int32),
-                params=params,
-            )
-            if use_kernel:
-                state, accv = self._run_kernel(sig[0], jl, mu, L, acc, dtype)
+            if use_kernel:  # every group of the chunk in one call (ControlStage._run_kernel)
+                state, accv = self._run_kernel(jobs, jl, sig, local, mu, L, acc, g_max, slab_size, uniform)
             else:
+                x = _pad_groups([s[0] for s in sig], g_max)
+                d = _pad_groups([s[1] for s in sig], g_max)
+                groups = scan.IdGroups(jnp.asarray(x, dtype), jnp.asarray(d, dtype))
+                sched_rows = sorted(set(self.sched_idx[jobs].tolist()))
+                table = schedule_table([self.scheds.values[s] for s in sched_rows], n, self.fs, dtype)
+                srow = {s: i for i, s in enumerate(sched_rows)}
+                params = lms.LMSParams(
+                    mu=jnp.asarray(mu, dtype),
+                    leakage=jnp.asarray(np.repeat([[j.leakage] for j in jl], 2, axis=1), dtype),
+                    eps=jnp.asarray(np.repeat([[j.eps] for j in jl], 2, axis=1), dtype),
+                    normalized=jnp.asarray(np.repeat([[j.normalized] for j in jl], 2, axis=1), bool),
+                    mask=jnp.asarray((np.arange(L)[None, None, :] < np.array([j.n_taps for j in jl])[:, None, None]) * np.ones((1, 2, 1)), dtype),
+                )
+                cfg = scan.IdConfigs(
+                    group=jnp.asarray([local[g] for g in self.gid[jobs]], jnp.int32),
+                    sched=jnp.asarray([srow[s] for s in self.sched_idx[jobs]], jnp.int32),
+                    params=params,
+                )
                 T, S = scan.plan_blocks(n, acc.window, self.engine.block, int(self.engine.segment_s * self.fs))
                 state = scan.id_init(C, L, dtype)
                 state, accv = scan.run_segments(scan.id_segment, state, acc.init(C, dtype), n, S, on_segment,
@@ -337,25 +397,21 @@ class _IdRunner:
 
         return run
 
-    def _run_kernel(self, sig, jl: list, mu: np.ndarray, L: int, acc: Accumulator, dtype):
-        """Both paths of a single-group chunk through :func:`qcar_jax.kernels.lms_sweep`."""
-        k = _kernels()
-        x = jnp.asarray(sig[0], dtype)
-        C = len(jl)
-        blk = _kernel_block(k.lms_sweep, acc.window)
-        Ws, accs = [], []
-        for i in range(2):
-            W, a = k.lms_sweep(
-                x, jnp.asarray(sig[1][:, i], dtype), jnp.asarray(mu[:, i], dtype), L,
-                leakage=jnp.asarray([j.leakage for j in jl], dtype), n_active=np.array([j.n_taps for j in jl]),
-                normalized=bool(jl[0].normalized), eps=float(jl[0].eps), block=blk,
-                accumulate=_OnePath(acc), acc0=_OnePath(acc).init(C, dtype),
-                devices=sharding.kernel_devices(),
-            )
-            Ws.append(W)
-            accs.append(a)
-        acc_both = _merge_paths(accs)
-        weights = jnp.stack(Ws, axis=1)  # (C, 2, L)
+    def _run_kernel(self, jobs: np.ndarray, jl: list, sig: list, local: dict, mu: np.ndarray, L: int, acc: Accumulator,
+                    g_max: int, slab_size: int, uniform: bool):
+        """Both paths of every group of a chunk through :func:`qcar_jax.kernels.lms_sweep` in one
+        call: the groups' excitation and responses are the slabs' batched arguments (laid out as
+        in :meth:`ControlStage._run_kernel`)."""
+        dtype = self.dtype
+        devices = sharding.kernel_devices()
+        lay = _Slabs(jobs, self.gid, np.array([j.n_taps for j in jl]), L, g_max, slab_size, uniform, devices)
+        gs = [sig[local[g]] for g in self.gid[lay.first_jobs(jobs)]]
+        leak = np.array([j.leakage for j in jl])[lay.index]
+        fn = _lms_slab(L, _kernel_block(_kernels().lms_sweep, acc.window), acc, lay.n_active, bool(np.any(leak != 0)),
+                       bool(jl[0].normalized), float(jl[0].eps))
+        weights, acc_both = lay.results(sharding.slab_map(fn, devices)(
+            jnp.asarray(np.stack([s[0] for s in gs]), dtype), jnp.asarray(np.stack([s[1] for s in gs]), dtype),
+            jnp.asarray(mu[lay.index], dtype), jnp.asarray(leak, dtype), jnp.asarray(lay.lengths, jnp.int32)))
         return lms.LMSState(weights=weights, taps=weights), acc_both
 
     def wiener(self) -> np.ndarray:
@@ -987,21 +1043,9 @@ class ControlStage(_StageBase):
         """
         dtype = self.dtype
         devices = sharding.kernel_devices()
-        n_dev = 1 if isinstance(devices, (int, np.integer)) else len(devices)
-        parts = -(-n_dev // g_max) if g_max < n_dev else 1
-        cs = -(-slab_size // parts)
-        uniq, inverse = np.unique(jobs, return_inverse=True)  # the engine's padding repeats jobs
-        first = {int(j): c for c, j in reversed(list(enumerate(jobs)))}
-        slabs = []  # lists of positions in `jobs`, per slab
-        for g in dict.fromkeys(self.gid[uniq].tolist()):
-            pos = [first[int(j)] for j in uniq[self.gid[uniq] == g]]
-            pos.sort(key=lambda c: (jl[c].n_taps, int(jobs[c])))
-            slabs += [pos[p::parts] for p in range(parts) if pos[p::parts]] if len(pos) > cs else [pos]
-        S = sharding.slab_count(max(len(slabs), g_max * parts), devices)
-        slabs = [sl + sl[-1:] * (cs - len(sl)) for sl in slabs]
-        slabs += [slabs[0]] * (S - len(slabs))
-        index = np.array(slabs)  # (S, cs) positions in `jobs`
-        gs = [sig[local[self.gid[jobs[sl[0]]]]] for sl in slabs]
+        lay = _Slabs(jobs, self.gid, np.array([j.n_taps for j in jl]), L, g_max, slab_size, uniform, devices)
+        index, S = lay.index, lay.index.shape[0]
+        gs = [sig[local[g]] for g in self.gid[lay.first_jobs(jobs)]]
         ns = max(s["mats"][0].shape[0] for s in gs)
         mats = [np.zeros((S, ns, ns)), np.zeros((S, ns, 1)), np.zeros((S, 2, ns)), np.zeros((S, 2, 1))]
         models = np.zeros((S, 2, l_id))
@@ -1010,23 +1054,17 @@ class ControlStage(_StageBase):
             k = a_.shape[0]
             mats[0][i, :k, :k], mats[1][i, :k], mats[2][i, :, :k], mats[3][i] = a_, b_, c_, d_
             models[i, :, : s["models"].shape[1]] = s["models"]
-        taps = np.array([[jl[c].n_taps for c in sl] for sl in slabs])
-        delays = np.array([[jl[c].delay for c in sl] for sl in slabs], np.int32)
-        leak = np.array([[jl[c].leakage for c in sl] for sl in slabs])
-        n_active = None if np.all(taps == L) else \
-            (tuple(int(t) for t in taps[0]) if uniform and np.all(taps == taps[:1]) else "traced")
+        delays = np.array([j.delay for j in jl], np.int32)[index]
+        leak = np.array([j.leakage for j in jl])[index]
         shared = int(delays.flat[0]) if np.all(delays == delays.flat[0]) else None
-        fn = _fx_slab(L, _kernel_block(_kernels().fxlms_sweep, acc.window), acc, 1.0 / self.fs, n_active, shared,
+        fn = _fx_slab(L, _kernel_block(_kernels().fxlms_sweep, acc.window), acc, 1.0 / self.fs, lay.n_active, shared,
                       bool(np.any(leak != 0)))
         out = sharding.slab_map(fn, devices)(
             jnp.asarray(np.stack([np.asarray(s["reference"]) for s in gs]), dtype),
             jnp.asarray(np.stack([s["desired"] for s in gs]), dtype),
             *(jnp.asarray(m, dtype) for m in mats), jnp.asarray(models, dtype),
-            jnp.asarray(mu[index], dtype), jnp.asarray(delays), jnp.asarray(leak, dtype), jnp.asarray(taps, jnp.int32))
-        flat = jax.tree_util.tree_map(lambda a: np.asarray(a).reshape((-1,) + a.shape[2:]), out)
-        row = {c: r for r, c in reversed(list(enumerate(index.ravel())))}  # a job's first row in the (S·cs) results
-        take = np.array([row[first[int(j)]] for j in jobs])
-        return jax.tree_util.tree_map(lambda a: a[take], flat)
+            jnp.asarray(mu[index], dtype), jnp.asarray(delays), jnp.asarray(leak, dtype), jnp.asarray(lay.lengths, jnp.int32))
+        return lay.results(out)
 
     @staticmethod
     def _time_varying(sig: list, g_max: int, ns: int, dtype, offset_s: float = 0.0) -> scan.FxPlants:
