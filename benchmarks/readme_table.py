@@ -163,7 +163,7 @@ def render(res: dict, source: str = "benchmarks/results.json") -> str:
     if crit:
         lines += ["", "Issue 21's criteria in this run: " + "; ".join(
             f"`{k}` {'met' if ok else '**not met**'}" for k, ok in crit.items()) + "."]
-    lines += block_cost_lines(res.get("block_cost")) + sweep_overhead_lines(res.get("sweep_overhead"))
+    lines += block_cost_lines(res.get("block_cost")) + sweep_overhead_lines(res.get("sweep_overhead"), res.get("sweep_overhead_baseline"))
     return "\n".join(lines) + "\n"
 
 
@@ -195,8 +195,9 @@ def block_cost_lines(bc: dict | None) -> list:
     return out
 
 
-def sweep_overhead_lines(so: dict | None) -> list:
-    """End-to-end ``qcar sweep`` shares (``python -m benchmarks.sweep_overhead``)."""
+def sweep_overhead_lines(so: dict | None, before: dict | None = None) -> list:
+    """End-to-end ``qcar sweep`` shares (``python -m benchmarks.sweep_overhead``), and the same
+    command's run on earlier code (``sweep_overhead_baseline``) when recorded."""
     if not so:
         return []
     sh, sec = so["share"], so["seconds"]
@@ -204,16 +205,34 @@ def sweep_overhead_lines(so: dict | None) -> list:
     names = {"setup_s": "setup", "identification_s": "identification", "control_s": "control",
              "wiener_s": "Wiener floors", "traces_s": "traces of the best rows", "outputs_s": "outputs"}
     parts = ", ".join(f"{names[k]} {sec[k]:.1f} s ({100 * sh[k]:.0f} %)" for k in names if k in sec)
+    if "groups_per_chunk" in c:
+        per = (f"{c['groups_per_chunk']} signal group{'s' if c['groups_per_chunk'] != 1 else ''} per chunk in one kernel "
+               f"call; the first {c['first_chunk_s']:.1f} s, it compiles")
+    else:
+        per = f"one per signal group; the first {c['first_chunk_s']:.1f} s, it compiles"
     line = (f"End to end (`python -m benchmarks.sweep_overhead`, {so['created']}, {_load(so)}): `qcar sweep` of "
             f"{so['configurations']} control configurations × {so['control_samples'] / 1000:g} s took "
-            f"{so['end_to_end_s']:.1f} s: {parts}. The control phase ran {c['chunks']} chunks of "
-            f"{c['configs_per_chunk']} (one per signal group; the first {c['first_chunk_s']:.1f} s, it compiles) at "
+            f"{so['end_to_end_s']:.1f} s: {parts}. The control phase ran {c['chunks']} chunk{'s' if c['chunks'] != 1 else ''} of "
+            f"{c['configs_per_chunk']} ({per}) at "
             f"{_m(c['config_samples_per_s'])} = {_x(c['vs_numba_parallel'])} the parallel numba loop "
             f"({_m(so['numba_parallel']['config_samples_per_s'])})")
     if "after_compile_vs_numba_parallel" in c:
         line += (f"; after the compile {_m(c['config_samples_per_s_after_compile'])} = "
                  f"{_x(c['after_compile_vs_numba_parallel'])}")
-    return ["", line + "."]
+    if "compilations" in so:
+        line += f"; XLA compiled {so['compilations']['count']} times in the sweep, {so['compilations']['seconds']:.1f} s in all"
+    out = ["", line + "."]
+    if before:
+        b = before["control"]
+        bl = (f"The same command on the code before ({before.get('code', 'earlier')}: {b['chunks']} chunks of "
+              f"{b['configs_per_chunk']}, one signal group each), {before['created']}, {_load(before)}: "
+              f"{before['end_to_end_s']:.1f} s end to end, control {before['seconds']['control_s']:.1f} s at "
+              f"{_m(b['config_samples_per_s'])} = {_x(b['vs_numba_parallel'])} the parallel numba loop "
+              f"({_m(before['numba_parallel']['config_samples_per_s'])})")
+        if "compilations" in before:
+            bl += f"; XLA compiled {before['compilations']['count']} times, {before['compilations']['seconds']:.1f} s"
+        out += ["", bl + "."]
+    return out
 
 
 def replace_block(text: str, block: str, readme: str = "README.md") -> str:

@@ -133,6 +133,22 @@ def summarize(summary: dict, n_control: int, numba: dict) -> dict:
     return out
 
 
+def code_version() -> str | None:
+    """The checkout's short commit (``+`` when it has uncommitted changes), or None outside git."""
+    import subprocess
+
+    here = os.path.dirname(os.path.abspath(__file__))
+    try:
+        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=here, capture_output=True, text=True, timeout=10)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here, capture_output=True,
+                               text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    if rev.returncode != 0:
+        return None
+    return rev.stdout.strip() + ("+" if dirty.stdout.strip() else "")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.sweep_overhead", description=__doc__.split("\n\n")[0])
     ap.add_argument("--duration", type=float, default=20.0, help="control duration per configuration, s (default 20)")
@@ -168,7 +184,7 @@ def main(argv=None) -> int:
         with open(os.path.join(run_dir, "summary.json"), encoding="utf-8") as fh:
             summary = json.load(fh)
     numba = numba_parallel_rate(min(n, 20000))
-    res = {"created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "machine": machine_info(),
+    res = {"created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "machine": machine_info(), "code": code_version(),
            "configurations": 1024, "control_samples": n, "command_wall_s": wall,
            **summarize(summary, n, numba), "compilations": compiles.summary(),
            "load_avg": {"start": load0, "end": [round(v, 2) for v in os.getloadavg()]}}

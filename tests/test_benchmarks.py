@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 
 import numpy as np
@@ -191,6 +192,20 @@ def test_readme_table_renders_block_cost_and_sweep_overhead_from_the_results():
     assert "Wiener floors 20.0 s (20 %)" in block and "control 60.0 s (60 %)" in block
     assert "16 chunks of 64" in block and "0.34 M = 0.50× the parallel numba loop (0.68 M)" in block
     assert "after the compile 0.7 M = 1.03×" in block
+    # after: one chunk over every signal group, the compilations counted; the run before beside it
+    before = copy.deepcopy(res["sweep_overhead"])
+    before["code"] = "abc1234"
+    before["compilations"] = {"count": 149, "seconds": 245.0, "largest": []}
+    so = res["sweep_overhead"]
+    so["control"] = {"chunks": 1, "configs_per_chunk": 1024, "groups_per_chunk": 16, "first_chunk_s": 20.0,
+                     "config_samples_per_s": 1.02e6, "vs_numba_parallel": 1.5}
+    so["compilations"] = {"count": 120, "seconds": 50.5, "largest": []}
+    res["sweep_overhead_baseline"] = before
+    block = readme_table.render(res)
+    assert "1 chunk of 1024 (16 signal groups per chunk in one kernel call; the first 20.0 s, it compiles)" in block
+    assert "1.02 M = 1.50× the parallel numba loop (0.68 M); XLA compiled 120 times in the sweep, 50.5 s in all." in block
+    assert ("The same command on the code before (abc1234: 16 chunks of 64, one signal group each)" in block
+            and "control 60.0 s at 0.34 M = 0.50× the parallel numba loop (0.68 M); XLA compiled 149 times, 245.0 s." in block)
 
 
 def test_sweep_overhead_summary_splits_the_run_from_its_summary_json():

@@ -37,7 +37,7 @@ class Batch:
     groups' signals once); ``config_bytes`` / ``group_bytes`` estimate the memory of one
     configuration / one group's signals. ``max_chunk`` caps the chunk size (the plain scan is
     cache-bound: about 16k filter elements per chunk are fastest on CPU); ``group_pure`` asks
-    for chunks of a single group (the fast kernels share one signal); ``kernel`` names what
+    for chunks of a single group (a runner that takes one shared signal); ``kernel`` names what
     runs it: ``scan`` (the plain scan: its chunks can be sharded over devices), ``fast`` (a
     block kernel), ``rig`` (the rig-like plant, one configuration after another), ``twr``.
     """

@@ -10,9 +10,9 @@ results are gathered to the host when the stage reads them.
 
 The hook is :func:`on_mesh`: inside it, the plain scan's driver
 (:func:`qcar_jax.sweep.scan.run_segments`) is :func:`run_segments_on_mesh` bound to the mesh;
-the fast block kernels (``engine.kernel``) do not go through it: they split a chunk's
-configurations over the mesh's devices themselves (:func:`kernels_on`,
-:mod:`qcar_jax.kernels`). :func:`plan` sizes multi-device chunks: ``--max-memory`` and the scan's per-chunk cap apply
+the fast block kernels (``engine.kernel``) do not go through it: a chunk's signal groups
+are slabs of one vmapped kernel call, split over the mesh's devices by :func:`slab_map`
+(:func:`kernels_on` names the devices). :func:`plan` sizes multi-device chunks: ``--max-memory`` and the scan's per-chunk cap apply
 per device, so a chunk holds ``D`` times the single-device chunk (minus what the replicated
 signals of its extra groups need).
 """

@@ -217,6 +217,21 @@ class Keyed:
         return self._index[key]
 
 
+class _Lazy(dict):
+    """A dict whose entries named in ``make`` (name -> zero-argument function) are computed on
+    first access and kept."""
+
+    def __init__(self, make: dict, values: dict):
+        super().__init__(values)
+        self._make = make
+
+    def __missing__(self, key):
+        if key not in self._make:
+            raise KeyError(key)
+        self[key] = value = self._make.pop(key)()
+        return value
+
+
 def _pad_groups(arrs: list[np.ndarray], g_max: int) -> np.ndarray:
     out = np.stack(arrs)
     if out.shape[0] < g_max:
@@ -824,14 +839,15 @@ class ControlStage(_StageBase):
         ref = spec["reference"]
         inputs, f, wh = fxlms.prepare(jnp.asarray(d, dtype), jnp.asarray(models, dtype), 0, reference=ref,
                                       variant=spec["variant"], fs=fs, dtype=dtype)
-        env = signals.power_envelope(jnp.asarray(d, dtype), fs, 0.3, 2)
-        return {
+        # the desired power envelope only the plain scan reads (power normalisation): made on
+        # first use (an eager sosfilt scan, most of a group's set-up; the kernels never need it)
+        return _Lazy({"env": lambda: signals.power_envelope(jnp.asarray(d, dtype), fs, 0.3, 2)}, {
             "desired": d, "mats": mats, "models": models,
             "reference": inputs.reference, "regressor": inputs.regressor, "target": inputs.target,
-            "env": env, "whitening": wh, "f": np.asarray(f, float),
+            "whitening": wh, "f": np.asarray(f, float),
             "f_power": np.asarray(jnp.mean(f.astype(jnp.float64 if dtype == jnp.float64 else f.dtype) ** 2, axis=0), float),
             "r64": r64, "desired_power": np.mean(d**2, axis=0), "tv": tv,
-        }
+        })
 
     def phases(self) -> list[Phase]:
         out = []
