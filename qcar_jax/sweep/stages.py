@@ -91,7 +91,7 @@ def _fx_slab(n_taps: int, block: int, acc: Accumulator, dt: float, n_active, sha
     k = _kernels()
     static_lengths = None if n_active in (None, "traced") else np.array(n_active)
 
-    def slab(reference, desired, A, B, C, D, models, mu, delay, leakage, taps):
+    def fx_slab(reference, desired, A, B, C, D, models, mu, delay, leakage, taps):
         _, a = k.fxlms_sweep(
             reference, desired, StateSpace(A, B, C, D, dt), models, n_taps,
             delay if shared_delay is None else shared_delay, mu, leakage=leakage if leaky else 0.0,
@@ -99,7 +99,7 @@ def _fx_slab(n_taps: int, block: int, acc: Accumulator, dt: float, n_active, sha
             accumulate=acc, acc0=acc.init(mu.shape[0], mu.dtype), devices=1)
         return a
 
-    return slab
+    return fx_slab
 
 
 @functools.lru_cache(maxsize=16)
@@ -110,13 +110,13 @@ def _lms_slab(n_taps: int, block: int, acc: Accumulator, n_active, leaky: bool, 
     static_lengths = None if n_active in (None, "traced") else np.array(n_active)
     one = _OnePath(acc)
 
-    def slab(x, d, mu, leakage, taps):
+    def lms_slab(x, d, mu, leakage, taps):
         out = [k.lms_sweep(x, d[:, i], mu[:, i], n_taps, leakage=leakage if leaky else 0.0,
                            n_active=taps if n_active == "traced" else static_lengths, normalized=normalized, eps=eps,
                            block=block, accumulate=one, acc0=one.init(mu.shape[0], mu.dtype), devices=1) for i in range(2)]
         return jnp.stack([w for w, _ in out], axis=1), _merge_paths([a for _, a in out])
 
-    return slab
+    return lms_slab
 
 
 class _Slabs:
