@@ -10,9 +10,9 @@ results are gathered to the host when the stage reads them.
 
 The hook is :func:`on_mesh`: inside it, the plain scan's driver
 (:func:`qcar_jax.sweep.scan.run_segments`) is :func:`run_segments_on_mesh` bound to the mesh;
-the fast block kernels (``engine.kernel``) do not go through it: they split a chunk's
-configurations over the mesh's devices themselves (:func:`kernels_on`,
-:mod:`qcar_jax.kernels`). :func:`plan` sizes multi-device chunks: ``--max-memory`` and the scan's per-chunk cap apply
+the fast block kernels (``engine.kernel``) do not go through it: a chunk's signal groups
+are slabs of one vmapped kernel call, split over the mesh's devices by :func:`slab_map`
+(:func:`kernels_on` names the devices). :func:`plan` sizes multi-device chunks: ``--max-memory`` and the scan's per-chunk cap apply
 per device, so a chunk holds ``D`` times the single-device chunk (minus what the replicated
 signals of its extra groups need).
 """
@@ -25,7 +25,8 @@ import math
 
 import numpy as np
 
-__all__ = ["AXIS", "kernel_devices", "kernels_on", "local_mesh", "on_mesh", "padded_size", "plan", "run_segments_on_mesh", "shardable"]
+__all__ = ["AXIS", "kernel_devices", "kernels_on", "local_mesh", "on_mesh", "padded_size", "plan", "run_segments_on_mesh",
+           "shardable", "slab_count", "slab_map"]
 
 AXIS = "configs"
 # scan.run_segments keyword arguments that carry per-configuration arrays (leading axis C)
@@ -165,6 +166,42 @@ def kernels_on(mesh):
         yield
     finally:
         _KERNEL_DEVICES[0] = before
+
+
+def _device_list(devices) -> tuple:
+    import jax
+
+    if devices is None or isinstance(devices, (int, np.integer)):
+        return tuple(jax.local_devices()[: 1 if devices is None else int(devices)])
+    return tuple(devices)
+
+
+def slab_count(n_slabs: int, devices) -> int:
+    """``n_slabs`` rounded up to a multiple of the device count of ``devices`` (a
+    :func:`kernel_devices` value): the leading-axis length :func:`slab_map` splits evenly."""
+    return padded_size(max(1, int(n_slabs)), len(_device_list(devices)))
+
+
+@functools.lru_cache(maxsize=32)
+def _slab_fn(fn, devices: tuple):
+    import jax
+    from jax.sharding import PartitionSpec as P
+
+    if len(devices) == 1:
+        return jax.jit(jax.vmap(fn))
+    mesh = jax.sharding.Mesh(np.array(devices), (AXIS,))
+    # one SPMD program (one compilation) whose shards run concurrently, one per device;
+    # check_vma off: the kernels' scans carry device-invariant constants (plant powers)
+    return jax.jit(jax.shard_map(jax.vmap(fn), mesh=mesh, in_specs=P(AXIS), out_specs=P(AXIS), check_vma=False))
+
+
+def slab_map(fn, devices):
+    """``fn`` (a stable, hashable function of arrays) vmapped over a leading *slab* axis and
+    jitted once: with several ``devices`` (a :func:`kernel_devices` value) the slabs are split
+    evenly over them (``jax.shard_map``; the slab count must be a multiple of the device
+    count, :func:`slab_count`). Slabs never interact, so each slab's result is exactly the
+    one it has alone. Cached per ``(fn, devices)``."""
+    return _slab_fn(fn, _device_list(devices))
 
 
 @contextlib.contextmanager

@@ -79,6 +79,85 @@ def _kernels():
     return kernels
 
 
+@functools.lru_cache(maxsize=16)
+def _fx_slab(n_taps: int, block: int, acc: Accumulator, dt: float, n_active, shared_delay: int | None, leaky: bool):
+    """One slab's :func:`qcar_jax.kernels.fxlms_sweep` (its accumulator) as a function of
+    arrays (see :meth:`ControlStage._run_kernel`); the same object for the same static
+    options, so :func:`qcar_jax.sweep.sharding.slab_map` compiles it once. ``n_active``:
+    None (every filter ``n_taps`` long), a tuple (the static lengths of every slab) or
+    ``"traced"``; ``shared_delay``: the one delay of every configuration, or None."""
+    from qcar_jax.plant import StateSpace
+
+    k = _kernels()
+    static_lengths = None if n_active in (None, "traced") else np.array(n_active)
+
+    def fx_slab(reference, desired, A, B, C, D, models, mu, delay, leakage, taps):
+        _, a = k.fxlms_sweep(
+            reference, desired, StateSpace(A, B, C, D, dt), models, n_taps,
+            delay if shared_delay is None else shared_delay, mu, leakage=leakage if leaky else 0.0,
+            n_active=taps if n_active == "traced" else static_lengths, block=block,
+            accumulate=acc, acc0=acc.init(mu.shape[0], mu.dtype), devices=1)
+        return a
+
+    return fx_slab
+
+
+@functools.lru_cache(maxsize=16)
+def _lms_slab(n_taps: int, block: int, acc: Accumulator, n_active, leaky: bool, normalized: bool, eps: float):
+    """One slab's :func:`qcar_jax.kernels.lms_sweep` of both paths (``(weights (C, 2, L), acc)``)
+    as a function of arrays; cached as :func:`_fx_slab`."""
+    k = _kernels()
+    static_lengths = None if n_active in (None, "traced") else np.array(n_active)
+    one = _OnePath(acc)
+
+    def lms_slab(x, d, mu, leakage, taps):
+        out = [k.lms_sweep(x, d[:, i], mu[:, i], n_taps, leakage=leakage if leaky else 0.0,
+                           n_active=taps if n_active == "traced" else static_lengths, normalized=normalized, eps=eps,
+                           block=block, accumulate=one, acc0=one.init(mu.shape[0], mu.dtype), devices=1) for i in range(2)]
+        return jnp.stack([w for w, _ in out], axis=1), _merge_paths([a for _, a in out])
+
+    return lms_slab
+
+
+class _Slabs:
+    """How a kernel chunk's configurations are laid out as *slabs* (see
+    :meth:`ControlStage._run_kernel`) from the runner's group of every job (``gid``) and the
+    chunk's filter ``lengths`` (one per position in ``jobs``): ``index (S, cs)`` positions in ``jobs``,
+    ``take (len(jobs),)`` each job's row in the flattened ``(S·cs)`` results, ``lengths``
+    ``(S, cs)`` filter lengths and ``n_active`` (None: all ``L`` long; a tuple: the static
+    pattern every slab has; ``"traced"``)."""
+
+    def __init__(self, jobs: np.ndarray, gid: np.ndarray, lengths: np.ndarray, L: int, g_max: int, slab_size: int,
+                 uniform: bool, devices):
+        n_dev = 1 if isinstance(devices, (int, np.integer)) else len(devices)
+        parts = -(-n_dev // g_max) if g_max < n_dev else 1  # fewer groups than devices: split them
+        cs = -(-slab_size // parts)
+        uniq = np.unique(jobs)  # the engine's padding repeats jobs
+        first = {int(j): c for c, j in reversed(list(enumerate(jobs)))}
+        slabs = []
+        for g in dict.fromkeys(gid[uniq].tolist()):
+            pos = sorted((first[int(j)] for j in uniq[gid[uniq] == g]), key=lambda c: (lengths[c], int(jobs[c])))
+            slabs += [pos[p::parts] for p in range(parts) if pos[p::parts]] if len(pos) > cs else [pos]
+        S = sharding.slab_count(max(len(slabs), g_max * parts), devices)
+        slabs = [sl + sl[-1:] * (cs - len(sl)) for sl in slabs]
+        slabs += [slabs[0]] * (S - len(slabs))  # empty slabs: copies of the first (discarded)
+        self.index = np.array(slabs)
+        row = {c: r for r, c in reversed(list(enumerate(self.index.ravel())))}
+        self.take = np.array([row[first[int(j)]] for j in jobs])
+        self.lengths = np.asarray(lengths)[self.index]
+        t = self.lengths
+        self.n_active = None if np.all(t == L) else \
+            (tuple(int(v) for v in t[0]) if uniform and np.all(t == t[:1]) else "traced")
+
+    def first_jobs(self, jobs: np.ndarray) -> np.ndarray:
+        """``(S,)`` a job of each slab (its group's)."""
+        return jobs[self.index[:, 0]]
+
+    def results(self, out):
+        """A slab result tree ``(S, cs, ...)`` as per-job ``(len(jobs), ...)`` numpy arrays."""
+        return jax.tree_util.tree_map(lambda a: np.asarray(a).reshape((-1,) + a.shape[2:])[self.take], out)
+
+
 def _use_kernel(mode: str, eligible: bool, tap_samples: float) -> bool:
     if mode == "scan" or not eligible:
         return False
@@ -136,6 +215,21 @@ class Keyed:
             self._index[key] = len(self.values)
             self.values.append(value)
         return self._index[key]
+
+
+class _Lazy(dict):
+    """A dict whose entries named in ``make`` (name -> zero-argument function) are computed on
+    first access and kept."""
+
+    def __init__(self, make: dict, values: dict):
+        super().__init__(values)
+        self._make = make
+
+    def __missing__(self, key):
+        if key not in self._make:
+            raise KeyError(key)
+        self[key] = value = self._make.pop(key)()
+        return value
 
 
 def _pad_groups(arrs: list[np.ndarray], g_max: int) -> np.ndarray:
@@ -253,46 +347,50 @@ class _IdRunner:
                     cb = item * (20 * 2 * L + 3 * acc.n_blocks * 2 + 64 * 8) + 256
                     gb = item * 3 * int(n) + 8 * 3 * int(n)
                     lab = f"identification n_taps={L}" if self.strategy != "masked" else f"identification n_taps<={L}"
+                    # the kernel: chunks over several groups, each group a slab of one batched call
+                    slab = int(np.bincount(self.gid[idx]).max())
+                    uniform = len({tuple(sorted(L_arr[idx][self.gid[idx] == g])) for g in np.unique(self.gid[idx])}) == 1
                     out.append(Batch(lab + (" [kernel]" if kern else ""), idx, self.gid[idx], int(n), cb, gb,
-                                     self._make_run(int(n), int(L), acc, kern), max_chunk=1 << 30 if kern else _scan_cap(2 * L),
-                                     group_pure=kern, kernel="fast" if kern else "scan"))
+                                     self._make_run(int(n), int(L), acc, kern, slab, uniform),
+                                     max_chunk=1 << 30 if kern else _scan_cap(2 * L), kernel="fast" if kern else "scan"))
         return out
 
     def _accumulator(self, n: int) -> Accumulator:
         return _make_accumulator(n, self.engine, self.fs)
 
-    def _make_run(self, n: int, L: int, acc: Accumulator, use_kernel: bool = False):
+    def _make_run(self, n: int, L: int, acc: Accumulator, use_kernel: bool = False, slab_size: int = 1,
+                  uniform: bool = True):
         def run(jobs: np.ndarray, g_max: int, on_segment) -> dict:
             dtype = self.dtype
             gids = list(dict.fromkeys(self.gid[jobs].tolist()))
             local = {g: i for i, g in enumerate(gids)}
             sig = [self.signals(self.group_ids.values[g]) for g in gids]
-            x = _pad_groups([s[0] for s in sig], g_max)
-            d = _pad_groups([s[1] for s in sig], g_max)
-            groups = scan.IdGroups(jnp.asarray(x, dtype), jnp.asarray(d, dtype))
-            sched_rows = sorted(set(self.sched_idx[jobs].tolist()))
-            table = schedule_table([self.scheds.values[s] for s in sched_rows], n, self.fs, dtype)
-            srow = {s: i for i, s in enumerate(sched_rows)}
             C = len(jobs)
             mu = np.empty((C, 2))
             for c, j in enumerate(jobs):
                 mu[c] = self.jobs[j].raw_steps(sig[local[self.gid[j]]][2])
             jl = [self.jobs[j] for j in jobs]
-            params = lms.LMSParams(
-                mu=jnp.asarray(mu, dtype),
-                leakage=jnp.asarray(np.repeat([[j.leakage] for j in jl], 2, axis=1), dtype),
-                eps=jnp.asarray(np.repeat([[j.eps] for j in jl], 2, axis=1), dtype),
-                normalized=jnp.asarray(np.repeat([[j.normalized] for j in jl], 2, axis=1), bool),
-                mask=jnp.asarray((np.arange(L)[None, None, :] < np.array([j.n_taps for j in jl])[:, None, None]) * np.ones((1, 2, 1)), dtype),
-            )
-            cfg = scan.IdConfigs(
-                group=jnp.asarray([local[g] for g in self.gid[jobs]], jnp.int32),
-                sched=jnp.asarray([srow[s] for s in self.sched_idx[jobs]], jnp.int32),
-                params=params,
-            )
-            if use_kernel:
-                state, accv = self._run_kernel(sig[0], jl, mu, L, acc, dtype)
+            if use_kernel:  # every group of the chunk in one call (ControlStage._run_kernel)
+                state, accv = self._run_kernel(jobs, jl, sig, local, mu, L, acc, g_max, slab_size, uniform)
             else:
+                x = _pad_groups([s[0] for s in sig], g_max)
+                d = _pad_groups([s[1] for s in sig], g_max)
+                groups = scan.IdGroups(jnp.asarray(x, dtype), jnp.asarray(d, dtype))
+                sched_rows = sorted(set(self.sched_idx[jobs].tolist()))
+                table = schedule_table([self.scheds.values[s] for s in sched_rows], n, self.fs, dtype)
+                srow = {s: i for i, s in enumerate(sched_rows)}
+                params = lms.LMSParams(
+                    mu=jnp.asarray(mu, dtype),
+                    leakage=jnp.asarray(np.repeat([[j.leakage] for j in jl], 2, axis=1), dtype),
+                    eps=jnp.asarray(np.repeat([[j.eps] for j in jl], 2, axis=1), dtype),
+                    normalized=jnp.asarray(np.repeat([[j.normalized] for j in jl], 2, axis=1), bool),
+                    mask=jnp.asarray((np.arange(L)[None, None, :] < np.array([j.n_taps for j in jl])[:, None, None]) * np.ones((1, 2, 1)), dtype),
+                )
+                cfg = scan.IdConfigs(
+                    group=jnp.asarray([local[g] for g in self.gid[jobs]], jnp.int32),
+                    sched=jnp.asarray([srow[s] for s in self.sched_idx[jobs]], jnp.int32),
+                    params=params,
+                )
                 T, S = scan.plan_blocks(n, acc.window, self.engine.block, int(self.engine.segment_s * self.fs))
                 state = scan.id_init(C, L, dtype)
                 state, accv = scan.run_segments(scan.id_segment, state, acc.init(C, dtype), n, S, on_segment,
@@ -314,25 +412,21 @@ class _IdRunner:
 
         return run
 
-    def _run_kernel(self, sig, jl: list, mu: np.ndarray, L: int, acc: Accumulator, dtype):
-        """Both paths of a single-group chunk through :func:`qcar_jax.kernels.lms_sweep`."""
-        k = _kernels()
-        x = jnp.asarray(sig[0], dtype)
-        C = len(jl)
-        blk = _kernel_block(k.lms_sweep, acc.window)
-        Ws, accs = [], []
-        for i in range(2):
-            W, a = k.lms_sweep(
-                x, jnp.asarray(sig[1][:, i], dtype), jnp.asarray(mu[:, i], dtype), L,
-                leakage=jnp.asarray([j.leakage for j in jl], dtype), n_active=np.array([j.n_taps for j in jl]),
-                normalized=bool(jl[0].normalized), eps=float(jl[0].eps), block=blk,
-                accumulate=_OnePath(acc), acc0=_OnePath(acc).init(C, dtype),
-                devices=sharding.kernel_devices(),
-            )
-            Ws.append(W)
-            accs.append(a)
-        acc_both = _merge_paths(accs)
-        weights = jnp.stack(Ws, axis=1)  # (C, 2, L)
+    def _run_kernel(self, jobs: np.ndarray, jl: list, sig: list, local: dict, mu: np.ndarray, L: int, acc: Accumulator,
+                    g_max: int, slab_size: int, uniform: bool):
+        """Both paths of every group of a chunk through :func:`qcar_jax.kernels.lms_sweep` in one
+        call: the groups' excitation and responses are the slabs' batched arguments (laid out as
+        in :meth:`ControlStage._run_kernel`)."""
+        dtype = self.dtype
+        devices = sharding.kernel_devices()
+        lay = _Slabs(jobs, self.gid, np.array([j.n_taps for j in jl]), L, g_max, slab_size, uniform, devices)
+        gs = [sig[local[g]] for g in self.gid[lay.first_jobs(jobs)]]
+        leak = np.array([j.leakage for j in jl])[lay.index]
+        fn = _lms_slab(L, _kernel_block(_kernels().lms_sweep, acc.window), acc, lay.n_active, bool(np.any(leak != 0)),
+                       bool(jl[0].normalized), float(jl[0].eps))
+        weights, acc_both = lay.results(sharding.slab_map(fn, devices)(
+            jnp.asarray(np.stack([s[0] for s in gs]), dtype), jnp.asarray(np.stack([s[1] for s in gs]), dtype),
+            jnp.asarray(mu[lay.index], dtype), jnp.asarray(leak, dtype), jnp.asarray(lay.lengths, jnp.int32)))
         return lms.LMSState(weights=weights, taps=weights), acc_both
 
     def wiener(self) -> np.ndarray:
@@ -745,14 +839,15 @@ class ControlStage(_StageBase):
         ref = spec["reference"]
         inputs, f, wh = fxlms.prepare(jnp.asarray(d, dtype), jnp.asarray(models, dtype), 0, reference=ref,
                                       variant=spec["variant"], fs=fs, dtype=dtype)
-        env = signals.power_envelope(jnp.asarray(d, dtype), fs, 0.3, 2)
-        return {
+        # the desired power envelope only the plain scan reads (power normalisation): made on
+        # first use (an eager sosfilt scan, most of a group's set-up; the kernels never need it)
+        return _Lazy({"env": lambda: signals.power_envelope(jnp.asarray(d, dtype), fs, 0.3, 2)}, {
             "desired": d, "mats": mats, "models": models,
             "reference": inputs.reference, "regressor": inputs.regressor, "target": inputs.target,
-            "env": env, "whitening": wh, "f": np.asarray(f, float),
+            "whitening": wh, "f": np.asarray(f, float),
             "f_power": np.asarray(jnp.mean(f.astype(jnp.float64 if dtype == jnp.float64 else f.dtype) ** 2, axis=0), float),
             "r64": r64, "desired_power": np.mean(d**2, axis=0), "tv": tv,
-        }
+        })
 
     def phases(self) -> list[Phase]:
         out = []
@@ -792,10 +887,12 @@ class ControlStage(_StageBase):
                 cb = item * (16 * L + 6 * l_id + 3 * acc.n_blocks * 2 + 128 * 12) + 512
                 gb = item * (12 * (j0.n + pad)) + 8 * 14 * j0.n
                 lab = f"control {j0.variant} n_taps={L}" if (self.tap_strategy != "masked" and not kern) else f"control {j0.variant} n_taps<={L}"
+                # the kernel: chunks over several groups, each group a slab of one batched call
+                slab = int(np.bincount(self.gid[idx]).max())
+                uniform = len({tuple(sorted(L_arr[idx][self.gid[idx] == g])) for g in np.unique(self.gid[idx])}) == 1
                 out.append(Batch(lab + (" [kernel]" if kern else ""), idx, self.gid[idx], j0.n, cb, gb,
-                                 self._make_run(j0, L, pad, l_id, acc, kern),
-                                 max_chunk=1 << 30 if kern else _scan_cap(L), group_pure=kern,
-                                 kernel="fast" if kern else "scan"))
+                                 self._make_run(j0, L, pad, l_id, acc, kern, slab, uniform),
+                                 max_chunk=1 << 30 if kern else _scan_cap(L), kernel="fast" if kern else "scan"))
         return out
 
     def initial_weights(self, i: int, mu) -> np.ndarray | None:
@@ -825,7 +922,8 @@ class ControlStage(_StageBase):
     def _accumulator(self, n: int) -> Accumulator:
         return _make_accumulator(n, self.engine, self.fs)
 
-    def _make_run(self, j0: FxJob, L: int, pad: int, l_id: int, acc: Accumulator, use_kernel: bool = False):
+    def _make_run(self, j0: FxJob, L: int, pad: int, l_id: int, acc: Accumulator, use_kernel: bool = False,
+                  slab_size: int = 1, uniform: bool = True):
         n, variant, dac = j0.n, j0.variant, j0.dac_delay
 
         def run(jobs: np.ndarray, g_max: int, on_segment) -> dict:
@@ -847,7 +945,6 @@ class ControlStage(_StageBase):
                     envpad=jnp.asarray(padded("env"), dtype),
                 )
 
-            groups = fx_groups(sig)
             C = len(jobs)
             jl = [self.jobs[j] for j in jobs]
             mu = np.empty((C, 2))
@@ -862,50 +959,42 @@ class ControlStage(_StageBase):
                     arrs.append(a)
                 return np.stack(arrs)
 
-            models = np.zeros((C, 2, l_id))
-            wh = np.zeros((C, 2, wh_len))
-            # plants of different state counts (plant.input_delay_samples) share one scan,
-            # zero-padded: the padding states start at zero and stay there
-            ns = max(sig[local[g]]["mats"][0].shape[0] for g in self.gid[jobs])
-            A = np.zeros((C, ns, ns))
-            B = np.zeros((C, ns, 1))
-            Cm = np.zeros((C, 2, ns))
-            D = np.zeros((C, 2, 1))
-            for c, g in enumerate(self.gid[jobs]):
-                s = sig[local[g]]
-                models[c, :, : s["models"].shape[1]] = s["models"]
-                wh[c, :, : s["whitening"].shape[1]] = np.asarray(s["whitening"], float)
-                a_, b_, c_, d_ = s["mats"]
-                k = a_.shape[0]
-                A[c, :k, :k], B[c, :k], Cm[c, :, :k], D[c] = a_, b_, c_, d_
-            # the per-run pieces of fxlms.setup, one per configuration (the signals are the
-            # groups': their delay and power scaling are applied block by block in scan.fx_segment)
-            plants = signals_np.state_space((A, B, Cm, D), self.fs)
-            per_config = {"leakage": np.array([j.leakage for j in jl]), "drive_limit": np.array([j.drive_limit for j in jl]),
-                          "n_active": np.array([j.n_taps for j in jl]), "whitening": wh}
-            params = jax.vmap(functools.partial(fxlms.make_params, n_taps=L, dtype=dtype))(plants, models, mu, **per_config)
-            sched_rows = sorted(set(self.sched_idx[jobs].tolist()))
-            table = schedule_table([self.scheds.values[s] for s in sched_rows], n, self.fs, dtype)
-            srow = {s: i for i, s in enumerate(sched_rows)}
-            cfg = scan.FxConfigs(
-                group=jnp.asarray([local[g] for g in self.gid[jobs]], jnp.int32),
-                sched=jnp.asarray([srow[s] for s in self.sched_idx[jobs]], jnp.int32),
-                delay=jnp.asarray([j.delay for j in jl], jnp.int32),
-                floor=jnp.asarray([j.floors(sig[local[g]]["desired_power"]) for j, g in zip(jl, self.gid[jobs])], dtype),
-                params=params,
-            )
-            if use_kernel:
-                s0 = sig[0]
-                k = _kernels()
-                plant_ss = signals_np.state_space(tuple(jnp.asarray(m, dtype) for m in s0["mats"]), self.fs)
-                _, accv = k.fxlms_sweep(
-                    jnp.asarray(s0["reference"], dtype), jnp.asarray(s0["desired"], dtype), plant_ss,
-                    jnp.asarray(s0["models"], dtype), L, jnp.asarray([j.delay for j in jl], jnp.int32),
-                    jnp.asarray(mu, dtype), leakage=jnp.asarray([j.leakage for j in jl], dtype),
-                    n_active=np.array([j.n_taps for j in jl]), block=_kernel_block(k.fxlms_sweep, acc.window),
-                    accumulate=acc, acc0=acc.init(C, dtype), devices=sharding.kernel_devices(),
-                )
+            if use_kernel:  # the signals are the slabs' batched arguments: one call, one compilation
+                accv = self._run_kernel(jobs, jl, sig, local, mu, L, l_id, acc, g_max, slab_size, uniform)
             else:
+                groups = fx_groups(sig)
+                models = np.zeros((C, 2, l_id))
+                wh = np.zeros((C, 2, wh_len))
+                # plants of different state counts (plant.input_delay_samples) share one scan,
+                # zero-padded: the padding states start at zero and stay there
+                ns = max(sig[local[g]]["mats"][0].shape[0] for g in self.gid[jobs])
+                A = np.zeros((C, ns, ns))
+                B = np.zeros((C, ns, 1))
+                Cm = np.zeros((C, 2, ns))
+                D = np.zeros((C, 2, 1))
+                for c, g in enumerate(self.gid[jobs]):
+                    s = sig[local[g]]
+                    models[c, :, : s["models"].shape[1]] = s["models"]
+                    wh[c, :, : s["whitening"].shape[1]] = np.asarray(s["whitening"], float)
+                    a_, b_, c_, d_ = s["mats"]
+                    k = a_.shape[0]
+                    A[c, :k, :k], B[c, :k], Cm[c, :, :k], D[c] = a_, b_, c_, d_
+                # the per-run pieces of fxlms.setup, one per configuration (the signals are the
+                # groups': their delay and power scaling are applied block by block in scan.fx_segment)
+                plants = signals_np.state_space((A, B, Cm, D), self.fs)
+                per_config = {"leakage": np.array([j.leakage for j in jl]), "drive_limit": np.array([j.drive_limit for j in jl]),
+                              "n_active": np.array([j.n_taps for j in jl]), "whitening": wh}
+                params = jax.vmap(functools.partial(fxlms.make_params, n_taps=L, dtype=dtype))(plants, models, mu, **per_config)
+                sched_rows = sorted(set(self.sched_idx[jobs].tolist()))
+                table = schedule_table([self.scheds.values[s] for s in sched_rows], n, self.fs, dtype)
+                srow = {s: i for i, s in enumerate(sched_rows)}
+                cfg = scan.FxConfigs(
+                    group=jnp.asarray([local[g] for g in self.gid[jobs]], jnp.int32),
+                    sched=jnp.asarray([srow[s] for s in self.sched_idx[jobs]], jnp.int32),
+                    delay=jnp.asarray([j.delay for j in jl], jnp.int32),
+                    floor=jnp.asarray([j.floors(sig[local[g]]["desired_power"]) for j, g in zip(jl, self.gid[jobs])], dtype),
+                    params=params,
+                )
                 T, S = scan.plan_blocks(n, acc.window, self.engine.block, int(self.engine.segment_s * self.fs))
                 state = jax.vmap(functools.partial(fxlms.init, L, dac_delay=dac, whitening_len=wh_len, dtype=dtype))(plants, models)
                 if any(j.init != "zeros" for j in jl):
@@ -949,6 +1038,49 @@ class ControlStage(_StageBase):
             return res
 
         return run
+
+    def _run_kernel(self, jobs: np.ndarray, jl: list, sig: list, local: dict, mu: np.ndarray, L: int, l_id: int,
+                    acc: Accumulator, g_max: int, slab_size: int, uniform: bool = True):
+        """The streaming accumulator ``(len(jobs), ...)`` of a chunk through
+        :func:`qcar_jax.kernels.fxlms_sweep`, every signal group of the chunk in ONE call.
+
+        A *slab* is (a part of) one group's configurations: its reference, desired signal,
+        plant and models are the slab's batched arguments (:func:`qcar_jax.sweep.sharding.slab_map`:
+        vmapped, the slabs split over the kernel devices), steps, delays, leakages and
+        lengths its configurations'. The slab count (``g_max`` groups, each in ``parts``
+        slabs when there are fewer groups than devices) and the slab size are the batch's,
+        so every chunk has one shape and the batch compiles once. Padding — repeats of a
+        slab's last configuration, empty slabs as copies of the first — is discarded. Within
+        a slab the configurations are sorted by length (a group split in ``parts`` slabs deals
+        them out in turn); when every group of the batch has the same lengths (``uniform``)
+        and every slab of the chunk the same pattern, the pattern is static (one exact filter
+        per length, as a one-group call), otherwise the lengths are traced (masked taps, the
+        same result): at most two compilations per batch.
+        """
+        dtype = self.dtype
+        devices = sharding.kernel_devices()
+        lay = _Slabs(jobs, self.gid, np.array([j.n_taps for j in jl]), L, g_max, slab_size, uniform, devices)
+        index, S = lay.index, lay.index.shape[0]
+        gs = [sig[local[g]] for g in self.gid[lay.first_jobs(jobs)]]
+        ns = max(s["mats"][0].shape[0] for s in gs)
+        mats = [np.zeros((S, ns, ns)), np.zeros((S, ns, 1)), np.zeros((S, 2, ns)), np.zeros((S, 2, 1))]
+        models = np.zeros((S, 2, l_id))
+        for i, s in enumerate(gs):  # zero-padded states start at zero and stay there; zero taps add nothing
+            a_, b_, c_, d_ = s["mats"]
+            k = a_.shape[0]
+            mats[0][i, :k, :k], mats[1][i, :k], mats[2][i, :, :k], mats[3][i] = a_, b_, c_, d_
+            models[i, :, : s["models"].shape[1]] = s["models"]
+        delays = np.array([j.delay for j in jl], np.int32)[index]
+        leak = np.array([j.leakage for j in jl])[index]
+        shared = int(delays.flat[0]) if np.all(delays == delays.flat[0]) else None
+        fn = _fx_slab(L, _kernel_block(_kernels().fxlms_sweep, acc.window), acc, 1.0 / self.fs, lay.n_active, shared,
+                      bool(np.any(leak != 0)))
+        out = sharding.slab_map(fn, devices)(
+            jnp.asarray(np.stack([np.asarray(s["reference"]) for s in gs]), dtype),
+            jnp.asarray(np.stack([s["desired"] for s in gs]), dtype),
+            *(jnp.asarray(m, dtype) for m in mats), jnp.asarray(models, dtype),
+            jnp.asarray(mu[index], dtype), jnp.asarray(delays), jnp.asarray(leak, dtype), jnp.asarray(lay.lengths, jnp.int32))
+        return lay.results(out)
 
     @staticmethod
     def _time_varying(sig: list, g_max: int, ns: int, dtype, offset_s: float = 0.0) -> scan.FxPlants:
