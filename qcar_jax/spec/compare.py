@@ -15,12 +15,42 @@ import dataclasses
 from collections.abc import Mapping
 from typing import Any
 
+from qcar_jax.common import channels
+from qcar_jax.common.io import join_key, short_repr
+from qcar_jax.common.plant_numpy import FULL_CAR_OUTPUTS
+from qcar_jax.spec import twr as twr_spec
+from qcar_jax.spec.limits import MAX_FILTER_ORDER, MAX_ITERATIONS, MAX_RUN_SAMPLES, MAX_TAPS
 from qcar_jax.spec.plant import PlantSpec
-from qcar_jax.spec.signals import Butterworth, ShapedNoise, butterworths
+from qcar_jax.spec.schema import Bool, Custom, Filters, List, Number, Section, SpecError, Str
+from qcar_jax.spec.signals import ROAD, Butterworth, Iso8608Road, ShapedNoise, butterworths
 from qcar_jax.spec.twr import TwrSettings
 
-__all__ = ["SCHEMA", "CompareCase", "ComparePlant", "CompareSpec", "DesiredFile", "FxlmsIdentification", "FxlmsSettings",
-           "FxlmsVariant", "DriftTracking", "GeneratedDesired", "Identification", "NewRecording", "QuickSizes", "TwrVariant", "desired_from_mapping"]
+__all__ = [
+    "FULL_CAR",
+    "FULL_CAR_SECTIONS",
+    "PRESETS",
+    "SCHEMA",
+    "CompareCase",
+    "ComparePlant",
+    "CompareSpec",
+    "DesiredFile",
+    "DriftTracking",
+    "FullCarCase",
+    "FullCarFxlmsIdentification",
+    "FullCarFxlmsSettings",
+    "FullCarFxlmsVariant",
+    "FullCarIdentification",
+    "FullCarTwrVariant",
+    "FxlmsIdentification",
+    "FxlmsSettings",
+    "FxlmsVariant",
+    "GeneratedDesired",
+    "Identification",
+    "NewRecording",
+    "QuickSizes",
+    "TwrVariant",
+    "desired_from_mapping",
+]
 
 SCHEMA = "qcar-compare/1"
 
@@ -308,7 +338,7 @@ class CompareSpec:
     window_s: float
     thresholds_pct: tuple[float, ...]
     quick: QuickSizes
-    cases: tuple[CompareCase, ...]
+    cases: tuple[CompareCase | FullCarCase, ...]
     schema: str = SCHEMA
 
     @classmethod
@@ -318,4 +348,316 @@ class CompareSpec:
         return cls(c["name"], c["description"], float(c["fs"]),
                    ComparePlant(p["preset"], p["method"], p["drift"], None if rig is None else PlantSpec.from_mapping(rig)),
                    float(c["window_s"]), tuple(float(t) for t in c["thresholds_pct"]), QuickSizes(**c["quick"]),
-                   tuple(CompareCase.from_mapping(x) for x in c["cases"]))
+                   tuple(FullCarCase.from_mapping(x) if x.get("preset") == FULL_CAR else CompareCase.from_mapping(x) for x in c["cases"]))
+
+
+# --------------------------------------------------------------------------- the full car (issue #19 item 5)
+# ``plant: {preset: full_car}`` (top level or per case): the four-post full car, 4 pans, 8 channels
+# (:data:`qcar_jax.common.plant_numpy.FULL_CAR_OUTPUTS`). A full-car case has its own sections below —
+# one definition each: the frozen dataclass (its defaults) and the schema-kit Section built from them.
+
+PRESETS = ("thesis", "full_car")
+FULL_CAR = "full_car"
+FULL_CAR_EXCITATION_MODES = ("simultaneous", "sequential")
+FULL_CAR_TWR_WEIGHTS = ("relative", "equal")
+FULL_CAR_MU_WEIGHTINGS = ("equal", "relative")
+# what a full-car case does not run (the quarter car's scenario keys), named in the error
+FULL_CAR_UNSUPPORTED = {"new_recording": "a new recording", "plant.drift": "a drifting rig",
+                        "plant.effects": "the rig-like plant", "plant.twin": "a digital twin"}
+
+
+@dataclasses.dataclass(frozen=True)
+class FullCarIdentification:
+    """The full car's one identification record, shared by both methods: shaped noise
+    (``excitation``: Butterworth cascade, RMS [m/s] per pan) on the four pans, ``mode``
+    simultaneous (mutually uncorrelated, all at once — what TWR's H1 of the 8 × 4 matrix needs) or
+    sequential (one pan at a time, ``gap_s`` of silence between them), ``duration_s`` long, from
+    ``seed``, with white sensor noise ``noise_rms`` [G] on every channel; FxLMS then holds its models
+    on ``validation_s`` of fresh simultaneous excitation (rig time, charged)."""
+
+    excitation: ShapedNoise = ShapedNoise((Butterworth(8, 250.0),), 0.05)  # noqa: RUF009 (frozen)
+    duration_s: float = 120.0
+    validation_s: float = 10.0
+    seed: int = 0
+    noise_rms: float = 0.0
+    mode: str = "simultaneous"
+    gap_s: float = 0.0
+
+    @classmethod
+    def from_mapping(cls, c: Mapping) -> FullCarIdentification:
+        return cls(ShapedNoise.from_mapping(c["excitation"]), float(c["duration_s"]), float(c["validation_s"]), int(c["seed"]),
+                   float(c["noise_rms"]), c["mode"], float(c["gap_s"]))
+
+    def gap_samples(self, fs: float) -> int:
+        return round(self.gap_s * fs) if self.mode == "sequential" else 0
+
+
+@dataclasses.dataclass(frozen=True)
+class FullCarFxlmsIdentification:
+    """Multi-input LMS (:func:`qcar_jax.lms_multi.identify`) of the 32 FIR paths on the shared
+    record: ``n_taps``, unit-free ``mu_normalized`` (every output; raw μ_oi = μ_n / (n_taps · P_i),
+    P_i the pan's mean square while it plays; NLMS with ``normalized``), ``leakage``."""
+
+    n_taps: int = 1500
+    mu_normalized: float = 0.25
+    normalized: bool = False
+    leakage: float = 0.0
+
+    @classmethod
+    def from_mapping(cls, c: Mapping) -> FullCarFxlmsIdentification:
+        return cls(int(c["n_taps"]), float(c["mu_normalized"]), bool(c["normalized"]), float(c["leakage"]))
+
+
+@dataclasses.dataclass(frozen=True)
+class FullCarFxlmsVariant:
+    """One multi-channel FxLMS controller (:mod:`qcar_jax.fxlms_multi`): ``variant`` (fxlms | modified
+    | prewhitened), ``n_taps`` N, ``delay`` Δ [samples], ``reference`` (a channel selection: a group
+    ``unsprung`` / ``sprung`` / ``all`` or a list of names, :mod:`qcar_jax.common.channels`),
+    ``error_channels`` (a selection), ``mu_normalized`` μ_n per error channel (one number for all, or
+    a tuple of (channel, μ_n) pairs — channels not named get 0) and ``mu_weighting``: ``equal`` (as
+    given) or ``relative`` (μ_n,o ∝ P_f,o / P̄_o scaled so the largest is the given number: raw steps
+    ∝ 1/P̄_o, the fixed point weighs relative errors alike — one number only), ``leakage``,
+    ``drive_limit`` [m/s] or None, ``dac_delay`` [samples], ``init`` zeros | wiener (the
+    multi-channel Wiener controller on the identified models and the desired record,
+    :func:`qcar_jax.common.wiener_multi.warm_start`; off-line, no rig time), its ``label``."""
+
+    label: Any = None
+    variant: str = "modified"
+    n_taps: int = 400
+    delay: int = 100
+    reference: str | tuple[str, ...] = "unsprung"
+    error_channels: str | tuple[str, ...] = "all"
+    mu_normalized: float | tuple[tuple[str, float], ...] = 0.001
+    mu_weighting: str = "equal"
+    leakage: float = 0.0
+    drive_limit: float | None = None
+    dac_delay: int = 0
+    init: str = "zeros"
+
+    @classmethod
+    def from_mapping(cls, v: Mapping) -> FullCarFxlmsVariant:
+        out = dict(v)
+        for k in ("reference", "error_channels"):
+            out[k] = out[k] if isinstance(out[k], str) else tuple(out[k])
+        mu = out["mu_normalized"]
+        out["mu_normalized"] = tuple((str(k), float(x)) for k, x in mu.items()) if isinstance(mu, Mapping) else float(mu)
+        return cls(**out)
+
+    def to_dict(self) -> dict:
+        out = {f.name: _plain(getattr(self, f.name)) for f in dataclasses.fields(self)}
+        if isinstance(self.mu_normalized, tuple):
+            out["mu_normalized"] = dict(self.mu_normalized)
+        return out
+
+    def mu_per_channel(self, names, error_index) -> list[float]:
+        """μ_n of each error channel ``error_index`` (indices into ``names``), before ``mu_weighting``."""
+        if isinstance(self.mu_normalized, float):
+            return [self.mu_normalized] * len(error_index)
+        given = dict(self.mu_normalized)
+        return [given.get(names[i], 0.0) for i in error_index]
+
+
+@dataclasses.dataclass(frozen=True)
+class FullCarFxlmsSettings:
+    """A full-car case's FxLMS side: the models' identification, ``passes`` over the record, the variants."""
+
+    id: FullCarFxlmsIdentification
+    passes: int
+    variants: tuple[FullCarFxlmsVariant, ...]
+
+    @classmethod
+    def from_mapping(cls, c: Mapping) -> FullCarFxlmsSettings:
+        return cls(FullCarFxlmsIdentification.from_mapping(c["id"]), int(c["passes"]),
+                   tuple(FullCarFxlmsVariant.from_mapping(v) for v in c["variants"]))
+
+
+@dataclasses.dataclass(frozen=True)
+class FullCarTwrVariant:
+    """One multi-channel TWR variant (:mod:`qcar_jax.twr_multi`): H1 of the 8 × 4 FRF matrix from the
+    shared record (Welch ``nperseg`` / ``noverlap`` / ``window``), the regularised weighted
+    pseudo-inverse per bin (``regularization`` λ / σ_peak², ``rcond``, ``band_hz``, ``taper_hz``,
+    ``min_coherence``; output ``weights``: ``relative`` = 1 / mean square of each desired channel,
+    largest 1 — every channel's relative error alike —, ``equal``, or (channel, w) pairs, channels not
+    named 0), then ``n_iter`` playbacks ``u_{k+1} = clip(u_k + α H⁺ e_k)`` (``alpha``,
+    ``initial_gain``, ``drive_limit`` [m/s]); ``overhead_s_per_iteration`` rig time per playback [s].
+    The keys and defaults the quarter car's TWR has are :class:`~qcar_jax.spec.twr.TwrSettings`'."""
+
+    label: Any
+    alpha: float
+    regularization: float
+    rcond: float
+    initial_gain: float
+    drive_limit: float | None
+    band_hz: tuple[float, float]
+    taper_hz: float
+    min_coherence: float
+    nperseg: int
+    noverlap: int
+    window: str | tuple[float, ...]
+    n_iter: int
+    overhead_s_per_iteration: float
+    weights: str | tuple[tuple[str, float], ...] = "relative"
+
+    @classmethod
+    def from_mapping(cls, v: Mapping) -> FullCarTwrVariant:
+        out = dict(v)
+        out["band_hz"] = _pair(out["band_hz"])
+        out["window"] = out["window"] if isinstance(out["window"], str) else _pair(out["window"])
+        w = out["weights"]
+        out["weights"] = w if isinstance(w, str) else tuple((str(k), float(x)) for k, x in w.items())
+        return cls(**out)
+
+    def to_dict(self) -> dict:
+        out = {f.name: _plain(getattr(self, f.name)) for f in dataclasses.fields(self)}
+        if not isinstance(self.weights, str):
+            out["weights"] = dict(self.weights)
+        return out
+
+    @property
+    def drive_limit_or_inf(self) -> float:
+        return float("inf") if self.drive_limit is None else float(self.drive_limit)
+
+
+@dataclasses.dataclass(frozen=True)
+class FullCarCase:
+    """One full-car comparison: ``name``, ``title``, ``key`` (``cases[2]``), the ``desired`` road
+    (:class:`~qcar_jax.spec.signals.Iso8608Road`: the plant's response to it, the zoh model without
+    delay), the shared ``identification``, the FxLMS and TWR sides. ``preset`` is ``full_car``."""
+
+    name: str
+    title: str
+    key: str
+    desired: Any
+    identification: FullCarIdentification
+    fxlms: FullCarFxlmsSettings
+    twr: tuple[FullCarTwrVariant, ...]
+    preset: str = FULL_CAR
+
+    @classmethod
+    def from_mapping(cls, c: Mapping) -> FullCarCase:
+        return cls(c["name"], c["title"], c["key"], Iso8608Road.from_mapping(c["desired"]["road"]),
+                   FullCarIdentification.from_mapping(c["identification"]), FullCarFxlmsSettings.from_mapping(c["fxlms"]),
+                   tuple(FullCarTwrVariant.from_mapping(v) for v in c["twr"]))
+
+
+def _full_car_duration(default):
+    def fn(value, path, ctx):
+
+        v = Number(gt=0, unit="s")(value, path, ctx)
+        if not v * ctx.fs <= MAX_RUN_SAMPLES:
+            raise SpecError(path, f"{v:g} s at fs = {ctx.fs:g} Hz is {v * ctx.fs:.3g} samples, more than the {MAX_RUN_SAMPLES} allowed per run")
+        return v
+
+    return Custom(fn, default)
+
+
+def _selection(default, what):
+    """A channel selection of the full car (:func:`qcar_jax.common.channels.select`), checked here."""
+
+    def fn(value, path, ctx):
+
+        if not (isinstance(value, str) or (isinstance(value, list) and all(isinstance(x, str) for x in value))):
+            raise SpecError(path, f"must be a channel group ('all', 'sprung', 'unsprung') or a list of channel names "
+                                  f"{list(FULL_CAR_OUTPUTS)}, got {short_repr(value)}")
+        try:
+            channels.select(value, FULL_CAR_OUTPUTS, what)
+        except ValueError as exc:
+            raise SpecError(path, str(exc).removeprefix(f"{what}: ")) from None
+        return value
+
+    return Custom(fn, default)
+
+
+def _per_channel(what_number, default):
+    """A number (every channel), or ``{channel: number}`` (full-car channel names; the others 0)."""
+
+    def fn(value, path, ctx):
+
+        if isinstance(value, Mapping):
+            if not value:
+                raise SpecError(path, f"must name at least one channel of {list(FULL_CAR_OUTPUTS)}")
+            out = {}
+            for k, x in value.items():
+                if k not in FULL_CAR_OUTPUTS:
+                    raise SpecError(join_key(path, k), f"unknown channel; channels: {list(FULL_CAR_OUTPUTS)}")
+                out[k] = what_number(x, join_key(path, k), ctx)
+            if not any(v > 0 for v in out.values()):
+                raise SpecError(path, "at least one channel must be > 0")
+            return out
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return what_number(value, path, ctx)
+        raise SpecError(path, f"must be a number or a mapping {{channel: number}} of {list(FULL_CAR_OUTPUTS)}, got {short_repr(value)}")
+
+    return Custom(fn, default)
+
+
+def _twr_weights(value, path, ctx):
+    """TWR output ``weights``: ``relative`` | ``equal`` | ``{channel: w >= 0}``."""
+    if isinstance(value, str):
+        return Str(choices=FULL_CAR_TWR_WEIGHTS)(value, path, ctx)
+    return _per_channel(Number(ge=0), None)(value, path, ctx)
+
+
+def _build_full_car_sections():
+    """The schema-kit Sections of a full-car case (defaults: the dataclasses above)."""
+
+    idd = FullCarIdentification()
+
+    def id_check(out, raw, path, ctx):
+        if out["mode"] == "simultaneous" and out["gap_s"] != 0:
+            raise SpecError(join_key(path, "gap_s"), "only with mode: sequential (the silence between pans)")
+
+    identification = Section({
+        "excitation": Section({"filters": Filters(idd.excitation.to_dict()["filters"], min_len=0, max_order=MAX_FILTER_ORDER, as_given=True),
+                               "rms": Number(idd.excitation.rms, gt=0, unit="m/s")}),
+        "duration_s": _full_car_duration(idd.duration_s),
+        "validation_s": _full_car_duration(idd.validation_s),
+        "seed": Number(idd.seed, integer=True, ge=0),
+        "noise_rms": Number(idd.noise_rms, ge=0, unit="G"),
+        "mode": Str(idd.mode, choices=FULL_CAR_EXCITATION_MODES),
+        "gap_s": Number(idd.gap_s, ge=0, unit="s"),
+    }, check=id_check)
+
+    fid = FullCarFxlmsIdentification()
+    fv = FullCarFxlmsVariant()
+
+    def variant_check(out, raw, path, ctx):
+        if out["delay"] >= out["n_taps"]:
+            raise SpecError(join_key(path, "delay"), f"must be < n_taps ({out['n_taps']}), got {out['delay']}")
+        if out["mu_weighting"] == "relative" and isinstance(out["mu_normalized"], Mapping):
+            raise SpecError(join_key(path, "mu_weighting"), "relative takes one mu_normalized (the largest channel's), not a mapping")
+        if out["label"] is None:
+            out["label"] = f"FxLMS {out['variant']} N={out['n_taps']} Δ={out['delay']} init={out['init']}"
+
+    variant = Section({
+        "label": Custom(lambda v, p, c: v if v is None else str(v), fv.label),
+        "variant": Str(fv.variant, choices=("fxlms", "modified", "prewhitened")),
+        "n_taps": Number(fv.n_taps, integer=True, ge=1, le=MAX_TAPS),
+        "delay": Number(fv.delay, integer=True, ge=0, le=MAX_TAPS, unit="samples"),
+        "reference": _selection(fv.reference, "reference"),
+        "error_channels": _selection(fv.error_channels, "error_channels"),
+        "mu_normalized": _per_channel(Number(ge=0), fv.mu_normalized),
+        "mu_weighting": Str(fv.mu_weighting, choices=FULL_CAR_MU_WEIGHTINGS),
+        "leakage": Number(fv.leakage, ge=0),
+        "drive_limit": Number(fv.drive_limit, gt=0, nullable=True, unit="m/s"),
+        "dac_delay": Number(fv.dac_delay, integer=True, ge=0, le=MAX_TAPS, unit="samples"),
+        "init": Str(fv.init, choices=("zeros", "wiener")),
+    }, check=variant_check)
+    fxlms = Section({
+        "id": Section({"n_taps": Number(fid.n_taps, integer=True, ge=1, le=MAX_TAPS),
+                       "mu_normalized": Number(fid.mu_normalized, gt=0), "normalized": Bool(fid.normalized),
+                       "leakage": Number(fid.leakage, ge=0)}),
+        "passes": Number(10, integer=True, ge=1, le=MAX_ITERATIONS),
+        "variants": List(variant, [{}], what="FxLMS variants"),
+    })
+    twr_keys = ("alpha", "regularization", "rcond", "initial_gain", "drive_limit", "band_hz", "taper_hz", "min_coherence",
+                "nperseg", "noverlap", "window", "n_iter", "overhead_s_per_iteration")
+    twr_fields = {"label": Custom(lambda v, p, c: v if v is None else str(v), None), **{k: twr_spec.FIELDS[k] for k in twr_keys},
+                  "weights": Custom(_twr_weights, "relative")}
+    desired = Section({"road": ROAD})
+    return {"identification": identification, "fxlms": fxlms, "twr_fields": twr_fields, "desired": desired}
+
+
+FULL_CAR_SECTIONS = _build_full_car_sections()
+"""``identification``, ``fxlms``, ``desired`` (``{road: ...}``) Sections and the TWR variant's fields of a
+full-car case (:func:`qcar_jax.studies.compare.validate` merges a case over the top-level sections first)."""

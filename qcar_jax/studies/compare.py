@@ -30,11 +30,30 @@ import math
 import os
 from collections.abc import Mapping
 
-from qcar_jax.common.io import MAX_DATA_FILE_BYTES, join_key, load_yaml_bounded, read_text_bounded, short_repr
+from qcar_jax.common.io import (
+    MAX_DATA_FILE_BYTES,
+    join_key,
+    load_yaml_bounded,
+    read_text_bounded,
+    short_repr,
+)
 from qcar_jax.common.validation import DEFAULT_VALIDATION_S
-from qcar_jax.spec.stepsize import StepSize
 from qcar_jax.spec import twr as twr_spec
-from qcar_jax.spec.compare import SCHEMA, CompareCase, CompareSpec, DesiredFile, DriftTracking, FxlmsVariant, GeneratedDesired, QuickSizes
+from qcar_jax.spec.compare import (
+    FULL_CAR,
+    FULL_CAR_SECTIONS,
+    FULL_CAR_UNSUPPORTED,
+    PRESETS,
+    SCHEMA,
+    CompareCase,
+    CompareSpec,
+    DesiredFile,
+    DriftTracking,
+    FullCarCase,
+    FxlmsVariant,
+    GeneratedDesired,
+    QuickSizes,
+)
 from qcar_jax.spec.limits import MAX_FILTER_ORDER, MAX_ITERATIONS, MAX_RUN_SAMPLES, MAX_TAPS
 from qcar_jax.spec.schema import (
     REQUIRED,
@@ -47,9 +66,11 @@ from qcar_jax.spec.schema import (
     Section,
     SpecError,
     Str,
+    did_you_mean,
     split_key,
     type_name,
 )
+from qcar_jax.spec.stepsize import StepSize
 from qcar_jax.sweep.config import CONTROL  # the sweep's control.reference (no JAX import)
 
 PATHS = ("sprung", "unsprung")
@@ -327,7 +348,7 @@ CASE = Section({
     "twr": Custom(_section_mapping, {}),
     # each key given replaces the top-level plant's (drift; effects / twin: the rig-like plant)
     "plant": Section({"drift": Custom(lambda v, p, c: v, None), "effects": Custom(lambda v, p, c: v, None),
-                      "twin": Custom(lambda v, p, c: v, None)}),
+                      "twin": Custom(lambda v, p, c: v, None), "preset": Str(None, choices=PRESETS, nullable=True)}),
     "new_recording": Section({"desired": Custom(_desired), "prepare_playbacks": Number(2, integer=True, ge=1, le=MAX_ITERATIONS)}, nullable=True),
 })
 
@@ -337,7 +358,7 @@ TOP = Section({
     "name": Custom(_file_name, "compare"),
     "description": Custom(_text, ""),
     "fs": Number(1000.0, gt=0, le=1e6, unit="Hz"),
-    "plant": Section({"preset": Str("thesis", choices=("thesis",)), "method": Str("tustin", choices=("tustin", "zoh")),
+    "plant": Section({"preset": Str("thesis", choices=PRESETS), "method": Str("tustin", choices=("tustin", "zoh")),
                       "drift": Custom(_drift, None),
                       # the rig-like plant: checked by spec.plant.PLANT in rig_plant() (the sweep's plant: schema)
                       "effects": Custom(lambda v, p, c: v, None), "twin": Custom(lambda v, p, c: v, None)}),
@@ -444,6 +465,13 @@ def validate(raw, *, base_dir: str = ".") -> CompareSpec:
     cases, names = [], set()
     for ci, c_raw in enumerate(cases_raw):
         where = join_key("cases", ci)
+        if case_preset(c_raw, top_plant["preset"], where, ctx) == FULL_CAR:
+            c = full_car_case(cfg, c_raw, where, ctx)
+            if c["name"] in names:
+                raise SpecError(join_key(where, "name"), f"must be a unique non-empty string, got {short_repr(c['name'])} again")
+            names.add(c["name"])
+            cases.append(c)
+            continue
         c = CASE(c_raw, where, ctx)
         if c["name"] in names:
             raise SpecError(join_key(where, "name"), f"must be a unique non-empty string, got {short_repr(c['name'])} again")
@@ -466,6 +494,88 @@ def validate(raw, *, base_dir: str = ".") -> CompareSpec:
                                      "cases": cases})
 
 
+def case_preset(c_raw, top_preset: str, where: str, ctx) -> str:
+    """A case's plant preset: its ``plant.preset`` if it writes one, else the top-level one."""
+    p = c_raw.get("plant") if isinstance(c_raw, Mapping) else None
+    if isinstance(p, Mapping) and "preset" in p:
+        return Str(choices=PRESETS)(p["preset"], _extend(where, ("plant", "preset")), ctx)
+    return top_preset
+
+
+FULL_CAR_CASE = Section({
+    "name": Custom(_case_name),
+    "title": Custom(_text, None),
+    "desired": FULL_CAR_SECTIONS["desired"],
+    "identification": Custom(_section_mapping, {}),
+    "fxlms": Custom(_section_mapping, {}),
+    "twr": Custom(_section_mapping, {}),
+    "plant": Section({"preset": Str(FULL_CAR, choices=PRESETS), "drift": Custom(lambda v, p, c: v, None),
+                      "effects": Custom(lambda v, p, c: v, None), "twin": Custom(lambda v, p, c: v, None)}),
+    "new_recording": Custom(lambda v, p, c: v, None),
+})
+
+
+def full_car_case(cfg: Mapping, c_raw, where: str, ctx) -> dict:
+    """A ``full_car`` case checked (the mapping :class:`~qcar_jax.spec.compare.FullCarCase` reads): its
+    sections merged over the top-level ones and checked by
+    :data:`~qcar_jax.spec.compare.FULL_CAR_SECTIONS` (an error at a top-level value is named there);
+    the quarter car's scenario keys (a drifting rig, the rig-like plant, a new recording) are errors."""
+    c = FULL_CAR_CASE(c_raw, where, ctx)
+    top_plant = cfg["plant"]
+    for key, what in FULL_CAR_UNSUPPORTED.items():
+        parts = key.split(".")
+        in_case = c.get(parts[0]) if len(parts) == 1 else c["plant"].get(parts[1])
+        if in_case is not None:
+            raise SpecError(_extend(where, parts), f"the full car runs no {what} (the quarter car's scenario); remove it")
+        if len(parts) == 2 and top_plant.get(parts[1]) is not None:
+            raise SpecError(key, f"the full car case {where} ({c['name']!r}) runs no {what}; set it per quarter-car case instead")
+    sec = FULL_CAR_SECTIONS
+    idc = _in_case(lambda: sec["identification"](_merge(cfg["identification"], c["identification"]), join_key(where, "identification"), ctx),
+                   c_raw, where, "identification")
+    fx = _in_case(lambda: sec["fxlms"](_merge(cfg["fxlms"], c["fxlms"]), join_key(where, "fxlms"), ctx), c_raw, where, "fxlms")
+    tv = _in_case(lambda: _full_car_twr(_merge(cfg["twr"], c["twr"]), join_key(where, "twr"), ctx, idc), c_raw, where, "twr")
+    return {"name": c["name"], "title": c["name"] if c["title"] is None else c["title"], "key": where, "preset": FULL_CAR,
+            "desired": c["desired"], "identification": idc, "fxlms": fx, "twr": tv}
+
+
+def _full_car_twr(value, path, ctx, idc: dict) -> list:
+    """A full-car case's ``twr: {common: {...}, variants: [...]}`` -> the variants' checked mappings
+    (:class:`~qcar_jax.spec.compare.FullCarTwrVariant` fields); a key from ``common`` is named there."""
+    fields = FULL_CAR_SECTIONS["twr_fields"]
+    tw = Section({"common": Custom(_section_mapping, {}), "variants": List(Custom(_section_mapping), [{}], what="TWR variants")})(value, path, ctx)
+    common = tw["common"]
+    n_id = round(idc["duration_s"] * ctx.fs)
+    out = []
+    for vi, v in enumerate(tw["variants"]):
+        vw = join_key(join_key(path, "variants"), vi)
+        merged = {**common, **v}
+
+        def where_written(key, vw=vw, v=v):
+            return join_key(vw if key in v else join_key(path, "common"), key)
+
+        for key in merged:
+            if key in TWR_OWNED:
+                raise SpecError(where_written(key), "is set by the shared 'identification' section, not per TWR variant")
+            if key not in fields:
+                raise SpecError(where_written(key), f"unknown key{did_you_mean(key, fields)}; allowed: {list(fields)}")
+        r = {k: f(merged[k], where_written(k), ctx) if k in merged else copy.deepcopy(f.default) for k, f in fields.items()}
+        if r["nperseg"] > n_id:
+            raise SpecError(where_written("nperseg"), f"must be <= the identification record ({n_id} samples = identification.duration_s * fs), "
+                            f"got {r['nperseg']}")
+        if r["noverlap"] is None:
+            r["noverlap"] = r["nperseg"] // 2
+        elif r["noverlap"] >= r["nperseg"]:
+            raise SpecError(where_written("noverlap"), f"must be < nperseg ({r['nperseg']}), got {r['noverlap']}")
+        try:
+            twr_spec.window_weights(r["window"], r["nperseg"])
+        except ValueError as exc:
+            raise SpecError(where_written("window"), str(exc).removeprefix("window ")) from None
+        if r["label"] is None:
+            r["label"] = f"TWR α={r['alpha']:g} λ={r['regularization']:g} weights={r['weights'] if isinstance(r['weights'], str) else 'given'}"
+        out.append(r)
+    return out
+
+
 def load(path: str) -> CompareSpec:
     """Read and :func:`validate` a comparison YAML file (a regular UTF-8 file of at most 4 MiB);
     every error names the file."""
@@ -479,7 +589,15 @@ def load(path: str) -> CompareSpec:
 def apply_quick(cfg: CompareSpec) -> CompareSpec:
     """Shrink every case for a smoke run (``--quick``): short records, few passes."""
     q = cfg.quick
-    return dataclasses.replace(cfg, window_s=min(cfg.window_s, q.window_s), cases=tuple(_quick_case(c, q) for c in cfg.cases))
+
+    def quick_case(c):
+        if isinstance(c, FullCarCase):
+            from qcar_jax.studies import compare_full_car
+
+            return compare_full_car.quick_case(c, q)
+        return _quick_case(c, q)
+
+    return dataclasses.replace(cfg, window_s=min(cfg.window_s, q.window_s), cases=tuple(quick_case(c) for c in cfg.cases))
 
 
 def _quick_desired(des, q: QuickSizes):
@@ -682,9 +800,9 @@ def run_scenario_case(case: CompareCase, rig_s, x_id, y_id, validation_record, d
     import numpy as np
 
     from qcar_jax import fxlms, lms, metrics, twr
-    from qcar_jax.studies import scenarios
-    from qcar_jax.spec import stepsize
     from qcar_jax.common import validation
+    from qcar_jax.spec import stepsize
+    from qcar_jax.studies import scenarios
 
     nr = case.new_recording
     rig_like = isinstance(rig_s, scenarios.EffectsRig)
@@ -1043,6 +1161,20 @@ def markdown(result: dict) -> str:
     lines = [f"# qcar compare: {result['name']}", ""]
     if result["description"]:
         lines += [result["description"], ""]
+    full = [c for c in result["cases"] if c.get("kind") == "full_car"]
+    if full:  # the four-post full car's cases: their own sections (a quarter-car file's text stays as it was)
+        from qcar_jax.studies import compare_full_car
+
+        lines += [f"Rig: full_car (four-post, 7-DOF), {result['plant']['method']} at {result['fs']:g} Hz, no input delay. "
+                  "RMS error % = RMS(e)/RMS(desired)·100 per channel; rig time = identification + TWR: n × playback (+ overhead) "
+                  "| FxLMS: validation segment + adaptation time." +
+                  (" **--quick: smoke-test sizes, numbers not meaningful.**" if result["quick"] else ""), ""]
+        for c in full:
+            lines += compare_full_car.markdown_case(c)
+        quarter = [c for c in result["cases"] if c.get("kind") != "full_car"]
+        if not quarter:
+            return "\n".join(lines)
+        result = {**result, "cases": quarter}
     lines += [f"Rig: {result['plant']['preset']} quarter car, {result['plant']['method']} at {result['fs']:g} Hz. "
               "RMS error % = RMS(e)/RMS(desired)·100 per path [sprung / unsprung]; rig time = identification + "
               "TWR: n × playback (+ overhead) | FxLMS: validation segment + adaptation time. FxLMS windows: "
@@ -1125,6 +1257,11 @@ def figure(result: dict):
     n = len(result["cases"])
     fig, axes = plt.subplots(n, 2, figsize=(12, 3.6 * n), squeeze=False)
     for i, c in enumerate(result["cases"]):
+        if c.get("kind") == "full_car":
+            from qcar_jax.studies import compare_full_car
+
+            compare_full_car.figure_row(axes[i], c, result["window_s"], i == n - 1)
+            continue
         for j, p in enumerate(PATHS):
             ax = axes[i, j]
             for k, v in enumerate(c["fxlms"]["variants"]):
@@ -1168,6 +1305,11 @@ def run_comparison(cfg: CompareSpec, *, quick: bool = False, log=print) -> dict:
     quick_limit_s = cfg.quick.desired_duration_s if quick else None
     out_cases = []
     for c in cfg.cases:
+        if isinstance(c, FullCarCase):  # the four-post full car: its own runner (multi-channel TWR and FxLMS)
+            from qcar_jax.studies import compare_full_car
+
+            out_cases.append(compare_full_car.run_case(c, fs, cfg.plant.method, cfg.window_s, log=log))
+            continue
         t0 = time.time()
         params_c, cont_c, rig_c, effects_c = params, cont, rig, None
         if c.rig_plant is not None:  # the rig-like plant: its quarter car (a twin's own) and effects
