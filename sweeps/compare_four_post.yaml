@@ -21,8 +21,9 @@
 #   twr.common / twr.variants[]: the quarter car's TWR keys that apply (alpha, regularization, rcond,
 #       initial_gain, drive_limit, band_hz, taper_hz, min_coherence, nperseg, noverlap, window, n_iter,
 #       overhead_s_per_iteration) and weights: relative | equal | {channel: w} (the inverse's output weights).
-#   desired: {road: {iso8608_class | roughness_m3, speed_m_s, duration_s, seed, left_right_coherence}}
-#       the zoh model's response to the ISO 8608 road (docs/four_post.md).
+#   desired: {road: {iso8608_class | roughness_m3, speed_m_s, duration_s, seed, left_right_coherence}, fade_s: 1.0}
+#       the zoh model's response to the ISO 8608 road (docs/four_post.md), its pan velocities faded in and
+#       out over fade_s (raised cosine): the looped record starts and ends near rest (no jump at the wrap).
 # Not on the full car (errors): plant.drift, plant.effects / twin, new_recording.
 #
 # The rig here is the zoh model itself (method: zoh; the desired responses are the zoh model's too):
@@ -32,7 +33,7 @@ schema: qcar-compare/1
 name: four_post
 description: >-
   Four-post full car (full_car preset, zoh at 1 kHz); desired = its response to an ISO 8608 class-C
-  road at 20 m/s (60 s, looped); identification 120 s of simultaneous white noise (0.05 m/s per pan);
+  road at 20 m/s (60 s, faded over 1 s at both ends, looped); identification 120 s of simultaneous white noise (0.05 m/s per pan);
   TWR: H1 (Welch 4096), the relative-weighted pseudo-inverse in 0.2–490 Hz (λ = 1e-4 σ_peak²), 8 playbacks;
   FxLMS: 2500-tap LMS models, controllers 4 × 4 × 400 taps, Δ = 100, unsprung references, all 8 error
   channels, relative steps (largest μ_n 0.001), from zeros and warm-started (init: wiener), 10 passes.
@@ -65,6 +66,6 @@ twr:
 cases:
   - name: road_c_20
     title: "ISO 8608 class-C road at 20 m/s, 60 s record, looped"
-    desired: {road: {iso8608_class: C, speed_m_s: 20.0, duration_s: 60.0, seed: 1}}
+    desired: {road: {iso8608_class: C, speed_m_s: 20.0, duration_s: 60.0, seed: 1}, fade_s: 1.0}
 
 quick: {desired_duration_s: 4.0, id_duration_s: 8.0, passes: 3, n_iter: 3, nperseg: 512, window_s: 1.0}

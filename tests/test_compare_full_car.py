@@ -32,7 +32,7 @@ RAW = {
                             "mu_weighting": "relative", "init": "wiener"}]},
     "twr": {"common": {"nperseg": 128, "band_hz": [0.3, 45.0], "taper_hz": 1.0, "regularization": 1e-4, "n_iter": 3},
             "variants": [{"label": "twr", "alpha": 0.8}]},
-    "cases": [{"name": "road", "desired": {"road": {"iso8608_class": "C", "speed_m_s": 20.0, "duration_s": 3.0, "seed": 2}}}],
+    "cases": [{"name": "road", "desired": {"road": {"iso8608_class": "C", "speed_m_s": 20.0, "duration_s": 3.0, "seed": 2}, "fade_s": 0.4}}],
 }
 
 
@@ -44,6 +44,17 @@ def run():
 
 def _rig():
     return plant.discretize(plant.continuous_ss(plant.FullCarParams.full_car()), FS, "zoh")  # the JAX model (not the numpy twin)
+
+
+def _desired():
+    """The road's pan velocities, faded over 0.4 s (raised cosine, written out here), through the zoh model."""
+    u = signals_np.road_velocity(Iso8608Road(speed_m_s=20.0, duration_s=3.0, iso8608_class="C", seed=2), FS, plant.FullCarParams.full_car())
+    nf = 40
+    ramp = 0.5 - 0.5 * np.cos(np.pi * np.arange(nf) / nf)
+    u = np.array(u, float)
+    u[:nf] *= ramp[:, None]
+    u[-nf:] *= ramp[::-1, None]
+    return np.asarray(plant.simulate(_rig(), jnp.asarray(u)))
 
 
 def _record(case, dss):
@@ -60,8 +71,7 @@ def test_full_car_twr_row_is_twr_multi_iterate_on_the_same_record(run):
     assert isinstance(case, FullCarCase)
     dss = _rig()
     u, y = _record(case, dss)
-    desired = signals_np.road_response(Iso8608Road(speed_m_s=20.0, duration_s=3.0, iso8608_class="C", seed=2),
-                                       plant.FullCarParams.full_car(), FS)
+    desired = _desired()
     est = twr_multi.h1_estimate(u, y, FS, 128)
     gain = twr_multi.inverse_gain(est.frf, est.freqs_hz, weights=relative_weights(desired), band_hz=(0.3, 45.0),
                                   regularization=1e-4, taper_hz=1.0)
@@ -80,8 +90,7 @@ def test_full_car_fxlms_row_is_fxlms_multi_on_the_same_models(run):
     u, y = _record(cfg.cases[0], dss)
     models = np.asarray(lms_multi.identify(jnp.asarray(u), jnp.asarray(y),
                                            lms_multi.raw_steps(jnp.full((8,), 0.25), 60, jnp.asarray(np.mean(u**2, axis=0))), 60).weights)
-    desired = signals_np.road_response(Iso8608Road(speed_m_s=20.0, duration_s=3.0, iso8608_class="C", seed=2),
-                                       plant.FullCarParams.full_car(), FS)
+    desired = _desired()
     n = desired.shape[0]
     loop = np.tile(desired, (2, 1))
     # relative steps: μ_n,o = 0.02 · r_o / max r, r_o = P_f,o / P̄_o (P_f,o: the power of output o's filtered references)
@@ -122,6 +131,7 @@ def test_full_car_report_names_every_channel(run):
     (lambda r: r["cases"][0].update(plant={"drift": {"k_s": -0.1, "duration_s": 10.0}}), "cases[0].plant.drift"),
     (lambda r: r["cases"][0].update(new_recording={"desired": {}}), "cases[0].new_recording"),
     (lambda r: r["cases"][0]["desired"]["road"].update(speed_m_s=-1), "cases[0].desired.road.speed_m_s"),
+    (lambda r: r["cases"][0]["desired"].update(fade_s=2.0), "cases[0].desired.fade_s"),
     (lambda r: r["cases"][0].update(plant={"preset": "lorry"}), "cases[0].plant.preset"),
 ])
 def test_bad_full_car_keys_are_named(mutate, key):

@@ -522,7 +522,9 @@ class FullCarTwrVariant:
 class FullCarCase:
     """One full-car comparison: ``name``, ``title``, ``key`` (``cases[2]``), the ``desired`` road
     (:class:`~qcar_jax.spec.signals.Iso8608Road`: the plant's response to it, the zoh model without
-    delay), the shared ``identification``, the FxLMS and TWR sides. ``preset`` is ``full_car``."""
+    delay; the pan velocities faded in and out over ``fade_s`` [s] (raised cosine,
+    ``desired.fade_s``) so the record starts and ends near rest and loops without a jump), the shared
+    ``identification``, the FxLMS and TWR sides. ``preset`` is ``full_car``."""
 
     name: str
     title: str
@@ -531,13 +533,14 @@ class FullCarCase:
     identification: FullCarIdentification
     fxlms: FullCarFxlmsSettings
     twr: tuple[FullCarTwrVariant, ...]
+    fade_s: float = 1.0
     preset: str = FULL_CAR
 
     @classmethod
     def from_mapping(cls, c: Mapping) -> FullCarCase:
         return cls(c["name"], c["title"], c["key"], Iso8608Road.from_mapping(c["desired"]["road"]),
                    FullCarIdentification.from_mapping(c["identification"]), FullCarFxlmsSettings.from_mapping(c["fxlms"]),
-                   tuple(FullCarTwrVariant.from_mapping(v) for v in c["twr"]))
+                   tuple(FullCarTwrVariant.from_mapping(v) for v in c["twr"]), float(c["desired"]["fade_s"]))
 
 
 def _full_car_duration(default):
@@ -654,7 +657,12 @@ def _build_full_car_sections():
                 "nperseg", "noverlap", "window", "n_iter", "overhead_s_per_iteration")
     twr_fields = {"label": Custom(lambda v, p, c: v if v is None else str(v), None), **{k: twr_spec.FIELDS[k] for k in twr_keys},
                   "weights": Custom(_twr_weights, "relative")}
-    desired = Section({"road": ROAD})
+    def desired_check(out, raw, path, ctx):
+        if 2 * out["fade_s"] >= out["road"]["duration_s"]:
+            raise SpecError(join_key(path, "fade_s"), f"must be < road.duration_s / 2 = {out['road']['duration_s'] / 2:g} s, "
+                                                      f"got {out['fade_s']:g}")
+
+    desired = Section({"road": ROAD, "fade_s": Number(FullCarCase.fade_s, ge=0, unit="s")}, check=desired_check)
     return {"identification": identification, "fxlms": fxlms, "twr_fields": twr_fields, "desired": desired}
 
 

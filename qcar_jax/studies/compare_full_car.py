@@ -19,7 +19,7 @@ side by side, with the quarter car's rig-time accounting (:mod:`qcar_jax.studies
 
 The rig is the ``full_car`` preset discretised by ``plant.method`` (no input delay, as the quarter
 car's compare); the desired responses are the zoh model's response to the case's ISO 8608 road
-(:func:`qcar_jax.sweep.signals_np.road_response`). Float precision: JAX's default (float32 under
+(:func:`road_desired`: its pan velocities faded in and out, so the looped record has no jump). Float precision: JAX's default (float32 under
 ``qcar compare``; float64 where ``jax_enable_x64`` is set, as in the tests).
 """
 
@@ -202,6 +202,18 @@ def fxlms_variant(v: FullCarFxlmsVariant, dss, models, desired, passes: int, fs:
             "diverged": bool(last["diverged_any"]) or not np.all(np.isfinite(e))}
 
 
+def road_desired(c: FullCarCase, params, fs: float) -> np.ndarray:
+    """The desired responses ``(n, 8)`` [G]: the zoh model (no delay) driven by the road's pan velocities
+    (:func:`qcar_jax.sweep.signals_np.road_velocity`) faded over ``c.fade_s`` at both ends
+    (:func:`qcar_jax.studies.desired.fade_ends`); ``fade_s = 0`` is :func:`~qcar_jax.sweep.signals_np.road_response`."""
+    from qcar_jax.common import plant_numpy
+    from qcar_jax.studies.desired import fade_ends
+    from qcar_jax.sweep import signals_np
+
+    u = fade_ends(np.array(signals_np.road_velocity(c.desired, fs, params), float), round(c.fade_s * fs))
+    return plant_numpy.simulate(plant_numpy.discretize(plant_numpy.full_car_ss(params.as_dict()), fs, "zoh"), u)
+
+
 @functools.lru_cache(maxsize=1)
 def _jitted_run():
     """:func:`qcar_jax.fxlms_multi.run` jitted once per process (compiled once per variant and shape)."""
@@ -220,11 +232,10 @@ def run_case(c: FullCarCase, fs: float, method: str, window_s: float, log=print)
 
     from qcar_jax.common import validation, wiener_multi
     from qcar_jax.studies.four_post import path_contributions
-    from qcar_jax.sweep import signals_np
 
     t0 = time.time()
     params, mats, dss = rig(method, fs)
-    desired = signals_np.road_response(c.desired, params, fs, "zoh")
+    desired = road_desired(c, params, fs)
     idc = c.identification
     n_id = round(idc.duration_s * fs)
     key = jax.random.PRNGKey(idc.seed)
@@ -253,7 +264,7 @@ def run_case(c: FullCarCase, fs: float, method: str, window_s: float, log=print)
         out["wiener_floor_pct"] = np.asarray(floors[key_f], float)
         fx["variants"].append(out)
         log(f"[{c.name}] {v.label} done ({time.time() - t0:.1f} s)")
-    co = {"kind": "full_car", "name": c.name, "title": c.title, "channels": list(FULL_CAR_OUTPUTS), "road": c.desired.to_dict(),
+    co = {"kind": "full_car", "name": c.name, "title": c.title, "channels": list(FULL_CAR_OUTPUTS), "road": c.desired.to_dict(), "fade_s": c.fade_s,
           "record_s": desired.shape[0] / fs, "id_s": t_id, "validation_s": u_v.shape[0] / fs, "id_mode": idc.mode,
           "desired_rms": np.sqrt(np.mean(desired**2, axis=0)), "twr": tw, "fxlms": fx, "compute_s": time.time() - t0,
           "scenario": "full car, same recording"}
@@ -284,6 +295,7 @@ def summarise(co: dict) -> dict:
 def quick_case(c: FullCarCase, q: QuickSizes) -> FullCarCase:
     """``--quick``: a short road, a short record, few passes / playbacks, a short FFT."""
     road = dataclasses.replace(c.desired, duration_s=min(c.desired.duration_s, q.desired_duration_s))
+    fade_s = min(c.fade_s, 0.1 * road.duration_s)
     idc = dataclasses.replace(c.identification, duration_s=min(c.identification.duration_s, q.id_duration_s),
                               validation_s=min(c.identification.validation_s, q.id_duration_s))
     twr = []
@@ -293,7 +305,7 @@ def quick_case(c: FullCarCase, q: QuickSizes) -> FullCarCase:
         twr.append(dataclasses.replace(v, n_iter=min(v.n_iter, q.n_iter), nperseg=nperseg, noverlap=noverlap))
     fx = dataclasses.replace(c.fxlms, passes=min(c.fxlms.passes, q.passes),
                              id=dataclasses.replace(c.fxlms.id, n_taps=min(c.fxlms.id.n_taps, 200)))
-    return dataclasses.replace(c, desired=road, identification=idc, twr=tuple(twr), fxlms=fx)
+    return dataclasses.replace(c, desired=road, fade_s=fade_s, identification=idc, twr=tuple(twr), fxlms=fx)
 
 
 # --------------------------------------------------------------------------- report
@@ -321,7 +333,7 @@ def markdown_case(c: dict) -> list[str]:
     lines = [f"## {c['title']} (`{c['name']}`)", "",
              (f"Full car (8 channels, 4 pans). Desired: the zoh model's response to an ISO 8608 class-{cls} road at "
               f"{road['speed_m_s']:g} m/s, {c['record_s']:g} s (seed {road.get('seed', 0)}, left/right coherence "
-              f"{road.get('left_right_coherence', 0.0):g}); RMS {_f(min(c['desired_rms']), '.3g')}–{_f(max(c['desired_rms']), '.3g')} G. "
+              f"{road.get('left_right_coherence', 0.0):g}; pan velocities faded over {c['fade_s']:g} s at both ends); RMS {_f(min(c['desired_rms']), '.3g')}–{_f(max(c['desired_rms']), '.3g')} G. "
               f"Identification {c['id_s']:g} s ({c['id_mode']}, shared; FxLMS also spends {c['validation_s']:g} s validating its models). "
               f"LMS models held fixed on the validation record: per channel {_f(mv.min(), '.3f')}–{_f(mv.max(), '.3f')} %, "
               f"per path ≤ {_f(mp.max(), '.2f')} % ({int(np.sum(mp <= 1.0))}/{mp.size} paths ≤ 1 %). "

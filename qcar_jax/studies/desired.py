@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 
-__all__ = ["noise_through_plant"]
+__all__ = ["fade_ends", "noise_through_plant"]
 
 
 def noise_through_plant(key, n: int, filters: Sequence[Mapping], rms: float, fs: float, dss, *, fade_s: float = 0.0,
@@ -28,10 +28,19 @@ def noise_through_plant(key, n: int, filters: Sequence[Mapping], rms: float, fs:
 
     from qcar_jax import plant, signals
 
-    s = np.array(signals.band_limited_noise(key, n, filters, rms, fs, dtype=dtype), float)
-    nf = int(round(fade_s * fs))
-    if nf > 0:
-        ramp = 0.5 - 0.5 * np.cos(np.pi * np.arange(nf) / nf)
-        s[:nf] *= ramp
-        s[n - nf :] *= ramp[::-1]
+    s = fade_ends(np.array(signals.band_limited_noise(key, n, filters, rms, fs, dtype=dtype), float), round(fade_s * fs))
     return plant.simulate(dss, jnp.asarray(s))
+
+
+def fade_ends(s, n_fade: int):
+    """``s`` (numpy, along axis 0, every column) with raised-cosine fades of ``n_fade`` samples at
+    both ends, ``0.5 − 0.5 cos(π k / n_fade)``, in place; returns it."""
+    import numpy as np
+
+    if n_fade > 0:
+        n = s.shape[0]
+        ramp = 0.5 - 0.5 * np.cos(np.pi * np.arange(n_fade) / n_fade)
+        ramp = ramp.reshape((-1,) + (1,) * (s.ndim - 1))
+        s[:n_fade] *= ramp
+        s[n - n_fade :] *= ramp[::-1]
+    return s
