@@ -6,7 +6,7 @@ kernel is needed or used), with ``QCAR_FAST=1``, ``MPLBACKEND=Agg`` and a tempor
 ``TMPDIR``. After the notebook's own cells the test appends one cell of checks against
 independent references (the state-space model's FRF, the least-squares Wiener floors, the
 rig-settings validator, the rig runner's own summary) and one that draws every figure, so a
-plot that fails to render fails the test. The three notebooks share a wall-time budget of
+plot that fails to render fails the test. The four notebooks share a wall-time budget of
 3 minutes (issue 8); the timings (wall and CPU, kernel plus its subprocesses) are printed.
 """
 
@@ -31,7 +31,7 @@ _spec = importlib.util.spec_from_file_location("qcar_notebooks_build", NB_DIR / 
 _build = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(_build)
 
-BUDGET_S = 180.0  # all three notebooks, wall time
+BUDGET_S = 180.0  # all four notebooks, wall time
 NOTEBOOKS = [s.stem for s in _build.sources()]
 
 # Checks appended to each notebook (they run in the notebook's namespace, after its cells).
@@ -80,8 +80,27 @@ assert _m.isclose(summary["selected"][summary["selection"]["aggregate"]], min(_v
 assert rig["stop_reason"] == "completed", rig["stop_reason"]
 assert rig["metrics_flat"]["rms_error_pct_unsprung"] < 60.0, rig["metrics_flat"]
 """,
+    "04_four_post": """
+import numpy as _np
+# the FRF matrix plotted = C (jωI − A)⁻¹ B + D of the same state space, by numpy per frequency
+_A, _B, _C, _D = (_np.asarray(m) for m in css_np)
+_ref = _np.stack([_C @ _np.linalg.solve(2j * _np.pi * f * _np.eye(_A.shape[0]) - _A, _B) + _D for f in freqs])
+assert _np.allclose(H, _ref, rtol=0, atol=1e-9 * _np.abs(H).max()), _np.abs(H - _ref).max()
+# 7 modes: the body's three below 2 Hz, four wheel hops 10-12 Hz
+_m = plant.full_car_modes(params)
+assert len(_m) == 7 and sorted(x["natural_hz"] < 2.0 for x in _m) == [False] * 4 + [True] * 3
+# the 32 models: a path's validation error is its own contribution's (direct numpy convolution, one path)
+_c = _np.convolve(u_val[:, 0], models[4, 0])[: u_val.shape[0]]
+_ref = 100 * _np.sqrt(_np.mean((contrib[:, 4, 0] - _c) ** 2) / _np.mean(contrib[:, 4, 0] ** 2))
+assert _np.isclose(path_pct[4, 0], _ref, rtol=1e-9), (path_pct[4, 0], _ref)
+assert path_pct.max() < 10.0, path_pct.max()   # fast mode: measured <= 5.7 %
+# FxLMS: finite, near its floor (the least-squares fixed controller on the true plant, numpy)
+assert not last["diverged_any"] and _np.all(fx_pct > 0.8 * fl.rms_error_pct) and _np.all(fx_pct < 3.0 * fl.rms_error_pct), (fx_pct, fl.rms_error_pct)
+# TWR: every channel better after the last playback than after the first
+assert _np.all(twr_pct[-1] < twr_pct[0]) and not bool(tw.diverged), twr_pct
+""",
 }
-MIN_FIGURES = {"01_plant_and_identification": 4, "02_fxlms_convergence": 4, "03_sweep_results": 2}
+MIN_FIGURES = {"01_plant_and_identification": 4, "02_fxlms_convergence": 4, "03_sweep_results": 2, "04_four_post": 4}
 
 DRAW_AND_TIME = """
 import json as _json, resource as _r
@@ -122,7 +141,7 @@ def timings():
 
 
 def test_notebooks_match_their_sources_and_carry_no_outputs():
-    assert NOTEBOOKS == ["01_plant_and_identification", "02_fxlms_convergence", "03_sweep_results"]
+    assert NOTEBOOKS == ["01_plant_and_identification", "02_fxlms_convergence", "03_sweep_results", "04_four_post"]
     for src in _build.sources():
         path = _build.target(src)
         assert path.exists(), f"{path.name} missing: run python notebooks/_build.py"
