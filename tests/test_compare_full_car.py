@@ -139,3 +139,14 @@ def test_bad_full_car_keys_are_named(mutate, key):
     mutate(raw)
     with pytest.raises(ValueError, match=key.replace("[", r"\[").replace("]", r"\]").replace(".", r"\.")):
         compare.validate(raw)
+
+
+def test_shipped_four_post_file_validates():
+    import os
+
+    cfg = compare.load(os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "sweeps", "compare_four_post.yaml"))
+    (c,) = cfg.cases
+    assert isinstance(c, FullCarCase) and c.desired.iso8608_class == "C" and c.desired.speed_m_s == 20.0 and c.fade_s == 1.0
+    assert [v.init for v in c.fxlms.variants] == ["zeros", "wiener"] and [v.alpha for v in c.twr] == [1.0, 0.5]
+    q = compare.apply_quick(cfg).cases[0]  # --quick shrinks the full-car case too
+    assert (q.desired.duration_s, q.identification.duration_s, q.fxlms.passes, q.twr[0].n_iter, q.twr[0].nperseg) == (4.0, 8.0, 3, 3, 512)
