@@ -12,3 +12,21 @@ if os.environ.get("QCAR_TEST_XLA_OPT") != "1" and "xla_backend_optimization_leve
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+
+import json  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+_FILE_COSTS = Path(__file__).with_name("file_costs.json")
+
+
+def pytest_collection_modifyitems(config, items):
+    """Heaviest test files first (seconds from tests/file_costs.json, written by .ci/file_costs.py).
+
+    ``--dist loadfile`` hands whole files to the workers in collection order; a heavy file handed
+    out last runs alone at the end. A file not in the table counts as cheap; the order inside a
+    file is kept (the sort is stable and keyed per file).
+    """
+    if not _FILE_COSTS.exists():
+        return
+    costs = json.loads(_FILE_COSTS.read_text())
+    items.sort(key=lambda item: -costs.get(item.nodeid.split("::", 1)[0], 0.0))
