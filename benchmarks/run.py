@@ -764,7 +764,6 @@ def main(argv=None) -> int:
     import jax
 
     from benchmarks import baselines
-    from qcar_jax.common.io import write_json_atomic
 
     block, sub = args.block, args.sub
     if args.quick:

@@ -395,7 +395,7 @@ QUARTER_DAQ_AI, QUARTER_DAQ_AO = "Dev1/ai0,Dev1/ai1", "Dev1/ao0"  # the flags' d
 SYNTHETIC_ROAD = {"iso8608_class": "C", "speed_m_s": 20.0}  # --desired synthetic, full car
 
 
-def load_desired_multi(path: str, names) -> "np.ndarray":
+def load_desired_multi(path: str, names):
     """``(n, M)`` [G] from a ``.npy`` ``(n, M)`` or a CSV whose header names every measurement
     channel (``names``; other columns ignored), in the settings' channel order."""
     import numpy as np
