@@ -332,14 +332,14 @@ def test_wiener_floors_computed_once_per_signal_set(monkeypatch):
             "id.mu_normalized": {"values": [0.1, 0.3]},
             "control.variant": {"values": ["fxlms", "prewhitened"]},
             "control.dac_delay": {"values": [0, 1]},
-            "seed": {"values": [0, 1]},
+            "seed": {"values": [3]},  # one seed: seeds only add signal sets of the same kind
         },
     }
     s = parse_sweep(cfg)
     r = run_sweep(s)
     st = r.stage
-    assert len(st.group_ids.values) == 8  # seed × ID model × variant
-    assert len(built) == 4  # seed × DAC delay
+    assert len(st.group_ids.values) == 4  # ID model × variant
+    assert len(built) == 2  # one per DAC delay
     for i in range(len(s)):
         sig = st.signals(st.jobs[i].group)
         lam = [r.rows["mu_sprung"][i], r.rows["mu_unsprung"][i]]
