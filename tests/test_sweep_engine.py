@@ -52,6 +52,19 @@ def ctl():
     return s, run_sweep(s)
 
 
+_SCHEDULES = []
+
+
+def _schedule(spec):
+    """schedule_fn's optax schedule, one object per spec: it is a static argument of the jitted
+    fxlms.control, so reruns of one static configuration (n_taps, variant, ...) share a compile."""
+    for k, fn in _SCHEDULES:
+        if k == spec:
+            return fn
+    _SCHEDULES.append((spec, schedule_fn(spec, FS)))
+    return _SCHEDULES[-1][1]
+
+
 def _individual(stage, i):
     """Row i rerun alone with fxlms.control, μ from its own filtered-reference power."""
     s = stage.sweep
@@ -69,7 +82,7 @@ def _individual(stage, i):
     plant = signals_np.state_space(sig["mats"], FS)
     res = fxlms.control(desired, plant, models, job.n_taps, job.delay, mu, reference=ref,
                         leakage=s.value(i, "control.leakage"), power_normalization=pn,
-                        variant=s.value(i, "control.variant"), mu_schedule=schedule_fn(s.value(i, "control.mu_schedule"), FS))
+                        variant=s.value(i, "control.variant"), mu_schedule=_schedule(s.value(i, "control.mu_schedule")))
     d_del = res.error + res.response
     return {
         "rms_error_pct": np.asarray(metrics.rms_error_pct(res.error, d_del, FINAL)),
@@ -82,8 +95,9 @@ def _individual(stage, i):
 def test_vmapped_rows_equal_individual_runs(ctl):
     s, r = ctl
     # index = variant, mu, n_taps, delay, power normalisation, seed (2 values each, last fastest):
-    # these rows cover both values of every axis
-    picks = [0, 29, 42, 52]  # none of them diverges on the default plant (rig loop delay 1)
+    # these rows cover both values of every axis in two static configurations of fxlms.control
+    # (fxlms 16 taps no normalisation; prewhitened 24 taps power-normalised): two compiles
+    picks = [0, 21, 43, 46]  # none of them diverges on the default plant (rig loop delay 1)
     n_div = 0
     for i in picks:
         ref = _individual(r.stage, i)
@@ -93,7 +107,7 @@ def test_vmapped_rows_equal_individual_runs(ctl):
             continue
         for m in ("rms_error_pct", "db_reduction"):
             got = np.array([r.rows[f"{m}_sprung"][i], r.rows[f"{m}_unsprung"][i]])
-            # a dB figure near 0 (row 29 sprung: 0.577 dB) has no relative precision of its own:
+            # a dB figure near 0 (e.g. 0.577 dB) has no relative precision of its own:
             # allow 1e-8 dB absolute (a 2e-9 relative change of the error power) on top of rtol 1e-9
             np.testing.assert_allclose(got, ref[m], rtol=1e-9, atol=1e-8 if m == "db_reduction" else 0,
                                        err_msg=f"row {i} {m}")
