@@ -2,6 +2,8 @@
 freqz), a known FIR plant with its exact FRF, and the analytic fixed point of the iteration.
 """
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -260,7 +262,8 @@ def test_twr_sweep_batches_and_groups_like_single_runs():
     """Two nperseg groups, a vmap over α / λ / seed inside the first: each config's metrics
     equal the same config run alone through identify → invert → iterate."""
     rig = plant.discretize(plant.continuous_ss(plant.QuarterCarParams.thesis()), FS, "tustin")
-    yd = plant.simulate(rig, signals.band_limited_noise(jax.random.PRNGKey(5), 1000, [{"order": 4, "cutoff_hz": 40}], 0.05, FS))
+    record = jax.jit(lambda k: plant.simulate(rig, signals.band_limited_noise(k, 1000, [{"order": 4, "cutoff_hz": 40}], 0.05, FS)))
+    yd = record(jax.random.PRNGKey(5))  # (one compile instead of op-by-op dispatch)
     base = {"id_duration_s": 2.0, "n_iter": 3, "band_hz": [1.0, 150.0], "excitation": {"filters": [{"order": 4, "cutoff_hz": 100}], "rms": 0.05}}
     cfgs = [
         {**base, "alpha": 1.0, "nperseg": 128, "reference": "both"},
@@ -269,13 +272,20 @@ def test_twr_sweep_batches_and_groups_like_single_runs():
     ]
     out = twr.twr_sweep(cfgs, dss=rig, desired=yd)
     assert [o["config"].alpha for o in out] == [1.0, 0.5, 1.0]
+
+    @functools.partial(jax.jit, static_argnames="nperseg")
+    def alone(key, sos, weights, band_hz, regularization, taper_hz, alpha, *, nperseg):
+        """One config through identify → invert → iterate (one compile per nperseg)."""
+        est, _, _ = twr.identify_frf(key, rig, 2000, sos, 0.05, nperseg)
+        G = twr.inverse_gain(est.frf, est.freqs_hz, weights=weights, band_hz=band_hz, regularization=regularization, taper_hz=taper_hz)
+        return twr.iterate(rig, yd, twr.inverse_kernel(G, nperseg), alpha=alpha, n_iter=3).rms_error_pct
+
     for c, o in zip(cfgs[:2], out[:2], strict=True):
         cc = twr.parse_twr(c, FS)
         sos = signals.cascade_sos(cc.excitation.filter_dicts(), FS)
-        est, _, _ = twr.identify_frf(jax.random.PRNGKey(cc.seed), rig, 2000, sos, 0.05, cc.nperseg)
-        G = twr.inverse_gain(est.frf, est.freqs_hz, weights=twr.reference_weights(cc.reference, yd), band_hz=cc.band_hz, regularization=cc.regularization, taper_hz=cc.taper_hz)
-        r = twr.iterate(rig, yd, twr.inverse_kernel(G, cc.nperseg), alpha=cc.alpha, n_iter=3)
-        np.testing.assert_allclose(o["rms_error_pct"], np.asarray(r.rms_error_pct), rtol=1e-8)
+        pct = alone(jax.random.PRNGKey(cc.seed), sos, twr.reference_weights(cc.reference, yd), jnp.asarray(cc.band_hz),
+                    cc.regularization, cc.taper_hz, cc.alpha, nperseg=cc.nperseg)
+        np.testing.assert_allclose(o["rms_error_pct"], np.asarray(pct), rtol=1e-8)
     for o in out:
         np.testing.assert_allclose(o["rig_time_s"], [3.0, 4.0, 5.0])
         assert o["rms_error_pct"].shape == (3, 2) and o["final_drive"].shape == (1000,)
