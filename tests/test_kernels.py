@@ -382,7 +382,7 @@ def test_grad_through_the_kernels_matches_finite_differences(lms_data, fx_data):
     @jax.jit
     def loss_fx(mu):
         _, E = fxlms_sweep(
-            p["r"], p["desired"], p["dss"], p["models"], p["L"], 5, mu, block=32, sub=8
+            p["r"], p["desired"], p["dss"], p["models"], p["L"], 5, mu, block=16, sub=4
         )
         return jnp.sum(E[:, -40:] ** 2)
 
