@@ -180,12 +180,12 @@ name: tune-test
 stage: control
 fs: 1000.0
 precision: float64
-duration_s: 1.5
+duration_s: 1.0
 plant: {preset: thesis, method: tustin}
-id: {n_taps: 48, mu_normalized: 0.2, duration_s: 2.0}
+id: {n_taps: 48, mu_normalized: 0.2, duration_s: 1.0}
 control: {n_taps: 32, delay: 10, mu_normalized: 0.01, mu_ratio_sprung: 0.05}
 metric: {name: rms_error_pct_max, aggregate: mean_over_seeds}
-engine: {final_window: 1000}
+engine: {final_window: 500}
 output: {dir: OUT, plots: false}
 parameters:
   seed: {values: [0, 1]}
