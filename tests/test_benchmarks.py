@@ -139,15 +139,17 @@ def test_parallel_numba_peers_equal_the_kernels():
     n, L, l_id, delay = 600, 24, 16, 7
     prob = bench.fxlms_problem(n, L, l_id, delay)
     mus = bench.fxlms_mus(prob, 5)
+    lp = bench.lms_problem(n, 20)
     A, B, C, D = (np.asarray(m, float) for m in prob["dss"][:4])
-    W_p, E_p = baselines.fxlms_numba(prob["r"], prob["f"], prob["dd"], A, B, C, D, L, mus, parallel=True)
+    # contiguous copies (same values): the numba signatures compiled by the tests above are reused
+    r, x, d = (np.ascontiguousarray(a) for a in (prob["r"], lp["x"], lp["d"]))
+    W_p, E_p = baselines.fxlms_numba(r, prob["f"], prob["dd"], A, B, C, D, L, mus, parallel=True)
     W_k, E_k = fxlms_sweep(prob["r"], prob["desired"], prob["dss"], prob["models"], L, delay, mus, block=16, sub=4)
     scale = np.max(np.abs(W_p))
     np.testing.assert_allclose(np.asarray(W_k), W_p, rtol=0, atol=1e-10 * scale)
     np.testing.assert_allclose(np.asarray(E_k), E_p, rtol=0, atol=1e-10 * np.max(np.abs(E_p)))
-    lp = bench.lms_problem(n, 20)
     lmus = bench.lms_mus(lp, 5)
-    W_p, E_p = baselines.lms_numba(lp["x"], lp["d"], lmus, 20, parallel=True)
+    W_p, E_p = baselines.lms_numba(x, d, lmus, 20, parallel=True)
     W_k, E_k = lms_sweep(lp["x"], lp["d"], lmus, 20, block=16, sub=4)
     np.testing.assert_allclose(np.asarray(W_k), W_p, rtol=0, atol=1e-10 * np.max(np.abs(W_p)))
     np.testing.assert_allclose(np.asarray(E_k)[..., 0] if np.ndim(E_k) == 3 else np.asarray(E_k), E_p,
