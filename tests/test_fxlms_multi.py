@@ -196,8 +196,8 @@ def test_block_by_block_equals_one_shot_and_vmap_over_mu(small):
                   reference="all")
     run = jax.jit(fm.run, static_argnames="variant")
     final, out = run(st.state, st.inputs, st.params, variant="modified")
-    half = jax.tree.map(lambda a: a[:150], st.inputs)
-    rest = jax.tree.map(lambda a: a[150:], st.inputs)
+    half = jax.tree.map(lambda a: a[:200], st.inputs)  # two equal halves: one compiled block shape
+    rest = jax.tree.map(lambda a: a[200:], st.inputs)
     mid, out1 = run(st.state, half, st.params, variant="modified")
     fin2, out2 = run(mid, rest, st.params, variant="modified")
     np.testing.assert_allclose(np.concatenate([out1.error, out2.error]), out.error, rtol=0, atol=1e-13)
@@ -211,8 +211,9 @@ def test_block_by_block_equals_one_shot_and_vmap_over_mu(small):
         return fm.run(t.state, t.inputs, t.params, variant="modified")[1].error
 
     batched = jax.jit(jax.vmap(one))(mus)
+    one_jit = jax.jit(one)  # the unbatched run, compiled once for the three steps
     for b, m in enumerate(mus):
-        np.testing.assert_allclose(batched[b], one(m), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(batched[b], one_jit(m), rtol=0, atol=1e-12)
 
 
 def test_wiener_controller_held_in_the_loop_gives_the_floor_and_metrics_per_channel(full_car):
