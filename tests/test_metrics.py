@@ -36,6 +36,11 @@ def test_db_reduction_matches_scipy_envelopes():
     assert abs(got - (-20 * np.log10(0.03))) < 0.5  # ≈ 30.5 dB for a 3 % error
 
 
+# the windowed-power metrics as one compiled program per shape (eager, every small op compiles: CI time)
+_convergence_time_s = jax.jit(metrics.convergence_time_s, static_argnums=1, static_argnames="window_s")
+_time_to_reduction_s = jax.jit(metrics.time_to_reduction_s, static_argnums=(2, 3))
+
+
 def test_convergence_time_analytic():
     fs, tau, amp = 1000.0, 4.0, 30.0
     t = np.arange(60000) / fs
@@ -43,14 +48,14 @@ def test_convergence_time_analytic():
     e = noise * (1 + amp * np.exp(-t / tau))
     # error power σ²(1 + A e^{−t/τ})² is within 3 dB of σ² once (1 + A e^{−t/τ})² ≤ 10^0.3
     want = tau * np.log(amp / (10**0.15 - 1))
-    got = float(metrics.convergence_time_s(e, fs, window_s=2.0))
+    got = float(_convergence_time_s(e, fs, window_s=2.0))
     assert abs(got - want) < 0.5, (got, want)
-    two = np.asarray(metrics.convergence_time_s(np.stack([e, noise], 1), fs, window_s=2.0))
+    two = np.asarray(_convergence_time_s(np.stack([e, noise], 1), fs, window_s=2.0))
     assert abs(two[0] - want) < 0.5 and two[1] < 0.5
     # default 5 s window on a slower decay (the smoothing bias is negligible for τ ≫ 5 s)
     slow = noise * (1 + amp * np.exp(-t / 8.0))
     assert (
-        abs(float(metrics.convergence_time_s(slow, fs)) - 8.0 * np.log(amp / (10**0.15 - 1))) < 1.0
+        abs(float(_convergence_time_s(slow, fs)) - 8.0 * np.log(amp / (10**0.15 - 1))) < 1.0
     )
 
 
@@ -62,10 +67,10 @@ def test_time_to_reduction_analytic():
     e = 0.01 * rng.standard_normal(t.size) * (1 + amp * np.exp(-t / tau))
     # reduction ≥ 20 dB once 0.01·(1 + A e^{−t/τ}) ≤ 0.1
     got = np.asarray(
-        metrics.time_to_reduction_s(np.stack([e, e], 1), np.stack([s, s], 1), fs, 20.0)
+        _time_to_reduction_s(np.stack([e, e], 1), np.stack([s, s], 1), fs, 20.0)
     )
     np.testing.assert_allclose(got, tau * np.log(amp / 9.0), atol=0.5)
-    assert np.isnan(float(metrics.time_to_reduction_s(e, s, fs, 60.0)))
+    assert np.isnan(float(_time_to_reduction_s(e, s, fs, 60.0)))
 
 
 def test_diverged_flags():
