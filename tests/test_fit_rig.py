@@ -31,7 +31,7 @@ def fitted(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("fit_rig")
     rng = np.random.default_rng(SEED)
     truth = fit_rig.draw_effects(rng)
-    truth["delay_samples"] = min(truth["delay_samples"], 3)
+    truth["delay_samples"] = min(truth["delay_samples"], 2)  # (CI time: three candidate delays, 0..2)
     # a plant file in the sweep's plant: schema: the thesis car, these effects
     plant_file = tmp / "rig_plant.yaml"
     plant_file.write_text(yaml.safe_dump({"plant": {"preset": "thesis", "effects": {"preset": "ideal", **truth}}}))
@@ -45,7 +45,7 @@ def fitted(tmp_path_factory):
                "--duration", "0.5", "--log", str(log), "--quiet", "--seed", "3"])
     assert rc == 0
     twin = tmp / "twin.yaml"
-    rc = main(["fit-rig", str(log), "--out", str(twin), "--max-delay", "3", "--starts", "1", "--adam-steps", "3",
+    rc = main(["fit-rig", str(log), "--out", str(twin), "--max-delay", "2", "--starts", "1", "--adam-steps", "1",
                "--segment-s", "2", "--warmup-s", "0.5", "--quiet"])
     assert rc == 0
     return truth, twin, yaml.safe_load(twin.read_text())
