@@ -161,8 +161,9 @@ def test_vmap_over_params_equals_loop(thesis):
         return plant.simulate(plant.discretize(plant.continuous_ss(p), 1000.0, "tustin"), u)
 
     yb = jax.vmap(run)(batch)
+    run_one = jax.jit(run)  # the loop's runs: one compile (eager, every small op compiles)
     for i in range(3):
-        np.testing.assert_allclose(yb[i], run(thesis.replace(k_s=float(ks[i]))), rtol=1e-10, atol=1e-13)
+        np.testing.assert_allclose(yb[i], run_one(thesis.replace(k_s=float(ks[i]))), rtol=1e-10, atol=1e-13)
 
 
 def test_vmap_over_inputs_equals_loop(thesis):
@@ -212,9 +213,10 @@ def test_grad_wrt_k_s_matches_finite_difference(thesis):
         y = plant.simulate(plant.discretize(plant.continuous_ss(p), 1000.0, "tustin"), u)
         return jnp.mean(y[:, 0] ** 2)
 
-    g = jax.grad(stat)(thesis.k_s)
+    g = jax.jit(jax.grad(stat))(thesis.k_s)
+    stat_jit = jax.jit(stat)  # the two difference points: one compile
     h = thesis.k_s * 1e-5
-    fd = (stat(thesis.k_s + h) - stat(thesis.k_s - h)) / (2 * h)
+    fd = (stat_jit(thesis.k_s + h) - stat_jit(thesis.k_s - h)) / (2 * h)
     assert g == pytest.approx(float(fd), rel=1e-5)
 
 
