@@ -10,6 +10,7 @@ states and first-order matrices (qcar_jax.common.plant_numpy.full_car_matrices).
 
 import dataclasses
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -69,8 +70,14 @@ def reference_frf(p: FullCarParams, freqs) -> np.ndarray:
     return np.array(out)
 
 
+@jax.jit
+def _frf(p, freqs):
+    return plant.frequency_response_matrix(plant.continuous_ss(p), freqs)
+
+
 def frf(p, freqs=FREQS) -> np.ndarray:
-    return np.asarray(plant.frequency_response_matrix(plant.continuous_ss(p), jnp.asarray(freqs)))
+    """The model under test's FRF, jitted: one compile per parameter type and grid (CI time)."""
+    return np.asarray(_frf(p, jnp.asarray(freqs, jnp.float64)))
 
 
 def assert_close(ours, ref, rel=1e-9):
