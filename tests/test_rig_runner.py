@@ -264,7 +264,7 @@ def test_burst_of_lost_samples_faults_realtime(tmp_path):
 # --------------------------------------------------------------------------- the log
 
 
-def test_log_truncated_last_chunk_is_detected_not_fatal(tmp_path):
+def test_log_truncated_last_chunk_is_detected_not_fatal(tmp_path, capsys):
     path = tmp_path / "rig.log"
     w = LogWriter(path, {"fs": FS}, chunk_rows=100)
     rows = np.arange(350 * len(COLUMNS), dtype=float).reshape(350, len(COLUMNS))
@@ -296,9 +296,12 @@ def test_log_truncated_last_chunk_is_detected_not_fatal(tmp_path):
     log3 = read_log(tmp_path / "corrupt.log")
     assert "corrupt chunk" in log3.problems[0] and log3.data.shape == (250, len(COLUMNS))
     # the CLI reports it and exits 1 (not a crash)
-    out = subprocess.run(QCAR + ["rig-log", "summarize", str(tmp_path / "crash.log")], capture_output=True, text=True, timeout=60)
-    assert out.returncode == 1, out.stderr
-    assert "truncated last chunk" in out.stdout and "INCOMPLETE" in out.stdout
+    from qcar_jax.cli import main
+
+    capsys.readouterr()
+    assert main(["rig-log", "summarize", str(tmp_path / "crash.log")]) == 1
+    out = capsys.readouterr()
+    assert "truncated last chunk" in out.out and "INCOMPLETE" in out.out
     with pytest.raises(ValueError, match="not a qcar rig log"):
         (tmp_path / "junk.log").write_bytes(b"hello")
         read_log(tmp_path / "junk.log")
@@ -328,25 +331,25 @@ def settings_file(tmp_path):
 
 
 def test_cli_rig_sim_writes_summary_and_log(tmp_path, settings_file, capsys):
+    from qcar_jax.cli import main
+
     out_dir = tmp_path / "run"
-    cmd = QCAR + ["rig", "--settings", str(settings_file), "--fast", "--duration", "3", "--log", str(out_dir)]
-    out = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
-    assert out.returncode == 0, out.stderr
+    # in-process (a fresh process without JAX: test_rig_cli_runs_without_jax; signals: test_signal_leaves_...)
+    rc = main(["rig", "--settings", str(settings_file), "--fast", "--duration", "3", "--log", str(out_dir)])
+    out = capsys.readouterr()
+    assert rc == 0, out.err
     summ = json.loads((out_dir / "summary.json").read_text())
     assert summ["stop_reason"] == "completed"
     for key in ("rms_error_pct_sprung", "rms_error_pct_unsprung", "db_reduction_sprung", "db_reduction_unsprung", "id_rms_error_pct_sprung"):
         assert np.isfinite(summ["metrics_flat"][key])
     assert summ["timing"]["compute_us"]["n"] == summ["counts"]["samples"]
     assert set(summ["fault_counts"]) == {"divergence", "non_finite", "over_range", "clipping", "lost_samples"}
-    assert "RMS error" in out.stdout and "p99" in out.stdout
+    assert "RMS error" in out.out and "p99" in out.out
     assert settings.load(out_dir / "settings.yaml") == settings.load(settings_file)
     models = settings.load_models(out_dir / "models.npz", 64)
     assert models.shape == (2, 64)
     log = read_log(out_dir)
     assert log.complete and log.data.shape[0] == summ["counts"]["samples"]
-    from qcar_jax.cli import main
-
-    capsys.readouterr()
     assert main(["rig-log", "summarize", str(out_dir), "--plot", str(tmp_path / "p.png")]) == 0
     printed = capsys.readouterr().out
     assert (tmp_path / "p.png").stat().st_size > 10000
