@@ -1,6 +1,7 @@
 """ISO 8608 road input (issue #19 item 2): PSD, class values, left/right coherence, rear delay,
 the typed settings and the plant's response to the road."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -169,6 +170,12 @@ def test_parse_road_errors_name_the_key(cfg, key, msg):
 
 
 # --------------------------------------------------------------------------- the plant on the road
+@jax.jit
+def _zoh_response(params, u):
+    """The ZOH plant's response, compiled once per parameter type (eager, every small op compiles)."""
+    return plant.simulate(plant.discretize(plant.continuous_ss(params), FS, "zoh"), u)
+
+
 def test_road_response_is_the_zoh_plants_response():
     spec = parse_road({"iso8608_class": "D", "speed_m_s": 20, "duration_s": 2, "seed": 1, "left_right_coherence": 0.6})
     car = plant.FullCarParams.full_car()
@@ -176,11 +183,11 @@ def test_road_response_is_the_zoh_plants_response():
     assert u.shape == (2000, 4)
     np.testing.assert_array_equal(u, road.wheel_velocities(spec.roughness, 20.0, 2000, FS, car.wheelbase, 1, 0.6))
     y = signals_np.road_response(spec, car, FS)
-    ref = np.asarray(plant.simulate(plant.discretize(plant.continuous_ss(car), FS, "zoh"), jnp.asarray(u)))
+    ref = np.asarray(_zoh_response(car, jnp.asarray(u)))
     np.testing.assert_allclose(y, ref, rtol=1e-9, atol=1e-12 * np.abs(ref).max())
     qc = plant.QuarterCarParams.thesis()
     uq = signals_np.road_velocity(spec, FS)
     np.testing.assert_array_equal(uq, u[:, 0])
     yq = signals_np.road_response(spec, qc, FS)
-    refq = np.asarray(plant.simulate(plant.discretize(plant.continuous_ss(qc), FS, "zoh"), jnp.asarray(uq)))
+    refq = np.asarray(_zoh_response(qc, jnp.asarray(uq)))
     np.testing.assert_allclose(yq, refq, rtol=1e-7, atol=1e-9 * np.abs(refq).max())
