@@ -1,4 +1,4 @@
-"""`qcar reproduce` on a tiny configuration: stable keys, files, bad input."""
+"""`qcar reproduce` on its --quick configuration (one study for the module): stable keys, files, recorded numbers, bad input."""
 
 import json
 import math
@@ -13,25 +13,8 @@ from qcar_jax.studies import reproduce
 STABLE = ("rms_error_pct", "db_reduction", "convergence_time_s")
 
 
-@pytest.fixture(scope="module")
-def tiny():
-    cfg = reproduce.StudyConfig(
-        id_duration_s=6.0,
-        id_taps=40,
-        id_mu_grid=(0.05, 0.2),
-        control_duration_s=8.0,
-        control_taps=60,
-        delay=20,
-        control_mu_grid=(0.1,),
-        modified_mu_grid=(0.3,),
-        prewhitened_mu_grid=(0.1,),
-        window=3000,
-    )
-    return cfg, *reproduce.run_study(cfg)
-
-
-def test_results_have_the_stable_keys(tiny):
-    cfg, res, _ = tiny
+def test_results_have_the_stable_keys(quick_study):
+    cfg, res, _ = quick_study
     for key in ("id", "control", "resonances_hz", "wiener", "thesis", "settings"):
         assert key in res
     for block in (
@@ -60,16 +43,16 @@ def test_results_have_the_stable_keys(tiny):
         ] * (1 - 1e-9)
         assert res["control"][p]["rms_error_pct"] >= res["wiener"]["control"][p]["rms_error_pct"]
     assert res["settings"]["control_taps"] == cfg.control_taps
-    assert res["control"]["mu_normalized"]["unsprung"] == pytest.approx(0.1)
+    assert res["control"]["mu_normalized"]["unsprung"] in cfg.control_mu_grid
     # raw ratio 2:1 between paths is kept (thesis), the normalised ratio is reported
     assert res["control"]["mu"]["sprung"] == pytest.approx(2 * res["control"]["mu"]["unsprung"])
     ratio = res["evidence"]["control_mu_normalized_ratio_sprung_to_unsprung"]
-    assert res["control"]["mu_normalized"]["sprung"] == pytest.approx(ratio * 0.1)
+    assert res["control"]["mu_normalized"]["sprung"] == pytest.approx(ratio * res["control"]["mu_normalized"]["unsprung"])
     json.dumps(res)  # JSON-ready
 
 
-def test_write_outputs(tiny, tmp_path):
-    _, res, arrays = tiny
+def test_write_outputs(quick_study, tmp_path):
+    _, res, arrays = quick_study
     names = reproduce.write_outputs(tmp_path, res, arrays, quick=True)
     assert {
         "fig_5_06_id_error_sprung.png",
@@ -139,14 +122,14 @@ QUICK_RECORDED = {
 
 @pytest.fixture(scope="module")
 def quick_study():
+    """`qcar reproduce --quick`'s study, run once for the whole module: ``(cfg, results, arrays)``."""
     cfg = reproduce.StudyConfig.quick()
-    cfg = type(cfg)(**{**cfg.__dict__, "figures": False})
-    return reproduce.run_study(cfg)[0]
+    return cfg, *reproduce.run_study(cfg)
 
 
 @pytest.mark.parametrize("path", list(QUICK_RECORDED), ids=lambda p: ".".join(p))
 def test_quick_study_numbers(quick_study, path):
-    v = quick_study
+    v = quick_study[1]
     for k in path:
         v = v[k]
     want, rel = QUICK_RECORDED[path]
@@ -154,7 +137,7 @@ def test_quick_study_numbers(quick_study, path):
 
 
 def test_quick_study_selections(quick_study):
-    r = quick_study
+    r = quick_study[1]
     assert r["id"]["mu_normalized"] == 0.02
     assert r["control"]["mu_normalized"]["unsprung"] == 0.15
     lo, hi = r["control"]["inverse_band_hz"]
