@@ -87,7 +87,7 @@ def test_a_drifting_rig_like_plant_runs_each_segment_with_its_parameters_and_fxl
 
 
 def test_rig_like_response_equals_the_numpy_port_and_chunks_join(rig):
-    n, t0 = 1500, 3.1234  # starts inside a noise block: the noise is a function of rig time
+    n, t0 = 1200, 3.1234  # starts inside a noise block: the noise is a function of rig time (n: the next test's, one compile)
     u = _drive(n)
     y = np.asarray(rig.simulate(u, t0), float)
     noise = np.asarray(rig.noise(t0, n), float)
@@ -137,7 +137,9 @@ def test_fxlms_on_the_rig_like_rig_is_the_rig_in_the_loop(rig):
 BASE = {
     "schema": "qcar-compare/1",
     "name": "rl",
-    "identification": {"excitation": {"filters": [{"order": 4, "cutoff_hz": 200.0}], "rms": 0.05}, "duration_s": 2.0, "validation_s": 0.5},
+    # identification, validation and records all 1 s: one signal length, so the run's many small
+    # jitted / eager ops compile once per shape, not once per length
+    "identification": {"excitation": {"filters": [{"order": 4, "cutoff_hz": 200.0}], "rms": 0.05}, "duration_s": 1.0, "validation_s": 1.0},
     "window_s": 0.5,
     "fxlms": {"id": {"n_taps": 100, "mu_normalized": 0.5}, "passes": 2,
               "variants": [{"label": "warm", "variant": "modified", "n_taps": 60, "delay": 20, "mu_normalized": 0.05, "init": "wiener"}]},
