@@ -9,6 +9,18 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 if os.environ.get("QCAR_TEST_XLA_OPT") != "1" and "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
 
+# One on-disk XLA cache for the whole run (both xdist workers, the CLI subprocesses, the notebook
+# kernels: the controller process sets it before they start; they inherit it). QCAR_TEST_JAX_CACHE=0: off.
+if os.environ.get("QCAR_TEST_JAX_CACHE") != "0" and "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    import atexit
+    import shutil
+    import tempfile
+
+    _cache = tempfile.mkdtemp(prefix="qcar-jax-test-xla-cache-")
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
+    atexit.register(shutil.rmtree, _cache, True)
+
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
