@@ -62,7 +62,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from qcar_jax.common.io import atomic_path, did_you_mean, load_yaml_bounded, read_text_bounded, short_repr
+from qcar_jax.common.io import did_you_mean, load_yaml_bounded, read_text_bounded, short_repr, write_text_atomic
 from qcar_jax.common.model_files import (  # the model / controller files beside best.yaml (re-exported)
     MAX_MODELS_BYTES,
     MODELS_FILE,
@@ -332,17 +332,11 @@ class RigSettings:
 
     def dumps(self) -> str:
         """The YAML text of :meth:`to_rig`."""
-        buf = io.StringIO()
-        buf.write(f"# rig settings ({SCHEMA}); read by `qcar rig --settings FILE`\n")
-        yaml.safe_dump(self.to_rig(), buf, sort_keys=False, default_flow_style=None, width=100)
-        return buf.getvalue()
+        return _settings_text(f"rig settings ({SCHEMA})", self.to_rig())
 
     def dump(self, path: str | os.PathLike) -> None:
         """Write :meth:`dumps` to ``path`` atomically."""
-        text = self.dumps()
-        with atomic_path(path) as tmp:
-            with open(tmp, "w", encoding="utf-8") as fh:
-                fh.write(text)
+        write_text_atomic(path, self.dumps())
 
     def replace(self, **changes) -> RigSettings:
         """A copy with fields replaced (checked again)."""
@@ -568,6 +562,14 @@ def _validate(obj) -> dict:
     return {k: v for k, v in out.items() if v is not None or k not in ("tuned_at", "metrics", "provenance")}
 
 
+
+def _settings_text(what: str, mapping: dict) -> str:
+    """A settings file's YAML text: a header line naming ``what`` it is, then ``mapping`` in its key order."""
+    buf = io.StringIO()
+    buf.write(f"# {what}; read by `qcar rig --settings FILE`\n")
+    yaml.safe_dump(mapping, buf, sort_keys=False, default_flow_style=None, width=100)
+    return buf.getvalue()
+
 def _parse(text: str, source: str):
     """The YAML of a settings file (aliases bounded, duplicate keys refused); errors start with ``source``."""
     obj = load_yaml_bounded(text, source, max_nodes=MAX_VALUES)
@@ -765,16 +767,12 @@ class MultiRigSettings:
         return copy.deepcopy(self._rig)
 
     def dumps(self) -> str:
-        buf = io.StringIO()
-        buf.write(f"# multi-channel rig settings ({MULTI_SCHEMA}); read by `qcar rig --settings FILE`\n")
-        yaml.safe_dump(self.to_rig(), buf, sort_keys=False, default_flow_style=None, width=100)
-        return buf.getvalue()
+        """The YAML text of :meth:`to_rig`."""
+        return _settings_text(f"multi-channel rig settings ({MULTI_SCHEMA})", self.to_rig())
 
     def dump(self, path: str | os.PathLike) -> None:
-        text = self.dumps()
-        with atomic_path(path) as tmp:
-            with open(tmp, "w", encoding="utf-8") as fh:
-                fh.write(text)
+        """Write :meth:`dumps` to ``path`` atomically."""
+        write_text_atomic(path, self.dumps())
 
     def replace(self, **changes) -> MultiRigSettings:
         return dataclasses.replace(self, **changes)
