@@ -340,16 +340,8 @@ def run(args) -> int:
             log_header={"command": "qcar rig", "settings_file": os.path.abspath(args.settings), "desired": desired_src, "backend_name": args.backend},
         )
     except ValueError as exc:
-        msg = str(exc)
-        if msg.startswith("desired:"):
-            msg = f"--desired {desired_src}:" + msg[len("desired:"):]
-        raise ValueError(msg) from None
-    # all input checked: now the run directory
-    if existed:
-        clear_run_dir(out)
-    else:
-        os.makedirs(out)
-    spec.dump(os.path.join(out, "settings.yaml"))
+        raise _named_desired_error(exc, desired_src) from None
+    _start_run_dir(out, existed, spec)
     if not args.quiet:
         pl = runner.plan
         print(f"qcar rig: backend {args.backend}{f' ({pacing})' if args.backend == 'sim' else ''}, log {out}")
@@ -380,6 +372,24 @@ def run(args) -> int:
 
     _say(format_summary(summary) + f"\nsummary: {os.path.join(out, 'summary.json')}", sys.stdout)
     return {"completed": 0, "fault": 3, "signal": 130}.get(summary["stop_reason"], 1)
+
+
+def _named_desired_error(exc: ValueError, desired_src) -> ValueError:
+    """A runner's ``desired: ...`` error as one naming the flag and the file (``--desired SRC: ...``)."""
+    msg = str(exc)
+    if msg.startswith("desired:"):
+        msg = f"--desired {desired_src}:" + msg[len("desired:"):]
+    return ValueError(msg)
+
+
+def _start_run_dir(out: str, existed: bool, spec) -> None:
+    """All input checked: the run directory, emptied of an earlier run's files or made, with the
+    settings the run uses (``settings.yaml``)."""
+    if existed:
+        clear_run_dir(out)
+    else:
+        os.makedirs(out)
+    spec.dump(os.path.join(out, "settings.yaml"))
 
 
 def _say(text: str, stream) -> None:
@@ -508,15 +518,8 @@ def run_multi(args) -> int:
                              log_header={"command": "qcar rig", "settings_file": os.path.abspath(args.settings),
                                          "desired": desired_src, "backend_name": args.backend})
     except ValueError as exc:
-        msg = str(exc)
-        if msg.startswith("desired:"):
-            msg = f"--desired {desired_src}:" + msg[len("desired:"):]
-        raise ValueError(msg) from None
-    if existed:
-        clear_run_dir(out)
-    else:
-        os.makedirs(out)
-    spec.dump(os.path.join(out, "settings.yaml"))
+        raise _named_desired_error(exc, desired_src) from None
+    _start_run_dir(out, existed, spec)
     if not args.quiet:
         pl = runner.plan
         print(f"qcar rig: {len(spec.commands)} actuators, {len(spec.measurements)} accelerometers; backend {args.backend}"
