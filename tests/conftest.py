@@ -42,3 +42,10 @@ def pytest_collection_modifyitems(config, items):
         return
     costs = json.loads(_FILE_COSTS.read_text())
     items.sort(key=lambda item: -costs.get(item.nodeid.split("::", 1)[0], 0.0))
+
+
+def pytest_configure(config):
+    """QCAR_TEST_COMPILE_PROFILE=DIR: per-test JAX compile seconds (tests/compile_profile.py)."""
+    from compile_profile import register
+
+    register(config)
