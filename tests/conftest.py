@@ -3,11 +3,20 @@
 import os
 
 os.environ.setdefault("MPLBACKEND", "Agg")
-# The suite is dominated by XLA compile time (small problems, many shapes): LLVM at -O0 compiles
-# ~12 % faster and computes the same numbers (the tolerances below are the tests' own). Set before
-# JAX starts; the CLI subprocesses the tests start inherit it. QCAR_TEST_XLA_OPT=1 keeps XLA's default.
-if os.environ.get("QCAR_TEST_XLA_OPT") != "1" and "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+# The suite is dominated by XLA compile time (small problems, many shapes; ~5000 of its ~5600
+# compiles are single eager operations, each a whole XLA compile). Two XLA CPU options cut that and
+# compute the same numbers (within the tests' own tolerances): LLVM at -O0, and the classic
+# elemental IR emitters instead of the MLIR fusion emitters (a trivial op compiles in ~45 ms instead
+# of ~100 ms; tests/test_fxlms.py + test_sweep_engine.py: 205 -> 100 s CPU). Set before JAX starts;
+# the CLI subprocesses and notebook kernels the tests start inherit them. QCAR_TEST_XLA_OPT=1 keeps
+# XLA's defaults (what users get).
+_TEST_XLA_FLAGS = {"xla_backend_optimization_level": "0", "xla_cpu_use_fusion_emitters": "false"}
+if os.environ.get("QCAR_TEST_XLA_OPT") != "1":
+    _flags = os.environ.get("XLA_FLAGS", "")
+    for _name, _value in _TEST_XLA_FLAGS.items():
+        if _name not in _flags:
+            _flags += f" --{_name}={_value}"
+    os.environ["XLA_FLAGS"] = _flags.strip()
 
 # One on-disk XLA cache for the whole run (both xdist workers, the CLI subprocesses, the notebook
 # kernels: the controller process sets it before they start; they inherit it). QCAR_TEST_JAX_CACHE=0: off.
