@@ -12,6 +12,7 @@ importing another module's private (``_``) names, and the no-JAX layers never im
 from __future__ import annotations
 
 import ast
+import functools
 import pathlib
 
 import pytest
@@ -43,6 +44,12 @@ def layer(mod: str) -> str:
     return "core" if parts[1] in CORE else parts[1]
 
 
+@functools.cache
+def _nodes(path: pathlib.Path) -> tuple[ast.AST, ...]:
+    """Every node of one source file (parsed and walked once for all the checks)."""
+    return tuple(ast.walk(ast.parse(path.read_text())))
+
+
 def _resolve(name: str) -> str | None:
     """The package module a dotted import name refers to (longest known prefix)."""
     parts = name.split(".")
@@ -55,9 +62,9 @@ def _resolve(name: str) -> str | None:
 
 def imports_of(mod: str) -> list[tuple[str, str | None, int]]:
     """(imported module, imported name or None, line) for every qcar_jax import in ``mod``."""
-    tree = ast.parse(MODULES[mod].read_text())
+    nodes = _nodes(MODULES[mod])
     out = []
-    for node in ast.walk(tree):
+    for node in nodes:
         if isinstance(node, ast.Import):
             out += [(_resolve(a.name), None, node.lineno) for a in node.names if a.name.startswith("qcar_jax")]
         elif isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("qcar_jax") and node.level == 0:
@@ -96,14 +103,14 @@ def test_no_private_names_across_modules():
         for dst_mod, name, line in imports_of(mod):
             if name and name.startswith("_") and not name.startswith("__") and dst_mod != mod:
                 bad.append(f"{mod}:{line} imports {dst_mod}.{name}")
-        tree = ast.parse(MODULES[mod].read_text())
+        nodes = _nodes(MODULES[mod])
         aliases = {}
-        for node in ast.walk(tree):
+        for node in nodes:
             if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("qcar_jax"):
                 for a in node.names:
                     if f"{node.module}.{a.name}" in MODULES:
                         aliases[a.asname or a.name] = f"{node.module}.{a.name}"
-        for node in ast.walk(tree):
+        for node in nodes:
             if (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id in aliases
                     and node.attr.startswith("_") and not node.attr.startswith("__") and aliases[node.value.id] != mod):
                 bad.append(f"{mod}:{node.lineno} uses {aliases[node.value.id]}.{node.attr}")
@@ -148,7 +155,7 @@ def test_no_jax_layers_never_import_jax(name):
     for mod, path in MODULES.items():
         if layer(mod) != name:
             continue
-        for node in ast.walk(ast.parse(path.read_text())):
+        for node in _nodes(path):
             names = [a.name for a in node.names] if isinstance(node, ast.Import) else (
                 [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
             bad += [f"{mod}:{node.lineno} imports {n}" for n in names if n.split(".")[0] in ("jax", "optax", "jaxlib")]
