@@ -11,12 +11,24 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 # the CLI subprocesses and notebook kernels the tests start inherit them. QCAR_TEST_XLA_OPT=1 keeps
 # XLA's defaults (what users get).
 _TEST_XLA_FLAGS = {"xla_backend_optimization_level": "0", "xla_cpu_use_fusion_emitters": "false"}
+
+
+def _xla_accepts(flags: str) -> bool:
+    """Whether this jaxlib starts with ``XLA_FLAGS=flags`` (an unknown flag aborts the process)."""
+    import subprocess
+    import sys
+
+    probe = "import jax.numpy as jnp; jnp.ones(1).block_until_ready()"
+    env = {**os.environ, "XLA_FLAGS": flags, "JAX_PLATFORMS": "cpu"}
+    return subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, timeout=120).returncode == 0
+
+
 if os.environ.get("QCAR_TEST_XLA_OPT") != "1":
     _flags = os.environ.get("XLA_FLAGS", "")
-    for _name, _value in _TEST_XLA_FLAGS.items():
-        if _name not in _flags:
-            _flags += f" --{_name}={_value}"
-    os.environ["XLA_FLAGS"] = _flags.strip()
+    _new = [f"--{k}={v}" for k, v in _TEST_XLA_FLAGS.items() if k not in _flags]
+    if _new:  # the controller process probes once; the workers inherit the result
+        _new = [f for f in _new if _xla_accepts(f"{_flags} {f}".strip())]
+        os.environ["XLA_FLAGS"] = " ".join([_flags, *_new]).strip()
 
 # One on-disk XLA cache for the whole run (both xdist workers, the CLI subprocesses, the notebook
 # kernels: the controller process sets it before they start; they inherit it). QCAR_TEST_JAX_CACHE=0: off.
