@@ -4,6 +4,7 @@ ramps every actuator down together; an exception likewise; the log keeps every s
 per-channel UDP datagrams end to end, the DAQmx channel lists, and `qcar rig` on an exported file.
 Short signals and few taps throughout (CI time)."""
 
+import math
 import os
 import socket
 import threading
@@ -19,9 +20,11 @@ from qcar_jax import plant
 from qcar_jax.common import model_files, plant_numpy, road
 from qcar_jax.rig import backends, fxlms_multi, runner_multi, wire
 from qcar_jax.rig.log import STATES, read_log
-from qcar_jax.rig.runner import RigError, RigOptions
+from qcar_jax.rig.runner import CLIP_DRIVE, CLIP_STROKE, CLIP_VELOCITY, RigError, RigOptions
 from qcar_jax.spec import rig_settings as rs
 from qcar_jax.spec.schema import SpecError
+
+import _rig_multi_reference as reference_step  # the per-sample step before the single-call rewrite
 
 FS = 1000.0
 NAMES = plant_numpy.FULL_CAR_OUTPUTS
@@ -141,6 +144,48 @@ def test_numpy_multi_fxlms_equals_jax(car, variant, leakage, error_channels):
     assert np.any(np.abs(drives) == 0.05) and np.max(np.abs(w - w0)) > 1e-2 * np.max(np.abs(w0))  # limit hit, W adapted
 
 
+def test_numpy_multi_step_equals_the_reference_step(car):
+    """The single-call step (drives, filtered-reference ring, one matmul per stage) = the
+    per-sample step it replaced (tests/_rig_multi_reference.py), float64, to 1e-12, over 3000
+    samples with every option on: the modified error, an initial controller, drive limits that
+    clip, leakage, a subset of error channels, held adaptation for 300 samples, models longer
+    than the controller (L > N: one reference ring for both). (fxlms: the runner test below.)"""
+    models, desired = car
+    variant, mu_n, leakage, error_channels = "modified", 0.05, 2e-3, [0, 5, 6, 7]
+    n = 3000
+    reps = -(-n // desired.shape[0])
+    d = np.tile(desired, (reps, 1))[:n]
+    r = d[:, 4:]
+    w0 = np.random.default_rng(2).standard_normal((4, 4, N)) * 1e-3
+    mu = mu_n / (N * runner_multi.filtered_reference_power(models, r, error_channels))
+    lim = np.array([0.3, 0.25, 0.35, 0.3])
+    old = reference_step.init(N, models, error_channels, n_ref=4, variant=variant, w0=w0)
+    new = fxlms_multi.init(N, models, error_channels, n_ref=4, variant=variant, w0=w0)
+    plants = plant_numpy.LinearFullCar(FS), plant_numpy.LinearFullCar(FS)
+    u_old = u_new = np.zeros(4)
+    got = {k: np.zeros((n, m)) for k, m in (("e_old", 8), ("e_new", 8), ("u_old", 4), ("u_new", 4))}
+    clips = 0
+    e_out = np.empty(8)
+    for k in range(n):
+        dk = d[k - DELAY] if k >= DELAY else np.zeros(8)
+        on = not 1000 <= k < 1300
+        y_old, y_new = plants[0].step(u_old), plants[1].step(u_new)
+        u_old, c_old = reference_step.command(old, r[k], lim)
+        u_new, c_new = fxlms_multi.command(new, r[k], lim)
+        np.testing.assert_array_equal(c_new, c_old)
+        clips += int(c_old.sum())
+        got["e_old"][k] = reference_step.adapt(old, u_old, y_old, dk, mu, leakage, on)
+        got["e_new"][k] = fxlms_multi.adapt(new, u_new, y_new, dk, mu, leakage, on, out=e_out)
+        got["u_old"][k], got["u_new"][k] = u_old, u_new
+    for what in ("e", "u"):
+        a, b = got[f"{what}_old"], got[f"{what}_new"]
+        assert np.max(np.abs(b - a)) <= 1e-12 * np.max(np.abs(a)), what
+    w_old, w_new = reference_step.weights_matrix(old.weights), fxlms_multi.weights_matrix(new.weights)
+    assert np.max(np.abs(w_new - w_old)) <= 1e-12 * np.max(np.abs(w_old))
+    assert 0.01 * n * 4 < clips < 0.5 * n * 4  # the limit clipped some samples, not most
+    assert np.max(np.abs(w_old - w0)) > 1.0 * np.max(np.abs(w0))  # the controller adapted
+
+
 # --------------------------------------------------------------------------- the runner: faults ramp every actuator
 def _corner_series(log, spec, what):
     unit = {"displacement": "_m", "drive": "_m_s", "clip": ""}[what]
@@ -232,11 +277,16 @@ def test_stroke_limit_per_actuator_faults_and_ramps_all(car, settings, tmp_path)
     assert np.all(x[-1] == 0.0)
 
 
-def test_runner_control_equals_the_offline_loop(car, settings, tmp_path):
+@pytest.mark.parametrize("variant, mu_n, leakage, error_channels, drive_limit", [
+    ("fxlms", 0.005, 0.0, NAMES, None), ("modified", 0.05, 1e-3, ("sprung_fl", "unsprung_fr", "unsprung_rl", "unsprung_rr"), 0.4)])
+def test_runner_control_equals_the_offline_loop(car, settings, tmp_path, variant, mu_n, leakage, error_channels, drive_limit):
     """The runner in control (pure integrator: the sim backend's velocity is the drive) logs the
-    errors and drives of the per-sample loop on the same plan (steps, played desired, delay), to 1e-9."""
+    errors and drives of the per-sample loop of the step it replaced (tests/_rig_multi_reference.py)
+    on the same plan (steps, played desired, delay), to 1e-9 — also with the modified error,
+    leakage, a subset of error channels and a drive limit that clips."""
     models, desired = car
-    spec = settings[1].replace(variant="fxlms", mu_normalized=(0.005,) * 8)
+    spec = settings[1].replace(variant=variant, mu_normalized=(mu_n,) * len(error_channels), leakage=leakage,
+                               error_channels=tuple(error_channels), drive_limit=None if drive_limit is None else (drive_limit,) * 4)
     opts = OPTS.__class__(**{**OPTS.__dict__, "drift_corner_hz": 0.0, "rms_window": 500, "velocity_limit_m_s": 5.0, "stroke_m": 0.25,
                                          "accel_range_g": 100.0})
     be = backends.MultiSimBackend(plant_numpy.LinearFullCar(FS), FS)
@@ -249,19 +299,131 @@ def test_runner_control_equals_the_offline_loop(car, settings, tmp_path):
     e_log = np.stack([log.column(f"error_{c}_g")[rows] for c in NAMES], axis=1)
     v_log = _corner_series(log, spec, "drive")[rows]
     pl = r.plan
-    st = fxlms_multi.init(N, models, range(8), n_ref=4, variant="fxlms")
+    st = reference_step.init(N, models, spec.error_index, n_ref=4, variant=variant)
     car_plant = plant_numpy.LinearFullCar(FS)
     u_prev = np.zeros(4)
     e_ref, v_ref = np.zeros((rows.size, 8)), np.zeros((rows.size, 4))
+    clipped = 0
     for k in range(rows.size):
         y = car_plant.step(u_prev)
-        u, _ = fxlms_multi.command(st, pl.reference[k])
-        e_ref[k] = fxlms_multi.adapt(st, u, y, pl.desired[k - DELAY] if k >= DELAY else np.zeros(8), pl.mu)
+        u, c = reference_step.command(st, pl.reference[k], pl.drive_limit)
+        clipped += 0 if c is None else int(c.sum())
+        e_ref[k] = reference_step.adapt(st, u, y, pl.desired[k - DELAY] if k >= DELAY else np.zeros(8), pl.mu, leakage)
         v_ref[k] = u_prev = u
+    assert s["counts"]["clipped_drive"] == clipped and (clipped > 0) == (drive_limit is not None)
     assert np.max(np.abs(e_log - e_ref)) <= 1e-9 * np.max(np.abs(e_ref))
     assert np.max(np.abs(v_log - v_ref)) <= 1e-9 * np.max(np.abs(v_ref))
     assert s["metrics"]["control"]["rms_error_pct_unsprung_fl"] == pytest.approx(
         100 * np.sqrt(np.mean(e_ref[-500:, 4] ** 2) / np.mean(pl.desired[rows.size - 500 - DELAY : rows.size - DELAY, 4] ** 2)), rel=1e-9)
+
+
+def test_limit_chain_equals_a_per_sample_reference(car, settings, tmp_path):
+    """Drive, stroke and velocity limits that clip some of the control samples (the runner's
+    short path for the others): the logged displacements and clip bits are those of the
+    actuator chain recomputed sample by sample from the logged drives (leaky integrator,
+    stroke, then velocity limit; the integrator held at the limited value) — exactly; the
+    drives never exceed the drive limit and carry its bit where they sit on it; the counts
+    are the logged bits."""
+    models, desired = car
+    stroke, velocity, drive = 0.012, 0.35, 0.5
+    spec = settings[1].replace(drive_limit=(drive,) * 4, stroke_m=(stroke,) * 4, velocity_m_s=(velocity,) * 4)
+    opts = OPTS.__class__(**{**OPTS.__dict__, "clip_fraction": 1.0})  # clipping is counted, never a fault here
+    be = backends.MultiSimBackend(plant_numpy.LinearFullCar(FS), FS)
+    r = runner_multi.MultiRunner(spec, be, desired, models, opts, log_path=tmp_path / "rig.log")
+    s = r.run()
+    assert s["stop_reason"] == "completed", s["faults"]
+    log = read_log(tmp_path / "rig.log")
+    rows = np.flatnonzero(log.column("state") == STATES.index("control"))
+    v, x = _corner_series(log, spec, "drive"), _corner_series(log, spec, "displacement")
+    bits = _corner_series(log, spec, "clip").astype(np.int64)
+    dt = 1.0 / FS
+    lam = math.exp(-2.0 * math.pi * opts.drift_corner_hz * dt)  # as the runner: exact equality below
+    cmd = x[rows[0] - 1].copy()  # hold: the integrator is the command
+    for k in rows:
+        want = np.zeros(4, dtype=np.int64)
+        target = lam * cmd + v[k] * dt
+        over = np.abs(target) > stroke
+        target = np.where(over, np.clip(target, -stroke, stroke), target)
+        want[over] |= CLIP_STROKE
+        dx = target - cmd
+        fast = np.abs(dx) > velocity * dt
+        if fast.any():  # every actuator's command re-formed as cmd + Δx (the rounding of the runner)
+            target = cmd + np.clip(dx, -velocity * dt, velocity * dt)
+        want[fast] |= CLIP_VELOCITY
+        want[np.abs(v[k]) == drive] |= CLIP_DRIVE
+        np.testing.assert_array_equal(x[k], target)
+        np.testing.assert_array_equal(bits[k], want)
+        cmd = target
+    assert np.max(np.abs(v[rows])) <= drive
+    hit = bits[rows] != 0
+    assert 0.05 < np.mean(hit.any(axis=1)) < 0.6  # both paths taken
+    for bit, key in ((CLIP_STROKE, "clipped_stroke"), (CLIP_VELOCITY, "clipped_velocity"),
+                     (CLIP_DRIVE, "clipped_drive")):
+        assert s["counts"][key] == np.count_nonzero(bits & bit) > 0, key
+
+
+def test_divergence_watchdog_equals_a_per_sample_reference(car, settings, tmp_path):
+    """A controller made to diverge (large μ_n, a subset of error channels): the divergence fault
+    comes at the sample, and names the channel, that the watchdog's definition gives when
+    recomputed sample by sample from the logged targets and errors (error and signal powers
+    smoothed over watch_tau_s and watch_min_tau_s; after the watch delay, the fast ratio more than
+    divergence_db above the running minimum of the slow ratio, floored)."""
+    models, desired = car
+    err = ("sprung_fr", "unsprung_fl", "unsprung_rr")
+    spec = settings[1].replace(mu_normalized=(3.0,) * 3, error_channels=err, variant="fxlms")
+    opts = OPTS.__class__(**{**OPTS.__dict__, "divergence_db": 6.0, "accel_range_g": 1000.0, "stroke_m": 0.25,
+                             "velocity_limit_m_s": 5.0, "clip_fraction": 1.0})
+    be = backends.MultiSimBackend(plant_numpy.LinearFullCar(FS), FS)
+    s = runner_multi.MultiRunner(spec, be, desired, models, opts, log_path=tmp_path / "rig.log").run()
+    assert s["stop_reason"] == "fault" and s["faults"][0]["reason"] == "divergence", s["faults"]
+    log = read_log(tmp_path / "rig.log")
+    rows = np.flatnonzero(log.column("state") == STATES.index("control"))
+    e = np.stack([log.column(f"error_{c}_g") for c in err], axis=1)[rows]
+    t = np.stack([log.column(f"target_{c}_g") for c in err], axis=1)[rows]
+    a_w, a_m = (1.0 / FS) / opts.watch_tau_s, (1.0 / FS) / opts.watch_min_tau_s
+    n_watch = round((opts.ramp_s + opts.watch_delay_s) * FS)
+    pe_w = ps_w = pe_m = ps_m = np.zeros(3)
+    rmin = np.full(3, np.inf)
+    first = None
+    for k in range(rows.size):
+        pe_w, ps_w = pe_w + a_w * (e[k] ** 2 - pe_w), ps_w + a_w * (t[k] ** 2 - ps_w)
+        pe_m, ps_m = pe_m + a_m * (e[k] ** 2 - pe_m), ps_m + a_m * (t[k] ** 2 - ps_m)
+        if k < n_watch:
+            continue
+        r_now = pe_w / np.maximum(ps_w, opts.signal_floor_g2)
+        rmin = np.minimum(rmin, np.maximum(pe_m / np.maximum(ps_m, opts.signal_floor_g2), 10 ** (opts.divergence_floor_db / 10)))
+        bad = r_now > 10 ** (opts.divergence_db / 10) * rmin
+        if bad.any():
+            first = (k, err[int(np.flatnonzero(bad)[0])])
+            break
+    assert first is not None and first[0] > n_watch + 10
+    f = s["faults"][0]
+    assert f["seq"] == rows[first[0]] and f["detail"].startswith(first[1])
+
+
+def test_accelerometer_range_boundary(car, settings, tmp_path):
+    """The largest value below accel_range_g on one channel is no fault (sample 650); |y| =
+    accel_range_g is an over-range fault at that sample (700): the short path's bound is the
+    general path's strict inequality."""
+    models, desired = car
+    rng = OPTS.accel_range_g
+    spikes = {650: np.nextafter(rng, 0.0), 700: rng}
+
+    class Spiking(backends.MultiSimBackend):
+        def read(self):
+            seq, y = super().read()
+            if seq in spikes:
+                y = y.copy()
+                y[NAMES.index("sprung_rl")] = -spikes[seq]
+            return seq, y
+
+    be = Spiking(plant_numpy.LinearFullCar(FS), FS)
+    s = runner_multi.MultiRunner(settings[1], be, desired, models, OPTS, log_path=tmp_path / "rig.log").run()
+    log = read_log(tmp_path / "rig.log")
+    assert [log.column("sprung_rl_g")[k] for k in spikes] == [-v for v in spikes.values()]
+    assert len(s["faults"]) == 1
+    f = s["faults"][0]
+    assert (f["reason"], f["state"], f["seq"]) == ("over_range", "control", 700) and "sprung_rl" in f["detail"]
 
 
 # --------------------------------------------------------------------------- UDP: per-channel datagrams
