@@ -347,13 +347,23 @@ class MultiRunner:
 
 
 class _MultiLoop:
-    """One run of :class:`MultiRunner`, sample by sample (fields readable after an exception)."""
+    """One run of :class:`MultiRunner`, sample by sample (fields readable after an exception).
+
+    The control state has a short path (:meth:`fast_drives`, :meth:`fast_adapt_and_watch`): the
+    drives are computed, integrated and checked against every bound at once — accelerometers
+    inside their range and finite, drives inside the drive limit, displacements inside the
+    stroke, steps inside the velocity limit, in one vector ``|z| ≤ z_lim`` — and, when all hold,
+    the sample needs none of the limiting, clipping or fault logic, so it runs in a few
+    preallocated in-place numpy calls (no allocation). Whenever one bound fails, the sample goes
+    through the general path (:meth:`check_sensors`, :meth:`drive_source`, :meth:`limit_command`,
+    :meth:`adapt_and_watch`) with the drives already computed: the same numbers and the same
+    faults as every other state's samples."""
 
     def __init__(self, runner: MultiRunner):
         o, pl, sp = runner.options, runner.plan, runner.spec
         self.runner, self.options, self.plan, self.backend = runner, o, pl, runner.backend
         self.dt = dt = 1.0 / pl.fs
-        self.M, self.N = len(sp.measurements), len(sp.commands)
+        self.M, self.N = M, N = len(sp.measurements), len(sp.commands)
         self.meas, self.cmds = sp.measurements, sp.commands
         self.err_idx = np.asarray(sp.error_index, dtype=np.intp)
         self.lam = math.exp(-2.0 * math.pi * o.drift_corner_hz * dt)
@@ -377,9 +387,9 @@ class _MultiLoop:
         self.ramp_from = None
         self.src_start = 0
         self.ramp_j = 0
-        self.x_int = np.zeros(self.N)
-        self.cmd = np.zeros(self.N)
-        self.zero_m = np.zeros(self.M)
+        self.x_int = np.zeros(N)
+        self.cmd = np.zeros(N)
+        self.zero_m = np.zeros(M)
         self.last_seq = -1
         self.seq0 = None
         self.t_last_sample = 0.0
@@ -390,29 +400,61 @@ class _MultiLoop:
         self.states_log: list[int] = []
         # watchdog (per error channel; clipping per actuator)
         self.a_w, self.a_m, self.a_c = dt / o.watch_tau_s, dt / o.watch_min_tau_s, dt / o.clip_tau_s
+        self.clip_decay = 1.0 - self.a_c
         self.thr = 10.0 ** (o.divergence_db / 10.0)
         self.r_floor = 10.0 ** (o.divergence_floor_db / 10.0)
         self.n_watch = int(round((o.ramp_s + o.watch_delay_s) * pl.fs))
         n_e = self.n_e = self.err_idx.size
-        self.all_err = bool(np.array_equal(self.err_idx, np.arange(self.M)))
-        # smoothed powers, one flat vector: [error (watch_tau_s), signal (watch_tau_s), error, signal (watch_min_tau_s)]
-        self.powers = np.zeros(4 * n_e)
-        self.alpha = np.repeat([self.a_w, self.a_w, self.a_m, self.a_m], n_e)
-        self.rmin = np.full(n_e, math.inf)
-        self.clip_ema = np.zeros(self.N)
-        # the log row
-        M, N = self.M, self.N
-        self.row = np.zeros(3 + 3 * M + 3 * N + 5)
+        self.all_err = bool(np.array_equal(self.err_idx, np.arange(M)))
+        # the log row; targets and errors adjacent: row[sl_te] = [d_{k−Δ} (M), e (M)]
+        self.row = row = np.zeros(3 + 3 * M + 3 * N + 5)
         self.sl_y, self.sl_t, self.sl_e = slice(3, 3 + M), slice(3 + M, 3 + 2 * M), slice(3 + 2 * M, 3 + 3 * M)
         b = 3 + 3 * M
         self.sl_v, self.sl_x, self.sl_c = slice(b, b + N), slice(b + N, b + 2 * N), slice(b + 2 * N, b + 3 * N)
         self.i_tail = b + 3 * N
+        self.row_y, self.row_t, self.row_e = row[self.sl_y], row[self.sl_t], row[self.sl_e]
+        self.row_v, self.row_x = row[self.sl_v], row[self.sl_x]
+        self.row_te, self.row_vx, self.row_c = row[3 + M : 3 + 3 * M], row[b : b + 2 * N], row[self.sl_c]
+        self.clip_logged = False  # the row's clip bits are not all zero
+        # smoothed squares of the signal d and the error e per error channel: es = [d² (n_e), e² (n_e)];
+        # powers (2, 2 n_e): row 0 over watch_tau_s, row 1 over watch_min_tau_s (each [signal, error])
+        self.es = np.empty(2 * n_e)
+        self.te_index = np.concatenate((self.err_idx, M + self.err_idx))  # es from row_te
+        self.powers = np.zeros((2, 2 * n_e))
+        self.alpha = np.repeat([[self.a_w], [self.a_m]], 2 * n_e, axis=1)
+        self.d_powers = np.empty((2, 2 * n_e))
+        p4 = self.powers.reshape(4, n_e)  # rows: fast signal, fast error, slow signal, slow error
+        self.p_signal, self.p_error = p4[0::2], p4[1::2]  # (2, n_e): [fast, slow]
+        self.sig = np.empty((2, n_e))
+        self.ratio = np.empty((2, n_e))  # [error/signal now (fast), error/signal over the slow average]
+        self.rmin = np.full(n_e, math.inf)
+        self.r_limit = np.empty(n_e)
+        self.bad = np.empty(n_e, dtype=bool)
+        self.none_bad = np.zeros(n_e, dtype=bool).tobytes()
+        self.clip_ema = np.zeros(N)
+        # the short path's bounds: z = [y (M), u (N), x (N), Δx (N)] within z_lim, all at once
+        big = np.finfo(float).max
+        lim_u = np.full(N, big) if pl.drive_limit is None else np.minimum(pl.drive_limit, big)
+        self.z = np.zeros(M + 3 * N)
+        self.z_y, self.z_u, self.z_x, self.z_dx = (self.z[:M], self.z[M : M + N], self.z[M + N : M + 2 * N],
+                                                   self.z[M + 2 * N :])
+        self.z_ux = self.z[M : M + 2 * N]
+        self.z_lim = np.concatenate((np.full(M, np.nextafter(self.arange, 0.0)), lim_u, np.minimum(self.stroke, big),
+                                     np.minimum(self.dx_max, big)))
+        self.z_abs = np.empty_like(self.z)
+        self.z_ok = np.empty(self.z.size, dtype=bool)
+        self.z_all_ok = np.ones(self.z.size, dtype=bool).tobytes()  # z_ok when every bound holds (one bytes compare)
+        self.scratch_n = np.empty(N)
+        self.cmd_buf = np.zeros(N)
+        # |d| ≤ max|desired| and |y| < range: e = d − y is finite on the short path without a check
+        self.e_always_finite = bool(float(np.max(np.abs(pl.desired))) + self.arange < big)
 
     # ------------------------------------------------------------------ the loop
     def run(self, writer) -> None:
         backend, counts = self.backend, self.counts
         perf, cpu = time.perf_counter_ns, time.thread_time_ns
         dt, period_ns, t0_wall = self.dt, self.period_ns, self.t0_wall
+        row, tail, shape_m = self.row, self.i_tail, (self.M,)
         self.t_last_sample = perf() / 1e9
         while True:
             sample = backend.read()
@@ -424,15 +466,34 @@ class _MultiLoop:
                 continue
             seq, y, lost_now = self.receive(sample, now_ns)
             self.advance(seq)
-            y_ok = self.check_sensors(seq, y)
-            j, v, clip = self.drive_source(seq)
             st = self.state
-            clip = self.limit_command(v, st, clip)
-            t_write = perf()
-            backend.write(self.cmd)
-            t_written = perf()
-            target, err = self.adapt_and_watch(seq, j, st, v, y_ok, clip)
-            t_done = perf()
+            pushed = st == CONTROL and y.shape == shape_m
+            if pushed and self.fast_drives(seq, y):
+                t_write = perf()
+                backend.write(self.cmd)
+                t_written = perf()
+                self.fast_adapt_and_watch(seq, y)
+                t_done = perf()
+                self.row_y[:] = y
+                self.row_vx[:] = self.z_ux
+                if self.clip_logged:
+                    self.row_c.fill(0.0)
+                    self.clip_logged = False
+            else:  # the general path (the drives already computed in control)
+                y_ok = self.check_sensors(seq, y)
+                j, v, clip = self.drive_source(seq, self.z_u.copy() if pushed else None)
+                st = self.state
+                clip = self.limit_command(v, st, clip)
+                t_write = perf()
+                backend.write(self.cmd)
+                t_written = perf()
+                self.adapt_and_watch(seq, j, st, v, y_ok, clip)
+                t_done = perf()
+                self.row_y[:] = y
+                self.row_v[:] = v
+                self.row_x[:] = self.cmd
+                self.row_c[:] = clip
+                self.clip_logged = bool(clip.any())
             self.cpu.append((cpu() - cpu_in) * 1e-3)
             w_ns = t_written - t_write
             if t_done - now_ns > period_ns:
@@ -442,8 +503,10 @@ class _MultiLoop:
             self.compute.append(c_us)
             self.latency.append(l_us)
             self.states_log.append(st)
-            writer.append_array(np.concatenate(((seq, seq * dt, st), y, target, err, v, self.cmd, clip,
-                                                (max(lost_now, 0), c_us, l_us, w_ns * 1e-3, now_ns * 1e-9 - t0_wall))))
+            row[0], row[1], row[2] = seq, seq * dt, st
+            row[tail], row[tail + 1], row[tail + 2], row[tail + 3], row[tail + 4] = (
+                max(lost_now, 0), c_us, l_us, w_ns * 1e-3, now_ns * 1e-9 - t0_wall)
+            writer.append_array(row)
             writer.maybe_flush()
             if self.progress_ramp(seq, st):
                 break
@@ -489,7 +552,7 @@ class _MultiLoop:
                 for k in range(before + 1, seq):
                     jk = k - self.state_start
                     if 0 <= jk < self.plan.n_control:
-                        fxlms_multi.command(self.fx, self.plan.reference[jk], self.plan.drive_limit)
+                        fxlms_multi.drives(self.fx, self.plan.reference[jk], self.scratch_n)
                         fxlms_multi.adapt(self.fx, zn, self.zero_m, self.zero_m, self.plan.mu, 0.0, False)
         return seq, np.asarray(y, dtype=float), lost_now
 
@@ -533,7 +596,41 @@ class _MultiLoop:
         self.adapting = False
         self.state, self.state_start, self.ramp_j = RAMP_DOWN, seq, 0
 
-    # ------------------------------------------------------------------ one sample
+    # ------------------------------------------------------------------ one control sample, the short path
+    def fast_drives(self, seq: int, y: np.ndarray) -> bool:
+        """Control: push the references and compute the drives into ``z_u``; integrate them
+        (``x = λ x_int + u·dt``) and check every bound at once. True (the command set, ``cmd`` =
+        ``x_int`` = x, nothing clipped): the sample needs no limiting. False: nothing but the
+        tap line has changed; the general path takes the sample from the drives in ``z_u``."""
+        np.copyto(self.z_y, y)
+        u, x = self.z_u, self.z_x
+        fxlms_multi.drives(self.fx, self.plan.reference[seq - self.state_start], u)
+        np.multiply(self.x_int, self.lam, out=self.scratch_n)  # as limit_command: λ·x_int + v·dt
+        np.multiply(u, self.dt, out=x)
+        np.add(self.scratch_n, x, out=x)
+        np.subtract(x, self.cmd, out=self.z_dx)
+        np.less_equal(np.abs(self.z, out=self.z_abs), self.z_lim, out=self.z_ok)  # NaN: False
+        if self.z_ok.tobytes() != self.z_all_ok:
+            return False
+        cmd = self.cmd_buf
+        np.copyto(cmd, x)
+        self.cmd = self.x_int = cmd
+        return True
+
+    def fast_adapt_and_watch(self, seq: int, y: np.ndarray) -> None:
+        """After :meth:`fast_drives`: one FxLMS step on d_{k−Δ} (targets and errors straight into
+        the log row), then the watchdog — what :meth:`adapt_and_watch` does with no clip bits."""
+        j = seq - self.state_start
+        jd = j - self.delay
+        np.copyto(self.row_t, self.plan.desired[jd] if jd >= 0 else self.zero_m)
+        e = fxlms_multi.adapt(self.fx, self.z_u, y, self.row_t, self.plan.mu, self.leak, self.adapting, out=self.row_e)
+        if not self.e_always_finite and not np.all(np.isfinite(e)):
+            self.fault("non_finite", seq, "adaptation error is not finite")
+            return
+        if self.watch(seq, j):
+            self.clip_ema *= self.clip_decay  # decaying: no new clipping fault possible
+
+    # ------------------------------------------------------------------ one sample, the general path
     def check_sensors(self, seq: int, y: np.ndarray) -> np.ndarray:
         """A non-finite or over-range channel is a fault (named); returns the readings to adapt on."""
         if y.shape != (self.M,):
@@ -552,14 +649,18 @@ class _MultiLoop:
             self.fault("over_range", seq, f"accelerometer {self.meas[i]} read {y[i]:.3g} G, range ±{self.arange:g} G")
         return y
 
-    def drive_source(self, seq: int):
+    def drive_source(self, seq: int, u=None):
         """The drives ``(N,)`` [m/s] before the limits: the controller's (control; the frozen
-        controller while ramping down from control), else 0; the drive-limit clip bits."""
+        controller while ramping down from control), else 0; the drive-limit clip bits.
+        ``u``: the controller's unlimited drives of this sample when already computed (the
+        references then already pushed)."""
         st, pl = self.state, self.plan
         j = seq - self.state_start
         clip = np.zeros(self.N, dtype=np.int64)
         if st == CONTROL:
-            v, dclip = fxlms_multi.command(self.fx, pl.reference[j], pl.drive_limit)
+            if u is None:
+                u = fxlms_multi.drives(self.fx, pl.reference[j], np.empty(self.N))
+            v, dclip = fxlms_multi.clip_drive(u, pl.drive_limit)
             if dclip is not None:
                 clip[dclip] |= CLIP_DRIVE
             if not np.all(np.isfinite(v)):
@@ -570,7 +671,9 @@ class _MultiLoop:
         if st == RAMP_DOWN and self.ramp_from == CONTROL:
             js = seq - self.src_start
             if 0 <= js < pl.n_control:
-                v, _ = fxlms_multi.command(self.fx, pl.reference[js], pl.drive_limit)
+                if u is None:
+                    u = fxlms_multi.drives(self.fx, pl.reference[js], np.empty(self.N))
+                v, _ = fxlms_multi.clip_drive(u, pl.drive_limit)
                 return j, np.where(np.isfinite(v), v, 0.0), clip
         return j, np.zeros(self.N), clip
 
@@ -597,47 +700,63 @@ class _MultiLoop:
         self.x_int = x_new if st == RAMP_DOWN else (np.zeros(self.N) if st == STOPPED else target)
         return clip
 
-    def adapt_and_watch(self, seq, j, st, v, y, clip):
+    def adapt_and_watch(self, seq, j, st, v, y, clip) -> None:
         """Control: one FxLMS step on d_{k−Δ}, then the watchdog (per error channel, per
-        actuator). Returns the logged targets and errors ``(M,)`` each."""
+        actuator). Writes the logged targets and errors ``(M,)`` each into the log row."""
         if clip.any():
             self._count_clips(clip)
         if st != CONTROL:
-            return self.zero_m, self.zero_m
+            self.row_te.fill(0.0)
+            return
         jd = j - self.delay
-        target = self.plan.desired[jd] if jd >= 0 else self.zero_m
-        e = fxlms_multi.adapt(self.fx, v, y, target, self.plan.mu, self.leak, self.adapting)
+        self.row_t[:] = self.plan.desired[jd] if jd >= 0 else self.zero_m
+        e = fxlms_multi.adapt(self.fx, v, y, self.row_t, self.plan.mu, self.leak, self.adapting, out=self.row_e)
         if self.state != CONTROL:  # a fault this sample: no watching
-            return target, e
+            return
         if not np.all(np.isfinite(e)):
             self.fault("non_finite", seq, "adaptation error is not finite")
-            return target, e
-        es = np.concatenate((e, target) if self.all_err else (e[self.err_idx], target[self.err_idx]))
-        es *= es
-        P = self.powers
-        P += self.alpha * (np.concatenate((es, es)) - P)
-        if j >= self.n_watch:
-            n_e, floor = self.n_e, self.options.signal_floor_g2
-            ratio = P.reshape(4, n_e)  # rows: fast error, fast signal, slow error, slow signal
-            sig = np.maximum(ratio[1::2], floor)
-            r_now, base = ratio[0] / sig[0], np.maximum(ratio[2] / sig[1], self.r_floor)
-            np.minimum(self.rmin, base, out=self.rmin)
-            bad = r_now > self.thr * self.rmin
-            if bad.any():
-                c = self.meas[self.err_idx[int(np.flatnonzero(bad)[0])]]
-                o = self.options
-                self.fault("divergence", seq, f"{c} error power rose {o.divergence_db:g} dB above its running minimum "
-                                              f"(relative to the signal's power; minimum of the {o.watch_min_tau_s:g} s average)")
-                return target, e
+            return
+        if not self.watch(seq, j):
+            return
         if not clip.any():  # decaying: no new fault possible
-            self.clip_ema *= 1.0 - self.a_c
-            return target, e
+            self.clip_ema *= self.clip_decay
+            return
         self.clip_ema += self.a_c * (((clip & (CLIP_STROKE | CLIP_VELOCITY)) != 0) - self.clip_ema)
         hot = self.clip_ema > self.options.clip_fraction
         if hot.any():
             a = self.cmds[int(np.flatnonzero(hot)[0])]
             self.fault("clipping", seq, f"actuator {a}: {self.clip_ema.max() * 100:.0f}% of recent samples hit its stroke or velocity limit")
-        return target, e
+
+    def watch(self, seq: int, j: int) -> bool:
+        """The divergence watchdog on this sample's targets and errors (in the log row): the
+        error and signal powers of every error channel smoothed over ``watch_tau_s`` and
+        ``watch_min_tau_s``; after ``n_watch`` samples, an error/signal ratio ``divergence_db``
+        above its running minimum (of the slow average) is a fault. False after a fault."""
+        es, pw, dp = self.es, self.powers, self.d_powers
+        if self.all_err:
+            np.multiply(self.row_te, self.row_te, out=es)
+        else:
+            np.take(self.row_te, self.te_index, out=es, mode="clip")
+            np.multiply(es, es, out=es)
+        np.subtract(es, pw, out=dp)  # both averages: P += α (es − P)
+        np.multiply(dp, self.alpha, out=dp)
+        np.add(pw, dp, out=pw)
+        if j < self.n_watch:
+            return True
+        sig, ratio, rmin = self.sig, self.ratio, self.rmin
+        np.maximum(self.p_signal, self.options.signal_floor_g2, out=sig)
+        np.divide(self.p_error, sig, out=ratio)
+        base = ratio[1]
+        np.maximum(base, self.r_floor, out=base)
+        np.minimum(rmin, base, out=rmin)
+        np.greater(ratio[0], np.multiply(rmin, self.thr, out=self.r_limit), out=self.bad)
+        if self.bad.tobytes() == self.none_bad:
+            return True
+        c = self.meas[self.err_idx[int(np.flatnonzero(self.bad)[0])]]
+        o = self.options
+        self.fault("divergence", seq, f"{c} error power rose {o.divergence_db:g} dB above its running minimum "
+                                      f"(relative to the signal's power; minimum of the {o.watch_min_tau_s:g} s average)")
+        return False
 
     def _count_clips(self, clip) -> None:
         c = self.counts
