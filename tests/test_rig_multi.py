@@ -426,6 +426,35 @@ def test_accelerometer_range_boundary(car, settings, tmp_path):
     assert (f["reason"], f["state"], f["seq"]) == ("over_range", "control", 700) and "sprung_rl" in f["detail"]
 
 
+def test_timing_study_reads_the_compute_distribution_from_the_log(tmp_path):
+    """`qcar study rig-full-car-timing`'s figures come from the log's compute_us of the control
+    rows: percentiles as numpy's, the fractions over the budget and over 1000 µs, and the same
+    without the samples that followed lost ones."""
+    from qcar_jax.rig.log import LogWriter
+    from qcar_jax.studies.rig_full_car_timing import compute_distribution
+
+    cols = runner_multi.log_columns(NAMES, rs.FULL_CAR_COMMANDS)
+    rng = np.random.default_rng(0)
+    n = 5000
+    data = np.zeros((n, len(cols)))
+    state = np.where(np.arange(n) < 500, STATES.index("hold"), STATES.index("control"))
+    data[:, cols.index("state")] = state
+    data[:, cols.index("compute_us")] = rng.lognormal(np.log(120.0), 0.8, n)
+    data[:, cols.index("lost")] = rng.random(n) < 0.05
+    w = LogWriter(tmp_path / "rig.log", {"fs": FS}, columns=cols)
+    for row in data:
+        w.append_array(row)
+    w.close({"stop_reason": "completed"})
+    got = compute_distribution(tmp_path / "rig.log", 250.0)
+    c = data[state == STATES.index("control"), cols.index("compute_us")]
+    lost = data[state == STATES.index("control"), cols.index("lost")]
+    assert got["n"] == 4500 and got["p99"] == pytest.approx(np.percentile(c, 99), rel=1e-12)
+    assert got["frac_over_budget"] == pytest.approx(np.mean(c > 250.0)) and got["frac_over_1000_us"] == pytest.approx(np.mean(c > 1000.0))
+    assert 0.0 < got["frac_over_1000_us"] < got["frac_over_budget"] < 0.5
+    assert got["frac_after_loss"] == pytest.approx(np.mean(lost > 0)) and got["no_catch_up"]["n"] == np.count_nonzero(lost == 0)
+    assert got["no_catch_up"]["p90"] == pytest.approx(np.percentile(c[lost == 0], 90), rel=1e-12)
+
+
 # --------------------------------------------------------------------------- UDP: per-channel datagrams
 def test_multi_datagrams_round_trip_and_reject():
     key = b"k" * 32

@@ -427,6 +427,7 @@ class _MultiLoop:
         self.p_signal, self.p_error = p4[0::2], p4[1::2]  # (2, n_e): [fast, slow]
         self.sig = np.empty((2, n_e))
         self.ratio = np.empty((2, n_e))  # [error/signal now (fast), error/signal over the slow average]
+        self.ratio_now, self.ratio_base = self.ratio
         self.rmin = np.full(n_e, math.inf)
         self.r_limit = np.empty(n_e)
         self.bad = np.empty(n_e, dtype=bool)
@@ -743,13 +744,12 @@ class _MultiLoop:
         np.add(pw, dp, out=pw)
         if j < self.n_watch:
             return True
-        sig, ratio, rmin = self.sig, self.ratio, self.rmin
+        sig, rmin, base = self.sig, self.rmin, self.ratio_base
         np.maximum(self.p_signal, self.options.signal_floor_g2, out=sig)
-        np.divide(self.p_error, sig, out=ratio)
-        base = ratio[1]
+        np.divide(self.p_error, sig, out=self.ratio)
         np.maximum(base, self.r_floor, out=base)
         np.minimum(rmin, base, out=rmin)
-        np.greater(ratio[0], np.multiply(rmin, self.thr, out=self.r_limit), out=self.bad)
+        np.greater(self.ratio_now, np.multiply(rmin, self.thr, out=self.r_limit), out=self.bad)
         if self.bad.tobytes() == self.none_bad:
             return True
         c = self.meas[self.err_idx[int(np.flatnonzero(self.bad)[0])]]

@@ -9,11 +9,13 @@ then ``--seconds`` of control by :class:`qcar_jax.rig.runner_multi.MultiRunner` 
 car (:class:`qcar_jax.rig.backends.MultiSimBackend`, ``--pacing realtime``: the loop waits for
 each 1 ms tick as on the rig) replaying an ISO 8608 class-C road at 20 m/s. Reported per size,
 from the run's own timing (the summary's percentiles, :func:`qcar_jax.rig.summary.percentiles`):
-the control state's compute time (sample in → all work done, less the write call) p50 / p99 /
-p99.9 / max, latency p99, deadline misses, samples lost, and the thread CPU time per sample
-(p50 / p99: what the loop itself costs, without the time the OS gave to other processes); the
-machine (CPUs, load average before and after, BLAS threads). ``fits`` = compute p99 ≤ ``--budget-us``.
-No JAX.
+the control state's compute time (sample in → all work done, less the write call) p50 / p90 /
+p99 / p99.9 / max and the fractions of samples over ``--budget-us`` and over 1000 µs (the
+period), read from the run's log (every sample's ``compute_us``), latency p99, deadline misses,
+samples lost, and the thread CPU time per sample (p50 / p99: what the loop itself costs, without
+the time the OS gave to other processes), with the load average before and after each size; the
+machine (CPUs, BLAS threads). ``fits`` = compute p99 ≤ ``--budget-us``. The one-actuator runner
+at the thesis' sizes is measured the same way as a yardstick (``--no-reference``: not). No JAX.
 """
 
 from __future__ import annotations
@@ -27,10 +29,39 @@ import time
 
 import numpy as np
 
-__all__ = ["measure", "main"]
+__all__ = ["measure", "compute_distribution", "main"]
 
 
-def _size(n_taps: int, model_taps: int, seconds: float, variant: str, pacing: str, seed: int) -> dict:
+def _load() -> list | None:
+    return list(os.getloadavg()) if hasattr(os, "getloadavg") else None
+
+
+def _distribution(c: np.ndarray, budget_us: float) -> dict:
+    from qcar_jax.rig.summary import percentiles
+
+    out = percentiles(c)
+    out["frac_over_budget"] = float(np.mean(c > budget_us)) if c.size else float("nan")
+    out["frac_over_1000_us"] = float(np.mean(c > 1000.0)) if c.size else float("nan")
+    return out
+
+
+def compute_distribution(log_path, budget_us: float) -> dict:
+    """The control state's compute time per sample [µs] from a rig log: p50 / p90 / p99 / p99.9 /
+    max / mean / n and the fractions of samples over ``budget_us`` and over 1000 µs; the same
+    (``no_catch_up``) over the samples not preceded by lost ones (a sample after a loss also
+    advances the tap lines over every lost sample), with ``frac_after_loss``."""
+    from qcar_jax.rig.log import STATES, read_log
+
+    log = read_log(log_path)
+    rows = log.column("state") == STATES.index("control")
+    c, lost = log.column("compute_us")[rows], log.column("lost")[rows]
+    out = _distribution(c, budget_us)
+    out["frac_after_loss"] = float(np.mean(lost > 0)) if c.size else float("nan")
+    out["no_catch_up"] = _distribution(c[lost == 0], budget_us)
+    return out
+
+
+def _size(n_taps: int, model_taps: int, seconds: float, variant: str, pacing: str, seed: int, budget_us: float) -> dict:
     from qcar_jax.common import plant_numpy
     from qcar_jax.common.road import full_car_road_response
     from qcar_jax.rig import backends
@@ -47,20 +78,22 @@ def _size(n_taps: int, model_taps: int, seconds: float, variant: str, pacing: st
         opts = RigOptions(ramp_s=0.5, idle_s=0.1, hold_s=0.2, velocity_limit_m_s=5.0, stroke_m=0.25, accel_range_g=1000.0,
                           divergence_db=200.0, max_lost_burst=100_000, max_silence_s=10.0)
         be = backends.MultiSimBackend(plant_numpy.LinearFullCar(fs), fs, pacing=pacing)
-        s = MultiRunner(spec, be, desired, models, opts).run()
+        load0 = _load()
+        s = MultiRunner(spec, be, desired, models, opts, log_path=os.path.join(d, "rig.log")).run()
+        load1 = _load()
+        c = compute_distribution(os.path.join(d, "rig.log"), budget_us)
     t = s["timing"]
-    c = t["compute_us_by_state"]["control"]
     return {
         "n_taps": n_taps, "model_taps": model_taps, "variant": variant, "references": 4, "actuators": 4, "error_channels": 8,
-        "control_s": seconds, "stop_reason": s["stop_reason"],
-        "compute_us": {k: c[k] for k in ("p50", "p99", "p999", "max", "n")},
+        "control_s": seconds, "stop_reason": s["stop_reason"], "load_average_before": load0, "load_average_after": load1,
+        "compute_us": c,
         "cpu_us": {k: t["cpu_us_control"][k] for k in ("p50", "p99", "p999", "max")},
         "latency_us_p99": t["latency_us"]["p99"], "deadline_misses": t["deadline_misses"],
         "lost_samples": s["counts"]["lost"], "rms_error_pct_max": s["metrics"]["control"].get("rms_error_pct_max"),
     }
 
 
-def _one_actuator_reference(seconds: float, pacing: str) -> dict:
+def _one_actuator_reference(seconds: float, pacing: str, budget_us: float) -> dict:
     """The one-actuator runner at the thesis' sizes (controller 1700 taps, models 2 × 700, delay 550,
     ``fxlms``, models given) under the same conditions: the machine's yardstick (docs/rig.md
     measured it at p50 11-16 µs, p99 27-110 µs on this VM at load 6-11)."""
@@ -82,29 +115,43 @@ def _one_actuator_reference(seconds: float, pacing: str) -> dict:
         x = A @ x
     desired = plant_numpy.simulated_desired(int(round(seconds * fs)), fs, np.random.default_rng(1))
     opts = RigOptions(ramp_s=0.5, idle_s=0.1, hold_s=0.2, max_lost_burst=100_000, max_silence_s=10.0)
-    s = Runner(st, backends.SimBackend(car, fs, pacing), desired, opts, models=models).run()
-    c = s["timing"]["compute_us_by_state"]["control"]
-    return {"n_taps": 1700, "model_taps": 700, "variant": "fxlms", "control_s": seconds,
-            "compute_us": {k: c[k] for k in ("p50", "p99", "p999", "max", "n")}, "deadline_misses": s["timing"]["deadline_misses"]}
+    with tempfile.TemporaryDirectory(prefix="qcar-timing-") as d:
+        load0 = _load()
+        s = Runner(st, backends.SimBackend(car, fs, pacing), desired, opts, models=models, log_path=os.path.join(d, "rig.log")).run()
+        load1 = _load()
+        c = compute_distribution(os.path.join(d, "rig.log"), budget_us)
+    return {"n_taps": 1700, "model_taps": 700, "variant": "fxlms", "control_s": seconds, "load_average_before": load0,
+            "load_average_after": load1, "compute_us": c, "deadline_misses": s["timing"]["deadline_misses"],
+            "lost_samples": s["counts"]["lost"]}
+
+
+def _line(c: dict, budget_us: float) -> str:
+    q = c["no_catch_up"]
+    return (f"compute p50 {c['p50']:7.1f} µs, p90 {c['p90']:7.1f}, p99 {c['p99']:8.1f}, p99.9 {c['p999']:8.1f}; "
+            f"> {budget_us:g} µs {100 * c['frac_over_budget']:.2f} %, > 1000 µs {100 * c['frac_over_1000_us']:.2f} %; "
+            f"{100 * c['frac_after_loss']:.1f} % after a loss; without those p99 {q['p99']:.1f}, "
+            f"> {budget_us:g} µs {100 * q['frac_over_budget']:.2f} %")
 
 
 def measure(*, taps=(200, 300, 400), model_taps=(200, 400, 700), seconds=10.0, variant="modified", pacing="realtime",
-            budget_us=250.0, seed=0) -> dict:
+            budget_us=250.0, seed=0, reference=True) -> dict:
     """The grid of sizes (the module docstring); a JSON-able dict."""
-    load0 = os.getloadavg() if hasattr(os, "getloadavg") else None
+    load0 = _load()
     t0 = time.time()
     rows = []
     for n in taps:
         for L in model_taps:
-            r = _size(int(n), int(L), float(seconds), variant, pacing, seed)
+            r = _size(int(n), int(L), float(seconds), variant, pacing, seed, budget_us)
             r["fits"] = bool(r["compute_us"]["p99"] <= budget_us)
             rows.append(r)
-            print(f"N {n:4d}  L {L:4d}: compute p50 {r['compute_us']['p50']:7.1f} µs, p99 {r['compute_us']['p99']:8.1f} µs; "
-                  f"cpu p99 {r['cpu_us']['p99']:7.1f} µs; misses {r['deadline_misses']}", flush=True)
-    ref = _one_actuator_reference(float(seconds), pacing)
-    print(f"one-actuator runner (N 1700, L 2 x 700, fxlms): compute p50 {ref['compute_us']['p50']:.1f} µs, "
-          f"p99 {ref['compute_us']['p99']:.1f} µs", flush=True)
-    load1 = os.getloadavg() if hasattr(os, "getloadavg") else None
+            print(f"N {n:4d}  L {L:4d}: {_line(r['compute_us'], budget_us)}; cpu p99 {r['cpu_us']['p99']:7.1f} µs; "
+                  f"misses {r['deadline_misses']}, lost {r['lost_samples']}; load {r['load_average_before'][0]:.1f} -> "
+                  f"{r['load_average_after'][0]:.1f}", flush=True)
+    ref = None
+    if reference:
+        ref = _one_actuator_reference(float(seconds), pacing, budget_us)
+        print(f"one-actuator runner (N 1700, L 2 x 700, fxlms): {_line(ref['compute_us'], budget_us)}", flush=True)
+    load1 = _load()
     return {
         "one_actuator_reference": ref,
         "settings": {"fs": 1000.0, "road": "ISO 8608 class C, 20 m/s", "plant": "linear full car (zoh)", "variant": variant,
@@ -137,13 +184,14 @@ def main(argv=None, prog: str = "qcar study rig-full-car-timing") -> int:
     p.add_argument("--variant", default="modified", choices=["fxlms", "modified"])
     p.add_argument("--pacing", default="realtime", choices=["realtime", "fast"])
     p.add_argument("--budget-us", type=float, default=250.0)
+    p.add_argument("--no-reference", action="store_true", help="skip the one-actuator runner's yardstick run")
     a = p.parse_args(argv)
     if not 1.0 <= a.seconds <= 600.0:
         print(f"error: --seconds must be in [1, 600], got {a.seconds:g}", file=sys.stderr)
         return 2
     try:
         res = measure(taps=a.taps, model_taps=a.model_taps, seconds=a.seconds, variant=a.variant, pacing=a.pacing,
-                      budget_us=a.budget_us)
+                      budget_us=a.budget_us, reference=not a.no_reference)
     except KeyboardInterrupt:
         return 130
     res["command"] = ("OPENBLAS_NUM_THREADS=1 " if os.environ.get("OPENBLAS_NUM_THREADS") == "1" else "") + \
