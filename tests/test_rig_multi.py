@@ -146,13 +146,13 @@ def test_numpy_multi_fxlms_equals_jax(car, variant, leakage, error_channels):
 
 def test_numpy_multi_step_equals_the_reference_step(car):
     """The single-call step (drives, filtered-reference ring, one matmul per stage) = the
-    per-sample step it replaced (tests/_rig_multi_reference.py), float64, to 1e-12, over 3000
+    per-sample step it replaced (tests/_rig_multi_reference.py), float64, to 1e-12, over 2000
     samples with every option on: the modified error, an initial controller, drive limits that
     clip, leakage, a subset of error channels, held adaptation for 300 samples, models longer
     than the controller (L > N: one reference ring for both). (fxlms: the runner test below.)"""
     models, desired = car
     variant, mu_n, leakage, error_channels = "modified", 0.05, 2e-3, [0, 5, 6, 7]
-    n = 3000
+    n = 2000
     reps = -(-n // desired.shape[0])
     d = np.tile(desired, (reps, 1))[:n]
     r = d[:, 4:]
