@@ -1,23 +1,20 @@
 """The notebooks run top to bottom in fast mode, and match their reviewable sources.
 
-Each notebook is executed with nbclient in a fresh kernel of *this* interpreter (a kernel spec
-written to a temporary directory pointing at ``sys.executable``, so no installed Jupyter
-kernel is needed or used), with ``QCAR_FAST=1``, ``MPLBACKEND=Agg`` and a temporary
-``TMPDIR``. After the notebook's own cells the test appends one cell of checks against
-independent references (the state-space model's FRF, the least-squares Wiener floors, the
-rig-settings validator, the rig runner's own summary) and one that draws every figure, so a
-plot that fails to render fails the test. The timings (wall and CPU, kernel plus its subprocesses)
-are printed; their 3-minute budget (issue 8) is measured by a benchmark, not asserted here.
+Each notebook is executed by ``notebooks/_run.py`` (the one home of that code, shared with
+``python -m benchmarks.notebooks``): nbclient, a fresh kernel of *this* interpreter (a kernel spec
+in a temporary directory pointing at ``sys.executable``, so no installed Jupyter kernel is needed
+or used), ``QCAR_FAST=1``, ``MPLBACKEND=Agg`` and a temporary ``TMPDIR``. After the notebook's
+own cells the test appends one cell of checks against independent references (the state-space
+model's FRF, the least-squares Wiener floors, the rig-settings validator, the rig runner's own
+summary); ``_run.py`` then draws every figure, so a plot that fails to render fails the test. The
+timings (wall and CPU, kernel plus its subprocesses) are printed; their 3-minute budget (issue 8)
+is measured by ``python -m benchmarks.notebooks``, not asserted here.
 """
 
 from __future__ import annotations
 
 import importlib.util
-import json
-import os
 import pathlib
-import sys
-import time
 
 import pytest
 
@@ -27,9 +24,17 @@ pytest.importorskip("ipykernel")
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 NB_DIR = ROOT / "notebooks"
-_spec = importlib.util.spec_from_file_location("qcar_notebooks_build", NB_DIR / "_build.py")
-_build = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(_build)
+
+
+def _load(name: str, filename: str):
+    spec = importlib.util.spec_from_file_location(name, NB_DIR / filename)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+_build = _load("qcar_notebooks_build", "_build.py")
+_run = _load("qcar_notebooks_run", "_run.py")
 
 NOTEBOOKS = [s.stem for s in _build.sources()]
 
@@ -101,29 +106,10 @@ assert _np.all(twr_pct[-1] < twr_pct[0]) and not bool(tw.diverged), twr_pct
 }
 MIN_FIGURES = {"01_plant_and_identification": 4, "02_fxlms_convergence": 4, "03_sweep_results": 2, "04_four_post": 4}
 
-DRAW_AND_TIME = """
-import json as _json, resource as _r
-import matplotlib.pyplot as _plt
-_n = _plt.get_fignums()
-for _f in _n:
-    _plt.figure(_f).canvas.draw()
-_self, _kids = _r.getrusage(_r.RUSAGE_SELF), _r.getrusage(_r.RUSAGE_CHILDREN)
-print(_json.dumps({"figures": len(_n), "cpu_s": _self.ru_utime + _self.ru_stime + _kids.ru_utime + _kids.ru_stime}))
-"""
-
-
 @pytest.fixture(scope="module")
 def kernel_specs(tmp_path_factory):
     """A kernel spec manager that knows exactly one kernel, ``python3`` = this interpreter."""
-    from ipykernel.kernelspec import write_kernel_spec
-    from jupyter_client.kernelspec import KernelSpecManager
-
-    kernels = tmp_path_factory.mktemp("kernels")
-    # argv: [sys.executable, -m, ipykernel_launcher, -f, {connection_file}]
-    write_kernel_spec(str(kernels / "python3"))
-    spec = json.loads((kernels / "python3" / "kernel.json").read_text())
-    assert spec["argv"][0] == sys.executable
-    return KernelSpecManager(kernel_dirs=[str(kernels)], ensure_native_kernel=False)
+    return _run.kernel_specs(tmp_path_factory.mktemp("kernels"))
 
 
 @pytest.fixture(scope="module")
@@ -171,44 +157,14 @@ def test_parse_percent_format():
 
 
 @pytest.mark.parametrize("name", NOTEBOOKS)
-def test_notebook_runs_in_fast_mode(name, kernel_specs, timings, tmp_path, monkeypatch):
-    from jupyter_client import KernelManager
-
-    monkeypatch.setenv("QCAR_FAST", "1")
-    monkeypatch.setenv("MPLBACKEND", "Agg")
-    monkeypatch.setenv("TMPDIR", str(tmp_path))  # notebook 03's tiny sweep goes here
-    # shared 2-core machines: a threaded BLAS thrashes (numpy QR of the Wiener floors 10x slower)
-    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "1")
-    monkeypatch.delenv("JAX_ENABLE_X64", raising=False)
-
-    nb = nbformat.read(NB_DIR / f"{name}.ipynb", as_version=4)
-    nb.cells.append(nbformat.v4.new_code_cell(CHECKS[name]))
-    nb.cells.append(nbformat.v4.new_code_cell(DRAW_AND_TIME))
-    posix = os.name == "posix"  # local (ipc) sockets there, not TCP
-    km = KernelManager(
-        kernel_name="python3",
-        kernel_spec_manager=kernel_specs,
-        transport="ipc" if posix else "tcp",
-        ip=str(tmp_path / "kernel") if posix else "127.0.0.1",
-    )
-    client = nbclient.NotebookClient(
-        nb, km=km, timeout=150, startup_timeout=120, resources={"metadata": {"path": str(NB_DIR)}}
-    )
-    t0 = time.perf_counter()
-    try:
-        client.execute()
-    finally:
-        if km.has_kernel:
-            km.shutdown_kernel(now=True)
-    wall = time.perf_counter() - t0
-    last = [o for o in nb.cells[-1].outputs if o.get("output_type") == "stream"]
-    info = json.loads(last[-1]["text"].strip().splitlines()[-1])
-    timings[name] = {"wall_s": wall, "cpu_s": info["cpu_s"]}
-    print(f"{name}: {wall:.1f} s wall, {info['cpu_s']:.1f} s CPU, {info['figures']} figures")
-    assert info["figures"] >= MIN_FIGURES[name]
+def test_notebook_runs_in_fast_mode(name, kernel_specs, timings, tmp_path):
+    run = _run.execute(name, tmp_path, kernel_specs, extra_cells=(CHECKS[name],))
+    timings[name] = {"wall_s": run.wall_s, "cpu_s": run.cpu_s}
+    print(f"{name}: {run.wall_s:.1f} s wall, {run.cpu_s:.1f} s CPU, {run.figures} figures")
+    assert run.figures >= MIN_FIGURES[name]
     errors = [
         o
-        for c in nb.cells
+        for c in run.notebook.cells
         if c.cell_type == "code"
         for o in c.outputs
         if o.get("output_type") == "error"
