@@ -165,6 +165,7 @@ def render(res: dict, source: str = "benchmarks/results.json") -> str:
             f"`{k}` {'met' if ok else '**not met**'}" for k, ok in crit.items()) + "."]
     lines += block_cost_lines(res.get("block_cost")) + sweep_overhead_lines(res.get("sweep_overhead"), res.get("sweep_overhead_baseline"))
     lines += multi_channel_lines(res.get("multi_channel"))
+    lines += notebooks_lines(res.get("notebooks"))
     return "\n".join(lines) + "\n"
 
 
@@ -262,6 +263,17 @@ def multi_channel_lines(mc: dict | None) -> list:
             f"| {_x(e['speedup_vs_numba_serial'])} | {100 * e['kernel_fraction_of_matmul_peak']:.0f} % "
             f"| {e['float32_metric_max_rel_diff']:.1e} |")
     return out
+
+
+def notebooks_lines(nb: dict | None) -> list:
+    """The four notebooks in fast mode against issue 8's budget (``python -m benchmarks.notebooks``)."""
+    if not nb:
+        return []
+    per = ", ".join(f"{name[:2]} {r['wall_s']:.1f} s ({r['cpu_s']:.1f} s CPU)" for name, r in nb["notebooks"].items())
+    flags = f"XLA_FLAGS `{nb['xla_flags']}`" if nb.get("xla_flags") else "XLA's default options"
+    return ["", f"Notebooks (`python -m benchmarks.notebooks`, {nb['created']}, {_load(nb)}, {flags}): the four in fast "
+            f"mode, each in a fresh kernel, took {nb['total_wall_s']:.1f} s wall ({nb['total_cpu_s']:.1f} s CPU): {per}; "
+            f"issue 8's budget of {nb['budget_s']:.0f} s {'met' if nb['met'] else '**not met**'}."]
 
 
 def replace_block(text: str, block: str, readme: str = "README.md") -> str:

@@ -233,3 +233,23 @@ def test_sweep_overhead_summary_splits_the_run_from_its_summary_json():
     from qcar_jax.sweep.config import parse_sweep
 
     assert len(parse_sweep(cfg)) == 1024
+
+
+def test_notebooks_benchmark_totals_and_readme_line_come_from_the_results():
+    from benchmarks import notebooks
+
+    per = {"01_a": {"wall_s": 20.0, "cpu_s": 15.0, "figures": 4}, "02_b": {"wall_s": 30.5, "cpu_s": 20.25, "figures": 2}}
+    s = notebooks.summarize(per, budget_s=50.0)
+    assert s == {"total_wall_s": 50.5, "total_cpu_s": 35.25, "budget_s": 50.0, "met": False}
+    assert notebooks.summarize(per, budget_s=50.5)["met"] is True  # the budget is inclusive
+    res = _fake_results()
+    assert "Notebooks" not in readme_table.render(res)
+    res["notebooks"] = {"created": "2026-01-02T03:04:05Z", "load_avg": {"start": [1.0, 1.0, 1.0], "end": [2.0, 2.0, 2.0]},
+                        "xla_flags": "", "notebooks": per, **notebooks.summarize(per)}
+    block = readme_table.render(res)
+    assert ("took 50.5 s wall (35.2 s CPU): 01 20.0 s (15.0 s CPU), 02 30.5 s (20.2 s CPU); "
+            "issue 8's budget of 180 s met." in block), block
+    assert "XLA's default options" in block and "load average [1.0, 1.0, 1.0] before, [2.0, 2.0, 2.0] after" in block
+    res["notebooks"].update(notebooks.summarize({"01_a": {"wall_s": 181.0, "cpu_s": 1.0, "figures": 1}}), xla_flags="--x=1")
+    block = readme_table.render(res)
+    assert "budget of 180 s **not met**" in block and "XLA_FLAGS `--x=1`" in block
