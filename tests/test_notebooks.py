@@ -44,12 +44,12 @@ CHECKS = {
 import numpy as _np
 # the kept model reproduces the state-space FRF over the excited band (independent: plant.frequency_response)
 assert not sweep["diverged"][best].any()
-assert _np.median(err_db[:, 1]) < -25.0, _np.median(err_db[:, 1])   # unsprung: measured about -42 dB
-assert _np.median(err_db[:, 0]) < -15.0, _np.median(err_db[:, 0])   # sprung (150-tap truncation): about -28 dB
+assert _np.median(err_db[:, 1]) < -25.0, _np.median(err_db[:, 1])   # unsprung: fast mode measured about -49 dB
+assert _np.median(err_db[:, 0]) < -15.0, _np.median(err_db[:, 0])   # sprung (150-tap truncation): about -25 dB
 # no frozen model beats the least-squares floor (numpy QR), and the kept one is within 2x of it
 _ok = ~sweep["diverged"].any(axis=1)
 assert _np.all(sweep["frozen_pct"][_ok] >= floor.rms_error_pct * (1 - 1e-6)), (sweep["frozen_pct"], floor.rms_error_pct)
-assert _np.all(ratio_to_floor[best] < 2.0), ratio_to_floor[best]
+assert _np.all(ratio_to_floor[best] < 2.0), ratio_to_floor[best]   # fast mode: measured 1.10 / 1.70
 assert sweep["diverged"][-1].all()  # mu_n = 1.5 is beyond the stability limit
 # a vmapped grid point equals a single identify_plant call of the same step
 _one = lms.identify_plant(x, y, MU_N_GRID[0] / (N_TAPS * jnp.mean(x**2)), N_TAPS)
@@ -59,14 +59,14 @@ assert _np.allclose(_np.asarray(_one.weights), sweep["weights"][0], rtol=1e-9, a
 import numpy as _np
 _k0 = index[tuple(sorted(base.items()))]
 assert not out["diverged"][_k0].any()
-assert out["db"][_k0, 1] > 15.0, out["db"][_k0]          # unsprung error power reduced (measured ~23 dB)
+assert out["db"][_k0, 1] > 15.0, out["db"][_k0]          # unsprung error power reduced (fast mode: measured ~21 dB)
 # no run's final error is far below its Wiener floor (least squares on the true plant, numpy)
 _ok = ~out["diverged"].any(axis=1)
 assert _np.all(out["rms_pct"][_ok] > 0.8 * wf[_ok]), (out["rms_pct"][_ok], wf[_ok])
 # more taps never raise the floor (nested least-squares problems)
-_f150 = configs[index[tuple(sorted(dict(base, n_taps=min(TAPS_GRID)).items()))]]["wiener_pct"]
-_f350 = configs[_k0]["wiener_pct"]
-assert _np.all(_f350 <= _f150 * (1 + 1e-9)), (_f150, _f350)
+_f_short = configs[index[tuple(sorted(dict(base, n_taps=min(TAPS_GRID)).items()))]]["wiener_pct"]
+_f_base = configs[_k0]["wiener_pct"]   # base N > min(TAPS_GRID)
+assert N_TAPS > min(TAPS_GRID) and _np.all(_f_base <= _f_short * (1 + 1e-9)), (_f_short, _f_base)
 # the controller inverts the unsprung path over part of the desired band
 assert iq.band_hz[0] < 10.0 and iq.band_hz[1] > 30.0, iq.band_hz
 """,

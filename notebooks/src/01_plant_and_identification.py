@@ -29,7 +29,7 @@ EXCITATION = {
     "filters": [{"order": 4, "cutoff_hz": 60.0}],
     "rms": 0.05,
 }  # road velocity, m/s (§5.2.2)
-ID_DURATION_S = 20.0 if FAST else 120.0  # identification run [s]
+ID_DURATION_S = 10.0 if FAST else 120.0  # identification run [s]
 N_TAPS = 150  # FIR length of each model (thesis §5.2.3)
 # unit-free step sizes mu_n = mu * n_taps * P_x (P_x = mean square of the excitation)
 MU_N_GRID = (
@@ -46,6 +46,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from qcar_jax import lms, metrics, plant, signals
+from qcar_jax.common import plant_numpy
 
 jax.config.update("jax_enable_x64", True)  # the thesis' MATLAB ran in double precision
 plt.rcParams.update({"figure.figsize": (10, 4), "axes.grid": True, "grid.alpha": 0.3})
@@ -131,7 +132,7 @@ n_id = round(ID_DURATION_S * FS)
 x = signals.band_limited_noise(
     key, n_id, EXCITATION["filters"], EXCITATION["rms"], FS, dtype=jnp.float64
 )
-y = plant.simulate(dss, x)  # (n, 2) the "measured" accelerations [G]
+y = plant_numpy.simulate(dss.matrices, x)  # (n, 2) the "measured" accelerations [G] (numpy twin of plant.simulate)
 p_x = float(jnp.mean(x**2))
 print(
     f"{n_id} samples; excitation rms {np.sqrt(p_x):.4f} m/s; response rms "
@@ -205,7 +206,7 @@ for g, mu_n in enumerate(MU_N_GRID):
 # The sprung path levels off near its floor at a far higher error than the unsprung one: its
 # lightly damped body mode (5 Hz) rings longer than 150 taps = 0.15 s (see the impulse
 # responses below), so no 150-tap FIR can represent it — with `N_TAPS = 500` the sprung error
-# drops below 1 % (the thesis' Table 3 figure) even in the short fast-mode run. The *running*
+# drops below 1 % (the thesis' Table 3 figure) even in a 20 s run. The *running*
 # LMS error can dip below the fixed floor there: with a too-short filter, fast adaptation
 # tracks the part it cannot represent; the frozen error never can.
 
@@ -289,7 +290,7 @@ fig.tight_layout()
 plt.show()
 
 # %%
-f_lin = np.linspace(0.5, 0.45 * FS, 1500)
+f_lin = np.linspace(0.5, 0.45 * FS, len(f_hz) if FAST else 1500)  # fast: the FRF's compiled shapes of above
 H_true = np.asarray(plant.frequency_response(dss, jnp.asarray(f_lin)))
 H_fir = metrics.fir_frequency_response(w_best, f_lin, FS)  # (n_f, 2)
 fig, axes = plt.subplots(2, 2, figsize=(12, 6), sharex=True)

@@ -18,8 +18,9 @@
 # that length and delay), the controller ∗ plant frequency response (ideally 0 dB and zero
 # phase after removing the delay, Fig 5-23), and desired vs actual.
 #
-# `QCAR_FAST=1` shortens every run (30 s of control instead of 300 s) so the notebook runs in
-# seconds; converged numbers need the full length.
+# `QCAR_FAST=1` shortens every run (20 s of control instead of 300 s, as long as the identification
+# record, so both share their compiled shapes) and the filters (base N = 250, Δ up to 200) so the
+# notebook runs in seconds; converged numbers need the full length.
 
 # %% tags=["parameters"]
 import os
@@ -36,15 +37,15 @@ ID_MU_N = 0.6
 # the desired response (§5.3.2): shaped noise through the *continuous* model (exact ZOH sampling)
 DESIRED_FILTERS = [{"order": 4, "cutoff_hz": 50.0}]
 DESIRED_UNSPRUNG_RMS_G = 0.003  # ~1e-2 G peaks, as Fig 5-16
-CONTROL_DURATION_S = 30.0 if FAST else 300.0
+CONTROL_DURATION_S = 20.0 if FAST else 300.0  # fast: = ID_DURATION_S (the same signal shapes)
 # the base configuration, and what is varied around it
-N_TAPS = 350  # controller length N
+N_TAPS = 250 if FAST else 350  # controller length N
 DELAY = 115  # samples
 MU_N = 0.1  # unit-free step of the unsprung path: mu_u = MU_N / (N * P_f,unsprung)
 MU_RATIO_SPRUNG_RAW = 2.0  # raw mu_sprung / mu_unsprung (the thesis used 2.6e-8 / 1.3e-8)
 MU_N_GRID = [0.03, 0.1, 0.3] if FAST else [0.01, 0.03, 0.1, 0.2, 0.4]
-DELAY_GRID = [30, 115, 250] if FAST else [15, 60, 115, 200, 300]
-TAPS_GRID = [150, 350] if FAST else [150, 250, 350, 500]
+DELAY_GRID = [30, 115, 200] if FAST else [15, 60, 115, 200, 300]
+TAPS_GRID = [150, 250] if FAST else [150, 250, 350, 500]
 REFERENCES = {
     "unsprung": [0.0, 1.0],
     "sprung": [1.0, 0.0],
@@ -60,6 +61,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from qcar_jax import fxlms, lms, metrics, plant, signals
+from qcar_jax.common import plant_numpy
 from qcar_jax.spec import stepsize
 
 jax.config.update("jax_enable_x64", True)
@@ -84,7 +86,7 @@ n_id = round(ID_DURATION_S * FS)
 x = signals.band_limited_noise(
     k_id, n_id, ID_EXCITATION["filters"], ID_EXCITATION["rms"], FS, dtype=jnp.float64
 )
-y = plant.simulate(dss, x)
+y = plant_numpy.simulate(dss.matrices, x)  # the numpy twin of plant.simulate (the same equations)
 ident = lms.identify_plant(x, y, stepsize.raw_step(ID_MU_N, ID_TAPS, jnp.mean(x**2)), ID_TAPS)
 models = np.asarray(ident.weights)  # (2, ID_TAPS) [sprung, unsprung], G per (m/s)
 id_rms = np.asarray(metrics.rms_error_pct(ident.error, y, WINDOW))
@@ -94,7 +96,7 @@ print(
 
 n = round(CONTROL_DURATION_S * FS)
 u_des = signals.band_limited_noise(k_des, n, DESIRED_FILTERS, 1.0, FS, dtype=jnp.float64)
-desired = np.array(plant.simulate(zss, u_des))  # a writable numpy copy
+desired = plant_numpy.simulate(zss.matrices, u_des)  # (n, 2) [G], numpy
 desired *= DESIRED_UNSPRUNG_RMS_G / np.sqrt(np.mean(desired[:, 1] ** 2))  # (n, 2) [G]
 print(
     "desired rms: "

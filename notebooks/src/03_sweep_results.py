@@ -18,7 +18,7 @@
 # as a rig settings file — and finally runs it on the simulated rig with `qcar rig`.
 #
 # Point `RUN_DIR` at your own run. Left at `None`, the notebook makes one: in fast mode
-# (`QCAR_FAST=1`) a tiny sweep (14 configurations, 20 s each) in a temporary directory,
+# (`QCAR_FAST=1`) a tiny sweep (14 configurations, 10 s each) in a temporary directory,
 # otherwise `sweeps/quickstart.yaml` into `runs/quickstart` (≈2 min on 2 CPU cores).
 
 # %% tags=["parameters"]
@@ -30,8 +30,8 @@ RUN_DIR = None  # a sweep run directory; None: make one (see above)
 METRIC = None  # a results.csv column to map; None: the sweep's selection metric
 PICK = None  # the results.csv "config" row to export; None: the sweep's selection
 EXPORT_DIR = None  # where the picked settings go; None: <RUN_DIR>/picked
-RIG_ID_DURATION_S = 5.0 if FAST else None  # simulated rig run (None: the settings' own)
-RIG_DURATION_S = 10.0 if FAST else 120.0  # control on the simulated rig [s]
+RIG_ID_DURATION_S = 3.0 if FAST else None  # simulated rig run (None: the settings' own)
+RIG_DURATION_S = 5.0 if FAST else 120.0  # control on the simulated rig [s]
 
 # %%
 import copy
@@ -86,7 +86,7 @@ print(f"fast mode: {FAST}")
 #
 # The fast-mode sweep below is a complete sweep file: control stage on the thesis plant,
 # unit-free steps, a 3 × 2 grid over the controller's step size and delay, two seeds, and a
-# thesis-like baseline. It goes through the sweep package's Python API (`load_sweep` →
+# smaller-step baseline (the same filter length: one compiled shape for every run). It goes through the sweep package's Python API (`load_sweep` →
 # `run_sweep` → `write_outputs`), which is exactly what `qcar sweep FILE` does.
 
 # %%
@@ -96,12 +96,12 @@ description: tiny control sweep (notebook 03, fast mode)
 stage: control
 plant: {preset: thesis}
 fs: 1000
-duration_s: 20                          # control run [s]
+duration_s: 10                          # control run [s]
 id:
   excitation: {filters: [{order: 4, cutoff_hz: 60}], rms: 0.05}   # road velocity, m/s
   n_taps: 150
   mu_normalized: 0.6
-  duration_s: 10
+  duration_s: 5
 control:
   desired: {filters: [{order: 4, cutoff_hz: 50}], rms: 0.05, plant_method: zoh}
   n_taps: 300
@@ -112,8 +112,8 @@ parameters:
   control.delay: {values: [60, 115]}
   seed: {values: [0, 1]}
 baseline:
-  label: thesis-like
-  settings: {control.mu_normalized: 0.1, control.delay: 115, control.n_taps: 350}
+  label: smaller step
+  settings: {control.mu_normalized: 0.05, control.delay: 115}
 metric: {name: rms_error_pct_max, goal: minimize, aggregate: max_over_seeds}
 engine: {final_window: 5000}
 output: {plots: false, keep_best: 1}

@@ -82,7 +82,7 @@ for m in plant.full_car_modes(params):
     print(f"{m['label']:<28s} {m['natural_hz']:6.3f} Hz  ζ = {m['zeta']:.3f}  ({100 * m['share']:.0f} % of its kinetic energy)")
 
 freqs = np.logspace(-1, np.log10(0.45 * FS), 400)
-H = np.asarray(plant.frequency_response_matrix(css, jnp.asarray(freqs)))  # (n_f, 8, 4), continuous model
+H = np.asarray(jax.jit(plant.frequency_response_matrix)(css, jnp.asarray(freqs)))  # (n_f, 8, 4), continuous model (one compiled program)
 fig, axes = plt.subplots(2, 4, figsize=(14, 6), sharex=True, sharey="row")
 for j, corner in enumerate(CORNERS):
     for row, (group, sl) in enumerate((("sprung", slice(0, 4)), ("unsprung", slice(4, 8)))):
@@ -111,7 +111,7 @@ fig.tight_layout()
 n_id = round(ID_DURATION_S * FS)
 u_id = excitation.excitation("sequential", n_id, 4, ID_FILTERS, ID_RMS, FS, seed=SEED, stream=0,
                              gap_samples=round(ID_GAP_S * FS))
-y_id = np.asarray(plant.simulate(dss, jnp.asarray(u_id)))
+y_id = plant_numpy.simulate(mats, u_id)  # (n, 8) [G], the numpy twin of plant.simulate
 mu_id = lms_multi.raw_steps(jnp.full((8,), ID_MU_N), ID_TAPS, jnp.full((4,), ID_RMS**2))
 ident = lms_multi.identify(jnp.asarray(u_id), jnp.asarray(y_id), mu_id, ID_TAPS)
 models = np.asarray(ident.weights)  # (8, 4, L)
