@@ -72,9 +72,11 @@ def main(argv=None) -> int:
     machine = machine_info()
     load0 = [round(v, 2) for v in os.getloadavg()]
     print(f"notebooks in fast mode on {machine['cpu']} ({machine['cpu_count']} cores), load {load0}", flush=True)
+    from nbclient.exceptions import CellExecutionError, CellTimeoutError, DeadKernelError
+
     try:
         per = measure(names)
-    except Exception as exc:  # a notebook cell failed: say which, write nothing
+    except (CellExecutionError, CellTimeoutError, DeadKernelError) as exc:  # a notebook failed: say so, write nothing
         first = str(exc).strip().splitlines()
         print(f"error: a notebook failed in fast mode: {type(exc).__name__}: {first[-1] if first else ''}",
               file=sys.stderr)

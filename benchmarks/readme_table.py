@@ -271,9 +271,9 @@ def notebooks_lines(nb: dict | None) -> list:
         return []
     per = ", ".join(f"{name[:2]} {r['wall_s']:.1f} s ({r['cpu_s']:.1f} s CPU)" for name, r in nb["notebooks"].items())
     flags = f"XLA_FLAGS `{nb['xla_flags']}`" if nb.get("xla_flags") else "XLA's default options"
-    return ["", f"Notebooks (`python -m benchmarks.notebooks`, {nb['created']}, {_load(nb)}, {flags}): the four in fast "
-            f"mode, each in a fresh kernel, took {nb['total_wall_s']:.1f} s wall ({nb['total_cpu_s']:.1f} s CPU): {per}; "
-            f"issue 8's budget of {nb['budget_s']:.0f} s {'met' if nb['met'] else '**not met**'}."]
+    return ["", (f"Notebooks (`python -m benchmarks.notebooks`, {nb['created']}, {_load(nb)}, {flags}): the four in fast "
+                 f"mode, each in a fresh kernel, took {nb['total_wall_s']:.1f} s wall ({nb['total_cpu_s']:.1f} s CPU): {per}; "
+                 f"issue 8's budget of {nb['budget_s']:.0f} s {'met' if nb['met'] else '**not met**'}.")]
 
 
 def replace_block(text: str, block: str, readme: str = "README.md") -> str:

@@ -253,3 +253,18 @@ def test_notebooks_benchmark_totals_and_readme_line_come_from_the_results():
     res["notebooks"].update(notebooks.summarize({"01_a": {"wall_s": 181.0, "cpu_s": 1.0, "figures": 1}}), xla_flags="--x=1")
     block = readme_table.render(res)
     assert "budget of 180 s **not met**" in block and "XLA_FLAGS `--x=1`" in block
+
+
+def test_notebooks_benchmark_reports_a_failing_notebook_in_one_line_and_writes_nothing(tmp_path, monkeypatch, capsys):
+    exceptions = pytest.importorskip("nbclient.exceptions")
+    from benchmarks import notebooks
+
+    def fail(names):
+        raise exceptions.CellExecutionError("Traceback ...\n  cell 3\nNameError: name 'x' is not defined", "NameError", "x")
+
+    monkeypatch.setattr(notebooks, "measure", fail)
+    out = tmp_path / "results.json"
+    assert notebooks.main(["--out", str(out)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["error: a notebook failed in fast mode: CellExecutionError: NameError: name 'x' is not defined"], err
+    assert not out.exists()
