@@ -171,11 +171,19 @@ def _scan_cap(L: int) -> int:
 # --------------------------------------------------------------------------- schedules
 def schedule_fn(spec, fs: float):
     """The optax schedule (a multiplier of μ, ``k -> factor``) of a validated ``mu_schedule``; None for constant."""
-    import optax
-
     if spec == "constant" or spec is None:
         return None
-    (name, args), = spec.items()
+    return _optax_schedule(freeze(spec), float(fs))
+
+
+@functools.lru_cache(maxsize=None)
+def _optax_schedule(frozen_spec: tuple, fs: float):
+    """The one schedule object per (schedule, fs): it is a static argument of the jitted runs
+    (:func:`qcar_jax.fxlms.control`), so a new object per call would compile them anew."""
+    import optax
+
+    (name, args), = frozen_spec
+    args = dict(args)
     kw = {"init_value": 1.0}
     for k, v in args.items():
         if k == "boundaries_s":
