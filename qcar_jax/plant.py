@@ -334,8 +334,13 @@ def discretize(ss: StateSpace, fs: float, method: str = "tustin") -> StateSpace:
     check_positive("fs", fs)
     if method not in _METHODS:
         raise ValueError(f"method must be one of {_METHODS}, got {method!r}")
+    return _discretize(ss, float(1.0 / fs), method)
+
+
+@functools.partial(jax.jit, static_argnames=("dt", "method"))
+def _discretize(ss: StateSpace, dt: float, method: str) -> StateSpace:
+    """:func:`discretize` of a checked continuous model at step ``dt`` [s] (one compile per shape)."""
     A, B, C, D = (jnp.asarray(m) for m in ss.matrices)
-    dt = 1.0 / fs
     n = A.shape[0]
     eye = jnp.eye(n, dtype=A.dtype)
     if method == "tustin":
@@ -391,6 +396,14 @@ def simulate(
         x0 = jnp.asarray(x0, dtype=dtype)
         if x0.shape != (n,):
             raise ValueError(f"x0 must have shape ({n},), got {x0.shape}")
+    y, xf = _simulate(A, B, C, D, x0, u.astype(dtype))
+    return (y, xf) if return_state else y
+
+
+@jax.jit
+def _simulate(A, B, C, D, x0, u):
+    """:func:`simulate` of checked arguments: ``(y, x_final)`` (one compile per shape)."""
+    m = B.shape[1]
     if m == 1:
         b = B[:, 0]
         d = D[:, 0]
@@ -404,8 +417,8 @@ def simulate(
             y = C @ x + D @ uk
             return A @ x + B @ uk, y
 
-    xf, y = jax.lax.scan(step, x0, u.astype(dtype))
-    return (y, xf) if return_state else y
+    xf, y = jax.lax.scan(step, x0, u)
+    return y, xf
 
 
 def with_input_delay(dss: StateSpace, n: int) -> StateSpace:
@@ -423,6 +436,11 @@ def with_input_delay(dss: StateSpace, n: int) -> StateSpace:
         raise ValueError(f"n (input delay) must be an integer >= 0 samples, got {n!r}")
     if n == 0:
         return dss
+    return _with_input_delay(dss, n)
+
+
+@functools.partial(jax.jit, static_argnames=("n",))
+def _with_input_delay(dss: StateSpace, n: int) -> StateSpace:
     A, B, C, D = (jnp.asarray(m) for m in dss.matrices)
     ns, m = B.shape
     nq = n * m
@@ -470,6 +488,11 @@ def impulse_response(dss: StateSpace, n: int) -> PathSignals:
     _check_discrete(dss)
     if int(n) < 1:
         raise ValueError(f"n must be >= 1, got {n!r}")
+    return _impulse_response(dss, int(n))
+
+
+@functools.partial(jax.jit, static_argnames=("n",))
+def _impulse_response(dss: StateSpace, n: int):
     m = dss.B.shape[1]
     if m == 1:
         u = jnp.zeros((int(n),), dtype=dss.A.dtype).at[0].set(1.0)

@@ -114,9 +114,6 @@ def lfilter(b, a, x, zi=None):
         raise ValueError(f"x must be 1-D (n,), got shape {x.shape}")
     n = max(a.shape[0], b.shape[0])
     dtype = jnp.result_type(b.dtype, a.dtype, x.dtype, jnp.float32)
-    b = jnp.zeros((n,), dtype).at[: b.shape[0]].set(b)
-    a = jnp.zeros((n,), dtype).at[: a.shape[0]].set(a)
-    b, a = b / a[0], a / a[0]
     m = n - 1
     if zi is None:
         z0 = jnp.zeros((m,), dtype)
@@ -124,17 +121,27 @@ def lfilter(b, a, x, zi=None):
         z0 = jnp.asarray(zi, dtype)
         if z0.shape != (m,):
             raise ValueError(f"zi must have shape ({m},), got {z0.shape}")
-    if m == 0:
-        y = b[0] * x.astype(dtype)
-        return y if zi is None else (y, z0)
+    y, zf = _lfilter(b.astype(dtype), a.astype(dtype), x.astype(dtype), z0)
+    return y if zi is None else (y, zf)
+
+
+@jax.jit
+def _lfilter(b, a, x, z0):
+    """:func:`lfilter` of checked arguments, all of one dtype: ``(y, zf)`` (one compile per shape)."""
+    n, dtype = z0.shape[0] + 1, x.dtype
+    b = jnp.zeros((n,), dtype).at[: b.shape[0]].set(b)
+    a = jnp.zeros((n,), dtype).at[: a.shape[0]].set(a)
+    b, a = b / a[0], a / a[0]
+    if n == 1:
+        return b[0] * x, z0
 
     def step(z, xk):
         yk = b[0] * xk + z[0]
         znew = jnp.concatenate([z[1:], jnp.zeros((1,), dtype)]) + b[1:] * xk - a[1:] * yk
         return znew, yk
 
-    zf, y = jax.lax.scan(step, z0, x.astype(dtype))
-    return y if zi is None else (y, zf)
+    zf, y = jax.lax.scan(step, z0, x)
+    return y, zf
 
 
 def sosfilt(sos, x, zi=None):
@@ -153,9 +160,6 @@ def sosfilt(sos, x, zi=None):
     if x.ndim != 1:
         raise ValueError(f"x must be 1-D (n,), got shape {x.shape}")
     dtype = jnp.result_type(sos.dtype, x.dtype, jnp.float32)
-    sos = sos.astype(dtype)
-    b = sos[:, :3] / sos[:, 3:4]
-    a = sos[:, 3:] / sos[:, 3:4]
     ns = sos.shape[0]
     if zi is None:
         z0 = jnp.zeros((ns, 2), dtype)
@@ -163,6 +167,15 @@ def sosfilt(sos, x, zi=None):
         z0 = jnp.asarray(zi, dtype)
         if z0.shape != (ns, 2):
             raise ValueError(f"zi must have shape ({ns}, 2), got {z0.shape}")
+    y, zf = _sosfilt(sos.astype(dtype), x.astype(dtype), z0)
+    return y if zi is None else (y, zf)
+
+
+@jax.jit
+def _sosfilt(sos, x, z0):
+    """:func:`sosfilt` of checked arguments, all of one dtype: ``(y, zf)`` (one compile per shape)."""
+    b = sos[:, :3] / sos[:, 3:4]
+    a = sos[:, 3:] / sos[:, 3:4]
 
     def step(z, xk):
         def section(v, args):
@@ -175,8 +188,8 @@ def sosfilt(sos, x, zi=None):
         yk, znew = jax.lax.scan(section, xk, (b, a, z))
         return znew, yk
 
-    zf, y = jax.lax.scan(step, z0, x.astype(dtype))
-    return y if zi is None else (y, zf)
+    zf, y = jax.lax.scan(step, z0, x)
+    return y, zf
 
 
 def band_limited_noise(key, n: int, filters: Sequence[Mapping], rms: float, fs: float = 1000.0, dtype=None):
@@ -205,14 +218,18 @@ def power_envelope(x, fs: float, cutoff_hz: float = 0.3, order: int = 2):
 
     ``x`` is ``(n,)`` or ``(n, channels)``; filtered along axis 0.
     """
-    sos = butter_sos(order, cutoff_hz, fs)
     x = jnp.asarray(x)
+    if x.ndim not in (1, 2):
+        raise ValueError(f"x must be (n,) or (n, channels), got shape {x.shape}")
+    return _power_envelope(x, jnp.asarray(butter_sos(order, cutoff_hz, fs), x.dtype))
+
+
+@jax.jit
+def _power_envelope(x, sos):
     sq = x**2
     if sq.ndim == 1:
-        return sosfilt(jnp.asarray(sos, sq.dtype), sq)
-    if sq.ndim == 2:
-        return jax.vmap(lambda c: sosfilt(jnp.asarray(sos, sq.dtype), c), in_axes=1, out_axes=1)(sq)
-    raise ValueError(f"x must be (n,) or (n, channels), got shape {x.shape}")
+        return sosfilt(sos.astype(sq.dtype), sq)
+    return jax.vmap(lambda c: sosfilt(sos.astype(sq.dtype), c), in_axes=1, out_axes=1)(sq)
 
 
 def power_envelope_db(x, fs: float, cutoff_hz: float = 0.3, order: int = 2, floor: float = 1e-30):
