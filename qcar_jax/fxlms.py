@@ -137,11 +137,13 @@ def _causal_fir(h, x):
     return jnp.convolve(x, h, precision=jax.lax.Precision.HIGHEST)[:n]
 
 
+@jax.jit
 def filtered_reference(r: Signal, models: Models) -> PathSignals:
     """``f_i = P̂_i ∗ r`` as ``(n, 2)`` [sprung, unsprung] (causal FIR, zero initial state)."""
     return jax.vmap(lambda h: _causal_fir(h, r), out_axes=1)(models)
 
 
+@jax.jit
 def delayed(x, delay):
     """``x`` delayed by ``delay`` samples along axis 0, zeros first (``delay`` may be traced)."""
     x = jnp.asarray(x)
@@ -151,6 +153,7 @@ def delayed(x, delay):
     return jnp.where(keep, shifted, jnp.zeros_like(shifted))
 
 
+@functools.partial(jax.jit, static_argnames=("order", "loading"))
 def whitening_filter(f: Signal, order: int = 16, loading: float = 1e-3) -> jax.Array:
     """Prediction-error filter ``(order + 1,)`` that whitens ``f (n,)``, scaled to keep its power.
 
@@ -330,6 +333,7 @@ def run(
     )
 
 
+@functools.partial(jax.jit, static_argnames=("n_taps", "dac_delay", "whitening_len", "dtype"))
 def init(
     n_taps: int,
     plant: StateSpace,
@@ -359,6 +363,7 @@ def init(
     )
 
 
+@functools.partial(jax.jit, static_argnames=("n_taps", "dtype"))
 def make_params(
     plant: StateSpace,
     models: Models,

@@ -86,6 +86,7 @@ VARIANTS = ("fxlms", "modified", "prewhitened")
 
 
 # --------------------------------------------------------------------------- signals
+@jax.jit
 def filtered_references(models, r) -> jax.Array:
     """``f (n, n_e, n_act, n_ref)``: f_o,i,r = ĥ_oi ∗ r_r for ``models (n_e, n_act, L)`` and
     references ``r (n, n_ref)`` (causal FIR, zero initial state; by FFT, one channel at a time)."""
@@ -124,6 +125,7 @@ def pooled_whitening_filter(f, order: int = 16, loading: float = 1e-3) -> jax.Ar
     return a * gain
 
 
+@jax.jit
 def _delayed(x, delay):
     """``x`` delayed by ``delay`` samples along axis 0, zeros first (``delay`` may be traced)."""
     idx = jnp.arange(x.shape[0]) - delay
