@@ -23,6 +23,7 @@ Frequency-domain and least-squares metrics are eager numpy (post-processing):
 
 from __future__ import annotations
 
+import functools
 from typing import TYPE_CHECKING, NamedTuple
 
 import jax
@@ -85,6 +86,11 @@ def rms_error_pct(error: Columns, response: Columns, window: int | None = 10000)
     measured response). ``(n,)`` → scalar, ``(n, c)`` → ``(c,)``."""
     _check_window(window)
     e, s = _check_pair(error, response, ("error", "response"))
+    return _rms_error_pct(e, s, None if window is None else int(window))
+
+
+@functools.partial(jax.jit, static_argnames=("window",))
+def _rms_error_pct(e, s, window):
     pe = jnp.mean(_last(e, window) ** 2, axis=0)
     ps = jnp.mean(_last(s, window) ** 2, axis=0)
     return 100.0 * jnp.sqrt(pe / ps)
@@ -187,6 +193,11 @@ def diverged(error: Columns, signal: Columns, window: int | None = 10000) -> Per
     last ``window`` samples above the signal's power there. ``(n,)`` → scalar bool, ``(n, c)``
     → ``(c,)``. Never raises on non-finite data."""
     e, s = _check_pair(error, signal)
+    return _diverged(e, s, None if window is None else int(window))
+
+
+@functools.partial(jax.jit, static_argnames=("window",))
+def _diverged(e, s, window):
     bad = ~jnp.all(jnp.isfinite(e), axis=0)
     pe = jnp.mean(_last(e, window) ** 2, axis=0)
     ps = jnp.mean(_last(s, window) ** 2, axis=0)

@@ -121,6 +121,11 @@ def welch_segments(x, nperseg: int, noverlap: int | None = None):
     """
     x = jnp.asarray(x)
     nperseg, noverlap = _check_segmenting(x.shape[0], nperseg, noverlap)
+    return _segments(x, nperseg, noverlap)
+
+
+@functools.partial(jax.jit, static_argnames=("nperseg", "noverlap"))
+def _segments(x, nperseg: int, noverlap: int):
     step = nperseg - noverlap
     n_seg = (x.shape[0] - nperseg) // step + 1
     idx = np.arange(n_seg)[:, None] * step + np.arange(nperseg)[None, :]
@@ -292,6 +297,11 @@ def inverse_kernel(gain, nperseg: int | None = None):
         nperseg = 2 * (n_f - 1)
     if nperseg // 2 + 1 != n_f:
         raise ValueError(f"gain has {n_f} bins; nperseg must satisfy nperseg // 2 + 1 = {n_f}, got {nperseg}")
+    return _kernel_of_gain(gain, int(nperseg))
+
+
+@functools.partial(jax.jit, static_argnames=("nperseg",))
+def _kernel_of_gain(gain, nperseg: int):
     g = jnp.fft.irfft(gain, n=nperseg, axis=0)
     return jnp.roll(g, nperseg // 2, axis=0)
 

@@ -367,14 +367,14 @@ def twr_playbacks(rig: DriftingRig, desired, est: twr.FRFEstimate, cfg: TwrSetti
     u_last = u
     for _ in range(int(n_iter)):
         y = rig.simulate(u, t)
-        e = d - y
+        e, u_rms, u_peak = _playback(d, y, u)
         p = np.asarray(metrics.rms_error_pct(e, d, window=metrics_window), float)
         if not np.all(np.isfinite(p)) or np.any(p > divergence_pct):
             div = True
         pct.append(p)
         dbr.append(np.asarray(metrics.db_reduction(e, d, rig.fs, metrics_window), float))
-        urms.append(float(jnp.sqrt(jnp.mean(u**2))))
-        upeak.append(float(jnp.max(jnp.abs(u))))
+        urms.append(float(u_rms))
+        upeak.append(float(u_peak))
         u_last = u
         t += t_play
         times.append(t)
@@ -382,8 +382,8 @@ def twr_playbacks(rig: DriftingRig, desired, est: twr.FRFEstimate, cfg: TwrSetti
             continue
         if cfg.frf_update and n >= cfg.nperseg:
             new = twr.h1_estimate(u, y, rig.fs, cfg.nperseg, cfg.noverlap, cfg.window)
-            ok = jnp.all(new.coherence >= cfg.update_min_coherence, axis=1)[:, None]
-            est = est._replace(frf=jnp.where(ok, new.frf, est.frf), coherence=jnp.where(ok, new.coherence, est.coherence))
+            frf, coh = _frf_update(est.frf, est.coherence, new.frf, new.coherence, cfg.update_min_coherence)
+            est = est._replace(frf=frf, coherence=coh)
             kernel = _inverse(cfg, est, weights)
         u_next = jnp.clip(u + cfg.alpha * twr.apply_inverse(kernel, e), -lim, lim)
         if bool(jnp.all(jnp.isfinite(u_next))):
@@ -391,3 +391,17 @@ def twr_playbacks(rig: DriftingRig, desired, est: twr.FRFEstimate, cfg: TwrSetti
     return {"rms_error_pct": np.array(pct), "db_reduction": np.array(dbr), "rig_time_s": np.array(times),
             "drive_rms": np.array(urms), "drive_peak": np.array(upeak), "diverged": div, "frf": est,
             "final_drive": np.asarray(u_last, float)}
+
+
+@jax.jit
+def _playback(d, y, u):
+    """The error ``d − y`` of a playback and the RMS and peak of its drive ``u``."""
+    return d - y, jnp.sqrt(jnp.mean(u**2)), jnp.max(jnp.abs(u))
+
+
+@jax.jit
+def _frf_update(frf, coherence, new_frf, new_coherence, min_coherence):
+    """The FRF and coherence with the bins where the new estimate's coherence is ≥ ``min_coherence``
+    on both paths replaced by the new ones."""
+    ok = jnp.all(new_coherence >= min_coherence, axis=1)[:, None]
+    return jnp.where(ok, new_frf, frf), jnp.where(ok, new_coherence, coherence)
