@@ -225,13 +225,20 @@ def full_car_100hz():
     return fs, dss, h
 
 
+# 200 s at 100 Hz (CI time; was 300 s): measured with the tests' seeds, 20 000 samples give
+# simultaneous -58.6 dB on the strong paths (bound -40), -36 dB worst (bound -10), 0.05 % validation
+# (bound 0.5); sequential -60.8 dB (bound -40), 0.12 % per path (bound 1). One shape for all three
+# full-car tests (the four-post study too): one compile of the identification scan.
+FULL_CAR_SAMPLES = 20_000
+
+
 def _misalignment_db(w, h):
     return 10 * np.log10(np.sum((w - h) ** 2, axis=-1) / np.sum(h**2, axis=-1))
 
 
 def test_full_car_simultaneous_converges_to_the_impulse_responses(full_car_100hz):
     fs, dss, h = full_car_100hz
-    n, L, rms = 30_000, 300, 0.05
+    n, L, rms = FULL_CAR_SAMPLES, 300, 0.05
     u = excitation.simultaneous_noise(n, 4, [], rms, fs, seed=0)
     y = np.asarray(plant.simulate(dss, jnp.asarray(u)))
     mu = lms_multi.raw_steps(jnp.full((8,), 0.25), L, jnp.full((4,), rms**2))
@@ -250,7 +257,7 @@ def test_full_car_sequential_identifies_every_path(full_car_100hz):
     from qcar_jax.studies import four_post
 
     fs, dss, h = full_car_100hz
-    n, L, rms = 30_000, 300, 0.05
+    n, L, rms = FULL_CAR_SAMPLES, 300, 0.05
     u = excitation.sequential_noise(n, 4, [], rms, fs, seed=0, gap_samples=L)
     y = np.asarray(plant.simulate(dss, jnp.asarray(u)))
     mu = lms_multi.raw_steps(jnp.full((8,), 0.8), L, jnp.full((4,), rms**2))
@@ -264,7 +271,7 @@ def test_full_car_sequential_identifies_every_path(full_car_100hz):
 def test_four_post_study_reports_every_path_by_name():
     from qcar_jax.studies import four_post
 
-    setup = four_post.IdentificationSetup(fs=100.0, n_taps=300, duration_s=300.0, gap_s=3.0, filters=(),
+    setup = four_post.IdentificationSetup(fs=100.0, n_taps=300, duration_s=FULL_CAR_SAMPLES / 100.0, gap_s=3.0, filters=(),
                                           mu_normalized=0.8, validation_s=20.0)
     res = four_post.identification_acceptance(setup)
     names = [n for row in validation.path_metric_names(plant.FULL_CAR_OUTPUTS, plant.CORNERS) for n in row]
