@@ -67,6 +67,16 @@ def np_fxlms(r, desired, A, B, C, D, models, L, delay, mu, *, leakage=0.0, n_act
     return W, E
 
 
+def np_simulate(A, B, C, D, u):
+    """y_k = C x_k + D u_k, x_{k+1} = A x_k + B u_k from x_0 = 0 (one input): (n, 2)."""
+    x = np.zeros(A.shape[0])
+    y = np.zeros((len(u), C.shape[0]))
+    for k, uk in enumerate(u):
+        y[k] = C @ x + D[:, 0] * uk
+        x = A @ x + B[:, 0] * uk
+    return y
+
+
 def rel(a, b):
     a, b = np.asarray(a, float), np.asarray(b, float)
     return float(np.max(np.abs(a - b)) / max(np.max(np.abs(b)), 1e-300))
@@ -92,14 +102,14 @@ def fx_data():
     dss = qplant.discretize(qplant.continuous_ss(qplant.QuarterCarParams.thesis()), 1000.0)
     n, L = 160, 20
     road = np.convolve(rng.standard_normal(n + 50), np.ones(6) / 6)[50 : n + 50] * 0.05
-    desired = np.asarray(qplant.simulate(dss, road))  # (n, 2) G
-    models = np.asarray(qplant.impulse_response(dss, 10)).T  # (2, 10)
+    A, B, C, D = (np.asarray(m) for m in dss[:4])
+    desired = np_simulate(A, B, C, D, road)  # (n, 2) G (the data: plant.simulate's recursion in numpy)
+    models = np_simulate(A, B, C, D, np.eye(1, 10)[0]).T  # (2, 10): the impulse response
     r = desired[:, 1]
     f = np.stack([np.convolve(r, models[i])[:n] for i in range(2)])
     power = np.mean(f**2, axis=1)
     mu_n = np.array([[0.01, 0.2], [0.02, 0.3], [0.005, 0.1], [0.03, 0.5]])
     mus = mu_n / (L * power[None, :])
-    A, B, C, D = (np.asarray(m) for m in dss[:4])
     return {
         "dss": dss,
         "desired": desired,
@@ -371,10 +381,10 @@ def test_grad_through_the_kernels_matches_finite_differences(lms_data, fx_data):
         _, E = lms_sweep(x, d, mu, L, block=16, sub=4)
         return jnp.sum(E[:, -50:] ** 2)
 
-    g = jax.grad(loss_lms)(jnp.asarray(mus))
+    g = np.asarray(jax.jit(jax.grad(loss_lms))(mus))  # one compile (the FD points reuse loss_lms's)
     for c in (0, 3):
         h = 1e-6 * mus[c] * (np.arange(4) == c)
-        fd = (loss_lms(mus + h) - loss_lms(mus - h)) / (2 * h[c])
+        fd = (float(loss_lms(mus + h)) - float(loss_lms(mus - h))) / (2 * h[c])
         np.testing.assert_allclose(g[c], fd, rtol=1e-5)
 
     p = fx_data
@@ -386,12 +396,12 @@ def test_grad_through_the_kernels_matches_finite_differences(lms_data, fx_data):
         )
         return jnp.sum(E[:, -40:] ** 2)
 
-    mu = jnp.asarray(p["mus"])
-    g = jax.grad(loss_fx)(mu)
-    assert g.shape == (4, 2) and np.all(np.isfinite(np.asarray(g)))
+    mu = p["mus"]
+    g = np.asarray(jax.jit(jax.grad(loss_fx))(mu))
+    assert g.shape == (4, 2) and np.all(np.isfinite(g))
     dmu = np.zeros((4, 2))
     dmu[2, 1] = 1e-6 * p["mus"][2, 1]
-    fd = (loss_fx(mu + dmu) - loss_fx(mu - dmu)) / (2 * dmu[2, 1])
+    fd = (float(loss_fx(mu + dmu)) - float(loss_fx(mu - dmu))) / (2 * dmu[2, 1])
     np.testing.assert_allclose(g[2, 1], fd, rtol=1e-5)
 
 
@@ -472,6 +482,6 @@ def test_filtered_references_equal_numpy_convolution(n, K):
     r = rng.standard_normal(n)
     h = rng.standard_normal((2, K))
     want = np.stack([np.convolve(r, h[i])[:n] for i in range(2)])
-    got = np.asarray(filtered_references(jnp.asarray(r), jnp.asarray(h)))
+    got = np.asarray(jax.jit(filtered_references)(r, h))  # as the kernels run it: inside a jit (one compile a shape)
     assert got.shape == (2, n)
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-13 * np.max(np.abs(want)))
