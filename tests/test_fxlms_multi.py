@@ -20,9 +20,24 @@ def random_plant(rng, n_x=4, n_in=2, n_out=3):
                             0.3 * rng.standard_normal((n_out, n_in)), 1e-3)
 
 
+def simulate_np(ss, u):
+    """``y_k = C x_k + D u_k``, ``x_{k+1} = A x_k + B u_k`` from rest, ``u`` (n, n_in): ``(n, n_out)``
+    (plant.simulate's recursion in numpy: test data without an eager JAX compile per shape)."""
+    A, B, C, D = (np.asarray(m, float) for m in ss[:4])
+    x = np.zeros(A.shape[0])
+    y = np.zeros((u.shape[0], C.shape[0]))
+    for k, uk in enumerate(u):
+        y[k] = C @ x + D @ uk
+        x = A @ x + B @ uk
+    return y
+
+
 def impulse(ss, L):
-    """``(n_out, n_in, L)`` true FIR paths."""
-    return np.moveaxis(np.asarray(plant.impulse_response(ss, L)), 0, -1)
+    """``(n_out, n_in, L)`` true FIR paths: the response to a unit sample on each input."""
+    n_in = np.asarray(ss[1]).shape[1]
+    pulses = np.zeros((n_in, L, n_in))
+    pulses[np.arange(n_in), 0, np.arange(n_in)] = 1.0
+    return np.stack([simulate_np(ss, p).T for p in pulses], axis=1)
 
 
 def numpy_loop(desired, ss, models, N, delay, mu, mix, err, *, leakage=0.0, drive_limit=None, dac_delay=0,
@@ -117,7 +132,7 @@ def small():
     ss = random_plant(rng)
     n = 400
     u = rng.standard_normal((n, 2)) * 0.5
-    desired = np.asarray(plant.simulate(ss, u))
+    desired = simulate_np(ss, u)
     true = impulse(ss, 30)
     models = true * (1.0 + 0.05 * rng.standard_normal(true.shape))  # imperfect models
     return dict(ss=ss, desired=desired, models=models, N=12, delay=3)
@@ -167,7 +182,7 @@ def full_car():
     rng = np.random.default_rng(0)
     n = 300
     u = 0.05 * rng.standard_normal((n, 4))
-    desired = np.asarray(plant.simulate(dss, u))
+    desired = simulate_np(dss, u)
     models = impulse(plant.with_input_delay(dss, 1), 40)  # the paths the loop sees (DAC delay 1), truncated
     return dict(dss=dss, desired=desired, models=models)
 
