@@ -85,12 +85,16 @@ def test_bad_input(tmp_path):
         reproduce.StudyConfig(id_duration_s=5.0).validate()
 
 
-@pytest.mark.parametrize("command", ["reproduce", "compare", "tune"])
-def test_add_arguments_does_not_import_jax(command):
-    code = (f"import argparse, sys, qcar_jax.cli.{command} as r; r.add_arguments(argparse.ArgumentParser()); "
-            "print('jax' in sys.modules)")
+def test_add_arguments_does_not_import_jax():
+    """One fresh interpreter for the three commands: each one's import and add_arguments run in
+    turn, with the check after each (JAX absent before each, so each is checked on its own)."""
+    commands = ["reproduce", "compare", "tune"]
+    code = ("import argparse, importlib, sys\n"
+            f"for c in {commands!r}:\n"
+            "    importlib.import_module('qcar_jax.cli.' + c).add_arguments(argparse.ArgumentParser())\n"
+            "    print(c, 'jax' in sys.modules)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "False"
+    assert out.stdout.split("\n")[:3] == [f"{c} False" for c in commands]
 
 
 # --------------------------------------------------------------------------- the headline numbers
