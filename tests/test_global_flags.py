@@ -8,6 +8,7 @@ instead of flipping it.
 The run-time checks start fresh interpreters: this test process has x64 on (conftest)."""
 
 import ast
+import functools
 import os
 import pathlib
 import subprocess
@@ -27,9 +28,11 @@ TINY64 = {
 }
 
 
+@functools.lru_cache(maxsize=None)
 def _modules():
-    for path in sorted(PKG.rglob("*.py")):
-        yield path.relative_to(ROOT).as_posix(), ast.parse(path.read_text(), str(path))
+    """``(path, tree)`` of every package source file, parsed once for all the checks."""
+    return tuple((path.relative_to(ROOT).as_posix(), ast.parse(path.read_text(), str(path)))
+                 for path in sorted(PKG.rglob("*.py")))
 
 
 def _config_updates(tree):
@@ -73,15 +76,16 @@ def _x64_contexts(tree):
 
 
 def test_only_a_commands_run_sets_jax_config():
+    found = {mod: (_config_updates(tree), _x64_contexts(tree)) for mod, tree in _modules()}  # one walk each
     bad = [f"{mod}:{line} (in {func or 'module level'})"
-           for mod, tree in _modules() for func, line in _config_updates(tree) + _x64_contexts(tree)
+           for mod, (updates, contexts) in found.items() for func, line in updates + contexts
            if func != "run" or not mod.startswith("qcar_jax/cli/")]
     assert not bad, "jax.config.update / jax.enable_x64 outside a cli command's run(args): " + ", ".join(bad)
     # the commands that do set it (their behaviour is unchanged)
-    setters = {mod for mod, tree in _modules() if _config_updates(tree)}
+    setters = {mod for mod, (updates, _) in found.items() if updates}
     assert setters == {"qcar_jax/cli/sweep.py", "qcar_jax/cli/tune.py", "qcar_jax/cli/fit_plant.py",
                        "qcar_jax/cli/calibrate_rig.py", "qcar_jax/cli/fit_rig.py", "qcar_jax/cli/study.py"}
-    assert {mod for mod, tree in _modules() if _x64_contexts(tree)} == {"qcar_jax/cli/reproduce.py"}
+    assert {mod for mod, (_, contexts) in found.items() if contexts} == {"qcar_jax/cli/reproduce.py"}
 
 
 def test_the_finder_sees_both_forms():
