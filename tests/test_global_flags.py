@@ -154,8 +154,12 @@ def test_float64_library_calls_refuse_without_x64_and_leave_the_flag(tmp_path):
 
 
 def test_qcar_sweep_float64_still_runs_in_a_fresh_process(tmp_path):
+    # the ID stage of TINY64 (CI time: one scan compiled in the fresh process): what is tested is that
+    # the command turns x64 on (without it a float64 sweep refuses, as above); float64 control sweeps
+    # run in fresh `qcar sweep` processes in tests/test_sweep_scaling.py
     spec = tmp_path / "tiny64.yaml"
-    spec.write_text(yaml.safe_dump(TINY64))
+    spec.write_text(yaml.safe_dump({**{k: v for k, v in TINY64.items() if k not in ("control", "duration_s")},
+                                    "stage": "id"}))
     out = tmp_path / "run"
     res = _python(None, "-m", "qcar_jax.cli", "sweep", str(spec), "--out", str(out), "--quiet")
     assert res.returncode == 0, res.stderr[-2000:]
