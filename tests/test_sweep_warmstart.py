@@ -92,9 +92,7 @@ def test_zeros_rows_unchanged_and_on_the_fast_kernels(warm):
     zeros = [i for i in range(len(s)) if s.value(i, "control.init") == "zeros"]
     for k, i in enumerate(zeros):
         np.testing.assert_allclose(_row(r, i), _row(plain, k), rtol=1e-12, err_msg=f"row {i}")
-        # the zeros start given as W₀ = 0 (fxlms.control's default, written out): the individual run
-        # then has the wiener rows' argument structure, so it reuses their compiled program
-        ref, _, _ = _individual(r.stage, i, np.zeros(r.stage.jobs[i].n_taps))
+        ref, _, _ = _individual(r.stage, i, None)
         np.testing.assert_allclose(_row(r, i), ref, rtol=1e-9, err_msg=f"row {i}")
 
 
