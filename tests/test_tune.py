@@ -27,14 +27,12 @@ DSS = plant.discretize(plant.continuous_ss(TRUE), FS)
 def central_fd(f, hyper, rel=1e-5):
     """Central differences of ``f(hyper)`` (scalar or vector) w.r.t. every flattened entry."""
     flat, unravel = jax.flatten_util.ravel_pytree(hyper)
-    flat = np.asarray(flat)  # the perturbed points built in numpy, unravelled inside the one jit of f
-    f_flat = jax.jit(lambda v: f(unravel(v)))
+    f = jax.jit(f)
     cols = []
     for i in range(flat.size):
         h = rel * (abs(float(flat[i])) or 1.0)  # relative step
-        e = np.zeros_like(flat)
-        e[i] = h
-        cols.append((np.asarray(f_flat(flat + e)) - np.asarray(f_flat(flat - e))) / (2 * h))
+        e = jnp.zeros_like(flat).at[i].set(h)
+        cols.append((np.asarray(f(unravel(flat + e))) - np.asarray(f(unravel(flat - e)))) / (2 * h))
     return np.stack(cols, axis=-1)
 
 
