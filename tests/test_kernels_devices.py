@@ -74,7 +74,7 @@ SCRIPT = textwrap.dedent(
     # when the split is not possible: few configurations, traced inputs, scalar acc leaf
     out["few"] = len(_devices.resolve(None, 20))
     out["scalar_acc"] = len(_devices.resolve(None, C, acc0={"a": jnp.zeros((C,)), "b": jnp.zeros(())}))
-    g = jax.jit(jax.grad(lambda m: jnp.sum(kernels.lms_sweep(x, d, m, 24, block=32)[0] ** 2)))(mu_l[:C - 5])  # one compile
+    g = jax.grad(lambda m: jnp.sum(kernels.lms_sweep(x, d, m, 24, block=32)[0] ** 2))(jnp.asarray(mu_l[:C - 5]))
     out["grad_finite"] = bool(np.all(np.isfinite(np.asarray(g))))
     try:
         kernels.lms_sweep(x, d, mu_l, 24, devices=3)
