@@ -50,7 +50,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qcar_jax import metrics
+from qcar_jax import fxlms, metrics
 from qcar_jax.checks import (
     check_n_taps,
     check_nonnegative,
@@ -123,15 +123,6 @@ def pooled_whitening_filter(f, order: int = 16, loading: float = 1e-3) -> jax.Ar
     v = _fir_columns(jnp.broadcast_to(a, (f.shape[1], a.shape[0])), f)
     gain = jnp.sqrt(jnp.sum(f**2) / (jnp.sum(v**2) + jnp.finfo(f.dtype).tiny))
     return a * gain
-
-
-@jax.jit
-def _delayed(x, delay):
-    """``x`` delayed by ``delay`` samples along axis 0, zeros first (``delay`` may be traced)."""
-    idx = jnp.arange(x.shape[0]) - delay
-    shifted = x[jnp.clip(idx, 0, x.shape[0] - 1)]
-    keep = (idx >= 0).reshape((-1,) + (1,) * (x.ndim - 1))
-    return jnp.where(keep, shifted, jnp.zeros_like(shifted))
 
 
 # --------------------------------------------------------------------------- pieces
@@ -295,7 +286,7 @@ def prepare(desired, models, delay, mix, error_index, *, variant="fxlms", prewhi
     m_e = jnp.asarray(models, dtype)[idx]
     r = desired @ jnp.asarray(mix, dtype)
     f = filtered_references(m_e, r)
-    d_del = _delayed(desired, delay)
+    d_del = fxlms.delayed(desired, delay)
     t = d_del[:, idx]
     if variant == "prewhitened":
         n = f.shape[0]
