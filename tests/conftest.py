@@ -26,8 +26,11 @@ def _xla_accepts(flags: str) -> bool:
 if os.environ.get("QCAR_TEST_XLA_OPT") != "1":
     _flags = os.environ.get("XLA_FLAGS", "")
     _new = [f"--{k}={v}" for k, v in _TEST_XLA_FLAGS.items() if k not in _flags]
-    if _new:  # the controller process probes once; the workers inherit the result
+    # the controller process probes (all together first: one start in the usual case); the
+    # workers inherit the result
+    if _new and not _xla_accepts(" ".join([_flags, *_new]).strip()):
         _new = [f for f in _new if _xla_accepts(f"{_flags} {f}".strip())]
+    if _new:
         os.environ["XLA_FLAGS"] = " ".join([_flags, *_new]).strip()
 
 # One on-disk XLA cache for the whole run (both xdist workers, the CLI subprocesses, the notebook
